@@ -1,0 +1,260 @@
+"""ABC data: mesh loading, even surface sampling, CAD normals, sharp labels, kNN patches.
+
+Regenerate the whole cache with one command:
+    python3 models/training/data.py            # parses meshes, samples clouds -> models/training/cache/
+
+Recipe (id in DATA_RECIPE): every mesh is sampled evenly (area-weighted oversampling x4, then greedy
+Poisson-disk elimination with a radius tuned to ~32k points), normals are the barycentric interpolation of the
+triangle's CAD corner normals (normalised), and a point is sharp when its distance to the nearest sharp mesh edge
+(both endpoints on the same `sharp: true` curve) is <= h, h = mean nearest-neighbour spacing of the cloud.
+Patches are the P nearest neighbours (cKDTree) of a random seed point of the cloud, exactly as the server tiles a
+cloud at inference.
+"""
+from __future__ import annotations
+
+import glob
+import os
+import re
+import sys
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+ABC_DIR = "/work/shared/data/abc"
+HERE = os.path.dirname(os.path.abspath(__file__))
+CACHE_DIR = os.path.join(HERE, "cache")
+N_CLOUD = 32768
+SEED = 20261212
+DATA_RECIPE = "abc16-split12/4-even32k-knnpatch1024-h1nn-v1"
+
+# Fixed split by model (ids). 00006566 (no sharp curves) is in train.
+VAL_IDS = ["00000830", "00001318", "00003689", "00005125"]
+TRAIN_IDS = ["00000006", "00000008", "00000049", "00000658", "00002300",
+             "00003828", "00005317", "00006566", "00007818", "00008857", "00009347", "00009724"]
+
+
+# ----------------------------------------------------------------------------------------- parsing
+def parse_obj(path):
+    """Return v [V,3], vn [M,3], faces [F,3] (vertex idx), fn [F,3] (normal idx), all 0-based."""
+    with open(path) as fh:
+        txt = fh.read()
+    v = np.array(re.findall(r"^v\s+(\S+)\s+(\S+)\s+(\S+)", txt, re.M), dtype=np.float64)
+    vn = np.array(re.findall(r"^vn\s+(\S+)\s+(\S+)\s+(\S+)", txt, re.M), dtype=np.float64)
+    f = np.array(re.findall(r"^f\s+(\d+)/\d*/(\d+)\s+(\d+)/\d*/(\d+)\s+(\d+)/\d*/(\d+)", txt, re.M),
+                 dtype=np.int64) - 1
+    return v, vn, f[:, 0::2].copy(), f[:, 1::2].copy()
+
+
+def parse_sharp_curves(path):
+    """List of vertex-index arrays of the `sharp: true` curves (curves section only, CSafeLoader)."""
+    import yaml
+    with open(path) as fh:
+        txt = fh.read()
+    cut = txt.find("\nsurfaces:")
+    if cut >= 0:
+        txt = txt[:cut]
+    doc = yaml.load(txt, Loader=yaml.CSafeLoader) or {}
+    return [np.asarray(c["vert_indices"], dtype=np.int64)
+            for c in (doc.get("curves") or []) if c.get("sharp") and c.get("vert_indices")]
+
+
+def sharp_edges_from_curves(faces, curves, n_vert):
+    """Unique mesh edges whose two vertices belong to the same sharp curve. [E,2]."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    if not curves:
+        return np.zeros((0, 2), np.int64)
+    rows = np.concatenate(curves)
+    cols = np.concatenate([np.full(len(c), i) for i, c in enumerate(curves)])
+    m = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vert, len(curves)))
+    m.data[:] = 1.0
+    both = np.asarray(m[e[:, 0]].multiply(m[e[:, 1]]).sum(axis=1)).ravel() > 0
+    return e[both]
+
+
+def model_paths():
+    out = {}
+    for obj in sorted(glob.glob(os.path.join(ABC_DIR, "*_trimesh_*.obj"))):
+        mid = os.path.basename(obj).split("_")[0]
+        yml = obj.replace("_trimesh_", "_features_").replace(".obj", ".yml")
+        out[mid] = (obj, yml)
+    return out
+
+
+def load_mesh(mid):
+    """Parsed mesh + sharp edges, cached as npz."""
+    os.makedirs(CACHE_DIR, exist_ok=True)
+    cp = os.path.join(CACHE_DIR, f"mesh_{mid}.npz")
+    if os.path.exists(cp):
+        d = np.load(cp)
+        return {k: d[k] for k in d.files}
+    obj, yml = model_paths()[mid]
+    v, vn, f, fn = parse_obj(obj)
+    curves = parse_sharp_curves(yml)
+    se = sharp_edges_from_curves(f, curves, len(v))
+    d = dict(v=v, vn=vn, f=f, fn=fn, sharp_edges=se)
+    np.savez(cp, **d)
+    return d
+
+
+# ----------------------------------------------------------------------------------------- sampling
+def _area_sample(tri, n, rng):
+    a = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    fid = rng.choice(len(tri), size=n, p=a / a.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return fid, bary, a.sum()
+
+
+def _poisson_eliminate(p, r, rng):
+    """Greedy dart-throwing elimination: keep a point unless a kept point is within r. Returns kept indices."""
+    pairs = cKDTree(p).query_pairs(r, output_type="ndarray")
+    n = len(p)
+    if len(pairs) == 0:
+        return np.arange(n)
+    i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    adj = sp.csr_matrix((np.ones(len(i), np.int8), (i, j)), shape=(n, n))
+    indptr, indices = adj.indptr, adj.indices
+    removed = np.zeros(n, bool)
+    keep = []
+    for q in rng.permutation(n):
+        if removed[q]:
+            continue
+        keep.append(q)
+        removed[indices[indptr[q]:indptr[q + 1]]] = True
+    return np.sort(np.array(keep))
+
+
+def sample_even(v, f, n_target, rng, oversample=4):
+    """Evenly sample ~n_target points on a triangle mesh. Returns face ids and barycentric coordinates."""
+    tri = v[f]
+    fid, bary, area = _area_sample(tri, n_target * oversample, rng)
+    p = np.einsum("nk,nkd->nd", bary, tri[fid])
+    # Poisson-disk density: a maximal r-disk packing has about 0.7 * A / r^2 points
+    r = np.sqrt(0.7 * area / n_target)
+    for _ in range(3):
+        keep = _poisson_eliminate(p, r, rng)
+        ratio = len(keep) / n_target
+        if 0.97 < ratio < 1.03:
+            break
+        r *= np.sqrt(ratio)
+    return fid[keep], bary[keep]
+
+
+def point_segment_distance(p, a, b):
+    ab = b - a
+    t = np.clip(np.einsum("nd,nd->n", p - a, ab) / np.maximum(np.einsum("nd,nd->n", ab, ab), 1e-30), 0, 1)
+    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+
+
+def distance_to_edges(points, v, edges, r_max):
+    """Exact distance from each point to the nearest edge segment, for points within ~r_max (inf elsewhere)."""
+    out = np.full(len(points), np.inf)
+    if len(edges) == 0:
+        return out
+    a, b = v[edges[:, 0]], v[edges[:, 1]]
+    seg_len = np.linalg.norm(b - a, axis=1)
+    # cover each segment by sample points spaced <= step; a point within r_max of a segment is within
+    # r_max + step/2 of one of its samples
+    step = max(r_max, 1e-12)
+    nsub = np.maximum(1, np.ceil(seg_len / step).astype(int))
+    seg_id = np.repeat(np.arange(len(edges)), nsub + 1)
+    t = np.concatenate([np.linspace(0, 1, k + 1) for k in nsub])
+    s = a[seg_id] + t[:, None] * (b - a)[seg_id]
+    tree = cKDTree(s)
+    cand = tree.query_ball_point(points, r_max + step / 2 + 1e-12)
+    for pi, c in enumerate(cand):
+        if c:
+            segs = np.unique(seg_id[c])
+            out[pi] = point_segment_distance(np.repeat(points[pi:pi + 1], len(segs), 0), a[segs], b[segs]).min()
+    return out
+
+
+def label_cloud(mesh, fid, bary):
+    """Points, unit CAD normals, sharp labels and sampling distance h for sampled (fid, bary)."""
+    v, vn, f, fn = mesh["v"], mesh["vn"], mesh["f"], mesh["fn"]
+    pts = np.einsum("nk,nkd->nd", bary, v[f[fid]])
+    nrm = np.einsum("nk,nkd->nd", bary, vn[fn[fid]])
+    bad = np.linalg.norm(nrm, axis=1) < 1e-8  # degenerate corner normals: fall back to the face normal
+    if bad.any():
+        t = v[f[fid[bad]]]
+        nrm[bad] = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
+    d, _ = cKDTree(pts).query(pts, k=2)
+    h = float(d[:, 1].mean())
+    dist = distance_to_edges(pts, v, mesh["sharp_edges"], h)
+    return pts.astype(np.float32), nrm.astype(np.float32), (dist <= h), h
+
+
+def make_cloud(mesh, n=N_CLOUD, seed=SEED):
+    rng = np.random.default_rng(seed)
+    fid, bary = sample_even(mesh["v"], mesh["f"], n, rng)
+    pts, nrm, sharp, h = label_cloud(mesh, fid, bary)
+    return dict(points=pts, normals=nrm, sharp=sharp, h=np.float64(h))
+
+
+def load_cloud(mid, n=N_CLOUD, seed=SEED):
+    cp = os.path.join(CACHE_DIR, f"cloud_{mid}_{n}_{seed}.npz")
+    if os.path.exists(cp):
+        d = np.load(cp)
+        return {k: d[k] for k in d.files}
+    c = make_cloud(load_mesh(mid), n, seed)
+    np.savez(cp, **c)
+    return c
+
+
+# ----------------------------------------------------------------------------------------- patches
+def knn_patch(tree, points, seed_idx, P):
+    """Indices of the P nearest neighbours of points[seed_idx] (the server's tiling rule)."""
+    _, idx = tree.query(points[seed_idx], k=P)
+    return np.asarray(idx)
+
+
+def random_rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+class PatchSampler:
+    """Draws random kNN patches from a list of clouds (dicts with points/normals/sharp)."""
+
+    def __init__(self, clouds, P=1024, seed=0, rotate=True, weights=None):
+        self.clouds = clouds
+        self.trees = [cKDTree(c["points"]) for c in clouds]
+        self.P, self.rotate = P, rotate
+        self.rng = np.random.default_rng(seed)
+        w = np.ones(len(clouds)) if weights is None else np.asarray(weights, float)
+        self.w = w / w.sum()
+
+    def sample(self, B):
+        X = np.empty((B, self.P, 3), np.float32)
+        N = np.empty((B, self.P, 3), np.float32)
+        S = np.empty((B, self.P), np.float32)
+        for b in range(B):
+            ci = self.rng.choice(len(self.clouds), p=self.w)
+            c = self.clouds[ci]
+            idx = knn_patch(self.trees[ci], c["points"], self.rng.integers(len(c["points"])), self.P)
+            x, n = c["points"][idx].astype(np.float64), c["normals"][idx].astype(np.float64)
+            if self.rotate:
+                R = random_rotation(self.rng)
+                x, n = x @ R.T, n @ R.T
+            X[b], N[b], S[b] = x, n, c["sharp"][idx]
+        return X, N, S
+
+
+def main():
+    for mid in TRAIN_IDS + VAL_IDS:
+        c = load_cloud(mid)
+        print(f"{mid}: {len(c['points'])} pts, h={float(c['h']):.4g}, sharp={c['sharp'].mean()*100:.1f}%",
+              flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""DGCNN segmentation net and its Geometric-Attention variant, one shared trunk with two heads.
+
+Input: raw patch coordinates [B,N,3]. In-graph: centre + unit-ball scaling, xyz kNN (k=16), local PCA features.
+Per-point input features (20): xyz (3), n16 n16^T (6), n8 n8^T (6), sv16, sv8, normalised eigenvalues (3) of the
+k=16 covariance; n16/n8 are the PCA normals over the 16 / 8 nearest neighbours. The n n^T encoding is invariant to
+the arbitrary PCA sign. Normals head: n = normalize(n16 + A n16) with A a predicted 3x3 matrix (last layer zero-init:
+the untrained net is exactly PCA, and the output is sign-equivariant in n16). Sharp head: one logit per point.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from pca_features import gather_neighbors, knn, knn_scores, local_pca, outer6
+
+K = 16
+IN_FEATS = 20
+
+
+def normalize_patch(points):
+    x = points.float()
+    c = x - x.mean(dim=1, keepdim=True)
+    s = c.norm(dim=-1).max(dim=1, keepdim=True)[0]
+    return c / (s.unsqueeze(-1) + 1e-12)
+
+
+def input_features(xyz, idx):
+    n16, sv16, eig16 = local_pca(xyz, idx)
+    n8, sv8, _ = local_pca(xyz, idx[..., :8])
+    feat = torch.cat([xyz, outer6(n16), outer6(n8), sv16, sv8, eig16], dim=-1)
+    return feat, n16
+
+
+class BNAct(nn.Module):
+    """BatchNorm over the last (channel) dim of any-rank input + LeakyReLU(0.2)."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.bn = nn.BatchNorm1d(c)
+
+    def forward(self, x):
+        s = x.shape
+        return F.leaky_relu(self.bn(x.reshape(-1, s[-1])).reshape(s), 0.2)
+
+
+class GeometricAttention(nn.Module):
+    """Neighbour selection by top-k of log_softmax(SA) + log_softmax(PM), float32; returns idx and edge weights."""
+
+    def __init__(self, c_in, c_sem=64):
+        super().__init__()
+        self.sem = nn.Sequential(nn.Linear(c_in, c_sem), nn.LeakyReLU(0.2), nn.Linear(c_sem, c_sem))
+        self.q = nn.Linear(c_sem, c_sem, bias=False)
+        self.k = nn.Linear(c_sem, c_sem, bias=False)
+        self.scale = 1.0 / math.sqrt(c_sem)
+
+    def forward(self, feat, pos, k):
+        with torch.autocast("cpu", enabled=False):
+            f = F.normalize(self.sem(feat.float()), dim=-1)
+            q, kk = self.q(f), self.k(f)
+            pos = pos.float()
+            with torch.no_grad():  # selection: float32 top-k of the stable GA logits
+                sa = torch.matmul(q, kk.transpose(1, 2)) * self.scale
+                pm = knn_scores(pos)  # -|x_i-x_j|^2 + |x_i|^2; the per-row constant cancels in log_softmax
+                logits = F.log_softmax(sa, dim=-1) + F.log_softmax(pm, dim=-1)
+                idx = logits.topk(k, dim=-1)[1]
+            # Edge weights = softmax over the k chosen neighbours of the same GA logits. The log_softmax
+            # normalisers are constant along a row, so they cancel in this softmax: recomputing only the chosen
+            # SA_ij + PM_ij (with autograd) gives the identical value and gradient without an N x N backward.
+            sa_k = (q.unsqueeze(2) * gather_neighbors(kk, idx)).sum(-1) * self.scale
+            pm_k = -((gather_neighbors(pos, idx) - pos.unsqueeze(2)) ** 2).sum(-1)
+            w = F.softmax(sa_k + pm_k, dim=-1) * k  # mean 1; carries the gradient to q, k and the semantic branch
+        return idx, w
+
+
+class EdgeConv(nn.Module):
+    """EdgeConv with the first layer factored: W1 x_j + (W2-W1) x_i computed per point, then gathered."""
+
+    def __init__(self, c_in, c_out=64, n_layers=2, ga=False):
+        super().__init__()
+        self.lin_j = nn.Linear(c_in, c_out, bias=False)
+        self.lin_i = nn.Linear(c_in, c_out)
+        self.act1 = BNAct(c_out)
+        self.rest = nn.ModuleList()
+        for _ in range(n_layers - 1):
+            self.rest.append(nn.Sequential(nn.Linear(c_out, c_out, bias=False)))
+            self.rest.append(BNAct(c_out))
+        self.ga = GeometricAttention(c_in) if ga else None
+
+    def forward(self, x, pos, idx=None, k=K):
+        w = None
+        if self.ga is not None:
+            idx, w = self.ga(x, pos, k)
+        elif idx is None:
+            idx = knn(pos, k)
+        e = gather_neighbors(self.lin_j(x), idx) + self.lin_i(x).unsqueeze(2)   # B,N,k,C
+        e = self.act1(e)
+        for m in self.rest:
+            e = m(e)
+        if w is not None:
+            e = e * w.unsqueeze(-1).to(e.dtype)
+        return e.max(dim=2)[0]
+
+
+def mlp_head(dims):
+    layers = []
+    for a, b in zip(dims[:-2], dims[1:-1]):
+        layers += [nn.Linear(a, b, bias=False), BNAct(b)]
+    layers.append(nn.Linear(dims[-2], dims[-1]))
+    return nn.Sequential(*layers)
+
+
+class GeoNet(nn.Module):
+    def __init__(self, arch="dgcnn", k=K, c=64, emb=1024):
+        super().__init__()
+        assert arch in ("dgcnn", "ga")
+        self.arch, self.k = arch, k
+        ga = arch == "ga"
+        self.ec1 = EdgeConv(IN_FEATS, c, 2, ga)
+        self.ec2 = EdgeConv(c, c, 2, ga)
+        self.ec3 = EdgeConv(c, c, 1, ga)
+        self.emb = nn.Sequential(nn.Linear(3 * c, emb, bias=False), BNAct(emb))
+        self.shared = nn.Sequential(nn.Linear(emb + 3 * c, 256, bias=False), BNAct(256))
+        self.head_normals = mlp_head([256, 256, 128, 9])
+        self.head_sharp = mlp_head([256, 256, 128, 1])
+        nn.init.zeros_(self.head_normals[-1].weight)
+        nn.init.zeros_(self.head_normals[-1].bias)
+
+    def trunk(self, points):
+        xyz = normalize_patch(points)
+        idx0 = knn(xyz, self.k)
+        feat, n16 = input_features(xyz, idx0)
+        x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx0, self.k)
+        x2 = self.ec2(x1, x1, None, self.k)
+        x3 = self.ec3(x2, x2, None, self.k)
+        cat = torch.cat([x1, x2, x3], dim=-1)
+        g = self.emb(cat).max(dim=1, keepdim=True)[0].expand(-1, cat.shape[1], -1)
+        return self.shared(torch.cat([g, cat], dim=-1)), n16
+
+    def forward(self, points):
+        h, n16 = self.trunk(points)
+        a = self.head_normals(h)
+        s = self.head_sharp(h).float().squeeze(-1)
+        with torch.autocast("cpu", enabled=False):
+            A = a.float().reshape(a.shape[0], a.shape[1], 3, 3)
+            n = n16 + torch.matmul(A, n16.unsqueeze(-1)).squeeze(-1)
+            n = n / (n.norm(dim=-1, keepdim=True) + 1e-12)
+        return n, s
+
+
+class SingleHead(nn.Module):
+    """Export wrapper: one task's output only."""
+
+    def __init__(self, net, task):
+        super().__init__()
+        self.net, self.task = net, task
+
+    def forward(self, points):
+        n, s = self.net(points)
+        return n if self.task == "normals" else s
+
+
+def param_count(m):
+    return sum(p.numel() for p in m.parameters())
