@@ -1,0 +1,473 @@
+//! Normal orientation.
+//!
+//! The networks and the PCA model return unoriented normals (n and −n are the same answer). This module
+//! picks the sign of each normal, either towards a known viewpoint (a single scan) or consistently over
+//! the whole cloud, pointing outward.
+//!
+//! Consistent orientation propagates signs over a symmetric kNN graph, most reliable edge first
+//! (Hoppe et al. 1992, with a different edge test). Plain propagation trusts `n_i·n_j`, which fails in
+//! the two places CAD parts are full of:
+//! - across a sharp edge the normals turn by ~90°, so `n_i·n_j ≈ 0` says nothing about the sign;
+//! - across a thin plate the two sides are close, parallel and opposite, so `n_i·n_j ≈ −1` confidently
+//!   says "same orientation, flip" — the wrong answer.
+//!
+//! The edge test used here looks at the offset `d = p_j − p_i` as well. For two points of a surface that
+//! is locally symmetric about the bisector plane of `d` (a plane, a sphere, a cylinder, a symmetric
+//! dihedral edge), reflecting `n_j` through that plane gives `n_i`: `n_i · R_d n_j = n_i·n_j − 2(n_i·d̂)(n_j·d̂)`
+//! is +1 for consistently oriented normals. When the normals are parallel but the offset leaves the
+//! tangent plane, the points lie on two different sheets (or on a strongly curved one); consistently
+//! oriented normals then have `n_i·d` and `n_j·d` of opposite signs whatever the sheets' distance, so
+//! only that term is trusted. Sharp points (when their probabilities are known) hold unreliable normals
+//! and are traversed last.
+//!
+//! Each connected component then gets one global sign: outward, by the divergence theorem — for a
+//! closed surface sampled evenly, `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive
+//! exactly when the normals point outward.
+
+use std::collections::BinaryHeap;
+
+use rayon::prelude::*;
+
+use super::knn::KnnIndex;
+use super::{Point as Vec3, dot};
+
+/// Neighbours per point in the propagation graph.
+const NEIGHBOURS: usize = 10;
+/// Normals closer to parallel than this (|cos|) are treated as the same or two parallel sheets.
+const PARALLEL_COS: f32 = 0.7;
+/// Parallel neighbours whose offset leaves both tangent planes by more than this (|n·d̂|, on the side
+/// that bends away from one curved sheet) are on two different sheets.
+const SHEET_OFFSET: f32 = 0.12;
+
+#[inline]
+fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+#[inline]
+fn neg(a: &mut Vec3) {
+    *a = [-a[0], -a[1], -a[2]];
+}
+
+/// Flips every normal to face `viewpoint` (the sensor origin of a scan).
+pub fn orient_towards_viewpoint(points: &[Vec3], normals: &mut [Vec3], viewpoint: Vec3) {
+    normals
+        .par_iter_mut()
+        .zip(points.par_iter())
+        .for_each(|(n, &p)| {
+            if dot(*n, sub(viewpoint, p)) < 0.0 {
+                neg(n);
+            }
+        });
+}
+
+/// Orients all normals consistently and outward. `sharp_probability`, when known, marks points whose
+/// normals are unreliable (on sharp features); propagation passes through them last.
+pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probability: Option<&[f32]>) {
+    orient_consistent_components(points, normals, sharp_probability);
+}
+
+/// [`orient_consistent`], returning the connected component of each point (the unit within which
+/// orientation is consistent; each component gets its own outward test).
+pub fn orient_consistent_components(
+    points: &[Vec3],
+    normals: &mut [Vec3],
+    sharp_probability: Option<&[f32]>,
+) -> Vec<u32> {
+    assert_eq!(points.len(), normals.len(), "one normal per point");
+    if let Some(s) = sharp_probability {
+        assert_eq!(s.len(), points.len(), "one sharp probability per point");
+    }
+    if points.len() < 2 {
+        return vec![0; points.len()];
+    }
+    let graph = NeighbourGraph::build(points, NEIGHBOURS.min(points.len() - 1));
+    let components = propagate(points, normals, &graph, sharp_probability);
+    orient_components_outward(points, normals, &components);
+    components
+}
+
+/// Symmetric kNN graph in compressed sparse row form.
+struct NeighbourGraph {
+    offsets: Vec<u32>,
+    targets: Vec<u32>,
+}
+
+impl NeighbourGraph {
+    fn build(points: &[Vec3], k: usize) -> Self {
+        let n = points.len();
+        let index = KnnIndex::new(points);
+        let knn: Vec<Vec<u32>> = points
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| {
+                index
+                    .nearest(p, k + 1)
+                    .into_iter()
+                    .map(|(j, _)| j)
+                    .filter(|&j| j as usize != i)
+                    .take(k)
+                    .collect()
+            })
+            .collect();
+
+        // Symmetrise: j ∈ knn(i) or i ∈ knn(j). Count degrees, then fill, then drop duplicates.
+        let mut degree = vec![0u32; n];
+        for (i, row) in knn.iter().enumerate() {
+            degree[i] += row.len() as u32;
+            for &j in row {
+                degree[j as usize] += 1;
+            }
+        }
+        let mut offsets = Vec::with_capacity(n + 1);
+        offsets.push(0u32);
+        for d in &degree {
+            offsets.push(offsets.last().unwrap() + d);
+        }
+        let mut fill = offsets[..n].to_vec();
+        let mut targets = vec![0u32; *offsets.last().unwrap() as usize];
+        for (i, row) in knn.iter().enumerate() {
+            for &j in row {
+                targets[fill[i] as usize] = j;
+                fill[i] += 1;
+                targets[fill[j as usize] as usize] = i as u32;
+                fill[j as usize] += 1;
+            }
+        }
+        // Compact each row in place after sorting and removing duplicates.
+        let mut compact_offsets = Vec::with_capacity(n + 1);
+        compact_offsets.push(0u32);
+        let mut write = 0usize;
+        for i in 0..n {
+            let (start, end) = (offsets[i] as usize, offsets[i + 1] as usize);
+            let row = &mut targets[start..end];
+            row.sort_unstable();
+            let mut last = u32::MAX;
+            for r in start..end {
+                let j = targets[r];
+                if j != last {
+                    targets[write] = j;
+                    write += 1;
+                    last = j;
+                }
+            }
+            compact_offsets.push(write as u32);
+        }
+        targets.truncate(write);
+        targets.shrink_to_fit();
+        Self { offsets: compact_offsets, targets }
+    }
+
+    fn neighbours(&self, i: usize) -> &[u32] {
+        &self.targets[self.offsets[i] as usize..self.offsets[i + 1] as usize]
+    }
+}
+
+/// How an oriented normal `ni` at `pi` constrains the sign of `nj` at `pj`: returns (+1 keep / −1 flip,
+/// confidence in [0, 1]).
+#[inline]
+fn relation(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> (f32, f32) {
+    let d = sub(pj, pi);
+    let len = dot(d, d).sqrt();
+    if len == 0.0 {
+        let c = dot(ni, nj);
+        return (c.signum(), c.abs());
+    }
+    let d = [d[0] / len, d[1] / len, d[2] / len];
+    let (a, b, c) = (dot(ni, d), dot(nj, d), dot(ni, nj));
+    let r = c - 2.0 * a * b;
+    // `c·a·b` does not depend on the normals' signs. One smoothly curved sheet bends the normals towards
+    // each other across d (a and b of opposite signs once oriented): c·a·b < 0. Two parallel sheets —
+    // a thin plate's sides (opposite normals) or a step's treads (same way) — give c·a·b > 0.
+    let two_sheets = c.abs() > PARALLEL_COS && c * a * b > SHEET_OFFSET * SHEET_OFFSET;
+    let confidence = if two_sheets {
+        // Locally a plate and a step read alike, so such an edge is a last resort: the sheets are
+        // joined properly through the rim or wall between them.
+        0.01 * r.abs()
+    } else if c.abs() > PARALLEL_COS {
+        r.abs().min(1.0)
+    } else {
+        // Across a sharp turn the reflection test holds for symmetric neighbourhoods only.
+        0.5 * r.abs().min(1.0)
+    };
+    (r.signum(), confidence)
+}
+
+/// Max-heap entry: confidence first; the target and the node it was reached from.
+#[derive(PartialEq, Eq, PartialOrd, Ord)]
+struct Candidate {
+    confidence: u32,
+    to: u32,
+    from: u32,
+}
+
+fn confidence_key(c: f32) -> u32 {
+    // Non-negative floats order like their bit patterns.
+    c.max(0.0).to_bits()
+}
+
+/// Greedy maximum-confidence propagation; returns the component id of each point.
+fn propagate(
+    points: &[Vec3],
+    normals: &mut [Vec3],
+    graph: &NeighbourGraph,
+    sharp: Option<&[f32]>,
+) -> Vec<u32> {
+    const UNVISITED: u32 = u32::MAX;
+    let n = points.len();
+    let reliability = |i: usize| sharp.map_or(1.0, |s| 1.0 - 0.75 * s[i].clamp(0.0, 1.0));
+    let mut component = vec![UNVISITED; n];
+    let mut heap = BinaryHeap::new();
+    let mut next_component = 0u32;
+
+    // Seeds: least sharp points first, so each component starts on a face, not an edge.
+    let mut seeds: Vec<u32> = (0..n as u32).collect();
+    if let Some(s) = sharp {
+        seeds.sort_by(|&a, &b| s[a as usize].total_cmp(&s[b as usize]));
+    }
+    for seed in seeds {
+        let seed = seed as usize;
+        if component[seed] != UNVISITED {
+            continue;
+        }
+        component[seed] = next_component;
+        push_edges(points, normals, graph, seed, &component, &reliability, &mut heap);
+        while let Some(Candidate { to, from, .. }) = heap.pop() {
+            let (to, from) = (to as usize, from as usize);
+            if component[to] != UNVISITED {
+                continue;
+            }
+            let (sign, _) = relation(points[from], normals[from], points[to], normals[to]);
+            if sign < 0.0 {
+                neg(&mut normals[to]);
+            }
+            component[to] = next_component;
+            push_edges(points, normals, graph, to, &component, &reliability, &mut heap);
+        }
+        next_component += 1;
+    }
+    component
+}
+
+fn push_edges(
+    points: &[Vec3],
+    normals: &[Vec3],
+    graph: &NeighbourGraph,
+    from: usize,
+    component: &[u32],
+    reliability: &impl Fn(usize) -> f32,
+    heap: &mut BinaryHeap<Candidate>,
+) {
+    let r_from = reliability(from);
+    for &to in graph.neighbours(from) {
+        let t = to as usize;
+        if component[t] != u32::MAX {
+            continue;
+        }
+        let (_, confidence) = relation(points[from], normals[from], points[t], normals[t]);
+        heap.push(Candidate {
+            confidence: confidence_key(confidence * r_from.min(reliability(t))),
+            to,
+            from: from as u32,
+        });
+    }
+}
+
+/// Flips whole components so that `Σ (p − centroid)·n ≥ 0` (outward for a closed surface).
+fn orient_components_outward(points: &[Vec3], normals: &mut [Vec3], component: &[u32]) {
+    let count = component.iter().max().map_or(0, |&c| c as usize + 1);
+    let mut centroid = vec![[0f64; 4]; count];
+    for (p, &c) in points.iter().zip(component) {
+        let acc = &mut centroid[c as usize];
+        for a in 0..3 {
+            acc[a] += p[a] as f64;
+        }
+        acc[3] += 1.0;
+    }
+    let mut flux = vec![0f64; count];
+    for ((p, n), &c) in points.iter().zip(normals.iter()).zip(component) {
+        let m = centroid[c as usize];
+        let rel = [
+            p[0] as f64 - m[0] / m[3],
+            p[1] as f64 - m[1] / m[3],
+            p[2] as f64 - m[2] / m[3],
+        ];
+        flux[c as usize] += rel[0] * n[0] as f64 + rel[1] * n[1] as f64 + rel[2] * n[2] as f64;
+    }
+    for (n, &c) in normals.iter_mut().zip(component) {
+        if flux[c as usize] < 0.0 {
+            neg(n);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic xorshift, so shapes are the same on every run.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> f32 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            (self.0 >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    /// Points with outward normals on an axis-aligned box, `per_area` points per unit area, minus the
+    /// points inside a vertical through hole of radius `hole` (if any), whose wall is added too.
+    fn box_cloud(size: Vec3, per_area: f32, hole: Option<f32>, rng: &mut Rng) -> (Vec<Vec3>, Vec<Vec3>) {
+        let (mut p, mut n) = (Vec::new(), Vec::new());
+        for axis in 0..3 {
+            let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+            let count = (size[u] * size[v] * per_area) as usize;
+            for side in [-1.0f32, 1.0] {
+                for _ in 0..count {
+                    let mut q = [0.0; 3];
+                    q[axis] = side * size[axis] / 2.0;
+                    q[u] = (rng.next() - 0.5) * size[u];
+                    q[v] = (rng.next() - 0.5) * size[v];
+                    if let Some(r) = hole {
+                        if axis != 0 && axis != 1 && q[0] * q[0] + q[1] * q[1] < r * r {
+                            continue;
+                        }
+                    }
+                    let mut m = [0.0; 3];
+                    m[axis] = side;
+                    p.push(q);
+                    n.push(m);
+                }
+            }
+        }
+        if let Some(r) = hole {
+            let count = (2.0 * std::f32::consts::PI * r * size[2] * per_area) as usize;
+            for _ in 0..count {
+                let t = rng.next() * 2.0 * std::f32::consts::PI;
+                p.push([r * t.cos(), r * t.sin(), (rng.next() - 0.5) * size[2]]);
+                n.push([-t.cos(), -t.sin(), 0.0]); // the wall of a hole faces its axis
+            }
+        }
+        (p, n)
+    }
+
+    fn sphere_cloud(count: usize, rng: &mut Rng) -> (Vec<Vec3>, Vec<Vec3>) {
+        let mut p = Vec::new();
+        while p.len() < count {
+            let q = [2.0 * rng.next() - 1.0, 2.0 * rng.next() - 1.0, 2.0 * rng.next() - 1.0];
+            let l = dot(q, q).sqrt();
+            if l > 0.1 && l <= 1.0 {
+                p.push([q[0] / l, q[1] / l, q[2] / l]);
+            }
+        }
+        let n = p.clone();
+        (p, n)
+    }
+
+    fn torus_cloud(count: usize, major: f32, minor: f32, rng: &mut Rng) -> (Vec<Vec3>, Vec<Vec3>) {
+        let (mut p, mut n) = (Vec::new(), Vec::new());
+        let tau = 2.0 * std::f32::consts::PI;
+        while p.len() < count {
+            let (u, v) = (rng.next() * tau, rng.next() * tau);
+            // Area element ∝ (major + minor·cos v): rejection-sample for even density.
+            if rng.next() * (major + minor) > major + minor * v.cos() {
+                continue;
+            }
+            let m = [v.cos() * u.cos(), v.cos() * u.sin(), v.sin()];
+            p.push([(major + minor * v.cos()) * u.cos(), (major + minor * v.cos()) * u.sin(), minor * v.sin()]);
+            n.push(m);
+        }
+        (p, n)
+    }
+
+    /// Scrambles the signs, orients, and returns the fraction of points whose normal points outward.
+    fn outward_fraction(points: &[Vec3], truth: &[Vec3], rng: &mut Rng) -> f64 {
+        let mut normals: Vec<Vec3> = truth
+            .iter()
+            .map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t })
+            .collect();
+        orient_consistent(points, &mut normals, None);
+        let good = normals.iter().zip(truth).filter(|(n, t)| dot(**n, **t) > 0.0).count();
+        good as f64 / points.len() as f64
+    }
+
+    #[test]
+    fn sphere_points_outward() {
+        let mut rng = Rng(1);
+        let (p, n) = sphere_cloud(5000, &mut rng);
+        assert!(outward_fraction(&p, &n, &mut rng) >= 0.999);
+    }
+
+    #[test]
+    fn cube_points_outward_across_its_sharp_edges() {
+        let mut rng = Rng(2);
+        let (p, n) = box_cloud([1.0, 1.0, 1.0], 1500.0, None, &mut rng);
+        assert!(outward_fraction(&p, &n, &mut rng) >= 0.995);
+    }
+
+    #[test]
+    fn torus_points_outward() {
+        let mut rng = Rng(3);
+        let (p, n) = torus_cloud(8000, 1.0, 0.3, &mut rng);
+        assert!(outward_fraction(&p, &n, &mut rng) >= 0.999);
+    }
+
+    #[test]
+    fn thin_plate_sides_point_away_from_each_other() {
+        let mut rng = Rng(4);
+        // 1500 points per unit area: mean spacing h ≈ 0.5/√1500 ≈ 0.013; thickness 0.02 < 2h.
+        let (p, n) = box_cloud([1.0, 1.0, 0.02], 1500.0, None, &mut rng);
+        assert!(outward_fraction(&p, &n, &mut rng) >= 0.995);
+    }
+
+    #[test]
+    fn cube_with_a_through_hole_points_outward_and_into_the_hole() {
+        let mut rng = Rng(5);
+        let (p, n) = box_cloud([1.0, 1.0, 1.0], 1500.0, Some(0.25), &mut rng);
+        assert!(outward_fraction(&p, &n, &mut rng) >= 0.995);
+    }
+
+    #[test]
+    fn viewpoint_orientation_faces_the_sensor() {
+        let mut rng = Rng(6);
+        let (p, mut n) = box_cloud([1.0, 1.0, 0.0], 500.0, None, &mut rng);
+        orient_towards_viewpoint(&p, &mut n, [0.3, -0.2, 5.0]);
+        assert!(n.iter().all(|m| m[2] > 0.0));
+        orient_towards_viewpoint(&p, &mut n, [0.0, 0.0, -5.0]);
+        assert!(n.iter().all(|m| m[2] < 0.0));
+    }
+
+    #[test]
+    fn orientation_never_changes_the_unoriented_direction() {
+        // Property over many random clouds and normals: each output is ±its input, bit for bit.
+        let mut rng = Rng(7);
+        for case in 0..20 {
+            let count = 2 + case * 37;
+            let points: Vec<Vec3> = (0..count).map(|_| [rng.next(), rng.next(), rng.next() * 0.1]).collect();
+            let input: Vec<Vec3> = (0..count)
+                .map(|_| {
+                    let v = [rng.next() - 0.5, rng.next() - 0.5, rng.next() - 0.5];
+                    let l = dot(v, v).sqrt().max(1e-6);
+                    [v[0] / l, v[1] / l, v[2] / l]
+                })
+                .collect();
+            let sharp: Vec<f32> = (0..count).map(|_| rng.next()).collect();
+            let mut out = input.clone();
+            orient_consistent(&points, &mut out, Some(&sharp));
+            for (o, i) in out.iter().zip(&input) {
+                assert!(o == i || *o == [-i[0], -i[1], -i[2]], "{o:?} is not ±{i:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn tiny_clouds_do_not_panic() {
+        let mut none: Vec<Vec3> = vec![];
+        orient_consistent(&[], &mut none, None);
+        let mut one = vec![[0.0, 0.0, 1.0]];
+        orient_consistent(&[[0.0; 3]], &mut one, None);
+        let mut same = vec![[0.0, 0.0, 1.0]; 3];
+        orient_consistent(&[[0.0; 3]; 3], &mut same, None);
+    }
+}
