@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Everything geoattn needs on a fresh Debian machine with Rust and Python 3.11:
+#   scripts/setup.sh serve   the ONNX Runtime library and a release build (enough to serve the bundled models)
+#   scripts/setup.sh test    also the Python packages the test suite uses (PyTorch, onnxruntime, pytest, ...)
+# Idempotent: a second run only checks.
+set -euo pipefail
+
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$REPO"
+PURPOSE="${1:-serve}"
+PYTHON="${PYTHON:-python3}"
+
+command -v cargo >/dev/null || { echo "error: cargo not found — install Rust (https://rustup.rs)" >&2; exit 1; }
+command -v "$PYTHON" >/dev/null || { echo "error: $PYTHON not found — install Python 3.11 with pip" >&2; exit 1; }
+
+bash scripts/setup-ort.sh
+
+if [[ "$PURPOSE" == "test" ]]; then
+  echo "Installing the Python packages for the tests (models/training/requirements.txt)"
+  "$PYTHON" -m pip install --quiet --disable-pip-version-check -r models/training/requirements.txt
+fi
+
+echo "Building geoattn (release)"
+cargo build --release --locked
