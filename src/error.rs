@@ -1,0 +1,70 @@
+//! The one error type of the pipeline. Protocol adapters map `kind()` to their status codes.
+
+use std::time::Duration;
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The body could not be read as the declared format (bad JSON, PLY, npy, xyz, raw floats).
+    #[error("malformed {format}: {message}")]
+    Malformed { format: &'static str, message: String },
+    #[error("point {index} has {found} coordinates, expected 3")]
+    WrongShape { index: usize, found: usize },
+    #[error("the point cloud is empty")]
+    EmptyCloud,
+    #[error("point {index} has a non-finite coordinate ({value})")]
+    NonFinite { index: usize, value: f32 },
+    #[error("the cloud has {count} points, more than the limit of {max}")]
+    TooManyPoints { count: usize, max: usize },
+    #[error("the request body is larger than the limit of {max} bytes")]
+    BodyTooLarge { max: usize },
+    #[error("unsupported content type `{0}`; use application/json, application/x-ply, application/octet-stream (little-endian f32 x,y,z triples), application/x-npy or text/plain (xyz)")]
+    UnsupportedMediaType(String),
+    #[error("invalid parameter `{name}`: {message}")]
+    InvalidParameter { name: &'static str, message: String },
+    #[error("unknown model `{name}`; available: {available}")]
+    UnknownModel { name: String, available: String },
+    #[error("unknown output `{0}`; expected `normals` or `sharp`")]
+    UnknownOutput(String),
+    #[error("model `{model}` cannot produce `{output}`: {reason}")]
+    OutputUnavailable { model: String, output: &'static str, reason: String },
+    #[error("the server is overloaded: the {queue} queue is full; retry later")]
+    Overloaded { queue: String },
+    #[error("the request did not finish within {0:?}")]
+    Timeout(Duration),
+    #[error("models are still loading")]
+    NotReady,
+    #[error("inference failed: {0}")]
+    Inference(String),
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl Error {
+    /// Stable machine-readable name, used in error bodies and the `errors_total` metric.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Error::Malformed { .. } => "malformed_input",
+            Error::WrongShape { .. } => "wrong_shape",
+            Error::EmptyCloud => "empty_cloud",
+            Error::NonFinite { .. } => "non_finite",
+            Error::TooManyPoints { .. } => "too_many_points",
+            Error::BodyTooLarge { .. } => "body_too_large",
+            Error::UnsupportedMediaType(_) => "unsupported_media_type",
+            Error::InvalidParameter { .. } => "invalid_parameter",
+            Error::UnknownModel { .. } => "unknown_model",
+            Error::UnknownOutput(_) => "unknown_output",
+            Error::OutputUnavailable { .. } => "output_unavailable",
+            Error::Overloaded { .. } => "overloaded",
+            Error::Timeout(_) => "timeout",
+            Error::NotReady => "not_ready",
+            Error::Inference(_) => "inference",
+            Error::Internal(_) => "internal",
+        }
+    }
+
+    pub(crate) fn malformed(format: &'static str, message: impl Into<String>) -> Self {
+        Error::Malformed { format, message: message.into() }
+    }
+}

@@ -1,0 +1,186 @@
+//! The classical model: normals from the covariance of each point's k nearest neighbours, and the
+//! surface variation λ0 / (λ0 + λ1 + λ2) (Pauly et al.) as a sharp-feature score. Needs no network; it is
+//! the fast option and the comparator in every benchmark.
+
+use rayon::prelude::*;
+
+use super::{Point, eigen::symmetric_eigen3, knn::KnnIndex};
+
+#[derive(Debug, Clone, Copy)]
+pub struct PcaParams {
+    /// Neighbourhood size, the query point included.
+    pub k: usize,
+    /// Surface variation at which a point is called sharp (probability 0.5).
+    pub sharp_threshold: f32,
+}
+
+impl Default for PcaParams {
+    fn default() -> Self {
+        Self { k: 16, sharp_threshold: 0.05 }
+    }
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct PcaOutput {
+    /// Unit normals, unoriented.
+    pub normals: Vec<Point>,
+    /// λ0 / (λ0 + λ1 + λ2) in [0, 1/3].
+    pub surface_variation: Vec<f32>,
+}
+
+pub fn pca(points: &[Point], index: &KnnIndex, k: usize) -> PcaOutput {
+    let (normals, surface_variation) = points
+        .par_iter()
+        .with_min_len(1024)
+        .map(|p| {
+            let nb = index.nearest(p, k.max(3));
+            local_frame(points, nb.iter().map(|&(i, _)| i))
+        })
+        .unzip();
+    PcaOutput { normals, surface_variation }
+}
+
+/// Smallest-eigenvalue eigenvector and surface variation of the neighbourhood `indices`.
+fn local_frame(points: &[Point], indices: impl Iterator<Item = u32> + Clone) -> (Point, f32) {
+    let mut n = 0.0f64;
+    let mut mean = [0.0f64; 3];
+    for i in indices.clone() {
+        let p = points[i as usize];
+        n += 1.0;
+        for k in 0..3 {
+            mean[k] += p[k] as f64;
+        }
+    }
+    if n < 3.0 {
+        return ([0.0, 0.0, 1.0], 0.0);
+    }
+    mean = mean.map(|x| x / n);
+    let mut c = [[0.0f64; 3]; 3];
+    for i in indices {
+        let p = points[i as usize];
+        let d = [p[0] as f64 - mean[0], p[1] as f64 - mean[1], p[2] as f64 - mean[2]];
+        for r in 0..3 {
+            for s in r..3 {
+                c[r][s] += d[r] * d[s];
+            }
+        }
+    }
+    c[1][0] = c[0][1];
+    c[2][0] = c[0][2];
+    c[2][1] = c[1][2];
+    let e = symmetric_eigen3(c);
+    let trace: f64 = e.values.iter().map(|v| v.max(0.0)).sum();
+    let variation = if trace > 0.0 { (e.values[0].max(0.0) / trace) as f32 } else { 0.0 };
+    let v = e.vectors[0];
+    (super::normalize_or([v[0] as f32, v[1] as f32, v[2] as f32], [0.0, 0.0, 1.0]), variation)
+}
+
+/// Map a surface variation to a probability that is 0.5 exactly at `threshold` (a logistic whose width is a
+/// fifth of the threshold), so `probability >= 0.5` is the thresholded classifier.
+pub fn sharp_probability(variation: f32, threshold: f32) -> f32 {
+    let threshold = threshold.max(1e-6);
+    let z = (variation - threshold) / (0.2 * threshold);
+    1.0 / (1.0 + (-z).exp())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::dot;
+
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self) -> f32 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (self.0 >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    #[test]
+    fn noisy_plane_normal_within_two_degrees() {
+        let mut r = Lcg(1);
+        // Plane through the origin with normal (1, 2, 2)/3, sampled on a jittered grid (spacing 0.02) with
+        // normal noise of ±0.001 (5% of the spacing).
+        let n = [1.0f32 / 3.0, 2.0 / 3.0, 2.0 / 3.0];
+        let u = [2.0f32 / 3.0, 1.0 / 3.0, -2.0 / 3.0];
+        let v = [2.0f32 / 3.0, -2.0 / 3.0, 1.0 / 3.0];
+        let mut pts = Vec::new();
+        for i in 0..50 {
+            for j in 0..50 {
+                let (a, b) = ((i as f32 + r.next()) / 50.0, (j as f32 + r.next()) / 50.0);
+                let h = (r.next() - 0.5) * 0.002;
+                pts.push([0, 1, 2].map(|k| a * u[k] + b * v[k] + h * n[k]));
+            }
+        }
+        let index = KnnIndex::new(&pts);
+        let out = pca(&pts, &index, 16);
+        let worst = out.normals.iter().map(|m| dot(*m, n).abs().min(1.0).acos().to_degrees()).fold(0.0, f32::max);
+        assert!(worst < 2.0, "worst angle {worst}°");
+        assert!(out.surface_variation.iter().all(|&s| s < 0.01));
+    }
+
+    #[test]
+    fn cube_edges_score_higher_than_faces() {
+        let pts = crate::geometry::pca::tests::cube_surface(24);
+        let index = KnnIndex::new(&pts);
+        let out = pca(&pts, &index, 16);
+        let params = PcaParams::default();
+        let step = 1.0 / 24.0;
+        let (mut edge, mut face) = (Vec::new(), Vec::new());
+        for (p, &sv) in pts.iter().zip(&out.surface_variation) {
+            let near = p.iter().filter(|&&c| c < 0.5 * step || c > 1.0 - 0.5 * step).count();
+            let prob = sharp_probability(sv, params.sharp_threshold);
+            let interior = p.iter().all(|&c| c > 3.0 * step && c < 1.0 - 3.0 * step)
+                || p.iter().filter(|&&c| c > 3.0 * step && c < 1.0 - 3.0 * step).count() == 2;
+            if near >= 2 {
+                edge.push(prob);
+            } else if interior {
+                face.push(prob);
+            }
+        }
+        assert!(!edge.is_empty() && !face.is_empty());
+        let edge_sharp = edge.iter().filter(|&&p| p >= 0.5).count() as f32 / edge.len() as f32;
+        let face_sharp = face.iter().filter(|&&p| p >= 0.5).count() as f32 / face.len() as f32;
+        assert!(edge_sharp > 0.9, "edges called sharp: {edge_sharp}");
+        assert!(face_sharp < 0.01, "face centres called sharp: {face_sharp}");
+    }
+
+    #[test]
+    fn probability_is_half_at_threshold_and_monotone() {
+        assert!((sharp_probability(0.05, 0.05) - 0.5).abs() < 1e-6);
+        assert!(sharp_probability(0.1, 0.05) > 0.99);
+        assert!(sharp_probability(0.0, 0.05) < 0.01);
+    }
+
+    #[test]
+    fn degenerate_neighbourhoods_do_not_panic() {
+        let pts = vec![[1.0f32, 1.0, 1.0]; 40];
+        let index = KnnIndex::new(&pts);
+        let out = pca(&pts, &index, 16);
+        assert!(out.normals.iter().all(|n| (dot(*n, *n) - 1.0).abs() < 1e-5));
+        let line: Vec<Point> = (0..40).map(|i| [i as f32, 0.0, 0.0]).collect();
+        let out = pca(&line, &KnnIndex::new(&line), 16);
+        assert!(out.normals.iter().all(|n| n[0].abs() < 1e-5));
+    }
+
+    /// Points on the surface of the unit cube, a regular grid of `n` x `n` per face.
+    pub(crate) fn cube_surface(n: usize) -> Vec<Point> {
+        let mut pts = Vec::new();
+        for face in 0..6 {
+            let (axis, side) = (face / 2, (face % 2) as f32);
+            for i in 0..=n {
+                for j in 0..=n {
+                    let (a, b) = (i as f32 / n as f32, j as f32 / n as f32);
+                    let mut p = [0.0; 3];
+                    p[axis] = side;
+                    p[(axis + 1) % 3] = a;
+                    p[(axis + 2) % 3] = b;
+                    pts.push(p);
+                }
+            }
+        }
+        pts.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        pts.dedup();
+        pts
+    }
+}

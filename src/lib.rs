@@ -1,0 +1,12 @@
+//! geoattn: unit normals and sharp-feature labels for every point of a 3D point cloud.
+//!
+//! Data flows one way: an adapter ([`api`]) turns a request into [`pipeline::PredictRequest`]; the
+//! [`pipeline`] decodes it ([`formats`]), tiles the cloud into patches ([`geometry`]), runs them through
+//! a model's dynamic batcher ([`engine`]), merges the per-patch votes, orients the normals and hands the
+//! answer back to the adapter to encode.
+
+pub mod error;
+pub mod formats;
+pub mod geometry;
+
+pub use error::{Error, Result};
