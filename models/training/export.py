@@ -98,6 +98,8 @@ def main(argv=None):
     torch.set_num_threads(a.threads)
     for arch in a.arch:
         net, step = load_net(arch)
+        if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
+            torch.save({"model": net.state_dict(), "step": step}, os.path.join(CKPT_DIR, f"{arch}-export.pt"))
         for task in ("normals", "sharp"):
             p = export_one(net, arch, task, step, a.out_dir, a.metrics)
             check(p)

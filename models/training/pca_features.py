@@ -31,7 +31,7 @@ def gather_neighbors(x, idx):
     return x.reshape(B * N, C)[flat].reshape(B, N, k, C)
 
 
-def local_pca(x, idx, n_iter=5, eps=1e-12):
+def local_pca(x, idx, n_iter=8, eps=1e-12):
     """x [B,N,3] float32 (normalised coords), idx [B,N,k].
 
     Returns normal [B,N,3] (unit, arbitrary sign), sv [B,N,1], eig [B,N,3] (λ0<=λ1<=λ2, divided by tr C).

@@ -1,0 +1,89 @@
+"""Labels, normals and patches on tiny synthetic meshes (no ABC files needed)."""
+import numpy as np
+import pytest
+
+import data
+import synth
+
+m3 = pytest.importorskip("manifold3d")
+
+
+def cube_edges_distance(p, half=0.5):
+    # distance to the nearest of the 12 edges of the axis-aligned cube [-half, half]^3
+    a = np.abs(p)
+    d = []
+    for i in range(3):
+        j, k = [x for x in range(3) if x != i]
+        d.append(np.hypot(a[:, j] - half, a[:, k] - half))
+    return np.min(d, axis=0)
+
+
+@pytest.fixture(scope="module")
+def cube_cloud():
+    mesh = synth.to_mesh_dict(m3.Manifold.cube([1, 1, 1], True))
+    return mesh, data.make_cloud(mesh, 6000, seed=1)
+
+
+def test_cube_sharp_edges_are_the_12_edges(cube_cloud):
+    mesh, _ = cube_cloud
+    v, e = mesh["v"], mesh["sharp_edges"]
+    assert len(e) == 12
+    # every sharp edge lies on two cube faces
+    mid = 0.5 * (v[e[:, 0]] + v[e[:, 1]])
+    assert np.all((np.isclose(np.abs(mid), 0.5)).sum(1) == 2)
+
+
+def test_cube_labels_only_near_edges(cube_cloud):
+    _, c = cube_cloud
+    d = cube_edges_distance(c["points"].astype(np.float64))
+    h = float(c["h"])
+    assert c["sharp"].any() and not c["sharp"].all()
+    assert np.all(d[c["sharp"]] <= h + 1e-6)
+    assert np.all(d[~c["sharp"]] > h - 1e-6)
+
+
+def test_cube_normals_equal_face_normals(cube_cloud):
+    _, c = cube_cloud
+    p, n = c["points"], c["normals"]
+    ax = np.abs(n).argmax(1)
+    assert np.allclose(np.abs(n).max(1), 1, atol=1e-5)
+    on_face = np.abs(p[np.arange(len(p)), ax])
+    assert np.allclose(on_face, 0.5, atol=1e-5)
+    assert np.all(np.sign(n[np.arange(len(p)), ax]) == np.sign(p[np.arange(len(p)), ax]))
+
+
+def test_abc_style_sharp_edges_from_curves():
+    # unit cube with triangulated faces; the 12 edges are sharp curves of 2 vertices each
+    v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    import trimesh
+    f = trimesh.convex.convex_hull(v).faces
+    curves = [np.array([a, b]) for a in range(8) for b in range(a + 1, 8)
+              if np.abs(v[a] - v[b]).sum() == 1]
+    e = data.sharp_edges_from_curves(f, curves, len(v))
+    assert len(curves) == 12 and len(e) == 12  # face diagonals are excluded
+
+
+def test_cylinder_normals():
+    mesh = synth.to_mesh_dict(m3.Manifold.cylinder(1.0, 0.5, 0.5, 64, True))
+    c = data.make_cloud(mesh, 6000, seed=2)
+    p, n = c["points"].astype(np.float64), c["normals"].astype(np.float64)
+    side = np.abs(p[:, 2]) < 0.5 - 1e-6
+    cap = ~side
+    radial = p[side].copy(); radial[:, 2] = 0
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip((n[side] * radial).sum(1), -1, 1))).max() < 3.0
+    assert np.allclose(n[cap, 2], np.sign(p[cap, 2]), atol=1e-5)
+    # sharp points only near the two rims
+    rim_d = np.hypot(np.hypot(p[:, 0], p[:, 1]) - 0.5, np.abs(p[:, 2]) - 0.5)
+    assert np.all(rim_d[c["sharp"]] <= float(c["h"]) * 1.1)
+
+
+def test_patch_size_exactly_P(cube_cloud):
+    _, c = cube_cloud
+    s = data.PatchSampler([c], P=1024, seed=0)
+    X, N, S = s.sample(3)
+    assert X.shape == (3, 1024, 3) and N.shape == (3, 1024, 3) and S.shape == (3, 1024)
+    from scipy.spatial import cKDTree
+    idx = data.knn_patch(cKDTree(c["points"]), c["points"], 10, 1024)
+    assert len(idx) == 1024 and len(np.unique(idx)) == 1024
+    assert np.allclose(np.linalg.norm(N, axis=-1), 1, atol=1e-5)  # rotation keeps unit normals

@@ -1,0 +1,203 @@
+"""Train one shared-trunk two-head net (normals + sharp) per architecture; resumable.
+
+    OMP_NUM_THREADS=1 nohup nice -n 19 python3 models/training/train.py --arch ga --steps 2000 --threads 1 \
+        --max-minutes 100 >> models/training/runs/ga.log 2>&1 &
+
+Resumes automatically from models/checkpoints/<arch>.pt (weights + Adam + step + RNG states). Appends a row per
+10 steps (and a validation row per --val-every steps, on fixed validation patches) to
+models/training/runs/<arch>-history.csv. Weights-only snapshots every --snap-every steps go to
+models/training/cache/snapshots/ (for equal-step comparisons).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import data  # noqa: E402
+from nets import GeoNet  # noqa: E402
+
+CKPT_DIR = os.path.join(os.path.dirname(HERE), "checkpoints")
+RUNS_DIR = os.path.join(HERE, "runs")
+SNAP_DIR = os.path.join(data.CACHE_DIR, "snapshots")
+FIELDS = ["step", "wall_s", "lr", "loss", "loss_normals", "loss_sharp", "val_ang", "val_ang_pca", "val_ang_sharp",
+          "val_bce", "val_balacc", "data"]
+
+
+def losses(n, s, n_gt, s_gt, pos_weight):
+    dot = (n * n_gt).sum(-1)
+    ang = (1 - dot * dot).mean()
+    aligned = n_gt * torch.sign(dot).detach().unsqueeze(-1)
+    mse = ((n - aligned) ** 2).sum(-1).mean()
+    bce = F.binary_cross_entropy_with_logits(s, s_gt, pos_weight=torch.tensor(pos_weight))
+    return ang + 0.1 * mse, bce, ang
+
+
+def lr_at(step, total, base, warmup=50):
+    if step < warmup:
+        return base * (step + 1) / warmup
+    return 0.5 * base * (1 + math.cos(math.pi * min(1.0, step / max(1, total))))
+
+
+def clouds_for(ids):
+    return [data.load_cloud(m) for m in ids]
+
+
+def synth_clouds(split):
+    try:
+        import synth
+    except ImportError:
+        return []
+    return synth.load_split(split) if synth.available(split) else []
+
+
+def val_patches(n_patches=16, seed=123):
+    vs = data.PatchSampler(clouds_for(data.VAL_IDS), P=1024, seed=seed, rotate=True)
+    return vs.sample(n_patches)
+
+
+@torch.no_grad()
+def validate(net, V, pos_weight, bs=8):
+    X, N, S = (torch.from_numpy(a) for a in V)
+    net.eval()
+    ang, ang_pca, angs, bce, tp, tn, npos, nneg = [], [], [], [], 0, 0, 0, 0
+    for i in range(0, len(X), bs):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            n, s = net(X[i:i + bs])
+        from nets import input_features, normalize_patch
+        from pca_features import knn
+        xyz = normalize_patch(X[i:i + bs])
+        _, n16 = input_features(xyz, knn(xyz, 16))
+        ng, sg = N[i:i + bs], S[i:i + bs]
+        a = 1 - (n * ng).sum(-1) ** 2
+        ang.append(a.reshape(-1))
+        angs.append(a[sg > 0.5])
+        ang_pca.append((1 - (n16 * ng).sum(-1) ** 2).reshape(-1))
+        bce.append(F.binary_cross_entropy_with_logits(s, sg, pos_weight=torch.tensor(pos_weight)).reshape(1))
+        p = s > 0
+        tp += int((p & (sg > 0.5)).sum()); npos += int((sg > 0.5).sum())
+        tn += int((~p & (sg < 0.5)).sum()); nneg += int((sg < 0.5).sum())
+    net.train()
+    return dict(val_ang=torch.cat(ang).mean().item(), val_ang_pca=torch.cat(ang_pca).mean().item(),
+                val_ang_sharp=torch.cat(angs).mean().item(), val_bce=torch.cat(bce).mean().item(),
+                val_balacc=0.5 * (tp / max(npos, 1) + tn / max(nneg, 1)))
+
+
+def save_ckpt(path, net, opt, step, sampler, wall):
+    tmp = path + ".tmp"
+    torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "wall_s": wall,
+                "np_rng": sampler.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "arch": net.arch},
+               tmp)
+    os.replace(tmp, path)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--arch", required=True, choices=["dgcnn", "ga"])
+    ap.add_argument("--steps", type=int, default=2000, help="total steps (cosine schedule length)")
+    ap.add_argument("--stop-at", type=int, default=None, help="exit after this step (resume later)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-minutes", type=float, default=1e9)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--P", type=int, default=1024)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--synth-weight", type=float, default=0.0, help="fraction of patches from synthetic shapes")
+    ap.add_argument("--val-every", type=int, default=100)
+    ap.add_argument("--ckpt-every", type=int, default=50)
+    ap.add_argument("--snap-every", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    torch.set_num_interop_threads(1)
+    t_start = time.time()
+    os.makedirs(CKPT_DIR, exist_ok=True); os.makedirs(RUNS_DIR, exist_ok=True); os.makedirs(SNAP_DIR, exist_ok=True)
+    ckpt_path = os.path.join(CKPT_DIR, f"{a.arch}.pt")
+    hist_path = os.path.join(RUNS_DIR, f"{a.arch}-history.csv")
+
+    torch.manual_seed(a.seed)
+    net = GeoNet(a.arch)
+    opt = torch.optim.Adam(net.parameters(), lr=a.lr)
+    abc = clouds_for(data.TRAIN_IDS)
+    syn = synth_clouds("train") if a.synth_weight > 0 else []
+    clouds = abc + syn
+    if syn:
+        w = [(1 - a.synth_weight) / len(abc)] * len(abc) + [a.synth_weight / len(syn)] * len(syn)
+    else:
+        w = None
+    data_tag = f"abc{len(abc)}+synth{len(syn)}@{a.synth_weight if syn else 0}"
+    sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w)
+    lab = np.concatenate([c["sharp"] for c in abc])
+    pos_weight = float(min(20.0, (1 - lab.mean()) / max(lab.mean(), 1e-6)))
+    step, wall = 0, 0.0
+    if os.path.exists(ckpt_path):
+        st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        net.load_state_dict(st["model"]); opt.load_state_dict(st["opt"])
+        step, wall = int(st["step"]), float(st["wall_s"])
+        sampler.rng.bit_generator.state = st["np_rng"]
+        torch.set_rng_state(st["torch_rng"])
+        if syn:  # data mix changed at this resume: reseed deterministically from the step
+            sampler.rng = np.random.default_rng(1000 + a.seed + step)
+        print(f"resumed {a.arch} at step {step} (wall {wall:.0f}s)", flush=True)
+    V = val_patches()
+    new_hist = not os.path.exists(hist_path)
+    hf = open(hist_path, "a", newline="")
+    hw = csv.DictWriter(hf, FIELDS)
+    if new_hist:
+        hw.writeheader()
+    print(f"{a.arch}: data {data_tag}, pos_weight {pos_weight:.2f}, target {a.steps} steps", flush=True)
+    if step == 0:
+        hw.writerow({"step": 0, "wall_s": 0, "data": data_tag, **validate(net, V, pos_weight)}); hf.flush()
+    net.train()
+    acc = np.zeros(3); nacc = 0
+    stop = min(a.steps, a.stop_at or a.steps)
+    while step < stop:
+        if (time.time() - t_start) / 60 > a.max_minutes:
+            print("max-minutes reached", flush=True)
+            break
+        t0 = time.time()
+        lr = lr_at(step, a.steps, a.lr)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        X, N, S = (torch.from_numpy(x) for x in sampler.sample(a.batch))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            n, s = net(X)
+        ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight)
+        loss = ln + ls
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        opt.step()
+        step += 1
+        wall += time.time() - t0
+        acc += [loss.item(), ang.item(), ls.item()]; nacc += 1
+        row = None
+        if step % 10 == 0:
+            row = {"step": step, "wall_s": round(wall, 1), "lr": f"{lr:.3g}", "loss": f"{acc[0]/nacc:.5f}",
+                   "loss_normals": f"{acc[1]/nacc:.5f}", "loss_sharp": f"{acc[2]/nacc:.5f}", "data": data_tag}
+            acc[:] = 0; nacc = 0
+        if step % a.val_every == 0 or step == stop:
+            v = validate(net, V, pos_weight)
+            row = {**(row or {"step": step, "wall_s": round(wall, 1), "data": data_tag}),
+                   **{k: f"{x:.5f}" for k, x in v.items()}}
+        if row:
+            hw.writerow(row); hf.flush()
+            print(" ".join(f"{k}={x}" for k, x in row.items()), f"step_s={time.time()-t0:.2f}", flush=True)
+        if step % a.ckpt_every == 0 or step == stop:
+            save_ckpt(ckpt_path, net, opt, step, sampler, wall)
+        if step % a.snap_every == 0:
+            torch.save({"model": net.state_dict(), "step": step}, os.path.join(SNAP_DIR, f"{a.arch}_{step}.pt"))
+    save_ckpt(ckpt_path, net, opt, step, sampler, wall)
+    print(f"done {a.arch} at step {step}, wall {wall:.0f}s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
