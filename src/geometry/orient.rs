@@ -4,9 +4,9 @@
 //! picks the sign of each normal, either towards a known viewpoint (a single scan) or consistently over
 //! the whole cloud, pointing outward.
 //!
-//! Consistent orientation propagates signs over a symmetric kNN graph, most reliable edge first
-//! (Hoppe et al. 1992, with a different edge test). Plain propagation trusts `n_i·n_j`, which fails in
-//! the two places CAD parts are full of:
+//! Consistent orientation decides relative signs over a symmetric kNN graph (after Hoppe et al. 1992,
+//! with a different edge test and votes summed over patch boundaries). Plain propagation trusts
+//! `n_i·n_j`, which fails in the two places CAD parts are full of:
 //! - across a sharp edge the normals turn by ~90°, so `n_i·n_j ≈ 0` says nothing about the sign;
 //! - across a thin plate the two sides are close, parallel and opposite, so `n_i·n_j ≈ −1` confidently
 //!   says "same orientation, flip" — the wrong answer.
@@ -14,17 +14,21 @@
 //! The edge test used here looks at the offset `d = p_j − p_i` as well. For two points of a surface that
 //! is locally symmetric about the bisector plane of `d` (a plane, a sphere, a cylinder, a symmetric
 //! dihedral edge), reflecting `n_j` through that plane gives `n_i`: `n_i · R_d n_j = n_i·n_j − 2(n_i·d̂)(n_j·d̂)`
-//! is +1 for consistently oriented normals. When the normals are parallel but the offset leaves the
-//! tangent plane, the points lie on two different sheets (or on a strongly curved one); consistently
-//! oriented normals then have `n_i·d` and `n_j·d` of opposite signs whatever the sheets' distance, so
-//! only that term is trusted. Sharp points (when their probabilities are known) hold unreliable normals
-//! and are traversed last.
+//! is +1 for consistently oriented normals. Parallel normals whose offset leaves the tangent plane mark
+//! two sheets: where the sheets overlap (each point near the other's normal line: a plate's sides, a
+//! slot's walls) the reflection test still holds; side by side (a plate's far side or a step's lower
+//! tread) nothing local tells the two apart, so such edges carry no vote. Sharp points (when their
+//! probabilities are known) hold unreliable normals and count for less.
+//!
+//! Signs are settled in two stages: nearly certain edges within one sheet join points into patches,
+//! then patches merge greedily by the sum of the votes of every edge between them, so that one
+//! misleading edge is outvoted by the rest of a boundary.
 //!
 //! Each connected component then gets one global sign: outward, by the divergence theorem — for a
 //! closed surface sampled evenly, `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive
 //! exactly when the normals point outward.
 
-use std::collections::BinaryHeap;
+use std::collections::{BinaryHeap, HashMap};
 
 use rayon::prelude::*;
 
@@ -38,6 +42,12 @@ const PARALLEL_COS: f32 = 0.7;
 /// Parallel neighbours whose offset leaves both tangent planes by more than this (|n·d̂|, on the side
 /// that bends away from one curved sheet) are on two different sheets.
 const SHEET_OFFSET: f32 = 0.12;
+/// Two sheets overlap where each point is within 45° of the other's normal line.
+const OVERLAP_COS: f32 = std::f32::consts::FRAC_1_SQRT_2;
+/// Trust in an overlap edge, below an edge within one sheet.
+const OVERLAP_WEIGHT: f32 = 0.6;
+/// Confidence bands of the first stage, most certain first: edges at or above the last band join patches.
+const PATCH_BANDS: [f32; 3] = [0.98, 0.95, 0.9];
 
 #[inline]
 fn sub(a: Vec3, b: Vec3) -> Vec3 {
@@ -180,10 +190,15 @@ fn relation(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> (f32, f32) {
     // each other across d (a and b of opposite signs once oriented): c·a·b < 0. Two parallel sheets —
     // a thin plate's sides (opposite normals) or a step's treads (same way) — give c·a·b > 0.
     let two_sheets = c.abs() > PARALLEL_COS && c * a * b > SHEET_OFFSET * SHEET_OFFSET;
-    let confidence = if two_sheets {
-        // Locally a plate and a step read alike, so such an edge is a last resort: the sheets are
-        // joined properly through the rim or wall between them.
-        0.01 * r.abs()
+    let confidence = if two_sheets && a.abs().min(b.abs()) > OVERLAP_COS {
+        // Each point lies within 45° of the other's normal line: the sheets overlap, as a thin plate's
+        // sides or a slot's walls do, and consistent normals face away from (or towards) each other
+        // — which is what the reflection test says here.
+        OVERLAP_WEIGHT * r.abs().min(1.0)
+    } else if two_sheets {
+        // Side by side, a plate's far side and a step's lower tread read alike: no evidence either
+        // way. Those sheets are joined through the rim or wall between them.
+        0.0
     } else if c.abs() > PARALLEL_COS {
         r.abs().min(1.0)
     } else {
@@ -193,84 +208,173 @@ fn relation(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> (f32, f32) {
     (r.signum(), confidence)
 }
 
-/// Max-heap entry: confidence first; the target and the node it was reached from.
-#[derive(PartialEq, Eq, PartialOrd, Ord)]
-struct Candidate {
-    confidence: u32,
-    to: u32,
-    from: u32,
+/// Union-find whose links carry a parity: whether a node's normal must be flipped relative to its
+/// parent's for the two to be consistent.
+struct ParityForest {
+    parent: Vec<u32>,
+    flip: Vec<bool>,
+    size: Vec<u32>,
 }
 
-fn confidence_key(c: f32) -> u32 {
-    // Non-negative floats order like their bit patterns.
-    c.max(0.0).to_bits()
+impl ParityForest {
+    fn new(n: usize) -> Self {
+        Self { parent: (0..n as u32).collect(), flip: vec![false; n], size: vec![1; n] }
+    }
+
+    /// Root of `i` and whether `i` is flipped relative to it (with path compression).
+    fn find(&mut self, i: usize) -> (usize, bool) {
+        let mut path = Vec::new();
+        let mut node = i;
+        while self.parent[node] as usize != node {
+            path.push(node);
+            node = self.parent[node] as usize;
+        }
+        let root = node;
+        // Walk back from the node nearest the root, accumulating parity to the root.
+        let mut parity_above = false;
+        for &n in path.iter().rev() {
+            parity_above ^= self.flip[n];
+            self.flip[n] = parity_above;
+            self.parent[n] = root as u32;
+        }
+        (root, if path.is_empty() { false } else { self.flip[i] })
+    }
+
+    /// Records that `i` and `j` are consistent when `j` is flipped relative to `i` iff `flip`.
+    /// Returns false (and changes nothing) when they are already in one set.
+    fn union(&mut self, i: usize, j: usize, flip: bool) -> bool {
+        let (ri, pi) = self.find(i);
+        let (rj, pj) = self.find(j);
+        if ri == rj {
+            return false;
+        }
+        let (big, small) = if self.size[ri] >= self.size[rj] { (ri, rj) } else { (rj, ri) };
+        self.parent[small] = big as u32;
+        self.flip[small] = pi ^ pj ^ flip;
+        self.size[big] += self.size[small];
+        true
+    }
 }
 
-/// Greedy maximum-confidence propagation; returns the component id of each point.
+/// Signs the normals in two stages and returns each point's component.
+///
+/// 1. Edges within one sheet that are nearly certain join points into patches (Kruskal order, in
+///    confidence bands).
+/// 2. Patches are then merged greedily, strongest first, by the *sum* of the signed confidences of
+///    every edge between them, re-summed as patches grow. A single misleading edge — across a thin
+///    plate's rim or a blade-like ridge where the normals are blurred — is outvoted by the many
+///    edges of a long boundary, where plain propagation would follow whichever edge came first.
 fn propagate(
     points: &[Vec3],
     normals: &mut [Vec3],
     graph: &NeighbourGraph,
     sharp: Option<&[f32]>,
 ) -> Vec<u32> {
-    const UNVISITED: u32 = u32::MAX;
     let n = points.len();
     let reliability = |i: usize| sharp.map_or(1.0, |s| 1.0 - 0.75 * s[i].clamp(0.0, 1.0));
-    let mut component = vec![UNVISITED; n];
-    let mut heap = BinaryHeap::new();
-    let mut next_component = 0u32;
+    let edge = |i: usize, j: usize| {
+        let (sign, confidence) = relation(points[i], normals[i], points[j], normals[j]);
+        (sign < 0.0, confidence * reliability(i).min(reliability(j)))
+    };
 
-    // Seeds: least sharp points first, so each component starts on a face, not an edge.
-    let mut seeds: Vec<u32> = (0..n as u32).collect();
-    if let Some(s) = sharp {
-        seeds.sort_by(|&a, &b| s[a as usize].total_cmp(&s[b as usize]));
+    let mut forest = ParityForest::new(n);
+    for band in PATCH_BANDS {
+        for i in 0..n {
+            for &j in graph.neighbours(i) {
+                let j = j as usize;
+                if j > i {
+                    let (flip, confidence) = edge(i, j);
+                    if confidence >= band {
+                        forest.union(i, j, flip);
+                    }
+                }
+            }
+        }
     }
-    for seed in seeds {
-        let seed = seed as usize;
-        if component[seed] != UNVISITED {
+
+    // Patch ids and each point's parity within its patch.
+    let mut patch_of_root = vec![u32::MAX; n];
+    let mut patch = vec![0u32; n];
+    let mut parity = vec![false; n];
+    let mut patches = 0u32;
+    for i in 0..n {
+        let (root, p) = forest.find(i);
+        if patch_of_root[root] == u32::MAX {
+            patch_of_root[root] = patches;
+            patches += 1;
+        }
+        patch[i] = patch_of_root[root];
+        parity[i] = p;
+    }
+
+    // Votes between patches: + means "consistent as the patches stand", − means "flip one".
+    let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::new(); patches as usize];
+    for i in 0..n {
+        for &j in graph.neighbours(i) {
+            let j = j as usize;
+            if j > i && patch[i] != patch[j] {
+                let (flip, confidence) = edge(i, j);
+                let agrees = flip == (parity[i] ^ parity[j]);
+                let vote = if agrees { confidence } else { -confidence };
+                let (a, b) = (patch[i], patch[j]);
+                *votes[a as usize].entry(b).or_insert(0.0) += vote;
+                *votes[b as usize].entry(a).or_insert(0.0) += vote;
+            }
+        }
+    }
+
+    let mut patch_forest = ParityForest::new(patches as usize);
+    let mut heap: BinaryHeap<(u32, u32, u32)> = BinaryHeap::new();
+    for (a, row) in votes.iter().enumerate() {
+        for (&b, &v) in row {
+            if (a as u32) < b {
+                heap.push((v.abs().to_bits(), a as u32, b));
+            }
+        }
+    }
+    let mut alive = vec![true; patches as usize];
+    while let Some((key, a, b)) = heap.pop() {
+        let (a, b) = (a as usize, b as usize);
+        if !alive[a] || !alive[b] {
             continue;
         }
-        component[seed] = next_component;
-        push_edges(points, normals, graph, seed, &component, &reliability, &mut heap);
-        while let Some(Candidate { to, from, .. }) = heap.pop() {
-            let (to, from) = (to as usize, from as usize);
-            if component[to] != UNVISITED {
+        let Some(&v) = votes[a].get(&(b as u32)) else { continue };
+        if v.abs().to_bits() != key {
+            continue; // superseded by a re-summed vote
+        }
+        // Merge the patch with fewer neighbours into the other.
+        let (keep, gone) = if votes[a].len() >= votes[b].len() { (a, b) } else { (b, a) };
+        let flip = v < 0.0;
+        patch_forest.union(keep, gone, flip);
+        alive[gone] = false;
+        let moved = std::mem::take(&mut votes[gone]);
+        votes[keep].remove(&(gone as u32));
+        for (c, w) in moved {
+            let c = c as usize;
+            if c == keep {
                 continue;
             }
-            let (sign, _) = relation(points[from], normals[from], points[to], normals[to]);
-            if sign < 0.0 {
-                neg(&mut normals[to]);
-            }
-            component[to] = next_component;
-            push_edges(points, normals, graph, to, &component, &reliability, &mut heap);
+            let w = if flip { -w } else { w };
+            votes[c].remove(&(gone as u32));
+            let total = {
+                let e = votes[keep].entry(c as u32).or_insert(0.0);
+                *e += w;
+                *e
+            };
+            votes[c].insert(keep as u32, total);
+            heap.push((total.abs().to_bits(), keep.min(c) as u32, keep.max(c) as u32));
         }
-        next_component += 1;
+    }
+
+    let mut component = vec![0u32; n];
+    for i in 0..n {
+        let (root, patch_flip) = patch_forest.find(patch[i] as usize);
+        if parity[i] ^ patch_flip {
+            neg(&mut normals[i]);
+        }
+        component[i] = root as u32;
     }
     component
-}
-
-fn push_edges(
-    points: &[Vec3],
-    normals: &[Vec3],
-    graph: &NeighbourGraph,
-    from: usize,
-    component: &[u32],
-    reliability: &impl Fn(usize) -> f32,
-    heap: &mut BinaryHeap<Candidate>,
-) {
-    let r_from = reliability(from);
-    for &to in graph.neighbours(from) {
-        let t = to as usize;
-        if component[t] != u32::MAX {
-            continue;
-        }
-        let (_, confidence) = relation(points[from], normals[from], points[t], normals[t]);
-        heap.push(Candidate {
-            confidence: confidence_key(confidence * r_from.min(reliability(t))),
-            to,
-            from: from as u32,
-        });
-    }
 }
 
 /// Flips whole components so that `Σ (p − centroid)·n ≥ 0` (outward for a closed surface).
