@@ -1,0 +1,394 @@
+//! HTTP adapter (axum).
+
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{DefaultBodyLimit, Query, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::trace::TraceLayer;
+use utoipa::{OpenApi, ToSchema};
+
+use crate::engine::{ModelCard, Provider};
+use crate::error::Error;
+use crate::formats::{self, Format};
+use crate::geometry::Point;
+use crate::metrics::Metrics;
+use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Prediction, Timings};
+
+const PLY_MIME: &str = "application/x-ply";
+
+#[derive(Debug, Clone, Copy)]
+pub struct HttpConfig {
+    pub max_body_bytes: usize,
+    pub request_timeout: Duration,
+}
+
+/// Shared by every handler. The pipeline appears once the models have loaded.
+#[derive(Clone)]
+pub struct AppState {
+    pipeline: Arc<OnceLock<Arc<Pipeline>>>,
+    metrics: Metrics,
+    config: HttpConfig,
+}
+
+impl AppState {
+    pub fn new(metrics: Metrics, config: HttpConfig) -> Self {
+        Self { pipeline: Arc::new(OnceLock::new()), metrics, config }
+    }
+
+    /// Mark the server ready: from now on predictions are served.
+    pub fn set_pipeline(&self, pipeline: Arc<Pipeline>) {
+        let _ = self.pipeline.set(pipeline);
+    }
+
+    fn pipeline(&self) -> Result<&Arc<Pipeline>, ApiError> {
+        self.pipeline.get().ok_or(ApiError(Error::NotReady))
+    }
+}
+
+pub fn router(state: AppState) -> Router {
+    let limit = state.config.max_body_bytes;
+    Router::new()
+        .route("/v1/predict", post(predict))
+        .route("/v1/models", get(models))
+        .route("/health", get(health))
+        .route("/ready", get(ready))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi))
+        .route("/docs", get(docs))
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(TraceLayer::new_for_http())
+        .layer(CatchPanicLayer::custom(|_: Box<dyn std::any::Any + Send>| {
+            ApiError(Error::Internal("the request handler panicked".into())).into_response()
+        }))
+        .with_state(state)
+}
+
+/// An error as an HTTP answer: `{"error": {"kind": ..., "message": ...}}`.
+#[derive(Debug)]
+pub struct ApiError(pub Error);
+
+impl From<Error> for ApiError {
+    fn from(e: Error) -> Self {
+        ApiError(e)
+    }
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ErrorBody {
+    error: ErrorDetail,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ErrorDetail {
+    /// Stable machine-readable kind, e.g. `non_finite`, `unknown_model`, `overloaded`.
+    kind: String,
+    message: String,
+}
+
+pub fn status_of(e: &Error) -> StatusCode {
+    match e {
+        Error::Malformed { .. } | Error::WrongShape { .. } | Error::InvalidParameter { .. } | Error::UnknownModel { .. } | Error::UnknownOutput(_) => {
+            StatusCode::BAD_REQUEST
+        }
+        Error::EmptyCloud | Error::NonFinite { .. } | Error::OutputUnavailable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+        Error::TooManyPoints { .. } | Error::BodyTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+        Error::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        Error::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
+        Error::Timeout(_) => StatusCode::GATEWAY_TIMEOUT,
+        Error::NotReady => StatusCode::SERVICE_UNAVAILABLE,
+        Error::Inference(_) | Error::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let status = status_of(&self.0);
+        let body = ErrorBody { error: ErrorDetail { kind: self.0.kind().to_string(), message: self.0.to_string() } };
+        (status, Json(body)).into_response()
+    }
+}
+
+/// Options for non-JSON bodies (and defaults for JSON ones).
+#[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
+pub struct PredictQuery {
+    /// `ga` (default), `dgcnn` or `pca`.
+    model: Option<String>,
+    /// Comma-separated: `normals`, `sharp` (default both).
+    outputs: Option<String>,
+    /// `none` (default), `consistent` or `viewpoint:x,y,z`.
+    orient: Option<String>,
+}
+
+/// JSON request body.
+#[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PredictBody {
+    /// The cloud: `[[x, y, z], ...]`.
+    #[schema(value_type = Vec<Vec<f32>>)]
+    points: formats::json::Points,
+    /// `ga` (default), `dgcnn` or `pca`.
+    model: Option<String>,
+    /// Any of `normals`, `sharp` (default both).
+    outputs: Option<Vec<String>>,
+    /// `"none"` (default), `"consistent"` or `{"viewpoint": [x, y, z]}`.
+    #[schema(value_type = Option<Object>)]
+    orient: Option<Orient>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct PredictResponse {
+    model: String,
+    /// Number of points M.
+    points: usize,
+    /// Patches the cloud was tiled into (0 for `pca`, which needs none).
+    patches: usize,
+    /// M unit normals (unoriented unless `orient` was given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Vec<Vec<f32>>>)]
+    normals: Option<Vec<Point>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sharp: Option<Vec<bool>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sharp_probability: Option<Vec<f32>>,
+    timings_ms: Timings,
+}
+
+impl From<Prediction> for PredictResponse {
+    fn from(p: Prediction) -> Self {
+        PredictResponse {
+            model: p.model,
+            points: p.points.len(),
+            patches: p.patches,
+            normals: p.normals,
+            sharp: p.sharp,
+            sharp_probability: p.sharp_probability,
+            timings_ms: p.timings,
+        }
+    }
+}
+
+/// Predict normals and sharp features for a point cloud.
+///
+/// The body is JSON (`application/json`, with options inside), PLY (`application/x-ply`, ASCII or binary),
+/// little-endian f32 x,y,z triples (`application/octet-stream`), `.npy` (`application/x-npy`) or xyz text
+/// (`text/plain`); options of non-JSON bodies go in the query string. `Accept: application/x-ply` answers a
+/// binary PLY with x y z nx ny nz sharp sharp_probability.
+#[utoipa::path(
+    post,
+    path = "/v1/predict",
+    params(PredictQuery),
+    request_body(content = PredictBody, description = "JSON body, or a PLY / raw f32 / npy / xyz body with options in the query", content_type = "application/json"),
+    responses(
+        (status = 200, description = "Per-point predictions (JSON, or binary PLY with Accept: application/x-ply)", body = PredictResponse),
+        (status = 400, description = "Malformed input, wrong point shape, unknown model or output", body = ErrorBody),
+        (status = 413, description = "Body or cloud over the configured limit", body = ErrorBody),
+        (status = 415, description = "Unsupported content type", body = ErrorBody),
+        (status = 422, description = "Empty cloud, non-finite coordinate, output the model lacks", body = ErrorBody),
+        (status = 429, description = "Model queue full", body = ErrorBody),
+        (status = 503, description = "Models still loading", body = ErrorBody),
+        (status = 504, description = "Request timed out", body = ErrorBody),
+    )
+)]
+async fn predict(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    query: Result<Query<PredictQuery>, axum::extract::rejection::QueryRejection>,
+    body: Result<Bytes, BytesRejection>,
+) -> Response {
+    let result = predict_inner(&state, &headers, query, body).await;
+    match result {
+        Ok(response) => response,
+        Err(e) => {
+            state.metrics.errors.with_label_values(&[e.0.kind()]).inc();
+            tracing::debug!(kind = e.0.kind(), error = %e.0, "request refused");
+            e.into_response()
+        }
+    }
+}
+
+async fn predict_inner(
+    state: &AppState,
+    headers: &HeaderMap,
+    query: Result<Query<PredictQuery>, axum::extract::rejection::QueryRejection>,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, ApiError> {
+    let Query(query) = query.map_err(|e| Error::InvalidParameter { name: "query", message: e.body_text() })?;
+    let body = body.map_err(|e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            Error::BodyTooLarge { max: state.config.max_body_bytes }
+        } else {
+            Error::malformed("body", e.body_text())
+        }
+    })?;
+    let pipeline = state.pipeline()?.clone();
+
+    let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json");
+    let format = Format::from_content_type(content_type).ok_or_else(|| Error::UnsupportedMediaType(content_type.to_string()))?;
+
+    let mut model = query.model;
+    let mut outputs = query.outputs.as_deref().map(|o| Outputs::parse(o.split(','))).transpose()?;
+    let mut orient = query.orient.as_deref().map(Orient::parse).transpose()?;
+    let input = if format == Format::Json {
+        let t = Instant::now();
+        let parsed: PredictBody = tokio::task::spawn_blocking(move || serde_json::from_slice::<PredictBody>(&body))
+            .await
+            .map_err(|_| Error::Internal("JSON decoding failed".into()))?
+            .map_err(formats::json::json_error)?;
+        let points = parsed.points.into_points()?;
+        model = parsed.model.or(model);
+        if let Some(list) = parsed.outputs {
+            outputs = Some(Outputs::parse(list.iter().map(String::as_str))?);
+        }
+        orient = parsed.orient.or(orient);
+        Input::Points { points, decode: t.elapsed() }
+    } else {
+        Input::Encoded { format, bytes: body.to_vec() }
+    };
+    let model = model.unwrap_or_else(|| DEFAULT_MODEL.to_string());
+    state.metrics.requests.with_label_values(&["http", &model]).inc();
+    let request = PredictRequest { input, model, outputs: outputs.unwrap_or_default(), orient: orient.unwrap_or_default() };
+
+    let timeout = state.config.request_timeout;
+    let prediction = tokio::time::timeout(timeout, pipeline.predict(request, None)).await.map_err(|_| Error::Timeout(timeout))??;
+
+    let wants_ply = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|a| a.split(',').any(|m| m.split(';').next().unwrap_or("").trim().eq_ignore_ascii_case(PLY_MIME)));
+    let response = tokio::task::spawn_blocking(move || {
+        if wants_ply {
+            let bytes = formats::ply::encode(&prediction.annotated());
+            ([(header::CONTENT_TYPE, HeaderValue::from_static(PLY_MIME))], bytes).into_response()
+        } else {
+            let body = serde_json::to_vec(&PredictResponse::from(prediction)).expect("finite floats serialise");
+            ([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], body).into_response()
+        }
+    })
+    .await
+    .map_err(|_| Error::Internal("encoding the answer failed".into()))?;
+    Ok(response)
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ModelsResponse {
+    /// Execution provider the learned models run on.
+    provider: Provider,
+    max_batch: usize,
+    max_queue_delay_ms: f64,
+    queue_capacity: usize,
+    max_points: usize,
+    models: Vec<ModelInfo>,
+    /// Files found in the models directory that are not served, with the reason.
+    skipped: Vec<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ModelInfo {
+    name: String,
+    /// `onnx` for the networks, `classical` for `pca`.
+    kind: String,
+    outputs: Vec<String>,
+    /// Patch size the cloud is tiled into (none for `pca`).
+    patch_points: Option<usize>,
+    /// Neighbourhood size.
+    k: usize,
+    /// The ONNX metadata of each network, by task.
+    networks: Vec<NetworkInfo>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct NetworkInfo {
+    provider: Provider,
+    #[serde(flatten)]
+    card: ModelCard,
+}
+
+/// Served models, their metadata and the execution provider.
+#[utoipa::path(get, path = "/v1/models", responses((status = 200, body = ModelsResponse), (status = 503, body = ErrorBody)))]
+async fn models(State(state): State<AppState>) -> Result<Json<ModelsResponse>, ApiError> {
+    let pipeline = state.pipeline()?;
+    let engine = pipeline.engine();
+    let mut models: Vec<ModelInfo> = engine
+        .learned
+        .iter()
+        .map(|(name, m)| {
+            let heads: Vec<_> = [m.normals.as_ref(), m.sharp.as_ref()].into_iter().flatten().collect();
+            ModelInfo {
+                name: name.clone(),
+                kind: "onnx".into(),
+                outputs: heads.iter().map(|h| h.model.card.task.as_str().to_string()).collect(),
+                patch_points: heads.iter().map(|h| h.model.card.patch_points).max(),
+                k: heads.iter().map(|h| h.model.card.k).max().unwrap_or(0),
+                networks: heads.iter().map(|h| NetworkInfo { provider: h.model.provider, card: h.model.card.clone() }).collect(),
+            }
+        })
+        .collect();
+    models.push(ModelInfo {
+        name: PCA_MODEL.into(),
+        kind: "classical".into(),
+        outputs: vec!["normals".into(), "sharp".into()],
+        patch_points: None,
+        k: pipeline.config().pca.k,
+        networks: Vec::new(),
+    });
+    Ok(Json(ModelsResponse {
+        provider: engine.provider,
+        max_batch: engine.batching.max_batch,
+        max_queue_delay_ms: engine.batching.max_delay.as_secs_f64() * 1e3,
+        queue_capacity: engine.batching.queue_capacity,
+        max_points: pipeline.config().max_points,
+        models,
+        skipped: engine.skipped.clone(),
+    }))
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct StatusBody {
+    status: &'static str,
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/health", responses((status = 200, body = StatusBody)))]
+async fn health() -> Json<StatusBody> {
+    Json(StatusBody { status: "ok" })
+}
+
+/// Readiness: 200 once the models are loaded, 503 before.
+#[utoipa::path(get, path = "/ready", responses((status = 200, body = StatusBody), (status = 503, body = StatusBody)))]
+async fn ready(State(state): State<AppState>) -> (StatusCode, Json<StatusBody>) {
+    if state.pipeline.get().is_some() {
+        (StatusCode::OK, Json(StatusBody { status: "ready" }))
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, Json(StatusBody { status: "loading" }))
+    }
+}
+
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
+async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.metrics.render())
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "geoattn", description = "Unit normals and sharp-feature labels for every point of a 3D point cloud."),
+    paths(predict, models, health, ready, metrics),
+    components(schemas(PredictBody, PredictResponse, Timings, ErrorBody, ErrorDetail, ModelsResponse, ModelInfo, NetworkInfo, StatusBody))
+)]
+pub struct ApiDoc;
+
+async fn openapi() -> Json<utoipa::openapi::OpenApi> {
+    Json(ApiDoc::openapi())
+}
+
+async fn docs() -> Html<&'static str> {
+    Html(super::docs::PAGE)
+}

@@ -1,0 +1,132 @@
+//! Command line and environment configuration. Every limit is explicit: a flag and a `GEOATTN_*` variable.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::engine::EngineConfig;
+use crate::geometry::pca::PcaParams;
+use crate::pipeline::{PipelineConfig, DEFAULT_MODEL};
+
+#[derive(Debug, Parser)]
+#[command(name = "geoattn", version, about = "Unit normals and sharp-feature labels for every point of a 3D point cloud")]
+pub struct Cli {
+    /// Log as JSON lines instead of human-readable text (filter with RUST_LOG).
+    #[arg(long, global = true, env = "GEOATTN_LOG_JSON")]
+    pub log_json: bool,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve the HTTP API.
+    Serve(ServeArgs),
+    /// Predict normals and sharp features for one file (.ply, .xyz, .npy) and write the result.
+    Predict(PredictArgs),
+    /// Measure tiling, queue, inference and merge cost per model on one cloud.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct EngineArgs {
+    /// Directory with the *.onnx models and their geoattn.* metadata.
+    #[arg(long, env = "GEOATTN_MODELS_DIR", default_value = "models")]
+    pub models_dir: PathBuf,
+    /// Intra-op threads per ONNX Runtime session (0: one per core).
+    #[arg(long, env = "GEOATTN_THREADS", default_value_t = 0)]
+    pub threads: usize,
+    /// Largest batch of patches per model run [default: 4 on CPU, 32 on CUDA].
+    #[arg(long, env = "GEOATTN_MAX_BATCH")]
+    pub max_batch: Option<usize>,
+    /// Longest wait for a batch to fill, in milliseconds [default: 1 on CPU, 5 on CUDA].
+    #[arg(long, env = "GEOATTN_MAX_QUEUE_DELAY_MS")]
+    pub max_queue_delay_ms: Option<f64>,
+    /// Patches that may wait per model queue; requests arriving at a full queue get 429.
+    #[arg(long, env = "GEOATTN_QUEUE_CAPACITY", default_value_t = 1024)]
+    pub queue_capacity: usize,
+    /// Largest cloud accepted, in points.
+    #[arg(long, env = "GEOATTN_MAX_POINTS", default_value_t = 2_000_000)]
+    pub max_points: usize,
+    /// Neighbours of the classical pca model.
+    #[arg(long, env = "GEOATTN_PCA_K", default_value_t = 16)]
+    pub pca_k: usize,
+    /// Surface variation at which the pca model calls a point sharp.
+    #[arg(long, env = "GEOATTN_PCA_SHARP_THRESHOLD", default_value_t = 0.05)]
+    pub pca_sharp_threshold: f32,
+}
+
+impl EngineArgs {
+    pub fn engine_config(&self) -> EngineConfig {
+        let threads = if self.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { self.threads };
+        EngineConfig {
+            models_dir: self.models_dir.clone(),
+            threads,
+            max_batch: self.max_batch,
+            max_queue_delay: self.max_queue_delay_ms.map(|ms| Duration::from_secs_f64(ms.max(0.0) / 1e3)),
+            queue_capacity: self.queue_capacity,
+        }
+    }
+
+    pub fn pipeline_config(&self) -> PipelineConfig {
+        PipelineConfig { max_points: self.max_points, pca: PcaParams { k: self.pca_k.max(3), sharp_threshold: self.pca_sharp_threshold } }
+    }
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// HTTP listen address (port 0 picks a free port; the bound address is printed on stdout).
+    #[arg(long, env = "GEOATTN_HTTP_ADDR", default_value = "127.0.0.1:8080")]
+    pub http_addr: SocketAddr,
+    /// gRPC listen address (the gRPC API is not part of this build yet; the address is kept).
+    #[arg(long, env = "GEOATTN_GRPC_ADDR", default_value = "127.0.0.1:50051")]
+    pub grpc_addr: SocketAddr,
+    /// Largest request body, in bytes.
+    #[arg(long, env = "GEOATTN_MAX_BODY_BYTES", default_value_t = 128 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Requests taking longer are cancelled (their queued patches withdrawn) and answered 504.
+    #[arg(long, env = "GEOATTN_REQUEST_TIMEOUT_S", default_value_t = 120.0)]
+    pub request_timeout_s: f64,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct PredictArgs {
+    /// Input cloud: .ply (ASCII or binary), .xyz (x y z per line) or .npy (float32/float64 [M, 3]).
+    pub input: PathBuf,
+    /// Output file: .ply (binary, x y z nx ny nz sharp sharp_probability), .xyz (x y z nx ny nz sharp_prob)
+    /// or .npy (float32 [M, 7]).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Model: ga, dgcnn or pca.
+    #[arg(long, default_value = DEFAULT_MODEL)]
+    pub model: String,
+    /// none, consistent or viewpoint:x,y,z.
+    #[arg(long, default_value = "none")]
+    pub orient: String,
+    /// Comma-separated outputs: normals, sharp.
+    #[arg(long, default_value = "normals,sharp")]
+    pub outputs: String,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct BenchArgs {
+    /// Cloud to measure on (.ply, .xyz, .npy); without it, a synthetic cube surface of --points points.
+    #[arg(long)]
+    pub input: Option<PathBuf>,
+    #[arg(long, default_value_t = 100_000)]
+    pub points: usize,
+    /// Comma-separated models to measure.
+    #[arg(long, default_value = "pca,dgcnn,ga")]
+    pub models: String,
+    /// Runs per model (the first is a warm-up and not counted).
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+}

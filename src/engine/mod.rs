@@ -1,0 +1,202 @@
+//! Model execution: the registry of ONNX models, their sessions and execution providers, and one dynamic
+//! batcher per model. The only module that touches `ort`.
+
+pub mod batcher;
+pub mod model;
+pub mod runtime;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use serde::Serialize;
+
+pub use batcher::{BatchConfig, Batcher, PatchResult};
+pub use model::{ModelCard, OnnxModel};
+
+use crate::metrics::Metrics;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Task {
+    Normals,
+    Sharp,
+}
+
+impl Task {
+    pub fn output_name(self) -> &'static str {
+        match self {
+            Task::Normals => "normals",
+            Task::Sharp => "sharp_logit",
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Task::Normals => "normals",
+            Task::Sharp => "sharp",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Provider {
+    Cpu,
+    Cuda,
+}
+
+impl Provider {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Provider::Cpu => "cpu",
+            Provider::Cuda => "cuda",
+        }
+    }
+
+    /// Batching defaults: on CPU a patch costs the same alone as in a batch of 8, so small batches and no
+    /// waiting; a GPU wants large batches and can afford a few milliseconds to fill them.
+    pub fn default_batching(self) -> (usize, Duration) {
+        match self {
+            Provider::Cpu => (4, Duration::from_millis(1)),
+            Provider::Cuda => (32, Duration::from_millis(5)),
+        }
+    }
+}
+
+/// The provider the build asks for: CUDA when compiled with the `cuda` feature, else CPU.
+pub const fn preferred_provider() -> Provider {
+    if cfg!(feature = "cuda") { Provider::Cuda } else { Provider::Cpu }
+}
+
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    pub models_dir: PathBuf,
+    /// Intra-op threads per session.
+    pub threads: usize,
+    /// Overrides of the provider-dependent defaults.
+    pub max_batch: Option<usize>,
+    pub max_queue_delay: Option<Duration>,
+    pub queue_capacity: usize,
+}
+
+/// One of a learned model's two networks, with its queue.
+#[derive(Clone)]
+pub struct Head {
+    pub model: Arc<OnnxModel>,
+    pub batcher: Batcher,
+}
+
+/// A served learned model (`dgcnn`, `ga`): its normals network and its sharp network, either may be absent.
+#[derive(Clone, Default)]
+pub struct LearnedModel {
+    pub normals: Option<Head>,
+    pub sharp: Option<Head>,
+}
+
+impl LearnedModel {
+    pub fn head(&self, task: Task) -> Option<&Head> {
+        match task {
+            Task::Normals => self.normals.as_ref(),
+            Task::Sharp => self.sharp.as_ref(),
+        }
+    }
+}
+
+pub struct Engine {
+    pub learned: BTreeMap<String, LearnedModel>,
+    pub provider: Provider,
+    pub batching: BatchConfig,
+    /// Files that were found but could not be served, with the reason.
+    pub skipped: Vec<String>,
+    _env: Option<Arc<ort::environment::Environment>>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error(transparent)]
+    Runtime(#[from] runtime::RuntimeError),
+    #[error("cannot read the models directory {0}: {1}")]
+    ModelsDir(PathBuf, std::io::Error),
+}
+
+/// Sessions loaded from disk, not yet serving (loading is blocking work; serving needs the runtime).
+pub struct LoadedModels {
+    env: Arc<ort::environment::Environment>,
+    models: Vec<OnnxModel>,
+    skipped: Vec<String>,
+}
+
+impl LoadedModels {
+    /// Load ONNX Runtime and every `*.onnx` in `config.models_dir`. Files that fail to load are logged and
+    /// skipped; a missing runtime library is an error.
+    pub fn load(config: &EngineConfig) -> Result<Self, EngineError> {
+        let lib = runtime::find_library()?;
+        tracing::info!(library = %lib.display(), "loading ONNX Runtime");
+        let env = Arc::new(runtime::init(&lib)?);
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&config.models_dir)
+            .map_err(|e| EngineError::ModelsDir(config.models_dir.clone(), e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "onnx") && p.is_file())
+            .collect();
+        files.sort();
+        let mut models = Vec::new();
+        let mut skipped = Vec::new();
+        for file in files {
+            match OnnxModel::load(&env, &file, config.threads, preferred_provider()) {
+                Ok(m) => {
+                    tracing::info!(file = %file.display(), arch = %m.card.arch, task = m.card.task.as_str(), patch_points = m.card.patch_points, k = m.card.k, provider = m.provider.as_str(), "model loaded");
+                    models.push(m);
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "model skipped");
+                    skipped.push(e.to_string());
+                }
+            }
+        }
+        Ok(Self { env, models, skipped })
+    }
+}
+
+impl Engine {
+    /// No learned models (the classical `pca` model needs none).
+    pub fn classical_only() -> Self {
+        let provider = Provider::Cpu;
+        let (max_batch, max_delay) = provider.default_batching();
+        Self { learned: BTreeMap::new(), provider, batching: BatchConfig { max_batch, max_delay, queue_capacity: 0 }, skipped: Vec::new(), _env: None }
+    }
+
+    /// Start a batcher per loaded model; must run inside a tokio runtime.
+    pub fn start(loaded: LoadedModels, config: &EngineConfig, metrics: &Metrics) -> Self {
+        let provider = if loaded.models.iter().any(|m| m.provider == Provider::Cuda) { Provider::Cuda } else { Provider::Cpu };
+        let (max_batch, max_delay) = provider.default_batching();
+        let batching = BatchConfig {
+            max_batch: config.max_batch.unwrap_or(max_batch).max(1),
+            max_delay: config.max_queue_delay.unwrap_or(max_delay),
+            queue_capacity: config.queue_capacity.max(1),
+        };
+        let mut learned: BTreeMap<String, LearnedModel> = BTreeMap::new();
+        let mut skipped = loaded.skipped;
+        for m in loaded.models {
+            let entry = learned.entry(m.card.arch.clone()).or_default();
+            let slot = match m.card.task {
+                Task::Normals => &mut entry.normals,
+                Task::Sharp => &mut entry.sharp,
+            };
+            if let Some(existing) = slot {
+                let msg = format!("{}: a {} {} model is already served from {}", m.card.file, m.card.arch, m.card.task.as_str(), existing.model.card.file);
+                tracing::warn!("{msg}");
+                skipped.push(msg);
+                continue;
+            }
+            let queue = format!("{}-{}", m.card.arch, m.card.task.as_str());
+            metrics.provider.with_label_values(&[&queue, m.provider.as_str()]).set(1);
+            let model = Arc::new(m);
+            let batcher = Batcher::spawn(queue, model.clone(), batching, metrics.clone());
+            *slot = Some(Head { model, batcher });
+        }
+        tracing::info!(provider = provider.as_str(), max_batch = batching.max_batch, max_delay_ms = batching.max_delay.as_secs_f64() * 1e3, queue_capacity = batching.queue_capacity, "engine started");
+        Self { learned, provider, batching, skipped, _env: Some(loaded.env) }
+    }
+}

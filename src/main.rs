@@ -1,0 +1,258 @@
+//! `geoattn serve | predict | bench`.
+
+use std::future::IntoFuture as _;
+use std::io::Write as _;
+use std::path::Path;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressStyle};
+use tracing_subscriber::EnvFilter;
+
+use geoattn::api::http::{self, AppState, HttpConfig};
+use geoattn::config::{BenchArgs, Cli, Command, EngineArgs, PredictArgs, ServeArgs};
+use geoattn::engine::{Engine, EngineError, LoadedModels, runtime};
+use geoattn::formats::{self, Format};
+use geoattn::geometry::Point;
+use geoattn::metrics::Metrics;
+use geoattn::pipeline::{Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Progress};
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.log_json);
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let result = runtime.block_on(async {
+        match cli.command {
+            Command::Serve(args) => serve(args).await,
+            Command::Predict(args) => predict(args).await,
+            Command::Bench(args) => bench(args).await,
+        }
+    });
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(message) => {
+            eprintln!("error: {message}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn init_logging(json: bool) {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,ort=warn"));
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    if json {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
+}
+
+/// Load the learned models (needs ONNX Runtime) or, when `need_onnx` is false, run with `pca` only.
+async fn start_engine(args: &EngineArgs, metrics: &Metrics, need_onnx: bool) -> Result<Engine, String> {
+    if !need_onnx {
+        return Ok(Engine::classical_only());
+    }
+    let config = args.engine_config();
+    let loaded = {
+        let config = config.clone();
+        tokio::task::spawn_blocking(move || LoadedModels::load(&config)).await.map_err(|e| e.to_string())?
+    };
+    match loaded {
+        Ok(loaded) => Ok(Engine::start(loaded, &config, metrics)),
+        Err(EngineError::ModelsDir(dir, e)) => {
+            tracing::warn!(dir = %dir.display(), error = %e, "no models directory; serving the classical pca model only");
+            Ok(Engine::classical_only())
+        }
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+async fn serve(args: ServeArgs) -> Result<(), String> {
+    // Fail before listening when ONNX Runtime is missing: the message says how to install it.
+    runtime::find_library().map_err(|e| e.to_string())?;
+    let metrics = Metrics::new();
+    let state = AppState::new(
+        metrics.clone(),
+        HttpConfig { max_body_bytes: args.max_body_bytes, request_timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)) },
+    );
+    let listener = tokio::net::TcpListener::bind(args.http_addr).await.map_err(|e| format!("cannot listen on {}: {e}", args.http_addr))?;
+    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    // Machine-readable line for scripts and tests that bind port 0.
+    println!("geoattn listening on http://{addr}");
+    let _ = std::io::stdout().flush();
+    tracing::info!(%addr, "HTTP listening");
+    tracing::info!(grpc_addr = %args.grpc_addr, "gRPC is not enabled in this build; the address is kept for when it is");
+
+    let server = tokio::spawn(axum::serve(listener, http::router(state.clone())).with_graceful_shutdown(shutdown_signal()).into_future());
+
+    // Load while already answering /health (and 503 on /ready).
+    let engine = start_engine(&args.engine, &metrics, true).await?;
+    let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
+    tracing::info!(models = ?pipeline.model_names(), "ready");
+    state.set_pipeline(Arc::new(pipeline));
+
+    server.await.map_err(|e| format!("server task failed: {e}"))?.map_err(|e| e.to_string())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+    tracing::info!("shutting down");
+}
+
+fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
+    let format = Format::from_extension(path).ok_or_else(|| format!("{}: unknown input extension (use .ply, .xyz or .npy)", path.display()))?;
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok((format, bytes))
+}
+
+fn progress_bar() -> Progress {
+    let bar: Arc<std::sync::OnceLock<ProgressBar>> = Arc::new(std::sync::OnceLock::new());
+    Arc::new(move |done, total| {
+        // Small clouds finish before a bar is worth drawing.
+        if total < 16 {
+            return;
+        }
+        let bar = bar.get_or_init(|| {
+            let b = ProgressBar::new(total as u64);
+            b.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} patches ({per_sec}, eta {eta})").expect("valid template"));
+            b
+        });
+        bar.set_position(done as u64);
+        if done >= total {
+            bar.finish();
+        }
+    })
+}
+
+async fn predict(args: PredictArgs) -> Result<(), String> {
+    let out_format = Format::from_extension(&args.output)
+        .filter(|f| matches!(f, Format::Ply | Format::Xyz | Format::Npy))
+        .ok_or_else(|| format!("{}: unknown output extension (use .ply, .xyz or .npy)", args.output.display()))?;
+    let (format, bytes) = read_input(&args.input)?;
+    let outputs = Outputs::parse(args.outputs.split(',')).map_err(|e| e.to_string())?;
+    let orient = Orient::parse(&args.orient).map_err(|e| e.to_string())?;
+    let metrics = Metrics::new();
+    let engine = start_engine(&args.engine, &metrics, args.model != PCA_MODEL).await?;
+    let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
+    let request = PredictRequest { input: Input::Encoded { format, bytes }, model: args.model.clone(), outputs, orient };
+    let prediction = pipeline.predict(request, Some(progress_bar())).await.map_err(|e| e.to_string())?;
+    let cloud = prediction.annotated();
+    let encoded = match out_format {
+        Format::Ply => formats::ply::encode(&cloud),
+        Format::Xyz => formats::xyz::encode(&cloud),
+        _ => formats::npy::encode(&cloud),
+    };
+    std::fs::write(&args.output, encoded).map_err(|e| format!("{}: {e}", args.output.display()))?;
+    let t = prediction.timings;
+    eprintln!(
+        "{}: {} points, {} patches, model {} -> {} (tiling {:.1} ms, inference {:.1} ms, merge {:.1} ms, total {:.1} ms)",
+        args.input.display(),
+        prediction.points.len(),
+        prediction.patches,
+        prediction.model,
+        args.output.display(),
+        t.tiling,
+        t.inference,
+        t.merge,
+        t.total
+    );
+    Ok(())
+}
+
+/// Random points on the surface of the unit cube: flat faces and sharp edges, the two cases that matter.
+fn synthetic_cube(n: usize) -> Vec<Point> {
+    let mut s = 0x9E3779B97F4A7C15u64;
+    let mut rnd = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 40) as f32 / (1u64 << 24) as f32
+    };
+    (0..n)
+        .map(|_| {
+            let face = (rnd() * 6.0) as usize % 6;
+            let mut p = [rnd(), rnd(), rnd()];
+            p[face / 2] = (face % 2) as f32;
+            p
+        })
+        .collect()
+}
+
+async fn bench(args: BenchArgs) -> Result<(), String> {
+    let points: Vec<Point> = match &args.input {
+        Some(path) => {
+            let (format, bytes) = read_input(path)?;
+            formats::decode(format, &bytes, usize::MAX).map_err(|e| e.to_string())?
+        }
+        None => synthetic_cube(args.points),
+    };
+    let models: Vec<String> = args.models.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
+    let metrics = Metrics::new();
+    let engine = start_engine(&args.engine, &metrics, models.iter().any(|m| m != PCA_MODEL)).await?;
+    let provider = engine.provider;
+    let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
+    let threads = args.engine.engine_config().threads;
+    println!(
+        "cloud: {} points ({}); provider {}; {} intra-op threads; {} cores",
+        points.len(),
+        args.input.as_ref().map_or("synthetic cube surface".to_string(), |p| p.display().to_string()),
+        provider.as_str(),
+        threads,
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    println!("{:<7} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}", "model", "patches", "tiling_ms", "queue_ms", "infer_ms", "merge_ms", "total_ms", "tiling_%", "points/s");
+    for model in models {
+        let mut runs = Vec::new();
+        for i in 0..args.repeat.max(2) {
+            let request = PredictRequest {
+                input: Input::Points { points: points.clone(), decode: Duration::ZERO },
+                model: model.clone(),
+                outputs: Outputs::default(),
+                orient: Orient::None,
+            };
+            let t = Instant::now();
+            let p = pipeline.predict(request, None).await.map_err(|e| format!("{model}: {e}"))?;
+            let wall = t.elapsed();
+            if i > 0 {
+                runs.push((p.patches, p.timings, wall));
+            }
+        }
+        let n = runs.len() as f64;
+        let mean = |f: &dyn Fn(&geoattn::pipeline::Timings) -> f64| runs.iter().map(|(_, t, _)| f(t)).sum::<f64>() / n;
+        let (tiling, queue, inference, merge, total) =
+            (mean(&|t| t.tiling), mean(&|t| t.queue), mean(&|t| t.inference), mean(&|t| t.merge), mean(&|t| t.total));
+        println!(
+            "{:<7} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>9.1}% {:>12.0}",
+            model,
+            runs[0].0,
+            tiling,
+            queue,
+            inference,
+            merge,
+            total,
+            100.0 * tiling / total.max(1e-9),
+            points.len() as f64 / (total / 1e3)
+        );
+    }
+    Ok(())
+}

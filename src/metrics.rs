@@ -1,0 +1,80 @@
+//! Prometheus metrics, one registry per server.
+
+use prometheus::{Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGaugeVec, Opts, Registry, TextEncoder};
+
+#[derive(Clone)]
+pub struct Metrics {
+    registry: Registry,
+    /// Requests by protocol and model.
+    pub requests: IntCounterVec,
+    /// Failed requests by error kind.
+    pub errors: IntCounterVec,
+    /// End-to-end request latency by model.
+    pub request_seconds: HistogramVec,
+    /// Pipeline stage latency (decode, tiling, merge, orient, pca) per request.
+    pub stage_seconds: HistogramVec,
+    /// Time a patch waits before its batch starts, by queue (`<model>-<task>`).
+    pub queue_seconds: HistogramVec,
+    /// Duration of one batch run, by queue.
+    pub inference_seconds: HistogramVec,
+    pub batch_size: HistogramVec,
+    pub queue_depth: IntGaugeVec,
+    pub points: IntCounterVec,
+    pub patches: IntCounterVec,
+    /// Patches discarded because their request had gone before they ran.
+    pub patches_dropped: IntCounterVec,
+    /// 1 for the execution provider each queue runs on.
+    pub provider: IntGaugeVec,
+}
+
+const LATENCY_BUCKETS: &[f64] = &[0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0];
+
+impl Metrics {
+    pub fn new() -> Self {
+        let registry = Registry::new_custom(Some("geoattn".into()), None).expect("valid prefix");
+        let counter = |name: &str, help: &str, labels: &[&str]| {
+            let c = IntCounterVec::new(Opts::new(name, help), labels).expect("valid metric");
+            registry.register(Box::new(c.clone())).expect("unique metric");
+            c
+        };
+        let histogram = |name: &str, help: &str, labels: &[&str], buckets: Vec<f64>| {
+            let h = HistogramVec::new(HistogramOpts::new(name, help).buckets(buckets), labels).expect("valid metric");
+            registry.register(Box::new(h.clone())).expect("unique metric");
+            h
+        };
+        let gauge = |name: &str, help: &str, labels: &[&str]| {
+            let g = IntGaugeVec::new(Opts::new(name, help), labels).expect("valid metric");
+            registry.register(Box::new(g.clone())).expect("unique metric");
+            g
+        };
+        let lat = LATENCY_BUCKETS.to_vec();
+        Self {
+            requests: counter("requests_total", "Prediction requests by protocol and model", &["protocol", "model"]),
+            errors: counter("errors_total", "Failed requests by error kind", &["kind"]),
+            request_seconds: histogram("request_duration_seconds", "End-to-end prediction latency", &["model"], lat.clone()),
+            stage_seconds: histogram("stage_duration_seconds", "Pipeline stage latency per request", &["stage"], lat.clone()),
+            queue_seconds: histogram("queue_duration_seconds", "Time a patch waits in its model queue", &["queue"], lat.clone()),
+            inference_seconds: histogram("inference_duration_seconds", "Duration of one batch run", &["queue"], lat),
+            batch_size: histogram("batch_size", "Patches per batch", &["queue"], vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0]),
+            queue_depth: gauge("queue_depth", "Patches waiting in a model queue", &["queue"]),
+            points: counter("points_total", "Points processed", &["model"]),
+            patches: counter("patches_total", "Patches processed", &["model"]),
+            patches_dropped: counter("patches_dropped_total", "Queued patches dropped because their request went away", &["queue"]),
+            provider: gauge("execution_provider", "Execution provider in use (1) per queue", &["queue", "provider"]),
+            registry,
+        }
+    }
+
+    /// The Prometheus text exposition of everything registered.
+    pub fn render(&self) -> String {
+        let mut buf = Vec::new();
+        TextEncoder::new().encode(&self.registry.gather(), &mut buf).expect("text encoding cannot fail");
+        String::from_utf8(buf).expect("prometheus text is UTF-8")
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}

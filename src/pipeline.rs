@@ -1,0 +1,455 @@
+//! The one entry point every protocol uses: request in, prediction out.
+//!
+//! decode → validate → tile → batch → model → merge → orient. CPU-heavy steps run on blocking threads; the
+//! model step goes through each network's dynamic batcher. Dropping the `predict` future (client gone,
+//! timeout) drops the patch receivers, which withdraws the request's patches that have not run yet.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::engine::{Engine, Head, LearnedModel, Task};
+use crate::error::{Error, Result};
+use crate::formats::{self, Format};
+use crate::geometry::knn::KnnIndex;
+use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
+use crate::geometry::pca::{PcaParams, pca, sharp_probability};
+use crate::geometry::tiling::{Tiling, TilingParams, tile};
+use crate::geometry::{Point, orient};
+use crate::metrics::Metrics;
+
+/// Name of the built-in classical model.
+pub const PCA_MODEL: &str = "pca";
+pub const DEFAULT_MODEL: &str = "ga";
+/// Sigmoid probability at which a learned model calls a point sharp.
+pub const LEARNED_SHARP_THRESHOLD: f32 = 0.5;
+
+/// Which outputs to compute.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Outputs {
+    pub normals: bool,
+    pub sharp: bool,
+}
+
+impl Default for Outputs {
+    fn default() -> Self {
+        Self { normals: true, sharp: true }
+    }
+}
+
+impl Outputs {
+    pub fn parse<'a>(names: impl IntoIterator<Item = &'a str>) -> Result<Self> {
+        let mut out = Outputs { normals: false, sharp: false };
+        for name in names {
+            match name.trim() {
+                "normals" => out.normals = true,
+                "sharp" => out.sharp = true,
+                "" => {}
+                other => return Err(Error::UnknownOutput(other.to_string())),
+            }
+        }
+        if !out.normals && !out.sharp {
+            return Err(Error::InvalidParameter { name: "outputs", message: "ask for at least one of `normals`, `sharp`".into() });
+        }
+        Ok(out)
+    }
+}
+
+/// How to choose the sign of the (unoriented) normals.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Orient {
+    #[default]
+    None,
+    /// Propagation over the kNN graph, outward per connected component.
+    Consistent,
+    /// Towards a sensor position.
+    Viewpoint([f32; 3]),
+}
+
+impl Orient {
+    /// Query-string form: `none`, `consistent` or `viewpoint:x,y,z`.
+    pub fn parse(s: &str) -> Result<Self> {
+        let bad = |m: String| Error::InvalidParameter { name: "orient", message: m };
+        match s.trim() {
+            "" | "none" => Ok(Orient::None),
+            "consistent" => Ok(Orient::Consistent),
+            v if v.starts_with("viewpoint:") => {
+                let coords: Vec<f32> = v["viewpoint:".len()..]
+                    .split(',')
+                    .map(|c| c.trim().parse::<f32>())
+                    .collect::<std::result::Result<_, _>>()
+                    .map_err(|_| bad(format!("`{v}`: expected viewpoint:x,y,z with three numbers")))?;
+                Self::viewpoint(&coords)
+            }
+            other => Err(bad(format!("`{other}`: expected none, consistent or viewpoint:x,y,z"))),
+        }
+    }
+
+    pub fn viewpoint(coords: &[f32]) -> Result<Self> {
+        match coords {
+            [x, y, z] if [x, y, z].iter().all(|c| c.is_finite()) => Ok(Orient::Viewpoint([*x, *y, *z])),
+            _ => Err(Error::InvalidParameter { name: "orient", message: "a viewpoint needs three finite coordinates".into() }),
+        }
+    }
+}
+
+/// JSON form: `"none"`, `"consistent"` or `{"viewpoint": [x, y, z]}`.
+impl<'de> Deserialize<'de> for Orient {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Repr {
+            Name(String),
+            Viewpoint { viewpoint: Vec<f32> },
+        }
+        match Repr::deserialize(d).map_err(|_| {
+            serde::de::Error::custom("`orient` must be \"none\", \"consistent\" or {\"viewpoint\": [x, y, z]}")
+        })? {
+            Repr::Name(name) if name == "viewpoint" || name.starts_with("viewpoint:") => {
+                Orient::parse(&name).map_err(serde::de::Error::custom)
+            }
+            Repr::Name(name) => match name.as_str() {
+                "none" => Ok(Orient::None),
+                "consistent" => Ok(Orient::Consistent),
+                other => Err(serde::de::Error::custom(format!("unknown orient `{other}`: expected none, consistent or {{\"viewpoint\": [x, y, z]}}"))),
+            },
+            Repr::Viewpoint { viewpoint } => Orient::viewpoint(&viewpoint).map_err(serde::de::Error::custom),
+        }
+    }
+}
+
+pub enum Input {
+    /// Bytes still to decode.
+    Encoded { format: Format, bytes: Vec<u8> },
+    /// Points an adapter already parsed (e.g. together with a JSON body), and how long that took.
+    Points { points: Vec<Point>, decode: Duration },
+}
+
+pub struct PredictRequest {
+    pub input: Input,
+    pub model: String,
+    pub outputs: Outputs,
+    pub orient: Orient,
+}
+
+/// Milliseconds per stage. `inference` sums the batches this request's patches ran in (shared with other
+/// requests when batched together); `queue` is the rest of the model stage's wall time.
+#[derive(Debug, Clone, Copy, Default, Serialize, utoipa::ToSchema)]
+pub struct Timings {
+    pub decode: f64,
+    pub tiling: f64,
+    pub queue: f64,
+    pub inference: f64,
+    pub merge: f64,
+    pub orient: f64,
+    pub total: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    pub model: String,
+    pub points: Vec<Point>,
+    pub patches: usize,
+    pub normals: Option<Vec<Point>>,
+    pub sharp: Option<Vec<bool>>,
+    pub sharp_probability: Option<Vec<f32>>,
+    pub timings: Timings,
+}
+
+impl Prediction {
+    pub fn annotated(&self) -> formats::Annotated<'_> {
+        formats::Annotated {
+            points: &self.points,
+            normals: self.normals.as_deref(),
+            sharp: self.sharp.as_deref(),
+            sharp_probability: self.sharp_probability.as_deref(),
+        }
+    }
+}
+
+/// Called with (patches done, patches total) as batches come back.
+pub type Progress = Arc<dyn Fn(usize, usize) + Send + Sync>;
+
+#[derive(Debug, Clone, Copy)]
+pub struct PipelineConfig {
+    pub max_points: usize,
+    pub pca: PcaParams,
+}
+
+pub struct Pipeline {
+    engine: Arc<Engine>,
+    config: PipelineConfig,
+    metrics: Metrics,
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// Run CPU-bound work off the async runtime; a panic becomes an internal error, not a dead server.
+async fn blocking<T: Send + 'static>(what: &'static str, f: impl FnOnce() -> T + Send + 'static) -> Result<T> {
+    tokio::task::spawn_blocking(f).await.map_err(|e| {
+        tracing::error!(stage = what, error = %e, "blocking stage failed");
+        Error::Internal(format!("{what} failed"))
+    })
+}
+
+enum Resolved {
+    Pca,
+    Learned(LearnedModel),
+}
+
+impl Pipeline {
+    pub fn new(engine: Arc<Engine>, config: PipelineConfig, metrics: Metrics) -> Self {
+        Self { engine, config, metrics }
+    }
+
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    pub fn config(&self) -> &PipelineConfig {
+        &self.config
+    }
+
+    /// Served model names: the learned ones found on disk, then `pca`.
+    pub fn model_names(&self) -> Vec<String> {
+        self.engine.learned.keys().cloned().chain([PCA_MODEL.to_string()]).collect()
+    }
+
+    fn resolve(&self, name: &str, outputs: Outputs) -> Result<Resolved> {
+        if name == PCA_MODEL {
+            return Ok(Resolved::Pca);
+        }
+        let Some(model) = self.engine.learned.get(name) else {
+            return Err(Error::UnknownModel { name: name.to_string(), available: self.model_names().join(", ") });
+        };
+        for (wanted, task) in [(outputs.normals, Task::Normals), (outputs.sharp, Task::Sharp)] {
+            if wanted && model.head(task).is_none() {
+                return Err(Error::OutputUnavailable {
+                    model: name.to_string(),
+                    output: task.as_str(),
+                    reason: format!("no {name}-{} ONNX file was loaded", task.as_str()),
+                });
+            }
+        }
+        Ok(Resolved::Learned(model.clone()))
+    }
+
+    pub async fn predict(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
+        let started = Instant::now();
+        let PredictRequest { input, model: name, outputs, orient } = request;
+        let model = self.resolve(&name, outputs)?;
+        let max_points = self.config.max_points;
+        let (points, decode) = match input {
+            Input::Encoded { format, bytes } => {
+                let t = Instant::now();
+                let points = blocking("decode", move || formats::decode(format, &bytes, max_points)).await??;
+                (points, t.elapsed())
+            }
+            Input::Points { points, decode } => {
+                formats::validate(&points, max_points)?;
+                (points, decode)
+            }
+        };
+        self.metrics.stage_seconds.with_label_values(&["decode"]).observe(decode.as_secs_f64());
+        let points = Arc::new(points);
+        let mut prediction = match model {
+            Resolved::Pca => self.run_pca(points.clone(), outputs, orient).await?,
+            Resolved::Learned(m) => self.run_learned(&m, points.clone(), outputs, orient, progress).await?,
+        };
+        prediction.points = Arc::try_unwrap(points).unwrap_or_else(|shared| shared.to_vec());
+        prediction.model = name.clone();
+        prediction.timings.decode = ms(decode);
+        prediction.timings.total = ms(started.elapsed());
+        self.metrics.points.with_label_values(&[&name]).inc_by(prediction.points.len() as u64);
+        self.metrics.patches.with_label_values(&[&name]).inc_by(prediction.patches as u64);
+        self.metrics.request_seconds.with_label_values(&[&name]).observe(started.elapsed().as_secs_f64());
+        Ok(prediction)
+    }
+
+    async fn run_pca(&self, points: Arc<Vec<Point>>, outputs: Outputs, how: Orient) -> Result<Prediction> {
+        let params = self.config.pca;
+        let (normals, probability, t_pca, t_orient) = blocking("pca", move || {
+            let t = Instant::now();
+            let index = KnnIndex::new(&points);
+            let out = pca(&points, &index, params.k);
+            let probability: Vec<f32> =
+                out.surface_variation.iter().map(|&s| sharp_probability(s, params.sharp_threshold)).collect();
+            let t_pca = t.elapsed();
+            let mut normals = out.normals;
+            let t = Instant::now();
+            if outputs.normals {
+                apply_orient(&points, &mut normals, Some(&probability), how);
+            }
+            (normals, probability, t_pca, t.elapsed())
+        })
+        .await?;
+        self.observe_stage("pca", t_pca);
+        self.observe_stage("orient", t_orient);
+        let sharp = probability.iter().map(|&p| p >= 0.5).collect();
+        Ok(Prediction {
+            model: PCA_MODEL.into(),
+            points: Vec::new(),
+            patches: 0,
+            normals: outputs.normals.then_some(normals),
+            sharp: outputs.sharp.then_some(sharp),
+            sharp_probability: outputs.sharp.then_some(probability),
+            // The whole cloud is one kNN computation: no tiling, no queue.
+            timings: Timings { inference: ms(t_pca), orient: ms(t_orient), ..Timings::default() },
+        })
+    }
+
+    fn observe_stage(&self, stage: &str, d: Duration) {
+        self.metrics.stage_seconds.with_label_values(&[stage]).observe(d.as_secs_f64());
+    }
+
+    async fn run_learned(
+        &self,
+        model: &LearnedModel,
+        points: Arc<Vec<Point>>,
+        outputs: Outputs,
+        how: Orient,
+        progress: Option<Progress>,
+    ) -> Result<Prediction> {
+        let heads: Vec<Head> = [(outputs.normals, Task::Normals), (outputs.sharp, Task::Sharp)]
+            .into_iter()
+            .filter(|(wanted, _)| *wanted)
+            .filter_map(|(_, task)| model.head(task).cloned())
+            .collect();
+
+        // One tiling per distinct patch size (normals and sharp networks may differ).
+        let sizes: Vec<usize> = {
+            let mut s: Vec<usize> = heads.iter().map(|h| h.model.card.patch_points).collect();
+            s.sort_unstable();
+            s.dedup();
+            s
+        };
+        let t = Instant::now();
+        let tilings: BTreeMap<usize, Arc<Tiling>> = {
+            let points = points.clone();
+            blocking("tiling", move || {
+                let index = KnnIndex::new(&points);
+                sizes.into_iter().map(|p| (p, Arc::new(tile(&points, &index, TilingParams::new(p))))).collect()
+            })
+            .await?
+        };
+        let t_tiling = t.elapsed();
+        self.observe_stage("tiling", t_tiling);
+
+        let total: usize = heads.iter().map(|h| tilings[&h.model.card.patch_points].patches.len()).sum();
+        let done = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let tick = |n: usize| {
+            let d = done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n;
+            if let Some(p) = &progress {
+                p(d, total);
+            }
+        };
+        let runs = heads.iter().map(|h| run_head(h, points.clone(), tilings[&h.model.card.patch_points].clone(), &tick));
+        let results = futures_join_all(runs).await;
+        let mut normals_votes = None;
+        let mut sharp_votes = None;
+        let (mut queue, mut inference) = (Duration::ZERO, Duration::ZERO);
+        for (head, result) in heads.iter().zip(results) {
+            let run = result?;
+            queue += run.wall.saturating_sub(run.inference);
+            inference += run.inference;
+            match head.model.card.task {
+                Task::Normals => normals_votes = Some((run.values, tilings[&head.model.card.patch_points].clone())),
+                Task::Sharp => sharp_votes = Some((run.values, tilings[&head.model.card.patch_points].clone())),
+            }
+        }
+        let patches = tilings.values().map(|t| t.patches.len()).max().unwrap_or(0);
+
+        let pts = points.clone();
+        let (normals, probability, t_merge, t_orient) = blocking("merge", move || {
+            let t = Instant::now();
+            let m = pts.len();
+            let probability = sharp_votes.map(|(values, tiling)| {
+                let weights = patch_weights(&pts, &tiling);
+                let probs: Vec<Vec<f32>> = values.iter().map(|v| v.iter().map(|&l| sigmoid(l)).collect()).collect();
+                merge_scalar(m, &tiling, &weights, &probs)
+            });
+            let mut normals = normals_votes.map(|(values, tiling)| {
+                let weights = patch_weights(&pts, &tiling);
+                let votes: Vec<Vec<Point>> = values.iter().map(|v| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()).collect();
+                merge_normals(m, &tiling, &weights, &votes)
+            });
+            let t_merge = t.elapsed();
+            let t = Instant::now();
+            if let Some(n) = normals.as_mut() {
+                apply_orient(&pts, n, probability.as_deref(), how);
+            }
+            (normals, probability, t_merge, t.elapsed())
+        })
+        .await?;
+        self.observe_stage("merge", t_merge);
+        self.observe_stage("orient", t_orient);
+        let sharp = probability.as_ref().map(|p| p.iter().map(|&p| p >= LEARNED_SHARP_THRESHOLD).collect());
+        Ok(Prediction {
+            model: String::new(),
+            points: Vec::new(),
+            patches,
+            normals,
+            sharp,
+            sharp_probability: probability,
+            timings: Timings { tiling: ms(t_tiling), queue: ms(queue), inference: ms(inference), merge: ms(t_merge), orient: ms(t_orient), ..Timings::default() },
+        })
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn apply_orient(points: &[Point], normals: &mut [Point], sharp_probability: Option<&[f32]>, how: Orient) {
+    match how {
+        Orient::None => {}
+        Orient::Consistent => orient::orient_consistent(points, normals, sharp_probability),
+        Orient::Viewpoint(v) => orient::orient_towards_viewpoint(points, normals, v),
+    }
+}
+
+struct HeadRun {
+    /// Per patch, in tiling order.
+    values: Vec<Vec<f32>>,
+    wall: Duration,
+    inference: Duration,
+}
+
+async fn run_head(head: &Head, points: Arc<Vec<Point>>, tiling: Arc<Tiling>, tick: &(dyn Fn(usize) + Sync)) -> Result<HeadRun> {
+    let started = Instant::now();
+    let patches: Vec<Vec<f32>> = tiling.patches.iter().map(|p| p.gather(&points)).collect();
+    let receivers = head.batcher.submit(patches).await?;
+    let mut values = Vec::with_capacity(receivers.len());
+    let mut batches = std::collections::HashMap::new();
+    for rx in receivers {
+        let r = rx.await.map_err(|_| Error::Internal(format!("the {} batcher dropped a patch", head.batcher.name())))??;
+        batches.insert(r.batch_id, r.inference);
+        values.push(r.values);
+        tick(1);
+    }
+    Ok(HeadRun { values, wall: started.elapsed(), inference: batches.values().sum() })
+}
+
+/// Await futures concurrently (on this task), results in order.
+async fn futures_join_all<F: std::future::Future>(futures: impl IntoIterator<Item = F>) -> Vec<F::Output> {
+    let mut futures: Vec<_> = futures.into_iter().map(Box::pin).collect();
+    let mut out: Vec<Option<F::Output>> = futures.iter().map(|_| None).collect();
+    std::future::poll_fn(|cx| {
+        let mut pending = false;
+        for (f, slot) in futures.iter_mut().zip(out.iter_mut()) {
+            if slot.is_none() {
+                match f.as_mut().poll(cx) {
+                    std::task::Poll::Ready(v) => *slot = Some(v),
+                    std::task::Poll::Pending => pending = true,
+                }
+            }
+        }
+        if pending { std::task::Poll::Pending } else { std::task::Poll::Ready(()) }
+    })
+    .await;
+    out.into_iter().map(|v| v.expect("every future completed")).collect()
+}
