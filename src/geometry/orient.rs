@@ -97,79 +97,37 @@ pub fn orient_consistent_components(
     components
 }
 
-/// Symmetric kNN graph in compressed sparse row form.
+/// The k-nearest-neighbour lists of every point; its undirected edges are the pairs where either point
+/// is among the other's neighbours.
 struct NeighbourGraph {
-    offsets: Vec<u32>,
-    targets: Vec<u32>,
+    k: usize,
+    knn: Vec<u32>,
 }
 
 impl NeighbourGraph {
     fn build(points: &[Vec3], k: usize) -> Self {
-        let n = points.len();
         let index = KnnIndex::new(points);
-        let knn: Vec<Vec<u32>> = points
-            .par_iter()
-            .enumerate()
-            .map(|(i, p)| {
-                index
-                    .nearest(p, k + 1)
-                    .into_iter()
-                    .map(|(j, _)| j)
-                    .filter(|&j| j as usize != i)
-                    .take(k)
-                    .collect()
-            })
-            .collect();
-
-        // Symmetrise: j ∈ knn(i) or i ∈ knn(j). Count degrees, then fill, then drop duplicates.
-        let mut degree = vec![0u32; n];
-        for (i, row) in knn.iter().enumerate() {
-            degree[i] += row.len() as u32;
-            for &j in row {
-                degree[j as usize] += 1;
+        let mut knn = vec![0u32; points.len() * k];
+        knn.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
+            let mut found = index.nearest(&points[i], k + 1).into_iter().map(|(j, _)| j).filter(|&j| j as usize != i);
+            for slot in row.iter_mut() {
+                // Duplicate points can crowd `i` out of its own list; then k + 1 results hold k others.
+                *slot = found.next().unwrap_or(i as u32);
             }
-        }
-        let mut offsets = Vec::with_capacity(n + 1);
-        offsets.push(0u32);
-        for d in &degree {
-            offsets.push(offsets.last().unwrap() + d);
-        }
-        let mut fill = offsets[..n].to_vec();
-        let mut targets = vec![0u32; *offsets.last().unwrap() as usize];
-        for (i, row) in knn.iter().enumerate() {
-            for &j in row {
-                targets[fill[i] as usize] = j;
-                fill[i] += 1;
-                targets[fill[j as usize] as usize] = i as u32;
-                fill[j as usize] += 1;
-            }
-        }
-        // Compact each row in place after sorting and removing duplicates.
-        let mut compact_offsets = Vec::with_capacity(n + 1);
-        compact_offsets.push(0u32);
-        let mut write = 0usize;
-        for i in 0..n {
-            let (start, end) = (offsets[i] as usize, offsets[i + 1] as usize);
-            let row = &mut targets[start..end];
-            row.sort_unstable();
-            let mut last = u32::MAX;
-            for r in start..end {
-                let j = targets[r];
-                if j != last {
-                    targets[write] = j;
-                    write += 1;
-                    last = j;
-                }
-            }
-            compact_offsets.push(write as u32);
-        }
-        targets.truncate(write);
-        targets.shrink_to_fit();
-        Self { offsets: compact_offsets, targets }
+        });
+        Self { k, knn }
     }
 
     fn neighbours(&self, i: usize) -> &[u32] {
-        &self.targets[self.offsets[i] as usize..self.offsets[i + 1] as usize]
+        &self.knn[i * self.k..(i + 1) * self.k]
+    }
+
+    /// Each undirected edge once: `j` from `i`'s list unless the pair also appears from `j`'s side
+    /// with `j < i`.
+    fn edges_from(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
+        self.neighbours(i).iter().map(|&j| j as usize).filter(move |&j| {
+            j != i && (i < j || !self.neighbours(j).contains(&(i as u32)))
+        })
     }
 }
 
@@ -223,21 +181,22 @@ impl ParityForest {
 
     /// Root of `i` and whether `i` is flipped relative to it (with path compression).
     fn find(&mut self, i: usize) -> (usize, bool) {
-        let mut path = Vec::new();
-        let mut node = i;
-        while self.parent[node] as usize != node {
-            path.push(node);
-            node = self.parent[node] as usize;
+        let (mut root, mut parity) = (i, false);
+        while self.parent[root] as usize != root {
+            parity ^= self.flip[root];
+            root = self.parent[root] as usize;
         }
-        let root = node;
-        // Walk back from the node nearest the root, accumulating parity to the root.
-        let mut parity_above = false;
-        for &n in path.iter().rev() {
-            parity_above ^= self.flip[n];
-            self.flip[n] = parity_above;
-            self.parent[n] = root as u32;
+        // Second walk: point every node on the path at the root, with its own parity to the root.
+        let (mut node, mut remaining) = (i, parity);
+        while node != root {
+            let next = self.parent[node] as usize;
+            let own = self.flip[node];
+            self.parent[node] = root as u32;
+            self.flip[node] = remaining;
+            remaining ^= own;
+            node = next;
         }
-        (root, if path.is_empty() { false } else { self.flip[i] })
+        (root, parity)
     }
 
     /// Records that `i` and `j` are consistent when `j` is flipped relative to `i` iff `flip`.
@@ -277,20 +236,37 @@ fn propagate(
         (sign < 0.0, confidence * reliability(i).min(reliability(j)))
     };
 
-    let mut forest = ParityForest::new(n);
-    for band in PATCH_BANDS {
-        for i in 0..n {
-            for &j in graph.neighbours(i) {
-                let j = j as usize;
-                if j > i {
+    // Stage 1 edges, sorted into confidence bands in parallel; unions run in band order.
+    let bands: Vec<Vec<(u32, u32, bool)>> = (0..n)
+        .into_par_iter()
+        .fold(
+            || vec![Vec::new(); PATCH_BANDS.len()],
+            |mut bands, i| {
+                for j in graph.edges_from(i) {
                     let (flip, confidence) = edge(i, j);
-                    if confidence >= band {
-                        forest.union(i, j, flip);
+                    if let Some(b) = PATCH_BANDS.iter().position(|&band| confidence >= band) {
+                        bands[b].push((i as u32, j as u32, flip));
                     }
                 }
-            }
+                bands
+            },
+        )
+        .reduce(
+            || vec![Vec::new(); PATCH_BANDS.len()],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    x.extend(y);
+                }
+                a
+            },
+        );
+    let mut forest = ParityForest::new(n);
+    for band in &bands {
+        for &(i, j, flip) in band {
+            forest.union(i as usize, j as usize, flip);
         }
     }
+    drop(bands);
 
     // Patch ids and each point's parity within its patch.
     let mut patch_of_root = vec![u32::MAX; n];
@@ -310,9 +286,8 @@ fn propagate(
     // Votes between patches: + means "consistent as the patches stand", − means "flip one".
     let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::new(); patches as usize];
     for i in 0..n {
-        for &j in graph.neighbours(i) {
-            let j = j as usize;
-            if j > i && patch[i] != patch[j] {
+        for j in graph.edges_from(i) {
+            if patch[i] != patch[j] {
                 let (flip, confidence) = edge(i, j);
                 let agrees = flip == (parity[i] ^ parity[j]);
                 let vote = if agrees { confidence } else { -confidence };
