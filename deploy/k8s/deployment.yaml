@@ -1,0 +1,124 @@
+# geoattn on Kubernetes: stateless replicas behind one Service, scaled on CPU by the HPA.
+# Image: docker/Dockerfile (CPU). Apply all of deploy/k8s with `kubectl apply -k deploy/k8s`.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: geoattn
+  labels:
+    app.kubernetes.io/name: geoattn
+    app.kubernetes.io/component: inference
+spec:
+  replicas: 2
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: geoattn
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: geoattn
+        app.kubernetes.io/component: inference
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8080"
+        prometheus.io/path: /metrics
+    spec:
+      automountServiceAccountToken: false
+      terminationGracePeriodSeconds: 30
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: geoattn
+      containers:
+        - name: geoattn
+          image: geoattn:0.1.0-cpu
+          imagePullPolicy: IfNotPresent
+          args: ["serve", "--models-dir", "/opt/geoattn/models"]
+          ports:
+            - name: http
+              containerPort: 8080
+              protocol: TCP
+            - name: grpc
+              containerPort: 50051
+              protocol: TCP
+          env:
+            - name: GEOATTN_HTTP_ADDR
+              value: "0.0.0.0:8080"
+            - name: GEOATTN_GRPC_ADDR
+              value: "0.0.0.0:50051"
+            # Intra-op threads per ONNX Runtime session = the CPU limit (rounded up to whole cores), so the
+            # server never runs more compute threads than the cgroup lets it use.
+            - name: GEOATTN_THREADS
+              valueFrom:
+                resourceFieldRef:
+                  containerName: geoattn
+                  resource: limits.cpu
+                  divisor: "1"
+            # CPU batching defaults from bench/results/RESULTS.md (concurrency sweep).
+            - name: GEOATTN_MAX_BATCH
+              value: "4"
+            - name: GEOATTN_MAX_QUEUE_DELAY_MS
+              value: "1"
+            - name: RUST_LOG
+              value: info
+          resources:
+            # 2 cores per replica: the shape every figure in bench/results was measured on. Memory: a 1M-point
+            # request peaks well below the limit (see RESULTS.md, peak RSS).
+            requests:
+              cpu: "2"
+              memory: 2Gi
+            limits:
+              cpu: "2"
+              memory: 4Gi
+          startupProbe:
+            httpGet:
+              path: /health
+              port: http
+            periodSeconds: 2
+            failureThreshold: 30
+          livenessProbe:
+            httpGet:
+              path: /health
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          readinessProbe:
+            httpGet:
+              path: /ready
+              port: http
+            periodSeconds: 5
+            timeoutSeconds: 3
+            failureThreshold: 2
+          lifecycle:
+            # Let the endpoints controller take the pod out of the Service before the server stops.
+            preStop:
+              sleep:
+                seconds: 5
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: tmp
+          emptyDir:
+            sizeLimit: 256Mi
