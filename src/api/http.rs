@@ -64,7 +64,8 @@ pub fn router(state: AppState) -> Router {
         .route("/openapi.json", get(openapi))
         .route("/docs", get(docs))
         .layer(DefaultBodyLimit::max(limit))
-        .layer(TraceLayer::new_for_http())
+        // Failures are logged by the handlers with their kind; the trace layer only traces.
+        .layer(TraceLayer::new_for_http().on_failure(()))
         .layer(CatchPanicLayer::custom(|_: Box<dyn std::any::Any + Send>| {
             ApiError(Error::Internal("the request handler panicked".into())).into_response()
         }))
@@ -208,7 +209,11 @@ async fn predict(
         Ok(response) => response,
         Err(e) => {
             state.metrics.errors.with_label_values(&[e.0.kind()]).inc();
-            tracing::debug!(kind = e.0.kind(), error = %e.0, "request refused");
+            if status_of(&e.0).is_server_error() {
+                tracing::warn!(kind = e.0.kind(), error = %e.0, "request failed");
+            } else {
+                tracing::debug!(kind = e.0.kind(), error = %e.0, "request refused");
+            }
             e.into_response()
         }
     }

@@ -17,13 +17,10 @@ pub enum RuntimeError {
     Load { path: PathBuf, message: String },
 }
 
-/// The places searched, in order: `ORT_DYLIB_PATH`, `.ort/` relative to the current directory and to each
+/// The places searched when `ORT_DYLIB_PATH` is not set, in order: `.ort/` relative to the current directory and to each
 /// ancestor of the executable (so `target/debug/geoattn` finds the checkout's copy), then the docker path.
 pub fn candidates() -> Vec<PathBuf> {
     let mut out = Vec::new();
-    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
-        out.push(PathBuf::from(p));
-    }
     if let Ok(cwd) = std::env::current_dir() {
         out.push(cwd.join(PROJECT_LOCAL_LIB));
     }
@@ -40,6 +37,11 @@ pub fn candidates() -> Vec<PathBuf> {
 }
 
 pub fn find_library() -> Result<PathBuf, RuntimeError> {
+    // An explicit ORT_DYLIB_PATH is obeyed or reported, never silently replaced by another copy.
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
+        let p = PathBuf::from(p);
+        return if p.is_file() { Ok(p) } else { Err(RuntimeError::NotFound { searched: format!("ORT_DYLIB_PATH={}", p.display()) }) };
+    }
     let candidates = candidates();
     candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| RuntimeError::NotFound {
         searched: candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),

@@ -1,0 +1,136 @@
+//! `geoattn predict` round trips on a real cloud (fandisk, subsampled from PCPNet) and `geoattn bench`.
+
+mod common;
+
+use std::process::Command;
+
+use common::*;
+
+fn fandisk_normals() -> Vec<[f32; 3]> {
+    String::from_utf8(read_fixture("fandisk-4k.normals"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: Vec<f32> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+            normalize([v[0], v[1], v[2]])
+        })
+        .collect()
+}
+
+fn predict(args: &[&str]) -> std::process::Output {
+    let out = Command::new(bin()).arg("predict").args(args).env("RUST_LOG", "warn").current_dir(repo()).output().unwrap();
+    assert!(out.status.success(), "geoattn predict {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+/// Among each point's 8 nearest neighbours whose normals are near-parallel (|cos| > 0.9), the fraction
+/// pointing the opposite way.
+fn sign_flips(points: &[[f32; 3]], normals: &[[f32; 3]]) -> f32 {
+    let (mut pairs, mut flips) = (0usize, 0usize);
+    for i in 0..points.len() {
+        let mut d: Vec<(f32, usize)> = (0..points.len())
+            .filter(|&j| j != i)
+            .map(|j| {
+                let e = [0, 1, 2].map(|k| points[i][k] - points[j][k]);
+                (dot(e, e), j)
+            })
+            .collect();
+        d.select_nth_unstable_by(8, |a, b| a.0.total_cmp(&b.0));
+        for &(_, j) in &d[..8] {
+            let c = dot(normals[i], normals[j]);
+            if c.abs() > 0.9 {
+                pairs += 1;
+                flips += (c < 0.0) as usize;
+            }
+        }
+    }
+    flips as f32 / pairs.max(1) as f32
+}
+
+fn median_angle(normals: &[[f32; 3]], truth: &[[f32; 3]]) -> f32 {
+    let mut a: Vec<f32> = normals.iter().zip(truth).map(|(n, t)| dot(*n, *t).abs().min(1.0).acos().to_degrees()).collect();
+    a.sort_by(f32::total_cmp);
+    a[a.len() / 2]
+}
+
+#[test]
+fn predict_xyz_to_ply_xyz_and_npy() {
+    let dir = tmp_dir("cli");
+    let input = repo().join("tests/data/fandisk-4k.xyz");
+    let truth = fandisk_normals();
+    let points = geoattn::formats::xyz::decode(&read_fixture("fandisk-4k.xyz"), usize::MAX).unwrap();
+    assert_eq!(points.len(), 4000);
+
+    // pca -> binary PLY, consistently oriented.
+    let ply = dir.join("fandisk-pca.ply");
+    predict(&[input.to_str().unwrap(), "-o", ply.to_str().unwrap(), "--model", "pca", "--orient", "consistent"]);
+    let bytes = std::fs::read(&ply).unwrap();
+    assert_eq!(geoattn::formats::ply::decode(&bytes, usize::MAX).unwrap(), points, "x y z preserved");
+    let body = &bytes[bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11..];
+    assert_eq!(body.len(), 4000 * 29);
+    let f = |b: &[u8]| f32::from_le_bytes(b.try_into().unwrap());
+    let normals: Vec<[f32; 3]> = body.chunks_exact(29).map(|r| [f(&r[12..16]), f(&r[16..20]), f(&r[20..24])]).collect();
+    let sharp = body.chunks_exact(29).filter(|r| r[24] == 1).count();
+    assert!(median_angle(&normals, &truth) < 5.0, "pca median angle {}", median_angle(&normals, &truth));
+    assert!(sharp > 0 && sharp < 2000, "{sharp} sharp points on fandisk");
+    // Consistent orientation: nearby points on the same face agree in sign. Unoriented PCA signs follow the
+    // eigen-solver and disagree for a few percent of pairs (3.5% measured), so the check can fail.
+    let flipped = sign_flips(&points, &normals);
+    assert!(flipped < 0.005, "{:.2}% of near-parallel neighbour pairs disagree in sign", 100.0 * flipped);
+    let unoriented = dir.join("fandisk-pca-none.xyz");
+    predict(&[input.to_str().unwrap(), "-o", unoriented.to_str().unwrap(), "--model", "pca"]);
+    let raw: Vec<[f32; 3]> = std::fs::read_to_string(&unoriented)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: Vec<f32> = l.split(' ').map(|x| x.parse().unwrap()).collect();
+            [v[3], v[4], v[5]]
+        })
+        .collect();
+    let before = sign_flips(&points, &raw);
+    assert!(before > 0.01, "the unoriented answer is not already consistent: {before}");
+
+    // ga -> xyz with 7 columns.
+    let xyz = dir.join("fandisk-ga.xyz");
+    predict(&[input.to_str().unwrap(), "-o", xyz.to_str().unwrap(), "--model", "ga", "--outputs", "normals"]);
+    let text = std::fs::read_to_string(&xyz).unwrap();
+    let rows: Vec<Vec<f32>> = text.lines().map(|l| l.split(' ').map(|x| x.parse().unwrap()).collect()).collect();
+    assert_eq!(rows.len(), 4000);
+    assert!(rows.iter().all(|r| r.len() == 7));
+    let normals: Vec<[f32; 3]> = rows.iter().map(|r| [r[3], r[4], r[5]]).collect();
+    assert!(normals.iter().all(|n| (dot(*n, *n).sqrt() - 1.0).abs() < 1e-3));
+    assert!(median_angle(&normals, &truth) < 10.0, "ga median angle {}", median_angle(&normals, &truth));
+
+    // The .npy output reads back as [M, 7] float32 and the .npy input path works too.
+    let npy = dir.join("fandisk-pca.npy");
+    predict(&[input.to_str().unwrap(), "-o", npy.to_str().unwrap(), "--model", "pca"]);
+    let again = dir.join("again.xyz");
+    predict(&[npy.to_str().unwrap(), "-o", again.to_str().unwrap(), "--model", "pca"]);
+    let header = std::fs::read(&npy).unwrap();
+    assert!(String::from_utf8_lossy(&header[..128]).contains("(4000, 7)"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn predict_rejects_unknown_extensions_and_bad_files() {
+    let dir = tmp_dir("cli-bad");
+    let bad = dir.join("bad.ply");
+    std::fs::write(&bad, b"ply\nformat ascii 1.0\nend_header\n").unwrap();
+    let out = Command::new(bin()).args(["predict", bad.to_str().unwrap(), "-o", dir.join("o.ply").to_str().unwrap(), "--model", "pca"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("PLY"));
+    let out = Command::new(bin()).args(["predict", bad.to_str().unwrap(), "-o", dir.join("o.obj").to_str().unwrap()]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("extension"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bench_prints_figures_for_pca() {
+    let out = Command::new(bin()).args(["bench", "--points", "20000", "--models", "pca", "--repeat", "2"]).env("RUST_LOG", "warn").output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let row = text.lines().find(|l| l.starts_with("pca")).unwrap_or_else(|| panic!("{text}"));
+    let points_per_s: f64 = row.split_whitespace().last().unwrap().parse().unwrap();
+    assert!(points_per_s > 0.0, "{text}");
+}

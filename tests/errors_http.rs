@@ -1,0 +1,112 @@
+//! Bad input gets a 4xx that says what is wrong; overload, timeouts and cancelled requests behave.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use serde_json::json;
+
+#[test]
+fn bad_inputs_name_the_problem() {
+    let server = Server::start(&["--max-points", "5000", "--max-body-bytes", "200000"]);
+    let ok = plane(10, [0.0, 0.0, 1.0]);
+
+    server.post_json("/v1/predict", &json!({"points": []})).assert_error(422, "empty_cloud", "empty");
+    server.post("/v1/predict?model=pca", "application/octet-stream", b"").assert_error(422, "empty_cloud", "empty");
+
+    let mut nan = ok.clone();
+    nan[7][1] = f32::NAN;
+    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&nan)).assert_error(422, "non_finite", "point 7");
+    server.post_json("/v1/predict", &json!({"points": [[0, 0, 0], [1, 1, 1], [1e39, 0, 0]], "model": "pca"})).assert_error(422, "non_finite", "point 2");
+
+    server.post_json("/v1/predict", &json!({"points": [[0, 0, 0], [1, 2]]})).assert_error(400, "wrong_shape", "point 1 has 2 coordinates");
+    server.post_json("/v1/predict", &json!({"points": [[0, 0, 0, 1]]})).assert_error(400, "wrong_shape", "point 0 has 4 coordinates");
+    server.post("/v1/predict", "application/json", b"{\"points\": [[0, 0, 0]").assert_error(400, "malformed_input", "JSON");
+    server.post_json("/v1/predict", &json!({"points": ok, "modle": "pca"})).assert_error(400, "malformed_input", "modle");
+
+    server.post_json("/v1/predict", &json!({"points": ok, "model": "resnet"})).assert_error(400, "unknown_model", "resnet");
+    let r = server.post_json("/v1/predict", &json!({"points": ok, "model": "resnet"}));
+    let message = r.json()["error"]["message"].as_str().unwrap().to_string();
+    assert!(message.contains("pca") && message.contains("ga"), "lists the available models: {message}");
+    server.post_json("/v1/predict", &json!({"points": ok, "outputs": ["curvature"]})).assert_error(400, "unknown_output", "curvature");
+    server.post("/v1/predict?model=pca&outputs=normals,colour", "application/octet-stream", &raw_f32(&ok)).assert_error(400, "unknown_output", "colour");
+    server.post_json("/v1/predict", &json!({"points": ok, "outputs": []})).assert_error(400, "invalid_parameter", "at least one");
+    server.post_json("/v1/predict", &json!({"points": ok, "orient": "outward-ish"})).assert_error(400, "malformed_input", "orient");
+    server.post_json("/v1/predict", &json!({"points": ok, "orient": {"viewpoint": [1, 2]}})).assert_error(400, "malformed_input", "three");
+    server.post("/v1/predict?orient=viewpoint:1,2", "application/octet-stream", &raw_f32(&ok)).assert_error(400, "invalid_parameter", "viewpoint");
+
+    server.post("/v1/predict?model=pca", "application/x-ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n2\n3\n").assert_error(400, "malformed_input", "PLY");
+    server.post("/v1/predict?model=pca", "application/x-ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n").assert_error(400, "malformed_input", "PLY");
+    server.post("/v1/predict?model=pca", "application/x-ply", b"hello").assert_error(400, "malformed_input", "ply");
+    server.post("/v1/predict?model=pca", "application/octet-stream", &[0u8; 14]).assert_error(400, "malformed_input", "12 bytes");
+    server.post("/v1/predict?model=pca", "text/plain", b"1 2 3\n4 five 6\n").assert_error(400, "malformed_input", "line 2");
+    server.post("/v1/predict", "image/png", b"\x89PNG").assert_error(415, "unsupported_media_type", "image/png");
+
+    // Limits: body bytes (413) and point count (413), each named with the limit.
+    let big = plane(130, [0.0, 0.0, 1.0]); // 16900 points = 202800 bytes raw
+    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&big)).assert_error(413, "body_too_large", "200000");
+    let many = plane(75, [0.0, 0.0, 1.0]); // 5625 points, 67500 bytes
+    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&many)).assert_error(413, "too_many_points", "5000");
+    let line: Vec<[u32; 3]> = (0..5001).map(|i| [i, 0, 0]).collect(); // a compact JSON body under the byte limit
+    server.post_json("/v1/predict", &json!({"points": line, "model": "pca"})).assert_error(413, "too_many_points", "5000");
+
+    // After all that the server still serves.
+    let r = server.post_json("/v1/predict", &json!({"points": ok, "model": "pca"}));
+    assert_eq!(r.status, 200, "{}", r.text());
+
+    // Every refusal was counted by kind.
+    let metrics = server.get("/metrics").text();
+    for kind in ["empty_cloud", "non_finite", "wrong_shape", "malformed_input", "unknown_model", "unknown_output", "unsupported_media_type", "body_too_large", "too_many_points"] {
+        assert!(metrics.contains(&format!("geoattn_errors_total{{kind=\"{kind}\"}}")), "{kind} counted");
+    }
+}
+
+#[test]
+fn full_queue_is_refused_with_429() {
+    let server = std::sync::Arc::new(Server::start(&["--queue-capacity", "1", "--max-batch", "1"]));
+    // Tens of patches of sharp inference keep the dgcnn-sharp queue full for a few seconds.
+    let big = plane(120, [0.0, 0.0, 1.0]);
+    let s = server.clone();
+    let body = json!({"points": big, "model": "dgcnn", "outputs": ["sharp"]});
+    let first = std::thread::spawn(move || s.post_json("/v1/predict", &body));
+    std::thread::sleep(Duration::from_millis(1500));
+    let r = server.post_json("/v1/predict", &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "dgcnn", "outputs": ["sharp"]}));
+    r.assert_error(429, "overloaded", "dgcnn-sharp");
+    // Other models are unaffected, and the admitted request completes.
+    assert_eq!(server.post_json("/v1/predict", &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "pca"})).status, 200);
+    assert_eq!(first.join().unwrap().status, 200);
+}
+
+#[test]
+fn timed_out_requests_are_withdrawn_from_the_queue() {
+    let server = Server::start(&["--request-timeout-s", "1"]);
+    let big = plane(150, [0.0, 0.0, 1.0]); // ~40 patches: far more than a second of work on CPU
+    let r = server.post_json("/v1/predict", &json!({"points": big, "model": "ga", "outputs": ["normals"]}));
+    r.assert_error(504, "timeout", "1s");
+    // The batcher discards the abandoned patches instead of running them; the server is free again soon.
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        let metrics = server.get("/metrics").text();
+        if metrics.lines().any(|l| l.starts_with("geoattn_patches_dropped_total{queue=\"ga-normals\"}")) {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "no dropped patches counted:\n{metrics}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let r = server.post_json("/v1/predict", &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "ga"}));
+    assert_eq!(r.status, 200, "{}", r.text());
+}
+
+#[test]
+fn missing_onnx_runtime_says_how_to_install_it() {
+    let out = std::process::Command::new(bin())
+        .args(["serve", "--http-addr", "127.0.0.1:0"])
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("scripts/setup-ort.sh") && stderr.contains("ORT_DYLIB_PATH"), "{stderr}");
+    assert!(out.stdout.is_empty(), "exits before listening");
+}
