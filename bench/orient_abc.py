@@ -1,0 +1,133 @@
+#!/usr/bin/env python3
+"""Normal orientation on the 16 real ABC models: agreement with the outward CAD normals.
+
+For every model in ../shared/data/abc: sample the evenly spaced ~32k-point cloud of the training
+pipeline (models/training/data.py, same seed), run `geoattn predict --orient consistent` with each
+requested model (pca and the learned ones), and score the oriented normals against the CAD normals:
+
+- outward:        fraction of points whose normal points the same way as the CAD normal;
+- per component:  the same, allowing one global flip per connected component of the 10-NN graph.
+
+With --open3d, Open3D's orient_normals_consistent_tangent_plane(k=10) runs on the same PCA normals
+(estimate_normals, KNN 16) for comparison, timed on the same machine.
+
+    python3 bench/orient_abc.py --models pca,ga [--open3d] [--out bench/results/orient_abc.md]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(REPO, "models", "training"))
+import data  # noqa: E402  (the training pipeline's sampler and labels)
+
+
+def components(points: np.ndarray, k: int = 10) -> np.ndarray:
+    _, idx = cKDTree(points).query(points, k=k + 1)
+    n = len(points)
+    rows = np.repeat(np.arange(n), k)
+    graph = coo_matrix((np.ones(n * k), (rows, idx[:, 1:].ravel())), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray) -> tuple[float, float]:
+    agree = (normals * truth).sum(1) > 0
+    outward = float(agree.mean())
+    per_comp = 0
+    for c in np.unique(comp):
+        m = comp == c
+        a = int(agree[m].sum())
+        per_comp += max(a, int(m.sum()) - a)
+    return outward, per_comp / len(agree)
+
+
+def run_geoattn(binary: str, models_dir: str, cloud: np.ndarray, model: str, work: str) -> tuple[np.ndarray, float]:
+    src, dst = os.path.join(work, "in.npy"), os.path.join(work, "out.npy")
+    np.save(src, cloud.astype(np.float32))
+    t = time.perf_counter()
+    subprocess.run(
+        [binary, "predict", src, "-o", dst, "--model", model, "--orient", "consistent", "--models-dir", models_dir],
+        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    wall = time.perf_counter() - t
+    out = np.load(dst)
+    return out[:, 3:6], wall
+
+
+def run_open3d(cloud: np.ndarray) -> tuple[np.ndarray, float]:
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.astype(np.float64)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=16))
+    t = time.perf_counter()
+    pcd.orient_normals_consistent_tangent_plane(10)
+    wall = time.perf_counter() - t
+    return np.asarray(pcd.normals), wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--models", default="pca", help="comma-separated geoattn models (pca, dgcnn, ga)")
+    ap.add_argument("--open3d", action="store_true", help="also run Open3D's tangent-plane propagation")
+    ap.add_argument("--binary", default=os.path.join(REPO, "target", "release", "geoattn"))
+    ap.add_argument("--models-dir", default=os.path.join(REPO, "models"))
+    ap.add_argument("--ids", default="", help="comma-separated ABC ids (default: all 16)")
+    ap.add_argument("--out", default="", help="write the markdown table here as well")
+    ap.add_argument("--json", default="", help="write the raw figures here")
+    args = ap.parse_args()
+
+    ids = args.ids.split(",") if args.ids else sorted(data.TRAIN_IDS + data.VAL_IDS)
+    methods = [m for m in args.models.split(",") if m] + (["open3d"] if args.open3d else [])
+    rows: dict[str, dict[str, tuple[float, float, float]]] = {m: {} for m in methods}
+    with tempfile.TemporaryDirectory() as work:
+        for mid in ids:
+            cloud = data.load_cloud(mid)
+            pts, truth = cloud["points"], cloud["normals"]
+            comp = components(pts)
+            for m in methods:
+                normals, wall = run_open3d(pts) if m == "open3d" else run_geoattn(args.binary, args.models_dir, pts, m, work)
+                outward, per_comp = score(normals, truth, comp)
+                rows[m][mid] = (outward, per_comp, wall)
+                print(f"{mid} {m:7s} outward {outward:.4f}  per-component {per_comp:.4f}  {wall:6.2f} s", flush=True)
+
+    lines = [
+        "| model | " + " | ".join(ids) + " | mean | worst |",
+        "|---|" + "---|" * (len(ids) + 2),
+    ]
+    for m in methods:
+        out = [rows[m][i][0] for i in ids]
+        lines.append(f"| {m} outward | " + " | ".join(f"{100 * v:.1f}" for v in out) + f" | {100 * np.mean(out):.2f} | {100 * min(out):.1f} |")
+        pc = [rows[m][i][1] for i in ids]
+        lines.append(f"| {m} per comp. | " + " | ".join(f"{100 * v:.1f}" for v in pc) + f" | {100 * np.mean(pc):.2f} | {100 * min(pc):.1f} |")
+    wall_lines = [f"- {m}: median {np.median([rows[m][i][2] for i in ids]):.2f} s per cloud" for m in methods]
+    table = "\n".join(lines)
+    note = (
+        "% of points whose orientation agrees with the outward CAD normal (16 ABC models, ~32k points each); "
+        "'per comp.' forgives one flip per connected component of the 10-NN graph.\n"
+        "geoattn times are whole `geoattn predict` runs (load, inference, orientation); Open3D's is the "
+        "orientation call alone.\n"
+    )
+    print("\n" + table + "\n\n" + "\n".join(wall_lines))
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            f.write(f"Command: `python3 bench/orient_abc.py --models {args.models}{' --open3d' if args.open3d else ''}`\n\n")
+            f.write(note + "\n" + table + "\n\n" + "\n".join(wall_lines) + "\n")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
