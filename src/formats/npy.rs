@@ -1,4 +1,5 @@
-//! NumPy `.npy`: read float32/float64 `[M, 3]` (C or Fortran order); write float32 `[M, 7]`
+//! NumPy `.npy`: read float32/float64 `[M, 3]` (C or Fortran order; extra columns after x, y, z are
+//! ignored, so this server's own `[M, 7]` output reads back); write float32 `[M, 7]`
 //! (`x y z nx ny nz sharp_probability`).
 
 use npyz::WriterBuilder;
@@ -12,36 +13,37 @@ const FORMAT: &str = "npy";
 pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
     let file = npyz::NpyFile::new(bytes).map_err(|e| Error::malformed(FORMAT, e.to_string()))?;
     let shape = file.shape().to_vec();
-    if shape.len() != 2 || shape[1] != 3 {
+    if shape.len() != 2 || !(3..=64).contains(&shape[1]) {
         return Err(Error::malformed(FORMAT, format!("expected shape [M, 3], found {shape:?}")));
     }
+    let cols = shape[1] as usize;
     let m = usize::try_from(shape[0]).map_err(|_| Error::malformed(FORMAT, "too many rows"))?;
     if m > max_points {
         return Err(Error::TooManyPoints { count: m, max: max_points });
     }
-    // The header's length must fit the bytes actually present before anything is allocated for it.
     let fortran = file.order() == npyz::Order::Fortran;
     let values: Vec<f32> = match file.try_data::<f32>() {
-        Ok(data) => read_all(data, m)?,
+        Ok(data) => read_all(data, m * cols)?,
         Err(file) => match file.try_data::<f64>() {
-            Ok(data) => read_all(data, m)?.into_iter().map(|v: f64| v as f32).collect(),
+            Ok(data) => read_all(data, m * cols)?.into_iter().map(|v: f64| v as f32).collect(),
             Err(file) => {
                 return Err(Error::malformed(FORMAT, format!("dtype {} is not float32 or float64", file.dtype().descr())));
             }
         },
     };
     Ok((0..m)
-        .map(|i| if fortran { [values[i], values[m + i], values[2 * m + i]] } else { [values[3 * i], values[3 * i + 1], values[3 * i + 2]] })
+        .map(|i| if fortran { [values[i], values[m + i], values[2 * m + i]] } else { [values[cols * i], values[cols * i + 1], values[cols * i + 2]] })
         .collect())
 }
 
-fn read_all<T: npyz::Deserialize, R: std::io::Read>(data: npyz::NpyReader<T, R>, m: usize) -> Result<Vec<T>> {
-    let mut out = Vec::with_capacity(3 * m.min(1 << 20));
+fn read_all<T: npyz::Deserialize, R: std::io::Read>(data: npyz::NpyReader<T, R>, n: usize) -> Result<Vec<T>> {
+    // Capacity from the header only up to a bound: a lying header must not allocate gigabytes.
+    let mut out = Vec::with_capacity(n.min(1 << 22));
     for v in data {
         out.push(v.map_err(|e| Error::malformed(FORMAT, format!("truncated data: {e}")))?);
     }
-    if out.len() != 3 * m {
-        return Err(Error::malformed(FORMAT, format!("expected {} values, found {}", 3 * m, out.len())));
+    if out.len() != n {
+        return Err(Error::malformed(FORMAT, format!("expected {n} values, found {}", out.len())));
     }
     Ok(out)
 }
@@ -90,6 +92,8 @@ mod tests {
         assert_eq!(decode(&npy("<f4", false, "(2, 3)", &f32s), 10).unwrap(), want);
         assert_eq!(decode(&npy("<f8", false, "(2, 3)", &f64s), 10).unwrap(), want);
         assert_eq!(decode(&npy("<f4", true, "(2, 3)", &f32s), 10).unwrap(), vec![[1.0, 3.0, 5.0], [2.0, 4.0, 6.0]]);
+        let wide: Vec<u8> = [1.0f32, 2.0, 3.0, 9.0, 4.0, 5.0, 6.0, 9.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!(decode(&npy("<f4", false, "(2, 4)", &wide), 10).unwrap(), want);
     }
 
     #[test]
