@@ -127,6 +127,9 @@ pub struct BenchArgs {
     /// Runs per model (the first is a warm-up and not counted).
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
+    /// Also time tiling and merging alone at these patch sizes (comma-separated), without any model.
+    #[arg(long, default_value = "1024")]
+    pub tiling_patch_points: String,
     #[command(flatten)]
     pub engine: EngineArgs,
 }

@@ -16,6 +16,9 @@ use geoattn::config::{BenchArgs, Cli, Command, EngineArgs, PredictArgs, ServeArg
 use geoattn::engine::{Engine, EngineError, LoadedModels, runtime};
 use geoattn::formats::{self, Format};
 use geoattn::geometry::Point;
+use geoattn::geometry::knn::KnnIndex;
+use geoattn::geometry::merge::{merge_normals, patch_weights};
+use geoattn::geometry::tiling::{TilingParams, tile};
 use geoattn::metrics::Metrics;
 use geoattn::pipeline::{Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Progress};
 
@@ -220,6 +223,29 @@ async fn bench(args: BenchArgs) -> Result<(), String> {
         threads,
         std::thread::available_parallelism().map_or(1, |n| n.get())
     );
+    for p in args.tiling_patch_points.split(',').filter_map(|p| p.trim().parse::<usize>().ok()) {
+        let t = Instant::now();
+        let index = KnnIndex::new(&points);
+        let t_index = t.elapsed();
+        let t = Instant::now();
+        let tiling = tile(&points, &index, TilingParams::new(p));
+        let t_tile = t.elapsed();
+        // Merge cost with stand-in votes (every patch says +z).
+        let votes: Vec<Vec<Point>> = tiling.patches.iter().map(|patch| vec![[0.0, 0.0, 1.0]; patch.indices.len()]).collect();
+        let t = Instant::now();
+        let weights = patch_weights(&points, &tiling);
+        let _ = merge_normals(points.len(), &tiling, &weights, &votes);
+        let t_merge = t.elapsed();
+        let votes_per_point = (tiling.patches.len() * p) as f64 / points.len() as f64;
+        println!(
+            "tiling alone at P={p}: kNN index {:.1} ms, cover {:.1} ms -> {} patches ({votes_per_point:.2} votes per point, ideal cover {}), merge {:.1} ms",
+            t_index.as_secs_f64() * 1e3,
+            t_tile.as_secs_f64() * 1e3,
+            tiling.patches.len(),
+            points.len().div_ceil(tiling.interior_points),
+            t_merge.as_secs_f64() * 1e3
+        );
+    }
     println!("{:<7} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}", "model", "patches", "tiling_ms", "queue_ms", "infer_ms", "merge_ms", "total_ms", "tiling_%", "points/s");
     for model in models {
         let mut runs = Vec::new();

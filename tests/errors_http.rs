@@ -110,3 +110,25 @@ fn missing_onnx_runtime_says_how_to_install_it() {
     assert!(stderr.contains("scripts/setup-ort.sh") && stderr.contains("ORT_DYLIB_PATH"), "{stderr}");
     assert!(out.stdout.is_empty(), "exits before listening");
 }
+
+#[test]
+fn disconnected_clients_are_withdrawn_from_the_queue() {
+    use std::io::Write;
+    let server = Server::start(&[]);
+    let big = plane(150, [0.0, 0.0, 1.0]); // ~40 patches
+    let body = serde_json::to_vec(&json!({"points": big, "model": "dgcnn", "outputs": ["sharp"]})).unwrap();
+    let mut s = std::net::TcpStream::connect(server.addr).unwrap();
+    write!(s, "POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n", body.len()).unwrap();
+    s.write_all(&body).unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    drop(s); // the client gives up
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        let metrics = server.get("/metrics").text();
+        if metrics.lines().any(|l| l.starts_with("geoattn_patches_dropped_total{queue=\"dgcnn-sharp\"}")) {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "no dropped patches counted:\n{metrics}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

@@ -187,3 +187,45 @@ fn concurrent_requests_are_batched() {
     assert_eq!(patches, 4.0);
     assert!(batches < 4.0, "4 patches in {batches} batches");
 }
+
+#[test]
+fn cube_with_learned_models() {
+    let server = Server::start(&[]);
+    let n = 16;
+    let pts = cube(n); // 1538 points: two or more patches
+    let h = 1.0 / n as f32;
+    let on_boundary = |c: f32| c < 0.5 * h || c > 1.0 - 0.5 * h;
+    let models = server.get("/v1/models").json();
+    for model in ["dgcnn", "ga"] {
+        let v = server.post_json("/v1/predict", &json!({"points": pts, "model": model})).json();
+        check_shapes(&v, pts.len());
+        let normals = normals_of(&v);
+        // Face interiors: the normal is the face's axis.
+        let face_angles: Vec<f32> = pts
+            .iter()
+            .zip(&normals)
+            .filter(|(p, _)| p.iter().filter(|&&c| c > 3.0 * h && c < 1.0 - 3.0 * h).count() == 2)
+            .map(|(p, nrm)| {
+                let axis = (0..3).find(|&k| on_boundary(p[k])).unwrap();
+                nrm[axis].abs().min(1.0).acos().to_degrees()
+            })
+            .collect();
+        let mean = face_angles.iter().sum::<f32>() / face_angles.len() as f32;
+        assert!(mean < 10.0, "{model}: face normals off by {mean}° on average");
+
+        // Sharp edges: only a network whose card reports an evaluation is held to it (the placeholders
+        // shipped before training have untrained sharp heads and say so: "status": "not evaluated").
+        let card = models["models"].as_array().unwrap().iter().find(|m| m["name"] == model).unwrap();
+        let sharp_net = card["networks"].as_array().unwrap().iter().find(|n| n["task"] == "sharp").unwrap();
+        if sharp_net["metrics"].get("status").and_then(|s| s.as_str()) != Some("not evaluated") {
+            let prob = f32s_of(&v, "sharp_probability");
+            let mean_where = |f: &dyn Fn(&[f32; 3]) -> bool| {
+                let sel: Vec<f32> = pts.iter().zip(&prob).filter(|(p, _)| f(p)).map(|(_, &s)| s).collect();
+                sel.iter().sum::<f32>() / sel.len() as f32
+            };
+            let edge = mean_where(&|p| p.iter().filter(|&&c| on_boundary(c)).count() >= 2);
+            let face = mean_where(&|p| p.iter().filter(|&&c| c > 3.0 * h && c < 1.0 - 3.0 * h).count() == 2);
+            assert!(edge > face + 0.3, "{model}: sharp probability edge {edge} vs face {face}");
+        }
+    }
+}

@@ -42,6 +42,7 @@ struct Job {
 pub struct Batcher {
     name: Arc<str>,
     tx: mpsc::Sender<Job>,
+    depth: prometheus::IntGauge,
 }
 
 impl Batcher {
@@ -49,8 +50,9 @@ impl Batcher {
     pub fn spawn(name: String, model: Arc<OnnxModel>, config: BatchConfig, metrics: Metrics) -> Self {
         let (tx, rx) = mpsc::channel(config.queue_capacity.max(1));
         let name: Arc<str> = name.into();
+        let depth = metrics.queue_depth.with_label_values(&[&name]);
         tokio::spawn(run(name.clone(), model, config, rx, metrics));
-        Self { name, tx }
+        Self { name, tx, depth }
     }
 
     pub fn name(&self) -> &str {
@@ -59,6 +61,7 @@ impl Batcher {
 
     /// Patches waiting right now.
     pub fn depth(&self) -> usize {
+        // Not exact under concurrency, which is fine for a gauge.
         self.tx.max_capacity() - self.tx.capacity()
     }
 
@@ -84,6 +87,7 @@ impl Batcher {
             }
             receivers.push(rx);
         }
+        self.depth.set(self.depth() as i64);
         Ok(receivers)
     }
 }

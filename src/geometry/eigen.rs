@@ -10,6 +10,7 @@ pub struct SymmetricEigen3 {
     pub vectors: [[f64; 3]; 3],
 }
 
+#[allow(clippy::needless_range_loop)] // index form mirrors the rotation formulas
 pub fn symmetric_eigen3(m: [[f64; 3]; 3]) -> SymmetricEigen3 {
     let mut a = m;
     // Columns of `v` are the eigenvectors.

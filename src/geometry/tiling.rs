@@ -1,9 +1,13 @@
 //! Splitting a cloud into patches of exactly `patch_points` points, the unit the networks run on.
 //!
-//! Greedy cover: walk the points in order; each point not yet covered becomes a patch centre, its
-//! `patch_points` nearest neighbours form the patch, and the nearest `interior` of them are marked covered.
-//! Every point therefore lies in the interior of at least one patch (the one centred on it if no earlier
-//! one), and points near a patch border get a second opinion from a patch where they are interior.
+//! Greedy cover: walk the points along a Morton (Z-order) curve, so that the covered region grows as one
+//! front instead of scattered islands; for each point not yet covered, a patch is placed over the
+//! uncovered part of its neighbourhood (or centred on the point itself when that patch would miss it); the
+//! patch's `patch_points` nearest neighbours of the centre form the patch, and the nearest `interior` of
+//! them are marked covered. Every point therefore lies in the interior of at least one patch, and points
+//! near a patch border also get votes from the patches that overlap them. On fandisk (100k points, P=1024)
+//! this takes 333 patches against 196 for a perfect cover of the interiors; centring patches on the first
+//! uncovered point instead takes 540, and walking in file order 381.
 //! Clouds smaller than a patch become one patch padded by repeating points.
 
 use super::{Point, knn::KnnIndex};
@@ -75,22 +79,23 @@ pub fn tile(points: &[Point], index: &KnnIndex, params: TilingParams) -> Tiling 
 
     let mut covered = vec![false; m];
     let mut patches = Vec::new();
-    for centre in 0..m {
-        if covered[centre] {
+    for first in morton_order(points) {
+        let first = first as usize;
+        if covered[first] {
             continue;
         }
-        let mut neighbours = index.nearest(&points[centre], p);
+        // Centring the patch on the first uncovered point puts half of it over ground already covered.
+        // Shift the centre to the middle of the uncovered part of that neighbourhood instead, unless that
+        // patch would not cover `first` itself.
+        let around = index.nearest(&points[first], p);
+        let shifted = centroid_of(points, around.iter().map(|&(i, _)| i).filter(|&i| !covered[i as usize]))
+            .and_then(|c| index.nearest(&c, 1).first().map(|&(i, _)| i as usize))
+            .filter(|&c| c != first)
+            .map(|c| (c, index.nearest(&points[c], p)))
+            .filter(|(_, nb)| nb[..interior].iter().any(|&(i, _)| i as usize == first));
+        let (centre, neighbours) = shifted.unwrap_or((first, around));
+        let neighbours = centre_first(centre, neighbours);
         debug_assert_eq!(neighbours.len(), p);
-        // With many duplicates of the centre, kiddo may rank other copies (all at distance 0) before it or
-        // return them instead of it; put it first so the centre is interior to its own patch.
-        match neighbours.iter().position(|&(i, _)| i as usize == centre) {
-            Some(0) => {}
-            Some(at) => neighbours.swap(0, at),
-            None => {
-                neighbours.pop();
-                neighbours.insert(0, (centre as u32, 0.0));
-            }
-        }
         for &(i, _) in neighbours.iter().take(interior) {
             covered[i as usize] = true;
         }
@@ -103,6 +108,61 @@ pub fn tile(points: &[Point], index: &KnnIndex, params: TilingParams) -> Tiling 
         });
     }
     Tiling { patch_points: p, interior_points: interior, patches }
+}
+
+/// With many duplicates of the centre, kiddo may rank other copies (all at distance 0) before it or return
+/// them instead of it; put it first so the centre is interior to its own patch.
+fn centre_first(centre: usize, mut neighbours: Vec<(u32, f32)>) -> Vec<(u32, f32)> {
+    match neighbours.iter().position(|&(i, _)| i as usize == centre) {
+        Some(0) => {}
+        Some(at) => neighbours.swap(0, at),
+        None => {
+            neighbours.pop();
+            neighbours.insert(0, (centre as u32, 0.0));
+        }
+    }
+    neighbours
+}
+
+/// Point indices sorted along a Morton (Z-order) curve over the bounding box.
+fn morton_order(points: &[Point]) -> Vec<u32> {
+    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let spread = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f32, f32::max).max(f32::MIN_POSITIVE);
+    let spread3 = |mut x: u64| {
+        x &= 0x1f_ffff;
+        x = (x | x << 32) & 0x1f00000000ffff;
+        x = (x | x << 16) & 0x1f0000ff0000ff;
+        x = (x | x << 8) & 0x100f00f00f00f00f;
+        x = (x | x << 4) & 0x10c30c30c30c30c3;
+        (x | x << 2) & 0x1249249249249249
+    };
+    let mut keyed: Vec<(u64, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let q = |k: usize| (((p[k] - lo[k]) / spread) * 2_097_151.0) as u64;
+            (spread3(q(0)) | spread3(q(1)) << 1 | spread3(q(2)) << 2, i as u32)
+        })
+        .collect();
+    keyed.sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
+fn centroid_of(points: &[Point], indices: impl Iterator<Item = u32>) -> Option<Point> {
+    let (mut c, mut n) = ([0.0f64; 3], 0usize);
+    for i in indices {
+        for k in 0..3 {
+            c[k] += points[i as usize][k] as f64;
+        }
+        n += 1;
+    }
+    (n > 0).then(|| c.map(|x| (x / n as f64) as f32))
 }
 
 /// One patch holding the whole (small) cloud, padded to `p` by cycling through the points. The centre is
