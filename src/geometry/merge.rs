@@ -3,7 +3,8 @@
 //! A point in several patches gets several votes. Each vote is weighted by a Gaussian of the point's
 //! distance to its patch centre, normalised by the patch radius, so predictions made deep inside a patch
 //! (where the network saw the whole neighbourhood) dominate those made at its border. Normals are
-//! unoriented, so each vote is first flipped to agree with the point's highest-weight vote.
+//! unoriented, so each vote is first flipped to agree with the point's highest-weight vote. Non-finite votes
+//! (a network fed a degenerate patch, e.g. one point repeated) are ignored.
 
 use super::{Point, dist2, dot, normalize_or, tiling::Tiling};
 
@@ -45,7 +46,7 @@ pub fn merge_normals(m: usize, tiling: &Tiling, weights: &[Vec<f32>], normals: &
     for (p, patch) in tiling.patches.iter().enumerate() {
         for j in 0..patch.real_len {
             let i = patch.indices[j] as usize;
-            if weights[p][j] > best_w[i] {
+            if weights[p][j] > best_w[i] && normals[p][j].iter().all(|c| c.is_finite()) {
                 best_w[i] = weights[p][j];
                 reference[i] = normals[p][j];
             }
@@ -57,6 +58,9 @@ pub fn merge_normals(m: usize, tiling: &Tiling, weights: &[Vec<f32>], normals: &
         for j in 0..patch.real_len {
             let i = patch.indices[j] as usize;
             let n = normals[p][j];
+            if !n.iter().all(|c| c.is_finite()) {
+                continue;
+            }
             let w = if dot(n, reference[i]) < 0.0 { -weights[p][j] } else { weights[p][j] };
             for k in 0..3 {
                 acc[i][k] += w * n[k];
@@ -73,6 +77,9 @@ pub fn merge_scalar(m: usize, tiling: &Tiling, weights: &[Vec<f32>], values: &[V
     for (p, patch) in tiling.patches.iter().enumerate() {
         for j in 0..patch.real_len {
             let i = patch.indices[j] as usize;
+            if !values[p][j].is_finite() {
+                continue;
+            }
             sum[i] += (weights[p][j] * values[p][j]) as f64;
             wsum[i] += weights[p][j] as f64;
         }
@@ -136,6 +143,17 @@ mod tests {
         let s = merge_scalar(2, &t, &w, &v);
         assert!((s[0] - 0.75).abs() < 1e-6);
         assert_eq!(s[1], 0.0);
+    }
+
+    #[test]
+    fn non_finite_votes_are_ignored() {
+        let one = tiling(vec![(0, vec![0, 1], 1.0)]);
+        let merged = merge_normals(2, &one, &[vec![1.0, 1.0]], &[vec![[f32::NAN; 3], [0.0, 1.0, 0.0]]]);
+        assert_eq!(merged, vec![[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]], "no finite vote: the fallback, not NaN");
+        let two = tiling(vec![(0, vec![0, 1], 1.0), (1, vec![1, 0], 1.0)]);
+        let w = vec![vec![1.0, 1.0], vec![1.0, 1.0]];
+        let v = vec![vec![f32::NAN, 0.5], vec![0.25, f32::INFINITY]];
+        assert_eq!(merge_scalar(2, &two, &w, &v), vec![0.0, 0.375]);
     }
 
     #[test]
