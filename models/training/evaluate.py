@@ -133,6 +133,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--P", type=int, default=1024)
     ap.add_argument("--embed", action="store_true", help="write geoattn.metrics into the evaluated ONNX files")
+    ap.add_argument("--set", default="abc-val", choices=["abc-val", "synth-test"],
+                    help="abc-val: the 4 validation ABC models (results.*); synth-test: the synthetic test shapes")
     a = ap.parse_args(argv)
     import onnxruntime as ort
     so = ort.SessionOptions()
@@ -148,7 +150,14 @@ def main(argv=None):
     thr, ba_tr = best_threshold(np.concatenate(sv_tr), np.concatenate(lab_tr))
     print(f"surface-variation threshold {thr:.5g} (train balanced acc {ba_tr:.4f})", flush=True)
 
-    res = {"protocol": PROTOCOL, "val_ids": data.VAL_IDS, "data": data.DATA_RECIPE, "P": a.P,
+    if a.set == "abc-val":
+        eval_clouds = [(mid, data.load_cloud(mid)) for mid in data.VAL_IDS]
+        stem, protocol = "results", PROTOCOL
+    else:
+        import synth
+        eval_clouds = [(f"synth{i}", c) for i, c in enumerate(synth.load_split("test"))]
+        stem, protocol = "results_synth-test", "synth-test10-whole16k-knntiles-v1"
+    res = {"protocol": protocol, "val_ids": [m for m, _ in eval_clouds], "data": data.DATA_RECIPE, "P": a.P,
            "sv_threshold": thr, "sv_threshold_train_balacc": ba_tr, "models": {}}
     per = {}
     sessions = {}
@@ -157,13 +166,13 @@ def main(argv=None):
             p = os.path.join(a.models_dir, f"{arch}-{task}.onnx")
             if os.path.exists(p):
                 sessions[f"{arch}-{task}"] = ort.InferenceSession(p, so, providers=["CPUExecutionProvider"])
-    for mid in data.VAL_IDS:
-        c = data.load_cloud(mid)
+    for mid, c in eval_clouds:
         pts, gt_n, gt_s = c["points"], c["normals"], c["sharp"].astype(bool)
         n_pca, sv = pca_cloud(pts)
         per.setdefault("pca-normals", {})[mid] = normal_metrics(n_pca, gt_n, gt_s)
         per.setdefault("sv-sharp", {})[mid] = sharp_metrics(sv > thr, gt_s)
         tiles = covering_tiles(pts, a.P, seed=0)
+        res.setdefault("tiles", {})[mid] = len(tiles)
         for name, sess in sessions.items():
             task = name.split("-")[1]
             t1 = time.time()
@@ -175,15 +184,14 @@ def main(argv=None):
             f"{k}: {v[mid].get('ang_loss', v[mid].get('balanced_accuracy')):.4f}" for k, v in per.items()), flush=True)
     for name, d in per.items():
         res["models"][name] = {"per_model": d, "mean": mean_dict(list(d.values()))}
-    res["n_tiles"] = None
     res["wall_s"] = time.time() - t0
     os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "results.json"), "w") as fh:
+    with open(os.path.join(a.out, f"{stem}.json"), "w") as fh:
         json.dump(res, fh, indent=1, sort_keys=True)
-    with open(os.path.join(a.out, "results.md"), "w") as fh:
+    with open(os.path.join(a.out, f"{stem}.md"), "w") as fh:
         fh.write(markdown(res))
     print(markdown(res))
-    if a.embed:
+    if a.embed and a.set == "abc-val":
         from export import metrics_for, set_metadata
         import onnx
         for name in sessions:
