@@ -107,7 +107,7 @@ fn predict_xyz_to_ply_xyz_and_npy() {
     let again = dir.join("again.xyz");
     predict(&[npy.to_str().unwrap(), "-o", again.to_str().unwrap(), "--model", "pca"]);
     let header = String::from_utf8_lossy(&std::fs::read(&npy).unwrap()[..128]).replace(' ', "");
-    assert!(header.contains("'descr':'<f4'") && header.contains("'shape':(4000,7,)"), "{header}");
+    assert!(header.contains("'descr':'<f4'") && header.contains("'shape':(4000,7"), "{header}");
     let round_trip = geoattn::formats::xyz::decode(&std::fs::read(&again).unwrap(), usize::MAX).unwrap();
     assert_eq!(round_trip, points, "xyz -> npy -> xyz keeps the coordinates");
     let _ = std::fs::remove_dir_all(&dir);

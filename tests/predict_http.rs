@@ -149,6 +149,13 @@ fn every_body_format_and_the_ply_answer() {
     // The answer parses back with the server's own reader.
     assert_eq!(geoattn::formats::ply::decode(&r.body, usize::MAX).unwrap(), pts);
 
+    // .npy body (float32 [M, 7] as this server writes it; the first three columns are x y z).
+    let normals = vec![[0.0f32, 0.0, 1.0]; m];
+    let npy = geoattn::formats::npy::encode(&geoattn::formats::Annotated { points: &pts, normals: Some(&normals), sharp: None, sharp_probability: None });
+    let r = server.post("/v1/predict?model=pca", "application/x-npy", &npy);
+    assert_eq!(r.status, 200, "{}", r.text());
+    check_shapes(&r.json(), m);
+
     // xyz text body.
     let xyz: String = pts.iter().map(|p| format!("{} {} {}\n", p[0], p[1], p[2])).collect();
     let r = server.post("/v1/predict?model=pca", "text/plain", xyz.as_bytes());
