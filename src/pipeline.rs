@@ -239,6 +239,12 @@ impl Pipeline {
     }
 
     pub async fn predict(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
+        use tracing::Instrument as _;
+        let span = tracing::info_span!("predict", model = %request.model, points = tracing::field::Empty);
+        self.predict_in_span(request, progress).instrument(span).await
+    }
+
+    async fn predict_in_span(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
         let started = Instant::now();
         let PredictRequest { input, model: name, outputs, orient } = request;
         let model = self.resolve(&name, outputs)?;
@@ -255,6 +261,7 @@ impl Pipeline {
             }
         };
         self.metrics.stage_seconds.with_label_values(&["decode"]).observe(decode.as_secs_f64());
+        tracing::Span::current().record("points", points.len());
         let points = Arc::new(points);
         let mut prediction = match model {
             Resolved::Pca => self.run_pca(points.clone(), outputs, orient).await?,
@@ -267,6 +274,8 @@ impl Pipeline {
         self.metrics.points.with_label_values(&[&name]).inc_by(prediction.points.len() as u64);
         self.metrics.patches.with_label_values(&[&name]).inc_by(prediction.patches as u64);
         self.metrics.request_seconds.with_label_values(&[&name]).observe(started.elapsed().as_secs_f64());
+        let t = &prediction.timings;
+        tracing::debug!(patches = prediction.patches, tiling_ms = t.tiling, queue_ms = t.queue, inference_ms = t.inference, merge_ms = t.merge, total_ms = t.total, "predicted");
         Ok(prediction)
     }
 

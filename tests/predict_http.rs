@@ -236,3 +236,27 @@ fn cube_with_learned_models() {
         }
     }
 }
+
+#[test]
+fn real_ply_file_against_ground_truth() {
+    let server = Server::start(&[]);
+    let ply = read_fixture("fandisk-4k.ply");
+    let truth: Vec<[f32; 3]> = String::from_utf8(read_fixture("fandisk-4k.normals"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: Vec<f32> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+            normalize([v[0], v[1], v[2]])
+        })
+        .collect();
+    let r = server.post("/v1/predict?model=pca&orient=consistent", "application/x-ply", &ply);
+    assert_eq!(r.status, 200, "{}", r.text());
+    let v = r.json();
+    check_shapes(&v, 4000);
+    let mut angles: Vec<f32> = normals_of(&v).iter().zip(&truth).map(|(n, t)| angle_deg(*n, *t)).collect();
+    angles.sort_by(f32::total_cmp);
+    // PCA with k=16 is accurate on fandisk's faces and smooths its edges: median ~3°, mean ~9° measured.
+    assert!(angles[2000] < 5.0, "median {}°", angles[2000]);
+    let sharp = v["sharp"].as_array().unwrap().iter().filter(|s| s.as_bool().unwrap()).count();
+    assert!((100..2000).contains(&sharp), "{sharp} of 4000 points called sharp on fandisk");
+}
