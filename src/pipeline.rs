@@ -196,9 +196,9 @@ async fn blocking<T: Send + 'static>(what: &'static str, f: impl FnOnce() -> T +
     })
 }
 
-enum Resolved {
+enum Resolved<'a> {
     Pca,
-    Learned(LearnedModel),
+    Learned(&'a LearnedModel),
 }
 
 impl Pipeline {
@@ -219,7 +219,7 @@ impl Pipeline {
         self.engine.learned.keys().cloned().chain([PCA_MODEL.to_string()]).collect()
     }
 
-    fn resolve(&self, name: &str, outputs: Outputs) -> Result<Resolved> {
+    fn resolve(&self, name: &str, outputs: Outputs) -> Result<Resolved<'_>> {
         if name == PCA_MODEL {
             return Ok(Resolved::Pca);
         }
@@ -235,7 +235,7 @@ impl Pipeline {
                 });
             }
         }
-        Ok(Resolved::Learned(model.clone()))
+        Ok(Resolved::Learned(model))
     }
 
     pub async fn predict(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
@@ -265,7 +265,7 @@ impl Pipeline {
         let points = Arc::new(points);
         let mut prediction = match model {
             Resolved::Pca => self.run_pca(points.clone(), outputs, orient).await?,
-            Resolved::Learned(m) => self.run_learned(&m, points.clone(), outputs, orient, progress).await?,
+            Resolved::Learned(m) => self.run_learned(m, points.clone(), outputs, orient, progress).await?,
         };
         prediction.points = Arc::try_unwrap(points).unwrap_or_else(|shared| shared.to_vec());
         prediction.model = name.clone();
@@ -331,7 +331,7 @@ impl Pipeline {
 
         // One tiling per distinct patch size (normals and sharp networks may differ).
         let sizes: Vec<usize> = {
-            let mut s: Vec<usize> = heads.iter().map(|h| h.model.card.patch_points).collect();
+            let mut s: Vec<usize> = heads.iter().map(|h| h.card.patch_points).collect();
             s.sort_unstable();
             s.dedup();
             s
@@ -348,7 +348,7 @@ impl Pipeline {
         let t_tiling = t.elapsed();
         self.observe_stage("tiling", t_tiling);
 
-        let total: usize = heads.iter().map(|h| tilings[&h.model.card.patch_points].patches.len()).sum();
+        let total: usize = heads.iter().map(|h| tilings[&h.card.patch_points].patches.len()).sum();
         let done = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let tick = |n: usize| {
             let d = done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n;
@@ -356,7 +356,7 @@ impl Pipeline {
                 p(d, total);
             }
         };
-        let runs = heads.iter().map(|h| run_head(h, points.clone(), tilings[&h.model.card.patch_points].clone(), &tick));
+        let runs = heads.iter().map(|h| run_head(h, points.clone(), tilings[&h.card.patch_points].clone(), &tick));
         let results = futures_join_all(runs).await;
         let mut normals_votes = None;
         let mut sharp_votes = None;
@@ -365,9 +365,9 @@ impl Pipeline {
             let run = result?;
             queue += run.wall.saturating_sub(run.inference);
             inference += run.inference;
-            match head.model.card.task {
-                Task::Normals => normals_votes = Some((run.values, tilings[&head.model.card.patch_points].clone())),
-                Task::Sharp => sharp_votes = Some((run.values, tilings[&head.model.card.patch_points].clone())),
+            match head.card.task {
+                Task::Normals => normals_votes = Some((run.values, tilings[&head.card.patch_points].clone())),
+                Task::Sharp => sharp_votes = Some((run.values, tilings[&head.card.patch_points].clone())),
             }
         }
         let patches = tilings.values().map(|t| t.patches.len()).max().unwrap_or(0);
@@ -461,4 +461,149 @@ async fn futures_join_all<F: std::future::Future>(futures: impl IntoIterator<Ite
     })
     .await;
     out.into_iter().map(|v| v.expect("every future completed")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use super::*;
+    use crate::engine::{BatchConfig, Batcher, ModelCard, PatchModel, Provider};
+    use crate::geometry::dot;
+
+    /// Stand-in network: classical PCA inside each patch (normals), or its surface variation as a logit.
+    struct PatchPca {
+        n: usize,
+        task: Task,
+    }
+
+    impl PatchModel for PatchPca {
+        fn patch_points(&self) -> usize {
+            self.n
+        }
+        fn values_per_point(&self) -> usize {
+            if self.task == Task::Normals { 3 } else { 1 }
+        }
+        fn run(&self, points: Vec<f32>, _b: usize, n: usize) -> std::result::Result<Vec<f32>, String> {
+            let mut out = Vec::new();
+            for patch in points.chunks_exact(n * 3) {
+                let pts: Vec<Point> = patch.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+                let res = pca(&pts, &KnnIndex::new(&pts), 16);
+                match self.task {
+                    Task::Normals => out.extend(res.normals.iter().flatten()),
+                    Task::Sharp => out.extend(res.surface_variation.iter().map(|s| (s - 0.05) * 200.0)),
+                }
+            }
+            Ok(out)
+        }
+    }
+
+    fn head(task: Task, n: usize) -> Head {
+        let card = ModelCard {
+            arch: "fake".into(),
+            task,
+            patch_points: n,
+            k: 16,
+            version: "test".into(),
+            data: "none".into(),
+            metrics: serde_json::Value::Null,
+            file: "memory".into(),
+        };
+        let config = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
+        let batcher = Batcher::spawn(format!("fake-{}", task.as_str()), Arc::new(PatchPca { n, task }), config, Metrics::new());
+        Head { card, provider: Provider::Cpu, batcher }
+    }
+
+    fn pipeline(normals: Option<usize>, sharp: Option<usize>) -> Pipeline {
+        let model = LearnedModel { normals: normals.map(|n| head(Task::Normals, n)), sharp: sharp.map(|n| head(Task::Sharp, n)) };
+        let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
+        let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching);
+        Pipeline::new(Arc::new(engine), PipelineConfig { max_points: 1_000_000, pca: PcaParams::default() }, Metrics::new())
+    }
+
+    fn sphere(m: usize) -> Vec<Point> {
+        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+        (0..m)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f32 + 0.5) / m as f32;
+                let r = (1.0 - y * y).sqrt();
+                let t = golden * i as f32;
+                [r * t.cos(), y, r * t.sin()]
+            })
+            .collect()
+    }
+
+    fn request(points: Vec<Point>, outputs: Outputs, orient: Orient) -> PredictRequest {
+        PredictRequest { input: Input::Points { points, decode: Duration::ZERO }, model: "fake".into(), outputs, orient }
+    }
+
+    #[tokio::test]
+    async fn tiles_merges_and_orients_a_sphere() {
+        let p = pipeline(Some(256), Some(128));
+        let pts = sphere(3000);
+        let calls = Arc::new(AtomicUsize::new(0));
+        let last = Arc::new(AtomicUsize::new(0));
+        let progress: Progress = {
+            let (calls, last) = (calls.clone(), last.clone());
+            Arc::new(move |done, total| {
+                calls.fetch_add(1, Ordering::Relaxed);
+                if done == total {
+                    last.store(total, Ordering::Relaxed);
+                }
+            })
+        };
+        let out = p.predict(request(pts.clone(), Outputs::default(), Orient::Consistent), Some(progress)).await.unwrap();
+        assert_eq!(out.points, pts);
+        assert!(out.patches >= 3000 / 128, "{} patches", out.patches);
+        let normals = out.normals.unwrap();
+        assert_eq!(normals.len(), 3000);
+        for (q, n) in pts.iter().zip(&normals) {
+            assert!(dot(*q, *n) > 0.99, "merged, oriented outward normal at {q:?}: {n:?}");
+        }
+        let prob = out.sharp_probability.unwrap();
+        assert!(prob.iter().all(|&s| s < 0.5), "a sphere has no sharp points");
+        assert_eq!(out.sharp.unwrap().iter().filter(|&&s| s).count(), 0);
+        assert!(calls.load(Ordering::Relaxed) > 0);
+        assert!(last.load(Ordering::Relaxed) > 0, "progress reached its total");
+    }
+
+    #[tokio::test]
+    async fn small_clouds_are_padded_and_answered_per_point() {
+        let p = pipeline(Some(256), None);
+        let pts = sphere(100);
+        let out = p.predict(request(pts.clone(), Outputs { normals: true, sharp: false }, Orient::Viewpoint([0.0; 3])), None).await.unwrap();
+        assert_eq!(out.patches, 1);
+        let normals = out.normals.unwrap();
+        assert_eq!(normals.len(), 100);
+        assert!(out.sharp.is_none() && out.sharp_probability.is_none());
+        for (q, n) in pts.iter().zip(&normals) {
+            assert!(dot(*q, *n) < -0.95, "towards the centre viewpoint: {q:?} {n:?}");
+        }
+    }
+
+    #[tokio::test]
+    async fn refuses_what_it_cannot_do() {
+        let p = pipeline(Some(256), None);
+        let err = p.predict(request(sphere(10), Outputs::default(), Orient::None), None).await.unwrap_err();
+        assert!(matches!(err, Error::OutputUnavailable { output: "sharp", .. }), "{err}");
+        let mut r = request(sphere(10), Outputs::default(), Orient::None);
+        r.model = "nope".into();
+        let err = p.predict(r, None).await.unwrap_err();
+        assert_eq!(err.to_string(), "unknown model `nope`; available: fake, pca");
+        let err = p.predict(request(Vec::new(), Outputs { normals: true, sharp: false }, Orient::None), None).await.unwrap_err();
+        assert!(matches!(err, Error::EmptyCloud));
+    }
+
+    #[test]
+    fn option_parsing() {
+        assert_eq!(Orient::parse("viewpoint:1,2,3").unwrap(), Orient::Viewpoint([1.0, 2.0, 3.0]));
+        assert!(Orient::parse("viewpoint:1,2").is_err());
+        assert!(Orient::parse("outward").is_err());
+        assert_eq!(serde_json::from_str::<Orient>(r#"{"viewpoint": [0, 0, 5]}"#).unwrap(), Orient::Viewpoint([0.0, 0.0, 5.0]));
+        assert_eq!(serde_json::from_str::<Orient>(r#""consistent""#).unwrap(), Orient::Consistent);
+        assert!(serde_json::from_str::<Orient>(r#""sideways""#).is_err());
+        assert_eq!(Outputs::parse(["sharp"]).unwrap(), Outputs { normals: false, sharp: true });
+        assert!(matches!(Outputs::parse(["colour"]), Err(Error::UnknownOutput(_))));
+    }
 }

@@ -329,10 +329,10 @@ async fn models(State(state): State<AppState>) -> Result<Json<ModelsResponse>, A
             ModelInfo {
                 name: name.clone(),
                 kind: "onnx".into(),
-                outputs: heads.iter().map(|h| h.model.card.task.as_str().to_string()).collect(),
-                patch_points: heads.iter().map(|h| h.model.card.patch_points).max(),
-                k: heads.iter().map(|h| h.model.card.k).max().unwrap_or(0),
-                networks: heads.iter().map(|h| NetworkInfo { provider: h.model.provider, card: h.model.card.clone() }).collect(),
+                outputs: heads.iter().map(|h| h.card.task.as_str().to_string()).collect(),
+                patch_points: heads.iter().map(|h| h.card.patch_points).max(),
+                k: heads.iter().map(|h| h.card.k).max().unwrap_or(0),
+                networks: heads.iter().map(|h| NetworkInfo { provider: h.provider, card: h.card.clone() }).collect(),
             }
         })
         .collect();

@@ -8,9 +8,34 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot};
 
+use super::Task;
 use super::model::OnnxModel;
 use crate::error::Error;
 use crate::metrics::Metrics;
+
+/// What a batcher runs: a network over `[b, n, 3]` patches answering `values_per_point` floats per point.
+pub trait PatchModel: Send + Sync + 'static {
+    fn patch_points(&self) -> usize;
+    fn values_per_point(&self) -> usize;
+    fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String>;
+}
+
+impl PatchModel for OnnxModel {
+    fn patch_points(&self) -> usize {
+        self.card.patch_points
+    }
+
+    fn values_per_point(&self) -> usize {
+        match self.card.task {
+            Task::Normals => 3,
+            Task::Sharp => 1,
+        }
+    }
+
+    fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
+        OnnxModel::run(self, points, b, n)
+    }
+}
 
 #[derive(Debug, Clone, Copy)]
 pub struct BatchConfig {
@@ -47,7 +72,7 @@ pub struct Batcher {
 
 impl Batcher {
     /// Start the batching task for `model` on the current tokio runtime.
-    pub fn spawn(name: String, model: Arc<OnnxModel>, config: BatchConfig, metrics: Metrics) -> Self {
+    pub fn spawn(name: String, model: Arc<dyn PatchModel>, config: BatchConfig, metrics: Metrics) -> Self {
         let (tx, rx) = mpsc::channel(config.queue_capacity.max(1));
         let name: Arc<str> = name.into();
         let depth = metrics.queue_depth.with_label_values(&[&name]);
@@ -92,12 +117,9 @@ impl Batcher {
     }
 }
 
-async fn run(name: Arc<str>, model: Arc<OnnxModel>, config: BatchConfig, mut rx: mpsc::Receiver<Job>, metrics: Metrics) {
-    let n = model.card.patch_points;
-    let per_patch = match model.card.task {
-        super::Task::Normals => n * 3,
-        super::Task::Sharp => n,
-    };
+async fn run(name: Arc<str>, model: Arc<dyn PatchModel>, config: BatchConfig, mut rx: mpsc::Receiver<Job>, metrics: Metrics) {
+    let n = model.patch_points();
+    let per_patch = n * model.values_per_point();
     let mut batch_id = 0u64;
     let depth = metrics.queue_depth.with_label_values(&[&name]);
     while let Some(first) = rx.recv().await {
@@ -147,7 +169,7 @@ async fn run(name: Arc<str>, model: Arc<OnnxModel>, config: BatchConfig, mut rx:
         let elapsed = started.elapsed();
         metrics.inference_seconds.with_label_values(&[&name]).observe(elapsed.as_secs_f64());
         match result {
-            Ok(Ok(values)) => {
+            Ok(Ok(values)) if values.len() == b * per_patch => {
                 for (job, chunk) in jobs.into_iter().zip(values.chunks_exact(per_patch)) {
                     let _ = job.reply.send(Ok(PatchResult {
                         values: chunk.to_vec(),
@@ -155,6 +177,13 @@ async fn run(name: Arc<str>, model: Arc<OnnxModel>, config: BatchConfig, mut rx:
                         inference: elapsed,
                         batch_id,
                     }));
+                }
+            }
+            Ok(Ok(values)) => {
+                let message = format!("{} values for {b} patches of {per_patch}", values.len());
+                tracing::error!(model = %name, %message, "batch answered the wrong size");
+                for job in jobs {
+                    let _ = job.reply.send(Err(Error::Inference(message.clone())));
                 }
             }
             Ok(Err(message)) => {
@@ -172,4 +201,123 @@ async fn run(name: Arc<str>, model: Arc<OnnxModel>, config: BatchConfig, mut rx:
         }
     }
     tracing::debug!(model = %name, "batcher stopped");
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Mutex;
+
+    use super::*;
+
+    /// Answers each point's x coordinate, after `delay`; records batch sizes; panics on a NaN input.
+    struct Fake {
+        n: usize,
+        delay: Duration,
+        batches: Mutex<Vec<usize>>,
+        seen: Mutex<Vec<f32>>,
+    }
+
+    impl PatchModel for Fake {
+        fn patch_points(&self) -> usize {
+            self.n
+        }
+        fn values_per_point(&self) -> usize {
+            1
+        }
+        fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
+            assert!(!points[0].is_nan(), "the fake model panics on NaN");
+            std::thread::sleep(self.delay);
+            self.batches.lock().unwrap().push(b);
+            self.seen.lock().unwrap().extend(points.chunks(n * 3).map(|p| p[0]));
+            Ok(points.chunks_exact(3).map(|p| p[0]).collect())
+        }
+    }
+
+    fn fake(delay_ms: u64) -> Arc<Fake> {
+        Arc::new(Fake { n: 4, delay: Duration::from_millis(delay_ms), batches: Mutex::default(), seen: Mutex::default() })
+    }
+
+    fn patch(id: f32) -> Vec<f32> {
+        vec![id; 4 * 3]
+    }
+
+    fn config(max_batch: usize, delay_ms: u64, queue_capacity: usize) -> BatchConfig {
+        BatchConfig { max_batch, max_delay: Duration::from_millis(delay_ms), queue_capacity }
+    }
+
+    async fn values(rx: oneshot::Receiver<Result<PatchResult, Error>>) -> Result<Vec<f32>, Error> {
+        rx.await.expect("answered").map(|r| r.values)
+    }
+
+    #[tokio::test]
+    async fn answers_reach_their_patch_and_batches_respect_the_maximum() {
+        let model = fake(20);
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(4, 0, 64), Metrics::new());
+        let rxs = batcher.submit((0..10).map(|i| patch(i as f32))).await.unwrap();
+        for (i, rx) in rxs.into_iter().enumerate() {
+            assert_eq!(values(rx).await.unwrap(), vec![i as f32; 4]);
+        }
+        let batches = model.batches.lock().unwrap().clone();
+        assert_eq!(batches.iter().sum::<usize>(), 10);
+        assert!(batches.iter().all(|&b| b <= 4), "{batches:?}");
+        assert!(batches.len() < 10, "queued patches were batched: {batches:?}");
+    }
+
+    #[tokio::test]
+    async fn waits_up_to_the_delay_for_a_batch_to_fill() {
+        let model = fake(0);
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(8, 300, 64), Metrics::new());
+        let mut rxs = Vec::new();
+        for i in 0..3 {
+            rxs.extend(batcher.submit([patch(i as f32)]).await.unwrap());
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        for rx in rxs {
+            values(rx).await.unwrap();
+        }
+        assert_eq!(*model.batches.lock().unwrap(), vec![3], "three patches 20 ms apart share one batch");
+    }
+
+    #[tokio::test]
+    async fn patches_of_gone_requests_are_not_run() {
+        let model = fake(150);
+        let metrics = Metrics::new();
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), metrics.clone());
+        let a = batcher.submit([patch(1.0)]).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(30)).await; // patch 1 is running
+        drop(batcher.submit([patch(2.0), patch(3.0), patch(4.0)]).await.unwrap()); // the client goes away
+        let c = batcher.submit([patch(5.0)]).await.unwrap();
+        for rx in a.into_iter().chain(c) {
+            values(rx).await.unwrap();
+        }
+        assert_eq!(*model.seen.lock().unwrap(), vec![1.0, 5.0]);
+        assert_eq!(metrics.patches_dropped.with_label_values(&["t"]).get(), 3);
+    }
+
+    #[tokio::test]
+    async fn a_full_queue_refuses_new_requests() {
+        let model = fake(200);
+        let batcher = Batcher::spawn("t".into(), model, config(1, 0, 2), Metrics::new());
+        let running = batcher.submit([patch(1.0)]).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        let queued = batcher.submit([patch(2.0), patch(3.0)]).await.unwrap();
+        assert_eq!(batcher.depth(), 2);
+        match batcher.submit([patch(4.0)]).await {
+            Err(Error::Overloaded { queue }) => assert_eq!(queue, "t"),
+            other => panic!("expected overload, got {:?}", other.map(|v| v.len())),
+        }
+        for rx in running.into_iter().chain(queued) {
+            values(rx).await.unwrap();
+        }
+    }
+
+    #[tokio::test]
+    async fn a_panicking_model_fails_its_batch_only() {
+        let model = fake(0);
+        let batcher = Batcher::spawn("t".into(), model, config(1, 0, 8), Metrics::new());
+        let bad = batcher.submit([vec![f32::NAN; 12]]).await.unwrap();
+        assert!(matches!(values(bad.into_iter().next().unwrap()).await, Err(Error::Internal(_))));
+        let good = batcher.submit([patch(7.0)]).await.unwrap();
+        assert_eq!(values(good.into_iter().next().unwrap()).await.unwrap(), vec![7.0; 4]);
+    }
 }

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use serde::Serialize;
 
-pub use batcher::{BatchConfig, Batcher, PatchResult};
+pub use batcher::{BatchConfig, Batcher, PatchModel, PatchResult};
 pub use model::{ModelCard, OnnxModel};
 
 use crate::metrics::Metrics;
@@ -81,10 +81,11 @@ pub struct EngineConfig {
     pub queue_capacity: usize,
 }
 
-/// One of a learned model's two networks, with its queue.
+/// One of a learned model's two networks: what its file says about it, where it runs, and its queue.
 #[derive(Clone)]
 pub struct Head {
-    pub model: Arc<OnnxModel>,
+    pub card: ModelCard,
+    pub provider: Provider,
     pub batcher: Batcher,
 }
 
@@ -167,6 +168,11 @@ impl Engine {
         Self { learned: BTreeMap::new(), provider, batching: BatchConfig { max_batch, max_delay, queue_capacity: 0 }, skipped: Vec::new(), _env: None }
     }
 
+    /// Serve `learned` models built elsewhere (e.g. with stand-in networks in tests).
+    pub fn from_heads(learned: BTreeMap<String, LearnedModel>, provider: Provider, batching: BatchConfig) -> Self {
+        Self { learned, provider, batching, skipped: Vec::new(), _env: None }
+    }
+
     /// Start a batcher per loaded model; must run inside a tokio runtime.
     pub fn start(loaded: LoadedModels, config: &EngineConfig, metrics: &Metrics) -> Self {
         let provider = if loaded.models.iter().any(|m| m.provider == Provider::Cuda) { Provider::Cuda } else { Provider::Cpu };
@@ -185,16 +191,16 @@ impl Engine {
                 Task::Sharp => &mut entry.sharp,
             };
             if let Some(existing) = slot {
-                let msg = format!("{}: a {} {} model is already served from {}", m.card.file, m.card.arch, m.card.task.as_str(), existing.model.card.file);
+                let msg = format!("{}: a {} {} model is already served from {}", m.card.file, m.card.arch, m.card.task.as_str(), existing.card.file);
                 tracing::warn!("{msg}");
                 skipped.push(msg);
                 continue;
             }
             let queue = format!("{}-{}", m.card.arch, m.card.task.as_str());
             metrics.provider.with_label_values(&[&queue, m.provider.as_str()]).set(1);
-            let model = Arc::new(m);
-            let batcher = Batcher::spawn(queue, model.clone(), batching, metrics.clone());
-            *slot = Some(Head { model, batcher });
+            let (card, provider) = (m.card.clone(), m.provider);
+            let batcher = Batcher::spawn(queue, Arc::new(m), batching, metrics.clone());
+            *slot = Some(Head { card, provider, batcher });
         }
         tracing::info!(provider = provider.as_str(), max_batch = batching.max_batch, max_delay_ms = batching.max_delay.as_secs_f64() * 1e3, queue_capacity = batching.queue_capacity, "engine started");
         Self { learned, provider, batching, skipped, _env: Some(loaded.env) }
