@@ -8,10 +8,14 @@ use clap::{Args, Parser, Subcommand};
 
 use crate::engine::EngineConfig;
 use crate::geometry::pca::PcaParams;
-use crate::pipeline::{PipelineConfig, DEFAULT_MODEL};
+use crate::pipeline::{DEFAULT_MODEL, PipelineConfig};
 
 #[derive(Debug, Parser)]
-#[command(name = "geoattn", version, about = "Unit normals and sharp-feature labels for every point of a 3D point cloud")]
+#[command(
+    name = "geoattn",
+    version,
+    about = "Unit normals and sharp-feature labels for every point of a 3D point cloud"
+)]
 pub struct Cli {
     /// Log as JSON lines instead of human-readable text (filter with RUST_LOG).
     #[arg(long, global = true, env = "GEOATTN_LOG_JSON")]
@@ -60,7 +64,8 @@ pub struct EngineArgs {
 
 impl EngineArgs {
     pub fn engine_config(&self) -> EngineConfig {
-        let threads = if self.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { self.threads };
+        let threads =
+            if self.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { self.threads };
         EngineConfig {
             models_dir: self.models_dir.clone(),
             threads,
@@ -71,7 +76,10 @@ impl EngineArgs {
     }
 
     pub fn pipeline_config(&self) -> PipelineConfig {
-        PipelineConfig { max_points: self.max_points, pca: PcaParams { k: self.pca_k.max(3), sharp_threshold: self.pca_sharp_threshold } }
+        PipelineConfig {
+            max_points: self.max_points,
+            pca: PcaParams { k: self.pca_k.max(3), sharp_threshold: self.pca_sharp_threshold },
+        }
     }
 }
 

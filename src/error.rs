@@ -19,7 +19,9 @@ pub enum Error {
     TooManyPoints { count: usize, max: usize },
     #[error("the request body is larger than the limit of {max} bytes")]
     BodyTooLarge { max: usize },
-    #[error("unsupported content type `{0}`; use application/json, application/x-ply, application/octet-stream (little-endian f32 x,y,z triples), application/x-npy or text/plain (xyz)")]
+    #[error(
+        "unsupported content type `{0}`; use application/json, application/x-ply, application/octet-stream (little-endian f32 x,y,z triples), application/x-npy or text/plain (xyz)"
+    )]
     UnsupportedMediaType(String),
     #[error("invalid parameter `{name}`: {message}")]
     InvalidParameter { name: &'static str, message: String },

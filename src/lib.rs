@@ -10,8 +10,8 @@ pub mod formats;
 pub mod geometry;
 
 pub use error::{Error, Result};
+pub mod api;
+pub mod config;
 pub mod engine;
 pub mod metrics;
 pub mod pipeline;
-pub mod api;
-pub mod config;

@@ -85,9 +85,14 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     let metrics = Metrics::new();
     let state = AppState::new(
         metrics.clone(),
-        HttpConfig { max_body_bytes: args.max_body_bytes, request_timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)) },
+        HttpConfig {
+            max_body_bytes: args.max_body_bytes,
+            request_timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)),
+        },
     );
-    let listener = tokio::net::TcpListener::bind(args.http_addr).await.map_err(|e| format!("cannot listen on {}: {e}", args.http_addr))?;
+    let listener = tokio::net::TcpListener::bind(args.http_addr)
+        .await
+        .map_err(|e| format!("cannot listen on {}: {e}", args.http_addr))?;
     let addr = listener.local_addr().map_err(|e| e.to_string())?;
     // Machine-readable line for scripts and tests that bind port 0.
     println!("geoattn listening on http://{addr}");
@@ -95,7 +100,9 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     tracing::info!(%addr, "HTTP listening");
     tracing::info!(grpc_addr = %args.grpc_addr, "gRPC is not enabled in this build; the address is kept for when it is");
 
-    let server = tokio::spawn(axum::serve(listener, http::router(state.clone())).with_graceful_shutdown(shutdown_signal()).into_future());
+    let server = tokio::spawn(
+        axum::serve(listener, http::router(state.clone())).with_graceful_shutdown(shutdown_signal()).into_future(),
+    );
 
     // Load while already answering /health (and 503 on /ready).
     let engine = start_engine(&args.engine, &metrics, true).await?;
@@ -123,7 +130,8 @@ async fn shutdown_signal() {
 }
 
 fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
-    let format = Format::from_extension(path).ok_or_else(|| format!("{}: unknown input extension (use .ply, .xyz or .npy)", path.display()))?;
+    let format = Format::from_extension(path)
+        .ok_or_else(|| format!("{}: unknown input extension (use .ply, .xyz or .npy)", path.display()))?;
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((format, bytes))
 }
@@ -137,7 +145,10 @@ fn progress_bar() -> Progress {
         }
         let bar = bar.get_or_init(|| {
             let b = ProgressBar::new(total as u64);
-            b.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} patches ({per_sec}, eta {eta})").expect("valid template"));
+            b.set_style(
+                ProgressStyle::with_template("{bar:40} {pos}/{len} patches ({per_sec}, eta {eta})")
+                    .expect("valid template"),
+            );
             b
         });
         bar.set_position(done as u64);
@@ -157,7 +168,8 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
     let metrics = Metrics::new();
     let engine = start_engine(&args.engine, &metrics, args.model != PCA_MODEL).await?;
     let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
-    let request = PredictRequest { input: Input::Encoded { format, bytes }, model: args.model.clone(), outputs, orient };
+    let request =
+        PredictRequest { input: Input::Encoded { format, bytes }, model: args.model.clone(), outputs, orient };
     let prediction = pipeline.predict(request, Some(progress_bar())).await.map_err(|e| e.to_string())?;
     let cloud = prediction.annotated();
     let encoded = match out_format {
@@ -231,7 +243,8 @@ async fn bench(args: BenchArgs) -> Result<(), String> {
         let tiling = tile(&points, &index, TilingParams::new(p));
         let t_tile = t.elapsed();
         // Merge cost with stand-in votes (every patch says +z).
-        let votes: Vec<Vec<Point>> = tiling.patches.iter().map(|patch| vec![[0.0, 0.0, 1.0]; patch.indices.len()]).collect();
+        let votes: Vec<Vec<Point>> =
+            tiling.patches.iter().map(|patch| vec![[0.0, 0.0, 1.0]; patch.indices.len()]).collect();
         let t = Instant::now();
         let weights = patch_weights(&points, &tiling);
         let _ = merge_normals(points.len(), &tiling, &weights, &votes);
@@ -246,7 +259,10 @@ async fn bench(args: BenchArgs) -> Result<(), String> {
             t_merge.as_secs_f64() * 1e3
         );
     }
-    println!("{:<7} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}", "model", "patches", "tiling_ms", "queue_ms", "infer_ms", "merge_ms", "total_ms", "tiling_%", "points/s");
+    println!(
+        "{:<7} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+        "model", "patches", "tiling_ms", "queue_ms", "infer_ms", "merge_ms", "total_ms", "tiling_%", "points/s"
+    );
     for model in models {
         let mut runs = Vec::new();
         for i in 0..args.repeat.max(2) {

@@ -27,7 +27,8 @@ pub struct Metrics {
     pub provider: IntGaugeVec,
 }
 
-const LATENCY_BUCKETS: &[f64] = &[0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0];
+const LATENCY_BUCKETS: &[f64] =
+    &[0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0];
 
 impl Metrics {
     pub fn new() -> Self {
@@ -51,15 +52,39 @@ impl Metrics {
         Self {
             requests: counter("requests_total", "Prediction requests by protocol and model", &["protocol", "model"]),
             errors: counter("errors_total", "Failed requests by error kind", &["kind"]),
-            request_seconds: histogram("request_duration_seconds", "End-to-end prediction latency", &["model"], lat.clone()),
-            stage_seconds: histogram("stage_duration_seconds", "Pipeline stage latency per request", &["stage"], lat.clone()),
-            queue_seconds: histogram("queue_duration_seconds", "Time a patch waits in its model queue", &["queue"], lat.clone()),
+            request_seconds: histogram(
+                "request_duration_seconds",
+                "End-to-end prediction latency",
+                &["model"],
+                lat.clone(),
+            ),
+            stage_seconds: histogram(
+                "stage_duration_seconds",
+                "Pipeline stage latency per request",
+                &["stage"],
+                lat.clone(),
+            ),
+            queue_seconds: histogram(
+                "queue_duration_seconds",
+                "Time a patch waits in its model queue",
+                &["queue"],
+                lat.clone(),
+            ),
             inference_seconds: histogram("inference_duration_seconds", "Duration of one batch run", &["queue"], lat),
-            batch_size: histogram("batch_size", "Patches per batch", &["queue"], vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0]),
+            batch_size: histogram(
+                "batch_size",
+                "Patches per batch",
+                &["queue"],
+                vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0],
+            ),
             queue_depth: gauge("queue_depth", "Patches waiting in a model queue", &["queue"]),
             points: counter("points_total", "Points processed", &["model"]),
             patches: counter("patches_total", "Patches processed", &["model"]),
-            patches_dropped: counter("patches_dropped_total", "Queued patches dropped because their request went away", &["queue"]),
+            patches_dropped: counter(
+                "patches_dropped_total",
+                "Queued patches dropped because their request went away",
+                &["queue"],
+            ),
             provider: gauge("execution_provider", "Execution provider in use (1) per queue", &["queue", "provider"]),
             registry,
         }

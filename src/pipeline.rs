@@ -51,7 +51,10 @@ impl Outputs {
             }
         }
         if !out.normals && !out.sharp {
-            return Err(Error::InvalidParameter { name: "outputs", message: "ask for at least one of `normals`, `sharp`".into() });
+            return Err(Error::InvalidParameter {
+                name: "outputs",
+                message: "ask for at least one of `normals`, `sharp`".into(),
+            });
         }
         Ok(out)
     }
@@ -90,7 +93,10 @@ impl Orient {
     pub fn viewpoint(coords: &[f32]) -> Result<Self> {
         match coords {
             [x, y, z] if [x, y, z].iter().all(|c| c.is_finite()) => Ok(Orient::Viewpoint([*x, *y, *z])),
-            _ => Err(Error::InvalidParameter { name: "orient", message: "a viewpoint needs three finite coordinates".into() }),
+            _ => Err(Error::InvalidParameter {
+                name: "orient",
+                message: "a viewpoint needs three finite coordinates".into(),
+            }),
         }
     }
 }
@@ -113,7 +119,9 @@ impl<'de> Deserialize<'de> for Orient {
             Repr::Name(name) => match name.as_str() {
                 "none" => Ok(Orient::None),
                 "consistent" => Ok(Orient::Consistent),
-                other => Err(serde::de::Error::custom(format!("unknown orient `{other}`: expected none, consistent or {{\"viewpoint\": [x, y, z]}}"))),
+                other => Err(serde::de::Error::custom(format!(
+                    "unknown orient `{other}`: expected none, consistent or {{\"viewpoint\": [x, y, z]}}"
+                ))),
             },
             Repr::Viewpoint { viewpoint } => Orient::viewpoint(&viewpoint).map_err(serde::de::Error::custom),
         }
@@ -275,7 +283,15 @@ impl Pipeline {
         self.metrics.patches.with_label_values(&[&name]).inc_by(prediction.patches as u64);
         self.metrics.request_seconds.with_label_values(&[&name]).observe(started.elapsed().as_secs_f64());
         let t = &prediction.timings;
-        tracing::debug!(patches = prediction.patches, tiling_ms = t.tiling, queue_ms = t.queue, inference_ms = t.inference, merge_ms = t.merge, total_ms = t.total, "predicted");
+        tracing::debug!(
+            patches = prediction.patches,
+            tiling_ms = t.tiling,
+            queue_ms = t.queue,
+            inference_ms = t.inference,
+            merge_ms = t.merge,
+            total_ms = t.total,
+            "predicted"
+        );
         Ok(prediction)
     }
 
@@ -383,7 +399,8 @@ impl Pipeline {
             });
             let mut normals = normals_votes.map(|(values, tiling)| {
                 let weights = patch_weights(&pts, &tiling);
-                let votes: Vec<Vec<Point>> = values.iter().map(|v| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()).collect();
+                let votes: Vec<Vec<Point>> =
+                    values.iter().map(|v| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()).collect();
                 merge_normals(m, &tiling, &weights, &votes)
             });
             let t_merge = t.elapsed();
@@ -404,7 +421,14 @@ impl Pipeline {
             normals,
             sharp,
             sharp_probability: probability,
-            timings: Timings { tiling: ms(t_tiling), queue: ms(queue), inference: ms(inference), merge: ms(t_merge), orient: ms(t_orient), ..Timings::default() },
+            timings: Timings {
+                tiling: ms(t_tiling),
+                queue: ms(queue),
+                inference: ms(inference),
+                merge: ms(t_merge),
+                orient: ms(t_orient),
+                ..Timings::default()
+            },
         })
     }
 }
@@ -428,14 +452,20 @@ struct HeadRun {
     inference: Duration,
 }
 
-async fn run_head(head: &Head, points: Arc<Vec<Point>>, tiling: Arc<Tiling>, tick: &(dyn Fn(usize) + Sync)) -> Result<HeadRun> {
+async fn run_head(
+    head: &Head,
+    points: Arc<Vec<Point>>,
+    tiling: Arc<Tiling>,
+    tick: &(dyn Fn(usize) + Sync),
+) -> Result<HeadRun> {
     let started = Instant::now();
     let patches: Vec<Vec<f32>> = tiling.patches.iter().map(|p| p.gather(&points)).collect();
     let receivers = head.batcher.submit(patches).await?;
     let mut values = Vec::with_capacity(receivers.len());
     let mut batches = std::collections::HashMap::new();
     for rx in receivers {
-        let r = rx.await.map_err(|_| Error::Internal(format!("the {} batcher dropped a patch", head.batcher.name())))??;
+        let r =
+            rx.await.map_err(|_| Error::Internal(format!("the {} batcher dropped a patch", head.batcher.name())))??;
         batches.insert(r.batch_id, r.inference);
         values.push(r.values);
         tick(1);
@@ -511,15 +541,23 @@ mod tests {
             file: "memory".into(),
         };
         let config = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
-        let batcher = Batcher::spawn(format!("fake-{}", task.as_str()), Arc::new(PatchPca { n, task }), config, Metrics::new());
+        let batcher =
+            Batcher::spawn(format!("fake-{}", task.as_str()), Arc::new(PatchPca { n, task }), config, Metrics::new());
         Head { card, provider: Provider::Cpu, batcher }
     }
 
     fn pipeline(normals: Option<usize>, sharp: Option<usize>) -> Pipeline {
-        let model = LearnedModel { normals: normals.map(|n| head(Task::Normals, n)), sharp: sharp.map(|n| head(Task::Sharp, n)) };
+        let model = LearnedModel {
+            normals: normals.map(|n| head(Task::Normals, n)),
+            sharp: sharp.map(|n| head(Task::Sharp, n)),
+        };
         let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
         let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching);
-        Pipeline::new(Arc::new(engine), PipelineConfig { max_points: 1_000_000, pca: PcaParams::default() }, Metrics::new())
+        Pipeline::new(
+            Arc::new(engine),
+            PipelineConfig { max_points: 1_000_000, pca: PcaParams::default() },
+            Metrics::new(),
+        )
     }
 
     fn sphere(m: usize) -> Vec<Point> {
@@ -535,7 +573,12 @@ mod tests {
     }
 
     fn request(points: Vec<Point>, outputs: Outputs, orient: Orient) -> PredictRequest {
-        PredictRequest { input: Input::Points { points, decode: Duration::ZERO }, model: "fake".into(), outputs, orient }
+        PredictRequest {
+            input: Input::Points { points, decode: Duration::ZERO },
+            model: "fake".into(),
+            outputs,
+            orient,
+        }
     }
 
     #[tokio::test]
@@ -553,7 +596,8 @@ mod tests {
                 }
             })
         };
-        let out = p.predict(request(pts.clone(), Outputs::default(), Orient::Consistent), Some(progress)).await.unwrap();
+        let out =
+            p.predict(request(pts.clone(), Outputs::default(), Orient::Consistent), Some(progress)).await.unwrap();
         assert_eq!(out.points, pts);
         assert!(out.patches >= 3000 / 128, "{} patches", out.patches);
         let normals = out.normals.unwrap();
@@ -572,7 +616,10 @@ mod tests {
     async fn small_clouds_are_padded_and_answered_per_point() {
         let p = pipeline(Some(256), None);
         let pts = sphere(100);
-        let out = p.predict(request(pts.clone(), Outputs { normals: true, sharp: false }, Orient::Viewpoint([0.0; 3])), None).await.unwrap();
+        let out = p
+            .predict(request(pts.clone(), Outputs { normals: true, sharp: false }, Orient::Viewpoint([0.0; 3])), None)
+            .await
+            .unwrap();
         assert_eq!(out.patches, 1);
         let normals = out.normals.unwrap();
         assert_eq!(normals.len(), 100);
@@ -591,7 +638,10 @@ mod tests {
         r.model = "nope".into();
         let err = p.predict(r, None).await.unwrap_err();
         assert_eq!(err.to_string(), "unknown model `nope`; available: fake, pca");
-        let err = p.predict(request(Vec::new(), Outputs { normals: true, sharp: false }, Orient::None), None).await.unwrap_err();
+        let err = p
+            .predict(request(Vec::new(), Outputs { normals: true, sharp: false }, Orient::None), None)
+            .await
+            .unwrap_err();
         assert!(matches!(err, Error::EmptyCloud));
     }
 
@@ -600,7 +650,10 @@ mod tests {
         assert_eq!(Orient::parse("viewpoint:1,2,3").unwrap(), Orient::Viewpoint([1.0, 2.0, 3.0]));
         assert!(Orient::parse("viewpoint:1,2").is_err());
         assert!(Orient::parse("outward").is_err());
-        assert_eq!(serde_json::from_str::<Orient>(r#"{"viewpoint": [0, 0, 5]}"#).unwrap(), Orient::Viewpoint([0.0, 0.0, 5.0]));
+        assert_eq!(
+            serde_json::from_str::<Orient>(r#"{"viewpoint": [0, 0, 5]}"#).unwrap(),
+            Orient::Viewpoint([0.0, 0.0, 5.0])
+        );
         assert_eq!(serde_json::from_str::<Orient>(r#""consistent""#).unwrap(), Orient::Consistent);
         assert!(serde_json::from_str::<Orient>(r#""sideways""#).is_err());
         assert_eq!(Outputs::parse(["sharp"]).unwrap(), Outputs { normals: false, sharp: true });

@@ -18,7 +18,8 @@ fn fandisk_normals() -> Vec<[f32; 3]> {
 }
 
 fn predict(args: &[&str]) -> std::process::Output {
-    let out = Command::new(bin()).arg("predict").args(args).env("RUST_LOG", "warn").current_dir(repo()).output().unwrap();
+    let out =
+        Command::new(bin()).arg("predict").args(args).env("RUST_LOG", "warn").current_dir(repo()).output().unwrap();
     assert!(out.status.success(), "geoattn predict {args:?}: {}", String::from_utf8_lossy(&out.stderr));
     out
 }
@@ -48,7 +49,8 @@ fn sign_flips(points: &[[f32; 3]], normals: &[[f32; 3]]) -> f32 {
 }
 
 fn median_angle(normals: &[[f32; 3]], truth: &[[f32; 3]]) -> f32 {
-    let mut a: Vec<f32> = normals.iter().zip(truth).map(|(n, t)| dot(*n, *t).abs().min(1.0).acos().to_degrees()).collect();
+    let mut a: Vec<f32> =
+        normals.iter().zip(truth).map(|(n, t)| dot(*n, *t).abs().min(1.0).acos().to_degrees()).collect();
     a.sort_by(f32::total_cmp);
     a[a.len() / 2]
 }
@@ -118,10 +120,16 @@ fn predict_rejects_unknown_extensions_and_bad_files() {
     let dir = tmp_dir("cli-bad");
     let bad = dir.join("bad.ply");
     std::fs::write(&bad, b"ply\nformat ascii 1.0\nend_header\n").unwrap();
-    let out = Command::new(bin()).args(["predict", bad.to_str().unwrap(), "-o", dir.join("o.ply").to_str().unwrap(), "--model", "pca"]).output().unwrap();
+    let out = Command::new(bin())
+        .args(["predict", bad.to_str().unwrap(), "-o", dir.join("o.ply").to_str().unwrap(), "--model", "pca"])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("PLY"));
-    let out = Command::new(bin()).args(["predict", bad.to_str().unwrap(), "-o", dir.join("o.obj").to_str().unwrap()]).output().unwrap();
+    let out = Command::new(bin())
+        .args(["predict", bad.to_str().unwrap(), "-o", dir.join("o.obj").to_str().unwrap()])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("extension"));
     let _ = std::fs::remove_dir_all(&dir);
@@ -129,7 +137,11 @@ fn predict_rejects_unknown_extensions_and_bad_files() {
 
 #[test]
 fn bench_prints_figures_for_pca() {
-    let out = Command::new(bin()).args(["bench", "--points", "20000", "--models", "pca", "--repeat", "2"]).env("RUST_LOG", "warn").output().unwrap();
+    let out = Command::new(bin())
+        .args(["bench", "--points", "20000", "--models", "pca", "--repeat", "2"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
     let row = text.lines().find(|l| l.starts_with("pca")).unwrap_or_else(|| panic!("{text}"));

@@ -17,39 +17,113 @@ fn bad_inputs_name_the_problem() {
 
     let mut nan = ok.clone();
     nan[7][1] = f32::NAN;
-    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&nan)).assert_error(422, "non_finite", "point 7");
-    server.post_json("/v1/predict", &json!({"points": [[0, 0, 0], [1, 1, 1], [1e39, 0, 0]], "model": "pca"})).assert_error(422, "non_finite", "point 2");
+    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&nan)).assert_error(
+        422,
+        "non_finite",
+        "point 7",
+    );
+    server
+        .post_json("/v1/predict", &json!({"points": [[0, 0, 0], [1, 1, 1], [1e39, 0, 0]], "model": "pca"}))
+        .assert_error(422, "non_finite", "point 2");
 
-    server.post_json("/v1/predict", &json!({"points": [[0, 0, 0], [1, 2]]})).assert_error(400, "wrong_shape", "point 1 has 2 coordinates");
-    server.post_json("/v1/predict", &json!({"points": [[0, 0, 0, 1]]})).assert_error(400, "wrong_shape", "point 0 has 4 coordinates");
-    server.post("/v1/predict", "application/json", b"{\"points\": [[0, 0, 0]").assert_error(400, "malformed_input", "JSON");
-    server.post_json("/v1/predict", &json!({"points": ok, "modle": "pca"})).assert_error(400, "malformed_input", "modle");
+    server.post_json("/v1/predict", &json!({"points": [[0, 0, 0], [1, 2]]})).assert_error(
+        400,
+        "wrong_shape",
+        "point 1 has 2 coordinates",
+    );
+    server.post_json("/v1/predict", &json!({"points": [[0, 0, 0, 1]]})).assert_error(
+        400,
+        "wrong_shape",
+        "point 0 has 4 coordinates",
+    );
+    server.post("/v1/predict", "application/json", b"{\"points\": [[0, 0, 0]").assert_error(
+        400,
+        "malformed_input",
+        "JSON",
+    );
+    server.post_json("/v1/predict", &json!({"points": ok, "modle": "pca"})).assert_error(
+        400,
+        "malformed_input",
+        "modle",
+    );
 
-    server.post_json("/v1/predict", &json!({"points": ok, "model": "resnet"})).assert_error(400, "unknown_model", "resnet");
+    server.post_json("/v1/predict", &json!({"points": ok, "model": "resnet"})).assert_error(
+        400,
+        "unknown_model",
+        "resnet",
+    );
     let r = server.post_json("/v1/predict", &json!({"points": ok, "model": "resnet"}));
     let message = r.json()["error"]["message"].as_str().unwrap().to_string();
     assert!(message.contains("pca") && message.contains("ga"), "lists the available models: {message}");
-    server.post_json("/v1/predict", &json!({"points": ok, "outputs": ["curvature"]})).assert_error(400, "unknown_output", "curvature");
-    server.post("/v1/predict?model=pca&outputs=normals,colour", "application/octet-stream", &raw_f32(&ok)).assert_error(400, "unknown_output", "colour");
-    server.post_json("/v1/predict", &json!({"points": ok, "outputs": []})).assert_error(400, "invalid_parameter", "at least one");
-    server.post_json("/v1/predict", &json!({"points": ok, "orient": "outward-ish"})).assert_error(400, "malformed_input", "orient");
-    server.post_json("/v1/predict", &json!({"points": ok, "orient": {"viewpoint": [1, 2]}})).assert_error(400, "malformed_input", "three");
-    server.post("/v1/predict?orient=viewpoint:1,2", "application/octet-stream", &raw_f32(&ok)).assert_error(400, "invalid_parameter", "viewpoint");
+    server.post_json("/v1/predict", &json!({"points": ok, "outputs": ["curvature"]})).assert_error(
+        400,
+        "unknown_output",
+        "curvature",
+    );
+    server
+        .post("/v1/predict?model=pca&outputs=normals,colour", "application/octet-stream", &raw_f32(&ok))
+        .assert_error(400, "unknown_output", "colour");
+    server.post_json("/v1/predict", &json!({"points": ok, "outputs": []})).assert_error(
+        400,
+        "invalid_parameter",
+        "at least one",
+    );
+    server.post_json("/v1/predict", &json!({"points": ok, "orient": "outward-ish"})).assert_error(
+        400,
+        "malformed_input",
+        "orient",
+    );
+    server.post_json("/v1/predict", &json!({"points": ok, "orient": {"viewpoint": [1, 2]}})).assert_error(
+        400,
+        "malformed_input",
+        "three",
+    );
+    server.post("/v1/predict?orient=viewpoint:1,2", "application/octet-stream", &raw_f32(&ok)).assert_error(
+        400,
+        "invalid_parameter",
+        "viewpoint",
+    );
 
-    server.post("/v1/predict?model=pca", "application/x-ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n2\n3\n").assert_error(400, "malformed_input", "PLY");
+    server
+        .post(
+            "/v1/predict?model=pca",
+            "application/x-ply",
+            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n2\n3\n",
+        )
+        .assert_error(400, "malformed_input", "PLY");
     server.post("/v1/predict?model=pca", "application/x-ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n").assert_error(400, "malformed_input", "PLY");
     server.post("/v1/predict?model=pca", "application/x-ply", b"hello").assert_error(400, "malformed_input", "ply");
-    server.post("/v1/predict?model=pca", "application/octet-stream", &[0u8; 14]).assert_error(400, "malformed_input", "12 bytes");
-    server.post("/v1/predict?model=pca", "text/plain", b"1 2 3\n4 five 6\n").assert_error(400, "malformed_input", "line 2");
+    server.post("/v1/predict?model=pca", "application/octet-stream", &[0u8; 14]).assert_error(
+        400,
+        "malformed_input",
+        "12 bytes",
+    );
+    server.post("/v1/predict?model=pca", "text/plain", b"1 2 3\n4 five 6\n").assert_error(
+        400,
+        "malformed_input",
+        "line 2",
+    );
     server.post("/v1/predict", "image/png", b"\x89PNG").assert_error(415, "unsupported_media_type", "image/png");
 
     // Limits: body bytes (413) and point count (413), each named with the limit.
     let big = plane(130, [0.0, 0.0, 1.0]); // 16900 points = 202800 bytes raw
-    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&big)).assert_error(413, "body_too_large", "200000");
+    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&big)).assert_error(
+        413,
+        "body_too_large",
+        "200000",
+    );
     let many = plane(75, [0.0, 0.0, 1.0]); // 5625 points, 67500 bytes
-    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&many)).assert_error(413, "too_many_points", "5000");
+    server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&many)).assert_error(
+        413,
+        "too_many_points",
+        "5000",
+    );
     let line: Vec<[u32; 3]> = (0..5001).map(|i| [i, 0, 0]).collect(); // a compact JSON body under the byte limit
-    server.post_json("/v1/predict", &json!({"points": line, "model": "pca"})).assert_error(413, "too_many_points", "5000");
+    server.post_json("/v1/predict", &json!({"points": line, "model": "pca"})).assert_error(
+        413,
+        "too_many_points",
+        "5000",
+    );
 
     // After all that the server still serves.
     let r = server.post_json("/v1/predict", &json!({"points": ok, "model": "pca"}));
@@ -57,7 +131,17 @@ fn bad_inputs_name_the_problem() {
 
     // Every refusal was counted by kind.
     let metrics = server.get("/metrics").text();
-    for kind in ["empty_cloud", "non_finite", "wrong_shape", "malformed_input", "unknown_model", "unknown_output", "unsupported_media_type", "body_too_large", "too_many_points"] {
+    for kind in [
+        "empty_cloud",
+        "non_finite",
+        "wrong_shape",
+        "malformed_input",
+        "unknown_model",
+        "unknown_output",
+        "unsupported_media_type",
+        "body_too_large",
+        "too_many_points",
+    ] {
         assert!(metrics.contains(&format!("geoattn_errors_total{{kind=\"{kind}\"}}")), "{kind} counted");
     }
 }
@@ -71,10 +155,16 @@ fn full_queue_is_refused_with_429() {
     let body = json!({"points": big, "model": "dgcnn", "outputs": ["sharp"]});
     let first = std::thread::spawn(move || s.post_json("/v1/predict", &body));
     std::thread::sleep(Duration::from_millis(1500));
-    let r = server.post_json("/v1/predict", &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "dgcnn", "outputs": ["sharp"]}));
+    let r = server.post_json(
+        "/v1/predict",
+        &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "dgcnn", "outputs": ["sharp"]}),
+    );
     r.assert_error(429, "overloaded", "dgcnn-sharp");
     // Other models are unaffected, and the admitted request completes.
-    assert_eq!(server.post_json("/v1/predict", &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "pca"})).status, 200);
+    assert_eq!(
+        server.post_json("/v1/predict", &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "pca"})).status,
+        200
+    );
     assert_eq!(first.join().unwrap().status, 200);
 }
 
@@ -118,7 +208,12 @@ fn disconnected_clients_are_withdrawn_from_the_queue() {
     let big = plane(150, [0.0, 0.0, 1.0]); // ~40 patches
     let body = serde_json::to_vec(&json!({"points": big, "model": "dgcnn", "outputs": ["sharp"]})).unwrap();
     let mut s = std::net::TcpStream::connect(server.addr).unwrap();
-    write!(s, "POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n", body.len()).unwrap();
+    write!(
+        s,
+        "POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    )
+    .unwrap();
     s.write_all(&body).unwrap();
     std::thread::sleep(Duration::from_millis(1500));
     drop(s); // the client gives up

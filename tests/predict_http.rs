@@ -107,16 +107,26 @@ fn every_body_format_and_the_ply_answer() {
     let m = pts.len();
 
     // Raw little-endian f32 with options in the query; viewpoint above the plane orients every normal +z.
-    let r = server.post("/v1/predict?model=pca&outputs=normals&orient=viewpoint:0.5,0.5,10", "application/octet-stream", &raw_f32(&pts));
+    let r = server.post(
+        "/v1/predict?model=pca&outputs=normals&orient=viewpoint:0.5,0.5,10",
+        "application/octet-stream",
+        &raw_f32(&pts),
+    );
     assert_eq!(r.status, 200, "{}", r.text());
     let v = r.json();
     assert!(v.get("sharp").is_none() && v.get("sharp_probability").is_none(), "only normals asked for");
     assert!(normals_of(&v).iter().all(|n| n[2] > 0.99), "oriented towards the viewpoint");
-    let r = server.post("/v1/predict?model=pca&outputs=normals&orient=viewpoint:0.5,0.5,-10", "application/octet-stream", &raw_f32(&pts));
+    let r = server.post(
+        "/v1/predict?model=pca&outputs=normals&orient=viewpoint:0.5,0.5,-10",
+        "application/octet-stream",
+        &raw_f32(&pts),
+    );
     assert!(normals_of(&r.json()).iter().all(|n| n[2] < -0.99));
 
     // ASCII PLY with an extra property and a face element.
-    let mut ascii = format!("ply\nformat ascii 1.0\nelement vertex {m}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar intensity\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n");
+    let mut ascii = format!(
+        "ply\nformat ascii 1.0\nelement vertex {m}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar intensity\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n"
+    );
     for p in &pts {
         ascii += &format!("{} {} {} 7\n", p[0], p[1], p[2]);
     }
@@ -127,14 +137,21 @@ fn every_body_format_and_the_ply_answer() {
     // Binary little-endian PLY, answered as binary PLY.
     let mut binary = format!("ply\nformat binary_little_endian 1.0\nelement vertex {m}\nproperty float x\nproperty float y\nproperty float z\nend_header\n").into_bytes();
     binary.extend(raw_f32(&pts));
-    let r = server.request("POST", "/v1/predict?model=pca", &[("Content-Type", "application/x-ply"), ("Accept", "application/x-ply")], &binary);
+    let r = server.request(
+        "POST",
+        "/v1/predict?model=pca",
+        &[("Content-Type", "application/x-ply"), ("Accept", "application/x-ply")],
+        &binary,
+    );
     assert_eq!(r.status, 200, "{}", r.text());
     assert_eq!(r.header("content-type"), Some("application/x-ply"));
     let header_end = r.body.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
     let header = std::str::from_utf8(&r.body[..header_end]).unwrap();
     assert!(header.contains("format binary_little_endian 1.0"));
     assert!(header.contains(&format!("element vertex {m}")));
-    for prop in ["float x", "float y", "float z", "float nx", "float ny", "float nz", "uchar sharp", "float sharp_probability"] {
+    for prop in
+        ["float x", "float y", "float z", "float nx", "float ny", "float nz", "uchar sharp", "float sharp_probability"]
+    {
         assert!(header.contains(&format!("property {prop}\n")), "{prop} in {header}");
     }
     let data = &r.body[header_end..];
@@ -151,7 +168,12 @@ fn every_body_format_and_the_ply_answer() {
 
     // .npy body (float32 [M, 7] as this server writes it; the first three columns are x y z).
     let normals = vec![[0.0f32, 0.0, 1.0]; m];
-    let npy = geoattn::formats::npy::encode(&geoattn::formats::Annotated { points: &pts, normals: Some(&normals), sharp: None, sharp_probability: None });
+    let npy = geoattn::formats::npy::encode(&geoattn::formats::Annotated {
+        points: &pts,
+        normals: Some(&normals),
+        sharp: None,
+        sharp_probability: None,
+    });
     let r = server.post("/v1/predict?model=pca", "application/x-npy", &npy);
     assert_eq!(r.status, 200, "{}", r.text());
     check_shapes(&r.json(), m);

@@ -20,7 +20,9 @@ use crate::error::Error;
 use crate::formats::{self, Format};
 use crate::geometry::Point;
 use crate::metrics::Metrics;
-use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Prediction, Timings};
+use crate::pipeline::{
+    DEFAULT_MODEL, Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Prediction, Timings,
+};
 
 const PLY_MIME: &str = "application/x-ply";
 
@@ -96,10 +98,14 @@ pub struct ErrorDetail {
 
 pub fn status_of(e: &Error) -> StatusCode {
     match e {
-        Error::Malformed { .. } | Error::WrongShape { .. } | Error::InvalidParameter { .. } | Error::UnknownModel { .. } | Error::UnknownOutput(_) => {
-            StatusCode::BAD_REQUEST
+        Error::Malformed { .. }
+        | Error::WrongShape { .. }
+        | Error::InvalidParameter { .. }
+        | Error::UnknownModel { .. }
+        | Error::UnknownOutput(_) => StatusCode::BAD_REQUEST,
+        Error::EmptyCloud | Error::NonFinite { .. } | Error::OutputUnavailable { .. } => {
+            StatusCode::UNPROCESSABLE_ENTITY
         }
-        Error::EmptyCloud | Error::NonFinite { .. } | Error::OutputUnavailable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
         Error::TooManyPoints { .. } | Error::BodyTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
         Error::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         Error::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
@@ -236,7 +242,8 @@ async fn predict_inner(
     let pipeline = state.pipeline()?.clone();
 
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json");
-    let format = Format::from_content_type(content_type).ok_or_else(|| Error::UnsupportedMediaType(content_type.to_string()))?;
+    let format =
+        Format::from_content_type(content_type).ok_or_else(|| Error::UnsupportedMediaType(content_type.to_string()))?;
 
     let mut model = query.model;
     let mut outputs = query.outputs.as_deref().map(|o| Outputs::parse(o.split(','))).transpose()?;
@@ -259,10 +266,12 @@ async fn predict_inner(
     };
     let model = model.unwrap_or_else(|| DEFAULT_MODEL.to_string());
     state.metrics.requests.with_label_values(&["http", &model]).inc();
-    let request = PredictRequest { input, model, outputs: outputs.unwrap_or_default(), orient: orient.unwrap_or_default() };
+    let request =
+        PredictRequest { input, model, outputs: outputs.unwrap_or_default(), orient: orient.unwrap_or_default() };
 
     let timeout = state.config.request_timeout;
-    let prediction = tokio::time::timeout(timeout, pipeline.predict(request, None)).await.map_err(|_| Error::Timeout(timeout))??;
+    let prediction =
+        tokio::time::timeout(timeout, pipeline.predict(request, None)).await.map_err(|_| Error::Timeout(timeout))??;
 
     let wants_ply = headers
         .get(header::ACCEPT)
@@ -384,9 +393,22 @@ async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
 
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "geoattn", description = "Unit normals and sharp-feature labels for every point of a 3D point cloud."),
+    info(
+        title = "geoattn",
+        description = "Unit normals and sharp-feature labels for every point of a 3D point cloud."
+    ),
     paths(predict, models, health, ready, metrics),
-    components(schemas(PredictBody, PredictResponse, Timings, ErrorBody, ErrorDetail, ModelsResponse, ModelInfo, NetworkInfo, StatusBody))
+    components(schemas(
+        PredictBody,
+        PredictResponse,
+        Timings,
+        ErrorBody,
+        ErrorDetail,
+        ModelsResponse,
+        ModelInfo,
+        NetworkInfo,
+        StatusBody
+    ))
 )]
 pub struct ApiDoc;
 

@@ -105,10 +105,15 @@ impl Batcher {
             if i == 0 {
                 self.tx.try_send(job).map_err(|e| match e {
                     mpsc::error::TrySendError::Full(_) => Error::Overloaded { queue: self.name.to_string() },
-                    mpsc::error::TrySendError::Closed(_) => Error::Internal(format!("the {} batcher has stopped", self.name)),
+                    mpsc::error::TrySendError::Closed(_) => {
+                        Error::Internal(format!("the {} batcher has stopped", self.name))
+                    }
                 })?;
             } else {
-                self.tx.send(job).await.map_err(|_| Error::Internal(format!("the {} batcher has stopped", self.name)))?;
+                self.tx
+                    .send(job)
+                    .await
+                    .map_err(|_| Error::Internal(format!("the {} batcher has stopped", self.name)))?;
             }
             receivers.push(rx);
         }
@@ -117,7 +122,13 @@ impl Batcher {
     }
 }
 
-async fn run(name: Arc<str>, model: Arc<dyn PatchModel>, config: BatchConfig, mut rx: mpsc::Receiver<Job>, metrics: Metrics) {
+async fn run(
+    name: Arc<str>,
+    model: Arc<dyn PatchModel>,
+    config: BatchConfig,
+    mut rx: mpsc::Receiver<Job>,
+    metrics: Metrics,
+) {
     let n = model.patch_points();
     let per_patch = n * model.values_per_point();
     let mut batch_id = 0u64;
@@ -161,7 +172,10 @@ async fn run(name: Arc<str>, model: Arc<dyn PatchModel>, config: BatchConfig, mu
         }
         metrics.batch_size.with_label_values(&[&name]).observe(b as f64);
         for job in &jobs {
-            metrics.queue_seconds.with_label_values(&[&name]).observe(started.duration_since(job.enqueued).as_secs_f64());
+            metrics
+                .queue_seconds
+                .with_label_values(&[&name])
+                .observe(started.duration_since(job.enqueued).as_secs_f64());
         }
         let m = model.clone();
         // spawn_blocking turns a panic inside ONNX Runtime glue into a JoinError instead of killing the task.
@@ -234,7 +248,12 @@ mod tests {
     }
 
     fn fake(delay_ms: u64) -> Arc<Fake> {
-        Arc::new(Fake { n: 4, delay: Duration::from_millis(delay_ms), batches: Mutex::default(), seen: Mutex::default() })
+        Arc::new(Fake {
+            n: 4,
+            delay: Duration::from_millis(delay_ms),
+            batches: Mutex::default(),
+            seen: Mutex::default(),
+        })
     }
 
     fn patch(id: f32) -> Vec<f32> {

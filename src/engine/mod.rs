@@ -165,7 +165,13 @@ impl Engine {
     pub fn classical_only() -> Self {
         let provider = Provider::Cpu;
         let (max_batch, max_delay) = provider.default_batching();
-        Self { learned: BTreeMap::new(), provider, batching: BatchConfig { max_batch, max_delay, queue_capacity: 0 }, skipped: Vec::new(), _env: None }
+        Self {
+            learned: BTreeMap::new(),
+            provider,
+            batching: BatchConfig { max_batch, max_delay, queue_capacity: 0 },
+            skipped: Vec::new(),
+            _env: None,
+        }
     }
 
     /// Serve `learned` models built elsewhere (e.g. with stand-in networks in tests).
@@ -175,7 +181,8 @@ impl Engine {
 
     /// Start a batcher per loaded model; must run inside a tokio runtime.
     pub fn start(loaded: LoadedModels, config: &EngineConfig, metrics: &Metrics) -> Self {
-        let provider = if loaded.models.iter().any(|m| m.provider == Provider::Cuda) { Provider::Cuda } else { Provider::Cpu };
+        let provider =
+            if loaded.models.iter().any(|m| m.provider == Provider::Cuda) { Provider::Cuda } else { Provider::Cpu };
         let (max_batch, max_delay) = provider.default_batching();
         let batching = BatchConfig {
             max_batch: config.max_batch.unwrap_or(max_batch).max(1),
@@ -191,7 +198,13 @@ impl Engine {
                 Task::Sharp => &mut entry.sharp,
             };
             if let Some(existing) = slot {
-                let msg = format!("{}: a {} {} model is already served from {}", m.card.file, m.card.arch, m.card.task.as_str(), existing.card.file);
+                let msg = format!(
+                    "{}: a {} {} model is already served from {}",
+                    m.card.file,
+                    m.card.arch,
+                    m.card.task.as_str(),
+                    existing.card.file
+                );
                 tracing::warn!("{msg}");
                 skipped.push(msg);
                 continue;
@@ -202,7 +215,13 @@ impl Engine {
             let batcher = Batcher::spawn(queue, Arc::new(m), batching, metrics.clone());
             *slot = Some(Head { card, provider, batcher });
         }
-        tracing::info!(provider = provider.as_str(), max_batch = batching.max_batch, max_delay_ms = batching.max_delay.as_secs_f64() * 1e3, queue_capacity = batching.queue_capacity, "engine started");
+        tracing::info!(
+            provider = provider.as_str(),
+            max_batch = batching.max_batch,
+            max_delay_ms = batching.max_delay.as_secs_f64() * 1e3,
+            queue_capacity = batching.queue_capacity,
+            "engine started"
+        );
         Self { learned, provider, batching, skipped, _env: Some(loaded.env) }
     }
 }

@@ -59,17 +59,29 @@ impl OnnxModel {
 
         let meta = session.metadata().map_err(|e| fail(&e))?;
         let get = |key: &'static str| {
-            meta.custom(key).ok_or_else(|| LoadError::Metadata { path: path.to_path_buf(), key, problem: "is missing".into() })
+            meta.custom(key).ok_or_else(|| LoadError::Metadata {
+                path: path.to_path_buf(),
+                key,
+                problem: "is missing".into(),
+            })
         };
         let number = |key: &'static str| -> Result<usize, LoadError> {
             let v = get(key)?;
-            v.trim().parse().map_err(|_| LoadError::Metadata { path: path.to_path_buf(), key, problem: format!("`{v}` is not a positive integer") })
+            v.trim().parse().map_err(|_| LoadError::Metadata {
+                path: path.to_path_buf(),
+                key,
+                problem: format!("`{v}` is not a positive integer"),
+            })
         };
         let task = match get("geoattn.task")?.as_str() {
             "normals" => Task::Normals,
             "sharp" => Task::Sharp,
             other => {
-                return Err(LoadError::Metadata { path: path.to_path_buf(), key: "geoattn.task", problem: format!("`{other}` is not normals|sharp") });
+                return Err(LoadError::Metadata {
+                    path: path.to_path_buf(),
+                    key: "geoattn.task",
+                    problem: format!("`{other}` is not normals|sharp"),
+                });
             }
         };
         let card = ModelCard {
@@ -79,12 +91,18 @@ impl OnnxModel {
             k: number("geoattn.k")?,
             version: get("geoattn.version").unwrap_or_default(),
             data: get("geoattn.data").unwrap_or_default(),
-            metrics: get("geoattn.metrics").ok().and_then(|m| serde_json::from_str(&m).ok()).unwrap_or(serde_json::Value::Null),
+            metrics: get("geoattn.metrics")
+                .ok()
+                .and_then(|m| serde_json::from_str(&m).ok())
+                .unwrap_or(serde_json::Value::Null),
             file: path.display().to_string(),
         };
         drop(meta);
         if card.patch_points < card.k.max(1) {
-            return Err(LoadError::Contract { path: path.to_path_buf(), message: format!("patch_points {} < k {}", card.patch_points, card.k) });
+            return Err(LoadError::Contract {
+                path: path.to_path_buf(),
+                message: format!("patch_points {} < k {}", card.patch_points, card.k),
+            });
         }
         let contract = |message: String| LoadError::Contract { path: path.to_path_buf(), message };
         let input = session.inputs().iter().find(|i| i.name() == "points").map(|i| i.name().to_string());
@@ -116,7 +134,10 @@ impl OnnxModel {
 }
 
 #[cfg(feature = "cuda")]
-fn register_provider(builder: ort::session::builder::SessionBuilder, provider: Provider) -> (ort::session::builder::SessionBuilder, Provider) {
+fn register_provider(
+    builder: ort::session::builder::SessionBuilder,
+    provider: Provider,
+) -> (ort::session::builder::SessionBuilder, Provider) {
     if provider != Provider::Cuda {
         return (builder, Provider::Cpu);
     }
@@ -131,6 +152,9 @@ fn register_provider(builder: ort::session::builder::SessionBuilder, provider: P
 }
 
 #[cfg(not(feature = "cuda"))]
-fn register_provider(builder: ort::session::builder::SessionBuilder, _provider: Provider) -> (ort::session::builder::SessionBuilder, Provider) {
+fn register_provider(
+    builder: ort::session::builder::SessionBuilder,
+    _provider: Provider,
+) -> (ort::session::builder::SessionBuilder, Provider) {
     (builder, Provider::Cpu)
 }

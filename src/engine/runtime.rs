@@ -40,7 +40,11 @@ pub fn find_library() -> Result<PathBuf, RuntimeError> {
     // An explicit ORT_DYLIB_PATH is obeyed or reported, never silently replaced by another copy.
     if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
         let p = PathBuf::from(p);
-        return if p.is_file() { Ok(p) } else { Err(RuntimeError::NotFound { searched: format!("ORT_DYLIB_PATH={}", p.display()) }) };
+        return if p.is_file() {
+            Ok(p)
+        } else {
+            Err(RuntimeError::NotFound { searched: format!("ORT_DYLIB_PATH={}", p.display()) })
+        };
     }
     let candidates = candidates();
     candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| RuntimeError::NotFound {

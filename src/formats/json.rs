@@ -5,8 +5,8 @@
 
 use std::fmt;
 
-use serde::de::{Deserializer, IgnoredAny, SeqAccess, Visitor};
 use serde::Deserialize;
+use serde::de::{Deserializer, IgnoredAny, SeqAccess, Visitor};
 
 use crate::error::{Error, Result};
 use crate::geometry::Point;
@@ -44,7 +44,8 @@ impl<'de> Visitor<'de> for PointsVisitor {
     }
 
     fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> std::result::Result<Points, A::Error> {
-        let mut out = Points { points: Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 20)), wrong_shape: None };
+        let mut out =
+            Points { points: Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 20)), wrong_shape: None };
         while let Some(Coords { xyz, count }) = seq.next_element()? {
             if count != 3 && out.wrong_shape.is_none() {
                 out.wrong_shape = Some((out.points.len(), count));
@@ -115,7 +116,10 @@ mod tests {
 
     #[test]
     fn reads_points() {
-        assert_eq!(decode(br#"{"points": [[1, 2, 3], [4.5, -1e-3, 0]]}"#).unwrap(), vec![[1.0, 2.0, 3.0], [4.5, -1e-3, 0.0]]);
+        assert_eq!(
+            decode(br#"{"points": [[1, 2, 3], [4.5, -1e-3, 0]]}"#).unwrap(),
+            vec![[1.0, 2.0, 3.0], [4.5, -1e-3, 0.0]]
+        );
         assert_eq!(decode(b"[[1,2,3]]").unwrap(), vec![[1.0, 2.0, 3.0]]);
         assert!(decode(br#"{"points": []}"#).unwrap().is_empty());
     }

@@ -44,7 +44,8 @@ fn parse_header(bytes: &[u8]) -> Result<(Header, usize)> {
         rest.strip_prefix(':').map(str::trim_start).ok_or_else(|| bad(format!("no value for '{key}'")))
     };
     let descr = value_of("descr")?;
-    let descr = descr.strip_prefix('\'').and_then(|d| d.split('\'').next()).ok_or_else(|| bad("'descr' is not a string"))?;
+    let descr =
+        descr.strip_prefix('\'').and_then(|d| d.split('\'').next()).ok_or_else(|| bad("'descr' is not a string"))?;
     let (little_endian, width) = match descr {
         "<f4" | "|f4" | "=f4" => (true, 4),
         "<f8" | "|f8" | "=f8" => (true, 8),
@@ -58,7 +59,8 @@ fn parse_header(bytes: &[u8]) -> Result<(Header, usize)> {
         _ => return Err(bad("'fortran_order' is not True or False")),
     };
     let shape = value_of("shape")?;
-    let shape = shape.strip_prefix('(').and_then(|s| s.split(')').next()).ok_or_else(|| bad("'shape' is not a tuple"))?;
+    let shape =
+        shape.strip_prefix('(').and_then(|s| s.split(')').next()).ok_or_else(|| bad("'shape' is not a tuple"))?;
     let shape = shape
         .split(',')
         .map(str::trim)
@@ -126,7 +128,10 @@ mod tests {
     use super::*;
 
     fn npy(descr: &str, fortran: bool, shape: &str, data: &[u8]) -> Vec<u8> {
-        let mut header = format!("{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}", if fortran { "True" } else { "False" });
+        let mut header = format!(
+            "{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}",
+            if fortran { "True" } else { "False" }
+        );
         while (10 + header.len() + 1) % 64 != 0 {
             header.push(' ');
         }
@@ -156,8 +161,18 @@ mod tests {
     #[test]
     fn malformed() {
         let f32s: Vec<u8> = [1.0f32; 6].iter().flat_map(|v| v.to_le_bytes()).collect();
-        for (descr, shape) in [("<f4", "(3, 2)"), ("<f4", "(6,)"), ("<i4", "(2, 3)"), ("<f4", "(4, 3)"), ("<f4", "(x, 3)"), ("<f4", "2, 3")] {
-            assert!(matches!(decode(&npy(descr, false, shape, &f32s), 10), Err(Error::Malformed { .. })), "{descr} {shape}");
+        for (descr, shape) in [
+            ("<f4", "(3, 2)"),
+            ("<f4", "(6,)"),
+            ("<i4", "(2, 3)"),
+            ("<f4", "(4, 3)"),
+            ("<f4", "(x, 3)"),
+            ("<f4", "2, 3"),
+        ] {
+            assert!(
+                matches!(decode(&npy(descr, false, shape, &f32s), 10), Err(Error::Malformed { .. })),
+                "{descr} {shape}"
+            );
         }
         assert!(matches!(decode(&npy("<f4", false, "(2, 3)", &f32s), 1), Err(Error::TooManyPoints { .. })));
         assert!(matches!(decode(b"not numpy", 10), Err(Error::Malformed { .. })));

@@ -208,11 +208,8 @@ impl Body<'_> {
 
 pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
     let header = parse_header(bytes)?;
-    let vertex_at = header
-        .elements
-        .iter()
-        .position(|e| e.name == "vertex")
-        .ok_or_else(|| bad("no `vertex` element"))?;
+    let vertex_at =
+        header.elements.iter().position(|e| e.name == "vertex").ok_or_else(|| bad("no `vertex` element"))?;
     let vertex = &header.elements[vertex_at];
     let slot = |axis: &str| {
         vertex
@@ -285,7 +282,8 @@ pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
 /// `sharp_probability` (float) with sharp labels.
 pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
     let m = cloud.points.len();
-    let mut header = String::from("ply\nformat binary_little_endian 1.0\ncomment geoattn point normals and sharp features\n");
+    let mut header =
+        String::from("ply\nformat binary_little_endian 1.0\ncomment geoattn point normals and sharp features\n");
     header += &format!("element vertex {m}\nproperty float x\nproperty float y\nproperty float z\n");
     if cloud.normals.is_some() {
         header += "property float nx\nproperty float ny\nproperty float nz\n";
@@ -358,7 +356,12 @@ mod tests {
         let normals = [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]];
         let sharp = [false, true];
         let prob = [0.1, 0.9];
-        let bytes = encode(&Annotated { points: &pts, normals: Some(&normals), sharp: Some(&sharp), sharp_probability: Some(&prob) });
+        let bytes = encode(&Annotated {
+            points: &pts,
+            normals: Some(&normals),
+            sharp: Some(&sharp),
+            sharp_probability: Some(&prob),
+        });
         assert_eq!(decode(&bytes, 10).unwrap(), pts.to_vec());
         let header = String::from_utf8_lossy(&bytes[..bytes.len() - 2 * 29]).to_string();
         assert!(header.contains("property float nx") && header.contains("property uchar sharp"));

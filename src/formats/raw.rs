@@ -16,9 +16,7 @@ pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
     }
     Ok(bytes
         .chunks_exact(12)
-        .map(|c| {
-            [0, 1, 2].map(|k| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]))
-        })
+        .map(|c| [0, 1, 2].map(|k| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])))
         .collect())
 }
 

@@ -54,10 +54,7 @@ pub fn symmetric_eigen3(m: [[f64; 3]; 3]) -> SymmetricEigen3 {
     }
     let mut order = [0usize, 1, 2];
     order.sort_by(|&i, &j| a[i][i].total_cmp(&a[j][j]));
-    SymmetricEigen3 {
-        values: order.map(|i| a[i][i]),
-        vectors: order.map(|i| [v[0][i], v[1][i], v[2][i]]),
-    }
+    SymmetricEigen3 { values: order.map(|i| a[i][i]), vectors: order.map(|i| [v[0][i], v[1][i], v[2][i]]) }
 }
 
 #[cfg(test)]

@@ -28,10 +28,6 @@ impl KnnIndex {
     /// with their squared distances. Returns fewer when the cloud has fewer than `k` points.
     pub fn nearest(&self, query: &Point, k: usize) -> Vec<(u32, f32)> {
         let Some(k) = NonZeroUsize::new(k.min(self.len)) else { return Vec::new() };
-        self.tree
-            .nearest_n::<SquaredEuclidean>(query, k)
-            .into_iter()
-            .map(|n| (n.item as u32, n.distance))
-            .collect()
+        self.tree.nearest_n::<SquaredEuclidean>(query, k).into_iter().map(|n| (n.item as u32, n.distance)).collect()
     }
 }

@@ -71,10 +71,20 @@ impl Server {
         self.try_request(method, path, headers, body).unwrap_or_else(|e| panic!("{method} {path}: {e}"))
     }
 
-    pub fn try_request(&self, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> std::io::Result<Reply> {
+    pub fn try_request(
+        &self,
+        method: &str,
+        path: &str,
+        headers: &[(&str, &str)],
+        body: &[u8],
+    ) -> std::io::Result<Reply> {
         let mut s = TcpStream::connect(self.addr)?;
         s.set_read_timeout(Some(Duration::from_secs(300)))?;
-        let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\nContent-Length: {}\r\n", self.addr, body.len());
+        let mut head = format!(
+            "{method} {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\nContent-Length: {}\r\n",
+            self.addr,
+            body.len()
+        );
         for (k, v) in headers {
             head += &format!("{k}: {v}\r\n");
         }
@@ -108,7 +118,11 @@ impl Reply {
         let end = raw.windows(4).position(|w| w == b"\r\n\r\n").ok_or_else(|| bad("no header end"))?;
         let head = std::str::from_utf8(&raw[..end]).map_err(|_| bad("header not UTF-8"))?;
         let mut lines = head.split("\r\n");
-        let status = lines.next().and_then(|l| l.split(' ').nth(1)).and_then(|s| s.parse().ok()).ok_or_else(|| bad("status line"))?;
+        let status = lines
+            .next()
+            .and_then(|l| l.split(' ').nth(1))
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| bad("status line"))?;
         let headers: Vec<(String, String)> = lines
             .filter_map(|l| l.split_once(':'))
             .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
@@ -227,7 +241,12 @@ pub fn normals_of(v: &serde_json::Value) -> Vec<[f32; 3]> {
 }
 
 pub fn f32s_of(v: &serde_json::Value, key: &str) -> Vec<f32> {
-    v[key].as_array().unwrap_or_else(|| panic!("{key} missing: {v}")).iter().map(|x| x.as_f64().unwrap() as f32).collect()
+    v[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("{key} missing: {v}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect()
 }
 
 pub fn raw_f32(points: &[[f32; 3]]) -> Vec<u8> {
