@@ -118,8 +118,11 @@ def cloud(n: int, seed: int = 0) -> np.ndarray:
 
 # --- the server -----------------------------------------------------------------------------------------
 class Server:
+    request_timeout_s = 900.0
+
     def __init__(self, binary: Path, models: Path, threads: int, max_batch=None, delay_ms=None, log_path: Path | None = None):
-        self.args = [str(binary), "serve", "--http-addr", "127.0.0.1:0", "--models-dir", str(models), "--threads", str(threads)]
+        self.args = [str(binary), "serve", "--http-addr", "127.0.0.1:0", "--models-dir", str(models), "--threads", str(threads),
+                     "--request-timeout-s", str(Server.request_timeout_s)]
         if max_batch is not None:
             self.args += ["--max-batch", str(max_batch)]
         if delay_ms is not None:
@@ -858,6 +861,7 @@ def main() -> int:
     cfg = Cfg()
     cfg.binary, cfg.models, cfg.model, cfg.threads, cfg.logdir = a.binary.resolve(), a.models.resolve(), a.model, a.threads, logdir
     cfg.request_timeout = a.request_timeout
+    Server.request_timeout_s = a.request_timeout
     cfg.gpu = a.gpu
     cfg.raw_b4_max_points = 20_000
     if a.quick:
