@@ -26,7 +26,7 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Serve the HTTP API.
+    /// Serve the HTTP and gRPC APIs.
     Serve(ServeArgs),
     /// Predict normals and sharp features for one file (.ply, .xyz, .npy) and write the result.
     Predict(PredictArgs),
@@ -88,9 +88,16 @@ pub struct ServeArgs {
     /// HTTP listen address (port 0 picks a free port; the bound address is printed on stdout).
     #[arg(long, env = "GEOATTN_HTTP_ADDR", default_value = "127.0.0.1:8080")]
     pub http_addr: SocketAddr,
-    /// gRPC listen address (the gRPC API is not part of this build yet; the address is kept).
+    /// gRPC listen address: geoattn.v1 API, KServe v2 inference service, health and reflection (port 0 picks a
+    /// free port; the bound address is printed on stdout).
     #[arg(long, env = "GEOATTN_GRPC_ADDR", default_value = "127.0.0.1:50051")]
     pub grpc_addr: SocketAddr,
+    /// Largest gRPC message received or sent, in bytes (a 1M-point cloud is 12 MB).
+    #[arg(long, env = "GEOATTN_GRPC_MAX_MESSAGE_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub grpc_max_message_bytes: usize,
+    /// Frames of one gRPC stream predicted at once; further frames are not read until one is answered.
+    #[arg(long, env = "GEOATTN_GRPC_STREAM_CONCURRENCY", default_value_t = 4)]
+    pub grpc_stream_concurrency: usize,
     /// Largest request body, in bytes.
     #[arg(long, env = "GEOATTN_MAX_BODY_BYTES", default_value_t = 128 * 1024 * 1024)]
     pub max_body_bytes: usize,

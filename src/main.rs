@@ -11,7 +11,9 @@ use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use tracing_subscriber::EnvFilter;
 
+use geoattn::api::grpc::{GrpcConfig, GrpcServer};
 use geoattn::api::http::{self, AppState, HttpConfig};
+use geoattn::api::serving::Serving;
 use geoattn::config::{BenchArgs, Cli, Command, EngineArgs, PredictArgs, ServeArgs};
 use geoattn::engine::{Engine, EngineError, LoadedModels, runtime};
 use geoattn::formats::{self, Format};
@@ -98,7 +100,19 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     println!("geoattn listening on http://{addr}");
     let _ = std::io::stdout().flush();
     tracing::info!(%addr, "HTTP listening");
-    tracing::info!(grpc_addr = %args.grpc_addr, "gRPC is not enabled in this build; the address is kept for when it is");
+    let serving = Serving::new(state.ready_cell(), metrics.clone(), state.request_timeout());
+    let grpc_config = GrpcConfig {
+        max_message_bytes: args.grpc_max_message_bytes,
+        stream_concurrency: args.grpc_stream_concurrency,
+    };
+    let grpc = GrpcServer::bind(args.grpc_addr, serving, grpc_config)
+        .await
+        .map_err(|e| format!("cannot listen on {}: {e}", args.grpc_addr))?;
+    let grpc_addr = grpc.local_addr().map_err(|e| e.to_string())?;
+    println!("geoattn listening on grpc://{grpc_addr}");
+    let _ = std::io::stdout().flush();
+    tracing::info!(%grpc_addr, "gRPC listening");
+    let grpc_server = tokio::spawn(grpc.serve(shutdown_signal()));
 
     let server = tokio::spawn(
         axum::serve(listener, http::router(state.clone())).with_graceful_shutdown(shutdown_signal()).into_future(),
@@ -110,7 +124,8 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     tracing::info!(models = ?pipeline.model_names(), "ready");
     state.set_pipeline(Arc::new(pipeline));
 
-    server.await.map_err(|e| format!("server task failed: {e}"))?.map_err(|e| e.to_string())
+    server.await.map_err(|e| format!("server task failed: {e}"))?.map_err(|e| e.to_string())?;
+    grpc_server.await.map_err(|e| format!("gRPC server task failed: {e}"))?
 }
 
 async fn shutdown_signal() {

@@ -50,6 +50,15 @@ impl AppState {
         let _ = self.pipeline.set(pipeline);
     }
 
+    /// The readiness cell, shared with the gRPC adapters.
+    pub fn ready_cell(&self) -> super::serving::ReadyCell {
+        self.pipeline.clone()
+    }
+
+    pub fn request_timeout(&self) -> Duration {
+        self.config.request_timeout
+    }
+
     fn pipeline(&self) -> Result<&Arc<Pipeline>, ApiError> {
         self.pipeline.get().ok_or(ApiError(Error::NotReady))
     }
@@ -65,6 +74,7 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .route("/docs", get(docs))
+        .merge(super::v2_http::router(super::serving::Serving::new(state.ready_cell(), state.metrics.clone(), state.request_timeout())))
         .layer(DefaultBodyLimit::max(limit))
         // Failures are logged by the handlers with their kind; the trace layer only traces.
         .layer(TraceLayer::new_for_http().on_failure(()))

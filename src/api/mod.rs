@@ -3,3 +3,8 @@
 
 pub mod docs;
 pub mod http;
+pub mod grpc;
+pub mod kserve;
+pub mod serving;
+pub mod status;
+pub mod v2_http;

@@ -1,0 +1,22 @@
+//! Generates the gRPC code (tonic + prost) for `proto/geoattn/v1/pointcloud.proto` and
+//! `proto/inference/grpc_service.proto`, plus the file descriptor set that server reflection serves.
+//! protoc comes from `protoc-bin-vendored` unless `PROTOC` is set.
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    if std::env::var_os("PROTOC").is_none() {
+        // SAFETY: build scripts are single-threaded here; nothing else reads the environment concurrently.
+        unsafe { std::env::set_var("PROTOC", protoc_bin_vendored::protoc_bin_path()?) };
+    }
+    let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
+    let protos = [
+        "proto/geoattn/v1/pointcloud.proto",
+        "proto/inference/grpc_service.proto",
+    ];
+    tonic_prost_build::configure()
+        .file_descriptor_set_path(out.join("geoattn_descriptor.bin"))
+        .compile_protos(&protos, &["proto"])?;
+    for p in protos {
+        println!("cargo:rerun-if-changed={p}");
+    }
+    Ok(())
+}

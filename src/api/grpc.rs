@@ -1,0 +1,589 @@
+//! gRPC adapters (tonic): geoattn's own `geoattn.v1.PointCloudService` (unary `Predict`, streaming
+//! `PredictStream` with scanner mode), the KServe v2 `inference.GRPCInferenceService` ([`super::kserve`]),
+//! `grpc.health.v1.Health` tied to model readiness, and server reflection — all on one address.
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::ops::Range;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use futures::{Stream, StreamExt as _};
+use tonic::{Request, Response, Status, Streaming};
+
+use super::kserve::InferenceService;
+use super::serving::Serving;
+use super::status::{code_name, grpc_code, to_status};
+use crate::error::{Error, Result};
+use crate::formats::{self, Format};
+use crate::geometry::{Point, orient};
+use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction};
+
+/// Generated from `proto/` by build.rs.
+pub mod proto {
+    pub mod geoattn {
+        pub mod v1 {
+            tonic::include_proto!("geoattn.v1");
+        }
+    }
+    pub mod inference {
+        tonic::include_proto!("inference");
+    }
+    /// Descriptors of both protos, for server reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("geoattn_descriptor");
+}
+
+use proto::geoattn::v1 as pb;
+
+#[derive(Debug, Clone, Copy)]
+pub struct GrpcConfig {
+    /// Largest message decoded or encoded, in bytes.
+    pub max_message_bytes: usize,
+    /// Frames of one stream predicted at the same time; more are not read until one is answered.
+    pub stream_concurrency: usize,
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Own API
+
+#[derive(Clone)]
+pub struct PointCloudService {
+    serving: Serving,
+    stream_concurrency: usize,
+}
+
+impl PointCloudService {
+    pub fn new(serving: Serving, stream_concurrency: usize) -> Self {
+        Self {
+            serving,
+            stream_concurrency: stream_concurrency.max(1),
+        }
+    }
+}
+
+/// The options of a request, checked before any point is touched.
+struct Options {
+    model: String,
+    outputs: Outputs,
+    orient: Orient,
+}
+
+fn options(r: &pb::PredictRequest) -> Result<Options> {
+    let model = if r.model.is_empty() {
+        DEFAULT_MODEL.to_string()
+    } else {
+        r.model.clone()
+    };
+    let outputs = if r.outputs.is_empty() {
+        Outputs::default()
+    } else {
+        Outputs::parse(r.outputs.iter().map(String::as_str))?
+    };
+    let orient = match pb::Orientation::try_from(r.orient) {
+        Ok(pb::Orientation::None) => Orient::None,
+        Ok(pb::Orientation::Consistent) => Orient::Consistent,
+        Ok(pb::Orientation::Viewpoint) => match &r.viewpoint {
+            Some(v) => Orient::viewpoint(&[v.x, v.y, v.z])?,
+            None => {
+                return Err(Error::InvalidParameter {
+                    name: "orient",
+                    message: "ORIENTATION_VIEWPOINT needs `viewpoint`".into(),
+                });
+            }
+        },
+        Err(_) => {
+            return Err(Error::InvalidParameter {
+                name: "orient",
+                message: format!("unknown orientation {}", r.orient),
+            });
+        }
+    };
+    Ok(Options {
+        model,
+        outputs,
+        orient,
+    })
+}
+
+/// The request's cloud, handed to the pipeline undecoded (bytes) or as points (floats).
+fn input(r: pb::PredictRequest) -> Result<Input> {
+    match (r.points_f32le.is_empty(), r.points.is_empty()) {
+        (false, false) => Err(Error::InvalidParameter {
+            name: "points",
+            message: "send the cloud in `points_f32le` or in `points`, not both".into(),
+        }),
+        (false, true) => Ok(Input::Encoded {
+            format: Format::RawF32,
+            bytes: r.points_f32le.into(),
+        }),
+        (true, _) => {
+            let t = Instant::now();
+            let floats = r.points;
+            if floats.len() % 3 != 0 {
+                return Err(Error::WrongShape {
+                    index: floats.len() / 3,
+                    found: floats.len() % 3,
+                });
+            }
+            let points = floats.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            Ok(Input::Points {
+                points,
+                decode: t.elapsed(),
+            })
+        }
+    }
+}
+
+/// Decoded and validated points of a frame (scanner mode needs them before the pipeline does).
+fn decoded_points(input: Input, max_points: usize) -> Result<(Vec<Point>, Duration)> {
+    match input {
+        Input::Encoded { format, bytes } => {
+            let t = Instant::now();
+            let points = formats::decode(format, &bytes, max_points)?;
+            Ok((points, t.elapsed()))
+        }
+        Input::Points { points, decode } => {
+            formats::validate(&points, max_points)?;
+            Ok((points, decode))
+        }
+    }
+}
+
+fn timings(p: &Prediction) -> pb::Timings {
+    let t = &p.timings;
+    pb::Timings {
+        decode: t.decode,
+        tiling: t.tiling,
+        queue: t.queue,
+        inference: t.inference,
+        merge: t.merge,
+        orient: t.orient,
+        total: t.total,
+    }
+}
+
+/// The rows `rows` of a prediction (all of them for `None`).
+fn response(p: &Prediction, rows: Option<Range<usize>>) -> pb::PredictResponse {
+    let rows = rows.unwrap_or(0..p.points.len());
+    pb::PredictResponse {
+        model: p.model.clone(),
+        points: rows.len() as u64,
+        patches: p.patches as u64,
+        normals: p
+            .normals
+            .as_ref()
+            .map(|n| n[rows.clone()].iter().flatten().copied().collect())
+            .unwrap_or_default(),
+        sharp: p
+            .sharp
+            .as_ref()
+            .map(|s| s[rows.clone()].to_vec())
+            .unwrap_or_default(),
+        sharp_probability: p
+            .sharp_probability
+            .as_ref()
+            .map(|s| s[rows.clone()].to_vec())
+            .unwrap_or_default(),
+        timings: Some(timings(p)),
+    }
+}
+
+fn frame_error(id: u64, scan_id: String, e: &Error) -> pb::FrameResult {
+    pb::FrameResult {
+        id,
+        scan_id,
+        error: Some(pb::Error {
+            code: code_name(grpc_code(e)).into(),
+            kind: e.kind().into(),
+            message: e.to_string(),
+        }),
+        ..Default::default()
+    }
+}
+
+/// Points of one scan received so far, with the viewpoint each frame's points are oriented towards.
+struct Scan {
+    points: Vec<Point>,
+    frames: Vec<(Range<usize>, Option<Point>)>,
+    model: String,
+    outputs: Outputs,
+    consistent: bool,
+}
+
+#[derive(Default)]
+struct Scans {
+    by_id: HashMap<String, Scan>,
+    /// Scan ids in the order their first frame came.
+    order: Vec<String>,
+}
+
+/// Orient the normals of each frame's rows towards that frame's viewpoint.
+fn orient_frames(
+    points: &[Point],
+    normals: &mut [Point],
+    frames: &[(Range<usize>, Option<Point>)],
+) {
+    for (rows, viewpoint) in frames {
+        if let Some(v) = viewpoint {
+            orient::orient_towards_viewpoint(&points[rows.clone()], &mut normals[rows.clone()], *v);
+        }
+    }
+}
+
+/// What to do for one inbound frame, decided in arrival order (so a scan's context is exactly the frames
+/// before it), then run concurrently with the frames around it.
+enum Job {
+    Done(pb::FrameResult),
+    Run {
+        id: u64,
+        scan_id: String,
+        request: PredictRequest,
+        /// Scanner mode: this frame's rows in the accumulated cloud, and its viewpoint.
+        rows: Option<(Range<usize>, Option<Point>)>,
+    },
+}
+
+impl PointCloudService {
+    fn prepare(&self, scans: &Mutex<Scans>, frame: pb::Frame) -> Job {
+        let (id, scan_id) = (frame.id, frame.scan_id.clone());
+        match self.prepare_inner(scans, frame) {
+            Ok(job) => job,
+            Err(e) => {
+                self.serving.count_error(&e);
+                Job::Done(frame_error(id, scan_id, &e))
+            }
+        }
+    }
+
+    fn prepare_inner(&self, scans: &Mutex<Scans>, frame: pb::Frame) -> Result<Job> {
+        let request = frame.request.ok_or_else(|| Error::InvalidParameter {
+            name: "request",
+            message: "the frame has no `request`".into(),
+        })?;
+        let opts = options(&request)?;
+        if !(frame.accumulate && !frame.scan_id.is_empty()) {
+            let request = PredictRequest {
+                input: input(request)?,
+                model: opts.model,
+                outputs: opts.outputs,
+                orient: opts.orient,
+            };
+            return Ok(Job::Run {
+                id: frame.id,
+                scan_id: frame.scan_id,
+                request,
+                rows: None,
+            });
+        }
+        let pipeline = self.serving.pipeline()?;
+        let max_points = pipeline.config().max_points;
+        let (points, decode) = decoded_points(input(request)?, max_points)?;
+        let mut scans = scans.lock().expect("scan state");
+        let scans = &mut *scans;
+        if !scans.by_id.contains_key(&frame.scan_id) {
+            // The first frame fixes the scan's model and outputs; check the model before keeping any point.
+            if !pipeline.model_names().contains(&opts.model) {
+                return Err(Error::UnknownModel {
+                    name: opts.model,
+                    available: pipeline.model_names().join(", "),
+                });
+            }
+            scans.order.push(frame.scan_id.clone());
+            scans.by_id.insert(
+                frame.scan_id.clone(),
+                Scan {
+                    points: Vec::new(),
+                    frames: Vec::new(),
+                    model: opts.model.clone(),
+                    outputs: opts.outputs,
+                    consistent: opts.orient == Orient::Consistent,
+                },
+            );
+        }
+        let scan = scans.by_id.get_mut(&frame.scan_id).expect("inserted above");
+        let total = scan.points.len() + points.len();
+        if total > max_points {
+            return Err(Error::TooManyPoints {
+                count: total,
+                max: max_points,
+            });
+        }
+        let start = scan.points.len();
+        scan.points.extend_from_slice(&points);
+        let rows = start..scan.points.len();
+        let viewpoint = match opts.orient {
+            Orient::Viewpoint(v) => Some(v),
+            _ => None,
+        };
+        scan.frames.push((rows.clone(), viewpoint));
+        let request = PredictRequest {
+            input: Input::Points {
+                points: scan.points.clone(),
+                decode,
+            },
+            model: scan.model.clone(),
+            outputs: scan.outputs,
+            // Viewpoints apply to this frame's rows only; done after the pipeline.
+            orient: if scan.consistent {
+                Orient::Consistent
+            } else {
+                Orient::None
+            },
+        };
+        Ok(Job::Run {
+            id: frame.id,
+            scan_id: frame.scan_id,
+            request,
+            rows: Some((rows, viewpoint)),
+        })
+    }
+
+    async fn run(&self, job: Job) -> pb::FrameResult {
+        let Job::Run {
+            id,
+            scan_id,
+            request,
+            rows,
+        } = job
+        else {
+            let Job::Done(r) = job else { unreachable!() };
+            return r;
+        };
+        match self.serving.predict("grpc", request).await {
+            Err(e) => {
+                self.serving.count_error(&e);
+                frame_error(id, scan_id, &e)
+            }
+            Ok(mut p) => match rows {
+                None => pb::FrameResult {
+                    id,
+                    scan_id,
+                    result: Some(response(&p, None)),
+                    ..Default::default()
+                },
+                Some((rows, viewpoint)) => {
+                    if let (Some(normals), Some(v)) = (p.normals.as_mut(), viewpoint) {
+                        let frames = [(rows.clone(), Some(v))];
+                        orient_frames(&p.points, normals, &frames);
+                    }
+                    pb::FrameResult {
+                        id,
+                        scan_id,
+                        context_points: p.points.len() as u64,
+                        result: Some(response(&p, Some(rows))),
+                        ..Default::default()
+                    }
+                }
+            },
+        }
+    }
+
+    /// The whole scan, once the client has half-closed.
+    async fn finish(&self, scan_id: String, scan: Scan) -> pb::FrameResult {
+        let request = PredictRequest {
+            input: Input::Points {
+                points: scan.points,
+                decode: Duration::ZERO,
+            },
+            model: scan.model,
+            outputs: scan.outputs,
+            orient: if scan.consistent {
+                Orient::Consistent
+            } else {
+                Orient::None
+            },
+        };
+        match self.serving.predict("grpc", request).await {
+            Err(e) => {
+                self.serving.count_error(&e);
+                pb::FrameResult {
+                    r#final: true,
+                    ..frame_error(0, scan_id, &e)
+                }
+            }
+            Ok(mut p) => {
+                if let Some(normals) = p.normals.as_mut() {
+                    orient_frames(&p.points, normals, &scan.frames);
+                }
+                pb::FrameResult {
+                    id: 0,
+                    scan_id,
+                    r#final: true,
+                    context_points: p.points.len() as u64,
+                    result: Some(response(&p, None)),
+                    error: None,
+                }
+            }
+        }
+    }
+}
+
+type StreamOf<T> = Pin<Box<dyn Stream<Item = std::result::Result<T, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
+    async fn predict(
+        &self,
+        request: Request<pb::PredictRequest>,
+    ) -> std::result::Result<Response<pb::PredictResponse>, Status> {
+        let r = request.into_inner();
+        let prepared = options(&r).and_then(|o| {
+            Ok(PredictRequest {
+                input: input(r)?,
+                model: o.model,
+                outputs: o.outputs,
+                orient: o.orient,
+            })
+        });
+        let request = prepared.map_err(|e| {
+            self.serving.count_error(&e);
+            to_status(&e)
+        })?;
+        let p = self.serving.predict("grpc", request).await.map_err(|e| {
+            self.serving.count_error(&e);
+            to_status(&e)
+        })?;
+        Ok(Response::new(response(&p, None)))
+    }
+
+    type PredictStreamStream = StreamOf<pb::FrameResult>;
+
+    /// Frames are pulled from the inbound stream only while fewer than `stream_concurrency` are in flight
+    /// (`buffered`), and only as fast as the answers are taken by the transport, which takes them only as
+    /// fast as the client reads them (HTTP/2 flow control): a slow reader slows the sender.
+    async fn predict_stream(
+        &self,
+        request: Request<Streaming<pb::Frame>>,
+    ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
+        let scans = Arc::new(Mutex::new(Scans::default()));
+        let (svc, svc_final, scans_final) = (self.clone(), self.clone(), scans.clone());
+        let answers = request
+            .into_inner()
+            .map(move |item| {
+                let job = item.map(|frame| svc.prepare(&scans, frame));
+                let svc = svc.clone();
+                async move {
+                    match job {
+                        Ok(job) => Ok(svc.run(job).await),
+                        Err(status) => Err(status),
+                    }
+                }
+            })
+            .buffered(self.stream_concurrency);
+        let finals = futures::stream::once(async move {
+            let mut state = std::mem::take(&mut *scans_final.lock().expect("scan state"));
+            let scans: Vec<(String, Scan)> = state
+                .order
+                .drain(..)
+                .filter_map(|id| state.by_id.remove(&id).map(|s| (id, s)))
+                .collect();
+            futures::stream::iter(scans).then(move |(id, scan)| {
+                let svc = svc_final.clone();
+                async move { Ok(svc.finish(id, scan).await) }
+            })
+        })
+        .flatten();
+        Ok(Response::new(Box::pin(answers.chain(finals))))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Server
+
+/// All gRPC services on one listener.
+pub struct GrpcServer {
+    listener: tokio::net::TcpListener,
+    serving: Serving,
+    config: GrpcConfig,
+}
+
+impl GrpcServer {
+    pub async fn bind(
+        addr: SocketAddr,
+        serving: Serving,
+        config: GrpcConfig,
+    ) -> std::io::Result<Self> {
+        let listener = tokio::net::TcpListener::bind(addr).await?;
+        Ok(Self {
+            listener,
+            serving,
+            config,
+        })
+    }
+
+    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.listener.local_addr()
+    }
+
+    /// Serve until `shutdown` resolves. Health says NOT_SERVING until the models have loaded.
+    pub async fn serve(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> std::result::Result<(), String> {
+        use proto::inference::grpc_inference_service_server::GrpcInferenceServiceServer;
+        use tonic_health::ServingStatus;
+
+        let limit = self.config.max_message_bytes;
+        let own = pb::point_cloud_service_server::PointCloudServiceServer::new(
+            PointCloudService::new(self.serving.clone(), self.config.stream_concurrency),
+        )
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+        let inference = GrpcInferenceServiceServer::new(InferenceService::new(
+            self.serving.clone(),
+            self.config.stream_concurrency,
+        ))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+
+        let (reporter, health) = tonic_health::server::health_reporter();
+        let names = [
+            "",
+            <pb::point_cloud_service_server::PointCloudServiceServer<PointCloudService> as tonic::server::NamedService>::NAME,
+            <GrpcInferenceServiceServer<InferenceService> as tonic::server::NamedService>::NAME,
+        ];
+        for name in names {
+            reporter
+                .set_service_status(name, ServingStatus::NotServing)
+                .await;
+        }
+        let serving = self.serving.clone();
+        tokio::spawn(async move {
+            while !serving.is_ready() {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            for name in names {
+                reporter
+                    .set_service_status(name, ServingStatus::Serving)
+                    .await;
+            }
+        });
+
+        let reflection = |b: tonic_reflection::server::Builder<'static>| {
+            b.register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        };
+        let reflection_v1 = reflection(tonic_reflection::server::Builder::configure())
+            .build_v1()
+            .map_err(|e| format!("reflection: {e}"))?;
+        let reflection_v1alpha = reflection(tonic_reflection::server::Builder::configure())
+            .build_v1alpha()
+            .map_err(|e| format!("reflection: {e}"))?;
+
+        tonic::transport::Server::builder()
+            .add_service(health)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
+            .add_service(own)
+            .add_service(inference)
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(self.listener),
+                shutdown,
+            )
+            .await
+            .map_err(|e| format!("gRPC server: {e}"))
+    }
+}

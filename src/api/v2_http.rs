@@ -1,0 +1,372 @@
+//! KServe v2 / Open Inference Protocol over HTTP, with the binary tensor data extension. Tensor rules are
+//! in [`super::kserve`]; predictions go through the one pipeline.
+//!
+//! Binary extension: the request's first `Inference-Header-Content-Length` bytes are the JSON header; the
+//! inputs whose parameters hold `binary_data_size` follow as raw little-endian bytes, in input order.
+//! Outputs are binary when the requested output says `"binary_data": true`, or when the request's
+//! parameters say `"binary_data_output": true` (and the output does not say false); the answer then carries
+//! `Inference-Header-Content-Length` and the binary outputs after the JSON, in output order.
+
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::Deserialize;
+use serde_json::{Map, Value, json};
+
+use super::kserve::{self, INPUT_NAME, MODEL_VERSION, OutputName, ParamValue, TensorData};
+use super::serving::Serving;
+use super::status::http_status;
+use crate::error::{Error, Result};
+
+pub const HEADER_LENGTH: &str = "inference-header-content-length";
+
+/// The `/v2` routes, for any outer router state (the HTTP router merges them).
+pub fn router<S: Clone + Send + Sync + 'static>(serving: Serving) -> Router<S> {
+    Router::new()
+        .route("/v2", get(server_metadata))
+        .route("/v2/health/live", get(live))
+        .route("/v2/health/ready", get(ready))
+        .route("/v2/models/{name}", get(model_metadata))
+        .route(
+            "/v2/models/{name}/versions/{version}",
+            get(model_metadata_version),
+        )
+        .route("/v2/models/{name}/ready", get(model_ready))
+        .route(
+            "/v2/models/{name}/versions/{version}/ready",
+            get(model_ready_version),
+        )
+        .route("/v2/models/{name}/infer", post(infer))
+        .route(
+            "/v2/models/{name}/versions/{version}/infer",
+            post(infer_version),
+        )
+        .with_state(serving)
+}
+
+/// KServe v2 error body: `{"error": "message"}`.
+struct V2Error(Error);
+
+impl From<Error> for V2Error {
+    fn from(e: Error) -> Self {
+        V2Error(e)
+    }
+}
+
+impl IntoResponse for V2Error {
+    fn into_response(self) -> Response {
+        (
+            http_status(&self.0),
+            Json(json!({ "error": self.0.to_string() })),
+        )
+            .into_response()
+    }
+}
+
+async fn server_metadata() -> Json<Value> {
+    Json(json!({
+        "name": kserve::SERVER_NAME,
+        "version": env!("CARGO_PKG_VERSION"),
+        "extensions": kserve::EXTENSIONS,
+    }))
+}
+
+async fn live() -> StatusCode {
+    StatusCode::OK
+}
+
+async fn ready(State(s): State<Serving>) -> StatusCode {
+    if s.is_ready() {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    }
+}
+
+async fn model_metadata(
+    State(s): State<Serving>,
+    Path(name): Path<String>,
+) -> Result<Json<Value>, V2Error> {
+    metadata(&s, &name, "")
+}
+
+async fn model_metadata_version(
+    State(s): State<Serving>,
+    Path((name, version)): Path<(String, String)>,
+) -> Result<Json<Value>, V2Error> {
+    metadata(&s, &name, &version)
+}
+
+fn metadata(s: &Serving, name: &str, version: &str) -> Result<Json<Value>, V2Error> {
+    let pipeline = s.pipeline()?;
+    let meta = kserve::model_metadata(&pipeline, name, version)?;
+    let tensor = |o: &OutputName| json!({"name": o.as_str(), "datatype": o.datatype(), "shape": o.shape(-1)});
+    Ok(Json(json!({
+        "name": meta.name,
+        "versions": [MODEL_VERSION],
+        "platform": meta.platform,
+        "inputs": [{"name": INPUT_NAME, "datatype": "FP32", "shape": [-1, 3]}],
+        "outputs": meta.outputs.iter().map(tensor).collect::<Vec<_>>(),
+    })))
+}
+
+async fn model_ready(
+    State(s): State<Serving>,
+    Path(name): Path<String>,
+) -> Result<StatusCode, V2Error> {
+    readiness(&s, &name, "")
+}
+
+async fn model_ready_version(
+    State(s): State<Serving>,
+    Path((name, version)): Path<(String, String)>,
+) -> Result<StatusCode, V2Error> {
+    readiness(&s, &name, &version)
+}
+
+fn readiness(s: &Serving, name: &str, version: &str) -> Result<StatusCode, V2Error> {
+    match s.pipeline() {
+        Ok(p) => kserve::resolve_model(&p, name, version)
+            .map(|_| StatusCode::OK)
+            .map_err(V2Error),
+        Err(_) => Ok(StatusCode::SERVICE_UNAVAILABLE),
+    }
+}
+
+#[derive(Deserialize)]
+struct InferRequest {
+    #[serde(default)]
+    id: Option<String>,
+    #[serde(default)]
+    parameters: Map<String, Value>,
+    inputs: Vec<InputTensor>,
+    #[serde(default)]
+    outputs: Vec<RequestedOutput>,
+}
+
+#[derive(Deserialize)]
+struct InputTensor {
+    name: String,
+    shape: Vec<i64>,
+    datatype: String,
+    #[serde(default)]
+    parameters: Map<String, Value>,
+    #[serde(default)]
+    data: Option<Value>,
+}
+
+#[derive(Deserialize)]
+struct RequestedOutput {
+    name: String,
+    #[serde(default)]
+    parameters: Map<String, Value>,
+}
+
+fn bad(message: impl Into<String>) -> Error {
+    Error::InvalidParameter {
+        name: "inputs",
+        message: message.into(),
+    }
+}
+
+/// The numbers of a JSON tensor, flat or nested (row-major).
+fn flatten_numbers(value: &Value, out: &mut Vec<f32>) -> Result<()> {
+    match value {
+        Value::Array(items) => items.iter().try_for_each(|v| flatten_numbers(v, out)),
+        Value::Number(n) => {
+            out.push(
+                n.as_f64()
+                    .ok_or_else(|| bad(format!("`{n}` is not a number")))? as f32,
+            );
+            Ok(())
+        }
+        other => Err(bad(format!("tensor data must be numbers, found {other}"))),
+    }
+}
+
+async fn infer(
+    State(s): State<Serving>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Response {
+    respond(&s, infer_inner(&s, &name, "", &headers, body).await)
+}
+
+async fn infer_version(
+    State(s): State<Serving>,
+    Path((name, version)): Path<(String, String)>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Response {
+    respond(&s, infer_inner(&s, &name, &version, &headers, body).await)
+}
+
+fn respond(s: &Serving, result: Result<Response>) -> Response {
+    match result {
+        Ok(r) => r,
+        Err(e) => {
+            s.count_error(&e);
+            V2Error(e).into_response()
+        }
+    }
+}
+
+fn flag(params: &Map<String, Value>, key: &str) -> Option<bool> {
+    params.get(key).and_then(Value::as_bool)
+}
+
+async fn infer_inner(
+    s: &Serving,
+    name: &str,
+    version: &str,
+    headers: &HeaderMap,
+    body: Bytes,
+) -> Result<Response> {
+    let t = Instant::now();
+    let pipeline = s.pipeline()?;
+    let model = kserve::resolve_model(&pipeline, name, version)?;
+    let header_len = match headers.get(HEADER_LENGTH) {
+        Some(v) => {
+            let n: usize = v
+                .to_str()
+                .ok()
+                .and_then(|v| v.trim().parse().ok())
+                .ok_or_else(|| bad("Inference-Header-Content-Length is not a number"))?;
+            if n > body.len() {
+                return Err(bad(format!(
+                    "Inference-Header-Content-Length is {n} but the body has only {} bytes",
+                    body.len()
+                )));
+            }
+            n
+        }
+        None => body.len(),
+    };
+    // Parse JSON and gather the points off the async threads.
+    let (request, points) = tokio::task::spawn_blocking(move || -> Result<_> {
+        let request: InferRequest = serde_json::from_slice(&body[..header_len])
+            .map_err(|e| Error::malformed("JSON", format!("inference request: {e}")))?;
+        let mut binary = &body[header_len..];
+        if request.inputs.len() != 1 {
+            return Err(bad(format!("expected one input tensor `{INPUT_NAME}`, got {}", request.inputs.len())));
+        }
+        let input = &request.inputs[0];
+        let values = match input.parameters.get("binary_data_size") {
+            Some(size) => {
+                let size = size.as_u64().ok_or_else(|| bad("`binary_data_size` must be a number"))? as usize;
+                if size > binary.len() {
+                    return Err(bad(format!(
+                        "input `{}` declares {size} binary bytes but only {} follow the JSON header",
+                        input.name,
+                        binary.len()
+                    )));
+                }
+                let (mine, rest) = binary.split_at(size);
+                binary = rest;
+                kserve::f32_from_le(mine)?
+            }
+            None => {
+                let mut values = Vec::new();
+                flatten_numbers(input.data.as_ref().ok_or_else(|| bad("input has no `data`"))?, &mut values)?;
+                values
+            }
+        };
+        if !binary.is_empty() {
+            return Err(bad(format!("{} bytes after the binary inputs belong to no input", binary.len())));
+        }
+        let points = kserve::points_from_tensor(&input.name, &input.datatype, &input.shape, values)?;
+        Ok((request, points))
+    })
+    .await
+    .map_err(|_| Error::Internal("decoding the inference request failed".into()))??;
+
+    let wanted = kserve::requested_outputs(
+        &pipeline,
+        &model,
+        request.outputs.iter().map(|o| o.name.as_str()),
+    )?;
+    let orient = kserve::parse_orient(request.parameters.get("orient").and_then(Value::as_str))?;
+    let all_binary = flag(&request.parameters, "binary_data_output").unwrap_or(false);
+    let binary: Vec<bool> = wanted
+        .iter()
+        .map(|o| {
+            request
+                .outputs
+                .iter()
+                .find(|r| r.name == o.as_str())
+                .and_then(|r| flag(&r.parameters, "binary_data"))
+                .unwrap_or(all_binary)
+        })
+        .collect();
+
+    let prediction = s
+        .predict(
+            "http-v2",
+            kserve::predict_request(points, t.elapsed(), model.clone(), &wanted, orient),
+        )
+        .await?;
+    let tensors = kserve::output_tensors(&prediction, &wanted)?;
+    let parameters: Map<String, Value> = kserve::response_parameters(&prediction)
+        .into_iter()
+        .map(|(k, v)| {
+            (
+                k.to_string(),
+                match v {
+                    ParamValue::Int(i) => json!(i),
+                    ParamValue::Double(d) => json!(d),
+                },
+            )
+        })
+        .collect();
+
+    tokio::task::spawn_blocking(move || {
+        let mut blobs: Vec<Vec<u8>> = Vec::new();
+        let outputs: Vec<Value> = tensors
+            .iter()
+            .zip(&binary)
+            .map(|(t, &is_binary)| {
+                let mut o = json!({"name": t.name.as_str(), "datatype": t.name.datatype(), "shape": t.shape});
+                if is_binary {
+                    let bytes = t.data.to_bytes();
+                    o["parameters"] = json!({"binary_data_size": bytes.len()});
+                    blobs.push(bytes);
+                } else {
+                    o["data"] = match &t.data {
+                        TensorData::Fp32(v) => json!(v),
+                        TensorData::Bool(v) => json!(v),
+                    };
+                }
+                o
+            })
+            .collect();
+        let mut response = json!({"model_name": model, "model_version": MODEL_VERSION, "outputs": outputs, "parameters": parameters});
+        if let Some(id) = request.id {
+            response["id"] = json!(id);
+        }
+        let json_bytes = serde_json::to_vec(&response).expect("finite floats serialise");
+        if blobs.is_empty() {
+            return ([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], json_bytes).into_response();
+        }
+        let header_len = json_bytes.len();
+        let mut body = json_bytes;
+        for b in blobs {
+            body.extend_from_slice(&b);
+        }
+        (
+            [
+                (header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream")),
+                (header::HeaderName::from_static(HEADER_LENGTH), HeaderValue::from(header_len)),
+            ],
+            body,
+        )
+            .into_response()
+    })
+    .await
+    .map_err(|_| Error::Internal("encoding the answer failed".into()))
+}
