@@ -8,10 +8,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         unsafe { std::env::set_var("PROTOC", protoc_bin_vendored::protoc_bin_path()?) };
     }
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
-    let protos = [
-        "proto/geoattn/v1/pointcloud.proto",
-        "proto/inference/grpc_service.proto",
-    ];
+    let protos = ["proto/geoattn/v1/pointcloud.proto", "proto/inference/grpc_service.proto"];
     tonic_prost_build::configure()
         .file_descriptor_set_path(out.join("geoattn_descriptor.bin"))
         .compile_protos(&protos, &["proto"])?;

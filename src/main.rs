@@ -101,10 +101,8 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     let _ = std::io::stdout().flush();
     tracing::info!(%addr, "HTTP listening");
     let serving = Serving::new(state.ready_cell(), metrics.clone(), state.request_timeout());
-    let grpc_config = GrpcConfig {
-        max_message_bytes: args.grpc_max_message_bytes,
-        stream_concurrency: args.grpc_stream_concurrency,
-    };
+    let grpc_config =
+        GrpcConfig { max_message_bytes: args.grpc_max_message_bytes, stream_concurrency: args.grpc_stream_concurrency };
     let grpc = GrpcServer::bind(args.grpc_addr, serving, grpc_config)
         .await
         .map_err(|e| format!("cannot listen on {}: {e}", args.grpc_addr))?;

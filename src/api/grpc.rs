@@ -32,8 +32,7 @@ pub mod proto {
         tonic::include_proto!("inference");
     }
     /// Descriptors of both protos, for server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] =
-        tonic::include_file_descriptor_set!("geoattn_descriptor");
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("geoattn_descriptor");
 }
 
 use proto::geoattn::v1 as pb;
@@ -57,10 +56,7 @@ pub struct PointCloudService {
 
 impl PointCloudService {
     pub fn new(serving: Serving, stream_concurrency: usize) -> Self {
-        Self {
-            serving,
-            stream_concurrency: stream_concurrency.max(1),
-        }
+        Self { serving, stream_concurrency: stream_concurrency.max(1) }
     }
 }
 
@@ -72,16 +68,9 @@ struct Options {
 }
 
 fn options(r: &pb::PredictRequest) -> Result<Options> {
-    let model = if r.model.is_empty() {
-        DEFAULT_MODEL.to_string()
-    } else {
-        r.model.clone()
-    };
-    let outputs = if r.outputs.is_empty() {
-        Outputs::default()
-    } else {
-        Outputs::parse(r.outputs.iter().map(String::as_str))?
-    };
+    let model = if r.model.is_empty() { DEFAULT_MODEL.to_string() } else { r.model.clone() };
+    let outputs =
+        if r.outputs.is_empty() { Outputs::default() } else { Outputs::parse(r.outputs.iter().map(String::as_str))? };
     let orient = match pb::Orientation::try_from(r.orient) {
         Ok(pb::Orientation::None) => Orient::None,
         Ok(pb::Orientation::Consistent) => Orient::Consistent,
@@ -101,11 +90,7 @@ fn options(r: &pb::PredictRequest) -> Result<Options> {
             });
         }
     };
-    Ok(Options {
-        model,
-        outputs,
-        orient,
-    })
+    Ok(Options { model, outputs, orient })
 }
 
 /// The request's cloud, handed to the pipeline undecoded (bytes) or as points (floats).
@@ -115,24 +100,15 @@ fn input(r: pb::PredictRequest) -> Result<Input> {
             name: "points",
             message: "send the cloud in `points_f32le` or in `points`, not both".into(),
         }),
-        (false, true) => Ok(Input::Encoded {
-            format: Format::RawF32,
-            bytes: r.points_f32le.into(),
-        }),
+        (false, true) => Ok(Input::Encoded { format: Format::RawF32, bytes: r.points_f32le.into() }),
         (true, _) => {
             let t = Instant::now();
             let floats = r.points;
             if floats.len() % 3 != 0 {
-                return Err(Error::WrongShape {
-                    index: floats.len() / 3,
-                    found: floats.len() % 3,
-                });
+                return Err(Error::WrongShape { index: floats.len() / 3, found: floats.len() % 3 });
             }
             let points = floats.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-            Ok(Input::Points {
-                points,
-                decode: t.elapsed(),
-            })
+            Ok(Input::Points { points, decode: t.elapsed() })
         }
     }
 }
@@ -172,21 +148,9 @@ fn response(p: &Prediction, rows: Option<Range<usize>>) -> pb::PredictResponse {
         model: p.model.clone(),
         points: rows.len() as u64,
         patches: p.patches as u64,
-        normals: p
-            .normals
-            .as_ref()
-            .map(|n| n[rows.clone()].iter().flatten().copied().collect())
-            .unwrap_or_default(),
-        sharp: p
-            .sharp
-            .as_ref()
-            .map(|s| s[rows.clone()].to_vec())
-            .unwrap_or_default(),
-        sharp_probability: p
-            .sharp_probability
-            .as_ref()
-            .map(|s| s[rows.clone()].to_vec())
-            .unwrap_or_default(),
+        normals: p.normals.as_ref().map(|n| n[rows.clone()].iter().flatten().copied().collect()).unwrap_or_default(),
+        sharp: p.sharp.as_ref().map(|s| s[rows.clone()].to_vec()).unwrap_or_default(),
+        sharp_probability: p.sharp_probability.as_ref().map(|s| s[rows.clone()].to_vec()).unwrap_or_default(),
         timings: Some(timings(p)),
     }
 }
@@ -195,11 +159,7 @@ fn frame_error(id: u64, scan_id: String, e: &Error) -> pb::FrameResult {
     pb::FrameResult {
         id,
         scan_id,
-        error: Some(pb::Error {
-            code: code_name(grpc_code(e)).into(),
-            kind: e.kind().into(),
-            message: e.to_string(),
-        }),
+        error: Some(pb::Error { code: code_name(grpc_code(e)).into(), kind: e.kind().into(), message: e.to_string() }),
         ..Default::default()
     }
 }
@@ -221,11 +181,7 @@ struct Scans {
 }
 
 /// Orient the normals of each frame's rows towards that frame's viewpoint.
-fn orient_frames(
-    points: &[Point],
-    normals: &mut [Point],
-    frames: &[(Range<usize>, Option<Point>)],
-) {
+fn orient_frames(points: &[Point], normals: &mut [Point], frames: &[(Range<usize>, Option<Point>)]) {
     for (rows, viewpoint) in frames {
         if let Some(v) = viewpoint {
             orient::orient_towards_viewpoint(&points[rows.clone()], &mut normals[rows.clone()], *v);
@@ -259,10 +215,9 @@ impl PointCloudService {
     }
 
     fn prepare_inner(&self, scans: &Mutex<Scans>, frame: pb::Frame) -> Result<Job> {
-        let request = frame.request.ok_or_else(|| Error::InvalidParameter {
-            name: "request",
-            message: "the frame has no `request`".into(),
-        })?;
+        let request = frame
+            .request
+            .ok_or_else(|| Error::InvalidParameter { name: "request", message: "the frame has no `request`".into() })?;
         let opts = options(&request)?;
         if !(frame.accumulate && !frame.scan_id.is_empty()) {
             let request = PredictRequest {
@@ -271,12 +226,7 @@ impl PointCloudService {
                 outputs: opts.outputs,
                 orient: opts.orient,
             };
-            return Ok(Job::Run {
-                id: frame.id,
-                scan_id: frame.scan_id,
-                request,
-                rows: None,
-            });
+            return Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, rows: None });
         }
         let pipeline = self.serving.pipeline()?;
         let max_points = pipeline.config().max_points;
@@ -286,10 +236,7 @@ impl PointCloudService {
         if !scans.by_id.contains_key(&frame.scan_id) {
             // The first frame fixes the scan's model and outputs; check the model before keeping any point.
             if !pipeline.model_names().contains(&opts.model) {
-                return Err(Error::UnknownModel {
-                    name: opts.model,
-                    available: pipeline.model_names().join(", "),
-                });
+                return Err(Error::UnknownModel { name: opts.model, available: pipeline.model_names().join(", ") });
             }
             scans.order.push(frame.scan_id.clone());
             scans.by_id.insert(
@@ -306,10 +253,7 @@ impl PointCloudService {
         let scan = scans.by_id.get_mut(&frame.scan_id).expect("inserted above");
         let total = scan.points.len() + points.len();
         if total > max_points {
-            return Err(Error::TooManyPoints {
-                count: total,
-                max: max_points,
-            });
+            return Err(Error::TooManyPoints { count: total, max: max_points });
         }
         let start = scan.points.len();
         scan.points.extend_from_slice(&points);
@@ -320,35 +264,17 @@ impl PointCloudService {
         };
         scan.frames.push((rows.clone(), viewpoint));
         let request = PredictRequest {
-            input: Input::Points {
-                points: scan.points.clone(),
-                decode,
-            },
+            input: Input::Points { points: scan.points.clone(), decode },
             model: scan.model.clone(),
             outputs: scan.outputs,
             // Viewpoints apply to this frame's rows only; done after the pipeline.
-            orient: if scan.consistent {
-                Orient::Consistent
-            } else {
-                Orient::None
-            },
+            orient: if scan.consistent { Orient::Consistent } else { Orient::None },
         };
-        Ok(Job::Run {
-            id: frame.id,
-            scan_id: frame.scan_id,
-            request,
-            rows: Some((rows, viewpoint)),
-        })
+        Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, rows: Some((rows, viewpoint)) })
     }
 
     async fn run(&self, job: Job) -> pb::FrameResult {
-        let Job::Run {
-            id,
-            scan_id,
-            request,
-            rows,
-        } = job
-        else {
+        let Job::Run { id, scan_id, request, rows } = job else {
             let Job::Done(r) = job else { unreachable!() };
             return r;
         };
@@ -358,12 +284,7 @@ impl PointCloudService {
                 frame_error(id, scan_id, &e)
             }
             Ok(mut p) => match rows {
-                None => pb::FrameResult {
-                    id,
-                    scan_id,
-                    result: Some(response(&p, None)),
-                    ..Default::default()
-                },
+                None => pb::FrameResult { id, scan_id, result: Some(response(&p, None)), ..Default::default() },
                 Some((rows, viewpoint)) => {
                     if let (Some(normals), Some(v)) = (p.normals.as_mut(), viewpoint) {
                         let frames = [(rows.clone(), Some(v))];
@@ -384,25 +305,15 @@ impl PointCloudService {
     /// The whole scan, once the client has half-closed.
     async fn finish(&self, scan_id: String, scan: Scan) -> pb::FrameResult {
         let request = PredictRequest {
-            input: Input::Points {
-                points: scan.points,
-                decode: Duration::ZERO,
-            },
+            input: Input::Points { points: scan.points, decode: Duration::ZERO },
             model: scan.model,
             outputs: scan.outputs,
-            orient: if scan.consistent {
-                Orient::Consistent
-            } else {
-                Orient::None
-            },
+            orient: if scan.consistent { Orient::Consistent } else { Orient::None },
         };
         match self.serving.predict("grpc", request).await {
             Err(e) => {
                 self.serving.count_error(&e);
-                pb::FrameResult {
-                    r#final: true,
-                    ..frame_error(0, scan_id, &e)
-                }
+                pb::FrameResult { r#final: true, ..frame_error(0, scan_id, &e) }
             }
             Ok(mut p) => {
                 if let Some(normals) = p.normals.as_mut() {
@@ -431,12 +342,7 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
     ) -> std::result::Result<Response<pb::PredictResponse>, Status> {
         let r = request.into_inner();
         let prepared = options(&r).and_then(|o| {
-            Ok(PredictRequest {
-                input: input(r)?,
-                model: o.model,
-                outputs: o.outputs,
-                orient: o.orient,
-            })
+            Ok(PredictRequest { input: input(r)?, model: o.model, outputs: o.outputs, orient: o.orient })
         });
         let request = prepared.map_err(|e| {
             self.serving.count_error(&e);
@@ -475,11 +381,8 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
             .buffered(self.stream_concurrency);
         let finals = futures::stream::once(async move {
             let mut state = std::mem::take(&mut *scans_final.lock().expect("scan state"));
-            let scans: Vec<(String, Scan)> = state
-                .order
-                .drain(..)
-                .filter_map(|id| state.by_id.remove(&id).map(|s| (id, s)))
-                .collect();
+            let scans: Vec<(String, Scan)> =
+                state.order.drain(..).filter_map(|id| state.by_id.remove(&id).map(|s| (id, s))).collect();
             futures::stream::iter(scans).then(move |(id, scan)| {
                 let svc = svc_final.clone();
                 async move { Ok(svc.finish(id, scan).await) }
@@ -501,17 +404,9 @@ pub struct GrpcServer {
 }
 
 impl GrpcServer {
-    pub async fn bind(
-        addr: SocketAddr,
-        serving: Serving,
-        config: GrpcConfig,
-    ) -> std::io::Result<Self> {
+    pub async fn bind(addr: SocketAddr, serving: Serving, config: GrpcConfig) -> std::io::Result<Self> {
         let listener = tokio::net::TcpListener::bind(addr).await?;
-        Ok(Self {
-            listener,
-            serving,
-            config,
-        })
+        Ok(Self { listener, serving, config })
     }
 
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
@@ -519,17 +414,15 @@ impl GrpcServer {
     }
 
     /// Serve until `shutdown` resolves. Health says NOT_SERVING until the models have loaded.
-    pub async fn serve(
-        self,
-        shutdown: impl Future<Output = ()> + Send + 'static,
-    ) -> std::result::Result<(), String> {
+    pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::result::Result<(), String> {
         use proto::inference::grpc_inference_service_server::GrpcInferenceServiceServer;
         use tonic_health::ServingStatus;
 
         let limit = self.config.max_message_bytes;
-        let own = pb::point_cloud_service_server::PointCloudServiceServer::new(
-            PointCloudService::new(self.serving.clone(), self.config.stream_concurrency),
-        )
+        let own = pb::point_cloud_service_server::PointCloudServiceServer::new(PointCloudService::new(
+            self.serving.clone(),
+            self.config.stream_concurrency,
+        ))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
         let inference = GrpcInferenceServiceServer::new(InferenceService::new(
@@ -546,9 +439,7 @@ impl GrpcServer {
             <GrpcInferenceServiceServer<InferenceService> as tonic::server::NamedService>::NAME,
         ];
         for name in names {
-            reporter
-                .set_service_status(name, ServingStatus::NotServing)
-                .await;
+            reporter.set_service_status(name, ServingStatus::NotServing).await;
         }
         let serving = self.serving.clone();
         tokio::spawn(async move {
@@ -556,9 +447,7 @@ impl GrpcServer {
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
             for name in names {
-                reporter
-                    .set_service_status(name, ServingStatus::Serving)
-                    .await;
+                reporter.set_service_status(name, ServingStatus::Serving).await;
             }
         });
 
@@ -579,10 +468,7 @@ impl GrpcServer {
             .add_service(reflection_v1alpha)
             .add_service(own)
             .add_service(inference)
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(self.listener),
-                shutdown,
-            )
+            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(self.listener), shutdown)
             .await
             .map_err(|e| format!("gRPC server: {e}"))
     }

@@ -17,9 +17,7 @@ use super::status::to_status;
 use crate::engine::Task;
 use crate::error::{Error, Result};
 use crate::geometry::Point;
-use crate::pipeline::{
-    DEFAULT_MODEL, Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Prediction,
-};
+use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Prediction};
 
 pub const INPUT_NAME: &str = "points";
 pub const SERVER_NAME: &str = "geoattn";
@@ -35,11 +33,7 @@ pub enum OutputName {
 }
 
 impl OutputName {
-    pub const ALL: [OutputName; 3] = [
-        OutputName::Normals,
-        OutputName::SharpProbability,
-        OutputName::Sharp,
-    ];
+    pub const ALL: [OutputName; 3] = [OutputName::Normals, OutputName::SharpProbability, OutputName::Sharp];
 
     pub fn parse(name: &str) -> Result<Self> {
         match name {
@@ -48,9 +42,7 @@ impl OutputName {
             "sharp" => Ok(OutputName::Sharp),
             other => Err(Error::InvalidParameter {
                 name: "outputs",
-                message: format!(
-                    "unknown output tensor `{other}`; expected normals, sharp_probability or sharp"
-                ),
+                message: format!("unknown output tensor `{other}`; expected normals, sharp_probability or sharp"),
             }),
         }
     }
@@ -87,10 +79,7 @@ impl OutputName {
 }
 
 fn unknown_model(pipeline: &Pipeline, name: &str) -> Error {
-    Error::UnknownModel {
-        name: name.to_string(),
-        available: pipeline.model_names().join(", "),
-    }
+    Error::UnknownModel { name: name.to_string(), available: pipeline.model_names().join(", ") }
 }
 
 /// The model's name checked against the served ones (an empty name means the default model) and its
@@ -117,10 +106,7 @@ pub fn model_outputs(pipeline: &Pipeline, name: &str) -> Vec<OutputName> {
     let Some(model) = pipeline.engine().learned.get(name) else {
         return Vec::new();
     };
-    OutputName::ALL
-        .into_iter()
-        .filter(|o| model.head(o.task()).is_some())
-        .collect()
+    OutputName::ALL.into_iter().filter(|o| model.head(o.task()).is_some()).collect()
 }
 
 pub struct ModelMetadata {
@@ -131,16 +117,8 @@ pub struct ModelMetadata {
 
 pub fn model_metadata(pipeline: &Pipeline, name: &str, version: &str) -> Result<ModelMetadata> {
     let name = resolve_model(pipeline, name, version)?;
-    let platform = if name == PCA_MODEL {
-        "geoattn_classical"
-    } else {
-        "onnxruntime_onnx"
-    };
-    Ok(ModelMetadata {
-        outputs: model_outputs(pipeline, &name),
-        name,
-        platform,
-    })
+    let platform = if name == PCA_MODEL { "geoattn_classical" } else { "onnxruntime_onnx" };
+    Ok(ModelMetadata { outputs: model_outputs(pipeline, &name), name, platform })
 }
 
 /// Requested output names (none: all the model has), without duplicates, in the order asked.
@@ -164,32 +142,18 @@ pub fn requested_outputs<'a>(
 
 /// Check the `points` input's name, datatype and shape against the number of values it carries, and
 /// turn the values into points. Finiteness, emptiness and the size limit are the pipeline's checks.
-pub fn points_from_tensor(
-    name: &str,
-    datatype: &str,
-    shape: &[i64],
-    values: Vec<f32>,
-) -> Result<Vec<Point>> {
-    let bad = |message: String| Error::InvalidParameter {
-        name: "inputs",
-        message,
-    };
+pub fn points_from_tensor(name: &str, datatype: &str, shape: &[i64], values: Vec<f32>) -> Result<Vec<Point>> {
+    let bad = |message: String| Error::InvalidParameter { name: "inputs", message };
     if name != INPUT_NAME {
-        return Err(bad(format!(
-            "unknown input tensor `{name}`; the only input is `{INPUT_NAME}` FP32 [M, 3]"
-        )));
+        return Err(bad(format!("unknown input tensor `{name}`; the only input is `{INPUT_NAME}` FP32 [M, 3]")));
     }
     if datatype != "FP32" {
-        return Err(bad(format!(
-            "input `{INPUT_NAME}` has datatype {datatype}; expected FP32"
-        )));
+        return Err(bad(format!("input `{INPUT_NAME}` has datatype {datatype}; expected FP32")));
     }
     let m = match shape {
         [m, 3] | [1, m, 3] if *m >= 0 => *m as usize,
         _ => {
-            return Err(bad(format!(
-                "input `{INPUT_NAME}` has shape {shape:?}; expected [M, 3] or [1, M, 3]"
-            )));
+            return Err(bad(format!("input `{INPUT_NAME}` has shape {shape:?}; expected [M, 3] or [1, M, 3]")));
         }
     };
     if values.len() != m * 3 {
@@ -207,24 +171,15 @@ pub fn f32_from_le(bytes: &[u8]) -> Result<Vec<f32>> {
     if bytes.len() % 4 != 0 {
         return Err(Error::InvalidParameter {
             name: "inputs",
-            message: format!(
-                "binary FP32 data of {} bytes is not a whole number of 4-byte floats",
-                bytes.len()
-            ),
+            message: format!("binary FP32 data of {} bytes is not a whole number of 4-byte floats", bytes.len()),
         });
     }
-    Ok(bytes
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect())
+    Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
 }
 
 /// `orient` request parameter: "none" (default), "consistent" (or "viewpoint:x,y,z").
 pub fn parse_orient(value: Option<&str>) -> Result<Orient> {
-    value
-        .map(Orient::parse)
-        .transpose()
-        .map(Option::unwrap_or_default)
+    value.map(Orient::parse).transpose().map(Option::unwrap_or_default)
 }
 
 pub fn predict_request(
@@ -236,16 +191,9 @@ pub fn predict_request(
 ) -> PredictRequest {
     let outputs = Outputs {
         normals: wanted.contains(&OutputName::Normals),
-        sharp: wanted
-            .iter()
-            .any(|o| matches!(o, OutputName::Sharp | OutputName::SharpProbability)),
+        sharp: wanted.iter().any(|o| matches!(o, OutputName::Sharp | OutputName::SharpProbability)),
     };
-    PredictRequest {
-        input: Input::Points { points, decode },
-        model,
-        outputs,
-        orient,
-    }
+    PredictRequest { input: Input::Points { points, decode }, model, outputs, orient }
 }
 
 pub enum TensorData {
@@ -272,37 +220,20 @@ pub struct OutputTensor {
 /// The requested outputs of a prediction as tensors, in the order asked.
 pub fn output_tensors(prediction: &Prediction, wanted: &[OutputName]) -> Result<Vec<OutputTensor>> {
     let m = prediction.points.len() as i64;
-    let missing =
-        |o: OutputName| Error::Internal(format!("the pipeline did not produce `{}`", o.as_str()));
+    let missing = |o: OutputName| Error::Internal(format!("the pipeline did not produce `{}`", o.as_str()));
     wanted
         .iter()
         .map(|&o| {
             let data = match o {
                 OutputName::Normals => TensorData::Fp32(
-                    prediction
-                        .normals
-                        .as_ref()
-                        .ok_or_else(|| missing(o))?
-                        .iter()
-                        .flatten()
-                        .copied()
-                        .collect(),
+                    prediction.normals.as_ref().ok_or_else(|| missing(o))?.iter().flatten().copied().collect(),
                 ),
-                OutputName::SharpProbability => TensorData::Fp32(
-                    prediction
-                        .sharp_probability
-                        .clone()
-                        .ok_or_else(|| missing(o))?,
-                ),
-                OutputName::Sharp => {
-                    TensorData::Bool(prediction.sharp.clone().ok_or_else(|| missing(o))?)
+                OutputName::SharpProbability => {
+                    TensorData::Fp32(prediction.sharp_probability.clone().ok_or_else(|| missing(o))?)
                 }
+                OutputName::Sharp => TensorData::Bool(prediction.sharp.clone().ok_or_else(|| missing(o))?),
             };
-            Ok(OutputTensor {
-                name: o,
-                shape: o.shape(m),
-                data,
-            })
+            Ok(OutputTensor { name: o, shape: o.shape(m), data })
         })
         .collect()
 }
@@ -339,39 +270,25 @@ pub struct InferenceService {
 
 impl InferenceService {
     pub fn new(serving: Serving, stream_concurrency: usize) -> Self {
-        Self {
-            serving,
-            stream_concurrency: stream_concurrency.max(1),
-        }
+        Self { serving, stream_concurrency: stream_concurrency.max(1) }
     }
 
     async fn infer(&self, request: pb::ModelInferRequest) -> Result<pb::ModelInferResponse> {
         let t = Instant::now();
         let pipeline = self.serving.pipeline()?;
         let model = resolve_model(&pipeline, &request.model_name, &request.model_version)?;
-        let wanted = requested_outputs(
-            &pipeline,
-            &model,
-            request.outputs.iter().map(|o| o.name.as_str()),
-        )?;
+        let wanted = requested_outputs(&pipeline, &model, request.outputs.iter().map(|o| o.name.as_str()))?;
         let orient = parse_orient(request.parameters.get("orient").and_then(string_param))?;
         if request.inputs.len() != 1 {
             return Err(Error::InvalidParameter {
                 name: "inputs",
-                message: format!(
-                    "expected one input tensor `{INPUT_NAME}`, got {}",
-                    request.inputs.len()
-                ),
+                message: format!("expected one input tensor `{INPUT_NAME}`, got {}", request.inputs.len()),
             });
         }
         let input = &request.inputs[0];
         let values = match request.raw_input_contents.first() {
             Some(raw) => {
-                if input
-                    .contents
-                    .as_ref()
-                    .is_some_and(|c| !c.fp32_contents.is_empty())
-                {
+                if input.contents.as_ref().is_some_and(|c| !c.fp32_contents.is_empty()) {
                     return Err(Error::InvalidParameter {
                         name: "inputs",
                         message: "input has both `contents` and `raw_input_contents`".into(),
@@ -379,20 +296,13 @@ impl InferenceService {
                 }
                 f32_from_le(raw)?
             }
-            None => input
-                .contents
-                .as_ref()
-                .map(|c| c.fp32_contents.clone())
-                .unwrap_or_default(),
+            None => input.contents.as_ref().map(|c| c.fp32_contents.clone()).unwrap_or_default(),
         };
         let points = points_from_tensor(&input.name, &input.datatype, &input.shape, values)?;
         let request_id = request.id;
         let prediction = self
             .serving
-            .predict(
-                "grpc-v2",
-                predict_request(points, t.elapsed(), model.clone(), &wanted, orient),
-            )
+            .predict("grpc-v2", predict_request(points, t.elapsed(), model.clone(), &wanted, orient))
             .await?;
         let tensors = output_tensors(&prediction, &wanted)?;
         let mut parameters = HashMap::new();
@@ -401,12 +311,7 @@ impl InferenceService {
                 ParamValue::Int(i) => pb::infer_parameter::ParameterChoice::Int64Param(i),
                 ParamValue::Double(d) => pb::infer_parameter::ParameterChoice::DoubleParam(d),
             };
-            parameters.insert(
-                k.to_string(),
-                pb::InferParameter {
-                    parameter_choice: Some(choice),
-                },
-            );
+            parameters.insert(k.to_string(), pb::InferParameter { parameter_choice: Some(choice) });
         }
         Ok(pb::ModelInferResponse {
             model_name: model,
@@ -451,9 +356,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         &self,
         _: Request<pb::ServerReadyRequest>,
     ) -> std::result::Result<Response<pb::ServerReadyResponse>, Status> {
-        Ok(Response::new(pb::ServerReadyResponse {
-            ready: self.serving.is_ready(),
-        }))
+        Ok(Response::new(pb::ServerReadyResponse { ready: self.serving.is_ready() }))
     }
 
     async fn model_ready(
@@ -494,19 +397,11 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
             name: meta.name,
             versions: vec![MODEL_VERSION.into()],
             platform: meta.platform.into(),
-            inputs: vec![TensorMetadata {
-                name: INPUT_NAME.into(),
-                datatype: "FP32".into(),
-                shape: vec![-1, 3],
-            }],
+            inputs: vec![TensorMetadata { name: INPUT_NAME.into(), datatype: "FP32".into(), shape: vec![-1, 3] }],
             outputs: meta
                 .outputs
                 .iter()
-                .map(|o| TensorMetadata {
-                    name: o.as_str().into(),
-                    datatype: o.datatype().into(),
-                    shape: o.shape(-1),
-                })
+                .map(|o| TensorMetadata { name: o.as_str().into(), datatype: o.datatype().into(), shape: o.shape(-1) })
                 .collect(),
         }))
     }
@@ -542,20 +437,13 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
                     let id = request.id.clone();
                     let model_name = request.model_name.clone();
                     Ok(match service.infer(request).await {
-                        Ok(r) => pb::ModelStreamInferResponse {
-                            error_message: String::new(),
-                            infer_response: Some(r),
-                        },
+                        Ok(r) => pb::ModelStreamInferResponse { error_message: String::new(), infer_response: Some(r) },
                         Err(e) => {
                             service.serving.count_error(&e);
                             // Triton answers failed stream requests with an error message and the request's id.
                             pb::ModelStreamInferResponse {
                                 error_message: e.to_string(),
-                                infer_response: Some(pb::ModelInferResponse {
-                                    model_name,
-                                    id,
-                                    ..Default::default()
-                                }),
+                                infer_response: Some(pb::ModelInferResponse { model_name, id, ..Default::default() }),
                             }
                         }
                     })

@@ -21,11 +21,7 @@ pub struct Serving {
 
 impl Serving {
     pub fn new(ready: ReadyCell, metrics: Metrics, request_timeout: Duration) -> Self {
-        Self {
-            ready,
-            metrics,
-            request_timeout,
-        }
+        Self { ready, metrics, request_timeout }
     }
 
     pub fn pipeline(&self) -> Result<Arc<Pipeline>> {
@@ -40,14 +36,9 @@ impl Serving {
     /// a failure once, with [`Serving::count_error`].
     pub async fn predict(&self, protocol: &str, request: PredictRequest) -> Result<Prediction> {
         let pipeline = self.pipeline()?;
-        self.metrics
-            .requests
-            .with_label_values(&[protocol, &request.model])
-            .inc();
+        self.metrics.requests.with_label_values(&[protocol, &request.model]).inc();
         let timeout = self.request_timeout;
-        tokio::time::timeout(timeout, pipeline.predict(request, None))
-            .await
-            .map_err(|_| Error::Timeout(timeout))?
+        tokio::time::timeout(timeout, pipeline.predict(request, None)).await.map_err(|_| Error::Timeout(timeout))?
     }
 
     /// Count (and log) a refused or failed request.

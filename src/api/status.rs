@@ -80,34 +80,13 @@ mod tests {
 
     #[test]
     fn classes_of_errors() {
-        assert_eq!(
-            grpc_code(&Error::NonFinite {
-                index: 0,
-                value: f32::NAN
-            }),
-            Code::InvalidArgument
-        );
-        assert_eq!(
-            grpc_code(&Error::Overloaded { queue: "ga".into() }),
-            Code::ResourceExhausted
-        );
-        let unknown = Error::UnknownModel {
-            name: "x".into(),
-            available: "pca".into(),
-        };
+        assert_eq!(grpc_code(&Error::NonFinite { index: 0, value: f32::NAN }), Code::InvalidArgument);
+        assert_eq!(grpc_code(&Error::Overloaded { queue: "ga".into() }), Code::ResourceExhausted);
+        let unknown = Error::UnknownModel { name: "x".into(), available: "pca".into() };
         assert_eq!(grpc_code(&unknown), Code::NotFound);
         assert_eq!(http_status(&unknown), StatusCode::NOT_FOUND);
         assert_eq!(http_status(&Error::EmptyCloud), StatusCode::BAD_REQUEST);
-        assert_eq!(
-            http_status(&Error::Overloaded { queue: "ga".into() }),
-            StatusCode::TOO_MANY_REQUESTS
-        );
-        assert_eq!(
-            to_status(&Error::EmptyCloud)
-                .metadata()
-                .get("geoattn-error-kind")
-                .unwrap(),
-            "empty_cloud"
-        );
+        assert_eq!(http_status(&Error::Overloaded { queue: "ga".into() }), StatusCode::TOO_MANY_REQUESTS);
+        assert_eq!(to_status(&Error::EmptyCloud).metadata().get("geoattn-error-kind").unwrap(), "empty_cloud");
     }
 }

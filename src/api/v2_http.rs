@@ -32,20 +32,11 @@ pub fn router<S: Clone + Send + Sync + 'static>(serving: Serving) -> Router<S> {
         .route("/v2/health/live", get(live))
         .route("/v2/health/ready", get(ready))
         .route("/v2/models/{name}", get(model_metadata))
-        .route(
-            "/v2/models/{name}/versions/{version}",
-            get(model_metadata_version),
-        )
+        .route("/v2/models/{name}/versions/{version}", get(model_metadata_version))
         .route("/v2/models/{name}/ready", get(model_ready))
-        .route(
-            "/v2/models/{name}/versions/{version}/ready",
-            get(model_ready_version),
-        )
+        .route("/v2/models/{name}/versions/{version}/ready", get(model_ready_version))
         .route("/v2/models/{name}/infer", post(infer))
-        .route(
-            "/v2/models/{name}/versions/{version}/infer",
-            post(infer_version),
-        )
+        .route("/v2/models/{name}/versions/{version}/infer", post(infer_version))
         .with_state(serving)
 }
 
@@ -60,11 +51,7 @@ impl From<Error> for V2Error {
 
 impl IntoResponse for V2Error {
     fn into_response(self) -> Response {
-        (
-            http_status(&self.0),
-            Json(json!({ "error": self.0.to_string() })),
-        )
-            .into_response()
+        (http_status(&self.0), Json(json!({ "error": self.0.to_string() }))).into_response()
     }
 }
 
@@ -81,17 +68,10 @@ async fn live() -> StatusCode {
 }
 
 async fn ready(State(s): State<Serving>) -> StatusCode {
-    if s.is_ready() {
-        StatusCode::OK
-    } else {
-        StatusCode::SERVICE_UNAVAILABLE
-    }
+    if s.is_ready() { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE }
 }
 
-async fn model_metadata(
-    State(s): State<Serving>,
-    Path(name): Path<String>,
-) -> Result<Json<Value>, V2Error> {
+async fn model_metadata(State(s): State<Serving>, Path(name): Path<String>) -> Result<Json<Value>, V2Error> {
     metadata(&s, &name, "")
 }
 
@@ -115,10 +95,7 @@ fn metadata(s: &Serving, name: &str, version: &str) -> Result<Json<Value>, V2Err
     })))
 }
 
-async fn model_ready(
-    State(s): State<Serving>,
-    Path(name): Path<String>,
-) -> Result<StatusCode, V2Error> {
+async fn model_ready(State(s): State<Serving>, Path(name): Path<String>) -> Result<StatusCode, V2Error> {
     readiness(&s, &name, "")
 }
 
@@ -131,9 +108,7 @@ async fn model_ready_version(
 
 fn readiness(s: &Serving, name: &str, version: &str) -> Result<StatusCode, V2Error> {
     match s.pipeline() {
-        Ok(p) => kserve::resolve_model(&p, name, version)
-            .map(|_| StatusCode::OK)
-            .map_err(V2Error),
+        Ok(p) => kserve::resolve_model(&p, name, version).map(|_| StatusCode::OK).map_err(V2Error),
         Err(_) => Ok(StatusCode::SERVICE_UNAVAILABLE),
     }
 }
@@ -168,10 +143,7 @@ struct RequestedOutput {
 }
 
 fn bad(message: impl Into<String>) -> Error {
-    Error::InvalidParameter {
-        name: "inputs",
-        message: message.into(),
-    }
+    Error::InvalidParameter { name: "inputs", message: message.into() }
 }
 
 /// The numbers of a JSON tensor, flat or nested (row-major).
@@ -179,22 +151,14 @@ fn flatten_numbers(value: &Value, out: &mut Vec<f32>) -> Result<()> {
     match value {
         Value::Array(items) => items.iter().try_for_each(|v| flatten_numbers(v, out)),
         Value::Number(n) => {
-            out.push(
-                n.as_f64()
-                    .ok_or_else(|| bad(format!("`{n}` is not a number")))? as f32,
-            );
+            out.push(n.as_f64().ok_or_else(|| bad(format!("`{n}` is not a number")))? as f32);
             Ok(())
         }
         other => Err(bad(format!("tensor data must be numbers, found {other}"))),
     }
 }
 
-async fn infer(
-    State(s): State<Serving>,
-    Path(name): Path<String>,
-    headers: HeaderMap,
-    body: Bytes,
-) -> Response {
+async fn infer(State(s): State<Serving>, Path(name): Path<String>, headers: HeaderMap, body: Bytes) -> Response {
     respond(&s, infer_inner(&s, &name, "", &headers, body).await)
 }
 
@@ -221,13 +185,7 @@ fn flag(params: &Map<String, Value>, key: &str) -> Option<bool> {
     params.get(key).and_then(Value::as_bool)
 }
 
-async fn infer_inner(
-    s: &Serving,
-    name: &str,
-    version: &str,
-    headers: &HeaderMap,
-    body: Bytes,
-) -> Result<Response> {
+async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap, body: Bytes) -> Result<Response> {
     let t = Instant::now();
     let pipeline = s.pipeline()?;
     let model = kserve::resolve_model(&pipeline, name, version)?;
@@ -286,11 +244,7 @@ async fn infer_inner(
     .await
     .map_err(|_| Error::Internal("decoding the inference request failed".into()))??;
 
-    let wanted = kserve::requested_outputs(
-        &pipeline,
-        &model,
-        request.outputs.iter().map(|o| o.name.as_str()),
-    )?;
+    let wanted = kserve::requested_outputs(&pipeline, &model, request.outputs.iter().map(|o| o.name.as_str()))?;
     let orient = kserve::parse_orient(request.parameters.get("orient").and_then(Value::as_str))?;
     let all_binary = flag(&request.parameters, "binary_data_output").unwrap_or(false);
     let binary: Vec<bool> = wanted
@@ -305,12 +259,8 @@ async fn infer_inner(
         })
         .collect();
 
-    let prediction = s
-        .predict(
-            "http-v2",
-            kserve::predict_request(points, t.elapsed(), model.clone(), &wanted, orient),
-        )
-        .await?;
+    let prediction =
+        s.predict("http-v2", kserve::predict_request(points, t.elapsed(), model.clone(), &wanted, orient)).await?;
     let tensors = kserve::output_tensors(&prediction, &wanted)?;
     let parameters: Map<String, Value> = kserve::response_parameters(&prediction)
         .into_iter()
@@ -345,13 +295,15 @@ async fn infer_inner(
                 o
             })
             .collect();
-        let mut response = json!({"model_name": model, "model_version": MODEL_VERSION, "outputs": outputs, "parameters": parameters});
+        let mut response =
+            json!({"model_name": model, "model_version": MODEL_VERSION, "outputs": outputs, "parameters": parameters});
         if let Some(id) = request.id {
             response["id"] = json!(id);
         }
         let json_bytes = serde_json::to_vec(&response).expect("finite floats serialise");
         if blobs.is_empty() {
-            return ([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], json_bytes).into_response();
+            return ([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], json_bytes)
+                .into_response();
         }
         let header_len = json_bytes.len();
         let mut body = json_bytes;
