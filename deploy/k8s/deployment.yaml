@@ -61,14 +61,11 @@ spec:
               value: "0.0.0.0:8080"
             - name: GEOATTN_GRPC_ADDR
               value: "0.0.0.0:50051"
-            # Intra-op threads per ONNX Runtime session = the CPU limit (rounded up to whole cores), so the
-            # server never runs more compute threads than the cgroup lets it use.
+            # Intra-op threads per ONNX Runtime session. The normals and sharp networks run at the same time,
+            # so threads = CPU limit / 2 keeps the two sessions within the limit (bench/results/THREADS.md:
+            # 2 + 2 threads on 2 cores cost ~40% more CPU than 1 + 1). Keep it at limits.cpu / 2.
             - name: GEOATTN_THREADS
-              valueFrom:
-                resourceFieldRef:
-                  containerName: geoattn
-                  resource: limits.cpu
-                  divisor: "1"
+              value: "1"
             # CPU batching defaults from bench/results/RESULTS.md (concurrency sweep).
             - name: GEOATTN_MAX_BATCH
               value: "4"
@@ -77,8 +74,9 @@ spec:
             - name: RUST_LOG
               value: info
           resources:
-            # 2 cores per replica: the shape every figure in bench/results was measured on. Memory: a 1M-point
-            # request peaks well below the limit (see RESULTS.md, peak RSS).
+            # 2 cores per replica: the shape every figure in bench/results was measured on. Memory measured
+            # there: 167 MiB peak for a 1M-point pca request, 370 MiB for ga up to 100k points (ga at 1M
+            # points not measured yet): the limit leaves room for several large requests at once.
             requests:
               cpu: "2"
               memory: 2Gi

@@ -25,8 +25,8 @@ spec:
             value: "0.0.0.0:8080"
           - name: GEOATTN_GRPC_ADDR
             value: "0.0.0.0:50051"
-          - name: GEOATTN_THREADS
-            value: "2"
+          - name: GEOATTN_THREADS   # limits.cpu / 2: the normals and sharp sessions run at once
+            value: "1"
           - name: PROTOCOL
             value: v2
         ports:

@@ -27,8 +27,8 @@ spec:
           value: "0.0.0.0:8080"
         - name: GEOATTN_GRPC_ADDR
           value: "0.0.0.0:50051"
-        - name: GEOATTN_THREADS
-          value: "2"
+        - name: GEOATTN_THREADS   # limits.cpu / 2: the normals and sharp sessions run at once
+          value: "1"
       ports:
         - name: http1
           containerPort: 8080
