@@ -107,8 +107,9 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
         .await
         .map_err(|e| format!("cannot listen on {}: {e}", args.grpc_addr))?;
     let grpc_addr = grpc.local_addr().map_err(|e| e.to_string())?;
-    println!("geoattn listening on grpc://{grpc_addr}");
-    let _ = std::io::stdout().flush();
+    // Second machine-readable line. A reader that stopped after the first must not take the server down.
+    let _ =
+        writeln!(std::io::stdout(), "geoattn listening on grpc://{grpc_addr}").and_then(|_| std::io::stdout().flush());
     tracing::info!(%grpc_addr, "gRPC listening");
     let grpc_server = tokio::spawn(grpc.serve(shutdown_signal()));
 

@@ -18,6 +18,8 @@ pub fn bin() -> &'static str {
 pub struct Server {
     child: Child,
     pub addr: SocketAddr,
+    /// The gRPC address (second stdout line).
+    pub grpc_addr: SocketAddr,
 }
 
 impl Server {
@@ -28,20 +30,26 @@ impl Server {
             .args(["--http-addr", "127.0.0.1:0", "--models-dir"])
             .arg(repo().join("models"))
             .args(extra)
+            .args(if extra.contains(&"--grpc-addr") { &[][..] } else { &["--grpc-addr", "127.0.0.1:0"][..] })
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
         let mut child = cmd.spawn().expect("start geoattn");
         let stdout = child.stdout.take().unwrap();
-        let mut line = String::new();
-        BufReader::new(stdout).read_line(&mut line).expect("read the listening line");
-        let addr = line
-            .trim()
-            .strip_prefix("geoattn listening on http://")
-            .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
-            .parse()
-            .unwrap();
-        let server = Server { child, addr };
+        let mut stdout = BufReader::new(stdout);
+        let mut listening = |scheme: &str| -> SocketAddr {
+            let mut line = String::new();
+            stdout.read_line(&mut line).expect("read the listening line");
+            line.trim()
+                .strip_prefix(&format!("geoattn listening on {scheme}://"))
+                .unwrap_or_else(|| panic!("unexpected line {line:?}"))
+                .parse()
+                .unwrap()
+        };
+        let addr = listening("http");
+        let grpc_addr = listening("grpc");
+        std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
+        let server = Server { child, addr, grpc_addr };
         let deadline = Instant::now() + Duration::from_secs(120);
         loop {
             if let Ok(r) = server.try_request("GET", "/ready", &[], b"") {

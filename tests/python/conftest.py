@@ -1,0 +1,57 @@
+"""Start `target/release/geoattn serve` on free ports once per session and hand out its addresses."""
+
+import os
+import subprocess
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+BINARY = Path(os.environ.get("GEOATTN_BIN", REPO / "target" / "release" / "geoattn"))
+
+
+class Server:
+    def __init__(self, proc, http, grpc):
+        self.proc, self.http, self.grpc = proc, http, grpc
+
+
+def _listening(proc, scheme):
+    line = proc.stdout.readline()
+    prefix = f"geoattn listening on {scheme}://"
+    assert line.startswith(prefix), f"unexpected line {line!r} (is {BINARY} built?)"
+    return line[len(prefix):].strip()
+
+
+@pytest.fixture(scope="session")
+def server():
+    assert BINARY.exists(), f"{BINARY} missing: run cargo build --release"
+    env = dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", "warn"))
+    proc = subprocess.Popen(
+        [str(BINARY), "serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0",
+         "--models-dir", str(REPO / "models")],
+        stdout=subprocess.PIPE, text=True, env=env,
+    )
+    try:
+        http = _listening(proc, "http")
+        grpc = _listening(proc, "grpc")
+        deadline = time.time() + 120
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://{http}/v2/health/ready", timeout=5) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            assert proc.poll() is None, "server exited"
+            assert time.time() < deadline, "not ready after 120 s"
+            time.sleep(0.05)
+        yield Server(proc, http, grpc)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
