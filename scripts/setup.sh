@@ -16,8 +16,9 @@ command -v "$PYTHON" >/dev/null || { echo "error: $PYTHON not found — install 
 bash scripts/setup-ort.sh
 
 if [[ "$PURPOSE" == "test" ]]; then
-  echo "Installing the Python packages for the tests (models/training/requirements.txt)"
-  "$PYTHON" -m pip install --quiet --disable-pip-version-check -r models/training/requirements.txt
+  echo "Installing the Python packages for the tests (training pipeline, protocol clients, deployment checks)"
+  "$PYTHON" -m pip install --quiet --disable-pip-version-check \
+    -r models/training/requirements.txt -r tests/python/requirements.txt -r deploy/requirements.txt
 fi
 
 echo "Building geoattn (release)"

@@ -10,6 +10,12 @@ bash scripts/setup.sh test
 echo "== Rust tests"
 cargo test --release --locked
 
+echo "== Protocol clients nobody here wrote (tritonclient HTTP/gRPC, grpc health) against the release binary"
+"$PYTHON" -m pytest tests/python -q
+
+echo "== Deployment: Docker build steps on the host, Kubernetes and KServe manifests against their schemas"
+bash scripts/check-deploy.sh
+
 echo "== Training pipeline tests"
 # Keep PyTorch to the machine's two cores and off the GPU whatever the host has.
 OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}" CUDA_VISIBLE_DEVICES="" \
