@@ -192,8 +192,9 @@ pub struct Pipeline {
     metrics: Metrics,
 }
 
+/// Milliseconds, to the microsecond.
 fn ms(d: Duration) -> f64 {
-    d.as_secs_f64() * 1e3
+    (d.as_secs_f64() * 1e6).round() / 1e3
 }
 
 /// Run CPU-bound work off the async runtime; a panic becomes an internal error, not a dead server.
