@@ -19,8 +19,9 @@ def main():
     for arch in ("dgcnn", "ga"):
         if not os.path.exists(os.path.join(RUNS, f"{arch}-history.csv")):
             continue
-        for r in rows(arch):
-            if int(r["step"]) % 400 == 0 or r is rows(arch)[-1]:
+        rs = rows(arch)
+        for r in rs:
+            if int(r["step"]) % 400 == 0 or r is rs[-1]:
                 print(f"| {arch} | {r['step']} | {float(r['wall_s']):.0f} | {r['data']} | {float(r['val_ang']):.4f} | "
                       f"{float(r['val_ang_pca']):.4f} | {float(r['val_ang_sharp']):.4f} | {float(r['val_bce']):.4f} | "
                       f"{float(r['val_balacc']):.4f} |")
