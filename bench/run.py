@@ -331,6 +331,7 @@ def med(xs):
 def section_e2e(srv: Server, cfg, res):
     model_files = [REPO / "models" / f"{cfg.model}-normals.onnx", REPO / "models" / f"{cfg.model}-sharp.onnx"]
     raw = RawOrt(model_files, cfg.threads)
+    extra_raw = {t: RawOrt(model_files, t) for t in cfg.raw_threads if t != cfg.threads}
     card = json.loads(srv.get("/v1/models")[1])
     info = next(m for m in card["models"] if m["name"] == cfg.model)
     p = info["patch_points"]
@@ -370,6 +371,10 @@ def section_e2e(srv: Server, cfg, res):
             r["raw_b1_s"].append(rb["seconds"])
             r.setdefault("raw_cpu_s", []).append(rb["cpu_seconds"])
             log(f"[e2e] {n}: raw ORT batch 1: {rb['seconds']:.2f} s ({rb['runs']} runs)")
+            for t, rx in extra_raw.items():
+                rbx = rx.run(pts, py_patches, 1, deadline)
+                r.setdefault("raw_other_threads_s", {}).setdefault(str(t), []).append(rbx["seconds"])
+                log(f"[e2e] {n}: raw ORT batch 1, {t} threads: {rbx['seconds']:.2f} s")
             if n <= cfg.raw_b4_max_points and (rep == 0 or cfg.gpu):
                 rb4 = raw.run(pts, py_patches, 4, deadline)
                 r["raw_b4_s"].append(rb4["seconds"])
@@ -377,6 +382,11 @@ def section_e2e(srv: Server, cfg, res):
         r["python_patches"] = len(py_patches)
         s = med(r["server_s"])
         raw_best = min(med(r["raw_b1_s"]), med(r["raw_b4_s"]) if r["raw_b4_s"] else float("inf"))
+        # Against raw ORT at other thread counts too (--raw-threads): the best raw layout found.
+        others = {t: med(v) for t, v in r.get("raw_other_threads_s", {}).items()}
+        r["raw_other_threads_median_s"] = others
+        if others:
+            r["overhead_vs_best_raw_any_threads"] = s / (min([raw_best] + list(others.values())) * r["server_patches"] / len(py_patches))
         # The raw sum is over the Python tiling's patches; if the count differs from the server's (kNN tie
         # order), scale it per patch to the server's count and say so.
         scale = r["server_patches"] / r["python_patches"]
@@ -725,6 +735,11 @@ def report(res: dict) -> str:
                 L.append(f"| {r['points']:,} | 1 | {r['patches']} / — | {f2(r['wall_s'])} | not run | {fmt_rate(r['points'] / r['wall_s'])} | — | — | — | "
                          f"{f2(r['timings_ms']['tiling'], 1)} | {f2(r['timings_ms']['inference'], 0)} | {f2(r['timings_ms']['merge'], 1)} | {f2(r['timings_ms']['decode'], 1)} | — |")
         L.append("")
+        for r in res["e2e"]:
+            if r.get("raw_other_threads_median_s"):
+                L.append(f"Raw ORT at other intra-op thread counts, {r['points']:,} points (batch 1, median s): "
+                         + ", ".join(f"{t} threads {v:.2f}" for t, v in r["raw_other_threads_median_s"].items())
+                         + f"; server / best raw at any of these: **{r['overhead_vs_best_raw_any_threads']:.3f}**.\n")
         L.append("Per run (seconds): " + "; ".join(f"{r['points']:,}: server {', '.join(f2(x) for x in r['server_s'])} / raw b1 {', '.join(f2(x) for x in r['raw_b1_s'])}" for r in res["e2e"]) + ".\n")
         if res.get("e2e_note"):
             L.append(res["e2e_note"] + "\n")
@@ -818,8 +833,11 @@ def report(res: dict) -> str:
         for x in res.get("not_run", []) + res.get("not_run_notes", []):
             L.append(f"- {x}")
         L.append("")
+    if res.get("findings"):
+        L.append("## What the figures say\n")
+        L.append(res["findings"] + "\n")
     if res.get("recommendation"):
-        L.append("## Batching defaults\n")
+        L.append("## Batching and thread defaults (recommendation)\n")
         L.append(res["recommendation"] + "\n")
     L.append("## Reproduce\n")
     L.append("```\nbash scripts/setup-ort.sh && cargo build --release   # the binary and ONNX Runtime\npip install -r bench/requirements.txt\n"
@@ -844,9 +862,23 @@ def main() -> int:
     ap.add_argument("--request-timeout", type=float, default=900.0)
     ap.add_argument("--max-minutes", type=float, default=None, help="refuse to start a section past this budget")
     ap.add_argument("--large", action="store_true", help=f"also the learned model on 1M points (end to end + peak memory); long on CPU")
+    ap.add_argument("--raw-threads", default="", help="also time raw ORT (batch 1) at these intra-op thread counts, e.g. 1,2")
+    ap.add_argument("--report-only", action="store_true", help="re-render RESULTS.md from results.json (+ notes.json) in --out; runs nothing")
     ap.add_argument("--gpu", action="store_true", help="GPU host (bench/gpu.sh): sweep GPU batch sizes too")
     a = ap.parse_args()
 
+    if a.report_only:
+        out = a.out or REPO / "bench/results"
+        res = json.loads((out / "results.json").read_text())
+        notes = out / "notes.json"
+        if notes.exists():
+            extra = json.loads(notes.read_text())
+            res.update({k: v for k, v in extra.items() if k != "not_run"})
+            res["not_run_notes"] = extra.get("not_run", [])
+        (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
+        (out / "RESULTS.md").write_text(report(res))
+        log(f"re-rendered {out / 'RESULTS.md'} from results.json")
+        return 0
     if not a.binary.exists():
         log(f"{a.binary} missing: build it with `cargo build --release` (and `bash scripts/setup-ort.sh` for ONNX Runtime)")
         return 2
@@ -863,6 +895,7 @@ def main() -> int:
     cfg.request_timeout = a.request_timeout
     Server.request_timeout_s = a.request_timeout
     cfg.gpu = a.gpu
+    cfg.raw_threads = [int(t) for t in a.raw_threads.split(",") if t]
     cfg.raw_b4_max_points = 20_000
     if a.quick:
         cfg.e2e_sizes = [(4_000, 1)]
@@ -898,7 +931,7 @@ def main() -> int:
 
     started = time.monotonic()
     res = {"command": "python3 bench/run.py " + " ".join(shlex.quote(x) for x in sys.argv[1:]), "date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-           "binary": os.path.relpath(cfg.binary, REPO), "threads": a.threads, "machine": machine(), "quick": a.quick,
+           "binary": str(cfg.binary.relative_to(REPO)) if cfg.binary.is_relative_to(REPO) else str(cfg.binary), "threads": a.threads, "machine": machine(), "quick": a.quick,
            "sweep_points": cfg.sweep_points, "sweep_seconds": cfg.sweep_seconds, "gpu": a.gpu}
     res["command"] = res["command"].strip()
     try:
