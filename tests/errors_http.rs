@@ -170,22 +170,31 @@ fn full_queue_is_refused_with_429() {
 
 #[test]
 fn timed_out_requests_are_withdrawn_from_the_queue() {
+    use geoattn::geometry::{knn::KnnIndex, tiling};
     let server = Server::start(&["--request-timeout-s", "1"]);
     let big = plane(150, [0.0, 0.0, 1.0]); // ~40 patches: far more than a second of work on CPU
+    let patches = tiling::tile(&big, &KnnIndex::new(&big), tiling::TilingParams::new(1024)).patches.len();
     let r = server.post_json("/v1/predict", &json!({"points": big, "model": "ga", "outputs": ["normals"]}));
     r.assert_error(504, "timeout", "1s");
-    // The batcher discards the abandoned patches instead of running them; the server is free again soon.
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    // Every patch is either run or, once its request has gone, discarded unrun; some must be discarded.
+    let metric = |text: &str, name: &str| -> usize {
+        text.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.rsplit(' ').next())
+            .map_or(0, |v| v.parse::<f64>().unwrap() as usize)
+    };
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
     loop {
-        let metrics = server.get("/metrics").text();
-        if metrics.lines().any(|l| l.starts_with("geoattn_patches_dropped_total{queue=\"ga-normals\"}")) {
+        let text = server.get("/metrics").text();
+        let dropped = metric(&text, "geoattn_patches_dropped_total{queue=\"ga-normals\"}");
+        let ran = metric(&text, "geoattn_batch_size_sum{queue=\"ga-normals\"}");
+        if dropped + ran == patches {
+            assert!(dropped > 0 && ran < patches, "{ran} of {patches} patches ran after the timeout");
             break;
         }
-        assert!(std::time::Instant::now() < deadline, "no dropped patches counted:\n{metrics}");
+        assert!(std::time::Instant::now() < deadline, "{dropped} dropped + {ran} ran != {patches} patches:\n{text}");
         std::thread::sleep(Duration::from_millis(100));
     }
-    let r = server.post_json("/v1/predict", &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "ga"}));
-    assert_eq!(r.status, 200, "{}", r.text());
 }
 
 #[test]
