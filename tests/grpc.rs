@@ -398,3 +398,79 @@ async fn health_serving_and_reflection() {
         assert!(names.iter().any(|n| n == want), "{want} in {names:?}");
     }
 }
+
+/// Points on the surface of the unit cube (grid on each face, shared edges once), jittered within the faces so
+/// that no two neighbours are equally far (kNN ties would make answers depend on the order of the points).
+fn cube(n: usize) -> Vec<Point> {
+    let mut out: Vec<Point> = Vec::new();
+    let mut s = 0x2545F4914F6CDD1Du64;
+    let mut jitter = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.2 / n as f32
+    };
+    let g = |i: usize| i as f32 / (n - 1) as f32;
+    for axis in 0..3 {
+        for side in [0.0, 1.0] {
+            for i in 0..n {
+                for j in 0..n {
+                    let mut p = [0.0; 3];
+                    p[axis] = side;
+                    p[(axis + 1) % 3] = g(i);
+                    p[(axis + 2) % 3] = g(j);
+                    if out.contains(&p) {
+                        continue;
+                    }
+                    // Move interior grid points only, so the cube's edges stay straight.
+                    for a in [(axis + 1) % 3, (axis + 2) % 3] {
+                        let d = jitter();
+                        if p[a] > 0.0 && p[a] < 1.0 {
+                            p[a] += d;
+                        }
+                    }
+                    out.push(p);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Scanner context is real: with interleaved frames (each a sparse sample of the whole cube), the last frame
+/// is answered on the whole cube and so matches a whole-cloud prediction, which the sparse frame alone would
+/// not (checked too, so that the comparison can tell the two apart).
+#[tokio::test(flavor = "multi_thread")]
+async fn scanner_frames_use_the_points_received_so_far() {
+    let server = Server::start(&[]);
+    let mut c = client(&server).await;
+    let cloud = cube(24);
+    let whole = c.predict(request(&cloud, "pca")).await.expect("whole cloud").into_inner();
+    const K: usize = 6;
+    let parts: Vec<Vec<usize>> = (0..K).map(|k| (k..cloud.len()).step_by(K).collect()).collect();
+    let frames: Vec<pb::Frame> = parts
+        .iter()
+        .enumerate()
+        .map(|(i, idx)| {
+            let pts: Vec<Point> = idx.iter().map(|&j| cloud[j]).collect();
+            pb::Frame { scan_id: "cube".into(), accumulate: true, ..frame(i as u64 + 1, &pts) }
+        })
+        .collect();
+    let last_alone = c.predict(frames[K - 1].request.clone().unwrap()).await.expect("frame alone").into_inner();
+    let mut answers = c.predict_stream(futures::stream::iter(frames)).await.expect("stream").into_inner();
+    let mut got = Vec::new();
+    while let Some(a) = answers.next().await {
+        got.push(a.expect("frame result"));
+    }
+    assert_eq!(got.len(), K + 1);
+    let rows = &parts[K - 1];
+    let whole_rows: Vec<f32> = rows.iter().map(|&j| whole.sharp_probability[j]).collect();
+    let max_diff = |a: &[f32]| a.iter().zip(&whole_rows).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let last = got[K - 1].result.as_ref().unwrap();
+    assert_eq!(got[K - 1].context_points as usize, cloud.len());
+    assert!(max_diff(&last.sharp_probability) < 1e-4, "last frame: {}", max_diff(&last.sharp_probability));
+    assert!(max_diff(&last_alone.sharp_probability) > 0.05, "the sparse frame alone differs");
+    let first = got[0].result.as_ref().unwrap();
+    assert_eq!((got[0].context_points as usize, first.points as usize), (parts[0].len(), parts[0].len()));
+    assert!(got[K].r#final && got[K].result.as_ref().unwrap().points as usize == cloud.len());
+}
