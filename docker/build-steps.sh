@@ -119,6 +119,12 @@ stage_verify() {
   [[ -e "$lib" ]] || die "$lib missing"
   # A real ELF shared object, not a dangling link or a Git LFS pointer.
   [[ "$(head -c 4 "$(readlink -f "$lib")" | od -An -c | tr -d ' ')" == '177ELF' ]] || die "$lib is not an ELF file"
+  # Its shared-library dependencies resolve in this root (libstdc++ comes with the base image; ldd is in libc-bin).
+  if command -v ldd >/dev/null; then
+    local missing
+    missing="$(ldd "$(readlink -f "$lib")" | grep 'not found' || true)"
+    [[ -z "$missing" ]] || die "$lib needs libraries that are missing: $missing"
+  fi
   compgen -G "$root/opt/geoattn/models/*.onnx" >/dev/null || die "no models in $root/opt/geoattn/models"
   local f
   for f in "$root"/opt/geoattn/models/*.onnx; do
