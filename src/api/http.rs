@@ -74,11 +74,10 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .route("/docs", get(docs))
-        .merge(super::v2_http::router(super::serving::Serving::new(
-            state.ready_cell(),
-            state.metrics.clone(),
-            state.request_timeout(),
-        )))
+        .merge(super::v2_http::router(
+            super::serving::Serving::new(state.ready_cell(), state.metrics.clone(), state.request_timeout()),
+            limit,
+        ))
         .layer(DefaultBodyLimit::max(limit))
         // Failures are logged by the handlers with their kind; the trace layer only traces.
         .layer(TraceLayer::new_for_http().on_failure(()))

@@ -10,6 +10,7 @@
 use std::time::Instant;
 
 use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -26,7 +27,8 @@ use crate::error::{Error, Result};
 pub const HEADER_LENGTH: &str = "inference-header-content-length";
 
 /// The `/v2` routes, for any outer router state (the HTTP router merges them).
-pub fn router<S: Clone + Send + Sync + 'static>(serving: Serving) -> Router<S> {
+pub fn router<S: Clone + Send + Sync + 'static>(serving: Serving, max_body_bytes: usize) -> Router<S> {
+    let state = V2State { serving, max_body_bytes };
     Router::new()
         .route("/v2", get(server_metadata))
         .route("/v2/health/live", get(live))
@@ -37,7 +39,30 @@ pub fn router<S: Clone + Send + Sync + 'static>(serving: Serving) -> Router<S> {
         .route("/v2/models/{name}/versions/{version}/ready", get(model_ready_version))
         .route("/v2/models/{name}/infer", post(infer))
         .route("/v2/models/{name}/versions/{version}/infer", post(infer_version))
-        .with_state(serving)
+        .with_state(state)
+}
+
+#[derive(Clone)]
+struct V2State {
+    serving: Serving,
+    max_body_bytes: usize,
+}
+
+impl axum::extract::FromRef<V2State> for Serving {
+    fn from_ref(s: &V2State) -> Serving {
+        s.serving.clone()
+    }
+}
+
+/// The body, or the reason there is none (over `--max-body-bytes`: 413 with the limit).
+fn body_of(s: &V2State, body: std::result::Result<Bytes, BytesRejection>) -> Result<Bytes> {
+    body.map_err(|e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            Error::BodyTooLarge { max: s.max_body_bytes }
+        } else {
+            Error::malformed("body", e.body_text())
+        }
+    })
 }
 
 /// KServe v2 error body: `{"error": "message"}`.
@@ -158,17 +183,21 @@ fn flatten_numbers(value: &Value, out: &mut Vec<f32>) -> Result<()> {
     }
 }
 
-async fn infer(State(s): State<Serving>, Path(name): Path<String>, headers: HeaderMap, body: Bytes) -> Response {
-    respond(&s, infer_inner(&s, &name, "", &headers, body).await)
+type Body = std::result::Result<Bytes, BytesRejection>;
+
+async fn infer(State(s): State<V2State>, Path(name): Path<String>, headers: HeaderMap, body: Body) -> Response {
+    let result = async { infer_inner(&s.serving, &name, "", &headers, body_of(&s, body)?).await }.await;
+    respond(&s.serving, result)
 }
 
 async fn infer_version(
-    State(s): State<Serving>,
+    State(s): State<V2State>,
     Path((name, version)): Path<(String, String)>,
     headers: HeaderMap,
-    body: Bytes,
+    body: Body,
 ) -> Response {
-    respond(&s, infer_inner(&s, &name, &version, &headers, body).await)
+    let result = async { infer_inner(&s.serving, &name, &version, &headers, body_of(&s, body)?).await }.await;
+    respond(&s.serving, result)
 }
 
 fn respond(s: &Serving, result: Result<Response>) -> Response {
