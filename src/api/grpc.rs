@@ -100,7 +100,7 @@ fn input(r: pb::PredictRequest) -> Result<Input> {
             name: "points",
             message: "send the cloud in `points_f32le` or in `points`, not both".into(),
         }),
-        (false, true) => Ok(Input::Encoded { format: Format::RawF32, bytes: r.points_f32le.into() }),
+        (false, true) => Ok(Input::Encoded { format: Format::RawF32, bytes: r.points_f32le }),
         (true, _) => {
             let t = Instant::now();
             let floats = r.points;
@@ -219,7 +219,7 @@ impl PointCloudService {
             .request
             .ok_or_else(|| Error::InvalidParameter { name: "request", message: "the frame has no `request`".into() })?;
         let opts = options(&request)?;
-        if !(frame.accumulate && !frame.scan_id.is_empty()) {
+        if !frame.accumulate || frame.scan_id.is_empty() {
             let request = PredictRequest {
                 input: input(request)?,
                 model: opts.model,
