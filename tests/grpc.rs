@@ -474,3 +474,26 @@ async fn scanner_frames_use_the_points_received_so_far() {
     assert_eq!((got[0].context_points as usize, first.points as usize), (parts[0].len(), parts[0].len()));
     assert!(got[K].r#final && got[K].result.as_ref().unwrap().points as usize == cloud.len());
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn scans_of_one_stream_stay_within_the_point_limit() {
+    let server = Server::start(&["--max-points", "1000"]);
+    let mut c = client(&server).await;
+    let scan = |id: u64, scan_id: &str, n: usize| pb::Frame {
+        scan_id: scan_id.into(),
+        accumulate: true,
+        ..frame(id, &plane(n))
+    };
+    // 400 + 400 fit; a third 400 (in another scan) does not; 100 more still fit.
+    let frames = vec![scan(1, "a", 20), scan(2, "a", 20), scan(3, "b", 20), scan(4, "b", 10)];
+    let mut answers = c.predict_stream(futures::stream::iter(frames)).await.unwrap().into_inner();
+    let mut got = Vec::new();
+    while let Some(a) = answers.next().await {
+        got.push(a.unwrap());
+    }
+    assert!(got[0].error.is_none() && got[1].error.is_none());
+    assert_eq!(got[2].error.as_ref().expect("over the limit").kind, "too_many_points");
+    assert!(got[3].error.is_none(), "{:?}", got[3].error);
+    let finals: Vec<(&str, u64)> = got[4..].iter().map(|f| (f.scan_id.as_str(), f.context_points)).collect();
+    assert_eq!(finals, [("a", 800), ("b", 100)]);
+}

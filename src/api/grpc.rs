@@ -233,6 +233,11 @@ impl PointCloudService {
         let (points, decode) = decoded_points(input(request)?, max_points)?;
         let mut scans = scans.lock().expect("scan state");
         let scans = &mut *scans;
+        // All the scans of one stream together stay within the cloud limit.
+        let held: usize = scans.by_id.values().map(|s| s.points.len()).sum();
+        if held + points.len() > max_points {
+            return Err(Error::TooManyPoints { count: held + points.len(), max: max_points });
+        }
         if !scans.by_id.contains_key(&frame.scan_id) {
             // The first frame fixes the scan's model and outputs; check the model before keeping any point.
             if !pipeline.model_names().contains(&opts.model) {
@@ -251,10 +256,6 @@ impl PointCloudService {
             );
         }
         let scan = scans.by_id.get_mut(&frame.scan_id).expect("inserted above");
-        let total = scan.points.len() + points.len();
-        if total > max_points {
-            return Err(Error::TooManyPoints { count: total, max: max_points });
-        }
         let start = scan.points.len();
         scan.points.extend_from_slice(&points);
         let rows = start..scan.points.len();
