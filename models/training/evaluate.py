@@ -204,9 +204,9 @@ def main(argv=None):
 
 
 def markdown(res):
-    L = [f"Protocol `{res['protocol']}`, validation models {', '.join(res['val_ids'])}, P={res['P']}, "
+    L = [f"Protocol `{res['protocol']}`, clouds {', '.join(res['val_ids'])}, P={res['P']}, "
          f"surface-variation threshold {res['sv_threshold']:.4g} (chosen on training models).", "",
-         "### Normals (mean over validation models)", "",
+         "### Normals (mean over the evaluated clouds)", "",
          "| method | ang. loss | mean angle ° | % < 10° | ang. loss sharp | mean angle sharp ° | % < 10° sharp | RMSE |",
          "|---|---|---|---|---|---|---|---|"]
     for name, r in res["models"].items():
@@ -215,7 +215,7 @@ def markdown(res):
             L.append(f"| {name} | {m['ang_loss']:.4f} | {m['mean_angle_deg']:.2f} | {m['pct_lt10']:.1f} | "
                      f"{m.get('ang_loss_sharp', float('nan')):.4f} | {m.get('mean_angle_deg_sharp', float('nan')):.2f} | "
                      f"{m.get('pct_lt10_sharp', float('nan')):.1f} | {m['rmse']:.4f} |")
-    L += ["", "### Sharp features (mean over validation models)", "",
+    L += ["", "### Sharp features (mean over the evaluated clouds)", "",
           "| method | balanced acc. | IoU | TPR | TNR |", "|---|---|---|---|---|"]
     for name, r in res["models"].items():
         if name.endswith("sharp"):
