@@ -55,8 +55,11 @@ def test_parity(arch, task):
     y = ort.InferenceSession(path, providers=["CPUExecutionProvider"]).run(None, {"points": X})[0]
     assert y.shape == ref.shape
     d = np.abs(y - ref)
-    d = d.max(-1) if d.ndim == 3 else d
-    assert (d > 1e-4).mean() < 0.02, f"{(d > 1e-4).mean():.4f} of points differ"
+    # tolerance 1e-4 on unit normals; on logits (unbounded, |logit| up to ~10) 1e-4 relative to max(1, |logit|)
+    tol = 1e-4 if task == "normals" else 1e-4 * np.maximum(1.0, np.abs(ref))
+    bad = (d > tol).any(-1) if d.ndim == 3 else (d > tol)
+    # only kNN near-ties may differ: a small fraction of points, no more
+    assert bad.mean() < 0.02, f"{bad.mean():.4f} of points differ"
     # and a different N / B works
     y2 = ort.InferenceSession(path, providers=["CPUExecutionProvider"]).run(None, {"points": X[:1, :300]})[0]
     assert y2.shape[:2] == (1, 300)
