@@ -12,6 +12,8 @@ With --open3d, Open3D's orient_normals_consistent_tangent_plane(k=10) runs on th
 (estimate_normals, KNN 16) for comparison, timed on the same machine.
 
     python3 bench/orient_abc.py --models pca,ga [--open3d] [--out bench/results/orient_abc.md]
+    python3 bench/orient_abc.py --models '' --open3d --json bench/results/orient_open3d.json   # slow: ~1 min a cloud
+    python3 bench/orient_abc.py --models pca,ga --include bench/results/orient_open3d.json --out ...
 """
 from __future__ import annotations
 
@@ -85,17 +87,27 @@ def main() -> None:
     ap.add_argument("--ids", default="", help="comma-separated ABC ids (default: all 16)")
     ap.add_argument("--out", default="", help="write the markdown table here as well")
     ap.add_argument("--json", default="", help="write the raw figures here")
+    ap.add_argument("--include", default="", help="add the rows of an earlier run's --json file (e.g. the slow Open3D run)")
     args = ap.parse_args()
 
     ids = args.ids.split(",") if args.ids else sorted(data.TRAIN_IDS + data.VAL_IDS)
     methods = [m for m in args.models.split(",") if m] + (["open3d"] if args.open3d else [])
     rows: dict[str, dict[str, tuple[float, float, float]]] = {m: {} for m in methods}
+    if args.include:
+        with open(args.include) as f:
+            earlier = json.load(f)
+        for m, per_model in earlier.items():
+            if m not in rows and all(i in per_model for i in ids):
+                rows[m] = {i: tuple(per_model[i]) for i in ids}
+                methods.append(m)
     with tempfile.TemporaryDirectory() as work:
         for mid in ids:
             cloud = data.load_cloud(mid)
             pts, truth = cloud["points"], cloud["normals"]
             comp = components(pts)
             for m in methods:
+                if mid in rows[m]:
+                    continue
                 normals, wall = run_open3d(pts) if m == "open3d" else run_geoattn(args.binary, args.models_dir, pts, m, work)
                 outward, per_comp = score(normals, truth, comp)
                 rows[m][mid] = (outward, per_comp, wall)
@@ -122,7 +134,7 @@ def main() -> None:
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:
-            f.write(f"Command: `python3 bench/orient_abc.py --models {args.models}{' --open3d' if args.open3d else ''}`\n\n")
+            f.write(f"Command: `python3 {' '.join(sys.argv)}`\n\n")
             f.write(note + "\n" + table + "\n\n" + "\n".join(wall_lines) + "\n")
     if args.json:
         with open(args.json, "w") as f:

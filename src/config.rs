@@ -57,8 +57,9 @@ pub struct EngineArgs {
     /// Neighbours of the classical pca model.
     #[arg(long, env = "GEOATTN_PCA_K", default_value_t = 16)]
     pub pca_k: usize,
-    /// Surface variation at which the pca model calls a point sharp.
-    #[arg(long, env = "GEOATTN_PCA_SHARP_THRESHOLD", default_value_t = 0.05)]
+    /// Surface variation at which the pca model calls a point sharp (default: the value that maximises balanced
+    /// accuracy on the 12 training ABC models, models/eval/results.md).
+    #[arg(long, env = "GEOATTN_PCA_SHARP_THRESHOLD", default_value_t = PcaParams::default().sharp_threshold)]
     pub pca_sharp_threshold: f32,
 }
 

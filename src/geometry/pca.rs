@@ -16,7 +16,9 @@ pub struct PcaParams {
 
 impl Default for PcaParams {
     fn default() -> Self {
-        Self { k: 16, sharp_threshold: 0.05 }
+        // Surface variation threshold chosen on the 12 training ABC models by models/training/evaluate.py
+        // (models/eval/results.md); it maximises balanced accuracy there.
+        Self { k: 16, sharp_threshold: 0.0062 }
     }
 }
 
