@@ -26,7 +26,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 CACHE_DIR = os.path.join(HERE, "cache")
 N_CLOUD = 32768
 SEED = 20261212
-DATA_RECIPE = "abc16-split12/4-even32k-knnpatch1024-h1nn-v1"
+DATA_RECIPE = "abc16-split12/4-even32k-knnpatch1024-h1nn-v1+synth60-4:1:1@0.3"
 
 # Fixed split by model (ids). 00006566 (no sharp curves) is in train.
 VAL_IDS = ["00000830", "00001318", "00003689", "00005125"]
