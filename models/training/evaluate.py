@@ -133,7 +133,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--P", type=int, default=1024)
     ap.add_argument("--embed", action="store_true", help="write geoattn.metrics into the evaluated ONNX files")
-    ap.add_argument("--set", default="abc-val", choices=["abc-val", "synth-test"],
+    ap.add_argument("--set", default="abc-val", choices=["abc-val", "synth-test", "fandisk"],
                     help="abc-val: the 4 validation ABC models (results.*); synth-test: the synthetic test shapes")
     a = ap.parse_args(argv)
     import onnxruntime as ort
@@ -153,6 +153,12 @@ def main(argv=None):
     if a.set == "abc-val":
         eval_clouds = [(mid, data.load_cloud(mid)) for mid in data.VAL_IDS]
         stem, protocol = "results", PROTOCOL
+    elif a.set == "fandisk":  # PCPNet fandisk100k: ground-truth normals only (no sharp labels)
+        d = "/work/shared/data/pcpnet"
+        pts = np.loadtxt(f"{d}/fandisk100k.xyz", dtype=np.float32)
+        nrm = np.loadtxt(f"{d}/fandisk100k.normals", dtype=np.float32)
+        eval_clouds = [("fandisk100k", {"points": pts, "normals": nrm, "sharp": np.zeros(len(pts), bool)})]
+        stem, protocol = "results_fandisk", "pcpnet-fandisk100k-knntiles-v1"
     else:
         import synth
         eval_clouds = [(f"synth{i}", c) for i, c in enumerate(synth.load_split("test"))]
@@ -164,13 +170,14 @@ def main(argv=None):
     for arch in a.archs:
         for task in ("normals", "sharp"):
             p = os.path.join(a.models_dir, f"{arch}-{task}.onnx")
-            if os.path.exists(p):
+            if os.path.exists(p) and not (a.set == "fandisk" and task == "sharp"):
                 sessions[f"{arch}-{task}"] = ort.InferenceSession(p, so, providers=["CPUExecutionProvider"])
     for mid, c in eval_clouds:
         pts, gt_n, gt_s = c["points"], c["normals"], c["sharp"].astype(bool)
         n_pca, sv = pca_cloud(pts)
         per.setdefault("pca-normals", {})[mid] = normal_metrics(n_pca, gt_n, gt_s)
-        per.setdefault("sv-sharp", {})[mid] = sharp_metrics(sv > thr, gt_s)
+        if gt_s.any():
+            per.setdefault("sv-sharp", {})[mid] = sharp_metrics(sv > thr, gt_s)
         tiles = covering_tiles(pts, a.P, seed=0)
         res.setdefault("tiles", {})[mid] = len(tiles)
         for name, sess in sessions.items():
