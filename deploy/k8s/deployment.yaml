@@ -75,8 +75,8 @@ spec:
               value: info
           resources:
             # 2 cores per replica: the shape every figure in bench/results was measured on. Memory measured
-            # there: 167 MiB peak for a 1M-point pca request, 370 MiB for ga up to 100k points (ga at 1M
-            # points not measured yet): the limit leaves room for several large requests at once.
+            # there: 167 MiB peak for a 1M-point pca request, 650 MiB for a 1M-point ga request: the limit
+            # leaves room for several large requests at once.
             requests:
               cpu: "2"
               memory: 2Gi
