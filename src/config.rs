@@ -39,7 +39,8 @@ pub struct EngineArgs {
     /// Directory with the *.onnx models and their geoattn.* metadata.
     #[arg(long, env = "GEOATTN_MODELS_DIR", default_value = "models")]
     pub models_dir: PathBuf,
-    /// Intra-op threads per ONNX Runtime session (0: one per core).
+    /// Intra-op threads per ONNX Runtime session (0: half the cores, at least one — a learned model's normals and
+    /// sharp networks run at once, and two sessions spinning on every core measured 1.4-1.8x slower; bench/results/THREADS.md).
     #[arg(long, env = "GEOATTN_THREADS", default_value_t = 0)]
     pub threads: usize,
     /// Largest batch of patches per model run [default: 4 on CPU, 32 on CUDA].
@@ -65,8 +66,8 @@ pub struct EngineArgs {
 
 impl EngineArgs {
     pub fn engine_config(&self) -> EngineConfig {
-        let threads =
-            if self.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { self.threads };
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let threads = if self.threads == 0 { (cores / 2).max(1) } else { self.threads };
         EngineConfig {
             models_dir: self.models_dir.clone(),
             threads,
