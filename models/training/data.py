@@ -21,8 +21,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-ABC_DIR = "/work/shared/data/abc"
 HERE = os.path.dirname(os.path.abspath(__file__))
+# The reference data lives in shared/ beside the repository (read-only); GEOATTN_SHARED_DATA overrides it.
+SHARED_DATA = os.environ.get("GEOATTN_SHARED_DATA", os.path.join(HERE, "..", "..", "..", "shared", "data"))
+ABC_DIR = os.path.join(SHARED_DATA, "abc")
 CACHE_DIR = os.path.join(HERE, "cache")
 N_CLOUD = 32768
 SEED = 20261212

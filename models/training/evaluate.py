@@ -154,7 +154,7 @@ def main(argv=None):
         eval_clouds = [(mid, data.load_cloud(mid)) for mid in data.VAL_IDS]
         stem, protocol = "results", PROTOCOL
     elif a.set == "fandisk":  # PCPNet fandisk100k: ground-truth normals only (no sharp labels)
-        d = "/work/shared/data/pcpnet"
+        d = os.path.join(data.SHARED_DATA, "pcpnet")
         pts = np.loadtxt(f"{d}/fandisk100k.xyz", dtype=np.float32)
         nrm = np.loadtxt(f"{d}/fandisk100k.normals", dtype=np.float32)
         eval_clouds = [("fandisk100k", {"points": pts, "normals": nrm, "sharp": np.zeros(len(pts), bool)})]
