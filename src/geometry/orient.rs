@@ -71,30 +71,20 @@ pub fn orient_towards_viewpoint(points: &[Vec3], normals: &mut [Vec3], viewpoint
         });
 }
 
-/// Orients all normals consistently and outward. `sharp_probability`, when known, marks points whose
-/// normals are unreliable (on sharp features); propagation passes through them last.
+/// Orients all normals consistently and outward, one outward test per connected component of the kNN graph.
+/// `sharp_probability`, when known, marks points whose normals are unreliable (on sharp features); their edges
+/// count for less.
 pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probability: Option<&[f32]>) {
-    orient_consistent_components(points, normals, sharp_probability);
-}
-
-/// [`orient_consistent`], returning the connected component of each point (the unit within which
-/// orientation is consistent; each component gets its own outward test).
-pub fn orient_consistent_components(
-    points: &[Vec3],
-    normals: &mut [Vec3],
-    sharp_probability: Option<&[f32]>,
-) -> Vec<u32> {
     assert_eq!(points.len(), normals.len(), "one normal per point");
     if let Some(s) = sharp_probability {
         assert_eq!(s.len(), points.len(), "one sharp probability per point");
     }
     if points.len() < 2 {
-        return vec![0; points.len()];
+        return;
     }
     let graph = NeighbourGraph::build(points, NEIGHBOURS.min(points.len() - 1));
     let components = propagate(points, normals, &graph, sharp_probability);
     orient_components_outward(points, normals, &components);
-    components
 }
 
 /// The k-nearest-neighbour lists of every point; its undirected edges are the pairs where either point
