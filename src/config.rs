@@ -147,6 +147,9 @@ pub struct BenchArgs {
     /// Also time tiling and merging alone at these patch sizes (comma-separated), without any model.
     #[arg(long, default_value = "1024")]
     pub tiling_patch_points: String,
+    /// Orientation to time with each model: none, consistent or viewpoint:x,y,z (the orient_ms column).
+    #[arg(long, default_value = "none")]
+    pub orient: String,
     #[command(flatten)]
     pub engine: EngineArgs,
 }

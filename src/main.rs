@@ -236,6 +236,7 @@ async fn bench(args: BenchArgs) -> Result<(), String> {
         None => synthetic_cube(args.points),
     };
     let models: Vec<String> = args.models.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
+    let orient = Orient::parse(&args.orient).map_err(|e| e.to_string())?;
     let metrics = Metrics::new();
     let engine = start_engine(&args.engine, &metrics, models.iter().any(|m| m != PCA_MODEL)).await?;
     let provider = engine.provider;
@@ -274,8 +275,17 @@ async fn bench(args: BenchArgs) -> Result<(), String> {
         );
     }
     println!(
-        "{:<7} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
-        "model", "patches", "tiling_ms", "queue_ms", "infer_ms", "merge_ms", "total_ms", "tiling_%", "points/s"
+        "{:<7} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+        "model",
+        "patches",
+        "tiling_ms",
+        "queue_ms",
+        "infer_ms",
+        "merge_ms",
+        "orient_ms",
+        "total_ms",
+        "tiling_%",
+        "points/s"
     );
     for model in models {
         let mut runs = Vec::new();
@@ -284,7 +294,7 @@ async fn bench(args: BenchArgs) -> Result<(), String> {
                 input: Input::Points { points: points.clone(), decode: Duration::ZERO },
                 model: model.clone(),
                 outputs: Outputs::default(),
-                orient: Orient::None,
+                orient,
             };
             let t = Instant::now();
             let p = pipeline.predict(request, None).await.map_err(|e| format!("{model}: {e}"))?;
@@ -295,16 +305,23 @@ async fn bench(args: BenchArgs) -> Result<(), String> {
         }
         let n = runs.len() as f64;
         let mean = |f: &dyn Fn(&geoattn::pipeline::Timings) -> f64| runs.iter().map(|(_, t, _)| f(t)).sum::<f64>() / n;
-        let (tiling, queue, inference, merge, total) =
-            (mean(&|t| t.tiling), mean(&|t| t.queue), mean(&|t| t.inference), mean(&|t| t.merge), mean(&|t| t.total));
+        let (tiling, queue, inference, merge, orient_ms, total) = (
+            mean(&|t| t.tiling),
+            mean(&|t| t.queue),
+            mean(&|t| t.inference),
+            mean(&|t| t.merge),
+            mean(&|t| t.orient),
+            mean(&|t| t.total),
+        );
         println!(
-            "{:<7} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>9.1}% {:>12.0}",
+            "{:<7} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>9.1}% {:>12.0}",
             model,
             runs[0].0,
             tiling,
             queue,
             inference,
             merge,
+            orient_ms,
             total,
             100.0 * tiling / total.max(1e-9),
             points.len() as f64 / (total / 1e3)

@@ -2,8 +2,8 @@
 //! answers; no geometry here.
 
 pub mod docs;
-pub mod http;
 pub mod grpc;
+pub mod http;
 pub mod kserve;
 pub mod serving;
 pub mod status;

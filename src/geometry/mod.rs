@@ -8,6 +8,8 @@ pub mod orient;
 pub mod pca;
 pub mod tiling;
 
+use rayon::prelude::*;
+
 /// A point or a vector in 3D.
 pub type Point = [f32; 3];
 
@@ -27,4 +29,34 @@ pub(crate) fn dist2(a: Point, b: Point) -> f32 {
 pub(crate) fn normalize_or(v: Point, fallback: Point) -> Point {
     let n = dot(v, v).sqrt();
     if n > 1e-12 && n.is_finite() { [v[0] / n, v[1] / n, v[2] / n] } else { fallback }
+}
+
+/// Point indices sorted along a Morton (Z-order) curve over the bounding box.
+pub(crate) fn morton_order(points: &[Point]) -> Vec<u32> {
+    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let spread = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f32, f32::max).max(f32::MIN_POSITIVE);
+    let spread3 = |mut x: u64| {
+        x &= 0x1f_ffff;
+        x = (x | x << 32) & 0x1f00000000ffff;
+        x = (x | x << 16) & 0x1f0000ff0000ff;
+        x = (x | x << 8) & 0x100f00f00f00f00f;
+        x = (x | x << 4) & 0x10c30c30c30c30c3;
+        (x | x << 2) & 0x1249249249249249
+    };
+    let mut keyed: Vec<(u64, u32)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let q = |k: usize| (((p[k] - lo[k]) / spread) * 2_097_151.0) as u64;
+            (spread3(q(0)) | spread3(q(1)) << 1 | spread3(q(2)) << 2, i as u32)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    keyed.into_par_iter().map(|(_, i)| i).collect()
 }

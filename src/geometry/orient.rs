@@ -32,8 +32,8 @@ use std::collections::{BinaryHeap, HashMap};
 
 use rayon::prelude::*;
 
-use super::knn::KnnIndex;
-use super::{Point as Vec3, dot};
+use super::knn::{KnnIndex, all_nearest};
+use super::{Point as Vec3, dot, morton_order};
 
 /// Neighbours per point in the propagation graph.
 const NEIGHBOURS: usize = 10;
@@ -61,14 +61,11 @@ fn neg(a: &mut Vec3) {
 
 /// Flips every normal to face `viewpoint` (the sensor origin of a scan).
 pub fn orient_towards_viewpoint(points: &[Vec3], normals: &mut [Vec3], viewpoint: Vec3) {
-    normals
-        .par_iter_mut()
-        .zip(points.par_iter())
-        .for_each(|(n, &p)| {
-            if dot(*n, sub(viewpoint, p)) < 0.0 {
-                neg(n);
-            }
-        });
+    normals.par_iter_mut().zip(points.par_iter()).for_each(|(n, &p)| {
+        if dot(*n, sub(viewpoint, p)) < 0.0 {
+            neg(n);
+        }
+    });
 }
 
 /// Orients all normals consistently and outward, one outward test per connected component of the kNN graph.
@@ -82,9 +79,28 @@ pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probabilit
     if points.len() < 2 {
         return;
     }
-    let graph = NeighbourGraph::build(points, NEIGHBOURS.min(points.len() - 1));
-    let components = propagate(points, normals, &graph, sharp_probability);
-    orient_components_outward(points, normals, &components);
+    let t = std::time::Instant::now();
+    // Work on a copy in Morton order: neighbours sit close in memory, which makes the kNN queries and
+    // the propagation cache-friendly whatever order the cloud arrived in.
+    let order = morton_order(points);
+    let pts: Vec<Vec3> = order.par_iter().map(|&i| points[i as usize]).collect();
+    let mut nrm: Vec<Vec3> = order.par_iter().map(|&i| normals[i as usize]).collect();
+    let sharp: Option<Vec<f32>> = sharp_probability.map(|s| order.par_iter().map(|&i| s[i as usize]).collect());
+    let graph = NeighbourGraph::build(&pts, NEIGHBOURS.min(points.len() - 1));
+    let t_graph = t.elapsed();
+    let components = propagate(&pts, &mut nrm, &graph, sharp.as_deref());
+    let t_propagate = t.elapsed() - t_graph;
+    orient_components_outward(&pts, &mut nrm, &components);
+    for (&i, n) in order.iter().zip(nrm) {
+        normals[i as usize] = n;
+    }
+    tracing::debug!(
+        points = points.len(),
+        graph_ms = t_graph.as_secs_f64() * 1e3,
+        propagate_ms = t_propagate.as_secs_f64() * 1e3,
+        total_ms = t.elapsed().as_secs_f64() * 1e3,
+        "orient_consistent"
+    );
 }
 
 /// The k-nearest-neighbour lists of every point; its undirected edges are the pairs where either point
@@ -96,28 +112,17 @@ struct NeighbourGraph {
 
 impl NeighbourGraph {
     fn build(points: &[Vec3], k: usize) -> Self {
-        let index = KnnIndex::new(points);
-        let mut knn = vec![0u32; points.len() * k];
-        knn.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
-            let mut found = index.nearest(&points[i], k + 1).into_iter().map(|(j, _)| j).filter(|&j| j as usize != i);
-            for slot in row.iter_mut() {
-                // Duplicate points can crowd `i` out of its own list; then k + 1 results hold k others.
-                *slot = found.next().unwrap_or(i as u32);
-            }
-        });
-        Self { k, knn }
+        Self { k, knn: all_nearest(points, &KnnIndex::new(points), k) }
     }
 
     fn neighbours(&self, i: usize) -> &[u32] {
         &self.knn[i * self.k..(i + 1) * self.k]
     }
 
-    /// Each undirected edge once: `j` from `i`'s list unless the pair also appears from `j`'s side
-    /// with `j < i`.
-    fn edges_from(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
-        self.neighbours(i).iter().map(|&j| j as usize).filter(move |&j| {
-            j != i && (i < j || !self.neighbours(j).contains(&(i as u32)))
-        })
+    /// Whether the edge to `j`, listed by `i`, is `i`'s to visit: each undirected edge once, from the
+    /// smaller index when both list each other.
+    fn owns(&self, i: usize, j: usize) -> bool {
+        j != i && (i < j || !self.neighbours(j).contains(&(i as u32)))
     }
 }
 
@@ -171,6 +176,13 @@ impl ParityForest {
 
     /// Root of `i` and whether `i` is flipped relative to it (with path compression).
     fn find(&mut self, i: usize) -> (usize, bool) {
+        let p = self.parent[i] as usize;
+        if p == i {
+            return (i, false);
+        }
+        if self.parent[p] as usize == p {
+            return (p, self.flip[i]);
+        }
         let (mut root, mut parity) = (i, false);
         while self.parent[root] as usize != root {
             parity ^= self.flip[root];
@@ -192,16 +204,29 @@ impl ParityForest {
     /// Records that `i` and `j` are consistent when `j` is flipped relative to `i` iff `flip`.
     /// Returns false (and changes nothing) when they are already in one set.
     fn union(&mut self, i: usize, j: usize, flip: bool) -> bool {
-        let (ri, pi) = self.find(i);
-        let (rj, pj) = self.find(j);
+        let (fi, fj) = (self.find(i), self.find(j));
+        let joined = fi.0 != fj.0;
+        self.join(fi, fj, flip);
+        joined
+    }
+
+    /// [`union`](Self::union) from both points' `find` results; returns the updated `find` of the first.
+    fn join(&mut self, (ri, pi): (usize, bool), (rj, pj): (usize, bool), flip: bool) -> (usize, bool) {
         if ri == rj {
-            return false;
+            return (ri, pi);
         }
-        let (big, small) = if self.size[ri] >= self.size[rj] { (ri, rj) } else { (rj, ri) };
-        self.parent[small] = big as u32;
-        self.flip[small] = pi ^ pj ^ flip;
-        self.size[big] += self.size[small];
-        true
+        let link = pi ^ pj ^ flip;
+        if self.size[ri] >= self.size[rj] {
+            self.parent[rj] = ri as u32;
+            self.flip[rj] = link;
+            self.size[ri] += self.size[rj];
+            (ri, pi)
+        } else {
+            self.parent[ri] = rj as u32;
+            self.flip[ri] = link;
+            self.size[rj] += self.size[ri];
+            (rj, pi ^ link)
+        }
     }
 }
 
@@ -213,50 +238,45 @@ impl ParityForest {
 ///    every edge between them, re-summed as patches grow. A single misleading edge — across a thin
 ///    plate's rim or a blade-like ridge where the normals are blurred — is outvoted by the many
 ///    edges of a long boundary, where plain propagation would follow whichever edge came first.
-fn propagate(
-    points: &[Vec3],
-    normals: &mut [Vec3],
-    graph: &NeighbourGraph,
-    sharp: Option<&[f32]>,
-) -> Vec<u32> {
+fn propagate(points: &[Vec3], normals: &mut [Vec3], graph: &NeighbourGraph, sharp: Option<&[f32]>) -> Vec<u32> {
     let n = points.len();
+    let k = graph.k;
     let reliability = |i: usize| sharp.map_or(1.0, |s| 1.0 - 0.75 * s[i].clamp(0.0, 1.0));
-    let edge = |i: usize, j: usize| {
-        let (sign, confidence) = relation(points[i], normals[i], points[j], normals[j]);
-        (sign < 0.0, confidence * reliability(i).min(reliability(j)))
-    };
 
-    // Stage 1 edges, sorted into confidence bands in parallel; unions run in band order.
-    let bands: Vec<Vec<(u32, u32, bool)>> = (0..n)
-        .into_par_iter()
-        .fold(
-            || vec![Vec::new(); PATCH_BANDS.len()],
-            |mut bands, i| {
-                for j in graph.edges_from(i) {
-                    let (flip, confidence) = edge(i, j);
-                    if let Some(b) = PATCH_BANDS.iter().position(|&band| confidence >= band) {
-                        bands[b].push((i as u32, j as u32, flip));
-                    }
-                }
-                bands
-            },
-        )
-        .reduce(
-            || vec![Vec::new(); PATCH_BANDS.len()],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(b) {
-                    x.extend(y);
-                }
-                a
-            },
-        );
+    // Every undirected edge's relation, once and in parallel, in the slot of the list that owns the
+    // edge: its confidence, negative when the edge says "flip" (−0.0 included); NaN in other slots.
+    let mut relations = vec![f32::NAN; n * k];
+    relations.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
+        for (slot, &j) in row.iter_mut().zip(graph.neighbours(i)) {
+            let j = j as usize;
+            if graph.owns(i, j) {
+                let (sign, confidence) = relation(points[i], normals[i], points[j], normals[j]);
+                let c = confidence * reliability(i).min(reliability(j));
+                *slot = if sign < 0.0 { -c } else { c };
+            }
+        }
+    });
+
+    // Stage 1: unions in band order, most certain first; each point's root is found once per band and
+    // kept up to date across its own unions.
     let mut forest = ParityForest::new(n);
-    for band in &bands {
-        for &(i, j, flip) in band {
-            forest.union(i as usize, j as usize, flip);
+    for (b, &band) in PATCH_BANDS.iter().enumerate() {
+        let above = PATCH_BANDS[..b].last().copied().unwrap_or(f32::INFINITY);
+        let in_band = |r: f32| r.abs() >= band && r.abs() < above; // false for NaN
+        for i in 0..n {
+            let row = &relations[i * k..(i + 1) * k];
+            if !row.iter().any(|&r| in_band(r)) {
+                continue;
+            }
+            let mut found_i = forest.find(i);
+            for (&r, &j) in row.iter().zip(graph.neighbours(i)) {
+                if in_band(r) {
+                    let found_j = forest.find(j as usize);
+                    found_i = forest.join(found_i, found_j, r.is_sign_negative());
+                }
+            }
         }
     }
-    drop(bands);
 
     // Patch ids and each point's parity within its patch.
     let mut patch_of_root = vec![u32::MAX; n];
@@ -272,21 +292,23 @@ fn propagate(
         patch[i] = patch_of_root[root];
         parity[i] = p;
     }
+    drop(forest);
+    drop(patch_of_root);
 
     // Votes between patches: + means "consistent as the patches stand", − means "flip one".
     let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::new(); patches as usize];
-    for i in 0..n {
-        for j in graph.edges_from(i) {
-            if patch[i] != patch[j] {
-                let (flip, confidence) = edge(i, j);
-                let agrees = flip == (parity[i] ^ parity[j]);
-                let vote = if agrees { confidence } else { -confidence };
-                let (a, b) = (patch[i], patch[j]);
-                *votes[a as usize].entry(b).or_insert(0.0) += vote;
-                *votes[b as usize].entry(a).or_insert(0.0) += vote;
-            }
+    for (e, &r) in relations.iter().enumerate() {
+        let (i, j) = (e / k, graph.knn[e] as usize);
+        if !r.is_nan() && patch[i] != patch[j] {
+            let (flip, confidence) = (r.is_sign_negative(), r.abs());
+            let agrees = flip == (parity[i] ^ parity[j]);
+            let vote = if agrees { confidence } else { -confidence };
+            let (a, b) = (patch[i], patch[j]);
+            *votes[a as usize].entry(b).or_insert(0.0) += vote;
+            *votes[b as usize].entry(a).or_insert(0.0) += vote;
         }
     }
+    drop(relations);
 
     let mut patch_forest = ParityForest::new(patches as usize);
     let mut heap: BinaryHeap<(u32, u32, u32)> = BinaryHeap::new();
@@ -303,7 +325,9 @@ fn propagate(
         if !alive[a] || !alive[b] {
             continue;
         }
-        let Some(&v) = votes[a].get(&(b as u32)) else { continue };
+        let Some(&v) = votes[a].get(&(b as u32)) else {
+            continue;
+        };
         if v.abs().to_bits() != key {
             continue; // superseded by a re-summed vote
         }
@@ -356,11 +380,7 @@ fn orient_components_outward(points: &[Vec3], normals: &mut [Vec3], component: &
     let mut flux = vec![0f64; count];
     for ((p, n), &c) in points.iter().zip(normals.iter()).zip(component) {
         let m = centroid[c as usize];
-        let rel = [
-            p[0] as f64 - m[0] / m[3],
-            p[1] as f64 - m[1] / m[3],
-            p[2] as f64 - m[2] / m[3],
-        ];
+        let rel = [p[0] as f64 - m[0] / m[3], p[1] as f64 - m[1] / m[3], p[2] as f64 - m[2] / m[3]];
         flux[c as usize] += rel[0] * n[0] as f64 + rel[1] * n[1] as f64 + rel[2] * n[2] as f64;
     }
     for (n, &c) in normals.iter_mut().zip(component) {
@@ -452,10 +472,8 @@ mod tests {
 
     /// Scrambles the signs, orients, and returns the fraction of points whose normal points outward.
     fn outward_fraction(points: &[Vec3], truth: &[Vec3], rng: &mut Rng) -> f64 {
-        let mut normals: Vec<Vec3> = truth
-            .iter()
-            .map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t })
-            .collect();
+        let mut normals: Vec<Vec3> =
+            truth.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect();
         orient_consistent(points, &mut normals, None);
         let good = normals.iter().zip(truth).filter(|(n, t)| dot(**n, **t) > 0.0).count();
         good as f64 / points.len() as f64

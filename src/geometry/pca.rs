@@ -4,7 +4,11 @@
 
 use rayon::prelude::*;
 
-use super::{Point, eigen::symmetric_eigen3, knn::KnnIndex};
+use super::{
+    Point,
+    eigen::symmetric_eigen3,
+    knn::{KnnIndex, all_nearest},
+};
 
 #[derive(Debug, Clone, Copy)]
 pub struct PcaParams {
@@ -31,12 +35,15 @@ pub struct PcaOutput {
 }
 
 pub fn pca(points: &[Point], index: &KnnIndex, k: usize) -> PcaOutput {
-    let (normals, surface_variation) = points
-        .par_iter()
+    // Each neighbourhood is the point itself and its k − 1 nearest others.
+    let others = k.max(3).min(points.len()).saturating_sub(1);
+    let rows = all_nearest(points, index, others);
+    let (normals, surface_variation) = (0..points.len())
+        .into_par_iter()
         .with_min_len(1024)
-        .map(|p| {
-            let nb = index.nearest(p, k.max(3));
-            local_frame(points, nb.iter().map(|&(i, _)| i))
+        .map(|i| {
+            let row = &rows[i * others..(i + 1) * others];
+            local_frame(points, std::iter::once(i as u32).chain(row.iter().copied()))
         })
         .unzip();
     PcaOutput { normals, surface_variation }
