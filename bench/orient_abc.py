@@ -6,7 +6,10 @@ pipeline (models/training/data.py, same seed), run `geoattn predict --orient con
 requested model (pca and the learned ones), and score the oriented normals against the CAD normals:
 
 - outward:        fraction of points whose normal points the same way as the CAD normal;
-- per component:  the same, allowing one global flip per connected component of the 10-NN graph.
+- per component:  the same, allowing one global flip per connected component of the 10-NN graph;
+- where defined:  outward agreement among the points whose unoriented normal is within 45° of the CAD normal
+                  (a normal that is off by more than that — on plates thinner than the sampling distance, say —
+                  has no meaningful sign to get right or wrong; the share of such points is reported too).
 
 With --open3d, Open3D's orient_normals_consistent_tangent_plane(k=10) runs on the same PCA normals
 (estimate_normals, KNN 16) for comparison, timed on the same machine.
@@ -43,15 +46,21 @@ def components(points: np.ndarray, k: int = 10) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray) -> tuple[float, float]:
-    agree = (normals * truth).sum(1) > 0
+DEFINED_COS = np.cos(np.radians(45.0))
+
+
+def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray) -> tuple[float, float, float, float]:
+    """(outward, per component, outward where defined, share of points where defined)."""
+    cos = (normals * truth).sum(1)
+    agree = cos > 0
     outward = float(agree.mean())
     per_comp = 0
     for c in np.unique(comp):
         m = comp == c
         a = int(agree[m].sum())
         per_comp += max(a, int(m.sum()) - a)
-    return outward, per_comp / len(agree)
+    defined = np.abs(cos) >= DEFINED_COS
+    return outward, per_comp / len(agree), float(agree[defined].mean()), float(defined.mean())
 
 
 def run_geoattn(binary: str, models_dir: str, cloud: np.ndarray, model: str, work: str) -> tuple[np.ndarray, float]:
@@ -92,11 +101,12 @@ def main() -> None:
 
     ids = args.ids.split(",") if args.ids else sorted(data.TRAIN_IDS + data.VAL_IDS)
     methods = [m for m in args.models.split(",") if m] + (["open3d"] if args.open3d else [])
-    rows: dict[str, dict[str, tuple[float, float, float]]] = {m: {} for m in methods}
+    rows: dict[str, dict[str, tuple]] = {m: {} for m in methods}
     if args.include:
         with open(args.include) as f:
             earlier = json.load(f)
         for m, per_model in earlier.items():
+            # Rows of files written before the "where defined" score have 3 fields; those cells show "—".
             if m not in rows and all(i in per_model for i in ids):
                 rows[m] = {i: tuple(per_model[i]) for i in ids}
                 methods.append(m)
@@ -109,9 +119,10 @@ def main() -> None:
                 if mid in rows[m]:
                     continue
                 normals, wall = run_open3d(pts) if m == "open3d" else run_geoattn(args.binary, args.models_dir, pts, m, work)
-                outward, per_comp = score(normals, truth, comp)
-                rows[m][mid] = (outward, per_comp, wall)
-                print(f"{mid} {m:7s} outward {outward:.4f}  per-component {per_comp:.4f}  {wall:6.2f} s", flush=True)
+                outward, per_comp, where_defined, defined = score(normals, truth, comp)
+                rows[m][mid] = (outward, per_comp, wall, where_defined, defined)
+                print(f"{mid} {m:7s} outward {outward:.4f}  per-component {per_comp:.4f}  where defined {where_defined:.4f} "
+                      f"({100 * defined:.1f}% of points)  {wall:6.2f} s", flush=True)
 
     lines = [
         "| model | " + " | ".join(ids) + " | mean | worst |",
@@ -122,11 +133,20 @@ def main() -> None:
         lines.append(f"| {m} outward | " + " | ".join(f"{100 * v:.1f}" for v in out) + f" | {100 * np.mean(out):.2f} | {100 * min(out):.1f} |")
         pc = [rows[m][i][1] for i in ids]
         lines.append(f"| {m} per comp. | " + " | ".join(f"{100 * v:.1f}" for v in pc) + f" | {100 * np.mean(pc):.2f} | {100 * min(pc):.1f} |")
+        if all(len(rows[m][i]) >= 5 for i in ids):
+            wd = [rows[m][i][3] for i in ids]
+            lines.append(f"| {m} where defined | " + " | ".join(f"{100 * v:.1f}" for v in wd)
+                         + f" | {100 * np.mean(wd):.2f} | {100 * min(wd):.1f} |")
+            sh = [1 - rows[m][i][4] for i in ids]
+            lines.append(f"| {m}: % of points > 45° off | " + " | ".join(f"{100 * v:.1f}" for v in sh)
+                         + f" | {100 * np.mean(sh):.2f} | {100 * max(sh):.1f} |")
     wall_lines = [f"- {m}: median {np.median([rows[m][i][2] for i in ids]):.2f} s per cloud" for m in methods]
     table = "\n".join(lines)
     note = (
         "% of points whose orientation agrees with the outward CAD normal (16 ABC models, ~32k points each); "
-        "'per comp.' forgives one flip per connected component of the 10-NN graph.\n"
+        "'per comp.' forgives one flip per connected component of the 10-NN graph; 'where defined' counts only the points "
+        "whose unoriented normal is within 45° of the CAD normal, and the row below it gives the share of points left out "
+        "(for that row the last two columns are the mean and the largest share).\n"
         "geoattn times are whole `geoattn predict` runs (load, inference, orientation); Open3D's is the "
         "orientation call alone.\n"
     )

@@ -237,33 +237,67 @@ def metric_sum(m: dict, name: str, **labels) -> float:
 
 
 # --- the server's tiling, re-created --------------------------------------------------------------------
+def morton_order(points: np.ndarray) -> np.ndarray:
+    """Point indices along the Z-order curve, as src/geometry/mod.rs::morton_order computes them (f32)."""
+    p = points.astype(np.float32)
+    lo, hi = p.min(0), p.max(0)
+    spread = np.float32(max(float((hi - lo).max()), np.finfo(np.float32).tiny))
+    q = (((p - lo) / spread) * np.float32(2_097_151.0)).astype(np.uint64)
+
+    def spread3(x):
+        x = x & np.uint64(0x1F_FFFF)
+        for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                            (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+        return x
+
+    key = spread3(q[:, 0]) | (spread3(q[:, 1]) << np.uint64(1)) | (spread3(q[:, 2]) << np.uint64(2))
+    return np.argsort(key, kind="stable")
+
+
 def tile(points: np.ndarray, knn, patch_points: int, interior: int):
-    """Greedy cover exactly as src/geometry/tiling.rs: walk the points in order; each uncovered point is a
-    centre, its `patch_points` nearest neighbours (itself first) form a patch and the nearest `interior` of
-    them become covered. `knn(i, k)` returns neighbour indices nearest first. Returns (patches [P, n] int
-    array, seconds spent inside knn queries)."""
+    """Greedy cover as src/geometry/tiling.rs: walk the points in Morton order; each uncovered point seeds a
+    patch, centred on the point nearest to the centroid of the uncovered part of its neighbourhood when that
+    patch still holds the seed among its nearest `interior` (else on the seed itself); the patch is the
+    centre's `patch_points` nearest neighbours (centre first) and its nearest `interior` become covered.
+    `knn(q, k)` returns the indices of the k points nearest to the coordinates q, nearest first. Returns
+    (patches [P, n] int array, seconds spent inside knn queries)."""
     m = len(points)
     if m <= patch_points:
         d = np.linalg.norm(points - points.mean(0), axis=1)
         c = int(np.argmin(d))
         order = np.argsort(np.linalg.norm(points - points[c], axis=1), kind="stable")
         return np.array([[order[j % m] for j in range(patch_points)]]), 0.0
-    covered = bytearray(m)
+    covered = np.zeros(m, bool)
     patches = []
     q = 0.0
-    for c in range(m):
-        if covered[c]:
-            continue
+
+    def query(x, k):
+        nonlocal q
         t = time.perf_counter()
-        nb = np.asarray(knn(c, patch_points))
+        nb = np.atleast_1d(np.asarray(knn(x, k)))
         q += time.perf_counter() - t
-        hit = np.flatnonzero(nb == c)
+        return nb
+
+    for first in morton_order(points).tolist():
+        if covered[first]:
+            continue
+        around = query(points[first], patch_points)
+        centre, nb = first, around
+        free = around[~covered[around]]
+        if len(free):
+            c = int(query(points[free].astype(np.float64).mean(0).astype(np.float32), 1)[0])
+            if c != first:
+                shifted = query(points[c], patch_points)
+                if (shifted[:interior] == first).any():
+                    centre, nb = c, shifted
+        nb = nb.copy()
+        hit = np.flatnonzero(nb == centre)
         if len(hit) == 0:
-            nb = np.concatenate([[c], nb[:-1]])
+            nb = np.concatenate([[centre], nb[:-1]])
         elif hit[0] != 0:
             nb[hit[0]], nb[0] = nb[0], nb[hit[0]]
-        for i in nb[:interior].tolist():
-            covered[i] = 1
+        covered[nb[:interior]] = True
         patches.append(nb)
     return np.stack(patches), q
 
@@ -274,7 +308,7 @@ def tile_ckdtree(points, patch_points, interior, workers=1):
     t = time.perf_counter()
     tree = cKDTree(points)
     build = time.perf_counter() - t
-    patches, q = tile(points, lambda i, k: tree.query(points[i], k=k, workers=workers)[1], patch_points, interior)
+    patches, q = tile(points, lambda x, k: tree.query(x, k=k, workers=workers)[1], patch_points, interior)
     return patches, build, q
 
 
@@ -285,8 +319,7 @@ def tile_open3d(points, patch_points, interior):
     t = time.perf_counter()
     tree = o3d.geometry.KDTreeFlann(pcd)
     build = time.perf_counter() - t
-    p64 = points.astype(np.float64)
-    patches, q = tile(points, lambda i, k: tree.search_knn_vector_3d(p64[i], k)[1], patch_points, interior)
+    patches, q = tile(points, lambda x, k: tree.search_knn_vector_3d(np.asarray(x, np.float64), k)[1], patch_points, interior)
     return patches, build, q
 
 
@@ -633,13 +666,14 @@ def section_orient(srv: Server, cfg, res):
     for n, reps in cfg.orient_sizes:
         pts = cloud(n)
         r = {"points": n, "reps": reps, "server_orient_ms": [], "server_s": [], "open3d_s": []}
-        for _ in range(reps):
+        for rep in range(reps):
             status, body, wall = srv.predict(pts, "model=pca&outputs=normals,sharp&orient=consistent", timeout=cfg.request_timeout)
             assert status == 200, body[:200]
             ans = json.loads(body)
             r["server_orient_ms"].append(ans["timings_ms"]["orient"])
             r["server_s"].append(wall)
-            if o3d is not None:
+            # Open3D's propagation takes minutes per 100k points here: one run, and none past the cap.
+            if o3d is not None and rep == 0 and n <= cfg.open3d_orient_max_points:
                 pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
                 pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
                 t = time.perf_counter()
@@ -807,7 +841,9 @@ def report(res: dict) -> str:
     if res.get("orient"):
         L.append("## Normal orientation: orient=consistent vs Open3D\n")
         L.append("Server: `?model=pca&outputs=normals,sharp&orient=consistent`, its `timings_ms.orient`. Open3D: "
-                 "`orient_normals_consistent_tangent_plane(16)` after `estimate_normals(KNN 16)` (only the orientation timed). Medians.\n")
+                 "`orient_normals_consistent_tangent_plane(16)` after `estimate_normals(KNN 16)` (only the orientation timed), "
+                 "one run and only up to 100k points (about 3 minutes per 100k here; n/a above). Medians. Orientation at 1M-10M "
+                 "points on real ABC parts, with agreement and memory: `bench/orient_scale.py` → `orient_scale.md`.\n")
         L.append("| points | runs | server orient s | Open3D orient s | server points/s | Open3D points/s | Open3D / server |")
         L.append("|---:|---:|---:|---:|---:|---:|---:|")
         for r in res["orient"]:
@@ -898,6 +934,7 @@ def main() -> int:
     cfg.gpu = a.gpu
     cfg.raw_threads = [int(t) for t in a.raw_threads.split(",") if t]
     cfg.raw_b4_max_points = 20_000
+    cfg.open3d_orient_max_points = 100_000
     if a.quick:
         cfg.e2e_sizes = [(4_000, 1)]
         cfg.knn_sizes = [(10_000, 1)]
@@ -911,7 +948,7 @@ def main() -> int:
         cfg.e2e_sizes = [(10_000, 3), (100_000, 2)]
         cfg.knn_sizes = [(100_000, 3), (1_000_000, 1)]
         cfg.pca_sizes = [(100_000, 3), (1_000_000, 3)]
-        cfg.orient_sizes = [(100_000, 3)]
+        cfg.orient_sizes = [(100_000, 3), (1_000_000, 3)]
         cfg.memory_cases = [("pca", 1_000_000)]  # add (a.model, 1_000_000) with --large: ~40 min on this machine
         cfg.sweep_configs = [("off", a.threads, 1, 0), ("on (default)", a.threads, 4, 1), ("on, b8 2ms", a.threads, 8, 2), ("on, 1 thread", 1, 4, 1)]
         cfg.sweep_clients = [1, 2, 4, 8, 16, 32]
