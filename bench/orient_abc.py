@@ -49,6 +49,18 @@ def components(points: np.ndarray, k: int = 10) -> np.ndarray:
 DEFINED_COS = np.cos(np.radians(45.0))
 
 
+def coincident_opposite(points: np.ndarray, truth: np.ndarray, h: float, k: int = 10) -> float:
+    """Share of points with a neighbour (among the 10 nearest, within 1.5 h) whose CAD normal is opposite
+    (cos < −0.9) although it lies on the same tangent plane (|n·d| < h/4): coincident shells with opposite
+    normals, as in assemblies whose parts touch. No orientation can agree with both shells, so at most
+    about half of those points can score."""
+    dist, idx = cKDTree(points).query(points, k=k + 1)
+    nb = idx[:, 1:]
+    opposite = np.einsum("nd,nkd->nk", truth, truth[nb]) < -0.9
+    on_plane = np.abs(np.einsum("nd,nkd->nk", truth, points[nb] - points[:, None])) < 0.25 * h
+    return float((opposite & on_plane & (dist[:, 1:] < 1.5 * h)).any(1).mean())
+
+
 def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray) -> tuple[float, float, float, float]:
     """(outward, per component, outward where defined, share of points where defined)."""
     cos = (normals * truth).sum(1)
@@ -102,6 +114,7 @@ def main() -> None:
     ids = args.ids.split(",") if args.ids else sorted(data.TRAIN_IDS + data.VAL_IDS)
     methods = [m for m in args.models.split(",") if m] + (["open3d"] if args.open3d else [])
     rows: dict[str, dict[str, tuple]] = {m: {} for m in methods}
+    ceiling: dict[str, float] = {}
     if args.include:
         with open(args.include) as f:
             earlier = json.load(f)
@@ -115,6 +128,7 @@ def main() -> None:
             cloud = data.load_cloud(mid)
             pts, truth = cloud["points"], cloud["normals"]
             comp = components(pts)
+            ceiling[mid] = 1.0 - 0.5 * coincident_opposite(pts, truth, float(cloud["h"]))
             for m in methods:
                 if mid in rows[m]:
                     continue
@@ -140,13 +154,18 @@ def main() -> None:
             sh = [1 - rows[m][i][4] for i in ids]
             lines.append(f"| {m}: % of points > 45° off | " + " | ".join(f"{100 * v:.1f}" for v in sh)
                          + f" | {100 * np.mean(sh):.2f} | {100 * max(sh):.1f} |")
+    ce = [ceiling[i] for i in ids]
+    lines.append("| ceiling: 100 − ½ coincident-opposite % | " + " | ".join(f"{100 * v:.1f}" for v in ce)
+                 + f" | {100 * np.mean(ce):.2f} | {100 * min(ce):.1f} |")
     wall_lines = [f"- {m}: median {np.median([rows[m][i][2] for i in ids]):.2f} s per cloud" for m in methods]
     table = "\n".join(lines)
     note = (
         "% of points whose orientation agrees with the outward CAD normal (16 ABC models, ~32k points each); "
         "'per comp.' forgives one flip per connected component of the 10-NN graph; 'where defined' counts only the points "
         "whose unoriented normal is within 45° of the CAD normal, and the row below it gives the share of points left out "
-        "(for that row the last two columns are the mean and the largest share).\n"
+        "(for that row the last two columns are the mean and the largest share). 'ceiling' is what any orientation can reach "
+        "where the CAD model holds coincident shells with opposite normals (points within h/4 of a neighbour's tangent plane "
+        "and 1.5 h of it, with a CAD normal opposite to that neighbour's: about half of them must disagree).\n"
         "geoattn times are whole `geoattn predict` runs (load, inference, orientation); Open3D's is the "
         "orientation call alone.\n"
     )

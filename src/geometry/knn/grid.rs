@@ -11,9 +11,13 @@ use crate::geometry::dist2;
 
 /// Queries used to estimate the k-th-neighbour distance that sizes the cells.
 const SIZE_SAMPLES: usize = 2048;
-/// Cell edge in units of the median k-th-neighbour distance: large enough that few points fall back
-/// to the tree, small enough to keep the candidate lists short.
-const CELL_PER_RADIUS: f32 = 1.25;
+/// The cells are sized to this quantile of the sampled k-th-neighbour distances, so that the sparser
+/// parts of an uneven cloud still find their neighbours in the grid (denser parts scan more candidates,
+/// which costs less than asking the tree).
+const SIZE_QUANTILE: f64 = 0.9;
+/// Cell edge in units of that distance: large enough that few points fall back to the tree, small
+/// enough to keep the candidate lists short.
+const CELL_PER_RADIUS: f32 = 1.0;
 /// A block holding more candidates than this is answered by the tree (per point: O(k log n)).
 const MAX_CANDIDATES: usize = 512;
 /// Longest row the grid answers; longer ones go to the tree.
@@ -251,7 +255,7 @@ pub(super) fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> (Vec<
     (rows, fallbacks)
 }
 
-/// A grid whose cells are `CELL_PER_RADIUS` times the median k-th-neighbour distance of a sample, or
+/// A grid whose cells are `CELL_PER_RADIUS` times a quantile of the k-th-neighbour distances of a sample, or
 /// `None` when the cloud is degenerate for a grid (all points coincide, or too spread out to index).
 fn size_grid(points: &[Point], index: &KnnIndex, k: usize) -> Option<Grid> {
     let n = points.len();
@@ -269,8 +273,8 @@ fn size_grid(points: &[Point], index: &KnnIndex, k: usize) -> Option<Grid> {
     if radii.is_empty() {
         return None;
     }
-    let mid = radii.len() / 2;
-    let radius = *radii.select_nth_unstable_by(mid, f32::total_cmp).1;
+    let at = ((radii.len() - 1) as f64 * SIZE_QUANTILE) as usize;
+    let radius = *radii.select_nth_unstable_by(at, f32::total_cmp).1;
     let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max);
     let cell = (radius * CELL_PER_RADIUS).max(extent / MAX_CELLS_PER_AXIS);
     (cell > 0.0 && cell.is_finite()).then(|| Grid::build(points, cell, lo, hi))
