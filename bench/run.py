@@ -689,7 +689,10 @@ def section_orient(srv: Server, cfg, res):
 
 def section_flops(cfg, res):
     mach = res["machine"]
-    peak = flopcount.cpu_peak(cfg.threads, mach["ghz"])
+    # Against every core of the machine: the server runs the normals and sharp sessions at once, each with
+    # --threads intra-op threads (half the cores by default), so it uses all of them whatever --threads is.
+    cores = os.cpu_count() or 1
+    peak = flopcount.cpu_peak(cores, mach["ghz"])
     rows = []
     for arch in ("ga", "dgcnn"):
         for task in ("normals", "sharp"):
@@ -699,7 +702,7 @@ def section_flops(cfg, res):
                 c["name"] = f"{arch}-{task}"
                 rows.append(c)
     res["flops"] = {"rows": rows, "peak_flops": peak, "peak_assumption":
-                    f"{cfg.threads} cores x {mach['ghz']:.2f} GHz ({mach['ghz_source']}) x 2 AVX-512 FMA units x 16 fp32 lanes x 2 FLOP"}
+                    f"{cores} cores x {mach['ghz']:.2f} GHz ({mach['ghz_source']}) x 2 AVX-512 FMA units x 16 fp32 lanes x 2 FLOP"}
     # Achieved rates, from the e2e section's measured times (normals + sharp heads per patch).
     for r in res.get("e2e", []):
         per_patch = sum(x["dense_flops"] for x in rows if x["name"].startswith(cfg.model + "-"))
