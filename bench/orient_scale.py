@@ -71,10 +71,10 @@ def predict_peak(cmd: list[str]) -> tuple[float, int]:
     return wall, usage.ru_maxrss * 1024  # Linux reports KiB
 
 
-def geoattn_bench(binary: str, models: str, cloud: str, repeat: int) -> dict[str, float]:
+def geoattn_bench(binary: str, models: str, cloud: str, points: int, repeat: int) -> dict[str, float]:
     out = subprocess.run(
         [binary, "bench", "--input", cloud, "--models", "pca", "--orient", "consistent", "--tiling-patch-points", "",
-         "--repeat", str(repeat), "--models-dir", models],
+         "--repeat", str(repeat), "--models-dir", models, "--max-points", str(max(points, 1))],
         check=True, capture_output=True, text=True,
     ).stdout
     header = next(line for line in out.splitlines() if line.startswith("model"))
@@ -114,7 +114,7 @@ def main() -> None:
                 pts, truth = sample(mid, n)
                 src, dst = os.path.join(work, "in.npy"), os.path.join(work, "out.npy")
                 np.save(src, pts)
-                timing = geoattn_bench(args.binary, args.models_dir, src, args.repeat)
+                timing = geoattn_bench(args.binary, args.models_dir, src, n, args.repeat)
                 wall, peak = predict_peak([args.binary, "predict", src, "-o", dst, "--model", "pca", "--orient", "consistent",
                                            "--max-points", str(max(n, 1)), "--models-dir", args.models_dir])
                 normals = np.load(dst)[:, 3:6]
