@@ -310,6 +310,11 @@ fn propagate(points: &[Vec3], normals: &mut [Vec3], graph: &NeighbourGraph, shar
     }
     drop(relations);
 
+    tracing::debug!(
+        patches,
+        boundaries = votes.iter().map(HashMap::len).sum::<usize>() / 2,
+        "orientation patches before merging"
+    );
     let mut patch_forest = ParityForest::new(patches as usize);
     let mut heap: BinaryHeap<(u32, u32, u32)> = BinaryHeap::new();
     for (a, row) in votes.iter().enumerate() {
