@@ -5,7 +5,7 @@ Each cloud is drawn uniformly at random over the area of an ABC mesh (../shared/
 training pipeline's models/training/data.py), with the CAD normal of every point as ground truth. For each:
 
 - `geoattn bench --input cloud.npy --models pca --orient consistent` — the orientation stage alone, timed by
-  the server's own pipeline (`orient_ms`, mean of --repeat runs after a warm-up), and pca for reference;
+  the server's own pipeline (`orient_ms`, mean of the --repeat runs but the first, a warm-up), and pca for reference;
 - `geoattn predict cloud.npy --model pca --orient consistent` once, for the answer: outward agreement with the
   CAD normals, and the peak resident memory of that whole process (os.wait4);
 - with --open3d-max N: Open3D's orient_normals_consistent_tangent_plane(10) on the same cloud with Open3D's own
@@ -98,7 +98,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ids", default="00000830", help="comma-separated ABC model ids")
     ap.add_argument("--sizes", default="100000,1000000,10000000")
-    ap.add_argument("--repeat", type=int, default=3, help="timed runs per cloud (after one warm-up)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per cloud; the first is a warm-up and not counted")
     ap.add_argument("--open3d-max", type=int, default=0, help="run Open3D on clouds up to this many points")
     ap.add_argument("--open3d-timeout", type=float, default=1800.0)
     ap.add_argument("--binary", default=os.path.join(REPO, "target", "release", "geoattn"))
@@ -151,8 +151,8 @@ def main() -> None:
     text = (
         f"Command: `{cmd.strip()}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} cores)\n\n"
         "Clouds drawn uniformly at random over the ABC mesh area (not the even sampling of the training pipeline), "
-        "pca normals (k=16). orient s = the pipeline's `orient_ms` for `orient=consistent` (mean of the timed "
-        "`geoattn bench` runs); outward agreement = share of points whose oriented normal has a positive dot "
+        "pca normals (k=16). orient s = the pipeline's `orient_ms` for `orient=consistent` (mean of the "
+        "`geoattn bench` runs after its warm-up); outward agreement = share of points whose oriented normal has a positive dot "
         "product with the CAD normal, no flip forgiven; peak RSS = the whole `geoattn predict` process (read, "
         "pca, orientation, write). Open3D: `orient_normals_consistent_tangent_plane(10)` after its own "
         "`estimate_normals(KNN 16)`, only the orientation timed.\n\n"
