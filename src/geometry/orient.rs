@@ -201,13 +201,11 @@ impl ParityForest {
         (root, parity)
     }
 
-    /// Records that `i` and `j` are consistent when `j` is flipped relative to `i` iff `flip`.
-    /// Returns false (and changes nothing) when they are already in one set.
-    fn union(&mut self, i: usize, j: usize, flip: bool) -> bool {
+    /// Records that `i` and `j` are consistent when `j` is flipped relative to `i` iff `flip`; changes
+    /// nothing when they are already in one set.
+    fn union(&mut self, i: usize, j: usize, flip: bool) {
         let (fi, fj) = (self.find(i), self.find(j));
-        let joined = fi.0 != fj.0;
         self.join(fi, fj, flip);
-        joined
     }
 
     /// [`union`](Self::union) from both points' `find` results; returns the updated `find` of the first.
