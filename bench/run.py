@@ -952,7 +952,7 @@ def main() -> int:
         cfg.knn_sizes = [(100_000, 3), (1_000_000, 1)]
         cfg.pca_sizes = [(100_000, 3), (1_000_000, 3)]
         cfg.orient_sizes = [(100_000, 3), (1_000_000, 3)]
-        cfg.memory_cases = [("pca", 1_000_000)]  # add (a.model, 1_000_000) with --large: ~40 min on this machine
+        cfg.memory_cases = [("pca", 1_000_000)]  # add (a.model, 1_000_000) with --large: ~3 min on this machine (bench/results/large)
         other_threads = 2 if a.threads == 1 else 1  # the thread count the sweep compares the default with
         cfg.sweep_configs = [("off", a.threads, 1, 0), ("on (default)", a.threads, 4, 1), ("on, b8 2ms", a.threads, 8, 2), (f"on, {other_threads} thread{'s' if other_threads > 1 else ''}", other_threads, 4, 1)]
         cfg.sweep_clients = [1, 2, 4, 8, 16, 32]
