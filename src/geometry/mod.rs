@@ -31,8 +31,8 @@ pub(crate) fn normalize_or(v: Point, fallback: Point) -> Point {
     if n > 1e-12 && n.is_finite() { [v[0] / n, v[1] / n, v[2] / n] } else { fallback }
 }
 
-/// Point indices sorted along a Morton (Z-order) curve over the bounding box.
-pub(crate) fn morton_order(points: &[Point]) -> Vec<u32> {
+/// Lower and upper corners of the axis-aligned bounding box (infinite, inverted, for no points).
+pub(crate) fn bounding_box(points: &[Point]) -> (Point, Point) {
     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
     for p in points {
         for k in 0..3 {
@@ -40,6 +40,12 @@ pub(crate) fn morton_order(points: &[Point]) -> Vec<u32> {
             hi[k] = hi[k].max(p[k]);
         }
     }
+    (lo, hi)
+}
+
+/// Point indices sorted along a Morton (Z-order) curve over the bounding box.
+pub(crate) fn morton_order(points: &[Point]) -> Vec<u32> {
+    let (lo, hi) = bounding_box(points);
     let spread = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f32, f32::max).max(f32::MIN_POSITIVE);
     let spread3 = |mut x: u64| {
         x &= 0x1f_ffff;

@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 
 use super::{KnnIndex, Point};
-use crate::geometry::dist2;
+use crate::geometry::{bounding_box, dist2};
 
 /// Queries used to estimate the k-th-neighbour distance that sizes the cells.
 const SIZE_SAMPLES: usize = 2048;
@@ -259,13 +259,7 @@ pub(super) fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> (Vec<
 /// `None` when the cloud is degenerate for a grid (all points coincide, or too spread out to index).
 fn size_grid(points: &[Point], index: &KnnIndex, k: usize) -> Option<Grid> {
     let n = points.len();
-    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = bounding_box(points);
     let stride = n.div_ceil(SIZE_SAMPLES).max(1);
     let samples: Vec<usize> = (0..n).step_by(stride).collect();
     let mut radii: Vec<f32> =
