@@ -48,15 +48,8 @@ print(f"OPEN3D_ORIENT_S {wall}")
 def sample(mid: str, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """n points uniformly over the mesh area, and their (interpolated) outward CAD normals."""
     mesh = data.load_mesh(mid)
-    v, vn, f, fn = mesh["v"], mesh["vn"], mesh["f"], mesh["fn"]
-    fid, bary, _ = data._area_sample(v[f], n, np.random.default_rng(seed))
-    pts = np.einsum("nk,nkd->nd", bary, v[f[fid]])
-    nrm = np.einsum("nk,nkd->nd", bary, vn[fn[fid]])
-    bad = np.linalg.norm(nrm, axis=1) < 1e-8  # degenerate corner normals: the face normal instead
-    if bad.any():
-        t = v[f[fid[bad]]]
-        nrm[bad] = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
+    fid, bary, _ = data._area_sample(mesh["v"][mesh["f"]], n, np.random.default_rng(seed))
+    pts, nrm = data.surface_points(mesh, fid, bary)
     return pts.astype(np.float32), nrm.astype(np.float32)
 
 

@@ -175,8 +175,8 @@ def distance_to_edges(points, v, edges, r_max):
     return out
 
 
-def label_cloud(mesh, fid, bary):
-    """Points, unit CAD normals, sharp labels and sampling distance h for sampled (fid, bary)."""
+def surface_points(mesh, fid, bary):
+    """Points and unit CAD normals (barycentric interpolation of the vertex normals) for sampled (fid, bary)."""
     v, vn, f, fn = mesh["v"], mesh["vn"], mesh["f"], mesh["fn"]
     pts = np.einsum("nk,nkd->nd", bary, v[f[fid]])
     nrm = np.einsum("nk,nkd->nd", bary, vn[fn[fid]])
@@ -185,6 +185,13 @@ def label_cloud(mesh, fid, bary):
         t = v[f[fid[bad]]]
         nrm[bad] = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
+    return pts, nrm
+
+
+def label_cloud(mesh, fid, bary):
+    """Points, unit CAD normals, sharp labels and sampling distance h for sampled (fid, bary)."""
+    v = mesh["v"]
+    pts, nrm = surface_points(mesh, fid, bary)
     d, _ = cKDTree(pts).query(pts, k=2)
     h = float(d[:, 1].mean())
     dist = distance_to_edges(pts, v, mesh["sharp_edges"], h)
