@@ -100,7 +100,7 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     println!("geoattn listening on http://{addr}");
     let _ = std::io::stdout().flush();
     tracing::info!(%addr, "HTTP listening");
-    let serving = Serving::new(state.ready_cell(), metrics.clone(), state.request_timeout());
+    let serving = Serving::new(state.readiness(), metrics.clone(), state.request_timeout());
     let grpc_config =
         GrpcConfig { max_message_bytes: args.grpc_max_message_bytes, stream_concurrency: args.grpc_stream_concurrency };
     let grpc = GrpcServer::bind(args.grpc_addr, serving, grpc_config)
@@ -111,6 +111,7 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     let _ =
         writeln!(std::io::stdout(), "geoattn listening on grpc://{grpc_addr}").and_then(|_| std::io::stdout().flush());
     tracing::info!(%grpc_addr, "gRPC listening");
+    let grpc_health = grpc.health();
     let grpc_server = tokio::spawn(grpc.serve(shutdown_signal()));
 
     let server = tokio::spawn(
@@ -121,7 +122,11 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     let engine = start_engine(&args.engine, &metrics, true).await?;
     let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
     tracing::info!(models = ?pipeline.model_names(), "ready");
-    state.set_pipeline(Arc::new(pipeline));
+    // Requests are served from `install`; the probes all say ready only after gRPC health does.
+    let readiness = state.readiness();
+    readiness.install(Arc::new(pipeline));
+    grpc_health.serving().await;
+    readiness.announce();
 
     server.await.map_err(|e| format!("server task failed: {e}"))?.map_err(|e| e.to_string())?;
     grpc_server.await.map_err(|e| format!("gRPC server task failed: {e}"))?

@@ -402,22 +402,59 @@ pub struct GrpcServer {
     listener: tokio::net::TcpListener,
     serving: Serving,
     config: GrpcConfig,
+    health: GrpcHealth,
+    health_service: tonic_health::pb::health_server::HealthServer<tonic_health::server::HealthService>,
+}
+
+/// The grpc.health.v1 statuses of every service here: NOT_SERVING from [`GrpcServer::bind`] until
+/// [`GrpcHealth::serving`].
+#[derive(Clone)]
+pub struct GrpcHealth(tonic_health::server::HealthReporter);
+
+impl GrpcHealth {
+    /// "" (the whole server) and each service by its full name.
+    const SERVICES: [&'static str; 3] = [
+        "",
+        <pb::point_cloud_service_server::PointCloudServiceServer<PointCloudService> as tonic::server::NamedService>::NAME,
+        <proto::inference::grpc_inference_service_server::GrpcInferenceServiceServer<InferenceService> as tonic::server::NamedService>::NAME,
+    ];
+
+    async fn set(&self, status: tonic_health::ServingStatus) {
+        for name in Self::SERVICES {
+            self.0.set_service_status(name, status).await;
+        }
+    }
+
+    /// Report every service as SERVING; done when a Check sent after it returns will see it.
+    pub async fn serving(&self) {
+        self.set(tonic_health::ServingStatus::Serving).await;
+    }
 }
 
 impl GrpcServer {
     pub async fn bind(addr: SocketAddr, serving: Serving, config: GrpcConfig) -> std::io::Result<Self> {
         let listener = tokio::net::TcpListener::bind(addr).await?;
-        Ok(Self { listener, serving, config })
+        let reporter = tonic_health::server::HealthReporter::new();
+        let health_service = tonic_health::pb::health_server::HealthServer::new(
+            tonic_health::server::HealthService::from_health_reporter(reporter.clone()),
+        );
+        let health = GrpcHealth(reporter);
+        health.set(tonic_health::ServingStatus::NotServing).await;
+        Ok(Self { listener, serving, config, health, health_service })
     }
 
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
         self.listener.local_addr()
     }
 
-    /// Serve until `shutdown` resolves. Health says NOT_SERVING until the models have loaded.
+    /// The handle that turns health to SERVING once the models have loaded.
+    pub fn health(&self) -> GrpcHealth {
+        self.health.clone()
+    }
+
+    /// Serve until `shutdown` resolves.
     pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::result::Result<(), String> {
         use proto::inference::grpc_inference_service_server::GrpcInferenceServiceServer;
-        use tonic_health::ServingStatus;
 
         let limit = self.config.max_message_bytes;
         let own = pb::point_cloud_service_server::PointCloudServiceServer::new(PointCloudService::new(
@@ -433,25 +470,6 @@ impl GrpcServer {
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
 
-        let (reporter, health) = tonic_health::server::health_reporter();
-        let names = [
-            "",
-            <pb::point_cloud_service_server::PointCloudServiceServer<PointCloudService> as tonic::server::NamedService>::NAME,
-            <GrpcInferenceServiceServer<InferenceService> as tonic::server::NamedService>::NAME,
-        ];
-        for name in names {
-            reporter.set_service_status(name, ServingStatus::NotServing).await;
-        }
-        let serving = self.serving.clone();
-        tokio::spawn(async move {
-            while !serving.is_ready() {
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
-            for name in names {
-                reporter.set_service_status(name, ServingStatus::Serving).await;
-            }
-        });
-
         let reflection = |b: tonic_reflection::server::Builder<'static>| {
             b.register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
                 .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -464,7 +482,7 @@ impl GrpcServer {
             .map_err(|e| format!("reflection: {e}"))?;
 
         tonic::transport::Server::builder()
-            .add_service(health)
+            .add_service(self.health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
             .add_service(own)

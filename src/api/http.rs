@@ -1,6 +1,6 @@
 //! HTTP adapter (axum).
 
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::body::Bytes;
@@ -15,6 +15,7 @@ use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::trace::TraceLayer;
 use utoipa::{OpenApi, ToSchema};
 
+use super::serving::Readiness;
 use crate::engine::{ModelCard, Provider};
 use crate::error::Error;
 use crate::formats::{self, Format};
@@ -35,24 +36,19 @@ pub struct HttpConfig {
 /// Shared by every handler. The pipeline appears once the models have loaded.
 #[derive(Clone)]
 pub struct AppState {
-    pipeline: Arc<OnceLock<Arc<Pipeline>>>,
+    readiness: Readiness,
     metrics: Metrics,
     config: HttpConfig,
 }
 
 impl AppState {
     pub fn new(metrics: Metrics, config: HttpConfig) -> Self {
-        Self { pipeline: Arc::new(OnceLock::new()), metrics, config }
+        Self { readiness: Readiness::default(), metrics, config }
     }
 
-    /// Mark the server ready: from now on predictions are served.
-    pub fn set_pipeline(&self, pipeline: Arc<Pipeline>) {
-        let _ = self.pipeline.set(pipeline);
-    }
-
-    /// The readiness cell, shared with the gRPC adapters.
-    pub fn ready_cell(&self) -> super::serving::ReadyCell {
-        self.pipeline.clone()
+    /// Readiness, shared with the gRPC adapters.
+    pub fn readiness(&self) -> Readiness {
+        self.readiness.clone()
     }
 
     pub fn request_timeout(&self) -> Duration {
@@ -60,7 +56,7 @@ impl AppState {
     }
 
     fn pipeline(&self) -> Result<&Arc<Pipeline>, ApiError> {
-        self.pipeline.get().ok_or(ApiError(Error::NotReady))
+        self.readiness.pipeline().map_err(ApiError)
     }
 }
 
@@ -75,7 +71,7 @@ pub fn router(state: AppState) -> Router {
         .route("/openapi.json", get(openapi))
         .route("/docs", get(docs))
         .merge(super::v2_http::router(
-            super::serving::Serving::new(state.ready_cell(), state.metrics.clone(), state.request_timeout()),
+            super::serving::Serving::new(state.readiness(), state.metrics.clone(), state.request_timeout()),
             limit,
         ))
         .layer(DefaultBodyLimit::max(limit))
@@ -391,7 +387,7 @@ async fn health() -> Json<StatusBody> {
 /// Readiness: 200 once the models are loaded, 503 before.
 #[utoipa::path(get, path = "/ready", responses((status = 200, body = StatusBody), (status = 503, body = StatusBody)))]
 async fn ready(State(state): State<AppState>) -> (StatusCode, Json<StatusBody>) {
-    if state.pipeline.get().is_some() {
+    if state.readiness.is_ready() {
         (StatusCode::OK, Json(StatusBody { status: "ready" }))
     } else {
         (StatusCode::SERVICE_UNAVAILABLE, Json(StatusBody { status: "loading" }))

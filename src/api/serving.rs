@@ -1,7 +1,8 @@
-//! What the gRPC and KServe v2 adapters share: the readiness cell (the pipeline appears once models have
-//! loaded), the request timeout and the request/error counters. Every prediction goes through
+//! What the protocol adapters share: readiness (the pipeline appears once models have loaded), the request
+//! timeout and the request/error counters. Every gRPC and KServe v2 prediction goes through
 //! [`Serving::predict`], i.e. through the one [`Pipeline::predict`].
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
@@ -9,27 +10,56 @@ use crate::error::{Error, Result};
 use crate::metrics::Metrics;
 use crate::pipeline::{Pipeline, PredictRequest, Prediction};
 
-/// Empty while the models load; set once.
-pub type ReadyCell = Arc<OnceLock<Arc<Pipeline>>>;
+/// Readiness in two steps, so that every readiness surface (HTTP `/ready`, `/v2/health/ready`, KServe
+/// `ServerReady`, grpc.health.v1) flips from the client's point of view at once: the pipeline is
+/// [installed](Readiness::install) first and serves requests from then on, the gRPC health service is told,
+/// and only then is readiness [announced](Readiness::announce). A client that saw one probe say ready never
+/// finds another one still loading.
+#[derive(Clone, Default)]
+pub struct Readiness {
+    pipeline: Arc<OnceLock<Arc<Pipeline>>>,
+    announced: Arc<AtomicBool>,
+}
+
+impl Readiness {
+    pub fn install(&self, pipeline: Arc<Pipeline>) {
+        let _ = self.pipeline.set(pipeline);
+    }
+
+    pub fn announce(&self) {
+        assert!(self.pipeline.get().is_some(), "readiness announced before the pipeline was installed");
+        self.announced.store(true, Ordering::Release);
+    }
+
+    /// The pipeline, once installed (requests need nothing more).
+    pub fn pipeline(&self) -> Result<&Arc<Pipeline>> {
+        self.pipeline.get().ok_or(Error::NotReady)
+    }
+
+    /// What readiness probes report.
+    pub fn is_ready(&self) -> bool {
+        self.announced.load(Ordering::Acquire)
+    }
+}
 
 #[derive(Clone)]
 pub struct Serving {
-    pub ready: ReadyCell,
+    pub readiness: Readiness,
     pub metrics: Metrics,
     pub request_timeout: Duration,
 }
 
 impl Serving {
-    pub fn new(ready: ReadyCell, metrics: Metrics, request_timeout: Duration) -> Self {
-        Self { ready, metrics, request_timeout }
+    pub fn new(readiness: Readiness, metrics: Metrics, request_timeout: Duration) -> Self {
+        Self { readiness, metrics, request_timeout }
     }
 
     pub fn pipeline(&self) -> Result<Arc<Pipeline>> {
-        self.ready.get().cloned().ok_or(Error::NotReady)
+        self.readiness.pipeline().cloned()
     }
 
     pub fn is_ready(&self) -> bool {
-        self.ready.get().is_some()
+        self.readiness.is_ready()
     }
 
     /// One prediction under the request timeout, counted as `protocol` in the metrics. The caller counts
