@@ -24,9 +24,13 @@
 //! then patches merge greedily by the sum of the votes of every edge between them, so that one
 //! misleading edge is outvoted by the rest of a boundary.
 //!
-//! Each connected component then gets one global sign: outward, by the divergence theorem — for a
-//! closed surface sampled evenly, `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive
-//! exactly when the normals point outward.
+//! The view from outside ([`exterior`]: which side of each point a flood fill of an occupancy grid
+//! reaches from the border) is one more node in that merge, so every part of the surface that can see
+//! out takes its sign from it — which is what settles the bodies of an assembly, whose contact faces
+//! are doubled sheets that no local test can read. A component that sees no outside at all (an open
+//! sheet) gets one global sign by the divergence theorem — for a closed surface sampled evenly,
+//! `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive exactly when the normals
+//! point outward.
 
 use std::collections::{BinaryHeap, HashMap};
 
@@ -34,6 +38,8 @@ use rayon::prelude::*;
 
 use super::knn::{KnnIndex, all_nearest};
 use super::{Point as Vec3, dot, morton_order};
+
+mod exterior;
 
 /// Neighbours per point in the propagation graph.
 const NEIGHBOURS: usize = 10;
@@ -48,6 +54,8 @@ const OVERLAP_COS: f32 = std::f32::consts::FRAC_1_SQRT_2;
 const OVERLAP_WEIGHT: f32 = 0.6;
 /// Confidence bands of the first stage, most certain first: edges at or above the last band join patches.
 const PATCH_BANDS: [f32; 3] = [0.98, 0.95, 0.9];
+/// Weight of one point's view of the outside against one edge's vote, when patches merge.
+const OUTSIDE_WEIGHT: f32 = 0.5;
 
 #[inline]
 fn sub(a: Vec3, b: Vec3) -> Vec3 {
@@ -88,15 +96,18 @@ pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probabilit
     let sharp: Option<Vec<f32>> = sharp_probability.map(|s| order.par_iter().map(|&i| s[i as usize]).collect());
     let graph = NeighbourGraph::build(&pts, NEIGHBOURS.min(points.len() - 1));
     let t_graph = t.elapsed();
-    let components = propagate(&pts, &mut nrm, &graph, sharp.as_deref());
-    let t_propagate = t.elapsed() - t_graph;
-    orient_components_outward(&pts, &mut nrm, &components);
+    let outside = exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k);
+    let t_outside = t.elapsed() - t_graph;
+    let (components, settled) = propagate(&pts, &mut nrm, &graph, sharp.as_deref(), &outside);
+    let t_propagate = t.elapsed() - t_graph - t_outside;
+    orient_components_outward(&pts, &mut nrm, &components, settled);
     for (&i, n) in order.iter().zip(nrm) {
         normals[i as usize] = n;
     }
     tracing::debug!(
         points = points.len(),
         graph_ms = t_graph.as_secs_f64() * 1e3,
+        outside_ms = t_outside.as_secs_f64() * 1e3,
         propagate_ms = t_propagate.as_secs_f64() * 1e3,
         total_ms = t.elapsed().as_secs_f64() * 1e3,
         "orient_consistent"
@@ -228,7 +239,8 @@ impl ParityForest {
     }
 }
 
-/// Signs the normals in two stages and returns each point's component.
+/// Signs the normals in two stages and returns each point's component, and the component whose sign the
+/// view from outside settled (if any).
 ///
 /// 1. Edges within one sheet that are nearly certain join points into patches (Kruskal order, in
 ///    confidence bands).
@@ -236,7 +248,16 @@ impl ParityForest {
 ///    every edge between them, re-summed as patches grow. A single misleading edge — across a thin
 ///    plate's rim or a blade-like ridge where the normals are blurred — is outvoted by the many
 ///    edges of a long boundary, where plain propagation would follow whichever edge came first.
-fn propagate(points: &[Vec3], normals: &mut [Vec3], graph: &NeighbourGraph, sharp: Option<&[f32]>) -> Vec<u32> {
+///    The outside is one more node in this merge: each patch's points that see it (`outside`, see
+///    [`exterior`]) vote for the patch's sign, so a body of an assembly whose only contact with the rest
+///    is a doubled internal face takes its sign from its exposed faces instead.
+fn propagate(
+    points: &[Vec3],
+    normals: &mut [Vec3],
+    graph: &NeighbourGraph,
+    sharp: Option<&[f32]>,
+    outside: &[i8],
+) -> (Vec<u32>, Option<u32>) {
     let n = points.len();
     let k = graph.k;
     let reliability = |i: usize| sharp.map_or(1.0, |s| 1.0 - 0.75 * s[i].clamp(0.0, 1.0));
@@ -293,8 +314,22 @@ fn propagate(points: &[Vec3], normals: &mut [Vec3], graph: &NeighbourGraph, shar
     drop(forest);
     drop(patch_of_root);
 
-    // Votes between patches: + means "consistent as the patches stand", − means "flip one".
-    let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::new(); patches as usize];
+    // Votes between patches: + means "consistent as the patches stand", − means "flip one". The last
+    // node is the outside, whose frame is the final one: + means "keep the patch as it stands".
+    let out = patches as usize;
+    let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::new(); out + 1];
+    for i in 0..n {
+        if outside[i] != 0 {
+            let keep = (outside[i] > 0) != parity[i];
+            let w = OUTSIDE_WEIGHT * reliability(i);
+            *votes[patch[i] as usize].entry(out as u32).or_insert(0.0) += if keep { w } else { -w };
+        }
+    }
+    for a in 0..out {
+        if let Some(&v) = votes[a].get(&(out as u32)) {
+            votes[out].insert(a as u32, v);
+        }
+    }
     for (e, &r) in relations.iter().enumerate() {
         let (i, j) = (e / k, graph.knn[e] as usize);
         if !r.is_nan() && patch[i] != patch[j] {
@@ -313,7 +348,7 @@ fn propagate(points: &[Vec3], normals: &mut [Vec3], graph: &NeighbourGraph, shar
         boundaries = votes.iter().map(HashMap::len).sum::<usize>() / 2,
         "orientation patches before merging"
     );
-    let mut patch_forest = ParityForest::new(patches as usize);
+    let mut patch_forest = ParityForest::new(out + 1);
     let mut heap: BinaryHeap<(u32, u32, u32)> = BinaryHeap::new();
     for (a, row) in votes.iter().enumerate() {
         for (&b, &v) in row {
@@ -322,7 +357,7 @@ fn propagate(points: &[Vec3], normals: &mut [Vec3], graph: &NeighbourGraph, shar
             }
         }
     }
-    let mut alive = vec![true; patches as usize];
+    let mut alive = vec![true; out + 1];
     while let Some((key, a, b)) = heap.pop() {
         let (a, b) = (a as usize, b as usize);
         if !alive[a] || !alive[b] {
@@ -358,19 +393,23 @@ fn propagate(points: &[Vec3], normals: &mut [Vec3], graph: &NeighbourGraph, shar
         }
     }
 
+    let (out_root, out_flip) = patch_forest.find(out);
     let mut component = vec![0u32; n];
     for i in 0..n {
         let (root, patch_flip) = patch_forest.find(patch[i] as usize);
-        if parity[i] ^ patch_flip {
+        let settled_flip = root == out_root && out_flip;
+        if parity[i] ^ patch_flip ^ settled_flip {
             neg(&mut normals[i]);
         }
         component[i] = root as u32;
     }
-    component
+    let settled = (patch_forest.size[out_root] > 1).then_some(out_root as u32);
+    (component, settled)
 }
 
-/// Flips whole components so that `Σ (p − centroid)·n ≥ 0` (outward for a closed surface).
-fn orient_components_outward(points: &[Vec3], normals: &mut [Vec3], component: &[u32]) {
+/// Flips whole components so that `Σ (p − centroid)·n ≥ 0` (outward for a closed surface), except the
+/// one already `settled` by the view from outside.
+fn orient_components_outward(points: &[Vec3], normals: &mut [Vec3], component: &[u32], settled: Option<u32>) {
     let count = component.iter().max().map_or(0, |&c| c as usize + 1);
     let mut centroid = vec![[0f64; 4]; count];
     for (p, &c) in points.iter().zip(component) {
@@ -387,7 +426,7 @@ fn orient_components_outward(points: &[Vec3], normals: &mut [Vec3], component: &
         flux[c as usize] += rel[0] * n[0] as f64 + rel[1] * n[1] as f64 + rel[2] * n[2] as f64;
     }
     for (n, &c) in normals.iter_mut().zip(component) {
-        if flux[c as usize] < 0.0 {
+        if flux[c as usize] < 0.0 && Some(c) != settled {
             neg(n);
         }
     }
@@ -516,6 +555,51 @@ mod tests {
         let mut rng = Rng(5);
         let (p, n) = box_cloud([1.0, 1.0, 1.0], 1500.0, Some(0.25), &mut rng);
         assert!(outward_fraction(&p, &n, &mut rng) >= 0.995);
+    }
+
+    /// A box with a smaller box standing on its top face, each sampled whole: the smaller box's bottom
+    /// face lies on the larger one's top face with the opposite normal (a contact face of an assembly),
+    /// and its walls end on that face (T-junctions). Returns the cloud, the CAD normals and whether each
+    /// point is exposed (not on the contact face, where no orientation can agree with both shells).
+    fn stacked_boxes(rng: &mut Rng) -> (Vec<Vec3>, Vec<Vec3>, Vec<bool>) {
+        let (mut p, mut n) = box_cloud([1.0, 1.0, 1.0], 1500.0, None, rng);
+        let (q, m) = box_cloud([0.5, 0.5, 0.5], 1500.0, None, rng);
+        p.extend(q.into_iter().map(|q| [q[0], q[1], q[2] + 0.75]));
+        n.extend(m);
+        let exposed =
+            p.iter().map(|q| !((q[2] - 0.5).abs() < 1e-4 && q[0].abs() < 0.25 && q[1].abs() < 0.25)).collect();
+        (p, n, exposed)
+    }
+
+    #[test]
+    fn an_assembly_points_outward_where_its_bodies_touch() {
+        let mut rng = Rng(8);
+        let (p, truth, exposed) = stacked_boxes(&mut rng);
+        let mut normals: Vec<Vec3> =
+            truth.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect();
+        orient_consistent(&p, &mut normals, None);
+        let scored: Vec<bool> = (0..p.len()).filter(|&i| exposed[i]).map(|i| dot(normals[i], truth[i]) > 0.0).collect();
+        let good = scored.iter().filter(|&&g| g).count() as f64 / scored.len() as f64;
+        assert!(good >= 0.995, "{good}");
+    }
+
+    #[test]
+    fn only_the_outside_side_of_a_closed_surface_gets_a_verdict() {
+        let mut rng = Rng(9);
+        let (p, truth) = box_cloud([1.0, 0.6, 0.8], 1500.0, None, &mut rng);
+        let flipped: Vec<bool> = (0..p.len()).map(|_| rng.next() < 0.5).collect();
+        let normals: Vec<Vec3> =
+            truth.iter().zip(&flipped).map(|(&t, &f)| if f { [-t[0], -t[1], -t[2]] } else { t }).collect();
+        let graph = NeighbourGraph::build(&p, NEIGHBOURS);
+        let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k);
+        let decided = sides.iter().filter(|&&s| s != 0).count();
+        assert!(decided as f64 >= 0.9 * p.len() as f64, "{decided} of {}", p.len());
+        assert!(sides.iter().zip(&flipped).all(|(&s, &f)| s == 0 || (s > 0) != f), "a verdict pointed inside");
+
+        // An open sheet has the outside on both sides: no verdict anywhere.
+        let (p, normals) = box_cloud([1.0, 1.0, 0.0], 1500.0, None, &mut rng);
+        let graph = NeighbourGraph::build(&p, NEIGHBOURS);
+        assert!(exterior::outside_sides(&p, &normals, &graph.knn, graph.k).iter().all(|&s| s == 0));
     }
 
     #[test]

@@ -1,0 +1,240 @@
+//! Which way each point sees the outside of the cloud.
+//!
+//! Propagation can only relate neighbours, so where the surface itself is ambiguous it has no way to
+//! recover: a multi-body CAD assembly samples its contact faces twice (two coincident shells with opposite
+//! normals that read as one sheet), and a wall that ends on another sheet (a T-junction, which no closed
+//! manifold has) gets contradictory votes from the two sides of the junction. Both happen only inside the
+//! solid, so a global look from outside settles them: splat every point as a small disc in its tangent
+//! plane into a coarse occupancy grid, flood-fill the empty cells connected to the grid's border (the
+//! outside), and walk a few cells along `±n` from each point. A point that reaches the outside on exactly
+//! one side, and empty space enclosed by the surface on the other, gets a verdict; every other case
+//! (internal faces, plates thinner than a cell, open scans, surfaces whose holes let the fill leak
+//! inside) gets none. The one way to a wrong verdict is a leak into one body of an assembly and not
+//! into the body it touches: the contact face then sees "outside" on the wrong side. Discs sized to the
+//! local sampling distance and a pass that closes one-cell holes keep leaks rare; the verdicts are votes
+//! in the patch merge, not final answers.
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+use rayon::prelude::*;
+
+use super::super::{Point as Vec3, bounding_box, dot};
+
+/// Most cells in the grid (one byte each). On large clouds cells grow beyond the sampling distance,
+/// which closes only slots and cavities narrower than a few cells; cost stays linear in the points.
+const MAX_CELLS: usize = 1 << 22;
+/// Empty border layers around the cloud's bounding box, so the outside is one connected region.
+const PAD: usize = 2;
+/// Radius of each point's disc, in units of the distance to its k-th neighbour (about 1.8 sampling
+/// distances at k = 10): random sampling leaves gaps of about that size.
+const DISC_RADIUS: f32 = 1.0;
+/// How far a probe walks along the normal, in half cells.
+const PROBE_STEPS: usize = 6;
+
+const EMPTY: u8 = 0;
+const OCCUPIED: u8 = 1;
+const OUTSIDE: u8 = 2;
+
+struct Grid {
+    origin: Vec3,
+    cell: f32,
+    inv_cell: f32,
+    dims: [usize; 3],
+    state: Vec<u8>,
+}
+
+impl Grid {
+    fn index(&self, p: Vec3) -> Option<usize> {
+        let mut at = [0usize; 3];
+        for a in 0..3 {
+            // Truncation is the floor here: anything below the origin is rejected first (and floorf
+            // is a library call on baseline x86-64).
+            let c = (p[a] - self.origin[a]) * self.inv_cell;
+            if !(c >= 0.0 && c < self.dims[a] as f32) {
+                return None;
+            }
+            at[a] = c as usize;
+        }
+        Some(at[0] + self.dims[0] * (at[1] + self.dims[1] * at[2]))
+    }
+
+    fn get(&self, p: Vec3) -> u8 {
+        self.index(p).map_or(OUTSIDE, |i| self.state[i])
+    }
+
+    /// Marks as occupied every empty cell enclosed on both sides along two axes: a one-cell hole in a
+    /// wall, left where random sampling thinned out. (A one-cell gap between two walls is enclosed along
+    /// one axis only and stays open.)
+    fn close_pinholes(&mut self) {
+        let [dx, dy, dz] = self.dims;
+        let strides = [1, dx, dx * dy];
+        let state = &self.state;
+        let holes: Vec<usize> = (0..state.len())
+            .into_par_iter()
+            .filter(|&i| {
+                if state[i] != EMPTY {
+                    return false;
+                }
+                let at = [i % dx, (i / dx) % dy, i / (dx * dy)];
+                let enclosed = (0..3).filter(|&a| {
+                    let s = strides[a];
+                    at[a] > 0 && at[a] + 1 < [dx, dy, dz][a] && state[i - s] == OCCUPIED && state[i + s] == OCCUPIED
+                });
+                enclosed.count() >= 2
+            })
+            .collect();
+        for i in holes {
+            self.state[i] = OCCUPIED;
+        }
+    }
+
+    /// Marks every empty cell connected to the border through empty cells (6-connectivity) as outside.
+    fn fill_outside(&mut self) {
+        let [dx, dy, dz] = self.dims;
+        let state = &mut self.state;
+        // The padded corner cell is empty and touches every border cell through the padding.
+        let mut stack = vec![0usize];
+        state[0] = OUTSIDE;
+        while let Some(i) = stack.pop() {
+            let (x, y, z) = (i % dx, (i / dx) % dy, i / (dx * dy));
+            let mut visit = |j: usize| {
+                if state[j] == EMPTY {
+                    state[j] = OUTSIDE;
+                    stack.push(j);
+                }
+            };
+            if x > 0 {
+                visit(i - 1);
+            }
+            if x + 1 < dx {
+                visit(i + 1);
+            }
+            if y > 0 {
+                visit(i - dx);
+            }
+            if y + 1 < dy {
+                visit(i + dx);
+            }
+            if z > 0 {
+                visit(i - dx * dy);
+            }
+            if z + 1 < dz {
+                visit(i + dx * dy);
+            }
+        }
+    }
+
+    /// What a walk from `p` along `dir` first reaches once it leaves occupied cells, if it does.
+    fn probe(&self, p: Vec3, dir: Vec3) -> Option<u8> {
+        let step = 0.5 * self.cell;
+        (1..=PROBE_STEPS).find_map(|s| {
+            let t = step * s as f32;
+            let state = self.get([p[0] + t * dir[0], p[1] + t * dir[1], p[2] + t * dir[2]]);
+            (state != OCCUPIED).then_some(state)
+        })
+    }
+}
+
+/// For every point: +1 when its normal as given points to the outside, −1 when it points inside, 0 when
+/// the grid cannot tell. `knn` holds `k` neighbours per point (for the local sampling distance).
+pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) -> Vec<i8> {
+    let n = points.len();
+    let none = || vec![0i8; n];
+    if n < 4 || k == 0 {
+        return none();
+    }
+    let reach: Vec<f32> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            knn[i * k..(i + 1) * k]
+                .iter()
+                .map(|&j| {
+                    let d = sub(points[j as usize], points[i]);
+                    dot(d, d)
+                })
+                .fold(0.0f32, f32::max)
+                .sqrt()
+        })
+        .collect();
+    // Sampling distance of a sheet whose k-th neighbour lies at `reach`: π·reach²·ρ = k.
+    let mut sample: Vec<f32> = reach.iter().step_by(n.div_ceil(4096)).copied().filter(|r| *r > 0.0).collect();
+    if sample.is_empty() {
+        return none();
+    }
+    let mid = sample.len() / 2;
+    let spacing = *sample.select_nth_unstable_by(mid, f32::total_cmp).1 * (std::f32::consts::PI / k as f32).sqrt();
+
+    let (lo, hi) = bounding_box(points);
+    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    if !extent.iter().all(|e| e.is_finite()) || !spacing.is_finite() {
+        return none();
+    }
+    let mut cell = spacing;
+    let dims = loop {
+        let dims = extent.map(|e| (e / cell).floor() as usize + 1 + 2 * PAD);
+        if dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).is_some_and(|c| c <= MAX_CELLS) {
+            break dims;
+        }
+        cell *= 1.15;
+    };
+    let origin = [0, 1, 2].map(|a| lo[a] - PAD as f32 * cell);
+    let mut grid = Grid { origin, cell, inv_cell: 1.0 / cell, dims, state: Vec::new() };
+    let cells: Vec<AtomicU8> = (0..dims.iter().product()).map(|_| AtomicU8::new(EMPTY)).collect();
+
+    // A disc per point, wide enough to close the gaps between neighbouring samples, marked on a lattice
+    // of half cells so that it leaves no cell it crosses by more than that unmarked.
+    let step = 0.5 * cell;
+    points.par_iter().zip(normals).zip(&reach).for_each(|((&p, &nrm), &reach)| {
+        let (u, v) = tangent_basis(nrm);
+        let radius = (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell);
+        let m = (radius / step) as i32;
+        for a in -m..=m {
+            for b in -m..=m {
+                let (a, b) = (a as f32 * step, b as f32 * step);
+                if a * a + b * b > radius * radius {
+                    continue;
+                }
+                let q = [p[0] + a * u[0] + b * v[0], p[1] + a * u[1] + b * v[1], p[2] + a * u[2] + b * v[2]];
+                if let Some(i) = grid.index(q) {
+                    cells[i].store(OCCUPIED, Ordering::Relaxed);
+                }
+            }
+        }
+    });
+    grid.state = cells.into_iter().map(AtomicU8::into_inner).collect();
+    grid.close_pinholes();
+    grid.fill_outside();
+
+    points
+        .par_iter()
+        .zip(normals)
+        .map(|(&p, &nrm)| match (grid.probe(p, nrm), grid.probe(p, [-nrm[0], -nrm[1], -nrm[2]])) {
+            (Some(OUTSIDE), Some(EMPTY)) => 1,
+            (Some(EMPTY), Some(OUTSIDE)) => -1,
+            _ => 0,
+        })
+        .collect()
+}
+
+#[inline]
+fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+/// Two unit vectors spanning the plane orthogonal to `n` (any basis; `n` need not be unit).
+fn tangent_basis(n: Vec3) -> (Vec3, Vec3) {
+    let len = dot(n, n).sqrt();
+    if len.is_nan() || len <= 0.0 {
+        return ([0.0; 3], [0.0; 3]);
+    }
+    let n = [n[0] / len, n[1] / len, n[2] / len];
+    let other = if n[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+    let u = cross(n, other);
+    let l = dot(u, u).sqrt();
+    let u = [u[0] / l, u[1] / l, u[2] / l];
+    (u, cross(n, u))
+}
+
+fn cross(a: Vec3, b: Vec3) -> Vec3 {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
