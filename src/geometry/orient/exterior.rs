@@ -22,7 +22,7 @@ use super::super::{Point as Vec3, bounding_box, dot};
 
 /// Most cells in the grid (one byte each). On large clouds cells grow beyond the sampling distance,
 /// which closes only slots and cavities narrower than a few cells; cost stays linear in the points.
-const MAX_CELLS: usize = 1 << 22;
+const MAX_CELLS: usize = 1 << 21;
 /// Empty border layers around the cloud's bounding box, so the outside is one connected region.
 const PAD: usize = 2;
 /// Radius of each point's disc, in units of the distance to its k-th neighbour (about 1.8 sampling
