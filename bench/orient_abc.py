@@ -9,7 +9,9 @@ requested model (pca and the learned ones), and score the oriented normals again
 - per component:  the same, allowing one global flip per connected component of the 10-NN graph;
 - where defined:  outward agreement among the points whose unoriented normal is within 45° of the CAD normal
                   (a normal that is off by more than that — on plates thinner than the sampling distance, say —
-                  has no meaningful sign to get right or wrong; the share of such points is reported too).
+                  has no meaningful sign to get right or wrong; the share of such points is reported too);
+- off coincident shells: the same, leaving out also the points of coincident CAD shells with opposite normals
+                  (the contact faces of an assembly's touching bodies), where no orientation can agree with both.
 
 With --open3d, Open3D's orient_normals_consistent_tangent_plane(k=10) runs on the same PCA normals
 (estimate_normals, KNN 16) for comparison, timed on the same machine.
@@ -49,7 +51,7 @@ def components(points: np.ndarray, k: int = 10) -> np.ndarray:
 DEFINED_COS = np.cos(np.radians(45.0))
 
 
-def coincident_opposite(points: np.ndarray, truth: np.ndarray, h: float, k: int = 10) -> float:
+def coincident_opposite(points: np.ndarray, truth: np.ndarray, h: float, k: int = 10) -> np.ndarray:
     """Share of points with a neighbour (among the 10 nearest, within 1.5 h) whose CAD normal is opposite
     (cos < −0.9) although it lies on the same tangent plane (|n·d| < h/4): coincident shells with opposite
     normals, as in assemblies whose parts touch. No orientation can agree with both shells, so at most
@@ -58,11 +60,12 @@ def coincident_opposite(points: np.ndarray, truth: np.ndarray, h: float, k: int 
     nb = idx[:, 1:]
     opposite = np.einsum("nd,nkd->nk", truth, truth[nb]) < -0.9
     on_plane = np.abs(np.einsum("nd,nkd->nk", truth, points[nb] - points[:, None])) < 0.25 * h
-    return float((opposite & on_plane & (dist[:, 1:] < 1.5 * h)).any(1).mean())
+    return (opposite & on_plane & (dist[:, 1:] < 1.5 * h)).any(1)
 
 
-def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray) -> tuple[float, float, float, float]:
-    """(outward, per component, outward where defined, share of points where defined)."""
+def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray, shells: np.ndarray) -> tuple[float, ...]:
+    """(outward, per component, outward where defined, share of points where defined, outward where defined
+    and off coincident shells)."""
     cos = (normals * truth).sum(1)
     agree = cos > 0
     outward = float(agree.mean())
@@ -72,7 +75,9 @@ def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray) -> tuple[flo
         a = int(agree[m].sum())
         per_comp += max(a, int(m.sum()) - a)
     defined = np.abs(cos) >= DEFINED_COS
-    return outward, per_comp / len(agree), float(agree[defined].mean()), float(defined.mean())
+    off_shells = defined & ~shells
+    return (outward, per_comp / len(agree), float(agree[defined].mean()), float(defined.mean()),
+            float(agree[off_shells].mean()))
 
 
 def run_geoattn(binary: str, models_dir: str, cloud: np.ndarray, model: str, work: str) -> tuple[np.ndarray, float]:
@@ -128,13 +133,14 @@ def main() -> None:
             cloud = data.load_cloud(mid)
             pts, truth = cloud["points"], cloud["normals"]
             comp = components(pts)
-            ceiling[mid] = 1.0 - 0.5 * coincident_opposite(pts, truth, float(cloud["h"]))
+            shells = coincident_opposite(pts, truth, float(cloud["h"]))
+            ceiling[mid] = 1.0 - 0.5 * float(shells.mean())
             for m in methods:
                 if mid in rows[m]:
                     continue
                 normals, wall = run_open3d(pts) if m == "open3d" else run_geoattn(args.binary, args.models_dir, pts, m, work)
-                outward, per_comp, where_defined, defined = score(normals, truth, comp)
-                rows[m][mid] = (outward, per_comp, wall, where_defined, defined)
+                outward, per_comp, where_defined, defined, off_shells = score(normals, truth, comp, shells)
+                rows[m][mid] = (outward, per_comp, wall, where_defined, defined, off_shells)
                 print(f"{mid} {m:7s} outward {outward:.4f}  per-component {per_comp:.4f}  where defined {where_defined:.4f} "
                       f"({100 * defined:.1f}% of points)  {wall:6.2f} s", flush=True)
 
@@ -154,6 +160,10 @@ def main() -> None:
             sh = [1 - rows[m][i][4] for i in ids]
             lines.append(f"| {m}: % of points > 45° off | " + " | ".join(f"{100 * v:.1f}" for v in sh)
                          + f" | {100 * np.mean(sh):.2f} | {100 * max(sh):.1f} |")
+        if all(len(rows[m][i]) >= 6 for i in ids):
+            os_ = [rows[m][i][5] for i in ids]
+            lines.append(f"| {m} where defined, off coincident shells | " + " | ".join(f"{100 * v:.1f}" for v in os_)
+                         + f" | {100 * np.mean(os_):.2f} | {100 * min(os_):.1f} |")
     ce = [ceiling[i] for i in ids]
     lines.append("| ceiling: 100 − ½ coincident-opposite % | " + " | ".join(f"{100 * v:.1f}" for v in ce)
                  + f" | {100 * np.mean(ce):.2f} | {100 * min(ce):.1f} |")
@@ -165,7 +175,8 @@ def main() -> None:
         "whose unoriented normal is within 45° of the CAD normal, and the row below it gives the share of points left out "
         "(for that row the last two columns are the mean and the largest share). 'ceiling' is what any orientation can reach "
         "where the CAD model holds coincident shells with opposite normals (points within h/4 of a neighbour's tangent plane "
-        "and 1.5 h of it, with a CAD normal opposite to that neighbour's: about half of them must disagree).\n"
+        "and 1.5 h of it, with a CAD normal opposite to that neighbour's: about half of them must disagree); "
+        "'where defined, off coincident shells' leaves those points out as well: what is left has one right answer.\n"
         "geoattn times are whole `geoattn predict` runs (load, inference, orientation); Open3D's is the "
         "orientation call alone.\n"
     )
