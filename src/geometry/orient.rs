@@ -108,6 +108,7 @@ pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probabilit
         points = points.len(),
         graph_ms = t_graph.as_secs_f64() * 1e3,
         outside_ms = t_outside.as_secs_f64() * 1e3,
+        sees_outside = outside.iter().filter(|&&s| s != 0).count(),
         propagate_ms = t_propagate.as_secs_f64() * 1e3,
         total_ms = t.elapsed().as_secs_f64() * 1e3,
         "orient_consistent"
