@@ -308,7 +308,8 @@ impl Pipeline {
             let mut normals = out.normals;
             let t = Instant::now();
             if outputs.normals {
-                apply_orient(&points, &mut normals, Some(&probability), how);
+                let known = orient::KnownNeighbours { rows: out.neighbours, k: out.others };
+                apply_orient(&points, &mut normals, Some(&probability), how, Some(known));
             }
             (normals, probability, t_pca, t.elapsed())
         })
@@ -407,7 +408,7 @@ impl Pipeline {
             let t_merge = t.elapsed();
             let t = Instant::now();
             if let Some(n) = normals.as_mut() {
-                apply_orient(&pts, n, probability.as_deref(), how);
+                apply_orient(&pts, n, probability.as_deref(), how, None);
             }
             (normals, probability, t_merge, t.elapsed())
         })
@@ -438,10 +439,17 @@ fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
-fn apply_orient(points: &[Point], normals: &mut [Point], sharp_probability: Option<&[f32]>, how: Orient) {
+/// `known`: neighbour lists the model already computed, if any (orientation reuses them).
+fn apply_orient(
+    points: &[Point],
+    normals: &mut [Point],
+    sharp_probability: Option<&[f32]>,
+    how: Orient,
+    known: Option<orient::KnownNeighbours>,
+) {
     match how {
         Orient::None => {}
-        Orient::Consistent => orient::orient_consistent(points, normals, sharp_probability),
+        Orient::Consistent => orient::orient_consistent_with(points, normals, sharp_probability, known),
         Orient::Viewpoint(v) => orient::orient_towards_viewpoint(points, normals, v),
     }
 }

@@ -76,10 +76,27 @@ pub fn orient_towards_viewpoint(points: &[Vec3], normals: &mut [Vec3], viewpoint
     });
 }
 
+/// Neighbour lists already computed for the cloud, as [`all_nearest`] returns them: `k` nearest other
+/// points per point, nearest first. The pca model hands over its own (k = 15) so the cloud is searched once.
+pub struct KnownNeighbours {
+    pub rows: Vec<u32>,
+    pub k: usize,
+}
+
 /// Orients all normals consistently and outward, one outward test per connected component of the kNN graph.
 /// `sharp_probability`, when known, marks points whose normals are unreliable (on sharp features); their edges
 /// count for less.
 pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probability: Option<&[f32]>) {
+    orient_consistent_with(points, normals, sharp_probability, None);
+}
+
+/// [`orient_consistent`], reusing `known` neighbour lists when they hold at least the 10 nearest.
+pub fn orient_consistent_with(
+    points: &[Vec3],
+    normals: &mut [Vec3],
+    sharp_probability: Option<&[f32]>,
+    known: Option<KnownNeighbours>,
+) {
     assert_eq!(points.len(), normals.len(), "one normal per point");
     if let Some(s) = sharp_probability {
         assert_eq!(s.len(), points.len(), "one sharp probability per point");
@@ -94,7 +111,13 @@ pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probabilit
     let pts: Vec<Vec3> = order.par_iter().map(|&i| points[i as usize]).collect();
     let mut nrm: Vec<Vec3> = order.par_iter().map(|&i| normals[i as usize]).collect();
     let sharp: Option<Vec<f32>> = sharp_probability.map(|s| order.par_iter().map(|&i| s[i as usize]).collect());
-    let graph = NeighbourGraph::build(&pts, NEIGHBOURS.min(points.len() - 1));
+    let k = NEIGHBOURS.min(points.len() - 1);
+    let graph = match known {
+        Some(known) if known.k >= k && known.rows.len() == known.k * points.len() => {
+            NeighbourGraph::from_rows(&order, &known, k)
+        }
+        _ => NeighbourGraph::build(&pts, k),
+    };
     let t_graph = t.elapsed();
     let outside = exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k);
     let t_outside = t.elapsed() - t_graph;
@@ -125,6 +148,22 @@ struct NeighbourGraph {
 impl NeighbourGraph {
     fn build(points: &[Vec3], k: usize) -> Self {
         Self { k, knn: all_nearest(points, &KnnIndex::new(points), k) }
+    }
+
+    /// The first `k` of each `known` row, renumbered into `order` (position `i` holds point `order[i]`).
+    fn from_rows(order: &[u32], known: &KnownNeighbours, k: usize) -> Self {
+        let mut rank = vec![0u32; order.len()];
+        for (position, &i) in order.iter().enumerate() {
+            rank[i as usize] = position as u32;
+        }
+        let mut knn = vec![0u32; order.len() * k];
+        knn.par_chunks_mut(k).zip(order.par_iter()).for_each(|(row, &i)| {
+            let from = &known.rows[i as usize * known.k..][..k];
+            for (slot, &j) in row.iter_mut().zip(from) {
+                *slot = rank[j as usize];
+            }
+        });
+        Self { k, knn }
     }
 
     fn neighbours(&self, i: usize) -> &[u32] {
@@ -601,6 +640,19 @@ mod tests {
         let (p, normals) = box_cloud([1.0, 1.0, 0.0], 1500.0, None, &mut rng);
         let graph = NeighbourGraph::build(&p, NEIGHBOURS);
         assert!(exterior::outside_sides(&p, &normals, &graph.knn, graph.k).iter().all(|&s| s == 0));
+    }
+
+    #[test]
+    fn reusing_known_neighbours_gives_the_same_answer() {
+        let mut rng = Rng(10);
+        let (p, truth) = box_cloud([1.0, 0.7, 0.4], 1500.0, Some(0.15), &mut rng);
+        let input: Vec<Vec3> =
+            truth.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect();
+        let (mut searched, mut reused) = (input.clone(), input);
+        orient_consistent(&p, &mut searched, None);
+        let known = KnownNeighbours { rows: all_nearest(&p, &KnnIndex::new(&p), 15), k: 15 };
+        orient_consistent_with(&p, &mut reused, None, Some(known));
+        assert!(searched == reused);
     }
 
     #[test]

@@ -32,6 +32,10 @@ pub struct PcaOutput {
     pub normals: Vec<Point>,
     /// λ0 / (λ0 + λ1 + λ2) in [0, 1/3].
     pub surface_variation: Vec<f32>,
+    /// The `others` nearest other points of every point, nearest first (see [`all_nearest`]): orientation
+    /// reuses them instead of searching again.
+    pub neighbours: Vec<u32>,
+    pub others: usize,
 }
 
 pub fn pca(points: &[Point], index: &KnnIndex, k: usize) -> PcaOutput {
@@ -46,7 +50,7 @@ pub fn pca(points: &[Point], index: &KnnIndex, k: usize) -> PcaOutput {
             local_frame(points, std::iter::once(i as u32).chain(row.iter().copied()))
         })
         .unzip();
-    PcaOutput { normals, surface_variation }
+    PcaOutput { normals, surface_variation, neighbours: rows, others }
 }
 
 /// Smallest-eigenvalue eigenvector and surface variation of the neighbourhood `indices`.
