@@ -389,16 +389,28 @@ fn propagate(
         "orientation patches before merging"
     );
     let mut patch_forest = ParityForest::new(out + 1);
+    // Boundaries strongest first: the initial ones in one sorted list, re-summed ones in a heap, taken in the
+    // order one heap holding both would give (the heap stays small, and its pops were the merge's cost).
+    let mut initial: Vec<(u32, u32, u32)> = votes
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(a, row)| {
+            row.iter().filter(move |&(&b, _)| (a as u32) < b).map(move |(&b, &v)| (v.abs().to_bits(), a as u32, b))
+        })
+        .collect();
+    initial.par_sort_unstable_by(|x, y| y.cmp(x));
+    let mut initial = initial.into_iter().peekable();
     let mut heap: BinaryHeap<(u32, u32, u32)> = BinaryHeap::new();
-    for (a, row) in votes.iter().enumerate() {
-        for (&b, &v) in row {
-            if (a as u32) < b {
-                heap.push((v.abs().to_bits(), a as u32, b));
-            }
-        }
-    }
     let mut alive = vec![true; out + 1];
-    while let Some((key, a, b)) = heap.pop() {
+    loop {
+        let strongest = match (initial.peek(), heap.peek()) {
+            (Some(i), Some(h)) if h > i => heap.pop(),
+            (Some(_), _) => initial.next(),
+            (None, _) => heap.pop(),
+        };
+        let Some((key, a, b)) = strongest else {
+            break;
+        };
         let (a, b) = (a as usize, b as usize);
         if !alive[a] || !alive[b] {
             continue;
