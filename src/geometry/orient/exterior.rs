@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 
 use rayon::prelude::*;
 
-use super::super::{Point as Vec3, bounding_box, dot};
+use super::super::{Point as Vec3, bounding_box, dist2, normalize_or};
 
 /// Most cells in the grid (one byte each). On large clouds cells grow beyond the sampling distance,
 /// which closes only slots and cavities narrower than a few cells; cost stays linear in the points.
@@ -146,14 +146,7 @@ pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: u
     let reach: Vec<f32> = (0..n)
         .into_par_iter()
         .map(|i| {
-            knn[i * k..(i + 1) * k]
-                .iter()
-                .map(|&j| {
-                    let d = sub(points[j as usize], points[i]);
-                    dot(d, d)
-                })
-                .fold(0.0f32, f32::max)
-                .sqrt()
+            knn[i * k..(i + 1) * k].iter().map(|&j| dist2(points[j as usize], points[i])).fold(0.0f32, f32::max).sqrt()
         })
         .collect();
     // Sampling distance of a sheet whose k-th neighbour lies at `reach`: π·reach²·ρ = k.
@@ -216,22 +209,15 @@ pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: u
         .collect()
 }
 
-#[inline]
-fn sub(a: Vec3, b: Vec3) -> Vec3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-/// Two unit vectors spanning the plane orthogonal to `n` (any basis; `n` need not be unit).
+/// Two unit vectors spanning the plane orthogonal to `n` (any basis; `n` need not be unit), or zeros for a
+/// zero or non-finite `n` (its disc is then the point alone).
 fn tangent_basis(n: Vec3) -> (Vec3, Vec3) {
-    let len = dot(n, n).sqrt();
-    if len.is_nan() || len <= 0.0 {
+    let n = normalize_or(n, [0.0; 3]);
+    if n == [0.0; 3] {
         return ([0.0; 3], [0.0; 3]);
     }
-    let n = [n[0] / len, n[1] / len, n[2] / len];
     let other = if n[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
-    let u = cross(n, other);
-    let l = dot(u, u).sqrt();
-    let u = [u[0] / l, u[1] / l, u[2] / l];
+    let u = normalize_or(cross(n, other), [0.0; 3]);
     (u, cross(n, u))
 }
 
