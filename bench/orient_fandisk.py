@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import tempfile
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from orient_abc import DEFINED_COS, REPO, run_geoattn
+
 DATA = os.path.join(REPO, "..", "shared", "data", "pcpnet")
 
 
@@ -46,13 +46,10 @@ def main() -> None:
           f"outward vs mesh {100 * ((reference * truth).sum(1) > 0).mean():.2f}%")
 
     with tempfile.TemporaryDirectory() as work:
-        src, dst = os.path.join(work, "in.npy"), os.path.join(work, "out.npy")
-        np.save(src, points)
         for model in [m for m in args.models.split(",") if m]:
-            subprocess.run([args.binary, "predict", src, "-o", dst, "--model", model, "--orient", "consistent",
-                            "--models-dir", args.models_dir], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            cos = (np.load(dst)[:, 3:6] * truth).sum(1)
-            defined = np.abs(cos) >= np.cos(np.radians(45.0))
+            normals, _ = run_geoattn(args.binary, args.models_dir, points, model, work)
+            cos = (normals * truth).sum(1)
+            defined = np.abs(cos) >= DEFINED_COS
             print(f"{model}: outward vs mesh {100 * (cos > 0).mean():.3f}%, where defined {100 * (cos[defined] > 0).mean():.3f}% "
                   f"({100 * defined.mean():.1f}% of points)")
 
