@@ -40,27 +40,31 @@ sys.path.insert(0, os.path.join(REPO, "models", "training"))
 import data  # noqa: E402  (the training pipeline's sampler and labels)
 
 
-def components(points: np.ndarray, k: int = 10) -> np.ndarray:
-    _, idx = cKDTree(points).query(points, k=k + 1)
-    n = len(points)
+def nearest(points: np.ndarray, k: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Distances to and indices of each point's k nearest others (one query for both scores below)."""
+    dist, idx = cKDTree(points).query(points, k=k + 1)
+    return dist[:, 1:], idx[:, 1:]
+
+
+def components(idx: np.ndarray) -> np.ndarray:
+    """Connected components of the kNN graph given by `idx` (from `nearest`)."""
+    n, k = idx.shape
     rows = np.repeat(np.arange(n), k)
-    graph = coo_matrix((np.ones(n * k), (rows, idx[:, 1:].ravel())), shape=(n, n))
+    graph = coo_matrix((np.ones(n * k), (rows, idx.ravel())), shape=(n, n))
     return connected_components(graph, directed=False)[1]
 
 
 DEFINED_COS = np.cos(np.radians(45.0))
 
 
-def coincident_opposite(points: np.ndarray, truth: np.ndarray, h: float, k: int = 10) -> np.ndarray:
-    """Share of points with a neighbour (among the 10 nearest, within 1.5 h) whose CAD normal is opposite
-    (cos < −0.9) although it lies on the same tangent plane (|n·d| < h/4): coincident shells with opposite
-    normals, as in assemblies whose parts touch. No orientation can agree with both shells, so at most
-    about half of those points can score."""
-    dist, idx = cKDTree(points).query(points, k=k + 1)
-    nb = idx[:, 1:]
+def coincident_opposite(points: np.ndarray, truth: np.ndarray, h: float, dist: np.ndarray, nb: np.ndarray) -> np.ndarray:
+    """Which points have a neighbour (from `nearest`, within 1.5 h) whose CAD normal is opposite (cos < −0.9)
+    although it lies on the same tangent plane (|n·d| < h/4): coincident shells with opposite normals, as in
+    assemblies whose parts touch. No orientation can agree with both shells, so at most about half of those
+    points can score."""
     opposite = np.einsum("nd,nkd->nk", truth, truth[nb]) < -0.9
     on_plane = np.abs(np.einsum("nd,nkd->nk", truth, points[nb] - points[:, None])) < 0.25 * h
-    return (opposite & on_plane & (dist[:, 1:] < 1.5 * h)).any(1)
+    return (opposite & on_plane & (dist < 1.5 * h)).any(1)
 
 
 def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray, shells: np.ndarray) -> tuple[float, ...]:
@@ -132,8 +136,9 @@ def main() -> None:
         for mid in ids:
             cloud = data.load_cloud(mid)
             pts, truth = cloud["points"], cloud["normals"]
-            comp = components(pts)
-            shells = coincident_opposite(pts, truth, float(cloud["h"]))
+            dist, nb = nearest(pts)
+            comp = components(nb)
+            shells = coincident_opposite(pts, truth, float(cloud["h"]), dist, nb)
             ceiling[mid] = 1.0 - 0.5 * float(shells.mean())
             for m in methods:
                 if mid in rows[m]:
