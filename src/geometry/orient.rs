@@ -32,7 +32,9 @@
 //! `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive exactly when the normals
 //! point outward.
 
-use std::collections::{BinaryHeap, HashMap};
+use std::collections::BinaryHeap;
+
+use rustc_hash::FxHashMap as HashMap;
 
 use rayon::prelude::*;
 
@@ -357,7 +359,7 @@ fn propagate(
     // Votes between patches: + means "consistent as the patches stand", − means "flip one". The last
     // node is the outside, whose frame is the final one: + means "keep the patch as it stands".
     let out = patches as usize;
-    let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::new(); out + 1];
+    let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::default(); out + 1];
     for i in 0..n {
         if outside[i] != 0 {
             let keep = (outside[i] > 0) != parity[i];
@@ -445,16 +447,25 @@ fn propagate(
         }
     }
 
+    // Each patch's final flip: its own relative to its root, and the root's to the outside when the
+    // outside settled it.
     let (out_root, out_flip) = patch_forest.find(out);
+    let seated: Vec<(u32, bool)> = (0..out)
+        .map(|p| {
+            let (root, flip) = patch_forest.find(p);
+            (root as u32, flip ^ (root == out_root && out_flip))
+        })
+        .collect();
     let mut component = vec![0u32; n];
-    for i in 0..n {
-        let (root, patch_flip) = patch_forest.find(patch[i] as usize);
-        let settled_flip = root == out_root && out_flip;
-        if parity[i] ^ patch_flip ^ settled_flip {
-            neg(&mut normals[i]);
-        }
-        component[i] = root as u32;
-    }
+    (normals.par_iter_mut(), component.par_iter_mut(), patch.par_iter(), parity.par_iter()).into_par_iter().for_each(
+        |(normal, component, &patch, &parity)| {
+            let (root, flip) = seated[patch as usize];
+            if parity ^ flip {
+                neg(normal);
+            }
+            *component = root;
+        },
+    );
     let settled = (patch_forest.size[out_root] > 1).then_some(out_root as u32);
     (component, settled)
 }
