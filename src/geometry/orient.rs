@@ -168,6 +168,16 @@ impl NeighbourGraph {
         Self { k, knn }
     }
 
+    /// Where in the relation table the edge in `slot` of `i`'s list lives: the slot of whichever list owns it.
+    fn relation_slot(&self, i: usize, slot: usize) -> Option<usize> {
+        let j = self.neighbours(i)[slot] as usize;
+        if self.owns(i, j) {
+            return Some(i * self.k + slot);
+        }
+        let back = self.neighbours(j).iter().position(|&x| x as usize == i)?;
+        Some(j * self.k + back)
+    }
+
     fn neighbours(&self, i: usize) -> &[u32] {
         &self.knn[i * self.k..(i + 1) * self.k]
     }
@@ -339,6 +349,9 @@ fn propagate(
         }
     }
 
+    if sharp.is_some() {
+        attach_sharp_points(&mut forest, graph, &relations, &reliability);
+    }
     // Patch ids and each point's parity within its patch.
     let mut patch_of_root = vec![u32::MAX; n];
     let mut patch = vec![0u32; n];
@@ -468,6 +481,53 @@ fn propagate(
     );
     let settled = (patch_forest.size[out_root] > 1).then_some(out_root as u32);
     (component, settled)
+}
+
+/// Stage 1b: a sharp point left alone by the bands joins the patch of one reliable neighbour, through its
+/// most certain edge to that patch, when that edge undone of the down-weighting would have made the last band
+/// and no other such edge into the patch disagrees. Sharp points are not joined to each other — chains of
+/// blurred normals are what the down-weighting is for — but one certain edge to a face seats a point that
+/// would otherwise enter the merge as a patch of its own (most of them, on a part full of sharp edges).
+fn attach_sharp_points(
+    forest: &mut ParityForest,
+    graph: &NeighbourGraph,
+    relations: &[f32],
+    reliability: &impl Fn(usize) -> f32,
+) {
+    let k = graph.k;
+    let last_band = PATCH_BANDS[PATCH_BANDS.len() - 1];
+    let mut certain: Vec<(usize, bool)> = Vec::with_capacity(k);
+    for i in 0..graph.knn.len() / k {
+        if reliability(i) >= last_band || forest.parent[i] as usize != i || forest.size[i] != 1 {
+            continue;
+        }
+        certain.clear();
+        let mut best: Option<(f32, usize, bool)> = None;
+        for (slot, &j) in graph.neighbours(i).iter().enumerate() {
+            let j = j as usize;
+            if reliability(j) < last_band {
+                continue;
+            }
+            let Some(r) = graph.relation_slot(i, slot).map(|e| relations[e]).filter(|r| !r.is_nan()) else {
+                continue;
+            };
+            let raw = r.abs() / reliability(i).min(reliability(j));
+            let (root, parity) = forest.find(j);
+            if raw < last_band || forest.size[root] < 2 {
+                continue;
+            }
+            let flip = r.is_sign_negative() ^ parity; // i's parity relative to j's root
+            certain.push((root, flip));
+            if best.is_none_or(|(most, _, _)| raw > most) {
+                best = Some((raw, root, flip));
+            }
+        }
+        if let Some((_, root, flip)) = best {
+            if certain.iter().all(|&(r, f)| r != root || f == flip) {
+                forest.union(root, i, flip);
+            }
+        }
+    }
 }
 
 /// Flips whole components so that `Σ (p − centroid)·n ≥ 0` (outward for a closed surface), except the
@@ -603,6 +663,37 @@ mod tests {
         let mut rng = Rng(3);
         let (p, n) = torus_cloud(8000, 1.0, 0.3, &mut rng);
         assert!(outward_fraction(&p, &n, &mut rng) >= 0.999);
+    }
+
+    #[test]
+    fn cube_with_blurred_sharp_edges_points_outward() {
+        // What a network returns at a sharp edge: normals bent towards the bisector of the two faces, and a
+        // high sharp probability. Those points are seated through their edges to the faces.
+        let mut rng = Rng(11);
+        let (p, truth) = box_cloud([1.0, 1.0, 1.0], 1500.0, None, &mut rng);
+        let band = 0.03;
+        let on_edge = |q: Vec3| [0, 1, 2].map(|a| if q[a].abs() > 0.5 - band { q[a].signum() } else { 0.0 });
+        let near_edge = |q: Vec3| on_edge(q).iter().filter(|&&s| s != 0.0).count() >= 2;
+        let sharp: Vec<f32> = p.iter().map(|&q| if near_edge(q) { 0.9 + 0.1 * rng.next() } else { 0.0 }).collect();
+        let blurred: Vec<Vec3> = p
+            .iter()
+            .zip(&truth)
+            .map(|(&q, &t)| {
+                if !near_edge(q) {
+                    return t;
+                }
+                let b = on_edge(q);
+                let l = dot(b, b).sqrt();
+                [b[0] / l, b[1] / l, b[2] / l]
+            })
+            .collect();
+        let mut normals: Vec<Vec3> =
+            blurred.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect();
+        orient_consistent(&p, &mut normals, Some(&sharp));
+        let good = normals.iter().zip(&truth).filter(|(n, t)| dot(**n, **t) > 0.0).count();
+        let marked = sharp.iter().filter(|&&s| s > 0.0).count();
+        assert!(marked > p.len() / 20, "{marked} sharp points");
+        assert!(good as f64 >= 0.995 * p.len() as f64, "{good} of {}", p.len());
     }
 
     #[test]
