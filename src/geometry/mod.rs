@@ -19,6 +19,11 @@ pub(crate) fn dot(a: Point, b: Point) -> f32 {
 }
 
 #[inline]
+pub(crate) fn cross(a: Point, b: Point) -> Point {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+#[inline]
 pub(crate) fn dist2(a: Point, b: Point) -> f32 {
     let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
     dot(d, d)

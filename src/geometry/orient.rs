@@ -558,6 +558,7 @@ fn orient_components_outward(points: &[Vec3], normals: &mut [Vec3], component: &
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::cross;
 
     /// Deterministic xorshift, so shapes are the same on every run.
     struct Rng(u64);
@@ -735,6 +736,76 @@ mod tests {
         let scored: Vec<bool> = (0..p.len()).filter(|&i| exposed[i]).map(|i| dot(normals[i], truth[i]) > 0.0).collect();
         let good = scored.iter().filter(|&&g| g).count() as f64 / scored.len() as f64;
         assert!(good >= 0.995, "{good}");
+    }
+
+    /// Points with normal `normal` on the parallelogram `corner + a·u + b·v`, a, b ∈ [0, 1].
+    fn rectangle(corner: Vec3, u: Vec3, v: Vec3, normal: Vec3, per_area: f32, rng: &mut Rng) -> Vec<(Vec3, Vec3)> {
+        let c = cross(u, v);
+        let count = (dot(c, c).sqrt() * per_area) as usize;
+        (0..count)
+            .map(|_| {
+                let (a, b) = (rng.next(), rng.next());
+                ([0, 1, 2].map(|x| corner[x] + a * u[x] + b * v[x]), normal)
+            })
+            .collect()
+    }
+
+    /// A 1 × 1 × `height` block with a 0.5 × 0.5 pocket milled from the top down to a floor `floor` thick,
+    /// closed by a 0.1-thick lid lying on the block, each body sampled whole (1500 points per unit area).
+    /// Returns the cloud, its CAD normals and the range of the pocket floor's points.
+    fn covered_pocket(height: f32, floor: f32, rng: &mut Rng) -> (Vec<Vec3>, Vec<Vec3>, std::ops::Range<usize>) {
+        let density = 1500.0;
+        let (x, y, z) = ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]);
+        let scale = |v: Vec3, s: f32| v.map(|c| c * s);
+        let mut cloud = rectangle([-0.5, -0.5, 0.0], x, y, [0.0, 0.0, -1.0], density, rng);
+        for (corner, u, n) in [
+            ([-0.5, -0.5, 0.0], x, [0.0, -1.0, 0.0]),
+            ([-0.5, 0.5, 0.0], x, [0.0, 1.0, 0.0]),
+            ([-0.5, -0.5, 0.0], y, [-1.0, 0.0, 0.0]),
+            ([0.5, -0.5, 0.0], y, [1.0, 0.0, 0.0]),
+        ] {
+            cloud.extend(rectangle(corner, u, scale(z, height), n, density, rng));
+        }
+        // The block's top face around the pocket, the pocket's walls (facing into it) and its floor.
+        cloud.extend(
+            rectangle([-0.5, -0.5, height], x, y, z, density, rng)
+                .into_iter()
+                .filter(|(p, _)| p[0].abs() > 0.25 || p[1].abs() > 0.25),
+        );
+        let depth = scale(z, height - floor);
+        for (corner, u, n) in [
+            ([-0.25, -0.25, floor], scale(x, 0.5), [0.0, 1.0, 0.0]),
+            ([-0.25, 0.25, floor], scale(x, 0.5), [0.0, -1.0, 0.0]),
+            ([-0.25, -0.25, floor], scale(y, 0.5), [1.0, 0.0, 0.0]),
+            ([0.25, -0.25, floor], scale(y, 0.5), [-1.0, 0.0, 0.0]),
+        ] {
+            cloud.extend(rectangle(corner, u, depth, n, density, rng));
+        }
+        let pocket_floor = rectangle([-0.25, -0.25, floor], scale(x, 0.5), scale(y, 0.5), z, density, rng);
+        let floor_points = cloud.len()..cloud.len() + pocket_floor.len();
+        cloud.extend(pocket_floor);
+        let (lid, lid_normals) = box_cloud([1.0, 1.0, 0.1], density, None, rng);
+        cloud.extend(lid.into_iter().zip(lid_normals).map(|(p, n)| ([p[0], p[1], p[2] + height + 0.05], n)));
+        let (p, n) = cloud.into_iter().unzip();
+        (p, n, floor_points)
+    }
+
+    #[test]
+    fn a_walk_that_crosses_a_thin_floor_gives_no_verdict() {
+        // On a huge cloud the grid is coarser than the sampling (here: cells of about 3 sampling distances,
+        // as on a 1M-point CAD part), and a pocket floor 1.5 cells thick is solid in the grid. The floor's
+        // top faces a cavity that no flood fill reaches; a walk down from it crosses the floor to the
+        // outside below, which must not be read as "the outside is down there".
+        let mut rng = Rng(12);
+        let (p, truth, floor) = covered_pocket(0.6, 0.12, &mut rng);
+        let graph = NeighbourGraph::build(&p, NEIGHBOURS);
+        let sides = exterior::outside_sides_in(&p, &truth, &graph.knn, graph.k, 4600);
+        // With walks of a fixed 3 cells, 268 of the 375 floor points got the wrong verdict.
+        let wrong_on_floor = floor.clone().filter(|&i| sides[i] < 0).count();
+        assert_eq!(wrong_on_floor, 0, "of {} floor points", floor.len());
+        assert!(sides.iter().all(|&s| s >= 0), "a verdict pointed inside");
+        let decided = sides.iter().filter(|&&s| s > 0).count();
+        assert!(decided as f64 > 0.2 * p.len() as f64, "{decided} of {}", p.len());
     }
 
     #[test]

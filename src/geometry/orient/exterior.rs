@@ -9,16 +9,17 @@
 //! outside), and walk a few cells along `±n` from each point. A point that reaches the outside on exactly
 //! one side, and empty space enclosed by the surface on the other, gets a verdict; every other case
 //! (internal faces, plates thinner than a cell, open scans, surfaces whose holes let the fill leak
-//! inside) gets none. The one way to a wrong verdict is a leak into one body of an assembly and not
-//! into the body it touches: the contact face then sees "outside" on the wrong side. Discs sized to the
-//! local sampling distance and a pass that closes one-cell holes keep leaks rare; the verdicts are votes
-//! in the patch merge, not final answers.
+//! inside) gets none. A wrong verdict needs a leak into one body of an assembly and not into the body
+//! it touches (the contact face then sees "outside" on the wrong side), or a walk that crosses a second
+//! sheet (a floor thinner than the walk under a cavity that another body closes). Discs sized to the
+//! local sampling distance and a pass that closes one-cell holes keep leaks rare, walks end at the
+//! thickness of their own sheet, and the verdicts are votes in the patch merge, not final answers.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use rayon::prelude::*;
 
-use super::super::{Point as Vec3, bounding_box, dist2, normalize_or};
+use super::super::{Point as Vec3, bounding_box, cross, dist2, normalize_or};
 
 /// Most cells in the grid (one byte each). On large clouds cells grow beyond the sampling distance,
 /// which closes only slots and cavities narrower than a few cells; cost stays linear in the points.
@@ -28,8 +29,6 @@ const PAD: usize = 2;
 /// Radius of each point's disc, in units of the distance to its k-th neighbour (about 1.8 sampling
 /// distances at k = 10): random sampling leaves gaps of about that size.
 const DISC_RADIUS: f32 = 1.0;
-/// How far a probe walks along the normal, in half cells.
-const PROBE_STEPS: usize = 6;
 
 const EMPTY: u8 = 0;
 const OCCUPIED: u8 = 1;
@@ -124,10 +123,11 @@ impl Grid {
         }
     }
 
-    /// What a walk from `p` along `dir` first reaches once it leaves occupied cells, if it does.
-    fn probe(&self, p: Vec3, dir: Vec3) -> Option<u8> {
+    /// What a walk of at most `steps` half cells from `p` along `dir` first reaches once it leaves
+    /// occupied cells, if it does.
+    fn probe(&self, p: Vec3, dir: Vec3, steps: usize) -> Option<u8> {
         let step = 0.5 * self.cell;
-        (1..=PROBE_STEPS).find_map(|s| {
+        (1..=steps).find_map(|s| {
             let t = step * s as f32;
             let state = self.get([p[0] + t * dir[0], p[1] + t * dir[1], p[2] + t * dir[2]]);
             (state != OCCUPIED).then_some(state)
@@ -138,6 +138,11 @@ impl Grid {
 /// For every point: +1 when its normal as given points to the outside, −1 when it points inside, 0 when
 /// the grid cannot tell. `knn` holds `k` neighbours per point (for the local sampling distance).
 pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) -> Vec<i8> {
+    outside_sides_in(points, normals, knn, k, MAX_CELLS)
+}
+
+/// [`outside_sides`] on a grid of at most `max_cells` cells.
+pub(super) fn outside_sides_in(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize, max_cells: usize) -> Vec<i8> {
     let n = points.len();
     let none = || vec![0i8; n];
     if n < 4 || k == 0 {
@@ -165,7 +170,7 @@ pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: u
     let mut cell = spacing;
     let dims = loop {
         let dims = extent.map(|e| (e / cell).floor() as usize + 1 + 2 * PAD);
-        if dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).is_some_and(|c| c <= MAX_CELLS) {
+        if dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).is_some_and(|c| c <= max_cells) {
             break dims;
         }
         cell *= 1.15;
@@ -177,9 +182,10 @@ pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: u
     // A disc per point, wide enough to close the gaps between neighbouring samples, marked on a lattice
     // of half cells so that it leaves no cell it crosses by more than that unmarked.
     let step = 0.5 * cell;
+    let disc_radius = |reach: f32| (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell);
     points.par_iter().zip(normals).zip(&reach).for_each(|((&p, &nrm), &reach)| {
         let (u, v) = tangent_basis(nrm);
-        let radius = (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell);
+        let radius = disc_radius(reach);
         let m = (radius / step) as i32;
         for a in -m..=m {
             for b in -m..=m {
@@ -198,13 +204,21 @@ pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: u
     grid.close_pinholes();
     grid.fill_outside();
 
+    // Each walk must leave the point's own sheet within the sheet's thickness in the grid: one cell, plus
+    // half the disc radius (a disc tilted by 30°, as noisy normals are, rises that far). A walk that runs
+    // on through occupied cells has crossed another sheet — a wall thinner than the walk, say, under a
+    // cavity closed by another body — and what it reaches beyond says nothing about this point's side.
     points
         .par_iter()
         .zip(normals)
-        .map(|(&p, &nrm)| match (grid.probe(p, nrm), grid.probe(p, [-nrm[0], -nrm[1], -nrm[2]])) {
-            (Some(OUTSIDE), Some(EMPTY)) => 1,
-            (Some(EMPTY), Some(OUTSIDE)) => -1,
-            _ => 0,
+        .zip(&reach)
+        .map(|((&p, &nrm), &reach)| {
+            let steps = (disc_radius(reach) / cell + 2.0).ceil() as usize;
+            match (grid.probe(p, nrm, steps), grid.probe(p, [-nrm[0], -nrm[1], -nrm[2]], steps)) {
+                (Some(OUTSIDE), Some(EMPTY)) => 1,
+                (Some(EMPTY), Some(OUTSIDE)) => -1,
+                _ => 0,
+            }
         })
         .collect()
 }
@@ -219,8 +233,4 @@ fn tangent_basis(n: Vec3) -> (Vec3, Vec3) {
     let other = if n[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
     let u = normalize_or(cross(n, other), [0.0; 3]);
     (u, cross(n, u))
-}
-
-fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
