@@ -20,9 +20,10 @@
 //! tread) nothing local tells the two apart, so such edges carry no vote. Sharp points (when their
 //! probabilities are known) hold unreliable normals and count for less.
 //!
-//! Signs are settled in two stages: nearly certain edges within one sheet join points into patches,
-//! then patches merge greedily by the sum of the votes of every edge between them, so that one
-//! misleading edge is outvoted by the rest of a boundary.
+//! Signs are settled in two stages: nearly certain edges within one sheet join points into patches
+//! (and each sharp point is seated on one face through its most certain edge to it), then patches merge
+//! greedily by the sum of the votes of every edge between them, so that one misleading edge is outvoted
+//! by the rest of a boundary.
 //!
 //! The view from outside ([`exterior`]: which side of each point a flood fill of an occupancy grid
 //! reaches from the border) is one more node in that merge, so every part of the surface that can see
@@ -295,7 +296,7 @@ impl ParityForest {
 /// view from outside settled (if any).
 ///
 /// 1. Edges within one sheet that are nearly certain join points into patches (Kruskal order, in
-///    confidence bands).
+///    confidence bands); sharp points left alone then join one face each ([`attach_sharp_points`]).
 /// 2. Patches are then merged greedily, strongest first, by the *sum* of the signed confidences of
 ///    every edge between them, re-summed as patches grow. A single misleading edge — across a thin
 ///    plate's rim or a blade-like ridge where the normals are blurred — is outvoted by the many
