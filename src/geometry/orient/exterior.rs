@@ -34,15 +34,15 @@ const EMPTY: u8 = 0;
 const OCCUPIED: u8 = 1;
 const OUTSIDE: u8 = 2;
 
-struct Grid {
+/// Where the cells lie: `dims` cubes of side `cell` from `origin`, x fastest.
+struct Lattice {
     origin: Vec3,
     cell: f32,
     inv_cell: f32,
     dims: [usize; 3],
-    state: Vec<u8>,
 }
 
-impl Grid {
+impl Lattice {
     fn index(&self, p: Vec3) -> Option<usize> {
         let mut at = [0usize; 3];
         for a in 0..3 {
@@ -56,16 +56,55 @@ impl Grid {
         }
         Some(at[0] + self.dims[0] * (at[1] + self.dims[1] * at[2]))
     }
+}
+
+struct Grid {
+    lattice: Lattice,
+    state: Vec<u8>,
+}
+
+impl Grid {
+    /// Marks the cells that each point's disc crosses: a disc of `radius(reach)` in the point's tangent
+    /// plane, sampled on a lattice of half cells so that it leaves no cell it crosses by more than that
+    /// unmarked.
+    fn splat(
+        lattice: Lattice,
+        points: &[Vec3],
+        normals: &[Vec3],
+        reach: &[f32],
+        radius: impl Fn(f32) -> f32 + Sync,
+    ) -> Self {
+        let cells: Vec<AtomicU8> = (0..lattice.dims.iter().product()).map(|_| AtomicU8::new(EMPTY)).collect();
+        let step = 0.5 * lattice.cell;
+        points.par_iter().zip(normals).zip(reach).for_each(|((&p, &nrm), &reach)| {
+            let (u, v) = tangent_basis(nrm);
+            let radius = radius(reach);
+            let m = (radius / step) as i32;
+            for a in -m..=m {
+                for b in -m..=m {
+                    let (a, b) = (a as f32 * step, b as f32 * step);
+                    if a * a + b * b > radius * radius {
+                        continue;
+                    }
+                    let q = [p[0] + a * u[0] + b * v[0], p[1] + a * u[1] + b * v[1], p[2] + a * u[2] + b * v[2]];
+                    if let Some(i) = lattice.index(q) {
+                        cells[i].store(OCCUPIED, Ordering::Relaxed);
+                    }
+                }
+            }
+        });
+        Self { lattice, state: cells.into_iter().map(AtomicU8::into_inner).collect() }
+    }
 
     fn get(&self, p: Vec3) -> u8 {
-        self.index(p).map_or(OUTSIDE, |i| self.state[i])
+        self.lattice.index(p).map_or(OUTSIDE, |i| self.state[i])
     }
 
     /// Marks as occupied every empty cell enclosed on both sides along two axes: a one-cell hole in a
     /// wall, left where random sampling thinned out. (A one-cell gap between two walls is enclosed along
     /// one axis only and stays open.)
     fn close_pinholes(&mut self) {
-        let [dx, dy, dz] = self.dims;
+        let [dx, dy, dz] = self.lattice.dims;
         let strides = [1, dx, dx * dy];
         let state = &self.state;
         let holes: Vec<usize> = (0..state.len())
@@ -89,7 +128,7 @@ impl Grid {
 
     /// Marks every empty cell connected to the border through empty cells (6-connectivity) as outside.
     fn fill_outside(&mut self) {
-        let [dx, dy, dz] = self.dims;
+        let [dx, dy, dz] = self.lattice.dims;
         let state = &mut self.state;
         // The padded corner cell is empty and touches every border cell through the padding.
         let mut stack = vec![0usize];
@@ -126,7 +165,7 @@ impl Grid {
     /// What a walk of at most `steps` half cells from `p` along `dir` first reaches once it leaves
     /// occupied cells, if it does.
     fn probe(&self, p: Vec3, dir: Vec3, steps: usize) -> Option<u8> {
-        let step = 0.5 * self.cell;
+        let step = 0.5 * self.lattice.cell;
         (1..=steps).find_map(|s| {
             let t = step * s as f32;
             let state = self.get([p[0] + t * dir[0], p[1] + t * dir[1], p[2] + t * dir[2]]);
@@ -176,31 +215,10 @@ pub(super) fn outside_sides_in(points: &[Vec3], normals: &[Vec3], knn: &[u32], k
         cell *= 1.15;
     };
     let origin = [0, 1, 2].map(|a| lo[a] - PAD as f32 * cell);
-    let mut grid = Grid { origin, cell, inv_cell: 1.0 / cell, dims, state: Vec::new() };
-    let cells: Vec<AtomicU8> = (0..dims.iter().product()).map(|_| AtomicU8::new(EMPTY)).collect();
-
-    // A disc per point, wide enough to close the gaps between neighbouring samples, marked on a lattice
-    // of half cells so that it leaves no cell it crosses by more than that unmarked.
-    let step = 0.5 * cell;
+    let lattice = Lattice { origin, cell, inv_cell: 1.0 / cell, dims };
+    // A disc per point, wide enough to close the gaps between neighbouring samples.
     let disc_radius = |reach: f32| (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell);
-    points.par_iter().zip(normals).zip(&reach).for_each(|((&p, &nrm), &reach)| {
-        let (u, v) = tangent_basis(nrm);
-        let radius = disc_radius(reach);
-        let m = (radius / step) as i32;
-        for a in -m..=m {
-            for b in -m..=m {
-                let (a, b) = (a as f32 * step, b as f32 * step);
-                if a * a + b * b > radius * radius {
-                    continue;
-                }
-                let q = [p[0] + a * u[0] + b * v[0], p[1] + a * u[1] + b * v[1], p[2] + a * u[2] + b * v[2]];
-                if let Some(i) = grid.index(q) {
-                    cells[i].store(OCCUPIED, Ordering::Relaxed);
-                }
-            }
-        }
-    });
-    grid.state = cells.into_iter().map(AtomicU8::into_inner).collect();
+    let mut grid = Grid::splat(lattice, points, normals, &reach, disc_radius);
     grid.close_pinholes();
     grid.fill_outside();
 
