@@ -8,6 +8,10 @@ training pipeline's models/training/data.py), with the CAD normal of every point
   the server's own pipeline (`orient_ms`, mean of the --repeat runs but the first, a warm-up), and pca for reference;
 - `geoattn predict cloud.npy --model pca --orient consistent` once, for the answer: outward agreement with the
   CAD normals, and the peak resident memory of that whole process (os.wait4);
+- up to --scores-max points, the two fairer scores of bench/orient_abc.py as well: agreement where the unoriented
+  normal is within 45° of the CAD normal ("where defined"), and the same off coincident CAD shells with opposite
+  normals (the contact faces of an assembly's touching bodies, where no orientation agrees with both), with the
+  sampling distance h = sqrt(mesh area / points);
 - with --open3d-max N: Open3D's orient_normals_consistent_tangent_plane(10) on the same cloud with Open3D's own
   estimate_normals(KNN 16), for clouds up to N points, in a subprocess killed after --open3d-timeout seconds.
 
@@ -31,6 +35,7 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, "models", "training"))
 import data  # noqa: E402
+import orient_abc  # noqa: E402  (the fairer scores, shared with the 16-model table)
 
 OPEN3D_CHILD = r"""
 import sys, time, numpy as np, open3d as o3d
@@ -43,6 +48,21 @@ wall = time.perf_counter() - t
 np.save(sys.argv[2], np.asarray(pcd.normals, dtype=np.float32))
 print(f"OPEN3D_ORIENT_S {wall}")
 """
+
+
+def mesh_area(mid: str) -> float:
+    mesh = data.load_mesh(mid)
+    tri = mesh["v"][mesh["f"]]
+    return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
+
+
+def fair_scores(points: np.ndarray, normals: np.ndarray, truth: np.ndarray, h: float) -> tuple[float, float]:
+    """(outward where defined, outward where defined and off coincident shells), as bench/orient_abc.py scores."""
+    dist, nb = orient_abc.nearest(points)
+    shells = orient_abc.coincident_opposite(points, truth, h, dist, nb)
+    cos = (normals * truth).sum(1)
+    defined = np.abs(cos) >= orient_abc.DEFINED_COS
+    return float((cos[defined] > 0).mean()), float((cos[defined & ~shells] > 0).mean())
 
 
 def sample(mid: str, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -94,6 +114,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="runs per cloud; the first is a warm-up and not counted")
     ap.add_argument("--open3d-max", type=int, default=0, help="run Open3D on clouds up to this many points")
     ap.add_argument("--open3d-timeout", type=float, default=1800.0)
+    ap.add_argument("--scores-max", type=int, default=2_000_000,
+                    help="score 'where defined' and 'off coincident shells' on clouds up to this many points (a k-d tree in Python)")
     ap.add_argument("--binary", default=os.path.join(REPO, "target", "release", "geoattn"))
     ap.add_argument("--models-dir", default=os.path.join(REPO, "models"))
     ap.add_argument("--out", default=os.path.join(REPO, "bench", "results", "orient_scale"),
@@ -113,7 +135,10 @@ def main() -> None:
                 normals = np.load(dst)[:, 3:6]
                 agree = float(((normals * truth).sum(1) > 0).mean())
                 row = {"id": mid, "points": n, **timing, "predict_wall_s": wall, "predict_peak_rss_bytes": peak,
-                       "outward": agree, "open3d_orient_s": None, "open3d_outward": None}
+                       "outward": agree, "where_defined": None, "off_shells": None,
+                       "open3d_orient_s": None, "open3d_outward": None}
+                if n <= args.scores_max:
+                    row["where_defined"], row["off_shells"] = fair_scores(pts, normals, truth, np.sqrt(mesh_area(mid) / n))
                 if n <= args.open3d_max:
                     o3d_normals, o3d_wall = open3d_orient(src, work, args.open3d_timeout)
                     row["open3d_orient_s"] = o3d_wall if o3d_wall is not None else f"> {args.open3d_timeout:.0f}"
@@ -130,15 +155,18 @@ def main() -> None:
             return f"{s} s (killed)", "—"
         return f"{s:.1f} s ({r['points'] / s / 1e3:.1f} k/s)", f"{100 * r['open3d_outward']:.2f}"
 
+    def pct(x):
+        return "—" if x is None else f"{100 * x:.3f}"
+
     lines = [
-        "| ABC model | points | orient s | orient points/s | outward agreement % | pca s | peak RSS, whole `predict` | Open3D orient | Open3D outward % |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| ABC model | points | orient s | orient points/s | outward agreement % | where defined % | … and off coincident shells % | pca s | peak RSS, whole `predict` | Open3D orient | Open3D outward % |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         o3d_t, o3d_a = o3d_cell(r)
         lines.append(
             f"| {r['id']} | {r['points']:,} | {r['orient_ms'] / 1e3:.3f} | {r['points'] / (r['orient_ms'] / 1e3) / 1e6:.2f} M | "
-            f"{100 * r['outward']:.3f} | {r['pca_ms'] / 1e3:.3f} | {r['predict_peak_rss_bytes'] / 2**20:,.0f} MiB | {o3d_t} | {o3d_a} |"
+            f"{100 * r['outward']:.3f} | {pct(r['where_defined'])} | {pct(r['off_shells'])} | {r['pca_ms'] / 1e3:.3f} | {r['predict_peak_rss_bytes'] / 2**20:,.0f} MiB | {o3d_t} | {o3d_a} |"
         )
     cmd = "python3 bench/orient_scale.py " + " ".join(sys.argv[1:])
     text = (
@@ -146,7 +174,9 @@ def main() -> None:
         "Clouds drawn uniformly at random over the ABC mesh area (not the even sampling of the training pipeline), "
         "pca normals (k=16). orient s = the pipeline's `orient_ms` for `orient=consistent` (mean of the "
         "`geoattn bench` runs after its warm-up); outward agreement = share of points whose oriented normal has a positive dot "
-        "product with the CAD normal, no flip forgiven; peak RSS = the whole `geoattn predict` process (read, "
+        "product with the CAD normal, no flip forgiven; where defined / off coincident shells: the same among the points whose "
+        "unoriented normal is within 45° of the CAD normal, and of those the ones off coincident CAD shells with opposite "
+        "normals (bench/orient_abc.py's scores; — above --scores-max); peak RSS = the whole `geoattn predict` process (read, "
         "pca, orientation, write). Open3D: `orient_normals_consistent_tangent_plane(10)` after its own "
         "`estimate_normals(KNN 16)`, only the orientation timed.\n\n"
         + "\n".join(lines) + "\n"
