@@ -637,10 +637,14 @@ mod tests {
         (p, n)
     }
 
+    /// `normals` with each sign flipped at random, as an unoriented estimator returns them.
+    fn scrambled(normals: &[Vec3], rng: &mut Rng) -> Vec<Vec3> {
+        normals.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect()
+    }
+
     /// Scrambles the signs, orients, and returns the fraction of points whose normal points outward.
     fn outward_fraction(points: &[Vec3], truth: &[Vec3], rng: &mut Rng) -> f64 {
-        let mut normals: Vec<Vec3> =
-            truth.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect();
+        let mut normals = scrambled(truth, rng);
         orient_consistent(points, &mut normals, None);
         let good = normals.iter().zip(truth).filter(|(n, t)| dot(**n, **t) > 0.0).count();
         good as f64 / points.len() as f64
@@ -685,12 +689,10 @@ mod tests {
                     return t;
                 }
                 let b = on_edge(q);
-                let l = dot(b, b).sqrt();
-                [b[0] / l, b[1] / l, b[2] / l]
+                crate::geometry::normalize_or(b, b)
             })
             .collect();
-        let mut normals: Vec<Vec3> =
-            blurred.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect();
+        let mut normals = scrambled(&blurred, &mut rng);
         orient_consistent(&p, &mut normals, Some(&sharp));
         let good = normals.iter().zip(&truth).filter(|(n, t)| dot(**n, **t) > 0.0).count();
         let marked = sharp.iter().filter(|&&s| s > 0.0).count();
@@ -731,8 +733,7 @@ mod tests {
     fn an_assembly_points_outward_where_its_bodies_touch() {
         let mut rng = Rng(8);
         let (p, truth, exposed) = stacked_boxes(&mut rng);
-        let mut normals: Vec<Vec3> =
-            truth.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect();
+        let mut normals = scrambled(&truth, &mut rng);
         orient_consistent(&p, &mut normals, None);
         let scored: Vec<bool> = (0..p.len()).filter(|&i| exposed[i]).map(|i| dot(normals[i], truth[i]) > 0.0).collect();
         let good = scored.iter().filter(|&&g| g).count() as f64 / scored.len() as f64;
@@ -832,8 +833,7 @@ mod tests {
     fn reusing_known_neighbours_gives_the_same_answer() {
         let mut rng = Rng(10);
         let (p, truth) = box_cloud([1.0, 0.7, 0.4], 1500.0, Some(0.15), &mut rng);
-        let input: Vec<Vec3> =
-            truth.iter().map(|&t| if rng.next() < 0.5 { [-t[0], -t[1], -t[2]] } else { t }).collect();
+        let input = scrambled(&truth, &mut rng);
         let (mut searched, mut reused) = (input.clone(), input);
         orient_consistent(&p, &mut searched, None);
         let known = KnownNeighbours { rows: all_nearest(&p, &KnnIndex::new(&p), 15), k: 15 };
