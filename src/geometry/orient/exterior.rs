@@ -105,20 +105,24 @@ impl Grid {
     /// one axis only and stays open.)
     fn close_pinholes(&mut self) {
         let [dx, dy, dz] = self.lattice.dims;
-        let strides = [1, dx, dx * dy];
         let state = &self.state;
-        let holes: Vec<usize> = (0..state.len())
+        let holes: Vec<usize> = (0..dy * dz)
             .into_par_iter()
-            .filter(|&i| {
-                if state[i] != EMPTY {
-                    return false;
-                }
-                let at = [i % dx, (i / dx) % dy, i / (dx * dy)];
-                let enclosed = (0..3).filter(|&a| {
-                    let s = strides[a];
-                    at[a] > 0 && at[a] + 1 < [dx, dy, dz][a] && state[i - s] == OCCUPIED && state[i + s] == OCCUPIED
-                });
-                enclosed.count() >= 2
+            .flat_map_iter(|row| {
+                let (y, z) = (row % dy, row / dy);
+                // Which axes have a cell on both sides of this row's cells (x is checked per cell).
+                let inner_y = y > 0 && y + 1 < dy;
+                let inner_z = z > 0 && z + 1 < dz;
+                let walled =
+                    move |i: usize, stride: usize| state[i - stride] == OCCUPIED && state[i + stride] == OCCUPIED;
+                (row * dx..(row + 1) * dx).filter(move |&i| {
+                    let x = i - row * dx;
+                    state[i] == EMPTY
+                        && (x > 0 && x + 1 < dx && walled(i, 1)) as u8
+                            + (inner_y && walled(i, dx)) as u8
+                            + (inner_z && walled(i, dx * dy)) as u8
+                            >= 2
+                })
             })
             .collect();
         for i in holes {
@@ -127,37 +131,38 @@ impl Grid {
     }
 
     /// Marks every empty cell connected to the border through empty cells (6-connectivity) as outside.
+    /// A scanline fill: each seed grows into its whole empty run along x, then seeds the empty runs it
+    /// touches in the four rows beside it, so cells are read in memory order.
     fn fill_outside(&mut self) {
         let [dx, dy, dz] = self.lattice.dims;
         let state = &mut self.state;
         // The padded corner cell is empty and touches every border cell through the padding.
-        let mut stack = vec![0usize];
-        state[0] = OUTSIDE;
-        while let Some(i) = stack.pop() {
-            let (x, y, z) = (i % dx, (i / dx) % dy, i / (dx * dy));
-            let mut visit = |j: usize| {
-                if state[j] == EMPTY {
-                    state[j] = OUTSIDE;
-                    stack.push(j);
+        let mut seeds = vec![0usize];
+        while let Some(seed) = seeds.pop() {
+            if state[seed] != EMPTY {
+                continue;
+            }
+            let row = seed / dx;
+            let (first, end) = (row * dx, (row + 1) * dx);
+            let lo = (first..seed).rev().find(|&i| state[i] != EMPTY).map_or(first, |i| i + 1);
+            let hi = (seed..end).find(|&i| state[i] != EMPTY).unwrap_or(end);
+            state[lo..hi].fill(OUTSIDE);
+            let (y, z) = (row % dy, row / dy);
+            let beside = [
+                (y > 0).then(|| lo - dx),
+                (y + 1 < dy).then(|| lo + dx),
+                (z > 0).then(|| lo - dx * dy),
+                (z + 1 < dz).then(|| lo + dx * dy),
+            ];
+            for start in beside.into_iter().flatten() {
+                let mut in_run = false;
+                for i in start..start + (hi - lo) {
+                    let empty = state[i] == EMPTY;
+                    if empty && !in_run {
+                        seeds.push(i);
+                    }
+                    in_run = empty;
                 }
-            };
-            if x > 0 {
-                visit(i - 1);
-            }
-            if x + 1 < dx {
-                visit(i + 1);
-            }
-            if y > 0 {
-                visit(i - dx);
-            }
-            if y + 1 < dy {
-                visit(i + dx);
-            }
-            if z > 0 {
-                visit(i - dx * dy);
-            }
-            if z + 1 < dz {
-                visit(i + dx * dy);
             }
         }
     }
