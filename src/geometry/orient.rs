@@ -28,7 +28,9 @@
 //! The view from outside ([`exterior`]: which side of each point a flood fill of an occupancy grid
 //! reaches from the border) is one more node in that merge, so every part of the surface that can see
 //! out takes its sign from it — which is what settles the bodies of an assembly, whose contact faces
-//! are doubled sheets that no local test can read. A component that sees no outside at all (an open
+//! are doubled sheets that no local test can read. Those contact faces are enclosed on both sides, and
+//! are patched apart from the exposed faces around them, so that a face lying partly on another body
+//! keeps the sign of its exposed part. A component that sees no outside at all (an open
 //! sheet) gets one global sign by the divergence theorem — for a closed surface sampled evenly,
 //! `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive exactly when the normals
 //! point outward.
@@ -134,7 +136,8 @@ pub fn orient_consistent_with(
         points = points.len(),
         graph_ms = t_graph.as_secs_f64() * 1e3,
         outside_ms = t_outside.as_secs_f64() * 1e3,
-        sees_outside = outside.iter().filter(|&&s| s != 0).count(),
+        sees_outside = outside.iter().filter(|s| s.outward().is_some()).count(),
+        internal = outside.iter().filter(|&&s| s == exterior::View::Internal).count(),
         propagate_ms = t_propagate.as_secs_f64() * 1e3,
         total_ms = t.elapsed().as_secs_f64() * 1e3,
         "orient_consistent"
@@ -296,7 +299,8 @@ impl ParityForest {
 /// view from outside settled (if any).
 ///
 /// 1. Edges within one sheet that are nearly certain join points into patches (Kruskal order, in
-///    confidence bands); sharp points left alone then join one face each ([`attach_sharp_points`]).
+///    confidence bands), never an internal face's point to an exposed one; sharp points left alone then
+///    join one face each ([`attach_sharp_points`]).
 /// 2. Patches are then merged greedily, strongest first, by the *sum* of the signed confidences of
 ///    every edge between them, re-summed as patches grow. A single misleading edge — across a thin
 ///    plate's rim or a blade-like ridge where the normals are blurred — is outvoted by the many
@@ -309,7 +313,7 @@ fn propagate(
     normals: &mut [Vec3],
     graph: &NeighbourGraph,
     sharp: Option<&[f32]>,
-    outside: &[i8],
+    outside: &[exterior::View],
 ) -> (Vec<u32>, Option<u32>) {
     let n = points.len();
     let k = graph.k;
@@ -331,6 +335,10 @@ fn propagate(
 
     // Stage 1: unions in band order, most certain first; each point's root is found once per band and
     // kept up to date across its own unions.
+    // An internal face (enclosed on both sides: where two bodies touch, read as one sheet although it is
+    // two coincident shells with opposite normals) is patched apart from the exposed faces around it, so a
+    // face that is partly exposed keeps its own verdicts instead of taking the sign of the body it lies on.
+    let internal = |i: usize| outside[i] == exterior::View::Internal;
     let mut forest = ParityForest::new(n);
     for (b, &band) in PATCH_BANDS.iter().enumerate() {
         let above = PATCH_BANDS[..b].last().copied().unwrap_or(f32::INFINITY);
@@ -342,7 +350,7 @@ fn propagate(
             }
             let mut found_i = forest.find(i);
             for (&r, &j) in row.iter().zip(graph.neighbours(i)) {
-                if in_band(r) {
+                if in_band(r) && internal(i) == internal(j as usize) {
                     let found_j = forest.find(j as usize);
                     found_i = forest.join(found_i, found_j, r.is_sign_negative());
                 }
@@ -375,8 +383,8 @@ fn propagate(
     let out = patches as usize;
     let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::default(); out + 1];
     for i in 0..n {
-        if outside[i] != 0 {
-            let keep = (outside[i] > 0) != parity[i];
+        if let Some(outward) = outside[i].outward() {
+            let keep = outward != parity[i];
             let w = OUTSIDE_WEIGHT * reliability(i);
             *votes[patch[i] as usize].entry(out as u32).or_insert(0.0) += if keep { w } else { -w };
         }
@@ -740,6 +748,34 @@ mod tests {
         assert!(good >= 0.995, "{good}");
     }
 
+    #[test]
+    fn a_face_lying_partly_on_another_body_keeps_its_own_sign() {
+        // A block standing half over the edge of a plate, both sampled whole: the block's bottom face is one
+        // flat sheet, coincident with the plate's top (opposite normals) where it lies on the plate and
+        // exposed below where it overhangs. Patched together with the plate's top through the doubled half,
+        // the overhang takes the plate's sign (upward); enclosed on both sides, the doubled half is patched
+        // apart and the overhang keeps the sign its own view of the outside gives it (without that, none of
+        // the overhang's points came out right).
+        let mut rng = Rng(13);
+        let (mut p, mut truth) = box_cloud([2.0, 2.0, 0.5], 1500.0, None, &mut rng);
+        let (q, m) = box_cloud([1.0, 2.0, 0.4], 1500.0, None, &mut rng);
+        p.extend(q.into_iter().map(|q| [q[0] + 1.0, q[1], q[2] + 0.45]));
+        truth.extend(m);
+        let on_contact_plane = |q: Vec3| (q[2] - 0.25).abs() < 1e-4 && q[0] > 0.5;
+        let doubled = |q: Vec3| on_contact_plane(q) && q[0] < 1.0;
+        let overhang = |q: Vec3| on_contact_plane(q) && q[0] > 1.0;
+        let mut normals = scrambled(&truth, &mut rng);
+        orient_consistent(&p, &mut normals, None);
+        let share = |keep: &dyn Fn(Vec3) -> bool| {
+            let scored: Vec<bool> =
+                (0..p.len()).filter(|&i| keep(p[i])).map(|i| dot(normals[i], truth[i]) > 0.0).collect();
+            scored.iter().filter(|&&g| g).count() as f64 / scored.len() as f64
+        };
+        let (under, exposed) = (share(&overhang), share(&|q| !doubled(q)));
+        assert!(under >= 0.99, "overhang {under}");
+        assert!(exposed >= 0.995, "exposed {exposed}");
+    }
+
     /// Points with normal `normal` on the parallelogram `corner + a·u + b·v`, a, b ∈ [0, 1].
     fn rectangle(corner: Vec3, u: Vec3, v: Vec3, normal: Vec3, per_area: f32, rng: &mut Rng) -> Vec<(Vec3, Vec3)> {
         let c = cross(u, v);
@@ -803,10 +839,10 @@ mod tests {
         let graph = NeighbourGraph::build(&p, NEIGHBOURS);
         let sides = exterior::outside_sides_in(&p, &truth, &graph.knn, graph.k, 4600);
         // With walks of a fixed 3 cells, 268 of the 375 floor points got the wrong verdict.
-        let wrong_on_floor = floor.clone().filter(|&i| sides[i] < 0).count();
+        let wrong_on_floor = floor.clone().filter(|&i| sides[i].outward() == Some(false)).count();
         assert_eq!(wrong_on_floor, 0, "of {} floor points", floor.len());
-        assert!(sides.iter().all(|&s| s >= 0), "a verdict pointed inside");
-        let decided = sides.iter().filter(|&&s| s > 0).count();
+        assert!(sides.iter().all(|s| s.outward() != Some(false)), "a verdict pointed inside");
+        let decided = sides.iter().filter(|s| s.outward() == Some(true)).count();
         assert!(decided as f64 > 0.2 * p.len() as f64, "{decided} of {}", p.len());
     }
 
@@ -819,14 +855,17 @@ mod tests {
             truth.iter().zip(&flipped).map(|(&t, &f)| if f { [-t[0], -t[1], -t[2]] } else { t }).collect();
         let graph = NeighbourGraph::build(&p, NEIGHBOURS);
         let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k);
-        let decided = sides.iter().filter(|&&s| s != 0).count();
+        let decided = sides.iter().filter(|s| s.outward().is_some()).count();
         assert!(decided as f64 >= 0.9 * p.len() as f64, "{decided} of {}", p.len());
-        assert!(sides.iter().zip(&flipped).all(|(&s, &f)| s == 0 || (s > 0) != f), "a verdict pointed inside");
+        assert!(
+            sides.iter().zip(&flipped).all(|(s, &f)| s.outward().is_none_or(|out| out != f)),
+            "a verdict pointed inside"
+        );
 
         // An open sheet has the outside on both sides: no verdict anywhere.
         let (p, normals) = box_cloud([1.0, 1.0, 0.0], 1500.0, None, &mut rng);
         let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-        assert!(exterior::outside_sides(&p, &normals, &graph.knn, graph.k).iter().all(|&s| s == 0));
+        assert!(exterior::outside_sides(&p, &normals, &graph.knn, graph.k).iter().all(|s| s.outward().is_none()));
     }
 
     #[test]

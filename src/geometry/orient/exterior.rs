@@ -7,9 +7,9 @@
 //! solid, so a global look from outside settles them: splat every point as a small disc in its tangent
 //! plane into a coarse occupancy grid, flood-fill the empty cells connected to the grid's border (the
 //! outside), and walk a few cells along `±n` from each point. A point that reaches the outside on exactly
-//! one side, and empty space enclosed by the surface on the other, gets a verdict; every other case
-//! (internal faces, plates thinner than a cell, open scans, surfaces whose holes let the fill leak
-//! inside) gets none. A wrong verdict needs a leak into one body of an assembly and not into the body
+//! one side, and empty space enclosed by the surface on the other, gets a verdict; enclosed space on both
+//! sides marks an internal face (the contact faces of an assembly); every other case (plates thinner
+//! than a cell, open scans, surfaces whose holes let the fill leak inside) gets none. A wrong verdict needs a leak into one body of an assembly and not into the body
 //! it touches (the contact face then sees "outside" on the wrong side), or a walk that crosses a second
 //! sheet (a floor thinner than the walk under a cavity that another body closes). Discs sized to the
 //! local sampling distance and a pass that closes one-cell holes keep leaks rare, walks end at the
@@ -156,10 +156,10 @@ impl Grid {
             ];
             for start in beside.into_iter().flatten() {
                 let mut in_run = false;
-                for i in start..start + (hi - lo) {
-                    let empty = state[i] == EMPTY;
+                for (i, &cell) in state[start..start + (hi - lo)].iter().enumerate() {
+                    let empty = cell == EMPTY;
                     if empty && !in_run {
-                        seeds.push(i);
+                        seeds.push(start + i);
                     }
                     in_run = empty;
                 }
@@ -179,16 +179,46 @@ impl Grid {
     }
 }
 
-/// For every point: +1 when its normal as given points to the outside, −1 when it points inside, 0 when
-/// the grid cannot tell. `knn` holds `k` neighbours per point (for the local sampling distance).
-pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) -> Vec<i8> {
+/// What the grid says about the two sides of one point.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum View {
+    /// Nothing certain: an open sheet, a plate thinner than a cell, a walk that crossed another sheet.
+    Unknown,
+    /// The outside lies along the normal as given, space enclosed by the surface against it.
+    Along,
+    /// The outside lies against the normal as given.
+    Against,
+    /// Enclosed space on both sides: an internal face, as where two bodies of an assembly touch.
+    Internal,
+}
+
+impl View {
+    /// Whether the normal as given points to the outside, when the grid says.
+    pub(super) fn outward(self) -> Option<bool> {
+        match self {
+            View::Along => Some(true),
+            View::Against => Some(false),
+            View::Unknown | View::Internal => None,
+        }
+    }
+}
+
+/// For every point, which of its sides sees the outside. `knn` holds `k` neighbours per point (for the
+/// local sampling distance).
+pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) -> Vec<View> {
     outside_sides_in(points, normals, knn, k, MAX_CELLS)
 }
 
 /// [`outside_sides`] on a grid of at most `max_cells` cells.
-pub(super) fn outside_sides_in(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize, max_cells: usize) -> Vec<i8> {
+pub(super) fn outside_sides_in(
+    points: &[Vec3],
+    normals: &[Vec3],
+    knn: &[u32],
+    k: usize,
+    max_cells: usize,
+) -> Vec<View> {
     let n = points.len();
-    let none = || vec![0i8; n];
+    let none = || vec![View::Unknown; n];
     if n < 4 || k == 0 {
         return none();
     }
@@ -238,9 +268,10 @@ pub(super) fn outside_sides_in(points: &[Vec3], normals: &[Vec3], knn: &[u32], k
         .map(|((&p, &nrm), &reach)| {
             let steps = (disc_radius(reach) / cell + 2.0).ceil() as usize;
             match (grid.probe(p, nrm, steps), grid.probe(p, [-nrm[0], -nrm[1], -nrm[2]], steps)) {
-                (Some(OUTSIDE), Some(EMPTY)) => 1,
-                (Some(EMPTY), Some(OUTSIDE)) => -1,
-                _ => 0,
+                (Some(OUTSIDE), Some(EMPTY)) => View::Along,
+                (Some(EMPTY), Some(OUTSIDE)) => View::Against,
+                (Some(EMPTY), Some(EMPTY)) => View::Internal,
+                _ => View::Unknown,
             }
         })
         .collect()
