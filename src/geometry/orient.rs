@@ -59,6 +59,9 @@ const OVERLAP_COS: f32 = std::f32::consts::FRAC_1_SQRT_2;
 const OVERLAP_WEIGHT: f32 = 0.6;
 /// Confidence bands of the first stage, most certain first: edges at or above the last band join patches.
 const PATCH_BANDS: [f32; 3] = [0.98, 0.95, 0.9];
+/// Stage 1 joins this many ranges of the points in parallel, on clouds of at least `PARALLEL_STAGE1_MIN` points.
+const STAGE1_RANGES: usize = 8;
+const PARALLEL_STAGE1_MIN: usize = 1 << 16;
 /// Weight of one point's view of the outside against one edge's vote, when patches merge.
 const OUTSIDE_WEIGHT: f32 = 0.5;
 
@@ -241,27 +244,72 @@ impl ParityForest {
         Self { parent: (0..n as u32).collect(), flip: vec![false; n], size: vec![1; n] }
     }
 
+    fn whole(&mut self) -> ForestPart<'_> {
+        ForestPart { start: 0, parent: &mut self.parent, flip: &mut self.flip, size: &mut self.size }
+    }
+
+    /// The forest cut at `bounds` (ascending, from 0 to the node count) into parts that can be worked on in
+    /// parallel, as long as every link stays within one part.
+    fn parts(&mut self, bounds: &[usize]) -> Vec<ForestPart<'_>> {
+        let (mut parent, mut flip, mut size) = (&mut self.parent[..], &mut self.flip[..], &mut self.size[..]);
+        bounds
+            .windows(2)
+            .map(|w| {
+                let len = w[1] - w[0];
+                let (p, rest_p) = std::mem::take(&mut parent).split_at_mut(len);
+                let (f, rest_f) = std::mem::take(&mut flip).split_at_mut(len);
+                let (s, rest_s) = std::mem::take(&mut size).split_at_mut(len);
+                (parent, flip, size) = (rest_p, rest_f, rest_s);
+                ForestPart { start: w[0], parent: p, flip: f, size: s }
+            })
+            .collect()
+    }
+
+    fn find(&mut self, i: usize) -> (usize, bool) {
+        self.whole().find(i)
+    }
+
+    fn union(&mut self, i: usize, j: usize, flip: bool) {
+        self.whole().union(i, j, flip)
+    }
+}
+
+/// The nodes `start..start + parent.len()` of a [`ParityForest`], indexed as in the whole forest; links
+/// from them lead only to nodes of the same part.
+struct ForestPart<'a> {
+    start: usize,
+    parent: &'a mut [u32],
+    flip: &'a mut [bool],
+    size: &'a mut [u32],
+}
+
+impl ForestPart<'_> {
+    fn contains(&self, i: usize) -> bool {
+        i >= self.start && i - self.start < self.parent.len()
+    }
+
     /// Root of `i` and whether `i` is flipped relative to it (with path compression).
     fn find(&mut self, i: usize) -> (usize, bool) {
-        let p = self.parent[i] as usize;
+        let s = self.start;
+        let p = self.parent[i - s] as usize;
         if p == i {
             return (i, false);
         }
-        if self.parent[p] as usize == p {
-            return (p, self.flip[i]);
+        if self.parent[p - s] as usize == p {
+            return (p, self.flip[i - s]);
         }
         let (mut root, mut parity) = (i, false);
-        while self.parent[root] as usize != root {
-            parity ^= self.flip[root];
-            root = self.parent[root] as usize;
+        while self.parent[root - s] as usize != root {
+            parity ^= self.flip[root - s];
+            root = self.parent[root - s] as usize;
         }
         // Second walk: point every node on the path at the root, with its own parity to the root.
         let (mut node, mut remaining) = (i, parity);
         while node != root {
-            let next = self.parent[node] as usize;
-            let own = self.flip[node];
-            self.parent[node] = root as u32;
-            self.flip[node] = remaining;
+            let next = self.parent[node - s] as usize;
+            let own = self.flip[node - s];
+            self.parent[node - s] = root as u32;
+            self.flip[node - s] = remaining;
             remaining ^= own;
             node = next;
         }
@@ -280,16 +328,17 @@ impl ParityForest {
         if ri == rj {
             return (ri, pi);
         }
+        let s = self.start;
         let link = pi ^ pj ^ flip;
-        if self.size[ri] >= self.size[rj] {
-            self.parent[rj] = ri as u32;
-            self.flip[rj] = link;
-            self.size[ri] += self.size[rj];
+        if self.size[ri - s] >= self.size[rj - s] {
+            self.parent[rj - s] = ri as u32;
+            self.flip[rj - s] = link;
+            self.size[ri - s] += self.size[rj - s];
             (ri, pi)
         } else {
-            self.parent[ri] = rj as u32;
-            self.flip[ri] = link;
-            self.size[rj] += self.size[ri];
+            self.parent[ri - s] = rj as u32;
+            self.flip[ri - s] = link;
+            self.size[rj - s] += self.size[ri - s];
             (rj, pi ^ link)
         }
     }
@@ -298,9 +347,9 @@ impl ParityForest {
 /// Signs the normals in two stages and returns each point's component, and the component whose sign the
 /// view from outside settled (if any).
 ///
-/// 1. Edges within one sheet that are nearly certain join points into patches (Kruskal order, in
-///    confidence bands), never an internal face's point to an exposed one; sharp points left alone then
-///    join one face each ([`attach_sharp_points`]).
+/// 1. Edges within one sheet that are nearly certain join points into patches ([`join_patches`]: Kruskal
+///    order, in confidence bands), never an internal face's point to an exposed one; sharp points left
+///    alone then join one face each ([`attach_sharp_points`]).
 /// 2. Patches are then merged greedily, strongest first, by the *sum* of the signed confidences of
 ///    every edge between them, re-summed as patches grow. A single misleading edge — across a thin
 ///    plate's rim or a blade-like ridge where the normals are blurred — is outvoted by the many
@@ -333,31 +382,12 @@ fn propagate(
         }
     });
 
-    // Stage 1: unions in band order, most certain first; each point's root is found once per band and
-    // kept up to date across its own unions.
     // An internal face (enclosed on both sides: where two bodies touch, read as one sheet although it is
     // two coincident shells with opposite normals) is patched apart from the exposed faces around it, so a
     // face that is partly exposed keeps its own verdicts instead of taking the sign of the body it lies on.
-    let internal = |i: usize| outside[i] == exterior::View::Internal;
-    let mut forest = ParityForest::new(n);
-    for (b, &band) in PATCH_BANDS.iter().enumerate() {
-        let above = PATCH_BANDS[..b].last().copied().unwrap_or(f32::INFINITY);
-        let in_band = |r: f32| r.abs() >= band && r.abs() < above; // false for NaN
-        for i in 0..n {
-            let row = &relations[i * k..(i + 1) * k];
-            if !row.iter().any(|&r| in_band(r)) {
-                continue;
-            }
-            let mut found_i = forest.find(i);
-            for (&r, &j) in row.iter().zip(graph.neighbours(i)) {
-                if in_band(r) && internal(i) == internal(j as usize) {
-                    let found_j = forest.find(j as usize);
-                    found_i = forest.join(found_i, found_j, r.is_sign_negative());
-                }
-            }
-        }
-    }
-
+    let internal: Vec<bool> = outside.par_iter().map(|&v| v == exterior::View::Internal).collect();
+    let ranges = if n >= PARALLEL_STAGE1_MIN { STAGE1_RANGES } else { 1 };
+    let mut forest = join_patches(graph, &relations, &internal, ranges);
     if sharp.is_some() {
         attach_sharp_points(&mut forest, graph, &relations, &reliability);
     }
@@ -490,6 +520,58 @@ fn propagate(
     );
     let settled = (patch_forest.size[out_root] > 1).then_some(out_root as u32);
     (component, settled)
+}
+
+/// Stage 1 of [`propagate`]: the nearly certain edges (`relations`, as `propagate` lays them out) join points
+/// into patches, in band order, most certain first, never an `internal` point to another. The points (in
+/// Morton order) are cut into `ranges` ranges, each joined in parallel by the edges within it; the few
+/// edges between ranges are joined after, band by band. (`ranges` is fixed by the cloud's size, so the
+/// answer does not depend on the thread count.)
+fn join_patches(graph: &NeighbourGraph, relations: &[f32], internal: &[bool], ranges: usize) -> ParityForest {
+    let (n, k) = (internal.len(), graph.k);
+    let in_band = |b: usize, r: f32| {
+        let above = PATCH_BANDS[..b].last().copied().unwrap_or(f32::INFINITY);
+        r.abs() >= PATCH_BANDS[b] && r.abs() < above // false for NaN
+    };
+    let mut forest = ParityForest::new(n);
+    let bounds: Vec<usize> = (0..=ranges).map(|r| r * n / ranges).collect();
+    let crossing: Vec<Vec<Vec<(u32, u32, bool)>>> = forest
+        .parts(&bounds)
+        .into_par_iter()
+        .map(|mut part| {
+            let mut crossing = vec![Vec::new(); PATCH_BANDS.len()];
+            let range = part.start..part.start + part.parent.len();
+            for (b, crossing) in crossing.iter_mut().enumerate() {
+                for i in range.clone() {
+                    let row = &relations[i * k..(i + 1) * k];
+                    if !row.iter().any(|&r| in_band(b, r)) {
+                        continue;
+                    }
+                    // Each point's root is found once per band and kept up to date across its own unions.
+                    let mut found_i = part.find(i);
+                    for (&r, &j) in row.iter().zip(graph.neighbours(i)) {
+                        let j = j as usize;
+                        if !in_band(b, r) || internal[i] != internal[j] {
+                            continue;
+                        }
+                        if part.contains(j) {
+                            let found_j = part.find(j);
+                            found_i = part.join(found_i, found_j, r.is_sign_negative());
+                        } else {
+                            crossing.push((i as u32, j as u32, r.is_sign_negative()));
+                        }
+                    }
+                }
+            }
+            crossing
+        })
+        .collect();
+    for b in 0..PATCH_BANDS.len() {
+        for &(i, j, flip) in crossing.iter().flat_map(|part| &part[b]) {
+            forest.union(i as usize, j as usize, flip);
+        }
+    }
+    forest
 }
 
 /// Stage 1b: a sharp point left alone by the bands joins the patch of one reliable neighbour, through its
@@ -721,6 +803,38 @@ mod tests {
         let mut rng = Rng(5);
         let (p, n) = box_cloud([1.0, 1.0, 1.0], 1500.0, Some(0.25), &mut rng);
         assert!(outward_fraction(&p, &n, &mut rng) >= 0.995);
+    }
+
+    #[test]
+    fn patches_joined_in_parallel_ranges_are_the_ones_joined_in_one() {
+        // Exact normals on a box with a through hole: no edge within a face contradicts another, so the
+        // order in which they are joined cannot change the patches or the parities within them.
+        let mut rng = Rng(14);
+        let (p, truth) = box_cloud([1.0, 1.0, 1.0], 3000.0, Some(0.25), &mut rng);
+        let normals = scrambled(&truth, &mut rng);
+        let graph = NeighbourGraph::build(&p, NEIGHBOURS);
+        let mut relations = vec![f32::NAN; p.len() * graph.k];
+        for i in 0..p.len() {
+            for (slot, &j) in graph.neighbours(i).iter().enumerate() {
+                if graph.owns(i, j as usize) {
+                    let (sign, confidence) = relation(p[i], normals[i], p[j as usize], normals[j as usize]);
+                    relations[i * graph.k + slot] = sign * confidence;
+                }
+            }
+        }
+        let internal = vec![false; p.len()];
+        let mut one = join_patches(&graph, &relations, &internal, 1);
+        let mut eight = join_patches(&graph, &relations, &internal, STAGE1_RANGES);
+        let mut pairs = std::collections::HashMap::new();
+        for i in 0..p.len() {
+            let ((a, pa), (b, pb)) = (one.find(i), eight.find(i));
+            // Each patch of one maps to one patch of the other, with one relative flip.
+            assert_eq!(*pairs.entry(a).or_insert((b, pa ^ pb)), (b, pa ^ pb), "point {i}");
+        }
+        let patches = pairs.len();
+        let distinct: std::collections::HashSet<_> = pairs.values().map(|&(b, _)| b).collect();
+        assert_eq!(distinct.len(), patches);
+        assert!(patches < p.len() / 100, "{patches} patches of {} points", p.len());
     }
 
     /// A box with a smaller box standing on its top face, each sampled whole: the smaller box's bottom
