@@ -21,9 +21,11 @@ use rayon::prelude::*;
 
 use super::super::{Point as Vec3, bounding_box, cross, dist2, normalize_or};
 
-/// Most cells in the grid (one byte each). On large clouds cells grow beyond the sampling distance,
-/// which closes only slots and cavities narrower than a few cells; cost stays linear in the points.
-const MAX_CELLS: usize = 1 << 21;
+/// Most cells in the grid (one byte each, 16 MiB): on 1M-point ABC assemblies, about two sampling distances
+/// a cell, so that plates a few sampling distances thick keep empty space inside (at 2M cells the plates of
+/// 00002300 were solid and its contact faces got no view). On larger clouds cells grow beyond the sampling
+/// distance, which closes only slots and cavities narrower than a few cells.
+const MAX_CELLS: usize = 1 << 24;
 /// Empty border layers around the cloud's bounding box, so the outside is one connected region.
 const PAD: usize = 2;
 /// Radius of each point's disc, in units of the distance to its k-th neighbour (about 1.8 sampling
@@ -65,8 +67,10 @@ struct Grid {
 
 impl Grid {
     /// Marks the cells that each point's disc crosses: a disc of `radius(reach)` in the point's tangent
-    /// plane, sampled on a lattice of half cells so that it leaves no cell it crosses by more than that
-    /// unmarked.
+    /// plane, sampled on a square lattice of step cell/√2 — the largest empty circle of that lattice is one
+    /// cell wide, so every cell whose cut by the disc holds such a circle is marked, and the overlap of
+    /// neighbouring discs covers the slivers. (Steps of half a cell cost twice the time for the same
+    /// answers on the 1M-point ABC parts; whole-cell steps let the fill leak into one of them.)
     fn splat(
         lattice: Lattice,
         points: &[Vec3],
@@ -75,7 +79,7 @@ impl Grid {
         radius: impl Fn(f32) -> f32 + Sync,
     ) -> Self {
         let cells: Vec<AtomicU8> = (0..lattice.dims.iter().product()).map(|_| AtomicU8::new(EMPTY)).collect();
-        let step = 0.5 * lattice.cell;
+        let step = std::f32::consts::FRAC_1_SQRT_2 * lattice.cell;
         points.par_iter().zip(normals).zip(reach).for_each(|((&p, &nrm), &reach)| {
             let (u, v) = tangent_basis(nrm);
             let radius = radius(reach);
