@@ -110,17 +110,20 @@ impl Grid {
     fn close_pinholes(&mut self) {
         let [dx, dy, dz] = self.lattice.dims;
         let state = &self.state;
+        let marked: Vec<bool> = state.par_chunks(dx).map(|row| row.contains(&OCCUPIED)).collect();
         let holes: Vec<usize> = (0..dy * dz)
             .into_par_iter()
             .flat_map_iter(|row| {
                 let (y, z) = (row % dy, row / dy);
-                // Which axes have a cell on both sides of this row's cells (x is checked per cell).
-                let inner_y = y > 0 && y + 1 < dy;
-                let inner_z = z > 0 && z + 1 < dz;
+                // Which axes have a cell on both sides of this row's cells (x is checked per cell). A hole
+                // needs walls along y or z, so rows without marked cells on both sides along one are skipped.
+                let inner_y = y > 0 && y + 1 < dy && marked[row - 1] && marked[row + 1];
+                let inner_z = z > 0 && z + 1 < dz && marked[row - dy] && marked[row + dy];
+                let (first, end) = if inner_y || inner_z { (row * dx, (row + 1) * dx) } else { (0, 0) };
                 let walled =
                     move |i: usize, stride: usize| state[i - stride] == OCCUPIED && state[i + stride] == OCCUPIED;
-                (row * dx..(row + 1) * dx).filter(move |&i| {
-                    let x = i - row * dx;
+                (first..end).filter(move |&i| {
+                    let x = i - first;
                     state[i] == EMPTY
                         && (x > 0 && x + 1 < dx && walled(i, 1)) as u8
                             + (inner_y && walled(i, dx)) as u8
