@@ -127,11 +127,11 @@ pub fn orient_consistent_with(
         _ => NeighbourGraph::build(&pts, k),
     };
     let t_graph = t.elapsed();
-    let outside = exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k);
+    let exterior::Outside { views: outside, spacing } = exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k);
     let t_outside = t.elapsed() - t_graph;
     let (components, settled) = propagate(&pts, &mut nrm, &graph, sharp.as_deref(), &outside);
     let t_propagate = t.elapsed() - t_graph - t_outside;
-    orient_components_outward(&pts, &mut nrm, &components, settled);
+    orient_components_outward(&pts, &mut nrm, &components, settled, spacing.map(|s| exterior::HULL_BAND * s));
     for (&i, n) in order.iter().zip(nrm) {
         normals[i as usize] = n;
     }
@@ -621,10 +621,55 @@ fn attach_sharp_points(
     }
 }
 
-/// Flips whole components so that `Σ (p − centroid)·n ≥ 0` (outward for a closed surface), except the
-/// one already `settled` by the view from outside.
-fn orient_components_outward(points: &[Vec3], normals: &mut [Vec3], component: &[u32], settled: Option<u32>) {
+/// Flips whole components, except the one already `settled` by the view from outside, so that their
+/// normals point away from the component where it is outermost.
+///
+/// Along each of 26 directions, the points of a component within `band` of its extreme lie on its convex
+/// hull, where an outward normal has a positive component along the direction: their `n·d` are summed over
+/// all directions. This holds on thin plates, where the divergence theorem (`Σ (p − centroid)·n`,
+/// proportional to the enclosed volume for a closed surface) is swamped by the few normals that PCA mixes
+/// from both faces; the divergence sign is kept for components whose extremes say nothing (and when the
+/// sampling distance, hence `band`, is unknown).
+fn orient_components_outward(
+    points: &[Vec3],
+    normals: &mut [Vec3],
+    component: &[u32],
+    settled: Option<u32>,
+    band: Option<f32>,
+) {
     let count = component.iter().max().map_or(0, |&c| c as usize + 1);
+    let flux = divergence(points, normals, component, count);
+    let vote = band.map(|band| {
+        let directions = exterior::hull_directions();
+        let mut extreme = vec![f32::NEG_INFINITY; count * directions.len()];
+        for (p, &c) in points.iter().zip(component) {
+            let c = c as usize;
+            for (e, d) in extreme[c * directions.len()..][..directions.len()].iter_mut().zip(&directions) {
+                *e = e.max(dot(*p, *d));
+            }
+        }
+        let mut vote = vec![0f64; count];
+        for ((p, n), &c) in points.iter().zip(normals.iter()).zip(component) {
+            let c = c as usize;
+            for (e, d) in extreme[c * directions.len()..][..directions.len()].iter().zip(&directions) {
+                if dot(*p, *d) >= e - band {
+                    vote[c] += dot(*n, *d) as f64;
+                }
+            }
+        }
+        vote
+    });
+    for (n, &c) in normals.iter_mut().zip(component) {
+        let c = c as usize;
+        let v = vote.as_ref().map(|v| v[c]).filter(|&v| v != 0.0).unwrap_or(flux[c]);
+        if v < 0.0 && Some(c as u32) != settled {
+            neg(n);
+        }
+    }
+}
+
+/// Per component, `Σ (p − centroid)·n`.
+fn divergence(points: &[Vec3], normals: &[Vec3], component: &[u32], count: usize) -> Vec<f64> {
     let mut centroid = vec![[0f64; 4]; count];
     for (p, &c) in points.iter().zip(component) {
         let acc = &mut centroid[c as usize];
@@ -639,11 +684,7 @@ fn orient_components_outward(points: &[Vec3], normals: &mut [Vec3], component: &
         let rel = [p[0] as f64 - m[0] / m[3], p[1] as f64 - m[1] / m[3], p[2] as f64 - m[2] / m[3]];
         flux[c as usize] += rel[0] * n[0] as f64 + rel[1] * n[1] as f64 + rel[2] * n[2] as f64;
     }
-    for (n, &c) in normals.iter_mut().zip(component) {
-        if flux[c as usize] < 0.0 && Some(c) != settled {
-            neg(n);
-        }
-    }
+    flux
 }
 
 #[cfg(test)]
@@ -951,13 +992,49 @@ mod tests {
         let mut rng = Rng(12);
         let (p, truth, floor) = covered_pocket(0.6, 0.12, &mut rng);
         let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-        let sides = exterior::outside_sides_in(&p, &truth, &graph.knn, graph.k, 4600);
+        let sides = exterior::outside_sides_in(&p, &truth, &graph.knn, graph.k, 4600).views;
         // With walks of a fixed 3 cells, 268 of the 375 floor points got the wrong verdict.
         let wrong_on_floor = floor.clone().filter(|&i| sides[i].outward() == Some(false)).count();
         assert_eq!(wrong_on_floor, 0, "of {} floor points", floor.len());
         assert!(sides.iter().all(|s| s.outward() != Some(false)), "a verdict pointed inside");
         let decided = sides.iter().filter(|s| s.outward() == Some(true)).count();
         assert!(decided as f64 > 0.2 * p.len() as f64, "{decided} of {}", p.len());
+    }
+
+    #[test]
+    fn the_outer_faces_of_a_plate_too_thin_for_the_grid_see_out_along_the_hull() {
+        // 0.01 thick at ~0.026 sampling: solid in the grid, which gives no verdict; the two big faces lie on
+        // the cloud's hull along ±z and get one each, pointing away from the plate.
+        let mut rng = Rng(15);
+        let (p, truth) = box_cloud([1.0, 1.0, 0.01], 1500.0, None, &mut rng);
+        let normals = scrambled(&truth, &mut rng);
+        let graph = NeighbourGraph::build(&p, NEIGHBOURS);
+        let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k).views;
+        let mut decided = 0;
+        for ((side, n), t) in sides.iter().zip(&normals).zip(&truth) {
+            if let Some(outward) = side.outward() {
+                assert_eq!(outward, dot(*n, *t) > 0.0, "a verdict pointed inside");
+                decided += 1;
+            }
+        }
+        assert!(decided as f64 > 0.9 * p.len() as f64, "{decided} of {}", p.len());
+    }
+
+    #[test]
+    fn a_thin_plate_whose_rim_normals_point_inward_keeps_its_faces_outward() {
+        // PCA mixes both faces on a plate's rim; propagation can leave those normals pointing inward. Each
+        // adds (p − c)·n ≈ −0.5 to the divergence sum, each face point +0.015: the sum says "flip them all".
+        // The faces are outermost along ±z (the plate is thicker than the band), and their normals say "keep".
+        let mut rng = Rng(16);
+        let (p, truth) = box_cloud([1.0, 1.0, 0.03], 1500.0, None, &mut rng);
+        let normals: Vec<Vec3> = truth.iter().map(|t| if t[2] == 0.0 { t.map(|c| -c) } else { *t }).collect();
+        let component = vec![0; p.len()];
+        let mut by_divergence = normals.clone();
+        orient_components_outward(&p, &mut by_divergence, &component, None, None);
+        assert_eq!(by_divergence[0], normals[0].map(|c| -c), "the divergence sum no longer misleads here");
+        let mut by_hull = normals.clone();
+        orient_components_outward(&p, &mut by_hull, &component, None, Some(exterior::HULL_BAND * 0.026));
+        assert!(by_hull == normals);
     }
 
     #[test]
@@ -968,7 +1045,7 @@ mod tests {
         let normals: Vec<Vec3> =
             truth.iter().zip(&flipped).map(|(&t, &f)| if f { [-t[0], -t[1], -t[2]] } else { t }).collect();
         let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-        let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k);
+        let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k).views;
         let decided = sides.iter().filter(|s| s.outward().is_some()).count();
         assert!(decided as f64 >= 0.9 * p.len() as f64, "{decided} of {}", p.len());
         assert!(
@@ -979,7 +1056,7 @@ mod tests {
         // An open sheet has the outside on both sides: no verdict anywhere.
         let (p, normals) = box_cloud([1.0, 1.0, 0.0], 1500.0, None, &mut rng);
         let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-        assert!(exterior::outside_sides(&p, &normals, &graph.knn, graph.k).iter().all(|s| s.outward().is_none()));
+        assert!(exterior::outside_sides(&p, &normals, &graph.knn, graph.k).views.iter().all(|s| s.outward().is_none()));
     }
 
     #[test]

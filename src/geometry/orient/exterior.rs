@@ -14,12 +14,16 @@
 //! sheet (a floor thinner than the walk under a cavity that another body closes). Discs sized to the
 //! local sampling distance and a pass that closes one-cell holes keep leaks rare, walks end at the
 //! thickness of their own sheet, and the verdicts are votes in the patch merge, not final answers.
+//!
+//! Where the grid cannot tell — the fill leaked in through a gap of a random sampling, or a plate is too
+//! thin to have an inside in the grid — the points outermost along one of 26 directions (on the cloud's
+//! convex hull) still see the outside that way, and get that verdict.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use rayon::prelude::*;
 
-use super::super::{Point as Vec3, bounding_box, cross, dist2, normalize_or};
+use super::super::{Point as Vec3, bounding_box, cross, dist2, dot, normalize_or};
 
 /// Most cells in the grid (one byte each, 16 MiB): on 1M-point ABC assemblies, about two sampling distances
 /// a cell, so that plates a few sampling distances thick keep empty space inside (at 2M cells the plates of
@@ -82,7 +86,8 @@ impl Grid {
         let step = std::f32::consts::FRAC_1_SQRT_2 * lattice.cell;
         points.par_iter().zip(normals).zip(reach).for_each(|((&p, &nrm), &reach)| {
             let (u, v) = tangent_basis(nrm);
-            let radius = radius(reach);
+            // Half a step more: the lattice leaves up to that much of the disc's rim unsampled.
+            let radius = radius(reach) + 0.5 * step;
             let m = (radius / step) as i32;
             for a in -m..=m {
                 for b in -m..=m {
@@ -210,22 +215,22 @@ impl View {
     }
 }
 
+/// Which side of every point sees the outside, and the cloud's median sampling distance.
+pub(super) struct Outside {
+    pub(super) views: Vec<View>,
+    pub(super) spacing: Option<f32>,
+}
+
 /// For every point, which of its sides sees the outside. `knn` holds `k` neighbours per point (for the
 /// local sampling distance).
-pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) -> Vec<View> {
+pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) -> Outside {
     outside_sides_in(points, normals, knn, k, MAX_CELLS)
 }
 
 /// [`outside_sides`] on a grid of at most `max_cells` cells.
-pub(super) fn outside_sides_in(
-    points: &[Vec3],
-    normals: &[Vec3],
-    knn: &[u32],
-    k: usize,
-    max_cells: usize,
-) -> Vec<View> {
+pub(super) fn outside_sides_in(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize, max_cells: usize) -> Outside {
     let n = points.len();
-    let none = || vec![View::Unknown; n];
+    let none = || Outside { views: vec![View::Unknown; n], spacing: None };
     if n < 4 || k == 0 {
         return none();
     }
@@ -235,13 +240,97 @@ pub(super) fn outside_sides_in(
             knn[i * k..(i + 1) * k].iter().map(|&j| dist2(points[j as usize], points[i])).fold(0.0f32, f32::max).sqrt()
         })
         .collect();
-    // Sampling distance of a sheet whose k-th neighbour lies at `reach`: π·reach²·ρ = k.
-    let mut sample: Vec<f32> = reach.iter().step_by(n.div_ceil(4096)).copied().filter(|r| *r > 0.0).collect();
-    if sample.is_empty() {
+    let Some(spacing) = sampling_distance(&reach, k) else {
         return none();
+    };
+    let mut views = grid_views(points, normals, &reach, spacing, max_cells);
+    add_hull_views(points, normals, spacing, &mut views);
+    Outside { views, spacing: Some(spacing) }
+}
+
+/// The median sampling distance of sheets whose points have their k-th neighbour at `reach`
+/// (π·reach²·ρ = k), from a sample of the points; `None` when every point coincides with its neighbours.
+pub(super) fn sampling_distance(reach: &[f32], k: usize) -> Option<f32> {
+    let mut sample: Vec<f32> =
+        reach.iter().step_by(reach.len().div_ceil(4096).max(1)).copied().filter(|r| *r > 0.0).collect();
+    if sample.is_empty() {
+        return None;
     }
     let mid = sample.len() / 2;
-    let spacing = *sample.select_nth_unstable_by(mid, f32::total_cmp).1 * (std::f32::consts::PI / k as f32).sqrt();
+    Some(*sample.select_nth_unstable_by(mid, f32::total_cmp).1 * (std::f32::consts::PI / k as f32).sqrt())
+}
+
+/// How close to its extreme along a direction a point counts as outermost, in sampling distances: under
+/// the thickness of any plate whose two sides the sampling can tell apart, so only the outer side counts.
+pub(super) const HULL_BAND: f32 = 0.5;
+/// A point on the hull votes only when its normal is within 60° of the direction (or its opposite).
+const HULL_COS: f32 = 0.5;
+
+/// Points that lie (within [`HULL_BAND`]) on the cloud's convex hull along one of 26 directions see the
+/// outside that way, whatever the grid says: undecided ones get that verdict when their normal is close to
+/// the direction. This holds when the fill leaked inside through a gap of the sampling (the grid then
+/// decides almost nothing, and a few stray verdicts would settle the whole cloud) and on plates too thin for
+/// the grid.
+fn add_hull_views(points: &[Vec3], normals: &[Vec3], spacing: f32, views: &mut [View]) {
+    let directions = hull_directions();
+    let band = HULL_BAND * spacing;
+    let extreme = points
+        .par_iter()
+        .fold(
+            || [f32::NEG_INFINITY; 26],
+            |mut most, &p| {
+                for (m, &d) in most.iter_mut().zip(&directions) {
+                    *m = m.max(dot(p, d));
+                }
+                most
+            },
+        )
+        .reduce(|| [f32::NEG_INFINITY; 26], |a, b| std::array::from_fn(|i| a[i].max(b[i])));
+    views.par_iter_mut().zip(points).zip(normals).for_each(|((view, &p), &n)| {
+        if *view != View::Unknown {
+            return;
+        }
+        let (mut along, mut against) = (false, false);
+        for (&d, &e) in directions.iter().zip(&extreme) {
+            if dot(p, d) >= e - band {
+                let c = dot(n, d) / dot(n, n).sqrt();
+                along |= c > HULL_COS;
+                against |= c < -HULL_COS;
+            }
+        }
+        // Outermost both ways (a sheet with nothing on either side): no verdict.
+        *view = match (along, against) {
+            (true, false) => View::Along,
+            (false, true) => View::Against,
+            _ => View::Unknown,
+        };
+    });
+}
+
+/// The 26 directions from a cube's centre to its faces, edges and corners, unit length.
+pub(super) fn hull_directions() -> [Vec3; 26] {
+    let mut directions = [[0.0; 3]; 26];
+    let mut next = 0;
+    for x in -1i8..=1 {
+        for y in -1i8..=1 {
+            for z in -1i8..=1 {
+                if (x, y, z) != (0, 0, 0) {
+                    let d = [x as f32, y as f32, z as f32];
+                    let l = dot(d, d).sqrt();
+                    directions[next] = d.map(|c| c / l);
+                    next += 1;
+                }
+            }
+        }
+    }
+    directions
+}
+
+/// The grid's verdicts alone.
+/// The grid's verdicts alone; `reach` is each point's distance to its k-th neighbour.
+fn grid_views(points: &[Vec3], normals: &[Vec3], reach: &[f32], spacing: f32, max_cells: usize) -> Vec<View> {
+    let n = points.len();
+    let none = || vec![View::Unknown; n];
 
     let (lo, hi) = bounding_box(points);
     let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
@@ -260,7 +349,7 @@ pub(super) fn outside_sides_in(
     let lattice = Lattice { origin, cell, inv_cell: 1.0 / cell, dims };
     // A disc per point, wide enough to close the gaps between neighbouring samples.
     let disc_radius = |reach: f32| (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell);
-    let mut grid = Grid::splat(lattice, points, normals, &reach, disc_radius);
+    let mut grid = Grid::splat(lattice, points, normals, reach, disc_radius);
     grid.close_pinholes();
     grid.fill_outside();
 
@@ -271,7 +360,7 @@ pub(super) fn outside_sides_in(
     points
         .par_iter()
         .zip(normals)
-        .zip(&reach)
+        .zip(reach)
         .map(|((&p, &nrm), &reach)| {
             let steps = (disc_radius(reach) / cell + 2.0).ceil() as usize;
             match (grid.probe(p, nrm, steps), grid.probe(p, [-nrm[0], -nrm[1], -nrm[2]], steps)) {
