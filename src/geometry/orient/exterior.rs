@@ -86,8 +86,7 @@ impl Grid {
         let step = std::f32::consts::FRAC_1_SQRT_2 * lattice.cell;
         points.par_iter().zip(normals).zip(reach).for_each(|((&p, &nrm), &reach)| {
             let (u, v) = tangent_basis(nrm);
-            // Half a step more: the lattice leaves up to that much of the disc's rim unsampled.
-            let radius = radius(reach) + 0.5 * step;
+            let radius = radius(reach);
             let m = (radius / step) as i32;
             for a in -m..=m {
                 for b in -m..=m {
@@ -349,7 +348,11 @@ fn grid_views(points: &[Vec3], normals: &[Vec3], reach: &[f32], spacing: f32, ma
     let lattice = Lattice { origin, cell, inv_cell: 1.0 / cell, dims };
     // A disc per point, wide enough to close the gaps between neighbouring samples.
     let disc_radius = |reach: f32| (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell);
-    let mut grid = Grid::splat(lattice, points, normals, reach, disc_radius);
+    // The lattice leaves up to half a step of each disc's rim unsampled. On a grid as fine as the sampling
+    // that opened leaks through the gaps of random samplings (50k-300k-point ABC clouds), so the discs are
+    // splatted that much wider there; a coarser grid holds several points per cell and needs no padding.
+    let pad = if cell > spacing { 0.0 } else { 0.5 * std::f32::consts::FRAC_1_SQRT_2 * cell };
+    let mut grid = Grid::splat(lattice, points, normals, reach, |reach| disc_radius(reach) + pad);
     grid.close_pinholes();
     grid.fill_outside();
 
