@@ -30,10 +30,11 @@
 //! out takes its sign from it — which is what settles the bodies of an assembly, whose contact faces
 //! are doubled sheets that no local test can read. Those contact faces are enclosed on both sides, and
 //! are patched apart from the exposed faces around them, so that a face lying partly on another body
-//! keeps the sign of its exposed part. A component that sees no outside at all (an open
-//! sheet) gets one global sign by the divergence theorem — for a closed surface sampled evenly,
-//! `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive exactly when the normals
-//! point outward.
+//! keeps the sign of its exposed part. Points on the cloud's convex hull see out too, where the grid
+//! cannot tell. A component that sees no outside at all gets one global sign from its own hull points
+//! (`orient_components_outward`), or failing that by the divergence theorem — for a closed surface
+//! sampled evenly, `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive exactly when
+//! the normals point outward.
 
 use std::collections::BinaryHeap;
 
