@@ -643,14 +643,16 @@ fn orient_components_outward(
     let vote = band.map(|band| {
         let directions = exterior::hull_directions();
         let mut extreme = vec![f32::NEG_INFINITY; count * directions.len()];
-        for (p, &c) in points.iter().zip(component) {
+        // The component the outside settled has its sign; only the others are looked at.
+        let unsettled = |c: u32| Some(c) != settled;
+        for (p, &c) in points.iter().zip(component).filter(|(_, c)| unsettled(**c)) {
             let c = c as usize;
             for (e, d) in extreme[c * directions.len()..][..directions.len()].iter_mut().zip(&directions) {
                 *e = e.max(dot(*p, *d));
             }
         }
         let mut vote = vec![0f64; count];
-        for ((p, n), &c) in points.iter().zip(normals.iter()).zip(component) {
+        for ((p, n), &c) in points.iter().zip(normals.iter()).zip(component).filter(|(_, c)| unsettled(**c)) {
             let c = c as usize;
             for (e, d) in extreme[c * directions.len()..][..directions.len()].iter().zip(&directions) {
                 if dot(*p, *d) >= e - band {
