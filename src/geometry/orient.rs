@@ -413,17 +413,17 @@ fn propagate(
     // node is the outside, whose frame is the final one: + means "keep the patch as it stands".
     let out = patches as usize;
     let mut votes: Vec<HashMap<u32, f32>> = vec![HashMap::default(); out + 1];
+    let mut seen: Vec<Option<f32>> = vec![None; out];
     for i in 0..n {
         if let Some(outward) = outside[i].outward() {
             let keep = outward != parity[i];
             let w = OUTSIDE_WEIGHT * reliability(i);
-            *votes[patch[i] as usize].entry(out as u32).or_insert(0.0) += if keep { w } else { -w };
+            *seen[patch[i] as usize].get_or_insert(0.0) += if keep { w } else { -w };
         }
     }
-    for a in 0..out {
-        if let Some(&v) = votes[a].get(&(out as u32)) {
-            votes[out].insert(a as u32, v);
-        }
+    for (a, v) in seen.into_iter().enumerate().filter_map(|(a, v)| v.map(|v| (a, v))) {
+        votes[a].insert(out as u32, v);
+        votes[out].insert(a as u32, v);
     }
     for (e, &r) in relations.iter().enumerate() {
         let (i, j) = (e / k, graph.knn[e] as usize);
