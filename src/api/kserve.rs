@@ -1,8 +1,8 @@
 //! KServe v2 / Open Inference Protocol: the tensor conventions shared by the HTTP (`v2_http`) and gRPC
 //! adapters, and the gRPC `inference.GRPCInferenceService`.
 //!
-//! Input `points` FP32 [M, 3] (or [1, M, 3]); outputs `normals` FP32 [M, 3], `sharp_probability` FP32 [M],
-//! `sharp` BOOL [M]. Model names are those of `/v1/models`; the only version is "1".
+//! Input `points` FP32 `[M, 3]` (or `[1, M, 3]`); outputs `normals` FP32 `[M, 3]`, `sharp_probability` FP32 `[M]`,
+//! `sharp` BOOL `[M]`. Model names are those of `/v1/models`; the only version is "1".
 
 use std::collections::HashMap;
 use std::pin::Pin;

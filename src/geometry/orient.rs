@@ -25,7 +25,7 @@
 //! greedily by the sum of the votes of every edge between them, so that one misleading edge is outvoted
 //! by the rest of a boundary.
 //!
-//! The view from outside ([`exterior`]: which side of each point a flood fill of an occupancy grid
+//! The view from outside (`exterior`: which side of each point a flood fill of an occupancy grid
 //! reaches from the border) is one more node in that merge, so every part of the surface that can see
 //! out takes its sign from it — which is what settles the bodies of an assembly, whose contact faces
 //! are doubled sheets that no local test can read. Those contact faces are enclosed on both sides, and
