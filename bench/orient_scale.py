@@ -50,8 +50,7 @@ print(f"OPEN3D_ORIENT_S {wall}")
 """
 
 
-def mesh_area(mid: str) -> float:
-    mesh = data.load_mesh(mid)
+def mesh_area(mesh: dict) -> float:
     tri = mesh["v"][mesh["f"]]
     return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
 
@@ -65,9 +64,8 @@ def fair_scores(points: np.ndarray, normals: np.ndarray, truth: np.ndarray, h: f
     return float((cos[defined] > 0).mean()), float((cos[defined & ~shells] > 0).mean())
 
 
-def sample(mid: str, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """n points uniformly over the mesh area, and their (interpolated) outward CAD normals."""
-    mesh = data.load_mesh(mid)
+def sample(mesh: dict, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """n points uniformly over the area of `mesh` (data.load_mesh), and their (interpolated) outward CAD normals."""
     fid, bary, _ = data._area_sample(mesh["v"][mesh["f"]], n, np.random.default_rng(seed))
     pts, nrm = data.surface_points(mesh, fid, bary)
     return pts.astype(np.float32), nrm.astype(np.float32)
@@ -125,8 +123,10 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as work:
         for mid in args.ids.split(","):
+            mesh = data.load_mesh(mid)
+            area = mesh_area(mesh)
             for n in (int(s) for s in args.sizes.split(",")):
-                pts, truth = sample(mid, n)
+                pts, truth = sample(mesh, n)
                 src, dst = os.path.join(work, "in.npy"), os.path.join(work, "out.npy")
                 np.save(src, pts)
                 timing = geoattn_bench(args.binary, args.models_dir, src, n, args.repeat)
@@ -138,7 +138,7 @@ def main() -> None:
                        "outward": agree, "where_defined": None, "off_shells": None,
                        "open3d_orient_s": None, "open3d_outward": None}
                 if n <= args.scores_max:
-                    row["where_defined"], row["off_shells"] = fair_scores(pts, normals, truth, np.sqrt(mesh_area(mid) / n))
+                    row["where_defined"], row["off_shells"] = fair_scores(pts, normals, truth, np.sqrt(area / n))
                 if n <= args.open3d_max:
                     o3d_normals, o3d_wall = open3d_orient(src, work, args.open3d_timeout)
                     row["open3d_orient_s"] = o3d_wall if o3d_wall is not None else f"> {args.open3d_timeout:.0f}"
