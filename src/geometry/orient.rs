@@ -523,10 +523,10 @@ fn propagate(
     (component, settled)
 }
 
-/// Stage 1 of [`propagate`]: the nearly certain edges (`relations`, as `propagate` lays them out) join points
-/// into patches, in band order, most certain first, never an `internal` point to another. The points (in
-/// Morton order) are cut into `ranges` ranges, each joined in parallel by the edges within it; the few
-/// edges between ranges are joined after, band by band. (`ranges` is fixed by the cloud's size, so the
+/// Stage 1 of [`propagate`]: the nearly certain edges (`relations`, as `propagate` lays them out) join
+/// points into patches, in band order, most certain first, never an `internal` point to one that is not.
+/// The points (in Morton order) are cut into `ranges` ranges, each joined in parallel by the edges within
+/// it; the few edges between ranges are joined after, band by band. (`ranges` is fixed by the cloud's size, so the
 /// answer does not depend on the thread count.)
 fn join_patches(graph: &NeighbourGraph, relations: &[f32], internal: &[bool], ranges: usize) -> ParityForest {
     let (n, k) = (internal.len(), graph.k);

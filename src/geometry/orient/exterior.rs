@@ -9,9 +9,10 @@
 //! outside), and walk a few cells along `±n` from each point. A point that reaches the outside on exactly
 //! one side, and empty space enclosed by the surface on the other, gets a verdict; enclosed space on both
 //! sides marks an internal face (the contact faces of an assembly); every other case (plates thinner
-//! than a cell, open scans, surfaces whose holes let the fill leak inside) gets none. A wrong verdict needs a leak into one body of an assembly and not into the body
-//! it touches (the contact face then sees "outside" on the wrong side), or a walk that crosses a second
-//! sheet (a floor thinner than the walk under a cavity that another body closes). Discs sized to the
+//! than a cell, open scans, surfaces whose holes let the fill leak inside) gets none. A wrong verdict
+//! needs a leak into one body of an assembly and not into the body it touches (the contact face then
+//! sees "outside" on the wrong side), or a walk that crosses a second sheet (a floor thinner than the
+//! walk under a cavity that another body closes). Discs sized to the
 //! local sampling distance and a pass that closes one-cell holes keep leaks rare, walks end at the
 //! thickness of their own sheet, and the verdicts are votes in the patch merge, not final answers.
 //!
@@ -249,7 +250,7 @@ pub(super) fn outside_sides_in(points: &[Vec3], normals: &[Vec3], knn: &[u32], k
 
 /// The median sampling distance of sheets whose points have their k-th neighbour at `reach`
 /// (π·reach²·ρ = k), from a sample of the points; `None` when every point coincides with its neighbours.
-pub(super) fn sampling_distance(reach: &[f32], k: usize) -> Option<f32> {
+fn sampling_distance(reach: &[f32], k: usize) -> Option<f32> {
     let mut sample: Vec<f32> =
         reach.iter().step_by(reach.len().div_ceil(4096).max(1)).copied().filter(|r| *r > 0.0).collect();
     if sample.is_empty() {
@@ -325,7 +326,6 @@ pub(super) fn hull_directions() -> [Vec3; 26] {
     directions
 }
 
-/// The grid's verdicts alone.
 /// The grid's verdicts alone; `reach` is each point's distance to its k-th neighbour.
 fn grid_views(points: &[Vec3], normals: &[Vec3], reach: &[f32], spacing: f32, max_cells: usize) -> Vec<View> {
     let n = points.len();
