@@ -639,24 +639,31 @@ fn orient_components_outward(
     band: Option<f32>,
 ) {
     let count = component.iter().max().map_or(0, |&c| c as usize + 1);
-    let flux = divergence(points, normals, component, count);
+    // The component the outside settled has its sign; only the others are looked at.
+    let unsettled: Vec<(Vec3, Vec3, usize)> = points
+        .iter()
+        .zip(normals.iter())
+        .zip(component)
+        .filter(|(_, c)| Some(**c) != settled)
+        .map(|((p, n), &c)| (*p, *n, c as usize))
+        .collect();
+    if unsettled.is_empty() {
+        return;
+    }
+    let flux = divergence(&unsettled, count);
     let vote = band.map(|band| {
         let directions = exterior::hull_directions();
         let mut extreme = vec![f32::NEG_INFINITY; count * directions.len()];
-        // The component the outside settled has its sign; only the others are looked at.
-        let unsettled = |c: u32| Some(c) != settled;
-        for (p, &c) in points.iter().zip(component).filter(|(_, c)| unsettled(**c)) {
-            let c = c as usize;
+        for &(p, _, c) in &unsettled {
             for (e, d) in extreme[c * directions.len()..][..directions.len()].iter_mut().zip(&directions) {
-                *e = e.max(dot(*p, *d));
+                *e = e.max(dot(p, *d));
             }
         }
         let mut vote = vec![0f64; count];
-        for ((p, n), &c) in points.iter().zip(normals.iter()).zip(component).filter(|(_, c)| unsettled(**c)) {
-            let c = c as usize;
+        for &(p, n, c) in &unsettled {
             for (e, d) in extreme[c * directions.len()..][..directions.len()].iter().zip(&directions) {
-                if dot(*p, *d) >= e - band {
-                    vote[c] += dot(*n, *d) as f64;
+                if dot(p, *d) >= e - band {
+                    vote[c] += dot(n, *d) as f64;
                 }
             }
         }
@@ -671,21 +678,21 @@ fn orient_components_outward(
     }
 }
 
-/// Per component, `Σ (p − centroid)·n`.
-fn divergence(points: &[Vec3], normals: &[Vec3], component: &[u32], count: usize) -> Vec<f64> {
+/// Per component, `Σ (p − centroid)·n` over the `(point, normal, component)` triples.
+fn divergence(points: &[(Vec3, Vec3, usize)], count: usize) -> Vec<f64> {
     let mut centroid = vec![[0f64; 4]; count];
-    for (p, &c) in points.iter().zip(component) {
-        let acc = &mut centroid[c as usize];
+    for &(p, _, c) in points {
+        let acc = &mut centroid[c];
         for a in 0..3 {
             acc[a] += p[a] as f64;
         }
         acc[3] += 1.0;
     }
     let mut flux = vec![0f64; count];
-    for ((p, n), &c) in points.iter().zip(normals.iter()).zip(component) {
-        let m = centroid[c as usize];
+    for &(p, n, c) in points {
+        let m = centroid[c];
         let rel = [p[0] as f64 - m[0] / m[3], p[1] as f64 - m[1] / m[3], p[2] as f64 - m[2] / m[3]];
-        flux[c as usize] += rel[0] * n[0] as f64 + rel[1] * n[1] as f64 + rel[2] * n[2] as f64;
+        flux[c] += rel[0] * n[0] as f64 + rel[1] * n[1] as f64 + rel[2] * n[2] as f64;
     }
     flux
 }
