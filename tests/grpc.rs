@@ -30,6 +30,12 @@ fn le_bytes(points: &[Point]) -> Vec<u8> {
     points.iter().flatten().flat_map(|c| c.to_le_bytes()).collect()
 }
 
+/// The inverse of [`le_bytes`].
+fn points_of_le_bytes(raw: &[u8]) -> Vec<Point> {
+    let f = |b: &[u8]| f32::from_le_bytes(b.try_into().unwrap());
+    raw.chunks_exact(12).map(|c| [f(&c[0..4]), f(&c[4..8]), f(&c[8..12])]).collect()
+}
+
 /// n x n grid on z = 0.5 in [0, 1]^2, slightly jittered.
 fn plane(n: usize) -> Vec<Point> {
     let mut out = Vec::new();
@@ -347,8 +353,7 @@ async fn kserve_model_infer_with_raw_contents() {
     assert_eq!((r.outputs[0].name.as_str(), r.outputs[0].shape.as_slice()), ("normals", &[cloud.len() as i64, 3][..]));
     let raw = &r.raw_output_contents[0];
     assert_eq!(raw.len(), cloud.len() * 12);
-    let nz: Vec<f32> = raw.chunks_exact(12).map(|c| f32::from_le_bytes(c[8..12].try_into().unwrap())).collect();
-    assert!(nz.iter().all(|z| z.abs() > 0.95));
+    assert!(points_of_le_bytes(raw).iter().all(|n| n[2].abs() > 0.95));
 
     let e = c.model_infer(infer(vec![cloud.len() as i64, 2], "pca")).await.unwrap_err();
     assert!(e.code() == Code::InvalidArgument && e.message().contains("shape"), "{e:?}");
@@ -565,15 +570,13 @@ async fn consistent_normals_by_protocol(
         .expect("KServe ModelInfer")
         .into_inner();
     let at = kserve.outputs.iter().position(|o| o.name == "normals").expect("normals");
-    let kserve_flat: Vec<f32> =
-        kserve.raw_output_contents[at].chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
 
     let triples = |v: Vec<f32>| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect::<Vec<Point>>();
     vec![
         ("HTTP /v1/predict", common::normals_of(&http.json())),
         ("gRPC geoattn.v1", normals(&grpc)),
         ("KServe v2 HTTP", triples(v2_flat)),
-        ("KServe v2 gRPC", triples(kserve_flat)),
+        ("KServe v2 gRPC", points_of_le_bytes(&kserve.raw_output_contents[at])),
     ]
 }
 
