@@ -425,16 +425,25 @@ fn propagate(
         votes[a].insert(out as u32, v);
         votes[out].insert(a as u32, v);
     }
-    for (e, &r) in relations.iter().enumerate() {
-        let (i, j) = (e / k, graph.knn[e] as usize);
-        if !r.is_nan() && patch[i] != patch[j] {
-            let (flip, confidence) = (r.is_sign_negative(), r.abs());
-            let agrees = flip == (parity[i] ^ parity[j]);
-            let vote = if agrees { confidence } else { -confidence };
-            let (a, b) = (patch[i], patch[j]);
-            *votes[a as usize].entry(b).or_insert(0.0) += vote;
-            *votes[b as usize].entry(a).or_insert(0.0) += vote;
-        }
+    // The edges between patches (a few of all) are found in parallel and summed in their original order.
+    let crossing: Vec<(u32, u32, f32)> = relations
+        .par_chunks(k)
+        .zip(graph.knn.par_chunks(k))
+        .enumerate()
+        .flat_map_iter(|(i, (row, neighbours))| {
+            let (patch, parity) = (&patch, &parity);
+            row.iter().zip(neighbours).filter_map(move |(&r, &j)| {
+                let j = j as usize;
+                (!r.is_nan() && patch[i] != patch[j]).then(|| {
+                    let agrees = r.is_sign_negative() == (parity[i] ^ parity[j]);
+                    (patch[i], patch[j], if agrees { r.abs() } else { -r.abs() })
+                })
+            })
+        })
+        .collect();
+    for (a, b, vote) in crossing {
+        *votes[a as usize].entry(b).or_insert(0.0) += vote;
+        *votes[b as usize].entry(a).or_insert(0.0) += vote;
     }
     drop(relations);
 
