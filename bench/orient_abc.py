@@ -67,21 +67,23 @@ def coincident_opposite(points: np.ndarray, truth: np.ndarray, h: float, dist: n
     return (opposite & on_plane & (dist < 1.5 * h)).any(1)
 
 
+def defined_scores(normals: np.ndarray, truth: np.ndarray, shells: np.ndarray) -> tuple[float, float, float]:
+    """(outward where defined, share of points where defined, outward where defined and off coincident shells)."""
+    cos = (normals * truth).sum(1)
+    defined = np.abs(cos) >= DEFINED_COS
+    return float((cos[defined] > 0).mean()), float(defined.mean()), float((cos[defined & ~shells] > 0).mean())
+
+
 def score(normals: np.ndarray, truth: np.ndarray, comp: np.ndarray, shells: np.ndarray) -> tuple[float, ...]:
     """(outward, per component, outward where defined, share of points where defined, outward where defined
     and off coincident shells)."""
-    cos = (normals * truth).sum(1)
-    agree = cos > 0
-    outward = float(agree.mean())
+    agree = (normals * truth).sum(1) > 0
     per_comp = 0
     for c in np.unique(comp):
         m = comp == c
         a = int(agree[m].sum())
         per_comp += max(a, int(m.sum()) - a)
-    defined = np.abs(cos) >= DEFINED_COS
-    off_shells = defined & ~shells
-    return (outward, per_comp / len(agree), float(agree[defined].mean()), float(defined.mean()),
-            float(agree[off_shells].mean()))
+    return (float(agree.mean()), per_comp / len(agree), *defined_scores(normals, truth, shells))
 
 
 def run_geoattn(binary: str, models_dir: str, cloud: np.ndarray, model: str, work: str) -> tuple[np.ndarray, float]:

@@ -59,9 +59,8 @@ def fair_scores(points: np.ndarray, normals: np.ndarray, truth: np.ndarray, h: f
     """(outward where defined, outward where defined and off coincident shells), as bench/orient_abc.py scores."""
     dist, nb = orient_abc.nearest(points)
     shells = orient_abc.coincident_opposite(points, truth, h, dist, nb)
-    cos = (normals * truth).sum(1)
-    defined = np.abs(cos) >= orient_abc.DEFINED_COS
-    return float((cos[defined] > 0).mean()), float((cos[defined & ~shells] > 0).mean())
+    where_defined, _, off_shells = orient_abc.defined_scores(normals, truth, shells)
+    return where_defined, off_shells
 
 
 def sample(mesh: dict, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
