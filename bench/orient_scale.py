@@ -12,6 +12,9 @@ training pipeline's models/training/data.py), with the CAD normal of every point
   normal is within 45° of the CAD normal ("where defined"), and the same off coincident CAD shells with opposite
   normals (the contact faces of an assembly's touching bodies, where no orientation agrees with both), with the
   sampling distance h = sqrt(mesh area / points);
+- with --server-max N: the same request through a running `geoattn serve` for clouds up to N points (raw f32 in,
+  `?model=pca&outputs=normals&orient=consistent`, binary PLY out): its wall time, the server's peak resident
+  memory (VmHWM, model sessions included), and whether its normals are the ones `predict` gave, bit for bit;
 - with --open3d-max N: Open3D's orient_normals_consistent_tangent_plane(10) on the same cloud with Open3D's own
   estimate_normals(KNN 16), for clouds up to N points, in a subprocess killed after --open3d-timeout seconds.
 
@@ -29,6 +32,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+from pathlib import Path
 
 import numpy as np
 
@@ -93,6 +98,40 @@ def geoattn_bench(binary: str, models: str, cloud: str, points: int, repeat: int
     return {"pca_ms": float(cols["infer_ms"]), "orient_ms": float(cols["orient_ms"]), "total_ms": float(cols["total_ms"])}
 
 
+def read_ply_normals(body: bytes) -> np.ndarray:
+    """The nx, ny, nz of a binary little-endian PLY whose vertex properties are all floats (the server's answer)."""
+    end = body.index(b"end_header\n") + len(b"end_header\n")
+    names = [line.split()[2] for line in body[:end].decode().splitlines() if line.startswith("property float ")]
+    rows = np.frombuffer(body, dtype=np.dtype([(n, "<f4") for n in names]), offset=end)
+    return np.stack([rows["nx"], rows["ny"], rows["nz"]], axis=1)
+
+
+def server_orient(binary: str, models: str, pts: np.ndarray, work: str) -> dict:
+    """One orient=consistent request for `pts` to a fresh `geoattn serve`, sized for it; returns the normals, wall
+    seconds of the request and the server's peak RSS before and after it."""
+    import run  # bench/run.py's Server
+
+    n = len(pts)
+    srv = run.Server(binary, models, 1, log_path=Path(work) / "server.log",
+                     extra_args=("--max-points", str(n), "--max-body-bytes", str(n * 12 + (1 << 20))))
+    try:
+        before = srv.proc_status()["VmHWM"]
+        c = srv.conn(timeout=900)
+        body = pts.astype("<f4").tobytes()
+        t = time.perf_counter()
+        c.request("POST", "/v1/predict?model=pca&outputs=normals&orient=consistent", body=body,
+                  headers={"Content-Type": "application/octet-stream", "Accept": "application/x-ply"})
+        r = c.getresponse()
+        answer = r.read()
+        wall = time.perf_counter() - t
+        c.close()
+        assert r.status == 200, answer[:300]
+        return {"normals": read_ply_normals(answer), "wall_s": wall, "hwm_before": before,
+                "hwm_after": srv.proc_status()["VmHWM"]}
+    finally:
+        srv.stop()
+
+
 def open3d_orient(cloud: str, work: str, timeout: float) -> tuple[np.ndarray | None, float | None]:
     dst = os.path.join(work, "o3d.npy")
     try:
@@ -111,6 +150,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="runs per cloud; the first is a warm-up and not counted")
     ap.add_argument("--open3d-max", type=int, default=0, help="run Open3D on clouds up to this many points")
     ap.add_argument("--open3d-timeout", type=float, default=1800.0)
+    ap.add_argument("--server-max", type=int, default=0, help="also send clouds up to this many points to `geoattn serve`")
     ap.add_argument("--scores-max", type=int, default=2_000_000,
                     help="score 'where defined' and 'off coincident shells' on clouds up to this many points (a k-d tree in Python)")
     ap.add_argument("--binary", default=os.path.join(REPO, "target", "release", "geoattn"))
@@ -135,7 +175,13 @@ def main() -> None:
                 agree = float(((normals * truth).sum(1) > 0).mean())
                 row = {"id": mid, "points": n, **timing, "predict_wall_s": wall, "predict_peak_rss_bytes": peak,
                        "outward": agree, "where_defined": None, "off_shells": None,
-                       "open3d_orient_s": None, "open3d_outward": None}
+                       "open3d_orient_s": None, "open3d_outward": None,
+                       "server_wall_s": None, "server_peak_rss_bytes": None, "server_idle_peak_rss_bytes": None, "server_same": None}
+                if n <= args.server_max:
+                    served = server_orient(args.binary, args.models_dir, pts, work)
+                    row["server_wall_s"], row["server_peak_rss_bytes"] = served["wall_s"], served["hwm_after"]
+                    row["server_idle_peak_rss_bytes"] = served["hwm_before"]
+                    row["server_same"] = bool(np.array_equal(served["normals"], normals))
                 if n <= args.scores_max:
                     row["where_defined"], row["off_shells"] = fair_scores(pts, normals, truth, np.sqrt(area / n))
                 if n <= args.open3d_max:
@@ -161,12 +207,23 @@ def main() -> None:
         "| ABC model | points | orient s | orient points/s | outward agreement % | where defined % | … and off coincident shells % | pca s | peak RSS, whole `predict` | Open3D orient | Open3D outward % |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    served = any(r["server_wall_s"] is not None for r in rows)
+    if served:
+        lines[0] += " server request s | server peak RSS (idle) | server = predict |"
+        lines[1] += "---:|---:|---|"
     for r in rows:
         o3d_t, o3d_a = o3d_cell(r)
-        lines.append(
+        line = (
             f"| {r['id']} | {r['points']:,} | {r['orient_ms'] / 1e3:.3f} | {r['points'] / (r['orient_ms'] / 1e3) / 1e6:.2f} M | "
             f"{100 * r['outward']:.3f} | {pct(r['where_defined'])} | {pct(r['off_shells'])} | {r['pca_ms'] / 1e3:.3f} | {r['predict_peak_rss_bytes'] / 2**20:,.0f} MiB | {o3d_t} | {o3d_a} |"
         )
+        if served:
+            if r["server_wall_s"] is None:
+                line += " — | — | — |"
+            else:
+                line += (f" {r['server_wall_s']:.2f} | {r['server_peak_rss_bytes'] / 2**20:,.0f} MiB "
+                         f"({r['server_idle_peak_rss_bytes'] / 2**20:,.0f} MiB) | {'yes' if r['server_same'] else 'NO'} |")
+        lines.append(line)
     cmd = "python3 bench/orient_scale.py " + " ".join(sys.argv[1:])
     text = (
         f"Command: `{cmd.strip()}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} cores)\n\n"
@@ -177,7 +234,9 @@ def main() -> None:
         "unoriented normal is within 45° of the CAD normal, and of those the ones off coincident CAD shells with opposite "
         "normals (bench/orient_abc.py's scores; — above --scores-max); peak RSS = the whole `geoattn predict` process (read, "
         "pca, orientation, write). Open3D: `orient_normals_consistent_tangent_plane(10)` after its own "
-        "`estimate_normals(KNN 16)`, only the orientation timed.\n\n"
+        "`estimate_normals(KNN 16)`, only the orientation timed. Server columns (--server-max): one request to a fresh "
+        "`geoattn serve --max-points N` (raw f32 in, binary PLY out, normals only), its wall time from send to last byte, the "
+        "server's peak RSS after it (before it, idle, in brackets), and whether its normals equal `predict`'s bit for bit.\n\n"
         + "\n".join(lines) + "\n"
     )
     print("\n" + text)

@@ -120,9 +120,10 @@ def cloud(n: int, seed: int = 0) -> np.ndarray:
 class Server:
     request_timeout_s = 900.0
 
-    def __init__(self, binary: Path, models: Path, threads: int, max_batch=None, delay_ms=None, log_path: Path | None = None):
+    def __init__(self, binary: Path, models: Path, threads: int, max_batch=None, delay_ms=None, log_path: Path | None = None,
+                 extra_args: tuple[str, ...] = ()):
         self.args = [str(binary), "serve", "--http-addr", "127.0.0.1:0", "--models-dir", str(models), "--threads", str(threads),
-                     "--request-timeout-s", str(Server.request_timeout_s)]
+                     "--request-timeout-s", str(Server.request_timeout_s), *extra_args]
         if max_batch is not None:
             self.args += ["--max-batch", str(max_batch)]
         if delay_ms is not None:
