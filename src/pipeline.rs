@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::engine::{Engine, Head, LearnedModel, Task};
 use crate::error::{Error, Result};
 use crate::formats::{self, Format};
-use crate::geometry::knn::KnnIndex;
+use crate::geometry::knn::{KnnIndex, NearestRows};
 use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
 use crate::geometry::pca::{PcaParams, pca, sharp_probability};
 use crate::geometry::tiling::{Tiling, TilingParams, tile};
@@ -308,8 +308,7 @@ impl Pipeline {
             let mut normals = out.normals;
             let t = Instant::now();
             if outputs.normals {
-                let known = orient::KnownNeighbours { rows: out.neighbours, k: out.others };
-                apply_orient(&points, &mut normals, Some(&probability), how, Some(known));
+                apply_orient(&points, &mut normals, Some(&probability), how, Some(out.neighbours));
             }
             (normals, probability, t_pca, t.elapsed())
         })
@@ -445,7 +444,7 @@ fn apply_orient(
     normals: &mut [Point],
     sharp_probability: Option<&[f32]>,
     how: Orient,
-    known: Option<orient::KnownNeighbours>,
+    known: Option<NearestRows>,
 ) {
     match how {
         Orient::None => {}

@@ -34,17 +34,23 @@ impl KnnIndex {
     }
 }
 
-/// The `k` nearest *other* points of every point, nearest first, as one row-major list of `k` indices per
-/// point (ties may order differently from [`KnnIndex::nearest`]). A point with fewer than `k` others
-/// pads its row with its own index.
+/// The `k` nearest other points of every point, nearest first: row `i` is `rows[i * k..(i + 1) * k]`.
+#[derive(Debug, Clone, Default)]
+pub struct NearestRows {
+    pub rows: Vec<u32>,
+    pub k: usize,
+}
+
+/// The `k` nearest *other* points of every point, nearest first (ties may order differently from
+/// [`KnnIndex::nearest`]). A point with fewer than `k` others pads its row with its own index.
 ///
 /// All-points queries dominate orientation and the PCA model on large clouds, so they get a uniform grid
 /// sized to the cloud's typical k-th-neighbour distance: each point scans the 3×3×3 cells around its own,
 /// and the answer is exact when its k-th candidate is nearer than the block's boundary. Points where that
 /// does not hold (sparse regions) or whose block is crowded (dense clusters, duplicates) ask the k-d tree,
 /// so the result is exact for any cloud; only the speed depends on the sampling being roughly even.
-pub fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> Vec<u32> {
-    grid::all_nearest(points, index, k).0
+pub fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> NearestRows {
+    NearestRows { rows: grid::all_nearest(points, index, k).0, k }
 }
 
 mod grid;
@@ -116,9 +122,9 @@ mod tests {
     fn tiny_and_degenerate_clouds() {
         assert_exact(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], 2);
         let same = vec![[1.0, 1.0, 1.0]; 30];
-        let rows = all_nearest(&same, &KnnIndex::new(&same), 5);
+        let rows = all_nearest(&same, &KnnIndex::new(&same), 5).rows;
         assert_eq!(rows.len(), 150);
         assert!(rows.chunks(5).enumerate().all(|(i, row)| row.iter().all(|&j| j as usize != i)));
-        assert!(all_nearest(&[], &KnnIndex::new(&[]), 4).is_empty());
+        assert!(all_nearest(&[], &KnnIndex::new(&[]), 4).rows.is_empty());
     }
 }

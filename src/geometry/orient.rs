@@ -42,7 +42,7 @@ use rustc_hash::FxHashMap as HashMap;
 
 use rayon::prelude::*;
 
-use super::knn::{KnnIndex, all_nearest};
+use super::knn::{KnnIndex, NearestRows, all_nearest};
 use super::{Point as Vec3, dot, morton_order};
 
 mod exterior;
@@ -85,13 +85,6 @@ pub fn orient_towards_viewpoint(points: &[Vec3], normals: &mut [Vec3], viewpoint
     });
 }
 
-/// Neighbour lists already computed for the cloud, as [`all_nearest`] returns them: `k` nearest other
-/// points per point, nearest first. The pca model hands over its own (k = 15) so the cloud is searched once.
-pub struct KnownNeighbours {
-    pub rows: Vec<u32>,
-    pub k: usize,
-}
-
 /// Orients all normals consistently and outward, one outward test per connected component of the kNN graph.
 /// `sharp_probability`, when known, marks points whose normals are unreliable (on sharp features); their edges
 /// count for less.
@@ -99,12 +92,13 @@ pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probabilit
     orient_consistent_with(points, normals, sharp_probability, None);
 }
 
-/// [`orient_consistent`], reusing `known` neighbour lists when they hold at least the 10 nearest.
+/// [`orient_consistent`], reusing `known` neighbour lists (as [`all_nearest`] gives them) when they hold at
+/// least the 10 nearest: the pca model hands over its own (k = 15), so the cloud is searched once.
 pub fn orient_consistent_with(
     points: &[Vec3],
     normals: &mut [Vec3],
     sharp_probability: Option<&[f32]>,
-    known: Option<KnownNeighbours>,
+    known: Option<NearestRows>,
 ) {
     assert_eq!(points.len(), normals.len(), "one normal per point");
     if let Some(s) = sharp_probability {
@@ -157,11 +151,11 @@ struct NeighbourGraph {
 
 impl NeighbourGraph {
     fn build(points: &[Vec3], k: usize) -> Self {
-        Self { k, knn: all_nearest(points, &KnnIndex::new(points), k) }
+        Self { k, knn: all_nearest(points, &KnnIndex::new(points), k).rows }
     }
 
     /// The first `k` of each `known` row, renumbered into `order` (position `i` holds point `order[i]`).
-    fn from_rows(order: &[u32], known: &KnownNeighbours, k: usize) -> Self {
+    fn from_rows(order: &[u32], known: &NearestRows, k: usize) -> Self {
         let mut rank = vec![0u32; order.len()];
         for (position, &i) in order.iter().enumerate() {
             rank[i as usize] = position as u32;
@@ -1085,7 +1079,7 @@ mod tests {
         let input = scrambled(&truth, &mut rng);
         let (mut searched, mut reused) = (input.clone(), input);
         orient_consistent(&p, &mut searched, None);
-        let known = KnownNeighbours { rows: all_nearest(&p, &KnnIndex::new(&p), 15), k: 15 };
+        let known = all_nearest(&p, &KnnIndex::new(&p), 15);
         orient_consistent_with(&p, &mut reused, None, Some(known));
         assert!(searched == reused);
     }

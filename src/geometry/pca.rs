@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use super::{
     Point,
     eigen::symmetric_eigen3,
-    knn::{KnnIndex, all_nearest},
+    knn::{KnnIndex, NearestRows, all_nearest},
 };
 
 #[derive(Debug, Clone, Copy)]
@@ -32,16 +32,16 @@ pub struct PcaOutput {
     pub normals: Vec<Point>,
     /// λ0 / (λ0 + λ1 + λ2) in [0, 1/3].
     pub surface_variation: Vec<f32>,
-    /// The `others` nearest other points of every point, nearest first (see [`all_nearest`]): orientation
-    /// reuses them instead of searching again.
-    pub neighbours: Vec<u32>,
-    pub others: usize,
+    /// The k − 1 nearest other points of every point (see [`all_nearest`]): orientation reuses them instead
+    /// of searching again.
+    pub neighbours: NearestRows,
 }
 
 pub fn pca(points: &[Point], index: &KnnIndex, k: usize) -> PcaOutput {
     // Each neighbourhood is the point itself and its k − 1 nearest others.
     let others = k.max(3).min(points.len()).saturating_sub(1);
-    let rows = all_nearest(points, index, others);
+    let neighbours = all_nearest(points, index, others);
+    let rows = &neighbours.rows;
     let (normals, surface_variation) = (0..points.len())
         .into_par_iter()
         .with_min_len(1024)
@@ -50,7 +50,7 @@ pub fn pca(points: &[Point], index: &KnnIndex, k: usize) -> PcaOutput {
             local_frame(points, std::iter::once(i as u32).chain(row.iter().copied()))
         })
         .unzip();
-    PcaOutput { normals, surface_variation, neighbours: rows, others }
+    PcaOutput { normals, surface_variation, neighbours }
 }
 
 /// Smallest-eigenvalue eigenvector and surface variation of the neighbourhood `indices`.
