@@ -17,7 +17,7 @@ use crate::geometry::knn::{KnnIndex, NearestRows};
 use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
 use crate::geometry::pca::{PcaParams, pca, sharp_probability};
 use crate::geometry::tiling::{Tiling, TilingParams, tile};
-use crate::geometry::{Point, orient};
+use crate::geometry::{Point, gather, morton_order, orient, scatter};
 use crate::metrics::Metrics;
 
 /// Name of the built-in classical model.
@@ -300,17 +300,26 @@ impl Pipeline {
         let params = self.config.pca;
         let (normals, probability, t_pca, t_orient) = blocking("pca", move || {
             let t = Instant::now();
-            let index = KnnIndex::new(&points);
-            let out = pca(&points, &index, params.k);
+            // The stage runs on a copy in Morton order, so that the neighbour searches and covariances (and
+            // the orientation after them) read memory close to what they just read: in arrival order a
+            // cloud past the caches is read at random (10M points took 14.2 s, 18 times 1M's 0.77 s; 8.9 s now).
+            let order = morton_order(&points);
+            let sorted = gather(&order, &points);
+            let index = KnnIndex::new(&sorted);
+            let out = pca(&sorted, &index, params.k);
+            drop(index);
             let probability: Vec<f32> =
                 out.surface_variation.iter().map(|&s| sharp_probability(s, params.sharp_threshold)).collect();
             let t_pca = t.elapsed();
             let mut normals = out.normals;
             let t = Instant::now();
             if outputs.normals {
-                apply_orient(&points, &mut normals, Some(&probability), how, Some(out.neighbours));
+                apply_orient(&sorted, &mut normals, Some(&probability), how, Some(out.neighbours));
             }
-            (normals, probability, t_pca, t.elapsed())
+            let t_orient = t.elapsed();
+            let t = Instant::now();
+            let (normals, probability) = (scatter(&order, &normals), scatter(&order, &probability));
+            (normals, probability, t_pca + t.elapsed(), t_orient)
         })
         .await?;
         self.observe_stage("pca", t_pca);

@@ -48,6 +48,20 @@ pub(crate) fn bounding_box(points: &[Point]) -> (Point, Point) {
     (lo, hi)
 }
 
+/// `values[order[i]]` at position `i`, in parallel.
+pub(crate) fn gather<T: Copy + Send + Sync>(order: &[u32], values: &[T]) -> Vec<T> {
+    order.par_iter().map(|&i| values[i as usize]).collect()
+}
+
+/// `values[i]` moved to position `order[i]`: undoes [`gather`] by the same `order` (a permutation).
+pub(crate) fn scatter<T: Copy + Default>(order: &[u32], values: &[T]) -> Vec<T> {
+    let mut out = vec![T::default(); values.len()];
+    for (&i, &v) in order.iter().zip(values) {
+        out[i as usize] = v;
+    }
+    out
+}
+
 /// Point indices sorted along a Morton (Z-order) curve over the bounding box.
 pub(crate) fn morton_order(points: &[Point]) -> Vec<u32> {
     let (lo, hi) = bounding_box(points);

@@ -43,7 +43,7 @@ use rustc_hash::FxHashMap as HashMap;
 use rayon::prelude::*;
 
 use super::knn::{KnnIndex, NearestRows, all_nearest};
-use super::{Point as Vec3, dot, morton_order};
+use super::{Point as Vec3, dot, gather, morton_order};
 
 mod exterior;
 
@@ -111,9 +111,9 @@ pub fn orient_consistent_with(
     // Work on a copy in Morton order: neighbours sit close in memory, which makes the kNN queries and
     // the propagation cache-friendly whatever order the cloud arrived in.
     let order = morton_order(points);
-    let pts: Vec<Vec3> = order.par_iter().map(|&i| points[i as usize]).collect();
-    let mut nrm: Vec<Vec3> = order.par_iter().map(|&i| normals[i as usize]).collect();
-    let sharp: Option<Vec<f32>> = sharp_probability.map(|s| order.par_iter().map(|&i| s[i as usize]).collect());
+    let pts = gather(&order, points);
+    let mut nrm = gather(&order, normals);
+    let sharp = sharp_probability.map(|s| gather(&order, s));
     let k = NEIGHBOURS.min(points.len() - 1);
     let graph = match known {
         Some(known) if known.k >= k && known.rows.len() == known.k * points.len() => {
