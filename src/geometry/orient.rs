@@ -363,19 +363,7 @@ fn propagate(
     let k = graph.k;
     let reliability = |i: usize| sharp.map_or(1.0, |s| 1.0 - 0.75 * s[i].clamp(0.0, 1.0));
 
-    // Every undirected edge's relation, once and in parallel, in the slot of the list that owns the
-    // edge: its confidence, negative when the edge says "flip" (−0.0 included); NaN in other slots.
-    let mut relations = vec![f32::NAN; n * k];
-    relations.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
-        for (slot, &j) in row.iter_mut().zip(graph.neighbours(i)) {
-            let j = j as usize;
-            if graph.owns(i, j) {
-                let (sign, confidence) = relation(points[i], normals[i], points[j], normals[j]);
-                let c = confidence * reliability(i).min(reliability(j));
-                *slot = if sign < 0.0 { -c } else { c };
-            }
-        }
-    });
+    let relations = edge_relations(points, normals, graph, &reliability);
 
     // An internal face (enclosed on both sides: where two bodies touch, read as one sheet although it is
     // two coincident shells with opposite normals) is patched apart from the exposed faces around it, so a
@@ -524,6 +512,30 @@ fn propagate(
     );
     let settled = (patch_forest.size[out_root] > 1).then_some(out_root as u32);
     (component, settled)
+}
+
+/// Every undirected edge's relation, once and in parallel, in the slot of the list that owns the edge: its
+/// confidence scaled by the less reliable end, negative when the edge says "flip" (−0.0 included); NaN in
+/// the other slots.
+fn edge_relations(
+    points: &[Vec3],
+    normals: &[Vec3],
+    graph: &NeighbourGraph,
+    reliability: &(impl Fn(usize) -> f32 + Sync),
+) -> Vec<f32> {
+    let k = graph.k;
+    let mut relations = vec![f32::NAN; points.len() * k];
+    relations.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
+        for (slot, &j) in row.iter_mut().zip(graph.neighbours(i)) {
+            let j = j as usize;
+            if graph.owns(i, j) {
+                let (sign, confidence) = relation(points[i], normals[i], points[j], normals[j]);
+                let c = confidence * reliability(i).min(reliability(j));
+                *slot = if sign < 0.0 { -c } else { c };
+            }
+        }
+    });
+    relations
 }
 
 /// Stage 1 of [`propagate`]: the nearly certain edges (`relations`, as `propagate` lays them out) join
@@ -867,15 +879,7 @@ mod tests {
         let (p, truth) = box_cloud([1.0, 1.0, 1.0], 3000.0, Some(0.25), &mut rng);
         let normals = scrambled(&truth, &mut rng);
         let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-        let mut relations = vec![f32::NAN; p.len() * graph.k];
-        for i in 0..p.len() {
-            for (slot, &j) in graph.neighbours(i).iter().enumerate() {
-                if graph.owns(i, j as usize) {
-                    let (sign, confidence) = relation(p[i], normals[i], p[j as usize], normals[j as usize]);
-                    relations[i * graph.k + slot] = sign * confidence;
-                }
-            }
-        }
+        let relations = edge_relations(&p, &normals, &graph, &|_| 1.0);
         let internal = vec![false; p.len()];
         let mut one = join_patches(&graph, &relations, &internal, 1);
         let mut eight = join_patches(&graph, &relations, &internal, STAGE1_RANGES);
