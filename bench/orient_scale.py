@@ -116,16 +116,8 @@ def server_orient(binary: str, models: str, pts: np.ndarray, work: str) -> dict:
                      extra_args=("--max-points", str(n), "--max-body-bytes", str(n * 12 + (1 << 20))))
     try:
         before = srv.proc_status()["VmHWM"]
-        c = srv.conn(timeout=900)
-        body = pts.astype("<f4").tobytes()
-        t = time.perf_counter()
-        c.request("POST", "/v1/predict?model=pca&outputs=normals&orient=consistent", body=body,
-                  headers={"Content-Type": "application/octet-stream", "Accept": "application/x-ply"})
-        r = c.getresponse()
-        answer = r.read()
-        wall = time.perf_counter() - t
-        c.close()
-        assert r.status == 200, answer[:300]
+        status, answer, wall = srv.predict(pts, "model=pca&outputs=normals&orient=consistent", accept="application/x-ply")
+        assert status == 200, answer[:300]
         return {"normals": read_ply_normals(answer), "wall_s": wall, "hwm_before": before,
                 "hwm_after": srv.proc_status()["VmHWM"]}
     finally:

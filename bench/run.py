@@ -178,14 +178,15 @@ class Server:
         finally:
             c.close()
 
-    def predict(self, pts: np.ndarray, query: str, conn=None, timeout=900.0):
+    def predict(self, pts: np.ndarray, query: str, conn=None, timeout=900.0, accept: str | None = None):
         """POST a raw f32 cloud; returns (status, body bytes, wall seconds from send to last byte)."""
         body = pts.astype("<f4", copy=False).tobytes()
+        headers = {"Content-Type": "application/octet-stream"} | ({"Accept": accept} if accept else {})
         own = conn is None
         c = conn or self.conn(timeout)
         try:
             t = time.perf_counter()
-            c.request("POST", f"/v1/predict?{query}", body=body, headers={"Content-Type": "application/octet-stream"})
+            c.request("POST", f"/v1/predict?{query}", body=body, headers=headers)
             r = c.getresponse()
             data = r.read()
             return r.status, data, time.perf_counter() - t
