@@ -1,9 +1,10 @@
-"""Export the trained nets to the server's ONNX contract (one file per head).
+"""Export the trained nets to the server's ONNX contract: one graph per architecture, both heads.
 
     python3 models/training/export.py --arch dgcnn ga [--metrics models/eval/results.json]
 
 Contract: input `points` float32 [B,N,3] raw patch coordinates (centring, unit-ball scaling and kNN are in-graph),
-output `normals` float32 [B,N,3] (unit) or `sharp_logit` float32 [B,N]; dynamic B and N (N >= k).
+outputs `normals` float32 [B,N,3] (unit) and `sharp_logit` float32 [B,N]; dynamic B and N (N >= k). The graph is
+`serving_net.ServingNet`, the exact rewrite of the trained net (same weights, same function).
 """
 from __future__ import annotations
 
@@ -19,13 +20,15 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from data import DATA_RECIPE  # noqa: E402
-from nets import K, GeoNet, SingleHead  # noqa: E402
+from nets import K, GeoNet  # noqa: E402
+from serving_net import ServingNet  # noqa: E402
 
 MODELS_DIR = os.path.dirname(HERE)
 CKPT_DIR = os.path.join(MODELS_DIR, "checkpoints")
 PATCH_POINTS = 1024
-VERSION = "0.1.0"
-OUT_NAME = {"normals": "normals", "sharp": "sharp_logit"}
+VERSION = "0.2.0"
+OUTPUTS = ["normals", "sharp_logit"]
+TASKS = "normals,sharp"
 
 
 def load_net(arch, ckpt=None):
@@ -43,13 +46,18 @@ def load_net(arch, ckpt=None):
     return net, step
 
 
-def metrics_for(arch, task, metrics_path):
+def metrics_for(arch, metrics_path):
+    """Validation metrics of both heads, as recorded by evaluate.py (`<arch>-normals`, `<arch>-sharp`)."""
     if metrics_path and os.path.exists(metrics_path):
         with open(metrics_path) as fh:
             res = json.load(fh)
-        m = res.get("models", {}).get(f"{arch}-{task}")
-        if m is not None:
-            return json.dumps({"eval": res.get("protocol", ""), **m["mean"]}, sort_keys=True)
+        found = {t: res.get("models", {}).get(f"{arch}-{t}") for t in ("normals", "sharp")}
+        if any(found.values()):
+            out = {"eval": res.get("protocol", "")}
+            for t, m in found.items():
+                if m is not None:
+                    out[t] = m["mean"]
+            return json.dumps(out, sort_keys=True)
     return json.dumps({"status": "not evaluated"})
 
 
@@ -62,18 +70,17 @@ def set_metadata(path, meta):
     onnx.save(m, path)
 
 
-def export_one(net, arch, task, step, out_dir, metrics_path=None):
-    path = os.path.join(out_dir, f"{arch}-{task}.onnx")
-    out = OUT_NAME[task]
+def export(net, arch, step, out_dir, metrics_path=None):
+    path = os.path.join(out_dir, f"{arch}.onnx")
     dummy = torch.randn(2, PATCH_POINTS, 3)
-    dyn = {"points": {0: "B", 1: "N"}, out: {0: "B", 1: "N"}}
+    dyn = {"points": {0: "B", 1: "N"}, "normals": {0: "B", 1: "N"}, "sharp_logit": {0: "B", 1: "N"}}
     with torch.no_grad():
-        torch.onnx.export(SingleHead(net, task), (dummy,), path, input_names=["points"], output_names=[out],
+        torch.onnx.export(ServingNet(net), (dummy,), path, input_names=["points"], output_names=OUTPUTS,
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
-        "geoattn.arch": arch, "geoattn.task": task, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": K,
+        "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": K,
         "geoattn.version": f"{VERSION}+step{step}", "geoattn.data": DATA_RECIPE,
-        "geoattn.metrics": metrics_for(arch, task, metrics_path)})
+        "geoattn.metrics": metrics_for(arch, metrics_path)})
     return path
 
 
@@ -83,8 +90,9 @@ def check(path):
     so.intra_op_num_threads = 1
     s = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
     for B, N in ((2, 1024), (1, 3000)):
-        y = s.run(None, {"points": np.random.default_rng(0).normal(size=(B, N, 3)).astype(np.float32)})[0]
-        assert y.shape[:2] == (B, N) and np.isfinite(y).all(), (path, y.shape)
+        n, logit = s.run(OUTPUTS, {"points": np.random.default_rng(0).normal(size=(B, N, 3)).astype(np.float32)})
+        assert n.shape == (B, N, 3) and logit.shape == (B, N), (path, n.shape, logit.shape)
+        assert np.isfinite(n).all() and np.isfinite(logit).all(), path
     return True
 
 
@@ -100,10 +108,9 @@ def main(argv=None):
         net, step = load_net(arch)
         if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
             torch.save({"model": net.state_dict(), "step": step}, os.path.join(CKPT_DIR, f"{arch}-export.pt"))
-        for task in ("normals", "sharp"):
-            p = export_one(net, arch, task, step, a.out_dir, a.metrics)
-            check(p)
-            print(f"exported {p} (step {step})", flush=True)
+        p = export(net, arch, step, a.out_dir, a.metrics)
+        check(p)
+        print(f"exported {p} (step {step})", flush=True)
 
 
 if __name__ == "__main__":

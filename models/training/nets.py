@@ -150,17 +150,5 @@ class GeoNet(nn.Module):
         return n, s
 
 
-class SingleHead(nn.Module):
-    """Export wrapper: one task's output only."""
-
-    def __init__(self, net, task):
-        super().__init__()
-        self.net, self.task = net, task
-
-    def forward(self, points):
-        n, s = self.net(points)
-        return n if self.task == "normals" else s
-
-
 def param_count(m):
     return sum(p.numel() for p in m.parameters())

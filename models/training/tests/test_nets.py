@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from nets import GeoNet, SingleHead
+from nets import GeoNet
+from serving_net import ServingNet
 from pca_features import knn, local_pca
 
 
@@ -15,8 +16,8 @@ def test_output_shapes(arch):
         n, s = net(x)
         assert n.shape == (2, 100, 3) and s.shape == (2, 100)
         assert torch.allclose(n.norm(dim=-1), torch.ones(2, 100), atol=1e-5)
-        assert SingleHead(net, "normals")(x).shape == (2, 100, 3)
-        assert SingleHead(net, "sharp")(x).shape == (2, 100)
+        n, s = ServingNet(net)(x)
+        assert n.shape == (2, 100, 3) and s.shape == (2, 100)
 
 
 def test_pca_normal_of_plane():

@@ -1,4 +1,5 @@
-"""The shipped models/*.onnx: metadata and parity with PyTorch on the exact exported weights."""
+"""The shipped models/*.onnx (one graph per architecture, both heads): metadata, and parity with the trained PyTorch
+net on the exact exported weights: the export's rewrites (serving_net.py) change speed, not answers."""
 import json
 import os
 
@@ -10,10 +11,11 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from nets import GeoNet  # noqa: E402
+from serving_net import ServingNet  # noqa: E402
 
 MODELS = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-FILES = [(a, t) for a in ("dgcnn", "ga") for t in ("normals", "sharp")]
-KEYS = ["geoattn.arch", "geoattn.task", "geoattn.patch_points", "geoattn.k", "geoattn.version", "geoattn.data",
+ARCHS = ["dgcnn", "ga"]
+KEYS = ["geoattn.arch", "geoattn.tasks", "geoattn.patch_points", "geoattn.k", "geoattn.version", "geoattn.data",
         "geoattn.metrics"]
 
 
@@ -21,45 +23,90 @@ def meta(path):
     return {e.key: e.value for e in onnx.load(path, load_external_data=False).metadata_props}
 
 
-@pytest.mark.parametrize("arch,task", FILES)
-def test_metadata(arch, task):
-    m = meta(os.path.join(MODELS, f"{arch}-{task}.onnx"))
+@pytest.mark.parametrize("arch", ARCHS)
+def test_metadata(arch):
+    m = meta(os.path.join(MODELS, f"{arch}.onnx"))
     for k in KEYS:
         assert k in m and m[k], k
-    assert m["geoattn.arch"] == arch and m["geoattn.task"] == task
+    assert m["geoattn.arch"] == arch and m["geoattn.tasks"] == "normals,sharp"
     assert int(m["geoattn.patch_points"]) == 1024 and int(m["geoattn.k"]) == 16
     json.loads(m["geoattn.metrics"])
 
 
-def patches():
+def patches(with_normals=False):
+    """Two patches of a synthetic part (a box with a hole: exact planes), raw un-normalised coordinates."""
     import data
     import synth
     m3 = pytest.importorskip("manifold3d")
     shape = m3.Manifold.cube([1.0, 0.6, 0.3], True) - m3.Manifold.cylinder(1.0, 0.15, 0.15, 64, True)
     c = data.make_cloud(synth.to_mesh_dict(shape), 4000, seed=3)
-    X, _, _ = data.PatchSampler([c], P=1024, seed=0).sample(2)
-    return X * 7.0 + 3.0  # raw, un-normalised coordinates
+    X, N, _ = data.PatchSampler([c], P=1024, seed=0).sample(2)
+    return (X * 7.0 + 3.0, N) if with_normals else X * 7.0 + 3.0
 
 
-@pytest.mark.parametrize("arch,task", FILES)
-def test_parity(arch, task):
-    path = os.path.join(MODELS, f"{arch}-{task}.onnx")
+def real_patches():
+    """Four patches of a real validation ABC part (no exact planes: few top-k ties)."""
+    import data
+    c = data.load_cloud(data.VAL_IDS[0])
+    X, _, _ = data.PatchSampler([c], P=1024, seed=0).sample(4)
+    return X
+
+
+def trained(arch):
     st = torch.load(os.path.join(MODELS, "checkpoints", f"{arch}-export.pt"), map_location="cpu", weights_only=False)
-    assert meta(path)["geoattn.version"].endswith(f"+step{st['step']}")
     net = GeoNet(arch).eval()
     net.load_state_dict(st["model"])
-    X = patches().astype(np.float32)
+    return net, st["step"]
+
+
+def differing(ref, got, logits):
+    """Fraction of points whose answer differs: 1e-5 on unit normals, 1e-5 relative to max(1, |logit|)."""
+    d = np.abs(got - ref)
+    tol = 1e-5 * np.maximum(1.0, np.abs(ref)) if logits else 1e-5
+    bad = (d > tol) if logits else (d > tol).any(-1)
+    return bad.mean()
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_rewrites_are_exact(arch):
+    # Equal within float rounding, but for near-ties in a top-k (a neighbour picked by its last bit).
+    net, _ = trained(arch)
+    serving = ServingNet(net)
+    X = torch.from_numpy(real_patches().astype(np.float32))
     with torch.no_grad():
-        n, s = net(torch.from_numpy(X))
-    ref = (n if task == "normals" else s).numpy()
-    y = ort.InferenceSession(path, providers=["CPUExecutionProvider"]).run(None, {"points": X})[0]
-    assert y.shape == ref.shape
-    d = np.abs(y - ref)
-    # tolerance 1e-4 on unit normals; on logits (unbounded, |logit| up to ~10) 1e-4 relative to max(1, |logit|)
-    tol = 1e-4 if task == "normals" else 1e-4 * np.maximum(1.0, np.abs(ref))
-    bad = (d > tol).any(-1) if d.ndim == 3 else (d > tol)
-    # only kNN near-ties may differ: a small fraction of points, no more
-    assert bad.mean() < 0.02, f"{bad.mean():.4f} of points differ"
+        n, s = net(X)
+        n2, s2 = serving(X)
+    assert differing(n.numpy(), n2.numpy(), False) < 0.005
+    assert differing(s.numpy(), s2.numpy(), True) < 0.03
+    # On exact planes the attention scores tie exactly, and the two forms break the ties differently; the
+    # answers may differ point by point, but not in quality.
+    X, N = patches(with_normals=True)
+    with torch.no_grad():
+        n, _ = net(torch.from_numpy(X.astype(np.float32)))
+        n2, _ = serving(torch.from_numpy(X.astype(np.float32)))
+    loss = [float((1 - (m.numpy() * N).sum(-1) ** 2).mean()) for m in (n, n2)]
+    assert abs(loss[0] - loss[1]) < 0.02 * loss[0] + 1e-4, loss
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_parity(arch):
+    # The shipped file computes ServingNet(net) for the exported weights.
+    path = os.path.join(MODELS, f"{arch}.onnx")
+    net, step = trained(arch)
+    assert meta(path)["geoattn.version"].endswith(f"+step{step}")
+    session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    for X in (patches().astype(np.float32), real_patches().astype(np.float32)):
+        with torch.no_grad():
+            n, s = ServingNet(net)(torch.from_numpy(X))
+        yn, ys = session.run(["normals", "sharp_logit"], {"points": X})
+        assert yn.shape == n.shape and ys.shape == s.shape
+        # tolerance 1e-4 on unit normals and on logits relative to max(1, |logit|): ONNX Runtime's kernels round
+        # differently from PyTorch's; only kNN near-ties may differ more, a small fraction of points
+        for ref, got, logits in ((n.numpy(), yn, False), (s.numpy(), ys, True)):
+            d = np.abs(got - ref)
+            tol = 1e-4 * np.maximum(1.0, np.abs(ref)) if logits else 1e-4
+            bad = (d > tol) if logits else (d > tol).any(-1)
+            assert bad.mean() < 0.02, f"{bad.mean():.4f} of points differ"
     # and a different N / B works
-    y2 = ort.InferenceSession(path, providers=["CPUExecutionProvider"]).run(None, {"points": X[:1, :300]})[0]
-    assert y2.shape[:2] == (1, 300)
+    yn2, ys2 = session.run(["normals", "sharp_logit"], {"points": X[:1, :300]})
+    assert yn2.shape == (1, 300, 3) and ys2.shape == (1, 300)
