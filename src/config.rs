@@ -39,10 +39,13 @@ pub struct EngineArgs {
     /// Directory with the *.onnx models and their geoattn.* metadata.
     #[arg(long, env = "GEOATTN_MODELS_DIR", default_value = "models")]
     pub models_dir: PathBuf,
-    /// Intra-op threads per ONNX Runtime session (0: half the cores, at least one — a learned model's normals and
-    /// sharp networks run at once, and two sessions spinning on every core measured 1.4-1.8x slower; bench/results/THREADS.md).
+    /// Intra-op threads per ONNX Runtime session (0: one thread per session, and a session per core).
     #[arg(long, env = "GEOATTN_THREADS", default_value_t = 0)]
     pub threads: usize,
+    /// Sessions per model: batches of one model that run at once (0: the cores divided by --threads). Separate
+    /// batches on separate cores keep every core busy where one batch's small operators would leave them idle.
+    #[arg(long, env = "GEOATTN_SESSIONS", default_value_t = 0)]
+    pub sessions: usize,
     /// Largest batch of patches per model run [default: 4 on CPU, 32 on CUDA].
     #[arg(long, env = "GEOATTN_MAX_BATCH")]
     pub max_batch: Option<usize>,
@@ -67,10 +70,12 @@ pub struct EngineArgs {
 impl EngineArgs {
     pub fn engine_config(&self) -> EngineConfig {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let threads = if self.threads == 0 { (cores / 2).max(1) } else { self.threads };
+        let threads = self.threads.max(1);
+        let sessions = if self.sessions == 0 { (cores / threads).max(1) } else { self.sessions };
         EngineConfig {
             models_dir: self.models_dir.clone(),
             threads,
+            sessions,
             max_batch: self.max_batch,
             max_queue_delay: self.max_queue_delay_ms.map(|ms| Duration::from_secs_f64(ms.max(0.0) / 1e3)),
             queue_capacity: self.queue_capacity,

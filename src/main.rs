@@ -271,11 +271,10 @@ async fn bench(args: BenchArgs) -> Result<(), String> {
         let t_merge = t.elapsed();
         let votes_per_point = (tiling.patches.len() * p) as f64 / points.len() as f64;
         println!(
-            "tiling alone at P={p}: kNN index {:.1} ms, cover {:.1} ms -> {} patches ({votes_per_point:.2} votes per point, ideal cover {}), merge {:.1} ms",
+            "tiling alone at P={p}: kNN index {:.1} ms, cover {:.1} ms -> {} patches ({votes_per_point:.2} votes per point), merge {:.1} ms",
             t_index.as_secs_f64() * 1e3,
             t_tile.as_secs_f64() * 1e3,
             tiling.patches.len(),
-            points.len().div_ceil(tiling.interior_points),
             t_merge.as_secs_f64() * 1e3
         );
     }

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::engine::{Engine, Head, LearnedModel, Task};
+use crate::engine::{Engine, Head, LearnedModel, ModelCard, Task};
 use crate::error::{Error, Result};
 use crate::formats::{self, Format};
 use crate::geometry::knn::{KnnIndex, NearestRows};
@@ -240,7 +240,7 @@ impl Pipeline {
                 return Err(Error::OutputUnavailable {
                     model: name.to_string(),
                     output: task.as_str(),
-                    reason: format!("no {name}-{} ONNX file was loaded", task.as_str()),
+                    reason: format!("no loaded {name} network answers {}", task.as_str()),
                 });
             }
         }
@@ -349,13 +349,22 @@ impl Pipeline {
         how: Orient,
         progress: Option<Progress>,
     ) -> Result<Prediction> {
-        let heads: Vec<Head> = [(outputs.normals, Task::Normals), (outputs.sharp, Task::Sharp)]
+        // The networks to run: each answers every wanted task it has (one run for both heads of a two-head
+        // network), and a task goes to the first network that answers it.
+        let wanted: Vec<Task> = [(outputs.normals, Task::Normals), (outputs.sharp, Task::Sharp)]
             .into_iter()
-            .filter(|(wanted, _)| *wanted)
-            .filter_map(|(_, task)| model.head(task).cloned())
+            .filter_map(|(wanted, task)| wanted.then_some(task))
             .collect();
+        let mut heads: Vec<Head> = Vec::new();
+        for task in &wanted {
+            if let Some(head) = model.head(*task)
+                && !heads.iter().any(|h| h.card.file == head.card.file)
+            {
+                heads.push(head.clone());
+            }
+        }
 
-        // One tiling per distinct patch size (normals and sharp networks may differ).
+        // One tiling per distinct patch size (the networks of a one-head-per-file model may differ).
         let sizes: Vec<usize> = {
             let mut s: Vec<usize> = heads.iter().map(|h| h.card.patch_points).collect();
             s.sort_unstable();
@@ -391,9 +400,16 @@ impl Pipeline {
             let run = result?;
             queue += run.wall.saturating_sub(run.inference);
             inference += run.inference;
-            match head.card.task {
-                Task::Normals => normals_votes = Some((run.values, tilings[&head.card.patch_points].clone())),
-                Task::Sharp => sharp_votes = Some((run.values, tilings[&head.card.patch_points].clone())),
+            let tiling = &tilings[&head.card.patch_points];
+            let run = Arc::new(run);
+            for task in &wanted {
+                if model.head(*task).is_some_and(|h| h.card.file == head.card.file) {
+                    let votes = TaskVotes { run: run.clone(), card: head.card.clone(), task: *task };
+                    match task {
+                        Task::Normals => normals_votes = Some((votes, tiling.clone())),
+                        Task::Sharp => sharp_votes = Some((votes, tiling.clone())),
+                    }
+                }
             }
         }
         let patches = tilings.values().map(|t| t.patches.len()).max().unwrap_or(0);
@@ -402,16 +418,18 @@ impl Pipeline {
         let (normals, probability, t_merge, t_orient) = blocking("merge", move || {
             let t = Instant::now();
             let m = pts.len();
-            let probability = sharp_votes.map(|(values, tiling)| {
+            let probability = sharp_votes.map(|(votes, tiling)| {
                 let weights = patch_weights(&pts, &tiling);
-                let probs: Vec<Vec<f32>> = values.iter().map(|v| v.iter().map(|&l| sigmoid(l)).collect()).collect();
+                let probs: Vec<Vec<f32>> =
+                    (0..tiling.patches.len()).map(|p| votes.of_patch(p).iter().map(|&l| sigmoid(l)).collect()).collect();
                 merge_scalar(m, &tiling, &weights, &probs)
             });
-            let mut normals = normals_votes.map(|(values, tiling)| {
+            let mut normals = normals_votes.map(|(votes, tiling)| {
                 let weights = patch_weights(&pts, &tiling);
-                let votes: Vec<Vec<Point>> =
-                    values.iter().map(|v| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()).collect();
-                merge_normals(m, &tiling, &weights, &votes)
+                let normals: Vec<Vec<Point>> = (0..tiling.patches.len())
+                    .map(|p| votes.of_patch(p).chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+                    .collect();
+                merge_normals(m, &tiling, &weights, &normals)
             });
             let t_merge = t.elapsed();
             let t = Instant::now();
@@ -463,10 +481,26 @@ fn apply_orient(
 }
 
 struct HeadRun {
-    /// Per patch, in tiling order.
+    /// Per patch, in tiling order: every task of the network, in its card's order.
     values: Vec<Vec<f32>>,
     wall: Duration,
     inference: Duration,
+}
+
+/// One task's share of a network's answers.
+struct TaskVotes {
+    run: Arc<HeadRun>,
+    card: ModelCard,
+    task: Task,
+}
+
+impl TaskVotes {
+    /// The task's values for patch `p`: `patch_points * width` floats.
+    fn of_patch(&self, p: usize) -> &[f32] {
+        let n = self.card.patch_points;
+        let at = self.card.offset_per_point(self.task).unwrap_or(0) * n;
+        &self.run.values[p][at..at + self.task.width() * n]
+    }
 }
 
 async fn run_head(
@@ -519,10 +553,12 @@ mod tests {
     use crate::engine::{BatchConfig, Batcher, ModelCard, PatchModel, Provider};
     use crate::geometry::dot;
 
-    /// Stand-in network: classical PCA inside each patch (normals), or its surface variation as a logit.
+    /// Stand-in network: classical PCA inside each patch (normals), and/or its surface variation as a logit;
+    /// counts the patches it has run.
     struct PatchPca {
         n: usize,
-        task: Task,
+        tasks: Vec<Task>,
+        patches_run: AtomicUsize,
     }
 
     impl PatchModel for PatchPca {
@@ -530,44 +566,45 @@ mod tests {
             self.n
         }
         fn values_per_point(&self) -> usize {
-            if self.task == Task::Normals { 3 } else { 1 }
+            self.tasks.iter().map(|t| t.width()).sum()
         }
         fn run(&self, points: Vec<f32>, _b: usize, n: usize) -> std::result::Result<Vec<f32>, String> {
             let mut out = Vec::new();
             for patch in points.chunks_exact(n * 3) {
+                self.patches_run.fetch_add(1, Ordering::Relaxed);
                 let pts: Vec<Point> = patch.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
                 let res = pca(&pts, &KnnIndex::new(&pts), 16);
-                match self.task {
-                    Task::Normals => out.extend(res.normals.iter().flatten()),
-                    Task::Sharp => out.extend(res.surface_variation.iter().map(|s| (s - 0.05) * 200.0)),
+                for task in &self.tasks {
+                    match task {
+                        Task::Normals => out.extend(res.normals.iter().flatten()),
+                        Task::Sharp => out.extend(res.surface_variation.iter().map(|s| (s - 0.05) * 200.0)),
+                    }
                 }
             }
             Ok(out)
         }
     }
 
-    fn head(task: Task, n: usize) -> Head {
+    fn network(tasks: Vec<Task>, n: usize) -> (Head, Arc<PatchPca>) {
+        let name = tasks.iter().map(|t| t.as_str()).collect::<Vec<_>>().join("+");
         let card = ModelCard {
             arch: "fake".into(),
-            task,
+            tasks: tasks.clone(),
             patch_points: n,
             k: 16,
             version: "test".into(),
             data: "none".into(),
             metrics: serde_json::Value::Null,
-            file: "memory".into(),
+            file: format!("memory-{name}"),
         };
         let config = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
-        let batcher =
-            Batcher::spawn(format!("fake-{}", task.as_str()), Arc::new(PatchPca { n, task }), config, Metrics::new());
-        Head { card, provider: Provider::Cpu, batcher }
+        let net = Arc::new(PatchPca { n, tasks, patches_run: AtomicUsize::new(0) });
+        let batcher = Batcher::spawn(format!("fake-{name}"), net.clone(), config, Metrics::new());
+        (Head { card, provider: Provider::Cpu, batcher }, net)
     }
 
-    fn pipeline(normals: Option<usize>, sharp: Option<usize>) -> Pipeline {
-        let model = LearnedModel {
-            normals: normals.map(|n| head(Task::Normals, n)),
-            sharp: sharp.map(|n| head(Task::Sharp, n)),
-        };
+    fn serving(networks: Vec<Head>) -> Pipeline {
+        let model = LearnedModel { networks };
         let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
         let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching);
         Pipeline::new(
@@ -575,6 +612,13 @@ mod tests {
             PipelineConfig { max_points: 1_000_000, pca: PcaParams::default() },
             Metrics::new(),
         )
+    }
+
+    /// One network per task, of these patch sizes.
+    fn pipeline(normals: Option<usize>, sharp: Option<usize>) -> Pipeline {
+        let normals = normals.map(|n| network(vec![Task::Normals], n).0);
+        let sharp = sharp.map(|n| network(vec![Task::Sharp], n).0);
+        serving(normals.into_iter().chain(sharp).collect())
     }
 
     fn sphere(m: usize) -> Vec<Point> {
@@ -627,6 +671,27 @@ mod tests {
         assert_eq!(out.sharp.unwrap().iter().filter(|&&s| s).count(), 0);
         assert!(calls.load(Ordering::Relaxed) > 0);
         assert!(last.load(Ordering::Relaxed) > 0, "progress reached its total");
+    }
+
+    #[tokio::test]
+    async fn a_two_head_network_runs_once_per_patch_for_both_outputs() {
+        let (both, net) = network(vec![Task::Normals, Task::Sharp], 256);
+        let two_heads = serving(vec![both]);
+        let pts = sphere(3000);
+        let out = two_heads.predict(request(pts.clone(), Outputs::default(), Orient::None), None).await.unwrap();
+        assert_eq!(net.patches_run.load(Ordering::Relaxed), out.patches, "one run per patch, not one per output");
+        let separate = pipeline(Some(256), Some(256));
+        let reference = separate.predict(request(pts.clone(), Outputs::default(), Orient::None), None).await.unwrap();
+        assert_eq!(out.normals, reference.normals, "the same normals as a normals-only network");
+        assert_eq!(out.sharp_probability, reference.sharp_probability, "the same sharp answer as a sharp network");
+
+        // Asked for one output, the network still runs once per patch and the other output is left out.
+        let before = net.patches_run.load(Ordering::Relaxed);
+        let sharp_only = Outputs { normals: false, sharp: true };
+        let out = two_heads.predict(request(pts, sharp_only, Orient::None), None).await.unwrap();
+        assert_eq!(net.patches_run.load(Ordering::Relaxed) - before, out.patches);
+        assert!(out.normals.is_none());
+        assert_eq!(out.sharp_probability, reference.sharp_probability);
     }
 
     #[tokio::test]

@@ -149,17 +149,17 @@ fn bad_inputs_name_the_problem() {
 #[test]
 fn full_queue_is_refused_with_429() {
     let server = std::sync::Arc::new(Server::start(&["--queue-capacity", "1", "--max-batch", "1"]));
-    // Tens of patches of sharp inference keep the dgcnn-sharp queue full for a few seconds.
-    let big = plane(120, [0.0, 0.0, 1.0]);
+    // Hundreds of patches keep the dgcnn queue full for seconds.
+    let big = plane(400, [0.0, 0.0, 1.0]);
     let s = server.clone();
     let body = json!({"points": big, "model": "dgcnn", "outputs": ["sharp"]});
     let first = std::thread::spawn(move || s.post_json("/v1/predict", &body));
-    std::thread::sleep(Duration::from_millis(1500));
+    wait_for_a_batch(&server, "dgcnn"); // the rest of its patches now wait in the one-patch queue
     let r = server.post_json(
         "/v1/predict",
         &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "dgcnn", "outputs": ["sharp"]}),
     );
-    r.assert_error(429, "overloaded", "dgcnn-sharp");
+    r.assert_error(429, "overloaded", "dgcnn");
     // Other models are unaffected, and the admitted request completes.
     assert_eq!(
         server.post_json("/v1/predict", &json!({"points": plane(10, [0.0, 0.0, 1.0]), "model": "pca"})).status,
@@ -171,11 +171,11 @@ fn full_queue_is_refused_with_429() {
 #[test]
 fn timed_out_requests_are_withdrawn_from_the_queue() {
     use geoattn::geometry::{knn::KnnIndex, tiling};
-    let server = Server::start(&["--request-timeout-s", "1"]);
-    let big = plane(150, [0.0, 0.0, 1.0]); // ~40 patches: far more than a second of work on CPU
+    let server = Server::start(&["--request-timeout-s", "3"]);
+    let big = plane(400, [0.0, 0.0, 1.0]); // ~230 patches: more than 3 seconds of work on CPU
     let patches = tiling::tile(&big, &KnnIndex::new(&big), tiling::TilingParams::new(1024)).patches.len();
     let r = server.post_json("/v1/predict", &json!({"points": big, "model": "ga", "outputs": ["normals"]}));
-    r.assert_error(504, "timeout", "1s");
+    r.assert_error(504, "timeout", "3s");
     // Every patch is either run or, once its request has gone, discarded unrun; some must be discarded.
     let metric = |text: &str, name: &str| -> usize {
         text.lines()
@@ -186,8 +186,8 @@ fn timed_out_requests_are_withdrawn_from_the_queue() {
     let deadline = std::time::Instant::now() + Duration::from_secs(60);
     loop {
         let text = server.get("/metrics").text();
-        let dropped = metric(&text, "geoattn_patches_dropped_total{queue=\"ga-normals\"}");
-        let ran = metric(&text, "geoattn_batch_size_sum{queue=\"ga-normals\"}");
+        let dropped = metric(&text, "geoattn_patches_dropped_total{queue=\"ga\"}");
+        let ran = metric(&text, "geoattn_batch_size_sum{queue=\"ga\"}");
         if dropped + ran == patches {
             assert!(dropped > 0 && ran < patches, "{ran} of {patches} patches ran after the timeout");
             break;
@@ -214,7 +214,7 @@ fn missing_onnx_runtime_says_how_to_install_it() {
 fn disconnected_clients_are_withdrawn_from_the_queue() {
     use std::io::Write;
     let server = Server::start(&[]);
-    let big = plane(150, [0.0, 0.0, 1.0]); // ~40 patches
+    let big = plane(400, [0.0, 0.0, 1.0]); // ~230 patches
     let body = serde_json::to_vec(&json!({"points": big, "model": "dgcnn", "outputs": ["sharp"]})).unwrap();
     let mut s = std::net::TcpStream::connect(server.addr).unwrap();
     write!(
@@ -224,15 +224,25 @@ fn disconnected_clients_are_withdrawn_from_the_queue() {
     )
     .unwrap();
     s.write_all(&body).unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
-    drop(s); // the client gives up
+    wait_for_a_batch(&server, "dgcnn");
+    drop(s); // the client gives up, hundreds of patches before the end
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
     loop {
         let metrics = server.get("/metrics").text();
-        if metrics.lines().any(|l| l.starts_with("geoattn_patches_dropped_total{queue=\"dgcnn-sharp\"}")) {
+        if metrics.lines().any(|l| l.starts_with("geoattn_patches_dropped_total{queue=\"dgcnn\"}")) {
             break;
         }
         assert!(std::time::Instant::now() < deadline, "no dropped patches counted:\n{metrics}");
         std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Until `queue` has run a batch: a large request is then inside the queue, with most of its patches to go.
+fn wait_for_a_batch(server: &Server, queue: &str) {
+    let needle = format!("geoattn_batch_size_count{{queue=\"{queue}\"}}");
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while !server.get("/metrics").text().lines().any(|l| l.starts_with(&needle)) {
+        assert!(std::time::Instant::now() < deadline, "no {queue} batch ran");
+        std::thread::sleep(Duration::from_millis(20));
     }
 }

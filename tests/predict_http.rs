@@ -211,8 +211,8 @@ fn concurrent_requests_are_batched() {
             .and_then(|x| x.parse().ok())
             .unwrap_or_else(|| panic!("{name} missing in\n{metrics}"))
     };
-    let batches = value("geoattn_batch_size_count{queue=\"dgcnn-normals\"}");
-    let patches = value("geoattn_batch_size_sum{queue=\"dgcnn-normals\"}");
+    let batches = value("geoattn_batch_size_count{queue=\"dgcnn\"}");
+    let patches = value("geoattn_batch_size_sum{queue=\"dgcnn\"}");
     assert_eq!(patches, 4.0);
     assert!(batches < 4.0, "4 patches in {batches} batches");
 }
@@ -245,7 +245,12 @@ fn cube_with_learned_models() {
         // Sharp edges: only a network whose card reports an evaluation is held to it (the placeholders
         // shipped before training have untrained sharp heads and say so: "status": "not evaluated").
         let card = models["models"].as_array().unwrap().iter().find(|m| m["name"] == model).unwrap();
-        let sharp_net = card["networks"].as_array().unwrap().iter().find(|n| n["task"] == "sharp").unwrap();
+        let sharp_net = card["networks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|n| n["tasks"].as_array().unwrap().iter().any(|t| t == "sharp"))
+            .unwrap();
         if sharp_net["metrics"].get("status").and_then(|s| s.as_str()) != Some("not evaluated") {
             let prob = f32s_of(&v, "sharp_probability");
             let mean_where = |f: &dyn Fn(&[f32; 3]) -> bool| {

@@ -23,7 +23,7 @@ fn models_health_docs_and_metrics() {
             for net in m["networks"].as_array().unwrap() {
                 assert_eq!(net["arch"], m["name"]);
                 assert_eq!(net["provider"], "cpu");
-                for key in ["task", "patch_points", "k", "version", "data", "metrics", "file"] {
+                for key in ["tasks", "patch_points", "k", "version", "data", "metrics", "file"] {
                     assert!(net.get(key).is_some(), "{key} in {net}");
                 }
             }
@@ -60,11 +60,12 @@ fn models_health_docs_and_metrics() {
         "geoattn_points_total{model=\"pca\"} 400",
         "geoattn_patches_total{model=\"ga\"} 1",
         "geoattn_request_duration_seconds_count{model=\"ga\"} 1",
-        "geoattn_queue_duration_seconds_count{queue=\"ga-normals\"} 1",
-        "geoattn_inference_duration_seconds_count{queue=\"ga-sharp\"} 1",
-        "geoattn_batch_size_sum{queue=\"ga-normals\"} 1",
-        "geoattn_queue_depth{queue=\"ga-normals\"}",
-        "geoattn_execution_provider{provider=\"cpu\",queue=\"dgcnn-normals\"} 1",
+        // One network answers both outputs: one patch, one batch, on the model's one queue.
+        "geoattn_queue_duration_seconds_count{queue=\"ga\"} 1",
+        "geoattn_inference_duration_seconds_count{queue=\"ga\"} 1",
+        "geoattn_batch_size_sum{queue=\"ga\"} 1",
+        "geoattn_queue_depth{queue=\"ga\"}",
+        "geoattn_execution_provider{provider=\"cpu\",queue=\"dgcnn\"} 1",
         "geoattn_stage_duration_seconds_count{stage=\"tiling\"} 1",
     ] {
         assert!(text.contains(needle), "{needle} missing in\n{text}");

@@ -343,11 +343,11 @@ async fn models(State(state): State<AppState>) -> Result<Json<ModelsResponse>, A
         .learned
         .iter()
         .map(|(name, m)| {
-            let heads: Vec<_> = [m.normals.as_ref(), m.sharp.as_ref()].into_iter().flatten().collect();
+            let heads = &m.networks;
             ModelInfo {
                 name: name.clone(),
                 kind: "onnx".into(),
-                outputs: heads.iter().map(|h| h.card.task.as_str().to_string()).collect(),
+                outputs: m.tasks().iter().map(|t| t.as_str().to_string()).collect(),
                 patch_points: heads.iter().map(|h| h.card.patch_points).max(),
                 k: heads.iter().map(|h| h.card.k).max().unwrap_or(0),
                 networks: heads.iter().map(|h| NetworkInfo { provider: h.provider, card: h.card.clone() }).collect(),

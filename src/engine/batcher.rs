@@ -1,14 +1,14 @@
 //! Dynamic batching: one queue and one task per model. Patches from concurrent requests wait in a bounded
 //! queue; the task takes up to `max_batch` of them, waiting at most `max_delay` for the batch to fill,
-//! and runs the batch on a blocking thread. A patch whose requester has gone (its receiver dropped) is
-//! discarded before it runs.
+//! and runs the batch on a blocking thread, up to the model's `concurrency` batches at once (while all are
+//! busy the queue fills, and the next batch is taken when one finishes). A patch whose requester has gone
+//! (its receiver dropped) is discarded before it runs.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot};
 
-use super::Task;
 use super::model::OnnxModel;
 use crate::error::Error;
 use crate::metrics::Metrics;
@@ -18,6 +18,10 @@ pub trait PatchModel: Send + Sync + 'static {
     fn patch_points(&self) -> usize;
     fn values_per_point(&self) -> usize;
     fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String>;
+    /// Batches `run` may be given at once (from different threads).
+    fn concurrency(&self) -> usize {
+        1
+    }
 }
 
 impl PatchModel for OnnxModel {
@@ -26,14 +30,15 @@ impl PatchModel for OnnxModel {
     }
 
     fn values_per_point(&self) -> usize {
-        match self.card.task {
-            Task::Normals => 3,
-            Task::Sharp => 1,
-        }
+        self.card.values_per_point()
     }
 
     fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
         OnnxModel::run(self, points, b, n)
+    }
+
+    fn concurrency(&self) -> usize {
+        self.sessions()
     }
 }
 
@@ -133,7 +138,10 @@ async fn run(
     let per_patch = n * model.values_per_point();
     let mut batch_id = 0u64;
     let depth = metrics.queue_depth.with_label_values(&[&name]);
+    let workers = Arc::new(tokio::sync::Semaphore::new(model.concurrency().max(1)));
     while let Some(first) = rx.recv().await {
+        // Wait for a free worker first: the batch fills with what queues up meanwhile.
+        let Ok(worker) = workers.clone().acquire_owned().await else { break };
         let mut jobs = vec![first];
         let deadline = tokio::time::Instant::now() + config.max_delay;
         while jobs.len() < config.max_batch.max(1) {
@@ -178,43 +186,63 @@ async fn run(
                 .observe(started.duration_since(job.enqueued).as_secs_f64());
         }
         let m = model.clone();
-        // spawn_blocking turns a panic inside ONNX Runtime glue into a JoinError instead of killing the task.
-        let result = tokio::task::spawn_blocking(move || m.run(input, b, n)).await;
-        let elapsed = started.elapsed();
-        metrics.inference_seconds.with_label_values(&[&name]).observe(elapsed.as_secs_f64());
-        match result {
-            Ok(Ok(values)) if values.len() == b * per_patch => {
-                for (job, chunk) in jobs.into_iter().zip(values.chunks_exact(per_patch)) {
-                    let _ = job.reply.send(Ok(PatchResult {
-                        values: chunk.to_vec(),
-                        queued: started.duration_since(job.enqueued),
-                        inference: elapsed,
-                        batch_id,
-                    }));
-                }
+        let (name, metrics) = (name.clone(), metrics.clone());
+        tokio::spawn(async move {
+            // spawn_blocking turns a panic inside ONNX Runtime glue into a JoinError instead of killing the task.
+            let result = tokio::task::spawn_blocking(move || m.run(input, b, n)).await;
+            drop(worker);
+            answer(&name, &metrics, jobs, result, started, batch_id, per_patch);
+        });
+    }
+    // Let running batches finish and answer before the batcher is gone.
+    let _ = workers.acquire_many(model.concurrency().max(1) as u32).await;
+    tracing::debug!(model = %name, "batcher stopped");
+}
+
+/// Send each job of a finished batch its answer, or the batch's error.
+fn answer(
+    name: &str,
+    metrics: &Metrics,
+    jobs: Vec<Job>,
+    result: Result<Result<Vec<f32>, String>, tokio::task::JoinError>,
+    started: Instant,
+    batch_id: u64,
+    per_patch: usize,
+) {
+    let b = jobs.len();
+    let elapsed = started.elapsed();
+    metrics.inference_seconds.with_label_values(&[&name]).observe(elapsed.as_secs_f64());
+    match result {
+        Ok(Ok(values)) if values.len() == b * per_patch => {
+            for (job, chunk) in jobs.into_iter().zip(values.chunks_exact(per_patch)) {
+                let _ = job.reply.send(Ok(PatchResult {
+                    values: chunk.to_vec(),
+                    queued: started.duration_since(job.enqueued),
+                    inference: elapsed,
+                    batch_id,
+                }));
             }
-            Ok(Ok(values)) => {
-                let message = format!("{} values for {b} patches of {per_patch}", values.len());
-                tracing::error!(model = %name, %message, "batch answered the wrong size");
-                for job in jobs {
-                    let _ = job.reply.send(Err(Error::Inference(message.clone())));
-                }
+        }
+        Ok(Ok(values)) => {
+            let message = format!("{} values for {b} patches of {per_patch}", values.len());
+            tracing::error!(model = %name, %message, "batch answered the wrong size");
+            for job in jobs {
+                let _ = job.reply.send(Err(Error::Inference(message.clone())));
             }
-            Ok(Err(message)) => {
-                tracing::error!(model = %name, %message, "batch failed");
-                for job in jobs {
-                    let _ = job.reply.send(Err(Error::Inference(message.clone())));
-                }
+        }
+        Ok(Err(message)) => {
+            tracing::error!(model = %name, %message, "batch failed");
+            for job in jobs {
+                let _ = job.reply.send(Err(Error::Inference(message.clone())));
             }
-            Err(join) => {
-                tracing::error!(model = %name, error = %join, "batch panicked");
-                for job in jobs {
-                    let _ = job.reply.send(Err(Error::Internal(format!("inference of {name} panicked"))));
-                }
+        }
+        Err(join) => {
+            tracing::error!(model = %name, error = %join, "batch panicked");
+            for job in jobs {
+                let _ = job.reply.send(Err(Error::Internal(format!("inference of {name} panicked"))));
             }
         }
     }
-    tracing::debug!(model = %name, "batcher stopped");
 }
 
 #[cfg(test)]
@@ -328,6 +356,47 @@ mod tests {
         for rx in running.into_iter().chain(queued) {
             values(rx).await.unwrap();
         }
+    }
+
+    /// Two workers: records how many batches ran at the same time.
+    struct TwoWorkers {
+        running: std::sync::atomic::AtomicUsize,
+        most: std::sync::atomic::AtomicUsize,
+    }
+
+    impl PatchModel for TwoWorkers {
+        fn patch_points(&self) -> usize {
+            4
+        }
+        fn values_per_point(&self) -> usize {
+            1
+        }
+        fn concurrency(&self) -> usize {
+            2
+        }
+        fn run(&self, points: Vec<f32>, _b: usize, _n: usize) -> Result<Vec<f32>, String> {
+            use std::sync::atomic::Ordering::SeqCst;
+            let now = self.running.fetch_add(1, SeqCst) + 1;
+            self.most.fetch_max(now, SeqCst);
+            // Hold the batch until a second one has started (or long enough to say it never will).
+            let until = Instant::now() + Duration::from_secs(5);
+            while self.most.load(SeqCst) < 2 && Instant::now() < until {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            self.running.fetch_sub(1, SeqCst);
+            Ok(points.chunks_exact(3).map(|p| p[0]).collect())
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn batches_run_on_as_many_workers_as_the_model_has() {
+        let model = Arc::new(TwoWorkers { running: Default::default(), most: Default::default() });
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), Metrics::new());
+        let rxs = batcher.submit((0..6).map(|i| patch(i as f32))).await.unwrap();
+        for (i, rx) in rxs.into_iter().enumerate() {
+            assert_eq!(values(rx).await.unwrap(), vec![i as f32; 4], "answers reach their patch");
+        }
+        assert_eq!(model.most.load(std::sync::atomic::Ordering::SeqCst), 2, "two batches ran at once, never three");
     }
 
     #[tokio::test]

@@ -38,6 +38,14 @@ impl Task {
             Task::Sharp => "sharp",
         }
     }
+
+    /// Floats per point: a normal or a logit.
+    pub fn width(self) -> usize {
+        match self {
+            Task::Normals => 3,
+            Task::Sharp => 1,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
@@ -75,13 +83,15 @@ pub struct EngineConfig {
     pub models_dir: PathBuf,
     /// Intra-op threads per session.
     pub threads: usize,
+    /// Sessions per model: batches of one model that run at once.
+    pub sessions: usize,
     /// Overrides of the provider-dependent defaults.
     pub max_batch: Option<usize>,
     pub max_queue_delay: Option<Duration>,
     pub queue_capacity: usize,
 }
 
-/// One of a learned model's two networks: what its file says about it, where it runs, and its queue.
+/// One network of a learned model: what its file says about it, where it runs, and its queue.
 #[derive(Clone)]
 pub struct Head {
     pub card: ModelCard,
@@ -89,19 +99,21 @@ pub struct Head {
     pub batcher: Batcher,
 }
 
-/// A served learned model (`dgcnn`, `ga`): its normals network and its sharp network, either may be absent.
+/// A served learned model (`dgcnn`, `ga`): one network with both heads, or one network per task.
 #[derive(Clone, Default)]
 pub struct LearnedModel {
-    pub normals: Option<Head>,
-    pub sharp: Option<Head>,
+    pub networks: Vec<Head>,
 }
 
 impl LearnedModel {
+    /// The network that answers `task`, if any.
     pub fn head(&self, task: Task) -> Option<&Head> {
-        match task {
-            Task::Normals => self.normals.as_ref(),
-            Task::Sharp => self.sharp.as_ref(),
-        }
+        self.networks.iter().find(|h| h.card.tasks.contains(&task))
+    }
+
+    /// Tasks answered by some network, normals first.
+    pub fn tasks(&self) -> Vec<Task> {
+        [Task::Normals, Task::Sharp].into_iter().filter(|&t| self.head(t).is_some()).collect()
     }
 }
 
@@ -145,9 +157,9 @@ impl LoadedModels {
         let mut models = Vec::new();
         let mut skipped = Vec::new();
         for file in files {
-            match OnnxModel::load(&env, &file, config.threads, preferred_provider()) {
+            match OnnxModel::load(&env, &file, config.threads, config.sessions, preferred_provider()) {
                 Ok(m) => {
-                    tracing::info!(file = %file.display(), arch = %m.card.arch, task = m.card.task.as_str(), patch_points = m.card.patch_points, k = m.card.k, provider = m.provider.as_str(), "model loaded");
+                    tracing::info!(file = %file.display(), arch = %m.card.arch, tasks = ?m.card.tasks, patch_points = m.card.patch_points, k = m.card.k, provider = m.provider.as_str(), "model loaded");
                     models.push(m);
                 }
                 Err(e) => {
@@ -193,27 +205,23 @@ impl Engine {
         let mut skipped = loaded.skipped;
         for m in loaded.models {
             let entry = learned.entry(m.card.arch.clone()).or_default();
-            let slot = match m.card.task {
-                Task::Normals => &mut entry.normals,
-                Task::Sharp => &mut entry.sharp,
-            };
-            if let Some(existing) = slot {
+            if let Some(task) = m.card.tasks.iter().find(|&&t| entry.head(t).is_some()) {
+                let existing = entry.head(*task).map(|h| h.card.file.clone()).unwrap_or_default();
                 let msg = format!(
-                    "{}: a {} {} model is already served from {}",
+                    "{}: a {} {} network is already served from {existing}",
                     m.card.file,
                     m.card.arch,
-                    m.card.task.as_str(),
-                    existing.card.file
+                    task.as_str(),
                 );
                 tracing::warn!("{msg}");
                 skipped.push(msg);
                 continue;
             }
-            let queue = format!("{}-{}", m.card.arch, m.card.task.as_str());
+            let queue = queue_name(&m.card);
             metrics.provider.with_label_values(&[&queue, m.provider.as_str()]).set(1);
             let (card, provider) = (m.card.clone(), m.provider);
             let batcher = Batcher::spawn(queue, Arc::new(m), batching, metrics.clone());
-            *slot = Some(Head { card, provider, batcher });
+            entry.networks.push(Head { card, provider, batcher });
         }
         tracing::info!(
             provider = provider.as_str(),
@@ -223,5 +231,13 @@ impl Engine {
             "engine started"
         );
         Self { learned, provider, batching, skipped, _env: Some(loaded.env) }
+    }
+}
+
+/// `ga` for a network with every head, `ga-normals` for a one-task network.
+fn queue_name(card: &ModelCard) -> String {
+    match card.tasks.as_slice() {
+        [task] => format!("{}-{}", card.arch, task.as_str()),
+        _ => card.arch.clone(),
     }
 }

@@ -1,4 +1,6 @@
-//! One ONNX file: its `geoattn.*` metadata (the model card the server adapts to) and its session.
+//! One ONNX file: its `geoattn.*` metadata (the model card the server adapts to) and its session. A file is one
+//! network answering one or several tasks (`geoattn.tasks = "normals,sharp"`: one trunk, both heads; the older
+//! one-head files say `geoattn.task`).
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -25,7 +27,8 @@ pub enum LoadError {
 pub struct ModelCard {
     /// `dgcnn` or `ga`.
     pub arch: String,
-    pub task: Task,
+    /// What the network answers, in the order of its values per patch.
+    pub tasks: Vec<Task>,
     /// Points per patch the network was trained at.
     pub patch_points: usize,
     /// Neighbours of its in-graph kNN; patches must have at least this many points.
@@ -43,19 +46,31 @@ pub struct OnnxModel {
     pub card: ModelCard,
     pub provider: Provider,
     input: String,
-    output: String,
-    // ort sessions run with `&mut self`; one batch at a time per model is what the batcher wants anyway.
-    session: Mutex<Session>,
+    /// Sessions of the same file, one per batch that may run at once (ort runs a session with `&mut self`).
+    sessions: Vec<Mutex<Session>>,
 }
 
 impl OnnxModel {
-    pub fn load(env: &Environment, path: &Path, threads: usize, provider: Provider) -> Result<Self, LoadError> {
+    /// Load `path` into `sessions` sessions of `threads` intra-op threads each.
+    pub fn load(
+        env: &Environment,
+        path: &Path,
+        threads: usize,
+        sessions: usize,
+        provider: Provider,
+    ) -> Result<Self, LoadError> {
         let fail = |e: &dyn std::fmt::Display| LoadError::Session { path: path.to_path_buf(), message: e.to_string() };
-        let mut builder = Session::builder(env).map_err(|e| fail(&e))?;
-        builder = builder.with_intra_threads(threads.max(1)).map_err(|e| fail(&e))?;
-        let (builder, provider) = register_provider(builder, provider);
-        let mut builder = builder;
-        let session = builder.commit_from_file(path).map_err(|e| fail(&e))?;
+        let open = |provider: Provider| -> Result<(Session, Provider), LoadError> {
+            let builder = Session::builder(env).map_err(|e| fail(&e))?;
+            let builder = builder.with_intra_threads(threads.max(1)).map_err(|e| fail(&e))?;
+            let (mut builder, provider) = register_provider(builder, provider);
+            Ok((builder.commit_from_file(path).map_err(|e| fail(&e))?, provider))
+        };
+        let (session, provider) = open(provider)?;
+        let mut others = Vec::new();
+        for _ in 1..sessions.max(1) {
+            others.push(Mutex::new(open(provider)?.0));
+        }
 
         let meta = session.metadata().map_err(|e| fail(&e))?;
         let get = |key: &'static str| {
@@ -73,20 +88,20 @@ impl OnnxModel {
                 problem: format!("`{v}` is not a positive integer"),
             })
         };
-        let task = match get("geoattn.task")?.as_str() {
-            "normals" => Task::Normals,
-            "sharp" => Task::Sharp,
-            other => {
-                return Err(LoadError::Metadata {
-                    path: path.to_path_buf(),
-                    key: "geoattn.task",
-                    problem: format!("`{other}` is not normals|sharp"),
-                });
-            }
-        };
+        let declared = meta.custom("geoattn.tasks").or_else(|| meta.custom("geoattn.task"));
+        let declared = declared.ok_or_else(|| LoadError::Metadata {
+            path: path.to_path_buf(),
+            key: "geoattn.tasks",
+            problem: "is missing".into(),
+        })?;
+        let tasks = parse_tasks(&declared).map_err(|problem| LoadError::Metadata {
+            path: path.to_path_buf(),
+            key: "geoattn.tasks",
+            problem,
+        })?;
         let card = ModelCard {
             arch: get("geoattn.arch")?,
-            task,
+            tasks,
             patch_points: number("geoattn.patch_points")?,
             k: number("geoattn.k")?,
             version: get("geoattn.version").unwrap_or_default(),
@@ -107,30 +122,86 @@ impl OnnxModel {
         let contract = |message: String| LoadError::Contract { path: path.to_path_buf(), message };
         let input = session.inputs().iter().find(|i| i.name() == "points").map(|i| i.name().to_string());
         let input = input.ok_or_else(|| contract("no input named `points`".into()))?;
-        let output = task.output_name();
-        if !session.outputs().iter().any(|o| o.name() == output) {
-            return Err(contract(format!("no output named `{output}` for task {task:?}")));
+        for task in &card.tasks {
+            let output = task.output_name();
+            if !session.outputs().iter().any(|o| o.name() == output) {
+                return Err(contract(format!("no output named `{output}` for task {}", task.as_str())));
+            }
         }
-        Ok(Self { card, provider, input, output: output.to_string(), session: Mutex::new(session) })
+        let sessions = std::iter::once(Mutex::new(session)).chain(others).collect();
+        Ok(Self { card, provider, input, sessions })
     }
 
-    /// Run `b` patches of `n` points (`points.len() == b * n * 3`). Returns `b * n * 3` normals or `b * n`
-    /// logits, row-major, checked against the contract.
+    /// Run `b` patches of `n` points (`points.len() == b * n * 3`). Returns, patch after patch, each task's
+    /// values in `card.tasks` order (`n * 3` normals, `n` logits), checked against the contract.
     pub fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
         let tensor = Tensor::from_array(([b, n, 3], points)).map_err(|e| e.to_string())?;
-        let mut session = self.session.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        // The batcher runs at most `sessions.len()` batches at once, so one of them is free.
+        let mut session = self
+            .sessions
+            .iter()
+            .find_map(|s| s.try_lock().ok())
+            .unwrap_or_else(|| self.sessions[0].lock().unwrap_or_else(|poisoned| poisoned.into_inner()));
         let outputs = session.run(ort::inputs![self.input.as_str() => tensor]).map_err(|e| e.to_string())?;
-        let value = outputs.get(&self.output).ok_or_else(|| format!("no output `{}`", self.output))?;
-        let (shape, data) = value.try_extract_tensor::<f32>().map_err(|e| e.to_string())?;
-        let want: Vec<i64> = match self.card.task {
-            Task::Normals => vec![b as i64, n as i64, 3],
-            Task::Sharp => vec![b as i64, n as i64],
-        };
-        if shape.as_ref() != want.as_slice() {
-            return Err(format!("output `{}` has shape {:?}, expected {want:?}", self.output, shape.as_ref()));
+        let mut per_task = Vec::with_capacity(self.card.tasks.len());
+        for &task in &self.card.tasks {
+            let name = task.output_name();
+            let value = outputs.get(name).ok_or_else(|| format!("no output `{name}`"))?;
+            let (shape, data) = value.try_extract_tensor::<f32>().map_err(|e| e.to_string())?;
+            let want: Vec<i64> = match task {
+                Task::Normals => vec![b as i64, n as i64, 3],
+                Task::Sharp => vec![b as i64, n as i64],
+            };
+            if shape.as_ref() != want.as_slice() {
+                return Err(format!("output `{name}` has shape {:?}, expected {want:?}", shape.as_ref()));
+            }
+            per_task.push((task.width() * n, data));
         }
-        Ok(data.to_vec())
+        let mut out = Vec::with_capacity(b * n * self.card.values_per_point());
+        for patch in 0..b {
+            for &(len, data) in &per_task {
+                out.extend_from_slice(&data[patch * len..(patch + 1) * len]);
+            }
+        }
+        Ok(out)
     }
+}
+
+impl OnnxModel {
+    /// Batches that can run at once: one per session.
+    pub fn sessions(&self) -> usize {
+        self.sessions.len()
+    }
+}
+
+impl ModelCard {
+    /// Floats per point across the network's tasks.
+    pub fn values_per_point(&self) -> usize {
+        self.tasks.iter().map(|t| t.width()).sum()
+    }
+
+    /// Where `task`'s values start within a patch's values, in floats per point (times `n` for the offset).
+    pub fn offset_per_point(&self, task: Task) -> Option<usize> {
+        let at = self.tasks.iter().position(|&t| t == task)?;
+        Some(self.tasks[..at].iter().map(|t| t.width()).sum())
+    }
+}
+
+/// `normals`, `sharp` or both, comma-separated, each once.
+fn parse_tasks(declared: &str) -> Result<Vec<Task>, String> {
+    let mut tasks = Vec::new();
+    for name in declared.split(',').map(str::trim) {
+        let task = match name {
+            "normals" => Task::Normals,
+            "sharp" => Task::Sharp,
+            other => return Err(format!("`{other}` is not normals|sharp")),
+        };
+        if tasks.contains(&task) {
+            return Err(format!("`{name}` is listed twice"));
+        }
+        tasks.push(task);
+    }
+    Ok(tasks)
 }
 
 #[cfg(feature = "cuda")]
