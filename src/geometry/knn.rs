@@ -34,6 +34,14 @@ impl KnnIndex {
     }
 }
 
+impl KnnIndex {
+    /// Every point within squared distance `r2` of `query` (inclusive), in no particular order, with its
+    /// squared distance.
+    pub fn within(&self, query: &Point, r2: f32) -> Vec<(u32, f32)> {
+        self.tree.within_unsorted::<SquaredEuclidean>(query, r2).into_iter().map(|n| (n.item as u32, n.distance)).collect()
+    }
+}
+
 /// The `k` nearest other points of every point, nearest first: row `i` is `rows[i * k..(i + 1) * k]`.
 #[derive(Debug, Clone, Default)]
 pub struct NearestRows {

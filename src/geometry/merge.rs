@@ -8,8 +8,10 @@
 
 use super::{Point, dist2, dot, normalize_or, tiling::Tiling};
 
-/// Gaussian width in units of the patch radius: weight 0.61 at half the radius, 0.14 at the border.
-pub const WEIGHT_SIGMA: f32 = 0.5;
+/// Gaussian width in units of the patch radius: weight 0.14 at half the radius, 3e-4 at the border. A point's
+/// votes from near a patch's border (where the networks err most) count little beside one from deep inside a
+/// patch; averaging votes of different depths gains less than the deepest vote alone loses.
+pub const WEIGHT_SIGMA: f32 = 0.25;
 /// Floor so that a point seen only at patch borders still gets its votes counted.
 const MIN_WEIGHT: f32 = 1e-6;
 
@@ -96,10 +98,15 @@ mod tests {
         let n = patches[0].1.len();
         Tiling {
             patch_points: n,
-            interior_points: n / 2,
             patches: patches
                 .into_iter()
-                .map(|(centre, indices, radius)| Patch { centre, real_len: indices.len(), indices, radius })
+                .map(|(centre, indices, radius)| Patch {
+                    centre,
+                    real_len: indices.len(),
+                    cell_len: indices.len(),
+                    indices,
+                    radius,
+                })
                 .collect(),
         }
     }
@@ -109,7 +116,7 @@ mod tests {
         assert!((vote_weight(0.0, 1.0) - 1.0).abs() < 1e-6);
         assert!(vote_weight(0.25, 1.0) > vote_weight(0.5, 1.0));
         assert!(vote_weight(1.0, 1.0) > 0.0);
-        assert!((vote_weight(0.5, 1.0) - (-0.5f32).exp()).abs() < 1e-6);
+        assert!((vote_weight(WEIGHT_SIGMA, 1.0) - (-0.5f32).exp()).abs() < 1e-6);
     }
 
     #[test]

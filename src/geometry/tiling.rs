@@ -1,41 +1,57 @@
 //! Splitting a cloud into patches of exactly `patch_points` points, the unit the networks run on.
 //!
-//! Greedy cover: walk the points along a Morton (Z-order) curve, so that the covered region grows as one
-//! front instead of scattered islands; for each point not yet covered, a patch is placed over the
-//! uncovered part of its neighbourhood (or centred on the point itself when that patch would miss it); the
-//! patch's `patch_points` nearest neighbours of the centre form the patch, and the nearest `interior` of
-//! them are marked covered. Every point therefore lies in the interior of at least one patch, and points
-//! near a patch border also get votes from the patches that overlap them. On fandisk (100k points, P=1024)
-//! this takes 333 patches against 196 for a perfect cover of the interiors; centring patches on the first
-//! uncovered point instead takes 540, and walking in file order 381.
+//! A point costs one network evaluation per patch it is in, and a network errs on the points at its patch's
+//! border, whose neighbourhood it sees truncated. The cover therefore gives every point one patch in which it
+//! has context all around, and overlaps the patches no more than that takes:
+//!
+//! 1. The cloud is split into compact cells of at most `cell_fraction * patch_points` points, of nearly equal
+//!    sizes (recursive bisection across the longest side of the bounding box).
+//! 2. Each cell becomes one patch: its own points, plus the points outside it that lie nearest to it, up to
+//!    `patch_points`: a band of context around the cell. Each point is predicted about `1 / cell_fraction`
+//!    times, once from inside its own cell and the other times from a neighbouring cell's band.
+//!
 //! Clouds smaller than a patch become one patch padded by repeating points.
 
-use super::{Point, knn::KnnIndex, morton_order};
+use rayon::prelude::*;
+
+use super::{Point, dist2, dot, eigen::symmetric_eigen3, knn::KnnIndex};
 
 #[derive(Debug, Clone, Copy)]
 pub struct TilingParams {
     /// Points per patch, exactly (the model's `geoattn.patch_points`).
     pub patch_points: usize,
-    /// Fraction of a patch (nearest to its centre) whose points count as covered by it.
-    pub interior_fraction: f32,
+    /// Cell size, as a fraction of a patch; the rest of the patch is the cell's context band.
+    pub cell_fraction: f32,
+    /// Largest cell, as a fraction of a patch: past it a cell is split (its band would get too thin).
+    pub max_cell_fraction: f32,
 }
 
 impl TilingParams {
     pub fn new(patch_points: usize) -> Self {
-        Self { patch_points, interior_fraction: 0.5 }
+        Self { patch_points, cell_fraction: 0.72, max_cell_fraction: 0.8 }
     }
 
-    pub fn interior_points(&self) -> usize {
-        ((self.patch_points as f32 * self.interior_fraction).ceil() as usize).clamp(1, self.patch_points)
+    pub fn cell_points(&self) -> usize {
+        self.fraction(self.cell_fraction)
+    }
+
+    pub fn largest_cell(&self) -> usize {
+        self.fraction(self.max_cell_fraction.max(self.cell_fraction))
+    }
+
+    fn fraction(&self, f: f32) -> usize {
+        ((self.patch_points as f32 * f).ceil() as usize).clamp(1, self.patch_points)
     }
 }
 
 #[derive(Debug, Clone)]
 pub struct Patch {
-    /// Index of the centre point in the cloud.
+    /// Index of the centre point in the cloud: the cell point nearest the cell's centroid.
     pub centre: u32,
     /// Cloud indices, nearest to the centre first; exactly `patch_points` long.
     pub indices: Vec<u32>,
+    /// Points of the patch's own cell (the rest is context). Every point is in exactly one cell.
+    pub cell_len: usize,
     /// Entries of `indices` that are real; the rest repeat earlier points to pad a small cloud.
     pub real_len: usize,
     /// Distance from the centre to the farthest real point.
@@ -45,7 +61,6 @@ pub struct Patch {
 #[derive(Debug, Clone)]
 pub struct Tiling {
     pub patch_points: usize,
-    pub interior_points: usize,
     pub patches: Vec<Patch>,
 }
 
@@ -56,11 +71,28 @@ impl Tiling {
 }
 
 impl Patch {
-    /// The patch's coordinates, flattened `[patch_points * 3]`, ready for a tensor row.
+    /// The patch's coordinates, flattened `[patch_points * 3]`, ready for a tensor row: centred on their mean
+    /// and scaled into the unit ball (in f64), as the networks normalise a patch themselves. Done here, the
+    /// squares a network takes of raw coordinates cannot overflow (1e20) or vanish (1e-20) in f32; the
+    /// network's own normalisation of an already normalised patch changes nothing.
     pub fn gather(&self, points: &[Point]) -> Vec<f32> {
+        let n = self.indices.len().max(1) as f64;
+        let mut c = [0.0f64; 3];
+        for &i in &self.indices {
+            for k in 0..3 {
+                c[k] += points[i as usize][k] as f64 / n;
+            }
+        }
+        let centred = |i: u32| -> [f64; 3] { std::array::from_fn(|k| points[i as usize][k] as f64 - c[k]) };
+        let radius = self
+            .indices
+            .iter()
+            .map(|&i| centred(i).iter().map(|x| x * x).sum::<f64>().sqrt())
+            .fold(0.0f64, f64::max);
+        let scale = if radius > 0.0 && radius.is_finite() { 1.0 / radius } else { 1.0 };
         let mut out = Vec::with_capacity(self.indices.len() * 3);
         for &i in &self.indices {
-            out.extend_from_slice(&points[i as usize]);
+            out.extend(centred(i).map(|x| (x * scale) as f32));
         }
         out
     }
@@ -68,50 +100,189 @@ impl Patch {
 
 pub fn tile(points: &[Point], index: &KnnIndex, params: TilingParams) -> Tiling {
     let p = params.patch_points.max(1);
-    let interior = params.interior_points();
     let m = points.len();
     if m == 0 {
-        return Tiling { patch_points: p, interior_points: interior, patches: Vec::new() };
+        return Tiling { patch_points: p, patches: Vec::new() };
     }
     if m <= p {
-        return Tiling { patch_points: p, interior_points: interior, patches: vec![padded_patch(points, p)] };
+        return Tiling { patch_points: p, patches: vec![padded_patch(points, p)] };
     }
-
-    let mut covered = vec![false; m];
-    let mut patches = Vec::new();
-    for first in morton_order(points) {
-        let first = first as usize;
-        if covered[first] {
-            continue;
-        }
-        // Centring the patch on the first uncovered point puts half of it over ground already covered.
-        // Shift the centre to the middle of the uncovered part of that neighbourhood instead, unless that
-        // patch would not cover `first` itself.
-        let around = index.nearest(&points[first], p);
-        let shifted = centroid_of(points, around.iter().map(|&(i, _)| i).filter(|&i| !covered[i as usize]))
-            .and_then(|c| index.nearest(&c, 1).first().map(|&(i, _)| i as usize))
-            .filter(|&c| c != first)
-            .map(|c| (c, index.nearest(&points[c], p)))
-            .filter(|(_, nb)| nb[..interior].iter().any(|&(i, _)| i as usize == first));
-        let (centre, neighbours) = shifted.unwrap_or((first, around));
-        let neighbours = centre_first(centre, neighbours);
-        debug_assert_eq!(neighbours.len(), p);
-        for &(i, _) in neighbours.iter().take(interior) {
-            covered[i as usize] = true;
-        }
-        let radius = neighbours.last().map_or(0.0, |&(_, d2)| d2.sqrt());
-        patches.push(Patch {
-            centre: centre as u32,
-            indices: neighbours.into_iter().map(|(i, _)| i).collect(),
-            real_len: p,
-            radius,
-        });
-    }
-    Tiling { patch_points: p, interior_points: interior, patches }
+    let cells = compact_cells(points, index, params.cell_points(), params.largest_cell());
+    let patches = cells.par_iter().map(|cell| cell_patch(points, index, cell, p)).collect();
+    Tiling { patch_points: p, patches }
 }
 
-/// With many duplicates of the centre, kiddo may rank other copies (all at distance 0) before it or return
-/// them instead of it; put it first so the centre is interior to its own patch.
+/// Rounds of Lloyd's algorithm that spread the cell centres evenly.
+const LLOYD_ROUNDS: usize = 3;
+/// Centres are seeded for cells this full on average, leaving room to keep the cells compact.
+const CELL_FILL: f32 = 0.95;
+/// Nearest centres a point may join when its nearest is full.
+const CENTRE_CHOICES: usize = 8;
+/// How much farther than its nearest centre a point's centre may be.
+const NEAR_ENOUGH: f32 = 1.5;
+
+/// Cells of at most `cell_points` points, compact and of nearly equal sizes. A balanced bisection gives equal
+/// sizes, but its box cells can be thin slivers of a curved surface; the Voronoi cells of evenly spread centres
+/// are compact but unequal. So: centres from the bisection, spread by Lloyd's algorithm; then each point, nearest
+/// to its centre first, joins the nearest of its `CENTRE_CHOICES` centres, within `NEAR_ENOUGH` times the
+/// distance to its nearest, that still has room (a capacity-bound Voronoi partition); a cell left larger than
+/// `largest_cell` is bisected.
+fn compact_cells(points: &[Point], index: &KnnIndex, cell_points: usize, largest_cell: usize) -> Vec<Vec<u32>> {
+    let all: Vec<u32> = (0..points.len() as u32).collect();
+    let seeded = ((cell_points as f32 * CELL_FILL) as usize).max(1);
+    let mut centres: Vec<usize> =
+        balanced_cells(points, all, seeded).iter().map(|cell| most_central(points, cell)).collect();
+    for _ in 0..LLOYD_ROUNDS {
+        let mut sums = vec![([0.0f64; 3], 0usize); centres.len()];
+        for (q, nearest) in points.iter().zip(voronoi(points, &centres, 1)) {
+            let (sum, count) = &mut sums[nearest[0] as usize];
+            for k in 0..3 {
+                sum[k] += q[k] as f64;
+            }
+            *count += 1;
+        }
+        let mut moved: Vec<usize> = sums
+            .into_iter()
+            .filter(|&(_, count)| count > 0)
+            .map(|(sum, count)| sum.map(|x| (x / count as f64) as f32))
+            .filter_map(|c| index.nearest(&c, 1).first().map(|&(i, _)| i as usize))
+            .collect();
+        moved.sort_unstable();
+        moved.dedup();
+        centres = moved;
+    }
+    let choices = voronoi(points, &centres, CENTRE_CHOICES);
+    let mut order: Vec<u32> = (0..points.len() as u32).collect();
+    let nearest_d2 = |i: u32| dist2(points[i as usize], points[centres[choices[i as usize][0] as usize]]);
+    order.par_sort_unstable_by(|&a, &b| nearest_d2(a).total_cmp(&nearest_d2(b)).then(a.cmp(&b)));
+    let mut cells: Vec<Vec<u32>> = vec![Vec::new(); centres.len()];
+    for i in order {
+        let options = &choices[i as usize];
+        let q = points[i as usize];
+        // Only centres about as near as the nearest: a farther one would make its cell straggle.
+        let near_enough = NEAR_ENOUGH * NEAR_ENOUGH * dist2(q, points[centres[options[0] as usize]]);
+        let c = options
+            .iter()
+            .copied()
+            .take_while(|&c| dist2(q, points[centres[c as usize]]) <= near_enough)
+            .find(|&c| cells[c as usize].len() < cell_points)
+            .unwrap_or(options[0]);
+        cells[c as usize].push(i);
+    }
+    cells.retain(|c| !c.is_empty());
+    cells.into_iter().flat_map(|cell| balanced_cells(points, cell, largest_cell)).collect()
+}
+
+/// The `k` nearest centres of every point (indices into `centres`), nearest first.
+fn voronoi(points: &[Point], centres: &[usize], k: usize) -> Vec<Vec<u32>> {
+    let seeds: Vec<Point> = centres.iter().map(|&c| points[c]).collect();
+    let seed_index = KnnIndex::new(&seeds);
+    points.par_iter().map(|q| seed_index.nearest(q, k).into_iter().map(|(s, _)| s).collect()).collect()
+}
+
+/// The patch of one cell: the cell's points and the `p - cell.len()` other points nearest to the cell (by
+/// distance to its nearest cell point), a band of context all around it.
+fn cell_patch(points: &[Point], index: &KnnIndex, cell: &[u32], p: usize) -> Patch {
+    let centre = most_central(points, cell);
+    let c = points[centre];
+    let mut members = cell.to_vec();
+    members.sort_unstable();
+    let cell_points: Vec<Point> = members.iter().map(|&i| points[i as usize]).collect();
+    let cell_index = KnnIndex::new(&cell_points);
+    let cell_radius = cell_points.iter().map(|&q| dist2(q, c)).fold(0.0f32, f32::max).sqrt();
+    let wanted = p - members.len();
+    // Candidates are the points within `reach` of the centre. A point beyond it is at least
+    // reach - cell_radius from the cell: once the band is full and narrower than that, no point left out
+    // could have joined it. Otherwise reach further.
+    let mut reach = (cell_radius * 1.3).max(f32::MIN_POSITIVE);
+    loop {
+        let candidates = index.within(&c, reach * reach);
+        let everything = candidates.len() >= points.len();
+        let mut band: Vec<(u32, f32)> = candidates
+            .into_iter()
+            .filter(|(i, _)| members.binary_search(i).is_err())
+            .map(|(i, _)| {
+                (i, cell_index.nearest(&points[i as usize], 1).first().map_or(f32::INFINITY, |&(_, d2)| d2))
+            })
+            .collect();
+        if band.len() > wanted {
+            band.select_nth_unstable_by(wanted, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            band.truncate(wanted);
+        }
+        let width = band.iter().map(|&(_, d2)| d2).fold(0.0f32, f32::max).sqrt();
+        if (band.len() == wanted && width <= reach - cell_radius) || everything || !reach.is_finite() {
+            break patch_of(points, centre, &members, &band, cell.len(), p);
+        }
+        reach *= 1.5;
+    }
+}
+
+/// The patch of a cell's `members` and its `band`, nearest to the centre first.
+fn patch_of(points: &[Point], centre: usize, members: &[u32], band: &[(u32, f32)], cell_len: usize, p: usize) -> Patch {
+    let c = points[centre];
+    let mut entries: Vec<(u32, f32)> =
+        members.iter().chain(band.iter().map(|(i, _)| i)).map(|&i| (i, dist2(points[i as usize], c))).collect();
+    entries.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    let entries = centre_first(centre, entries);
+    let radius = entries.last().map_or(0.0, |&(_, d2)| d2.sqrt());
+    Patch {
+        centre: centre as u32,
+        indices: entries.into_iter().map(|(i, _)| i).collect(),
+        cell_len,
+        real_len: p,
+        radius,
+    }
+}
+
+/// Split `set` into cells of at most `cell_points` points and nearly equal sizes: a set of `s` points
+/// needing `q = ceil(s / cell_points)` cells is cut across the longest side of its bounding box at rank
+/// `s * floor(q / 2) / q`, and both sides are split again.
+fn balanced_cells(points: &[Point], set: Vec<u32>, cell_points: usize) -> Vec<Vec<u32>> {
+    let cell_points = cell_points.max(1);
+    let mut done = Vec::new();
+    let mut todo = vec![set];
+    while let Some(mut set) = todo.pop() {
+        let q = set.len().div_ceil(cell_points);
+        if q <= 1 {
+            done.push(set);
+            continue;
+        }
+        let axis = principal_axis(points, &set);
+        let along = |i: u32| dot(points[i as usize], axis);
+        let cut = set.len() * (q / 2) / q;
+        set.select_nth_unstable_by(cut, |&a, &b| along(a).total_cmp(&along(b)).then(a.cmp(&b)));
+        let right = set.split_off(cut);
+        todo.push(right);
+        todo.push(set);
+    }
+    done
+}
+
+/// The direction of largest spread of `set` (its covariance's top eigenvector): cutting across it keeps the
+/// pieces of a curved surface compact, where cutting across a bounding-box side can leave thin slivers.
+fn principal_axis(points: &[Point], set: &[u32]) -> Point {
+    let c = centroid_of(points, set.iter().copied()).unwrap_or([0.0; 3]);
+    let mut cov = [[0.0f64; 3]; 3];
+    for &i in set {
+        let d: [f64; 3] = std::array::from_fn(|k| (points[i as usize][k] - c[k]) as f64);
+        for a in 0..3 {
+            for b in 0..3 {
+                cov[a][b] += d[a] * d[b];
+            }
+        }
+    }
+    let eig = symmetric_eigen3(cov);
+    eig.vectors[2].map(|x| x as f32)
+}
+
+/// The point of `cell` (not empty) nearest to the cell's centroid.
+fn most_central(points: &[Point], cell: &[u32]) -> usize {
+    let c = centroid_of(points, cell.iter().copied()).unwrap_or([0.0; 3]);
+    cell.iter().map(|&i| i as usize).min_by(|&a, &b| dist2(points[a], c).total_cmp(&dist2(points[b], c))).unwrap_or(0)
+}
+
+/// With duplicates of the centre, other copies (all at distance 0) may rank before it; put it first, as the
+/// patch's own description says.
 fn centre_first(centre: usize, mut neighbours: Vec<(u32, f32)>) -> Vec<(u32, f32)> {
     match neighbours.iter().position(|&(i, _)| i as usize == centre) {
         Some(0) => {}
@@ -146,14 +317,14 @@ fn padded_patch(points: &[Point], p: usize) -> Patch {
         }
     }
     let c = c.map(|x| x as f32);
-    let centre = (0..m).min_by(|&a, &b| super::dist2(points[a], c).total_cmp(&super::dist2(points[b], c))).unwrap_or(0);
+    let centre = (0..m).min_by(|&a, &b| dist2(points[a], c).total_cmp(&dist2(points[b], c))).unwrap_or(0);
     let mut order: Vec<u32> = (0..m as u32).collect();
     order.sort_by(|&a, &b| {
-        super::dist2(points[a as usize], points[centre]).total_cmp(&super::dist2(points[b as usize], points[centre]))
+        dist2(points[a as usize], points[centre]).total_cmp(&dist2(points[b as usize], points[centre]))
     });
-    let radius = super::dist2(points[*order.last().unwrap() as usize], points[centre]).sqrt();
+    let radius = dist2(points[*order.last().unwrap() as usize], points[centre]).sqrt();
     let indices = (0..p).map(|j| order[j % m]).collect();
-    Patch { centre: centre as u32, indices, real_len: m, radius }
+    Patch { centre: centre as u32, indices, cell_len: m, real_len: m, radius }
 }
 
 #[cfg(test)]
@@ -178,34 +349,78 @@ mod tests {
         pts
     }
 
-    #[test]
-    fn every_point_covered_and_interior_in_some_patch() {
-        let pts = grid(60); // 3600 points
-        let index = KnnIndex::new(&pts);
-        let params = TilingParams::new(256);
-        let t = tile(&pts, &index, params);
+    /// Every point in exactly one cell; every patch `p` distinct points of which its cell comes first by
+    /// membership; at most 1.5 evaluations per point; and each point's own patch holds its 8 nearest
+    /// neighbours (the context its features are computed from).
+    fn assert_cover(pts: &[Point], p: usize) -> Tiling {
+        let index = KnnIndex::new(pts);
+        let t = tile(pts, &index, TilingParams::new(p));
         assert!(!t.padded());
-        let mut member = vec![0usize; pts.len()];
-        let mut interior = vec![false; pts.len()];
+        let mut own: Vec<Option<usize>> = vec![None; pts.len()];
+        let cell_total: usize = t.patches.iter().map(|q| q.cell_len).sum();
+        assert_eq!(cell_total, pts.len(), "the cells partition the cloud");
         for patch in &t.patches {
-            assert_eq!(patch.indices.len(), 256, "each patch has exactly P points");
+            assert_eq!(patch.indices.len(), p, "each patch has exactly P points");
+            assert_eq!(patch.indices[0], patch.centre, "the centre comes first");
             let mut uniq = patch.indices.clone();
             uniq.sort_unstable();
             uniq.dedup();
-            assert_eq!(uniq.len(), 256, "no point twice in an unpadded patch");
-            assert!(patch.indices[..t.interior_points].contains(&patch.centre));
-            for (j, &i) in patch.indices.iter().enumerate() {
-                member[i as usize] += 1;
-                if j < t.interior_points {
-                    interior[i as usize] = true;
-                }
+            assert_eq!(uniq.len(), p, "no point twice in an unpadded patch");
+            assert!(patch.cell_len <= TilingParams::new(p).largest_cell());
+        }
+        // Recompute the partition to know each point's own patch.
+        let params = TilingParams::new(p);
+        let cells = compact_cells(pts, &index, params.cell_points(), params.largest_cell());
+        for (k, cell) in cells.iter().enumerate() {
+            for &i in cell {
+                assert!(own[i as usize].is_none(), "point {i} in two cells");
+                own[i as usize] = Some(k);
             }
         }
-        assert!(member.iter().all(|&c| c >= 1), "every point in at least one patch");
-        assert!(interior.iter().all(|&b| b), "every point interior in some patch");
-        // The cover is not wasteful: at most ~3x the ideal M / interior count.
-        let ideal = pts.len() as f32 / t.interior_points as f32;
-        assert!((t.patches.len() as f32) < 3.0 * ideal, "{} patches, ideal {ideal}", t.patches.len());
+        for (i, q) in pts.iter().enumerate() {
+            let patch = &t.patches[own[i].expect("every point has a cell")];
+            for (j, _) in index.nearest(q, 8) {
+                assert!(patch.indices.contains(&j), "point {i}: neighbour {j} missing from its own patch");
+            }
+        }
+        let evaluations = (t.patches.len() * p) as f32 / pts.len() as f32;
+        assert!(evaluations <= 1.5, "{} patches: each point predicted {evaluations:.2} times", t.patches.len());
+        t
+    }
+
+    #[test]
+    fn every_point_has_one_patch_with_context_and_the_cover_is_lean() {
+        assert_cover(&grid(200), 1024); // an open sheet: the cells at its rim have context on one side only
+        assert_cover(&sphere(40_000), 1024); // closed
+    }
+
+    fn sphere(m: usize) -> Vec<Point> {
+        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+        (0..m)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f32 + 0.5) / m as f32;
+                let r = (1.0 - y * y).sqrt();
+                let t = golden * i as f32;
+                [r * t.cos(), y, r * t.sin()]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn patches_reach_the_network_centred_in_the_unit_ball_at_any_scale() {
+        for scale in [1e-20f32, 1.0, 1e20] {
+            let pts: Vec<Point> = grid(40).into_iter().map(|q| q.map(|x| x * scale + 3.0 * scale)).collect();
+            let index = KnnIndex::new(&pts);
+            let t = tile(&pts, &index, TilingParams::new(128));
+            for patch in &t.patches {
+                let row = patch.gather(&pts);
+                let mean: Vec<f64> = (0..3).map(|k| row.iter().skip(k).step_by(3).map(|&x| x as f64).sum::<f64>() / 128.0).collect();
+                let radius = row.chunks_exact(3).map(|q| q.iter().map(|&x| x * x).sum::<f32>().sqrt()).fold(0.0, f32::max);
+                assert!(row.iter().all(|x| x.is_finite()), "scale {scale}");
+                assert!(mean.iter().all(|m| m.abs() < 1e-5), "scale {scale}: mean {mean:?}");
+                assert!((radius - 1.0).abs() < 1e-5, "scale {scale}: radius {radius}");
+            }
+        }
     }
 
     #[test]
@@ -241,7 +456,8 @@ mod tests {
         let mut covered = vec![false; pts.len()];
         for p in &t.patches {
             assert_eq!(p.indices.len(), 64);
-            for &i in &p.indices[..t.interior_points] {
+            assert_eq!(p.indices[0], p.centre);
+            for &i in &p.indices {
                 covered[i as usize] = true;
             }
         }
