@@ -325,6 +325,69 @@ def tile_open3d(points, patch_points, interior):
     return patches, build, q
 
 
+def knn_patches(points: np.ndarray, patch_points: int, count: int, seed: int = 0) -> np.ndarray:
+    """`count` patches of the `patch_points` nearest neighbours of random seed points: as many network runs as
+    the server made, on patches of the same size and kind (a run's cost does not depend on which points)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    seeds = rng.choice(len(points), size=count, replace=count > len(points))
+    k = min(patch_points, len(points))
+    idx = cKDTree(points).query(points[seeds], k=k)[1].reshape(count, k)
+    if k < patch_points:
+        idx = idx[:, np.arange(patch_points) % k]
+    return idx
+
+
+def model_files_of(models: Path, name: str) -> list[Path]:
+    """The model's ONNX files: one two-head graph (`ga.onnx`), or the older one file per head."""
+    one = models / f"{name}.onnx"
+    return [one] if one.exists() else [models / f"{name}-normals.onnx", models / f"{name}-sharp.onnx"]
+
+
+# --- another build, side by side ------------------------------------------------------------------------
+def baseline_build(rev: str) -> tuple[Path, Path]:
+    """(binary, models dir) of git revision `rev`, checked out under bench/out/ and built there once."""
+    sha = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", rev], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    tree = REPO / "bench/out" / f"baseline-{sha}"
+    if not tree.exists():
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), sha], check=True)
+    binary = tree / "target/release/geoattn"
+    if not binary.exists():
+        log(f"[baseline] building {sha} in {tree} (cargo build --release)")
+        subprocess.run(["cargo", "build", "--release", "--locked"], cwd=tree, check=True)
+    return binary, tree / "models"
+
+
+def section_baseline(cfg, res):
+    """The same clouds through this build's server and the baseline build's, one server at a time, runs
+    alternated; each build with its own bundled models and its default threading."""
+    binary, models = baseline_build(cfg.baseline)
+    rows = []
+    for model in cfg.baseline_models:
+        for n, reps in cfg.baseline_sizes:
+            pts = cloud(n)
+            r = {"model": model, "points": n, "reps": reps, "this_s": [], "baseline_s": [], "patches": {}}
+            for rep in range(reps):
+                for which, (b, m) in (("baseline", (binary, models)), ("this", (cfg.binary, cfg.models))):
+                    srv = Server(b, m, 0, log_path=cfg.logdir / f"baseline-{which}.log")
+                    try:
+                        query = f"model={model}&outputs=normals,sharp"
+                        srv.predict(cloud(2000, seed=99), query)  # warm-up
+                        status, body, wall = srv.predict(pts, query, timeout=cfg.request_timeout)
+                        if status != 200:
+                            raise RuntimeError(f"{which} server answered {status}: {body[:300]!r}")
+                        r[f"{which}_s"].append(wall)
+                        r["patches"][which] = json.loads(body)["patches"]
+                        log(f"[baseline] {model} {n}: {which} {wall:.2f} s ({r['patches'][which]} patches)")
+                    finally:
+                        srv.stop()
+            r["speedup"] = med(r["baseline_s"]) / med(r["this_s"])
+            rows.append(r)
+    res["baseline"] = {"rev": cfg.baseline, "binary": str(binary.relative_to(REPO)), "rows": rows}
+
+
 # --- raw ONNX Runtime -----------------------------------------------------------------------------------
 class RawOrt:
     def __init__(self, files: list[Path], threads: int):
@@ -364,14 +427,13 @@ def med(xs):
 
 
 def section_e2e(srv: Server, cfg, res):
-    model_files = [REPO / "models" / f"{cfg.model}-normals.onnx", REPO / "models" / f"{cfg.model}-sharp.onnx"]
+    model_files = model_files_of(cfg.models, cfg.model)
     raw = RawOrt(model_files, cfg.threads)
     extra_raw = {t: RawOrt(model_files, t) for t in cfg.raw_threads if t != cfg.threads}
     card = json.loads(srv.get("/v1/models")[1])
     info = next(m for m in card["models"] if m["name"] == cfg.model)
     p = info["patch_points"]
-    interior = int(np.ceil(p * 0.5))
-    res["e2e_config"] = {"model": cfg.model, "patch_points": p, "interior": interior, "server_max_batch": card.get("max_batch"),
+    res["e2e_config"] = {"model": cfg.model, "patch_points": p, "files": [f.name for f in model_files], "server_max_batch": card.get("max_batch"),
                          "server_max_queue_delay_ms": card.get("max_queue_delay_ms"), "provider": card.get("provider"), "ort_python": raw.version,
                          "raw_providers": raw.providers}
     query = f"model={cfg.model}&outputs=normals,sharp"
@@ -380,8 +442,7 @@ def section_e2e(srv: Server, cfg, res):
     rows = []
     for n, reps in cfg.e2e_sizes:
         pts = cloud(n)
-        log(f"[e2e] {n} points: tiling in Python (cKDTree) to get the server's patches")
-        py_patches, _, _ = tile_ckdtree(pts, p, interior)
+        py_patches = None
         r = {"points": n, "reps": reps, "server_s": [], "server_cpu_s": [], "raw_b1_s": [], "raw_b4_s": [], "timings": [], "server_patches": None}
         for rep in range(reps):
             m0 = srv.metrics()
@@ -401,6 +462,8 @@ def section_e2e(srv: Server, cfg, res):
             bc = metric_sum(m1, "geoattn_batch_size_count") - metric_sum(m0, "geoattn_batch_size_count")
             r.setdefault("mean_batch", []).append(bs / bc if bc else float("nan"))
             log(f"[e2e] {n}: server {wall:.2f} s ({ans['patches']} patches, timings {ans['timings_ms']})")
+            if py_patches is None:
+                py_patches = knn_patches(pts, p, ans["patches"])
             deadline = time.monotonic() + cfg.request_timeout
             rb = raw.run(pts, py_patches, 1, deadline)
             r["raw_b1_s"].append(rb["seconds"])
@@ -422,8 +485,7 @@ def section_e2e(srv: Server, cfg, res):
         r["raw_other_threads_median_s"] = others
         if others:
             r["overhead_vs_best_raw_any_threads"] = s / (min([raw_best] + list(others.values())) * r["server_patches"] / len(py_patches))
-        # The raw sum is over the Python tiling's patches; if the count differs from the server's (kNN tie
-        # order), scale it per patch to the server's count and say so.
+        # The raw runs are over as many kNN patches of the cloud as the server ran (scale is 1).
         scale = r["server_patches"] / r["python_patches"]
         r["raw_best_s"] = raw_best * scale
         r["raw_scaled"] = scale != 1.0
@@ -583,7 +645,7 @@ def tiling_via_metric(srv: Server, pts: np.ndarray, model: str, timeout: float) 
 
 def section_knn(srv: Server, cfg, res):
     p = res["e2e_config"]["patch_points"]
-    interior = res["e2e_config"]["interior"]
+    interior = int(np.ceil(p * 0.5))  # the reference greedy cover's, for the kNN libraries' query cost
     rows = []
     try:
         import open3d  # noqa: F401
@@ -750,15 +812,27 @@ def report(res: dict) -> str:
             L.append(f"  - {j}")
     L.append("")
     cfgd = res.get("e2e_config", {})
+    if res.get("baseline"):
+        b = res["baseline"]
+        L.append(f"## This build vs `{b['rev']}`\n")
+        L.append(f"The same clouds through `POST /v1/predict?model=M&outputs=normals,sharp` (raw f32 body, JSON answer) of this build's "
+                 f"server and of `{b['binary']}` (git `{b['rev']}`, built by this script), each with the models bundled in its own tree and its "
+                 f"default threading; one server at a time, runs alternated, warm-up request first. Wall time from sending the request to the last "
+                 f"byte of the answer, median of the runs.\n")
+        L.append("| model | points | runs | patches (baseline / this) | baseline s | this build s | **speedup** |")
+        L.append("|---|---:|---:|---|---:|---:|---:|")
+        for r in b["rows"]:
+            L.append(f"| {r['model']} | {r['points']:,} | {r['reps']} | {r['patches'].get('baseline')} / {r['patches'].get('this')} | "
+                     f"{med(r['baseline_s']):.2f} | {med(r['this_s']):.2f} | **{r['speedup']:.1f}×** |")
+        L.append("")
     if res.get("e2e"):
         L.append("## End to end vs raw ONNX Runtime\n")
         L.append(f"`POST /v1/predict?model={cfgd['model']}&outputs=normals,sharp`, body `application/octet-stream` (LE f32 xyz), JSON answer, keep-alive "
                  f"connection on 127.0.0.1; wall time from sending the request to the last byte of the answer. Server batching: max batch "
                  f"{cfgd.get('server_max_batch')}, queue delay {cfgd.get('server_max_queue_delay_ms')} ms. **Raw** = the sum of "
-                 f"`InferenceSession.run` wall times (Python onnxruntime, same two ONNX files `{cfgd['model']}-normals.onnx` + `{cfgd['model']}-sharp.onnx`, "
-                 f"intra-op threads {res['threads']}, inter-op 1) over the same patches: this script re-creates the server's greedy tiling "
-                 f"(src/geometry/tiling.rs: P={cfgd['patch_points']}, interior {cfgd['interior']}) with cKDTree and checks the patch count against the "
-                 f"response's `patches`; raw is the faster of batch 1 and batch 4. Overhead = server / raw (goal ≤ 1.10 at 100k); the CPU-seconds overhead compares the server process's CPU time per request with the "
+                 f"`InferenceSession.run` wall times (Python onnxruntime, same ONNX file(s) {', '.join('`' + f + '`' for f in cfgd.get('files', []))}, "
+                 f"intra-op threads {res['threads']}, inter-op 1) over as many patches as the server ran (its `patches`): kNN patches of "
+                 f"P={cfgd['patch_points']} points around random seeds (a run costs the same whichever points it holds); raw is the faster of batch 1 and batch 4. Overhead = server / raw (goal ≤ 1.10 at 100k); the CPU-seconds overhead compares the server process's CPU time per request with the "
                  f"Python process's CPU time during the raw batch-1 runs, which depends less on how much of the shared machine each side got. "
                  f"Median of the runs shown; server and raw runs alternate.\n")
         L.append("| points | runs | patches (server / script) | server s | raw s (b1 / b4) | server points/s | raw points/s | **overhead** (wall) | overhead (CPU s) | tiling ms | inference ms | merge ms | decode ms | cores used (server CPU s / wall s) |")
@@ -818,9 +892,10 @@ def report(res: dict) -> str:
             L.append(res["sweep_note"] + "\n")
     if res.get("knn"):
         L.append("## Tiling and kNN\n")
-        L.append(f"Tiling = build a k-d tree + the greedy cover (one {cfgd['patch_points']}-NN query per patch centre). **kiddo**: the server's own "
-                 "`geoattn_stage_duration_seconds{stage=\"tiling\"}` for the request (the request is then abandoned, so no inference is paid). "
-                 "**cKDTree / Open3D KDTreeFlann**: the same cover in Python; their time is tree build + the time inside the query calls only "
+        L.append(f"**kiddo**: the server's own tiling stage (src/geometry/tiling.rs: k-d tree, compact cells, one patch of "
+                 f"{cfgd['patch_points']} per cell), `geoattn_stage_duration_seconds{{stage=\"tiling\"}}` for the request (the request is then "
+                 "abandoned, so no inference is paid). **cKDTree / Open3D KDTreeFlann**: a reference kNN cover in Python (greedy, one "
+                 f"{cfgd['patch_points']}-NN query per patch centre, half of each patch covered), for the libraries' query cost; their time is tree build + the time inside the query calls only "
                  "(the Python bookkeeping between queries is excluded, which favours them). kNN k=16 = build + query of every point "
                  "(cKDTree `workers=-1`; Open3D `core.nns.NearestNeighborSearch.knn_search`, batched C++).\n")
         L.append("| points | patches | kiddo tiling s | cKDTree tiling s (build + queries) | Open3D KDTreeFlann tiling s | kiddo tiling points/s | cKDTree k=16 all points s | Open3D k=16 all points s |")
@@ -907,6 +982,10 @@ def main() -> int:
     ap.add_argument("--raw-threads", default="", help="also time raw ORT (batch 1) at these intra-op thread counts, e.g. 1,2")
     ap.add_argument("--report-only", action="store_true", help="re-render RESULTS.md from results.json (+ notes.json) in --out; runs nothing")
     ap.add_argument("--gpu", action="store_true", help="GPU host (bench/gpu.sh): sweep GPU batch sizes too")
+    ap.add_argument("--baseline", help="git revision to compare with: built under bench/out/, run side by side "
+                    "with this build on the same clouds (the baseline section)")
+    ap.add_argument("--baseline-sizes", default="100000:2", help="points:runs,... for the baseline section")
+    ap.add_argument("--baseline-models", default="ga,dgcnn")
     a = ap.parse_args()
 
     if a.report_only:
@@ -972,6 +1051,9 @@ def main() -> int:
         cfg.sweep_seconds = a.sweep_seconds
     cfg.sweep_points = 1024
     cfg.sweep_max_requests = 10_000
+    cfg.baseline = a.baseline
+    cfg.baseline_sizes = [tuple(int(v) for v in s.split(":")) for s in a.baseline_sizes.split(",")]
+    cfg.baseline_models = a.baseline_models.split(",")
 
     started = time.monotonic()
     res = {"command": "python3 bench/run.py " + " ".join(shlex.quote(x) for x in sys.argv[1:]), "date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
@@ -1011,7 +1093,7 @@ def main() -> int:
         elif "e2e_config" not in res:
             card = json.loads(srv.get("/v1/models")[1])
             info = next(m for m in card["models"] if m["name"] == cfg.model)
-            res["e2e_config"] = {"model": cfg.model, "patch_points": info["patch_points"], "interior": int(np.ceil(info["patch_points"] * 0.5)),
+            res["e2e_config"] = {"model": cfg.model, "patch_points": info["patch_points"],
                                  "server_max_batch": card.get("max_batch"), "server_max_queue_delay_ms": card.get("max_queue_delay_ms")}
         if "flops" in sections:
             section_flops(cfg, res)
@@ -1033,6 +1115,9 @@ def main() -> int:
         write()
     if "sweep" in sections and budget_ok("sweep"):
         section_sweep(cfg, res)
+        write()
+    if cfg.baseline and budget_ok("baseline"):
+        section_baseline(cfg, res)
         write()
     # Last, because it is the longest: a learned model on the largest cloud (end to end + peak memory).
     if "memory" in sections and large and budget_ok(f"memory + e2e ({large[0][0]}, {large[0][1]:,} points)"):

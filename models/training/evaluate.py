@@ -1,20 +1,25 @@
-"""Whole-cloud evaluation of the shipped ONNX models and the classical baseline on the validation ABC models.
+"""Whole-cloud evaluation through the product: the release binary predicts, this script scores.
 
-    python3 models/training/evaluate.py [--threads 2] [--models-dir models] [--out models/eval]
+    python3 models/training/evaluate.py [--condition clean|noisy|dense] [--set abc-val|synth-test|fandisk]
+                                        [--binary target/release/geoattn] [--threads 2] [--out models/eval]
 
-Each validation model is sampled to ~32k points (data.py recipe), tiled into covering patches (seeds drawn among
-not-yet-covered points until every point is in >= 1 patch; each patch = P nearest neighbours of its seed), predicted
-with onnxruntime, and merged per point: normals sign-aligned to the first prediction of that point, then averaged
-with weights exp(-d^2/sigma^2), d = distance to the patch seed, sigma = half the patch radius; sharp probabilities
-averaged with the same weights. Baseline on the same clouds: PCA normals (k=16 on the whole cloud) and surface
-variation thresholded at the value maximising balanced accuracy on the 12 training models (pooled).
+Each evaluation cloud (validation ABC models sampled to ~32k points with the data.py recipe; `dense`: ~100k; `noisy`:
+the 32k clouds with Gaussian noise of sigma = 0.5 x the sampling distance h on every coordinate, ground truth of the
+clean point) is written to .npy and sent through `geoattn predict --model M` for every served model, `pca` included:
+tiling, batching, merging and thresholds are the served pipeline's, not a re-implementation. Scores: angular loss
+1 - (n.n_gt)^2, angle, RMSE, and the same on sharp points; sharp balanced accuracy, IoU, TPR, TNR of the served
+`sharp` labels. Also the surface-variation threshold that maximises balanced accuracy on the 12 training models,
+for reference.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import re
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -25,7 +30,11 @@ sys.path.insert(0, HERE)
 import data  # noqa: E402
 
 MODELS_DIR = os.path.dirname(HERE)
-PROTOCOL = "abc-val4-whole32k-knntiles-v1"
+REPO = os.path.dirname(MODELS_DIR)
+PROTOCOLS = {"clean": "abc-val4-32k-served-v2", "noisy": "abc-val4-32k-noise0.5h-served-v2",
+             "dense": "abc-val4-100k-served-v2"}
+NOISE_SIGMA_H = 0.5
+DENSE_POINTS = 100_000
 
 
 # ------------------------------------------------------------------------------------ baseline
@@ -82,113 +91,87 @@ def mean_dict(ds):
     return {k: float(np.mean([d[k] for d in ds if k in d])) for k in keys}
 
 
-# ------------------------------------------------------------------------------------ tiling
-def covering_tiles(points, P, seed=0):
-    tree = cKDTree(points)
-    rng = np.random.default_rng(seed)
-    covered = np.zeros(len(points), bool)
-    tiles = []
-    while not covered.all():
-        s = rng.choice(np.flatnonzero(~covered))
-        idx = data.knn_patch(tree, points, s, P)
-        covered[idx] = True
-        tiles.append((s, idx))
-    return tiles
+# ------------------------------------------------------------------------------------ the product
+def predict_with_binary(binary, models_dir, model, points, threads, workdir):
+    """(normals [M,3], sharp probability [M], summary) from `geoattn predict` on `points`."""
+    src, dst = os.path.join(workdir, "in.npy"), os.path.join(workdir, "out.npy")
+    np.save(src, points.astype(np.float32))
+    cmd = [binary, "predict", src, "-o", dst, "--model", model, "--models-dir", models_dir, "--threads", str(threads)]
+    t = time.time()
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    if run.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {run.stderr.strip()[-2000:]}")
+    seconds = time.time() - t
+    out = np.load(dst)
+    patches = re.search(r"(\d+) patches", run.stdout + run.stderr)
+    return out[:, 3:6], out[:, 6], {"seconds": seconds, "patches": int(patches.group(1)) if patches else None}
 
 
-def predict_cloud(session, points, tiles, task, batch=8):
-    n_pts = len(points)
-    acc = np.zeros((n_pts, 3)) if task == "normals" else np.zeros(n_pts)
-    ref = np.zeros((n_pts, 3))
-    has_ref = np.zeros(n_pts, bool)
-    wsum = np.zeros(n_pts)
-    for b in range(0, len(tiles), batch):
-        chunk = tiles[b:b + batch]
-        X = np.stack([points[idx] for _, idx in chunk]).astype(np.float32)
-        Y = session.run(None, {"points": X})[0]
-        for (s, idx), y in zip(chunk, Y):
-            d2 = ((points[idx] - points[s]) ** 2).sum(1)
-            sigma2 = (0.5 * np.sqrt(d2.max())) ** 2 + 1e-30
-            w = np.exp(-d2 / sigma2)
-            if task == "normals":
-                new = ~has_ref[idx]
-                ref[idx[new]] = y[new]
-                has_ref[idx[new]] = True
-                sgn = np.sign((y * ref[idx]).sum(1))
-                sgn[sgn == 0] = 1
-                acc[idx] += (w * sgn)[:, None] * y
-            else:
-                acc[idx] += w / (1 + np.exp(-y.astype(np.float64)))
-            wsum[idx] += w
-    if task == "normals":
-        return acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-30)
-    return acc / wsum
+def with_noise(c, mid, sigma_h):
+    rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    noisy = dict(c)
+    noisy["points"] = (c["points"] + rng.normal(scale=sigma_h * float(c["h"]), size=c["points"].shape)).astype(np.float32)
+    return noisy
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
+    ap.add_argument("--binary", default=os.path.join(REPO, "target", "release", "geoattn"))
     ap.add_argument("--models-dir", default=MODELS_DIR)
-    ap.add_argument("--archs", nargs="+", default=["dgcnn", "ga"])
+    ap.add_argument("--models", nargs="+", default=["dgcnn", "ga", "pca"], help="served model names to evaluate")
     ap.add_argument("--out", default=os.path.join(MODELS_DIR, "eval"))
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--P", type=int, default=1024)
-    ap.add_argument("--embed", action="store_true", help="write geoattn.metrics into the evaluated ONNX files")
+    ap.add_argument("--threads", type=int, default=2, help="the binary's --threads")
+    ap.add_argument("--condition", default="clean", choices=sorted(PROTOCOLS))
+    ap.add_argument("--embed", action="store_true", help="write geoattn.metrics (clean abc-val) into the ONNX files")
     ap.add_argument("--set", default="abc-val", choices=["abc-val", "synth-test", "fandisk"],
-                    help="abc-val: the 4 validation ABC models (results.*); synth-test: the synthetic test shapes")
+                    help="abc-val: the 4 validation ABC models; synth-test: the synthetic test shapes")
     a = ap.parse_args(argv)
-    import onnxruntime as ort
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = a.threads
-    so.inter_op_num_threads = 1
 
     t0 = time.time()
-    # surface-variation threshold from the training models only
+    # surface-variation threshold from the training models only (reference for the pca row's fixed threshold)
     sv_tr, lab_tr = [], []
     for mid in data.TRAIN_IDS:
         c = data.load_cloud(mid)
         sv_tr.append(pca_cloud(c["points"])[1]); lab_tr.append(c["sharp"])
     thr, ba_tr = best_threshold(np.concatenate(sv_tr), np.concatenate(lab_tr))
-    print(f"surface-variation threshold {thr:.5g} (train balanced acc {ba_tr:.4f})", flush=True)
+    print(f"surface-variation threshold on the training models {thr:.5g} (balanced acc {ba_tr:.4f})", flush=True)
 
+    n_points = DENSE_POINTS if a.condition == "dense" else data.N_CLOUD
     if a.set == "abc-val":
-        eval_clouds = [(mid, data.load_cloud(mid)) for mid in data.VAL_IDS]
-        stem, protocol = "results", PROTOCOL
+        eval_clouds = [(mid, data.load_cloud(mid, n=n_points)) for mid in data.VAL_IDS]
+        stem, protocol = "results", PROTOCOLS[a.condition]
     elif a.set == "fandisk":  # PCPNet fandisk100k: ground-truth normals only (no sharp labels)
         d = os.path.join(data.SHARED_DATA, "pcpnet")
         pts = np.loadtxt(f"{d}/fandisk100k.xyz", dtype=np.float32)
         nrm = np.loadtxt(f"{d}/fandisk100k.normals", dtype=np.float32)
-        eval_clouds = [("fandisk100k", {"points": pts, "normals": nrm, "sharp": np.zeros(len(pts), bool)})]
-        stem, protocol = "results_fandisk", "pcpnet-fandisk100k-knntiles-v1"
+        eval_clouds = [("fandisk100k", {"points": pts, "normals": nrm, "sharp": np.zeros(len(pts), bool),
+                                        "h": np.float64(0)})]
+        stem, protocol = "results_fandisk", "pcpnet-fandisk100k-served-v2"
     else:
         import synth
         eval_clouds = [(f"synth{i}", c) for i, c in enumerate(synth.load_split("test"))]
-        stem, protocol = "results_synth-test", "synth-test10-whole16k-knntiles-v1"
-    res = {"protocol": protocol, "val_ids": [m for m, _ in eval_clouds], "data": data.DATA_RECIPE, "P": a.P,
-           "sv_threshold": thr, "sv_threshold_train_balacc": ba_tr, "models": {}}
+        stem, protocol = "results_synth-test", "synth-test10-16k-served-v2"
+    if a.condition == "noisy":
+        eval_clouds = [(mid, with_noise(c, mid, NOISE_SIGMA_H)) for mid, c in eval_clouds]
+    if a.condition != "clean":
+        stem = f"{stem}_{a.condition}"
+    res = {"protocol": protocol, "condition": a.condition, "val_ids": [m for m, _ in eval_clouds],
+           "data": data.DATA_RECIPE, "binary": os.path.relpath(a.binary, REPO), "threads": a.threads,
+           "sv_threshold_train": thr, "sv_threshold_train_balacc": ba_tr, "models": {}}
     per = {}
-    sessions = {}
-    for arch in a.archs:
-        for task in ("normals", "sharp"):
-            p = os.path.join(a.models_dir, f"{arch}-{task}.onnx")
-            if os.path.exists(p) and not (a.set == "fandisk" and task == "sharp"):
-                sessions[f"{arch}-{task}"] = ort.InferenceSession(p, so, providers=["CPUExecutionProvider"])
-    for mid, c in eval_clouds:
-        pts, gt_n, gt_s = c["points"], c["normals"], c["sharp"].astype(bool)
-        n_pca, sv = pca_cloud(pts)
-        per.setdefault("pca-normals", {})[mid] = normal_metrics(n_pca, gt_n, gt_s)
-        if gt_s.any():
-            per.setdefault("sv-sharp", {})[mid] = sharp_metrics(sv > thr, gt_s)
-        tiles = covering_tiles(pts, a.P, seed=0)
-        res.setdefault("tiles", {})[mid] = len(tiles)
-        for name, sess in sessions.items():
-            task = name.split("-")[1]
-            t1 = time.time()
-            y = predict_cloud(sess, pts, tiles, task)
-            m = normal_metrics(y, gt_n, gt_s) if task == "normals" else sharp_metrics(y > 0.5, gt_s)
-            m["seconds"] = time.time() - t1
-            per.setdefault(name, {})[mid] = m
-        print(f"{mid}: {len(pts)} pts, {len(tiles)} tiles, sharp {gt_s.mean()*100:.1f}%  " + "  ".join(
-            f"{k}: {v[mid].get('ang_loss', v[mid].get('balanced_accuracy')):.4f}" for k, v in per.items()), flush=True)
+    with tempfile.TemporaryDirectory() as work:
+        for mid, c in eval_clouds:
+            pts, gt_n, gt_s = c["points"], c["normals"], c["sharp"].astype(bool)
+            for name in a.models:
+                normals, prob, summary = predict_with_binary(a.binary, a.models_dir, name, pts, a.threads, work)
+                m = normal_metrics(normals, gt_n, gt_s)
+                m.update(summary)
+                per.setdefault(f"{name}-normals", {})[mid] = m
+                if gt_s.any():
+                    per.setdefault(f"{name}-sharp", {})[mid] = sharp_metrics(prob >= 0.5, gt_s)
+            print(f"{mid}: {len(pts)} pts, sharp {gt_s.mean()*100:.1f}%  " + "  ".join(
+                f"{k}: {v[mid].get('ang_loss', v[mid].get('balanced_accuracy')):.4f}" for k, v in per.items()),
+                flush=True)
     for name, d in per.items():
         res["models"][name] = {"per_model": d, "mean": mean_dict(list(d.values()))}
     res["wall_s"] = time.time() - t0
@@ -198,30 +181,34 @@ def main(argv=None):
     with open(os.path.join(a.out, f"{stem}.md"), "w") as fh:
         fh.write(markdown(res))
     print(markdown(res))
-    if a.embed and a.set == "abc-val":
+    if a.embed and a.set == "abc-val" and a.condition == "clean":
         from export import metrics_for, set_metadata
         import onnx
-        for name in sessions:
-            arch, task = name.split("-")
+        for name in a.models:
             p = os.path.join(a.models_dir, f"{name}.onnx")
+            if not os.path.exists(p):
+                continue
             meta = {e.key: e.value for e in onnx.load(p).metadata_props}
-            meta["geoattn.metrics"] = metrics_for(arch, task, os.path.join(a.out, "results.json"))
+            meta["geoattn.metrics"] = metrics_for(name, os.path.join(a.out, "results.json"))
             set_metadata(p, meta)
             print(f"embedded metrics into {p}")
 
 
 def markdown(res):
-    L = [f"Protocol `{res['protocol']}`, clouds {', '.join(res['val_ids'])}, P={res['P']}, "
-         f"surface-variation threshold {res['sv_threshold']:.4g} (chosen on training models).", "",
+    L = [f"Protocol `{res['protocol']}` (condition {res['condition']}), clouds {', '.join(res['val_ids'])}, "
+         f"predicted by `{res['binary']} predict --threads {res['threads']}`. For reference, the surface-variation "
+         f"threshold that maximises balanced accuracy on the training models is {res['sv_threshold_train']:.4g}.", "",
          "### Normals (mean over the evaluated clouds)", "",
-         "| method | ang. loss | mean angle ° | % < 10° | ang. loss sharp | mean angle sharp ° | % < 10° sharp | RMSE |",
-         "|---|---|---|---|---|---|---|---|"]
+         "| method | ang. loss | mean angle ° | % < 10° | ang. loss sharp | mean angle sharp ° | % < 10° sharp | RMSE "
+         "| patches | seconds |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in res["models"].items():
         if name.endswith("normals"):
             m = r["mean"]
             L.append(f"| {name} | {m['ang_loss']:.4f} | {m['mean_angle_deg']:.2f} | {m['pct_lt10']:.1f} | "
                      f"{m.get('ang_loss_sharp', float('nan')):.4f} | {m.get('mean_angle_deg_sharp', float('nan')):.2f} | "
-                     f"{m.get('pct_lt10_sharp', float('nan')):.1f} | {m['rmse']:.4f} |")
+                     f"{m.get('pct_lt10_sharp', float('nan')):.1f} | {m['rmse']:.4f} | {m.get('patches', 0):.1f} | "
+                     f"{m.get('seconds', float('nan')):.2f} |")
     L += ["", "### Sharp features (mean over the evaluated clouds)", "",
           "| method | balanced acc. | IoU | TPR | TNR |", "|---|---|---|---|---|"]
     for name, r in res["models"].items():
