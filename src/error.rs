@@ -4,6 +4,18 @@ use std::time::Duration;
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
+/// Longest client-supplied name (model, output, content type, token) an error message repeats.
+pub const MAX_ECHOED_CHARS: usize = 64;
+
+/// `s` cut to [`MAX_ECHOED_CHARS`] characters (marked with `…`), so that an error never echoes an unbounded
+/// client string back, into logs or into metrics.
+pub fn clip(s: &str) -> std::borrow::Cow<'_, str> {
+    match s.char_indices().nth(MAX_ECHOED_CHARS) {
+        None => s.into(),
+        Some((end, _)) => format!("{}…", &s[..end]).into(),
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The body could not be read as the declared format (bad JSON, PLY, npy, xyz, raw floats).
@@ -20,14 +32,15 @@ pub enum Error {
     #[error("the request body is larger than the limit of {max} bytes")]
     BodyTooLarge { max: usize },
     #[error(
-        "unsupported content type `{0}`; use application/json, application/x-ply, application/octet-stream (little-endian f32 x,y,z triples), application/x-npy or text/plain (xyz)"
+        "unsupported content type `{}`; use application/json, application/x-ply, application/octet-stream (little-endian f32 x,y,z triples), application/x-npy or text/plain (xyz)",
+        clip(.0)
     )]
     UnsupportedMediaType(String),
     #[error("invalid parameter `{name}`: {message}")]
     InvalidParameter { name: &'static str, message: String },
-    #[error("unknown model `{name}`; available: {available}")]
+    #[error("unknown model `{}`; available: {available}", clip(.name))]
     UnknownModel { name: String, available: String },
-    #[error("unknown output `{0}`; expected `normals` or `sharp`")]
+    #[error("unknown output `{}`; expected `normals` or `sharp`", clip(.0))]
     UnknownOutput(String),
     #[error("model `{model}` cannot produce `{output}`: {reason}")]
     OutputUnavailable { model: String, output: &'static str, reason: String },
@@ -68,5 +81,29 @@ impl Error {
 
     pub(crate) fn malformed(format: &'static str, message: impl Into<String>) -> Self {
         Error::Malformed { format, message: message.into() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn client_strings_are_clipped_in_messages() {
+        let long = "m".repeat(1 << 20);
+        let errors = [
+            Error::UnknownModel { name: long.clone(), available: "pca".into() },
+            Error::UnknownOutput(long.clone()),
+            Error::UnsupportedMediaType(long.clone()),
+        ];
+        for e in errors {
+            let message = e.to_string();
+            assert!(
+                message.len() < 400 && message.contains(&format!("{}…", "m".repeat(MAX_ECHOED_CHARS))),
+                "{message}"
+            );
+        }
+        assert_eq!(clip("ga"), "ga");
+        assert_eq!(clip(&"é".repeat(65)), format!("{}…", "é".repeat(64)));
     }
 }

@@ -27,6 +27,14 @@ pub struct Metrics {
     pub provider: IntGaugeVec,
 }
 
+/// The `model` label of requests for a model that is not served.
+pub const UNKNOWN_MODEL: &str = "unknown";
+
+/// `model` when it is one of `served`, else [`UNKNOWN_MODEL`].
+pub fn model_label<'a>(model: &'a str, served: &[String]) -> &'a str {
+    if served.iter().any(|m| m == model) { model } else { UNKNOWN_MODEL }
+}
+
 const LATENCY_BUCKETS: &[f64] =
     &[0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0];
 
@@ -90,6 +98,12 @@ impl Metrics {
         }
     }
 
+    /// Count a prediction request. The model is named as the client sent it, so a name that is not served
+    /// is counted as [`UNKNOWN_MODEL`]: labels come from a fixed set, however many names clients invent.
+    pub fn count_request(&self, protocol: &str, model: &str, served: &[String]) {
+        self.requests.with_label_values(&[protocol, model_label(model, served)]).inc();
+    }
+
     /// The Prometheus text exposition of everything registered.
     pub fn render(&self) -> String {
         let mut buf = Vec::new();
@@ -101,5 +115,24 @@ impl Metrics {
 impl Default for Metrics {
     fn default() -> Self {
         Self::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_models_share_one_label() {
+        let metrics = Metrics::new();
+        let served = vec!["ga".to_string(), "pca".to_string()];
+        for i in 0..100 {
+            metrics.count_request("http", &format!("model-{i}-{}", "x".repeat(1000)), &served);
+        }
+        metrics.count_request("http", "ga", &served);
+        assert_eq!(metrics.requests.with_label_values(&["http", UNKNOWN_MODEL]).get(), 100);
+        assert_eq!(metrics.requests.with_label_values(&["http", "ga"]).get(), 1);
+        let text = metrics.render();
+        assert!(!text.contains("model-") && text.len() < 10_000, "{} bytes", text.len());
     }
 }

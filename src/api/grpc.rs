@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use futures::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status, Streaming};
 
+use super::grpc_gate::{GrpcGateLayer, caller_fault};
 use super::kserve::InferenceService;
 use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
@@ -370,7 +371,7 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
         let answers = request
             .into_inner()
             .map(move |item| {
-                let job = item.map(|frame| svc.prepare(&scans, frame));
+                let job = item.map(|frame| svc.prepare(&scans, frame)).map_err(caller_fault);
                 let svc = svc.clone();
                 async move {
                     match job {
@@ -482,6 +483,7 @@ impl GrpcServer {
             .map_err(|e| format!("reflection: {e}"))?;
 
         tonic::transport::Server::builder()
+            .layer(GrpcGateLayer)
             .add_service(self.health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

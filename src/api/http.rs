@@ -274,7 +274,7 @@ async fn predict_inner(
         Input::Encoded { format, bytes: body.to_vec() }
     };
     let model = model.unwrap_or_else(|| DEFAULT_MODEL.to_string());
-    state.metrics.requests.with_label_values(&["http", &model]).inc();
+    state.metrics.count_request("http", &model, &pipeline.model_names());
     let request =
         PredictRequest { input, model, outputs: outputs.unwrap_or_default(), orient: orient.unwrap_or_default() };
 

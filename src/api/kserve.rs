@@ -151,15 +151,17 @@ pub fn points_from_tensor(name: &str, datatype: &str, shape: &[i64], values: Vec
         return Err(bad(format!("input `{INPUT_NAME}` has datatype {datatype}; expected FP32")));
     }
     let m = match shape {
-        [m, 3] | [1, m, 3] if *m >= 0 => *m as usize,
+        [m, 3] | [1, m, 3] if *m >= 0 => *m,
         _ => {
             return Err(bad(format!("input `{INPUT_NAME}` has shape {shape:?}; expected [M, 3] or [1, M, 3]")));
         }
     };
-    if values.len() != m * 3 {
+    // The client's M: checked, since a product that wraps would match a short tensor.
+    let declared = usize::try_from(m).ok().and_then(|m| m.checked_mul(3));
+    if declared != Some(values.len()) {
+        let declared = declared.map_or_else(|| "more than can be addressed".to_string(), |n| n.to_string());
         return Err(bad(format!(
-            "input `{INPUT_NAME}` has shape {shape:?} ({} values) but carries {} values",
-            m * 3,
+            "input `{INPUT_NAME}` has shape {shape:?} ({declared} values) but carries {} values",
             values.len()
         )));
     }
@@ -283,6 +285,16 @@ impl InferenceService {
             return Err(Error::InvalidParameter {
                 name: "inputs",
                 message: format!("expected one input tensor `{INPUT_NAME}`, got {}", request.inputs.len()),
+            });
+        }
+        if request.raw_input_contents.len() > request.inputs.len() {
+            return Err(Error::InvalidParameter {
+                name: "raw_input_contents",
+                message: format!(
+                    "{} raw_input_contents for {} input(s); send at most one per input",
+                    request.raw_input_contents.len(),
+                    request.inputs.len()
+                ),
             });
         }
         let input = &request.inputs[0];
@@ -433,7 +445,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
             .map(move |item| {
                 let service = service.clone();
                 async move {
-                    let request = item?;
+                    let request = item.map_err(super::grpc_gate::caller_fault)?;
                     let id = request.id.clone();
                     let model_name = request.model_name.clone();
                     Ok(match service.infer(request).await {
@@ -451,5 +463,22 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
             })
             .buffered(self.stream_concurrency);
         Ok(Response::new(Box::pin(answers)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shapes_whose_product_wraps_are_refused() {
+        // 6148914691236517207 * 3 wraps to 5 in 64-bit arithmetic.
+        let wraps = 6148914691236517207i64;
+        for shape in [vec![wraps, 3], vec![1, wraps, 3], vec![i64::MAX, 3]] {
+            let r = points_from_tensor(INPUT_NAME, "FP32", &shape, vec![0.0; 5]);
+            assert!(matches!(r, Err(Error::InvalidParameter { .. })), "{shape:?}: {r:?}");
+        }
+        assert_eq!(points_from_tensor(INPUT_NAME, "FP32", &[2, 3], vec![1.0; 6]).unwrap().len(), 2);
+        assert!(points_from_tensor(INPUT_NAME, "FP32", &[-1, 3], vec![]).is_err());
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod docs;
 pub mod grpc;
+pub mod grpc_gate;
 pub mod http;
 pub mod kserve;
 pub mod serving;

@@ -1,11 +1,13 @@
 //! PLY reader (ASCII, binary little- and big-endian) and binary little-endian writer.
 //!
 //! The reader takes the `vertex` element's `x`, `y`, `z` (any scalar type) and ignores every other property
-//! and element; elements before `vertex` (rare, but legal) are skipped over, lists included. The writer
+//! and element; elements before `vertex` (rare, but legal) are skipped over, lists included. Every declared
+//! count is checked against the body's size before anything is read, so the work done is bounded by the
+//! bytes received whatever the header claims. The writer
 //! produces what MeshLab and CloudCompare open: `x y z nx ny nz` floats, `sharp` uchar and
 //! `sharp_probability` float, the last two only when known.
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, clip};
 use crate::formats::Annotated;
 use crate::geometry::Point;
 
@@ -164,7 +166,7 @@ impl Body<'_> {
         match self {
             Body::Ascii(tokens) => {
                 let t = tokens.next().ok_or_else(|| bad("the body ends before all elements were read"))?;
-                t.parse::<f64>().map_err(|_| bad(format!("`{t}` is not a number")))
+                t.parse::<f64>().map_err(|_| bad(format!("`{}` is not a number", clip(t))))
             }
             Body::Binary { bytes, pos, le } => {
                 let end = *pos + ty.size();
@@ -183,11 +185,8 @@ impl Body<'_> {
         }
         match self {
             Body::Binary { bytes, pos, .. } => {
-                let end = *pos + n as usize * item.size();
-                if end > bytes.len() {
-                    return Err(bad("the body ends inside a list"));
-                }
-                *pos = end;
+                let end = (n as usize).checked_mul(item.size()).and_then(|len| pos.checked_add(len));
+                *pos = end.filter(|&end| end <= bytes.len()).ok_or_else(|| bad("the body ends inside a list"))?;
             }
             Body::Ascii(_) => {
                 for _ in 0..n as usize {
@@ -204,6 +203,45 @@ impl Body<'_> {
             Body::Ascii(_) => None,
         }
     }
+}
+
+/// The fewest body bytes one instance of `element` can occupy. Binary: each scalar's size, and each list's
+/// length field (an empty list). ASCII: one character and one separator per value, a list counting as its
+/// length alone.
+fn min_instance_bytes(element: &Element, encoding: Encoding) -> usize {
+    element
+        .properties
+        .iter()
+        .map(|p| match (encoding, p) {
+            (Encoding::Ascii, _) => 2,
+            (_, Property::Scalar { ty, .. }) => ty.size(),
+            (_, Property::List { count, .. }) => count.size(),
+        })
+        .sum()
+}
+
+/// Refuse a header whose elements cannot all fit in `body_len` bytes, before any loop runs over a count.
+fn check_counts_fit(header: &Header, body_len: usize) -> Result<()> {
+    // The last ASCII value needs no separator after it.
+    let available = if header.encoding == Encoding::Ascii { body_len + 1 } else { body_len };
+    let mut needed = 0usize;
+    for element in &header.elements {
+        let total = element
+            .count
+            .checked_mul(min_instance_bytes(element, header.encoding))
+            .and_then(|bytes| needed.checked_add(bytes));
+        match total {
+            Some(total) if total <= available => needed = total,
+            _ => {
+                return Err(bad(format!(
+                    "the header declares {} `{}` elements, more than the {body_len}-byte body can hold",
+                    element.count,
+                    clip(&element.name)
+                )));
+            }
+        }
+    }
+    Ok(())
 }
 
 pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
@@ -224,6 +262,7 @@ pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
     }
 
     let body = &bytes[header.body_offset..];
+    check_counts_fit(&header, body.len())?;
     let mut reader = match header.encoding {
         Encoding::Ascii => Body::Ascii(
             std::str::from_utf8(body).map_err(|_| bad("an ASCII PLY body must be text"))?.split_ascii_whitespace(),
@@ -243,7 +282,8 @@ pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
     };
 
     let mut scratch = Vec::new();
-    for element in &header.elements[..vertex_at] {
+    // An element without properties has nothing to read, however many instances it declares.
+    for element in header.elements[..vertex_at].iter().filter(|e| !e.properties.is_empty()) {
         scratch.resize(element.properties.len(), 0.0);
         for _ in 0..element.count {
             read_instance(&mut reader, element, &mut scratch)?;
@@ -366,6 +406,83 @@ mod tests {
         let header = String::from_utf8_lossy(&bytes[..bytes.len() - 2 * 29]).to_string();
         assert!(header.contains("property float nx") && header.contains("property uchar sharp"));
         assert_eq!(bytes.len() - header.len(), 2 * 29);
+    }
+
+    /// `decode` on its own thread, so that a header that makes it loop fails the test instead of hanging it.
+    fn decode_within_a_minute(bytes: Vec<u8>) -> Result<Vec<Point>> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || tx.send(decode(&bytes, 1_000_000)));
+        rx.recv_timeout(std::time::Duration::from_secs(60)).expect("decode loops over a count the body cannot hold")
+    }
+
+    fn message(r: Result<Vec<Point>>) -> String {
+        match r {
+            Err(e @ Error::Malformed { .. }) => e.to_string(),
+            other => panic!("expected a malformed-PLY error, got {other:?}"),
+        }
+    }
+
+    const XYZ: &str = "property float x\nproperty float y\nproperty float z\n";
+
+    #[test]
+    fn an_element_without_properties_is_not_looped_over() {
+        for format in ["ascii", "binary_little_endian"] {
+            let mut b =
+                format!("ply\nformat {format} 1.0\nelement nothing {}\nelement vertex 1\n{XYZ}end_header\n", u64::MAX)
+                    .into_bytes();
+            if format == "ascii" {
+                b.extend_from_slice(b"1 2 3\n");
+            } else {
+                b.extend([1f32, 2.0, 3.0].iter().flat_map(|c| c.to_le_bytes()));
+            }
+            assert_eq!(decode_within_a_minute(b).unwrap(), vec![[1.0, 2.0, 3.0]], "{format}");
+        }
+    }
+
+    #[test]
+    fn every_declared_count_must_fit_the_body() {
+        let huge = 1u64 << 60;
+        let cases = [
+            // Before the vertices, scalars and lists, both encodings.
+            format!(
+                "ply\nformat ascii 1.0\nelement face {huge}\nproperty uchar a\nelement vertex 1\n{XYZ}end_header\n1 2 3\n"
+            ),
+            format!(
+                "ply\nformat binary_big_endian 1.0\nelement face {huge}\nproperty list uchar int i\nelement vertex 1\n{XYZ}end_header\n"
+            ),
+            // The product overflows usize.
+            format!(
+                "ply\nformat binary_little_endian 1.0\nelement face {}\nproperty double a\nproperty double b\nelement vertex 1\n{XYZ}end_header\n",
+                u64::MAX / 3
+            ),
+            // After the vertices too.
+            format!(
+                "ply\nformat ascii 1.0\nelement vertex 1\n{XYZ}element face {huge}\nproperty list uchar int i\nend_header\n1 2 3\n3 0 0 0\n"
+            ),
+        ];
+        for case in cases {
+            let m = message(decode_within_a_minute(case.clone().into_bytes()));
+            assert!(m.contains("`face` elements") && m.contains("body can hold"), "{case:?}: {m}");
+        }
+        // Six ASCII values need at least 11 bytes: 5 bytes cannot hold two vertices.
+        let short = format!("ply\nformat ascii 1.0\nelement vertex 2\n{XYZ}end_header\n1 2 3");
+        assert!(message(decode(short.as_bytes(), 10)).contains("`vertex` elements"));
+    }
+
+    #[test]
+    fn an_ascii_list_longer_than_the_body_ends_at_the_body() {
+        let b = format!(
+            "ply\nformat ascii 1.0\nelement face 1\nproperty list uint int i\nelement vertex 1\n{XYZ}end_header\n4294967295 1 2 3\n1 2 3\n"
+        );
+        assert!(message(decode_within_a_minute(b.into_bytes())).contains("ends before"));
+    }
+
+    #[test]
+    fn errors_do_not_echo_long_tokens() {
+        let token = "z".repeat(100_000);
+        let b = format!("ply\nformat ascii 1.0\nelement vertex 1\n{XYZ}end_header\n1 2 {token}\n");
+        let m = message(decode(b.as_bytes(), 10));
+        assert!(m.len() < 200, "{} bytes", m.len());
     }
 
     #[test]
