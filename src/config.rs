@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
 
+use crate::api::connections::ConnectionLimits;
 use crate::engine::EngineConfig;
 use crate::geometry::pca::PcaParams;
 use crate::pipeline::{DEFAULT_MODEL, PipelineConfig};
@@ -106,8 +107,42 @@ pub struct ServeArgs {
     /// Requests taking longer are cancelled (their queued patches withdrawn) and answered 504.
     #[arg(long, env = "GEOATTN_REQUEST_TIMEOUT_S", default_value_t = 120.0)]
     pub request_timeout_s: f64,
+    /// HTTP: a request head (request line and headers) must arrive whole within this many seconds of its first
+    /// byte, or the connection is closed. gRPC: a new connection must send the HTTP/2 preface within it.
+    #[arg(long, env = "GEOATTN_HEADER_READ_TIMEOUT_S", default_value_t = 10.0)]
+    pub header_read_timeout_s: f64,
+    /// HTTP: a request body must arrive whole within this many seconds, or the request is answered 408. gRPC: a
+    /// unary call may take this long beyond --request-timeout-s to arrive.
+    #[arg(long, env = "GEOATTN_BODY_READ_TIMEOUT_S", default_value_t = 60.0)]
+    pub body_read_timeout_s: f64,
+    /// HTTP: a connection with no request in progress that sends and receives nothing for this many seconds is
+    /// closed (new connections, keep-alive connections between requests, readers that stopped reading).
+    #[arg(long, env = "GEOATTN_IDLE_TIMEOUT_S", default_value_t = 60.0)]
+    pub idle_timeout_s: f64,
+    /// gRPC: seconds between HTTP/2 keepalive pings on a connection.
+    #[arg(long, env = "GEOATTN_GRPC_KEEPALIVE_INTERVAL_S", default_value_t = 30.0)]
+    pub grpc_keepalive_interval_s: f64,
+    /// gRPC: a connection whose peer does not acknowledge a keepalive ping within this many seconds is closed.
+    #[arg(long, env = "GEOATTN_GRPC_KEEPALIVE_TIMEOUT_S", default_value_t = 10.0)]
+    pub grpc_keepalive_timeout_s: f64,
     #[command(flatten)]
     pub engine: EngineArgs,
+}
+
+/// Seconds from the command line as a duration: at least a millisecond, at most a year (`Duration` panics on
+/// NaN, infinite and negative values).
+pub fn seconds(s: f64) -> Duration {
+    Duration::from_secs_f64(if s.is_nan() { 0.001 } else { s.clamp(0.001, 365.0 * 86_400.0) })
+}
+
+impl ServeArgs {
+    pub fn connection_limits(&self) -> ConnectionLimits {
+        ConnectionLimits {
+            header_read: seconds(self.header_read_timeout_s),
+            body_read: seconds(self.body_read_timeout_s),
+            idle: seconds(self.idle_timeout_s),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Args)]

@@ -48,6 +48,8 @@ pub enum Error {
     Overloaded { queue: String },
     #[error("the request did not finish within {0:?}")]
     Timeout(Duration),
+    #[error("the request body did not arrive within {0:?}")]
+    BodyTimeout(Duration),
     #[error("models are still loading")]
     NotReady,
     #[error("inference failed: {0}")]
@@ -73,6 +75,7 @@ impl Error {
             Error::OutputUnavailable { .. } => "output_unavailable",
             Error::Overloaded { .. } => "overloaded",
             Error::Timeout(_) => "timeout",
+            Error::BodyTimeout(_) => "body_timeout",
             Error::NotReady => "not_ready",
             Error::Inference(_) => "inference",
             Error::Internal(_) => "internal",

@@ -1,6 +1,5 @@
 //! `geoattn serve | predict | bench`.
 
-use std::future::IntoFuture as _;
 use std::io::Write as _;
 use std::path::Path;
 use std::process::ExitCode;
@@ -11,10 +10,11 @@ use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use tracing_subscriber::EnvFilter;
 
+use geoattn::api::connections;
 use geoattn::api::grpc::{GrpcConfig, GrpcServer};
 use geoattn::api::http::{self, AppState, HttpConfig};
 use geoattn::api::serving::Serving;
-use geoattn::config::{BenchArgs, Cli, Command, EngineArgs, PredictArgs, ServeArgs};
+use geoattn::config::{BenchArgs, Cli, Command, EngineArgs, PredictArgs, ServeArgs, seconds};
 use geoattn::engine::{Engine, EngineError, LoadedModels, runtime};
 use geoattn::formats::{self, Format};
 use geoattn::geometry::Point;
@@ -82,16 +82,12 @@ async fn start_engine(args: &EngineArgs, metrics: &Metrics, need_onnx: bool) -> 
 }
 
 async fn serve(args: ServeArgs) -> Result<(), String> {
+    let limits = args.connection_limits();
     // Fail before listening when ONNX Runtime is missing: the message says how to install it.
     runtime::find_library().map_err(|e| e.to_string())?;
+    let request_timeout = seconds(args.request_timeout_s);
     let metrics = Metrics::new();
-    let state = AppState::new(
-        metrics.clone(),
-        HttpConfig {
-            max_body_bytes: args.max_body_bytes,
-            request_timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)),
-        },
-    );
+    let state = AppState::new(metrics.clone(), HttpConfig { max_body_bytes: args.max_body_bytes, request_timeout });
     let listener = tokio::net::TcpListener::bind(args.http_addr)
         .await
         .map_err(|e| format!("cannot listen on {}: {e}", args.http_addr))?;
@@ -101,8 +97,14 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     let _ = std::io::stdout().flush();
     tracing::info!(%addr, "HTTP listening");
     let serving = Serving::new(state.readiness(), metrics.clone(), state.request_timeout());
-    let grpc_config =
-        GrpcConfig { max_message_bytes: args.grpc_max_message_bytes, stream_concurrency: args.grpc_stream_concurrency };
+    let grpc_config = GrpcConfig {
+        max_message_bytes: args.grpc_max_message_bytes,
+        stream_concurrency: args.grpc_stream_concurrency,
+        handshake_timeout: limits.header_read,
+        keepalive_interval: seconds(args.grpc_keepalive_interval_s),
+        keepalive_timeout: seconds(args.grpc_keepalive_timeout_s),
+        unary_timeout: request_timeout + limits.body_read,
+    };
     let grpc = GrpcServer::bind(args.grpc_addr, serving, grpc_config)
         .await
         .map_err(|e| format!("cannot listen on {}: {e}", args.grpc_addr))?;
@@ -114,9 +116,7 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     let grpc_health = grpc.health();
     let grpc_server = tokio::spawn(grpc.serve(shutdown_signal()));
 
-    let server = tokio::spawn(
-        axum::serve(listener, http::router(state.clone())).with_graceful_shutdown(shutdown_signal()).into_future(),
-    );
+    let server = tokio::spawn(connections::serve(listener, http::router(state.clone()), limits, shutdown_signal()));
 
     // Load while already answering /health (and 503 on /ready).
     let engine = start_engine(&args.engine, &metrics, true).await?;
@@ -128,7 +128,7 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     grpc_health.serving().await;
     readiness.announce();
 
-    server.await.map_err(|e| format!("server task failed: {e}"))?.map_err(|e| e.to_string())?;
+    server.await.map_err(|e| format!("server task failed: {e}"))?;
     grpc_server.await.map_err(|e| format!("gRPC server task failed: {e}"))?
 }
 

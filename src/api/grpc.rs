@@ -44,6 +44,13 @@ pub struct GrpcConfig {
     pub max_message_bytes: usize,
     /// Frames of one stream predicted at the same time; more are not read until one is answered.
     pub stream_concurrency: usize,
+    /// A new connection must send the HTTP/2 preface within this time.
+    pub handshake_timeout: Duration,
+    /// HTTP/2 keepalive ping interval, and how long an unanswered ping is waited for.
+    pub keepalive_interval: Duration,
+    pub keepalive_timeout: Duration,
+    /// The longest a unary call may take, arrival of its message included.
+    pub unary_timeout: Duration,
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -457,19 +464,18 @@ impl GrpcServer {
     pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::result::Result<(), String> {
         use proto::inference::grpc_inference_service_server::GrpcInferenceServiceServer;
 
-        let limit = self.config.max_message_bytes;
+        let config = self.config;
+        let limit = config.max_message_bytes;
         let own = pb::point_cloud_service_server::PointCloudServiceServer::new(PointCloudService::new(
             self.serving.clone(),
-            self.config.stream_concurrency,
+            config.stream_concurrency,
         ))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
-        let inference = GrpcInferenceServiceServer::new(InferenceService::new(
-            self.serving.clone(),
-            self.config.stream_concurrency,
-        ))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
+        let inference =
+            GrpcInferenceServiceServer::new(InferenceService::new(self.serving.clone(), config.stream_concurrency))
+                .max_decoding_message_size(limit)
+                .max_encoding_message_size(limit);
 
         let reflection = |b: tonic_reflection::server::Builder<'static>| {
             b.register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
@@ -483,13 +489,20 @@ impl GrpcServer {
             .map_err(|e| format!("reflection: {e}"))?;
 
         tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(config.keepalive_interval))
+            .http2_keepalive_timeout(Some(config.keepalive_timeout))
+            // Streams are not cut: their handlers answer at once, the timeout bounds only unary calls.
+            .timeout(config.unary_timeout)
             .layer(GrpcGateLayer)
             .add_service(self.health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
             .add_service(own)
             .add_service(inference)
-            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(self.listener), shutdown)
+            .serve_with_incoming_shutdown(
+                super::grpc_handshake::handshaken(self.listener, config.handshake_timeout),
+                shutdown,
+            )
             .await
             .map_err(|e| format!("gRPC server: {e}"))
     }

@@ -119,6 +119,7 @@ pub fn status_of(e: &Error) -> StatusCode {
         Error::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         Error::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
         Error::Timeout(_) => StatusCode::GATEWAY_TIMEOUT,
+        Error::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
         Error::NotReady => StatusCode::SERVICE_UNAVAILABLE,
         Error::Inference(_) | Error::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
@@ -241,13 +242,7 @@ async fn predict_inner(
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
     let Query(query) = query.map_err(|e| Error::InvalidParameter { name: "query", message: e.body_text() })?;
-    let body = body.map_err(|e| {
-        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            Error::BodyTooLarge { max: state.config.max_body_bytes }
-        } else {
-            Error::malformed("body", e.body_text())
-        }
-    })?;
+    let body = body.map_err(|e| super::connections::body_error(e, state.config.max_body_bytes))?;
     let pipeline = state.pipeline()?.clone();
 
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json");

@@ -1,9 +1,11 @@
 //! Protocol adapters. They parse requests into the pipeline's types, map errors to status codes and encode
 //! answers; no geometry here.
 
+pub mod connections;
 pub mod docs;
 pub mod grpc;
 pub mod grpc_gate;
+pub mod grpc_handshake;
 pub mod http;
 pub mod kserve;
 pub mod serving;

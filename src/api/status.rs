@@ -21,7 +21,7 @@ pub fn grpc_code(e: &Error) -> Code {
         | Error::OutputUnavailable { .. } => Code::InvalidArgument,
         Error::UnknownModel { .. } => Code::NotFound,
         Error::BodyTooLarge { .. } | Error::Overloaded { .. } => Code::ResourceExhausted,
-        Error::Timeout(_) => Code::DeadlineExceeded,
+        Error::Timeout(_) | Error::BodyTimeout(_) => Code::DeadlineExceeded,
         Error::NotReady => Code::Unavailable,
         Error::Inference(_) | Error::Internal(_) => Code::Internal,
     }
@@ -36,7 +36,10 @@ pub fn http_status(e: &Error) -> StatusCode {
             Error::BodyTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             _ => StatusCode::TOO_MANY_REQUESTS,
         },
-        Code::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
+        Code::DeadlineExceeded => match e {
+            Error::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+            _ => StatusCode::GATEWAY_TIMEOUT,
+        },
         Code::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
         _ => StatusCode::INTERNAL_SERVER_ERROR,
     }

@@ -54,15 +54,9 @@ impl axum::extract::FromRef<V2State> for Serving {
     }
 }
 
-/// The body, or the reason there is none (over `--max-body-bytes`: 413 with the limit).
+/// The body, or the reason there is none (over `--max-body-bytes`: 413 with the limit; late: 408).
 fn body_of(s: &V2State, body: std::result::Result<Bytes, BytesRejection>) -> Result<Bytes> {
-    body.map_err(|e| {
-        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            Error::BodyTooLarge { max: s.max_body_bytes }
-        } else {
-            Error::malformed("body", e.body_text())
-        }
-    })
+    body.map_err(|e| super::connections::body_error(e, s.max_body_bytes))
 }
 
 /// KServe v2 error body: `{"error": "message"}`.

@@ -1,0 +1,341 @@
+//! The HTTP/1.1 connection loop, with the limits `axum::serve` lacks, so that no client can hold a
+//! connection (and its file descriptor) without sending a request:
+//!
+//! - **idle**: a connection with no request in progress that neither sends nor receives a byte for
+//!   `idle` is closed (a fresh connection that sends nothing, a keep-alive one between requests, one whose
+//!   reader stopped reading the answer);
+//! - **header read**: once the first byte of a request head arrives, the whole head must follow within
+//!   `header_read` (a trickled head is closed however fast each byte comes);
+//! - **body read**: the whole request body must arrive within `body_read` of the handler asking for it; a
+//!   late body fails the request with 408 (see [`BodyReadTimeout`]).
+//!
+//! Time spent computing an answer counts against none of these (the request timeout bounds that).
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll, ready};
+use std::time::Duration;
+
+use axum::Router;
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::http::StatusCode;
+use hyper::body::Incoming;
+use hyper_util::rt::TokioIo;
+use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::time::{Instant, Sleep};
+
+use crate::error::Error;
+
+#[derive(Debug, Clone, Copy)]
+pub struct ConnectionLimits {
+    pub header_read: Duration,
+    pub body_read: Duration,
+    pub idle: Duration,
+}
+
+/// Serve `router` on `listener` until `shutdown` resolves, then let requests in progress finish.
+pub async fn serve(
+    listener: TcpListener,
+    router: Router,
+    limits: ConnectionLimits,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) {
+    let graceful = hyper_util::server::graceful::GracefulShutdown::new();
+    let mut shutdown = std::pin::pin!(shutdown);
+    loop {
+        let stream = tokio::select! {
+            accepted = listener.accept() => match accepted {
+                Ok((stream, _)) => stream,
+                Err(e) => {
+                    // Out of descriptors and the like: wait instead of spinning, keep serving the others.
+                    tracing::warn!(error = %e, "accept failed");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            _ = &mut shutdown => break,
+        };
+        let _ = stream.set_nodelay(true);
+        let activity = Arc::new(Mutex::new(Activity::new()));
+        let io = TokioIo::new(Watched { inner: stream, activity: activity.clone() });
+        let service = RequestService { router: router.clone(), activity: activity.clone(), limits };
+        let connection = hyper::server::conn::http1::Builder::new()
+            // Our watchdog replaces hyper's header timer, which would also count idle time as header time.
+            .header_read_timeout(None)
+            .serve_connection(io, hyper_util::service::TowerToHyperService::new(service));
+        let connection = graceful.watch(connection);
+        tokio::spawn(async move {
+            tokio::select! {
+                _ = connection => {}
+                _ = watchdog(&activity, limits) => {}
+            }
+        });
+    }
+    drop(listener);
+    graceful.shutdown().await;
+}
+
+/// What the watchdog knows of one connection.
+struct Activity {
+    in_flight: usize,
+    /// The last time a request finished, a byte was written, or the connection opened.
+    quiet_since: Instant,
+    /// The first byte read after `quiet_since`: a request head has started.
+    head_started: Option<Instant>,
+}
+
+impl Activity {
+    fn new() -> Self {
+        Self { in_flight: 0, quiet_since: Instant::now(), head_started: None }
+    }
+
+    fn quiet(&mut self) {
+        self.quiet_since = Instant::now();
+        self.head_started = None;
+    }
+
+    /// When the connection is to be closed if nothing changes; `None` while a request is in progress.
+    fn deadline(&self, limits: ConnectionLimits) -> Option<Instant> {
+        if self.in_flight > 0 {
+            return None;
+        }
+        Some(match self.head_started {
+            Some(t) => t + limits.header_read,
+            None => self.quiet_since + limits.idle,
+        })
+    }
+}
+
+/// Resolves when the connection has been idle, or has spent on a request head, longer than allowed.
+async fn watchdog(activity: &Mutex<Activity>, limits: ConnectionLimits) {
+    loop {
+        let deadline = activity.lock().expect("activity").deadline(limits);
+        match deadline {
+            Some(d) if d <= Instant::now() => return,
+            Some(d) => tokio::time::sleep_until(d).await,
+            // A request in progress: look again once it could have gone quiet.
+            None => tokio::time::sleep(limits.idle.min(limits.header_read)).await,
+        }
+    }
+}
+
+/// The TCP stream, recording reads and writes for the watchdog.
+struct Watched {
+    inner: TcpStream,
+    activity: Arc<Mutex<Activity>>,
+}
+
+impl AsyncRead for Watched {
+    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<std::io::Result<()>> {
+        let before = buf.filled().len();
+        let result = ready!(Pin::new(&mut self.inner).poll_read(cx, buf));
+        if buf.filled().len() > before {
+            let mut a = self.activity.lock().expect("activity");
+            a.head_started.get_or_insert_with(Instant::now);
+        }
+        Poll::Ready(result)
+    }
+}
+
+impl AsyncWrite for Watched {
+    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<std::io::Result<usize>> {
+        let result = ready!(Pin::new(&mut self.inner).poll_write(cx, buf));
+        if matches!(result, Ok(n) if n > 0) {
+            let mut a = self.activity.lock().expect("activity");
+            // A reader taking the answer is not idle; bytes it sent meanwhile belong to the next request.
+            if a.in_flight == 0 {
+                a.quiet_since = Instant::now();
+            }
+        }
+        Poll::Ready(result)
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_flush(cx)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_shutdown(cx)
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> Poll<std::io::Result<usize>> {
+        let result = ready!(Pin::new(&mut self.inner).poll_write_vectored(cx, bufs));
+        if matches!(result, Ok(n) if n > 0) {
+            let mut a = self.activity.lock().expect("activity");
+            if a.in_flight == 0 {
+                a.quiet_since = Instant::now();
+            }
+        }
+        Poll::Ready(result)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.inner.is_write_vectored()
+    }
+}
+
+/// One request: counted as in progress until its answer is ready (or it is dropped), its body read under
+/// the body deadline.
+#[derive(Clone)]
+struct RequestService {
+    router: Router,
+    activity: Arc<Mutex<Activity>>,
+    limits: ConnectionLimits,
+}
+
+/// Marks a request finished when dropped, whether it completed or was cancelled.
+struct InFlight(Arc<Mutex<Activity>>);
+
+impl InFlight {
+    fn start(activity: &Arc<Mutex<Activity>>) -> Self {
+        activity.lock().expect("activity").in_flight += 1;
+        Self(activity.clone())
+    }
+}
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        let mut a = self.0.lock().expect("activity");
+        a.in_flight -= 1;
+        a.quiet();
+    }
+}
+
+impl tower::Service<hyper::Request<Incoming>> for RequestService {
+    type Response = axum::response::Response;
+    type Error = std::convert::Infallible;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Self::Error>> + Send>>;
+
+    fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, request: hyper::Request<Incoming>) -> Self::Future {
+        let in_flight = InFlight::start(&self.activity);
+        let request = request.map(|body| axum::body::Body::new(DeadlineBody::new(body, self.limits.body_read)));
+        let mut router = self.router.clone();
+        Box::pin(async move {
+            let response = tower::Service::call(&mut router, request).await;
+            drop(in_flight);
+            response
+        })
+    }
+}
+
+/// Why a body could not be read: over the size limit (413), too late (408) or broken off (400).
+pub fn body_error(e: BytesRejection, max_body_bytes: usize) -> Error {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        Error::BodyTooLarge { max: max_body_bytes }
+    } else if let Some(limit) = BodyReadTimeout::find(&e) {
+        Error::BodyTimeout(limit)
+    } else {
+        Error::malformed("body", e.body_text())
+    }
+}
+
+/// The error a request body gives once its deadline has passed; handlers answer it with 408.
+#[derive(Debug, thiserror::Error)]
+#[error("the request body did not arrive within {0:?}")]
+pub struct BodyReadTimeout(pub Duration);
+
+impl BodyReadTimeout {
+    /// The timeout somewhere in the source chain of `e` (an extractor's rejection wraps it).
+    pub fn find(e: &(dyn std::error::Error + 'static)) -> Option<Duration> {
+        let mut e = Some(e);
+        while let Some(err) = e {
+            if let Some(t) = err.downcast_ref::<BodyReadTimeout>() {
+                return Some(t.0);
+            }
+            e = err.source();
+        }
+        None
+    }
+}
+
+/// A body that fails with [`BodyReadTimeout`] when it has not ended within `limit` of its first poll.
+struct DeadlineBody<B> {
+    inner: B,
+    limit: Duration,
+    deadline: Option<Pin<Box<Sleep>>>,
+}
+
+impl<B> DeadlineBody<B> {
+    fn new(inner: B, limit: Duration) -> Self {
+        Self { inner, limit, deadline: None }
+    }
+}
+
+impl<B> http_body::Body for DeadlineBody<B>
+where
+    B: http_body::Body<Data = Bytes> + Unpin,
+    B::Error: Into<axum::BoxError>,
+{
+    type Data = Bytes;
+    type Error = axum::BoxError;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<Bytes>, Self::Error>>> {
+        let this = &mut *self;
+        if let Poll::Ready(frame) = Pin::new(&mut this.inner).poll_frame(cx) {
+            return Poll::Ready(frame.map(|f| f.map_err(Into::into)));
+        }
+        let limit = this.limit;
+        let deadline = this.deadline.get_or_insert_with(|| Box::pin(tokio::time::sleep(limit)));
+        match deadline.as_mut().poll(cx) {
+            Poll::Ready(()) => Poll::Ready(Some(Err(Box::new(BodyReadTimeout(limit))))),
+            Poll::Pending => Poll::Pending,
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LIMITS: ConnectionLimits = ConnectionLimits {
+        header_read: Duration::from_secs(5),
+        body_read: Duration::from_secs(7),
+        idle: Duration::from_secs(3),
+    };
+
+    #[tokio::test(start_paused = true)]
+    async fn deadlines_follow_the_connection_state() {
+        let mut a = Activity::new();
+        let opened = a.quiet_since;
+        assert_eq!(a.deadline(LIMITS), Some(opened + LIMITS.idle), "a fresh connection may idle");
+        tokio::time::advance(Duration::from_secs(1)).await;
+        a.head_started = Some(Instant::now());
+        assert_eq!(a.deadline(LIMITS), Some(opened + Duration::from_secs(1) + LIMITS.header_read), "a head started");
+        a.in_flight = 1;
+        assert_eq!(a.deadline(LIMITS), None, "a request in progress is not timed here");
+        a.in_flight = 0;
+        a.quiet();
+        assert_eq!(a.deadline(LIMITS), Some(Instant::now() + LIMITS.idle), "answered: idle again");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_stalled_body_fails_with_its_timeout() {
+        use http_body_util::BodyExt as _;
+        let stalled = futures::stream::pending::<Result<http_body::Frame<Bytes>, std::convert::Infallible>>();
+        let body = http_body_util::StreamBody::new(stalled);
+        let err = DeadlineBody::new(body, Duration::from_secs(7)).collect().await.unwrap_err();
+        assert_eq!(BodyReadTimeout::find(&*err), Some(Duration::from_secs(7)));
+    }
+}
