@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
 
+use crate::api::auth::ApiKey;
 use crate::api::connections::ConnectionLimits;
 use crate::engine::EngineConfig;
 use crate::geometry::pca::PcaParams;
@@ -125,8 +126,40 @@ pub struct ServeArgs {
     /// gRPC: a connection whose peer does not acknowledge a keepalive ping within this many seconds is closed.
     #[arg(long, env = "GEOATTN_GRPC_KEEPALIVE_TIMEOUT_S", default_value_t = 10.0)]
     pub grpc_keepalive_timeout_s: f64,
+    /// gRPC PredictStream scanner mode: the most points all the scans of one stream may accumulate (0: the
+    /// --max-points limit); a frame that would pass it is answered RESOURCE_EXHAUSTED.
+    #[arg(long, env = "GEOATTN_GRPC_MAX_STREAM_POINTS", default_value_t = 0)]
+    pub grpc_max_stream_points: usize,
+    /// API key: when set, every route and RPC but liveness, readiness, /metrics, /docs, /openapi.json and gRPC
+    /// health needs `Authorization: Bearer <key>` (HTTP 401 / UNAUTHENTICATED otherwise).
+    #[arg(long, env = "GEOATTN_API_KEY", hide_env_values = true, conflicts_with = "api_key_file")]
+    pub api_key: Option<Secret>,
+    /// File holding the API key (e.g. a mounted Kubernetes Secret); surrounding whitespace is ignored.
+    #[arg(long, env = "GEOATTN_API_KEY_FILE")]
+    pub api_key_file: Option<PathBuf>,
+    /// Browser origin allowed to call the HTTP API across origins (CORS), e.g. https://viewer.example.com.
+    /// Unset: no CORS headers, browsers refuse cross-origin calls.
+    #[arg(long, env = "GEOATTN_CORS_ORIGIN")]
+    pub cors_origin: Option<String>,
     #[command(flatten)]
     pub engine: EngineArgs,
+}
+
+/// A command-line value never shown by `Debug`.
+#[derive(Clone)]
+pub struct Secret(pub String);
+
+impl std::str::FromStr for Secret {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Secret(s.to_string()))
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Secret(..)")
+    }
 }
 
 /// Seconds from the command line as a duration: at least a millisecond, at most a year (`Duration` panics on
@@ -141,6 +174,19 @@ impl ServeArgs {
             header_read: seconds(self.header_read_timeout_s),
             body_read: seconds(self.body_read_timeout_s),
             idle: seconds(self.idle_timeout_s),
+        }
+    }
+
+    /// The API key from --api-key or --api-key-file (none when neither is given).
+    pub fn api_key(&self) -> Result<ApiKey, String> {
+        match (&self.api_key, &self.api_key_file) {
+            (Some(key), _) => ApiKey::new(&key.0).map_err(|e| format!("--api-key: {e}")),
+            (None, Some(path)) => {
+                let text =
+                    std::fs::read_to_string(path).map_err(|e| format!("--api-key-file {}: {e}", path.display()))?;
+                ApiKey::new(&text).map_err(|e| format!("--api-key-file {}: {e}", path.display()))
+            }
+            (None, None) => Ok(ApiKey::none()),
         }
     }
 }

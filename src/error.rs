@@ -29,6 +29,8 @@ pub enum Error {
     NonFinite { index: usize, value: f32 },
     #[error("the cloud has {count} points, more than the limit of {max}")]
     TooManyPoints { count: usize, max: usize },
+    #[error("the scans of this stream would hold {count} points, more than the stream limit of {max}")]
+    StreamPointsExceeded { count: usize, max: usize },
     #[error("the request body is larger than the limit of {max} bytes")]
     BodyTooLarge { max: usize },
     #[error(
@@ -50,6 +52,8 @@ pub enum Error {
     Timeout(Duration),
     #[error("the request body did not arrive within {0:?}")]
     BodyTimeout(Duration),
+    #[error("this route needs `Authorization: Bearer <api key>`; the key sent is missing or wrong")]
+    Unauthorized,
     #[error("models are still loading")]
     NotReady,
     #[error("inference failed: {0}")]
@@ -68,6 +72,7 @@ impl Error {
             Error::NonFinite { .. } => "non_finite",
             Error::TooManyPoints { .. } => "too_many_points",
             Error::BodyTooLarge { .. } => "body_too_large",
+            Error::StreamPointsExceeded { .. } => "stream_points_exceeded",
             Error::UnsupportedMediaType(_) => "unsupported_media_type",
             Error::InvalidParameter { .. } => "invalid_parameter",
             Error::UnknownModel { .. } => "unknown_model",
@@ -76,6 +81,7 @@ impl Error {
             Error::Overloaded { .. } => "overloaded",
             Error::Timeout(_) => "timeout",
             Error::BodyTimeout(_) => "body_timeout",
+            Error::Unauthorized => "unauthorized",
             Error::NotReady => "not_ready",
             Error::Inference(_) => "inference",
             Error::Internal(_) => "internal",

@@ -82,12 +82,21 @@ async fn start_engine(args: &EngineArgs, metrics: &Metrics, need_onnx: bool) -> 
 }
 
 async fn serve(args: ServeArgs) -> Result<(), String> {
+    let api_key = args.api_key()?;
+    let cors_origin = args
+        .cors_origin
+        .as_deref()
+        .map(|o| o.parse().map_err(|_| format!("--cors-origin {o:?} is not a valid header value")))
+        .transpose()?;
     let limits = args.connection_limits();
     // Fail before listening when ONNX Runtime is missing: the message says how to install it.
     runtime::find_library().map_err(|e| e.to_string())?;
     let request_timeout = seconds(args.request_timeout_s);
     let metrics = Metrics::new();
-    let state = AppState::new(metrics.clone(), HttpConfig { max_body_bytes: args.max_body_bytes, request_timeout });
+    let state = AppState::new(
+        metrics.clone(),
+        HttpConfig { max_body_bytes: args.max_body_bytes, request_timeout, api_key: api_key.clone(), cors_origin },
+    );
     let listener = tokio::net::TcpListener::bind(args.http_addr)
         .await
         .map_err(|e| format!("cannot listen on {}: {e}", args.http_addr))?;
@@ -100,6 +109,8 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     let grpc_config = GrpcConfig {
         max_message_bytes: args.grpc_max_message_bytes,
         stream_concurrency: args.grpc_stream_concurrency,
+        max_stream_points: if args.grpc_max_stream_points == 0 { usize::MAX } else { args.grpc_max_stream_points },
+        api_key,
         handshake_timeout: limits.header_read,
         keepalive_interval: seconds(args.grpc_keepalive_interval_s),
         keepalive_timeout: seconds(args.grpc_keepalive_timeout_s),

@@ -503,6 +503,26 @@ async fn scans_of_one_stream_stay_within_the_point_limit() {
     assert_eq!(finals, [("a", 800), ("b", 100)]);
 }
 
+#[tokio::test(flavor = "multi_thread")]
+async fn scans_of_one_stream_stay_within_the_stream_cap() {
+    let server = Server::start(&["--grpc-max-stream-points", "500"]);
+    let mut c = client(&server).await;
+    let scan = |id: u64, n: usize| pb::Frame { scan_id: "a".into(), accumulate: true, ..frame(id, &plane(n)) };
+    // 400 fit; 400 more would hold 800 (under --max-points, over the stream cap); 100 more still fit.
+    let frames = vec![scan(1, 20), scan(2, 20), scan(3, 10)];
+    let mut answers = c.predict_stream(futures::stream::iter(frames)).await.unwrap().into_inner();
+    let mut got = Vec::new();
+    while let Some(a) = answers.next().await {
+        got.push(a.unwrap());
+    }
+    assert!(got[0].error.is_none(), "{:?}", got[0].error);
+    let e = got[1].error.as_ref().expect("over the stream cap");
+    assert_eq!((e.kind.as_str(), e.code.as_str()), ("stream_points_exceeded", "RESOURCE_EXHAUSTED"), "{e:?}");
+    assert!(e.message.contains("500"), "{e:?}");
+    assert!(got[2].error.is_none(), "{:?}", got[2].error);
+    assert_eq!(got.last().map(|f| (f.r#final, f.context_points)), Some((true, 500)));
+}
+
 /// The normals of one cloud, asked with `orient=consistent` over every protocol the server speaks: HTTP JSON,
 /// geoattn.v1 gRPC, KServe v2 over HTTP and over gRPC.
 async fn consistent_normals_by_protocol(

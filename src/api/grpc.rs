@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use futures::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status, Streaming};
 
+use super::auth::ApiKey;
 use super::grpc_gate::{GrpcGateLayer, caller_fault};
 use super::kserve::InferenceService;
 use super::serving::Serving;
@@ -38,12 +39,16 @@ pub mod proto {
 
 use proto::geoattn::v1 as pb;
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct GrpcConfig {
     /// Largest message decoded or encoded, in bytes.
     pub max_message_bytes: usize,
     /// Frames of one stream predicted at the same time; more are not read until one is answered.
     pub stream_concurrency: usize,
+    /// Scanner mode: the most points the scans of one stream may hold together (never above the cloud limit).
+    pub max_stream_points: usize,
+    /// Needed by every method but health and KServe liveness/readiness.
+    pub api_key: ApiKey,
     /// A new connection must send the HTTP/2 preface within this time.
     pub handshake_timeout: Duration,
     /// HTTP/2 keepalive ping interval, and how long an unanswered ping is waited for.
@@ -60,11 +65,12 @@ pub struct GrpcConfig {
 pub struct PointCloudService {
     serving: Serving,
     stream_concurrency: usize,
+    max_stream_points: usize,
 }
 
 impl PointCloudService {
-    pub fn new(serving: Serving, stream_concurrency: usize) -> Self {
-        Self { serving, stream_concurrency: stream_concurrency.max(1) }
+    pub fn new(serving: Serving, stream_concurrency: usize, max_stream_points: usize) -> Self {
+        Self { serving, stream_concurrency: stream_concurrency.max(1), max_stream_points }
     }
 }
 
@@ -241,10 +247,16 @@ impl PointCloudService {
         let (points, decode) = decoded_points(input(request)?, max_points)?;
         let mut scans = scans.lock().expect("scan state");
         let scans = &mut *scans;
-        // All the scans of one stream together stay within the cloud limit.
+        // All the scans of one stream together stay within the stream's cap and the cloud limit: each frame
+        // re-predicts its scan's whole context, so the cap bounds the work one stream can ask for.
         let held: usize = scans.by_id.values().map(|s| s.points.len()).sum();
-        if held + points.len() > max_points {
-            return Err(Error::TooManyPoints { count: held + points.len(), max: max_points });
+        let count = held + points.len();
+        if count > self.max_stream_points.min(max_points) {
+            return Err(if self.max_stream_points < max_points {
+                Error::StreamPointsExceeded { count, max: self.max_stream_points }
+            } else {
+                Error::TooManyPoints { count, max: max_points }
+            });
         }
         if !scans.by_id.contains_key(&frame.scan_id) {
             // The first frame fixes the scan's model and outputs; check the model before keeping any point.
@@ -469,6 +481,7 @@ impl GrpcServer {
         let own = pb::point_cloud_service_server::PointCloudServiceServer::new(PointCloudService::new(
             self.serving.clone(),
             config.stream_concurrency,
+            config.max_stream_points,
         ))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
@@ -493,7 +506,7 @@ impl GrpcServer {
             .http2_keepalive_timeout(Some(config.keepalive_timeout))
             // Streams are not cut: their handlers answer at once, the timeout bounds only unary calls.
             .timeout(config.unary_timeout)
-            .layer(GrpcGateLayer)
+            .layer(GrpcGateLayer::new(config.api_key))
             .add_service(self.health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

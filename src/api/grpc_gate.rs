@@ -1,5 +1,6 @@
-//! A tower layer in front of every gRPC service: INVALID_ARGUMENT instead of INTERNAL for a request whose
-//! protobuf does not decode.
+//! A tower layer in front of every gRPC service: the API key on every method but the open ones
+//! ([`super::auth::OPEN_GRPC_PATHS`]), and INVALID_ARGUMENT instead of INTERNAL for a request whose protobuf
+//! does not decode.
 //!
 //! tonic's prost codec reports an undecodable message as INTERNAL, the code for a server fault; the fault
 //! is the caller's. Unary methods decode before our code runs, so the answer is rewritten here (tonic puts
@@ -12,6 +13,8 @@ use std::task::{Context, Poll};
 
 use tonic::Status;
 use tonic::body::Body;
+
+use super::auth::{ApiKey, grpc_path_is_open};
 
 /// What tonic-prost's decode errors start with (`prost::DecodeError`'s message, prefixed by tonic).
 const DECODE_ERROR_PREFIX: &str = "failed to decode Protobuf message";
@@ -26,19 +29,28 @@ pub fn caller_fault(status: Status) -> Status {
 }
 
 #[derive(Clone)]
-pub struct GrpcGateLayer;
+pub struct GrpcGateLayer {
+    key: ApiKey,
+}
+
+impl GrpcGateLayer {
+    pub fn new(key: ApiKey) -> Self {
+        Self { key }
+    }
+}
 
 impl<S> tower::Layer<S> for GrpcGateLayer {
     type Service = GrpcGate<S>;
 
     fn layer(&self, inner: S) -> GrpcGate<S> {
-        GrpcGate { inner }
+        GrpcGate { inner, key: self.key.clone() }
     }
 }
 
 #[derive(Clone)]
 pub struct GrpcGate<S> {
     inner: S,
+    key: ApiKey,
 }
 
 impl<S> tower::Service<axum::http::Request<Body>> for GrpcGate<S>
@@ -56,6 +68,10 @@ where
     }
 
     fn call(&mut self, request: axum::http::Request<Body>) -> Self::Future {
+        if !grpc_path_is_open(request.uri().path()) && !self.key.permits(request.headers()) {
+            let status = Status::unauthenticated("this method needs `authorization: Bearer <api key>` metadata");
+            return Box::pin(std::future::ready(Ok(status.into_http())));
+        }
         let answer = self.inner.call(request);
         Box::pin(async move { answer.await.map(rewrite_decode_error) })
     }

@@ -15,6 +15,7 @@ use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::trace::TraceLayer;
 use utoipa::{OpenApi, ToSchema};
 
+use super::auth::ApiKey;
 use super::serving::Readiness;
 use crate::engine::{ModelCard, Provider};
 use crate::error::Error;
@@ -27,10 +28,14 @@ use crate::pipeline::{
 
 const PLY_MIME: &str = "application/x-ply";
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct HttpConfig {
     pub max_body_bytes: usize,
     pub request_timeout: Duration,
+    /// Needed by every route but the open ones ([`super::auth::OPEN_HTTP_PATHS`]).
+    pub api_key: ApiKey,
+    /// The one browser origin allowed cross-origin calls; none: no CORS headers.
+    pub cors_origin: Option<HeaderValue>,
 }
 
 /// Shared by every handler. The pipeline appears once the models have loaded.
@@ -62,7 +67,9 @@ impl AppState {
 
 pub fn router(state: AppState) -> Router {
     let limit = state.config.max_body_bytes;
-    Router::new()
+    let api_key = state.config.api_key.clone();
+    let cors = state.config.cors_origin.clone().map(cors);
+    let router = Router::new()
         .route("/v1/predict", post(predict))
         .route("/v1/models", get(models))
         .route("/health", get(health))
@@ -75,12 +82,29 @@ pub fn router(state: AppState) -> Router {
             limit,
         ))
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::from_fn_with_state(api_key, super::auth::require_key))
         // Failures are logged by the handlers with their kind; the trace layer only traces.
         .layer(TraceLayer::new_for_http().on_failure(()))
         .layer(CatchPanicLayer::custom(|_: Box<dyn std::any::Any + Send>| {
             ApiError(Error::Internal("the request handler panicked".into())).into_response()
         }))
-        .with_state(state)
+        .with_state(state);
+    // Outside the key check: browsers send preflight requests without credentials.
+    match cors {
+        Some(cors) => router.layer(cors),
+        None => router,
+    }
+}
+
+/// CORS for one origin: the methods and headers the API uses, and the KServe binary header readable.
+fn cors(origin: HeaderValue) -> tower_http::cors::CorsLayer {
+    let inference_header = header::HeaderName::from_static(super::v2_http::HEADER_LENGTH);
+    tower_http::cors::CorsLayer::new()
+        // A list, not `exact`: other origins get no allow-origin header at all.
+        .allow_origin(tower_http::cors::AllowOrigin::list([origin]))
+        .allow_methods([axum::http::Method::GET, axum::http::Method::POST])
+        .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE, header::ACCEPT, inference_header.clone()])
+        .expose_headers([inference_header])
 }
 
 /// An error as an HTTP answer: `{"error": {"kind": ..., "message": ...}}`.
@@ -115,11 +139,14 @@ pub fn status_of(e: &Error) -> StatusCode {
         Error::EmptyCloud | Error::NonFinite { .. } | Error::OutputUnavailable { .. } => {
             StatusCode::UNPROCESSABLE_ENTITY
         }
-        Error::TooManyPoints { .. } | Error::BodyTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+        Error::TooManyPoints { .. } | Error::BodyTooLarge { .. } | Error::StreamPointsExceeded { .. } => {
+            StatusCode::PAYLOAD_TOO_LARGE
+        }
         Error::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         Error::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
         Error::Timeout(_) => StatusCode::GATEWAY_TIMEOUT,
         Error::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+        Error::Unauthorized => StatusCode::UNAUTHORIZED,
         Error::NotReady => StatusCode::SERVICE_UNAVAILABLE,
         Error::Inference(_) | Error::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }

@@ -1,6 +1,7 @@
 //! Protocol adapters. They parse requests into the pipeline's types, map errors to status codes and encode
 //! answers; no geometry here.
 
+pub mod auth;
 pub mod connections;
 pub mod docs;
 pub mod grpc;

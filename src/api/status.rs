@@ -20,8 +20,11 @@ pub fn grpc_code(e: &Error) -> Code {
         | Error::UnknownOutput(_)
         | Error::OutputUnavailable { .. } => Code::InvalidArgument,
         Error::UnknownModel { .. } => Code::NotFound,
-        Error::BodyTooLarge { .. } | Error::Overloaded { .. } => Code::ResourceExhausted,
+        Error::BodyTooLarge { .. } | Error::StreamPointsExceeded { .. } | Error::Overloaded { .. } => {
+            Code::ResourceExhausted
+        }
         Error::Timeout(_) | Error::BodyTimeout(_) => Code::DeadlineExceeded,
+        Error::Unauthorized => Code::Unauthenticated,
         Error::NotReady => Code::Unavailable,
         Error::Inference(_) | Error::Internal(_) => Code::Internal,
     }
@@ -33,13 +36,14 @@ pub fn http_status(e: &Error) -> StatusCode {
         Code::InvalidArgument => StatusCode::BAD_REQUEST,
         Code::NotFound => StatusCode::NOT_FOUND,
         Code::ResourceExhausted => match e {
-            Error::BodyTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            Error::BodyTooLarge { .. } | Error::StreamPointsExceeded { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             _ => StatusCode::TOO_MANY_REQUESTS,
         },
         Code::DeadlineExceeded => match e {
             Error::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             _ => StatusCode::GATEWAY_TIMEOUT,
         },
+        Code::Unauthenticated => StatusCode::UNAUTHORIZED,
         Code::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
         _ => StatusCode::INTERNAL_SERVER_ERROR,
     }
