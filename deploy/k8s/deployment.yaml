@@ -73,6 +73,11 @@ spec:
               value: "1"
             - name: RUST_LOG
               value: info
+            # Every route but the probes and /metrics needs `Authorization: Bearer <key>`; the key comes from
+            # the Secret geoattn-api-key (not in this directory: create it, see deploy/README.md), mounted as a
+            # file so that it is not in the environment of the process.
+            - name: GEOATTN_API_KEY_FILE
+              value: /var/run/secrets/geoattn/api-key
           resources:
             # 2 cores per replica: the shape every figure in bench/results was measured on. Memory measured
             # there: 167 MiB peak for a 1M-point pca request, 650 MiB for a 1M-point ga request: the limit
@@ -116,7 +121,17 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            - name: api-key
+              mountPath: /var/run/secrets/geoattn
+              readOnly: true
       volumes:
         - name: tmp
           emptyDir:
             sizeLimit: 256Mi
+        - name: api-key
+          secret:
+            secretName: geoattn-api-key
+            items:
+              - key: api-key
+                path: api-key
+            defaultMode: 0440

@@ -29,6 +29,11 @@ spec:
           value: "0.0.0.0:50051"
         - name: GEOATTN_THREADS   # limits.cpu / 2: the normals and sharp sessions run at once
           value: "1"
+        - name: GEOATTN_API_KEY   # Authorization: Bearer <key> on every route but the probes and /metrics
+          valueFrom:
+            secretKeyRef:
+              name: geoattn-api-key
+              key: api-key
       ports:
         - name: http1
           containerPort: 8080
