@@ -24,13 +24,16 @@ def _listening(proc, scheme):
     return line[len(prefix):].strip()
 
 
-@pytest.fixture(scope="session")
-def server():
+API_KEY = "python-test-key"
+
+
+def _serve(*extra):
+    """The server with `extra` flags, once it is ready; stopped when the generator is closed."""
     assert BINARY.exists(), f"{BINARY} missing: run cargo build --release"
     env = dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", "warn"))
     proc = subprocess.Popen(
         [str(BINARY), "serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0",
-         "--models-dir", str(REPO / "models")],
+         "--models-dir", str(REPO / "models"), *extra],
         stdout=subprocess.PIPE, text=True, env=env,
     )
     try:
@@ -55,3 +58,14 @@ def server():
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+@pytest.fixture(scope="session")
+def server():
+    yield from _serve()
+
+
+@pytest.fixture(scope="session")
+def keyed_server():
+    """A server that wants `Authorization: Bearer API_KEY`."""
+    yield from _serve("--api-key", API_KEY)
