@@ -7,10 +7,22 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 /// Longest client-supplied name (model, output, content type, token) an error message repeats.
 pub const MAX_ECHOED_CHARS: usize = 64;
 
+/// Longest message of a malformed input or invalid parameter: a backstop for messages that quote what the
+/// client sent (a token, a JSON value, a shape) without clipping it.
+pub const MAX_MESSAGE_CHARS: usize = 512;
+
 /// `s` cut to [`MAX_ECHOED_CHARS`] characters (marked with `…`), so that an error never echoes an unbounded
 /// client string back, into logs or into metrics.
 pub fn clip(s: &str) -> std::borrow::Cow<'_, str> {
-    match s.char_indices().nth(MAX_ECHOED_CHARS) {
+    clip_to(s, MAX_ECHOED_CHARS)
+}
+
+fn clip_message(s: &str) -> std::borrow::Cow<'_, str> {
+    clip_to(s, MAX_MESSAGE_CHARS)
+}
+
+fn clip_to(s: &str, chars: usize) -> std::borrow::Cow<'_, str> {
+    match s.char_indices().nth(chars) {
         None => s.into(),
         Some((end, _)) => format!("{}…", &s[..end]).into(),
     }
@@ -19,7 +31,7 @@ pub fn clip(s: &str) -> std::borrow::Cow<'_, str> {
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The body could not be read as the declared format (bad JSON, PLY, npy, xyz, raw floats).
-    #[error("malformed {format}: {message}")]
+    #[error("malformed {format}: {}", clip_message(.message))]
     Malformed { format: &'static str, message: String },
     #[error("point {index} has {found} coordinates, expected 3")]
     WrongShape { index: usize, found: usize },
@@ -38,7 +50,7 @@ pub enum Error {
         clip(.0)
     )]
     UnsupportedMediaType(String),
-    #[error("invalid parameter `{name}`: {message}")]
+    #[error("invalid parameter `{name}`: {}", clip_message(.message))]
     InvalidParameter { name: &'static str, message: String },
     #[error("unknown model `{}`; available: {available}", clip(.name))]
     UnknownModel { name: String, available: String },
@@ -111,6 +123,15 @@ mod tests {
                 message.len() < 400 && message.contains(&format!("{}…", "m".repeat(MAX_ECHOED_CHARS))),
                 "{message}"
             );
+        }
+        // Messages that quote a client's input whole are cut too.
+        let quoting = [
+            Error::InvalidParameter { name: "orient", message: long.clone() },
+            Error::Malformed { format: "xyz text", message: long.clone() },
+        ];
+        for e in quoting {
+            let message = e.to_string();
+            assert!(message.len() < 1000 && message.ends_with("m…"), "{} bytes", message.len());
         }
         assert_eq!(clip("ga"), "ga");
         assert_eq!(clip(&"é".repeat(65)), format!("{}…", "é".repeat(64)));
