@@ -7,6 +7,9 @@ pub mod ply;
 pub mod raw;
 pub mod xyz;
 
+#[cfg(test)]
+mod robustness_tests;
+
 use crate::error::{Error, Result};
 use crate::geometry::Point;
 
