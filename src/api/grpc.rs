@@ -219,7 +219,9 @@ enum Job {
 impl PointCloudService {
     fn prepare(&self, scans: &Mutex<Scans>, frame: pb::Frame) -> Job {
         let (id, scan_id) = (frame.id, frame.scan_id.clone());
-        match self.prepare_inner(scans, frame) {
+        // Scanner frames are decoded, and their scan's context copied, here, in arrival order: tell the
+        // runtime this thread is busy so that other connections' tasks move elsewhere meanwhile.
+        match tokio::task::block_in_place(|| self.prepare_inner(scans, frame)) {
             Ok(job) => job,
             Err(e) => {
                 self.serving.count_error(&e);

@@ -275,7 +275,7 @@ impl InferenceService {
         Self { serving, stream_concurrency: stream_concurrency.max(1) }
     }
 
-    async fn infer(&self, request: pb::ModelInferRequest) -> Result<pb::ModelInferResponse> {
+    async fn infer(&self, mut request: pb::ModelInferRequest) -> Result<pb::ModelInferResponse> {
         let t = Instant::now();
         let pipeline = self.serving.pipeline()?;
         let model = resolve_model(&pipeline, &request.model_name, &request.model_version)?;
@@ -297,21 +297,27 @@ impl InferenceService {
                 ),
             });
         }
-        let input = &request.inputs[0];
-        let values = match request.raw_input_contents.first() {
-            Some(raw) => {
-                if input.contents.as_ref().is_some_and(|c| !c.fp32_contents.is_empty()) {
-                    return Err(Error::InvalidParameter {
-                        name: "inputs",
-                        message: "input has both `contents` and `raw_input_contents`".into(),
-                    });
+        let request_id = std::mem::take(&mut request.id);
+        let input = request.inputs.swap_remove(0);
+        let raw = request.raw_input_contents.pop();
+        // Up to a whole message of floats to convert: off the async threads.
+        let points = tokio::task::spawn_blocking(move || {
+            let values = match raw {
+                Some(raw) => {
+                    if input.contents.as_ref().is_some_and(|c| !c.fp32_contents.is_empty()) {
+                        return Err(Error::InvalidParameter {
+                            name: "inputs",
+                            message: "input has both `contents` and `raw_input_contents`".into(),
+                        });
+                    }
+                    f32_from_le(&raw)?
                 }
-                f32_from_le(raw)?
-            }
-            None => input.contents.as_ref().map(|c| c.fp32_contents.clone()).unwrap_or_default(),
-        };
-        let points = points_from_tensor(&input.name, &input.datatype, &input.shape, values)?;
-        let request_id = request.id;
+                None => input.contents.map(|c| c.fp32_contents).unwrap_or_default(),
+            };
+            points_from_tensor(&input.name, &input.datatype, &input.shape, values)
+        })
+        .await
+        .map_err(|_| Error::Internal("decoding the input tensor failed".into()))??;
         let prediction = self
             .serving
             .predict("grpc-v2", predict_request(points, t.elapsed(), model.clone(), &wanted, orient))
