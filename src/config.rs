@@ -117,8 +117,10 @@ pub struct ServeArgs {
     #[arg(long, env = "GEOATTN_BODY_READ_TIMEOUT_S", default_value_t = 60.0)]
     pub body_read_timeout_s: f64,
     /// HTTP: a connection with no request in progress that sends and receives nothing for this many seconds is
-    /// closed (new connections, keep-alive connections between requests, readers that stopped reading).
-    #[arg(long, env = "GEOATTN_IDLE_TIMEOUT_S", default_value_t = 60.0)]
+    /// closed (new connections, keep-alive connections between requests, readers that stopped reading). Keep it
+    /// above the idle timeout of a load balancer in front (often 60 s), so that the balancer closes first and
+    /// never sends a request on a connection we are closing.
+    #[arg(long, env = "GEOATTN_IDLE_TIMEOUT_S", default_value_t = 75.0)]
     pub idle_timeout_s: f64,
     /// gRPC: seconds between HTTP/2 keepalive pings on a connection.
     #[arg(long, env = "GEOATTN_GRPC_KEEPALIVE_INTERVAL_S", default_value_t = 30.0)]
