@@ -48,6 +48,9 @@ fn http_routes_need_the_key_and_probes_do_not() {
     for open in ["/health", "/ready", "/metrics", "/v2/health/live", "/v2/health/ready", "/openapi.json"] {
         assert_eq!(server.get(open).status, 200, "{open}");
     }
+    // Refusals are counted: 3 predictions, 1 inference, 3 listings.
+    let metrics = server.get("/metrics").text();
+    assert!(metrics.contains("geoattn_errors_total{kind=\"unauthorized\"} 7"), "{metrics}");
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -87,6 +90,8 @@ async fn grpc_methods_need_the_key_from_a_file_and_health_does_not() {
     use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
     let mut health = HealthClient::new(channel);
     assert!(health.check(HealthCheckRequest { service: String::new() }).await.is_ok());
+    let metrics = server.get("/metrics").text();
+    assert!(metrics.contains("geoattn_errors_total{kind=\"unauthorized\"} 5"), "{metrics}");
 }
 
 #[test]

@@ -16,6 +16,7 @@ use subtle::ConstantTimeEq as _;
 
 use super::http::ApiError;
 use crate::error::Error;
+use crate::metrics::Metrics;
 
 /// HTTP paths served without the key.
 pub const OPEN_HTTP_PATHS: &[&str] =
@@ -83,11 +84,12 @@ pub fn grpc_path_is_open(path: &str) -> bool {
 }
 
 /// axum middleware: 401 (`{"error": {"kind": "unauthorized", ...}}`) for a request to a closed path
-/// without the key.
-pub async fn require_key(State(key): State<ApiKey>, request: Request, next: Next) -> Response {
+/// without the key, counted in `errors_total` (a climbing count is someone guessing).
+pub async fn require_key(State((key, metrics)): State<(ApiKey, Metrics)>, request: Request, next: Next) -> Response {
     if OPEN_HTTP_PATHS.contains(&request.uri().path()) || key.permits(request.headers()) {
         return next.run(request).await;
     }
+    metrics.errors.with_label_values(&[Error::Unauthorized.kind()]).inc();
     let mut response = ApiError(Error::Unauthorized).into_response();
     response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
     response

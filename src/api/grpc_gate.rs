@@ -15,6 +15,8 @@ use tonic::Status;
 use tonic::body::Body;
 
 use super::auth::{ApiKey, grpc_path_is_open};
+use crate::error::Error;
+use crate::metrics::Metrics;
 
 /// What tonic-prost's decode errors start with (`prost::DecodeError`'s message, prefixed by tonic).
 const DECODE_ERROR_PREFIX: &str = "failed to decode Protobuf message";
@@ -31,11 +33,13 @@ pub fn caller_fault(status: Status) -> Status {
 #[derive(Clone)]
 pub struct GrpcGateLayer {
     key: ApiKey,
+    metrics: Metrics,
 }
 
 impl GrpcGateLayer {
-    pub fn new(key: ApiKey) -> Self {
-        Self { key }
+    /// Refusals are counted in `metrics` as `errors_total{kind="unauthorized"}`.
+    pub fn new(key: ApiKey, metrics: Metrics) -> Self {
+        Self { key, metrics }
     }
 }
 
@@ -43,7 +47,7 @@ impl<S> tower::Layer<S> for GrpcGateLayer {
     type Service = GrpcGate<S>;
 
     fn layer(&self, inner: S) -> GrpcGate<S> {
-        GrpcGate { inner, key: self.key.clone() }
+        GrpcGate { inner, key: self.key.clone(), metrics: self.metrics.clone() }
     }
 }
 
@@ -51,6 +55,7 @@ impl<S> tower::Layer<S> for GrpcGateLayer {
 pub struct GrpcGate<S> {
     inner: S,
     key: ApiKey,
+    metrics: Metrics,
 }
 
 impl<S> tower::Service<axum::http::Request<Body>> for GrpcGate<S>
@@ -69,6 +74,7 @@ where
 
     fn call(&mut self, request: axum::http::Request<Body>) -> Self::Future {
         if !grpc_path_is_open(request.uri().path()) && !self.key.permits(request.headers()) {
+            self.metrics.errors.with_label_values(&[Error::Unauthorized.kind()]).inc();
             let status = Status::unauthenticated("this method needs `authorization: Bearer <api key>` metadata");
             return Box::pin(std::future::ready(Ok(status.into_http())));
         }

@@ -82,7 +82,7 @@ pub fn router(state: AppState) -> Router {
             limit,
         ))
         .layer(DefaultBodyLimit::max(limit))
-        .layer(axum::middleware::from_fn_with_state(api_key, super::auth::require_key))
+        .layer(axum::middleware::from_fn_with_state((api_key, state.metrics.clone()), super::auth::require_key))
         // Failures are logged by the handlers with their kind; the trace layer only traces.
         .layer(TraceLayer::new_for_http().on_failure(()))
         .layer(CatchPanicLayer::custom(|_: Box<dyn std::any::Any + Send>| {
