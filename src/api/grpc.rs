@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 use futures::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status, Streaming};
 
+use super::auth::ApiKey;
+use super::grpc_gate::{GrpcGateLayer, caller_fault};
 use super::kserve::InferenceService;
 use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
@@ -37,12 +39,23 @@ pub mod proto {
 
 use proto::geoattn::v1 as pb;
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct GrpcConfig {
     /// Largest message decoded or encoded, in bytes.
     pub max_message_bytes: usize,
     /// Frames of one stream predicted at the same time; more are not read until one is answered.
     pub stream_concurrency: usize,
+    /// Scanner mode: the most points the scans of one stream may hold together (never above the cloud limit).
+    pub max_stream_points: usize,
+    /// Needed by every method but health and KServe liveness/readiness.
+    pub api_key: ApiKey,
+    /// A new connection must send the HTTP/2 preface within this time.
+    pub handshake_timeout: Duration,
+    /// HTTP/2 keepalive ping interval, and how long an unanswered ping is waited for.
+    pub keepalive_interval: Duration,
+    pub keepalive_timeout: Duration,
+    /// The longest a unary call may take, arrival of its message included.
+    pub unary_timeout: Duration,
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -52,11 +65,12 @@ pub struct GrpcConfig {
 pub struct PointCloudService {
     serving: Serving,
     stream_concurrency: usize,
+    max_stream_points: usize,
 }
 
 impl PointCloudService {
-    pub fn new(serving: Serving, stream_concurrency: usize) -> Self {
-        Self { serving, stream_concurrency: stream_concurrency.max(1) }
+    pub fn new(serving: Serving, stream_concurrency: usize, max_stream_points: usize) -> Self {
+        Self { serving, stream_concurrency: stream_concurrency.max(1), max_stream_points }
     }
 }
 
@@ -205,7 +219,9 @@ enum Job {
 impl PointCloudService {
     fn prepare(&self, scans: &Mutex<Scans>, frame: pb::Frame) -> Job {
         let (id, scan_id) = (frame.id, frame.scan_id.clone());
-        match self.prepare_inner(scans, frame) {
+        // Scanner frames are decoded, and their scan's context copied, here, in arrival order: tell the
+        // runtime this thread is busy so that other connections' tasks move elsewhere meanwhile.
+        match tokio::task::block_in_place(|| self.prepare_inner(scans, frame)) {
             Ok(job) => job,
             Err(e) => {
                 self.serving.count_error(&e);
@@ -233,10 +249,16 @@ impl PointCloudService {
         let (points, decode) = decoded_points(input(request)?, max_points)?;
         let mut scans = scans.lock().expect("scan state");
         let scans = &mut *scans;
-        // All the scans of one stream together stay within the cloud limit.
+        // All the scans of one stream together stay within the stream's cap and the cloud limit: each frame
+        // re-predicts its scan's whole context, so the cap bounds the work one stream can ask for.
         let held: usize = scans.by_id.values().map(|s| s.points.len()).sum();
-        if held + points.len() > max_points {
-            return Err(Error::TooManyPoints { count: held + points.len(), max: max_points });
+        let count = held + points.len();
+        if count > self.max_stream_points.min(max_points) {
+            return Err(if self.max_stream_points < max_points {
+                Error::StreamPointsExceeded { count, max: self.max_stream_points }
+            } else {
+                Error::TooManyPoints { count, max: max_points }
+            });
         }
         if !scans.by_id.contains_key(&frame.scan_id) {
             // The first frame fixes the scan's model and outputs; check the model before keeping any point.
@@ -370,7 +392,7 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
         let answers = request
             .into_inner()
             .map(move |item| {
-                let job = item.map(|frame| svc.prepare(&scans, frame));
+                let job = item.map(|frame| svc.prepare(&scans, frame)).map_err(caller_fault);
                 let svc = svc.clone();
                 async move {
                     match job {
@@ -456,19 +478,19 @@ impl GrpcServer {
     pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::result::Result<(), String> {
         use proto::inference::grpc_inference_service_server::GrpcInferenceServiceServer;
 
-        let limit = self.config.max_message_bytes;
+        let config = self.config;
+        let limit = config.max_message_bytes;
         let own = pb::point_cloud_service_server::PointCloudServiceServer::new(PointCloudService::new(
             self.serving.clone(),
-            self.config.stream_concurrency,
+            config.stream_concurrency,
+            config.max_stream_points,
         ))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
-        let inference = GrpcInferenceServiceServer::new(InferenceService::new(
-            self.serving.clone(),
-            self.config.stream_concurrency,
-        ))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
+        let inference =
+            GrpcInferenceServiceServer::new(InferenceService::new(self.serving.clone(), config.stream_concurrency))
+                .max_decoding_message_size(limit)
+                .max_encoding_message_size(limit);
 
         let reflection = |b: tonic_reflection::server::Builder<'static>| {
             b.register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
@@ -482,12 +504,20 @@ impl GrpcServer {
             .map_err(|e| format!("reflection: {e}"))?;
 
         tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(config.keepalive_interval))
+            .http2_keepalive_timeout(Some(config.keepalive_timeout))
+            // Streams are not cut: their handlers answer at once, the timeout bounds only unary calls.
+            .timeout(config.unary_timeout)
+            .layer(GrpcGateLayer::new(config.api_key, self.serving.metrics.clone()))
             .add_service(self.health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
             .add_service(own)
             .add_service(inference)
-            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(self.listener), shutdown)
+            .serve_with_incoming_shutdown(
+                super::grpc_handshake::handshaken(self.listener, config.handshake_timeout),
+                shutdown,
+            )
             .await
             .map_err(|e| format!("gRPC server: {e}"))
     }

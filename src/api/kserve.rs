@@ -151,15 +151,17 @@ pub fn points_from_tensor(name: &str, datatype: &str, shape: &[i64], values: Vec
         return Err(bad(format!("input `{INPUT_NAME}` has datatype {datatype}; expected FP32")));
     }
     let m = match shape {
-        [m, 3] | [1, m, 3] if *m >= 0 => *m as usize,
+        [m, 3] | [1, m, 3] if *m >= 0 => *m,
         _ => {
             return Err(bad(format!("input `{INPUT_NAME}` has shape {shape:?}; expected [M, 3] or [1, M, 3]")));
         }
     };
-    if values.len() != m * 3 {
+    // The client's M: checked, since a product that wraps would match a short tensor.
+    let declared = usize::try_from(m).ok().and_then(|m| m.checked_mul(3));
+    if declared != Some(values.len()) {
+        let declared = declared.map_or_else(|| "more than can be addressed".to_string(), |n| n.to_string());
         return Err(bad(format!(
-            "input `{INPUT_NAME}` has shape {shape:?} ({} values) but carries {} values",
-            m * 3,
+            "input `{INPUT_NAME}` has shape {shape:?} ({declared} values) but carries {} values",
             values.len()
         )));
     }
@@ -273,7 +275,7 @@ impl InferenceService {
         Self { serving, stream_concurrency: stream_concurrency.max(1) }
     }
 
-    async fn infer(&self, request: pb::ModelInferRequest) -> Result<pb::ModelInferResponse> {
+    async fn infer(&self, mut request: pb::ModelInferRequest) -> Result<pb::ModelInferResponse> {
         let t = Instant::now();
         let pipeline = self.serving.pipeline()?;
         let model = resolve_model(&pipeline, &request.model_name, &request.model_version)?;
@@ -285,21 +287,37 @@ impl InferenceService {
                 message: format!("expected one input tensor `{INPUT_NAME}`, got {}", request.inputs.len()),
             });
         }
-        let input = &request.inputs[0];
-        let values = match request.raw_input_contents.first() {
-            Some(raw) => {
-                if input.contents.as_ref().is_some_and(|c| !c.fp32_contents.is_empty()) {
-                    return Err(Error::InvalidParameter {
-                        name: "inputs",
-                        message: "input has both `contents` and `raw_input_contents`".into(),
-                    });
+        if request.raw_input_contents.len() > request.inputs.len() {
+            return Err(Error::InvalidParameter {
+                name: "raw_input_contents",
+                message: format!(
+                    "{} raw_input_contents for {} input(s); send at most one per input",
+                    request.raw_input_contents.len(),
+                    request.inputs.len()
+                ),
+            });
+        }
+        let request_id = std::mem::take(&mut request.id);
+        let input = request.inputs.swap_remove(0);
+        let raw = request.raw_input_contents.pop();
+        // Up to a whole message of floats to convert: off the async threads.
+        let points = tokio::task::spawn_blocking(move || {
+            let values = match raw {
+                Some(raw) => {
+                    if input.contents.as_ref().is_some_and(|c| !c.fp32_contents.is_empty()) {
+                        return Err(Error::InvalidParameter {
+                            name: "inputs",
+                            message: "input has both `contents` and `raw_input_contents`".into(),
+                        });
+                    }
+                    f32_from_le(&raw)?
                 }
-                f32_from_le(raw)?
-            }
-            None => input.contents.as_ref().map(|c| c.fp32_contents.clone()).unwrap_or_default(),
-        };
-        let points = points_from_tensor(&input.name, &input.datatype, &input.shape, values)?;
-        let request_id = request.id;
+                None => input.contents.map(|c| c.fp32_contents).unwrap_or_default(),
+            };
+            points_from_tensor(&input.name, &input.datatype, &input.shape, values)
+        })
+        .await
+        .map_err(|_| Error::Internal("decoding the input tensor failed".into()))??;
         let prediction = self
             .serving
             .predict("grpc-v2", predict_request(points, t.elapsed(), model.clone(), &wanted, orient))
@@ -433,7 +451,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
             .map(move |item| {
                 let service = service.clone();
                 async move {
-                    let request = item?;
+                    let request = item.map_err(super::grpc_gate::caller_fault)?;
                     let id = request.id.clone();
                     let model_name = request.model_name.clone();
                     Ok(match service.infer(request).await {
@@ -451,5 +469,22 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
             })
             .buffered(self.stream_concurrency);
         Ok(Response::new(Box::pin(answers)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shapes_whose_product_wraps_are_refused() {
+        // 6148914691236517207 * 3 wraps to 5 in 64-bit arithmetic.
+        let wraps = 6148914691236517207i64;
+        for shape in [vec![wraps, 3], vec![1, wraps, 3], vec![i64::MAX, 3]] {
+            let r = points_from_tensor(INPUT_NAME, "FP32", &shape, vec![0.0; 5]);
+            assert!(matches!(r, Err(Error::InvalidParameter { .. })), "{shape:?}: {r:?}");
+        }
+        assert_eq!(points_from_tensor(INPUT_NAME, "FP32", &[2, 3], vec![1.0; 6]).unwrap().len(), 2);
+        assert!(points_from_tensor(INPUT_NAME, "FP32", &[-1, 3], vec![]).is_err());
     }
 }
