@@ -17,7 +17,7 @@ use crate::geometry::knn::{KnnIndex, NearestRows};
 use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
 use crate::geometry::pca::{PcaParams, pca, sharp_probability};
 use crate::geometry::tiling::{Tiling, TilingParams, tile};
-use crate::geometry::{Point, gather, morton_order, orient, scatter};
+use crate::geometry::{Point, UnitFrame, gather, morton_order, orient, scatter};
 use crate::metrics::Metrics;
 
 /// Name of the built-in classical model.
@@ -249,7 +249,7 @@ impl Pipeline {
 
     pub async fn predict(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
         use tracing::Instrument as _;
-        let span = tracing::info_span!("predict", model = %request.model, points = tracing::field::Empty);
+        let span = tracing::info_span!("predict", model = %crate::error::clip(&request.model), points = tracing::field::Empty);
         self.predict_in_span(request, progress).instrument(span).await
     }
 
@@ -372,6 +372,19 @@ impl Pipeline {
             s
         };
         let t = Instant::now();
+        // Everything from here works in the cloud's unit frame; normals do not change under it.
+        let (points, how) = {
+            let points = points.clone();
+            blocking("tiling", move || {
+                let frame = UnitFrame::of(&points);
+                let how = match how {
+                    Orient::Viewpoint(v) => Orient::Viewpoint(frame.apply(v)),
+                    other => other,
+                };
+                (Arc::new(frame.apply_all(&points)), how)
+            })
+            .await?
+        };
         let tilings: BTreeMap<usize, Arc<Tiling>> = {
             let points = points.clone();
             blocking("tiling", move || {

@@ -48,6 +48,34 @@ pub(crate) fn bounding_box(points: &[Point]) -> (Point, Point) {
     (lo, hi)
 }
 
+/// A move and a uniform scale that bring a cloud into the cube [-1, 1]^3 (computed in f64): geometry that squares
+/// coordinates (kNN distances, covariances) then neither overflows (1e20) nor underflows (1e-20) in f32, and
+/// normals and orientation do not change under it.
+#[derive(Debug, Clone, Copy)]
+pub struct UnitFrame {
+    centre: [f64; 3],
+    scale: f64,
+}
+
+impl UnitFrame {
+    pub fn of(points: &[Point]) -> Self {
+        let (lo, hi) = bounding_box(points);
+        let centre: [f64; 3] = std::array::from_fn(|k| (lo[k] as f64 + hi[k] as f64) / 2.0);
+        let half = (0..3).map(|k| (hi[k] as f64 - lo[k] as f64) / 2.0).fold(0.0f64, f64::max);
+        let scale = if half > 0.0 && half.is_finite() { 1.0 / half } else { 1.0 };
+        let centre = if centre.iter().all(|c| c.is_finite()) { centre } else { [0.0; 3] };
+        Self { centre, scale }
+    }
+
+    pub fn apply(&self, p: Point) -> Point {
+        std::array::from_fn(|k| ((p[k] as f64 - self.centre[k]) * self.scale) as f32)
+    }
+
+    pub fn apply_all(&self, points: &[Point]) -> Vec<Point> {
+        points.par_iter().map(|&p| self.apply(p)).collect()
+    }
+}
+
 /// `values[order[i]]` at position `i`, in parallel.
 pub(crate) fn gather<T: Copy + Send + Sync>(order: &[u32], values: &[T]) -> Vec<T> {
     order.par_iter().map(|&i| values[i as usize]).collect()
