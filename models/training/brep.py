@@ -1,0 +1,295 @@
+"""B-rep ground truth: even samples on the exact faces of an OpenCASCADE shape, exact normals, sharp labels.
+
+Kernel: OpenCASCADE through the OCP bindings (`cadquery-ocp-novtk` on PyPI, pinned in requirements.txt).
+
+Recipe (id in BREP_RECIPE):
+- Placement: each face is triangulated (BRepMesh, linear deflection 1e-3 x the bounding-box diagonal) only to
+  *place* samples: area-weighted oversampling x4 and greedy Poisson-disk elimination on the triangles, exactly
+  data.sample_even. Each kept sample's (u, v) is the barycentric interpolation of its triangle's UV nodes, so it
+  lies inside the trimmed face; its point and normal are then evaluated on the exact face surface at (u, v).
+- Normal: D1U x D1V of the surface at (u, v), flipped when the face is REVERSED, so it points out of a solid.
+- Sharp: an edge sample is sharp when the angle between the normals of its two faces there exceeds SHARP_DEG
+  (30 degrees, synth.py's threshold; ABC's meshes carry ABC's own per-curve flag). Tangent (G1) fillet edges,
+  seams (an edge with one face on both sides) and degenerated edges are never sharp, and neither are free
+  edges of an open shell (one face only: no dihedral angle). A point is sharp when its distance to the polyline
+  through the sharp edge samples (spacing <= h/4) is <= h, h = mean nearest-neighbour spacing of the cloud
+  (data.py's rule).
+"""
+from __future__ import annotations
+
+import glob
+import os
+import sys
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import data  # noqa: E402
+
+from OCP.BRep import BRep_Tool  # noqa: E402
+from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Curve2d, BRepAdaptor_Surface  # noqa: E402
+from OCP.BRepBndLib import BRepBndLib  # noqa: E402
+from OCP.BRepMesh import BRepMesh_IncrementalMesh  # noqa: E402
+from OCP.Bnd import Bnd_Box  # noqa: E402
+from OCP.BRepTools import BRepTools  # noqa: E402
+from OCP.GCPnts import GCPnts_AbscissaPoint, GCPnts_QuasiUniformAbscissa  # noqa: E402
+from OCP.IFSelect import IFSelect_RetDone  # noqa: E402
+from OCP.STEPControl import STEPControl_Reader  # noqa: E402
+from OCP.ShapeAnalysis import ShapeAnalysis_Surface  # noqa: E402
+from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE, TopAbs_REVERSED  # noqa: E402
+from OCP.TopExp import TopExp  # noqa: E402
+from OCP.TopLoc import TopLoc_Location  # noqa: E402
+from OCP.TopoDS import TopoDS  # noqa: E402
+from OCP.collections import (IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopTools_ShapeMapHasher as _EdgeFaces,  # noqa: E402
+                             IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher as _ShapeMap)
+from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec  # noqa: E402
+
+SHARP_DEG = 30.0
+N_POINTS = 32768
+MESH_DEFLECTION = 1e-3  # x bounding-box diagonal: fine enough that area weights and UV interpolation are close
+BREP_RECIPE = "brep-even-uvexact-h1nn-sharp30-v1"
+BREP_DIR = os.path.join(data.CACHE_DIR, "brep")
+STEP_DIR = os.path.join(data.SHARED_DATA, "abc_step")
+
+
+# ----------------------------------------------------------------------------------------- reading
+def read_step(path):
+    """The whole STEP file as one shape (a compound when it holds several bodies)."""
+    r = STEPControl_Reader()
+    if r.ReadFile(path) != IFSelect_RetDone:
+        raise IOError(f"cannot read STEP file {path}")
+    r.TransferRoots()
+    shape = r.OneShape()
+    if shape.IsNull():
+        raise IOError(f"no shape in STEP file {path}")
+    return shape
+
+
+def faces_of(shape):
+    m = _ShapeMap()
+    TopExp.MapShapes_s(shape, TopAbs_FACE, m)
+    return [TopoDS.Face(m.FindKey(i)) for i in range(1, m.Size() + 1)]
+
+
+def bbox_diagonal(shape):
+    b = Bnd_Box()
+    BRepBndLib.Add_s(shape, b)
+    return float(np.sqrt(b.SquareExtent()))
+
+
+# ----------------------------------------------------------------------------------------- placement mesh
+def placement_mesh(shape, faces, deflection):
+    """Triangle soup of all faces: 3D nodes [V,3], UV nodes [V,2], triangles [F,3], face index per triangle [F]."""
+    BRepTools.Clean_s(shape)
+    BRepMesh_IncrementalMesh(shape, deflection, False, 0.25, False)
+    V, UV, T, FI = [], [], [], []
+    base = 0
+    for fi, face in enumerate(faces):
+        loc = TopLoc_Location()
+        tri = BRep_Tool.Triangulation_s(face, loc)
+        if tri is None or tri.NbTriangles() == 0 or not tri.HasUVNodes():
+            continue
+        n = tri.NbNodes()
+        uv = np.array([tri.UVNode(i).Coord() for i in range(1, n + 1)], np.float64)
+        trsf = loc.Transformation()
+        v = np.array([tri.Node(i).Transformed(trsf).Coord() for i in range(1, n + 1)], np.float64)
+        t = np.array([tri.Triangle(i).Get() for i in range(1, tri.NbTriangles() + 1)], np.int64) - 1
+        V.append(v); UV.append(uv); T.append(t + base); FI.append(np.full(len(t), fi))
+        base += n
+    if not T:
+        raise ValueError("shape has no triangulated face")
+    return np.concatenate(V), np.concatenate(UV), np.concatenate(T), np.concatenate(FI)
+
+
+def _face_normal(surf, reversed_, u, v, p, du, dv):
+    surf.D1(u, v, p, du, dv)
+    n = du.Crossed(dv)
+    m = n.Magnitude()
+    if m < 1e-14:
+        return None
+    s = -1.0 / m if reversed_ else 1.0 / m
+    return (n.X() * s, n.Y() * s, n.Z() * s)
+
+
+def evaluate_on_faces(faces, face_idx, uv, uv_fallback):
+    """Exact points and outward unit normals at (u, v) on faces[face_idx]. Where the surface is singular
+    (a cone apex, a sphere pole) the normal is taken a little toward uv_fallback (the triangle's centroid)."""
+    pts = np.empty((len(uv), 3))
+    nrm = np.empty((len(uv), 3))
+    p, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
+    for fi in np.unique(face_idx):
+        face = faces[fi]
+        surf = BRepAdaptor_Surface(face)
+        rev = face.Orientation() == TopAbs_REVERSED
+        for i in np.flatnonzero(face_idx == fi):
+            u, v = uv[i]
+            n = _face_normal(surf, rev, u, v, p, du, dv)
+            pts[i] = p.Coord()
+            for w in (0.01, 0.1, 0.5):
+                if n is not None:
+                    break
+                q = (1 - w) * uv[i] + w * uv_fallback[i]
+                n = _face_normal(surf, rev, q[0], q[1], gp_Pnt(), du, dv)
+            nrm[i] = n if n is not None else (np.nan, np.nan, np.nan)
+    return pts, nrm
+
+
+# ----------------------------------------------------------------------------------------- sharp edges
+def edge_face_map(shape):
+    m = _EdgeFaces()
+    TopExp.MapShapesAndUniqueAncestors_s(shape, TopAbs_EDGE, TopAbs_FACE, m)
+    return [(TopoDS.Edge(m.FindKey(i)), [TopoDS.Face(f) for f in m.FindFromIndex(i)])
+            for i in range(1, m.Size() + 1)]
+
+
+def _face_uv(edge, face, same_parameter):
+    """(t, xyz) -> (u, v) of an edge point on one of its faces: the edge's pcurve where it has one with the 3D
+    curve's parameter, else the projection of the point onto the face's surface (some STEP edges lack pcurves,
+    and an adaptor on a missing pcurve crashes the kernel)."""
+    if same_parameter and BRep_Tool.CurveOnSurface_s(edge, face, 0.0, 0.0) is not None:
+        c2 = BRepAdaptor_Curve2d(edge, face)
+        q = gp_Pnt2d()
+
+        def by_pcurve(t, xyz):
+            c2.D0(t, q)
+            return q.X(), q.Y()
+        return by_pcurve
+    sas = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face))
+    tol = BRep_Tool.Tolerance_s(edge)
+
+    def by_projection(t, xyz):
+        q = sas.ValueOfUV(gp_Pnt(*xyz), tol)
+        return q.X(), q.Y()
+    return by_projection
+
+
+def edge_samples(shape, step, sharp_deg=SHARP_DEG):
+    """Polyline samples of every edge that has two faces: points [S,3], sharp flag per sample [S], segments [G,2]
+    (consecutive samples of one edge), and counts of the edges skipped by kind."""
+    cos_t = np.cos(np.radians(sharp_deg))
+    P, SH, SEG = [], [], []
+    stats = dict(edges=0, degenerated=0, seam=0, free=0, sharp_edges=0)
+    p, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
+    base = 0
+    for edge, faces in edge_face_map(shape):
+        stats["edges"] += 1
+        if BRep_Tool.Degenerated_s(edge):
+            stats["degenerated"] += 1
+            continue
+        if len(faces) < 2:
+            if faces and BRep_Tool.IsClosed_s(edge, faces[0]):
+                stats["seam"] += 1
+            else:
+                stats["free"] += 1
+            continue
+        try:
+            c3 = BRepAdaptor_Curve(edge)
+            t0, t1 = c3.FirstParameter(), c3.LastParameter()
+            length = GCPnts_AbscissaPoint.Length_s(c3)
+            n = int(min(max(2, np.ceil(length / step) + 1), 200000))
+            qa = GCPnts_QuasiUniformAbscissa(c3, n)
+            ts = [qa.Parameter(i) for i in range(1, qa.NbPoints() + 1)] if qa.IsDone() else list(np.linspace(t0, t1, n))
+            same = BRep_Tool.SameParameter_s(edge)
+            pcs = [(_face_uv(edge, f, same), BRepAdaptor_Surface(f), f.Orientation() == TopAbs_REVERSED)
+                   for f in faces]
+        except Exception:  # an edge without a usable curve carries no label
+            stats["free"] += 1
+            continue
+        pts = np.array([c3.Value(t).Coord() for t in ts])
+        sharp = np.zeros(len(ts), bool)
+        for k, t in enumerate(ts):
+            ns = []
+            for uv_at, surf, rev in pcs:
+                u, v = uv_at(t, pts[k])
+                nn = _face_normal(surf, rev, u, v, p, du, dv)
+                if nn is not None:
+                    ns.append(nn)
+            ns = np.asarray(ns)
+            if len(ns) >= 2:
+                sharp[k] = (ns @ ns.T).min() < cos_t
+        P.append(pts); SH.append(sharp)
+        SEG.append(base + np.stack([np.arange(len(ts) - 1), np.arange(1, len(ts))], 1))
+        base += len(ts)
+        stats["sharp_edges"] += int(sharp.mean() > 0.5)
+    if not P:
+        return np.zeros((0, 3)), np.zeros(0, bool), np.zeros((0, 2), np.int64), stats
+    return np.concatenate(P), np.concatenate(SH), np.concatenate(SEG), stats
+
+
+# ----------------------------------------------------------------------------------------- clouds
+def sample_shape(shape, n=N_POINTS, seed=0, sharp_deg=SHARP_DEG):
+    """Evenly sampled, labelled cloud of a shape (dict in data.py's cloud structure, plus extras)."""
+    rng = np.random.default_rng(seed)
+    faces = faces_of(shape)
+    V, UV, T, FI = placement_mesh(shape, faces, MESH_DEFLECTION * bbox_diagonal(shape))
+    fid, bary = data.sample_even(V, T, n, rng)
+    tri_uv = UV[T[fid]]
+    uv = np.einsum("nk,nkd->nd", bary, tri_uv)
+    pts, nrm = evaluate_on_faces(faces, FI[fid], uv, tri_uv.mean(1))
+    ok = np.isfinite(nrm).all(1)
+    pts, nrm, face = pts[ok], nrm[ok], FI[fid][ok]
+    d, _ = cKDTree(pts).query(pts, k=2)
+    h = float(d[:, 1].mean())
+    ep, esharp, eseg, stats = edge_samples(shape, h / 4, sharp_deg)
+    seg = eseg[esharp[eseg[:, 0]] & esharp[eseg[:, 1]]]
+    dist = data.distance_to_edges(pts, ep, seg, h)
+    return dict(points=pts.astype(np.float32), normals=nrm.astype(np.float32), sharp=dist <= h,
+                h=np.float64(h), face=face.astype(np.int32), n_faces=np.int32(len(faces)),
+                sharp_edges=np.int32(stats["sharp_edges"]), free_edges=np.int32(stats["free"]))
+
+
+def save_cloud(path, cloud):
+    """Atomic write, so that an interrupted run never leaves a truncated file in the cache."""
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **cloud)
+    os.replace(tmp, path)
+
+
+def load_npz(path):
+    d = np.load(path)
+    return {k: d[k] for k in d.files}
+
+
+# ----------------------------------------------------------------------------------------- real STEP parts
+def step_paths():
+    return {os.path.basename(p).split("_")[0].split(".")[0]: p
+            for p in sorted(glob.glob(os.path.join(STEP_DIR, "*.step")))}
+
+
+# Real STEP parts held out of training (every 7th id in sorted order), so that the real-part figures of a model
+# trained on the pool still have parts it never saw; the 16 meshes of abc/ share no id with abc_step/.
+def step_split(mid):
+    ids = sorted(step_paths())
+    return "test" if ids.index(mid) % 7 == 3 else "train"
+
+
+def load_step_cloud(mid, n=N_POINTS, seed=data.SEED):
+    os.makedirs(BREP_DIR, exist_ok=True)
+    cp = os.path.join(BREP_DIR, f"step_{mid}_{n}_{seed}.npz")
+    if os.path.exists(cp):
+        return load_npz(cp)
+    c = sample_shape(read_step(step_paths()[mid]), n, seed)
+    save_cloud(cp, c)
+    return c
+
+
+def main():
+    """Label every real STEP part into the cache (resumable: cached parts are skipped)."""
+    import time
+    from isolated import run_isolated
+    for mid in step_paths():
+        t = time.time()
+        status = run_isolated(load_step_cloud, mid, timeout_s=900)
+        if status != "ok":  # a part the kernel cannot sample (or crashes on) is reported and left out
+            print(f"{mid}: FAILED ({status})", flush=True)
+            continue
+        c = load_step_cloud(mid)
+        print(f"{mid} ({step_split(mid)}): {len(c['points'])} pts, {int(c['n_faces'])} faces, h={float(c['h']):.4g}, "
+              f"sharp={c['sharp'].mean()*100:.1f}%, sharp edges {int(c['sharp_edges'])}, "
+              f"free edges {int(c['free_edges'])}, {time.time()-t:.1f}s", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
