@@ -4,9 +4,11 @@ Kernel: OpenCASCADE through the OCP bindings (`cadquery-ocp-novtk` on PyPI, pinn
 
 Recipe (id in BREP_RECIPE):
 - Placement: each face is triangulated (BRepMesh, linear deflection 1e-3 x the bounding-box diagonal) only to
-  *place* samples: area-weighted oversampling x4 and greedy Poisson-disk elimination on the triangles, exactly
-  data.sample_even. Each kept sample's (u, v) is the barycentric interpolation of its triangle's UV nodes, so it
-  lies inside the trimmed face; its point and normal are then evaluated on the exact face surface at (u, v).
+  *place* samples: 4 x n area-weighted samples on the triangles, each sample's (u, v) the barycentric
+  interpolation of its triangle's UV nodes. Samples in triangles on a face's border are kept only if (u, v) is inside the
+  trimmed face's UV boundary (its edges' pcurves traced at <= h/4). Point and normal are evaluated on the exact surface at
+  (u, v), and greedy Poisson-disk elimination on those exact points (data.py's, radius tuned to ~n points) makes
+  the cloud even.
 - Normal: D1U x D1V of the surface at (u, v), flipped when the face is REVERSED, so it points out of a solid.
 - Sharp: an edge sample is sharp when the angle between the normals of its two faces there exceeds SHARP_DEG
   (30 degrees, synth.py's threshold; ABC's meshes carry ABC's own per-curve flag). Tangent (G1) fillet edges,
@@ -39,7 +41,7 @@ from OCP.IFSelect import IFSelect_RetDone  # noqa: E402
 from OCP.STEPControl import STEPControl_Reader  # noqa: E402
 from OCP.ShapeAnalysis import ShapeAnalysis_Surface  # noqa: E402
 from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE, TopAbs_REVERSED  # noqa: E402
-from OCP.TopExp import TopExp  # noqa: E402
+from OCP.TopExp import TopExp, TopExp_Explorer  # noqa: E402
 from OCP.TopLoc import TopLoc_Location  # noqa: E402
 from OCP.TopoDS import TopoDS  # noqa: E402
 from OCP.collections import (IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopTools_ShapeMapHasher as _EdgeFaces,  # noqa: E402
@@ -48,6 +50,7 @@ from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec  # noqa: E402
 
 SHARP_DEG = 30.0
 N_POINTS = 32768
+OVERSAMPLE = 4
 MESH_DEFLECTION = 1e-3  # x bounding-box diagonal: fine enough that area weights and UV interpolation are close
 BREP_RECIPE = "brep-even-uvexact-h1nn-sharp30-v1"
 BREP_DIR = os.path.join(data.CACHE_DIR, "brep")
@@ -80,11 +83,19 @@ def bbox_diagonal(shape):
 
 
 # ----------------------------------------------------------------------------------------- placement mesh
+def _border_triangles(t):
+    """Triangles with an edge that no other triangle of the face shares (the face's boundary, or a seam)."""
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    _, inv, cnt = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    return (cnt[inv.ravel()] == 1).reshape(3, -1).any(0)
+
+
 def placement_mesh(shape, faces, deflection):
-    """Triangle soup of all faces: 3D nodes [V,3], UV nodes [V,2], triangles [F,3], face index per triangle [F]."""
+    """Triangle soup of all faces: 3D nodes [V,3], UV nodes [V,2], triangles [F,3], face index per triangle [F],
+    border flag per triangle [F]."""
     BRepTools.Clean_s(shape)
     BRepMesh_IncrementalMesh(shape, deflection, False, 0.25, False)
-    V, UV, T, FI = [], [], [], []
+    V, UV, T, FI, B = [], [], [], [], []
     base = 0
     for fi, face in enumerate(faces):
         loc = TopLoc_Location()
@@ -96,11 +107,73 @@ def placement_mesh(shape, faces, deflection):
         trsf = loc.Transformation()
         v = np.array([tri.Node(i).Transformed(trsf).Coord() for i in range(1, n + 1)], np.float64)
         t = np.array([tri.Triangle(i).Get() for i in range(1, tri.NbTriangles() + 1)], np.int64) - 1
-        V.append(v); UV.append(uv); T.append(t + base); FI.append(np.full(len(t), fi))
+        V.append(v); UV.append(uv); T.append(t + base); FI.append(np.full(len(t), fi)); B.append(_border_triangles(t))
         base += n
     if not T:
         raise ValueError("shape has no triangulated face")
-    return np.concatenate(V), np.concatenate(UV), np.concatenate(T), np.concatenate(FI)
+    return np.concatenate(V), np.concatenate(UV), np.concatenate(T), np.concatenate(FI), np.concatenate(B)
+
+
+def face_uv_boundary(face, step):
+    """The face's boundary in its UV domain as segments [K,2,2]: every edge of its wires (seams twice, once per
+    side) through its pcurve, at <= step in 3D; None when an edge has no pcurve."""
+    segs = []
+    ex = TopExp_Explorer(face, TopAbs_EDGE)
+    while ex.More():
+        e = TopoDS.Edge(ex.Current())
+        ex.Next()
+        if BRep_Tool.CurveOnSurface_s(e, face, 0.0, 0.0) is None:
+            return None
+        c2 = BRepAdaptor_Curve2d(e, face)
+        if BRep_Tool.Degenerated_s(e):
+            k = 8
+        else:
+            k = int(min(5000, max(8, np.ceil(GCPnts_AbscissaPoint.Length_s(BRepAdaptor_Curve(e)) / step) + 1)))
+        ts = np.linspace(c2.FirstParameter(), c2.LastParameter(), k)
+        q = np.array([c2.Value(t).Coord() for t in ts])
+        segs.append(np.stack([q[:-1], q[1:]], 1))
+    return np.concatenate(segs) if segs else None
+
+
+def inside_polygon(uv, segs, chunk=2048):
+    """Even-odd rule: a horizontal ray from each point crosses the boundary segments an odd number of times."""
+    (x0, y0), (x1, y1) = segs[:, 0].T, segs[:, 1].T
+    out = np.empty(len(uv), bool)
+    for a in range(0, len(uv), chunk):
+        px, py = uv[a:a + chunk, 0:1], uv[a:a + chunk, 1:2]
+        straddle = (y0 > py) != (y1 > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xc = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
+        out[a:a + chunk] = (straddle & (px < xc)).sum(1) % 2 == 1
+    return out
+
+
+def inside_faces(faces, face_idx, uv, step):
+    """Whether each (u, v) lies in its trimmed face. A face whose boundary cannot be traced, or that would lose
+    more than 5% of its samples (a UV domain the trace does not close), keeps all: the triangulation already
+    lies within a deflection of the face."""
+    out = np.ones(len(uv), bool)
+    for fi in np.unique(face_idx):
+        segs = face_uv_boundary(faces[fi], step)
+        if segs is None:
+            continue
+        i = np.flatnonzero(face_idx == fi)
+        inside = inside_polygon(uv[i], segs)
+        if inside.mean() > 0.95:
+            out[i] = inside
+    return out
+
+
+def even_subset(points, area, n_target, rng):
+    """Indices of a Poisson-disk subset of ~n_target points (data.sample_even's elimination, on exact points)."""
+    r = np.sqrt(0.7 * area / n_target)
+    for _ in range(4):
+        keep = data._poisson_eliminate(points, r, rng)
+        ratio = len(keep) / n_target
+        if 0.97 < ratio < 1.03:
+            break
+        r *= np.sqrt(ratio)
+    return keep
 
 
 def _face_normal(surf, reversed_, u, v, p, du, dv):
@@ -223,13 +296,20 @@ def sample_shape(shape, n=N_POINTS, seed=0, sharp_deg=SHARP_DEG):
     """Evenly sampled, labelled cloud of a shape (dict in data.py's cloud structure, plus extras)."""
     rng = np.random.default_rng(seed)
     faces = faces_of(shape)
-    V, UV, T, FI = placement_mesh(shape, faces, MESH_DEFLECTION * bbox_diagonal(shape))
-    fid, bary = data.sample_even(V, T, n, rng)
+    V, UV, T, FI, border = placement_mesh(shape, faces, MESH_DEFLECTION * bbox_diagonal(shape))
+    fid, bary, area = data._area_sample(V[T], OVERSAMPLE * n, rng)
     tri_uv = UV[T[fid]]
     uv = np.einsum("nk,nkd->nd", bary, tri_uv)
-    pts, nrm = evaluate_on_faces(faces, FI[fid], uv, tri_uv.mean(1))
-    ok = np.isfinite(nrm).all(1)
-    pts, nrm, face = pts[ok], nrm[ok], FI[fid][ok]
+    face = FI[fid]
+    # only triangles on a face's border can reach past its trim (their UV chords cut the boundary curve)
+    ok = np.ones(len(uv), bool)
+    b = border[fid]
+    ok[b] = inside_faces(faces, face[b], uv[b], np.sqrt(area / n) / 4)
+    pts, nrm = evaluate_on_faces(faces, face[ok], uv[ok], tri_uv[ok].mean(1))
+    ok2 = np.isfinite(nrm).all(1)
+    pts, nrm, face = pts[ok2], nrm[ok2], face[ok][ok2]
+    keep = even_subset(pts, area, n, rng)
+    pts, nrm, face = pts[keep], nrm[keep], face[keep]
     d, _ = cKDTree(pts).query(pts, k=2)
     h = float(d[:, 1].mean())
     ep, esharp, eseg, stats = edge_samples(shape, h / 4, sharp_deg)

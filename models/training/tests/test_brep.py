@@ -163,6 +163,10 @@ def test_hole_normals_point_into_the_hole():
     assert wall.sum() > 100
     inward = -p[wall, :2] / np.linalg.norm(p[wall, :2], axis=1, keepdims=True)
     assert np.abs(n[wall, :2] - inward).max() < 1e-5
+    # samples are trimmed by the exact face boundary, not the triangulation's chords: none of the plate's top or
+    # bottom points lies over the hole
+    caps = (np.abs(p[:, 2]) < 1e-6) | (np.abs(p[:, 2] - 0.5) < 1e-6)
+    assert caps.sum() > 1000 and np.hypot(p[caps, 0], p[caps, 1]).min() > 0.3 - 1e-6
 
 
 def outside_inside(shape, p, n, eps):
