@@ -135,8 +135,7 @@ def face_uv_boundary(face, step):
     return np.concatenate(segs) if segs else None
 
 
-def inside_polygon(uv, segs, chunk=2048):
-    """Even-odd rule: a horizontal ray from each point crosses the boundary segments an odd number of times."""
+def _odd_crossings(uv, segs, chunk=2048):
     (x0, y0), (x1, y1) = segs[:, 0].T, segs[:, 1].T
     out = np.empty(len(uv), bool)
     for a in range(0, len(uv), chunk):
@@ -145,6 +144,22 @@ def inside_polygon(uv, segs, chunk=2048):
         with np.errstate(divide="ignore", invalid="ignore"):
             xc = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
         out[a:a + chunk] = (straddle & (px < xc)).sum(1) % 2 == 1
+    return out
+
+
+def inside_polygon(uv, segs, bands=64):
+    """Even-odd rule: a horizontal ray from each point crosses the boundary segments an odd number of times.
+    Points and segments are binned in horizontal bands, since only segments spanning a point's v can cross."""
+    ylo, yhi = np.minimum(segs[:, 0, 1], segs[:, 1, 1]), np.maximum(segs[:, 0, 1], segs[:, 1, 1])
+    edges = np.linspace(min(ylo.min(), uv[:, 1].min()), max(yhi.max(), uv[:, 1].max()), bands + 1)
+    band = lambda y: np.clip(np.searchsorted(edges, y, "right") - 1, 0, bands - 1)  # noqa: E731
+    pb, s0, s1 = band(uv[:, 1]), band(ylo), band(yhi)
+    out = np.zeros(len(uv), bool)
+    for b in np.unique(pb):
+        m = pb == b
+        sb = segs[(s0 <= b) & (s1 >= b)]
+        if len(sb):
+            out[m] = _odd_crossings(uv[m], sb)
     return out
 
 

@@ -477,37 +477,43 @@ def _pick_edges(rng, s, kmax):
     return [edges[i] for i in rng.choice(len(edges), size=min(k, len(edges)), replace=False)]
 
 
+def _log_uniform(rng, lo, hi):
+    return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+
+
 def f_fillet(rng, s, lo, hi, size):
-    """Fillets of one random radius on random edges; an edge the kernel cannot blend is dropped, one at a time."""
-    r = size * float(np.exp(rng.uniform(np.log(0.005), np.log(0.08))))
-    edges = _pick_edges(rng, s, 8)
-    done = 0
+    """Fillets on random edges, each of its own random radius; an edge the kernel cannot blend is dropped."""
+    edges = _pick_edges(rng, s, 12)
+    done, radii = 0, []
     for e in edges:
+        r = size * _log_uniform(rng, 0.005, 0.12)
         mk = BRepFilletAPI_MakeFillet(s)
         mk.Add(r, e)
         try:
             mk.Build()
             if mk.IsDone() and is_good(mk.Shape()):
                 s, done = mk.Shape(), done + 1
+                radii.append(r)
         except Exception:  # OCC raises Standard_Failure subclasses on blends it cannot build
             pass
-    return s, f"{done}/{len(edges)} edges r={r:.3f}"
+    return s, f"{done}/{len(edges)} edges r={','.join(f'{r:.3f}' for r in radii)}"
 
 
 def f_chamfer(rng, s, lo, hi, size):
-    d = size * float(np.exp(rng.uniform(np.log(0.005), np.log(0.06))))
     edges = _pick_edges(rng, s, 6)
-    done = 0
+    done, dists = 0, []
     for e in edges:
+        d = size * _log_uniform(rng, 0.005, 0.08)
         mk = BRepFilletAPI_MakeChamfer(s)
         mk.Add(d, e)
         try:
             mk.Build()
             if mk.IsDone() and is_good(mk.Shape()):
                 s, done = mk.Shape(), done + 1
+                dists.append(d)
         except Exception:
             pass
-    return s, f"{done}/{len(edges)} edges d={d:.3f}"
+    return s, f"{done}/{len(edges)} edges d={','.join(f'{d:.3f}' for d in dists)}"
 
 
 def apply_feature(fn, rng, s, size, log):
@@ -545,7 +551,7 @@ def build_part(rng):
             s = apply_feature(fns[rng.choice(len(fns), p=p)], rng, s, size, log)
     if rng.random() < 0.15:
         s = apply_feature(f_shell, rng, s, size, log)
-    if rng.random() < 0.7:
+    if rng.random() < 0.8:
         s = apply_feature(f_fillet, rng, s, size, log)
     if rng.random() < 0.5:
         s = apply_feature(f_chamfer, rng, s, size, log)
