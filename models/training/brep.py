@@ -51,7 +51,8 @@ from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec  # noqa: E402
 SHARP_DEG = 30.0
 N_POINTS = 32768
 OVERSAMPLE = 4
-MESH_DEFLECTION = 1e-3  # x bounding-box diagonal: fine enough that area weights and UV interpolation are close
+MESH_DEFLECTION = 1e-3
+COARSE_DEFLECTION = 1e-2  # x bounding-box diagonal: fine enough that area weights and UV interpolation are close
 BREP_RECIPE = "brep-even-uvexact-h1nn-sharp30-v1"
 BREP_DIR = os.path.join(data.CACHE_DIR, "brep")
 STEP_DIR = os.path.join(data.SHARED_DATA, "abc_step")
@@ -307,11 +308,11 @@ def edge_samples(shape, step, sharp_deg=SHARP_DEG):
 
 
 # ----------------------------------------------------------------------------------------- clouds
-def sample_shape(shape, n=N_POINTS, seed=0, sharp_deg=SHARP_DEG):
+def sample_shape(shape, n=N_POINTS, seed=0, sharp_deg=SHARP_DEG, mesh_deflection=MESH_DEFLECTION):
     """Evenly sampled, labelled cloud of a shape (dict in data.py's cloud structure, plus extras)."""
     rng = np.random.default_rng(seed)
     faces = faces_of(shape)
-    V, UV, T, FI, border = placement_mesh(shape, faces, MESH_DEFLECTION * bbox_diagonal(shape))
+    V, UV, T, FI, border = placement_mesh(shape, faces, mesh_deflection * bbox_diagonal(shape))
     fid, bary, area = data._area_sample(V[T], OVERSAMPLE * n, rng)
     tri_uv = UV[T[fid]]
     uv = np.einsum("nk,nkd->nd", bary, tri_uv)
@@ -332,7 +333,8 @@ def sample_shape(shape, n=N_POINTS, seed=0, sharp_deg=SHARP_DEG):
     dist = data.distance_to_edges(pts, ep, seg, h)
     return dict(points=pts.astype(np.float32), normals=nrm.astype(np.float32), sharp=dist <= h,
                 h=np.float64(h), face=face.astype(np.int32), n_faces=np.int32(len(faces)),
-                sharp_edges=np.int32(stats["sharp_edges"]), free_edges=np.int32(stats["free"]))
+                sharp_edges=np.int32(stats["sharp_edges"]), free_edges=np.int32(stats["free"]),
+                mesh_deflection=np.float64(mesh_deflection))
 
 
 def save_cloud(path, cloud):
@@ -360,30 +362,42 @@ def step_split(mid):
     return "test" if ids.index(mid) % 7 == 3 else "train"
 
 
-def load_step_cloud(mid, n=N_POINTS, seed=data.SEED):
+def load_step_cloud(mid, n=N_POINTS, seed=data.SEED, mesh_deflection=MESH_DEFLECTION):
     os.makedirs(BREP_DIR, exist_ok=True)
     cp = os.path.join(BREP_DIR, f"step_{mid}_{n}_{seed}.npz")
     if os.path.exists(cp):
         return load_npz(cp)
-    c = sample_shape(read_step(step_paths()[mid]), n, seed)
+    c = sample_shape(read_step(step_paths()[mid]), n, seed, mesh_deflection=mesh_deflection)
     save_cloud(cp, c)
     return c
 
 
 def main():
-    """Label every real STEP part into the cache (resumable: cached parts are skipped)."""
+    """Label every real STEP part into the cache (resumable: cached parts are skipped) and summarise."""
     import time
     from isolated import run_isolated
+    ok, failed = [], []
     for mid in step_paths():
         t = time.time()
-        status = run_isolated(load_step_cloud, mid, timeout_s=900)
+        status = run_isolated(load_step_cloud, mid, timeout_s=300)
+        if status == "timeout":
+            # BRepMesh can take many minutes on dense B-spline faces at the fine deflection; a coarser placement
+            # mesh still gives exact points and normals (the trim test keeps samples on the faces)
+            status = run_isolated(load_step_cloud, mid, N_POINTS, data.SEED, COARSE_DEFLECTION, timeout_s=600)
         if status != "ok":  # a part the kernel cannot sample (or crashes on) is reported and left out
             print(f"{mid}: FAILED ({status})", flush=True)
+            failed.append(mid)
             continue
         c = load_step_cloud(mid)
+        ok.append(c)
         print(f"{mid} ({step_split(mid)}): {len(c['points'])} pts, {int(c['n_faces'])} faces, h={float(c['h']):.4g}, "
               f"sharp={c['sharp'].mean()*100:.1f}%, sharp edges {int(c['sharp_edges'])}, "
               f"free edges {int(c['free_edges'])}, {time.time()-t:.1f}s", flush=True)
+    sharp = np.array([c["sharp"].mean() for c in ok])
+    print(f"labelled {len(ok)} of {len(ok) + len(failed)} STEP parts (failed: {', '.join(failed) or 'none'}); "
+          f"{sum(int(c['n_faces']) for c in ok)} faces, {sum(len(c['points']) for c in ok)} points; "
+          f"sharp fraction median {np.median(sharp)*100:.1f}% (range {sharp.min()*100:.1f}-{sharp.max()*100:.1f}%); "
+          f"{sum(int(c['free_edges']) > 0 for c in ok)} parts with free (open-shell) edges", flush=True)
 
 
 if __name__ == "__main__":

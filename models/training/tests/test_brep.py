@@ -209,3 +209,25 @@ def test_step_part_points_on_surface_and_outward():
     i = np.flatnonzero(~c["sharp"])[::50]
     assert outside_inside(shape, p[i], n[i], 1e-4 * size) >= 0.95
     assert 0 < c["sharp"].mean() < 0.5
+
+
+def test_pool_clouds_feed_the_patch_sampler(tmp_path):
+    import brep_pool
+    import data
+    clouds = brep_pool.load_split("val", seeds=[4, 5, 10], real=False, n=1500, out=str(tmp_path))
+    assert len(clouds) == 2  # seed 5 is a test seed
+    assert bp.cached_seeds("val", 1500, str(tmp_path)) == [4, 10]
+    for c in clouds:
+        assert c["points"].dtype == np.float32 and c["normals"].shape == c["points"].shape
+        assert c["sharp"].dtype == bool and float(c["h"]) > 0
+    X, N, S = data.PatchSampler(clouds, P=512, seed=0).sample(3)
+    assert X.shape == (3, 512, 3) and S.shape == (3, 512)
+    assert np.allclose(np.linalg.norm(N, axis=-1), 1, atol=1e-5)
+    assert brep_pool.real_ids("val") == [] and len(brep_pool.real_ids("test")) == 12
+
+
+def test_real_step_parts_are_not_the_abc_meshes():
+    import data
+    ids = set(brep.step_paths())
+    assert len(ids) == 81
+    assert not ids & set(data.TRAIN_IDS + data.VAL_IDS)
