@@ -11,7 +11,8 @@ Recipe (id in BREP_RECIPE):
   the cloud even.
 - Normal: D1U x D1V of the surface at (u, v), flipped when the face is REVERSED, so it points out of a solid.
 - Sharp: an edge sample is sharp when the angle between the normals of its two faces there exceeds SHARP_DEG
-  (30 degrees, synth.py's threshold; ABC's meshes carry ABC's own per-curve flag). Tangent (G1) fillet edges,
+  (20 degrees: on the 16 ABC meshes, whose `sharp: true` flags data.py uses, every threshold from 10 to 25 degrees
+  reproduces ABC's per-curve flags best, see brep_threshold.py; synth.py uses 30). Tangent (G1) fillet edges,
   seams (an edge with one face on both sides) and degenerated edges are never sharp, and neither are free
   edges of an open shell (one face only: no dihedral angle). A point is sharp when its distance to the polyline
   through the sharp edge samples (spacing <= h/4) is <= h, h = mean nearest-neighbour spacing of the cloud
@@ -48,12 +49,12 @@ from OCP.collections import (IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopTo
                              IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher as _ShapeMap)
 from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec  # noqa: E402
 
-SHARP_DEG = 30.0
+SHARP_DEG = 20.0
 N_POINTS = 32768
 OVERSAMPLE = 4
 MESH_DEFLECTION = 1e-3
 COARSE_DEFLECTION = 1e-2  # x bounding-box diagonal: fine enough that area weights and UV interpolation are close
-BREP_RECIPE = "brep-even-uvexact-h1nn-sharp30-v1"
+BREP_RECIPE = "brep-even-uvexact-h1nn-sharp20-v1"
 BREP_DIR = os.path.join(data.CACHE_DIR, "brep")
 STEP_DIR = os.path.join(data.SHARED_DATA, "abc_step")
 
@@ -379,7 +380,7 @@ def main():
     ok, failed = [], []
     for mid in step_paths():
         t = time.time()
-        status = run_isolated(load_step_cloud, mid, timeout_s=300)
+        status = run_isolated(load_step_cloud, mid, timeout_s=120)
         if status == "timeout":
             # BRepMesh can take many minutes on dense B-spline faces at the fine deflection; a coarser placement
             # mesh still gives exact points and normals (the trim test keeps samples on the faces)

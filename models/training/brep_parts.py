@@ -9,7 +9,7 @@ blind holes (plain, counterbored, countersunk), pockets, slots, bosses, ribs, sp
 patterns, a shell (thin walls), and finally fillets and chamfers of random sizes on random edges.
 A feature that raises an OCC exception, or leaves the shape invalid or in several pieces, is skipped; a part that
 ends invalid (or too small, or with too many faces to label quickly) is rebuilt from the next derived seed.
-Labels: brep.sample_shape (exact face normals, sharp = within h of an edge with a dihedral angle > 30 degrees).
+Labels: brep.sample_shape (exact face normals, sharp = within h of an edge with a dihedral angle > 20 degrees).
 Seeds split 4:1:1 train/val/test by seed % 6, as synth.py.
 """
 from __future__ import annotations
