@@ -231,3 +231,18 @@ def test_real_step_parts_are_not_the_abc_meshes():
     ids = set(brep.step_paths())
     assert len(ids) == 81
     assert not ids & set(data.TRAIN_IDS + data.VAL_IDS)
+
+
+@pytest.mark.parametrize("deg", [12.0, 28.0])
+def test_dihedral_threshold(deg):
+    # a prism whose top has a crease of `deg` degrees along the vertical line x=1, y=1 (faces y=1 and a plane
+    # tilted by deg): its points are sharp iff deg > brep.SHARP_DEG
+    t = np.tan(np.radians(deg))
+    pts = [(0, 0), (2, 0), (2, 1), (1, 1), (0, 1 + t)]
+    wire = bp.wire_from_segments([("line", pts[i], pts[(i + 1) % 5]) for i in range(5)])
+    c = brep.sample_shape(bp.prism(wire, 1.0), 4000, seed=5)
+    p, h = c["points"].astype(np.float64), float(c["h"])
+    crease = (np.hypot(p[:, 0] - 1, p[:, 1] - 1) < 0.8 * h) & (p[:, 2] > 2 * h) & (p[:, 2] < 1 - 2 * h)
+    assert crease.sum() > 5
+    assert c["sharp"][crease].all() == (deg > brep.SHARP_DEG)
+    assert c["sharp"][crease].any() == (deg > brep.SHARP_DEG)
