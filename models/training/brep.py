@@ -5,10 +5,10 @@ Kernel: OpenCASCADE through the OCP bindings (`cadquery-ocp-novtk` on PyPI, pinn
 Recipe (id in BREP_RECIPE):
 - Placement: each face is triangulated (BRepMesh, linear deflection 1e-3 x the bounding-box diagonal) only to
   *place* samples: 4 x n area-weighted samples on the triangles, each sample's (u, v) the barycentric
-  interpolation of its triangle's UV nodes. Samples in triangles on a face's border are kept only if (u, v) is inside the
-  trimmed face's UV boundary (its edges' pcurves traced at <= h/4). Point and normal are evaluated on the exact surface at
-  (u, v), and greedy Poisson-disk elimination on those exact points (data.py's, radius tuned to ~n points) makes
-  the cloud even.
+  interpolation of its triangle's UV nodes. Samples in triangles on a face's border are kept only if (u, v) is
+  inside the trimmed face's UV boundary (its edges' pcurves traced at <= h/4). Point and normal are evaluated on
+  the exact surface at (u, v), and greedy Poisson-disk elimination on those exact points (data.py's, radius tuned
+  to ~n points) makes the cloud even.
 - Normal: D1U x D1V of the surface at (u, v), flipped when the face is REVERSED, so it points out of a solid.
 - Sharp: an edge sample is sharp when the angle between the normals of its two faces there exceeds SHARP_DEG
   (20 degrees: on the 16 ABC meshes, whose `sharp: true` flags data.py uses, every threshold from 10 to 25 degrees
@@ -45,8 +45,8 @@ from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE, TopAbs_REVERSED  # noqa: E402
 from OCP.TopExp import TopExp, TopExp_Explorer  # noqa: E402
 from OCP.TopLoc import TopLoc_Location  # noqa: E402
 from OCP.TopoDS import TopoDS  # noqa: E402
-from OCP.collections import (IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopTools_ShapeMapHasher as _EdgeFaces,  # noqa: E402
-                             IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher as _ShapeMap)
+from OCP.collections import IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopTools_ShapeMapHasher as _EdgeFaces  # noqa
+from OCP.collections import IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher as _ShapeMap  # noqa: E402
 from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec  # noqa: E402
 
 SHARP_DEG = 20.0

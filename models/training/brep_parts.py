@@ -3,10 +3,10 @@
     OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_parts.py --seeds 0:1000    # -> cache/brep/parts/
 
 A part is a base body (an extruded random sketch of lines, arcs and splines; a revolved profile; a loft through
-2-3 random sections; or a box/cylinder), optionally joined with or cut by a second body, then 2-7 features in
-one or two passes (the part turned 90 degrees between passes, so features also go into side faces): through and
-blind holes (plain, counterbored, countersunk), pockets, slots, bosses, ribs, spline pockets, linear and polar
-patterns, a shell (thin walls), and finally fillets and chamfers of random sizes on random edges.
+2-3 random sections; or a box/cylinder), then 1-4 features in each of one or two passes (the part turned 90 degrees
+between passes, so features also go into side faces): through and blind holes (plain, counterbored, countersunk),
+pockets, slots, bosses, ribs, spline pockets, side holes, linear and polar patterns, a boolean with a second random
+body; then sometimes a shell (thin walls), and fillets and chamfers of random sizes on random edges.
 A feature that raises an OCC exception, or leaves the shape invalid or in several pieces, is skipped; a part that
 ends invalid (or too small, or with too many faces to label quickly) is rebuilt from the next derived seed.
 Labels: brep.sample_shape (exact face normals, sharp = within h of an edge with a dihedral angle > 20 degrees).
@@ -46,7 +46,8 @@ from OCP.ShapeUpgrade import ShapeUpgrade_UnifySameDomain  # noqa: E402
 from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE, TopAbs_SOLID  # noqa: E402
 from OCP.TopExp import TopExp  # noqa: E402
 from OCP.TopoDS import TopoDS  # noqa: E402
-from OCP.collections import HArray1_gp_Pnt, IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher, List_TopoDS_Shape  # noqa: E402
+from OCP.collections import HArray1_gp_Pnt, List_TopoDS_Shape  # noqa: E402
+from OCP.collections import IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher  # noqa: E402
 from OCP.gp import gp_Ax1, gp_Ax2, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec  # noqa: E402
 
 PARTS_DIR = os.path.join(brep.BREP_DIR, "parts")
