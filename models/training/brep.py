@@ -356,11 +356,27 @@ def step_paths():
             for p in sorted(glob.glob(os.path.join(STEP_DIR, "*.step")))}
 
 
-# Real STEP parts held out of training (every 7th id in sorted order), so that the real-part figures of a model
-# trained on the pool still have parts it never saw; the 16 meshes of abc/ share no id with abc_step/.
+# Ids of abc_step/ parts with the same geometry as an earlier id (ABC holds copies under several ids), as found by
+# `python3 models/training/brep.py` (the "same geometry" line: equal face count and extents): a copy takes its
+# original's split, so that no held-out part is also a training part.
+SAME_GEOMETRY = {"00100732": "00100343", "00108351": "00103459", "00108353": "00103461", "00106953": "00106950"}
+
+
 def step_split(mid):
+    """Real STEP parts held out of training: every 7th id in sorted order (12 parts, and a copy of one of them), so
+    that the real-part figures of a model trained on the pool still have parts it never saw. The 16 meshes of abc/
+    share no id with abc_step/."""
     ids = sorted(step_paths())
-    return "test" if ids.index(mid) % 7 == 3 else "train"
+    return "test" if ids.index(SAME_GEOMETRY.get(mid, mid)) % 7 == 3 else "train"
+
+
+def same_geometry_groups(clouds):
+    """Groups of ids whose labelled clouds have the same face count and bounding-box extents (to 1e-3)."""
+    groups = {}
+    for mid, c in clouds.items():
+        key = (int(c["n_faces"]), tuple(np.round(np.sort(np.ptp(c["points"], 0)).astype(np.float64), 3)))
+        groups.setdefault(key, []).append(mid)
+    return [sorted(g) for g in groups.values() if len(g) > 1]
 
 
 def load_step_cloud(mid, n=N_POINTS, seed=data.SEED, mesh_deflection=MESH_DEFLECTION):
@@ -377,7 +393,7 @@ def main():
     """Label every real STEP part into the cache (resumable: cached parts are skipped) and summarise."""
     import time
     from isolated import run_isolated
-    ok, failed = [], []
+    ok, failed = {}, []
     for mid in step_paths():
         t = time.time()
         status = run_isolated(load_step_cloud, mid, timeout_s=120)
@@ -390,15 +406,19 @@ def main():
             failed.append(mid)
             continue
         c = load_step_cloud(mid)
-        ok.append(c)
+        ok[mid] = c
         print(f"{mid} ({step_split(mid)}): {len(c['points'])} pts, {int(c['n_faces'])} faces, h={float(c['h']):.4g}, "
               f"sharp={c['sharp'].mean()*100:.1f}%, sharp edges {int(c['sharp_edges'])}, "
               f"free edges {int(c['free_edges'])}, {time.time()-t:.1f}s", flush=True)
-    sharp = np.array([c["sharp"].mean() for c in ok])
+    sharp = np.array([c["sharp"].mean() for c in ok.values()])
     print(f"labelled {len(ok)} of {len(ok) + len(failed)} STEP parts (failed: {', '.join(failed) or 'none'}); "
-          f"{sum(int(c['n_faces']) for c in ok)} faces, {sum(len(c['points']) for c in ok)} points; "
+          f"{sum(int(c['n_faces']) for c in ok.values())} faces, {sum(len(c['points']) for c in ok.values())} points; "
           f"sharp fraction median {np.median(sharp)*100:.1f}% (range {sharp.min()*100:.1f}-{sharp.max()*100:.1f}%); "
-          f"{sum(int(c['free_edges']) > 0 for c in ok)} parts with free (open-shell) edges", flush=True)
+          f"{sum(int(c['free_edges']) > 0 for c in ok.values())} parts with free (open-shell) edges; "
+          f"{sum(float(c['mesh_deflection']) > MESH_DEFLECTION for c in ok.values())} on the coarse placement mesh; "
+          f"{sum(step_split(m) == 'test' for m in ok)} held out as test", flush=True)
+    for g in same_geometry_groups(ok):
+        print(f"same geometry: {' '.join(f'{m} ({step_split(m)})' for m in g)}", flush=True)
 
 
 if __name__ == "__main__":

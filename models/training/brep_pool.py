@@ -3,7 +3,7 @@ in the structure train.py consumes (dicts with points [N,3] float32, normals [N,
 h float; extras: face, n_faces, sharp_edges, free_edges and, for generated parts, seed / attempt / ops).
 
 Splits: generated parts by seed % 6 (4:1:1 train/val/test, brep_parts.split_of); real STEP parts train or test
-(brep.step_split: every 7th id is held out). The 16 ABC meshes of data.py (its TRAIN_IDS / VAL_IDS) share no id
+(brep.step_split: every 7th id, and its copies, held out). The 16 ABC meshes of data.py (its TRAIN_IDS / VAL_IDS) share no id
 with abc_step/, so no real validation part can leak in through this pool.
 
     import brep_pool

@@ -223,7 +223,7 @@ def test_pool_clouds_feed_the_patch_sampler(tmp_path):
     X, N, S = data.PatchSampler(clouds, P=512, seed=0).sample(3)
     assert X.shape == (3, 512, 3) and S.shape == (3, 512)
     assert np.allclose(np.linalg.norm(N, axis=-1), 1, atol=1e-5)
-    assert brep_pool.real_ids("val") == [] and len(brep_pool.real_ids("test")) == 12
+    assert brep_pool.real_ids("val") == [] and len(brep_pool.real_ids("test")) == 13
 
 
 def test_real_step_parts_are_not_the_abc_meshes():
@@ -231,6 +231,10 @@ def test_real_step_parts_are_not_the_abc_meshes():
     ids = set(brep.step_paths())
     assert len(ids) == 81
     assert not ids & set(data.TRAIN_IDS + data.VAL_IDS)
+    # copies of one geometry under several ids share a split, so no held-out part is trained on
+    for copy, orig in brep.SAME_GEOMETRY.items():
+        assert copy in ids and orig in ids and brep.step_split(copy) == brep.step_split(orig)
+    assert brep.step_split("00108351") == "test"  # the copy of held-out 00103459
 
 
 @pytest.mark.parametrize("deg", [12.0, 28.0])
