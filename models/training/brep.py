@@ -338,6 +338,13 @@ def sample_shape(shape, n=N_POINTS, seed=0, sharp_deg=SHARP_DEG, mesh_deflection
                 mesh_deflection=np.float64(mesh_deflection))
 
 
+def deflection_over_h(cloud):
+    """Placement-mesh deflection in units of the cloud's spacing h: the widest strip along a convex trim that the
+    triangles (chords inside the boundary) leave unsampled."""
+    diag = np.linalg.norm(np.ptp(cloud["points"].astype(np.float64), 0))
+    return float(cloud["mesh_deflection"]) * diag / float(cloud["h"])
+
+
 def save_cloud(path, cloud):
     """Atomic write, so that an interrupted run never leaves a truncated file in the cache."""
     tmp = path + ".tmp.npz"
@@ -417,6 +424,8 @@ def main():
           f"{sum(int(c['free_edges']) > 0 for c in ok.values())} parts with free (open-shell) edges; "
           f"{sum(float(c['mesh_deflection']) > MESH_DEFLECTION for c in ok.values())} on the coarse placement mesh; "
           f"{sum(step_split(m) == 'test' for m in ok)} held out as test", flush=True)
+    dh = [deflection_over_h(c) for c in ok.values()]
+    print(f"placement deflection / h: median {np.median(dh):.3f}, max {max(dh):.2f}", flush=True)
     for g in same_geometry_groups(ok):
         print(f"same geometry: {' '.join(f'{m} ({step_split(m)})' for m in g)}", flush=True)
 

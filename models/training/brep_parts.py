@@ -54,6 +54,7 @@ PARTS_DIR = os.path.join(brep.BREP_DIR, "parts")
 PARTS_RECIPE = "brepparts-v1"
 MAX_FACES = 400
 MAX_ATTEMPTS = 10
+SPLITS = ("train", "val", "test")
 Z = gp_Dir(0, 0, 1)
 
 
@@ -542,6 +543,8 @@ def build_part(rng):
     log = [desc]
     if not is_good(s):
         raise RuntimeError("invalid base")
+    if rng.random() < 0.2:  # hollowed early, as a designer would: later features then cut through thin walls
+        s = apply_feature(f_shell, rng, s, size, log)
     fns, w = zip(*FEATURES)
     p = np.asarray(w) / sum(w)
     passes = 1 if rng.random() < 0.5 else 2
@@ -550,8 +553,6 @@ def build_part(rng):
             s = rotated(s, (1, 0, 0) if rng.random() < 0.5 else (0, 1, 0), 90)
         for _ in range(int(rng.integers(1, 5))):
             s = apply_feature(fns[rng.choice(len(fns), p=p)], rng, s, size, log)
-    if rng.random() < 0.15:
-        s = apply_feature(f_shell, rng, s, size, log)
     if rng.random() < 0.8:
         s = apply_feature(f_fillet, rng, s, size, log)
     if rng.random() < 0.5:
@@ -600,6 +601,30 @@ def cached_seeds(split=None, n=brep.N_POINTS, out=PARTS_DIR):
     return sorted(int(os.path.basename(p).split("_")[1]) for p in glob.glob(os.path.join(out, pat)))
 
 
+def summarize(n=brep.N_POINTS, out=PARTS_DIR):
+    """What the cache holds: parts per split, their size and labels, and how often each feature took."""
+    clouds = [brep.load_npz(p) for p in sorted(glob.glob(os.path.join(out, f"*_*_{n}.npz")))]
+    if not clouds:
+        print("no cached parts")
+        return
+    seeds = [int(c["seed"]) for c in clouds]
+    per_split = ", ".join(f"{s} {sum(split_of(x) == s for x in seeds)}" for s in SPLITS)
+    faces = [int(c["n_faces"]) for c in clouds]
+    print(f"{len(clouds)} cached parts of {n} points ({per_split}); "
+          f"faces median {np.median(faces):.0f} (max {max(faces)}); "
+          f"sharp points median {np.median([c['sharp'].mean() for c in clouds])*100:.1f}%; "
+          f"rebuilt from a derived seed: {sum(int(c['attempt']) > 0 for c in clouds)}; "
+          f"placement deflection / h median {np.median([brep.deflection_over_h(c) for c in clouds]):.3f}")
+    took, other = {}, {}
+    for c in clouds:
+        for op in str(c["ops"]).split(";")[1:]:
+            name = op.split("(")[0].split(":")[0]
+            d = took if ":" not in op and not op.startswith(("fillet(0/", "chamfer(0/")) else other
+            d[name] = d.get(name, 0) + 1
+    print("features applied (skipped: failed, rejected or no edge blended): " + ", ".join(
+        f"{k} {took.get(k, 0)} ({other.get(k, 0)})" for k in sorted(set(took) | set(other))))
+
+
 def parse_seeds(spec):
     a, _, b = spec.partition(":")
     return range(int(a), int(b)) if b else [int(a)]
@@ -612,7 +637,10 @@ def main(argv=None):
     ap.add_argument("--out", default=PARTS_DIR)
     ap.add_argument("--max-minutes", type=float, default=1e9)
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per part before it is given up")
+    ap.add_argument("--summary", action="store_true", help="only summarise what the cache holds")
     a = ap.parse_args(argv)
+    if a.summary:
+        return summarize(a.points, a.out)
     t0 = time.time()
     done = made = 0
     for seed in parse_seeds(a.seeds):
