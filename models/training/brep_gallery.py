@@ -51,7 +51,7 @@ def draw(ax, cloud, title, azim=-55, elev=28, max_points=40000, seed=0):
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", default="14,27,19,32,7,5", help="generated parts (brep_parts seeds)")
+    ap.add_argument("--seeds", default="3,25,14,42,67,10", help="generated parts (brep_parts seeds)")
     ap.add_argument("--step", default="00000036,00000060", help="real STEP parts (ABC ids)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "brep_gallery.png"))
     a = ap.parse_args(argv)
