@@ -31,7 +31,9 @@ def real_ids(split):
 def load_split(split, seeds=None, real=True, generated=True, n=brep.N_POINTS, max_parts=None,
                out=brep_parts.PARTS_DIR):
     """Clouds of one split. seeds=None takes the generated parts already cached; given seeds (those of other
-    splits are ignored) are built on demand. Real STEP parts are labelled on demand too (a few seconds each)."""
+    splits are ignored) are built on demand, in this process: build them with the CLI first, which runs each in a
+    child, since a seed that crashes the kernel (seed 145 does) would take the caller with it. Real STEP parts are
+    labelled on demand too (seconds each; all 81 are labelled by `python3 models/training/brep.py`)."""
     if split not in SPLITS:
         raise ValueError(split)
     clouds = []
