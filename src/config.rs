@@ -48,10 +48,10 @@ pub struct EngineArgs {
     /// batches on separate cores keep every core busy where one batch's small operators would leave them idle.
     #[arg(long, env = "GEOATTN_SESSIONS", default_value_t = 0)]
     pub sessions: usize,
-    /// Largest batch of patches per model run [default: 4 on CPU, 32 on CUDA].
+    /// Largest batch of patches per model run [default: 1 on CPU, 32 on CUDA].
     #[arg(long, env = "GEOATTN_MAX_BATCH")]
     pub max_batch: Option<usize>,
-    /// Longest wait for a batch to fill, in milliseconds [default: 1 on CPU, 5 on CUDA].
+    /// Longest wait for a batch to fill, in milliseconds [default: 0 on CPU, 5 on CUDA].
     #[arg(long, env = "GEOATTN_MAX_QUEUE_DELAY_MS")]
     pub max_queue_delay_ms: Option<f64>,
     /// Patches that may wait per model queue; requests arriving at a full queue get 429.

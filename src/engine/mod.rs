@@ -63,11 +63,12 @@ impl Provider {
         }
     }
 
-    /// Batching defaults: on CPU a patch costs the same alone as in a batch of 8, so small batches and no
-    /// waiting; a GPU wants large batches and can afford a few milliseconds to fill them.
+    /// Batching defaults: on CPU a patch costs less alone than in a batch (a batch's N x N kNN and attention
+    /// scores overflow the caches), so one patch per run and no waiting, with one run per session at once; a
+    /// GPU wants large batches and can afford a few milliseconds to fill them.
     pub fn default_batching(self) -> (usize, Duration) {
         match self {
-            Provider::Cpu => (4, Duration::from_millis(1)),
+            Provider::Cpu => (1, Duration::ZERO),
             Provider::Cuda => (32, Duration::from_millis(5)),
         }
     }
