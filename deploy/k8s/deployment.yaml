@@ -61,16 +61,17 @@ spec:
               value: "0.0.0.0:8080"
             - name: GEOATTN_GRPC_ADDR
               value: "0.0.0.0:50051"
-            # Intra-op threads per ONNX Runtime session. The normals and sharp networks run at the same time,
-            # so threads = CPU limit / 2 keeps the two sessions within the limit (bench/results/THREADS.md:
-            # 2 + 2 threads on 2 cores cost ~40% more CPU than 1 + 1). Keep it at limits.cpu / 2.
+            # One intra-op thread per ONNX Runtime session and one session per CPU of limits.cpu: each core
+            # runs its own patch (one session of 2 threads measured 6.04 s against 4.92 s on a 100k cloud, README).
             - name: GEOATTN_THREADS
               value: "1"
-            # CPU batching defaults from bench/results/RESULTS.md (concurrency sweep).
+            - name: GEOATTN_SESSIONS
+              value: "2"
+            # CPU batching: one patch per run, no waiting (a batch of 4 measured 6.17 s against 4.92 s).
             - name: GEOATTN_MAX_BATCH
-              value: "4"
-            - name: GEOATTN_MAX_QUEUE_DELAY_MS
               value: "1"
+            - name: GEOATTN_MAX_QUEUE_DELAY_MS
+              value: "0"
             - name: RUST_LOG
               value: info
             # Every route but the probes and /metrics needs `Authorization: Bearer <key>`; the key comes from

@@ -27,8 +27,10 @@ spec:
           value: "0.0.0.0:8080"
         - name: GEOATTN_GRPC_ADDR
           value: "0.0.0.0:50051"
-        - name: GEOATTN_THREADS   # limits.cpu / 2: the normals and sharp sessions run at once
+        - name: GEOATTN_THREADS   # one intra-op thread per session...
           value: "1"
+        - name: GEOATTN_SESSIONS  # ...and a session per CPU of limits.cpu: one patch per core at once
+          value: "2"
         - name: GEOATTN_API_KEY   # Authorization: Bearer <key> on every route but the probes and /metrics
           valueFrom:
             secretKeyRef:
