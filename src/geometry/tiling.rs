@@ -152,11 +152,13 @@ fn compact_cells(points: &[Point], index: &KnnIndex, cell_points: usize, largest
         centres = moved;
     }
     let choices = voronoi(points, &centres, CENTRE_CHOICES);
-    let mut order: Vec<u32> = (0..points.len() as u32).collect();
-    let nearest_d2 = |i: u32| dist2(points[i as usize], points[centres[choices[i as usize][0] as usize]]);
-    order.par_sort_unstable_by(|&a, &b| nearest_d2(a).total_cmp(&nearest_d2(b)).then(a.cmp(&b)));
+    let mut order: Vec<(f32, u32)> = (0..points.len() as u32)
+        .into_par_iter()
+        .map(|i| (dist2(points[i as usize], points[centres[choices[i as usize][0] as usize]]), i))
+        .collect();
+    order.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let mut cells: Vec<Vec<u32>> = vec![Vec::new(); centres.len()];
-    for i in order {
+    for (_, i) in order {
         let options = &choices[i as usize];
         let q = points[i as usize];
         // Only centres about as near as the nearest: a farther one would make its cell straggle.
@@ -248,9 +250,10 @@ fn balanced_cells(points: &[Point], set: Vec<u32>, cell_points: usize) -> Vec<Ve
             continue;
         }
         let axis = principal_axis(points, &set);
-        let along = |i: u32| dot(points[i as usize], axis);
-        let cut = set.len() * (q / 2) / q;
-        set.select_nth_unstable_by(cut, |&a, &b| along(a).total_cmp(&along(b)).then(a.cmp(&b)));
+        let mut keyed: Vec<(f32, u32)> = set.iter().map(|&i| (dot(points[i as usize], axis), i)).collect();
+        let cut = keyed.len() * (q / 2) / q;
+        keyed.select_nth_unstable_by(cut, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        set = keyed.iter().map(|&(_, i)| i).collect();
         let right = set.split_off(cut);
         todo.push(right);
         todo.push(set);
