@@ -249,7 +249,8 @@ impl Pipeline {
 
     pub async fn predict(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
         use tracing::Instrument as _;
-        let span = tracing::info_span!("predict", model = %crate::error::clip(&request.model), points = tracing::field::Empty);
+        let span =
+            tracing::info_span!("predict", model = %crate::error::clip(&request.model), points = tracing::field::Empty);
         self.predict_in_span(request, progress).instrument(span).await
     }
 
@@ -349,31 +350,30 @@ impl Pipeline {
         how: Orient,
         progress: Option<Progress>,
     ) -> Result<Prediction> {
-        // The networks to run: each answers every wanted task it has (one run for both heads of a two-head
-        // network), and a task goes to the first network that answers it.
-        let wanted: Vec<Task> = [(outputs.normals, Task::Normals), (outputs.sharp, Task::Sharp)]
-            .into_iter()
-            .filter_map(|(wanted, task)| wanted.then_some(task))
-            .collect();
-        let mut heads: Vec<Head> = Vec::new();
-        for task in &wanted {
-            if let Some(head) = model.head(*task)
-                && !heads.iter().any(|h| h.card.file == head.card.file)
-            {
-                heads.push(head.clone());
+        // The networks to run, each with the wanted tasks it answers: a task goes to the first network that
+        // answers it, and a network with both heads runs once for both.
+        let mut heads: Vec<(Head, Vec<Task>)> = Vec::new();
+        for (wanted, task) in [(outputs.normals, Task::Normals), (outputs.sharp, Task::Sharp)] {
+            let Some(head) = model.head(task) else { continue };
+            if !wanted {
+                continue;
+            }
+            match heads.iter_mut().find(|(h, _)| h.card.file == head.card.file) {
+                Some((_, tasks)) => tasks.push(task),
+                None => heads.push((head.clone(), vec![task])),
             }
         }
 
         // One tiling per distinct patch size (the networks of a one-head-per-file model may differ).
         let sizes: Vec<usize> = {
-            let mut s: Vec<usize> = heads.iter().map(|h| h.card.patch_points).collect();
+            let mut s: Vec<usize> = heads.iter().map(|(h, _)| h.card.patch_points).collect();
             s.sort_unstable();
             s.dedup();
             s
         };
         let t = Instant::now();
         // Everything from here works in the cloud's unit frame; normals do not change under it.
-        let (points, how) = {
+        let (points, how, tilings) = {
             let points = points.clone();
             blocking("tiling", move || {
                 let frame = UnitFrame::of(&points);
@@ -381,22 +381,18 @@ impl Pipeline {
                     Orient::Viewpoint(v) => Orient::Viewpoint(frame.apply(v)),
                     other => other,
                 };
-                (Arc::new(frame.apply_all(&points)), how)
-            })
-            .await?
-        };
-        let tilings: BTreeMap<usize, Arc<Tiling>> = {
-            let points = points.clone();
-            blocking("tiling", move || {
+                let points = Arc::new(frame.apply_all(&points));
                 let index = KnnIndex::new(&points);
-                sizes.into_iter().map(|p| (p, Arc::new(tile(&points, &index, TilingParams::new(p))))).collect()
+                let tilings: BTreeMap<usize, Arc<Tiling>> =
+                    sizes.into_iter().map(|p| (p, Arc::new(tile(&points, &index, TilingParams::new(p))))).collect();
+                (points, how, tilings)
             })
             .await?
         };
         let t_tiling = t.elapsed();
         self.observe_stage("tiling", t_tiling);
 
-        let total: usize = heads.iter().map(|h| tilings[&h.card.patch_points].patches.len()).sum();
+        let total: usize = heads.iter().map(|(h, _)| tilings[&h.card.patch_points].patches.len()).sum();
         let done = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let tick = |n: usize| {
             let d = done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n;
@@ -404,24 +400,21 @@ impl Pipeline {
                 p(d, total);
             }
         };
-        let runs = heads.iter().map(|h| run_head(h, points.clone(), tilings[&h.card.patch_points].clone(), &tick));
+        let runs = heads.iter().map(|(h, _)| run_head(h, points.clone(), tilings[&h.card.patch_points].clone(), &tick));
         let results = futures_join_all(runs).await;
         let mut normals_votes = None;
         let mut sharp_votes = None;
         let (mut queue, mut inference) = (Duration::ZERO, Duration::ZERO);
-        for (head, result) in heads.iter().zip(results) {
-            let run = result?;
+        for ((head, tasks), result) in heads.iter().zip(results) {
+            let run = Arc::new(result?);
             queue += run.wall.saturating_sub(run.inference);
             inference += run.inference;
             let tiling = &tilings[&head.card.patch_points];
-            let run = Arc::new(run);
-            for task in &wanted {
-                if model.head(*task).is_some_and(|h| h.card.file == head.card.file) {
-                    let votes = TaskVotes { run: run.clone(), card: head.card.clone(), task: *task };
-                    match task {
-                        Task::Normals => normals_votes = Some((votes, tiling.clone())),
-                        Task::Sharp => sharp_votes = Some((votes, tiling.clone())),
-                    }
+            for &task in tasks {
+                let votes = TaskVotes::of(run.clone(), &head.card, task);
+                match task {
+                    Task::Normals => normals_votes = Some((votes, tiling.clone())),
+                    Task::Sharp => sharp_votes = Some((votes, tiling.clone())),
                 }
             }
         }
@@ -433,8 +426,9 @@ impl Pipeline {
             let m = pts.len();
             let probability = sharp_votes.map(|(votes, tiling)| {
                 let weights = patch_weights(&pts, &tiling);
-                let probs: Vec<Vec<f32>> =
-                    (0..tiling.patches.len()).map(|p| votes.of_patch(p).iter().map(|&l| sigmoid(l)).collect()).collect();
+                let probs: Vec<Vec<f32>> = (0..tiling.patches.len())
+                    .map(|p| votes.of_patch(p).iter().map(|&l| sigmoid(l)).collect())
+                    .collect();
                 merge_scalar(m, &tiling, &weights, &probs)
             });
             let mut normals = normals_votes.map(|(votes, tiling)| {
@@ -500,19 +494,22 @@ struct HeadRun {
     inference: Duration,
 }
 
-/// One task's share of a network's answers.
+/// One task's share of a network's answers: `values[p][range]` for patch `p`.
 struct TaskVotes {
     run: Arc<HeadRun>,
-    card: ModelCard,
-    task: Task,
+    range: std::ops::Range<usize>,
 }
 
 impl TaskVotes {
+    fn of(run: Arc<HeadRun>, card: &ModelCard, task: Task) -> Self {
+        let n = card.patch_points;
+        let at = card.offset_per_point(task).unwrap_or(0) * n;
+        Self { run, range: at..at + task.width() * n }
+    }
+
     /// The task's values for patch `p`: `patch_points * width` floats.
     fn of_patch(&self, p: usize) -> &[f32] {
-        let n = self.card.patch_points;
-        let at = self.card.offset_per_point(self.task).unwrap_or(0) * n;
-        &self.run.values[p][at..at + self.task.width() * n]
+        &self.run.values[p][self.range.clone()]
     }
 }
 
@@ -564,7 +561,7 @@ mod tests {
 
     use super::*;
     use crate::engine::{BatchConfig, Batcher, ModelCard, PatchModel, Provider};
-    use crate::geometry::dot;
+    use crate::geometry::{dot, fibonacci_sphere as sphere};
 
     /// Stand-in network: classical PCA inside each patch (normals), and/or its surface variation as a logit;
     /// counts the patches it has run.
@@ -632,18 +629,6 @@ mod tests {
         let normals = normals.map(|n| network(vec![Task::Normals], n).0);
         let sharp = sharp.map(|n| network(vec![Task::Sharp], n).0);
         serving(normals.into_iter().chain(sharp).collect())
-    }
-
-    fn sphere(m: usize) -> Vec<Point> {
-        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-        (0..m)
-            .map(|i| {
-                let y = 1.0 - 2.0 * (i as f32 + 0.5) / m as f32;
-                let r = (1.0 - y * y).sqrt();
-                let t = golden * i as f32;
-                [r * t.cos(), y, r * t.sin()]
-            })
-            .collect()
     }
 
     fn request(points: Vec<Point>, outputs: Outputs, orient: Orient) -> PredictRequest {

@@ -140,16 +140,23 @@ impl AsyncRead for Watched {
     }
 }
 
-impl AsyncWrite for Watched {
-    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<std::io::Result<usize>> {
-        let result = ready!(Pin::new(&mut self.inner).poll_write(cx, buf));
-        if matches!(result, Ok(n) if n > 0) {
+impl Watched {
+    /// Bytes written out restart the quiet clock: a reader taking the answer is not idle (bytes it sent
+    /// meanwhile belong to the next request).
+    fn wrote(&self, result: &std::io::Result<usize>) {
+        if matches!(result, Ok(n) if *n > 0) {
             let mut a = self.activity.lock().expect("activity");
-            // A reader taking the answer is not idle; bytes it sent meanwhile belong to the next request.
             if a.in_flight == 0 {
                 a.quiet_since = Instant::now();
             }
         }
+    }
+}
+
+impl AsyncWrite for Watched {
+    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<std::io::Result<usize>> {
+        let result = ready!(Pin::new(&mut self.inner).poll_write(cx, buf));
+        self.wrote(&result);
         Poll::Ready(result)
     }
 
@@ -167,12 +174,7 @@ impl AsyncWrite for Watched {
         bufs: &[std::io::IoSlice<'_>],
     ) -> Poll<std::io::Result<usize>> {
         let result = ready!(Pin::new(&mut self.inner).poll_write_vectored(cx, bufs));
-        if matches!(result, Ok(n) if n > 0) {
-            let mut a = self.activity.lock().expect("activity");
-            if a.in_flight == 0 {
-                a.quiet_since = Instant::now();
-            }
-        }
+        self.wrote(&result);
         Poll::Ready(result)
     }
 

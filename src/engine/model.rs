@@ -67,10 +67,6 @@ impl OnnxModel {
             Ok((builder.commit_from_file(path).map_err(|e| fail(&e))?, provider))
         };
         let (session, provider) = open(provider)?;
-        let mut others = Vec::new();
-        for _ in 1..sessions.max(1) {
-            others.push(Mutex::new(open(provider)?.0));
-        }
 
         let meta = session.metadata().map_err(|e| fail(&e))?;
         let get = |key: &'static str| {
@@ -128,8 +124,12 @@ impl OnnxModel {
                 return Err(contract(format!("no output named `{output}` for task {}", task.as_str())));
             }
         }
-        let sessions = std::iter::once(Mutex::new(session)).chain(others).collect();
-        Ok(Self { card, provider, input, sessions })
+        // The other sessions only once the file has passed its checks.
+        let mut all = vec![Mutex::new(session)];
+        for _ in 1..sessions.max(1) {
+            all.push(Mutex::new(open(provider)?.0));
+        }
+        Ok(Self { card, provider, input, sessions: all })
     }
 
     /// Run `b` patches of `n` points (`points.len() == b * n * 3`). Returns, patch after patch, each task's

@@ -32,13 +32,15 @@ impl KnnIndex {
         };
         self.tree.nearest_n::<SquaredEuclidean>(query, k).into_iter().map(|n| (n.item as u32, n.distance)).collect()
     }
-}
 
-impl KnnIndex {
     /// Every point within squared distance `r2` of `query` (inclusive), in no particular order, with its
     /// squared distance.
     pub fn within(&self, query: &Point, r2: f32) -> Vec<(u32, f32)> {
-        self.tree.within_unsorted::<SquaredEuclidean>(query, r2).into_iter().map(|n| (n.item as u32, n.distance)).collect()
+        self.tree
+            .within_unsorted::<SquaredEuclidean>(query, r2)
+            .into_iter()
+            .map(|n| (n.item as u32, n.distance))
+            .collect()
     }
 }
 

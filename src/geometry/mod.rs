@@ -76,6 +76,20 @@ impl UnitFrame {
     }
 }
 
+/// `m` points spread evenly over the unit sphere (a Fibonacci lattice): a closed test surface.
+#[cfg(test)]
+pub(crate) fn fibonacci_sphere(m: usize) -> Vec<Point> {
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    (0..m)
+        .map(|i| {
+            let y = 1.0 - 2.0 * (i as f32 + 0.5) / m as f32;
+            let r = (1.0 - y * y).sqrt();
+            let t = golden * i as f32;
+            [r * t.cos(), y, r * t.sin()]
+        })
+        .collect()
+}
+
 /// `values[order[i]]` at position `i`, in parallel.
 pub(crate) fn gather<T: Copy + Send + Sync>(order: &[u32], values: &[T]) -> Vec<T> {
     order.par_iter().map(|&i| values[i as usize]).collect()

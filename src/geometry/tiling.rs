@@ -72,9 +72,8 @@ impl Tiling {
 
 impl Patch {
     /// The patch's coordinates, flattened `[patch_points * 3]`, ready for a tensor row: centred on their mean
-    /// and scaled into the unit ball (in f64), as the networks normalise a patch themselves. Done here, the
-    /// squares a network takes of raw coordinates cannot overflow (1e20) or vanish (1e-20) in f32; the
-    /// network's own normalisation of an already normalised patch changes nothing.
+    /// and scaled into the unit ball (in f64), as the networks normalise a patch themselves, so that no scale
+    /// of the cloud reaches a network's f32 squares; its own normalisation of such a patch changes nothing.
     pub fn gather(&self, points: &[Point]) -> Vec<f32> {
         let n = self.indices.len().max(1) as f64;
         let mut c = [0.0f64; 3];
@@ -84,11 +83,8 @@ impl Patch {
             }
         }
         let centred = |i: u32| -> [f64; 3] { std::array::from_fn(|k| points[i as usize][k] as f64 - c[k]) };
-        let radius = self
-            .indices
-            .iter()
-            .map(|&i| centred(i).iter().map(|x| x * x).sum::<f64>().sqrt())
-            .fold(0.0f64, f64::max);
+        let radius =
+            self.indices.iter().map(|&i| centred(i).iter().map(|x| x * x).sum::<f64>().sqrt()).fold(0.0f64, f64::max);
         let scale = if radius > 0.0 && radius.is_finite() { 1.0 / radius } else { 1.0 };
         let mut out = Vec::with_capacity(self.indices.len() * 3);
         for &i in &self.indices {
@@ -203,9 +199,7 @@ fn cell_patch(points: &[Point], index: &KnnIndex, cell: &[u32], p: usize) -> Pat
         let mut band: Vec<(u32, f32)> = candidates
             .into_iter()
             .filter(|(i, _)| members.binary_search(i).is_err())
-            .map(|(i, _)| {
-                (i, cell_index.nearest(&points[i as usize], 1).first().map_or(f32::INFINITY, |&(_, d2)| d2))
-            })
+            .map(|(i, _)| (i, cell_index.nearest(&points[i as usize], 1).first().map_or(f32::INFINITY, |&(_, d2)| d2)))
             .collect();
         if band.len() > wanted {
             band.select_nth_unstable_by(wanted, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
@@ -333,6 +327,7 @@ fn padded_patch(points: &[Point], p: usize) -> Patch {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::fibonacci_sphere as sphere;
 
     fn grid(n: usize) -> Vec<Point> {
         // A slightly wavy n x n sheet, irregular enough that the greedy cover is not trivial.
@@ -397,18 +392,6 @@ mod tests {
         assert_cover(&sphere(40_000), 1024); // closed
     }
 
-    fn sphere(m: usize) -> Vec<Point> {
-        let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-        (0..m)
-            .map(|i| {
-                let y = 1.0 - 2.0 * (i as f32 + 0.5) / m as f32;
-                let r = (1.0 - y * y).sqrt();
-                let t = golden * i as f32;
-                [r * t.cos(), y, r * t.sin()]
-            })
-            .collect()
-    }
-
     #[test]
     fn patches_reach_the_network_centred_in_the_unit_ball_at_any_scale() {
         for scale in [1e-20f32, 1.0, 1e20] {
@@ -417,8 +400,10 @@ mod tests {
             let t = tile(&pts, &index, TilingParams::new(128));
             for patch in &t.patches {
                 let row = patch.gather(&pts);
-                let mean: Vec<f64> = (0..3).map(|k| row.iter().skip(k).step_by(3).map(|&x| x as f64).sum::<f64>() / 128.0).collect();
-                let radius = row.chunks_exact(3).map(|q| q.iter().map(|&x| x * x).sum::<f32>().sqrt()).fold(0.0, f32::max);
+                let mean: Vec<f64> =
+                    (0..3).map(|k| row.iter().skip(k).step_by(3).map(|&x| x as f64).sum::<f64>() / 128.0).collect();
+                let radius =
+                    row.chunks_exact(3).map(|q| q.iter().map(|&x| x * x).sum::<f32>().sqrt()).fold(0.0, f32::max);
                 assert!(row.iter().all(|x| x.is_finite()), "scale {scale}");
                 assert!(mean.iter().all(|m| m.abs() < 1e-5), "scale {scale}: mean {mean:?}");
                 assert!((radius - 1.0).abs() < 1e-5, "scale {scale}: radius {radius}");
