@@ -483,39 +483,35 @@ def _log_uniform(rng, lo, hi):
     return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
 
 
-def f_fillet(rng, s, lo, hi, size):
-    """Fillets on random edges, each of its own random radius; an edge the kernel cannot blend is dropped."""
-    edges = _pick_edges(rng, s, 12)
-    done, radii = 0, []
+def _blend_edges(rng, s, maker, max_edges, largest, size):
+    """Blend up to `max_edges` random edges one by one, each of its own log-uniform size in [0.005, `largest`] x
+    `size`; an edge the kernel cannot blend is dropped. Returns the shape and the sizes that took."""
+    edges = _pick_edges(rng, s, max_edges)
+    sizes = []
     for e in edges:
-        r = size * _log_uniform(rng, 0.005, 0.12)
-        mk = BRepFilletAPI_MakeFillet(s)
+        r = size * _log_uniform(rng, 0.005, largest)
+        mk = maker(s)
         mk.Add(r, e)
         try:
             mk.Build()
             if mk.IsDone() and is_good(mk.Shape()):
-                s, done = mk.Shape(), done + 1
-                radii.append(r)
+                s = mk.Shape()
+                sizes.append(r)
         except Exception:  # OCC raises Standard_Failure subclasses on blends it cannot build
             pass
-    return s, f"{done}/{len(edges)} edges r={','.join(f'{r:.3f}' for r in radii)}"
+    return s, edges, sizes
+
+
+def f_fillet(rng, s, lo, hi, size):
+    """Fillets on random edges, each of its own random radius."""
+    s, edges, radii = _blend_edges(rng, s, BRepFilletAPI_MakeFillet, 12, 0.12, size)
+    return s, f"{len(radii)}/{len(edges)} edges r={','.join(f'{r:.3f}' for r in radii)}"
 
 
 def f_chamfer(rng, s, lo, hi, size):
-    edges = _pick_edges(rng, s, 6)
-    done, dists = 0, []
-    for e in edges:
-        d = size * _log_uniform(rng, 0.005, 0.08)
-        mk = BRepFilletAPI_MakeChamfer(s)
-        mk.Add(d, e)
-        try:
-            mk.Build()
-            if mk.IsDone() and is_good(mk.Shape()):
-                s, done = mk.Shape(), done + 1
-                dists.append(d)
-        except Exception:
-            pass
-    return s, f"{done}/{len(edges)} edges d={','.join(f'{d:.3f}' for d in dists)}"
+    """Chamfers on random edges, each of its own random distance."""
+    s, edges, dists = _blend_edges(rng, s, BRepFilletAPI_MakeChamfer, 6, 0.08, size)
+    return s, f"{len(dists)}/{len(edges)} edges d={','.join(f'{d:.3f}' for d in dists)}"
 
 
 def apply_feature(fn, rng, s, size, log):
