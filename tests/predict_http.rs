@@ -227,11 +227,19 @@ fn learned_models_answer_the_same_plane_at_any_scale() {
     for model in ["ga", "dgcnn"] {
         for scale in [1e-20f32, 1.0, 1e20] {
             let pts: Vec<[f32; 3]> = unit.iter().map(|p| p.map(|c| (c + 5.0) * scale)).collect();
-            let r = server.post(&format!("/v1/predict?model={model}&outputs=normals"), "application/octet-stream", &raw_f32(&pts));
+            let r = server.post(
+                &format!("/v1/predict?model={model}&outputs=normals"),
+                "application/octet-stream",
+                &raw_f32(&pts),
+            );
             assert_eq!(r.status, 200, "{model} at {scale}: {}", r.text());
             let normals = normals_of(&r.json());
             let off = normals.iter().filter(|m| dot(**m, n).abs() < 0.99).count();
-            assert!(off <= normals.len() / 100, "{model} at {scale}: {off} of {} normals off the plane's", normals.len());
+            assert!(
+                off <= normals.len() / 100,
+                "{model} at {scale}: {off} of {} normals off the plane's",
+                normals.len()
+            );
         }
     }
 }
