@@ -231,13 +231,37 @@ def random_rotation(rng):
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
-class PatchSampler:
-    """Draws random kNN patches from a list of clouds (dicts with points/normals/sharp)."""
+def spacing(points):
+    """Mean nearest-neighbour distance (the h of a cloud that does not carry one)."""
+    d, _ = cKDTree(points).query(points, k=2)
+    return float(d[:, 1].mean())
 
-    def __init__(self, clouds, P=1024, seed=0, rotate=True, weights=None):
+
+class Corruption:
+    """What a scanner does to a clean cloud, drawn per patch: with probability `noise`, Gaussian noise of sigma
+    uniform in [0, noise_max] x h on every coordinate (labels stay those of the clean surface point); with
+    probability `sparse`, the patch of a cloud thinned to a random fraction in [min_keep, 1] of its points (drawn
+    as a random subset of a wider kNN patch, which is the kNN patch of a random thinning of the cloud)."""
+
+    def __init__(self, noise=0.0, noise_max=1.0, sparse=0.0, min_keep=0.25):
+        self.noise, self.noise_max, self.sparse, self.min_keep = noise, noise_max, sparse, min_keep
+
+    def keep_fraction(self, rng):
+        return float(rng.uniform(self.min_keep, 1.0)) if rng.random() < self.sparse else 1.0
+
+    def sigma_h(self, rng):
+        return float(rng.uniform(0.0, self.noise_max)) if rng.random() < self.noise else 0.0
+
+
+class PatchSampler:
+    """Draws random kNN patches from a list of clouds (dicts with points/normals/sharp and optionally h)."""
+
+    def __init__(self, clouds, P=1024, seed=0, rotate=True, weights=None, corruption=None):
         self.clouds = clouds
         self.trees = [cKDTree(c["points"]) for c in clouds]
+        self.h = [float(c["h"]) if "h" in c else spacing(c["points"]) for c in clouds]
         self.P, self.rotate = P, rotate
+        self.corruption = corruption or Corruption()
         self.rng = np.random.default_rng(seed)
         w = np.ones(len(clouds)) if weights is None else np.asarray(weights, float)
         self.w = w / w.sum()
@@ -249,8 +273,15 @@ class PatchSampler:
         for b in range(B):
             ci = self.rng.choice(len(self.clouds), p=self.w)
             c = self.clouds[ci]
-            idx = knn_patch(self.trees[ci], c["points"], self.rng.integers(len(c["points"])), self.P)
+            keep = self.corruption.keep_fraction(self.rng)
+            wide = min(len(c["points"]), int(round(self.P / keep)))
+            idx = knn_patch(self.trees[ci], c["points"], self.rng.integers(len(c["points"])), wide)
+            if wide > self.P:
+                idx = np.sort(self.rng.choice(idx, self.P, replace=False))
             x, n = c["points"][idx].astype(np.float64), c["normals"][idx].astype(np.float64)
+            sigma = self.corruption.sigma_h(self.rng) * self.h[ci] / np.sqrt(len(idx) / wide)
+            if sigma > 0:
+                x = x + self.rng.normal(scale=sigma, size=x.shape)
             if self.rotate:
                 R = random_rotation(self.rng)
                 x, n = x @ R.T, n @ R.T

@@ -20,7 +20,7 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from data import DATA_RECIPE  # noqa: E402
-from nets import K, GeoNet  # noqa: E402
+from nets import K, WIDE_K, GeoNet  # noqa: E402
 from serving_net import ServingNet  # noqa: E402
 
 MODELS_DIR = os.path.dirname(HERE)
@@ -37,6 +37,7 @@ def load_net(arch, ckpt=None):
     path = ckpt or os.path.join(CKPT_DIR, f"{arch}.pt")
     if os.path.exists(path):
         st = torch.load(path, map_location="cpu", weights_only=False)
+        net = GeoNet(arch, multiscale=bool(st.get("multiscale", False)))
         net.load_state_dict(st["model"])
         step = int(st["step"])
     else:
@@ -78,7 +79,7 @@ def export(net, arch, step, out_dir, metrics_path=None):
         torch.onnx.export(ServingNet(net), (dummy,), path, input_names=["points"], output_names=OUTPUTS,
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
-        "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": K,
+        "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": WIDE_K if net.multiscale else K,
         "geoattn.version": f"{VERSION}+step{step}", "geoattn.data": DATA_RECIPE,
         "geoattn.metrics": metrics_for(arch, metrics_path)})
     return path
@@ -102,12 +103,16 @@ def main(argv=None):
     ap.add_argument("--out-dir", default=MODELS_DIR)
     ap.add_argument("--metrics", default=os.path.join(MODELS_DIR, "eval", "results.json"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--checkpoint", nargs="*", default=[], metavar="ARCH=PATH",
+                    help="weights to export for an arch (default models/checkpoints/<arch>.pt)")
     a = ap.parse_args(argv)
+    a.checkpoint = dict(c.split("=", 1) for c in a.checkpoint)
     torch.set_num_threads(a.threads)
     for arch in a.arch:
-        net, step = load_net(arch)
+        net, step = load_net(arch, a.checkpoint.get(arch))
         if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
-            torch.save({"model": net.state_dict(), "step": step}, os.path.join(CKPT_DIR, f"{arch}-export.pt"))
+            torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale},
+                       os.path.join(CKPT_DIR, f"{arch}-export.pt"))
         p = export(net, arch, step, a.out_dir, a.metrics)
         check(p)
         print(f"exported {p} (step {step})", flush=True)

@@ -5,6 +5,13 @@ Per-point input features (20): xyz (3), n16 n16^T (6), n8 n8^T (6), sv16, sv8, n
 k=16 covariance; n16/n8 are the PCA normals over the 16 / 8 nearest neighbours. The n n^T encoding is invariant to
 the arbitrary PCA sign. Normals head: n = normalize(n16 + A n16) with A a predicted 3x3 matrix (last layer zero-init:
 the untrained net is exactly PCA, and the output is sign-equivariant in n16). Sharp head: one logit per point.
+
+Multi-scale variant (`multiscale=True`): the same 20 features followed by 17 more from the 32 and 64 nearest
+neighbours (n32 n32^T, n64 n64^T, sv32, sv64, eigenvalues of the k=64 covariance), and the normals head adds
+B m, m = n64 turned to n16's side: noise that scatters 16 neighbours barely moves 64, and the head may lean on
+the wide normal where the surface is flat and on n16 near edges. The extra inputs come last and B is a second
+3x3 block of the last layer, so `widen` turns a trained single-scale net into a multi-scale one with the same
+outputs (new weights zero) to fine-tune from.
 """
 from __future__ import annotations
 
@@ -18,6 +25,8 @@ from pca_features import gather_neighbors, knn, knn_scores, local_pca, outer6
 
 K = 16
 IN_FEATS = 20
+WIDE_K = 64
+IN_FEATS_MULTISCALE = 37
 
 
 def normalize_patch(points):
@@ -27,11 +36,30 @@ def normalize_patch(points):
     return c / (s.unsqueeze(-1) + 1e-12)
 
 
-def input_features(xyz, idx):
-    n16, sv16, eig16 = local_pca(xyz, idx)
+def input_features(xyz, idx, multiscale=False):
+    """idx [B,N,>=16] (>= WIDE_K when multiscale) sorted by distance -> (features, n16, n64 or None)."""
+    n16, sv16, eig16 = local_pca(xyz, idx[..., :16])
     n8, sv8, _ = local_pca(xyz, idx[..., :8])
-    feat = torch.cat([xyz, outer6(n16), outer6(n8), sv16, sv8, eig16], dim=-1)
-    return feat, n16
+    parts = [xyz, outer6(n16), outer6(n8), sv16, sv8, eig16]
+    if not multiscale:
+        return torch.cat(parts, dim=-1), n16, None
+    n32, sv32, _ = local_pca(xyz, idx[..., :32])
+    n64, sv64, eig64 = local_pca(xyz, idx[..., :WIDE_K])
+    parts += [outer6(n32), outer6(n64), sv32, sv64, eig64]
+    return torch.cat(parts, dim=-1), n16, n64
+
+
+def predicted_normal(a, n16, n64):
+    """n = normalize((I + A) n16 [+ B m]), A, B the 3x3 blocks of a [B,N,9|18], m = n64 on n16's side."""
+    with torch.autocast("cpu", enabled=False):
+        a = a.float()
+        A = a[..., :9].reshape(a.shape[0], a.shape[1], 3, 3)
+        n = n16 + torch.matmul(A, n16.unsqueeze(-1)).squeeze(-1)
+        if n64 is not None:
+            m = n64 * torch.sign((n64 * n16).sum(-1, keepdim=True))
+            Bm = a[..., 9:18].reshape(a.shape[0], a.shape[1], 3, 3)
+            n = n + torch.matmul(Bm, m.unsqueeze(-1)).squeeze(-1)
+        return n / (n.norm(dim=-1, keepdim=True) + 1e-12)
 
 
 class BNAct(nn.Module):
@@ -113,41 +141,48 @@ def mlp_head(dims):
 
 
 class GeoNet(nn.Module):
-    def __init__(self, arch="dgcnn", k=K, c=64, emb=1024):
+    def __init__(self, arch="dgcnn", k=K, c=64, emb=1024, multiscale=False):
         super().__init__()
         assert arch in ("dgcnn", "ga")
-        self.arch, self.k = arch, k
+        self.arch, self.k, self.multiscale = arch, k, multiscale
         ga = arch == "ga"
-        self.ec1 = EdgeConv(IN_FEATS, c, 2, ga)
+        self.ec1 = EdgeConv(IN_FEATS_MULTISCALE if multiscale else IN_FEATS, c, 2, ga)
         self.ec2 = EdgeConv(c, c, 2, ga)
         self.ec3 = EdgeConv(c, c, 1, ga)
         self.emb = nn.Sequential(nn.Linear(3 * c, emb, bias=False), BNAct(emb))
         self.shared = nn.Sequential(nn.Linear(emb + 3 * c, 256, bias=False), BNAct(256))
-        self.head_normals = mlp_head([256, 256, 128, 9])
+        self.head_normals = mlp_head([256, 256, 128, 18 if multiscale else 9])
         self.head_sharp = mlp_head([256, 256, 128, 1])
         nn.init.zeros_(self.head_normals[-1].weight)
         nn.init.zeros_(self.head_normals[-1].bias)
 
     def trunk(self, points):
         xyz = normalize_patch(points)
-        idx0 = knn(xyz, self.k)
-        feat, n16 = input_features(xyz, idx0)
-        x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx0, self.k)
+        idx = knn(xyz, WIDE_K if self.multiscale else self.k)
+        feat, n16, n64 = input_features(xyz, idx, self.multiscale)
+        x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx[..., :self.k], self.k)
         x2 = self.ec2(x1, x1, None, self.k)
         x3 = self.ec3(x2, x2, None, self.k)
         cat = torch.cat([x1, x2, x3], dim=-1)
         g = self.emb(cat).max(dim=1, keepdim=True)[0].expand(-1, cat.shape[1], -1)
-        return self.shared(torch.cat([g, cat], dim=-1)), n16
+        return self.shared(torch.cat([g, cat], dim=-1)), n16, n64
 
     def forward(self, points):
-        h, n16 = self.trunk(points)
-        a = self.head_normals(h)
+        h, n16, n64 = self.trunk(points)
         s = self.head_sharp(h).float().squeeze(-1)
-        with torch.autocast("cpu", enabled=False):
-            A = a.float().reshape(a.shape[0], a.shape[1], 3, 3)
-            n = n16 + torch.matmul(A, n16.unsqueeze(-1)).squeeze(-1)
-            n = n / (n.norm(dim=-1, keepdim=True) + 1e-12)
-        return n, s
+        return predicted_normal(self.head_normals(h), n16, n64), s
+
+
+def widen(state, net):
+    """Load a single-scale state into a multi-scale `net`: every tensor copied into the leading block of its
+    (larger or equal) new shape, the rest zero, so the widened net computes exactly what `state` did."""
+    own = net.state_dict()
+    for name, t in state.items():
+        new = torch.zeros_like(own[name])
+        new[tuple(slice(0, d) for d in t.shape)] = t
+        own[name] = new
+    net.load_state_dict(own)
+    return net
 
 
 def param_count(m):

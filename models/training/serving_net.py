@@ -14,7 +14,7 @@ as `net.eval()(points)`, up to float rounding, with these rewrites (each one an 
   and broadcast instead of concatenating a copy of g to every point.
 - The two heads' first layers, which read the same input, are one MatMul.
 - Feature-space kNN and attention top-k are unsorted (the max over neighbours and the softmax over them do not
-  depend on order); the xyz kNN stays sorted because its first 8 columns are the 8-NN features.
+  depend on order); the xyz kNN stays sorted because its leading columns are the smaller scales' neighbours.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from nets import EdgeConv, GeoNet, input_features, normalize_patch
+from nets import WIDE_K, EdgeConv, GeoNet, input_features, normalize_patch, predicted_normal
 from pca_features import gather_neighbors, knn_scores
 
 
@@ -105,7 +105,7 @@ class ServingNet(nn.Module):
     def __init__(self, net: GeoNet):
         super().__init__()
         net = net.eval()
-        self.arch, self.k = net.arch, net.k
+        self.arch, self.k, self.multiscale = net.arch, net.k, net.multiscale
         self.ec1, self.ec2, self.ec3 = _EdgeConv(net.ec1), _EdgeConv(net.ec2), _EdgeConv(net.ec3)
         self.emb = _fold(net.emb[0], net.emb[1])
         shared = _fold(net.shared[0], net.shared[1])
@@ -128,9 +128,9 @@ class ServingNet(nn.Module):
 
     def forward(self, points):
         xyz = normalize_patch(points)
-        idx0 = knn_scores(xyz).topk(self.k, dim=-1)[1]
-        feat, n16 = input_features(xyz, idx0)
-        x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx0, self.k)
+        idx = knn_scores(xyz).topk(WIDE_K if self.multiscale else self.k, dim=-1)[1]
+        feat, n16, n64 = input_features(xyz, idx, self.multiscale)
+        x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx[..., :self.k], self.k)
         x2 = self.ec2(x1, x1, None, self.k)
         x3 = self.ec3(x2, x2, None, self.k)
         cat = torch.cat([x1, x2, x3], dim=-1)
@@ -144,10 +144,7 @@ class ServingNet(nn.Module):
         s = both[..., self.split:]
         a = self.normals_rest[1](_lrelu(self.normals_rest[0](a)))
         s = self.sharp_rest[1](_lrelu(self.sharp_rest[0](s))).squeeze(-1)
-        A = a.reshape(a.shape[0], a.shape[1], 3, 3)
-        n = n16 + torch.matmul(A, n16.unsqueeze(-1)).squeeze(-1)
-        n = n / (n.norm(dim=-1, keepdim=True) + 1e-12)
-        return n, s
+        return predicted_normal(a, n16, n64), s
 
 
 def max_abs_difference(net: GeoNet, points: torch.Tensor) -> tuple[float, float]:

@@ -3,9 +3,16 @@
     OMP_NUM_THREADS=1 nohup nice -n 19 python3 models/training/train.py --arch ga --steps 2000 --threads 1 \
         --max-minutes 100 >> models/training/runs/ga.log 2>&1 &
 
-Resumes automatically from models/checkpoints/<arch>.pt (weights + Adam + step + RNG states). Appends a row per
-10 steps (and a validation row per --val-every steps, on fixed validation patches) to
-models/training/runs/<arch>-history.csv. Weights-only snapshots every --snap-every steps go to
+Scanner-robust multi-scale fine-tune of a shipped net (a run of its own name; the widened net starts with exactly
+the shipped outputs):
+
+    OMP_NUM_THREADS=1 nohup nice -n 19 python3 models/training/train.py --arch ga --name ga-ms --multiscale \
+        --init-from models/checkpoints/ga.pt --lr 5e-4 --steps 3000 --brep-weight 0.5 --noise 0.6 --sparse 0.3 \
+        >> models/training/runs/ga-ms.log 2>&1 &
+
+Resumes automatically from models/checkpoints/<name>.pt (weights + Adam + step + RNG states). Appends a row per
+10 steps (and a validation row per --val-every steps, on fixed clean and noisy validation patches) to
+models/training/runs/<name>-history.csv. Weights-only snapshots every --snap-every steps go to
 models/training/cache/snapshots/ (for equal-step comparisons).
 """
 from __future__ import annotations
@@ -24,13 +31,15 @@ import torch.nn.functional as F
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
-from nets import GeoNet  # noqa: E402
+from nets import GeoNet, widen  # noqa: E402
 
 CKPT_DIR = os.path.join(os.path.dirname(HERE), "checkpoints")
 RUNS_DIR = os.path.join(HERE, "runs")
 SNAP_DIR = os.path.join(data.CACHE_DIR, "snapshots")
-FIELDS = ["step", "wall_s", "lr", "loss", "loss_normals", "loss_sharp", "val_ang", "val_ang_pca", "val_ang_sharp",
-          "val_bce", "val_balacc", "data"]
+VAL_KEYS = ["val_ang", "val_ang_pca", "val_ang_sharp", "val_bce", "val_balacc"]
+FIELDS = (["step", "wall_s", "lr", "loss", "loss_normals", "loss_sharp"] + VAL_KEYS
+          + [k.replace("val_", "noisy_") for k in VAL_KEYS] + ["data"])
+VAL_NOISE_H = 0.5  # the noisy evaluation condition of evaluate.py
 
 
 def losses(n, s, n_gt, s_gt, pos_weight):
@@ -60,9 +69,20 @@ def synth_clouds(split):
     return synth.load_split(split) if synth.available(split) else []
 
 
-def val_patches(n_patches=16, seed=123):
-    vs = data.PatchSampler(clouds_for(data.VAL_IDS), P=1024, seed=seed, rotate=True)
+def val_patches(n_patches=16, seed=123, P=1024, noise_h=0.0):
+    corruption = data.Corruption(noise=1.0, noise_max=noise_h) if noise_h else None
+    vs = data.PatchSampler(clouds_for(data.VAL_IDS), P=P, seed=seed, rotate=True, corruption=corruption)
+    if noise_h:  # exactly noise_h x h, not uniform below it
+        vs.corruption.sigma_h = lambda rng: noise_h
     return vs.sample(n_patches)
+
+
+def brep_clouds(split):
+    try:
+        import brep_pool
+    except ImportError:
+        return []
+    return brep_pool.load_split(split)
 
 
 @torch.no_grad()
@@ -76,7 +96,7 @@ def validate(net, V, pos_weight, bs=8):
         from nets import input_features, normalize_patch
         from pca_features import knn
         xyz = normalize_patch(X[i:i + bs])
-        _, n16 = input_features(xyz, knn(xyz, 16))
+        _, n16, _ = input_features(xyz, knn(xyz, 16))
         ng, sg = N[i:i + bs], S[i:i + bs]
         a = 1 - (n * ng).sum(-1) ** 2
         ang.append(a.reshape(-1))
@@ -92,11 +112,11 @@ def validate(net, V, pos_weight, bs=8):
                 val_balacc=0.5 * (tp / max(npos, 1) + tn / max(nneg, 1)))
 
 
-def save_ckpt(path, net, opt, step, sampler, wall):
+def save_ckpt(path, net, opt, step, sampler, wall, data_tag):
     tmp = path + ".tmp"
     torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "wall_s": wall,
-                "np_rng": sampler.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "arch": net.arch},
-               tmp)
+                "np_rng": sampler.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "arch": net.arch,
+                "multiscale": net.multiscale, "data": data_tag}, tmp)
     os.replace(tmp, path)
 
 
@@ -115,26 +135,43 @@ def main(argv=None):
     ap.add_argument("--ckpt-every", type=int, default=50)
     ap.add_argument("--snap-every", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--name", default=None, help="run name: checkpoint and history file (default: the arch)")
+    ap.add_argument("--multiscale", action="store_true", help="k=32/64 input features and wide-normal head")
+    ap.add_argument("--init-from", default=None, help="start a new run from these (single-scale) weights")
+    ap.add_argument("--brep-weight", type=float, default=0.0, help="fraction of patches from the B-rep pool")
+    ap.add_argument("--noise", type=float, default=0.0, help="fraction of patches with Gaussian noise")
+    ap.add_argument("--noise-max", type=float, default=1.0, help="largest noise sigma, in units of h")
+    ap.add_argument("--sparse", type=float, default=0.0, help="fraction of patches from a thinned cloud")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.set_num_interop_threads(1)
     t_start = time.time()
     os.makedirs(CKPT_DIR, exist_ok=True); os.makedirs(RUNS_DIR, exist_ok=True); os.makedirs(SNAP_DIR, exist_ok=True)
-    ckpt_path = os.path.join(CKPT_DIR, f"{a.arch}.pt")
-    hist_path = os.path.join(RUNS_DIR, f"{a.arch}-history.csv")
+    name = a.name or a.arch
+    ckpt_path = os.path.join(CKPT_DIR, f"{name}.pt")
+    hist_path = os.path.join(RUNS_DIR, f"{name}-history.csv")
 
     torch.manual_seed(a.seed)
-    net = GeoNet(a.arch)
+    net = GeoNet(a.arch, multiscale=a.multiscale)
+    if a.init_from and not os.path.exists(ckpt_path):
+        init = torch.load(a.init_from, map_location="cpu", weights_only=False)
+        widen(init["model"], net)
+        print(f"initialised from {a.init_from} (step {init.get('step')})", flush=True)
     opt = torch.optim.Adam(net.parameters(), lr=a.lr)
     abc = clouds_for(data.TRAIN_IDS)
-    syn = synth_clouds("train") if a.synth_weight > 0 else []
-    clouds = abc + syn
-    if syn:
-        w = [(1 - a.synth_weight) / len(abc)] * len(abc) + [a.synth_weight / len(syn)] * len(syn)
-    else:
-        w = None
-    data_tag = f"abc{len(abc)}+synth{len(syn)}@{a.synth_weight if syn else 0}"
-    sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w)
+    groups = [(abc, 1.0)]
+    if a.synth_weight > 0:
+        groups.append((synth_clouds("train"), a.synth_weight))
+    if a.brep_weight > 0:
+        groups.append((brep_clouds("train"), a.brep_weight))
+    groups = [(g, wt) for g, wt in groups if g]
+    groups[0] = (abc, 1.0 - sum(wt for _, wt in groups[1:]))
+    clouds = [c for g, _ in groups for c in g]
+    w = [wt / len(g) for g, wt in groups for _ in g]
+    data_tag = "+".join(f"{len(g)}@{wt:.2f}" for g, wt in groups)
+    data_tag += f" noise{a.noise}x{a.noise_max}h sparse{a.sparse}" + (" ms" if a.multiscale else "")
+    corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse)
+    sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w, corruption=corruption)
     lab = np.concatenate([c["sharp"] for c in abc])
     pos_weight = float(min(20.0, (1 - lab.mean()) / max(lab.mean(), 1e-6)))
     step, wall = 0, 0.0
@@ -144,10 +181,15 @@ def main(argv=None):
         step, wall = int(st["step"]), float(st["wall_s"])
         sampler.rng.bit_generator.state = st["np_rng"]
         torch.set_rng_state(st["torch_rng"])
-        if syn:  # data mix changed at this resume: reseed deterministically from the step
+        if st.get("data") != data_tag:  # data mix changed at this resume: reseed deterministically from the step
             sampler.rng = np.random.default_rng(1000 + a.seed + step)
-        print(f"resumed {a.arch} at step {step} (wall {wall:.0f}s)", flush=True)
-    V = val_patches()
+        print(f"resumed {name} at step {step} (wall {wall:.0f}s)", flush=True)
+    V, V_noisy = val_patches(P=a.P), val_patches(P=a.P, noise_h=VAL_NOISE_H)
+
+    def validation():
+        v = validate(net, V, pos_weight)
+        v.update({k.replace("val_", "noisy_"): x for k, x in validate(net, V_noisy, pos_weight).items()})
+        return v
     new_hist = not os.path.exists(hist_path)
     hf = open(hist_path, "a", newline="")
     hw = csv.DictWriter(hf, FIELDS)
@@ -155,7 +197,7 @@ def main(argv=None):
         hw.writeheader()
     print(f"{a.arch}: data {data_tag}, pos_weight {pos_weight:.2f}, target {a.steps} steps", flush=True)
     if step == 0:
-        hw.writerow({"step": 0, "wall_s": 0, "data": data_tag, **validate(net, V, pos_weight)}); hf.flush()
+        hw.writerow({"step": 0, "wall_s": 0, "data": data_tag, **validation()}); hf.flush()
     net.train()
     acc = np.zeros(3); nacc = 0
     stop = min(a.steps, a.stop_at or a.steps)
@@ -185,18 +227,19 @@ def main(argv=None):
                    "loss_normals": f"{acc[1]/nacc:.5f}", "loss_sharp": f"{acc[2]/nacc:.5f}", "data": data_tag}
             acc[:] = 0; nacc = 0
         if step % a.val_every == 0 or step == stop:
-            v = validate(net, V, pos_weight)
+            v = validation()
             row = {**(row or {"step": step, "wall_s": round(wall, 1), "data": data_tag}),
                    **{k: f"{x:.5f}" for k, x in v.items()}}
         if row:
             hw.writerow(row); hf.flush()
             print(" ".join(f"{k}={x}" for k, x in row.items()), f"step_s={time.time()-t0:.2f}", flush=True)
         if step % a.ckpt_every == 0 or step == stop:
-            save_ckpt(ckpt_path, net, opt, step, sampler, wall)
+            save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag)
         if step % a.snap_every == 0:
-            torch.save({"model": net.state_dict(), "step": step}, os.path.join(SNAP_DIR, f"{a.arch}_{step}.pt"))
-    save_ckpt(ckpt_path, net, opt, step, sampler, wall)
-    print(f"done {a.arch} at step {step}, wall {wall:.0f}s", flush=True)
+            torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale},
+                       os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
+    save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag)
+    print(f"done {name} at step {step}, wall {wall:.0f}s", flush=True)
 
 
 if __name__ == "__main__":

@@ -87,3 +87,25 @@ def test_patch_size_exactly_P(cube_cloud):
     idx = data.knn_patch(cKDTree(c["points"]), c["points"], 10, 1024)
     assert len(idx) == 1024 and len(np.unique(idx)) == 1024
     assert np.allclose(np.linalg.norm(N, axis=-1), 1, atol=1e-5)  # rotation keeps unit normals
+
+
+def test_noise_is_sigma_times_h_off_the_clean_surface():
+    # A flat square sampled on a grid: every clean point has z = 0, so z of a noisy patch is the noise itself.
+    g = np.stack(np.meshgrid(np.arange(100.0), np.arange(100.0)), -1).reshape(-1, 2) * 0.01
+    c = {"points": np.c_[g, np.zeros(len(g))].astype(np.float32), "normals": np.tile([0, 0, 1.0], (len(g), 1)),
+         "sharp": np.zeros(len(g), bool), "h": 0.01}
+    s = data.PatchSampler([c], P=1024, seed=0, rotate=False, corruption=data.Corruption(noise=1.0, noise_max=0.8))
+    s.corruption.sigma_h = lambda rng: 0.5
+    X, N, _ = s.sample(4)
+    assert abs(X[..., 2].std() / 0.005 - 1) < 0.05
+    assert np.allclose(N, [0, 0, 1])  # labels stay those of the clean surface
+
+
+def test_thinned_patch_spans_a_wider_area_with_the_same_size(cube_cloud):
+    _, c = cube_cloud
+    full = data.PatchSampler([c], P=512, seed=0, rotate=False)
+    thin = data.PatchSampler([c], P=512, seed=0, rotate=False, corruption=data.Corruption(sparse=1.0, min_keep=0.25))
+    spread = lambda X: np.linalg.norm(X - X.mean(1, keepdims=True), axis=-1).max(-1).mean()  # noqa: E731
+    Xf, Xt = full.sample(8)[0], thin.sample(8)[0]
+    assert Xt.shape == Xf.shape and len(np.unique(Xt[0], axis=0)) == 512
+    assert spread(Xt) > 1.1 * spread(Xf)

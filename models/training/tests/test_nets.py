@@ -3,14 +3,15 @@ import numpy as np
 import pytest
 import torch
 
-from nets import GeoNet
+from nets import GeoNet, predicted_normal, widen
 from serving_net import ServingNet
 from pca_features import knn, local_pca
 
 
+@pytest.mark.parametrize("multiscale", [False, True])
 @pytest.mark.parametrize("arch", ["dgcnn", "ga"])
-def test_output_shapes(arch):
-    net = GeoNet(arch).eval()
+def test_output_shapes(arch, multiscale):
+    net = GeoNet(arch, multiscale=multiscale).eval()
     x = torch.randn(2, 100, 3)
     with torch.no_grad():
         n, s = net(x)
@@ -39,7 +40,7 @@ def test_untrained_normals_equal_pca():
     x = torch.randn(1, 200, 3)
     from nets import input_features, normalize_patch
     xyz = normalize_patch(x)
-    _, n16 = input_features(xyz, knn(xyz, 16))
+    _, n16, _ = input_features(xyz, knn(xyz, 16))
     with torch.no_grad():
         n, _ = net(x)
     assert torch.allclose(n, n16, atol=1e-5)
@@ -59,3 +60,45 @@ def test_ga_attention_gets_gradients():
         ga = getattr(net, name).ga
         for p in (ga.q.weight, ga.k.weight, ga.sem[0].weight, ga.sem[2].weight):
             assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
+
+
+@pytest.mark.parametrize("arch", ["dgcnn", "ga"])
+def test_widened_net_answers_as_the_single_scale_one(arch):
+    # Fine-tuning starts from exactly the shipped function: the new inputs and the wide-normal term are zero.
+    torch.manual_seed(1)
+    small = GeoNet(arch)
+    for p in small.parameters():  # a non-trivial head (the fresh one is zero-initialised)
+        p.data.add_(0.05 * torch.randn_like(p))
+    small.eval()
+    wide = widen(small.state_dict(), GeoNet(arch, multiscale=True)).eval()
+    x = torch.randn(2, 300, 3)
+    with torch.no_grad():
+        n0, s0 = small(x)
+        n1, s1 = wide(x)
+    assert torch.allclose(n0, n1, atol=1e-5) and torch.allclose(s0, s1, atol=1e-4)
+
+
+def test_multiscale_normal_is_sign_equivariant_and_uses_the_wide_normal():
+    a = torch.zeros(1, 2, 18)
+    a[..., 9:18] = torch.eye(3).reshape(9)  # B = I: n = n16 + m
+    n16 = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]])
+    n64 = torch.tensor([[[0.6, 0.0, -0.8], [0.6, 0.0, -0.8]]])
+    n = predicted_normal(a, n16, n64)
+    # n64 is turned to n16's side before it is added; flipping n16 flips the answer
+    assert torch.allclose(n[0, 0], -n[0, 1], atol=1e-6)
+    assert n[0, 0, 2] > 0.9 and n[0, 0, 0] < -0.3
+
+
+@pytest.mark.parametrize("arch", ["dgcnn", "ga"])
+def test_multiscale_serving_net_is_the_trained_function(arch):
+    torch.manual_seed(2)
+    net = GeoNet(arch, multiscale=True)
+    for p in net.parameters():
+        p.data.add_(0.05 * torch.randn_like(p))
+    net.eval()
+    x = torch.rand(2, 400, 3) * torch.tensor([1.0, 0.7, 0.3])
+    with torch.no_grad():
+        n0, s0 = net(x)
+        n1, s1 = ServingNet(net)(x)
+    same = ((n0 - n1).abs().max(-1)[0] < 1e-4).float().mean()
+    assert same > 0.99 and ((s0 - s1).abs() < 1e-3).float().mean() > 0.97

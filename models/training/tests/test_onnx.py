@@ -29,7 +29,7 @@ def test_metadata(arch):
     for k in KEYS:
         assert k in m and m[k], k
     assert m["geoattn.arch"] == arch and m["geoattn.tasks"] == "normals,sharp"
-    assert int(m["geoattn.patch_points"]) == 1024 and int(m["geoattn.k"]) == 16
+    assert int(m["geoattn.patch_points"]) == 1024 and int(m["geoattn.k"]) in (16, 64)
     json.loads(m["geoattn.metrics"])
 
 
@@ -54,7 +54,7 @@ def real_patches():
 
 def trained(arch):
     st = torch.load(os.path.join(MODELS, "checkpoints", f"{arch}-export.pt"), map_location="cpu", weights_only=False)
-    net = GeoNet(arch).eval()
+    net = GeoNet(arch, multiscale=bool(st.get("multiscale", False))).eval()
     net.load_state_dict(st["model"])
     return net, st["step"]
 
