@@ -1,0 +1,102 @@
+"""A prediction request, checked and normalised once so that both transports send the same thing.
+
+Only what the wire format itself needs is checked here (an (N, 3) array of floats, a parsable
+orientation); everything else (finite coordinates, known model and outputs, size limits) is the server's
+to judge, so the client never disagrees with the server about what is valid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Literal, Union
+
+import numpy as np
+import numpy.typing as npt
+
+from .errors import InvalidInputError
+
+OrientMode = Literal["none", "consistent", "viewpoint"]
+Viewpoint = tuple[float, float, float]
+# Anything numpy turns into an (N, 3) array of numbers: arrays, lists of triples, Open3D's Vector3dVector.
+PointsLike = Union[npt.ArrayLike, Sequence[Sequence[float]]]
+
+DEFAULT_MODEL = "ga"
+DEFAULT_OUTPUTS: tuple[str, ...] = ("normals", "sharp")
+
+
+@dataclass(frozen=True)
+class PredictRequest:
+    """points: (N, 3) little-endian float32, C-contiguous (its bytes are the raw f32 wire format)."""
+
+    points: npt.NDArray[np.float32]
+    model: str
+    outputs: tuple[str, ...]
+    orient: OrientMode
+    viewpoint: Viewpoint | None
+
+    @property
+    def wants_normals(self) -> bool:
+        return "normals" in self.outputs
+
+    @property
+    def wants_sharp(self) -> bool:
+        return "sharp" in self.outputs
+
+    def orient_param(self) -> str:
+        """The orientation as the HTTP API's query parameter spells it."""
+        if self.orient == "viewpoint":
+            assert self.viewpoint is not None
+            return "viewpoint:" + ",".join(repr(float(c)) for c in self.viewpoint)
+        return self.orient
+
+
+@dataclass(frozen=True)
+class ScanFrame:
+    """One frame of a scan: its points and, optionally, the sensor position it was taken from (the
+    frame's normals are then oriented towards it, whatever `orient` the stream was given)."""
+
+    points: PointsLike
+    viewpoint: Viewpoint | None = None
+
+
+def as_points(points: PointsLike) -> npt.NDArray[np.float32]:
+    """`points` as an (N, 3) little-endian float32 array (a copy only when the input is not one already)."""
+    try:
+        array = np.asarray(points, dtype="<f4")
+    except (TypeError, ValueError) as e:
+        raise InvalidInputError("wrong_shape", f"points must be an (N, 3) array of numbers: {e}") from None
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise InvalidInputError("wrong_shape", f"points must have shape (N, 3), not {array.shape}")
+    return np.ascontiguousarray(array)
+
+
+def parse_orient(orient: str, viewpoint: Iterable[float] | None) -> tuple[OrientMode, Viewpoint | None]:
+    """`orient` is "none", "consistent", "viewpoint" (with `viewpoint=(x, y, z)`) or "viewpoint:x,y,z"."""
+    text = orient.strip().lower()
+    if text.startswith("viewpoint:"):
+        if viewpoint is not None:
+            raise InvalidInputError("invalid_parameter", "give the viewpoint in `orient` or in `viewpoint`, not both")
+        viewpoint = [float(c) for c in text.split(":", 1)[1].split(",")]
+        text = "viewpoint"
+    if text in ("none", "consistent"):
+        if viewpoint is not None:
+            raise InvalidInputError("invalid_parameter", f"`viewpoint` needs orient='viewpoint', not {orient!r}")
+        return text, None  # type: ignore[return-value]
+    if text == "viewpoint":
+        if viewpoint is None:
+            raise InvalidInputError("invalid_parameter", "orient='viewpoint' needs viewpoint=(x, y, z)")
+        v = tuple(float(c) for c in viewpoint)
+        if len(v) != 3:
+            raise InvalidInputError("invalid_parameter", f"a viewpoint has three coordinates, not {len(v)}")
+        return "viewpoint", (v[0], v[1], v[2])
+    raise InvalidInputError("invalid_parameter", f"orient must be none, consistent or viewpoint, not {orient!r}")
+
+
+def build(points: PointsLike, model: str, outputs: Iterable[str] | str, orient: str,
+          viewpoint: Iterable[float] | None) -> PredictRequest:
+    names = (outputs,) if isinstance(outputs, str) else tuple(outputs)
+    if not names:
+        raise InvalidInputError("invalid_parameter", "ask for at least one of the outputs normals, sharp")
+    mode, vp = parse_orient(orient, viewpoint)
+    return PredictRequest(as_points(points), model, names, mode, vp)
