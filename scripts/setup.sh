@@ -19,6 +19,8 @@ if [[ "$PURPOSE" == "test" ]]; then
   echo "Installing the Python packages for the tests (training pipeline, protocol clients, deployment checks)"
   "$PYTHON" -m pip install --quiet --disable-pip-version-check \
     -r models/training/requirements.txt -r tests/python/requirements.txt -r deploy/requirements.txt
+  # The Python client, installed the way its users install it (the tests import this copy).
+  "$PYTHON" -m pip install --quiet --disable-pip-version-check ./clients/python
 fi
 
 echo "Building geoattn (release)"

@@ -10,7 +10,7 @@ bash scripts/setup.sh test
 echo "== Rust tests"
 cargo test --release --locked
 
-echo "== Protocol clients nobody here wrote (tritonclient HTTP/gRPC, grpc health) against the release binary"
+echo "== Protocol clients nobody here wrote (tritonclient HTTP/gRPC, grpc health) and our Python client (clients/python, installed by setup.sh) against the release binary"
 "$PYTHON" -m pytest tests/python -q
 
 echo "== Deployment: Docker build steps on the host, Kubernetes and KServe manifests against their schemas"

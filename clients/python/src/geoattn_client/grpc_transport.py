@@ -59,7 +59,7 @@ class GrpcTransport:
                     scan_id: str | None, accumulate: bool, raise_errors: bool) -> Iterator[ScanResult]:
         """`request` holds the options (its points are unused); see `Client.stream_scan`."""
         scan = scan_id if scan_id is not None else (uuid.uuid4().hex if accumulate else "")
-        failure: list[BaseException] = []
+        failure: list[Exception] = []
 
         def outbound() -> Iterator[pb.Frame]:
             # gRPC pulls this from its own thread: an exception here (a bad frame, the caller's iterator
@@ -73,7 +73,7 @@ class GrpcTransport:
                         options = PredictRequest(request.points, request.model, request.outputs, mode, vp)
                     message = _message(as_points(points), options)
                     yield pb.Frame(id=index, request=message, scan_id=scan, accumulate=accumulate)
-            except BaseException as e:
+            except Exception as e:  # not GeneratorExit: that is gRPC closing the iterator when the call ends
                 failure.append(e)
                 raise
 
