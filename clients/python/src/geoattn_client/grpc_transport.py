@@ -35,7 +35,7 @@ class GrpcTransport:
             self._channel = grpc.secure_channel(target, grpc.ssl_channel_credentials(), options=options)
         else:
             self._channel = grpc.insecure_channel(target, options=options)
-        self._stub = pb_grpc.PointCloudServiceStub(self._channel)
+        self._stub = pb_grpc.PointCloudServiceStub(self._channel)  # type: ignore[no-untyped-call]
         self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key is not None else ()
         self._timeout = timeout
 

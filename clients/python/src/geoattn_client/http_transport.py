@@ -44,7 +44,7 @@ class HttpTransport:
     def predict(self, request: PredictRequest, progress: ProgressCallback | None) -> Prediction:
         query = urlencode({"model": request.model, "outputs": ",".join(request.outputs),
                            "orient": request.orient_param()})
-        body = memoryview(request.points.reshape(-1).view(np.uint8))  # the array's own bytes, no copy
+        body = request.points.reshape(-1).view(np.uint8).data  # the array's own bytes, no copy
         headers = {"Content-Type": "application/octet-stream", "Accept": PLY_MIME,
                    "Content-Length": str(len(body))}
         if self._api_key is not None:

@@ -24,7 +24,8 @@ def sharp_colours(prediction: Prediction) -> npt.NDArray[np.float64] | None:
         p = prediction.sharp.astype(np.float64)[:, None]
     else:
         return None
-    return (1.0 - p) * GREY + p * RED
+    colours: npt.NDArray[np.float64] = (1.0 - p) * GREY + p * RED
+    return colours
 
 
 def to_open3d(points: PointsLike, prediction: Prediction | None = None) -> Any:
