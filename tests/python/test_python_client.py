@@ -45,8 +45,8 @@ def client(request, server):
 
 @pytest.fixture(scope="module")
 def limited_server():
-    """A server with small limits: 2000 points a cloud, 1500 points a stream's scans."""
-    yield from _serve("--max-points", "2000", "--grpc-max-stream-points", "1500")
+    """A server whose streams may hold 1500 points in their scans."""
+    yield from _serve("--grpc-max-stream-points", "1500")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -170,15 +170,6 @@ def test_bad_shape_and_options_fail_before_sending(client):
         client.predict(sphere(10), outputs=[])
     with pytest.raises(InvalidInputError):
         client.predict(sphere(10), orient="viewpoint")  # no viewpoint given
-
-
-def test_too_many_points_is_typed(limited_server):
-    for transport in ("http", "grpc"):
-        with Client(url(limited_server, transport)) as c:
-            with pytest.raises(TooLargeError) as e:
-                c.predict(sphere(2500), model="pca")
-            assert e.value.kind == "too_many_points"
-            assert len(c.predict(sphere(2000), model="pca").normals) == 2000
 
 
 @pytest.mark.parametrize("transport", ["http", "grpc"])

@@ -83,7 +83,9 @@ class Client:
                       leaves the frame's points out of the scan).
 
         The server reads frames only as fast as answers are taken, so a slow consumer slows the sender
-        instead of queueing frames in memory. Closing the iterator early cancels the call.
+        instead of queueing frames in memory. `frames` is iterated on gRPC's own thread while answers
+        are read on the caller's; an exception it raises ends the stream and is raised here. Closing the
+        returned iterator early cancels the call.
         """
         if self._grpc is None:
             raise UnsupportedError("unsupported", f"scanner streams need a grpc:// URL, not {self.url!r}")
