@@ -250,6 +250,8 @@ def test_stream_without_accumulation_predicts_frames_alone(grpc_client):
     assert [r.index for r in results] == [0, 1] and not any(r.final for r in results)
     assert [len(r.prediction.normals) for r in results] == [500, 800]
     assert results[0].prediction.sharp is None
+    both = list(grpc_client.stream_scan(frames, model="pca", outputs="normals,sharp", accumulate=False))
+    assert both[0].prediction.sharp.shape == (500,)
 
 
 def test_stream_bad_frame_is_typed_and_the_stream_goes_on(grpc_client):

@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from .errors import GeoattnError
+
 
 @dataclass(frozen=True)
 class Prediction:
@@ -55,4 +57,4 @@ class ScanResult:
     prediction: Prediction | None
     context_points: int
     scan_id: str
-    error: Exception | None = None
+    error: GeoattnError | None = None

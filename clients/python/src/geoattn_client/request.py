@@ -95,7 +95,8 @@ def parse_orient(orient: str, viewpoint: Iterable[float] | None) -> tuple[Orient
 
 def build(points: PointsLike, model: str, outputs: Iterable[str] | str, orient: str,
           viewpoint: Iterable[float] | None) -> PredictRequest:
-    names = (outputs,) if isinstance(outputs, str) else tuple(outputs)
+    # "normals,sharp" as the HTTP query spells it, or a list.
+    names = tuple(o.strip() for o in (outputs.split(",") if isinstance(outputs, str) else outputs))
     if not names:
         raise InvalidInputError("invalid_parameter", "ask for at least one of the outputs normals, sharp")
     mode, vp = parse_orient(orient, viewpoint)
