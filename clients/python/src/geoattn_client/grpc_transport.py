@@ -60,10 +60,12 @@ class GrpcTransport:
         """`request` holds the options (its points are unused); see `Client.stream_scan`."""
         scan = scan_id if scan_id is not None else (uuid.uuid4().hex if accumulate else "")
         failure: list[Exception] = []
+        calls: list[grpc.Future] = []
 
         def outbound() -> Iterator[pb.Frame]:
             # gRPC pulls this from its own thread: an exception here (a bad frame, the caller's iterator
-            # failing) would only cancel the call, so it is kept and raised in the caller's thread.
+            # failing) would only cancel the call, so it is kept and raised in the caller's thread, and
+            # the call cancelled here rather than by gRPC (which would log it as its own error).
             try:
                 for index, frame in enumerate(frames):
                     points, viewpoint = (frame.points, frame.viewpoint) if isinstance(frame, ScanFrame) else (frame, None)
@@ -75,9 +77,12 @@ class GrpcTransport:
                     yield pb.Frame(id=index, request=message, scan_id=scan, accumulate=accumulate)
             except Exception as e:  # not GeneratorExit: that is gRPC closing the iterator when the call ends
                 failure.append(e)
-                raise
+                if not calls:
+                    raise  # the call is not known yet: gRPC cancels it
+                calls[0].cancel()
 
         call = self._stub.PredictStream(outbound(), metadata=self._metadata)
+        calls.append(call)
         try:
             for answer in call:
                 result = _scan_result(answer, request)
