@@ -30,6 +30,8 @@ def test_installed_copy_matches_the_source():
              and "__pycache__" not in f.parts
              and (not (installed / f.relative_to(SOURCE)).exists()
                   or (installed / f.relative_to(SOURCE)).read_bytes() != f.read_bytes())]
+    stale += [str(f.relative_to(installed)) for f in installed.rglob("*.py")
+              if "__pycache__" not in f.parts and not (SOURCE / f.relative_to(installed)).exists()]
     assert not stale, f"installed copy differs from the source in {stale}: run pip install ./clients/python"
 
 
