@@ -1,11 +1,11 @@
 """Whole-cloud evaluation through the product: the release binary predicts, this script scores.
 
-    python3 models/training/evaluate.py [--condition clean|noisy|dense] [--set abc-val|synth-test|fandisk]
+    python3 models/training/evaluate.py [--condition clean|noisy|dense|scan] [--set abc-val|synth-test|fandisk]
                                         [--binary target/release/geoattn] [--threads 2] [--out models/eval]
 
 Each evaluation cloud (validation ABC models sampled to ~32k points with the data.py recipe; `dense`: ~100k; `noisy`:
 the 32k clouds with Gaussian noise of sigma = 0.5 x the sampling distance h on every coordinate, ground truth of the
-clean point) is written to .npy and sent through `geoattn predict --model M` for every served model, `pca` included:
+clean point; `scan`: what one scanner view of the 32k cloud sees, with depth noise, see `single_view_scan`) is written to .npy and sent through `geoattn predict --model M` for every served model, `pca` included:
 tiling, batching, merging and thresholds are the served pipeline's, not a re-implementation. Scores: angular loss
 1 - (n.n_gt)^2, angle, RMSE, and the same on sharp points; sharp balanced accuracy, IoU, TPR, TNR of the served
 `sharp` labels. Also the surface-variation threshold that maximises balanced accuracy on the 12 training models,
@@ -32,7 +32,7 @@ import data  # noqa: E402
 MODELS_DIR = os.path.dirname(HERE)
 REPO = os.path.dirname(MODELS_DIR)
 PROTOCOLS = {"clean": "abc-val4-32k-served-v2", "noisy": "abc-val4-32k-noise0.5h-served-v2",
-             "dense": "abc-val4-100k-served-v2"}
+             "dense": "abc-val4-100k-served-v2", "scan": "abc-val4-32k-scan1view-depthnoise0.5h-served-v2"}
 NOISE_SIGMA_H = 0.5
 DENSE_POINTS = 100_000
 
@@ -114,6 +114,44 @@ def with_noise(c, mid, sigma_h):
     return noisy
 
 
+def single_view_scan(c, mid, sigma_h=NOISE_SIGMA_H):
+    """The points of `c` one scanner view sees, with noise along the line of sight.
+
+    The sensor sits at 3 bounding radii from the centre in a direction drawn from the model id (30-60 degrees above
+    the horizon). A point is seen when its outward CAD normal faces the sensor and nothing lies in front of it: a
+    z-buffer over the perspective image, cells of ~1.5 h at the cloud's distance, keeps points within 3 h of their
+    cell's nearest depth. Each seen point moves along its ray by Gaussian noise of sigma_h x h (a scanner's error
+    is mostly in depth). Ground truth stays that of the clean point; the far side and self-occluded parts are
+    missing, as in a real single view."""
+    rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    p, n, h = c["points"].astype(np.float64), c["normals"].astype(np.float64), float(c["h"])
+    centre = 0.5 * (p.min(0) + p.max(0))
+    radius = 0.5 * np.linalg.norm(p.max(0) - p.min(0))
+    az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30, 60))
+    d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    eye = centre + 3 * radius * d
+    ray = p - eye
+    depth = np.linalg.norm(ray, axis=1)
+    u = ray / depth[:, None]
+    facing = (n * -u).sum(1) > 0
+    e1 = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    forward = (u * -d).sum(1)
+    img = np.stack([(u @ e1) / forward, (u @ e2) / forward], 1)
+    cell = 1.5 * h / (3 * radius)
+    ij = np.floor(img / cell).astype(np.int64)
+    key = (ij[:, 0] - ij[:, 0].min()) * (ij[:, 1].max() - ij[:, 1].min() + 1) + (ij[:, 1] - ij[:, 1].min())
+    nearest = np.full(key.max() + 1, np.inf)
+    np.minimum.at(nearest, key[facing], depth[facing])
+    seen = facing & (depth <= nearest[key] + 3 * h)
+    out = {k: v[seen] for k, v in c.items() if np.ndim(v) and len(v) == len(p)}
+    jitter = rng.normal(scale=sigma_h * h, size=int(seen.sum()))
+    out["points"] = (p[seen] + u[seen] * jitter[:, None]).astype(np.float32)
+    out["h"] = c["h"]
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--binary", default=os.path.join(REPO, "target", "release", "geoattn"))
@@ -153,6 +191,8 @@ def main(argv=None):
         stem, protocol = "results_synth-test", "synth-test10-16k-served-v2"
     if a.condition == "noisy":
         eval_clouds = [(mid, with_noise(c, mid, NOISE_SIGMA_H)) for mid, c in eval_clouds]
+    if a.condition == "scan":
+        eval_clouds = [(mid, single_view_scan(c, mid)) for mid, c in eval_clouds]
     if a.condition != "clean":
         stem = f"{stem}_{a.condition}"
     res = {"protocol": protocol, "condition": a.condition, "val_ids": [m for m, _ in eval_clouds],

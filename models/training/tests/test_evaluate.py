@@ -1,0 +1,36 @@
+"""The evaluation's scan condition: what one scanner view of a closed part sees."""
+import numpy as np
+import pytest
+
+import data
+import evaluate
+import synth
+
+m3 = pytest.importorskip("manifold3d")
+
+
+def test_single_view_scan_sees_only_the_faces_towards_the_sensor():
+    mesh = synth.to_mesh_dict(m3.Manifold.cube([1, 1, 1], True))
+    c = data.make_cloud(mesh, 6000, seed=1)
+    s = evaluate.single_view_scan(c, "7", sigma_h=0.0)
+    # the sensor is above the horizon: the top face is seen, the bottom face never
+    assert (s["normals"][:, 2] > 0.9).sum() > 0.8 * (c["normals"][:, 2] > 0.9).sum()
+    assert not (s["normals"][:, 2] < -0.9).any()
+    # a convex part: at most three faces of the cube face one viewpoint, so about half the points are missing
+    faces = {tuple(np.round(n).astype(int)) for n in s["normals"][np.abs(s["normals"]).max(1) > 0.99]}
+    assert 2 <= len(faces) <= 3 and len(s["points"]) < 0.6 * len(c["points"])
+    assert len(s["sharp"]) == len(s["points"])
+
+
+def test_scan_noise_runs_along_the_line_of_sight():
+    mesh = synth.to_mesh_dict(m3.Manifold.cube([1, 1, 1], True))
+    c = data.make_cloud(mesh, 6000, seed=1)
+    clean = evaluate.single_view_scan(c, "7", sigma_h=0.0)
+    noisy = evaluate.single_view_scan(c, "7", sigma_h=0.5)
+    moved = (noisy["points"] - clean["points"]).astype(np.float64)
+    length = np.linalg.norm(moved, axis=1)
+    assert abs(np.median(length) / (0.5 * c["h"]) - 0.674) < 0.1  # |N(0, sigma)| has median 0.674 sigma
+    # every point moved along its ray; the rays of a sensor 3 radii away are within ~20 degrees of their mean
+    direction = moved / length[:, None]
+    axis = np.linalg.svd(direction, full_matrices=False)[2][0]
+    assert np.abs(direction @ axis).min() > 0.9
