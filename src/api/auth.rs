@@ -3,7 +3,8 @@
 //! What stays open without the key, on purpose: what orchestrators and scrapers poll without credentials —
 //! liveness and readiness (`/health`, `/ready`, `/v2/health/live`, `/v2/health/ready`, gRPC
 //! `grpc.health.v1.Health`, KServe `ServerLive` / `ServerReady`), `/metrics` (it carries no client data:
-//! labels are fixed names) and the static API description (`/openapi.json`, `/docs`). Everything else, every
+//! labels are fixed names), the static API description (`/openapi.json`, `/docs`) and the browser viewer's static
+//! files ([`super::viewer::serves`]; the page asks for the key before it predicts). Everything else, every
 //! prediction and model listing included, needs the key; a route added later is closed unless listed here.
 
 use std::sync::Arc;
@@ -86,7 +87,8 @@ pub fn grpc_path_is_open(path: &str) -> bool {
 /// axum middleware: 401 (`{"error": {"kind": "unauthorized", ...}}`) for a request to a closed path
 /// without the key, counted in `errors_total` (a climbing count is someone guessing).
 pub async fn require_key(State((key, metrics)): State<(ApiKey, Metrics)>, request: Request, next: Next) -> Response {
-    if OPEN_HTTP_PATHS.contains(&request.uri().path()) || key.permits(request.headers()) {
+    let path = request.uri().path();
+    if OPEN_HTTP_PATHS.contains(&path) || super::viewer::serves(path) || key.permits(request.headers()) {
         return next.run(request).await;
     }
     metrics.errors.with_label_values(&[Error::Unauthorized.kind()]).inc();

@@ -77,6 +77,7 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .route("/docs", get(docs))
+        .merge(super::viewer::router())
         .merge(super::v2_http::router(
             super::serving::Serving::new(state.readiness(), state.metrics.clone(), state.request_timeout()),
             limit,

@@ -12,3 +12,4 @@ pub mod kserve;
 pub mod serving;
 pub mod status;
 pub mod v2_http;
+pub mod viewer;
