@@ -2,6 +2,7 @@
 # Everything geoattn needs on a fresh Debian machine with Rust and Python 3.11:
 #   scripts/setup.sh serve   the ONNX Runtime library and a release build (enough to serve the bundled models)
 #   scripts/setup.sh test    also the Python packages the test suite uses (PyTorch, onnxruntime, pytest, ...)
+#                            and Debian's chromium, the headless browser of the viewer test
 # Idempotent: a second run only checks.
 set -euo pipefail
 
@@ -19,6 +20,15 @@ if [[ "$PURPOSE" == "test" ]]; then
   echo "Installing the Python packages for the tests (training pipeline, protocol clients, deployment checks)"
   "$PYTHON" -m pip install --quiet --disable-pip-version-check \
     -r models/training/requirements.txt -r tests/python/requirements.txt -r deploy/requirements.txt
+  if ! command -v chromium >/dev/null; then
+    if command -v apt-get >/dev/null && [[ "$(id -u)" == 0 ]]; then
+      echo "Installing chromium (Debian's package) for the viewer's headless browser test"
+      apt-get update -q
+      DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends chromium
+    else
+      echo "warning: no chromium, and no apt-get as root to install it: the viewer test will be skipped" >&2
+    fi
+  fi
 fi
 
 echo "Building geoattn (release)"

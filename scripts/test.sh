@@ -11,7 +11,13 @@ echo "== Rust tests"
 cargo test --release --locked
 
 echo "== Protocol clients nobody here wrote (tritonclient HTTP/gRPC, grpc health) against the release binary"
-"$PYTHON" -m pytest tests/python -q
+"$PYTHON" -m pytest tests/python -q --ignore=tests/python/test_viewer.py
+
+echo "== Browser viewer (/viewer) in headless Chromium against the release binary"
+if ! command -v chromium >/dev/null && [[ -z "${CHROMIUM:-}" ]]; then
+  echo "!! WARNING: chromium not found: the viewer test is SKIPPED, not passed (scripts/setup.sh test installs it)" >&2
+fi
+"$PYTHON" -m pytest tests/python/test_viewer.py -q -rs
 
 echo "== Deployment: Docker build steps on the host, Kubernetes and KServe manifests against their schemas"
 bash scripts/check-deploy.sh
