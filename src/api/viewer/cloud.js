@@ -93,12 +93,12 @@ function allocate(vertex) {
   return cloud;
 }
 
-/** Where property `p` of vertex `i` goes: [array, index], or null when the viewer ignores it. */
+/** Where property `p` goes: vertex i's value is `array[i * stride + slot]`; null when the viewer ignores it. */
 function target(cloud, p) {
   const wanted = !p.list && WANTED[p.name];
   if (!wanted || !cloud[wanted[0]]) return null;
-  const [key, offset] = wanted;
-  return { array: cloud[key], stride: key === "positions" || key === "normals" ? 3 : 1, offset };
+  const [key, slot] = wanted;
+  return { array: cloud[key], stride: key === "positions" || key === "normals" ? 3 : 1, slot };
 }
 
 function readBinary(bytes, start, elements, vertex, cloud, littleEndian) {
@@ -108,30 +108,55 @@ function readBinary(bytes, start, elements, vertex, cloud, littleEndian) {
     if (at + size > bytes.byteLength) throw new CloudError("PLY: the file ends before its last element");
   };
   for (const element of elements) {
-    const targets = element === vertex ? element.properties.map((p) => target(cloud, p)) : [];
-    const fixed = element.properties.every((p) => !p.list);
-    if (fixed) {
-      // Check the whole element at once: a header can claim more than the file holds.
-      need(element.count * element.properties.reduce((s, p) => s + p.type[1], 0));
-    }
-    for (let i = 0; i < element.count; i++) {
-      element.properties.forEach((p, k) => {
-        if (p.list) {
-          need(p.countType[1]);
-          const items = view[p.countType[0]](at, littleEndian);
-          at += p.countType[1];
-          need(items * p.itemType[1]);
-          at += items * p.itemType[1];
-          return;
-        }
-        if (!fixed) need(p.type[1]);
-        const t = targets[k];
-        if (t) t.array[i * t.stride + t.offset] = view[p.type[0]](at, littleEndian);
-        at += p.type[1];
-      });
+    if (element.properties.every((p) => !p.list)) {
+      // Fixed-size records: check the whole element at once (a header can claim more than the file
+      // holds), then read only the wanted properties at their offsets in each record.
+      const stride = element.properties.reduce((s, p) => s + p.type[1], 0);
+      need(element.count * stride);
+      if (element === vertex) readRecords(view, at, stride, element, cloud, littleEndian);
+      at += element.count * stride;
+    } else {
+      at = walkRecords(view, at, need, element, element === vertex ? cloud : null, littleEndian);
     }
     if (element === vertex) return;
   }
+}
+
+function readRecords(view, start, stride, element, cloud, littleEndian) {
+  let offset = 0;
+  const reads = [];
+  for (const p of element.properties) {
+    const t = target(cloud, p);
+    if (t) reads.push({ ...t, offset, get: DataView.prototype[p.type[0]] });
+    offset += p.type[1];
+  }
+  for (const r of reads) {
+    for (let i = 0, at = start + r.offset; i < element.count; i++, at += stride) {
+      r.array[i * r.stride + r.slot] = r.get.call(view, at, littleEndian);
+    }
+  }
+}
+
+/** Records with lists, one value at a time; returns where the element ends. */
+function walkRecords(view, at, need, element, cloud, littleEndian) {
+  const targets = element.properties.map((p) => cloud && target(cloud, p));
+  for (let i = 0; i < element.count; i++) {
+    element.properties.forEach((p, k) => {
+      if (p.list) {
+        need(p.countType[1]);
+        const items = view[p.countType[0]](at, littleEndian);
+        at += p.countType[1];
+        need(items * p.itemType[1]);
+        at += items * p.itemType[1];
+        return;
+      }
+      need(p.type[1]);
+      const t = targets[k];
+      if (t) t.array[i * t.stride + t.slot] = view[p.type[0]](at, littleEndian);
+      at += p.type[1];
+    });
+  }
+  return at;
 }
 
 function readAscii(bytes, start, elements, vertex, cloud) {
@@ -157,7 +182,7 @@ function readAscii(bytes, start, elements, vertex, cloud) {
         }
         const value = next();
         const t = targets[k];
-        if (t) t.array[i * t.stride + t.offset] = value;
+        if (t) t.array[i * t.stride + t.slot] = value;
       });
     }
     if (element === vertex) return;

@@ -1,6 +1,7 @@
 // The viewer page: load a cloud (a dropped or picked file, or a bundled demo), send it to /v1/predict,
-// and show the answer. `<body data-status>` says where it stands — idle, loading, loaded, predicting, done
-// or error (with `data-error` the server's error kind) — for people and for the headless browser test.
+// and show the answer. `<body data-status>` says where it stands — starting (until the controls are wired),
+// idle, loading, loaded, predicting, done or error (with `data-error` the server's error kind) — for
+// people and for the headless browser test.
 //
 // URL parameters: `demo=fandisk` loads the demo and predicts at once; `model`, `orient`, `colour` and
 // `glyphs=1` preset the controls.
