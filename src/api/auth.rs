@@ -3,9 +3,10 @@
 //! What stays open without the key, on purpose: what orchestrators and scrapers poll without credentials —
 //! liveness and readiness (`/health`, `/ready`, `/v2/health/live`, `/v2/health/ready`, gRPC
 //! `grpc.health.v1.Health`, KServe `ServerLive` / `ServerReady`), `/metrics` (it carries no client data:
-//! labels are fixed names), the static API description (`/openapi.json`, `/docs`) and the browser viewer's static
-//! files ([`super::viewer::serves`]; the page asks for the key before it predicts). Everything else, every
-//! prediction and model listing included, needs the key; a route added later is closed unless listed here.
+//! labels are fixed names), the static API description (`/openapi.json`, `/docs`) and the browser viewer's
+//! static files ([`super::viewer::serves`]: the page sends the key its user types with each call it makes).
+//! Everything else, every prediction and model listing included, needs the key; a route added later is
+//! closed unless listed here.
 
 use std::sync::Arc;
 
