@@ -41,7 +41,7 @@ fn the_page_and_its_files_are_open_under_a_self_only_csp() {
         assert_eq!(r.header("content-security-policy"), Some(csp), "{name}");
     }
 
-    // The demo is the test suite's fandisk, byte for byte.
+    // The demo is the test suite's fandisk, byte for byte (a copy, so the docker build context needs no tests/).
     let demo = server.get("/viewer/demo/fandisk.ply");
     assert_eq!(demo.status, 200);
     assert_eq!(demo.body, std::fs::read(repo().join("tests/data/fandisk-4k.ply")).unwrap());

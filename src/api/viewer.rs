@@ -45,13 +45,9 @@ const ASSETS: &[Asset] = &[
     asset!("colors.js", JS),
     asset!("camera.js", JS),
     asset!("render.js", JS),
-    // The demo of `/viewer?demo=fandisk`: the test suite's 4,000-point fandisk, so the page and the
-    // tests show the same cloud.
-    Asset {
-        name: "demo/fandisk.ply",
-        mime: "application/x-ply",
-        body: include_bytes!("../../tests/data/fandisk-4k.ply"),
-    },
+    // The demo of `/viewer?demo=fandisk`: a copy of the test suite's tests/data/fandisk-4k.ply (the image
+    // builds from src/ alone; tests/viewer_http.rs keeps the two equal).
+    asset!("demo/fandisk.ply", "application/x-ply"),
 ];
 
 /// The viewer's routes, for any outer router state (the HTTP router merges them).
