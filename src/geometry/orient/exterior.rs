@@ -26,10 +26,10 @@ use rayon::prelude::*;
 
 use super::super::{Point as Vec3, bounding_box, cross, dist2, dot, normalize_or};
 
-/// Most cells in the grid (one byte each, 16 MiB): on 1M-point ABC assemblies, about two sampling distances
-/// a cell, so that plates a few sampling distances thick keep empty space inside (at 2M cells the plates of
-/// 00002300 were solid and its contact faces got no view). On larger clouds cells grow beyond the sampling
-/// distance, which closes only slots and cavities narrower than a few cells.
+/// Most cells in the grid (one byte each, 16 MiB): on a million-point cloud, about two sampling distances
+/// a cell, so that plates a few sampling distances thick keep empty space inside (a coarser grid makes them
+/// solid, and their contact faces get no view). On larger clouds cells grow beyond the sampling distance,
+/// which closes only slots and cavities narrower than a few cells.
 const MAX_CELLS: usize = 1 << 24;
 /// Empty border layers around the cloud's bounding box, so the outside is one connected region.
 const PAD: usize = 2;
@@ -75,7 +75,7 @@ impl Grid {
     /// plane, sampled on a square lattice of step cell/√2 — the largest empty circle of that lattice is one
     /// cell wide, so every cell whose cut by the disc holds such a circle is marked, and the overlap of
     /// neighbouring discs covers the slivers. (Steps of half a cell cost twice the time for the same
-    /// answers on the 1M-point ABC parts; whole-cell steps let the fill leak into one of them.)
+    /// answers; whole-cell steps let the fill leak through.)
     fn splat(
         lattice: Lattice,
         points: &[Vec3],
@@ -349,7 +349,7 @@ fn grid_views(points: &[Vec3], normals: &[Vec3], reach: &[f32], spacing: f32, ma
     // A disc per point, wide enough to close the gaps between neighbouring samples.
     let disc_radius = |reach: f32| (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell);
     // The lattice leaves up to half a step of each disc's rim unsampled. On a grid as fine as the sampling
-    // that opened leaks through the gaps of random samplings (50k-300k-point ABC clouds), so the discs are
+    // that opens leaks through the gaps of random samplings, so the discs are
     // splatted that much wider there; a coarser grid holds several points per cell and needs no padding.
     let pad = if cell > spacing { 0.0 } else { 0.5 * std::f32::consts::FRAC_1_SQRT_2 * cell };
     let mut grid = Grid::splat(lattice, points, normals, reach, |reach| disc_radius(reach) + pad);

@@ -1,0 +1,153 @@
+//! Normal orientation.
+//!
+//! The networks and the PCA model return unoriented normals (n and −n are the same answer). This module
+//! picks the sign of each normal, either towards a known viewpoint (a single scan) or consistently over
+//! the whole cloud, pointing outward.
+//!
+//! Consistent orientation decides relative signs over a symmetric kNN graph (after Hoppe et al. 1992,
+//! with a different edge test and votes summed over patch boundaries). Plain propagation trusts
+//! `n_i·n_j`, which fails in the two places CAD parts are full of:
+//! - across a sharp edge the normals turn by ~90°, so `n_i·n_j ≈ 0` says nothing about the sign;
+//! - across a thin plate the two sides are close, parallel and opposite, so `n_i·n_j ≈ −1` confidently
+//!   says "same orientation, flip" — the wrong answer.
+//!
+//! The edge test used here looks at the offset `d = p_j − p_i` as well. For two points of a surface that
+//! is locally symmetric about the bisector plane of `d` (a plane, a sphere, a cylinder, a symmetric
+//! dihedral edge), reflecting `n_j` through that plane gives `n_i`: `n_i · R_d n_j = n_i·n_j − 2(n_i·d̂)(n_j·d̂)`
+//! is +1 for consistently oriented normals. Parallel normals whose offset leaves the tangent plane mark
+//! two sheets: where the sheets overlap (each point near the other's normal line: a plate's sides, a
+//! slot's walls) the reflection test still holds; side by side (a plate's far side or a step's lower
+//! tread) nothing local tells the two apart, so such edges carry no vote. Sharp points (when their
+//! probabilities are known) hold unreliable normals and count for less.
+//!
+//! Signs are settled in two stages: nearly certain edges within one sheet join points into patches
+//! (and each sharp point is seated on one face through its most certain edge to it), then patches merge
+//! greedily by the sum of the votes of every edge between them, so that one misleading edge is outvoted
+//! by the rest of a boundary.
+//!
+//! The view from outside (`exterior`: which side of each point a flood fill of an occupancy grid
+//! reaches from the border) is one more node in that merge, so every part of the surface that can see
+//! out takes its sign from it — which is what settles the bodies of an assembly, whose contact faces
+//! are doubled sheets that no local test can read. Those contact faces are enclosed on both sides, and
+//! are patched apart from the exposed faces around them, so that a face lying partly on another body
+//! keeps the sign of its exposed part. Points on the cloud's convex hull see out too, where the grid
+//! cannot tell. A component that sees no outside at all gets one global sign from its own hull points
+//! (`orient_components_outward`), or failing that by the divergence theorem — for a closed surface
+//! sampled evenly, `Σ (p_i − c)·n_i` is proportional to the enclosed volume and positive exactly when
+//! the normals point outward.
+
+use rayon::prelude::*;
+
+use super::knn::NearestRows;
+use super::{Point as Vec3, dot, gather, morton_order};
+
+mod exterior;
+#[cfg(test)]
+mod fixtures;
+mod outward;
+mod parity;
+mod patch_merge;
+mod patches;
+mod propagate;
+mod relations;
+#[cfg(test)]
+mod tests;
+
+use outward::orient_components_outward;
+use propagate::propagate;
+use relations::NeighbourGraph;
+
+/// Neighbours per point in the propagation graph.
+const NEIGHBOURS: usize = 10;
+/// Normals closer to parallel than this (|cos|) are treated as the same or two parallel sheets.
+const PARALLEL_COS: f32 = 0.7;
+/// Parallel neighbours whose offset leaves both tangent planes by more than this (|n·d̂|, on the side
+/// that bends away from one curved sheet) are on two different sheets.
+const SHEET_OFFSET: f32 = 0.12;
+/// Two sheets overlap where each point is within 45° of the other's normal line.
+const OVERLAP_COS: f32 = std::f32::consts::FRAC_1_SQRT_2;
+/// Trust in an overlap edge, below an edge within one sheet.
+const OVERLAP_WEIGHT: f32 = 0.6;
+/// Confidence bands of the first stage, most certain first: edges at or above the last band join patches.
+const PATCH_BANDS: [f32; 3] = [0.98, 0.95, 0.9];
+/// Stage 1 joins this many ranges of the points in parallel, on clouds of at least `PARALLEL_STAGE1_MIN` points.
+const STAGE1_RANGES: usize = 8;
+const PARALLEL_STAGE1_MIN: usize = 1 << 16;
+/// Weight of one point's view of the outside against one edge's vote, when patches merge.
+const OUTSIDE_WEIGHT: f32 = 0.5;
+
+#[inline]
+fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+#[inline]
+fn neg(a: &mut Vec3) {
+    *a = [-a[0], -a[1], -a[2]];
+}
+
+/// Flips every normal to face `viewpoint` (the sensor origin of a scan).
+pub fn orient_towards_viewpoint(points: &[Vec3], normals: &mut [Vec3], viewpoint: Vec3) {
+    normals.par_iter_mut().zip(points.par_iter()).for_each(|(n, &p)| {
+        if dot(*n, sub(viewpoint, p)) < 0.0 {
+            neg(n);
+        }
+    });
+}
+
+/// Orients all normals consistently and outward, one outward test per connected component of the kNN graph.
+/// `sharp_probability`, when known, marks points whose normals are unreliable (on sharp features); their edges
+/// count for less.
+pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probability: Option<&[f32]>) {
+    orient_consistent_with(points, normals, sharp_probability, None);
+}
+
+/// [`orient_consistent`], reusing `known` neighbour lists (as [`all_nearest`](super::knn::all_nearest) gives them) when they hold at
+/// least the 10 nearest: the pca model hands over its own (k = 15), so the cloud is searched once.
+pub fn orient_consistent_with(
+    points: &[Vec3],
+    normals: &mut [Vec3],
+    sharp_probability: Option<&[f32]>,
+    known: Option<NearestRows>,
+) {
+    assert_eq!(points.len(), normals.len(), "one normal per point");
+    if let Some(s) = sharp_probability {
+        assert_eq!(s.len(), points.len(), "one sharp probability per point");
+    }
+    if points.len() < 2 {
+        return;
+    }
+    let t = std::time::Instant::now();
+    // Work on a copy in Morton order: neighbours sit close in memory, which makes the kNN queries and
+    // the propagation cache-friendly whatever order the cloud arrived in.
+    let order = morton_order(points);
+    let pts = gather(&order, points);
+    let mut nrm = gather(&order, normals);
+    let sharp = sharp_probability.map(|s| gather(&order, s));
+    let k = NEIGHBOURS.min(points.len() - 1);
+    let graph = match known {
+        Some(known) if known.k >= k && known.rows.len() == known.k * points.len() => {
+            NeighbourGraph::from_rows(&order, &known, k)
+        }
+        _ => NeighbourGraph::build(&pts, k),
+    };
+    let t_graph = t.elapsed();
+    let exterior::Outside { views: outside, spacing } = exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k);
+    let t_outside = t.elapsed() - t_graph;
+    let (components, settled) = propagate(&pts, &mut nrm, &graph, sharp.as_deref(), &outside);
+    let t_propagate = t.elapsed() - t_graph - t_outside;
+    orient_components_outward(&pts, &mut nrm, &components, settled, spacing.map(|s| exterior::HULL_BAND * s));
+    for (&i, n) in order.iter().zip(nrm) {
+        normals[i as usize] = n;
+    }
+    tracing::debug!(
+        points = points.len(),
+        graph_ms = t_graph.as_secs_f64() * 1e3,
+        outside_ms = t_outside.as_secs_f64() * 1e3,
+        sees_outside = outside.iter().filter(|s| s.outward().is_some()).count(),
+        internal = outside.iter().filter(|&&s| s == exterior::View::Internal).count(),
+        propagate_ms = t_propagate.as_secs_f64() * 1e3,
+        total_ms = t.elapsed().as_secs_f64() * 1e3,
+        "orient_consistent"
+    );
+}

@@ -1,0 +1,78 @@
+//! The outward decision for components whose sign the view from outside did not settle.
+
+use super::{Vec3, dot, exterior, neg};
+
+/// Flips whole components, except the one already `settled` by the view from outside, so that their
+/// normals point away from the component where it is outermost.
+///
+/// Along each of 26 directions, the points of a component within `band` of its extreme lie on its convex
+/// hull, where an outward normal has a positive component along the direction: their `n·d` are summed over
+/// all directions. This holds on thin plates, where the divergence theorem (`Σ (p − centroid)·n`,
+/// proportional to the enclosed volume for a closed surface) is swamped by the few normals that PCA mixes
+/// from both faces; the divergence sign is kept for components whose extremes say nothing (and when the
+/// sampling distance, hence `band`, is unknown).
+pub(super) fn orient_components_outward(
+    points: &[Vec3],
+    normals: &mut [Vec3],
+    component: &[u32],
+    settled: Option<u32>,
+    band: Option<f32>,
+) {
+    let count = component.iter().max().map_or(0, |&c| c as usize + 1);
+    // The component the outside settled has its sign; only the others are looked at.
+    let unsettled: Vec<(Vec3, Vec3, usize)> = points
+        .iter()
+        .zip(normals.iter())
+        .zip(component)
+        .filter(|(_, c)| Some(**c) != settled)
+        .map(|((p, n), &c)| (*p, *n, c as usize))
+        .collect();
+    if unsettled.is_empty() {
+        return;
+    }
+    let flux = divergence(&unsettled, count);
+    let vote = band.map(|band| {
+        let directions = exterior::hull_directions();
+        let mut extreme = vec![f32::NEG_INFINITY; count * directions.len()];
+        for &(p, _, c) in &unsettled {
+            for (e, d) in extreme[c * directions.len()..][..directions.len()].iter_mut().zip(&directions) {
+                *e = e.max(dot(p, *d));
+            }
+        }
+        let mut vote = vec![0f64; count];
+        for &(p, n, c) in &unsettled {
+            for (e, d) in extreme[c * directions.len()..][..directions.len()].iter().zip(&directions) {
+                if dot(p, *d) >= e - band {
+                    vote[c] += dot(n, *d) as f64;
+                }
+            }
+        }
+        vote
+    });
+    for (n, &c) in normals.iter_mut().zip(component) {
+        let c = c as usize;
+        let v = vote.as_ref().map(|v| v[c]).filter(|&v| v != 0.0).unwrap_or(flux[c]);
+        if v < 0.0 && Some(c as u32) != settled {
+            neg(n);
+        }
+    }
+}
+
+/// Per component, `Σ (p − centroid)·n` over the `(point, normal, component)` triples.
+fn divergence(points: &[(Vec3, Vec3, usize)], count: usize) -> Vec<f64> {
+    let mut centroid = vec![[0f64; 4]; count];
+    for &(p, _, c) in points {
+        let acc = &mut centroid[c];
+        for a in 0..3 {
+            acc[a] += p[a] as f64;
+        }
+        acc[3] += 1.0;
+    }
+    let mut flux = vec![0f64; count];
+    for &(p, n, c) in points {
+        let m = centroid[c];
+        let rel = [p[0] as f64 - m[0] / m[3], p[1] as f64 - m[1] / m[3], p[2] as f64 - m[2] / m[3]];
+        flux[c] += rel[0] * n[0] as f64 + rel[1] * n[1] as f64 + rel[2] * n[2] as f64;
+    }
+    flux
+}
