@@ -1,4 +1,4 @@
-//! The one error type of the pipeline. Protocol adapters map `kind()` to their status codes.
+//! The one error type of the pipeline, and its [`ErrorKind`], from which every protocol's status follows.
 
 use std::time::Duration;
 
@@ -74,29 +74,107 @@ pub enum Error {
     Internal(String),
 }
 
-impl Error {
+/// What went wrong, without the details: each protocol's status code follows from it
+/// ([`crate::api::status`]), and its name is what error bodies and the `errors_total` metric carry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ErrorKind {
+    MalformedInput,
+    WrongShape,
+    EmptyCloud,
+    NonFinite,
+    TooManyPoints,
+    BodyTooLarge,
+    StreamPointsExceeded,
+    UnsupportedMediaType,
+    InvalidParameter,
+    UnknownModel,
+    UnknownOutput,
+    OutputUnavailable,
+    Overloaded,
+    Timeout,
+    BodyTimeout,
+    Unauthorized,
+    NotReady,
+    Inference,
+    Internal,
+}
+
+impl ErrorKind {
+    pub const ALL: [ErrorKind; 19] = [
+        ErrorKind::MalformedInput,
+        ErrorKind::WrongShape,
+        ErrorKind::EmptyCloud,
+        ErrorKind::NonFinite,
+        ErrorKind::TooManyPoints,
+        ErrorKind::BodyTooLarge,
+        ErrorKind::StreamPointsExceeded,
+        ErrorKind::UnsupportedMediaType,
+        ErrorKind::InvalidParameter,
+        ErrorKind::UnknownModel,
+        ErrorKind::UnknownOutput,
+        ErrorKind::OutputUnavailable,
+        ErrorKind::Overloaded,
+        ErrorKind::Timeout,
+        ErrorKind::BodyTimeout,
+        ErrorKind::Unauthorized,
+        ErrorKind::NotReady,
+        ErrorKind::Inference,
+        ErrorKind::Internal,
+    ];
+
     /// Stable machine-readable name, used in error bodies and the `errors_total` metric.
-    pub fn kind(&self) -> &'static str {
+    pub fn as_str(self) -> &'static str {
         match self {
-            Error::Malformed { .. } => "malformed_input",
-            Error::WrongShape { .. } => "wrong_shape",
-            Error::EmptyCloud => "empty_cloud",
-            Error::NonFinite { .. } => "non_finite",
-            Error::TooManyPoints { .. } => "too_many_points",
-            Error::BodyTooLarge { .. } => "body_too_large",
-            Error::StreamPointsExceeded { .. } => "stream_points_exceeded",
-            Error::UnsupportedMediaType(_) => "unsupported_media_type",
-            Error::InvalidParameter { .. } => "invalid_parameter",
-            Error::UnknownModel { .. } => "unknown_model",
-            Error::UnknownOutput(_) => "unknown_output",
-            Error::OutputUnavailable { .. } => "output_unavailable",
-            Error::Overloaded { .. } => "overloaded",
-            Error::Timeout(_) => "timeout",
-            Error::BodyTimeout(_) => "body_timeout",
-            Error::Unauthorized => "unauthorized",
-            Error::NotReady => "not_ready",
-            Error::Inference(_) => "inference",
-            Error::Internal(_) => "internal",
+            ErrorKind::MalformedInput => "malformed_input",
+            ErrorKind::WrongShape => "wrong_shape",
+            ErrorKind::EmptyCloud => "empty_cloud",
+            ErrorKind::NonFinite => "non_finite",
+            ErrorKind::TooManyPoints => "too_many_points",
+            ErrorKind::BodyTooLarge => "body_too_large",
+            ErrorKind::StreamPointsExceeded => "stream_points_exceeded",
+            ErrorKind::UnsupportedMediaType => "unsupported_media_type",
+            ErrorKind::InvalidParameter => "invalid_parameter",
+            ErrorKind::UnknownModel => "unknown_model",
+            ErrorKind::UnknownOutput => "unknown_output",
+            ErrorKind::OutputUnavailable => "output_unavailable",
+            ErrorKind::Overloaded => "overloaded",
+            ErrorKind::Timeout => "timeout",
+            ErrorKind::BodyTimeout => "body_timeout",
+            ErrorKind::Unauthorized => "unauthorized",
+            ErrorKind::NotReady => "not_ready",
+            ErrorKind::Inference => "inference",
+            ErrorKind::Internal => "internal",
+        }
+    }
+
+    /// A failure of the server rather than a refusal of what the client sent: logged as a warning.
+    pub fn is_server_fault(self) -> bool {
+        matches!(self, ErrorKind::Inference | ErrorKind::Internal)
+    }
+}
+
+impl Error {
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            Error::Malformed { .. } => ErrorKind::MalformedInput,
+            Error::WrongShape { .. } => ErrorKind::WrongShape,
+            Error::EmptyCloud => ErrorKind::EmptyCloud,
+            Error::NonFinite { .. } => ErrorKind::NonFinite,
+            Error::TooManyPoints { .. } => ErrorKind::TooManyPoints,
+            Error::BodyTooLarge { .. } => ErrorKind::BodyTooLarge,
+            Error::StreamPointsExceeded { .. } => ErrorKind::StreamPointsExceeded,
+            Error::UnsupportedMediaType(_) => ErrorKind::UnsupportedMediaType,
+            Error::InvalidParameter { .. } => ErrorKind::InvalidParameter,
+            Error::UnknownModel { .. } => ErrorKind::UnknownModel,
+            Error::UnknownOutput(_) => ErrorKind::UnknownOutput,
+            Error::OutputUnavailable { .. } => ErrorKind::OutputUnavailable,
+            Error::Overloaded { .. } => ErrorKind::Overloaded,
+            Error::Timeout(_) => ErrorKind::Timeout,
+            Error::BodyTimeout(_) => ErrorKind::BodyTimeout,
+            Error::Unauthorized => ErrorKind::Unauthorized,
+            Error::NotReady => ErrorKind::NotReady,
+            Error::Inference(_) => ErrorKind::Inference,
+            Error::Internal(_) => ErrorKind::Internal,
         }
     }
 

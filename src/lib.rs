@@ -9,7 +9,7 @@ pub mod error;
 pub mod formats;
 pub mod geometry;
 
-pub use error::{Error, Result};
+pub use error::{Error, ErrorKind, Result};
 pub mod api;
 pub mod config;
 pub mod engine;

@@ -1,10 +1,11 @@
 //! `geoattn serve | predict | bench`.
 
+mod bench;
+
 use std::io::Write as _;
 use std::path::Path;
 use std::process::ExitCode;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -13,14 +14,10 @@ use tracing_subscriber::EnvFilter;
 use geoattn::api::connections;
 use geoattn::api::grpc::{GrpcConfig, GrpcServer};
 use geoattn::api::http::{self, AppState, HttpConfig};
-use geoattn::api::serving::Serving;
-use geoattn::config::{BenchArgs, Cli, Command, EngineArgs, PredictArgs, ServeArgs, seconds};
+use geoattn::api::serving::{Readiness, Serving};
+use geoattn::config::{Cli, Command, EngineArgs, PredictArgs, ServeArgs, seconds};
 use geoattn::engine::{Engine, EngineError, LoadedModels, runtime};
 use geoattn::formats::{self, Format};
-use geoattn::geometry::Point;
-use geoattn::geometry::knn::KnnIndex;
-use geoattn::geometry::merge::{merge_normals, patch_weights};
-use geoattn::geometry::tiling::{TilingParams, tile};
 use geoattn::metrics::Metrics;
 use geoattn::pipeline::{Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Progress};
 
@@ -38,7 +35,7 @@ fn main() -> ExitCode {
         match cli.command {
             Command::Serve(args) => serve(args).await,
             Command::Predict(args) => predict(args).await,
-            Command::Bench(args) => bench(args).await,
+            Command::Bench(args) => bench::run(args).await,
         }
     });
     match result {
@@ -62,7 +59,7 @@ fn init_logging(json: bool) {
 }
 
 /// Load the learned models (needs ONNX Runtime) or, when `need_onnx` is false, run with `pca` only.
-async fn start_engine(args: &EngineArgs, metrics: &Metrics, need_onnx: bool) -> Result<Engine, String> {
+pub(crate) async fn start_engine(args: &EngineArgs, metrics: &Metrics, need_onnx: bool) -> Result<Engine, String> {
     if !need_onnx {
         return Ok(Engine::classical_only());
     }
@@ -93,9 +90,12 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     runtime::find_library().map_err(|e| e.to_string())?;
     let request_timeout = seconds(args.request_timeout_s);
     let metrics = Metrics::new();
+    let readiness = Readiness::default();
+    // One serving path, shared by every protocol: one readiness, one timeout, one set of counters.
+    let serving = Serving::new(readiness.clone(), metrics.clone(), request_timeout);
     let state = AppState::new(
-        metrics.clone(),
-        HttpConfig { max_body_bytes: args.max_body_bytes, request_timeout, api_key: api_key.clone(), cors_origin },
+        serving.clone(),
+        HttpConfig { max_body_bytes: args.max_body_bytes, api_key: api_key.clone(), cors_origin },
     );
     let listener = tokio::net::TcpListener::bind(args.http_addr)
         .await
@@ -105,7 +105,6 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     println!("geoattn listening on http://{addr}");
     let _ = std::io::stdout().flush();
     tracing::info!(%addr, "HTTP listening");
-    let serving = Serving::new(state.readiness(), metrics.clone(), state.request_timeout());
     let grpc_config = GrpcConfig {
         max_message_bytes: args.grpc_max_message_bytes,
         stream_concurrency: args.grpc_stream_concurrency,
@@ -127,14 +126,13 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
     let grpc_health = grpc.health();
     let grpc_server = tokio::spawn(grpc.serve(shutdown_signal()));
 
-    let server = tokio::spawn(connections::serve(listener, http::router(state.clone()), limits, shutdown_signal()));
+    let server = tokio::spawn(connections::serve(listener, http::router(state), limits, shutdown_signal()));
 
     // Load while already answering /health (and 503 on /ready).
     let engine = start_engine(&args.engine, &metrics, true).await?;
     let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
     tracing::info!(models = ?pipeline.model_names(), "ready");
     // Requests are served from `install`; the probes all say ready only after gRPC health does.
-    let readiness = state.readiness();
     readiness.install(Arc::new(pipeline));
     grpc_health.serving().await;
     readiness.announce();
@@ -159,7 +157,7 @@ async fn shutdown_signal() {
     tracing::info!("shutting down");
 }
 
-fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
+pub(crate) fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
     let format = Format::from_extension(path)
         .ok_or_else(|| format!("{}: unknown input extension (use .ply, .xyz or .npy)", path.display()))?;
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -221,126 +219,5 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
         t.merge,
         t.total
     );
-    Ok(())
-}
-
-/// Random points on the surface of the unit cube: flat faces and sharp edges, the two cases that matter.
-fn synthetic_cube(n: usize) -> Vec<Point> {
-    let mut s = 0x9E3779B97F4A7C15u64;
-    let mut rnd = move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s >> 40) as f32 / (1u64 << 24) as f32
-    };
-    (0..n)
-        .map(|_| {
-            let face = (rnd() * 6.0) as usize % 6;
-            let mut p = [rnd(), rnd(), rnd()];
-            p[face / 2] = (face % 2) as f32;
-            p
-        })
-        .collect()
-}
-
-async fn bench(args: BenchArgs) -> Result<(), String> {
-    let points: Vec<Point> = match &args.input {
-        Some(path) => {
-            let (format, bytes) = read_input(path)?;
-            formats::decode(format, &bytes, usize::MAX).map_err(|e| e.to_string())?
-        }
-        None => synthetic_cube(args.points),
-    };
-    let models: Vec<String> = args.models.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
-    let orient = Orient::parse(&args.orient).map_err(|e| e.to_string())?;
-    let metrics = Metrics::new();
-    let engine = start_engine(&args.engine, &metrics, models.iter().any(|m| m != PCA_MODEL)).await?;
-    let provider = engine.provider;
-    let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
-    let threads = args.engine.engine_config().threads;
-    println!(
-        "cloud: {} points ({}); provider {}; {} intra-op threads; {} cores",
-        points.len(),
-        args.input.as_ref().map_or("synthetic cube surface".to_string(), |p| p.display().to_string()),
-        provider.as_str(),
-        threads,
-        std::thread::available_parallelism().map_or(1, |n| n.get())
-    );
-    for p in args.tiling_patch_points.split(',').filter_map(|p| p.trim().parse::<usize>().ok()) {
-        let t = Instant::now();
-        let index = KnnIndex::new(&points);
-        let t_index = t.elapsed();
-        let t = Instant::now();
-        let tiling = tile(&points, &index, TilingParams::new(p));
-        let t_tile = t.elapsed();
-        // Merge cost with stand-in votes (every patch says +z).
-        let votes: Vec<Vec<Point>> =
-            tiling.patches.iter().map(|patch| vec![[0.0, 0.0, 1.0]; patch.indices.len()]).collect();
-        let t = Instant::now();
-        let weights = patch_weights(&points, &tiling);
-        let _ = merge_normals(points.len(), &tiling, &weights, &votes);
-        let t_merge = t.elapsed();
-        let votes_per_point = (tiling.patches.len() * p) as f64 / points.len() as f64;
-        println!(
-            "tiling alone at P={p}: kNN index {:.1} ms, cover {:.1} ms -> {} patches ({votes_per_point:.2} votes per point), merge {:.1} ms",
-            t_index.as_secs_f64() * 1e3,
-            t_tile.as_secs_f64() * 1e3,
-            tiling.patches.len(),
-            t_merge.as_secs_f64() * 1e3
-        );
-    }
-    println!(
-        "{:<7} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
-        "model",
-        "patches",
-        "tiling_ms",
-        "queue_ms",
-        "infer_ms",
-        "merge_ms",
-        "orient_ms",
-        "total_ms",
-        "tiling_%",
-        "points/s"
-    );
-    for model in models {
-        let mut runs = Vec::new();
-        for i in 0..args.repeat.max(2) {
-            let request = PredictRequest {
-                input: Input::Points { points: points.clone(), decode: Duration::ZERO },
-                model: model.clone(),
-                outputs: Outputs::default(),
-                orient,
-            };
-            let t = Instant::now();
-            let p = pipeline.predict(request, None).await.map_err(|e| format!("{model}: {e}"))?;
-            let wall = t.elapsed();
-            if i > 0 {
-                runs.push((p.patches, p.timings, wall));
-            }
-        }
-        let n = runs.len() as f64;
-        let mean = |f: &dyn Fn(&geoattn::pipeline::Timings) -> f64| runs.iter().map(|(_, t, _)| f(t)).sum::<f64>() / n;
-        let (tiling, queue, inference, merge, orient_ms, total) = (
-            mean(&|t| t.tiling),
-            mean(&|t| t.queue),
-            mean(&|t| t.inference),
-            mean(&|t| t.merge),
-            mean(&|t| t.orient),
-            mean(&|t| t.total),
-        );
-        println!(
-            "{:<7} {:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>9.1}% {:>12.0}",
-            model,
-            runs[0].0,
-            tiling,
-            queue,
-            inference,
-            merge,
-            orient_ms,
-            total,
-            100.0 * tiling / total.max(1e-9),
-            points.len() as f64 / (total / 1e3)
-        );
-    }
     Ok(())
 }

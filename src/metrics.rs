@@ -2,6 +2,8 @@
 
 use prometheus::{Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGaugeVec, Opts, Registry, TextEncoder};
 
+use crate::error::ErrorKind;
+
 #[derive(Clone)]
 pub struct Metrics {
     registry: Registry,
@@ -102,6 +104,11 @@ impl Metrics {
     /// is counted as [`UNKNOWN_MODEL`]: labels come from a fixed set, however many names clients invent.
     pub fn count_request(&self, protocol: &str, model: &str, served: &[String]) {
         self.requests.with_label_values(&[protocol, model_label(model, served)]).inc();
+    }
+
+    /// Count a refused or failed request by its kind.
+    pub fn count_error(&self, kind: ErrorKind) {
+        self.errors.with_label_values(&[kind.as_str()]).inc();
     }
 
     /// The Prometheus text exposition of everything registered.

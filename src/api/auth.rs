@@ -14,7 +14,7 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse as _, Response};
 use subtle::ConstantTimeEq as _;
 
-use super::http::ApiError;
+use super::http_error::ApiError;
 use crate::error::Error;
 use crate::metrics::Metrics;
 
@@ -89,7 +89,7 @@ pub async fn require_key(State((key, metrics)): State<(ApiKey, Metrics)>, reques
     if OPEN_HTTP_PATHS.contains(&request.uri().path()) || key.permits(request.headers()) {
         return next.run(request).await;
     }
-    metrics.errors.with_label_values(&[Error::Unauthorized.kind()]).inc();
+    metrics.count_error(Error::Unauthorized.kind());
     let mut response = ApiError(Error::Unauthorized).into_response();
     response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
     response

@@ -1,13 +1,13 @@
 //! gRPC adapters (tonic): geoattn's own `geoattn.v1.PointCloudService` (unary `Predict`, streaming
-//! `PredictStream` with scanner mode), the KServe v2 `inference.GRPCInferenceService` ([`super::kserve`]),
-//! `grpc.health.v1.Health` tied to model readiness, and server reflection — all on one address.
+//! `PredictStream` with scanner mode), the KServe v2 `inference.GRPCInferenceService`
+//! ([`super::kserve::grpc`]), `grpc.health.v1.Health` tied to model readiness, and server reflection — all
+//! on one address.
 
-use std::collections::HashMap;
 use std::future::Future;
 use std::net::SocketAddr;
 use std::ops::Range;
 use std::pin::Pin;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use futures::{Stream, StreamExt as _};
@@ -15,28 +15,16 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::ApiKey;
 use super::grpc_gate::{GrpcGateLayer, caller_fault};
-use super::kserve::InferenceService;
+use super::kserve::grpc::InferenceService;
 use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
 use crate::error::{Error, Result};
-use crate::formats::{self, Format};
-use crate::geometry::{Point, orient};
+use crate::formats::Format;
+use crate::pipeline::scan::{FrameViews, ScanFrame, StreamScans};
 use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction};
 
-/// Generated from `proto/` by build.rs.
-pub mod proto {
-    pub mod geoattn {
-        pub mod v1 {
-            tonic::include_proto!("geoattn.v1");
-        }
-    }
-    pub mod inference {
-        tonic::include_proto!("inference");
-    }
-    /// Descriptors of both protos, for server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("geoattn_descriptor");
-}
-
+/// The generated code, also reachable through this adapter for clients that name it so.
+pub use super::proto;
 use proto::geoattn::v1 as pb;
 
 #[derive(Debug, Clone)]
@@ -127,21 +115,6 @@ fn input(r: pb::PredictRequest) -> Result<Input> {
     }
 }
 
-/// Decoded and validated points of a frame (scanner mode needs them before the pipeline does).
-fn decoded_points(input: Input, max_points: usize) -> Result<(Vec<Point>, Duration)> {
-    match input {
-        Input::Encoded { format, bytes } => {
-            let t = Instant::now();
-            let points = formats::decode(format, &bytes, max_points)?;
-            Ok((points, t.elapsed()))
-        }
-        Input::Points { points, decode } => {
-            formats::validate(&points, max_points)?;
-            Ok((points, decode))
-        }
-    }
-}
-
 fn timings(p: &Prediction) -> pb::Timings {
     let t = &p.timings;
     pb::Timings {
@@ -173,33 +146,12 @@ fn frame_error(id: u64, scan_id: String, e: &Error) -> pb::FrameResult {
     pb::FrameResult {
         id,
         scan_id,
-        error: Some(pb::Error { code: code_name(grpc_code(e)).into(), kind: e.kind().into(), message: e.to_string() }),
+        error: Some(pb::Error {
+            code: code_name(grpc_code(e)).into(),
+            kind: e.kind().as_str().into(),
+            message: e.to_string(),
+        }),
         ..Default::default()
-    }
-}
-
-/// Points of one scan received so far, with the viewpoint each frame's points are oriented towards.
-struct Scan {
-    points: Vec<Point>,
-    frames: Vec<(Range<usize>, Option<Point>)>,
-    model: String,
-    outputs: Outputs,
-    consistent: bool,
-}
-
-#[derive(Default)]
-struct Scans {
-    by_id: HashMap<String, Scan>,
-    /// Scan ids in the order their first frame came.
-    order: Vec<String>,
-}
-
-/// Orient the normals of each frame's rows towards that frame's viewpoint.
-fn orient_frames(points: &[Point], normals: &mut [Point], frames: &[(Range<usize>, Option<Point>)]) {
-    for (rows, viewpoint) in frames {
-        if let Some(v) = viewpoint {
-            orient::orient_towards_viewpoint(&points[rows.clone()], &mut normals[rows.clone()], *v);
-        }
     }
 }
 
@@ -212,12 +164,12 @@ enum Job {
         scan_id: String,
         request: PredictRequest,
         /// Scanner mode: this frame's rows in the accumulated cloud, and its viewpoint.
-        rows: Option<(Range<usize>, Option<Point>)>,
+        rows: Option<(Range<usize>, FrameViews)>,
     },
 }
 
 impl PointCloudService {
-    fn prepare(&self, scans: &Mutex<Scans>, frame: pb::Frame) -> Job {
+    fn prepare(&self, scans: &StreamScans, frame: pb::Frame) -> Job {
         let (id, scan_id) = (frame.id, frame.scan_id.clone());
         // Scanner frames are decoded, and their scan's context copied, here, in arrival order: tell the
         // runtime this thread is busy so that other connections' tasks move elsewhere meanwhile.
@@ -230,7 +182,7 @@ impl PointCloudService {
         }
     }
 
-    fn prepare_inner(&self, scans: &Mutex<Scans>, frame: pb::Frame) -> Result<Job> {
+    fn prepare_inner(&self, scans: &StreamScans, frame: pb::Frame) -> Result<Job> {
         let request = frame
             .request
             .ok_or_else(|| Error::InvalidParameter { name: "request", message: "the frame has no `request`".into() })?;
@@ -245,55 +197,15 @@ impl PointCloudService {
             return Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, rows: None });
         }
         let pipeline = self.serving.pipeline()?;
-        let max_points = pipeline.config().max_points;
-        let (points, decode) = decoded_points(input(request)?, max_points)?;
-        let mut scans = scans.lock().expect("scan state");
-        let scans = &mut *scans;
-        // All the scans of one stream together stay within the stream's cap and the cloud limit: each frame
-        // re-predicts its scan's whole context, so the cap bounds the work one stream can ask for.
-        let held: usize = scans.by_id.values().map(|s| s.points.len()).sum();
-        let count = held + points.len();
-        if count > self.max_stream_points.min(max_points) {
-            return Err(if self.max_stream_points < max_points {
-                Error::StreamPointsExceeded { count, max: self.max_stream_points }
-            } else {
-                Error::TooManyPoints { count, max: max_points }
-            });
-        }
-        if !scans.by_id.contains_key(&frame.scan_id) {
-            // The first frame fixes the scan's model and outputs; check the model before keeping any point.
-            if !pipeline.model_names().contains(&opts.model) {
-                return Err(Error::UnknownModel { name: opts.model, available: pipeline.model_names().join(", ") });
-            }
-            scans.order.push(frame.scan_id.clone());
-            scans.by_id.insert(
-                frame.scan_id.clone(),
-                Scan {
-                    points: Vec::new(),
-                    frames: Vec::new(),
-                    model: opts.model.clone(),
-                    outputs: opts.outputs,
-                    consistent: opts.orient == Orient::Consistent,
-                },
-            );
-        }
-        let scan = scans.by_id.get_mut(&frame.scan_id).expect("inserted above");
-        let start = scan.points.len();
-        scan.points.extend_from_slice(&points);
-        let rows = start..scan.points.len();
-        let viewpoint = match opts.orient {
-            Orient::Viewpoint(v) => Some(v),
-            _ => None,
-        };
-        scan.frames.push((rows.clone(), viewpoint));
-        let request = PredictRequest {
-            input: Input::Points { points: scan.points.clone(), decode },
-            model: scan.model.clone(),
-            outputs: scan.outputs,
-            // Viewpoints apply to this frame's rows only; done after the pipeline.
-            orient: if scan.consistent { Orient::Consistent } else { Orient::None },
-        };
-        Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, rows: Some((rows, viewpoint)) })
+        let (points, decode) = input(request)?.decode(pipeline.config().max_points)?;
+        let scan_frame = ScanFrame { model: opts.model, outputs: opts.outputs, orient: opts.orient, points, decode };
+        let added = scans.add(&pipeline, &frame.scan_id, scan_frame)?;
+        Ok(Job::Run {
+            id: frame.id,
+            scan_id: frame.scan_id,
+            request: added.request,
+            rows: Some((added.rows, added.views)),
+        })
     }
 
     async fn run(&self, job: Job) -> pb::FrameResult {
@@ -308,11 +220,8 @@ impl PointCloudService {
             }
             Ok(mut p) => match rows {
                 None => pb::FrameResult { id, scan_id, result: Some(response(&p, None)), ..Default::default() },
-                Some((rows, viewpoint)) => {
-                    if let (Some(normals), Some(v)) = (p.normals.as_mut(), viewpoint) {
-                        let frames = [(rows.clone(), Some(v))];
-                        orient_frames(&p.points, normals, &frames);
-                    }
+                Some((rows, views)) => {
+                    views.orient(&mut p);
                     pb::FrameResult {
                         id,
                         scan_id,
@@ -326,22 +235,14 @@ impl PointCloudService {
     }
 
     /// The whole scan, once the client has half-closed.
-    async fn finish(&self, scan_id: String, scan: Scan) -> pb::FrameResult {
-        let request = PredictRequest {
-            input: Input::Points { points: scan.points, decode: Duration::ZERO },
-            model: scan.model,
-            outputs: scan.outputs,
-            orient: if scan.consistent { Orient::Consistent } else { Orient::None },
-        };
+    async fn finish(&self, scan_id: String, request: PredictRequest, views: FrameViews) -> pb::FrameResult {
         match self.serving.predict("grpc", request).await {
             Err(e) => {
                 self.serving.count_error(&e);
                 pb::FrameResult { r#final: true, ..frame_error(0, scan_id, &e) }
             }
             Ok(mut p) => {
-                if let Some(normals) = p.normals.as_mut() {
-                    orient_frames(&p.points, normals, &scan.frames);
-                }
+                views.orient(&mut p);
                 pb::FrameResult {
                     id: 0,
                     scan_id,
@@ -387,7 +288,7 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
         &self,
         request: Request<Streaming<pb::Frame>>,
     ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
-        let scans = Arc::new(Mutex::new(Scans::default()));
+        let scans = Arc::new(StreamScans::new(self.max_stream_points));
         let (svc, svc_final, scans_final) = (self.clone(), self.clone(), scans.clone());
         let answers = request
             .into_inner()
@@ -403,12 +304,9 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
             })
             .buffered(self.stream_concurrency);
         let finals = futures::stream::once(async move {
-            let mut state = std::mem::take(&mut *scans_final.lock().expect("scan state"));
-            let scans: Vec<(String, Scan)> =
-                state.order.drain(..).filter_map(|id| state.by_id.remove(&id).map(|s| (id, s))).collect();
-            futures::stream::iter(scans).then(move |(id, scan)| {
+            futures::stream::iter(scans_final.finish()).then(move |scan| {
                 let svc = svc_final.clone();
-                async move { Ok(svc.finish(id, scan).await) }
+                async move { Ok(svc.finish(scan.scan_id, scan.request, scan.views).await) }
             })
         })
         .flatten();

@@ -74,7 +74,7 @@ where
 
     fn call(&mut self, request: axum::http::Request<Body>) -> Self::Future {
         if !grpc_path_is_open(request.uri().path()) && !self.key.permits(request.headers()) {
-            self.metrics.errors.with_label_values(&[Error::Unauthorized.kind()]).inc();
+            self.metrics.count_error(Error::Unauthorized.kind());
             let status = Status::unauthenticated("this method needs `authorization: Bearer <api key>` metadata");
             return Box::pin(std::future::ready(Ok(status.into_http())));
         }

@@ -1,7 +1,6 @@
 //! HTTP adapter (axum).
 
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
@@ -16,52 +15,35 @@ use tower_http::trace::TraceLayer;
 use utoipa::{OpenApi, ToSchema};
 
 use super::auth::ApiKey;
-use super::serving::Readiness;
+pub use super::http_error::{ApiError, ErrorBody, ErrorDetail};
+use super::serving::Serving;
 use crate::engine::{ModelCard, Provider};
 use crate::error::Error;
 use crate::formats::{self, Format};
 use crate::geometry::Point;
-use crate::metrics::Metrics;
-use crate::pipeline::{
-    DEFAULT_MODEL, Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Prediction, Timings,
-};
+use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, Timings};
 
 const PLY_MIME: &str = "application/x-ply";
 
 #[derive(Debug, Clone)]
 pub struct HttpConfig {
     pub max_body_bytes: usize,
-    pub request_timeout: Duration,
     /// Needed by every route but the open ones ([`super::auth::OPEN_HTTP_PATHS`]).
     pub api_key: ApiKey,
     /// The one browser origin allowed cross-origin calls; none: no CORS headers.
     pub cors_origin: Option<HeaderValue>,
 }
 
-/// Shared by every handler. The pipeline appears once the models have loaded.
+/// Shared by every handler: the serving path of every protocol, and this adapter's own settings.
 #[derive(Clone)]
 pub struct AppState {
-    readiness: Readiness,
-    metrics: Metrics,
+    serving: Serving,
     config: HttpConfig,
 }
 
 impl AppState {
-    pub fn new(metrics: Metrics, config: HttpConfig) -> Self {
-        Self { readiness: Readiness::default(), metrics, config }
-    }
-
-    /// Readiness, shared with the gRPC adapters.
-    pub fn readiness(&self) -> Readiness {
-        self.readiness.clone()
-    }
-
-    pub fn request_timeout(&self) -> Duration {
-        self.config.request_timeout
-    }
-
-    fn pipeline(&self) -> Result<&Arc<Pipeline>, ApiError> {
-        self.readiness.pipeline().map_err(ApiError)
+    pub fn new(serving: Serving, config: HttpConfig) -> Self {
+        Self { serving, config }
     }
 }
 
@@ -77,12 +59,9 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .route("/docs", get(docs))
-        .merge(super::v2_http::router(
-            super::serving::Serving::new(state.readiness(), state.metrics.clone(), state.request_timeout()),
-            limit,
-        ))
+        .merge(super::kserve::http::router(state.serving.clone(), limit))
         .layer(DefaultBodyLimit::max(limit))
-        .layer(axum::middleware::from_fn_with_state((api_key, state.metrics.clone()), super::auth::require_key))
+        .layer(axum::middleware::from_fn_with_state((api_key, state.serving.metrics.clone()), super::auth::require_key))
         // Failures are logged by the handlers with their kind; the trace layer only traces.
         .layer(TraceLayer::new_for_http().on_failure(()))
         .layer(CatchPanicLayer::custom(|_: Box<dyn std::any::Any + Send>| {
@@ -98,66 +77,13 @@ pub fn router(state: AppState) -> Router {
 
 /// CORS for one origin: the methods and headers the API uses, and the KServe binary header readable.
 fn cors(origin: HeaderValue) -> tower_http::cors::CorsLayer {
-    let inference_header = header::HeaderName::from_static(super::v2_http::HEADER_LENGTH);
+    let inference_header = header::HeaderName::from_static(super::kserve::http::HEADER_LENGTH);
     tower_http::cors::CorsLayer::new()
         // A list, not `exact`: other origins get no allow-origin header at all.
         .allow_origin(tower_http::cors::AllowOrigin::list([origin]))
         .allow_methods([axum::http::Method::GET, axum::http::Method::POST])
         .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE, header::ACCEPT, inference_header.clone()])
         .expose_headers([inference_header])
-}
-
-/// An error as an HTTP answer: `{"error": {"kind": ..., "message": ...}}`.
-#[derive(Debug)]
-pub struct ApiError(pub Error);
-
-impl From<Error> for ApiError {
-    fn from(e: Error) -> Self {
-        ApiError(e)
-    }
-}
-
-#[derive(Serialize, ToSchema)]
-pub struct ErrorBody {
-    error: ErrorDetail,
-}
-
-#[derive(Serialize, ToSchema)]
-pub struct ErrorDetail {
-    /// Stable machine-readable kind, e.g. `non_finite`, `unknown_model`, `overloaded`.
-    kind: String,
-    message: String,
-}
-
-pub fn status_of(e: &Error) -> StatusCode {
-    match e {
-        Error::Malformed { .. }
-        | Error::WrongShape { .. }
-        | Error::InvalidParameter { .. }
-        | Error::UnknownModel { .. }
-        | Error::UnknownOutput(_) => StatusCode::BAD_REQUEST,
-        Error::EmptyCloud | Error::NonFinite { .. } | Error::OutputUnavailable { .. } => {
-            StatusCode::UNPROCESSABLE_ENTITY
-        }
-        Error::TooManyPoints { .. } | Error::BodyTooLarge { .. } | Error::StreamPointsExceeded { .. } => {
-            StatusCode::PAYLOAD_TOO_LARGE
-        }
-        Error::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        Error::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
-        Error::Timeout(_) => StatusCode::GATEWAY_TIMEOUT,
-        Error::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
-        Error::Unauthorized => StatusCode::UNAUTHORIZED,
-        Error::NotReady => StatusCode::SERVICE_UNAVAILABLE,
-        Error::Inference(_) | Error::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
-    }
-}
-
-impl IntoResponse for ApiError {
-    fn into_response(self) -> Response {
-        let status = status_of(&self.0);
-        let body = ErrorBody { error: ErrorDetail { kind: self.0.kind().to_string(), message: self.0.to_string() } };
-        (status, Json(body)).into_response()
-    }
 }
 
 /// Options for non-JSON bodies (and defaults for JSON ones).
@@ -251,12 +177,7 @@ async fn predict(
     match result {
         Ok(response) => response,
         Err(e) => {
-            state.metrics.errors.with_label_values(&[e.0.kind()]).inc();
-            if status_of(&e.0).is_server_error() {
-                tracing::warn!(kind = e.0.kind(), error = %e.0, "request failed");
-            } else {
-                tracing::debug!(kind = e.0.kind(), error = %e.0, "request refused");
-            }
+            state.serving.count_error(&e.0);
             e.into_response()
         }
     }
@@ -270,7 +191,8 @@ async fn predict_inner(
 ) -> Result<Response, ApiError> {
     let Query(query) = query.map_err(|e| Error::InvalidParameter { name: "query", message: e.body_text() })?;
     let body = body.map_err(|e| super::connections::body_error(e, state.config.max_body_bytes))?;
-    let pipeline = state.pipeline()?.clone();
+    // Not ready yet is the answer whatever the request holds.
+    state.serving.pipeline()?;
 
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json");
     let format =
@@ -296,13 +218,9 @@ async fn predict_inner(
         Input::Encoded { format, bytes: body.to_vec() }
     };
     let model = model.unwrap_or_else(|| DEFAULT_MODEL.to_string());
-    state.metrics.count_request("http", &model, &pipeline.model_names());
     let request =
         PredictRequest { input, model, outputs: outputs.unwrap_or_default(), orient: orient.unwrap_or_default() };
-
-    let timeout = state.config.request_timeout;
-    let prediction =
-        tokio::time::timeout(timeout, pipeline.predict(request, None)).await.map_err(|_| Error::Timeout(timeout))??;
+    let prediction = state.serving.predict("http", request).await?;
 
     let wants_ply = headers
         .get(header::ACCEPT)
@@ -359,31 +277,24 @@ pub struct NetworkInfo {
 /// Served models, their metadata and the execution provider.
 #[utoipa::path(get, path = "/v1/models", responses((status = 200, body = ModelsResponse), (status = 503, body = ErrorBody)))]
 async fn models(State(state): State<AppState>) -> Result<Json<ModelsResponse>, ApiError> {
-    let pipeline = state.pipeline()?;
-    let engine = pipeline.engine();
-    let mut models: Vec<ModelInfo> = engine
-        .learned
+    let pipeline = state.serving.pipeline()?;
+    let models = pipeline
+        .models()
         .iter()
-        .map(|(name, m)| {
-            let heads = &m.networks;
-            ModelInfo {
-                name: name.clone(),
-                kind: "onnx".into(),
-                outputs: m.tasks().iter().map(|t| t.as_str().to_string()).collect(),
-                patch_points: heads.iter().map(|h| h.card.patch_points).max(),
-                k: heads.iter().map(|h| h.card.k).max().unwrap_or(0),
-                networks: heads.iter().map(|h| NetworkInfo { provider: h.provider, card: h.card.clone() }).collect(),
-            }
+        .map(|m| ModelInfo {
+            name: m.name().to_string(),
+            kind: if m.is_classical() { "classical" } else { "onnx" }.into(),
+            outputs: m.tasks().iter().map(|t| t.as_str().to_string()).collect(),
+            patch_points: m.patch_points(),
+            k: m.k(),
+            networks: m
+                .networks()
+                .into_iter()
+                .map(|(provider, card)| NetworkInfo { provider, card: card.clone() })
+                .collect(),
         })
         .collect();
-    models.push(ModelInfo {
-        name: PCA_MODEL.into(),
-        kind: "classical".into(),
-        outputs: vec!["normals".into(), "sharp".into()],
-        patch_points: None,
-        k: pipeline.config().pca.k,
-        networks: Vec::new(),
-    });
+    let engine = pipeline.engine_summary();
     Ok(Json(ModelsResponse {
         provider: engine.provider,
         max_batch: engine.batching.max_batch,
@@ -391,7 +302,7 @@ async fn models(State(state): State<AppState>) -> Result<Json<ModelsResponse>, A
         queue_capacity: engine.batching.queue_capacity,
         max_points: pipeline.config().max_points,
         models,
-        skipped: engine.skipped.clone(),
+        skipped: engine.skipped.to_vec(),
     }))
 }
 
@@ -409,7 +320,7 @@ async fn health() -> Json<StatusBody> {
 /// Readiness: 200 once the models are loaded, 503 before.
 #[utoipa::path(get, path = "/ready", responses((status = 200, body = StatusBody), (status = 503, body = StatusBody)))]
 async fn ready(State(state): State<AppState>) -> (StatusCode, Json<StatusBody>) {
-    if state.readiness.is_ready() {
+    if state.serving.is_ready() {
         (StatusCode::OK, Json(StatusBody { status: "ready" }))
     } else {
         (StatusCode::SERVICE_UNAVAILABLE, Json(StatusBody { status: "loading" }))
@@ -419,7 +330,7 @@ async fn ready(State(state): State<AppState>) -> (StatusCode, Json<StatusBody>) 
 /// Prometheus metrics (text exposition format).
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.metrics.render())
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.serving.metrics.render())
 }
 
 #[derive(OpenApi)]

@@ -1,5 +1,6 @@
-//! Protocol adapters. They parse requests into the pipeline's types, map errors to status codes and encode
-//! answers; no geometry here.
+//! Protocol adapters. They parse requests into the pipeline's types, predict through the one serving path
+//! ([`serving::Serving`]), answer errors from the one status table ([`status`]) and encode answers; no
+//! geometry here.
 
 pub mod auth;
 pub mod connections;
@@ -8,7 +9,8 @@ pub mod grpc;
 pub mod grpc_gate;
 pub mod grpc_handshake;
 pub mod http;
+pub mod http_error;
 pub mod kserve;
+pub mod proto;
 pub mod serving;
 pub mod status;
-pub mod v2_http;

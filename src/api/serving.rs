@@ -1,6 +1,7 @@
-//! What the protocol adapters share: readiness (the pipeline appears once models have loaded), the request
-//! timeout and the request/error counters. Every gRPC and KServe v2 prediction goes through
-//! [`Serving::predict`], i.e. through the one [`Pipeline::predict`].
+//! The one serving path every protocol adapter shares: readiness (the pipeline appears once models have
+//! loaded), the request timeout and the request/error counters. Every prediction of every protocol (`/v1`
+//! HTTP, geoattn gRPC, KServe v2 over HTTP and gRPC) goes through [`Serving::predict`], i.e. through the one
+//! [`Pipeline::predict`], and every refusal through [`Serving::count_error`].
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -73,11 +74,12 @@ impl Serving {
 
     /// Count (and log) a refused or failed request.
     pub fn count_error(&self, e: &Error) {
-        self.metrics.errors.with_label_values(&[e.kind()]).inc();
-        if matches!(e, Error::Inference(_) | Error::Internal(_)) {
-            tracing::warn!(kind = e.kind(), error = %e, "request failed");
+        let kind = e.kind();
+        self.metrics.count_error(kind);
+        if kind.is_server_fault() {
+            tracing::warn!(kind = kind.as_str(), error = %e, "request failed");
         } else {
-            tracing::debug!(kind = e.kind(), error = %e, "request refused");
+            tracing::debug!(kind = kind.as_str(), error = %e, "request refused");
         }
     }
 }

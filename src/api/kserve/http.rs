@@ -1,5 +1,5 @@
 //! KServe v2 / Open Inference Protocol over HTTP, with the binary tensor data extension. Tensor rules are
-//! in [`super::kserve`]; predictions go through the one pipeline.
+//! in [`super`]; predictions go through the one serving path.
 //!
 //! Binary extension: the request's first `Inference-Header-Content-Length` bytes are the JSON header; the
 //! inputs whose parameters hold `binary_data_size` follow as raw little-endian bytes, in input order.
@@ -19,9 +19,9 @@ use axum::{Json, Router};
 use serde::Deserialize;
 use serde_json::{Map, Value, json};
 
-use super::kserve::{self, INPUT_NAME, MODEL_VERSION, OutputName, ParamValue, TensorData};
-use super::serving::Serving;
-use super::status::http_status;
+use super::{self as kserve, INPUT_NAME, MODEL_VERSION, OutputName, ParamValue, TensorData};
+use crate::api::serving::Serving;
+use crate::api::status::kserve_http_status;
 use crate::error::{Error, Result};
 
 pub const HEADER_LENGTH: &str = "inference-header-content-length";
@@ -56,7 +56,7 @@ impl axum::extract::FromRef<V2State> for Serving {
 
 /// The body, or the reason there is none (over `--max-body-bytes`: 413 with the limit; late: 408).
 fn body_of(s: &V2State, body: std::result::Result<Bytes, BytesRejection>) -> Result<Bytes> {
-    body.map_err(|e| super::connections::body_error(e, s.max_body_bytes))
+    body.map_err(|e| crate::api::connections::body_error(e, s.max_body_bytes))
 }
 
 /// KServe v2 error body: `{"error": "message"}`.
@@ -70,7 +70,7 @@ impl From<Error> for V2Error {
 
 impl IntoResponse for V2Error {
     fn into_response(self) -> Response {
-        (http_status(&self.0), Json(json!({ "error": self.0.to_string() }))).into_response()
+        (kserve_http_status(&self.0), Json(json!({ "error": self.0.to_string() }))).into_response()
     }
 }
 
@@ -211,7 +211,8 @@ fn flag(params: &Map<String, Value>, key: &str) -> Option<bool> {
 async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap, body: Bytes) -> Result<Response> {
     let t = Instant::now();
     let pipeline = s.pipeline()?;
-    let model = kserve::resolve_model(&pipeline, name, version)?;
+    let served = kserve::resolve_model(&pipeline, name, version)?;
+    let model = served.name().to_string();
     let header_len = match headers.get(HEADER_LENGTH) {
         Some(v) => {
             let n: usize = v
@@ -267,7 +268,7 @@ async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap
     .await
     .map_err(|_| Error::Internal("decoding the inference request failed".into()))??;
 
-    let wanted = kserve::requested_outputs(&pipeline, &model, request.outputs.iter().map(|o| o.name.as_str()))?;
+    let wanted = kserve::requested_outputs(&served, request.outputs.iter().map(|o| o.name.as_str()))?;
     let orient = kserve::parse_orient(request.parameters.get("orient").and_then(Value::as_str))?;
     let all_binary = flag(&request.parameters, "binary_data_output").unwrap_or(false);
     let binary: Vec<bool> = wanted

@@ -1,0 +1,141 @@
+//! The one entry point every protocol uses: request in, prediction out.
+//!
+//! decode → validate → tile → batch → model → merge → orient. CPU-heavy steps run on blocking threads; the
+//! model step goes through each network's dynamic batcher. Dropping the `predict` future (client gone,
+//! timeout) drops the patch receivers, which withdraws the request's patches that have not run yet.
+
+mod learned;
+mod models;
+mod pca;
+mod prediction;
+mod request;
+pub mod scan;
+#[cfg(test)]
+mod tests;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+pub use models::{EngineSummary, ServedModel};
+pub use prediction::{Prediction, Progress, Timings};
+pub use request::{Input, Orient, Outputs, PredictRequest};
+
+use crate::engine::Engine;
+use crate::error::{Error, Result};
+use crate::formats;
+use crate::geometry::knn::NearestRows;
+use crate::geometry::pca::PcaParams;
+use crate::geometry::{Point, orient};
+use crate::metrics::Metrics;
+use models::ModelKind;
+
+/// Name of the built-in classical model.
+pub const PCA_MODEL: &str = "pca";
+pub const DEFAULT_MODEL: &str = "ga";
+/// Sigmoid probability at which a learned model calls a point sharp.
+pub const LEARNED_SHARP_THRESHOLD: f32 = 0.5;
+
+#[derive(Debug, Clone, Copy)]
+pub struct PipelineConfig {
+    pub max_points: usize,
+    pub pca: PcaParams,
+}
+
+pub struct Pipeline {
+    engine: Arc<Engine>,
+    config: PipelineConfig,
+    metrics: Metrics,
+}
+
+/// Milliseconds, to the microsecond.
+fn ms(d: Duration) -> f64 {
+    (d.as_secs_f64() * 1e6).round() / 1e3
+}
+
+/// Run CPU-bound work off the async runtime; a panic becomes an internal error, not a dead server.
+async fn blocking<T: Send + 'static>(what: &'static str, f: impl FnOnce() -> T + Send + 'static) -> Result<T> {
+    tokio::task::spawn_blocking(f).await.map_err(|e| {
+        tracing::error!(stage = what, error = %e, "blocking stage failed");
+        Error::Internal(format!("{what} failed"))
+    })
+}
+
+impl Pipeline {
+    pub fn new(engine: Arc<Engine>, config: PipelineConfig, metrics: Metrics) -> Self {
+        Self { engine, config, metrics }
+    }
+
+    pub fn config(&self) -> &PipelineConfig {
+        &self.config
+    }
+
+    pub async fn predict(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
+        use tracing::Instrument as _;
+        let span =
+            tracing::info_span!("predict", model = %crate::error::clip(&request.model), points = tracing::field::Empty);
+        self.predict_in_span(request, progress).instrument(span).await
+    }
+
+    async fn predict_in_span(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
+        let started = Instant::now();
+        let PredictRequest { input, model: name, outputs, orient } = request;
+        let model = self.model(&name)?;
+        model.check_outputs(outputs)?;
+        let max_points = self.config.max_points;
+        let (points, decode) = match input {
+            Input::Encoded { format, bytes } => {
+                let t = Instant::now();
+                let points = blocking("decode", move || formats::decode(format, &bytes, max_points)).await??;
+                (points, t.elapsed())
+            }
+            Input::Points { points, decode } => {
+                formats::validate(&points, max_points)?;
+                (points, decode)
+            }
+        };
+        self.metrics.stage_seconds.with_label_values(&["decode"]).observe(decode.as_secs_f64());
+        tracing::Span::current().record("points", points.len());
+        let points = Arc::new(points);
+        let mut prediction = match model.kind() {
+            ModelKind::Classical => self.run_pca(points.clone(), outputs, orient).await?,
+            ModelKind::Learned(m) => self.run_learned(m, points.clone(), outputs, orient, progress).await?,
+        };
+        prediction.points = Arc::try_unwrap(points).unwrap_or_else(|shared| shared.to_vec());
+        prediction.model = name.clone();
+        prediction.timings.decode = ms(decode);
+        prediction.timings.total = ms(started.elapsed());
+        self.metrics.points.with_label_values(&[&name]).inc_by(prediction.points.len() as u64);
+        self.metrics.patches.with_label_values(&[&name]).inc_by(prediction.patches as u64);
+        self.metrics.request_seconds.with_label_values(&[&name]).observe(started.elapsed().as_secs_f64());
+        let t = &prediction.timings;
+        tracing::debug!(
+            patches = prediction.patches,
+            tiling_ms = t.tiling,
+            queue_ms = t.queue,
+            inference_ms = t.inference,
+            merge_ms = t.merge,
+            total_ms = t.total,
+            "predicted"
+        );
+        Ok(prediction)
+    }
+
+    fn observe_stage(&self, stage: &str, d: Duration) {
+        self.metrics.stage_seconds.with_label_values(&[stage]).observe(d.as_secs_f64());
+    }
+}
+
+/// `known`: neighbour lists the model already computed, if any (orientation reuses them).
+fn apply_orient(
+    points: &[Point],
+    normals: &mut [Point],
+    sharp_probability: Option<&[f32]>,
+    how: Orient,
+    known: Option<NearestRows>,
+) {
+    match how {
+        Orient::None => {}
+        Orient::Consistent => orient::orient_consistent_with(points, normals, sharp_probability, known),
+        Orient::Viewpoint(v) => orient::orient_towards_viewpoint(points, normals, v),
+    }
+}

@@ -1,0 +1,53 @@
+//! The classical model: PCA over each point's neighbourhood in the whole cloud, no tiling and no queue.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use super::{Orient, Outputs, PCA_MODEL, Pipeline, Prediction, Timings, apply_orient, blocking, ms};
+use crate::error::Result;
+use crate::geometry::knn::KnnIndex;
+use crate::geometry::pca::{pca, sharp_probability};
+use crate::geometry::{Point, gather, morton_order, scatter};
+
+impl Pipeline {
+    pub(super) async fn run_pca(&self, points: Arc<Vec<Point>>, outputs: Outputs, how: Orient) -> Result<Prediction> {
+        let params = self.config.pca;
+        let (normals, probability, t_pca, t_orient) = blocking("pca", move || {
+            let t = Instant::now();
+            // The stage runs on a copy in Morton order, so that the neighbour searches and covariances (and
+            // the orientation after them) read memory close to what they just read: in arrival order a
+            // cloud larger than the caches is read at random.
+            let order = morton_order(&points);
+            let sorted = gather(&order, &points);
+            let index = KnnIndex::new(&sorted);
+            let out = pca(&sorted, &index, params.k);
+            drop(index);
+            let probability: Vec<f32> =
+                out.surface_variation.iter().map(|&s| sharp_probability(s, params.sharp_threshold)).collect();
+            let t_pca = t.elapsed();
+            let mut normals = out.normals;
+            let t = Instant::now();
+            if outputs.normals {
+                apply_orient(&sorted, &mut normals, Some(&probability), how, Some(out.neighbours));
+            }
+            let t_orient = t.elapsed();
+            let t = Instant::now();
+            let (normals, probability) = (scatter(&order, &normals), scatter(&order, &probability));
+            (normals, probability, t_pca + t.elapsed(), t_orient)
+        })
+        .await?;
+        self.observe_stage("pca", t_pca);
+        self.observe_stage("orient", t_orient);
+        let sharp = probability.iter().map(|&p| p >= 0.5).collect();
+        Ok(Prediction {
+            model: PCA_MODEL.into(),
+            points: Vec::new(),
+            patches: 0,
+            normals: outputs.normals.then_some(normals),
+            sharp: outputs.sharp.then_some(sharp),
+            sharp_probability: outputs.sharp.then_some(probability),
+            // The whole cloud is one kNN computation: no tiling, no queue.
+            timings: Timings { inference: ms(t_pca), orient: ms(t_orient), ..Timings::default() },
+        })
+    }
+}

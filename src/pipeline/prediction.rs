@@ -1,0 +1,46 @@
+//! What the pipeline answers.
+
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use crate::formats;
+use crate::geometry::Point;
+
+/// Milliseconds per stage. `inference` sums the batches this request's patches ran in (shared with other
+/// requests when batched together); `queue` is the rest of the model stage's wall time.
+#[derive(Debug, Clone, Copy, Default, Serialize, utoipa::ToSchema)]
+pub struct Timings {
+    pub decode: f64,
+    pub tiling: f64,
+    pub queue: f64,
+    pub inference: f64,
+    pub merge: f64,
+    pub orient: f64,
+    pub total: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    pub model: String,
+    pub points: Vec<Point>,
+    pub patches: usize,
+    pub normals: Option<Vec<Point>>,
+    pub sharp: Option<Vec<bool>>,
+    pub sharp_probability: Option<Vec<f32>>,
+    pub timings: Timings,
+}
+
+impl Prediction {
+    pub fn annotated(&self) -> formats::Annotated<'_> {
+        formats::Annotated {
+            points: &self.points,
+            normals: self.normals.as_deref(),
+            sharp: self.sharp.as_deref(),
+            sharp_probability: self.sharp_probability.as_deref(),
+        }
+    }
+}
+
+/// Called with (patches done, patches total) as batches come back.
+pub type Progress = Arc<dyn Fn(usize, usize) + Send + Sync>;

@@ -1,0 +1,142 @@
+//! What a protocol adapter asks the pipeline for.
+
+use std::time::{Duration, Instant};
+
+use serde::Deserialize;
+
+use crate::error::{Error, Result};
+use crate::formats::{self, Format};
+use crate::geometry::Point;
+
+/// Which outputs to compute.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Outputs {
+    pub normals: bool,
+    pub sharp: bool,
+}
+
+impl Default for Outputs {
+    fn default() -> Self {
+        Self { normals: true, sharp: true }
+    }
+}
+
+impl Outputs {
+    pub fn parse<'a>(names: impl IntoIterator<Item = &'a str>) -> Result<Self> {
+        let mut out = Outputs { normals: false, sharp: false };
+        for name in names {
+            match name.trim() {
+                "normals" => out.normals = true,
+                "sharp" => out.sharp = true,
+                "" => {}
+                other => return Err(Error::UnknownOutput(other.to_string())),
+            }
+        }
+        if !out.normals && !out.sharp {
+            return Err(Error::InvalidParameter {
+                name: "outputs",
+                message: "ask for at least one of `normals`, `sharp`".into(),
+            });
+        }
+        Ok(out)
+    }
+}
+
+/// How to choose the sign of the (unoriented) normals.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Orient {
+    #[default]
+    None,
+    /// Propagation over the kNN graph, outward per connected component.
+    Consistent,
+    /// Towards a sensor position.
+    Viewpoint([f32; 3]),
+}
+
+impl Orient {
+    /// Query-string form: `none`, `consistent` or `viewpoint:x,y,z`.
+    pub fn parse(s: &str) -> Result<Self> {
+        let bad = |m: String| Error::InvalidParameter { name: "orient", message: m };
+        match s.trim() {
+            "" | "none" => Ok(Orient::None),
+            "consistent" => Ok(Orient::Consistent),
+            v if v.starts_with("viewpoint:") => {
+                let coords: Vec<f32> = v["viewpoint:".len()..]
+                    .split(',')
+                    .map(|c| c.trim().parse::<f32>())
+                    .collect::<std::result::Result<_, _>>()
+                    .map_err(|_| bad(format!("`{v}`: expected viewpoint:x,y,z with three numbers")))?;
+                Self::viewpoint(&coords)
+            }
+            other => Err(bad(format!("`{other}`: expected none, consistent or viewpoint:x,y,z"))),
+        }
+    }
+
+    pub fn viewpoint(coords: &[f32]) -> Result<Self> {
+        match coords {
+            [x, y, z] if [x, y, z].iter().all(|c| c.is_finite()) => Ok(Orient::Viewpoint([*x, *y, *z])),
+            _ => Err(Error::InvalidParameter {
+                name: "orient",
+                message: "a viewpoint needs three finite coordinates".into(),
+            }),
+        }
+    }
+}
+
+/// JSON form: `"none"`, `"consistent"` or `{"viewpoint": [x, y, z]}`.
+impl<'de> Deserialize<'de> for Orient {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Repr {
+            Name(String),
+            Viewpoint { viewpoint: Vec<f32> },
+        }
+        match Repr::deserialize(d).map_err(|_| {
+            serde::de::Error::custom("`orient` must be \"none\", \"consistent\" or {\"viewpoint\": [x, y, z]}")
+        })? {
+            Repr::Name(name) if name == "viewpoint" || name.starts_with("viewpoint:") => {
+                Orient::parse(&name).map_err(serde::de::Error::custom)
+            }
+            Repr::Name(name) => match name.as_str() {
+                "none" => Ok(Orient::None),
+                "consistent" => Ok(Orient::Consistent),
+                other => Err(serde::de::Error::custom(format!(
+                    "unknown orient `{other}`: expected none, consistent or {{\"viewpoint\": [x, y, z]}}"
+                ))),
+            },
+            Repr::Viewpoint { viewpoint } => Orient::viewpoint(&viewpoint).map_err(serde::de::Error::custom),
+        }
+    }
+}
+
+pub enum Input {
+    /// Bytes still to decode.
+    Encoded { format: Format, bytes: Vec<u8> },
+    /// Points an adapter already parsed (e.g. together with a JSON body), and how long that took.
+    Points { points: Vec<Point>, decode: Duration },
+}
+
+impl Input {
+    /// The points, decoded and checked against the cloud limit, and how long decoding took.
+    pub fn decode(self, max_points: usize) -> Result<(Vec<Point>, Duration)> {
+        match self {
+            Input::Encoded { format, bytes } => {
+                let t = Instant::now();
+                let points = formats::decode(format, &bytes, max_points)?;
+                Ok((points, t.elapsed()))
+            }
+            Input::Points { points, decode } => {
+                formats::validate(&points, max_points)?;
+                Ok((points, decode))
+            }
+        }
+    }
+}
+
+pub struct PredictRequest {
+    pub input: Input,
+    pub model: String,
+    pub outputs: Outputs,
+    pub orient: Orient,
+}

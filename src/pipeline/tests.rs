@@ -1,0 +1,175 @@
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use super::*;
+use crate::engine::{BatchConfig, Batcher, Head, LearnedModel, ModelCard, PatchModel, Provider, Task};
+use crate::geometry::knn::KnnIndex;
+use crate::geometry::pca::pca;
+use crate::geometry::{dot, fibonacci_sphere as sphere};
+
+/// Stand-in network: classical PCA inside each patch (normals), and/or its surface variation as a logit;
+/// counts the patches it has run.
+struct PatchPca {
+    n: usize,
+    tasks: Vec<Task>,
+    patches_run: AtomicUsize,
+}
+
+impl PatchModel for PatchPca {
+    fn patch_points(&self) -> usize {
+        self.n
+    }
+    fn values_per_point(&self) -> usize {
+        self.tasks.iter().map(|t| t.width()).sum()
+    }
+    fn run(&self, points: Vec<f32>, _b: usize, n: usize) -> std::result::Result<Vec<f32>, String> {
+        let mut out = Vec::new();
+        for patch in points.chunks_exact(n * 3) {
+            self.patches_run.fetch_add(1, Ordering::Relaxed);
+            let pts: Vec<Point> = patch.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            let res = pca(&pts, &KnnIndex::new(&pts), 16);
+            for task in &self.tasks {
+                match task {
+                    Task::Normals => out.extend(res.normals.iter().flatten()),
+                    Task::Sharp => out.extend(res.surface_variation.iter().map(|s| (s - 0.05) * 200.0)),
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn network(tasks: Vec<Task>, n: usize) -> (Head, Arc<PatchPca>) {
+    let name = tasks.iter().map(|t| t.as_str()).collect::<Vec<_>>().join("+");
+    let card = ModelCard {
+        arch: "fake".into(),
+        tasks: tasks.clone(),
+        patch_points: n,
+        k: 16,
+        version: "test".into(),
+        data: "none".into(),
+        metrics: serde_json::Value::Null,
+        file: format!("memory-{name}"),
+    };
+    let config = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
+    let net = Arc::new(PatchPca { n, tasks, patches_run: AtomicUsize::new(0) });
+    let batcher = Batcher::spawn(format!("fake-{name}"), net.clone(), config, Metrics::new());
+    (Head { card, provider: Provider::Cpu, batcher }, net)
+}
+
+fn serving(networks: Vec<Head>) -> Pipeline {
+    let model = LearnedModel { networks };
+    let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
+    let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching);
+    Pipeline::new(Arc::new(engine), PipelineConfig { max_points: 1_000_000, pca: PcaParams::default() }, Metrics::new())
+}
+
+/// One network per task, of these patch sizes.
+fn pipeline(normals: Option<usize>, sharp: Option<usize>) -> Pipeline {
+    let normals = normals.map(|n| network(vec![Task::Normals], n).0);
+    let sharp = sharp.map(|n| network(vec![Task::Sharp], n).0);
+    serving(normals.into_iter().chain(sharp).collect())
+}
+
+fn request(points: Vec<Point>, outputs: Outputs, orient: Orient) -> PredictRequest {
+    PredictRequest { input: Input::Points { points, decode: Duration::ZERO }, model: "fake".into(), outputs, orient }
+}
+
+#[tokio::test]
+async fn tiles_merges_and_orients_a_sphere() {
+    let p = pipeline(Some(256), Some(128));
+    let pts = sphere(3000);
+    let calls = Arc::new(AtomicUsize::new(0));
+    let last = Arc::new(AtomicUsize::new(0));
+    let progress: Progress = {
+        let (calls, last) = (calls.clone(), last.clone());
+        Arc::new(move |done, total| {
+            calls.fetch_add(1, Ordering::Relaxed);
+            if done == total {
+                last.store(total, Ordering::Relaxed);
+            }
+        })
+    };
+    let out = p.predict(request(pts.clone(), Outputs::default(), Orient::Consistent), Some(progress)).await.unwrap();
+    assert_eq!(out.points, pts);
+    assert!(out.patches >= 3000 / 128, "{} patches", out.patches);
+    let normals = out.normals.unwrap();
+    assert_eq!(normals.len(), 3000);
+    for (q, n) in pts.iter().zip(&normals) {
+        assert!(dot(*q, *n) > 0.99, "merged, oriented outward normal at {q:?}: {n:?}");
+    }
+    let prob = out.sharp_probability.unwrap();
+    assert!(prob.iter().all(|&s| s < 0.5), "a sphere has no sharp points");
+    assert_eq!(out.sharp.unwrap().iter().filter(|&&s| s).count(), 0);
+    // One call per patch of each network (a 256- and a 128-point tiling), the last one at the total.
+    let calls = calls.load(Ordering::Relaxed);
+    assert!(calls > out.patches, "{calls} calls for {} patches of the finer tiling", out.patches);
+    assert_eq!(last.load(Ordering::Relaxed), calls, "progress reached its total, one patch at a time");
+}
+
+#[tokio::test]
+async fn a_two_head_network_runs_once_per_patch_for_both_outputs() {
+    let (both, net) = network(vec![Task::Normals, Task::Sharp], 256);
+    let two_heads = serving(vec![both]);
+    let pts = sphere(3000);
+    let out = two_heads.predict(request(pts.clone(), Outputs::default(), Orient::None), None).await.unwrap();
+    assert_eq!(net.patches_run.load(Ordering::Relaxed), out.patches, "one run per patch, not one per output");
+    let separate = pipeline(Some(256), Some(256));
+    let reference = separate.predict(request(pts.clone(), Outputs::default(), Orient::None), None).await.unwrap();
+    assert_eq!(out.normals, reference.normals, "the same normals as a normals-only network");
+    assert_eq!(out.sharp_probability, reference.sharp_probability, "the same sharp answer as a sharp network");
+
+    // Asked for one output, the network still runs once per patch and the other output is left out.
+    let before = net.patches_run.load(Ordering::Relaxed);
+    let sharp_only = Outputs { normals: false, sharp: true };
+    let out = two_heads.predict(request(pts, sharp_only, Orient::None), None).await.unwrap();
+    assert_eq!(net.patches_run.load(Ordering::Relaxed) - before, out.patches);
+    assert!(out.normals.is_none());
+    assert_eq!(out.sharp_probability, reference.sharp_probability);
+}
+
+#[tokio::test]
+async fn small_clouds_are_padded_and_answered_per_point() {
+    let p = pipeline(Some(256), None);
+    let pts = sphere(100);
+    let out = p
+        .predict(request(pts.clone(), Outputs { normals: true, sharp: false }, Orient::Viewpoint([0.0; 3])), None)
+        .await
+        .unwrap();
+    assert_eq!(out.patches, 1);
+    let normals = out.normals.unwrap();
+    assert_eq!(normals.len(), 100);
+    assert!(out.sharp.is_none() && out.sharp_probability.is_none());
+    for (q, n) in pts.iter().zip(&normals) {
+        assert!(dot(*q, *n) < -0.95, "towards the centre viewpoint: {q:?} {n:?}");
+    }
+}
+
+#[tokio::test]
+async fn refuses_what_it_cannot_do() {
+    let p = pipeline(Some(256), None);
+    let err = p.predict(request(sphere(10), Outputs::default(), Orient::None), None).await.unwrap_err();
+    assert!(matches!(err, Error::OutputUnavailable { output: "sharp", .. }), "{err}");
+    let mut r = request(sphere(10), Outputs::default(), Orient::None);
+    r.model = "nope".into();
+    let err = p.predict(r, None).await.unwrap_err();
+    assert_eq!(err.to_string(), "unknown model `nope`; available: fake, pca");
+    let err =
+        p.predict(request(Vec::new(), Outputs { normals: true, sharp: false }, Orient::None), None).await.unwrap_err();
+    assert!(matches!(err, Error::EmptyCloud));
+}
+
+#[test]
+fn option_parsing() {
+    assert_eq!(Orient::parse("viewpoint:1,2,3").unwrap(), Orient::Viewpoint([1.0, 2.0, 3.0]));
+    assert!(Orient::parse("viewpoint:1,2").is_err());
+    assert!(Orient::parse("outward").is_err());
+    assert_eq!(
+        serde_json::from_str::<Orient>(r#"{"viewpoint": [0, 0, 5]}"#).unwrap(),
+        Orient::Viewpoint([0.0, 0.0, 5.0])
+    );
+    assert_eq!(serde_json::from_str::<Orient>(r#""consistent""#).unwrap(), Orient::Consistent);
+    assert!(serde_json::from_str::<Orient>(r#""sideways""#).is_err());
+    assert_eq!(Outputs::parse(["sharp"]).unwrap(), Outputs { normals: false, sharp: true });
+    assert!(matches!(Outputs::parse(["colour"]), Err(Error::UnknownOutput(_))));
+}
