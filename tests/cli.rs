@@ -144,7 +144,16 @@ fn bench_prints_figures_for_pca() {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.starts_with("cloud: 20000 points (synthetic cube surface)"), "{text}");
     let row = text.lines().find(|l| l.starts_with("pca")).unwrap_or_else(|| panic!("{text}"));
-    let points_per_s: f64 = row.split_whitespace().last().unwrap().parse().unwrap();
-    assert!(points_per_s > 0.0, "{text}");
+    let columns: Vec<&str> = row.split_whitespace().collect();
+    let [_, patches, tiling, queue, _infer, merge, _orient, total, _share, points_per_s] = columns[..] else {
+        panic!("{text}")
+    };
+    // pca runs on the whole cloud: nothing is tiled, queued or merged.
+    assert_eq!((patches, tiling, queue, merge), ("0", "0.0", "0.0", "0.0"), "{text}");
+    // The throughput column is the cloud over the mean total.
+    let (total_ms, points_per_s): (f64, f64) = (total.parse().unwrap(), points_per_s.parse().unwrap());
+    let expected = 20000.0 / (total_ms / 1e3);
+    assert!((points_per_s - expected).abs() <= 0.05 * expected, "{points_per_s} points/s for {total_ms} ms: {text}");
 }

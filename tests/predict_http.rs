@@ -269,8 +269,8 @@ fn cube_with_learned_models() {
         let mean = face_angles.iter().sum::<f32>() / face_angles.len() as f32;
         assert!(mean < 10.0, "{model}: face normals off by {mean}° on average");
 
-        // Sharp edges: only a network whose card reports an evaluation is held to it (the placeholders
-        // shipped before training have untrained sharp heads and say so: "status": "not evaluated").
+        // Sharp edges: the shipped networks are trained, and their cards say on what they were evaluated;
+        // every one of them must tell a cube's edges from its faces.
         let card = models["models"].as_array().unwrap().iter().find(|m| m["name"] == model).unwrap();
         let sharp_net = card["networks"]
             .as_array()
@@ -278,16 +278,15 @@ fn cube_with_learned_models() {
             .iter()
             .find(|n| n["tasks"].as_array().unwrap().iter().any(|t| t == "sharp"))
             .unwrap();
-        if sharp_net["metrics"].get("status").and_then(|s| s.as_str()) != Some("not evaluated") {
-            let prob = f32s_of(&v, "sharp_probability");
-            let mean_where = |f: &dyn Fn(&[f32; 3]) -> bool| {
-                let sel: Vec<f32> = pts.iter().zip(&prob).filter(|(p, _)| f(p)).map(|(_, &s)| s).collect();
-                sel.iter().sum::<f32>() / sel.len() as f32
-            };
-            let edge = mean_where(&|p| p.iter().filter(|&&c| on_boundary(c)).count() >= 2);
-            let face = mean_where(&|p| p.iter().filter(|&&c| c > 3.0 * h && c < 1.0 - 3.0 * h).count() == 2);
-            assert!(edge > face + 0.3, "{model}: sharp probability edge {edge} vs face {face}");
-        }
+        assert!(sharp_net["metrics"].get("eval").is_some(), "{model}: the card reports no evaluation: {sharp_net}");
+        let prob = f32s_of(&v, "sharp_probability");
+        let mean_where = |f: &dyn Fn(&[f32; 3]) -> bool| {
+            let sel: Vec<f32> = pts.iter().zip(&prob).filter(|(p, _)| f(p)).map(|(_, &s)| s).collect();
+            sel.iter().sum::<f32>() / sel.len() as f32
+        };
+        let edge = mean_where(&|p| p.iter().filter(|&&c| on_boundary(c)).count() >= 2);
+        let face = mean_where(&|p| p.iter().filter(|&&c| c > 3.0 * h && c < 1.0 - 3.0 * h).count() == 2);
+        assert!(edge > face + 0.3, "{model}: sharp probability edge {edge} vs face {face}");
     }
 }
 

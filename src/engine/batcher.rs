@@ -251,12 +251,38 @@ mod tests {
 
     use super::*;
 
-    /// Answers each point's x coordinate, after `delay`; records batch sizes; panics on a NaN input.
+    /// Answers each point's x coordinate, after `delay` and once `gate` is open; records batch sizes; panics
+    /// on a NaN input.
     struct Fake {
         n: usize,
         delay: Duration,
         batches: Mutex<Vec<usize>>,
         seen: Mutex<Vec<f32>>,
+        /// Batches that have started.
+        started: std::sync::atomic::AtomicUsize,
+        gate: Gate,
+    }
+
+    /// Holds every batch until opened, so that a test knows a batch is running while it queues more.
+    struct Gate {
+        open: Mutex<bool>,
+        opened: std::sync::Condvar,
+    }
+
+    impl Gate {
+        fn new(open: bool) -> Self {
+            Self { open: Mutex::new(open), opened: std::sync::Condvar::new() }
+        }
+
+        fn open(&self) {
+            *self.open.lock().unwrap() = true;
+            self.opened.notify_all();
+        }
+
+        fn wait(&self) {
+            let open = self.open.lock().unwrap();
+            drop(self.opened.wait_while(open, |open| !*open).unwrap());
+        }
     }
 
     impl PatchModel for Fake {
@@ -268,6 +294,8 @@ mod tests {
         }
         fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
             assert!(!points[0].is_nan(), "the fake model panics on NaN");
+            self.started.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            self.gate.wait();
             std::thread::sleep(self.delay);
             self.batches.lock().unwrap().push(b);
             self.seen.lock().unwrap().extend(points.chunks(n * 3).map(|p| p[0]));
@@ -281,7 +309,23 @@ mod tests {
             delay: Duration::from_millis(delay_ms),
             batches: Mutex::default(),
             seen: Mutex::default(),
+            started: Default::default(),
+            gate: Gate::new(true),
         })
+    }
+
+    /// A fake whose batches wait for [`Gate::open`].
+    fn held() -> Arc<Fake> {
+        Arc::new(Fake { gate: Gate::new(false), ..Arc::into_inner(fake(0)).unwrap() })
+    }
+
+    /// Until the model has started `count` batches.
+    async fn until_started(model: &Fake, count: usize) {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while model.started.load(std::sync::atomic::Ordering::SeqCst) < count {
+            assert!(Instant::now() < deadline, "the batcher never ran a batch");
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
     }
 
     fn patch(id: f32) -> Vec<f32> {
@@ -327,13 +371,14 @@ mod tests {
 
     #[tokio::test]
     async fn patches_of_gone_requests_are_not_run() {
-        let model = fake(150);
+        let model = held();
         let metrics = Metrics::new();
         let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), metrics.clone());
         let a = batcher.submit([patch(1.0)]).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(30)).await; // patch 1 is running
+        until_started(&model, 1).await; // patch 1 is running
         drop(batcher.submit([patch(2.0), patch(3.0), patch(4.0)]).await.unwrap()); // the client goes away
         let c = batcher.submit([patch(5.0)]).await.unwrap();
+        model.gate.open();
         for rx in a.into_iter().chain(c) {
             values(rx).await.unwrap();
         }
@@ -343,16 +388,17 @@ mod tests {
 
     #[tokio::test]
     async fn a_full_queue_refuses_new_requests() {
-        let model = fake(200);
-        let batcher = Batcher::spawn("t".into(), model, config(1, 0, 2), Metrics::new());
+        let model = held();
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 2), Metrics::new());
         let running = batcher.submit([patch(1.0)]).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(30)).await;
+        until_started(&model, 1).await;
         let queued = batcher.submit([patch(2.0), patch(3.0)]).await.unwrap();
         assert_eq!(batcher.depth(), 2);
         match batcher.submit([patch(4.0)]).await {
             Err(Error::Overloaded { queue }) => assert_eq!(queue, "t"),
             other => panic!("expected overload, got {:?}", other.map(|v| v.len())),
         }
+        model.gate.open();
         for rx in running.into_iter().chain(queued) {
             values(rx).await.unwrap();
         }
