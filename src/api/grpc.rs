@@ -406,7 +406,7 @@ impl GrpcServer {
             .http2_keepalive_timeout(Some(config.keepalive_timeout))
             // Streams are not cut: their handlers answer at once, the timeout bounds only unary calls.
             .timeout(config.unary_timeout)
-            .layer(GrpcGateLayer::new(config.api_key, self.serving.metrics.clone()))
+            .layer(GrpcGateLayer::new(config.api_key, self.serving.metrics().clone()))
             .add_service(self.health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

@@ -61,7 +61,10 @@ pub fn router(state: AppState) -> Router {
         .route("/docs", get(docs))
         .merge(super::kserve::http::router(state.serving.clone(), limit))
         .layer(DefaultBodyLimit::max(limit))
-        .layer(axum::middleware::from_fn_with_state((api_key, state.serving.metrics.clone()), super::auth::require_key))
+        .layer(axum::middleware::from_fn_with_state(
+            (api_key, state.serving.metrics().clone()),
+            super::auth::require_key,
+        ))
         // Failures are logged by the handlers with their kind; the trace layer only traces.
         .layer(TraceLayer::new_for_http().on_failure(()))
         .layer(CatchPanicLayer::custom(|_: Box<dyn std::any::Any + Send>| {
@@ -330,7 +333,7 @@ async fn ready(State(state): State<AppState>) -> (StatusCode, Json<StatusBody>) 
 /// Prometheus metrics (text exposition format).
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.serving.metrics.render())
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.serving.metrics().render())
 }
 
 #[derive(OpenApi)]

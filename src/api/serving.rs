@@ -43,11 +43,12 @@ impl Readiness {
     }
 }
 
+/// The fields are private, so that adapters time and count requests only through the methods below.
 #[derive(Clone)]
 pub struct Serving {
-    pub readiness: Readiness,
-    pub metrics: Metrics,
-    pub request_timeout: Duration,
+    readiness: Readiness,
+    metrics: Metrics,
+    request_timeout: Duration,
 }
 
 impl Serving {
@@ -61,6 +62,11 @@ impl Serving {
 
     pub fn is_ready(&self) -> bool {
         self.readiness.is_ready()
+    }
+
+    /// The server's metrics (for `/metrics`, and the access checks in front of the adapters).
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
     }
 
     /// One prediction under the request timeout, counted as `protocol` in the metrics. The caller counts
