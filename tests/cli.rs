@@ -76,7 +76,7 @@ fn predict_xyz_to_ply_xyz_and_npy() {
     assert!(median_angle(&normals, &truth) < 5.0, "pca median angle {}", median_angle(&normals, &truth));
     assert!(sharp > 0 && sharp < 2000, "{sharp} sharp points on fandisk");
     // Consistent orientation: nearby points on the same face agree in sign. Unoriented PCA signs follow the
-    // eigen-solver and disagree for a few percent of pairs (3.5% measured), so the check can fail.
+    // eigen-solver and disagree for a few percent of pairs, so the check can fail.
     let flipped = sign_flips(&points, &normals);
     assert!(flipped < 0.005, "{:.2}% of near-parallel neighbour pairs disagree in sign", 100.0 * flipped);
     let unoriented = dir.join("fandisk-pca-none.xyz");

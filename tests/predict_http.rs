@@ -308,7 +308,7 @@ fn real_ply_file_against_ground_truth() {
     check_shapes(&v, 4000);
     let mut angles: Vec<f32> = normals_of(&v).iter().zip(&truth).map(|(n, t)| angle_deg(*n, *t)).collect();
     angles.sort_by(f32::total_cmp);
-    // PCA with k=16 is accurate on fandisk's faces and smooths its edges: median ~3°, mean ~9° measured.
+    // PCA with k=16 is accurate on fandisk's faces and smooths its edges: the median is held, not the mean.
     assert!(angles[2000] < 5.0, "median {}°", angles[2000]);
     let sharp = v["sharp"].as_array().unwrap().iter().filter(|s| s.as_bool().unwrap()).count();
     assert!((100..2000).contains(&sharp), "{sharp} of 4000 points called sharp on fandisk");
