@@ -1,6 +1,7 @@
-//! What the protocol adapters share: readiness (the pipeline appears once models have loaded), the request
-//! timeout and the request/error counters. Every gRPC and KServe v2 prediction goes through
-//! [`Serving::predict`], i.e. through the one [`Pipeline::predict`].
+//! The one serving path every protocol adapter shares: readiness (the pipeline appears once models have
+//! loaded), the request timeout and the request/error counters. Every prediction of every protocol (`/v1`
+//! HTTP, geoattn gRPC, KServe v2 over HTTP and gRPC) goes through [`Serving::predict`], i.e. through the one
+//! [`Pipeline::predict`], and every refusal through [`Serving::count_error`].
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -42,11 +43,12 @@ impl Readiness {
     }
 }
 
+/// The fields are private, so that adapters time and count requests only through the methods below.
 #[derive(Clone)]
 pub struct Serving {
-    pub readiness: Readiness,
-    pub metrics: Metrics,
-    pub request_timeout: Duration,
+    readiness: Readiness,
+    metrics: Metrics,
+    request_timeout: Duration,
 }
 
 impl Serving {
@@ -62,6 +64,11 @@ impl Serving {
         self.readiness.is_ready()
     }
 
+    /// The server's metrics (for `/metrics`, and the access checks in front of the adapters).
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
+    }
+
     /// One prediction under the request timeout, counted as `protocol` in the metrics. The caller counts
     /// a failure once, with [`Serving::count_error`].
     pub async fn predict(&self, protocol: &str, request: PredictRequest) -> Result<Prediction> {
@@ -73,11 +80,12 @@ impl Serving {
 
     /// Count (and log) a refused or failed request.
     pub fn count_error(&self, e: &Error) {
-        self.metrics.errors.with_label_values(&[e.kind()]).inc();
-        if matches!(e, Error::Inference(_) | Error::Internal(_)) {
-            tracing::warn!(kind = e.kind(), error = %e, "request failed");
+        let kind = e.kind();
+        self.metrics.count_error(kind);
+        if kind.is_server_fault() {
+            tracing::warn!(kind = kind.as_str(), error = %e, "request failed");
         } else {
-            tracing::debug!(kind = e.kind(), error = %e, "request refused");
+            tracing::debug!(kind = kind.as_str(), error = %e, "request refused");
         }
     }
 }
