@@ -145,6 +145,23 @@ fn every_body_format_and_the_ply_answer() {
     );
     assert_eq!(r.status, 200, "{}", r.text());
     assert_eq!(r.header("content-type"), Some("application/x-ply"));
+    // What the PLY body cannot carry comes as headers: the model, its patches, the stage timings.
+    assert_eq!(r.header("geoattn-model"), Some("pca"));
+    assert_eq!(r.header("geoattn-patches"), Some("0"));
+    let timing: std::collections::HashMap<&str, f64> = r
+        .header("server-timing")
+        .expect("Server-Timing")
+        .split(", ")
+        .map(|stage| {
+            let (name, dur) = stage.split_once(";dur=").expect("name;dur=ms");
+            (name, dur.parse().expect("milliseconds"))
+        })
+        .collect();
+    // Inference is the batches' summed run time (sessions run in parallel, so it may exceed the wall total).
+    assert!(timing["inference"] >= 0.0 && timing["queue"] >= 0.0, "{timing:?}");
+    for stage in ["decode", "tiling", "merge", "orient"] {
+        assert!(timing[stage] >= 0.0 && timing[stage] <= timing["total"], "{stage} within total: {timing:?}");
+    }
     let header_end = r.body.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
     let header = std::str::from_utf8(&r.body[..header_end]).unwrap();
     assert!(header.contains("format binary_little_endian 1.0"));

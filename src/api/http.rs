@@ -24,6 +24,9 @@ use crate::geometry::Point;
 use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, Timings};
 
 const PLY_MIME: &str = "application/x-ply";
+/// What a binary PLY answer cannot carry in its body: the model that answered and the patches it ran.
+const MODEL_HEADER: &str = "geoattn-model";
+const PATCHES_HEADER: &str = "geoattn-patches";
 
 #[derive(Debug, Clone)]
 pub struct HttpConfig {
@@ -87,7 +90,36 @@ fn cors(origin: HeaderValue) -> tower_http::cors::CorsLayer {
         .allow_origin(tower_http::cors::AllowOrigin::list([origin]))
         .allow_methods([axum::http::Method::GET, axum::http::Method::POST])
         .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE, header::ACCEPT, inference_header.clone()])
-        .expose_headers([inference_header])
+        .expose_headers([
+            inference_header,
+            header::HeaderName::from_static(MODEL_HEADER),
+            header::HeaderName::from_static(PATCHES_HEADER),
+            header::HeaderName::from_static("server-timing"),
+        ])
+}
+
+/// The PLY answer's metadata as headers; the stage timings as a standard `Server-Timing` header (milliseconds),
+/// which browsers' developer tools show as they are. As in the JSON answer's `timings_ms`, `inference` sums the
+/// batches' run times, which overlap when several sessions run at once.
+fn ply_answer_headers(prediction: &Prediction) -> [(header::HeaderName, HeaderValue); 4] {
+    let t = &prediction.timings;
+    let stages = [
+        ("decode", t.decode),
+        ("tiling", t.tiling),
+        ("queue", t.queue),
+        ("inference", t.inference),
+        ("merge", t.merge),
+        ("orient", t.orient),
+        ("total", t.total),
+    ];
+    let timing = stages.iter().map(|(name, ms)| format!("{name};dur={ms:.3}")).collect::<Vec<_>>().join(", ");
+    let model = HeaderValue::from_str(&prediction.model).unwrap_or_else(|_| HeaderValue::from_static(""));
+    [
+        (header::CONTENT_TYPE, HeaderValue::from_static(PLY_MIME)),
+        (header::HeaderName::from_static(MODEL_HEADER), model),
+        (header::HeaderName::from_static(PATCHES_HEADER), HeaderValue::from(prediction.patches)),
+        (header::HeaderName::from_static("server-timing"), HeaderValue::from_str(&timing).expect("ASCII")),
+    ]
 }
 
 /// Options for non-JSON bodies (and defaults for JSON ones).
@@ -233,7 +265,7 @@ async fn predict_inner(
     let response = tokio::task::spawn_blocking(move || {
         if wants_ply {
             let bytes = formats::ply::encode(&prediction.annotated());
-            ([(header::CONTENT_TYPE, HeaderValue::from_static(PLY_MIME))], bytes).into_response()
+            (ply_answer_headers(&prediction), bytes).into_response()
         } else {
             let body = serde_json::to_vec(&PredictResponse::from(prediction)).expect("finite floats serialise");
             ([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], body).into_response()

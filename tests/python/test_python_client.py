@@ -98,11 +98,16 @@ def test_learned_model_and_output_subsets(client):
     assert radial(p.normals, pts, degrees=10) > 0.95
 
 
-def test_grpc_says_patches_and_timings(server):
-    with Client(url(server, "grpc")) as c:
+@pytest.mark.parametrize("transport", ["http", "grpc"])
+def test_both_transports_say_patches_and_timings(server, transport):
+    with Client(url(server, transport)) as c:
         p = c.predict(sphere(3000), model="ga")
-    assert p.patches > 0
-    assert p.timings_ms["total"] > 0 and {"decode", "tiling", "inference", "merge"} <= set(p.timings_ms)
+        q = c.predict(sphere(3000), model="pca")
+    assert p.model == "ga" and p.patches > 0 and q.patches == 0
+    assert {"decode", "tiling", "queue", "inference", "merge", "orient", "total"} <= set(p.timings_ms)
+    # inference sums the batches' run times, which overlap across sessions; the stages in sequence fit the total
+    assert p.timings_ms["inference"] > 0
+    assert all(p.timings_ms[s] <= p.timings_ms["total"] for s in ("decode", "tiling", "merge", "orient"))
 
 
 def test_both_transports_give_the_same_answer(server):

@@ -51,7 +51,8 @@ class HttpTransport:
             headers["Authorization"] = f"Bearer {self._api_key}"
         conn = self._connection()
         try:
-            status, answer = self._exchange(conn, f"{self._prefix}/v1/predict?{query}", headers, body, progress)
+            status, meta, answer = self._exchange(conn, f"{self._prefix}/v1/predict?{query}", headers, body,
+                                                  progress)
         except socket.timeout as e:
             raise RequestTimeoutError("client_timeout", f"no answer within {self._timeout} s: {e}") from None
         except OSError as e:
@@ -60,10 +61,10 @@ class HttpTransport:
             conn.close()
         if status != 200:
             raise _error(status, answer)
-        return _prediction(request, answer)
+        return _prediction(request, meta, answer)
 
     def _exchange(self, conn: http.client.HTTPConnection, path: str, headers: dict[str, str], body: memoryview,
-                  progress: ProgressCallback | None) -> tuple[int, bytes]:
+                  progress: ProgressCallback | None) -> tuple[int, http.client.HTTPMessage, bytes]:
         conn.putrequest("POST", path, skip_accept_encoding=True)
         for name, value in headers.items():
             conn.putheader(name, value)
@@ -90,7 +91,7 @@ class HttpTransport:
             chunks.append(chunk)
             received += len(chunk)
             report(progress, "download", received, expected)
-        return response.status, b"".join(chunks)
+        return response.status, response.headers, b"".join(chunks)
 
 
 def _error(status: int, body: bytes) -> GeoattnError:
@@ -109,7 +110,22 @@ def _error(status: int, body: bytes) -> GeoattnError:
     return error_for(kind, message, status=status)
 
 
-def _prediction(request: PredictRequest, answer: bytes) -> Prediction:
+def _server_timing(value: str | None) -> dict[str, float]:
+    """`Server-Timing: tiling;dur=1.2, total;dur=3.4` -> {"tiling": 1.2, "total": 3.4} (milliseconds)."""
+    timings: dict[str, float] = {}
+    for entry in (value or "").split(","):
+        name, _, params = entry.strip().partition(";")
+        for param in params.split(";"):
+            key, _, dur = param.strip().partition("=")
+            if name and key == "dur":
+                try:
+                    timings[name] = float(dur)
+                except ValueError:
+                    pass
+    return timings
+
+
+def _prediction(request: PredictRequest, meta: http.client.HTTPMessage, answer: bytes) -> Prediction:
     try:
         vertex = ply.decode(answer)
         normals = (np.stack([vertex["nx"], vertex["ny"], vertex["nz"]], axis=1).astype(np.float32)
@@ -118,5 +134,8 @@ def _prediction(request: PredictRequest, answer: bytes) -> Prediction:
         probability = vertex["sharp_probability"].astype(np.float32) if request.wants_sharp else None
     except (ply.PlyError, KeyError) as e:
         raise TransportError("unexpected_response", f"the answer is not the PLY asked for: {e}") from None
-    # The PLY answer carries no model, patch count or timings: the model is the one asked for.
-    return Prediction(model=request.model, normals=normals, sharp=sharp, sharp_probability=probability)
+    # What the PLY body has no room for comes as headers (absent from servers that predate them).
+    patches = meta.get("geoattn-patches")
+    return Prediction(model=meta.get("geoattn-model") or request.model, normals=normals, sharp=sharp,
+                      sharp_probability=probability, patches=int(patches) if patches and patches.isdigit() else None,
+                      timings_ms=_server_timing(meta.get("server-timing")))

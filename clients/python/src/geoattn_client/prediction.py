@@ -18,10 +18,9 @@ class Prediction:
     sharp:             (N,) bool sharp-feature labels, or None when `sharp` was not asked for.
     sharp_probability: (N,) float32 in [0, 1], with `sharp`.
     model:             the model that answered (`ga`, `dgcnn`, `pca`).
-    patches:           patches the cloud was tiled into (0 for `pca`); None when the transport does not say
-                       (HTTP answers in binary PLY, which has no room for it).
+    patches:           patches the cloud was tiled into (0 for `pca`); None when the server does not say.
     timings_ms:        milliseconds per server stage (`decode`, `tiling`, `queue`, `inference`, `merge`,
-                       `orient`, `total`); empty when the transport does not say.
+                       `orient`, `total`); empty when the server does not say.
     """
 
     model: str
