@@ -27,6 +27,7 @@ MODELS_DIR = os.path.dirname(HERE)
 CKPT_DIR = os.path.join(MODELS_DIR, "checkpoints")
 PATCH_POINTS = 1024
 VERSION = "0.2.0"
+MULTISCALE_VERSION = "0.3.0"  # multi-scale inputs, fine-tuned from a 0.2.0 net (train.py --init-from)
 OUTPUTS = ["normals", "sharp_logit"]
 TASKS = "normals,sharp"
 
@@ -40,6 +41,7 @@ def load_net(arch, ckpt=None):
         net = GeoNet(arch, multiscale=bool(st.get("multiscale", False)))
         net.load_state_dict(st["model"])
         step = int(st["step"])
+        net.finetune = st.get("data")  # the data tag of a fine-tune run (train.py --name), None for the base run
     else:
         torch.manual_seed(0)
         net = GeoNet(arch)
@@ -80,7 +82,8 @@ def export(net, arch, step, out_dir, metrics_path=None):
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
         "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": WIDE_K if net.multiscale else K,
-        "geoattn.version": f"{VERSION}+step{step}", "geoattn.data": DATA_RECIPE,
+        "geoattn.version": (f"{MULTISCALE_VERSION}+finetune-step{step}" if net.multiscale else f"{VERSION}+step{step}"),
+        "geoattn.data": DATA_RECIPE + (f"; fine-tune {net.finetune}" if getattr(net, "finetune", None) else ""),
         "geoattn.metrics": metrics_for(arch, metrics_path)})
     return path
 
