@@ -181,6 +181,7 @@ pub struct PredictBody {
     /// `ga` (default), `dgcnn` or `pca`.
     model: Option<String>,
     /// Any of `normals`, `sharp` (default both).
+    #[serde(default, deserialize_with = "super::bounded_json::optional_list")]
     outputs: Option<Vec<String>>,
     /// `"none"` (default), `"consistent"` or `{"viewpoint": [x, y, z]}`.
     #[schema(value_type = Option<Object>)]

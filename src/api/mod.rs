@@ -2,6 +2,7 @@
 //! answers; no geometry here.
 
 pub mod auth;
+pub mod bounded_json;
 pub mod connections;
 pub mod docs;
 pub mod grpc;
@@ -11,4 +12,5 @@ pub mod http;
 pub mod kserve;
 pub mod serving;
 pub mod status;
+pub mod v2_decode;
 pub mod v2_http;

@@ -16,12 +16,12 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use serde::Deserialize;
 use serde_json::{Map, Value, json};
 
 use super::kserve::{self, INPUT_NAME, MODEL_VERSION, OutputName, ParamValue, TensorData};
 use super::serving::Serving;
 use super::status::http_status;
+use super::v2_decode;
 use crate::error::{Error, Result};
 
 pub const HEADER_LENGTH: &str = "inference-header-content-length";
@@ -132,51 +132,6 @@ fn readiness(s: &Serving, name: &str, version: &str) -> Result<StatusCode, V2Err
     }
 }
 
-#[derive(Deserialize)]
-struct InferRequest {
-    #[serde(default)]
-    id: Option<String>,
-    #[serde(default)]
-    parameters: Map<String, Value>,
-    inputs: Vec<InputTensor>,
-    #[serde(default)]
-    outputs: Vec<RequestedOutput>,
-}
-
-#[derive(Deserialize)]
-struct InputTensor {
-    name: String,
-    shape: Vec<i64>,
-    datatype: String,
-    #[serde(default)]
-    parameters: Map<String, Value>,
-    #[serde(default)]
-    data: Option<Value>,
-}
-
-#[derive(Deserialize)]
-struct RequestedOutput {
-    name: String,
-    #[serde(default)]
-    parameters: Map<String, Value>,
-}
-
-fn bad(message: impl Into<String>) -> Error {
-    Error::InvalidParameter { name: "inputs", message: message.into() }
-}
-
-/// The numbers of a JSON tensor, flat or nested (row-major).
-fn flatten_numbers(value: &Value, out: &mut Vec<f32>) -> Result<()> {
-    match value {
-        Value::Array(items) => items.iter().try_for_each(|v| flatten_numbers(v, out)),
-        Value::Number(n) => {
-            out.push(n.as_f64().ok_or_else(|| bad(format!("`{n}` is not a number")))? as f32);
-            Ok(())
-        }
-        other => Err(bad(format!("tensor data must be numbers, found {other}"))),
-    }
-}
-
 type Body = std::result::Result<Bytes, BytesRejection>;
 
 async fn infer(State(s): State<V2State>, Path(name): Path<String>, headers: HeaderMap, body: Body) -> Response {
@@ -212,60 +167,11 @@ async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap
     let t = Instant::now();
     let pipeline = s.pipeline()?;
     let model = kserve::resolve_model(&pipeline, name, version)?;
-    let header_len = match headers.get(HEADER_LENGTH) {
-        Some(v) => {
-            let n: usize = v
-                .to_str()
-                .ok()
-                .and_then(|v| v.trim().parse().ok())
-                .ok_or_else(|| bad("Inference-Header-Content-Length is not a number"))?;
-            if n > body.len() {
-                return Err(bad(format!(
-                    "Inference-Header-Content-Length is {n} but the body has only {} bytes",
-                    body.len()
-                )));
-            }
-            n
-        }
-        None => body.len(),
-    };
+    let header_len = v2_decode::header_length(headers.get(HEADER_LENGTH).map(|v| v.as_bytes()), body.len())?;
     // Parse JSON and gather the points off the async threads.
-    let (request, points) = tokio::task::spawn_blocking(move || -> Result<_> {
-        let request: InferRequest = serde_json::from_slice(&body[..header_len])
-            .map_err(|e| Error::malformed("JSON", format!("inference request: {e}")))?;
-        let mut binary = &body[header_len..];
-        if request.inputs.len() != 1 {
-            return Err(bad(format!("expected one input tensor `{INPUT_NAME}`, got {}", request.inputs.len())));
-        }
-        let input = &request.inputs[0];
-        let values = match input.parameters.get("binary_data_size") {
-            Some(size) => {
-                let size = size.as_u64().ok_or_else(|| bad("`binary_data_size` must be a number"))? as usize;
-                if size > binary.len() {
-                    return Err(bad(format!(
-                        "input `{}` declares {size} binary bytes but only {} follow the JSON header",
-                        input.name,
-                        binary.len()
-                    )));
-                }
-                let (mine, rest) = binary.split_at(size);
-                binary = rest;
-                kserve::f32_from_le(mine)?
-            }
-            None => {
-                let mut values = Vec::new();
-                flatten_numbers(input.data.as_ref().ok_or_else(|| bad("input has no `data`"))?, &mut values)?;
-                values
-            }
-        };
-        if !binary.is_empty() {
-            return Err(bad(format!("{} bytes after the binary inputs belong to no input", binary.len())));
-        }
-        let points = kserve::points_from_tensor(&input.name, &input.datatype, &input.shape, values)?;
-        Ok((request, points))
-    })
-    .await
-    .map_err(|_| Error::Internal("decoding the inference request failed".into()))??;
+    let (request, points) = tokio::task::spawn_blocking(move || v2_decode::decode(&body, header_len))
+        .await
+        .map_err(|_| Error::Internal("decoding the inference request failed".into()))??;
 
     let wanted = kserve::requested_outputs(&pipeline, &model, request.outputs.iter().map(|o| o.name.as_str()))?;
     let orient = kserve::parse_orient(request.parameters.get("orient").and_then(Value::as_str))?;

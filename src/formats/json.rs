@@ -91,7 +91,7 @@ impl<'de> Deserialize<'de> for Coords {
     }
 }
 
-pub(crate) fn json_error(e: serde_json::Error) -> Error {
+pub fn json_error(e: serde_json::Error) -> Error {
     Error::malformed("JSON", e.to_string())
 }
 

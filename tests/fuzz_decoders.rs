@@ -1,0 +1,214 @@
+//! Property fuzzing of every decoder a client's bytes reach: whatever the input, a decoder answers points
+//! or a 4xx-class error, never panics, never holds more heap than a fixed allowance plus a bound
+//! proportional to the input, and never loops (a case over 30 s fails the run).
+//!
+//! Inputs come from structure-aware generators (valid headers and messages with counts, shapes and sizes
+//! near the integer limits), half of them mutated byte-wise. Every case is rebuilt from its seed, so a
+//! failure prints the command that replays it.
+//!
+//! Budget: `GEOATTN_FUZZ_ITERS` cases per target (3000 by default, what CI runs), or `GEOATTN_FUZZ_SECS`
+//! seconds per target; `GEOATTN_FUZZ_SEED` picks another stream of cases. A long run:
+//!
+//! ```text
+//! GEOATTN_FUZZ_SECS=30 GEOATTN_FUZZ_SEED=$RANDOM nice -n 5 cargo test --release --test fuzz_decoders -- --nocapture --test-threads=1
+//! ```
+
+mod fuzz;
+
+use fuzz::{Case, Target, json_gen, kserve_gen, npy_gen, ply_gen, text_gen};
+use geoattn::api::grpc::proto::inference as pb;
+use geoattn::api::v2_decode;
+use geoattn::formats::{self, Format};
+use geoattn::{Error, Result};
+use prost::Message as _;
+
+#[global_allocator]
+static ALLOCATOR: fuzz::counting_alloc::Counting = fuzz::counting_alloc::Counting;
+
+/// The server's own decode step for an encoded body; no point limit, so that only the bytes bound the work.
+fn decode_as(format: Format, case: &Case) -> Result<usize> {
+    formats::decode(format, &case.bytes, usize::MAX).map(|p| p.len())
+}
+
+fn ply_target(name: &'static str, generate: fn(&mut fuzz::rng::Rng) -> Case) -> Target {
+    // A binary vertex of three uchars is 3 bytes and decodes to a 12-byte point.
+    Target { name, generate, decode: |c| decode_as(Format::Ply, c), bytes_per_input_byte: 4 }
+}
+
+#[test]
+fn ply_ascii() {
+    fuzz::run(ply_target("ply_ascii", |rng| ply_gen::generate(rng, Some("ascii")).into()));
+}
+
+#[test]
+fn ply_binary_little_endian() {
+    fuzz::run(ply_target("ply_binary_little_endian", |rng| {
+        ply_gen::generate(rng, Some("binary_little_endian")).into()
+    }));
+}
+
+#[test]
+fn ply_binary_big_endian() {
+    fuzz::run(ply_target("ply_binary_big_endian", |rng| ply_gen::generate(rng, Some("binary_big_endian")).into()));
+}
+
+#[test]
+fn xyz() {
+    // "0 0 0\n" is 6 bytes for a 12-byte point, and the vector doubles as it grows.
+    fuzz::run(Target {
+        name: "xyz",
+        generate: |rng| text_gen::xyz(rng).into(),
+        decode: |c| decode_as(Format::Xyz, c),
+        bytes_per_input_byte: 4,
+    });
+}
+
+#[test]
+fn npy() {
+    // Points are sized up front from the header, after checking the data holds them: 12 bytes per 12.
+    fuzz::run(Target {
+        name: "npy",
+        generate: |rng| npy_gen::generate(rng).into(),
+        decode: |c| decode_as(Format::Npy, c),
+        bytes_per_input_byte: 1,
+    });
+}
+
+#[test]
+fn raw_f32() {
+    fuzz::run(Target {
+        name: "raw_f32",
+        generate: |rng| text_gen::raw(rng).into(),
+        decode: |c| decode_as(Format::RawF32, c),
+        bytes_per_input_byte: 1,
+    });
+}
+
+#[test]
+fn json_points() {
+    // "[0,0,0]," is 8 bytes for a 12-byte point, and the vector doubles as it grows.
+    fuzz::run(Target {
+        name: "json_points",
+        generate: |rng| json_gen::cloud(rng).into(),
+        decode: |c| decode_as(Format::Json, c),
+        bytes_per_input_byte: 3,
+    });
+}
+
+#[test]
+fn v1_predict_body() {
+    fuzz::run(Target {
+        name: "v1_predict_body",
+        generate: |rng| json_gen::predict_body(rng).into(),
+        decode: |c| {
+            serde_json::from_slice::<geoattn::api::http::PredictBody>(&c.bytes)
+                .map(|_| 0)
+                .map_err(formats::json::json_error)
+        },
+        bytes_per_input_byte: 3,
+    });
+}
+
+fn v2_http(case: &Case) -> Result<usize> {
+    let header_len = v2_decode::header_length(case.header.as_deref(), case.bytes.len())?;
+    v2_decode::decode(&case.bytes, header_len).map(|(_, points)| points.len())
+}
+
+#[test]
+fn kserve_v2_http_json() {
+    fuzz::run(Target {
+        name: "kserve_v2_http_json",
+        generate: |rng| loop {
+            let (bytes, header) = kserve_gen::http(rng);
+            if header.is_none() {
+                break Case { bytes, header };
+            }
+        },
+        decode: v2_http,
+        bytes_per_input_byte: 8,
+    });
+}
+
+#[test]
+fn kserve_v2_http_binary() {
+    fuzz::run(Target {
+        name: "kserve_v2_http_binary",
+        generate: |rng| loop {
+            let (bytes, header) = kserve_gen::http(rng);
+            if header.is_some() {
+                break Case { bytes, header };
+            }
+        },
+        decode: v2_http,
+        bytes_per_input_byte: 8,
+    });
+}
+
+/// What the KServe gRPC service does with a message before any model runs: protobuf decoding (a failure is
+/// INVALID_ARGUMENT), then the tensor checks of `InferenceService::infer` through the same functions.
+fn kserve_grpc(case: &Case) -> Result<usize> {
+    use geoattn::api::kserve::{f32_from_le, points_from_tensor};
+    let mut request = pb::ModelInferRequest::decode(case.bytes.as_slice())
+        .map_err(|e| Error::InvalidParameter { name: "message", message: e.to_string() })?;
+    if request.inputs.len() != 1 || request.raw_input_contents.len() > request.inputs.len() {
+        return Err(Error::InvalidParameter { name: "inputs", message: "one input, at most one raw".into() });
+    }
+    let input = request.inputs.swap_remove(0);
+    let values = match request.raw_input_contents.pop() {
+        Some(raw) => f32_from_le(&raw)?,
+        None => input.contents.map(|c| c.fp32_contents).unwrap_or_default(),
+    };
+    let points = points_from_tensor(&input.name, &input.datatype, &input.shape, values)?;
+    formats::validate(&points, usize::MAX)?;
+    Ok(points.len())
+}
+
+#[test]
+fn kserve_grpc_raw_input_contents() {
+    fuzz::run(Target {
+        name: "kserve_grpc_raw_input_contents",
+        generate: |rng| kserve_gen::grpc(rng).into(),
+        decode: kserve_grpc,
+        bytes_per_input_byte: 8,
+    });
+}
+
+/// The memory bound above is only as good as the counting: a known allocation must show.
+#[test]
+fn the_allocator_counts_this_threads_peak() {
+    let (len, peak) = fuzz::counting_alloc::peak_bytes_of(|| {
+        let big = vec![1u8; 1 << 20];
+        drop(vec![0u8; 1 << 10]);
+        big.len()
+    });
+    assert!(peak >= len && peak < len + 4096, "peak {peak} for a 1 MiB vector");
+}
+
+/// The densest JSON tensor a client can send, one-digit numbers: its heap must stay proportional to its
+/// bytes with the same bound the fuzz target holds.
+#[test]
+fn v2_json_tensor_of_one_digit_numbers_is_decoded_within_the_bound() {
+    for nested in [false, true] {
+        let m = 100_000;
+        let data = if nested { vec!["[0,0,0]"; m].join(",") } else { vec!["0"; 3 * m].join(",") };
+        let body =
+            format!(r#"{{"inputs": [{{"name": "points", "datatype": "FP32", "shape": [{m}, 3], "data": [{data}]}}]}}"#);
+        let (points, peak) = fuzz::counting_alloc::peak_bytes_of(|| v2_http(&Case::from(body.clone().into_bytes())));
+        assert_eq!(points.unwrap(), m);
+        let per_byte = peak as f64 / body.len() as f64;
+        eprintln!("nested {nested}: {} bytes, peak {peak} ({per_byte:.1} per byte)", body.len());
+        assert!(peak <= 8 * body.len() + fuzz::FIXED_BYTES, "nested {nested}: {per_byte:.1} heap bytes per input byte");
+    }
+}
+
+/// A `/v1` body whose `outputs` list repeats an empty string: each 3-byte `"",` would be a 24-byte String.
+#[test]
+fn v1_outputs_list_is_refused_past_its_bound_while_reading() {
+    let outputs = vec!["\"\""; 100_000].join(",");
+    let body = format!(r#"{{"points": [[0, 0, 0]], "outputs": [{outputs}]}}"#);
+    let (parsed, peak) = fuzz::counting_alloc::peak_bytes_of(|| {
+        serde_json::from_slice::<geoattn::api::http::PredictBody>(body.as_bytes()).map(|_| ())
+    });
+    assert!(parsed.unwrap_err().to_string().contains("more than 16 items"));
+    assert!(peak < fuzz::FIXED_BYTES, "{peak} heap bytes to refuse it");
+}
