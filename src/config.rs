@@ -127,6 +127,11 @@ pub struct ServeArgs {
     /// never sends a request on a connection we are closing.
     #[arg(long, env = "GEOATTN_IDLE_TIMEOUT_S", default_value_t = 75.0)]
     pub idle_timeout_s: f64,
+    /// Connections each listener (HTTP, gRPC) holds open at once. Past it, HTTP answers the health probes
+    /// (/health, /ready, /v2/health/*) on 16 more connections and 503 with Retry-After to anything else, and
+    /// closes connections beyond those; gRPC closes new connections at once (clients see UNAVAILABLE and retry).
+    #[arg(long, env = "GEOATTN_MAX_CONNECTIONS", default_value_t = 512)]
+    pub max_connections: usize,
     /// gRPC: seconds between HTTP/2 keepalive pings on a connection.
     #[arg(long, env = "GEOATTN_GRPC_KEEPALIVE_INTERVAL_S", default_value_t = 30.0)]
     pub grpc_keepalive_interval_s: f64,
@@ -181,6 +186,7 @@ impl ServeArgs {
             header_read: seconds(self.header_read_timeout_s),
             body_read: seconds(self.body_read_timeout_s),
             idle: seconds(self.idle_timeout_s),
+            max_connections: self.max_connections,
         }
     }
 

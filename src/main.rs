@@ -112,6 +112,7 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
         max_stream_points: if args.grpc_max_stream_points == 0 { usize::MAX } else { args.grpc_max_stream_points },
         api_key,
         handshake_timeout: limits.header_read,
+        max_connections: limits.max_connections,
         keepalive_interval: seconds(args.grpc_keepalive_interval_s),
         keepalive_timeout: seconds(args.grpc_keepalive_timeout_s),
         unary_timeout: request_timeout + limits.body_read,

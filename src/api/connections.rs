@@ -9,7 +9,8 @@
 //! - **body read**: the whole request body must arrive within `body_read` of the handler asking for it; a
 //!   late body fails the request with 408 (see [`BodyReadTimeout`]).
 //!
-//! Time spent computing an answer counts against none of these (the request timeout bounds that).
+//! Time spent computing an answer counts against none of these (the request timeout bounds that). The number
+//! of connections is capped too (see [`super::connection_cap`]).
 
 use std::future::Future;
 use std::pin::Pin;
@@ -27,6 +28,7 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::time::{Instant, Sleep};
 
+use super::connection_cap::{Admission, ConnectionCap, PROBE_PATHS, PROBE_RESERVE};
 use crate::error::Error;
 
 #[derive(Debug, Clone, Copy)]
@@ -34,6 +36,8 @@ pub struct ConnectionLimits {
     pub header_read: Duration,
     pub body_read: Duration,
     pub idle: Duration,
+    /// Connections served at once; past it, see [`super::connection_cap`].
+    pub max_connections: usize,
 }
 
 /// Serve `router` on `listener` until `shutdown` resolves, then let requests in progress finish.
@@ -44,6 +48,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) {
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();
+    let cap = ConnectionCap::new(limits.max_connections, PROBE_RESERVE);
     let mut shutdown = std::pin::pin!(shutdown);
     loop {
         let stream = tokio::select! {
@@ -58,13 +63,23 @@ pub async fn serve(
             },
             _ = &mut shutdown => break,
         };
+        let (slot, probes_only) = match cap.admit() {
+            Admission::Full(slot) => (slot, false),
+            Admission::ProbesOnly(slot) => (slot, true),
+            Admission::Refused => {
+                tracing::debug!("connection refused: over --max-connections and its probe reserve");
+                continue;
+            }
+        };
         let _ = stream.set_nodelay(true);
         let activity = Arc::new(Mutex::new(Activity::new()));
         let io = TokioIo::new(Watched { inner: stream, activity: activity.clone() });
-        let service = RequestService { router: router.clone(), activity: activity.clone(), limits };
+        let service = RequestService { router: router.clone(), activity: activity.clone(), limits, probes_only };
         let connection = hyper::server::conn::http1::Builder::new()
             // Our watchdog replaces hyper's header timer, which would also count idle time as header time.
             .header_read_timeout(None)
+            // A reserve connection answers one request, then frees its slot.
+            .keep_alive(!probes_only)
             .serve_connection(io, hyper_util::service::TowerToHyperService::new(service));
         let connection = graceful.watch(connection);
         tokio::spawn(async move {
@@ -72,6 +87,7 @@ pub async fn serve(
                 _ = connection => {}
                 _ = watchdog(&activity, limits) => {}
             }
+            drop(slot);
         });
     }
     drop(listener);
@@ -190,6 +206,8 @@ struct RequestService {
     router: Router,
     activity: Arc<Mutex<Activity>>,
     limits: ConnectionLimits,
+    /// A connection past the cap: only the probe paths reach the router.
+    probes_only: bool,
 }
 
 /// Marks a request finished when dropped, whether it completed or was cancelled.
@@ -221,6 +239,12 @@ impl tower::Service<hyper::Request<Incoming>> for RequestService {
 
     fn call(&mut self, request: hyper::Request<Incoming>) -> Self::Future {
         let in_flight = InFlight::start(&self.activity);
+        if self.probes_only && !PROBE_PATHS.contains(&request.uri().path()) {
+            return Box::pin(async move {
+                drop(in_flight);
+                Ok(over_capacity())
+            });
+        }
         let request = request.map(|body| axum::body::Body::new(DeadlineBody::new(body, self.limits.body_read)));
         let mut router = self.router.clone();
         Box::pin(async move {
@@ -229,6 +253,16 @@ impl tower::Service<hyper::Request<Incoming>> for RequestService {
             response
         })
     }
+}
+
+/// The answer on a connection past the cap to anything but a probe.
+fn over_capacity() -> axum::response::Response {
+    use axum::response::IntoResponse as _;
+    let body = serde_json::json!({"error": {
+        "kind": "too_many_connections",
+        "message": "the server holds as many connections as --max-connections allows; retry shortly",
+    }});
+    (StatusCode::SERVICE_UNAVAILABLE, [(axum::http::header::RETRY_AFTER, "1")], axum::Json(body)).into_response()
 }
 
 /// Why a body could not be read: over the size limit (413), too late (408) or broken off (400).
@@ -315,6 +349,7 @@ mod tests {
         header_read: Duration::from_secs(5),
         body_read: Duration::from_secs(7),
         idle: Duration::from_secs(3),
+        max_connections: 8,
     };
 
     #[tokio::test(start_paused = true)]

@@ -51,6 +51,8 @@ pub struct GrpcConfig {
     pub api_key: ApiKey,
     /// A new connection must send the HTTP/2 preface within this time.
     pub handshake_timeout: Duration,
+    /// Connections held open at once; newer ones are closed on arrival.
+    pub max_connections: usize,
     /// HTTP/2 keepalive ping interval, and how long an unanswered ping is waited for.
     pub keepalive_interval: Duration,
     pub keepalive_timeout: Duration,
@@ -515,7 +517,7 @@ impl GrpcServer {
             .add_service(own)
             .add_service(inference)
             .serve_with_incoming_shutdown(
-                super::grpc_handshake::handshaken(self.listener, config.handshake_timeout),
+                super::grpc_handshake::handshaken(self.listener, config.handshake_timeout, config.max_connections),
                 shutdown,
             )
             .await

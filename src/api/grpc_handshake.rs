@@ -1,4 +1,5 @@
-//! The gRPC listener's accept loop: a connection reaches tonic only once it has sent the HTTP/2 preface.
+//! The gRPC listener's accept loop: a connection reaches tonic only once it has sent the HTTP/2 preface, and
+//! no more than `--max-connections` are open at once (see [`super::connection_cap`]).
 
 use std::pin::Pin;
 use std::task::{Context, Poll};
@@ -7,13 +8,22 @@ use std::time::Duration;
 use futures::Stream;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::OwnedSemaphorePermit;
 use tonic::transport::server::{Connected, TcpConnectInfo};
+
+use super::connection_cap::{Admission, ConnectionCap};
 
 /// Accepted connections, handed to tonic once they have sent the 24-byte HTTP/2 preface; one that does not
 /// within `timeout` is closed. (HTTP/2 keepalive pings start only after the handshake, so without this a
 /// connection that never speaks would be held forever.) Waiting happens per connection, off the accept loop.
-pub fn handshaken(listener: TcpListener, timeout: Duration) -> impl Stream<Item = std::io::Result<Preread>> {
+pub fn handshaken(
+    listener: TcpListener,
+    timeout: Duration,
+    max_connections: usize,
+) -> impl Stream<Item = std::io::Result<Preread>> {
     let (tx, rx) = tokio::sync::mpsc::channel(64);
+    // No probe reserve: the probes are HTTP.
+    let cap = ConnectionCap::new(max_connections, 0);
     tokio::spawn(async move {
         loop {
             let accepted = tokio::select! {
@@ -30,12 +40,16 @@ pub fn handshaken(listener: TcpListener, timeout: Duration) -> impl Stream<Item 
                     continue;
                 }
             };
+            let Admission::Full(slot) = cap.admit() else {
+                tracing::debug!("gRPC connection refused: over --max-connections");
+                continue;
+            };
             let tx = tx.clone();
             tokio::spawn(async move {
                 use tokio::io::AsyncReadExt as _;
                 let mut head = vec![0u8; Preread::PREFACE_LEN];
                 if let Ok(Ok(_)) = tokio::time::timeout(timeout, stream.read_exact(&mut head)).await {
-                    let _ = tx.send(Ok(Preread { stream, head, pos: 0 })).await;
+                    let _ = tx.send(Ok(Preread { stream, head, pos: 0, _slot: slot })).await;
                 }
             });
         }
@@ -48,6 +62,8 @@ pub struct Preread {
     stream: TcpStream,
     head: Vec<u8>,
     pos: usize,
+    /// The connection's place under the cap, given back when tonic drops the connection.
+    _slot: OwnedSemaphorePermit,
 }
 
 impl Preread {

@@ -3,6 +3,7 @@
 
 pub mod auth;
 pub mod bounded_json;
+pub mod connection_cap;
 pub mod connections;
 pub mod docs;
 pub mod grpc;

@@ -121,7 +121,7 @@ pub struct Reply {
 }
 
 impl Reply {
-    fn parse(raw: &[u8]) -> std::io::Result<Reply> {
+    pub fn parse(raw: &[u8]) -> std::io::Result<Reply> {
         let bad = |m: &str| std::io::Error::new(std::io::ErrorKind::InvalidData, m.to_string());
         let end = raw.windows(4).position(|w| w == b"\r\n\r\n").ok_or_else(|| bad("no header end"))?;
         let head = std::str::from_utf8(&raw[..end]).map_err(|_| bad("header not UTF-8"))?;

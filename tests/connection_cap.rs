@@ -1,0 +1,94 @@
+//! `--max-connections` against the real binary: past the cap HTTP still answers the health probes on its
+//! reserve connections and 503 to anything else, beyond the reserve (and on gRPC at once) new connections are
+//! closed, and a closed connection gives its slot back.
+
+mod common;
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::time::{Duration, Instant};
+
+use common::{Reply, Server};
+
+const CAP: usize = 3;
+/// `connection_cap::PROBE_RESERVE`.
+const RESERVE: usize = 16;
+
+fn server() -> Server {
+    // Idle connections are held long enough for the test, not forever.
+    Server::start(&["--max-connections", &CAP.to_string(), "--idle-timeout-s", "60", "--header-read-timeout-s", "60"])
+}
+
+/// Open connections that send nothing; each holds a slot. Waits until the server has accepted them all.
+fn hold(addr: SocketAddr, n: usize) -> Vec<TcpStream> {
+    let held: Vec<TcpStream> = (0..n).map(|_| TcpStream::connect(addr).unwrap()).collect();
+    std::thread::sleep(Duration::from_millis(300));
+    held
+}
+
+fn request(addr: SocketAddr, method: &str, path: &str, body: &[u8]) -> std::io::Result<Reply> {
+    let mut s = TcpStream::connect(addr)?;
+    s.set_read_timeout(Some(Duration::from_secs(30)))?;
+    let head = format!(
+        "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/octet-stream\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    s.write_all(head.as_bytes())?;
+    let _ = s.write_all(body);
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw)?;
+    Reply::parse(&raw)
+}
+
+/// Whether the server closes a fresh connection on its own within `within` (true) or keeps it open.
+fn closed_on_arrival(addr: SocketAddr, within: Duration) -> bool {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(within)).unwrap();
+    let started = Instant::now();
+    match s.read(&mut [0u8; 64]) {
+        Ok(0) => true,
+        Ok(_) => false,
+        Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => false,
+        Err(_) => started.elapsed() < within,
+    }
+}
+
+fn one_point() -> Vec<u8> {
+    common::raw_f32(&common::plane(4, [0.0, 0.0, 1.0]))
+}
+
+#[test]
+fn http_past_the_cap_answers_probes_and_refuses_work_then_recovers() {
+    let server = server();
+    let predict = "/v1/predict?model=pca";
+    assert_eq!(request(server.addr, "POST", predict, &one_point()).unwrap().status, 200);
+
+    let held = hold(server.addr, CAP);
+    for path in ["/health", "/ready", "/v2/health/live", "/v2/health/ready"] {
+        assert_eq!(request(server.addr, "GET", path, b"").unwrap().status, 200, "{path} past the cap");
+    }
+    let refused = request(server.addr, "POST", predict, &one_point()).unwrap();
+    refused.assert_error(503, "too_many_connections", "--max-connections");
+    assert_eq!(refused.header("retry-after"), Some("1"));
+
+    // The reserve is bounded too: past it, connections are closed on arrival.
+    let reserve = hold(server.addr, RESERVE);
+    assert!(closed_on_arrival(server.addr, Duration::from_secs(5)), "a connection past cap and reserve");
+    drop(reserve);
+
+    drop(held);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(request(server.addr, "POST", predict, &one_point()).unwrap().status, 200, "slots came back");
+}
+
+#[test]
+fn grpc_past_the_cap_closes_new_connections_until_a_slot_frees() {
+    let server = server();
+    let held = hold(server.grpc_addr, CAP);
+    assert!(closed_on_arrival(server.grpc_addr, Duration::from_secs(5)), "a gRPC connection past the cap");
+    assert_eq!(server.get("/health").status, 200, "HTTP is a separate listener with its own cap");
+    drop(held);
+    std::thread::sleep(Duration::from_millis(300));
+    // Under the cap, a connection that has not sent its preface yet is waited for, not closed.
+    assert!(!closed_on_arrival(server.grpc_addr, Duration::from_secs(2)), "slots came back");
+}
