@@ -10,6 +10,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     let protos = ["proto/geoattn/v1/pointcloud.proto", "proto/inference/grpc_service.proto"];
     tonic_prost_build::configure()
+        // prost's codec, behind a bound on the objects a message decodes into (src/api/grpc_codec.rs).
+        .codec_path("crate::api::grpc_codec::BoundedProstCodec")
         .file_descriptor_set_path(out.join("geoattn_descriptor.bin"))
         .compile_protos(&protos, &["proto"])?;
     for p in protos {

@@ -20,7 +20,6 @@ use geoattn::api::grpc::proto::inference as pb;
 use geoattn::api::v2_decode;
 use geoattn::formats::{self, Format};
 use geoattn::{Error, Result};
-use prost::Message as _;
 
 #[global_allocator]
 static ALLOCATOR: fuzz::counting_alloc::Counting = fuzz::counting_alloc::Counting;
@@ -32,7 +31,13 @@ fn decode_as(format: Format, case: &Case) -> Result<usize> {
 
 fn ply_target(name: &'static str, generate: fn(&mut fuzz::rng::Rng) -> Case) -> Target {
     // A binary vertex of three uchars is 3 bytes and decodes to a 12-byte point.
-    Target { name, generate, decode: |c| decode_as(Format::Ply, c), bytes_per_input_byte: 4 }
+    Target {
+        name,
+        generate,
+        decode: |c| decode_as(Format::Ply, c),
+        bytes_per_input_byte: 4,
+        fixed_bytes: fuzz::FIXED_BYTES,
+    }
 }
 
 #[test]
@@ -60,6 +65,7 @@ fn xyz() {
         generate: |rng| text_gen::xyz(rng).into(),
         decode: |c| decode_as(Format::Xyz, c),
         bytes_per_input_byte: 4,
+        fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
 
@@ -71,6 +77,7 @@ fn npy() {
         generate: |rng| npy_gen::generate(rng).into(),
         decode: |c| decode_as(Format::Npy, c),
         bytes_per_input_byte: 1,
+        fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
 
@@ -81,6 +88,7 @@ fn raw_f32() {
         generate: |rng| text_gen::raw(rng).into(),
         decode: |c| decode_as(Format::RawF32, c),
         bytes_per_input_byte: 1,
+        fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
 
@@ -92,6 +100,7 @@ fn json_points() {
         generate: |rng| json_gen::cloud(rng).into(),
         decode: |c| decode_as(Format::Json, c),
         bytes_per_input_byte: 3,
+        fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
 
@@ -106,6 +115,7 @@ fn v1_predict_body() {
                 .map_err(formats::json::json_error)
         },
         bytes_per_input_byte: 3,
+        fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
 
@@ -126,6 +136,7 @@ fn kserve_v2_http_json() {
         },
         decode: v2_http,
         bytes_per_input_byte: 8,
+        fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
 
@@ -141,15 +152,16 @@ fn kserve_v2_http_binary() {
         },
         decode: v2_http,
         bytes_per_input_byte: 8,
+        fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
 
-/// What the KServe gRPC service does with a message before any model runs: protobuf decoding (a failure is
+/// What the KServe gRPC service does with a message before any model runs: the codec's decoding (a failure is
 /// INVALID_ARGUMENT), then the tensor checks of `InferenceService::infer` through the same functions.
 fn kserve_grpc(case: &Case) -> Result<usize> {
     use geoattn::api::kserve::{f32_from_le, points_from_tensor};
-    let mut request = pb::ModelInferRequest::decode(case.bytes.as_slice())
-        .map_err(|e| Error::InvalidParameter { name: "message", message: e.to_string() })?;
+    let mut request = geoattn::api::grpc_codec::decode_bounded::<pb::ModelInferRequest>(case.bytes.as_slice())
+        .map_err(|e| Error::InvalidParameter { name: "message", message: e.message().to_string() })?;
     if request.inputs.len() != 1 || request.raw_input_contents.len() > request.inputs.len() {
         return Err(Error::InvalidParameter { name: "inputs", message: "one input, at most one raw".into() });
     }
@@ -170,6 +182,9 @@ fn kserve_grpc_raw_input_contents() {
         generate: |rng| kserve_gen::grpc(rng).into(),
         decode: kserve_grpc,
         bytes_per_input_byte: 8,
+        // Up to the codec's limit of length-delimited fields, each decoded into an object of up to a few
+        // hundred bytes (an empty `InferInputTensor` is 312), in vectors and maps that double as they grow.
+        fixed_bytes: fuzz::FIXED_BYTES + geoattn::api::grpc_codec::MAX_LENGTH_DELIMITED * 1024,
     });
 }
 
@@ -211,4 +226,13 @@ fn v1_outputs_list_is_refused_past_its_bound_while_reading() {
     });
     assert!(parsed.unwrap_err().to_string().contains("more than 16 items"));
     assert!(peak < fuzz::FIXED_BYTES, "{peak} heap bytes to refuse it");
+}
+
+/// Empty `inputs`, 2 bytes each on the wire, were each a few hundred heap bytes once decoded by prost.
+#[test]
+fn kserve_grpc_message_of_empty_inputs_is_refused_within_the_bound() {
+    let case = Case::from([0x2a, 0x00].repeat(100_000));
+    let (answer, peak) = fuzz::counting_alloc::peak_bytes_of(|| kserve_grpc(&case));
+    assert!(matches!(answer, Err(Error::InvalidParameter { .. })), "{answer:?}");
+    assert!(peak < fuzz::FIXED_BYTES, "{peak} heap bytes to refuse a {}-byte message", case.bytes.len());
 }

@@ -7,6 +7,7 @@ pub mod connection_cap;
 pub mod connections;
 pub mod docs;
 pub mod grpc;
+pub mod grpc_codec;
 pub mod grpc_gate;
 pub mod grpc_handshake;
 pub mod http;

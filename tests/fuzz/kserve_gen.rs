@@ -127,5 +127,12 @@ pub fn grpc(rng: &mut Rng) -> Vec<u8> {
         })
         .collect();
     let request = pb::ModelInferRequest { model_name: "pca".into(), inputs, raw_input_contents, ..Default::default() };
-    request.encode_to_vec()
+    let mut bytes = request.encode_to_vec();
+    if rng.chance(3) {
+        // Empty repeated fields, 2 bytes each: inputs, outputs, parameter entries or raw contents.
+        let tag = rng.pick(&[0x2au8, 0x32, 0x22, 0x3a]);
+        let n = rng.pick(&[100usize, 4000, 4097, 50_000]);
+        bytes.extend([tag, 0].repeat(n));
+    }
+    bytes
 }

@@ -36,6 +36,8 @@ pub struct Target {
     pub decode: fn(&Case) -> Result<usize, Error>,
     /// Peak heap bytes a decode may use per input byte, on top of [`FIXED_BYTES`]. Each target's value says why.
     pub bytes_per_input_byte: usize,
+    /// Peak heap bytes a decode may use whatever its input: [`FIXED_BYTES`], or more where a target says why.
+    pub fixed_bytes: usize,
 }
 
 /// Heap any decode may use whatever its input: serde_json's scratch, error messages, parser state.
@@ -122,7 +124,7 @@ fn check(target: &Target, case: &Case, mutated: bool, tally: &mut Tally) -> Resu
     tally.largest_input = tally.largest_input.max(len);
     tally.slowest = tally.slowest.max(took);
     tally.highest_peak = tally.highest_peak.max(peak);
-    tally.worst_ratio = tally.worst_ratio.max(peak.saturating_sub(FIXED_BYTES) as f64 / len.max(1) as f64);
+    tally.worst_ratio = tally.worst_ratio.max(peak.saturating_sub(target.fixed_bytes) as f64 / len.max(1) as f64);
     match answer {
         Err(_) => return Err("the decoder panicked (message above)".into()),
         Ok(Ok(_)) => {
@@ -137,7 +139,7 @@ fn check(target: &Target, case: &Case, mutated: bool, tally: &mut Tally) -> Resu
             tally.rejected += 1;
         }
     }
-    let bound = target.bytes_per_input_byte * len + FIXED_BYTES;
+    let bound = target.bytes_per_input_byte * len + target.fixed_bytes;
     if peak > bound {
         return Err(format!("used {peak} heap bytes at peak for {len} input bytes, over the bound of {bound}"));
     }
@@ -183,7 +185,7 @@ pub fn run(target: Target) {
             tally.largest_input,
             tally.highest_peak,
             tally.worst_ratio,
-            FIXED_BYTES / 1024,
+            target.fixed_bytes / 1024,
             tally.slowest.as_secs_f64() * 1e3,
         );
         Ok(tally)
