@@ -236,3 +236,18 @@ fn kserve_grpc_message_of_empty_inputs_is_refused_within_the_bound() {
     assert!(matches!(answer, Err(Error::InvalidParameter { .. })), "{answer:?}");
     assert!(peak < fuzz::FIXED_BYTES, "{peak} heap bytes to refuse a {}-byte message", case.bytes.len());
 }
+
+/// A `/v1` `orient` of many one-digit numbers: serde's untagged enum copied it into a tree of ~40 heap
+/// bytes per input byte before finding it was not an orientation.
+#[test]
+fn v1_long_orient_is_refused_without_copying_it() {
+    let zeros = vec!["0"; 300_000].join(",");
+    for orient in [format!(r#"{{"viewpoint": [{zeros}]}}"#), format!("[{zeros}]"), format!(r#"{{"a": [{zeros}]}}"#)] {
+        let body = format!(r#"{{"points": [[0, 0, 0]], "orient": {orient}}}"#);
+        let (parsed, peak) = fuzz::counting_alloc::peak_bytes_of(|| {
+            serde_json::from_slice::<geoattn::api::http::PredictBody>(body.as_bytes()).map(|_| ())
+        });
+        assert!(parsed.is_err(), "{}", &orient[..20]);
+        assert!(peak < fuzz::FIXED_BYTES, "{peak} heap bytes to refuse a {}-byte body", body.len());
+    }
+}

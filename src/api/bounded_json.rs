@@ -8,6 +8,8 @@ use serde::Deserializer;
 use serde::de::{Deserialize, DeserializeSeed, Error as _, MapAccess, SeqAccess, Visitor};
 use serde_json::{Map, Number, Value};
 
+use crate::pipeline::Orient;
+
 /// Inputs, outputs and shape dimensions: a request needs a handful; more are refused while reading.
 pub const MAX_LIST: usize = 16;
 /// Request, input and output parameters.
@@ -37,13 +39,16 @@ pub fn list<'de, D: Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<Vec<
 
 /// An optional list of at most [`MAX_LIST`] items (`null` or absent: none).
 pub fn optional_list<'de, D: Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<Option<Vec<T>>, D::Error> {
-    struct Listed<T>(Vec<T>);
-    impl<'de, T: Deserialize<'de>> Deserialize<'de> for Listed<T> {
-        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-            list(d).map(Listed)
-        }
-    }
     Ok(Option::<Listed<T>>::deserialize(d)?.map(|l| l.0))
+}
+
+/// A list of at most [`MAX_LIST`] items, as a type.
+struct Listed<T>(Vec<T>);
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for Listed<T> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        list(d).map(Listed)
+    }
 }
 
 /// A parameters object: at most [`MAX_PARAMETERS`] entries, each a boolean, number or string (what the
@@ -68,6 +73,52 @@ pub fn parameters<'de, D: Deserializer<'de>>(d: D) -> Result<Map<String, Value>,
         }
     }
     d.deserialize_map(Parameters)
+}
+
+/// `orient` of a `/v1` JSON body: `"none"`, `"consistent"`, `"viewpoint:x,y,z"` or `{"viewpoint": [x, y, z]}`,
+/// read as it arrives (an untagged serde enum would first copy the whole value, whatever its size, into a
+/// tree of about 40 heap bytes per one-digit number).
+pub fn orient<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Orient>, D::Error> {
+    const EXPECTED: &str = "`orient` must be \"none\", \"consistent\" or {\"viewpoint\": [x, y, z]}";
+    struct OrientVisitor;
+    impl<'de> Visitor<'de> for OrientVisitor {
+        type Value = Option<Orient>;
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str(EXPECTED)
+        }
+        fn visit_none<E>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+        fn visit_unit<E>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+        fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+            d.deserialize_any(self)
+        }
+        fn visit_str<E: serde::de::Error>(self, name: &str) -> Result<Self::Value, E> {
+            match name {
+                "none" => Ok(Some(Orient::None)),
+                "consistent" => Ok(Some(Orient::Consistent)),
+                v if v == "viewpoint" || v.starts_with("viewpoint:") => Orient::parse(v).map(Some).map_err(E::custom),
+                other => Err(E::custom(format!(
+                    "unknown orient `{}`: expected none, consistent or {{\"viewpoint\": [x, y, z]}}",
+                    crate::error::clip(other)
+                ))),
+            }
+        }
+        fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+            let mut viewpoint = None;
+            while let Some(key) = map.next_key::<std::borrow::Cow<'_, str>>()? {
+                if key != "viewpoint" || viewpoint.is_some() {
+                    return Err(A::Error::custom(EXPECTED));
+                }
+                viewpoint = Some(map.next_value::<Listed<f32>>()?.0);
+            }
+            let coords = viewpoint.ok_or_else(|| A::Error::custom(EXPECTED))?;
+            Orient::viewpoint(&coords).map(Some).map_err(A::Error::custom)
+        }
+    }
+    d.deserialize_option(OrientVisitor)
 }
 
 /// One parameter value.
@@ -187,6 +238,30 @@ mod tests {
         assert!(parse(r#"{"parameters": {"a": {"b": 1}}}"#).is_err(), "nor an object");
         let many: Vec<String> = (0..=MAX_PARAMETERS).map(|i| format!("\"k{i}\": 1")).collect();
         assert!(parse(&format!("{{\"parameters\": {{{}}}}}", many.join(","))).is_err());
+    }
+
+    #[derive(serde::Deserialize)]
+    struct WithOrient {
+        #[serde(default, deserialize_with = "orient")]
+        orient: Option<Orient>,
+    }
+
+    #[test]
+    fn orient_forms_and_refusals() {
+        let read = |text: &str| serde_json::from_str::<WithOrient>(text).map(|w| w.orient);
+        assert_eq!(read("{}").unwrap(), None);
+        assert_eq!(read(r#"{"orient": null}"#).unwrap(), None);
+        assert_eq!(read(r#"{"orient": "none"}"#).unwrap(), Some(Orient::None));
+        assert_eq!(read(r#"{"orient": "consistent"}"#).unwrap(), Some(Orient::Consistent));
+        assert_eq!(read(r#"{"orient": "viewpoint:1,2,3"}"#).unwrap(), Some(Orient::Viewpoint([1.0, 2.0, 3.0])));
+        assert_eq!(read(r#"{"orient": {"viewpoint": [1, 2, 3]}}"#).unwrap(), Some(Orient::Viewpoint([1.0, 2.0, 3.0])));
+        let message = |text: &str| read(text).unwrap_err().to_string();
+        assert!(message(r#"{"orient": {"viewpoint": [1, 2]}}"#).contains("three"));
+        assert!(message(r#"{"orient": "outward-ish"}"#).contains("unknown orient"));
+        assert!(message(r#"{"orient": {"other": 1}}"#).contains("must be"));
+        assert!(message(r#"{"orient": [1, 2, 3]}"#).contains("must be"));
+        let long = format!(r#"{{"orient": {{"viewpoint": {:?}}}}}"#, vec![0; MAX_LIST + 1]);
+        assert!(message(&long).contains("more than 16 items"));
     }
 
     #[test]

@@ -185,6 +185,7 @@ pub struct PredictBody {
     outputs: Option<Vec<String>>,
     /// `"none"` (default), `"consistent"` or `{"viewpoint": [x, y, z]}`.
     #[schema(value_type = Option<Object>)]
+    #[serde(default, deserialize_with = "super::bounded_json::orient")]
     orient: Option<Orient>,
 }
 

@@ -104,7 +104,9 @@ pub fn predict_body(rng: &mut Rng) -> Vec<u8> {
         fields.push(format!("\"outputs\": [{}]", list.join(",")));
     }
     if rng.chance(50) {
-        let orient = match rng.below(12) {
+        let orient = match rng.below(13) {
+            // Long: every form of the field must be read without copying it first.
+            12 => format!("{{\"viewpoint\": [{}]}}", vec!["0"; rng.below(50_000)].join(",")),
             0..=5 => rng.pick(&["\"none\"", "\"consistent\""]).to_string(),
             6..=9 => format!("{{\"viewpoint\": [{}, {}, {}]}}", number(rng), number(rng), number(rng)),
             10 => format!("{{\"viewpoint\": {}}}", value(rng, 2)),
