@@ -6,7 +6,7 @@
 //! near the integer limits), half of them mutated byte-wise. Every case is rebuilt from its seed, so a
 //! failure prints the command that replays it.
 //!
-//! Budget: `GEOATTN_FUZZ_ITERS` cases per target (3000 by default, what CI runs), or `GEOATTN_FUZZ_SECS`
+//! Budget: `GEOATTN_FUZZ_ITERS` cases per target (10,000 by default, what CI runs), or `GEOATTN_FUZZ_SECS`
 //! seconds per target; `GEOATTN_FUZZ_SEED` picks another stream of cases. A long run:
 //!
 //! ```text

@@ -43,6 +43,10 @@ pub struct Target {
 /// Heap any decode may use whatever its input: serde_json's scratch, error messages, parser state.
 pub const FIXED_BYTES: usize = 32 * 1024;
 
+/// Cases per target when the environment sets no budget: what CI runs, about half a minute for all targets
+/// on two cores.
+pub const DEFAULT_CASES: u64 = 10_000;
+
 /// A case that takes this long has hung: inputs are kilobytes, decodes take microseconds.
 const HANG: Duration = Duration::from_secs(30);
 
@@ -62,7 +66,7 @@ impl Budget {
     fn from_env() -> Self {
         let time = env::<f64>("GEOATTN_FUZZ_SECS").map(Duration::from_secs_f64);
         Budget {
-            cases: env("GEOATTN_FUZZ_ITERS").or(if time.is_some() { None } else { Some(3000) }),
+            cases: env("GEOATTN_FUZZ_ITERS").or(if time.is_some() { None } else { Some(DEFAULT_CASES) }),
             time,
             seed: env("GEOATTN_FUZZ_SEED").unwrap_or(0),
             first: env("GEOATTN_FUZZ_FIRST").unwrap_or(0),
@@ -146,7 +150,7 @@ fn check(target: &Target, case: &Case, mutated: bool, tally: &mut Tally) -> Resu
     Ok(())
 }
 
-/// Fuzz `target` for the budget the environment gives (3000 cases by default) and print what it saw.
+/// Fuzz `target` for the budget the environment gives ([`DEFAULT_CASES`] by default) and print what it saw.
 pub fn run(target: Target) {
     let (progress_tx, progress) = channel::<u64>();
     let worker = std::thread::spawn(move || -> Result<Tally, String> {
