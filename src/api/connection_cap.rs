@@ -58,7 +58,8 @@ mod tests {
         assert!(matches!(probe, Admission::ProbesOnly(_)));
         assert!(matches!(cap.admit(), Admission::Refused));
         drop(a);
-        assert!(matches!(cap.admit(), Admission::Full(_)), "a closed connection frees its slot");
+        let c = cap.admit();
+        assert!(matches!(c, Admission::Full(_)), "a closed connection frees its slot");
         drop(probe);
         assert!(matches!(cap.admit(), Admission::ProbesOnly(_)), "and a probe connection its reserve slot");
     }
