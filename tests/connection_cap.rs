@@ -1,6 +1,6 @@
 //! `--max-connections` against the real binary: past the cap HTTP still answers the health probes on its
-//! reserve connections and 503 to anything else, beyond the reserve (and on gRPC at once) new connections are
-//! closed, and a closed connection gives its slot back.
+//! reserve connections (closed after a second when idle) and 503 to anything else, beyond the reserve (and on
+//! gRPC at once) new connections are closed, and a closed connection gives its slot back.
 
 mod common;
 
@@ -75,6 +75,13 @@ fn http_past_the_cap_answers_probes_and_refuses_work_then_recovers() {
     let reserve = hold(server.addr, RESERVE);
     assert!(closed_on_arrival(server.addr, Duration::from_secs(5)), "a connection past cap and reserve");
     drop(reserve);
+
+    // A reserve connection that sends nothing is closed after about a second, not the 60 s idle timeout.
+    let mut idle = TcpStream::connect(server.addr).unwrap();
+    idle.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let started = Instant::now();
+    assert_eq!(idle.read(&mut [0u8; 64]).unwrap_or(0), 0);
+    assert!(started.elapsed() < Duration::from_secs(10), "closed after {:?}", started.elapsed());
 
     drop(held);
     std::thread::sleep(Duration::from_millis(300));

@@ -4,11 +4,19 @@
 //! gRPC closes them at once, which its clients see as UNAVAILABLE and retry with backoff.
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 /// Connections beyond the cap on which HTTP answers probes, so that a saturated server still says it is alive.
+/// A flood of connections can still take them all for up to [`PROBE_TIMEOUT`] at a time; probes that must
+/// never wait behind clients need a listener of their own.
 pub const PROBE_RESERVE: usize = 16;
+
+/// A probe sends its request as soon as it connects: a reserve connection that sends nothing, or not all of
+/// its head, is closed after this long (or the configured timeouts, if shorter), so that idle connections
+/// cannot hold the reserve for long.
+pub const PROBE_TIMEOUT: Duration = Duration::from_secs(1);
 
 /// Paths answered on reserve connections: liveness and readiness, ours and KServe's.
 pub const PROBE_PATHS: [&str; 4] = ["/health", "/ready", "/v2/health/live", "/v2/health/ready"];

@@ -28,7 +28,7 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::time::{Instant, Sleep};
 
-use super::connection_cap::{Admission, ConnectionCap, PROBE_PATHS, PROBE_RESERVE};
+use super::connection_cap::{Admission, ConnectionCap, PROBE_PATHS, PROBE_RESERVE, PROBE_TIMEOUT};
 use crate::error::Error;
 
 #[derive(Debug, Clone, Copy)]
@@ -63,9 +63,17 @@ pub async fn serve(
             },
             _ = &mut shutdown => break,
         };
-        let (slot, probes_only) = match cap.admit() {
-            Admission::Full(slot) => (slot, false),
-            Admission::ProbesOnly(slot) => (slot, true),
+        let (slot, probes_only, limits) = match cap.admit() {
+            Admission::Full(slot) => (slot, false, limits),
+            Admission::ProbesOnly(slot) => (
+                slot,
+                true,
+                ConnectionLimits {
+                    header_read: limits.header_read.min(PROBE_TIMEOUT),
+                    idle: limits.idle.min(PROBE_TIMEOUT),
+                    ..limits
+                },
+            ),
             Admission::Refused => {
                 tracing::debug!("connection refused: over --max-connections and its probe reserve");
                 continue;
