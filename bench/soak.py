@@ -8,8 +8,8 @@ For --duration seconds, --clients threads each pick, by weight, one of:
   valid      predicts over HTTP (JSON, raw f32, binary PLY, KServe v2 JSON and binary) and gRPC (geoattn.v1
              Predict, KServe ModelInfer), models pca / dgcnn / ga, clouds of 64 to 20,000 points
   hostile    bodies and messages every decoder must refuse with a 4xx / INVALID_ARGUMENT: lying PLY and NPY
-             counts, KServe shapes whose product wraps, bad protobuf, non-finite points, unknown models, an
-             unsupported media type, a body over --max-body-bytes
+             counts, KServe shapes whose product wraps, bad protobuf, a message of 50,000 empty fields,
+             non-finite points, unknown models, an unsupported media type, a body over --max-body-bytes
   slow       a trickled request head, a body that stops, an idle connection: each must be closed by the
              server's header / body / idle timeouts (408 for the body)
   disconnect a request whose client leaves mid-body or before the answer, a gRPC call cancelled by its deadline
@@ -237,6 +237,8 @@ class Soak:
             "grpc undecodable protobuf": bytes([0x0a, 0xff, 0xff, 0xff, 0xff, 0x0f]),
             "grpc kserve shape wraps": kserve_grpc_request("pca", np.zeros((1, 3)), [6148914691236517207, 3]),
             "grpc kserve more raw than inputs": kserve_grpc_request("pca", np.zeros((4, 3)), [4, 3], raws=2),
+            # 2 bytes on the wire each, a few hundred heap bytes each once decoded: refused before decoding.
+            "grpc kserve 50,000 empty inputs": bytes([0x2A, 0x00]) * 50_000,
         }
         name = rng.choice([*http_cases, *v2_cases, *grpc_cases])
         action = f"hostile {name}"
