@@ -130,7 +130,7 @@ impl<U: Message + Default> Decoder for BoundedDecoder<U> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::api::grpc::proto::inference as pb;
+    use crate::api::proto::inference as pb;
 
     #[test]
     fn ordinary_requests_pass_and_decode() {

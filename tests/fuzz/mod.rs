@@ -136,7 +136,7 @@ fn check(target: &Target, case: &Case, mutated: bool, tally: &mut Tally) -> Resu
             tally.clean_accepted += u64::from(!mutated);
         }
         Ok(Err(e)) => {
-            let status = geoattn::api::http::status_of(&e);
+            let status = geoattn::api::status::http_status(&e);
             if !status.is_client_error() {
                 return Err(format!("answered {status} ({e}); bad input is the client's fault, a 4xx"));
             }
