@@ -62,6 +62,8 @@ fn http_past_the_cap_answers_probes_and_refuses_work_then_recovers() {
     let server = server();
     let predict = "/v1/predict?model=pca";
     assert_eq!(request(server.addr, "POST", predict, &one_point()).unwrap().status, 200);
+    // The server frees that connection's slot just after closing it: let it, before filling the cap.
+    std::thread::sleep(Duration::from_millis(300));
 
     let held = hold(server.addr, CAP);
     for path in ["/health", "/ready", "/v2/health/live", "/v2/health/ready"] {
