@@ -3,9 +3,12 @@
 //! geometry here.
 
 pub mod auth;
+pub mod bounded_json;
+pub mod connection_cap;
 pub mod connections;
 pub mod docs;
 pub mod grpc;
+pub mod grpc_codec;
 pub mod grpc_gate;
 pub mod grpc_handshake;
 pub mod http;
@@ -14,4 +17,5 @@ pub mod kserve;
 pub mod proto;
 pub mod serving;
 pub mod status;
+pub mod v2_decode;
 pub mod viewer;
