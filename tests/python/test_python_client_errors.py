@@ -21,13 +21,15 @@ from geoattn_client.errors import _BY_KIND, error_for
 
 
 def server_kinds():
-    """The kinds `Error::kind` in src/error.rs returns: every one the server can put in an answer."""
+    """Every error kind the server can put in an answer: `ErrorKind::as_str` in src/error.rs, and the kinds the
+    connection layer answers before a request reaches the pipeline (src/api/connections.rs)."""
     source = (REPO / "src" / "error.rs").read_text()
-    body = re.search(r"pub fn kind\(&self\) -> &'static str \{(.*?)\n    \}", source, flags=re.S)
-    assert body, "Error::kind not found in src/error.rs"
-    kinds = re.findall(r'=> "(\w+)"', body.group(1))
+    body = re.search(r"pub fn as_str\(self\) -> &'static str \{(.*?)\n    \}", source, flags=re.S)
+    assert body, "ErrorKind::as_str not found in src/error.rs"
+    kinds = re.findall(r'ErrorKind::\w+ => "(\w+)"', body.group(1))
     assert len(kinds) > 10
-    return kinds
+    connections = (REPO / "src" / "api" / "connections.rs").read_text()
+    return kinds + re.findall(r'"kind": "(\w+)"', connections)
 
 
 def test_every_server_kind_has_its_class():

@@ -90,6 +90,7 @@ _BY_KIND: dict[str, type[GeoattnError]] = {
     "message_too_large": TooLargeError,
     "unauthorized": AuthenticationError,
     "overloaded": OverloadedError,
+    "too_many_connections": OverloadedError,
     "not_ready": NotReadyError,
     "timeout": RequestTimeoutError,
     "client_timeout": RequestTimeoutError,
