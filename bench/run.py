@@ -805,7 +805,7 @@ def report(res: dict) -> str:
     if res.get("gpu"):
         L.append(f"- GPU run (bench/gpu.sh): server provider `{cfgd.get('provider')}`, raw ORT providers {cfgd.get('raw_providers')}.")
     else:
-        L.append("- GPU: **none in this session** — no GPU figures. `bench/gpu.sh` runs this suite with the CUDA build on a GPU host.")
+        L.append("- GPU: **none on this machine** — no GPU figures. `bench/gpu.sh` runs this suite with the CUDA build on a GPU host.")
     if m["background"]:
         L.append("- Other load while it ran (`ps`, at the start) — the machine is shared, so absolute numbers are noisy; ratios are measured in the same run, interleaved:")
         for j in m["background"]:
