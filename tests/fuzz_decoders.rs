@@ -17,7 +17,7 @@ mod fuzz;
 
 use fuzz::{Case, Target, json_gen, kserve_gen, npy_gen, ply_gen, text_gen};
 use geoattn::api::grpc::proto::inference as pb;
-use geoattn::api::v2_decode;
+use geoattn::api::kserve::http_decode;
 use geoattn::formats::{self, Format};
 use geoattn::{Error, Result};
 
@@ -120,8 +120,8 @@ fn v1_predict_body() {
 }
 
 fn v2_http(case: &Case) -> Result<usize> {
-    let header_len = v2_decode::header_length(case.header.as_deref(), case.bytes.len())?;
-    v2_decode::decode(&case.bytes, header_len).map(|(_, points)| points.len())
+    let header_len = http_decode::header_length(case.header.as_deref(), case.bytes.len())?;
+    http_decode::decode(&case.bytes, header_len).map(|(_, points)| points.len())
 }
 
 #[test]

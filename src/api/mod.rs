@@ -17,5 +17,4 @@ pub mod kserve;
 pub mod proto;
 pub mod serving;
 pub mod status;
-pub mod v2_decode;
 pub mod viewer;

@@ -18,10 +18,10 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde_json::{Map, Value, json};
 
+use super::http_decode;
 use super::{self as kserve, INPUT_NAME, MODEL_VERSION, OutputName, ParamValue, TensorData};
 use crate::api::serving::Serving;
 use crate::api::status::kserve_http_status;
-use crate::api::v2_decode;
 use crate::error::{Error, Result};
 
 pub const HEADER_LENGTH: &str = "inference-header-content-length";
@@ -168,9 +168,9 @@ async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap
     let pipeline = s.pipeline()?;
     let served = kserve::resolve_model(&pipeline, name, version)?;
     let model = served.name().to_string();
-    let header_len = v2_decode::header_length(headers.get(HEADER_LENGTH).map(|v| v.as_bytes()), body.len())?;
+    let header_len = http_decode::header_length(headers.get(HEADER_LENGTH).map(|v| v.as_bytes()), body.len())?;
     // Parse JSON and gather the points off the async threads.
-    let (request, points) = tokio::task::spawn_blocking(move || v2_decode::decode(&body, header_len))
+    let (request, points) = tokio::task::spawn_blocking(move || http_decode::decode(&body, header_len))
         .await
         .map_err(|_| Error::Internal("decoding the inference request failed".into()))??;
 

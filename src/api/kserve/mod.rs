@@ -7,6 +7,7 @@
 
 pub mod grpc;
 pub mod http;
+pub mod http_decode;
 
 use std::time::Duration;
 

@@ -5,8 +5,8 @@
 use serde::Deserialize;
 use serde_json::{Map, Value};
 
-use super::bounded_json as bounded;
-use super::kserve::{self, INPUT_NAME};
+use super::{self as kserve, INPUT_NAME};
+use crate::api::bounded_json as bounded;
 use crate::error::{Error, Result};
 use crate::geometry::Point;
 
