@@ -133,8 +133,10 @@ pub struct ServeArgs {
     /// gRPC: a connection whose peer does not acknowledge a keepalive ping within this many seconds is closed.
     #[arg(long, env = "GEOATTN_GRPC_KEEPALIVE_TIMEOUT_S", default_value_t = 10.0)]
     pub grpc_keepalive_timeout_s: f64,
-    /// gRPC PredictStream scanner mode: the most points all the scans of one stream may accumulate (0: the
-    /// --max-points limit); a frame that would pass it is answered RESOURCE_EXHAUSTED.
+    /// gRPC PredictStream scanner mode: the most points all the scans of one stream may hold (0: the
+    /// --max-points limit). It bounds a stream's memory (its points and their spatial index, both linear in
+    /// the points) and the cost of its final messages; a frame that would pass it is answered
+    /// RESOURCE_EXHAUSTED.
     #[arg(long, env = "GEOATTN_GRPC_MAX_STREAM_POINTS", default_value_t = 0)]
     pub grpc_max_stream_points: usize,
     /// API key: when set, every route and RPC but liveness, readiness, /metrics, /docs, /openapi.json and gRPC

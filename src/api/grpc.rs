@@ -20,7 +20,7 @@ use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
 use crate::error::{Error, Result};
 use crate::formats::Format;
-use crate::pipeline::scan::{FrameViews, ScanFrame, StreamScans};
+use crate::pipeline::scan::{FramePlace, FrameViews, ScanFrame, StreamScans};
 use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction};
 
 /// The generated code, also reachable through this adapter for clients that name it so.
@@ -163,15 +163,15 @@ enum Job {
         id: u64,
         scan_id: String,
         request: PredictRequest,
-        /// Scanner mode: this frame's rows in the accumulated cloud, and its viewpoint.
-        rows: Option<(Range<usize>, FrameViews)>,
+        /// Scanner mode: this frame's rows in the cloud predicted (its points and their context).
+        place: Option<FramePlace>,
     },
 }
 
 impl PointCloudService {
     fn prepare(&self, scans: &StreamScans, frame: pb::Frame) -> Job {
         let (id, scan_id) = (frame.id, frame.scan_id.clone());
-        // Scanner frames are decoded, and their scan's context copied, here, in arrival order: tell the
+        // Scanner frames are decoded, and their context gathered, here, in arrival order: tell the
         // runtime this thread is busy so that other connections' tasks move elsewhere meanwhile.
         match tokio::task::block_in_place(|| self.prepare_inner(scans, frame)) {
             Ok(job) => job,
@@ -194,22 +194,17 @@ impl PointCloudService {
                 outputs: opts.outputs,
                 orient: opts.orient,
             };
-            return Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, rows: None });
+            return Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, place: None });
         }
         let pipeline = self.serving.pipeline()?;
         let (points, decode) = input(request)?.decode(pipeline.config().max_points)?;
         let scan_frame = ScanFrame { model: opts.model, outputs: opts.outputs, orient: opts.orient, points, decode };
         let added = scans.add(&pipeline, &frame.scan_id, scan_frame)?;
-        Ok(Job::Run {
-            id: frame.id,
-            scan_id: frame.scan_id,
-            request: added.request,
-            rows: Some((added.rows, added.views)),
-        })
+        Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request: added.request, place: Some(added.place) })
     }
 
     async fn run(&self, job: Job) -> pb::FrameResult {
-        let Job::Run { id, scan_id, request, rows } = job else {
+        let Job::Run { id, scan_id, request, place } = job else {
             let Job::Done(r) = job else { unreachable!() };
             return r;
         };
@@ -218,15 +213,15 @@ impl PointCloudService {
                 self.serving.count_error(&e);
                 frame_error(id, scan_id, &e)
             }
-            Ok(mut p) => match rows {
+            Ok(mut p) => match place {
                 None => pb::FrameResult { id, scan_id, result: Some(response(&p, None)), ..Default::default() },
-                Some((rows, views)) => {
-                    views.orient(&mut p);
+                Some(place) => {
+                    place.views.orient(&mut p);
                     pb::FrameResult {
                         id,
                         scan_id,
-                        context_points: p.points.len() as u64,
-                        result: Some(response(&p, Some(rows))),
+                        context_points: place.scan_points as u64,
+                        result: Some(response(&p, Some(place.rows))),
                         ..Default::default()
                     }
                 }

@@ -64,6 +64,7 @@ pub fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> NearestRows 
 }
 
 mod grid;
+pub mod growing;
 
 #[cfg(test)]
 mod tests {

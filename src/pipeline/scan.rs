@@ -1,6 +1,39 @@
 //! Scanner mode: the frames of a scan arrive one by one over a stream, and each is answered in the context
 //! of every frame of its scan so far. A scan's first frame fixes its model and outputs; each frame's
 //! viewpoint applies to that frame's points only; once the stream ends, every scan is predicted whole.
+//!
+//! # What a frame costs
+//!
+//! A scan's points are kept in a [`GrowingIndex`], which a frame extends at the cost of its own points.
+//! A frame is then predicted on a cloud of its own points and their neighbourhood among all the points so
+//! far, not on the whole scan, so that a frame costs what its points and their surroundings cost however
+//! long the scan has run:
+//!
+//! - `pca`: every point of the frame with all the scan's points at most as far as its k-th nearest (the
+//!   model's k, the point itself included). A point's PCA reads only its k nearest, so **each frame point's
+//!   answer is the one a request on the whole scan so far gives it** (up to the summation order of its
+//!   covariance, ~1e-6, and which of several points exactly as far as its k-th a search picks). It is the
+//!   answer the final message gives it only if its neighbourhood was already complete: a later frame that
+//!   brings a point nearer than its k-th nearest changes it.
+//! - learned models: every point of the scan within the frame's bounding box grown by the patch reach (the
+//!   largest distance from a sample of the frame's points to its `patch_points`-th nearest), so that the
+//!   patches over the frame's points see the context a request on the scan so far would give them. Tiling
+//!   this cloud is not tiling the scan, so a frame's answers approximate that request's; they are estimates
+//!   while the scan runs.
+//!
+//! Orientation of a frame's answer: `consistent` propagates over the frame's cloud only; a viewpoint
+//! orients the frame's points.
+//!
+//! # The final message
+//!
+//! Each scan's final message is a one-shot request on the whole scan (O(N) once, at the end): it equals a
+//! `Predict` of the scan's points in the order received, exactly, except for frames' viewpoints, which
+//! orient each frame's points towards its own.
+//!
+//! # Memory
+//!
+//! A stream holds its scans' points (12 bytes each) and their index (about as much again), never more than
+//! `--grpc-max-stream-points` (and `--max-points`) points in all: the frame past that is refused.
 
 use std::collections::HashMap;
 use std::ops::Range;
@@ -9,7 +42,11 @@ use std::time::Duration;
 
 use super::{Input, Orient, Outputs, Pipeline, PredictRequest, Prediction};
 use crate::error::{Error, Result};
+use crate::geometry::knn::growing::{Bounds, GrowingIndex};
 use crate::geometry::{Point, orient};
+
+/// Frame points whose patch reach is measured to find a learned frame's context.
+const REACH_SAMPLES: usize = 64;
 
 /// One frame of a scan: its options and its decoded, validated points.
 pub struct ScanFrame {
@@ -21,13 +58,13 @@ pub struct ScanFrame {
     pub decode: Duration,
 }
 
-/// Where each frame's points lie in its scan's cloud, and the viewpoint they face (if any).
+/// Where each frame's points lie in a prediction's rows, and the viewpoint they face (if any).
 #[derive(Debug, Clone, Default)]
 pub struct FrameViews(Vec<(Range<usize>, Option<Point>)>);
 
 impl FrameViews {
     /// Orient the normals of each frame's rows towards that frame's viewpoint. The pipeline oriented the
-    /// scan as a whole (consistently, or not at all): a viewpoint belongs to one frame's points only.
+    /// cloud as a whole (consistently, or not at all): a viewpoint belongs to one frame's points only.
     pub fn orient(&self, prediction: &mut Prediction) {
         let Some(normals) = prediction.normals.as_mut() else { return };
         for (rows, viewpoint) in &self.0 {
@@ -38,12 +75,19 @@ impl FrameViews {
     }
 }
 
-/// A frame added to its scan: the request that predicts the scan so far, and this frame's place in it.
-pub struct AddedFrame {
-    pub request: PredictRequest,
-    /// This frame's rows of the scan's prediction.
+/// Where a frame's answer lies in the prediction of its request.
+pub struct FramePlace {
+    /// The frame's rows of the prediction (the rest is context).
     pub rows: Range<usize>,
     pub views: FrameViews,
+    /// Points of the scan so far, this frame's included: the points its context was drawn from.
+    pub scan_points: usize,
+}
+
+/// A frame added to its scan: the request that predicts it in its context, and its place in the answer.
+pub struct AddedFrame {
+    pub request: PredictRequest,
+    pub place: FramePlace,
 }
 
 /// A scan once its stream has ended: the request that predicts it whole.
@@ -53,13 +97,23 @@ pub struct FinishedScan {
     pub views: FrameViews,
 }
 
+/// What a frame's prediction reads around each of its points.
+#[derive(Debug, Clone, Copy)]
+enum Reach {
+    /// The `k` nearest points (itself included).
+    Neighbours(usize),
+    /// The patches of a network taking this many points.
+    Patch(usize),
+}
+
 /// The points of one scan received so far.
 struct Scan {
-    points: Vec<Point>,
+    index: GrowingIndex,
     views: FrameViews,
     model: String,
     outputs: Outputs,
     consistent: bool,
+    reach: Reach,
 }
 
 impl Scan {
@@ -69,6 +123,27 @@ impl Scan {
             model: self.model.clone(),
             outputs: self.outputs,
             orient: if self.consistent { Orient::Consistent } else { Orient::None },
+        }
+    }
+
+    /// The points of the scan, other than those of `frame`, that the prediction of `frame`'s points reads.
+    fn context(&self, frame: Range<usize>) -> Vec<u32> {
+        let outside = |i: &u32| !frame.contains(&(*i as usize));
+        match self.reach {
+            Reach::Neighbours(k) => self.index.neighbourhoods(frame.clone(), k).into_iter().filter(outside).collect(),
+            Reach::Patch(p) => {
+                let points = &self.index.points()[frame.clone()];
+                let stride = points.len().div_ceil(REACH_SAMPLES).max(1);
+                let sample: Vec<Point> = points.iter().step_by(stride).copied().collect();
+                let reach2 = self.index.kth_nearest_dist2(&sample, p).into_iter().fold(0.0f32, f32::max);
+                // Fewer points than a patch so far: every one of them is context.
+                let bounds = if reach2.is_finite() {
+                    Bounds::of(points).grown(reach2.sqrt())
+                } else {
+                    Bounds { lo: [f32::NEG_INFINITY; 3], hi: [f32::INFINITY; 3] }
+                };
+                self.index.inside(&bounds).into_iter().filter(outside).collect()
+            }
         }
     }
 }
@@ -99,9 +174,9 @@ impl StreamScans {
         let max_points = pipeline.config().max_points;
         let mut state = self.state.lock().expect("scan state");
         let state = &mut *state;
-        // All the scans of one stream together stay within the stream's cap and the cloud limit: each frame
-        // re-predicts its scan's whole context, so the cap bounds the work one stream can ask for.
-        let held: usize = state.by_id.values().map(|s| s.points.len()).sum();
+        // All the scans of one stream together stay within the stream's cap and the cloud limit: the cap
+        // bounds the memory one stream holds, and the cost of its final messages.
+        let held: usize = state.by_id.values().map(|s| s.index.len()).sum();
         let count = held + frame.points.len();
         if count > self.max_points.min(max_points) {
             return Err(if self.max_points < max_points {
@@ -112,30 +187,42 @@ impl StreamScans {
         }
         if !state.by_id.contains_key(scan_id) {
             // The first frame fixes the scan's model and outputs; check the model before keeping any point.
-            pipeline.model(&frame.model)?;
+            let served = pipeline.model(&frame.model)?;
+            let reach = match served.patch_points() {
+                Some(p) => Reach::Patch(p),
+                // As the classical model reads a neighbourhood (at least 3 points).
+                None => Reach::Neighbours(pipeline.config().pca.k.max(3)),
+            };
             state.order.push(scan_id.to_string());
             state.by_id.insert(
                 scan_id.to_string(),
                 Scan {
-                    points: Vec::new(),
+                    index: GrowingIndex::default(),
                     views: FrameViews::default(),
                     model: frame.model,
                     outputs: frame.outputs,
                     consistent: frame.orient == Orient::Consistent,
+                    reach,
                 },
             );
         }
         let scan = state.by_id.get_mut(scan_id).expect("inserted above");
-        let start = scan.points.len();
-        scan.points.extend_from_slice(&frame.points);
-        let rows = start..scan.points.len();
+        let start = scan.index.len();
+        scan.index.append(&frame.points);
+        let in_scan = start..scan.index.len();
         let viewpoint = match frame.orient {
             Orient::Viewpoint(v) => Some(v),
             _ => None,
         };
-        scan.views.0.push((rows.clone(), viewpoint));
-        let request = scan.request(scan.points.clone(), frame.decode);
-        Ok(AddedFrame { request, rows: rows.clone(), views: FrameViews(vec![(rows, viewpoint)]) })
+        scan.views.0.push((in_scan.clone(), viewpoint));
+        // The frame's points first, then its context in scan order.
+        let mut points = frame.points;
+        let own = 0..points.len();
+        let all = scan.index.points();
+        points.extend(scan.context(in_scan).into_iter().map(|i| all[i as usize]));
+        let request = scan.request(points, frame.decode);
+        let place = FramePlace { rows: own.clone(), views: FrameViews(vec![(own, viewpoint)]), scan_points: all.len() };
+        Ok(AddedFrame { request, place })
     }
 
     /// Every scan, in the order its first frame came; the stream holds none after.
@@ -146,7 +233,7 @@ impl StreamScans {
             .into_iter()
             .filter_map(|scan_id| {
                 let mut scan = state.by_id.remove(&scan_id)?;
-                let points = std::mem::take(&mut scan.points);
+                let points = std::mem::take(&mut scan.index).into_points();
                 Some(FinishedScan { request: scan.request(points, Duration::ZERO), views: scan.views, scan_id })
             })
             .collect()
@@ -160,6 +247,7 @@ mod tests {
     use super::*;
     use crate::engine::Engine;
     use crate::geometry::pca::PcaParams;
+    use crate::geometry::{dist2, dot};
     use crate::metrics::Metrics;
     use crate::pipeline::{PCA_MODEL, PipelineConfig};
 
@@ -173,22 +261,70 @@ mod tests {
         ScanFrame { model: model.into(), outputs: Outputs::default(), orient, points, decode: Duration::ZERO }
     }
 
-    fn context(added: &AddedFrame) -> usize {
-        match &added.request.input {
-            Input::Points { points, .. } => points.len(),
+    fn points_of(request: &PredictRequest) -> &[Point] {
+        match &request.input {
+            Input::Points { points, .. } => points,
             Input::Encoded { .. } => panic!("scans hand the pipeline points"),
         }
     }
 
+    /// A wavy sheet of `n` × `n / 2` points (slightly jittered, so that no two neighbours tie), in order of
+    /// x: cut into consecutive frames, it is a line scanner's sweep.
+    fn sweep(n: usize) -> Vec<Point> {
+        let mut cloud: Vec<Point> = (0..n * n / 2)
+            .map(|i| {
+                let jitter = |m: usize| ((i * 7919) % m) as f32 / m as f32 - 0.5;
+                let (x, y) = ((i % n) as f32 + 0.3 * jitter(101), (i / n) as f32 + 0.3 * jitter(97));
+                let (x, y) = (x / n as f32 * 2.0, y / n as f32 * 2.0);
+                [x, y, 0.2 * (3.0 * x).sin() * (2.0 * y).cos()]
+            })
+            .collect();
+        cloud.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        cloud
+    }
+
+    fn scan_frame(points: &[Point]) -> ScanFrame {
+        ScanFrame {
+            model: PCA_MODEL.into(),
+            outputs: Outputs::default(),
+            orient: Orient::None,
+            points: points.to_vec(),
+            decode: Duration::ZERO,
+        }
+    }
+
+    fn whole(points: &[Point]) -> PredictRequest {
+        PredictRequest {
+            input: Input::Points { points: points.to_vec(), decode: Duration::ZERO },
+            model: PCA_MODEL.into(),
+            outputs: Outputs::default(),
+            orient: Orient::None,
+        }
+    }
+
+    /// The largest difference between the answers `a[rows_a]` and `b[rows_b]`: 1 − |cos| of the normals
+    /// (unoriented), and of the sharp probabilities.
+    fn difference(a: &Prediction, rows_a: Range<usize>, b: &Prediction, rows_b: Range<usize>) -> (f32, f32) {
+        let (na, nb) = (a.normals.as_ref().unwrap(), b.normals.as_ref().unwrap());
+        let (pa, pb) = (a.sharp_probability.as_ref().unwrap(), b.sharp_probability.as_ref().unwrap());
+        let normals = na[rows_a.clone()].iter().zip(&nb[rows_b.clone()]).map(|(x, y)| 1.0 - dot(*x, *y).abs());
+        let probability = pa[rows_a].iter().zip(&pb[rows_b]).map(|(x, y)| (x - y).abs());
+        (normals.fold(0.0, f32::max), probability.fold(0.0, f32::max))
+    }
+
     #[test]
-    fn each_frame_is_predicted_with_the_frames_of_its_scan_before_it() {
+    fn each_frame_is_answered_with_the_frames_of_its_scan_before_it() {
         let (p, scans) = (pipeline(1000), StreamScans::new(1000));
         let first = scans.add(&p, "a", frame(PCA_MODEL, 10, Orient::Consistent)).unwrap();
         let other = scans.add(&p, "b", frame(PCA_MODEL, 4, Orient::None)).unwrap();
         let second = scans.add(&p, "a", frame("ignored after the first frame", 5, Orient::None)).unwrap();
-        assert_eq!((first.rows.clone(), context(&first)), (0..10, 10));
-        assert_eq!((other.rows.clone(), context(&other)), (0..4, 4));
-        assert_eq!((second.rows.clone(), context(&second)), (10..15, 15));
+        assert_eq!((first.place.rows.clone(), first.place.scan_points), (0..10, 10));
+        assert_eq!((other.place.rows.clone(), other.place.scan_points), (0..4, 4));
+        assert_eq!((second.place.rows.clone(), second.place.scan_points), (0..5, 15));
+        // The frame's own points first, then context from the frame before it.
+        let second_points = points_of(&second.request);
+        assert_eq!(&second_points[..5], &frame(PCA_MODEL, 5, Orient::None).points[..]);
+        assert!(second_points.len() > 5, "the first frame's points are context");
         // The first frame fixed the scan's model and its consistent orientation.
         assert_eq!((second.request.model.as_str(), second.request.orient), (PCA_MODEL, Orient::Consistent));
 
@@ -196,6 +332,7 @@ mod tests {
         let ids: Vec<&str> = finished.iter().map(|s| s.scan_id.as_str()).collect();
         assert_eq!(ids, ["a", "b"], "in the order the scans began");
         assert_eq!(finished[0].views.0.len(), 2);
+        assert_eq!(points_of(&finished[0].request).len(), 15, "the final request holds the whole scan");
         assert!(scans.finish().is_empty(), "a finished stream holds no scan");
     }
 
@@ -218,7 +355,87 @@ mod tests {
         let e = scans.add(&p, "a", frame("nope", 10, Orient::None)).err().unwrap();
         assert!(matches!(e, Error::UnknownModel { .. }), "{e}");
         let next = scans.add(&p, "a", frame(PCA_MODEL, 3, Orient::None)).unwrap();
-        assert_eq!((next.rows.clone(), context(&next)), (0..3, 3));
+        assert_eq!((next.place.rows.clone(), next.place.scan_points), (0..3, 3));
+    }
+
+    /// The points a frame's prediction runs on stay about the frame's own, however long the scan has run:
+    /// the cost of a frame does not grow with the scan.
+    #[test]
+    fn a_frame_is_predicted_on_its_points_and_their_neighbourhood_only() {
+        let cloud = sweep(200);
+        let frames: Vec<&[Point]> = cloud.chunks(cloud.len() / 20).collect();
+        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len()));
+        let processed: Vec<usize> =
+            frames.iter().map(|f| points_of(&scans.add(&p, "sweep", scan_frame(f)).unwrap().request).len()).collect();
+        let size = frames[0].len();
+        assert_eq!(processed[0], size, "the first frame has no context");
+        // The context is the band of earlier points next to the frame: a few columns of the sheet.
+        assert!(processed.iter().all(|&n| n <= size + size / 2), "points processed per frame: {processed:?}");
+        assert!(processed[1..].iter().all(|&n| n > size), "later frames read the frame before: {processed:?}");
+
+        // A learned model's context is the band a patch reaches into, from the same index.
+        let mut scan = Scan {
+            index: GrowingIndex::default(),
+            views: FrameViews::default(),
+            model: "net".into(),
+            outputs: Outputs::default(),
+            consistent: false,
+            reach: Reach::Patch(256),
+        };
+        let mut context = Vec::new();
+        for f in &frames {
+            let start = scan.index.len();
+            scan.index.append(f);
+            context.push(scan.context(start..scan.index.len()).len());
+        }
+        assert_eq!(context[0], 0);
+        assert!(context[1..].iter().all(|&n| n >= 256 / 4 && n <= 2 * size), "context per frame: {context:?}");
+        let (early, late) = (context[1..5].iter().max().unwrap(), context[15..].iter().max().unwrap());
+        assert!(late <= &(2 * early), "the context does not grow with the scan: {context:?}");
+    }
+
+    /// For `pca`, a frame's answer is what a request on the scan so far gives its points; the final
+    /// message is a request on the whole scan; and a frame's answer is the final one exactly for the points
+    /// whose k nearest were all received by then.
+    #[tokio::test]
+    async fn pca_frames_answer_as_the_scan_so_far_and_the_final_as_the_whole_scan() {
+        let cloud = sweep(120);
+        let k = PcaParams::default().k;
+        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len()));
+        let final_answer = p.predict(whole(&cloud), None).await.unwrap();
+        let (mut complete, mut incomplete) = (0, 0);
+        let mut start = 0;
+        for f in cloud.chunks(cloud.len() / 10) {
+            let added = scans.add(&p, "sweep", scan_frame(f)).unwrap();
+            let rows = added.place.rows.clone();
+            let answer = p.predict(added.request, None).await.unwrap();
+            let in_scan = start..start + f.len();
+            let so_far = p.predict(whole(&cloud[..in_scan.end]), None).await.unwrap();
+            let (dn, dp) = difference(&answer, rows.clone(), &so_far, in_scan.clone());
+            assert!(dn < 1e-5 && dp < 1e-5, "frame at {start}: 1 - |cos| {dn}, probability {dp}");
+
+            // Against the final answer: equal where the neighbourhood was complete, not always elsewhere.
+            for (row, i) in rows.zip(in_scan.clone()) {
+                let mut d2: Vec<f32> = cloud[..in_scan.end].iter().map(|&q| dist2(q, cloud[i])).collect();
+                d2.sort_unstable_by(f32::total_cmp);
+                let later = cloud[in_scan.end..].iter().map(|&q| dist2(q, cloud[i])).fold(f32::INFINITY, f32::min);
+                let (d, _) = difference(&answer, row..row + 1, &final_answer, i..i + 1);
+                if later > d2[k - 1] {
+                    complete += 1;
+                    assert!(d < 1e-5, "point {i}, its neighbourhood complete: 1 - |cos| {d}");
+                } else if d > 1e-4 {
+                    incomplete += 1;
+                }
+            }
+            start = in_scan.end;
+        }
+        assert!(complete > cloud.len() / 2, "{complete} points had their neighbourhood complete");
+        assert!(incomplete > 0, "a point short of later neighbours answers differently");
+
+        let finished = scans.finish().remove(0);
+        let at_the_end = p.predict(finished.request, None).await.unwrap();
+        assert_eq!(at_the_end.normals, final_answer.normals, "the final message is the one-shot request");
+        assert_eq!(at_the_end.sharp_probability, final_answer.sharp_probability);
     }
 
     #[test]

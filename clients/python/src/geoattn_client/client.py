@@ -75,8 +75,9 @@ class Client:
 
         frames:       an iterable (a generator reading the scanner is fine) of (N_i, 3) array-likes, or
                       of `ScanFrame(points, viewpoint)` to orient each frame towards its sensor position.
-        accumulate:   True: the frames form one scan, each answered on all the scan's points so far
-                      (its neighbourhood spans frames); False: each frame is an independent cloud.
+        accumulate:   True: the frames form one scan, each answered with its neighbourhood drawn from
+                      all the scan's points so far (it spans frames); False: each frame is an
+                      independent cloud.
         scan_id:      the scan's name (default: a random one).
         raise_errors: True: a failed frame raises its typed error and ends the stream; False: it is
                       yielded as a `ScanResult` with `error` set, and the stream goes on (the server
