@@ -10,7 +10,8 @@ send them. Frames go out one at a time, each once the previous one is answered (
 server), so each frame's latency is its own: from sending it to reading its answer. Then the client
 half-closes and the server sends the scan's final message (the whole scan).
 
-Reported: per-frame latency of the first and the last frames (median of 5 each) and their ratio, the sum of
+Reported: per-frame latency of the first and the last frames (median of 5 each) and their ratio, the server's
+own pipeline time for them (`timings.total`: the rest is the client, gRPC and gathering the frame's context), the sum of
 the frame latencies, the final message's latency, and a one-shot unary `Predict` of the whole cloud; and how
 far the final message is from the one-shot answer (1 - |cos| of the normals, |difference| of the sharp
 probabilities). Only 127.0.0.1 is contacted; the server is started by this script and stopped after.
@@ -91,7 +92,8 @@ def wait_ready(stub: pb_grpc.PointCloudServiceStub, model: str, proc: subprocess
 
 
 def sweep(stub: pb_grpc.PointCloudServiceStub, frames: list[np.ndarray], model: str):
-    """Per-frame latencies (s), the final message's latency and its answer."""
+    """Per-frame latencies (s), the server's own time per frame (its pipeline's `timings.total`, s), and the
+    final message's latency and answer."""
     answered: queue.Queue = queue.Queue()
     sent: list[float] = []
 
@@ -104,7 +106,7 @@ def sweep(stub: pb_grpc.PointCloudServiceStub, frames: list[np.ndarray], model: 
         answered.get()
         sent.append(time.perf_counter())  # half-close: the final message is timed from here
 
-    latencies, final = [], None
+    latencies, server, final = [], [], None
     for result in stub.PredictStream(outbound(), timeout=3600):
         now = time.perf_counter()
         if result.error.code:
@@ -113,8 +115,9 @@ def sweep(stub: pb_grpc.PointCloudServiceStub, frames: list[np.ndarray], model: 
             final = (now - sent[-1], result.result)
         else:
             latencies.append(now - sent[len(latencies)])
+            server.append(result.result.timings.total / 1e3)
             answered.put(None)
-    return latencies, final
+    return latencies, server, final
 
 
 def unit(normals) -> np.ndarray:
@@ -143,7 +146,7 @@ def main() -> None:
         t = time.perf_counter()
         one_shot = stub.Predict(request(pts, args.model), timeout=3600)
         one_shot_s = time.perf_counter() - t
-        latencies, (final_s, final) = sweep(stub, frames, args.model)
+        latencies, server, (final_s, final) = sweep(stub, frames, args.model)
     finally:
         proc.terminate()
         proc.wait(timeout=30)
@@ -164,6 +167,8 @@ def main() -> None:
         f"| frame latency, first {EDGE} frames (median) | {ms(first)} ms |",
         f"| frame latency, last {EDGE} frames (median) | {ms(last)} ms |",
         f"| last / first | {last / first:.2f}x |",
+        f"| server pipeline time per frame, first / last {EDGE} (median) | "
+        f"{ms(statistics.median(server[:EDGE]))} / {ms(statistics.median(server[-EDGE:]))} ms |",
         f"| slowest frame | {ms(max(latencies))} ms (frame {latencies.index(max(latencies)) + 1}) |",
         f"| all frames, summed | {ms(sum(latencies))} ms |",
         f"| final message (whole scan) | {ms(final_s)} ms |",

@@ -94,6 +94,24 @@ impl Patch {
     }
 }
 
+/// Patches whose cells cover the first `seeds` points only: the others are context, which fills the
+/// patches' bands (drawn from the whole cloud) but gets no cell, so that a cloud's new points can be tiled
+/// in the context of old ones at the cost of the new. All of a cloud smaller than a patch is one patch.
+pub fn tile_around(points: &[Point], index: &KnnIndex, params: TilingParams, seeds: usize) -> Tiling {
+    let p = params.patch_points.max(1);
+    let seeds = seeds.min(points.len());
+    if seeds == points.len() || points.len() <= p {
+        return tile(points, index, params);
+    }
+    if seeds == 0 {
+        return Tiling { patch_points: p, patches: Vec::new() };
+    }
+    let own = &points[..seeds];
+    let cells = compact_cells(own, &KnnIndex::new(own), params.cell_points(), params.largest_cell());
+    let patches = cells.par_iter().map(|cell| cell_patch(points, index, cell, p)).collect();
+    Tiling { patch_points: p, patches }
+}
+
 pub fn tile(points: &[Point], index: &KnnIndex, params: TilingParams) -> Tiling {
     let p = params.patch_points.max(1);
     let m = points.len();
@@ -409,6 +427,30 @@ mod tests {
                 assert!((radius - 1.0).abs() < 1e-5, "scale {scale}: radius {radius}");
             }
         }
+    }
+
+    #[test]
+    fn tiling_around_seeds_gives_cells_to_the_seeds_only() {
+        // The seeds are a strip of the sheet (x < 0.25), the rest lies beside it.
+        let mut pts = grid(60);
+        pts.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        let index = KnnIndex::new(&pts);
+        let seeds = 900;
+        let t = tile_around(&pts, &index, TilingParams::new(128), seeds);
+        let mut cells = vec![0usize; pts.len()];
+        for patch in &t.patches {
+            assert_eq!(patch.indices.len(), 128);
+            // A patch's cell is its points nearest the centre; count cell membership by the cell's own points.
+            let members: Vec<u32> = patch.indices.iter().copied().filter(|&i| (i as usize) < seeds).collect();
+            assert!(members.len() >= patch.cell_len, "a cell is made of seeds");
+            for &i in &patch.indices {
+                cells[i as usize] += 1;
+            }
+        }
+        assert!(cells[..seeds].iter().all(|&c| c > 0), "every seed is in a patch");
+        let all = tile(&pts, &index, TilingParams::new(128)).patches.len();
+        assert!(t.patches.len() * 3 < all, "{} patches around 900 seeds, {all} for all 3600", t.patches.len());
+        assert!(cells[seeds..].iter().any(|&c| c > 0), "the others are context");
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The learned models: tile the cloud into patches, run each network's patches through its batcher, merge
-//! the per-patch votes back onto the points.
+//! the per-patch votes back onto the points. Of a cloud whose first points only are asked about (a scanner
+//! frame in its context), only those points get patches of their own; the rest fills the patches' bands.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -12,7 +13,7 @@ use crate::engine::{Head, LearnedModel, ModelCard, Task};
 use crate::error::{Error, Result};
 use crate::geometry::knn::KnnIndex;
 use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
-use crate::geometry::tiling::{Tiling, TilingParams, tile};
+use crate::geometry::tiling::{Tiling, TilingParams, tile_around};
 use crate::geometry::{Point, UnitFrame};
 
 impl Pipeline {
@@ -20,6 +21,7 @@ impl Pipeline {
         &self,
         model: &LearnedModel,
         points: Arc<Vec<Point>>,
+        answered: usize,
         outputs: Outputs,
         how: Orient,
         progress: Option<Progress>,
@@ -57,8 +59,10 @@ impl Pipeline {
                 };
                 let points = Arc::new(frame.apply_all(&points));
                 let index = KnnIndex::new(&points);
-                let tilings: BTreeMap<usize, Arc<Tiling>> =
-                    sizes.into_iter().map(|p| (p, Arc::new(tile(&points, &index, TilingParams::new(p))))).collect();
+                let tilings: BTreeMap<usize, Arc<Tiling>> = sizes
+                    .into_iter()
+                    .map(|p| (p, Arc::new(tile_around(&points, &index, TilingParams::new(p), answered))))
+                    .collect();
                 (points, how, tilings)
             })
             .await?
@@ -114,8 +118,10 @@ impl Pipeline {
             });
             let t_merge = t.elapsed();
             let t = Instant::now();
+            // Only the points asked about: the context beyond the patches' bands has no votes to orient.
             if let Some(n) = normals.as_mut() {
-                apply_orient(&pts, n, probability.as_deref(), how, None);
+                let probability = probability.as_deref().map(|p| &p[..answered]);
+                apply_orient(&pts[..answered], &mut n[..answered], probability, how, None);
             }
             (normals, probability, t_merge, t.elapsed())
         })

@@ -82,15 +82,22 @@ impl Pipeline {
         let model = self.model(&name)?;
         model.check_outputs(outputs)?;
         let max_points = self.config.max_points;
-        let (points, decode) = match input {
+        let (points, decode, answered) = match input {
             Input::Encoded { format, bytes } => {
                 let t = Instant::now();
                 let points = blocking("decode", move || formats::decode(format, &bytes, max_points)).await??;
-                (points, t.elapsed())
+                let answered = points.len();
+                (points, t.elapsed(), answered)
             }
             Input::Points { points, decode } => {
                 formats::validate(&points, max_points)?;
-                (points, decode)
+                let answered = points.len();
+                (points, decode, answered)
+            }
+            Input::Around { points, answered, decode } => {
+                formats::validate(&points, max_points)?;
+                let answered = answered.min(points.len());
+                (points, decode, answered)
             }
         };
         self.metrics.stage_seconds.with_label_values(&["decode"]).observe(decode.as_secs_f64());
@@ -98,7 +105,7 @@ impl Pipeline {
         let points = Arc::new(points);
         let mut prediction = match model.kind() {
             ModelKind::Classical => self.run_pca(points.clone(), outputs, orient).await?,
-            ModelKind::Learned(m) => self.run_learned(m, points.clone(), outputs, orient, progress).await?,
+            ModelKind::Learned(m) => self.run_learned(m, points.clone(), answered, outputs, orient, progress).await?,
         };
         prediction.points = Arc::try_unwrap(points).unwrap_or_else(|shared| shared.to_vec());
         prediction.model = name.clone();

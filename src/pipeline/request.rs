@@ -115,6 +115,9 @@ pub enum Input {
     Encoded { format: Format, bytes: Vec<u8> },
     /// Points an adapter already parsed (e.g. together with a JSON body), and how long that took.
     Points { points: Vec<Point>, decode: Duration },
+    /// Points of which only the first `answered` are asked about; the others are their context (a scanner
+    /// frame's neighbourhood), read by the model but answered only as far as it gets to them for free.
+    Around { points: Vec<Point>, answered: usize, decode: Duration },
 }
 
 impl Input {
@@ -126,7 +129,7 @@ impl Input {
                 let points = formats::decode(format, &bytes, max_points)?;
                 Ok((points, t.elapsed()))
             }
-            Input::Points { points, decode } => {
+            Input::Points { points, decode } | Input::Around { points, decode, .. } => {
                 formats::validate(&points, max_points)?;
                 Ok((points, decode))
             }

@@ -117,9 +117,9 @@ struct Scan {
 }
 
 impl Scan {
-    fn request(&self, points: Vec<Point>, decode: Duration) -> PredictRequest {
+    fn request(&self, input: Input) -> PredictRequest {
         PredictRequest {
-            input: Input::Points { points, decode },
+            input,
             model: self.model.clone(),
             outputs: self.outputs,
             orient: if self.consistent { Orient::Consistent } else { Orient::None },
@@ -220,7 +220,7 @@ impl StreamScans {
         let own = 0..points.len();
         let all = scan.index.points();
         points.extend(scan.context(in_scan).into_iter().map(|i| all[i as usize]));
-        let request = scan.request(points, frame.decode);
+        let request = scan.request(Input::Around { points, answered: own.end, decode: frame.decode });
         let place = FramePlace { rows: own.clone(), views: FrameViews(vec![(own, viewpoint)]), scan_points: all.len() };
         Ok(AddedFrame { request, place })
     }
@@ -234,7 +234,8 @@ impl StreamScans {
             .filter_map(|scan_id| {
                 let mut scan = state.by_id.remove(&scan_id)?;
                 let points = std::mem::take(&mut scan.index).into_points();
-                Some(FinishedScan { request: scan.request(points, Duration::ZERO), views: scan.views, scan_id })
+                let input = Input::Points { points, decode: Duration::ZERO };
+                Some(FinishedScan { request: scan.request(input), views: scan.views, scan_id })
             })
             .collect()
     }
@@ -263,7 +264,7 @@ mod tests {
 
     fn points_of(request: &PredictRequest) -> &[Point] {
         match &request.input {
-            Input::Points { points, .. } => points,
+            Input::Points { points, .. } | Input::Around { points, .. } => points,
             Input::Encoded { .. } => panic!("scans hand the pipeline points"),
         }
     }

@@ -173,3 +173,28 @@ fn option_parsing() {
     assert_eq!(Outputs::parse(["sharp"]).unwrap(), Outputs { normals: false, sharp: true });
     assert!(matches!(Outputs::parse(["colour"]), Err(Error::UnknownOutput(_))));
 }
+
+/// A cloud of which only the first points are asked about (a scanner frame in its context) is tiled around
+/// those points: fewer patches than the whole cloud, and the same answers there as the whole cloud's.
+#[tokio::test]
+async fn points_asked_about_get_patches_and_their_context_fills_them() {
+    let p = pipeline(Some(256), None);
+    let mut pts = sphere(4000);
+    pts.sort_by(|a, b| a[2].total_cmp(&b[2]));
+    // The cap above z = 0.6 is asked about; the band below it is context.
+    let asked = pts.iter().filter(|q| q[2] < 0.6).count();
+    pts.rotate_left(asked);
+    let answered = pts.len() - asked;
+    let normals = Outputs { normals: true, sharp: false };
+    let around = PredictRequest {
+        input: Input::Around { points: pts.clone(), answered, decode: Duration::ZERO },
+        ..request(Vec::new(), normals, Orient::Consistent)
+    };
+    let around = p.predict(around, None).await.unwrap();
+    let whole = p.predict(request(pts.clone(), normals, Orient::Consistent), None).await.unwrap();
+    assert!(around.patches * 2 < whole.patches, "{} patches around, {} whole", around.patches, whole.patches);
+    let (a, w) = (around.normals.unwrap(), whole.normals.unwrap());
+    let agree = (0..answered).filter(|&i| dot(a[i], w[i]).abs() > 0.99).count();
+    assert!(agree * 100 >= answered * 99, "{agree} of {answered} asked about agree with the whole cloud");
+    assert!((0..answered).all(|i| dot(a[i], pts[i]) > 0.0), "the asked points are oriented outward");
+}
