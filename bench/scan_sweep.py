@@ -157,7 +157,7 @@ def main() -> None:
     command = "nice -n 5 python3 bench/scan_sweep.py " + shlex.join(sys.argv[1:])
     ms = lambda s: f"{s * 1e3:.1f}"  # noqa: E731
     rows = [
-        f"# Scanner sweep: {args.frames} frames of a {args.points}-point cloud, model `{args.model}`",
+        f"## Scanner sweep: {args.frames} frames of a {args.points}-point cloud, model `{args.model}`",
         "",
         f"`{command.strip()}` on {platform.node()} ({os.cpu_count()} cores, shared), "
         f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, binary `{args.binary.relative_to(REPO) if args.binary.is_relative_to(REPO) else args.binary}`.",

@@ -16,13 +16,14 @@
 //!   answer the final message gives it only if its neighbourhood was already complete: a later frame that
 //!   brings a point nearer than its k-th nearest changes it.
 //! - learned models: every point of the scan within the frame's bounding box grown by the patch reach (the
-//!   largest distance from a sample of the frame's points to its `patch_points`-th nearest), so that the
-//!   patches over the frame's points see the context a request on the scan so far would give them. Tiling
-//!   this cloud is not tiling the scan, so a frame's answers approximate that request's; they are estimates
-//!   while the scan runs.
+//!   largest distance from a sample of the frame's points to its `patch_points`-th nearest). Only the
+//!   frame's points get cells, hence patches, of their own ([`Input::Around`]); the context fills their
+//!   bands, so that a patch at the frame's edge sees the earlier frames beside it. These are not the
+//!   patches a request on the scan so far would make, so a frame's answers are estimates of that
+//!   request's while the scan runs.
 //!
-//! Orientation of a frame's answer: `consistent` propagates over the frame's cloud only; a viewpoint
-//! orients the frame's points.
+//! Orientation of a frame's answer: `consistent` propagates over the frame's cloud (`pca`) or the frame's
+//! points (learned), never the whole scan; a viewpoint orients the frame's points.
 //!
 //! # The final message
 //!

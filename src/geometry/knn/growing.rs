@@ -34,10 +34,8 @@ impl Bounds {
     pub fn of(points: &[Point]) -> Self {
         let mut b = Bounds { lo: [f32::INFINITY; 3], hi: [f32::NEG_INFINITY; 3] };
         for p in points {
-            for k in 0..3 {
-                b.lo[k] = b.lo[k].min(p[k]);
-                b.hi[k] = b.hi[k].max(p[k]);
-            }
+            b.lo = std::array::from_fn(|k| b.lo[k].min(p[k]));
+            b.hi = std::array::from_fn(|k| b.hi[k].max(p[k]));
         }
         b
     }
@@ -220,13 +218,13 @@ mod tests {
             index.append(&cloud[at..at + size]);
             let got = index.neighbourhoods(at..at + size, 16);
             let so_far = &cloud[..at + size];
-            for i in at..at + size {
-                let reach = brute_kth(so_far, cloud[i], 16);
-                let want = so_far.iter().enumerate().filter(|(_, p)| dist2(**p, cloud[i]) <= reach);
+            for (i, &q) in cloud.iter().enumerate().skip(at).take(size) {
+                let reach = brute_kth(so_far, q, 16);
+                let want = so_far.iter().enumerate().filter(|(_, p)| dist2(**p, q) <= reach);
                 for (j, _) in want {
                     assert!(got.binary_search(&(j as u32)).is_ok(), "point {i}: neighbour {j} missing");
                 }
-                assert_eq!(index.kth_nearest_dist2(&[cloud[i]], 16), [reach]);
+                assert_eq!(index.kth_nearest_dist2(&[q], 16), [reach]);
             }
             at += size;
         }
