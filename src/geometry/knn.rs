@@ -33,6 +33,19 @@ impl KnnIndex {
         self.tree.nearest_n::<SquaredEuclidean>(query, k).into_iter().map(|n| (n.item as u32, n.distance)).collect()
     }
 
+    /// The (at most) `max` nearest points within squared distance `r2` of `query` (inclusive), in no
+    /// particular order, with their squared distances.
+    pub fn nearest_within(&self, query: &Point, r2: f32, max: usize) -> Vec<(u32, f32)> {
+        let Some(max) = NonZeroUsize::new(max) else {
+            return Vec::new();
+        };
+        self.tree
+            .nearest_n_within::<SquaredEuclidean>(query, r2, max, false)
+            .into_iter()
+            .map(|n| (n.item as u32, n.distance))
+            .collect()
+    }
+
     /// Every point within squared distance `r2` of `query` (inclusive), in no particular order, with its
     /// squared distance.
     pub fn within(&self, query: &Point, r2: f32) -> Vec<(u32, f32)> {

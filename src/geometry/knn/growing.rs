@@ -16,6 +16,9 @@ use crate::geometry::Point;
 
 /// Points below which the last block keeps absorbing appends (rebuilt each time) instead of being sealed.
 pub const SEALED_BLOCK: usize = 4096;
+/// Points exactly as far as a query's k-th nearest are all kept up to this many times k per block: past
+/// that (a crowd of duplicates), only the nearest are, so that a neighbourhood costs a bounded amount.
+const TIES_KEPT: usize = 4;
 
 struct Block {
     /// The block's points are `points[start..start + tree.len()]`.
@@ -98,9 +101,9 @@ impl GrowingIndex {
     }
 
     /// For every point of `queries` (indices of appended points): every appended point at most as far from
-    /// it as its `k`-th nearest (itself included), ties at that distance all included. Returns the union,
-    /// sorted. For such a query point the union holds its exact `k`-neighbourhood in the whole cloud,
-    /// whichever of equally near points a search would pick.
+    /// it as its `k`-th nearest (itself included), ties at that distance included (up to [`TIES_KEPT`]
+    /// times `k` per block). Returns the union, sorted. For such a query point the union holds its exact
+    /// `k`-neighbourhood in the whole cloud, whichever of equally near points a search would pick.
     pub fn neighbourhoods(&self, queries: std::ops::Range<usize>, k: usize) -> Vec<u32> {
         if queries.is_empty() || k == 0 {
             return Vec::new();
@@ -112,11 +115,12 @@ impl GrowingIndex {
             .with_min_len(256)
             .flat_map_iter(|&q| {
                 let reach = self.kth_dist2(q, k, &candidates);
-                candidates
-                    .iter()
-                    .map(|&b| &self.blocks[b])
-                    .filter(move |b| b.bounds.dist2_to(q) <= reach)
-                    .flat_map(move |b| b.tree.within(&q, reach).into_iter().map(move |(i, _)| b.start as u32 + i))
+                candidates.iter().map(|&b| &self.blocks[b]).filter(move |b| b.bounds.dist2_to(q) <= reach).flat_map(
+                    move |b| {
+                        let near = b.tree.nearest_within(&q, reach, TIES_KEPT * k);
+                        near.into_iter().map(move |(i, _)| b.start as u32 + i)
+                    },
+                )
             })
             .collect();
         found.par_sort_unstable();
@@ -230,6 +234,16 @@ mod tests {
         }
         assert_eq!(index.len(), cloud.len());
         assert!(index.blocks.len() < 6, "small appends are absorbed: {} blocks", index.blocks.len());
+    }
+
+    #[test]
+    fn a_crowd_of_duplicates_is_answered() {
+        let mut index = GrowingIndex::default();
+        index.append(&vec![[1.0, 2.0, 3.0]; 5000]);
+        index.append(&vec![[1.0, 2.0, 3.0]; 3000]);
+        let got = index.neighbourhoods(5000..8000, 16);
+        assert!(got.len() >= 16 && got.len() <= 8000, "{} points", got.len());
+        assert!(got.windows(2).all(|w| w[0] < w[1]), "sorted, once each");
     }
 
     #[test]
