@@ -63,13 +63,17 @@ class PointCloudServiceServicer:
         sends block instead of a backlog growing in the server.
 
         Scanner mode: frames with the same non-empty `scan_id` and `accumulate = true` form one scan. Each is
-        answered with predictions for its own points, computed on all the points of the scan received so far
-        (this frame included). When the client half-closes, one more `FrameResult` per scan, with `final =
-        true`, holds the prediction for the whole scan (points in the order received), each point's normal
-        oriented towards its own frame's `viewpoint` when frames carry one.
+        answered with predictions for its own points, computed on them and their neighbourhood among all the
+        points of the scan received so far (this frame included), so that a frame costs what its points and
+        their surroundings cost, however long the scan: for `pca`, each point's answer is the one a `Predict`
+        of the scan so far gives it; for the learned models, an estimate of it from the patches around the
+        frame. When the client half-closes, one more `FrameResult` per scan, with `final = true`, holds the
+        prediction for the whole scan (points in the order received): a `Predict` of the whole scan, except
+        that each point's normal is oriented towards its own frame's `viewpoint` when frames carry one.
 
-        All the scans of one stream together hold at most --max-points points; a frame that would exceed that
-        fails with INVALID_ARGUMENT (too_many_points).
+        All the scans of one stream together hold at most --grpc-max-stream-points points (default and
+        ceiling: --max-points); a frame that would exceed it fails with RESOURCE_EXHAUSTED
+        (stream_points_exceeded), or INVALID_ARGUMENT (too_many_points) past --max-points.
 
         A bad frame fails alone: its `FrameResult` carries `error` (its points are not added to a scan), and
         the stream goes on.
