@@ -25,7 +25,6 @@ import os
 import sys
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
@@ -327,8 +326,7 @@ def sample_shape(shape, n=N_POINTS, seed=0, sharp_deg=SHARP_DEG, mesh_deflection
     pts, nrm, face = pts[ok2], nrm[ok2], face[ok][ok2]
     keep = even_subset(pts, area, n, rng)
     pts, nrm, face = pts[keep], nrm[keep], face[keep]
-    d, _ = cKDTree(pts).query(pts, k=2)
-    h = float(d[:, 1].mean())
+    h = data.spacing(pts)
     ep, esharp, eseg, stats = edge_samples(shape, h / 4, sharp_deg)
     seg = eseg[esharp[eseg[:, 0]] & esharp[eseg[:, 1]]]
     dist = data.distance_to_edges(pts, ep, seg, h)

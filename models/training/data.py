@@ -192,8 +192,7 @@ def label_cloud(mesh, fid, bary):
     """Points, unit CAD normals, sharp labels and sampling distance h for sampled (fid, bary)."""
     v = mesh["v"]
     pts, nrm = surface_points(mesh, fid, bary)
-    d, _ = cKDTree(pts).query(pts, k=2)
-    h = float(d[:, 1].mean())
+    h = spacing(pts)
     dist = distance_to_edges(pts, v, mesh["sharp_edges"], h)
     return pts.astype(np.float32), nrm.astype(np.float32), (dist <= h), h
 
@@ -232,7 +231,7 @@ def random_rotation(rng):
 
 
 def spacing(points):
-    """Mean nearest-neighbour distance (the h of a cloud that does not carry one)."""
+    """Mean nearest-neighbour distance: a cloud's sampling distance h."""
     d, _ = cKDTree(points).query(points, k=2)
     return float(d[:, 1].mean())
 
