@@ -18,6 +18,7 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, "models", "training"))
 import data  # noqa: E402
+from export import feeds  # noqa: E402
 
 
 def main() -> int:
@@ -41,7 +42,7 @@ def main() -> int:
         tree = cKDTree(pts)
         for _ in range(a.patches):
             d, idx = tree.query(pts[rng.integers(len(pts))], 1024)
-            normals = session.run(["normals"], {"points": pts[idx][None].astype(np.float32)})[0][0]
+            normals = session.run(["normals"], feeds(session, pts[idx][None]))[0][0]
             loss = 1 - (normals * gt[idx]).sum(-1) ** 2
             ring = np.minimum((d / d.max() * 10).astype(int), 9)
             for k in range(10):

@@ -22,6 +22,7 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, "models", "training"))
 import data  # noqa: E402
+from export import feeds  # noqa: E402
 
 
 def cpu_ms(path: str, x: np.ndarray) -> float:
@@ -32,11 +33,12 @@ def cpu_ms(path: str, x: np.ndarray) -> float:
     so.inter_op_num_threads = 1
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     s = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-    s.run(None, {"points": x})
+    inputs = feeds(s, x)
+    s.run(None, inputs)
     times = []
     for _ in range(8):
         t = time.process_time()
-        s.run(None, {"points": x})
+        s.run(None, inputs)
         times.append(time.process_time() - t)
     return min(times) * 1e3
 
@@ -53,12 +55,14 @@ def quantised(path: str, work: str) -> dict[str, str]:
     weights = {i.name for i in m.graph.initializer}
     nodes = [n.name for n in m.graph.node if n.op_type in ("MatMul", "Gemm") and any(i in weights for i in n.input)]
     quantize_dynamic(pre, stem + "-int8-dynamic.onnx", weight_type=QuantType.QInt8, nodes_to_quantize=nodes)
+    import onnxruntime as ort
+    session = ort.InferenceSession(pre, providers=["CPUExecutionProvider"])
     clouds = [data.load_cloud(mid) for mid in data.TRAIN_IDS[:4]]
     X, _, _ = data.PatchSampler(clouds, P=1024, seed=1).sample(16)
 
     class Reader(CalibrationDataReader):
         def __init__(self):
-            self.it = iter([{"points": X[i:i + 1]} for i in range(len(X))])
+            self.it = iter([feeds(session, X[i:i + 1]) for i in range(len(X))])
 
         def get_next(self):
             return next(self.it, None)

@@ -41,6 +41,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "bench"))
+sys.path.insert(0, str(REPO / "models" / "training"))
 import flops as flopcount  # noqa: E402
 
 ORT_LIB = REPO / ".ort/onnxruntime/capi/libonnxruntime.so.1.31.1"
@@ -404,15 +405,18 @@ class RawOrt:
         self.version = ort.__version__
 
     def run(self, points: np.ndarray, patches: np.ndarray, batch: int, deadline: float) -> dict:
-        """Every session on every patch, `batch` patches per run; sum of session.run wall times."""
+        """Every session on every patch, `batch` patches per run; sum of session.run wall times. A graph that
+        takes the patches' xyz kNN (`neighbours`) gets it from SciPy outside the timed run: the server's own
+        kNN counts as its overhead."""
+        from export import feeds
+
         total, runs, done = 0.0, 0, 0
         cpu0 = time.process_time()
         for s in self.sessions:
-            name = s.get_inputs()[0].name
             for i in range(0, len(patches), batch):
-                x = points[patches[i : i + batch]]  # [b, n, 3]
+                inputs = feeds(s, points[patches[i : i + batch]])  # [b, n, 3] (and [b, n, k])
                 t = time.perf_counter()
-                s.run(None, {name: x})
+                s.run(None, inputs)
                 total += time.perf_counter() - t
                 runs += 1
                 done += len(x)

@@ -2,9 +2,12 @@
 
     python3 models/training/export.py --arch dgcnn ga [--metrics models/eval/results.json]
 
-Contract: input `points` float32 [B,N,3] raw patch coordinates (centring, unit-ball scaling and kNN are in-graph),
-outputs `normals` float32 [B,N,3] (unit) and `sharp_logit` float32 [B,N]; dynamic B and N (N >= k). The graph is
-`serving_net.ServingNet`, the exact rewrite of the trained net (same weights, same function).
+Contract: inputs `points` float32 [B,N,3] raw patch coordinates (centring and unit-ball scaling are in-graph) and
+`neighbours` int64 [B,N,k] (k = `geoattn.k`): each point's k nearest points of its patch by Euclidean distance,
+nearest first, itself first (`neighbours_of` below; the server computes them with a k-d tree). Outputs `normals`
+float32 [B,N,3] (unit) and `sharp_logit` float32 [B,N]; dynamic B and N (N >= k). The graph is
+`serving_net.ServingNet`, the exact rewrite of the trained net (same weights, same function). `--in-graph-knn`
+exports the older contract instead: `points` alone, the xyz kNN a sorted TopK inside the graph.
 """
 from __future__ import annotations
 
@@ -73,12 +76,36 @@ def set_metadata(path, meta):
     onnx.save(m, path)
 
 
-def export(net, arch, step, out_dir, metrics_path=None):
+def neighbours_of(points, k=WIDE_K):
+    """points [B,N,3] -> int64 [B,N,min(k, N)]: each point's nearest points of its patch, nearest first, itself
+    first (the `neighbours` input; a point's duplicate may precede it, which changes no feature)."""
+    from scipy.spatial import cKDTree
+    points = np.asarray(points, dtype=np.float32)
+    k = min(k, points.shape[1])
+    return np.stack([cKDTree(p).query(p, k)[1].reshape(len(p), k) for p in points]).astype(np.int64)
+
+
+def feeds(session, points):
+    """What an onnxruntime `session` of an exported graph takes for these patches: `points`, and `neighbours`
+    when the graph reads its xyz kNN from outside."""
+    out = {"points": np.asarray(points, dtype=np.float32)}
+    for i in session.get_inputs():
+        if i.name == "neighbours":
+            out["neighbours"] = neighbours_of(points, i.shape[2])
+    return out
+
+
+def export(net, arch, step, out_dir, metrics_path=None, neighbours_input=True):
     path = os.path.join(out_dir, f"{arch}.onnx")
+    serving = ServingNet(net)
     dummy = torch.randn(2, PATCH_POINTS, 3)
+    args, names = (dummy,), ["points"]
     dyn = {"points": {0: "B", 1: "N"}, "normals": {0: "B", 1: "N"}, "sharp_logit": {0: "B", 1: "N"}}
+    if neighbours_input:
+        args, names = (dummy, torch.from_numpy(neighbours_of(dummy.numpy(), serving.neighbours_k))), ["points", "neighbours"]
+        dyn["neighbours"] = {0: "B", 1: "N"}
     with torch.no_grad():
-        torch.onnx.export(ServingNet(net), (dummy,), path, input_names=["points"], output_names=OUTPUTS,
+        torch.onnx.export(serving, args, path, input_names=names, output_names=OUTPUTS,
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
         "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": WIDE_K if net.multiscale else K,
@@ -94,7 +121,7 @@ def check(path):
     so.intra_op_num_threads = 1
     s = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
     for B, N in ((2, 1024), (1, 3000)):
-        n, logit = s.run(OUTPUTS, {"points": np.random.default_rng(0).normal(size=(B, N, 3)).astype(np.float32)})
+        n, logit = s.run(OUTPUTS, feeds(s, np.random.default_rng(0).normal(size=(B, N, 3))))
         assert n.shape == (B, N, 3) and logit.shape == (B, N), (path, n.shape, logit.shape)
         assert np.isfinite(n).all() and np.isfinite(logit).all(), path
     return True
@@ -108,6 +135,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--checkpoint", nargs="*", default=[], metavar="ARCH=PATH",
                     help="weights to export for an arch (default models/checkpoints/<arch>.pt)")
+    ap.add_argument("--in-graph-knn", action="store_true", help="no `neighbours` input: the xyz kNN in the graph")
     a = ap.parse_args(argv)
     a.checkpoint = dict(c.split("=", 1) for c in a.checkpoint)
     torch.set_num_threads(a.threads)
@@ -116,7 +144,7 @@ def main(argv=None):
         if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
             torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale},
                        os.path.join(CKPT_DIR, f"{arch}-export.pt"))
-        p = export(net, arch, step, a.out_dir, a.metrics)
+        p = export(net, arch, step, a.out_dir, a.metrics, neighbours_input=not a.in_graph_knn)
         check(p)
         print(f"exported {p} (step {step})", flush=True)
 

@@ -15,6 +15,9 @@ as `net.eval()(points)`, up to float rounding, with these rewrites (each one an 
 - The two heads' first layers, which read the same input, are one MatMul.
 - Feature-space kNN and attention top-k are unsorted (the max over neighbours and the softmax over them do not
   depend on order); the xyz kNN stays sorted because its leading columns are the smaller scales' neighbours.
+- The xyz kNN may come from outside (`neighbours`, [B,N,k] int64, nearest first, each point itself first): the
+  server's tiler answers it with a k-d tree in a fraction of what a sorted TopK over the N x N scores costs.
+  Given the same neighbours, the function is the same.
 """
 from __future__ import annotations
 
@@ -100,7 +103,7 @@ class _EdgeConv(nn.Module):
 
 
 class ServingNet(nn.Module):
-    """points [B,N,3] -> (normals [B,N,3] unit, sharp_logit [B,N])."""
+    """points [B,N,3] (, neighbours [B,N,k] int64) -> (normals [B,N,3] unit, sharp_logit [B,N])."""
 
     def __init__(self, net: GeoNet):
         super().__init__()
@@ -126,9 +129,14 @@ class ServingNet(nn.Module):
         for p in self.parameters():
             p.requires_grad_(False)
 
-    def forward(self, points):
+    @property
+    def neighbours_k(self):
+        """Columns of the xyz kNN the net reads (the `neighbours` input's last dimension)."""
+        return WIDE_K if self.multiscale else self.k
+
+    def forward(self, points, neighbours=None):
         xyz = normalize_patch(points)
-        idx = knn_scores(xyz).topk(WIDE_K if self.multiscale else self.k, dim=-1)[1]
+        idx = neighbours if neighbours is not None else knn_scores(xyz).topk(self.neighbours_k, dim=-1)[1]
         feat, n16, n64 = input_features(xyz, idx, self.multiscale)
         x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx[..., :self.k], self.k)
         x2 = self.ec2(x1, x1, None, self.k)

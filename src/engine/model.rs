@@ -1,16 +1,18 @@
 //! One ONNX file: its `geoattn.*` metadata (the model card the server adapts to) and its session. A file is one
 //! network answering one or several tasks (`geoattn.tasks = "normals,sharp"`: one trunk, both heads; the older
-//! one-head files say `geoattn.task`).
+//! one-head files say `geoattn.task`). A file whose graph has a `neighbours` input gets each patch's xyz kNN
+//! from here (`geoattn.k` columns, nearest first) instead of computing it in-graph.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use ort::environment::Environment;
 use ort::session::Session;
-use ort::value::Tensor;
+use ort::value::{Tensor, TensorElementType};
 use serde::Serialize;
 
 use super::{Provider, Task};
+use crate::geometry::knn::patch_neighbours;
 
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
@@ -46,6 +48,8 @@ pub struct OnnxModel {
     pub card: ModelCard,
     pub provider: Provider,
     input: String,
+    /// The graph's `neighbours` input, when it takes the xyz kNN from outside.
+    neighbours: Option<String>,
     /// Sessions of the same file, one per batch that may run at once (ort runs a session with `&mut self`).
     sessions: Vec<Mutex<Session>>,
 }
@@ -118,6 +122,18 @@ impl OnnxModel {
         let contract = |message: String| LoadError::Contract { path: path.to_path_buf(), message };
         let input = session.inputs().iter().find(|i| i.name() == "points").map(|i| i.name().to_string());
         let input = input.ok_or_else(|| contract("no input named `points`".into()))?;
+        let neighbours = session.inputs().iter().find(|i| i.name() == "neighbours");
+        if let Some(neighbours) = neighbours {
+            let dtype = neighbours.dtype();
+            if dtype.tensor_type() != Some(TensorElementType::Int64) {
+                return Err(contract(format!("input `neighbours` is {dtype}, expected int64 [B, N, k]")));
+            }
+            let columns = dtype.tensor_shape().and_then(|s| s.get(2).copied());
+            if dtype.tensor_shape().map(|s| s.len()) != Some(3) || columns.is_some_and(|c| c >= 0 && c as usize != card.k) {
+                return Err(contract(format!("input `neighbours` is {dtype}, expected int64 [B, N, {}]", card.k)));
+            }
+        }
+        let neighbours = neighbours.map(|i| i.name().to_string());
         for task in &card.tasks {
             let output = task.output_name();
             if !session.outputs().iter().any(|o| o.name() == output) {
@@ -129,12 +145,20 @@ impl OnnxModel {
         for _ in 1..sessions.max(1) {
             all.push(Mutex::new(open(provider)?.0));
         }
-        Ok(Self { card, provider, input, sessions: all })
+        Ok(Self { card, provider, input, neighbours, sessions: all })
     }
 
     /// Run `b` patches of `n` points (`points.len() == b * n * 3`). Returns, patch after patch, each task's
     /// values in `card.tasks` order (`n * 3` normals, `n` logits), checked against the contract.
     pub fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
+        let neighbours = match &self.neighbours {
+            Some(name) => {
+                let k = self.card.k.min(n);
+                let rows: Vec<i64> = points.chunks_exact(n * 3).flat_map(|patch| patch_neighbours(patch, k)).collect();
+                Some((name.as_str(), Tensor::from_array(([b, n, k], rows)).map_err(|e| e.to_string())?))
+            }
+            None => None,
+        };
         let tensor = Tensor::from_array(([b, n, 3], points)).map_err(|e| e.to_string())?;
         // The batcher runs at most `sessions.len()` batches at once, so one of them is free.
         let mut session = self
@@ -142,7 +166,11 @@ impl OnnxModel {
             .iter()
             .find_map(|s| s.try_lock().ok())
             .unwrap_or_else(|| self.sessions[0].lock().unwrap_or_else(|poisoned| poisoned.into_inner()));
-        let outputs = session.run(ort::inputs![self.input.as_str() => tensor]).map_err(|e| e.to_string())?;
+        let outputs = match neighbours {
+            Some((name, rows)) => session.run(ort::inputs![self.input.as_str() => tensor, name => rows]),
+            None => session.run(ort::inputs![self.input.as_str() => tensor]),
+        };
+        let outputs = outputs.map_err(|e| e.to_string())?;
         let mut per_task = Vec::with_capacity(self.card.tasks.len());
         for &task in &self.card.tasks {
             let name = task.output_name();

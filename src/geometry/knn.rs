@@ -78,6 +78,9 @@ pub fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> NearestRows 
 
 mod grid;
 pub mod growing;
+mod patch;
+
+pub use patch::patch_neighbours;
 
 #[cfg(test)]
 mod tests {

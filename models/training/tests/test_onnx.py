@@ -11,6 +11,7 @@ import torch
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
+from export import feeds, neighbours_of  # noqa: E402
 from nets import GeoNet  # noqa: E402
 from serving_net import ServingNet  # noqa: E402
 
@@ -90,6 +91,29 @@ def test_rewrites_are_exact(arch):
 
 
 @pytest.mark.parametrize("arch", ARCHS)
+def test_shipped_graphs_take_the_xyz_neighbours(arch):
+    # The server computes each patch's xyz kNN and hands it in: `neighbours` int64 [B, N, geoattn.k].
+    path = os.path.join(MODELS, f"{arch}.onnx")
+    inputs = {i.name: i for i in ort.InferenceSession(path, providers=["CPUExecutionProvider"]).get_inputs()}
+    assert set(inputs) == {"points", "neighbours"}
+    assert inputs["neighbours"].type == "tensor(int64)"
+    assert inputs["neighbours"].shape[2] == int(meta(path)["geoattn.k"])
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_given_neighbours_change_nothing(arch):
+    # Handing in the xyz kNN computed by a k-d tree gives the function the graph's own sorted TopK gives.
+    net, _ = trained(arch)
+    serving = ServingNet(net)
+    X = real_patches().astype(np.float32)
+    with torch.no_grad():
+        n, s = serving(torch.from_numpy(X))
+        n2, s2 = serving(torch.from_numpy(X), torch.from_numpy(neighbours_of(X, serving.neighbours_k)))
+    assert differing(n.numpy(), n2.numpy(), False) < 0.001
+    assert differing(s.numpy(), s2.numpy(), True) < 0.001
+
+
+@pytest.mark.parametrize("arch", ARCHS)
 def test_parity(arch):
     # The shipped file computes ServingNet(net) for the exported weights.
     path = os.path.join(MODELS, f"{arch}.onnx")
@@ -103,7 +127,7 @@ def test_parity(arch):
     for X, atol in ((patches().astype(np.float32), 1e-2), (real_patches().astype(np.float32), 1e-4)):
         with torch.no_grad():
             n, s = ServingNet(net)(torch.from_numpy(X))
-        yn, ys = session.run(["normals", "sharp_logit"], {"points": X})
+        yn, ys = session.run(["normals", "sharp_logit"], feeds(session, X))
         assert yn.shape == n.shape and ys.shape == s.shape
         for ref, got, logits in ((n.numpy(), yn, False), (s.numpy(), ys, True)):
             d = np.abs(got - ref)
@@ -111,5 +135,5 @@ def test_parity(arch):
             bad = (d > tol) if logits else (d > tol).any(-1)
             assert bad.mean() < 0.02, f"{bad.mean():.4f} of points differ"
     # and a different N / B works
-    yn2, ys2 = session.run(["normals", "sharp_logit"], {"points": X[:1, :300]})
+    yn2, ys2 = session.run(["normals", "sharp_logit"], feeds(session, X[:1, :300]))
     assert yn2.shape == (1, 300, 3) and ys2.shape == (1, 300)
