@@ -10,6 +10,7 @@ use crate::api::auth::ApiKey;
 use crate::api::connections::ConnectionLimits;
 use crate::engine::EngineConfig;
 use crate::geometry::pca::PcaParams;
+use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
 use crate::pipeline::{DEFAULT_MODEL, PipelineConfig};
 
 #[derive(Debug, Parser)]
@@ -67,6 +68,15 @@ pub struct EngineArgs {
     /// accuracy on the 12 training ABC models, models/eval/results.md).
     #[arg(long, env = "GEOATTN_PCA_SHARP_THRESHOLD", default_value_t = PcaParams::default().sharp_threshold)]
     pub pca_sharp_threshold: f32,
+    /// Share of a patch that is its own cell, the rest its context band (0.3 to 0.95): each point is predicted
+    /// about 1 / this many times. Higher is faster; the cells' border points then see less context.
+    #[arg(long, env = "GEOATTN_CELL_FRACTION", default_value_t = DEFAULT_CELL_FRACTION, value_parser = cell_fraction)]
+    pub cell_fraction: f32,
+}
+
+fn cell_fraction(s: &str) -> Result<f32, String> {
+    let f: f32 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+    if (0.3..=0.95).contains(&f) { Ok(f) } else { Err(format!("{f} is outside 0.3 to 0.95")) }
 }
 
 impl EngineArgs {
@@ -88,6 +98,7 @@ impl EngineArgs {
         PipelineConfig {
             max_points: self.max_points,
             pca: PcaParams { k: self.pca_k.max(3), sharp_threshold: self.pca_sharp_threshold },
+            cell_fraction: self.cell_fraction,
         }
     }
 }

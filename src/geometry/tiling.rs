@@ -26,9 +26,23 @@ pub struct TilingParams {
     pub max_cell_fraction: f32,
 }
 
+/// The default share of a patch that is its own cell (see [`TilingParams::with_cell_fraction`]): past it the
+/// validation parts lose accuracy, below it they gain none (bench/results/cell_fraction.md), and larger cells' bands
+/// no longer hold every cell point's 8 nearest neighbours on the test clouds.
+pub const DEFAULT_CELL_FRACTION: f32 = 0.78;
+/// How much larger than `cell_fraction` a cell may grow before it is split.
+const CELL_SLACK: f32 = 0.08;
+
 impl TilingParams {
     pub fn new(patch_points: usize) -> Self {
-        Self { patch_points, cell_fraction: 0.72, max_cell_fraction: 0.8 }
+        Self::with_cell_fraction(patch_points, DEFAULT_CELL_FRACTION)
+    }
+
+    /// Cells of `cell_fraction` of a patch: each point is predicted about `1 / cell_fraction` times, and the
+    /// thinner band of a larger cell leaves its border points less context.
+    pub fn with_cell_fraction(patch_points: usize, cell_fraction: f32) -> Self {
+        let cell_fraction = cell_fraction.clamp(0.05, 1.0);
+        Self { patch_points, cell_fraction, max_cell_fraction: (cell_fraction + CELL_SLACK).min(1.0) }
     }
 
     pub fn cell_points(&self) -> usize {

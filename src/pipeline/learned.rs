@@ -51,6 +51,7 @@ impl Pipeline {
         // Everything from here works in the cloud's unit frame; normals do not change under it.
         let (points, how, tilings) = {
             let points = points.clone();
+            let cell_fraction = self.config.cell_fraction;
             blocking("tiling", move || {
                 let frame = UnitFrame::of(&points);
                 let how = match how {
@@ -61,7 +62,17 @@ impl Pipeline {
                 let index = KnnIndex::new(&points);
                 let tilings: BTreeMap<usize, Arc<Tiling>> = sizes
                     .into_iter()
-                    .map(|p| (p, Arc::new(tile_around(&points, &index, TilingParams::new(p), answered))))
+                    .map(|p| {
+                        (
+                            p,
+                            Arc::new(tile_around(
+                                &points,
+                                &index,
+                                TilingParams::with_cell_fraction(p, cell_fraction),
+                                answered,
+                            )),
+                        )
+                    })
                     .collect();
                 (points, how, tilings)
             })

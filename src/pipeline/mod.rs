@@ -39,6 +39,8 @@ pub const LEARNED_SHARP_THRESHOLD: f32 = 0.5;
 pub struct PipelineConfig {
     pub max_points: usize,
     pub pca: PcaParams,
+    /// Share of a patch that is its own cell (the rest is context): see `TilingParams::with_cell_fraction`.
+    pub cell_fraction: f32,
 }
 
 pub struct Pipeline {

@@ -249,12 +249,13 @@ mod tests {
     use super::*;
     use crate::engine::Engine;
     use crate::geometry::pca::PcaParams;
+    use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
     use crate::geometry::{dist2, dot};
     use crate::metrics::Metrics;
     use crate::pipeline::{PCA_MODEL, PipelineConfig};
 
     fn pipeline(max_points: usize) -> Pipeline {
-        let config = PipelineConfig { max_points, pca: PcaParams::default() };
+        let config = PipelineConfig { max_points, pca: PcaParams::default(), cell_fraction: DEFAULT_CELL_FRACTION };
         Pipeline::new(Arc::new(Engine::classical_only()), config, Metrics::new())
     }
 

@@ -5,6 +5,7 @@ use super::*;
 use crate::engine::{BatchConfig, Batcher, Head, LearnedModel, ModelCard, PatchModel, Provider, Task};
 use crate::geometry::knn::KnnIndex;
 use crate::geometry::pca::pca;
+use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
 use crate::geometry::{dot, fibonacci_sphere as sphere};
 
 /// Stand-in network: classical PCA inside each patch (normals), and/or its surface variation as a logit;
@@ -61,7 +62,11 @@ fn serving(networks: Vec<Head>) -> Pipeline {
     let model = LearnedModel { networks };
     let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
     let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching);
-    Pipeline::new(Arc::new(engine), PipelineConfig { max_points: 1_000_000, pca: PcaParams::default() }, Metrics::new())
+    Pipeline::new(
+        Arc::new(engine),
+        PipelineConfig { max_points: 1_000_000, pca: PcaParams::default(), cell_fraction: DEFAULT_CELL_FRACTION },
+        Metrics::new(),
+    )
 }
 
 /// One network per task, of these patch sizes.
