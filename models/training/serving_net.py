@@ -48,6 +48,12 @@ def _lrelu(x):
     return F.leaky_relu(x, 0.2)
 
 
+def _per_row(lin, x):
+    """`lin` on the last axis of x, as one 2-D [rows, C] product: ONNX Runtime fuses a 2-D MatMul, its bias and a
+    following LeakyReLU into one Gemm, where a batched MatMul stays three passes over the tensor."""
+    return lin(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], lin.out_features)
+
+
 class _Selection(nn.Module):
     """Geometric-attention neighbour selection and edge weights (see GeometricAttention in nets.py)."""
 
@@ -58,8 +64,8 @@ class _Selection(nn.Module):
         self.scale = ga.scale
 
     def forward(self, feat, pos, k):
-        f = F.normalize(self.sem(feat), dim=-1)
-        q, kk = self.q(f) * self.scale, self.k(f)
+        f = F.normalize(_per_row(self.sem[2], _lrelu(_per_row(self.sem[0], feat))), dim=-1)
+        q, kk = _per_row(self.q, f) * self.scale, _per_row(self.k, f)
         sq = (pos * pos).sum(-1, keepdim=True)
         left = torch.cat([q, 2.0 * pos, torch.ones_like(sq)], dim=-1)
         right = torch.cat([kk, pos, -sq], dim=-1)
@@ -68,7 +74,8 @@ class _Selection(nn.Module):
         # Edge weights from the chosen pairs, computed as training does (a difference, not the expanded form
         # whose cancellation would lose the float32 digits the softmax needs).
         sa_k = (q.unsqueeze(2) * gather_neighbors(kk, idx)).sum(-1)
-        pm_k = -((gather_neighbors(pos, idx) - pos.unsqueeze(2)) ** 2).sum(-1)
+        d = gather_neighbors(pos, idx) - pos.unsqueeze(2)
+        pm_k = -(d * d).sum(-1)
         return idx, F.softmax(sa_k + pm_k, dim=-1) * k
 
 
@@ -90,13 +97,13 @@ class _EdgeConv(nn.Module):
             idx, w = self.select(x, pos, k)
         elif idx is None:
             idx = knn_scores(pos).topk(k, dim=-1, sorted=False)[1]
-        xj = self.lin_j(x)
-        xi = self.lin_i(x)
+        xj = _per_row(self.lin_j, x)
+        xi = _per_row(self.lin_i, x)
         if w is None and not self.rest:
             return _lrelu(gather_neighbors(xj, idx).max(dim=2)[0] + xi)
         e = _lrelu(gather_neighbors(xj, idx) + xi.unsqueeze(2))
         for lin in self.rest:
-            e = _lrelu(lin(e))
+            e = _lrelu(_per_row(lin, e))
         if w is not None:
             e = e * w.unsqueeze(-1)
         return e.max(dim=2)[0]
@@ -146,12 +153,12 @@ class ServingNet(nn.Module):
         # max runs along the contiguous axis (ONNX Runtime reduces a strided axis several times slower).
         g = torch.matmul(self.emb.weight, cat.transpose(1, 2)).max(dim=-1)[0].unsqueeze(1)
         g = _lrelu(g + self.emb.bias)
-        h = _lrelu(self.shared_local(cat) + self.shared_global(g))
-        both = _lrelu(self.heads_first(h))
+        h = _lrelu(_per_row(self.shared_local, cat) + self.shared_global(g))
+        both = _lrelu(_per_row(self.heads_first, h))
         a = both[..., : self.split]
         s = both[..., self.split:]
-        a = self.normals_rest[1](_lrelu(self.normals_rest[0](a)))
-        s = self.sharp_rest[1](_lrelu(self.sharp_rest[0](s))).squeeze(-1)
+        a = _per_row(self.normals_rest[1], _lrelu(_per_row(self.normals_rest[0], a)))
+        s = _per_row(self.sharp_rest[1], _lrelu(_per_row(self.sharp_rest[0], s))).squeeze(-1)
         return predicted_normal(a, n16, n64), s
 
 

@@ -129,7 +129,9 @@ impl OnnxModel {
                 return Err(contract(format!("input `neighbours` is {dtype}, expected int64 [B, N, k]")));
             }
             let columns = dtype.tensor_shape().and_then(|s| s.get(2).copied());
-            if dtype.tensor_shape().map(|s| s.len()) != Some(3) || columns.is_some_and(|c| c >= 0 && c as usize != card.k) {
+            if dtype.tensor_shape().map(|s| s.len()) != Some(3)
+                || columns.is_some_and(|c| c >= 0 && c as usize != card.k)
+            {
                 return Err(contract(format!("input `neighbours` is {dtype}, expected int64 [B, N, {}]", card.k)));
             }
         }

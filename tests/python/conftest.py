@@ -27,13 +27,13 @@ def _listening(proc, scheme):
 API_KEY = "python-test-key"
 
 
-def _serve(*extra):
+def _serve(*extra, models_dir=REPO / "models"):
     """The server with `extra` flags, once it is ready; stopped when the generator is closed."""
     assert BINARY.exists(), f"{BINARY} missing: run cargo build --release"
     env = dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", "warn"))
     proc = subprocess.Popen(
         [str(BINARY), "serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0",
-         "--models-dir", str(REPO / "models"), *extra],
+         "--models-dir", str(models_dir), *extra],
         stdout=subprocess.PIPE, text=True, env=env,
     )
     try:
