@@ -15,6 +15,12 @@ as `net.eval()(points)`, up to float rounding, with these rewrites (each one an 
 - The two heads' first layers, which read the same input, are one MatMul.
 - Feature-space kNN and attention top-k are unsorted (the max over neighbours and the softmax over them do not
   depend on order); the xyz kNN stays sorted because its leading columns are the smaller scales' neighbours.
+- The local PCAs of all scales (k = 8, 16, 32, 64) run their power iteration as one batch, on the 6 unique entries
+  of the symmetric 3 x 3 matrices, the products' factors picked by one MatMul with a 0/1 matrix: the features are
+  bit-identical to pca_features.local_pca in PyTorch, and ONNX Runtime no longer runs a 3 x 3 GEMM per point,
+  per scale and per iteration.
+- Per-point and per-edge Linears run as 2-D [rows, C] products, which ONNX Runtime fuses with their bias and
+  LeakyReLU into one Gemm.
 - The xyz kNN may come from outside (`neighbours`, [B,N,k] int64, nearest first, each point itself first): the
   server's tiler answers it with a k-d tree in a fraction of what a sorted TopK over the N x N scores costs.
   Given the same neighbours, the function is the same.
@@ -25,8 +31,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from nets import WIDE_K, EdgeConv, GeoNet, input_features, normalize_patch, predicted_normal
-from pca_features import gather_neighbors, knn_scores
+from nets import WIDE_K, EdgeConv, GeoNet, normalize_patch, predicted_normal
+from pca_features import gather_neighbors, knn_scores, outer6
 
 
 def _bn_affine(bn: nn.BatchNorm1d):
@@ -52,6 +58,72 @@ def _per_row(lin, x):
     """`lin` on the last axis of x, as one 2-D [rows, C] product: ONNX Runtime fuses a 2-D MatMul, its bias and a
     following LeakyReLU into one Gemm, where a batched MatMul stays three passes over the tensor."""
     return lin(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], lin.out_features)
+
+
+# M = [[a d e] [d b f] [e f c]] stored as its 6 unique entries (a, b, c, d, e, f): entry r of M M is
+# sum_j M[ROW[r], j] M[j, COL[r]], i.e. sum_j m[_LEFT[r, j]] * m[_RIGHT[r, j]].
+_SYM = [[0, 3, 4], [3, 1, 5], [4, 5, 2]]
+_PAIRS = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]
+# Both factors of every term at once, as a product with a 0/1 matrix [6, 2 * 18] (exact: each output is one
+# entry plus zeros), where a Gather along the last axis copies element by element.
+_PICK = torch.zeros(6, 36)
+for _r, (_i, _k) in enumerate(_PAIRS):
+    for _j in range(3):
+        _PICK[_SYM[_i][_j], 3 * _r + _j] = 1.0
+        _PICK[_SYM[_j][_k], 18 + 3 * _r + _j] = 1.0
+
+
+def _local_pca_scales(x, idx, ks, n_iter=8, eps=1e-12):
+    """pca_features.local_pca at every k of `ks` (the first k columns of idx), the power iteration of all scales
+    as one batch on the 6 unique entries of the symmetric 3 x 3 matrices: ONNX Runtime runs a batched MatMul of
+    3 x 3 matrices as one GEMM call per matrix, thousands per patch. The same arithmetic up to float rounding;
+    returns [(normal, sv, eig)] in the order of `ks`."""
+    covs, trs = [], []
+    for k in ks:
+        nb = gather_neighbors(x, idx[..., :k])
+        d = nb - nb.mean(dim=2, keepdim=True)
+        C = torch.matmul(d.transpose(2, 3), d) / k
+        covs.append(C)
+        trs.append(C[..., 0, 0] + C[..., 1, 1] + C[..., 2, 2])
+    C = torch.stack(covs, dim=2)                                       # B,N,S,3,3
+    tr = torch.stack(trs, dim=2)                                       # B,N,S
+    c6 = torch.stack([C[..., i, k] for i, k in _PAIRS], dim=-1)        # B,N,S,6
+    m = torch.cat([tr.unsqueeze(-1) - c6[..., :3], -c6[..., 3:]], dim=-1)  # tr I - C
+    for _ in range(n_iter):
+        picked = torch.matmul(m, _PICK)
+        m = (picked[..., :18] * picked[..., 18:]).reshape(*m.shape[:-1], 6, 3).sum(-1)
+        t = m[..., 0] + m[..., 1] + m[..., 2]
+        m = m / (t.unsqueeze(-1) + eps)
+    M = m[..., torch.tensor(_SYM).reshape(-1)].reshape(*m.shape[:-1], 3, 3)
+    cn = (M * M).sum(dim=-2)                                           # B,N,S,3 squared column norms
+    j = cn.argmax(dim=-1, keepdim=True)
+    col = torch.gather(M.transpose(-1, -2), 3, j.unsqueeze(-1).expand(*j.shape, 3)).squeeze(3)
+    fallback = torch.zeros_like(col)
+    fallback[..., 2] = 1.0
+    nrm = col.norm(dim=-1, keepdim=True)
+    n = torch.where(nrm > 1e-20, col / nrm.clamp_min(1e-30), fallback)
+    Cn = torch.matmul(C, n.unsqueeze(-1)).squeeze(-1)
+    l0 = (n * Cn).sum(-1)
+    trc = tr.clamp_min(eps)
+    sv = (l0 / trc).clamp(0, 1).unsqueeze(-1)
+    trC2 = (C * C).sum(dim=(-1, -2))
+    e2 = 0.5 * (tr * tr - trC2)
+    s = tr - l0
+    p = e2 - l0 * s
+    disc = (s * s - 4 * p).clamp_min(0).sqrt()
+    eig = (torch.stack([l0, 0.5 * (s - disc), 0.5 * (s + disc)], dim=-1) / trc.unsqueeze(-1)).clamp(0, 1)
+    return [(n[:, :, i], sv[:, :, i], eig[:, :, i]) for i in range(len(ks))]
+
+
+def _input_features(xyz, idx, multiscale):
+    """nets.input_features, its local PCAs as one batch (`_local_pca_scales`)."""
+    if not multiscale:
+        (n16, sv16, eig16), (n8, sv8, _) = _local_pca_scales(xyz, idx, (16, 8))
+        return torch.cat([xyz, outer6(n16), outer6(n8), sv16, sv8, eig16], dim=-1), n16, None
+    scales = _local_pca_scales(xyz, idx, (16, 8, 32, WIDE_K))
+    (n16, sv16, eig16), (n8, sv8, _), (n32, sv32, _), (n64, sv64, eig64) = scales
+    parts = [xyz, outer6(n16), outer6(n8), sv16, sv8, eig16, outer6(n32), outer6(n64), sv32, sv64, eig64]
+    return torch.cat(parts, dim=-1), n16, n64
 
 
 class _Selection(nn.Module):
@@ -144,7 +216,7 @@ class ServingNet(nn.Module):
     def forward(self, points, neighbours=None):
         xyz = normalize_patch(points)
         idx = neighbours if neighbours is not None else knn_scores(xyz).topk(self.neighbours_k, dim=-1)[1]
-        feat, n16, n64 = input_features(xyz, idx, self.multiscale)
+        feat, n16, n64 = _input_features(xyz, idx, self.multiscale)
         x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx[..., :self.k], self.k)
         x2 = self.ec2(x1, x1, None, self.k)
         x3 = self.ec3(x2, x2, None, self.k)
