@@ -95,14 +95,15 @@ def _local_pca_scales(x, idx, ks, n_iter=8, eps=1e-12):
         t = m[..., 0] + m[..., 1] + m[..., 2]
         m = m / (t.unsqueeze(-1) + eps)
     M = m[..., torch.tensor(_SYM).reshape(-1)].reshape(*m.shape[:-1], 3, 3)
-    cn = (M * M).sum(dim=-2)                                           # B,N,S,3 squared column norms
+    # M is exactly symmetric: its rows are its columns, and a row is contiguous.
+    cn = (M * M).sum(dim=-1)                                           # B,N,S,3 squared column norms
     j = cn.argmax(dim=-1, keepdim=True)
-    col = torch.gather(M.transpose(-1, -2), 3, j.unsqueeze(-1).expand(*j.shape, 3)).squeeze(3)
+    col = torch.gather(M, 3, j.unsqueeze(-1).expand(*j.shape, 3)).squeeze(3)
     fallback = torch.zeros_like(col)
     fallback[..., 2] = 1.0
     nrm = col.norm(dim=-1, keepdim=True)
     n = torch.where(nrm > 1e-20, col / nrm.clamp_min(1e-30), fallback)
-    Cn = torch.matmul(C, n.unsqueeze(-1)).squeeze(-1)
+    Cn = (C * n.unsqueeze(-2)).sum(-1)
     l0 = (n * Cn).sum(-1)
     trc = tr.clamp_min(eps)
     sv = (l0 / trc).clamp(0, 1).unsqueeze(-1)
