@@ -169,7 +169,12 @@ class _EdgeConv(nn.Module):
         if self.select is not None:
             idx, w = self.select(x, pos, k)
         elif idx is None:
-            idx = knn_scores(pos).topk(k, dim=-1, sorted=False)[1]
+            # knn_scores as one MatMul of augmented features [2 x, 1] . [x, -|x|^2]^T, without a pass over the
+            # N x N scores to subtract |x_j|^2.
+            sq = (pos * pos).sum(-1, keepdim=True)
+            left = torch.cat([2.0 * pos, torch.ones_like(sq)], dim=-1)
+            right = torch.cat([pos, -sq], dim=-1)
+            idx = torch.matmul(left, right.transpose(1, 2)).topk(k, dim=-1, sorted=False)[1]
         xj = _per_row(self.lin_j, x)
         xi = _per_row(self.lin_i, x)
         if w is None and not self.rest:
