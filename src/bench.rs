@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use geoattn::config::BenchArgs;
 use geoattn::formats;
 use geoattn::geometry::Point;
-use geoattn::geometry::knn::KnnIndex;
+use geoattn::geometry::knn::{KnnIndex, patch_neighbours};
 use geoattn::geometry::merge::{merge_normals, patch_weights};
 use geoattn::geometry::tiling::{TilingParams, tile};
 use geoattn::metrics::Metrics;
@@ -71,12 +71,17 @@ pub async fn run(args: BenchArgs) -> Result<(), String> {
         let _ = merge_normals(points.len(), &tiling, &weights, &votes);
         let t_merge = t.elapsed();
         let votes_per_point = (tiling.patches.len() * p) as f64 / points.len() as f64;
+        // The `neighbours` input of a graph that takes its xyz kNN from the server (k = 64), one thread.
+        let t = Instant::now();
+        let rows: usize = tiling.patches.iter().map(|patch| patch_neighbours(&patch.gather(&points), 64).len()).sum();
+        let t_neighbours = t.elapsed();
         println!(
-            "tiling alone at P={p}: kNN index {:.1} ms, cover {:.1} ms -> {} patches ({votes_per_point:.2} votes per point), merge {:.1} ms",
+            "tiling alone at P={p}: kNN index {:.1} ms, cover {:.1} ms -> {} patches ({votes_per_point:.2} votes per point), merge {:.1} ms, patch neighbours (k=64, {rows} entries) {:.2} ms per patch",
             t_index.as_secs_f64() * 1e3,
             t_tile.as_secs_f64() * 1e3,
             tiling.patches.len(),
-            t_merge.as_secs_f64() * 1e3
+            t_merge.as_secs_f64() * 1e3,
+            t_neighbours.as_secs_f64() * 1e3 / tiling.patches.len().max(1) as f64
         );
     }
     println!(
