@@ -19,6 +19,9 @@ as `net.eval()(points)`, up to float rounding, with these rewrites (each one an 
   of the symmetric 3 x 3 matrices, the products' factors picked by one MatMul with a 0/1 matrix: the features are
   bit-identical to pca_features.local_pca in PyTorch, and ONNX Runtime no longer runs a 3 x 3 GEMM per point,
   per scale and per iteration.
+- Layer 1's attention edge weights are the softmax of the chosen scores themselves (TopK's values): they are
+  SA + PM + |x_i|^2, and the row constant cancels. Only there: the unit-ball coordinates keep the expanded PM's
+  float32 digits, the deeper layers' feature positions do not.
 - Per-point and per-edge Linears run as 2-D [rows, C] products, which ONNX Runtime fuses with their bias and
   LeakyReLU into one Gemm.
 - The xyz kNN may come from outside (`neighbours`, [B,N,k] int64, nearest first, each point itself first): the
@@ -135,6 +138,8 @@ class _Selection(nn.Module):
         self.sem = ga.sem
         self.q, self.k = ga.q, ga.k
         self.scale = ga.scale
+        # Whether the positions are a patch's coordinates in the unit ball (layer 1), not learned features.
+        self.unit_positions = False
 
     def forward(self, feat, pos, k):
         f = F.normalize(_per_row(self.sem[2], _lrelu(_per_row(self.sem[0], feat))), dim=-1)
@@ -143,7 +148,12 @@ class _Selection(nn.Module):
         left = torch.cat([q, 2.0 * pos, torch.ones_like(sq)], dim=-1)
         right = torch.cat([kk, pos, -sq], dim=-1)
         scores = torch.matmul(left, right.transpose(1, 2))
-        idx = scores.topk(k, dim=-1, sorted=False)[1]
+        chosen, idx = scores.topk(k, dim=-1, sorted=False)
+        if self.unit_positions:
+            # The chosen scores are SA + PM + |x_i|^2, and the row constant cancels in the softmax. Positions in
+            # the unit ball leave the expanded PM float32 digits to spare (|x|^2 <= 1 against score spreads of
+            # 1e-2); deeper layers' feature positions (|x|^2 up to 1e4) do not.
+            return idx, F.softmax(chosen, dim=-1) * k
         # Edge weights from the chosen pairs, computed as training does (a difference, not the expanded form
         # whose cancellation would lose the float32 digits the softmax needs).
         sa_k = (q.unsqueeze(2) * gather_neighbors(kk, idx)).sum(-1)
@@ -195,6 +205,8 @@ class ServingNet(nn.Module):
         net = net.eval()
         self.arch, self.k, self.multiscale = net.arch, net.k, net.multiscale
         self.ec1, self.ec2, self.ec3 = _EdgeConv(net.ec1), _EdgeConv(net.ec2), _EdgeConv(net.ec3)
+        if self.ec1.select is not None:
+            self.ec1.select.unit_positions = True
         self.emb = _fold(net.emb[0], net.emb[1])
         shared = _fold(net.shared[0], net.shared[1])
         emb = net.emb[0].out_features
