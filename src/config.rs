@@ -68,6 +68,10 @@ pub struct EngineArgs {
     /// accuracy on the 12 training ABC models, models/eval/results.md).
     #[arg(long, env = "GEOATTN_PCA_SHARP_THRESHOLD", default_value_t = PcaParams::default().sharp_threshold)]
     pub pca_sharp_threshold: f32,
+    /// Multiple of a cloud's noise floor (its lower-quartile surface variation) added to the pca sharp threshold,
+    /// so that a noisy cloud is not called sharp everywhere; 0 keeps the threshold fixed (models/eval/pca_threshold.md).
+    #[arg(long, env = "GEOATTN_PCA_NOISE_FACTOR", default_value_t = PcaParams::default().noise_factor)]
+    pub pca_noise_factor: f32,
     /// Share of a patch that is its own cell, the rest its context band (0.3 to 0.95): each point is predicted
     /// about 1 / this many times. Higher is faster; the cells' border points then see less context.
     #[arg(long, env = "GEOATTN_CELL_FRACTION", default_value_t = DEFAULT_CELL_FRACTION, value_parser = cell_fraction)]
@@ -97,7 +101,11 @@ impl EngineArgs {
     pub fn pipeline_config(&self) -> PipelineConfig {
         PipelineConfig {
             max_points: self.max_points,
-            pca: PcaParams { k: self.pca_k.max(3), sharp_threshold: self.pca_sharp_threshold },
+            pca: PcaParams {
+                k: self.pca_k.max(3),
+                sharp_threshold: self.pca_sharp_threshold,
+                noise_factor: self.pca_noise_factor.max(0.0),
+            },
             cell_fraction: self.cell_fraction,
         }
     }

@@ -14,16 +14,37 @@ use super::{
 pub struct PcaParams {
     /// Neighbourhood size, the query point included.
     pub k: usize,
-    /// Surface variation at which a point is called sharp (probability 0.5).
+    /// Surface variation at which a point of a clean cloud is called sharp (probability 0.5).
     pub sharp_threshold: f32,
+    /// Multiple of the cloud's noise floor added to the threshold (0: a fixed threshold); see
+    /// [`noise_aware_threshold`].
+    pub noise_factor: f32,
 }
 
 impl Default for PcaParams {
     fn default() -> Self {
-        // Surface variation threshold chosen on the 12 training ABC models by models/training/evaluate.py
-        // (models/eval/results.md); it maximises balanced accuracy there.
-        Self { k: 16, sharp_threshold: 0.0062 }
+        // The clean threshold and the noise factor are chosen on the 12 training ABC models, clean and noisy
+        // (models/training/pca_threshold.py, models/eval/pca_threshold.md): they maximise balanced accuracy there.
+        Self { k: 16, sharp_threshold: 0.0062, noise_factor: 2.0 }
     }
+}
+
+/// Share of a cloud's points taken to lie on smooth faces: the surface variation at this quantile is its noise floor.
+pub const NOISE_FLOOR_QUANTILE: f64 = 0.25;
+
+/// The sharp threshold for one cloud: `sharp_threshold + noise_factor × q`, `q` the cloud's
+/// [`NOISE_FLOOR_QUANTILE`] of surface variation. Noise adds about the same amount to every point's variation
+/// (σ = 0.5 × spacing puts a flat face near 0.05, eight times the clean threshold), and on a CAD part at least
+/// a quarter of the points lie on flat or gently curved faces, whose variation is that floor; on a clean cloud
+/// the floor is near zero and the threshold is the clean one.
+pub fn noise_aware_threshold(variations: &[f32], params: &PcaParams) -> f32 {
+    if variations.is_empty() || params.noise_factor <= 0.0 {
+        return params.sharp_threshold;
+    }
+    let mut v = variations.to_vec();
+    let at = ((v.len() - 1) as f64 * NOISE_FLOOR_QUANTILE).round() as usize;
+    let (_, floor, _) = v.select_nth_unstable_by(at, f32::total_cmp);
+    params.sharp_threshold + params.noise_factor * floor.max(0.0)
 }
 
 #[derive(Debug, Clone, Default)]
@@ -156,6 +177,39 @@ mod tests {
         let face_sharp = face.iter().filter(|&&p| p >= 0.5).count() as f32 / face.len() as f32;
         assert!(edge_sharp > 0.9, "edges called sharp: {edge_sharp}");
         assert!(face_sharp < 0.01, "face centres called sharp: {face_sharp}");
+    }
+
+    #[test]
+    fn noise_raises_the_threshold_and_a_clean_cloud_keeps_the_fixed_one() {
+        let params = PcaParams::default();
+        let clean = cube_surface(60);
+        let index = KnnIndex::new(&clean);
+        let out = pca(&clean, &index, params.k);
+        let t_clean = noise_aware_threshold(&out.surface_variation, &params);
+        assert!((t_clean - params.sharp_threshold).abs() < 1e-3 * params.sharp_threshold, "{t_clean}");
+
+        // The same cube with Gaussian-like noise of half the spacing: the fixed threshold calls nearly every point
+        // sharp, the noise-aware one keeps the faces' centres smooth and the edges sharp.
+        let spacing = 1.0 / 60.0;
+        let mut rng = Lcg(3);
+        let noisy: Vec<Point> = clean
+            .iter()
+            .map(|p| p.map(|x| x + 0.5 * spacing * (rng.next() + rng.next() + rng.next() - 1.5) * 2.0))
+            .collect();
+        let index = KnnIndex::new(&noisy);
+        let out = pca(&noisy, &index, params.k);
+        let t = noise_aware_threshold(&out.surface_variation, &params);
+        assert!(t > 3.0 * params.sharp_threshold, "{t}");
+        let near_edge = |p: &Point| p.iter().filter(|&&x| x < 0.03 || x > 0.97).count() >= 2;
+        let far_from_edges = |p: &Point| p.iter().all(|&x| x > 0.15 && x < 0.85 || x < 0.01 || x > 0.99);
+        let share = |pick: &dyn Fn(&Point) -> bool, threshold: f32| {
+            let chosen: Vec<f32> =
+                clean.iter().zip(&out.surface_variation).filter(|(p, _)| pick(p)).map(|(_, &s)| s).collect();
+            chosen.iter().filter(|&&s| s > threshold).count() as f32 / chosen.len() as f32
+        };
+        assert!(share(&far_from_edges, params.sharp_threshold) > 0.9, "the fixed threshold calls noise sharp");
+        assert!(share(&far_from_edges, t) < 0.2, "faces called sharp: {}", share(&far_from_edges, t));
+        assert!(share(&near_edge, t) > 0.5, "edges called smooth: {}", share(&near_edge, t));
     }
 
     #[test]

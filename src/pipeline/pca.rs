@@ -6,7 +6,7 @@ use std::time::Instant;
 use super::{Orient, Outputs, PCA_MODEL, Pipeline, Prediction, Timings, apply_orient, blocking, ms};
 use crate::error::Result;
 use crate::geometry::knn::KnnIndex;
-use crate::geometry::pca::{pca, sharp_probability};
+use crate::geometry::pca::{noise_aware_threshold, pca, sharp_probability};
 use crate::geometry::{Point, gather, morton_order, scatter};
 
 impl Pipeline {
@@ -22,8 +22,9 @@ impl Pipeline {
             let index = KnnIndex::new(&sorted);
             let out = pca(&sorted, &index, params.k);
             drop(index);
+            let threshold = noise_aware_threshold(&out.surface_variation, &params);
             let probability: Vec<f32> =
-                out.surface_variation.iter().map(|&s| sharp_probability(s, params.sharp_threshold)).collect();
+                out.surface_variation.iter().map(|&s| sharp_probability(s, threshold)).collect();
             let t_pca = t.elapsed();
             let mut normals = out.normals;
             let t = Instant::now();

@@ -255,7 +255,10 @@ mod tests {
     use crate::pipeline::{PCA_MODEL, PipelineConfig};
 
     fn pipeline(max_points: usize) -> Pipeline {
-        let config = PipelineConfig { max_points, pca: PcaParams::default(), cell_fraction: DEFAULT_CELL_FRACTION };
+        // A fixed pca threshold: the noise-aware one follows each request's own noise floor (a frame and its
+        // context, not the whole scan), so the sharp probabilities would follow it too.
+        let pca = PcaParams { noise_factor: 0.0, ..PcaParams::default() };
+        let config = PipelineConfig { max_points, pca, cell_fraction: DEFAULT_CELL_FRACTION };
         Pipeline::new(Arc::new(Engine::classical_only()), config, Metrics::new())
     }
 
