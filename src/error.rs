@@ -64,6 +64,10 @@ pub enum Error {
     Timeout(Duration),
     #[error("the request body did not arrive within {0:?}")]
     BodyTimeout(Duration),
+    /// The request went away (its client left, or its timeout fired) and a stage stopped its work: nobody
+    /// is left to read this, but a stage has to return something.
+    #[error("the request was cancelled")]
+    Cancelled,
     #[error("this route needs `Authorization: Bearer <api key>`; the key sent is missing or wrong")]
     Unauthorized,
     #[error("models are still loading")]
@@ -93,6 +97,7 @@ pub enum ErrorKind {
     Overloaded,
     Timeout,
     BodyTimeout,
+    Cancelled,
     Unauthorized,
     NotReady,
     Inference,
@@ -100,7 +105,7 @@ pub enum ErrorKind {
 }
 
 impl ErrorKind {
-    pub const ALL: [ErrorKind; 19] = [
+    pub const ALL: [ErrorKind; 20] = [
         ErrorKind::MalformedInput,
         ErrorKind::WrongShape,
         ErrorKind::EmptyCloud,
@@ -116,6 +121,7 @@ impl ErrorKind {
         ErrorKind::Overloaded,
         ErrorKind::Timeout,
         ErrorKind::BodyTimeout,
+        ErrorKind::Cancelled,
         ErrorKind::Unauthorized,
         ErrorKind::NotReady,
         ErrorKind::Inference,
@@ -140,6 +146,7 @@ impl ErrorKind {
             ErrorKind::Overloaded => "overloaded",
             ErrorKind::Timeout => "timeout",
             ErrorKind::BodyTimeout => "body_timeout",
+            ErrorKind::Cancelled => "cancelled",
             ErrorKind::Unauthorized => "unauthorized",
             ErrorKind::NotReady => "not_ready",
             ErrorKind::Inference => "inference",
@@ -150,6 +157,12 @@ impl ErrorKind {
     /// A failure of the server rather than a refusal of what the client sent: logged as a warning.
     pub fn is_server_fault(self) -> bool {
         matches!(self, ErrorKind::Inference | ErrorKind::Internal)
+    }
+}
+
+impl From<crate::cancel::Cancelled> for Error {
+    fn from(_: crate::cancel::Cancelled) -> Self {
+        Error::Cancelled
     }
 }
 
@@ -171,6 +184,7 @@ impl Error {
             Error::Overloaded { .. } => ErrorKind::Overloaded,
             Error::Timeout(_) => ErrorKind::Timeout,
             Error::BodyTimeout(_) => ErrorKind::BodyTimeout,
+            Error::Cancelled => ErrorKind::Cancelled,
             Error::Unauthorized => ErrorKind::Unauthorized,
             Error::NotReady => ErrorKind::NotReady,
             Error::Inference(_) => ErrorKind::Inference,

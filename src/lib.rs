@@ -5,6 +5,7 @@
 //! a model's dynamic batcher ([`engine`]), merges the per-patch votes, orients the normals and hands the
 //! answer back to the adapter to encode.
 
+pub mod cancel;
 pub mod error;
 pub mod formats;
 pub mod geometry;

@@ -27,6 +27,12 @@ pub struct Metrics {
     pub patches_dropped: IntCounterVec,
     /// 1 for the execution provider each queue runs on.
     pub provider: IntGaugeVec,
+    /// Requests whose CPU work stopped part-way because the request went away (timeout, client gone), by
+    /// the stage that stopped: counted when the work has stopped, on its own thread.
+    pub cancelled: IntCounterVec,
+    /// Connections turned away past `--max-connections`, by listener (`http`, `grpc`): closed on arrival,
+    /// or (HTTP) answered 503 on a probe-reserve connection.
+    pub connections_refused: IntCounterVec,
 }
 
 /// The `model` label of requests for a model that is not served.
@@ -96,6 +102,16 @@ impl Metrics {
                 &["queue"],
             ),
             provider: gauge("execution_provider", "Execution provider in use (1) per queue", &["queue", "provider"]),
+            cancelled: counter(
+                "requests_cancelled_total",
+                "Requests whose CPU work stopped part-way because the request went away, by stage",
+                &["stage"],
+            ),
+            connections_refused: counter(
+                "connections_refused_total",
+                "Connections turned away past --max-connections, by listener",
+                &["listener"],
+            ),
             registry,
         }
     }

@@ -17,6 +17,12 @@ pub struct Statuses {
     pub kserve_http: StatusCode,
 }
 
+/// The status of a request whose client left before the answer (nginx's 499): logged, never sent.
+const CLIENT_CLOSED_REQUEST: StatusCode = match StatusCode::from_u16(499) {
+    Ok(s) => s,
+    Err(_) => unreachable!(),
+};
+
 /// What the client did wrong → INVALID_ARGUMENT, unknown model → NOT_FOUND, full queue or oversized
 /// message → RESOURCE_EXHAUSTED.
 #[rustfmt::skip]
@@ -40,6 +46,7 @@ pub fn statuses(kind: ErrorKind) -> Statuses {
         K::Overloaded =>           (Code::ResourceExhausted, H::TOO_MANY_REQUESTS,        H::TOO_MANY_REQUESTS),
         K::BodyTimeout =>          (Code::DeadlineExceeded,  H::REQUEST_TIMEOUT,          H::REQUEST_TIMEOUT),
         K::Timeout =>              (Code::DeadlineExceeded,  H::GATEWAY_TIMEOUT,          H::GATEWAY_TIMEOUT),
+        K::Cancelled =>            (Code::Cancelled,         CLIENT_CLOSED_REQUEST,       CLIENT_CLOSED_REQUEST),
         K::Unauthorized =>         (Code::Unauthenticated,   H::UNAUTHORIZED,             H::UNAUTHORIZED),
         K::NotReady =>             (Code::Unavailable,       H::SERVICE_UNAVAILABLE,      H::SERVICE_UNAVAILABLE),
         K::Inference =>            (Code::Internal,          H::INTERNAL_SERVER_ERROR,    H::INTERNAL_SERVER_ERROR),
