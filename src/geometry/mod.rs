@@ -10,6 +10,8 @@ pub mod tiling;
 
 use rayon::prelude::*;
 
+pub(crate) use crate::cancel::{Cancel, Cancelled};
+
 /// A point or a vector in 3D.
 pub type Point = [f32; 3];
 

@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use super::{
-    Point,
+    Cancel, Cancelled, Point,
     eigen::symmetric_eigen3,
     knn::{KnnIndex, NearestRows, all_nearest},
 };
@@ -38,19 +38,34 @@ pub struct PcaOutput {
 }
 
 pub fn pca(points: &[Point], index: &KnnIndex, k: usize) -> PcaOutput {
+    pca_cancellable(points, index, k, &Cancel::never()).expect("never cancelled")
+}
+
+/// [`pca`], stopping with [`Cancelled`] once `stop` is set: checked before and after the neighbour search
+/// and once per chunk of the covariances.
+pub fn pca_cancellable(points: &[Point], index: &KnnIndex, k: usize, stop: &Cancel) -> Result<PcaOutput, Cancelled> {
+    // Small enough that a cloud of a few thousand points still spreads over the threads.
+    const CHUNK: usize = 1024;
     // Each neighbourhood is the point itself and its k − 1 nearest others.
     let others = k.max(3).min(points.len()).saturating_sub(1);
+    stop.check()?;
     let neighbours = all_nearest(points, index, others);
+    stop.check()?;
     let rows = &neighbours.rows;
-    let (normals, surface_variation) = (0..points.len())
-        .into_par_iter()
-        .with_min_len(1024)
-        .map(|i| {
-            let row = &rows[i * others..(i + 1) * others];
-            local_frame(points, std::iter::once(i as u32).chain(row.iter().copied()))
-        })
-        .unzip();
-    PcaOutput { normals, surface_variation, neighbours }
+    let mut normals = vec![[0.0f32; 3]; points.len()];
+    let mut surface_variation = vec![0.0f32; points.len()];
+    normals.par_chunks_mut(CHUNK).zip(surface_variation.par_chunks_mut(CHUNK)).enumerate().try_for_each(
+        |(c, (normals, variations))| {
+            stop.check()?;
+            for (j, (normal, variation)) in normals.iter_mut().zip(variations).enumerate() {
+                let i = c * CHUNK + j;
+                let row = &rows[i * others..(i + 1) * others];
+                (*normal, *variation) = local_frame(points, std::iter::once(i as u32).chain(row.iter().copied()));
+            }
+            Ok(())
+        },
+    )?;
+    Ok(PcaOutput { normals, surface_variation, neighbours })
 }
 
 /// Smallest-eigenvalue eigenvector and surface variation of the neighbourhood `indices`.

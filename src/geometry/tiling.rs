@@ -14,7 +14,7 @@
 
 use rayon::prelude::*;
 
-use super::{Point, dist2, dot, eigen::symmetric_eigen3, knn::KnnIndex};
+use super::{Cancel, Cancelled, Point, dist2, dot, eigen::symmetric_eigen3, knn::KnnIndex};
 
 #[derive(Debug, Clone, Copy)]
 pub struct TilingParams {
@@ -111,33 +111,66 @@ impl Patch {
 /// Patches whose cells cover the first `seeds` points only: the others are context, which fills the
 /// patches' bands (drawn from the whole cloud) but gets no cell, so that a cloud's new points can be tiled
 /// in the context of old ones at the cost of the new. All of a cloud smaller than a patch is one patch.
-pub fn tile_around(points: &[Point], index: &KnnIndex, params: TilingParams, seeds: usize) -> Tiling {
+/// Stops with [`Cancelled`] once `stop` is set (see [`tile_cancellable`]).
+pub fn tile_around(
+    points: &[Point],
+    index: &KnnIndex,
+    params: TilingParams,
+    seeds: usize,
+    stop: &Cancel,
+) -> Result<Tiling, Cancelled> {
     let p = params.patch_points.max(1);
     let seeds = seeds.min(points.len());
     if seeds == points.len() || points.len() <= p {
-        return tile(points, index, params);
+        return tile_cancellable(points, index, params, stop);
     }
     if seeds == 0 {
-        return Tiling { patch_points: p, patches: Vec::new() };
+        return Ok(Tiling { patch_points: p, patches: Vec::new() });
     }
     let own = &points[..seeds];
-    let cells = compact_cells(own, &KnnIndex::new(own), params.cell_points(), params.largest_cell());
-    let patches = cells.par_iter().map(|cell| cell_patch(points, index, cell, p)).collect();
-    Tiling { patch_points: p, patches }
+    let cells = compact_cells(own, &KnnIndex::new(own), params.cell_points(), params.largest_cell(), stop)?;
+    Ok(Tiling { patch_points: p, patches: cell_patches(points, index, &cells, p, stop)? })
 }
 
 pub fn tile(points: &[Point], index: &KnnIndex, params: TilingParams) -> Tiling {
+    tile_cancellable(points, index, params, &Cancel::never()).expect("never cancelled")
+}
+
+/// [`tile`], stopping with [`Cancelled`] once `stop` is set: checked between the rounds that place the cells
+/// and once per patch.
+pub fn tile_cancellable(
+    points: &[Point],
+    index: &KnnIndex,
+    params: TilingParams,
+    stop: &Cancel,
+) -> Result<Tiling, Cancelled> {
     let p = params.patch_points.max(1);
     let m = points.len();
     if m == 0 {
-        return Tiling { patch_points: p, patches: Vec::new() };
+        return Ok(Tiling { patch_points: p, patches: Vec::new() });
     }
     if m <= p {
-        return Tiling { patch_points: p, patches: vec![padded_patch(points, p)] };
+        return Ok(Tiling { patch_points: p, patches: vec![padded_patch(points, p)] });
     }
-    let cells = compact_cells(points, index, params.cell_points(), params.largest_cell());
-    let patches = cells.par_iter().map(|cell| cell_patch(points, index, cell, p)).collect();
-    Tiling { patch_points: p, patches }
+    let cells = compact_cells(points, index, params.cell_points(), params.largest_cell(), stop)?;
+    Ok(Tiling { patch_points: p, patches: cell_patches(points, index, &cells, p, stop)? })
+}
+
+/// One patch per cell, in parallel; a patch's band search is the unit of work between two looks at `stop`.
+fn cell_patches(
+    points: &[Point],
+    index: &KnnIndex,
+    cells: &[Vec<u32>],
+    p: usize,
+    stop: &Cancel,
+) -> Result<Vec<Patch>, Cancelled> {
+    cells
+        .par_iter()
+        .map(|cell| {
+            stop.check()?;
+            Ok(cell_patch(points, index, cell, p))
+        })
+        .collect()
 }
 
 /// Rounds of Lloyd's algorithm that spread the cell centres evenly.
@@ -155,12 +188,19 @@ const NEAR_ENOUGH: f32 = 1.5;
 /// to its centre first, joins the nearest of its `CENTRE_CHOICES` centres, within `NEAR_ENOUGH` times the
 /// distance to its nearest, that still has room (a capacity-bound Voronoi partition); a cell left larger than
 /// `largest_cell` is bisected.
-fn compact_cells(points: &[Point], index: &KnnIndex, cell_points: usize, largest_cell: usize) -> Vec<Vec<u32>> {
+fn compact_cells(
+    points: &[Point],
+    index: &KnnIndex,
+    cell_points: usize,
+    largest_cell: usize,
+    stop: &Cancel,
+) -> Result<Vec<Vec<u32>>, Cancelled> {
     let all: Vec<u32> = (0..points.len() as u32).collect();
     let seeded = ((cell_points as f32 * CELL_FILL) as usize).max(1);
     let mut centres: Vec<usize> =
         balanced_cells(points, all, seeded).iter().map(|cell| most_central(points, cell)).collect();
     for _ in 0..LLOYD_ROUNDS {
+        stop.check()?;
         let mut sums = vec![([0.0f64; 3], 0usize); centres.len()];
         for (q, nearest) in points.iter().zip(voronoi(points, &centres, 1)) {
             let (sum, count) = &mut sums[nearest[0] as usize];
@@ -179,7 +219,9 @@ fn compact_cells(points: &[Point], index: &KnnIndex, cell_points: usize, largest
         moved.dedup();
         centres = moved;
     }
+    stop.check()?;
     let choices = voronoi(points, &centres, CENTRE_CHOICES);
+    stop.check()?;
     let mut order: Vec<(f32, u32)> = (0..points.len() as u32)
         .into_par_iter()
         .map(|i| (dist2(points[i as usize], points[centres[choices[i as usize][0] as usize]]), i))
@@ -200,7 +242,7 @@ fn compact_cells(points: &[Point], index: &KnnIndex, cell_points: usize, largest
         cells[c as usize].push(i);
     }
     cells.retain(|c| !c.is_empty());
-    cells.into_iter().flat_map(|cell| balanced_cells(points, cell, largest_cell)).collect()
+    Ok(cells.into_iter().flat_map(|cell| balanced_cells(points, cell, largest_cell)).collect())
 }
 
 /// The `k` nearest centres of every point (indices into `centres`), nearest first.
@@ -400,7 +442,7 @@ mod tests {
         }
         // Recompute the partition to know each point's own patch.
         let params = TilingParams::new(p);
-        let cells = compact_cells(pts, &index, params.cell_points(), params.largest_cell());
+        let cells = compact_cells(pts, &index, params.cell_points(), params.largest_cell(), &Cancel::never()).unwrap();
         for (k, cell) in cells.iter().enumerate() {
             for &i in cell {
                 assert!(own[i as usize].is_none(), "point {i} in two cells");
@@ -450,7 +492,7 @@ mod tests {
         pts.sort_by(|a, b| a[0].total_cmp(&b[0]));
         let index = KnnIndex::new(&pts);
         let seeds = 900;
-        let t = tile_around(&pts, &index, TilingParams::new(128), seeds);
+        let t = tile_around(&pts, &index, TilingParams::new(128), seeds, &Cancel::never()).unwrap();
         let mut cells = vec![0usize; pts.len()];
         for patch in &t.patches {
             assert_eq!(patch.indices.len(), 128);

@@ -7,8 +7,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use super::{
-    LEARNED_SHARP_THRESHOLD, Orient, Outputs, Pipeline, Prediction, Progress, Timings, apply_orient, blocking, ms,
+    LEARNED_SHARP_THRESHOLD, Orient, Outputs, Pipeline, Prediction, Progress, Timings, apply_orient, cancellable, ms,
 };
+use crate::cancel::Cancel;
 use crate::engine::{Head, LearnedModel, ModelCard, Task};
 use crate::error::{Error, Result};
 use crate::geometry::knn::KnnIndex;
@@ -25,6 +26,7 @@ impl Pipeline {
         outputs: Outputs,
         how: Orient,
         progress: Option<Progress>,
+        cancel: &Cancel,
     ) -> Result<Prediction> {
         // The networks to run, each with the wanted tasks it answers: a task goes to the first network that
         // answers it, and a network with both heads runs once for both.
@@ -52,29 +54,23 @@ impl Pipeline {
         let (points, how, tilings) = {
             let points = points.clone();
             let cell_fraction = self.config.cell_fraction;
-            blocking("tiling", move || {
+            cancellable("tiling", cancel, &self.metrics, move |stop| {
                 let frame = UnitFrame::of(&points);
                 let how = match how {
                     Orient::Viewpoint(v) => Orient::Viewpoint(frame.apply(v)),
                     other => other,
                 };
                 let points = Arc::new(frame.apply_all(&points));
+                stop.check()?;
                 let index = KnnIndex::new(&points);
-                let tilings: BTreeMap<usize, Arc<Tiling>> = sizes
+                let tilings = sizes
                     .into_iter()
                     .map(|p| {
-                        (
-                            p,
-                            Arc::new(tile_around(
-                                &points,
-                                &index,
-                                TilingParams::with_cell_fraction(p, cell_fraction),
-                                answered,
-                            )),
-                        )
+                        let params = TilingParams::with_cell_fraction(p, cell_fraction);
+                        Ok((p, Arc::new(tile_around(&points, &index, params, answered, stop)?)))
                     })
-                    .collect();
-                (points, how, tilings)
+                    .collect::<std::result::Result<BTreeMap<usize, Arc<Tiling>>, _>>()?;
+                Ok((points, how, tilings))
             })
             .await?
         };
@@ -110,7 +106,7 @@ impl Pipeline {
         let patches = tilings.values().map(|t| t.patches.len()).max().unwrap_or(0);
 
         let pts = points.clone();
-        let (normals, probability, t_merge, t_orient) = blocking("merge", move || {
+        let (normals, probability, t_merge, t_orient) = cancellable("merge", cancel, &self.metrics, move |stop| {
             let t = Instant::now();
             let m = pts.len();
             let probability = sharp_votes.map(|(votes, tiling)| {
@@ -120,6 +116,7 @@ impl Pipeline {
                     .collect();
                 merge_scalar(m, &tiling, &weights, &probs)
             });
+            stop.check()?;
             let mut normals = normals_votes.map(|(votes, tiling)| {
                 let weights = patch_weights(&pts, &tiling);
                 let normals: Vec<Vec<Point>> = (0..tiling.patches.len())
@@ -128,13 +125,14 @@ impl Pipeline {
                 merge_normals(m, &tiling, &weights, &normals)
             });
             let t_merge = t.elapsed();
+            stop.check()?;
             let t = Instant::now();
             // Only the points asked about: the context beyond the patches' bands has no votes to orient.
             if let Some(n) = normals.as_mut() {
                 let probability = probability.as_deref().map(|p| &p[..answered]);
-                apply_orient(&pts[..answered], &mut n[..answered], probability, how, None);
+                apply_orient(&pts[..answered], &mut n[..answered], probability, how, None, stop)?;
             }
-            (normals, probability, t_merge, t.elapsed())
+            Ok((normals, probability, t_merge, t.elapsed()))
         })
         .await?;
         self.observe_stage("merge", t_merge);

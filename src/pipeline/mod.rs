@@ -2,8 +2,11 @@
 //!
 //! decode → validate → tile → batch → model → merge → orient. CPU-heavy steps run on blocking threads; the
 //! model step goes through each network's dynamic batcher. Dropping the `predict` future (client gone,
-//! timeout) drops the patch receivers, which withdraws the request's patches that have not run yet.
+//! timeout) drops the patch receivers, which withdraws the request's patches that have not run yet, and
+//! sets the request's [`Cancel`] flag, which stops the CPU stages already running on blocking threads.
 
+#[cfg(test)]
+mod cancel_tests;
 mod learned;
 mod models;
 mod pca;
@@ -20,6 +23,7 @@ pub use models::{EngineSummary, ServedModel};
 pub use prediction::{Prediction, Progress, Timings};
 pub use request::{Input, Orient, Outputs, PredictRequest};
 
+use crate::cancel::{Cancel, Cancelled};
 use crate::engine::Engine;
 use crate::error::{Error, Result};
 use crate::formats;
@@ -62,6 +66,26 @@ async fn blocking<T: Send + 'static>(what: &'static str, f: impl FnOnce() -> T +
     })
 }
 
+/// [`blocking`] for a stage that stops once `cancel` is set. The request's future is gone by then, so the
+/// stop is counted (`requests_cancelled_total{stage}`) on the blocking thread, as the work ends.
+async fn cancellable<T: Send + 'static>(
+    what: &'static str,
+    cancel: &Cancel,
+    metrics: &Metrics,
+    f: impl FnOnce(&Cancel) -> std::result::Result<T, Cancelled> + Send + 'static,
+) -> Result<T> {
+    let cancel = cancel.clone();
+    let stopped = metrics.cancelled.with_label_values(&[what]);
+    let result = blocking(what, move || {
+        let result = f(&cancel);
+        if result.is_err() {
+            stopped.inc();
+        }
+        result
+    });
+    Ok(result.await??)
+}
+
 impl Pipeline {
     pub fn new(engine: Arc<Engine>, config: PipelineConfig, metrics: Metrics) -> Self {
         Self { engine, config, metrics }
@@ -80,6 +104,9 @@ impl Pipeline {
 
     async fn predict_in_span(&self, request: PredictRequest, progress: Option<Progress>) -> Result<Prediction> {
         let started = Instant::now();
+        // Dropped with this future, however it ends: a stage still running then stops at its next check.
+        let cancel = Cancel::new();
+        let _cancel_on_drop = cancel.on_drop();
         let PredictRequest { input, model: name, outputs, orient } = request;
         let model = self.model(&name)?;
         model.check_outputs(outputs)?;
@@ -106,8 +133,10 @@ impl Pipeline {
         tracing::Span::current().record("points", points.len());
         let points = Arc::new(points);
         let mut prediction = match model.kind() {
-            ModelKind::Classical => self.run_pca(points.clone(), outputs, orient).await?,
-            ModelKind::Learned(m) => self.run_learned(m, points.clone(), answered, outputs, orient, progress).await?,
+            ModelKind::Classical => self.run_pca(points.clone(), outputs, orient, &cancel).await?,
+            ModelKind::Learned(m) => {
+                self.run_learned(m, points.clone(), answered, outputs, orient, progress, &cancel).await?
+            }
         };
         prediction.points = Arc::try_unwrap(points).unwrap_or_else(|shared| shared.to_vec());
         prediction.model = name.clone();
@@ -141,10 +170,15 @@ fn apply_orient(
     sharp_probability: Option<&[f32]>,
     how: Orient,
     known: Option<NearestRows>,
-) {
+    stop: &Cancel,
+) -> std::result::Result<(), Cancelled> {
     match how {
-        Orient::None => {}
-        Orient::Consistent => orient::orient_consistent_with(points, normals, sharp_probability, known),
-        Orient::Viewpoint(v) => orient::orient_towards_viewpoint(points, normals, v),
+        Orient::None => Ok(()),
+        Orient::Consistent => orient::orient_consistent_with(points, normals, sharp_probability, known, stop),
+        // One pass over the normals: nothing to stop.
+        Orient::Viewpoint(v) => {
+            orient::orient_towards_viewpoint(points, normals, v);
+            Ok(())
+        }
     }
 }

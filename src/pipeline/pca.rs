@@ -3,16 +3,23 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use super::{Orient, Outputs, PCA_MODEL, Pipeline, Prediction, Timings, apply_orient, blocking, ms};
+use super::{Orient, Outputs, PCA_MODEL, Pipeline, Prediction, Timings, apply_orient, cancellable, ms};
+use crate::cancel::Cancel;
 use crate::error::Result;
 use crate::geometry::knn::KnnIndex;
-use crate::geometry::pca::{pca, sharp_probability};
+use crate::geometry::pca::{pca_cancellable, sharp_probability};
 use crate::geometry::{Point, gather, morton_order, scatter};
 
 impl Pipeline {
-    pub(super) async fn run_pca(&self, points: Arc<Vec<Point>>, outputs: Outputs, how: Orient) -> Result<Prediction> {
+    pub(super) async fn run_pca(
+        &self,
+        points: Arc<Vec<Point>>,
+        outputs: Outputs,
+        how: Orient,
+        cancel: &Cancel,
+    ) -> Result<Prediction> {
         let params = self.config.pca;
-        let (normals, probability, t_pca, t_orient) = blocking("pca", move || {
+        let (normals, probability, t_pca, t_orient) = cancellable("pca", cancel, &self.metrics, move |stop| {
             let t = Instant::now();
             // The stage runs on a copy in Morton order, so that the neighbour searches and covariances (and
             // the orientation after them) read memory close to what they just read: in arrival order a
@@ -20,7 +27,7 @@ impl Pipeline {
             let order = morton_order(&points);
             let sorted = gather(&order, &points);
             let index = KnnIndex::new(&sorted);
-            let out = pca(&sorted, &index, params.k);
+            let out = pca_cancellable(&sorted, &index, params.k, stop)?;
             drop(index);
             let probability: Vec<f32> =
                 out.surface_variation.iter().map(|&s| sharp_probability(s, params.sharp_threshold)).collect();
@@ -28,12 +35,12 @@ impl Pipeline {
             let mut normals = out.normals;
             let t = Instant::now();
             if outputs.normals {
-                apply_orient(&sorted, &mut normals, Some(&probability), how, Some(out.neighbours));
+                apply_orient(&sorted, &mut normals, Some(&probability), how, Some(out.neighbours), stop)?;
             }
             let t_orient = t.elapsed();
             let t = Instant::now();
             let (normals, probability) = (scatter(&order, &normals), scatter(&order, &probability));
-            (normals, probability, t_pca + t.elapsed(), t_orient)
+            Ok((normals, probability, t_pca + t.elapsed(), t_orient))
         })
         .await?;
         self.observe_stage("pca", t_pca);

@@ -10,7 +10,7 @@ use crate::geometry::{dot, fibonacci_sphere as sphere};
 
 /// Stand-in network: classical PCA inside each patch (normals), and/or its surface variation as a logit;
 /// counts the patches it has run.
-struct PatchPca {
+pub(super) struct PatchPca {
     n: usize,
     tasks: Vec<Task>,
     patches_run: AtomicUsize,
@@ -41,6 +41,10 @@ impl PatchModel for PatchPca {
 }
 
 fn network(tasks: Vec<Task>, n: usize) -> (Head, Arc<PatchPca>) {
+    network_with(tasks, n, BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 })
+}
+
+pub(super) fn network_with(tasks: Vec<Task>, n: usize, config: BatchConfig) -> (Head, Arc<PatchPca>) {
     let name = tasks.iter().map(|t| t.as_str()).collect::<Vec<_>>().join("+");
     let card = ModelCard {
         arch: "fake".into(),
@@ -52,7 +56,6 @@ fn network(tasks: Vec<Task>, n: usize) -> (Head, Arc<PatchPca>) {
         metrics: serde_json::Value::Null,
         file: format!("memory-{name}"),
     };
-    let config = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
     let net = Arc::new(PatchPca { n, tasks, patches_run: AtomicUsize::new(0) });
     let batcher = Batcher::spawn(format!("fake-{name}"), net.clone(), config, Metrics::new());
     (Head { card, provider: Provider::Cpu, batcher }, net)

@@ -24,7 +24,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 
 use rayon::prelude::*;
 
-use super::super::{Point as Vec3, bounding_box, cross, dist2, dot, normalize_or};
+use super::super::{Cancel, Cancelled, Point as Vec3, bounding_box, cross, dist2, dot, normalize_or};
 
 /// Most cells in the grid (one byte each, 16 MiB): on a million-point cloud, about two sampling distances
 /// a cell, so that plates a few sampling distances thick keep empty space inside (a coarser grid makes them
@@ -223,16 +223,29 @@ pub(super) struct Outside {
 
 /// For every point, which of its sides sees the outside. `knn` holds `k` neighbours per point (for the
 /// local sampling distance).
-pub(super) fn outside_sides(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) -> Outside {
-    outside_sides_in(points, normals, knn, k, MAX_CELLS)
+pub(super) fn outside_sides(
+    points: &[Vec3],
+    normals: &[Vec3],
+    knn: &[u32],
+    k: usize,
+    stop: &Cancel,
+) -> Result<Outside, Cancelled> {
+    outside_sides_in(points, normals, knn, k, MAX_CELLS, stop)
 }
 
 /// [`outside_sides`] on a grid of at most `max_cells` cells.
-pub(super) fn outside_sides_in(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize, max_cells: usize) -> Outside {
+pub(super) fn outside_sides_in(
+    points: &[Vec3],
+    normals: &[Vec3],
+    knn: &[u32],
+    k: usize,
+    max_cells: usize,
+    stop: &Cancel,
+) -> Result<Outside, Cancelled> {
     let n = points.len();
     let none = || Outside { views: vec![View::Unknown; n], spacing: None };
     if n < 4 || k == 0 {
-        return none();
+        return Ok(none());
     }
     let reach: Vec<f32> = (0..n)
         .into_par_iter()
@@ -241,11 +254,13 @@ pub(super) fn outside_sides_in(points: &[Vec3], normals: &[Vec3], knn: &[u32], k
         })
         .collect();
     let Some(spacing) = sampling_distance(&reach, k) else {
-        return none();
+        return Ok(none());
     };
+    stop.check()?;
     let mut views = grid_views(points, normals, &reach, spacing, max_cells);
+    stop.check()?;
     add_hull_views(points, normals, spacing, &mut views);
-    Outside { views, spacing: Some(spacing) }
+    Ok(Outside { views, spacing: Some(spacing) })
 }
 
 /// The median sampling distance of sheets whose points have their k-th neighbour at `reach`

@@ -39,7 +39,7 @@
 use rayon::prelude::*;
 
 use super::knn::NearestRows;
-use super::{Point as Vec3, dot, gather, morton_order};
+use super::{Cancel, Cancelled, Point as Vec3, dot, gather, morton_order};
 
 mod exterior;
 #[cfg(test)]
@@ -99,24 +99,28 @@ pub fn orient_towards_viewpoint(points: &[Vec3], normals: &mut [Vec3], viewpoint
 /// `sharp_probability`, when known, marks points whose normals are unreliable (on sharp features); their edges
 /// count for less.
 pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probability: Option<&[f32]>) {
-    orient_consistent_with(points, normals, sharp_probability, None);
+    orient_consistent_with(points, normals, sharp_probability, None, &Cancel::never()).expect("never cancelled");
 }
 
 /// [`orient_consistent`], reusing `known` neighbour lists (as [`all_nearest`](super::knn::all_nearest) gives them) when they hold at
-/// least the 10 nearest: the pca model hands over its own (k = 15), so the cloud is searched once.
+/// least the 10 nearest: the pca model hands over its own (k = 15), so the cloud is searched once. Stops with
+/// [`Cancelled`] (the normals half-oriented) once `stop` is set, checked between the phases and within the
+/// longer ones.
 pub fn orient_consistent_with(
     points: &[Vec3],
     normals: &mut [Vec3],
     sharp_probability: Option<&[f32]>,
     known: Option<NearestRows>,
-) {
+    stop: &Cancel,
+) -> Result<(), Cancelled> {
     assert_eq!(points.len(), normals.len(), "one normal per point");
     if let Some(s) = sharp_probability {
         assert_eq!(s.len(), points.len(), "one sharp probability per point");
     }
     if points.len() < 2 {
-        return;
+        return Ok(());
     }
+    stop.check()?;
     let t = std::time::Instant::now();
     // Work on a copy in Morton order: neighbours sit close in memory, which makes the kNN queries and
     // the propagation cache-friendly whatever order the cloud arrived in.
@@ -132,9 +136,10 @@ pub fn orient_consistent_with(
         _ => NeighbourGraph::build(&pts, k),
     };
     let t_graph = t.elapsed();
-    let exterior::Outside { views: outside, spacing } = exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k);
+    stop.check()?;
+    let exterior::Outside { views: outside, spacing } = exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k, stop)?;
     let t_outside = t.elapsed() - t_graph;
-    let (components, settled) = propagate(&pts, &mut nrm, &graph, sharp.as_deref(), &outside);
+    let (components, settled) = propagate(&pts, &mut nrm, &graph, sharp.as_deref(), &outside, stop)?;
     let t_propagate = t.elapsed() - t_graph - t_outside;
     orient_components_outward(&pts, &mut nrm, &components, settled, spacing.map(|s| exterior::HULL_BAND * s));
     for (&i, n) in order.iter().zip(nrm) {
@@ -150,4 +155,5 @@ pub fn orient_consistent_with(
         total_ms = t.elapsed().as_secs_f64() * 1e3,
         "orient_consistent"
     );
+    Ok(())
 }

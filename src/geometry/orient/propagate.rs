@@ -6,7 +6,7 @@ use rustc_hash::FxHashMap as HashMap;
 use super::patch_merge::merge_patches;
 use super::patches::{attach_sharp_points, join_patches};
 use super::relations::{NeighbourGraph, edge_relations};
-use super::{OUTSIDE_WEIGHT, PARALLEL_STAGE1_MIN, STAGE1_RANGES, Vec3, exterior, neg};
+use super::{Cancel, Cancelled, OUTSIDE_WEIGHT, PARALLEL_STAGE1_MIN, STAGE1_RANGES, Vec3, exterior, neg};
 
 /// Signs the normals in two stages and returns each point's component, and the component whose sign the
 /// view from outside settled (if any).
@@ -27,12 +27,14 @@ pub(super) fn propagate(
     graph: &NeighbourGraph,
     sharp: Option<&[f32]>,
     outside: &[exterior::View],
-) -> (Vec<u32>, Option<u32>) {
+    stop: &Cancel,
+) -> Result<(Vec<u32>, Option<u32>), Cancelled> {
     let n = points.len();
     let k = graph.k;
     let reliability = |i: usize| sharp.map_or(1.0, |s| 1.0 - 0.75 * s[i].clamp(0.0, 1.0));
 
     let relations = edge_relations(points, normals, graph, &reliability);
+    stop.check()?;
 
     // An internal face (enclosed on both sides: where two bodies touch, read as one sheet although it is
     // two coincident shells with opposite normals) is patched apart from the exposed faces around it, so a
@@ -40,9 +42,11 @@ pub(super) fn propagate(
     let internal: Vec<bool> = outside.par_iter().map(|&v| v == exterior::View::Internal).collect();
     let ranges = if n >= PARALLEL_STAGE1_MIN { STAGE1_RANGES } else { 1 };
     let mut forest = join_patches(graph, &relations, &internal, ranges);
+    stop.check()?;
     if sharp.is_some() {
         attach_sharp_points(&mut forest, graph, &relations, &reliability);
     }
+    stop.check()?;
     // Patch ids and each point's parity within its patch.
     let mut patch_of_root = vec![u32::MAX; n];
     let mut patch = vec![0u32; n];
@@ -103,7 +107,9 @@ pub(super) fn propagate(
         boundaries = votes.iter().map(HashMap::len).sum::<usize>() / 2,
         "orientation patches before merging"
     );
+    stop.check()?;
     let mut patch_forest = merge_patches(votes, out);
+    stop.check()?;
 
     // Each patch's final flip: its own relative to its root, and the root's to the outside when the
     // outside settled it.
@@ -125,5 +131,5 @@ pub(super) fn propagate(
         },
     );
     let settled = (patch_forest.size[out_root] > 1).then_some(out_root as u32);
-    (component, settled)
+    Ok((component, settled))
 }

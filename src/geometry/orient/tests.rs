@@ -4,6 +4,7 @@ use super::outward::orient_components_outward;
 use super::patches::join_patches;
 use super::relations::{NeighbourGraph, edge_relations};
 use super::*;
+use crate::cancel::Cancel;
 use crate::geometry::knn::{KnnIndex, all_nearest};
 
 /// Scrambles the signs, orients, and returns the fraction of points whose normal points outward.
@@ -149,7 +150,7 @@ fn a_walk_that_crosses_a_thin_floor_gives_no_verdict() {
     let mut rng = Rng(12);
     let (p, truth, floor) = covered_pocket(0.6, 0.12, &mut rng);
     let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-    let sides = exterior::outside_sides_in(&p, &truth, &graph.knn, graph.k, 4600).views;
+    let sides = exterior::outside_sides_in(&p, &truth, &graph.knn, graph.k, 4600, &Cancel::never()).unwrap().views;
     // A walk of fixed length would cross the floor and take the outside below for the floor's outside.
     let wrong_on_floor = floor.clone().filter(|&i| sides[i].outward() == Some(false)).count();
     assert_eq!(wrong_on_floor, 0, "of {} floor points", floor.len());
@@ -166,7 +167,7 @@ fn the_outer_faces_of_a_plate_too_thin_for_the_grid_see_out_along_the_hull() {
     let (p, truth) = box_cloud([1.0, 1.0, 0.01], 1500.0, None, &mut rng);
     let normals = scrambled(&truth, &mut rng);
     let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-    let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k).views;
+    let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k, &Cancel::never()).unwrap().views;
     let mut decided = 0;
     for ((side, n), t) in sides.iter().zip(&normals).zip(&truth) {
         if let Some(outward) = side.outward() {
@@ -206,7 +207,7 @@ fn only_the_outside_side_of_a_closed_surface_gets_a_verdict() {
     let normals: Vec<Vec3> =
         truth.iter().zip(&flipped).map(|(&t, &f)| if f { [-t[0], -t[1], -t[2]] } else { t }).collect();
     let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-    let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k).views;
+    let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k, &Cancel::never()).unwrap().views;
     let decided = sides.iter().filter(|s| s.outward().is_some()).count();
     assert!(decided as f64 >= 0.9 * p.len() as f64, "{decided} of {}", p.len());
     assert!(
@@ -217,7 +218,13 @@ fn only_the_outside_side_of_a_closed_surface_gets_a_verdict() {
     // An open sheet has the outside on both sides: no verdict anywhere.
     let (p, normals) = box_cloud([1.0, 1.0, 0.0], 1500.0, None, &mut rng);
     let graph = NeighbourGraph::build(&p, NEIGHBOURS);
-    assert!(exterior::outside_sides(&p, &normals, &graph.knn, graph.k).views.iter().all(|s| s.outward().is_none()));
+    assert!(
+        exterior::outside_sides(&p, &normals, &graph.knn, graph.k, &Cancel::never())
+            .unwrap()
+            .views
+            .iter()
+            .all(|s| s.outward().is_none())
+    );
 }
 
 #[test]
@@ -228,7 +235,7 @@ fn reusing_known_neighbours_gives_the_same_answer() {
     let (mut searched, mut reused) = (input.clone(), input);
     orient_consistent(&p, &mut searched, None);
     let known = all_nearest(&p, &KnnIndex::new(&p), 15);
-    orient_consistent_with(&p, &mut reused, None, Some(known));
+    orient_consistent_with(&p, &mut reused, None, Some(known), &Cancel::never()).unwrap();
     assert!(searched == reused);
 }
 
