@@ -1,0 +1,96 @@
+//! A request that goes away stops the CPU work it started, against the real binary: one that hits the
+//! request timeout (answered 504) and one whose client hangs up part-way. The work is a learned model's
+//! tiling of a large cloud, which runs for seconds and would be followed by thousands of patches; the
+//! server counts the stop in `geoattn_requests_cancelled_total{stage}` once the stage has returned.
+
+mod common;
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use common::Server;
+
+/// Points of the cloud: its tiling alone takes seconds.
+const SIDE: usize = 408;
+/// The tests compare a stop with how long the stage takes: one server busy at a time.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+/// A stage that checks its flag stops within a fraction of this; one that ran to its end would not.
+const STOPS_WITHIN: Duration = Duration::from_millis(1500);
+
+const PREDICT: &str = "/v1/predict?model=ga&orient=consistent";
+
+fn metric(server: &Server, line_start: &str) -> u64 {
+    let text = server.get("/metrics").text();
+    text.lines()
+        .find_map(|l| l.strip_prefix(line_start).and_then(|v| v.trim().parse::<f64>().ok()))
+        .map_or(0, |v| v as u64)
+}
+
+fn cancelled(server: &Server, stage: &str) -> u64 {
+    metric(server, &format!("geoattn_requests_cancelled_total{{stage=\"{stage}\"}}"))
+}
+
+fn finished(server: &Server, stage: &str) -> u64 {
+    metric(server, &format!("geoattn_stage_duration_seconds_count{{stage=\"{stage}\"}}"))
+}
+
+/// How long until the server counts `stage` cancelled, if it does within `limit`.
+fn stopped_within(server: &Server, stage: &str, limit: Duration) -> Option<Duration> {
+    let since = Instant::now();
+    while since.elapsed() < limit {
+        if cancelled(server, stage) == 1 {
+            return Some(since.elapsed());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    None
+}
+
+fn send(server: &Server, body: &[u8]) -> TcpStream {
+    let mut s = TcpStream::connect(server.addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
+    let head = format!(
+        "POST {PREDICT} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/octet-stream\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    s.write_all(head.as_bytes()).unwrap();
+    s.write_all(body).unwrap();
+    s
+}
+
+#[test]
+fn a_request_past_the_timeout_stops_its_tiling() {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let server = Server::start(&["--request-timeout-s", "0.5"]);
+    let mut s = send(&server, &common::raw_f32(&common::cube(SIDE)));
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).unwrap();
+    let answer = common::Reply::parse(&raw).unwrap();
+    answer.assert_error(504, "timeout", "did not finish");
+    let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
+    eprintln!("tiling stopped {stopped:?} after the 504");
+    let stopped = stopped.expect("the tiling stopped");
+    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the 504");
+    assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+}
+
+#[test]
+fn a_client_that_hangs_up_stops_its_tiling() {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let server = Server::start(&[]);
+    let s = send(&server, &common::raw_f32(&common::cube(SIDE)));
+    // The cloud is decoded: the tiling is under way.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while finished(&server, "decode") == 0 {
+        assert!(Instant::now() < deadline, "the request was never decoded");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop(s);
+    let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
+    eprintln!("tiling stopped {stopped:?} after the client left");
+    let stopped = stopped.expect("the tiling stopped");
+    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the client left");
+    assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+}
