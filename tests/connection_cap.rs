@@ -1,6 +1,7 @@
 //! `--max-connections` against the real binary: past the cap HTTP still answers the health probes on its
 //! reserve connections (closed after a second when idle) and 503 to anything else, beyond the reserve (and on
-//! gRPC at once) new connections are closed, and a closed connection gives its slot back.
+//! gRPC at once) new connections are closed, and a closed connection gives its slot back. Every connection
+//! turned away is counted in `geoattn_connections_refused_total{listener}`.
 
 mod common;
 
@@ -53,6 +54,12 @@ fn closed_on_arrival(addr: SocketAddr, within: Duration) -> bool {
     }
 }
 
+fn refused_count(server: &Server, listener: &str) -> u64 {
+    let line = format!("geoattn_connections_refused_total{{listener=\"{listener}\"}} ");
+    let text = server.get("/metrics").text();
+    text.lines().find_map(|l| l.strip_prefix(line.as_str())).map_or(0, |v| v.trim().parse().unwrap())
+}
+
 fn one_point() -> Vec<u8> {
     common::raw_f32(&common::plane(4, [0.0, 0.0, 1.0]))
 }
@@ -88,6 +95,9 @@ fn http_past_the_cap_answers_probes_and_refuses_work_then_recovers() {
     drop(held);
     std::thread::sleep(Duration::from_millis(300));
     assert_eq!(request(server.addr, "POST", predict, &one_point()).unwrap().status, 200, "slots came back");
+    // The 503 and the connection closed past the reserve; the probes and the idle reserve connection are not.
+    assert_eq!(refused_count(&server, "http"), 2);
+    assert_eq!(refused_count(&server, "grpc"), 0);
 }
 
 #[test]
@@ -100,4 +110,6 @@ fn grpc_past_the_cap_closes_new_connections_until_a_slot_frees() {
     std::thread::sleep(Duration::from_millis(300));
     // Under the cap, a connection that has not sent its preface yet is waited for, not closed.
     assert!(!closed_on_arrival(server.grpc_addr, Duration::from_secs(2)), "slots came back");
+    assert_eq!(refused_count(&server, "grpc"), 1);
+    assert_eq!(refused_count(&server, "http"), 0);
 }

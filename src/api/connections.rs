@@ -24,6 +24,7 @@ use axum::extract::rejection::BytesRejection;
 use axum::http::StatusCode;
 use hyper::body::Incoming;
 use hyper_util::rt::TokioIo;
+use prometheus::IntCounter;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::time::{Instant, Sleep};
@@ -40,11 +41,13 @@ pub struct ConnectionLimits {
     pub max_connections: usize,
 }
 
-/// Serve `router` on `listener` until `shutdown` resolves, then let requests in progress finish.
+/// Serve `router` on `listener` until `shutdown` resolves, then let requests in progress finish. `refused`
+/// counts the connections turned away past the cap: closed on arrival, or answered 503.
 pub async fn serve(
     listener: TcpListener,
     router: Router,
     limits: ConnectionLimits,
+    refused: IntCounter,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) {
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();
@@ -75,6 +78,7 @@ pub async fn serve(
                 },
             ),
             Admission::Refused => {
+                refused.inc();
                 tracing::debug!("connection refused: over --max-connections and its probe reserve");
                 continue;
             }
@@ -82,7 +86,13 @@ pub async fn serve(
         let _ = stream.set_nodelay(true);
         let activity = Arc::new(Mutex::new(Activity::new()));
         let io = TokioIo::new(Watched { inner: stream, activity: activity.clone() });
-        let service = RequestService { router: router.clone(), activity: activity.clone(), limits, probes_only };
+        let service = RequestService {
+            router: router.clone(),
+            activity: activity.clone(),
+            limits,
+            probes_only,
+            refused: refused.clone(),
+        };
         let connection = hyper::server::conn::http1::Builder::new()
             // Our watchdog replaces hyper's header timer, which would also count idle time as header time.
             .header_read_timeout(None)
@@ -216,6 +226,7 @@ struct RequestService {
     limits: ConnectionLimits,
     /// A connection past the cap: only the probe paths reach the router.
     probes_only: bool,
+    refused: IntCounter,
 }
 
 /// Marks a request finished when dropped, whether it completed or was cancelled.
@@ -248,6 +259,7 @@ impl tower::Service<hyper::Request<Incoming>> for RequestService {
     fn call(&mut self, request: hyper::Request<Incoming>) -> Self::Future {
         let in_flight = InFlight::start(&self.activity);
         if self.probes_only && !PROBE_PATHS.contains(&request.uri().path()) {
+            self.refused.inc();
             return Box::pin(async move {
                 drop(in_flight);
                 Ok(over_capacity())

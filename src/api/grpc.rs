@@ -410,7 +410,12 @@ impl GrpcServer {
             .add_service(own)
             .add_service(inference)
             .serve_with_incoming_shutdown(
-                super::grpc_handshake::handshaken(self.listener, config.handshake_timeout, config.max_connections),
+                super::grpc_handshake::handshaken(
+                    self.listener,
+                    config.handshake_timeout,
+                    config.max_connections,
+                    self.serving.metrics().connections_refused.with_label_values(&["grpc"]),
+                ),
                 shutdown,
             )
             .await

@@ -6,6 +6,7 @@ use std::task::{Context, Poll};
 use std::time::Duration;
 
 use futures::Stream;
+use prometheus::IntCounter;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::OwnedSemaphorePermit;
@@ -16,10 +17,12 @@ use super::connection_cap::{Admission, ConnectionCap};
 /// Accepted connections, handed to tonic once they have sent the 24-byte HTTP/2 preface; one that does not
 /// within `timeout` is closed. (HTTP/2 keepalive pings start only after the handshake, so without this a
 /// connection that never speaks would be held forever.) Waiting happens per connection, off the accept loop.
+/// `refused` counts the connections closed on arrival past the cap.
 pub fn handshaken(
     listener: TcpListener,
     timeout: Duration,
     max_connections: usize,
+    refused: IntCounter,
 ) -> impl Stream<Item = std::io::Result<Preread>> {
     let (tx, rx) = tokio::sync::mpsc::channel(64);
     // No probe reserve: the probes are HTTP.
@@ -41,6 +44,7 @@ pub fn handshaken(
                 }
             };
             let Admission::Full(slot) = cap.admit() else {
+                refused.inc();
                 tracing::debug!("gRPC connection refused: over --max-connections");
                 continue;
             };
