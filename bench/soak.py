@@ -7,12 +7,16 @@
 For --duration seconds, --clients threads each pick, by weight, one of:
   valid      predicts over HTTP (JSON, raw f32, binary PLY, KServe v2 JSON and binary) and gRPC (geoattn.v1
              Predict, KServe ModelInfer), models pca / dgcnn / ga, clouds of 64 to 20,000 points
+  stream     a scanner on geoattn.v1 PredictStream (bidirectional): one scan of 2 to 6 frames (frames of 200
+             to 2,000 points, each oriented towards its own viewpoint), each frame answered in the context of
+             the scan so far, then the final whole-scan message once the client half-closes
   hostile    bodies and messages every decoder must refuse with a 4xx / INVALID_ARGUMENT: lying PLY and NPY
              counts, KServe shapes whose product wraps, bad protobuf, a message of 50,000 empty fields,
              non-finite points, unknown models, an unsupported media type, a body over --max-body-bytes
   slow       a trickled request head, a body that stops, an idle connection: each must be closed by the
              server's header / body / idle timeouts (408 for the body)
-  disconnect a request whose client leaves mid-body or before the answer, a gRPC call cancelled by its deadline
+  disconnect a request whose client leaves mid-body or before the answer, a gRPC call cancelled by its deadline,
+             a PredictStream scanner that goes away after its first answer
 Meanwhile one thread asks /health every 0.5 s (each must answer 200 within 2 s) and another samples the server's
 RSS and open file descriptors every second from /proc.
 
@@ -141,6 +145,47 @@ def v1_grpc_request(model: str, points: np.ndarray) -> bytes:
     return field(1, points.astype("<f4").tobytes()) + field(3, model.encode())
 
 
+def scan_frame(frame_id: int, scan_id: str, model: str, points: np.ndarray, viewpoint: np.ndarray) -> bytes:
+    """A geoattn.v1 Frame of a scan: its points oriented towards `viewpoint` (ORIENTATION_VIEWPOINT = 2)."""
+    vec3 = b"".join(bytes([i << 3 | 5]) + struct.pack("<f", float(c)) for i, c in enumerate(viewpoint, 1))
+    request = v1_grpc_request(model, points) + varint(5 << 3) + varint(2) + field(6, vec3)
+    return varint(1 << 3) + varint(frame_id) + field(2, request) + field(3, scan_id.encode()) + varint(4 << 3) + varint(1)
+
+
+def decode_fields(buf: bytes) -> dict[int, list]:
+    """The top-level fields of a protobuf message: varints as ints, length-delimited as bytes."""
+    out: dict[int, list] = collections.defaultdict(list)
+    i = 0
+
+    def read_varint() -> int:
+        nonlocal i
+        n = shift = 0
+        while True:
+            b = buf[i]
+            i += 1
+            n |= (b & 0x7F) << shift
+            shift += 7
+            if not b & 0x80:
+                return n
+
+    while i < len(buf):
+        key = read_varint()
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            out[number].append(read_varint())
+        elif wire == 2:
+            length = read_varint()
+            out[number].append(buf[i:i + length])
+            i += length
+        elif wire in (1, 5):
+            size = 8 if wire == 1 else 4
+            out[number].append(buf[i:i + size])
+            i += size
+        else:
+            raise ValueError(f"wire type {wire}")
+    return out
+
+
 class Soak:
     def __init__(self, http: str, grpc_addr: str, seed: int):
         self.http, self.grpc_addr = http, grpc_addr
@@ -149,6 +194,7 @@ class Soak:
         ident = lambda b: b  # noqa: E731  requests and answers travel as encoded bytes
         self.v1_predict = self.channel.unary_unary("/geoattn.v1.PointCloudService/Predict", ident, ident)
         self.kserve_infer = self.channel.unary_unary("/inference.GRPCInferenceService/ModelInfer", ident, ident)
+        self.predict_stream = self.channel.stream_stream("/geoattn.v1.PointCloudService/PredictStream", ident, ident)
         self.lock = threading.Lock()
         self.results: dict[tuple[str, str], int] = collections.Counter()
         self.latency: dict[str, list[float]] = collections.defaultdict(list)
@@ -204,6 +250,37 @@ class Soak:
             status, raw = http_request(self.http, "POST", f"/v2/models/{model}/infer", body, headers)
         self.record(action, str(status), status in (200, 429), time.perf_counter() - t if status == 200 else None,
                     raw[:300].decode("latin1"), latency_key=f"{kind} {model}")
+
+    # A scanner: every frame answered in order without error (RESOURCE_EXHAUSTED overload answers counted but
+    # expected, as for the unary predicts), then one final message per scan holding the whole scan.
+    def stream(self, rng: random.Random):
+        model = rng.choices(["pca", "dgcnn", "ga"], weights=[6, 1, 1])[0]
+        sizes = [rng.choice([200, 500, 1000, 2000]) for _ in range(rng.randint(2, 6))]
+        scan_id = f"scan-{rng.getrandbits(32):08x}"
+        frames = []
+        for i, n in enumerate(sizes, 1):
+            pts = cloud(n, rng) + np.float32(2.5 * i)  # the scanner moves along the diagonal between frames
+            frames.append(scan_frame(i, scan_id, model, pts, pts.mean(axis=0) + 5.0))
+        action = f"valid grpc_stream {len(frames)} frames"
+        t = time.perf_counter()
+        try:
+            answers = [decode_fields(a) for a in self.predict_stream(iter(frames), timeout=300)]
+        except grpc.RpcError as e:
+            self.record(action, e.code().name, False, detail=e.details() or "")
+            return
+        took = time.perf_counter() - t
+        errors = [decode_fields(a[5][0]) for a in answers if a.get(5)]
+        codes = {e[1][0].decode() for e in errors if e.get(1)}
+        finals = [a for a in answers if a.get(3) == [1]]
+        ids = [a[1][0] if a.get(1) else 0 for a in answers if a.get(3) != [1]]
+        if errors:
+            self.record(action, "frame errors " + ",".join(sorted(codes)), codes <= {"RESOURCE_EXHAUSTED"},
+                        detail=str(errors[:2]))
+            return
+        whole = decode_fields(finals[0][4][0]).get(2, [0])[0] if len(finals) == 1 and finals[0].get(4) else None
+        ok = ids == list(range(1, len(frames) + 1)) and whole == sum(sizes)
+        detail = f"frame ids {ids}, final scan of {whole} points, sent {sum(sizes)}"
+        self.record(action, "OK" if ok else "wrong answers", ok, took, detail, latency_key=f"grpc_stream {model}")
 
     def hostile(self, rng: random.Random):
         huge = 18446744073709551615
@@ -289,9 +366,21 @@ class Soak:
         self.record(f"slow {kind}", "closed in time" if ok else f"closed after {took:.1f} s", ok, detail=got[:200].decode("latin1"))
 
     def disconnect(self, rng: random.Random):
-        kind = rng.choice(["mid-body", "before the answer", "grpc deadline"])
+        kind = rng.choice(["mid-body", "before the answer", "grpc deadline", "stream after one answer"])
         pts = cloud(2000, rng)
         action = f"disconnect {kind}"
+        if kind == "stream after one answer":
+            scan_id = f"left-{rng.getrandbits(32):08x}"
+            frames = (scan_frame(i, scan_id, "ga", cloud(2000, rng), np.array([0, 0, 5.0])) for i in range(1, 50))
+            answers = self.predict_stream(frames, timeout=300)
+            try:
+                next(answers)
+                answers.cancel()
+                self.record(action, "client left", True)
+            except grpc.RpcError as e:
+                self.record(action, e.code().name, e.code() in (grpc.StatusCode.CANCELLED,
+                                                                 grpc.StatusCode.RESOURCE_EXHAUSTED))
+            return
         if kind == "grpc deadline":
             try:
                 self.kserve_infer(kserve_grpc_request("ga", pts, [len(pts), 3]), timeout=0.05)
@@ -312,7 +401,8 @@ class Soak:
 
     def client(self, index: int, until: float, weights: dict[str, int]):
         rng = random.Random(self.seed * 1000 + index)
-        actions = {"valid": self.valid, "hostile": self.hostile, "slow": self.slow, "disconnect": self.disconnect}
+        actions = {"valid": self.valid, "stream": self.stream, "hostile": self.hostile, "slow": self.slow,
+                   "disconnect": self.disconnect}
         names, w = list(weights), list(weights.values())
         while time.time() < until:
             name = rng.choices(names, weights=w)[0]
@@ -346,7 +436,7 @@ def main() -> int:
 
     proc, http, grpc_addr = start_server(args.binary, args.server_args)
     soak = Soak(http, grpc_addr, args.seed)
-    weights = {"valid": 70, "hostile": 20, "slow": 4, "disconnect": 6}
+    weights = {"valid": 62, "stream": 8, "hostile": 20, "slow": 4, "disconnect": 6}
     started = time.time()
     until = started + args.duration
     samples: list[tuple[float, float, int]] = []
@@ -378,6 +468,12 @@ def main() -> int:
     for t in threads:
         t.join()
     alive = proc.poll() is None
+    # What the server counted of the requests that went away and the connections it turned away.
+    try:
+        metrics = http_request(http, "GET", "/metrics", timeout=10)[1].decode("latin1").splitlines()
+    except OSError:
+        metrics = []
+    stopped = [m for m in metrics if m.startswith(("geoattn_requests_cancelled_total{", "geoattn_connections_refused_total{"))]
     proc.terminate()
     try:
         exit_code = proc.wait(timeout=30)
@@ -412,6 +508,8 @@ def main() -> int:
         f"| start (at {start[0]:.0f} s, after warm-up) | {start[1]:.0f} | {start[2]} |",
         f"| peak | {peak_rss:.0f} | {peak_fds} |",
         f"| end (at {end[0]:.0f} s) | {end[1]:.0f} | {end[2]} |",
+        "",
+        "Server counters at the end: " + (", ".join(f"`{m}`" for m in stopped) or "none cancelled or refused"),
         "",
         "RSS by minute (MiB): " + ", ".join(
             f"{s[1]:.0f}" for s in samples[:: max(1, 60)]) + f" (end {end[1]:.0f})",
