@@ -1,5 +1,6 @@
 //! A request that goes away stops the CPU work it started, against the real binary: one that hits the
-//! request timeout (answered 504) and one whose client hangs up part-way. The work is a learned model's
+//! request timeout (answered 504), one whose client hangs up part-way, a gRPC call past its deadline and a
+//! PredictStream whose scanner goes away. The work is a learned model's
 //! tiling of a large cloud, which runs for seconds and would be followed by thousands of patches; the
 //! server counts the stop in `geoattn_requests_cancelled_total{stage}` once the stage has returned.
 
@@ -11,6 +12,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use common::Server;
+use geoattn::api::grpc::proto::geoattn::v1 as pb;
+use pb::point_cloud_service_client::PointCloudServiceClient;
 
 /// Points of the cloud: its tiling alone takes seconds.
 const SIDE: usize = 408;
@@ -92,5 +95,61 @@ fn a_client_that_hangs_up_stops_its_tiling() {
     eprintln!("tiling stopped {stopped:?} after the client left");
     let stopped = stopped.expect("the tiling stopped");
     assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the client left");
+    assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+}
+
+async fn grpc_client(server: &Server) -> PointCloudServiceClient<tonic::transport::Channel> {
+    PointCloudServiceClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .expect("connect")
+        .max_encoding_message_size(usize::MAX)
+        .max_decoding_message_size(usize::MAX)
+}
+
+fn grpc_request() -> pb::PredictRequest {
+    pb::PredictRequest {
+        points_f32le: common::raw_f32(&common::cube(SIDE)),
+        model: "ga".into(),
+        orient: pb::Orientation::Consistent as i32,
+        ..Default::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grpc_call_past_its_deadline_stops_its_tiling() {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let server = Server::start(&[]);
+    let mut client = grpc_client(&server).await;
+    let mut call = tonic::Request::new(grpc_request());
+    call.set_timeout(Duration::from_millis(500));
+    let e = client.predict(call).await.unwrap_err();
+    assert!(matches!(e.code(), tonic::Code::DeadlineExceeded | tonic::Code::Cancelled), "{e:?}");
+    let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
+    eprintln!("tiling stopped {stopped:?} after the deadline");
+    let stopped = stopped.expect("the tiling stopped");
+    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the deadline");
+    assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scanner_that_goes_away_stops_its_frames_tiling() {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let server = Server::start(&[]);
+    let mut client = grpc_client(&server).await;
+    let frame = pb::Frame { id: 1, request: Some(grpc_request()), scan_id: "scan".into(), accumulate: true };
+    // The stream stays open (no half-close): the scanner is still scanning when it goes away.
+    let (frames, rx) = tokio::sync::mpsc::channel(1);
+    frames.send(frame).await.unwrap();
+    let answers = client.predict_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while finished(&server, "decode") == 0 && cancelled(&server, "tiling") == 0 {
+        assert!(Instant::now() < deadline, "the frame was never decoded");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop((answers, frames, client));
+    let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
+    eprintln!("tiling stopped {stopped:?} after the scanner left");
+    let stopped = stopped.expect("the tiling stopped");
+    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the scanner left");
     assert_eq!(finished(&server, "tiling"), 0, "and never finished");
 }
