@@ -5,6 +5,7 @@ use std::num::NonZeroUsize;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
 use super::Point;
+use crate::cancel::{Cancel, Cancelled};
 
 pub struct KnnIndex {
     tree: ImmutableKdTree<f32, 3>,
@@ -73,7 +74,21 @@ pub struct NearestRows {
 /// does not hold (sparse regions) or whose block is crowded (dense clusters, duplicates) ask the k-d tree,
 /// so the result is exact for any cloud; only the speed depends on the sampling being roughly even.
 pub fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> NearestRows {
-    NearestRows { rows: grid::all_nearest(points, index, k).0, k }
+    NearestRows { rows: grid::all_nearest(points, index, k, &Cancel::never()).0, k }
+}
+
+/// [`all_nearest`], stopping with [`Cancelled`] once `stop` is set: every row looks at the flag first (one relaxed
+/// load against a row's neighbour search), so a cancelled request leaves the search within a few rows.
+pub fn all_nearest_cancellable(
+    points: &[Point],
+    index: &KnnIndex,
+    k: usize,
+    stop: &Cancel,
+) -> Result<NearestRows, Cancelled> {
+    stop.check()?;
+    let rows = grid::all_nearest(points, index, k, stop).0;
+    stop.check()?;
+    Ok(NearestRows { rows, k })
 }
 
 mod grid;
@@ -96,11 +111,27 @@ mod tests {
         }
     }
 
+    #[test]
+    fn a_cancelled_search_stops_and_says_so() {
+        let mut r = rng(11);
+        let points: Vec<Point> = (0..50_000).map(|_| [r(), r(), r()]).collect();
+        let index = KnnIndex::new(&points);
+        let stop = Cancel::new();
+        assert!(all_nearest_cancellable(&points, &index, 8, &stop).is_ok());
+        stop.cancel();
+        assert_eq!(all_nearest_cancellable(&points, &index, 8, &stop).unwrap_err(), Cancelled);
+        // Rows that see the flag leave without searching, on the grid and on the tree path (k past the grid's).
+        let (rows, fallbacks) = grid::all_nearest(&points, &index, 8, &stop);
+        assert!(rows.iter().all(|&j| j == 0) && fallbacks == 0);
+        let (rows, _) = grid::all_nearest(&points, &index, grid::MAX_K + 1, &stop);
+        assert!(rows.iter().all(|&j| j == 0));
+    }
+
     /// Every row must hold the k nearest others: the same distances as the tree's answer, nearest first.
     /// Returns the fraction of rows the grid left to the tree.
     fn assert_exact(points: &[Point], k: usize) -> f64 {
         let index = KnnIndex::new(points);
-        let (rows, fallbacks) = grid::all_nearest(points, &index, k);
+        let (rows, fallbacks) = grid::all_nearest(points, &index, k, &Cancel::never());
         for (i, row) in rows.chunks(k).enumerate() {
             let mut want: Vec<f32> =
                 index.nearest(&points[i], k + 1).iter().filter(|&&(j, _)| j as usize != i).map(|&(_, d)| d).collect();

@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use super::{
     Cancel, Cancelled, Point,
     eigen::symmetric_eigen3,
-    knn::{KnnIndex, NearestRows, all_nearest},
+    knn::{KnnIndex, NearestRows, all_nearest_cancellable},
 };
 
 #[derive(Debug, Clone, Copy)]
@@ -69,9 +69,7 @@ pub fn pca_cancellable(points: &[Point], index: &KnnIndex, k: usize, stop: &Canc
     const CHUNK: usize = 1024;
     // Each neighbourhood is the point itself and its k − 1 nearest others.
     let others = k.max(3).min(points.len()).saturating_sub(1);
-    stop.check()?;
-    let neighbours = all_nearest(points, index, others);
-    stop.check()?;
+    let neighbours = all_nearest_cancellable(points, index, others, stop)?;
     let rows = &neighbours.rows;
     let mut normals = vec![[0.0f32; 3]; points.len()];
     let mut surface_variation = vec![0.0f32; points.len()];

@@ -7,6 +7,7 @@
 use rayon::prelude::*;
 
 use super::{KnnIndex, Point};
+use crate::cancel::Cancel;
 use crate::geometry::{bounding_box, dist2};
 
 /// Queries used to estimate the k-th-neighbour distance that sizes the cells.
@@ -187,7 +188,8 @@ impl Best {
 }
 
 /// Rows as [`super::all_nearest`] returns them, and how many were answered by the tree.
-pub(super) fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> (Vec<u32>, usize) {
+/// A row that finds `stop` set is left zero: the caller checks the flag and discards the rows.
+pub(super) fn all_nearest(points: &[Point], index: &KnnIndex, k: usize, stop: &Cancel) -> (Vec<u32>, usize) {
     let n = points.len();
     let mut rows = vec![0u32; n * k];
     if n == 0 || k == 0 {
@@ -202,7 +204,11 @@ pub(super) fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> (Vec<
     };
     let grid = if k <= MAX_K { size_grid(points, index, k) } else { None };
     let Some(grid) = grid else {
-        rows.par_chunks_mut(k).enumerate().for_each(|(i, row)| tree_row(i, row));
+        rows.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
+            if !stop.is_cancelled() {
+                tree_row(i, row);
+            }
+        });
         return (rows, n);
     };
 
@@ -216,6 +222,9 @@ pub(super) fn all_nearest(points: &[Point], index: &KnnIndex, k: usize) -> (Vec<
     by_cell.par_chunks_mut(k).enumerate().with_min_len(1024).for_each_init(
         || (BlockCursor::new(), Best::new(k)),
         |(block, best), (s, row)| {
+            if stop.is_cancelled() {
+                return;
+            }
             let cell = cell_of_sorted[s] as usize;
             block.seek(&grid, cell);
             let p = grid.sorted_points[s];

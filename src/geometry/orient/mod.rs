@@ -133,7 +133,7 @@ pub fn orient_consistent_with(
         Some(known) if known.k >= k && known.rows.len() == known.k * points.len() => {
             NeighbourGraph::from_rows(&order, &known, k)
         }
-        _ => NeighbourGraph::build(&pts, k),
+        _ => NeighbourGraph::build(&pts, k, stop)?,
     };
     let t_graph = t.elapsed();
     stop.check()?;

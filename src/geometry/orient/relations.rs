@@ -2,8 +2,9 @@
 
 use rayon::prelude::*;
 
-use super::super::knn::{KnnIndex, NearestRows, all_nearest};
+use super::super::knn::{KnnIndex, NearestRows, all_nearest_cancellable};
 use super::{OVERLAP_COS, OVERLAP_WEIGHT, PARALLEL_COS, SHEET_OFFSET, Vec3, dot, sub};
+use crate::cancel::{Cancel, Cancelled};
 
 /// The k-nearest-neighbour lists of every point; its undirected edges are the pairs where either point
 /// is among the other's neighbours.
@@ -13,8 +14,8 @@ pub(super) struct NeighbourGraph {
 }
 
 impl NeighbourGraph {
-    pub(super) fn build(points: &[Vec3], k: usize) -> Self {
-        Self { k, knn: all_nearest(points, &KnnIndex::new(points), k).rows }
+    pub(super) fn build(points: &[Vec3], k: usize, stop: &Cancel) -> Result<Self, Cancelled> {
+        Ok(Self { k, knn: all_nearest_cancellable(points, &KnnIndex::new(points), k, stop)?.rows })
     }
 
     /// The first `k` of each `known` row, renumbered into `order` (position `i` holds point `order[i]`).
