@@ -120,20 +120,27 @@ def test_parity(arch):
     net, step = trained(arch)
     assert re.search(rf"\+(finetune-)?step{step}$", meta(path)["geoattn.version"]), meta(path)["geoattn.version"]
     session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
-    # tolerance on unit normals and on logits relative to max(1, |logit|): ONNX Runtime's kernels round
-    # differently from PyTorch's; only kNN near-ties may differ more, a small fraction of points. The synthetic
-    # patches are exact planes, where every point of a face has the same features: feature-space kNN is tied
-    # everywhere there, and a tie broken the other way moves an answer by up to a few 1e-3.
-    for X, atol in ((patches().astype(np.float32), 1e-2), (real_patches().astype(np.float32), 1e-4)):
-        with torch.no_grad():
-            n, s = ServingNet(net)(torch.from_numpy(X))
-        yn, ys = session.run(["normals", "sharp_logit"], feeds(session, X))
-        assert yn.shape == n.shape and ys.shape == s.shape
-        for ref, got, logits in ((n.numpy(), yn, False), (s.numpy(), ys, True)):
-            d = np.abs(got - ref)
-            tol = atol * np.maximum(1.0, np.abs(ref)) if logits else atol
-            bad = (d > tol) if logits else (d > tol).any(-1)
-            assert bad.mean() < 0.02, f"{bad.mean():.4f} of points differ"
+    # ONNX Runtime's kernels round differently from PyTorch's, and a near-tie in some point's feature-space kNN
+    # may then pick the other neighbour. The global max over the patch carries such a flip to every point of
+    # that patch, a little: the unit of comparison is the patch. Synthetic exact planes tie everywhere (every
+    # point of a face has the same features), where answers may move by a few 1e-3.
+    X = patches().astype(np.float32)
+    with torch.no_grad():
+        n, s = ServingNet(net)(torch.from_numpy(X))
+    yn, ys = session.run(["normals", "sharp_logit"], feeds(session, X))
+    assert np.abs(yn - n.numpy()).max() < 1e-2 and (np.abs(ys - s.numpy()) < 1e-2 * np.maximum(1, np.abs(ys))).all()
+    import data
+    c = data.load_cloud(data.VAL_IDS[0])
+    X = data.PatchSampler([c], P=1024, seed=0).sample(16)[0].astype(np.float32)
+    with torch.no_grad():
+        n, s = ServingNet(net)(torch.from_numpy(X))
+    yn, ys = session.run(["normals", "sharp_logit"], feeds(session, X))
+    assert yn.shape == n.shape and ys.shape == s.shape
+    dn = np.abs(yn - n.numpy()).max(-1)
+    ds = np.abs(ys - s.numpy()) / np.maximum(1.0, np.abs(s.numpy()))
+    exact = [(dn[b] <= 1e-4).mean() >= 0.99 and (ds[b] <= 1e-4).mean() >= 0.99 for b in range(len(X))]
+    assert sum(exact) >= 12, f"only {sum(exact)} of 16 patches agree within 1e-4"
+    assert dn.max() < 1e-2 and ds.max() < 0.2, (dn.max(), ds.max())
     # and a different N / B works
     yn2, ys2 = session.run(["normals", "sharp_logit"], feeds(session, X[:1, :300]))
     assert yn2.shape == (1, 300, 3) and ys2.shape == (1, 300)
