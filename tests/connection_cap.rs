@@ -84,6 +84,9 @@ fn http_past_the_cap_answers_probes_and_refuses_work_then_recovers() {
     let reserve = hold(server.addr, RESERVE);
     assert!(closed_on_arrival(server.addr, Duration::from_secs(5)), "a connection past cap and reserve");
     drop(reserve);
+    // As above: the reserve's slots come back just after the server sees those connections closed; a connection
+    // arriving before would be closed on arrival (and counted) instead of idling on a reserve slot.
+    std::thread::sleep(Duration::from_millis(300));
 
     // A reserve connection that sends nothing is closed after about a second, not the 60 s idle timeout.
     let mut idle = TcpStream::connect(server.addr).unwrap();
