@@ -52,24 +52,36 @@ def local_pca(x, idx, n_iter=8, eps=1e-12):
         cn = (M * M).sum(dim=-2)                           # B,N,3 squared column norms
         j = cn.argmax(dim=-1, keepdim=True)                # B,N,1
         col = torch.gather(M.transpose(-1, -2), 2, j.unsqueeze(-1).expand(-1, -1, 1, 3)).squeeze(2)
-        fallback = torch.zeros_like(col)
-        fallback[..., 2] = 1.0
-        nrm = col.norm(dim=-1, keepdim=True)
-        n = torch.where(nrm > 1e-20, col / nrm.clamp_min(1e-30), fallback)
+        n = unit_or_z(col)
         Cn = torch.matmul(C, n.unsqueeze(-1)).squeeze(-1)
         l0 = (n * Cn).sum(-1)                              # smallest eigenvalue
-        trc = tr.clamp_min(eps)
-        sv = (l0 / trc).clamp(0, 1).unsqueeze(-1)
-        # remaining eigenvalues: λ1+λ2 = tr-λ0, λ1λ2 = e2 - λ0(λ1+λ2), e2 = (tr^2 - tr(C^2))/2
-        trC2 = (C * C).sum(dim=(-1, -2))
-        e2 = 0.5 * (tr * tr - trC2)
-        s = tr - l0
-        p = e2 - l0 * s
-        disc = (s * s - 4 * p).clamp_min(0).sqrt()
-        l1 = 0.5 * (s - disc)
-        l2 = 0.5 * (s + disc)
-        eig = torch.stack([l0, l1, l2], dim=-1) / trc.unsqueeze(-1)
-        return n, sv, eig.clamp(0, 1)
+        sv, eig = spectrum(C, tr, l0, eps)
+        return n, sv, eig
+
+
+def unit_or_z(col):
+    """The eigenvector column normalised, or +z where the power iteration left nothing (a degenerate patch)."""
+    fallback = torch.zeros_like(col)
+    fallback[..., 2] = 1.0
+    nrm = col.norm(dim=-1, keepdim=True)
+    return torch.where(nrm > 1e-20, col / nrm.clamp_min(1e-30), fallback)
+
+
+def spectrum(C, tr, l0, eps=1e-12):
+    """Covariances C [..., 3, 3] with traces tr and smallest eigenvalues l0 [...] -> (sv [..., 1], normalised
+    eigenvalues [..., 3], ascending, in [0, 1])."""
+    trc = tr.clamp_min(eps)
+    sv = (l0 / trc).clamp(0, 1).unsqueeze(-1)
+    # remaining eigenvalues: λ1+λ2 = tr-λ0, λ1λ2 = e2 - λ0(λ1+λ2), e2 = (tr^2 - tr(C^2))/2
+    trC2 = (C * C).sum(dim=(-1, -2))
+    e2 = 0.5 * (tr * tr - trC2)
+    s = tr - l0
+    p = e2 - l0 * s
+    disc = (s * s - 4 * p).clamp_min(0).sqrt()
+    l1 = 0.5 * (s - disc)
+    l2 = 0.5 * (s + disc)
+    eig = torch.stack([l0, l1, l2], dim=-1) / trc.unsqueeze(-1)
+    return sv, eig.clamp(0, 1)
 
 
 def outer6(n):

@@ -35,7 +35,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from nets import WIDE_K, EdgeConv, GeoNet, normalize_patch, predicted_normal
-from pca_features import gather_neighbors, knn_scores, outer6
+from pca_features import gather_neighbors, knn_scores, outer6, spectrum, unit_or_z
 
 
 def _bn_affine(bn: nn.BatchNorm1d):
@@ -102,20 +102,9 @@ def _local_pca_scales(x, idx, ks, n_iter=8, eps=1e-12):
     cn = (M * M).sum(dim=-1)                                           # B,N,S,3 squared column norms
     j = cn.argmax(dim=-1, keepdim=True)
     col = torch.gather(M, 3, j.unsqueeze(-1).expand(*j.shape, 3)).squeeze(3)
-    fallback = torch.zeros_like(col)
-    fallback[..., 2] = 1.0
-    nrm = col.norm(dim=-1, keepdim=True)
-    n = torch.where(nrm > 1e-20, col / nrm.clamp_min(1e-30), fallback)
+    n = unit_or_z(col)
     Cn = (C * n.unsqueeze(-2)).sum(-1)
-    l0 = (n * Cn).sum(-1)
-    trc = tr.clamp_min(eps)
-    sv = (l0 / trc).clamp(0, 1).unsqueeze(-1)
-    trC2 = (C * C).sum(dim=(-1, -2))
-    e2 = 0.5 * (tr * tr - trC2)
-    s = tr - l0
-    p = e2 - l0 * s
-    disc = (s * s - 4 * p).clamp_min(0).sqrt()
-    eig = (torch.stack([l0, 0.5 * (s - disc), 0.5 * (s + disc)], dim=-1) / trc.unsqueeze(-1)).clamp(0, 1)
+    sv, eig = spectrum(C, tr, (n * Cn).sum(-1), eps)
     return [(n[:, :, i], sv[:, :, i], eig[:, :, i]) for i in range(len(ks))]
 
 
