@@ -62,8 +62,8 @@ pub fn pca(points: &[Point], index: &KnnIndex, k: usize) -> PcaOutput {
     pca_cancellable(points, index, k, &Cancel::never()).expect("never cancelled")
 }
 
-/// [`pca`], stopping with [`Cancelled`] once `stop` is set: checked before and after the neighbour search
-/// and once per chunk of the covariances.
+/// [`pca`], stopping with [`Cancelled`] once `stop` is set: the neighbour search looks at it on every row
+/// ([`all_nearest_cancellable`]), the covariances once per chunk.
 pub fn pca_cancellable(points: &[Point], index: &KnnIndex, k: usize, stop: &Cancel) -> Result<PcaOutput, Cancelled> {
     // Small enough that a cloud of a few thousand points still spreads over the threads.
     const CHUNK: usize = 1024;

@@ -29,19 +29,19 @@ impl Pipeline {
             let index = KnnIndex::new(&sorted);
             let out = pca_cancellable(&sorted, &index, params.k, stop)?;
             drop(index);
-            let threshold = noise_aware_threshold(&out.surface_variation, &params);
-            let probability: Vec<f32> =
-                out.surface_variation.iter().map(|&s| sharp_probability(s, threshold)).collect();
-            // Orientation reads the fixed threshold's labels, which it was tuned with: on a clean part with many
-            // curved faces the cloud's noise floor lifts the threshold, and the patches orientation joins across
-            // the fewer sharp points then can flip a whole component (bench/orient_abc.py, 00009724).
-            let orient_probability: Vec<f32> =
-                out.surface_variation.iter().map(|&s| sharp_probability(s, params.sharp_threshold)).collect();
+            let labels = |threshold: f32| -> Vec<f32> {
+                out.surface_variation.iter().map(|&s| sharp_probability(s, threshold)).collect()
+            };
+            let probability = labels(noise_aware_threshold(&out.surface_variation, &params));
             let t_pca = t.elapsed();
             let mut normals = out.normals;
             let t = Instant::now();
             if outputs.normals {
-                apply_orient(&sorted, &mut normals, Some(&orient_probability), how, Some(out.neighbours), stop)?;
+                // Orientation reads the fixed threshold's labels, which it was tuned with: on a clean part with
+                // many curved faces the cloud's noise floor lifts the threshold, and the patches orientation joins
+                // across the fewer sharp points then can flip a whole component (bench/orient_abc.py, 00009724).
+                let fixed = matches!(how, Orient::Consistent).then(|| labels(params.sharp_threshold));
+                apply_orient(&sorted, &mut normals, fixed.as_deref(), how, Some(out.neighbours), stop)?;
             }
             let t_orient = t.elapsed();
             let t = Instant::now();
