@@ -11,9 +11,13 @@ a rough lower bound, not included in the dense figure.
 from __future__ import annotations
 
 import math
+import sys
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
 
 DENSE = ("MatMul", "Gemm", "Conv", "FusedMatMul")
 ELEMENTWISE = (
@@ -71,12 +75,10 @@ def count(path: str, patch_points: int) -> dict:
     rng = np.random.default_rng(0)
     x = rng.normal(size=(1, patch_points, 3)).astype(np.float32)
     names = [o.name for o in sess.get_outputs()]
-    feeds = {graph.input[0].name: x}
-    for i in sess.get_inputs():
-        if i.name == "neighbours":  # the xyz kNN, nearest first (export.py's contract); any valid rows do here
-            d = ((x[0][:, None] - x[0][None]) ** 2).sum(-1)
-            feeds["neighbours"] = np.argsort(d, axis=1, kind="stable")[None, :, : i.shape[2]].astype(np.int64)
-    values = sess.run(names, feeds)
+    sys.path.insert(0, str(REPO / "models" / "training"))
+    from export import feeds  # the graphs' inputs: points, and the xyz kNN where a graph takes it
+
+    values = sess.run(names, feeds(sess, x))
     shapes = {n: tuple(v.shape) for n, v in zip(names, values)}
     shapes.update(init_shapes)
     shapes.update(const_shapes)
