@@ -419,7 +419,7 @@ class RawOrt:
                 s.run(None, inputs)
                 total += time.perf_counter() - t
                 runs += 1
-                done += len(x)
+                done += len(inputs["points"])
                 if time.monotonic() > deadline:
                     raise TimeoutError("raw ORT run over its time budget")
         return {"seconds": total, "runs": runs, "patch_runs": done, "cpu_seconds": time.process_time() - cpu0}
@@ -551,8 +551,9 @@ def section_memory(cfg, res, cases):
 
 def section_sweep(cfg, res):
     rows = []
-    for label, threads, mb, delay in cfg.sweep_configs:
-        srv = Server(cfg.binary, cfg.models, threads, mb, delay, log_path=cfg.logdir / f"server-sweep-{label}.log")
+    for label, threads, mb, delay, *extra in cfg.sweep_configs:
+        srv = Server(cfg.binary, cfg.models, threads, mb, delay, log_path=cfg.logdir / f"server-sweep-{label}.log",
+                     extra_args=tuple(extra))
         try:
             query = f"model={cfg.model}&outputs=normals,sharp"
             srv.predict(cloud(cfg.sweep_points, seed=97), query)
@@ -757,23 +758,22 @@ def section_orient(srv: Server, cfg, res):
 
 def section_flops(cfg, res):
     mach = res["machine"]
-    # Against every core of the machine: the server runs the normals and sharp sessions at once, each with
-    # --threads intra-op threads (half the cores by default), so it uses all of them whatever --threads is.
+    # Against every core of the machine: by default the server runs one session per core, so it uses all of them.
     cores = os.cpu_count() or 1
     peak = flopcount.cpu_peak(cores, mach["ghz"])
     rows = []
     for arch in ("ga", "dgcnn"):
-        for task in ("normals", "sharp"):
-            f = REPO / "models" / f"{arch}-{task}.onnx"
+        for f in model_files_of(cfg.models, arch):
             if f.exists():
                 c = flopcount.count(str(f), 1024)
-                c["name"] = f"{arch}-{task}"
+                c["name"] = f.stem
+                c["arch"] = arch
                 rows.append(c)
     res["flops"] = {"rows": rows, "peak_flops": peak, "peak_assumption":
                     f"{cores} cores x {mach['ghz']:.2f} GHz ({mach['ghz_source']}) x 2 AVX-512 FMA units x 16 fp32 lanes x 2 FLOP"}
-    # Achieved rates, from the e2e section's measured times (normals + sharp heads per patch).
+    # Achieved rates, from the e2e section's measured times (both heads per patch).
     for r in res.get("e2e", []):
-        per_patch = sum(x["dense_flops"] for x in rows if x["name"].startswith(cfg.model + "-"))
+        per_patch = sum(x["dense_flops"] for x in rows if x["arch"] == cfg.model)
         work = per_patch * r["server_patches"]
         r["dense_gflop"] = work / 1e9
         r["raw_flop_rate"] = work / r["raw_best_s"]
@@ -883,8 +883,8 @@ def report(res: dict) -> str:
     if res.get("sweep"):
         L.append("## Concurrency sweep (batcher off and on)\n")
         L.append(f"Each client: its own keep-alive connection, sending one-patch clouds ({res['sweep_points']} points, "
-                 f"`?model={cfgd.get('model')}&outputs=normals,sharp`, so every request is one normals + one sharp patch) back to back for "
-                 f"{res['sweep_seconds']} s (requests in flight at the deadline finish and count). Off = `--max-batch 1 --max-queue-delay-ms 0`. "
+                 f"`?model={cfgd.get('model')}&outputs=normals,sharp`, so every request is one patch through both heads) back to back for "
+                 f"{res['sweep_seconds']} s (requests in flight at the deadline finish and count). Off = `--max-batch 1 --max-queue-delay-ms 0`; no solo session = `--solo-threads 1` (a lone batch runs on one single-threaded session like any other). "
                  "Mean batch and queue wait from the server's own metrics. p99 over few requests is close to the maximum.\n")
         L.append("| config | threads | max batch | delay ms | clients | requests | errors | req/s | points/s | p50 ms | p99 ms | mean batch | mean queue ms |")
         L.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -980,6 +980,7 @@ def main() -> int:
     ap.add_argument("--e2e-sizes", help="points:runs,... e.g. 10000:3,100000:2")
     ap.add_argument("--sweep-clients", default=None)
     ap.add_argument("--sweep-seconds", type=float, default=None)
+    ap.add_argument("--sweep-configs", default=None, help="semicolon-separated labels of the sweep's server configs to run")
     ap.add_argument("--request-timeout", type=float, default=900.0)
     ap.add_argument("--max-minutes", type=float, default=None, help="refuse to start a section past this budget")
     ap.add_argument("--large", action="store_true", help=f"also the learned model on 1M points (end to end + peak memory); long on CPU")
@@ -1039,7 +1040,12 @@ def main() -> int:
         cfg.orient_sizes = [(100_000, 3), (1_000_000, 3)]
         cfg.memory_cases = [("pca", 1_000_000)]  # add (a.model, 1_000_000) with --large: ~3 min on this machine (bench/results/large)
         other_threads = 2 if a.threads == 1 else 1  # the thread count the sweep compares the default with
-        cfg.sweep_configs = [("off", a.threads, 1, 0), ("on (default)", a.threads, 4, 1), ("on, b8 2ms", a.threads, 8, 2), (f"on, {other_threads} thread{'s' if other_threads > 1 else ''}", other_threads, 4, 1)]
+        # (label, --threads, --max-batch, --max-queue-delay-ms, further server arguments...)
+        cfg.sweep_configs = [("off (CPU default)", a.threads, 1, 0), ("off, no solo session", a.threads, 1, 0, "--solo-threads", "1"),
+                             ("on, b4 1ms", a.threads, 4, 1), ("on, b8 2ms", a.threads, 8, 2),
+                             (f"off, {other_threads} thread{'s' if other_threads > 1 else ''}", other_threads, 1, 0)]
+    if a.sweep_configs:
+        cfg.sweep_configs = [c for c in cfg.sweep_configs if c[0] in a.sweep_configs.split(";")]
         cfg.sweep_clients = [1, 2, 4, 8, 16, 32]
         cfg.sweep_seconds = 6.0
     if a.large or a.gpu:
