@@ -49,6 +49,11 @@ pub struct EngineArgs {
     /// batches on separate cores keep every core busy where one batch's small operators would leave them idle.
     #[arg(long, env = "GEOATTN_SESSIONS", default_value_t = 0)]
     pub sessions: usize,
+    /// Intra-op threads of each model's solo session, which runs a batch that has the model to itself (nothing
+    /// else running or waiting), so that one patch alone does not leave all cores but one idle (0: --threads x
+    /// --sessions; 1: no solo session, such a batch runs like any other). CPU only.
+    #[arg(long, env = "GEOATTN_SOLO_THREADS", default_value_t = 0)]
+    pub solo_threads: usize,
     /// Largest batch of patches per model run [default: 1 on CPU, 32 on CUDA].
     #[arg(long, env = "GEOATTN_MAX_BATCH")]
     pub max_batch: Option<usize>,
@@ -88,10 +93,12 @@ impl EngineArgs {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let threads = self.threads.max(1);
         let sessions = if self.sessions == 0 { (cores / threads).max(1) } else { self.sessions };
+        let solo_threads = if self.solo_threads == 0 { threads * sessions } else { self.solo_threads };
         EngineConfig {
             models_dir: self.models_dir.clone(),
             threads,
             sessions,
+            solo_threads,
             max_batch: self.max_batch,
             max_queue_delay: self.max_queue_delay_ms.map(|ms| Duration::from_secs_f64(ms.max(0.0) / 1e3)),
             queue_capacity: self.queue_capacity,

@@ -1,7 +1,9 @@
 //! Dynamic batching: one queue and one task per model. Patches from concurrent requests wait in a bounded
 //! queue; the task takes up to `max_batch` of them, waiting at most `max_delay` for the batch to fill,
 //! and runs the batch on a blocking thread, up to the model's `concurrency` batches at once (while all are
-//! busy the queue fills, and the next batch is taken when one finishes). A patch whose requester has gone
+//! busy the queue fills, and the next batch is taken when one finishes). A batch that has the model to itself
+//! (no other running, none waiting) may run spread over every worker's cores, holding them all meanwhile: one
+//! patch on one core of an idle machine would leave the others idle. A patch whose requester has gone
 //! (its receiver dropped) is discarded before it runs.
 
 use std::sync::Arc;
@@ -22,6 +24,15 @@ pub trait PatchModel: Send + Sync + 'static {
     fn concurrency(&self) -> usize {
         1
     }
+    /// Run a batch that has the model to itself: nothing else running, nothing waiting. A model may spread it
+    /// over the cores of all its `concurrency` workers (`widens_alone`); the batcher holds them all meanwhile.
+    fn run_alone(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
+        self.run(points, b, n)
+    }
+    /// Whether `run_alone` uses more cores than `run`.
+    fn widens_alone(&self) -> bool {
+        false
+    }
 }
 
 impl PatchModel for OnnxModel {
@@ -39,6 +50,14 @@ impl PatchModel for OnnxModel {
 
     fn concurrency(&self) -> usize {
         self.sessions()
+    }
+
+    fn run_alone(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
+        OnnxModel::run_alone(self, points, b, n)
+    }
+
+    fn widens_alone(&self) -> bool {
+        self.has_solo_session()
     }
 }
 
@@ -138,7 +157,8 @@ async fn run(
     let per_patch = n * model.values_per_point();
     let mut batch_id = 0u64;
     let depth = metrics.queue_depth.with_label_values(&[&name]);
-    let workers = Arc::new(tokio::sync::Semaphore::new(model.concurrency().max(1)));
+    let concurrency = model.concurrency().max(1);
+    let workers = Arc::new(tokio::sync::Semaphore::new(concurrency));
     while let Some(first) = rx.recv().await {
         // Wait for a free worker first: the batch fills with what queues up meanwhile.
         let Ok(worker) = workers.clone().acquire_owned().await else { break };
@@ -171,6 +191,14 @@ async fn run(
             continue;
         }
 
+        // Alone: no other batch running (every other worker free) and none waiting. It then takes the other
+        // workers too, so that no batch starts on their cores while it runs.
+        let others = if model.widens_alone() && rx.is_empty() {
+            workers.clone().try_acquire_many_owned(concurrency as u32 - 1).ok()
+        } else {
+            None
+        };
+
         batch_id += 1;
         let b = jobs.len();
         let started = Instant::now();
@@ -189,13 +217,17 @@ async fn run(
         let (name, metrics) = (name.clone(), metrics.clone());
         tokio::spawn(async move {
             // spawn_blocking turns a panic inside ONNX Runtime glue into a JoinError instead of killing the task.
-            let result = tokio::task::spawn_blocking(move || m.run(input, b, n)).await;
-            drop(worker);
+            let alone = others.is_some();
+            tracing::trace!(model = %name, batch_id, size = b, alone, "batch");
+            let result =
+                tokio::task::spawn_blocking(move || if alone { m.run_alone(input, b, n) } else { m.run(input, b, n) })
+                    .await;
+            drop((worker, others));
             answer(&name, &metrics, jobs, result, started, batch_id, per_patch);
         });
     }
     // Let running batches finish and answer before the batcher is gone.
-    let _ = workers.acquire_many(model.concurrency().max(1) as u32).await;
+    let _ = workers.acquire_many(concurrency as u32).await;
     tracing::debug!(model = %name, "batcher stopped");
 }
 
@@ -443,6 +475,93 @@ mod tests {
             assert_eq!(values(rx).await.unwrap(), vec![i as f32; 4], "answers reach their patch");
         }
         assert_eq!(model.most.load(std::sync::atomic::Ordering::SeqCst), 2, "two batches ran at once, never three");
+    }
+
+    /// Two workers and a wider way to run a lone batch: records which batches ran alone and whether any batch
+    /// ran beside one that was alone. Every batch waits for `gate`.
+    struct Widening {
+        gate: Gate,
+        running: std::sync::atomic::AtomicUsize,
+        alone_now: std::sync::atomic::AtomicBool,
+        started: std::sync::atomic::AtomicUsize,
+        runs: Mutex<Vec<bool>>,
+        overlapped: std::sync::atomic::AtomicBool,
+    }
+
+    impl Widening {
+        fn batch(&self, points: Vec<f32>, alone: bool) -> Result<Vec<f32>, String> {
+            use std::sync::atomic::Ordering::SeqCst;
+            let others = self.running.fetch_add(1, SeqCst);
+            if self.alone_now.load(SeqCst) || (alone && others > 0) {
+                self.overlapped.store(true, SeqCst);
+            }
+            if alone {
+                self.alone_now.store(true, SeqCst);
+            }
+            self.runs.lock().unwrap().push(alone);
+            self.started.fetch_add(1, SeqCst);
+            self.gate.wait();
+            if alone {
+                self.alone_now.store(false, SeqCst);
+            }
+            self.running.fetch_sub(1, SeqCst);
+            Ok(points.chunks_exact(3).map(|p| p[0]).collect())
+        }
+    }
+
+    impl PatchModel for Widening {
+        fn patch_points(&self) -> usize {
+            4
+        }
+        fn values_per_point(&self) -> usize {
+            1
+        }
+        fn concurrency(&self) -> usize {
+            2
+        }
+        fn run(&self, points: Vec<f32>, _b: usize, _n: usize) -> Result<Vec<f32>, String> {
+            self.batch(points, false)
+        }
+        fn run_alone(&self, points: Vec<f32>, _b: usize, _n: usize) -> Result<Vec<f32>, String> {
+            self.batch(points, true)
+        }
+        fn widens_alone(&self) -> bool {
+            true
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_lone_batch_runs_wide_and_nothing_runs_beside_it() {
+        use std::sync::atomic::Ordering::SeqCst;
+        let model = Arc::new(Widening {
+            gate: Gate::new(false),
+            running: Default::default(),
+            alone_now: Default::default(),
+            started: Default::default(),
+            runs: Mutex::default(),
+            overlapped: Default::default(),
+        });
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), Metrics::new());
+        let first = batcher.submit([patch(0.0)]).await.unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while model.started.load(SeqCst) < 1 {
+            assert!(Instant::now() < deadline, "the batcher never ran a batch");
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        // More patches while the lone one runs: they wait for it, although a worker would be free.
+        let more = batcher.submit((1..4).map(|i| patch(i as f32))).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let started_beside = model.started.load(SeqCst) - 1;
+        model.gate.open();
+        assert_eq!(started_beside, 0, "no batch started beside the lone one");
+        for (i, rx) in first.into_iter().chain(more).enumerate() {
+            assert_eq!(values(rx).await.unwrap(), vec![i as f32; 4], "answers reach their patch");
+        }
+        let runs = model.runs.lock().unwrap().clone();
+        assert_eq!(runs.len(), 4);
+        assert!(runs[0], "the first patch had the model to itself");
+        assert!(!runs[1], "the next one had company waiting: one worker");
+        assert!(!model.overlapped.load(SeqCst), "no batch ran beside a lone one: {runs:?}");
     }
 
     #[tokio::test]

@@ -86,6 +86,9 @@ pub struct EngineConfig {
     pub threads: usize,
     /// Sessions per model: batches of one model that run at once.
     pub sessions: usize,
+    /// Intra-op threads of the session for a batch that has its model to itself; no such session at 1 or below
+    /// `threads`.
+    pub solo_threads: usize,
     /// Overrides of the provider-dependent defaults.
     pub max_batch: Option<usize>,
     pub max_queue_delay: Option<Duration>,
@@ -158,7 +161,7 @@ impl LoadedModels {
         let mut models = Vec::new();
         let mut skipped = Vec::new();
         for file in files {
-            match OnnxModel::load(&env, &file, config.threads, config.sessions, preferred_provider()) {
+            match OnnxModel::load(&env, &file, config.threads, config.sessions, config.solo_threads, preferred_provider()) {
                 Ok(m) => {
                     tracing::info!(file = %file.display(), arch = %m.card.arch, tasks = ?m.card.tasks, patch_points = m.card.patch_points, k = m.card.k, provider = m.provider.as_str(), "model loaded");
                     models.push(m);

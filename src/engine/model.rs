@@ -52,24 +52,30 @@ pub struct OnnxModel {
     neighbours: Option<String>,
     /// Sessions of the same file, one per batch that may run at once (ort runs a session with `&mut self`).
     sessions: Vec<Mutex<Session>>,
+    /// A session with more intra-op threads (by default those of all `sessions` together) for a batch that has
+    /// the model to itself: a lone patch on one single-threaded session would leave the other cores idle.
+    solo: Option<Mutex<Session>>,
 }
 
 impl OnnxModel {
-    /// Load `path` into `sessions` sessions of `threads` intra-op threads each.
+    /// Load `path` into `sessions` sessions of `threads` intra-op threads each, and on CPU a solo session of
+    /// `solo_threads` where that is more than `threads`.
     pub fn load(
         env: &Environment,
         path: &Path,
         threads: usize,
         sessions: usize,
+        solo_threads: usize,
         provider: Provider,
     ) -> Result<Self, LoadError> {
         let fail = |e: &dyn std::fmt::Display| LoadError::Session { path: path.to_path_buf(), message: e.to_string() };
-        let open = |provider: Provider| -> Result<(Session, Provider), LoadError> {
+        let open_with = |provider: Provider, threads: usize| -> Result<(Session, Provider), LoadError> {
             let builder = Session::builder(env).map_err(|e| fail(&e))?;
             let builder = builder.with_intra_threads(threads.max(1)).map_err(|e| fail(&e))?;
             let (mut builder, provider) = register_provider(builder, provider);
             Ok((builder.commit_from_file(path).map_err(|e| fail(&e))?, provider))
         };
+        let open = |provider: Provider| open_with(provider, threads);
         let (session, provider) = open(provider)?;
 
         let meta = session.metadata().map_err(|e| fail(&e))?;
@@ -147,12 +153,41 @@ impl OnnxModel {
         for _ in 1..sessions.max(1) {
             all.push(Mutex::new(open(provider)?.0));
         }
-        Ok(Self { card, provider, input, neighbours, sessions: all })
+        let solo = if solo_threads > threads.max(1) && provider == Provider::Cpu {
+            Some(Mutex::new(open_with(provider, solo_threads)?.0))
+        } else {
+            None
+        };
+        Ok(Self { card, provider, input, neighbours, sessions: all, solo })
     }
 
-    /// Run `b` patches of `n` points (`points.len() == b * n * 3`). Returns, patch after patch, each task's
-    /// values in `card.tasks` order (`n * 3` normals, `n` logits), checked against the contract.
+    /// Run `b` patches of `n` points (`points.len() == b * n * 3`) on a free session. Returns, patch after
+    /// patch, each task's values in `card.tasks` order (`n * 3` normals, `n` logits), checked against the contract.
     pub fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
+        // The batcher runs at most `sessions.len()` batches at once, so one of them is free.
+        let mut session = self
+            .sessions
+            .iter()
+            .find_map(|s| s.try_lock().ok())
+            .unwrap_or_else(|| self.sessions[0].lock().unwrap_or_else(|poisoned| poisoned.into_inner()));
+        self.run_on(&mut session, points, b, n)
+    }
+
+    /// `run` for a batch that has the model to itself, spread over every session's threads where there is a
+    /// session for that (`solo`).
+    pub fn run_alone(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
+        match self.solo.as_ref().and_then(|s| s.try_lock().ok()) {
+            Some(mut solo) => self.run_on(&mut solo, points, b, n),
+            None => self.run(points, b, n),
+        }
+    }
+
+    /// Whether `run_alone` uses more threads than `run`.
+    pub fn has_solo_session(&self) -> bool {
+        self.solo.is_some()
+    }
+
+    fn run_on(&self, session: &mut Session, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
         let neighbours = match &self.neighbours {
             Some(name) => {
                 let k = self.card.k.min(n);
@@ -162,12 +197,6 @@ impl OnnxModel {
             None => None,
         };
         let tensor = Tensor::from_array(([b, n, 3], points)).map_err(|e| e.to_string())?;
-        // The batcher runs at most `sessions.len()` batches at once, so one of them is free.
-        let mut session = self
-            .sessions
-            .iter()
-            .find_map(|s| s.try_lock().ok())
-            .unwrap_or_else(|| self.sessions[0].lock().unwrap_or_else(|poisoned| poisoned.into_inner()));
         let outputs = match neighbours {
             Some((name, rows)) => session.run(ort::inputs![self.input.as_str() => tensor, name => rows]),
             None => session.run(ort::inputs![self.input.as_str() => tensor]),
