@@ -8,7 +8,8 @@ mod common;
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::sync::Mutex;
+use std::future::Future;
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use common::Server;
@@ -21,6 +22,15 @@ const SIDE: usize = 408;
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 /// A stage that checks its flag stops within a fraction of this; one that ran to its end would not.
 const STOPS_WITHIN: Duration = Duration::from_millis(1500);
+
+fn alone() -> MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Runs an async test body on a runtime of its own, so that the one-at-a-time guard is held outside it.
+fn on_runtime(body: impl Future<Output = ()>) {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("a runtime").block_on(body)
+}
 
 const PREDICT: &str = "/v1/predict?model=ga&orient=consistent";
 
@@ -65,7 +75,7 @@ fn send(server: &Server, body: &[u8]) -> TcpStream {
 
 #[test]
 fn a_request_past_the_timeout_stops_its_tiling() {
-    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _alone = alone();
     let server = Server::start(&["--request-timeout-s", "0.5"]);
     let mut s = send(&server, &common::raw_f32(&common::cube(SIDE)));
     let mut raw = Vec::new();
@@ -81,7 +91,7 @@ fn a_request_past_the_timeout_stops_its_tiling() {
 
 #[test]
 fn a_client_that_hangs_up_stops_its_tiling() {
-    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _alone = alone();
     let server = Server::start(&[]);
     let s = send(&server, &common::raw_f32(&common::cube(SIDE)));
     // The cloud is decoded: the tiling is under way.
@@ -115,41 +125,45 @@ fn grpc_request() -> pb::PredictRequest {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_grpc_call_past_its_deadline_stops_its_tiling() {
-    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let server = Server::start(&[]);
-    let mut client = grpc_client(&server).await;
-    let mut call = tonic::Request::new(grpc_request());
-    call.set_timeout(Duration::from_millis(500));
-    let e = client.predict(call).await.unwrap_err();
-    assert!(matches!(e.code(), tonic::Code::DeadlineExceeded | tonic::Code::Cancelled), "{e:?}");
-    let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
-    eprintln!("tiling stopped {stopped:?} after the deadline");
-    let stopped = stopped.expect("the tiling stopped");
-    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the deadline");
-    assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+#[test]
+fn a_grpc_call_past_its_deadline_stops_its_tiling() {
+    let _alone = alone();
+    on_runtime(async {
+        let server = Server::start(&[]);
+        let mut client = grpc_client(&server).await;
+        let mut call = tonic::Request::new(grpc_request());
+        call.set_timeout(Duration::from_millis(500));
+        let e = client.predict(call).await.unwrap_err();
+        assert!(matches!(e.code(), tonic::Code::DeadlineExceeded | tonic::Code::Cancelled), "{e:?}");
+        let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
+        eprintln!("tiling stopped {stopped:?} after the deadline");
+        let stopped = stopped.expect("the tiling stopped");
+        assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the deadline");
+        assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+    });
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_scanner_that_goes_away_stops_its_frames_tiling() {
-    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let server = Server::start(&[]);
-    let mut client = grpc_client(&server).await;
-    let frame = pb::Frame { id: 1, request: Some(grpc_request()), scan_id: "scan".into(), accumulate: true };
-    // The stream stays open (no half-close): the scanner is still scanning when it goes away.
-    let (frames, rx) = tokio::sync::mpsc::channel(1);
-    frames.send(frame).await.unwrap();
-    let answers = client.predict_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while finished(&server, "decode") == 0 && cancelled(&server, "tiling") == 0 {
-        assert!(Instant::now() < deadline, "the frame was never decoded");
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    drop((answers, frames, client));
-    let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
-    eprintln!("tiling stopped {stopped:?} after the scanner left");
-    let stopped = stopped.expect("the tiling stopped");
-    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the scanner left");
-    assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+#[test]
+fn a_scanner_that_goes_away_stops_its_frames_tiling() {
+    let _alone = alone();
+    on_runtime(async {
+        let server = Server::start(&[]);
+        let mut client = grpc_client(&server).await;
+        let frame = pb::Frame { id: 1, request: Some(grpc_request()), scan_id: "scan".into(), accumulate: true };
+        // The stream stays open (no half-close): the scanner is still scanning when it goes away.
+        let (frames, rx) = tokio::sync::mpsc::channel(1);
+        frames.send(frame).await.unwrap();
+        let answers = client.predict_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while finished(&server, "decode") == 0 && cancelled(&server, "tiling") == 0 {
+            assert!(Instant::now() < deadline, "the frame was never decoded");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        drop((answers, frames, client));
+        let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
+        eprintln!("tiling stopped {stopped:?} after the scanner left");
+        let stopped = stopped.expect("the tiling stopped");
+        assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the scanner left");
+        assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+    });
 }

@@ -1,7 +1,7 @@
 """Whole-cloud evaluation through the product: the release binary predicts, this script scores.
 
     python3 models/training/evaluate.py [--condition clean|noisy|dense|scan] [--set abc-val|synth-test|fandisk]
-                                        [--binary target/release/geoattn] [--threads 2] [--out models/eval]
+                                        [--binary target/release/geoattn] [--threads 0] [--out models/eval]
 
 Each evaluation cloud (validation ABC models sampled to ~32k points with the data.py recipe; `dense`: ~100k; `noisy`:
 the 32k clouds with Gaussian noise of sigma = 0.5 x the sampling distance h on every coordinate, ground truth of the
@@ -158,7 +158,7 @@ def main(argv=None):
     ap.add_argument("--models-dir", default=MODELS_DIR)
     ap.add_argument("--models", nargs="+", default=["dgcnn", "ga", "pca"], help="served model names to evaluate")
     ap.add_argument("--out", default=os.path.join(MODELS_DIR, "eval"))
-    ap.add_argument("--threads", type=int, default=2, help="the binary's --threads")
+    ap.add_argument("--threads", type=int, default=0, help="the binary's --threads (0: its default, a session per core)")
     ap.add_argument("--condition", default="clean", choices=sorted(PROTOCOLS))
     ap.add_argument("--embed", action="store_true", help="write geoattn.metrics (clean abc-val) into the ONNX files")
     ap.add_argument("--set", default="abc-val", choices=["abc-val", "synth-test", "fandisk"],

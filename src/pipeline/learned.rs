@@ -17,17 +17,24 @@ use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
 use crate::geometry::tiling::{Tiling, TilingParams, tile_around};
 use crate::geometry::{Point, UnitFrame};
 
+/// What a request asks of a learned model once decoded: the cloud, of which the first `answered` points are asked
+/// about (the rest is context), the outputs and their orientation.
+pub(super) struct LearnedJob {
+    pub points: Arc<Vec<Point>>,
+    pub answered: usize,
+    pub outputs: Outputs,
+    pub orient: Orient,
+}
+
 impl Pipeline {
     pub(super) async fn run_learned(
         &self,
         model: &LearnedModel,
-        points: Arc<Vec<Point>>,
-        answered: usize,
-        outputs: Outputs,
-        how: Orient,
+        job: LearnedJob,
         progress: Option<Progress>,
         cancel: &Cancel,
     ) -> Result<Prediction> {
+        let LearnedJob { points, answered, outputs, orient: how } = job;
         // The networks to run, each with the wanted tasks it answers: a task goes to the first network that
         // answers it, and a network with both heads runs once for both.
         let mut heads: Vec<(Head, Vec<Task>)> = Vec::new();

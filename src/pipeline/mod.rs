@@ -135,7 +135,8 @@ impl Pipeline {
         let mut prediction = match model.kind() {
             ModelKind::Classical => self.run_pca(points.clone(), outputs, orient, &cancel).await?,
             ModelKind::Learned(m) => {
-                self.run_learned(m, points.clone(), answered, outputs, orient, progress, &cancel).await?
+                let job = learned::LearnedJob { points: points.clone(), answered, outputs, orient };
+                self.run_learned(m, job, progress, &cancel).await?
             }
         };
         prediction.points = Arc::try_unwrap(points).unwrap_or_else(|shared| shared.to_vec());
