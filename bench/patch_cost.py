@@ -48,6 +48,23 @@ def cpu_ms(path: str, x: np.ndarray) -> float:
     return min(times) * 1e3
 
 
+def _cpu_ms_to(queue, path: str, x: np.ndarray) -> None:
+    queue.put(cpu_ms(path, x))
+
+
+def cpu_ms_in_child(path: str, x: np.ndarray) -> float | None:
+    """`cpu_ms` in a child process: a quantised graph can make ONNX Runtime abort (a failed C++ assertion in a
+    graph optimiser), which is then reported as None instead of ending this script."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_cpu_ms_to, args=(queue, path, x))
+    child.start()
+    child.join()
+    return queue.get() if child.exitcode == 0 and not queue.empty() else None
+
+
 def openvino_ms(path: str, x: np.ndarray, precision: str) -> float:
     import openvino as ov
 
@@ -165,8 +182,9 @@ def main() -> int:
             rows.append(f"| `{os.path.relpath(f, REPO)}` | float32 | {cpu_ms(f, x):.1f} |")
             if a.int8:
                 for name, q in quantised(f, work).items():
-                    ms = f"{cpu_ms(q, x):.1f}" if q else "ONNX Runtime's quantiser aborted"
-                    rows.append(f"| `{os.path.relpath(f, REPO)}` | {name} | {ms} |")
+                    ms = cpu_ms_in_child(q, x) if q else None
+                    cell = f"{ms:.1f}" if ms is not None else ("ONNX Runtime aborted running it" if q else "the quantiser aborted")
+                    rows.append(f"| `{os.path.relpath(f, REPO)}` | {name} | {cell} |")
             if a.openvino:
                 for precision in ("f32", "bf16"):
                     rows.append(f"| `{os.path.relpath(f, REPO)}` | OpenVINO {precision} | {openvino_ms(f, x, precision):.1f} |")

@@ -1044,10 +1044,10 @@ def main() -> int:
         cfg.sweep_configs = [("off (CPU default)", a.threads, 1, 0), ("off, no solo session", a.threads, 1, 0, "--solo-threads", "1"),
                              ("on, b4 1ms", a.threads, 4, 1), ("on, b8 2ms", a.threads, 8, 2),
                              (f"off, {other_threads} thread{'s' if other_threads > 1 else ''}", other_threads, 1, 0)]
-    if a.sweep_configs:
-        cfg.sweep_configs = [c for c in cfg.sweep_configs if c[0] in a.sweep_configs.split(";")]
         cfg.sweep_clients = [1, 2, 4, 8, 16, 32]
         cfg.sweep_seconds = 6.0
+    if a.sweep_configs:
+        cfg.sweep_configs = [c for c in cfg.sweep_configs if c[0] in a.sweep_configs.split(";")]
     if a.large or a.gpu:
         cfg.memory_cases.append((a.model, 1_000_000))
     if a.gpu:
