@@ -83,6 +83,8 @@ pub struct PatchResult {
 
 struct Job {
     points: Vec<f32>,
+    /// More patches of the same request are on their way: a batch of this one is not alone.
+    more_follow: bool,
     enqueued: Instant,
     reply: oneshot::Sender<Result<PatchResult, Error>>,
 }
@@ -123,9 +125,10 @@ impl Batcher {
         patches: impl IntoIterator<Item = Vec<f32>>,
     ) -> Result<Vec<oneshot::Receiver<Result<PatchResult, Error>>>, Error> {
         let mut receivers = Vec::new();
-        for (i, points) in patches.into_iter().enumerate() {
+        let mut patches = patches.into_iter().enumerate().peekable();
+        while let Some((i, points)) = patches.next() {
             let (reply, rx) = oneshot::channel();
-            let job = Job { points, enqueued: Instant::now(), reply };
+            let job = Job { points, more_follow: patches.peek().is_some(), enqueued: Instant::now(), reply };
             if i == 0 {
                 self.tx.try_send(job).map_err(|e| match e {
                     mpsc::error::TrySendError::Full(_) => Error::Overloaded { queue: self.name.to_string() },
@@ -191,9 +194,9 @@ async fn run(
             continue;
         }
 
-        // Alone: no other batch running (every other worker free) and none waiting. It then takes the other
-        // workers too, so that no batch starts on their cores while it runs.
-        let others = if model.widens_alone() && rx.is_empty() {
+        // Alone: no other batch running (every other worker free), none waiting and none on its way. It then
+        // takes the other workers too, so that no batch starts on their cores while it runs.
+        let others = if model.widens_alone() && rx.is_empty() && !jobs.iter().any(|j| j.more_follow) {
             workers.clone().try_acquire_many_owned(concurrency as u32 - 1).ok()
         } else {
             None
@@ -561,6 +564,28 @@ mod tests {
         assert_eq!(runs.len(), 4);
         assert!(runs[0], "the first patch had the model to itself");
         assert!(!runs[1], "the next one had company waiting: one worker");
+        assert!(!model.overlapped.load(SeqCst), "no batch ran beside a lone one: {runs:?}");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_patches_of_a_larger_request_do_not_run_alone_until_its_last() {
+        use std::sync::atomic::Ordering::SeqCst;
+        let model = Arc::new(Widening {
+            gate: Gate::new(true),
+            running: Default::default(),
+            alone_now: Default::default(),
+            started: Default::default(),
+            runs: Mutex::default(),
+            overlapped: Default::default(),
+        });
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), Metrics::new());
+        let rxs = batcher.submit((0..5).map(|i| patch(i as f32))).await.unwrap();
+        for (i, rx) in rxs.into_iter().enumerate() {
+            assert_eq!(values(rx).await.unwrap(), vec![i as f32; 4]);
+        }
+        let runs = model.runs.lock().unwrap().clone();
+        assert_eq!(runs.len(), 5);
+        assert!(!runs[..4].iter().any(|&alone| alone), "more patches were on their way: {runs:?}");
         assert!(!model.overlapped.load(SeqCst), "no batch ran beside a lone one: {runs:?}");
     }
 
