@@ -86,16 +86,18 @@ def machine() -> dict:
 
 
 def background_jobs() -> list[str]:
-    """Other CPU consumers right now (e.g. the training job at nice 19): pid, nice, %cpu, command."""
-    out = subprocess.run(["ps", "-eo", "pid,ni,pcpu,args", "--sort=-pcpu"], capture_output=True, text=True, timeout=10).stdout.splitlines()[1:]
+    """Other CPU consumers right now (e.g. the training job at nice 19): pid, nice, %cpu, command. ps's %cpu is
+    the process's average over its life, so a stopped process (state T, e.g. a training paused with SIGSTOP for
+    the benchmark) is left out: it takes no CPU while stopped."""
+    out = subprocess.run(["ps", "-eo", "pid,ni,stat,pcpu,args", "--sort=-pcpu"], capture_output=True, text=True, timeout=10).stdout.splitlines()[1:]
     me = os.getpid()
     jobs = []
     for line in out:
-        parts = line.split(None, 3)
-        if len(parts) < 4 or int(parts[0]) == me:
+        parts = line.split(None, 4)
+        if len(parts) < 5 or int(parts[0]) == me or parts[2].startswith("T"):
             continue
-        if float(parts[2]) >= 5.0:
-            jobs.append(f"pid {parts[0]} nice {parts[1]} {parts[2]}% cpu: {parts[3][:110]}")
+        if float(parts[3]) >= 5.0:
+            jobs.append(f"pid {parts[0]} nice {parts[1]} {parts[3]}% cpu: {parts[4][:110]}")
     return jobs[:6]
 
 
