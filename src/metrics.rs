@@ -25,6 +25,8 @@ pub struct Metrics {
     pub patches: IntCounterVec,
     /// Patches discarded because their request had gone before they ran.
     pub patches_dropped: IntCounterVec,
+    /// Batches that had their model to themselves and ran on its solo session, by queue.
+    pub solo_batches: IntCounterVec,
     /// 1 for the execution provider each queue runs on.
     pub provider: IntGaugeVec,
     /// Requests whose CPU work stopped part-way because the request went away (timeout, client gone), by
@@ -99,6 +101,11 @@ impl Metrics {
             patches_dropped: counter(
                 "patches_dropped_total",
                 "Queued patches dropped because their request went away",
+                &["queue"],
+            ),
+            solo_batches: counter(
+                "solo_batches_total",
+                "Batches run on the solo session (all cores), having had the model to themselves",
                 &["queue"],
             ),
             provider: gauge("execution_provider", "Execution provider in use (1) per queue", &["queue", "provider"]),

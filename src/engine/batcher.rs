@@ -221,7 +221,9 @@ async fn run(
         tokio::spawn(async move {
             // spawn_blocking turns a panic inside ONNX Runtime glue into a JoinError instead of killing the task.
             let alone = others.is_some();
-            tracing::trace!(model = %name, batch_id, size = b, alone, "batch");
+            if alone {
+                metrics.solo_batches.with_label_values(&[&name]).inc();
+            }
             let result =
                 tokio::task::spawn_blocking(move || if alone { m.run_alone(input, b, n) } else { m.run(input, b, n) })
                     .await;
@@ -544,7 +546,8 @@ mod tests {
             runs: Mutex::default(),
             overlapped: Default::default(),
         });
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), Metrics::new());
+        let metrics = Metrics::new();
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), metrics.clone());
         let first = batcher.submit([patch(0.0)]).await.unwrap();
         let deadline = Instant::now() + Duration::from_secs(10);
         while model.started.load(SeqCst) < 1 {
@@ -563,6 +566,7 @@ mod tests {
         let runs = model.runs.lock().unwrap().clone();
         assert_eq!(runs.len(), 4);
         assert!(runs[0], "the first patch had the model to itself");
+        assert_eq!(metrics.solo_batches.with_label_values(&["t"]).get(), runs.iter().filter(|&&a| a).count() as u64);
         assert!(!runs[1], "the next one had company waiting: one worker");
         assert!(!model.overlapped.load(SeqCst), "no batch ran beside a lone one: {runs:?}");
     }
