@@ -6,9 +6,9 @@
 
 mod common;
 
+use std::future::Future;
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::future::Future;
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -29,7 +29,12 @@ fn alone() -> MutexGuard<'static, ()> {
 
 /// Runs an async test body on a runtime of its own, so that the one-at-a-time guard is held outside it.
 fn on_runtime(body: impl Future<Output = ()>) {
-    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("a runtime").block_on(body)
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("a runtime")
+        .block_on(body)
 }
 
 const PREDICT: &str = "/v1/predict?model=ga&orient=consistent";

@@ -330,3 +330,34 @@ fn real_ply_file_against_ground_truth() {
     let sharp = v["sharp"].as_array().unwrap().iter().filter(|s| s.as_bool().unwrap()).count();
     assert!((100..2000).contains(&sharp), "{sharp} of 4000 points called sharp on fandisk");
 }
+
+fn solo_batches(server: &Server, model: &str) -> f64 {
+    let line = format!("geoattn_solo_batches_total{{queue=\"{model}\"}}");
+    let text = server.get("/metrics").text();
+    text.lines().find_map(|l| l.strip_prefix(&line).and_then(|v| v.trim().parse().ok())).unwrap_or(0.0)
+}
+
+#[test]
+fn a_lone_patch_runs_on_the_solo_session_and_answers_as_the_others_do() {
+    let solo = Server::start(&[]);
+    let plain = Server::start(&["--solo-threads", "1"]);
+    let pts = cube(12); // one patch: nothing else runs or waits
+    for model in ["ga", "dgcnn"] {
+        let request = json!({"points": pts, "model": model});
+        let (a, b) = (solo.post_json("/v1/predict", &request).json(), plain.post_json("/v1/predict", &request).json());
+        assert_eq!(a["patches"], 1);
+        check_shapes(&a, pts.len());
+        let (na, nb) = (normals_of(&a), normals_of(&b));
+        let (pa, pb) = (f32s_of(&a, "sharp_probability"), f32s_of(&b, "sharp_probability"));
+        let same_normal = na.iter().zip(&nb).filter(|(x, y)| dot(**x, **y).abs() > 1.0 - 1e-5).count();
+        let same_probability = pa.iter().zip(&pb).filter(|(x, y)| (**x - **y).abs() < 1e-4).count();
+        assert!(same_normal * 100 >= pts.len() * 99, "{model}: {same_normal} of {} normals agree", pts.len());
+        assert!(
+            same_probability * 100 >= pts.len() * 99,
+            "{model}: {same_probability} of {} probabilities agree",
+            pts.len()
+        );
+        assert_eq!(solo_batches(&solo, model), 1.0, "{model}: the lone patch ran on the solo session");
+        assert_eq!(solo_batches(&plain, model), 0.0, "{model}: --solo-threads 1 has no solo session");
+    }
+}

@@ -161,7 +161,14 @@ impl LoadedModels {
         let mut models = Vec::new();
         let mut skipped = Vec::new();
         for file in files {
-            match OnnxModel::load(&env, &file, config.threads, config.sessions, config.solo_threads, preferred_provider()) {
+            match OnnxModel::load(
+                &env,
+                &file,
+                config.threads,
+                config.sessions,
+                config.solo_threads,
+                preferred_provider(),
+            ) {
                 Ok(m) => {
                     tracing::info!(file = %file.display(), arch = %m.card.arch, tasks = ?m.card.tasks, patch_points = m.card.patch_points, k = m.card.k, provider = m.provider.as_str(), "model loaded");
                     models.push(m);

@@ -213,8 +213,8 @@ mod tests {
         let out = pca(&noisy, &index, params.k);
         let t = noise_aware_threshold(&out.surface_variation, &params);
         assert!(t > 3.0 * params.sharp_threshold, "{t}");
-        let near_edge = |p: &Point| p.iter().filter(|&&x| x < 0.03 || x > 0.97).count() >= 2;
-        let far_from_edges = |p: &Point| p.iter().all(|&x| x > 0.15 && x < 0.85 || x < 0.01 || x > 0.99);
+        let near_edge = |p: &Point| p.iter().filter(|&&x| !(0.03..=0.97).contains(&x)).count() >= 2;
+        let far_from_edges = |p: &Point| p.iter().all(|&x| x > 0.15 && x < 0.85 || !(0.01..=0.99).contains(&x));
         let share = |pick: &dyn Fn(&Point) -> bool, threshold: f32| {
             let chosen: Vec<f32> =
                 clean.iter().zip(&out.surface_variation).filter(|(p, _)| pick(p)).map(|(_, &s)| s).collect();
