@@ -39,19 +39,21 @@ fn on_runtime(body: impl Future<Output = ()>) {
 
 const PREDICT: &str = "/v1/predict?model=ga&orient=consistent";
 
-fn metric(server: &Server, line_start: &str) -> u64 {
-    let text = server.get("/metrics").text();
-    text.lines()
-        .find_map(|l| l.strip_prefix(line_start).and_then(|v| v.trim().parse::<f64>().ok()))
-        .map_or(0, |v| v as u64)
-}
-
 fn cancelled(server: &Server, stage: &str) -> u64 {
-    metric(server, &format!("geoattn_requests_cancelled_total{{stage=\"{stage}\"}}"))
+    server.metric(&format!("geoattn_requests_cancelled_total{{stage=\"{stage}\"}}")) as u64
 }
 
 fn finished(server: &Server, stage: &str) -> u64 {
-    metric(server, &format!("geoattn_stage_duration_seconds_count{{stage=\"{stage}\"}}"))
+    server.metric(&format!("geoattn_stage_duration_seconds_count{{stage=\"{stage}\"}}")) as u64
+}
+
+/// The tiling stopped within [`STOPS_WITHIN`] of `event` and never finished.
+fn assert_tiling_stopped(server: &Server, event: &str) {
+    let stopped = stopped_within(server, "tiling", Duration::from_secs(60));
+    eprintln!("tiling stopped {stopped:?} after {event}");
+    let stopped = stopped.expect("the tiling stopped");
+    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after {event}");
+    assert_eq!(finished(server, "tiling"), 0, "and never finished");
 }
 
 /// How long until the server counts `stage` cancelled, if it does within `limit`.
@@ -87,11 +89,7 @@ fn a_request_past_the_timeout_stops_its_tiling() {
     s.read_to_end(&mut raw).unwrap();
     let answer = common::Reply::parse(&raw).unwrap();
     answer.assert_error(504, "timeout", "did not finish");
-    let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
-    eprintln!("tiling stopped {stopped:?} after the 504");
-    let stopped = stopped.expect("the tiling stopped");
-    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the 504");
-    assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+    assert_tiling_stopped(&server, "the 504");
 }
 
 #[test]
@@ -106,11 +104,7 @@ fn a_client_that_hangs_up_stops_its_tiling() {
         std::thread::sleep(Duration::from_millis(5));
     }
     drop(s);
-    let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
-    eprintln!("tiling stopped {stopped:?} after the client left");
-    let stopped = stopped.expect("the tiling stopped");
-    assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the client left");
-    assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+    assert_tiling_stopped(&server, "the client left");
 }
 
 async fn grpc_client(server: &Server) -> PointCloudServiceClient<tonic::transport::Channel> {
@@ -140,11 +134,7 @@ fn a_grpc_call_past_its_deadline_stops_its_tiling() {
         call.set_timeout(Duration::from_millis(500));
         let e = client.predict(call).await.unwrap_err();
         assert!(matches!(e.code(), tonic::Code::DeadlineExceeded | tonic::Code::Cancelled), "{e:?}");
-        let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
-        eprintln!("tiling stopped {stopped:?} after the deadline");
-        let stopped = stopped.expect("the tiling stopped");
-        assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the deadline");
-        assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+        assert_tiling_stopped(&server, "the deadline");
     });
 }
 
@@ -165,10 +155,6 @@ fn a_scanner_that_goes_away_stops_its_frames_tiling() {
             std::thread::sleep(Duration::from_millis(5));
         }
         drop((answers, frames, client));
-        let stopped = stopped_within(&server, "tiling", Duration::from_secs(60));
-        eprintln!("tiling stopped {stopped:?} after the scanner left");
-        let stopped = stopped.expect("the tiling stopped");
-        assert!(stopped < STOPS_WITHIN, "the tiling stopped {stopped:?} after the scanner left");
-        assert_eq!(finished(&server, "tiling"), 0, "and never finished");
+        assert_tiling_stopped(&server, "the scanner left");
     });
 }

@@ -332,9 +332,7 @@ fn real_ply_file_against_ground_truth() {
 }
 
 fn solo_batches(server: &Server, model: &str) -> f64 {
-    let line = format!("geoattn_solo_batches_total{{queue=\"{model}\"}}");
-    let text = server.get("/metrics").text();
-    text.lines().find_map(|l| l.strip_prefix(&line).and_then(|v| v.trim().parse().ok())).unwrap_or(0.0)
+    server.metric(&format!("geoattn_solo_batches_total{{queue=\"{model}\"}}"))
 }
 
 #[test]

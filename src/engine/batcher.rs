@@ -494,6 +494,17 @@ mod tests {
     }
 
     impl Widening {
+        fn new(open: bool) -> Arc<Self> {
+            Arc::new(Widening {
+                gate: Gate::new(open),
+                running: Default::default(),
+                alone_now: Default::default(),
+                started: Default::default(),
+                runs: Mutex::default(),
+                overlapped: Default::default(),
+            })
+        }
+
         fn batch(&self, points: Vec<f32>, alone: bool) -> Result<Vec<f32>, String> {
             use std::sync::atomic::Ordering::SeqCst;
             let others = self.running.fetch_add(1, SeqCst);
@@ -538,14 +549,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_lone_batch_runs_wide_and_nothing_runs_beside_it() {
         use std::sync::atomic::Ordering::SeqCst;
-        let model = Arc::new(Widening {
-            gate: Gate::new(false),
-            running: Default::default(),
-            alone_now: Default::default(),
-            started: Default::default(),
-            runs: Mutex::default(),
-            overlapped: Default::default(),
-        });
+        let model = Widening::new(false);
         let metrics = Metrics::new();
         let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), metrics.clone());
         let first = batcher.submit([patch(0.0)]).await.unwrap();
@@ -574,14 +578,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn the_patches_of_a_larger_request_do_not_run_alone_until_its_last() {
         use std::sync::atomic::Ordering::SeqCst;
-        let model = Arc::new(Widening {
-            gate: Gate::new(true),
-            running: Default::default(),
-            alone_now: Default::default(),
-            started: Default::default(),
-            runs: Mutex::default(),
-            overlapped: Default::default(),
-        });
+        let model = Widening::new(true);
         let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), Metrics::new());
         let rxs = batcher.submit((0..5).map(|i| patch(i as f32))).await.unwrap();
         for (i, rx) in rxs.into_iter().enumerate() {

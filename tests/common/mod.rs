@@ -67,6 +67,12 @@ impl Server {
         self.request("GET", path, &[], b"")
     }
 
+    /// The value of one Prometheus series of `/metrics` (`name{labels}`), 0 while the series is absent.
+    pub fn metric(&self, series: &str) -> f64 {
+        let text = self.get("/metrics").text();
+        text.lines().find_map(|l| l.strip_prefix(series).and_then(|v| v.trim().parse().ok())).unwrap_or(0.0)
+    }
+
     pub fn post(&self, path: &str, content_type: &str, body: &[u8]) -> Reply {
         self.request("POST", path, &[("Content-Type", content_type)], body)
     }
