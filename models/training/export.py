@@ -2,12 +2,15 @@
 
     python3 models/training/export.py --arch dgcnn ga [--metrics models/eval/results.json]
 
-Contract: inputs `points` float32 [B,N,3] raw patch coordinates (centring and unit-ball scaling are in-graph) and
-`neighbours` int64 [B,N,k] (k = `geoattn.k`): each point's k nearest points of its patch by Euclidean distance,
-nearest first, itself first (`neighbours_of` below; the server computes them with a k-d tree). Outputs `normals`
-float32 [B,N,3] (unit) and `sharp_logit` float32 [B,N]; dynamic B and N (N >= k). The graph is
-`serving_net.ServingNet`, the exact rewrite of the trained net (same weights, same function). `--in-graph-knn`
-exports the older contract instead: `points` alone, the xyz kNN a sorted TopK inside the graph.
+Contract (`geoattn.features = local-pca-v1`): the server computes each patch's xyz kNN (`geoattn.k` columns,
+nearest first, itself first; `neighbours_of` below) and from it the net's input features, and hands in
+`features` float32 [B,N,F] and `pca_normals` float32 [B,N,3|6] (`serving_net.serving_inputs`, the reference of
+src/geometry/patch_features.rs: F = 20, or 37 for the multi-scale nets, whose pca_normals are n16 then n64), and
+for DGCNN `neighbours` int64 [B,N,16], the first columns of that kNN. Outputs `normals` float32 [B,N,3] (unit) and
+`sharp_logit` float32 [B,N]; dynamic B and N (N >= geoattn.k). The graph is `serving_net.ServingNet`, the exact
+rewrite of the trained net (same weights, same function). Older contracts, which the server also reads:
+`--contract neighbours` (`points` float32 [B,N,3] raw coordinates and `neighbours` [B,N,geoattn.k]: the features
+in-graph) and `--contract in-graph` (`points` alone, the xyz kNN a sorted TopK inside the graph).
 """
 from __future__ import annotations
 
@@ -24,7 +27,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from data import DATA_RECIPE  # noqa: E402
 from nets import K, WIDE_K, GeoNet  # noqa: E402
-from serving_net import ServingNet  # noqa: E402
+from serving_net import FeaturesInput, ServingNet, serving_inputs  # noqa: E402
 
 MODELS_DIR = os.path.dirname(HERE)
 CKPT_DIR = os.path.join(MODELS_DIR, "checkpoints")
@@ -33,6 +36,8 @@ VERSION = "0.2.0"
 MULTISCALE_VERSION = "0.3.0"  # multi-scale inputs, fine-tuned from a 0.2.0 net (train.py --init-from)
 OUTPUTS = ["normals", "sharp_logit"]
 TASKS = "normals,sharp"
+FEATURES = "local-pca-v1"
+CONTRACTS = ("features", "neighbours", "in-graph")
 
 
 def load_net(arch, ckpt=None):
@@ -86,32 +91,52 @@ def neighbours_of(points, k=WIDE_K):
 
 
 def feeds(session, points):
-    """What an onnxruntime `session` of an exported graph takes for these patches: `points`, and `neighbours`
-    when the graph reads its xyz kNN from outside."""
-    out = {"points": np.asarray(points, dtype=np.float32)}
-    for i in session.get_inputs():
-        if i.name == "neighbours":
-            out["neighbours"] = neighbours_of(points, i.shape[2])
+    """What an onnxruntime `session` of an exported graph takes for these raw patches, whichever its contract."""
+    points = np.asarray(points, dtype=np.float32)
+    names = {i.name: i for i in session.get_inputs()}
+    if "features" not in names:
+        out = {"points": points}
+        if "neighbours" in names:
+            out["neighbours"] = neighbours_of(points, names["neighbours"].shape[2])
+        return out
+    wide = neighbours_of(points, WIDE_K if names["features"].shape[2] > 20 else K)
+    with torch.no_grad():
+        feat, normals = serving_inputs(torch.from_numpy(points), torch.from_numpy(wide), names["features"].shape[2] > 20)
+    out = {"features": feat.numpy(), "pca_normals": normals.numpy()}
+    if "neighbours" in names:
+        out["neighbours"] = np.ascontiguousarray(wide[..., :names["neighbours"].shape[2]])
     return out
 
 
-def export(net, arch, step, out_dir, metrics_path=None, neighbours_input=True):
+def export(net, arch, step, out_dir, metrics_path=None, contract="features"):
     path = os.path.join(out_dir, f"{arch}.onnx")
     serving = ServingNet(net)
     dummy = torch.randn(2, PATCH_POINTS, 3)
-    args, names = (dummy,), ["points"]
-    dyn = {"points": {0: "B", 1: "N"}, "normals": {0: "B", 1: "N"}, "sharp_logit": {0: "B", 1: "N"}}
-    if neighbours_input:
-        args, names = (dummy, torch.from_numpy(neighbours_of(dummy.numpy(), serving.neighbours_k))), ["points", "neighbours"]
-        dyn["neighbours"] = {0: "B", 1: "N"}
+    wide = torch.from_numpy(neighbours_of(dummy.numpy(), serving.neighbours_k))
+    batch = {0: "B", 1: "N"}
+    dyn = {"normals": batch, "sharp_logit": batch}
+    meta = {}
+    if contract == "features":
+        graph = FeaturesInput(serving)
+        with torch.no_grad():
+            feat, normals = serving_inputs(dummy, wide, net.multiscale)
+        args, names = (feat, normals), ["features", "pca_normals"]
+        if graph.takes_neighbours:
+            args, names = args + (wide[..., :net.k].contiguous(),), names + ["neighbours"]
+        meta["geoattn.features"] = FEATURES
+    elif contract == "neighbours":
+        graph, args, names = serving, (dummy, wide), ["points", "neighbours"]
+    else:
+        graph, args, names = serving, (dummy,), ["points"]
+    dyn.update({name: batch for name in names})
     with torch.no_grad():
-        torch.onnx.export(serving, args, path, input_names=names, output_names=OUTPUTS,
+        torch.onnx.export(graph, args, path, input_names=names, output_names=OUTPUTS,
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
         "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": WIDE_K if net.multiscale else K,
         "geoattn.version": (f"{MULTISCALE_VERSION}+finetune-step{step}" if net.multiscale else f"{VERSION}+step{step}"),
         "geoattn.data": DATA_RECIPE + (f"; fine-tune {net.finetune}" if getattr(net, "finetune", None) else ""),
-        "geoattn.metrics": metrics_for(arch, metrics_path)})
+        "geoattn.metrics": metrics_for(arch, metrics_path), **meta})
     return path
 
 
@@ -135,7 +160,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--checkpoint", nargs="*", default=[], metavar="ARCH=PATH",
                     help="weights to export for an arch (default models/checkpoints/<arch>.pt)")
-    ap.add_argument("--in-graph-knn", action="store_true", help="no `neighbours` input: the xyz kNN in the graph")
+    ap.add_argument("--contract", choices=CONTRACTS, default="features",
+                    help="the graph's inputs (module docstring); the server reads all three")
     a = ap.parse_args(argv)
     a.checkpoint = dict(c.split("=", 1) for c in a.checkpoint)
     torch.set_num_threads(a.threads)
@@ -144,7 +170,7 @@ def main(argv=None):
         if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
             torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale},
                        os.path.join(CKPT_DIR, f"{arch}-export.pt"))
-        p = export(net, arch, step, a.out_dir, a.metrics, neighbours_input=not a.in_graph_knn)
+        p = export(net, arch, step, a.out_dir, a.metrics, a.contract)
         check(p)
         print(f"exported {p} (step {step})", flush=True)
 

@@ -224,7 +224,13 @@ class ServingNet(nn.Module):
         xyz = normalize_patch(points)
         idx = neighbours if neighbours is not None else knn_scores(xyz).topk(self.neighbours_k, dim=-1)[1]
         feat, n16, n64 = _input_features(xyz, idx, self.multiscale)
-        x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx[..., :self.k], self.k)
+        return self.from_features(feat, n16, n64, None if self.arch == "ga" else idx[..., :self.k])
+
+    def from_features(self, feat, n16, n64, idx):
+        """The net past its input features: `feat` [B,N,F] (xyz first), the PCA normals n16 (and n64) the normals
+        head corrects, and for DGCNN layer 1's xyz kNN idx [B,N,k]."""
+        xyz = feat[..., :3]
+        x1 = self.ec1(feat, xyz, idx, self.k)
         x2 = self.ec2(x1, x1, None, self.k)
         x3 = self.ec3(x2, x2, None, self.k)
         cat = torch.cat([x1, x2, x3], dim=-1)
@@ -239,6 +245,36 @@ class ServingNet(nn.Module):
         a = _per_row(self.normals_rest[1], _lrelu(_per_row(self.normals_rest[0], a)))
         s = _per_row(self.sharp_rest[1], _lrelu(_per_row(self.sharp_rest[0], s))).squeeze(-1)
         return predicted_normal(a, n16, n64), s
+
+
+def serving_inputs(points, neighbours, multiscale):
+    """What a `FeaturesInput` graph takes for raw patches `points` [B,N,3] and their xyz kNN `neighbours`
+    [B,N,>=k] (nearest first): (`features` [B,N,F], `pca_normals` [B,N,3|6]). The reference of the server's
+    own computation (src/geometry/patch_features.rs)."""
+    xyz = normalize_patch(points)
+    feat, n16, n64 = _input_features(xyz, neighbours, multiscale)
+    return feat, (n16 if n64 is None else torch.cat([n16, n64], dim=-1))
+
+
+class FeaturesInput(nn.Module):
+    """A ServingNet whose input features come from outside: (features [B,N,F], pca_normals [B,N,3|6]
+    (, neighbours [B,N,k] int64 for DGCNN's layer 1)) -> (normals, sharp_logit), the function of
+    `serving(points, neighbours)` for the inputs `serving_inputs(points, neighbours)` gives. The local PCAs are
+    thousands of 3 x 3 problems, elementwise work that a graph runtime runs op by op; the server computes them per
+    point in one pass."""
+
+    def __init__(self, serving: ServingNet):
+        super().__init__()
+        self.serving = serving
+
+    @property
+    def takes_neighbours(self):
+        return self.serving.arch != "ga"
+
+    def forward(self, features, pca_normals, neighbours=None):
+        n16 = pca_normals[..., :3]
+        n64 = pca_normals[..., 3:6] if self.serving.multiscale else None
+        return self.serving.from_features(features, n16, n64, neighbours)
 
 
 def max_abs_difference(net: GeoNet, points: torch.Tensor) -> tuple[float, float]:

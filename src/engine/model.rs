@@ -1,18 +1,20 @@
 //! One ONNX file: its `geoattn.*` metadata (the model card the server adapts to) and its session. A file is one
 //! network answering one or several tasks (`geoattn.tasks = "normals,sharp"`: one trunk, both heads; the older
-//! one-head files say `geoattn.task`). A file whose graph has a `neighbours` input gets each patch's xyz kNN
-//! from here (`geoattn.k` columns, nearest first) instead of computing it in-graph.
+//! one-head files say `geoattn.task`). What the graph takes per patch is told by its input names ([`GraphInputs`]):
+//! the current files take their input features, computed here from each patch's xyz kNN (`geoattn.k` columns,
+//! nearest first); older ones take the raw points, with or without that kNN.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use ort::environment::Environment;
-use ort::session::Session;
-use ort::value::{Tensor, TensorElementType};
+use ort::session::{Session, SessionInputValue};
+use ort::value::{Tensor, TensorElementType, ValueType};
 use serde::Serialize;
 
 use super::{Provider, Task};
 use crate::geometry::knn::patch_neighbours;
+use crate::geometry::patch_features::{FeatureLayout, LOCAL_PCA_V1, local_pca_features};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
@@ -44,12 +46,20 @@ pub struct ModelCard {
     pub file: String,
 }
 
+/// A graph's inputs, by contract.
+#[derive(Debug, Clone, PartialEq)]
+enum GraphInputs {
+    /// `features` [B,N,F] and `pca_normals` [B,N,3|6] (`geoattn.features = local-pca-v1`), computed here from the
+    /// patch's xyz kNN; and, where the graph has it, `neighbours` int64 [B,N,w]: the first w columns of that kNN.
+    Features { layout: FeatureLayout, neighbours: Option<usize> },
+    /// `points` [B,N,3] raw coordinates, and `neighbours` int64 [B,N,geoattn.k] when it takes the kNN from outside.
+    Points { neighbours: bool },
+}
+
 pub struct OnnxModel {
     pub card: ModelCard,
     pub provider: Provider,
-    input: String,
-    /// The graph's `neighbours` input, when it takes the xyz kNN from outside.
-    neighbours: Option<String>,
+    inputs: GraphInputs,
     /// Sessions of the same file, one per batch that may run at once (ort runs a session with `&mut self`).
     sessions: Vec<Mutex<Session>>,
     /// A session with more intra-op threads (by default those of all `sessions` together) for a batch that has
@@ -118,7 +128,6 @@ impl OnnxModel {
                 .unwrap_or(serde_json::Value::Null),
             file: path.display().to_string(),
         };
-        drop(meta);
         if card.patch_points < card.k.max(1) {
             return Err(LoadError::Contract {
                 path: path.to_path_buf(),
@@ -126,22 +135,9 @@ impl OnnxModel {
             });
         }
         let contract = |message: String| LoadError::Contract { path: path.to_path_buf(), message };
-        let input = session.inputs().iter().find(|i| i.name() == "points").map(|i| i.name().to_string());
-        let input = input.ok_or_else(|| contract("no input named `points`".into()))?;
-        let neighbours = session.inputs().iter().find(|i| i.name() == "neighbours");
-        if let Some(neighbours) = neighbours {
-            let dtype = neighbours.dtype();
-            if dtype.tensor_type() != Some(TensorElementType::Int64) {
-                return Err(contract(format!("input `neighbours` is {dtype}, expected int64 [B, N, k]")));
-            }
-            let columns = dtype.tensor_shape().and_then(|s| s.get(2).copied());
-            if dtype.tensor_shape().map(|s| s.len()) != Some(3)
-                || columns.is_some_and(|c| c >= 0 && c as usize != card.k)
-            {
-                return Err(contract(format!("input `neighbours` is {dtype}, expected int64 [B, N, {}]", card.k)));
-            }
-        }
-        let neighbours = neighbours.map(|i| i.name().to_string());
+        let declared_features = meta.custom("geoattn.features");
+        drop(meta);
+        let inputs = graph_inputs(&session, &card, declared_features.as_deref()).map_err(contract)?;
         for task in &card.tasks {
             let output = task.output_name();
             if !session.outputs().iter().any(|o| o.name() == output) {
@@ -158,7 +154,7 @@ impl OnnxModel {
         } else {
             None
         };
-        Ok(Self { card, provider, input, neighbours, sessions: all, solo })
+        Ok(Self { card, provider, inputs, sessions: all, solo })
     }
 
     /// Run `b` patches of `n` points (`points.len() == b * n * 3`) on a free session. Returns, patch after
@@ -188,19 +184,7 @@ impl OnnxModel {
     }
 
     fn run_on(&self, session: &mut Session, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String> {
-        let neighbours = match &self.neighbours {
-            Some(name) => {
-                let k = self.card.k.min(n);
-                let rows: Vec<i64> = points.chunks_exact(n * 3).flat_map(|patch| patch_neighbours(patch, k)).collect();
-                Some((name.as_str(), Tensor::from_array(([b, n, k], rows)).map_err(|e| e.to_string())?))
-            }
-            None => None,
-        };
-        let tensor = Tensor::from_array(([b, n, 3], points)).map_err(|e| e.to_string())?;
-        let outputs = match neighbours {
-            Some((name, rows)) => session.run(ort::inputs![self.input.as_str() => tensor, name => rows]),
-            None => session.run(ort::inputs![self.input.as_str() => tensor]),
-        };
+        let outputs = session.run(self.feeds(points, b, n)?);
         let outputs = outputs.map_err(|e| e.to_string())?;
         let mut per_task = Vec::with_capacity(self.card.tasks.len());
         for &task in &self.card.tasks {
@@ -227,6 +211,48 @@ impl OnnxModel {
 }
 
 impl OnnxModel {
+    /// The graph's inputs for `b` patches of `n` points.
+    fn feeds(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<(&'static str, SessionInputValue<'static>)>, String> {
+        let tensor_error = |e: ort::Error| e.to_string();
+        let k = self.card.k.min(n);
+        let knn = |patch: &[f32]| patch_neighbours(patch, k);
+        let mut feeds: Vec<(&'static str, SessionInputValue<'static>)> = Vec::with_capacity(3);
+        match self.inputs {
+            GraphInputs::Points { neighbours } => {
+                if neighbours {
+                    let rows: Vec<i64> = points.chunks_exact(n * 3).flat_map(knn).collect();
+                    feeds.push(("neighbours", Tensor::from_array(([b, n, k], rows)).map_err(tensor_error)?.into()));
+                }
+                feeds.push(("points", Tensor::from_array(([b, n, 3], points)).map_err(tensor_error)?.into()));
+            }
+            GraphInputs::Features { layout, neighbours } => {
+                if k < layout.neighbours() {
+                    return Err(format!("patches of {n} points are smaller than the features' {} neighbours", layout.neighbours()));
+                }
+                let mut features = Vec::with_capacity(b * n * layout.width());
+                let mut normals = Vec::with_capacity(b * n * layout.normals_width());
+                let mut first_columns: Vec<i64> = Vec::with_capacity(b * n * neighbours.unwrap_or(0));
+                for patch in points.chunks_exact(n * 3) {
+                    let rows = knn(patch);
+                    let (f, p) = local_pca_features(patch, &rows, k, layout);
+                    features.extend_from_slice(&f);
+                    normals.extend_from_slice(&p);
+                    if let Some(w) = neighbours {
+                        first_columns.extend(rows.chunks_exact(k).flat_map(|row| &row[..w]));
+                    }
+                }
+                let features = Tensor::from_array(([b, n, layout.width()], features)).map_err(tensor_error)?;
+                let normals = Tensor::from_array(([b, n, layout.normals_width()], normals)).map_err(tensor_error)?;
+                feeds.push(("features", features.into()));
+                feeds.push(("pca_normals", normals.into()));
+                if let Some(w) = neighbours {
+                    feeds.push(("neighbours", Tensor::from_array(([b, n, w], first_columns)).map_err(tensor_error)?.into()));
+                }
+            }
+        }
+        Ok(feeds)
+    }
+
     /// Batches that can run at once: one per session.
     pub fn sessions(&self) -> usize {
         self.sessions.len()
@@ -244,6 +270,61 @@ impl ModelCard {
         let at = self.tasks.iter().position(|&t| t == task)?;
         Some(self.tasks[..at].iter().map(|t| t.width()).sum())
     }
+}
+
+/// The contract a graph's inputs follow, checked against its metadata: names, element types and static widths.
+fn graph_inputs(session: &Session, card: &ModelCard, declared_features: Option<&str>) -> Result<GraphInputs, String> {
+    let input = |name: &str| session.inputs().iter().find(|i| i.name() == name).map(|i| i.dtype().clone());
+    // [B, N, width] of `element`, with `width` fixed where the graph fixes it.
+    let shaped = |name: &str, dtype: &ValueType, element: TensorElementType| -> Result<Option<usize>, String> {
+        let shape = dtype.tensor_shape().filter(|s| s.len() == 3 && dtype.tensor_type() == Some(element));
+        let shape = shape.ok_or_else(|| format!("input `{name}` is {dtype}, expected {element} [B, N, width]"))?;
+        Ok((shape[2] >= 0).then_some(shape[2] as usize))
+    };
+    let names: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
+    let expected = |allowed: &[&str]| -> Result<(), String> {
+        match names.iter().find(|n| !allowed.contains(n)) {
+            Some(other) => Err(format!("unknown input `{other}` (the graph takes {allowed:?})")),
+            None => Ok(()),
+        }
+    };
+    let neighbours = input("neighbours");
+    let neighbour_width = match &neighbours {
+        Some(dtype) => shaped("neighbours", dtype, TensorElementType::Int64)?,
+        None => None,
+    };
+    if let Some(features) = input("features") {
+        expected(&["features", "pca_normals", "neighbours"])?;
+        if declared_features != Some(LOCAL_PCA_V1) {
+            return Err(format!("input `features` needs metadata geoattn.features = {LOCAL_PCA_V1}, found {declared_features:?}"));
+        }
+        let width = shaped("features", &features, TensorElementType::Float32)?;
+        let layout = width.and_then(FeatureLayout::from_width);
+        let layout = layout.ok_or_else(|| format!("input `features` is {features}, expected 20 or 37 per point"))?;
+        let normals = input("pca_normals").ok_or("input `features` without `pca_normals`")?;
+        if shaped("pca_normals", &normals, TensorElementType::Float32)? != Some(layout.normals_width()) {
+            return Err(format!("input `pca_normals` is {normals}, expected float32 [B, N, {}]", layout.normals_width()));
+        }
+        if card.k < layout.neighbours() {
+            return Err(format!("geoattn.k {} is fewer neighbours than the features read ({})", card.k, layout.neighbours()));
+        }
+        let neighbours = match (neighbours, neighbour_width) {
+            (None, _) => None,
+            (Some(_), Some(w)) if w >= 1 && w <= card.k => Some(w),
+            (Some(dtype), _) => return Err(format!("input `neighbours` is {dtype}, expected int64 [B, N, 1..={}]", card.k)),
+        };
+        return Ok(GraphInputs::Features { layout, neighbours });
+    }
+    expected(&["points", "neighbours"])?;
+    if input("points").is_none() {
+        return Err("no input named `points` or `features`".into());
+    }
+    if let Some(dtype) = &neighbours {
+        if neighbour_width.is_some_and(|w| w != card.k) {
+            return Err(format!("input `neighbours` is {dtype}, expected int64 [B, N, {}]", card.k));
+        }
+    }
+    Ok(GraphInputs::Points { neighbours: neighbours.is_some() })
 }
 
 /// `normals`, `sharp` or both, comma-separated, each once.

@@ -5,6 +5,7 @@ pub mod eigen;
 pub mod knn;
 pub mod merge;
 pub mod orient;
+pub mod patch_features;
 pub mod pca;
 pub mod tiling;
 

@@ -1,9 +1,11 @@
 """The server's side of the ONNX contract (models/README.md, "Contract"): a graph with a `neighbours` input gets
-each patch's xyz kNN from the server, nearest first and the point itself first; a graph whose `neighbours` input
-is not int64 [B, N, geoattn.k] is refused at load with the reason in /v1/models.
+each patch's xyz kNN from the server, nearest first and the point itself first; a graph with a `features` input
+(geoattn.features = local-pca-v1) gets the local-PCA features and normals the server computes; a graph whose inputs
+do not fit the contract is refused at load with the reason in /v1/models.
 
 The graphs here are tiny probes built with onnx.helper, not networks: `probe` answers, as each point's "normal",
-the vector to the point in column 1 of its neighbours row (its nearest other point)."""
+the vector to the point in column 1 of its neighbours row (its nearest other point); `pca_probe` answers the k = 64
+PCA normal it is handed and, as the logit, the k = 16 surface variation."""
 
 import json
 import urllib.request
@@ -45,12 +47,40 @@ def probe(path, arch, neighbours_type=TensorProto.INT64, k=K):
     onnx.save(model, str(path))
 
 
+def pca_probe(path, arch, width=37, features="local-pca-v1"):
+    feats = helper.make_tensor_value_info("features", TensorProto.FLOAT, ["B", "N", width])
+    pca = helper.make_tensor_value_info("pca_normals", TensorProto.FLOAT, ["B", "N", 6])
+    normals = helper.make_tensor_value_info("normals", TensorProto.FLOAT, ["B", "N", 3])
+    logits = helper.make_tensor_value_info("sharp_logit", TensorProto.FLOAT, ["B", "N"])
+    const = lambda name, values: helper.make_tensor(name, TensorProto.INT64, [len(values)], values)  # noqa: E731
+    nodes = [
+        helper.make_node("Slice", ["pca_normals", "three", "six", "axis2"], ["normals"]),  # n64
+        helper.make_node("Slice", ["features", "sv16", "sv16_end", "axis2"], ["sv"]),  # [B, N, 1]
+        helper.make_node("Squeeze", ["sv", "axis2"], ["sharp_logit"]),
+    ]
+    inits = [const("three", [3]), const("six", [6]), const("axis2", [2]), const("sv16", [15]), const("sv16_end", [16])]
+    graph = helper.make_graph(nodes, arch, [feats, pca], [normals, logits], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    meta = {"geoattn.arch": arch, "geoattn.tasks": "normals,sharp", "geoattn.patch_points": PATCH_POINTS,
+            "geoattn.k": 64, "geoattn.version": "0", "geoattn.data": "probe", "geoattn.metrics": "{}"}
+    if features:
+        meta["geoattn.features"] = features
+    for key, value in meta.items():
+        e = model.metadata_props.add()
+        e.key, e.value = key, str(value)
+    onnx.save(model, str(path))
+
+
 @pytest.fixture(scope="module")
 def probe_server(tmp_path_factory):
     d = tmp_path_factory.mktemp("models")
     probe(d / "probe.onnx", "probe")
     probe(d / "int32.onnx", "int32", neighbours_type=TensorProto.INT32)
     probe(d / "wide.onnx", "wide", k=K + 1)
+    pca_probe(d / "pca_probe.onnx", "pca_probe")
+    pca_probe(d / "undeclared.onnx", "undeclared", features=None)
+    pca_probe(d / "width30.onnx", "width30", width=30)
     yield from _serve(models_dir=d)
 
 
@@ -87,3 +117,28 @@ def test_a_neighbours_input_other_than_int64_k_columns_is_refused(probe_server):
     assert "probe" in served and "int32" not in served and "wide" not in served
     skipped = " ".join(models["skipped"])
     assert "int32.onnx" in skipped and "wide.onnx" in skipped and "neighbours" in skipped, skipped
+
+
+def test_a_features_graph_gets_the_local_pca_of_each_point(probe_server):
+    # A tilted plane, raw coordinates far from the origin: every point's k = 64 PCA normal is the plane's, and
+    # its k = 16 surface variation zero.
+    rng = np.random.default_rng(1)
+    uv = rng.uniform(-5, 5, (3000, 2))
+    pts = np.c_[uv[:, 0] + 100.0, uv[:, 1] - 40.0, 0.3 * uv[:, 0] - 0.2 * uv[:, 1]]
+    body = json.dumps({"model": "pca_probe", "points": pts.tolist(), "outputs": ["normals", "sharp"]}).encode()
+    out = get_json(probe_server, "/v1/predict", body)
+    assert out["patches"] > 1
+    want = np.array([-0.3, 0.2, 1.0]) / np.linalg.norm([-0.3, 0.2, 1.0])
+    cos = np.abs(np.asarray(out["normals"]) @ want)
+    assert cos.min() > 1 - 1e-4, cos.min()
+    # sharp probability = sigmoid(logit) = sigmoid(sv16) = 1/2 where sv16 = 0
+    assert np.allclose(np.asarray(out["sharp_probability"]), 0.5, atol=1e-4)
+
+
+def test_a_features_input_outside_the_contract_is_refused(probe_server):
+    models = get_json(probe_server, "/v1/models")
+    served = {m["name"] for m in models["models"]}
+    assert "pca_probe" in served and "undeclared" not in served and "width30" not in served
+    skipped = " ".join(models["skipped"])
+    assert "undeclared.onnx" in skipped and "geoattn.features" in skipped, skipped
+    assert "width30.onnx" in skipped and "20 or 37" in skipped, skipped

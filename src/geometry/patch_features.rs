@@ -1,0 +1,331 @@
+//! The networks' input features of one patch (`geoattn.features = local-pca-v1`): local PCAs of each point's
+//! nearest neighbours at several scales, computed as the training graph computes them
+//! (models/training/serving_net.py, `serving_inputs`), in one pass per point instead of a graph runtime's op per
+//! 3 x 3 problem.
+//!
+//! Per point, on the patch centred at its mean and scaled into the unit ball: the covariance C of its k nearest
+//! points; the normal, the eigenvector of C's smallest eigenvalue, by eight squarings of tr(C) I - C (whose largest
+//! eigenvector it is); the surface variation λ0 / tr C and the eigenvalues divided by tr C. The arithmetic is the
+//! graph's, in f32 and in its order, so that the network sees the features it was trained on, up to float rounding.
+
+use super::Point;
+
+/// Neighbours of the widest scale: a multi-scale patch's neighbour rows must have at least this many columns.
+pub const WIDE_K: usize = 64;
+/// The `geoattn.features` value this module computes.
+pub const LOCAL_PCA_V1: &str = "local-pca-v1";
+
+const SQUARINGS: usize = 8;
+const EPS: f32 = 1e-12;
+
+/// Which features a graph takes, told by the width of its `features` input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FeatureLayout {
+    /// 20 per point: xyz, n16 n16ᵀ, n8 n8ᵀ (6 unique entries each), sv16, sv8, the k = 16 eigenvalues; the PCA
+    /// normals are n16.
+    SingleScale,
+    /// Those 20, then n32 n32ᵀ, n64 n64ᵀ, sv32, sv64, the k = 64 eigenvalues (37); the PCA normals n16 then n64.
+    MultiScale,
+}
+
+impl FeatureLayout {
+    pub fn from_width(width: usize) -> Option<Self> {
+        match width {
+            20 => Some(Self::SingleScale),
+            37 => Some(Self::MultiScale),
+            _ => None,
+        }
+    }
+
+    pub fn width(self) -> usize {
+        match self {
+            Self::SingleScale => 20,
+            Self::MultiScale => 37,
+        }
+    }
+
+    /// Floats per point of the `pca_normals` input.
+    pub fn normals_width(self) -> usize {
+        match self {
+            Self::SingleScale => 3,
+            Self::MultiScale => 6,
+        }
+    }
+
+    /// Neighbour columns the features read.
+    pub fn neighbours(self) -> usize {
+        match self {
+            Self::SingleScale => 16,
+            Self::MultiScale => WIDE_K,
+        }
+    }
+
+    /// The neighbourhood sizes, in the order the features list them.
+    fn scales(self) -> &'static [usize] {
+        match self {
+            Self::SingleScale => &[16, 8],
+            Self::MultiScale => &[16, 8, 32, 64],
+        }
+    }
+}
+
+/// One scale's local PCA at one point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LocalPca {
+    /// Unit, the sign the power iteration leaves (the networks are sign-equivariant in it).
+    normal: Point,
+    surface_variation: f32,
+    /// λ0 <= λ1 <= λ2, divided by tr C, in [0, 1].
+    eigenvalues: [f32; 3],
+}
+
+/// The features (`layout.width()` floats per point) and PCA normals (`layout.normals_width()` per point) of one
+/// patch: `coords` its points flattened `[n * 3]` (raw coordinates), `neighbours` each point's nearest points of the
+/// patch, nearest first, `k` columns per row with `k >= layout.neighbours()` (`knn::patch_neighbours`).
+pub fn local_pca_features(coords: &[f32], neighbours: &[i64], k: usize, layout: FeatureLayout) -> (Vec<f32>, Vec<f32>) {
+    let n = coords.len() / 3;
+    assert!(k >= layout.neighbours() && neighbours.len() == n * k, "neighbour rows narrower than the features need");
+    let xyz = unit_ball(coords);
+    let mut features = Vec::with_capacity(n * layout.width());
+    let mut normals = Vec::with_capacity(n * layout.normals_width());
+    let mut gathered = [[0.0f32; 3]; WIDE_K];
+    for (i, row) in neighbours.chunks_exact(k).enumerate() {
+        let widest = layout.neighbours();
+        for (slot, &j) in gathered.iter_mut().zip(&row[..widest]) {
+            *slot = xyz[j as usize];
+        }
+        let pca: Vec<LocalPca> = layout.scales().iter().map(|&s| local_pca(&gathered[..s])).collect();
+        features.extend_from_slice(&xyz[i]);
+        let (p16, p8) = (pca[0], pca[1]);
+        features.extend_from_slice(&outer6(p16.normal));
+        features.extend_from_slice(&outer6(p8.normal));
+        features.extend_from_slice(&[p16.surface_variation, p8.surface_variation]);
+        features.extend_from_slice(&p16.eigenvalues);
+        normals.extend_from_slice(&p16.normal);
+        if layout == FeatureLayout::MultiScale {
+            let (p32, p64) = (pca[2], pca[3]);
+            features.extend_from_slice(&outer6(p32.normal));
+            features.extend_from_slice(&outer6(p64.normal));
+            features.extend_from_slice(&[p32.surface_variation, p64.surface_variation]);
+            features.extend_from_slice(&p64.eigenvalues);
+            normals.extend_from_slice(&p64.normal);
+        }
+    }
+    (features, normals)
+}
+
+/// The patch centred at its mean and divided by its largest distance from it (nets.normalize_patch).
+fn unit_ball(coords: &[f32]) -> Vec<Point> {
+    let n = (coords.len() / 3).max(1);
+    let mut sum = [0.0f64; 3];
+    for c in coords.chunks_exact(3) {
+        for a in 0..3 {
+            sum[a] += c[a] as f64;
+        }
+    }
+    let mean = sum.map(|s| (s / n as f64) as f32);
+    let centred: Vec<Point> = coords.chunks_exact(3).map(|c| [c[0] - mean[0], c[1] - mean[1], c[2] - mean[2]]).collect();
+    let radius = centred.iter().map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).fold(0.0f32, f32::max);
+    let scale = radius + EPS;
+    centred.into_iter().map(|c| [c[0] / scale, c[1] / scale, c[2] / scale]).collect()
+}
+
+/// pca_features.local_pca of one neighbourhood, in serving_net._local_pca_scales' arithmetic.
+fn local_pca(nb: &[Point]) -> LocalPca {
+    let k = nb.len() as f32;
+    let mut mean = [0.0f32; 3];
+    for p in nb {
+        for a in 0..3 {
+            mean[a] += p[a];
+        }
+    }
+    let mean = mean.map(|s| s / k);
+    let mut c = [[0.0f32; 3]; 3];
+    for p in nb {
+        let d = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
+        for r in 0..3 {
+            for s in 0..3 {
+                c[r][s] += d[r] * d[s];
+            }
+        }
+    }
+    for row in &mut c {
+        for v in row.iter_mut() {
+            *v /= k;
+        }
+    }
+    let tr = c[0][0] + c[1][1] + c[2][2];
+    // tr(C) I - C as its 6 unique entries (a, b, c, d, e, f) = (M00, M11, M22, M01, M02, M12).
+    let mut m = [tr - c[0][0], tr - c[1][1], tr - c[2][2], -c[0][1], -c[0][2], -c[1][2]];
+    for _ in 0..SQUARINGS {
+        let full = symmetric(m);
+        let product = |i: usize, j: usize| full[i][0] * full[0][j] + full[i][1] * full[1][j] + full[i][2] * full[2][j];
+        m = [product(0, 0), product(1, 1), product(2, 2), product(0, 1), product(0, 2), product(1, 2)];
+        let t = m[0] + m[1] + m[2];
+        m = m.map(|v| v / (t + EPS));
+    }
+    let full = symmetric(m);
+    // Every row of the (nearly rank-one) result is parallel to the eigenvector: take the longest, the first of
+    // equals.
+    let norms = full.map(|r| r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+    let mut longest = 0;
+    for j in 1..3 {
+        if norms[j] > norms[longest] {
+            longest = j;
+        }
+    }
+    let normal = unit_or_z(full[longest]);
+    let cn = [0, 1, 2].map(|r| c[r][0] * normal[0] + c[r][1] * normal[1] + c[r][2] * normal[2]);
+    let l0 = normal[0] * cn[0] + normal[1] * cn[1] + normal[2] * cn[2];
+    let (surface_variation, eigenvalues) = spectrum(&c, tr, l0);
+    LocalPca { normal, surface_variation, eigenvalues }
+}
+
+fn symmetric(m: [f32; 6]) -> [[f32; 3]; 3] {
+    [[m[0], m[3], m[4]], [m[3], m[1], m[5]], [m[4], m[5], m[2]]]
+}
+
+/// The column normalised, or +z where the power iteration left nothing (pca_features.unit_or_z).
+fn unit_or_z(col: Point) -> Point {
+    let norm = (col[0] * col[0] + col[1] * col[1] + col[2] * col[2]).sqrt();
+    if norm > 1e-20 {
+        let d = norm.max(1e-30);
+        [col[0] / d, col[1] / d, col[2] / d]
+    } else {
+        [0.0, 0.0, 1.0]
+    }
+}
+
+/// Surface variation and normalised ascending eigenvalues from C, its trace and its smallest eigenvalue
+/// (pca_features.spectrum: the other two from the invariants of C).
+fn spectrum(c: &[[f32; 3]; 3], tr: f32, l0: f32) -> (f32, [f32; 3]) {
+    let trc = tr.max(EPS);
+    let sv = (l0 / trc).clamp(0.0, 1.0);
+    let tr_c2: f32 = c.iter().flatten().map(|v| v * v).sum();
+    let e2 = 0.5 * (tr * tr - tr_c2);
+    let s = tr - l0;
+    let p = e2 - l0 * s;
+    let disc = (s * s - 4.0 * p).max(0.0).sqrt();
+    let (l1, l2) = (0.5 * (s - disc), 0.5 * (s + disc));
+    (sv, [l0, l1, l2].map(|l| (l / trc).clamp(0.0, 1.0)))
+}
+
+/// The 6 unique entries of n nᵀ: a sign-free encoding of the normal.
+fn outer6(n: Point) -> [f32; 6] {
+    let [x, y, z] = n;
+    [x * x, y * y, z * z, x * y, x * z, y * z]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::knn::patch_neighbours;
+
+    /// Points on the plane z = 0.2 x + 0.1 y (a tilted sheet), jittered in-plane.
+    fn tilted_sheet(n: usize) -> Vec<f32> {
+        let mut s = 0x2545f4914f6cdd1du64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        };
+        (0..n)
+            .flat_map(|_| {
+                let (x, y) = (next() * 4.0 - 2.0, next() * 4.0 - 2.0);
+                [x + 10.0, y - 3.0, 0.2 * x + 0.1 * y]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn features_are_the_training_graphs() {
+        // tests/data/patch-features.f32: a real patch's raw points, then serving_net.serving_inputs' features and
+        // PCA normals for it (regenerated by models/training/tests/test_serving_inputs.py --write).
+        const COLUMNS: usize = 3 + 37 + 6;
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/patch-features.f32");
+        let bytes = std::fs::read(path).expect("the fixture");
+        let rows: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let coords: Vec<f32> = rows.chunks_exact(COLUMNS).flat_map(|r| r[..3].to_vec()).collect();
+        let neighbours = patch_neighbours(&coords, WIDE_K);
+        let (features, normals) = local_pca_features(&coords, &neighbours, WIDE_K, FeatureLayout::MultiScale);
+        let mut worst = 0.0f32;
+        for (i, row) in rows.chunks_exact(COLUMNS).enumerate() {
+            let got = features[i * 37..(i + 1) * 37].iter().chain(&normals[i * 6..(i + 1) * 6]);
+            for (at, (g, w)) in got.zip(&row[3..]).enumerate() {
+                assert!((g - w).abs() < 1e-4, "point {i}, column {at}: {g} against {w}");
+                worst = worst.max((g - w).abs());
+            }
+        }
+        assert!(worst < 1e-5, "largest difference {worst}");
+    }
+
+    #[test]
+    fn a_plane_has_its_normal_and_no_variation_at_every_scale() {
+        let coords = tilted_sheet(400);
+        let rows = patch_neighbours(&coords, WIDE_K);
+        let (features, normals) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::MultiScale);
+        assert_eq!(features.len(), 400 * 37);
+        assert_eq!(normals.len(), 400 * 6);
+        let want = {
+            let l = (0.2f32 * 0.2 + 0.1 * 0.1 + 1.0).sqrt();
+            [-0.2 / l, -0.1 / l, 1.0 / l]
+        };
+        for n in normals.chunks_exact(3) {
+            let cos = (n[0] * want[0] + n[1] * want[1] + n[2] * want[2]).abs();
+            assert!(cos > 1.0 - 1e-5, "normal {n:?} against {want:?}");
+        }
+        for f in features.chunks_exact(37) {
+            let p = [f[0], f[1], f[2]];
+            assert!(p.iter().all(|v| v.abs() <= 1.0 + 1e-6), "not in the unit ball: {p:?}");
+            // sv16, sv8, sv32, sv64 and each smallest normalised eigenvalue vanish on a plane.
+            for at in [15, 16, 17, 32, 33, 34] {
+                assert!(f[at].abs() < 1e-5, "feature {at} = {}", f[at]);
+            }
+            // n n^T of a unit vector: its diagonal sums to 1, at each of the four scales.
+            for at in [3, 9, 20, 26] {
+                assert!((f[at] + f[at + 1] + f[at + 2] - 1.0).abs() < 1e-5);
+            }
+            // The normalised eigenvalues sum to 1.
+            assert!((f[17] + f[18] + f[19] - 1.0).abs() < 1e-5 && (f[34] + f[35] + f[36] - 1.0).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn the_single_scale_layout_is_the_leading_twenty() {
+        let coords = tilted_sheet(200);
+        let rows = patch_neighbours(&coords, WIDE_K);
+        let (wide, wide_normals) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::MultiScale);
+        let (narrow, narrow_normals) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::SingleScale);
+        for (w, s) in wide.chunks_exact(37).zip(narrow.chunks_exact(20)) {
+            assert_eq!(&w[..20], s);
+        }
+        for (w, s) in wide_normals.chunks_exact(6).zip(narrow_normals.chunks_exact(3)) {
+            assert_eq!(&w[..3], s);
+        }
+    }
+
+    #[test]
+    fn features_do_not_depend_on_where_the_patch_is_or_its_size() {
+        let coords = tilted_sheet(300);
+        let rows = patch_neighbours(&coords, WIDE_K);
+        let (a, _) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::MultiScale);
+        let moved: Vec<f32> = coords.iter().map(|v| v * 1e-3 + 0.5).collect();
+        let (b, _) = local_pca_features(&moved, &rows, WIDE_K, FeatureLayout::MultiScale);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 2e-4, "{x} against {y}");
+        }
+    }
+
+    #[test]
+    fn a_degenerate_neighbourhood_gives_plus_z_and_finite_features() {
+        // 70 copies of one point: C = 0, the power iteration leaves nothing.
+        let coords: Vec<f32> = (0..70).flat_map(|_| [1.0f32, 2.0, 3.0]).collect();
+        let rows = patch_neighbours(&coords, WIDE_K);
+        let (features, normals) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::MultiScale);
+        assert!(features.iter().all(|v| v.is_finite()));
+        for n in normals.chunks_exact(3) {
+            assert_eq!(n, [0.0, 0.0, 1.0]);
+        }
+    }
+}
