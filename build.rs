@@ -1,5 +1,6 @@
 //! Generates the gRPC code (tonic + prost) for `proto/geoattn/v1/pointcloud.proto` and
-//! `proto/inference/grpc_service.proto`, plus the file descriptor set that server reflection serves.
+//! `proto/inference/grpc_service.proto`, plus the file descriptor set that server reflection serves, and the
+//! ONNX model messages (`proto/onnx/onnx-ml.proto`, from the onnx package) the model loader rewrites.
 //! protoc comes from `protoc-bin-vendored` unless `PROTOC` is set.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -14,7 +15,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .codec_path("crate::api::grpc_codec::BoundedProstCodec")
         .file_descriptor_set_path(out.join("geoattn_descriptor.bin"))
         .compile_protos(&protos, &["proto"])?;
-    for p in protos {
+    let onnx = "proto/onnx/onnx-ml.proto";
+    tonic_prost_build::configure().build_client(false).build_server(false).compile_protos(&[onnx], &["proto"])?;
+    for p in protos.iter().chain([&onnx]) {
         println!("cargo:rerun-if-changed={p}");
     }
     Ok(())

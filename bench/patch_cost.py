@@ -26,8 +26,7 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, "models", "training"))
 import data  # noqa: E402
-from export import feeds, neighbours_of  # noqa: E402
-from nets import WIDE_K  # noqa: E402
+from export import feeds  # noqa: E402
 
 
 def cpu_ms(path: str, x: np.ndarray) -> float:
@@ -70,7 +69,9 @@ def openvino_ms(path: str, x: np.ndarray, precision: str) -> float:
 
     config = {"INFERENCE_NUM_THREADS": 1, "NUM_STREAMS": 1, "INFERENCE_PRECISION_HINT": precision}
     request = ov.Core().compile_model(path, "CPU", config).create_infer_request()
-    inputs = feeds_for_names([i.get_any_name() for i in request.model_inputs], x)
+    import onnxruntime as ort
+
+    inputs = feeds(ort.InferenceSession(path, providers=["CPUExecutionProvider"]), x)  # what the graph takes
     request.infer(inputs)
     times = []
     for _ in range(8):
@@ -78,14 +79,6 @@ def openvino_ms(path: str, x: np.ndarray, precision: str) -> float:
         request.infer(inputs)
         times.append(time.process_time() - t)
     return min(times) * 1e3
-
-
-def feeds_for_names(names: list[str], x: np.ndarray) -> dict[str, np.ndarray]:
-    """`export.feeds` for a runtime that lists only its input names (`neighbours`: the multi-scale nets' width)."""
-    out = {"points": x}
-    if "neighbours" in names:
-        out["neighbours"] = neighbours_of(x, WIDE_K)
-    return out
 
 
 def operator_ms(path: str, x: np.ndarray, runs: int = 8) -> list[tuple[str, float]]:

@@ -408,20 +408,21 @@ class RawOrt:
 
     def run(self, points: np.ndarray, patches: np.ndarray, batch: int, deadline: float) -> dict:
         """Every session on every patch, `batch` patches per run; sum of session.run wall times. A graph that
-        takes the patches' xyz kNN (`neighbours`) gets it from SciPy outside the timed run: the server's own
-        kNN counts as its overhead."""
+        takes the patches' xyz kNN or input features (`neighbours`, `features`) gets them from SciPy and
+        PyTorch outside the timed run: the server's own kNN and features count as its overhead."""
         from export import feeds
 
         total, runs, done = 0.0, 0, 0
         cpu0 = time.process_time()
         for s in self.sessions:
             for i in range(0, len(patches), batch):
-                inputs = feeds(s, points[patches[i : i + batch]])  # [b, n, 3] (and [b, n, k])
+                chunk = points[patches[i : i + batch]]  # [b, n, 3]
+                inputs = feeds(s, chunk)
                 t = time.perf_counter()
                 s.run(None, inputs)
                 total += time.perf_counter() - t
                 runs += 1
-                done += len(inputs["points"])
+                done += len(chunk)
                 if time.monotonic() > deadline:
                     raise TimeoutError("raw ORT run over its time budget")
         return {"seconds": total, "runs": runs, "patch_runs": done, "cpu_seconds": time.process_time() - cpu0}

@@ -8,6 +8,7 @@ use geoattn::formats;
 use geoattn::geometry::Point;
 use geoattn::geometry::knn::{KnnIndex, patch_neighbours};
 use geoattn::geometry::merge::{merge_normals, patch_weights};
+use geoattn::geometry::patch_features::{FeatureLayout, WIDE_K, local_pca_features};
 use geoattn::geometry::tiling::{TilingParams, tile};
 use geoattn::metrics::Metrics;
 use geoattn::pipeline::{Input, Orient, Outputs, PCA_MODEL, Pipeline, PredictRequest, Timings};
@@ -72,16 +73,25 @@ pub async fn run(args: BenchArgs) -> Result<(), String> {
         let t_merge = t.elapsed();
         let votes_per_point = (tiling.patches.len() * p) as f64 / points.len() as f64;
         // The `neighbours` input of a graph that takes its xyz kNN from the server (k = 64), one thread.
+        let coords: Vec<Vec<f32>> = tiling.patches.iter().map(|patch| patch.gather(&points)).collect();
         let t = Instant::now();
-        let rows: usize = tiling.patches.iter().map(|patch| patch_neighbours(&patch.gather(&points), 64).len()).sum();
+        let rows: Vec<Vec<i64>> = coords.iter().map(|c| patch_neighbours(c, WIDE_K)).collect();
         let t_neighbours = t.elapsed();
+        // Then their `features` (local-pca-v1, the multi-scale layout), one thread.
+        let t = Instant::now();
+        for (c, r) in coords.iter().zip(&rows) {
+            std::hint::black_box(local_pca_features(c, r, WIDE_K, FeatureLayout::MultiScale));
+        }
+        let t_features = t.elapsed();
+        let per_patch = |d: Duration| d.as_secs_f64() * 1e3 / tiling.patches.len().max(1) as f64;
         println!(
-            "tiling alone at P={p}: kNN index {:.1} ms, cover {:.1} ms -> {} patches ({votes_per_point:.2} votes per point), merge {:.1} ms, patch neighbours (k=64, {rows} entries) {:.2} ms per patch",
+            "tiling alone at P={p}: kNN index {:.1} ms, cover {:.1} ms -> {} patches ({votes_per_point:.2} votes per point), merge {:.1} ms; per patch: neighbours (k={WIDE_K}) {:.2} ms, local-PCA features {:.2} ms",
             t_index.as_secs_f64() * 1e3,
             t_tile.as_secs_f64() * 1e3,
             tiling.patches.len(),
             t_merge.as_secs_f64() * 1e3,
-            t_neighbours.as_secs_f64() * 1e3 / tiling.patches.len().max(1) as f64
+            per_patch(t_neighbours),
+            per_patch(t_features),
         );
     }
     println!(

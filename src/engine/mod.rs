@@ -2,7 +2,9 @@
 //! batcher per model. The only module that touches `ort`.
 
 pub mod batcher;
+pub mod graph_rewrite;
 pub mod model;
+pub mod row_top_k;
 pub mod runtime;
 
 use std::collections::BTreeMap;

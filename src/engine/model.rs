@@ -12,7 +12,7 @@ use ort::session::{Session, SessionInputValue};
 use ort::value::{Tensor, TensorElementType, ValueType};
 use serde::Serialize;
 
-use super::{Provider, Task};
+use super::{Provider, Task, graph_rewrite, row_top_k};
 use crate::geometry::knn::patch_neighbours;
 use crate::geometry::patch_features::{FeatureLayout, LOCAL_PCA_V1, local_pca_features};
 
@@ -79,11 +79,27 @@ impl OnnxModel {
         provider: Provider,
     ) -> Result<Self, LoadError> {
         let fail = |e: &dyn std::fmt::Display| LoadError::Session { path: path.to_path_buf(), message: e.to_string() };
+        // On CPU the graph's feature-space selections run on the server's own TopK kernel (graph_rewrite).
+        let rewritten = match provider {
+            Provider::Cpu => {
+                let bytes = std::fs::read(path).map_err(|e| fail(&e))?;
+                graph_rewrite::with_row_top_k(&bytes).map_err(|e| fail(&e))?.map(|(bytes, _)| bytes)
+            }
+            _ => None,
+        };
         let open_with = |provider: Provider, threads: usize| -> Result<(Session, Provider), LoadError> {
             let builder = Session::builder(env).map_err(|e| fail(&e))?;
             let builder = builder.with_intra_threads(threads.max(1)).map_err(|e| fail(&e))?;
             let (mut builder, provider) = register_provider(builder, provider);
-            Ok((builder.commit_from_file(path).map_err(|e| fail(&e))?, provider))
+            let session = match (&rewritten, provider) {
+                (Some(bytes), Provider::Cpu) => {
+                    let domain = row_top_k::operators().map_err(|e| fail(&e))?;
+                    let mut builder = builder.with_operators(domain).map_err(|e| fail(&e))?;
+                    builder.commit_from_memory(bytes)
+                }
+                _ => builder.commit_from_file(path),
+            };
+            Ok((session.map_err(|e| fail(&e))?, provider))
         };
         let open = |provider: Provider| open_with(provider, threads);
         let (session, provider) = open(provider)?;

@@ -1,0 +1,264 @@
+//! `geoattn:RowTopK`, the networks' neighbour selection as an ONNX Runtime custom operator: the k largest
+//! entries of every row of a score matrix, in no particular order. The networks choose each point's neighbours in
+//! feature space this way, three times per patch over rows of a thousand scores; ONNX Runtime's TopK keeps a heap
+//! per row, where a bound from block maxima leaves a few dozen candidates per row to select from.
+//!
+//! The model files keep ONNX TopK; the loader swaps the unsorted last-axis ones for this node
+//! ([`super::graph_rewrite`]), which answers the same indices as ONNX Runtime's TopK, ties going to the lower index.
+
+use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorDomain, OperatorInput, OperatorOutput};
+
+use ort::value::TensorElementType;
+
+/// The custom operators' domain in the exported graphs.
+pub const DOMAIN: &str = "geoattn";
+
+/// The `k` largest of `row` by value, the lower index first among equals (NaN above every number, as
+/// `f32::total_cmp` orders it), written to `values` / `indices` (length `k`) in no particular order. `scratch` is
+/// reused between rows. `k` must be at most `row.len()`.
+pub fn row_top_k(row: &[f32], k: usize, values: &mut [f32], indices: &mut [i64], scratch: &mut Scratch) {
+    let m = row.len();
+    debug_assert!(k <= m && values.len() == k && indices.len() == k);
+    if k == 0 {
+        return;
+    }
+    // Blocks of at most 16, at least k of them. The k-th largest block maximum is a lower bound of the k-th
+    // largest entry (k blocks hold an entry at least that large), and only blocks that reach it can hold one of
+    // the k largest: about k blocks of a row's 64, whose entries at or above the bound are the candidates.
+    let block = 16.min(m / k);
+    let maxima = &mut scratch.maxima;
+    maxima.clear();
+    let mut finite = true;
+    for chunk in row.chunks(block) {
+        let (top, all_finite) = block_max(chunk);
+        maxima.push(top);
+        finite &= all_finite;
+    }
+    let candidates = &mut scratch.candidates;
+    candidates.clear();
+    if finite {
+        let order = &mut scratch.order;
+        order.clone_from(maxima);
+        let (_, &mut bound, _) = order.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
+        // Entries enter while they beat the k-th best so far (by key: value, then the lower index), which rises
+        // as the candidates are pruned back to k: however a row's large entries are placed, a few dozen enter.
+        let mut floor = bound;
+        let mut floor_key = key(bound, m);
+        for (b, chunk) in row.chunks(block).enumerate() {
+            if maxima[b] < floor {
+                continue;
+            }
+            for (j, &v) in chunk.iter().enumerate() {
+                if v >= floor {
+                    let c = key(v, b * block + j);
+                    if c > floor_key {
+                        candidates.push(c);
+                    }
+                }
+            }
+            if candidates.len() >= 4 * k {
+                candidates.select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
+                candidates.truncate(k);
+                floor_key = candidates[k - 1];
+                floor = row[index_of(floor_key)];
+            }
+        }
+    } else {
+        candidates.extend(row.iter().enumerate().map(|(j, &v)| key(v, j)));
+    }
+    if candidates.len() > k {
+        candidates.select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
+    }
+    for ((value, index), &c) in values.iter_mut().zip(indices.iter_mut()).zip(candidates[..k].iter()) {
+        let j = index_of(c);
+        *value = row[j];
+        *index = j as i64;
+    }
+}
+
+/// Buffers `row_top_k` reuses from row to row.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    maxima: Vec<f32>,
+    order: Vec<f32>,
+    candidates: Vec<u64>,
+}
+
+/// A key that orders as (value by `f32::total_cmp`, then the lower index) does, as an integer.
+#[inline]
+fn key(v: f32, j: usize) -> u64 {
+    (ordered_bits(v) as u64) << 32 | (u32::MAX - j as u32) as u64
+}
+
+#[inline]
+fn index_of(key: u64) -> usize {
+    (u32::MAX - (key & 0xffff_ffff) as u32) as usize
+}
+
+/// The largest of `chunk` and whether all its entries are finite, in eight lanes the compiler vectorises.
+#[inline]
+fn block_max(chunk: &[f32]) -> (f32, bool) {
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let mut finite = true;
+    let mut groups = chunk.chunks_exact(8);
+    for g in &mut groups {
+        for (l, &v) in lanes.iter_mut().zip(g) {
+            *l = if v > *l { v } else { *l };
+            finite &= v.is_finite();
+        }
+    }
+    for &v in groups.remainder() {
+        lanes[0] = if v > lanes[0] { v } else { lanes[0] };
+        finite &= v.is_finite();
+    }
+    (lanes.iter().fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a }), finite)
+}
+
+/// `v`'s bits mapped so that unsigned order is `f32::total_cmp`'s order.
+#[inline]
+fn ordered_bits(v: f32) -> u32 {
+    let b = v.to_bits();
+    if b >> 31 == 1 { !b } else { b | 0x8000_0000 }
+}
+
+/// ONNX TopK's signature, largest along the last axis, unsorted: X float32 [..., M], K int64 [1] -> values
+/// float32 [..., K], indices int64 [..., K].
+struct RowTopK;
+
+impl Operator for RowTopK {
+    type Kernel<'attr> = BoxedKernel<'attr>;
+
+    fn name(&self) -> &str {
+        "RowTopK"
+    }
+
+    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
+        [OperatorInput::required(TensorElementType::Float32), OperatorInput::required(TensorElementType::Int64)]
+    }
+
+    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
+        [OperatorOutput::required(TensorElementType::Float32), OperatorOutput::required(TensorElementType::Int64)]
+    }
+
+    fn create_kernel<'attr>(&self, _: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
+        let mut scratch = Scratch::default();
+        Ok(Box::new(move |ctx: &ComputeContext| {
+            let fail = |message: String| ort::Error::new(format!("RowTopK: {message}"));
+            let scores = ctx.input(0)?.ok_or_else(|| fail("no X".into()))?;
+            let k = ctx.input(1)?.ok_or_else(|| fail("no K".into()))?;
+            let (_, k) = k.try_extract_tensor::<i64>()?;
+            let (shape, data) = scores.try_extract_tensor::<f32>()?;
+            let m = shape.last().copied().unwrap_or(0);
+            let k = match k {
+                &[k] if k >= 0 && k <= m => k as usize,
+                other => return Err(fail(format!("K {other:?} for rows of {m}"))),
+            };
+            let mut out_shape = shape.to_vec();
+            *out_shape.last_mut().expect("rows have an axis") = k as i64;
+            let mut values = ctx.output(0, out_shape.clone())?.ok_or_else(|| fail("no values output".into()))?;
+            let mut indices = ctx.output(1, out_shape)?.ok_or_else(|| fail("no indices output".into()))?;
+            if k == 0 {
+                return Ok(());
+            }
+            let (_, values) = values.try_extract_tensor_mut::<f32>()?;
+            let (_, indices) = indices.try_extract_tensor_mut::<i64>()?;
+            let rows = data.chunks_exact(m as usize).zip(values.chunks_exact_mut(k)).zip(indices.chunks_exact_mut(k));
+            for ((row, v), i) in rows {
+                row_top_k(row, k, v, i, &mut scratch);
+            }
+            Ok(())
+        }))
+    }
+}
+
+/// The domain to register on every session: graphs without its nodes are unaffected.
+pub fn operators() -> ort::Result<OperatorDomain> {
+    OperatorDomain::new(DOMAIN)?.add(RowTopK)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows(n: usize, m: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n * m)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    /// The k largest by a full sort: value descending, then index ascending.
+    fn sorted_top(row: &[f32], k: usize) -> Vec<i64> {
+        let mut order: Vec<usize> = (0..row.len()).collect();
+        order.sort_by(|&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
+        let mut top: Vec<i64> = order[..k].iter().map(|&j| j as i64).collect();
+        top.sort_unstable();
+        top
+    }
+
+    fn top(row: &[f32], k: usize) -> (Vec<f32>, Vec<i64>) {
+        let (mut v, mut i) = (vec![0.0; k], vec![0; k]);
+        row_top_k(row, k, &mut v, &mut i, &mut Scratch::default());
+        (v, i)
+    }
+
+    #[test]
+    fn the_k_largest_of_every_row() {
+        for (m, k) in [(1024, 16), (1000, 16), (300, 7), (64, 64), (17, 1), (5, 3)] {
+            let data = rows(40, m, 0x9e3779b97f4a7c15 ^ m as u64);
+            for row in data.chunks_exact(m) {
+                let (values, indices) = top(row, k);
+                let mut got = indices.clone();
+                got.sort_unstable();
+                assert_eq!(got, sorted_top(row, k), "m {m}, k {k}");
+                for (v, &j) in values.iter().zip(&indices) {
+                    assert_eq!(v.to_bits(), row[j as usize].to_bits());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn however_the_large_entries_are_placed() {
+        // Ascending (every block beats the last), descending (all in the first blocks), and clustered scores
+        // (-distance on a grid in raster order, as a patch's neighbours sit together), with ties.
+        let m = 1024;
+        let grid: Vec<(f32, f32)> = (0..m).map(|j| ((j % 32) as f32, (j / 32) as f32)).collect();
+        for i in [0usize, 33, 500, 1023] {
+            let clustered: Vec<f32> = grid.iter().map(|q| -((grid[i].0 - q.0).powi(2) + (grid[i].1 - q.1).powi(2))).collect();
+            let ascending: Vec<f32> = (0..m).map(|j| (j / 3) as f32).collect();
+            let descending: Vec<f32> = (0..m).map(|j| -((j / 5) as f32)).collect();
+            for (name, row) in [("clustered", clustered), ("ascending", ascending), ("descending", descending)] {
+                for k in [1, 16, 64] {
+                    let (_, mut indices) = top(&row, k);
+                    indices.sort_unstable();
+                    assert_eq!(indices, sorted_top(&row, k), "{name}, k {k}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn ties_go_to_the_lower_index() {
+        // Many equal scores (a flat face's points): the first k of them, as ONNX TopK picks.
+        let mut row = vec![0.25f32; 100];
+        row[70] = 1.0;
+        let (_, mut indices) = top(&row, 5);
+        indices.sort_unstable();
+        assert_eq!(indices, vec![0, 1, 2, 3, 70]);
+    }
+
+    #[test]
+    fn negative_infinite_and_nan_scores_order_as_total_cmp() {
+        let row = [-1.0, f32::NEG_INFINITY, -0.0, 0.0, f32::INFINITY, f32::NAN, -3.0, 2.0];
+        let (_, mut indices) = top(&row, 4);
+        indices.sort_unstable();
+        assert_eq!(indices, vec![3, 4, 5, 7]);
+        assert_eq!(sorted_top(&row, 4), vec![3, 4, 5, 7]);
+    }
+}
