@@ -763,7 +763,8 @@ def section_flops(cfg, res):
     mach = res["machine"]
     # Against every core of the machine: by default the server runs one session per core, so it uses all of them.
     cores = os.cpu_count() or 1
-    peak = flopcount.cpu_peak(cores, mach["ghz"])
+    lanes, isa = (16, "AVX-512") if mach.get("avx512f") else (8, "AVX2")
+    peak = flopcount.cpu_peak(cores, mach["ghz"], lanes=lanes)
     rows = []
     for arch in ("ga", "dgcnn"):
         for f in model_files_of(cfg.models, arch):
@@ -773,7 +774,7 @@ def section_flops(cfg, res):
                 c["arch"] = arch
                 rows.append(c)
     res["flops"] = {"rows": rows, "peak_flops": peak, "peak_assumption":
-                    f"{cores} cores x {mach['ghz']:.2f} GHz ({mach['ghz_source']}) x 2 AVX-512 FMA units x 16 fp32 lanes x 2 FLOP"}
+                    f"{cores} cores x {mach['ghz']:.2f} GHz ({mach['ghz_source']}) x 2 {isa} FMA units x {lanes} fp32 lanes x 2 FLOP"}
     # Achieved rates, from the e2e section's measured times (both heads per patch).
     for r in res.get("e2e", []):
         per_patch = sum(x["dense_flops"] for x in rows if x["arch"] == cfg.model)
@@ -870,7 +871,7 @@ def report(res: dict) -> str:
         L.append("Dense FLOPs = 2 x multiply-accumulates of every MatMul/Gemm/Conv of the exported graph at B=1, N=1024, with operand shapes "
                  "taken from a real run (bench/flops.py). Elementwise/reduction work is shown separately (1 FLOP per output element, a lower bound). "
                  f"CPU FP32 peak assumed: {fl['peak_assumption']} = **{fl['peak_flops'] / 1e9:.0f} GFLOP/s** (an upper bound: "
-                 "AVX-512 clocks are usually below the nominal rate).\n")
+                 "vector clocks are usually below the nominal rate).\n")
         L.append("| network | dense GFLOP / patch | of which MatMul | elementwise GFLOP / patch (≥) | parameters |")
         L.append("|---|---:|---:|---:|---:|")
         for r in fl["rows"]:

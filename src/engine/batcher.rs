@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot};
 
+use super::in_flight::InFlight;
 use super::model::OnnxModel;
 use crate::error::Error;
 use crate::metrics::Metrics;
@@ -98,11 +99,18 @@ pub struct Batcher {
 
 impl Batcher {
     /// Start the batching task for `model` on the current tokio runtime.
-    pub fn spawn(name: String, model: Arc<dyn PatchModel>, config: BatchConfig, metrics: Metrics) -> Self {
+    /// `in_flight` counts the requests in progress: a batch runs alone only while its request is the only one.
+    pub fn spawn(
+        name: String,
+        model: Arc<dyn PatchModel>,
+        config: BatchConfig,
+        in_flight: InFlight,
+        metrics: Metrics,
+    ) -> Self {
         let (tx, rx) = mpsc::channel(config.queue_capacity.max(1));
         let name: Arc<str> = name.into();
         let depth = metrics.queue_depth.with_label_values(&[&name]);
-        tokio::spawn(run(name.clone(), model, config, rx, metrics));
+        tokio::spawn(run(name.clone(), model, config, in_flight, rx, metrics));
         Self { name, tx, depth }
     }
 
@@ -153,6 +161,7 @@ async fn run(
     name: Arc<str>,
     model: Arc<dyn PatchModel>,
     config: BatchConfig,
+    in_flight: InFlight,
     mut rx: mpsc::Receiver<Job>,
     metrics: Metrics,
 ) {
@@ -194,9 +203,11 @@ async fn run(
             continue;
         }
 
-        // Alone: no other batch running (every other worker free), none waiting and none on its way. It then
-        // takes the other workers too, so that no batch starts on their cores while it runs.
-        let others = if model.widens_alone() && rx.is_empty() && !jobs.iter().any(|j| j.more_follow) {
+        // Alone: no other batch running (every other worker free), none waiting, none on its way and no other
+        // request in progress. It then takes the other workers too, so that no batch starts on their cores
+        // while it runs.
+        let lone = rx.is_empty() && !jobs.iter().any(|j| j.more_follow) && in_flight.count() <= 1;
+        let others = if model.widens_alone() && lone {
             workers.clone().try_acquire_many_owned(concurrency as u32 - 1).ok()
         } else {
             None
@@ -380,7 +391,7 @@ mod tests {
     #[tokio::test]
     async fn answers_reach_their_patch_and_batches_respect_the_maximum() {
         let model = fake(20);
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(4, 0, 64), Metrics::new());
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(4, 0, 64), InFlight::default(), Metrics::new());
         let rxs = batcher.submit((0..10).map(|i| patch(i as f32))).await.unwrap();
         for (i, rx) in rxs.into_iter().enumerate() {
             assert_eq!(values(rx).await.unwrap(), vec![i as f32; 4]);
@@ -394,7 +405,7 @@ mod tests {
     #[tokio::test]
     async fn waits_up_to_the_delay_for_a_batch_to_fill() {
         let model = fake(0);
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(8, 300, 64), Metrics::new());
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(8, 300, 64), InFlight::default(), Metrics::new());
         let mut rxs = Vec::new();
         for i in 0..3 {
             rxs.extend(batcher.submit([patch(i as f32)]).await.unwrap());
@@ -410,7 +421,7 @@ mod tests {
     async fn patches_of_gone_requests_are_not_run() {
         let model = held();
         let metrics = Metrics::new();
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), metrics.clone());
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), InFlight::default(), metrics.clone());
         let a = batcher.submit([patch(1.0)]).await.unwrap();
         until_started(&model, 1).await; // patch 1 is running
         drop(batcher.submit([patch(2.0), patch(3.0), patch(4.0)]).await.unwrap()); // the client goes away
@@ -426,7 +437,7 @@ mod tests {
     #[tokio::test]
     async fn a_full_queue_refuses_new_requests() {
         let model = held();
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 2), Metrics::new());
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 2), InFlight::default(), Metrics::new());
         let running = batcher.submit([patch(1.0)]).await.unwrap();
         until_started(&model, 1).await;
         let queued = batcher.submit([patch(2.0), patch(3.0)]).await.unwrap();
@@ -474,7 +485,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn batches_run_on_as_many_workers_as_the_model_has() {
         let model = Arc::new(TwoWorkers { running: Default::default(), most: Default::default() });
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), Metrics::new());
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), InFlight::default(), Metrics::new());
         let rxs = batcher.submit((0..6).map(|i| patch(i as f32))).await.unwrap();
         for (i, rx) in rxs.into_iter().enumerate() {
             assert_eq!(values(rx).await.unwrap(), vec![i as f32; 4], "answers reach their patch");
@@ -551,7 +562,7 @@ mod tests {
         use std::sync::atomic::Ordering::SeqCst;
         let model = Widening::new(false);
         let metrics = Metrics::new();
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), metrics.clone());
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), InFlight::default(), metrics.clone());
         let first = batcher.submit([patch(0.0)]).await.unwrap();
         let deadline = Instant::now() + Duration::from_secs(10);
         while model.started.load(SeqCst) < 1 {
@@ -579,7 +590,7 @@ mod tests {
     async fn the_patches_of_a_larger_request_do_not_run_alone_until_its_last() {
         use std::sync::atomic::Ordering::SeqCst;
         let model = Widening::new(true);
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), Metrics::new());
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), InFlight::default(), Metrics::new());
         let rxs = batcher.submit((0..5).map(|i| patch(i as f32))).await.unwrap();
         for (i, rx) in rxs.into_iter().enumerate() {
             assert_eq!(values(rx).await.unwrap(), vec![i as f32; 4]);
@@ -590,10 +601,26 @@ mod tests {
         assert!(!model.overlapped.load(SeqCst), "no batch ran beside a lone one: {runs:?}");
     }
 
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_lone_batch_does_not_run_alone_while_another_request_is_in_progress() {
+        // Another client's request is being decoded or tiled: its patches would wait for the whole machine.
+        let model = Widening::new(false);
+        model.gate.open();
+        let in_flight = InFlight::default();
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(1, 0, 64), in_flight.clone(), Metrics::new());
+        let (_this, _other) = (in_flight.enter(), in_flight.enter());
+        let rx = batcher.submit([patch(0.0)]).await.unwrap();
+        assert_eq!(values(rx.into_iter().next().unwrap()).await.unwrap(), vec![0.0; 4]);
+        drop(_other);
+        let rx = batcher.submit([patch(1.0)]).await.unwrap();
+        assert_eq!(values(rx.into_iter().next().unwrap()).await.unwrap(), vec![1.0; 4]);
+        assert_eq!(*model.runs.lock().unwrap(), vec![false, true], "alone only once its request was the only one");
+    }
+
     #[tokio::test]
     async fn a_panicking_model_fails_its_batch_only() {
         let model = fake(0);
-        let batcher = Batcher::spawn("t".into(), model, config(1, 0, 8), Metrics::new());
+        let batcher = Batcher::spawn("t".into(), model, config(1, 0, 8), InFlight::default(), Metrics::new());
         let bad = batcher.submit([vec![f32::NAN; 12]]).await.unwrap();
         assert!(matches!(values(bad.into_iter().next().unwrap()).await, Err(Error::Internal(_))));
         let good = batcher.submit([patch(7.0)]).await.unwrap();

@@ -3,6 +3,7 @@
 
 pub mod batcher;
 pub mod graph_rewrite;
+pub mod in_flight;
 pub mod model;
 pub mod row_top_k;
 pub mod runtime;
@@ -15,6 +16,7 @@ use std::time::Duration;
 use serde::Serialize;
 
 pub use batcher::{BatchConfig, Batcher, PatchModel, PatchResult};
+pub use in_flight::InFlight;
 pub use model::{ModelCard, OnnxModel};
 
 use crate::metrics::Metrics;
@@ -129,6 +131,8 @@ pub struct Engine {
     pub batching: BatchConfig,
     /// Files that were found but could not be served, with the reason.
     pub skipped: Vec<String>,
+    /// Learned-model requests in progress (the batchers' test for a lone batch).
+    pub in_flight: InFlight,
     _env: Option<Arc<ort::environment::Environment>>,
 }
 
@@ -195,13 +199,20 @@ impl Engine {
             provider,
             batching: BatchConfig { max_batch, max_delay, queue_capacity: 0 },
             skipped: Vec::new(),
+            in_flight: InFlight::default(),
             _env: None,
         }
     }
 
-    /// Serve `learned` models built elsewhere (e.g. with stand-in networks in tests).
-    pub fn from_heads(learned: BTreeMap<String, LearnedModel>, provider: Provider, batching: BatchConfig) -> Self {
-        Self { learned, provider, batching, skipped: Vec::new(), _env: None }
+    /// Serve `learned` models built elsewhere (e.g. with stand-in networks in tests), whose batchers count
+    /// requests in `in_flight`.
+    pub fn from_heads(
+        learned: BTreeMap<String, LearnedModel>,
+        provider: Provider,
+        batching: BatchConfig,
+        in_flight: InFlight,
+    ) -> Self {
+        Self { learned, provider, batching, skipped: Vec::new(), in_flight, _env: None }
     }
 
     /// Start a batcher per loaded model; must run inside a tokio runtime.
@@ -216,6 +227,7 @@ impl Engine {
         };
         let mut learned: BTreeMap<String, LearnedModel> = BTreeMap::new();
         let mut skipped = loaded.skipped;
+        let in_flight = InFlight::default();
         for m in loaded.models {
             let entry = learned.entry(m.card.arch.clone()).or_default();
             if let Some(task) = m.card.tasks.iter().find(|&&t| entry.head(t).is_some()) {
@@ -233,7 +245,7 @@ impl Engine {
             let queue = queue_name(&m.card);
             metrics.provider.with_label_values(&[&queue, m.provider.as_str()]).set(1);
             let (card, provider) = (m.card.clone(), m.provider);
-            let batcher = Batcher::spawn(queue, Arc::new(m), batching, metrics.clone());
+            let batcher = Batcher::spawn(queue, Arc::new(m), batching, in_flight.clone(), metrics.clone());
             entry.networks.push(Head { card, provider, batcher });
         }
         tracing::info!(
@@ -243,7 +255,7 @@ impl Engine {
             queue_capacity = batching.queue_capacity,
             "engine started"
         );
-        Self { learned, provider, batching, skipped, _env: Some(loaded.env) }
+        Self { learned, provider, batching, skipped, in_flight, _env: Some(loaded.env) }
     }
 }
 

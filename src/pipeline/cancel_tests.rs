@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use super::*;
-use crate::engine::{BatchConfig, LearnedModel, Provider, Task};
+use crate::engine::{BatchConfig, InFlight, LearnedModel, Provider, Task};
 use crate::geometry::fibonacci_sphere as sphere;
 use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
 
@@ -78,7 +78,7 @@ async fn a_dropped_learned_request_stops_its_tiling() {
     let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 1 << 16 };
     let (network, _) = super::tests::network_with(vec![Task::Normals], 256, batching);
     let model = LearnedModel { networks: vec![network] };
-    let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching);
+    let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching, InFlight::default());
     let p = Pipeline::new(Arc::new(engine), config(), metrics.clone());
     let cloud = sphere(CLOUD);
     let normals = Outputs { normals: true, sharp: false };

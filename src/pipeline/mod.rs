@@ -135,6 +135,7 @@ impl Pipeline {
         let mut prediction = match model.kind() {
             ModelKind::Classical => self.run_pca(points.clone(), outputs, orient, &cancel).await?,
             ModelKind::Learned(m) => {
+                let _in_flight = self.engine.in_flight.enter();
                 let job = learned::LearnedJob { points: points.clone(), answered, outputs, orient };
                 self.run_learned(m, job, progress, &cancel).await?
             }

@@ -2,7 +2,7 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::*;
-use crate::engine::{BatchConfig, Batcher, Head, LearnedModel, ModelCard, PatchModel, Provider, Task};
+use crate::engine::{BatchConfig, Batcher, Head, InFlight, LearnedModel, ModelCard, PatchModel, Provider, Task};
 use crate::geometry::knn::KnnIndex;
 use crate::geometry::pca::pca;
 use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
@@ -57,14 +57,14 @@ pub(super) fn network_with(tasks: Vec<Task>, n: usize, config: BatchConfig) -> (
         file: format!("memory-{name}"),
     };
     let net = Arc::new(PatchPca { n, tasks, patches_run: AtomicUsize::new(0) });
-    let batcher = Batcher::spawn(format!("fake-{name}"), net.clone(), config, Metrics::new());
+    let batcher = Batcher::spawn(format!("fake-{name}"), net.clone(), config, InFlight::default(), Metrics::new());
     (Head { card, provider: Provider::Cpu, batcher }, net)
 }
 
 fn serving(networks: Vec<Head>) -> Pipeline {
     let model = LearnedModel { networks };
     let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
-    let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching);
+    let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching, InFlight::default());
     Pipeline::new(
         Arc::new(engine),
         PipelineConfig { max_points: 1_000_000, pca: PcaParams::default(), cell_fraction: DEFAULT_CELL_FRACTION },
