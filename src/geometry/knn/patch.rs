@@ -3,7 +3,8 @@
 //! A patch is small (about a thousand points) and every point's row is wanted, so the rows are found by brute
 //! force over structure-of-arrays coordinates (one vectorised pass per point), keeping only the candidates within a
 //! bound: visited in Morton order, each point's k-th-neighbour distance is at most its predecessor's plus the
-//! distance between the two (triangle inequality), which leaves a few k candidates to select and sort.
+//! distance between the two (triangle inequality), which leaves a few k candidates to select and sort. Stored in
+//! Morton order too, those candidates sit in a few runs of the arrays.
 
 /// Each of the patch's points' `k` nearest points of the patch, nearest first, itself first: row `i` is
 /// `out[i * k..(i + 1) * k]`, indices into the patch. `coords` is the patch flattened `[n * 3]`; `k` is capped
@@ -18,14 +19,19 @@ pub fn patch_neighbours(coords: &[f32], k: usize) -> Vec<i64> {
     }
     let axis = |a: usize| -> Vec<f32> { coords.chunks_exact(3).map(|c| c[a]).collect() };
     let (xs, ys, zs) = (axis(0), axis(1), axis(2));
+    // The points are stored and visited in Morton order, so that a point's neighbours sit in a few runs of the
+    // arrays and the runs without any can be skipped whole.
+    let order = morton_order(&xs, &ys, &zs);
+    let permuted = |v: &[f32]| -> Vec<f32> { order.iter().map(|&i| v[i]).collect() };
+    let (xs, ys, zs) = (permuted(&xs), permuted(&ys), permuted(&zs));
     // Candidates as one u64 each: the squared distance's bits (a non-negative f32 orders as its bits do) above
-    // the index, so that selecting and sorting them is integer work and ties go by index.
-    let key = |d: f32, j: usize| -> u64 { (d.to_bits() as u64) << 32 | j as u64 };
+    // the point's index in the patch, so that selecting and sorting them is integer work and ties go by index.
+    let key = |d: f32, at: usize| -> u64 { (d.to_bits() as u64) << 32 | order[at] as u64 };
     let mut d2 = vec![0.0f32; n];
     let mut candidates = vec![0u64; n];
     let mut previous: Option<(usize, f32)> = None;
-    for i in morton_order(&xs, &ys, &zs) {
-        let (x, y, z) = (xs[i], ys[i], zs[i]);
+    for (at, &i) in order.iter().enumerate() {
+        let (x, y, z) = (xs[at], ys[at], zs[at]);
         for (j, d) in d2.iter_mut().enumerate() {
             let (dx, dy, dz) = (xs[j] - x, ys[j] - y, zs[j] - z);
             *d = dx * dx + dy * dy + dz * dz;
@@ -35,11 +41,20 @@ pub fn patch_neighbours(coords: &[f32], k: usize) -> Vec<i64> {
             let r = (reach + d2[p].sqrt()) * (1.0 + 1e-5) + f32::MIN_POSITIVE;
             r * r
         });
-        // Branch-free compaction: every candidate is written, and kept by advancing past it.
+        // Runs of 16 with no point within the bound cost one vector compare; the others are compacted branch-free
+        // (every entry is written, and kept by advancing past it).
         let mut len = 0;
-        for (j, &d) in d2.iter().enumerate() {
-            candidates[len] = key(d, j);
-            len += (d <= bound) as usize;
+        for (g, run) in d2.chunks(16).enumerate() {
+            let mut any = false;
+            for &d in run {
+                any |= d <= bound;
+            }
+            if any {
+                for (j, &d) in run.iter().enumerate() {
+                    candidates[len] = key(d, g * 16 + j);
+                    len += (d <= bound) as usize;
+                }
+            }
         }
         if len < k {
             for (j, &d) in d2.iter().enumerate() {
@@ -61,7 +76,7 @@ pub fn patch_neighbours(coords: &[f32], k: usize) -> Vec<i64> {
         if let Some(at) = row.iter().position(|&j| j == i as i64) {
             row[..=at].rotate_right(1);
         }
-        previous = Some((i, f32::from_bits((nearest[k - 1] >> 32) as u32).sqrt()));
+        previous = Some((at, f32::from_bits((nearest[k - 1] >> 32) as u32).sqrt()));
     }
     out
 }
