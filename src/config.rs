@@ -50,8 +50,8 @@ pub struct EngineArgs {
     #[arg(long, env = "GEOATTN_SESSIONS", default_value_t = 0)]
     pub sessions: usize,
     /// Intra-op threads of each model's solo session, which runs a batch that has the model to itself (nothing
-    /// else running or waiting), so that one patch alone does not leave all cores but one idle (0: --threads x
-    /// --sessions; 1: no solo session, such a batch runs like any other). CPU only.
+    /// else running or waiting, no other request in progress), so that one patch alone does not leave all cores
+    /// but one idle (0: --threads x --sessions; 1: no solo session, such a batch runs like any other). CPU only.
     #[arg(long, env = "GEOATTN_SOLO_THREADS", default_value_t = 0)]
     pub solo_threads: usize,
     /// Largest batch of patches per model run [default: 1 on CPU, 32 on CUDA].

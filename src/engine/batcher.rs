@@ -405,7 +405,8 @@ mod tests {
     #[tokio::test]
     async fn waits_up_to_the_delay_for_a_batch_to_fill() {
         let model = fake(0);
-        let batcher = Batcher::spawn("t".into(), model.clone(), config(8, 300, 64), InFlight::default(), Metrics::new());
+        let batcher =
+            Batcher::spawn("t".into(), model.clone(), config(8, 300, 64), InFlight::default(), Metrics::new());
         let mut rxs = Vec::new();
         for i in 0..3 {
             rxs.extend(batcher.submit([patch(i as f32)]).await.unwrap());

@@ -77,7 +77,8 @@ mod tests {
             let (rewritten, swapped) = with_row_top_k(&model).unwrap().expect("something to swap");
             assert_eq!(swapped, selections);
             assert_eq!(top_ks(&rewritten), (0, selections), "{file}");
-            let (before, after) = (onnx::ModelProto::decode(&*model).unwrap(), onnx::ModelProto::decode(&*rewritten).unwrap());
+            let (before, after) =
+                (onnx::ModelProto::decode(&*model).unwrap(), onnx::ModelProto::decode(&*rewritten).unwrap());
             let (g0, g1) = (before.graph.unwrap(), after.graph.unwrap());
             assert_eq!(g0.initializer, g1.initializer);
             assert_eq!(g0.node.len(), g1.node.len());
@@ -94,7 +95,8 @@ mod tests {
             output: vec!["v".into(), "i".into()],
             ..Default::default()
         };
-        let attribute = |name: &str, i: i64| onnx::AttributeProto { name: Some(name.into()), i: Some(i), ..Default::default() };
+        let attribute =
+            |name: &str, i: i64| onnx::AttributeProto { name: Some(name.into()), i: Some(i), ..Default::default() };
         node.attribute = vec![attribute("sorted", 0), attribute("axis", -1)];
         assert!(is_unsorted_last_axis_top_k(&node));
         node.attribute = vec![attribute("sorted", 1)];

@@ -228,7 +228,12 @@ impl OnnxModel {
 
 impl OnnxModel {
     /// The graph's inputs for `b` patches of `n` points.
-    fn feeds(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<(&'static str, SessionInputValue<'static>)>, String> {
+    fn feeds(
+        &self,
+        points: Vec<f32>,
+        b: usize,
+        n: usize,
+    ) -> Result<Vec<(&'static str, SessionInputValue<'static>)>, String> {
         let tensor_error = |e: ort::Error| e.to_string();
         let k = self.card.k.min(n);
         let knn = |patch: &[f32]| patch_neighbours(patch, k);
@@ -243,7 +248,10 @@ impl OnnxModel {
             }
             GraphInputs::Features { layout, neighbours } => {
                 if k < layout.neighbours() {
-                    return Err(format!("patches of {n} points are smaller than the features' {} neighbours", layout.neighbours()));
+                    return Err(format!(
+                        "patches of {n} points are smaller than the features' {} neighbours",
+                        layout.neighbours()
+                    ));
                 }
                 let mut features = Vec::with_capacity(b * n * layout.width());
                 let mut normals = Vec::with_capacity(b * n * layout.normals_width());
@@ -262,7 +270,10 @@ impl OnnxModel {
                 feeds.push(("features", features.into()));
                 feeds.push(("pca_normals", normals.into()));
                 if let Some(w) = neighbours {
-                    feeds.push(("neighbours", Tensor::from_array(([b, n, w], first_columns)).map_err(tensor_error)?.into()));
+                    feeds.push((
+                        "neighbours",
+                        Tensor::from_array(([b, n, w], first_columns)).map_err(tensor_error)?.into(),
+                    ));
                 }
             }
         }
@@ -312,22 +323,33 @@ fn graph_inputs(session: &Session, card: &ModelCard, declared_features: Option<&
     if let Some(features) = input("features") {
         expected(&["features", "pca_normals", "neighbours"])?;
         if declared_features != Some(LOCAL_PCA_V1) {
-            return Err(format!("input `features` needs metadata geoattn.features = {LOCAL_PCA_V1}, found {declared_features:?}"));
+            return Err(format!(
+                "input `features` needs metadata geoattn.features = {LOCAL_PCA_V1}, found {declared_features:?}"
+            ));
         }
         let width = shaped("features", &features, TensorElementType::Float32)?;
         let layout = width.and_then(FeatureLayout::from_width);
         let layout = layout.ok_or_else(|| format!("input `features` is {features}, expected 20 or 37 per point"))?;
         let normals = input("pca_normals").ok_or("input `features` without `pca_normals`")?;
         if shaped("pca_normals", &normals, TensorElementType::Float32)? != Some(layout.normals_width()) {
-            return Err(format!("input `pca_normals` is {normals}, expected float32 [B, N, {}]", layout.normals_width()));
+            return Err(format!(
+                "input `pca_normals` is {normals}, expected float32 [B, N, {}]",
+                layout.normals_width()
+            ));
         }
         if card.k < layout.neighbours() {
-            return Err(format!("geoattn.k {} is fewer neighbours than the features read ({})", card.k, layout.neighbours()));
+            return Err(format!(
+                "geoattn.k {} is fewer neighbours than the features read ({})",
+                card.k,
+                layout.neighbours()
+            ));
         }
         let neighbours = match (neighbours, neighbour_width) {
             (None, _) => None,
             (Some(_), Some(w)) if w >= 1 && w <= card.k => Some(w),
-            (Some(dtype), _) => return Err(format!("input `neighbours` is {dtype}, expected int64 [B, N, 1..={}]", card.k)),
+            (Some(dtype), _) => {
+                return Err(format!("input `neighbours` is {dtype}, expected int64 [B, N, 1..={}]", card.k));
+            }
         };
         return Ok(GraphInputs::Features { layout, neighbours });
     }

@@ -6,7 +6,9 @@
 //! The model files keep ONNX TopK; the loader swaps the unsorted last-axis ones for this node
 //! ([`super::graph_rewrite`]), which answers the same indices as ONNX Runtime's TopK, ties going to the lower index.
 
-use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorDomain, OperatorInput, OperatorOutput};
+use ort::operator::{
+    BoxedKernel, ComputeContext, KernelContext, Operator, OperatorDomain, OperatorInput, OperatorOutput,
+};
 
 use ort::value::TensorElementType;
 
@@ -230,7 +232,8 @@ mod tests {
         let m = 1024;
         let grid: Vec<(f32, f32)> = (0..m).map(|j| ((j % 32) as f32, (j / 32) as f32)).collect();
         for i in [0usize, 33, 500, 1023] {
-            let clustered: Vec<f32> = grid.iter().map(|q| -((grid[i].0 - q.0).powi(2) + (grid[i].1 - q.1).powi(2))).collect();
+            let clustered: Vec<f32> =
+                grid.iter().map(|q| -((grid[i].0 - q.0).powi(2) + (grid[i].1 - q.1).powi(2))).collect();
             let ascending: Vec<f32> = (0..m).map(|j| (j / 3) as f32).collect();
             let descending: Vec<f32> = (0..m).map(|j| -((j / 5) as f32)).collect();
             for (name, row) in [("clustered", clustered), ("ascending", ascending), ("descending", descending)] {

@@ -124,7 +124,8 @@ fn unit_ball(coords: &[f32]) -> Vec<Point> {
         }
     }
     let mean = sum.map(|s| (s / n as f64) as f32);
-    let centred: Vec<Point> = coords.chunks_exact(3).map(|c| [c[0] - mean[0], c[1] - mean[1], c[2] - mean[2]]).collect();
+    let centred: Vec<Point> =
+        coords.chunks_exact(3).map(|c| [c[0] - mean[0], c[1] - mean[1], c[2] - mean[2]]).collect();
     let radius = centred.iter().map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).fold(0.0f32, f32::max);
     let scale = radius + EPS;
     centred.into_iter().map(|c| [c[0] / scale, c[1] / scale, c[2] / scale]).collect()

@@ -78,7 +78,8 @@ async fn a_dropped_learned_request_stops_its_tiling() {
     let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 1 << 16 };
     let (network, _) = super::tests::network_with(vec![Task::Normals], 256, batching);
     let model = LearnedModel { networks: vec![network] };
-    let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching, InFlight::default());
+    let engine =
+        Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching, InFlight::default());
     let p = Pipeline::new(Arc::new(engine), config(), metrics.clone());
     let cloud = sphere(CLOUD);
     let normals = Outputs { normals: true, sharp: false };

@@ -64,7 +64,8 @@ pub(super) fn network_with(tasks: Vec<Task>, n: usize, config: BatchConfig) -> (
 fn serving(networks: Vec<Head>) -> Pipeline {
     let model = LearnedModel { networks };
     let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
-    let engine = Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching, InFlight::default());
+    let engine =
+        Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching, InFlight::default());
     Pipeline::new(
         Arc::new(engine),
         PipelineConfig { max_points: 1_000_000, pca: PcaParams::default(), cell_fraction: DEFAULT_CELL_FRACTION },
