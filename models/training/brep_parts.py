@@ -1,6 +1,6 @@
 """Random mechanical parts as OpenCASCADE B-reps, each reproducible from an integer seed, and their cache.
 
-    OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_parts.py --seeds 0:1000    # -> cache/brep/parts/
+    OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_parts.py --seeds 0:1000 [--jobs 2]   # -> cache/brep/parts/
 
 A part is a base body (an extruded random sketch of lines, arcs and splines; a revolved profile; a loft through
 2-3 random sections; or a box/cylinder), then 1-4 features in each of one or two passes (the part turned 90 degrees
@@ -26,7 +26,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import brep  # noqa: E402
-from isolated import run_isolated  # noqa: E402
+from isolated import finished, start_isolated  # noqa: E402
 
 from OCP.BRepAlgoAPI import BRepAlgoAPI_Cut, BRepAlgoAPI_Fuse  # noqa: E402
 from OCP.BRepBndLib import BRepBndLib  # noqa: E402
@@ -633,29 +633,40 @@ def main(argv=None):
     ap.add_argument("--out", default=PARTS_DIR)
     ap.add_argument("--max-minutes", type=float, default=1e9)
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per part before it is given up")
+    ap.add_argument("--jobs", type=int, default=1, help="parts built at once, each in its own child process")
     ap.add_argument("--summary", action="store_true", help="only summarise what the cache holds")
     a = ap.parse_args(argv)
     if a.summary:
         return summarize(a.points, a.out)
     t0 = time.time()
     done = made = 0
+    todo = []
     for seed in parse_seeds(a.seeds):
-        if (time.time() - t0) / 60 > a.max_minutes:
-            break
-        path = part_path(seed, a.points, a.out)
-        if os.path.exists(path):
+        if os.path.exists(part_path(seed, a.points, a.out)):
             done += 1
-            continue
-        t = time.time()
-        status = run_isolated(load_cloud, seed, a.points, a.out, timeout_s=a.timeout)
-        if status != "ok":  # a seed that crashes, hangs or yields nothing is reported and skipped
-            print(f"seed {seed}: FAILED ({status})", flush=True)
-            continue
-        c = brep.load_npz(path)
-        made += 1
-        print(f"seed {seed} ({split_of(seed)}): {int(c['n_faces'])} faces, {len(c['points'])} pts, "
-              f"sharp {c['sharp'].mean()*100:.1f}%, attempt {int(c['attempt'])}, {time.time()-t:.1f}s: {c['ops']}",
-              flush=True)
+        else:
+            todo.append(seed)
+    running = {}  # seed -> (child, start time)
+    while todo or running:
+        while todo and len(running) < max(1, a.jobs) and (time.time() - t0) / 60 <= a.max_minutes:
+            seed = todo.pop(0)
+            running[seed] = (start_isolated(load_cloud, seed, a.points, a.out), time.time())
+        if not running:
+            break
+        time.sleep(0.05)
+        for seed, (child, t) in list(running.items()):
+            status = finished(child, t, a.timeout, time.time())
+            if status is None:
+                continue
+            del running[seed]
+            if status != "ok":  # a seed that crashes, hangs or yields nothing is reported and skipped
+                print(f"seed {seed}: FAILED ({status})", flush=True)
+                continue
+            c = brep.load_npz(part_path(seed, a.points, a.out))
+            made += 1
+            print(f"seed {seed} ({split_of(seed)}): {int(c['n_faces'])} faces, {len(c['points'])} pts, "
+                  f"sharp {c['sharp'].mean()*100:.1f}%, attempt {int(c['attempt'])}, {time.time()-t:.1f}s: {c['ops']}",
+                  flush=True)
     el = time.time() - t0
     print(f"built {made} parts in {el/60:.1f} min ({made/max(el/60, 1e-9):.2f} parts/min); {done} already cached",
           flush=True)

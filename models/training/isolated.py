@@ -26,3 +26,22 @@ def run_isolated(fn, *args, timeout_s=600.0):
         p.join()
         return "timeout"
     return "ok" if p.exitcode == 0 else f"exit {p.exitcode}"
+
+
+def start_isolated(fn, *args):
+    """fn(*args) started in a child process; `finished` tells how it ended."""
+    p = mp.get_context("fork").Process(target=_child, args=(fn, args))
+    p.start()
+    return p
+
+
+def finished(p, started_at, timeout_s, now):
+    """None while `p` runs within its time, else 'ok', 'timeout' (it is killed) or 'exit <code>'."""
+    if p.is_alive():
+        if now - started_at <= timeout_s:
+            return None
+        p.kill()
+        p.join()
+        return "timeout"
+    p.join()
+    return "ok" if p.exitcode == 0 else f"exit {p.exitcode}"
