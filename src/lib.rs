@@ -16,3 +16,5 @@ pub mod config;
 pub mod engine;
 pub mod metrics;
 pub mod pipeline;
+#[cfg(test)]
+pub(crate) mod test_rng;

@@ -12,30 +12,29 @@ mod onnx {
     include!(concat!(env!("OUT_DIR"), "/onnx.rs"));
 }
 
-/// The model with its unsorted last-axis TopKs swapped for `geoattn:RowTopK`, and how many were swapped; `None`
-/// where there is nothing to swap, or the file keeps tensors outside itself (which a model loaded from memory could
-/// not find).
-pub fn with_row_top_k(model: &[u8]) -> Result<Option<(Vec<u8>, usize)>, String> {
+/// The model with its unsorted last-axis TopKs swapped for `geoattn:RowTopK`; `None` where there is nothing to
+/// swap, or the file keeps tensors outside itself (which a model loaded from memory could not find).
+pub fn with_row_top_k(model: &[u8]) -> Result<Option<Vec<u8>>, String> {
     let mut proto = onnx::ModelProto::decode(model).map_err(|e| format!("not an ONNX model: {e}"))?;
     let Some(graph) = proto.graph.as_mut() else { return Ok(None) };
     let external = onnx::tensor_proto::DataLocation::External as i32;
     if graph.initializer.iter().any(|t| t.data_location == Some(external)) {
         return Ok(None);
     }
-    let mut swapped = 0;
+    let mut swapped = false;
     for node in graph.node.iter_mut().filter(|n| is_unsorted_last_axis_top_k(n)) {
         node.op_type = Some("RowTopK".into());
         node.domain = Some(DOMAIN.into());
         node.attribute.clear();
-        swapped += 1;
+        swapped = true;
     }
-    if swapped == 0 {
+    if !swapped {
         return Ok(None);
     }
     if !proto.opset_import.iter().any(|o| o.domain.as_deref() == Some(DOMAIN)) {
         proto.opset_import.push(onnx::OperatorSetIdProto { domain: Some(DOMAIN.into()), version: Some(1) });
     }
-    Ok(Some((proto.encode_to_vec(), swapped)))
+    Ok(Some(proto.encode_to_vec()))
 }
 
 /// ONNX `TopK` (opset >= 11 form: K as an input) with largest = 1, sorted = 0, axis = -1, and nothing else.
@@ -74,8 +73,7 @@ mod tests {
         for (file, selections) in [("ga.onnx", 3), ("dgcnn.onnx", 2)] {
             let model = shipped(file);
             assert_eq!(top_ks(&model), (selections, 0), "{file}");
-            let (rewritten, swapped) = with_row_top_k(&model).unwrap().expect("something to swap");
-            assert_eq!(swapped, selections);
+            let rewritten = with_row_top_k(&model).unwrap().expect("something to swap");
             assert_eq!(top_ks(&rewritten), (0, selections), "{file}");
             let (before, after) =
                 (onnx::ModelProto::decode(&*model).unwrap(), onnx::ModelProto::decode(&*rewritten).unwrap());

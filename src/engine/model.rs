@@ -83,7 +83,7 @@ impl OnnxModel {
         let rewritten = match provider {
             Provider::Cpu => {
                 let bytes = std::fs::read(path).map_err(|e| fail(&e))?;
-                graph_rewrite::with_row_top_k(&bytes).map_err(|e| fail(&e))?.map(|(bytes, _)| bytes)
+                graph_rewrite::with_row_top_k(&bytes).map_err(|e| fail(&e))?
             }
             _ => None,
         };

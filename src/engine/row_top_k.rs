@@ -183,15 +183,8 @@ mod tests {
     use super::*;
 
     fn rows(n: usize, m: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..n * m)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-            })
-            .collect()
+        let mut rng = crate::test_rng::Rng(seed);
+        (0..n * m).map(|_| rng.next() - 0.5).collect()
     }
 
     /// The k largest by a full sort: value descending, then index ascending.

@@ -102,13 +102,9 @@ mod tests {
     use super::*;
     use crate::geometry::dist2;
 
-    fn rng(mut s: u64) -> impl FnMut() -> f32 {
-        move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        }
+    fn rng(seed: u64) -> impl FnMut() -> f32 {
+        let mut rng = crate::test_rng::Rng(seed);
+        move || rng.next()
     }
 
     #[test]

@@ -224,16 +224,10 @@ mod tests {
 
     /// Points on the plane z = 0.2 x + 0.1 y (a tilted sheet), jittered in-plane.
     fn tilted_sheet(n: usize) -> Vec<f32> {
-        let mut s = 0x2545f4914f6cdd1du64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut rng = crate::test_rng::Rng(0x2545f4914f6cdd1d);
         (0..n)
             .flat_map(|_| {
-                let (x, y) = (next() * 4.0 - 2.0, next() * 4.0 - 2.0);
+                let (x, y) = (rng.next() * 4.0 - 2.0, rng.next() * 4.0 - 2.0);
                 [x + 10.0, y - 3.0, 0.2 * x + 0.1 * y]
             })
             .collect()

@@ -109,15 +109,8 @@ mod tests {
     use crate::geometry::{Point, dist2};
 
     fn cloud(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..n * 3)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 24) as f32
-            })
-            .collect()
+        let mut rng = crate::test_rng::Rng(seed);
+        (0..n * 3).map(|_| rng.next()).collect()
     }
 
     /// Every row: the point itself, then the k nearest by distance, nearest first (checked against a full sort).

@@ -3,16 +3,7 @@
 use super::{Vec3, dot};
 use crate::geometry::cross;
 
-/// Deterministic xorshift, so shapes are the same on every run.
-pub(super) struct Rng(pub(super) u64);
-impl Rng {
-    pub(super) fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
+pub(super) use crate::test_rng::Rng;
 
 /// Points with outward normals on an axis-aligned box, `per_area` points per unit area, minus the
 /// points inside a vertical through hole of radius `hole` (if any), whose wall is added too.
