@@ -99,9 +99,10 @@ def feeds(session, points):
         if "neighbours" in names:
             out["neighbours"] = neighbours_of(points, names["neighbours"].shape[2])
         return out
-    wide = neighbours_of(points, WIDE_K if names["features"].shape[2] > 20 else K)
+    multiscale = names["features"].shape[2] > 20
+    wide = neighbours_of(points, WIDE_K if multiscale else K)
     with torch.no_grad():
-        feat, normals = serving_inputs(torch.from_numpy(points), torch.from_numpy(wide), names["features"].shape[2] > 20)
+        feat, normals = serving_inputs(torch.from_numpy(points), torch.from_numpy(wide), multiscale)
     out = {"features": feat.numpy(), "pca_normals": normals.numpy()}
     if "neighbours" in names:
         out["neighbours"] = np.ascontiguousarray(wide[..., :names["neighbours"].shape[2]])
