@@ -10,6 +10,7 @@ as `net.eval()(points)`, up to float rounding, with these rewrites (each one an 
   [q/sqrt(t), 2 x, 1] . [k, x, -|x|^2]^T (PM's own row constant -|x_i|^2 cancels too), followed by TopK.
 - A single-layer EdgeConv without attention weights: max_j act(a_j + b_i) = act(max_j a_j + b_i), because the
   LeakyReLU is increasing and b_i does not depend on j: the max is taken over C channels, not k x C edge features.
+  Likewise a deeper EdgeConv without attention weights takes its last activation after the max over neighbours.
 - The global feature's term of the shared layer: W [g; x_i] = W_g g + W_x x_i, with W_g g computed once per patch
   and broadcast instead of concatenating a copy of g to every point.
 - The two heads' first layers, which read the same input, are one MatMul.
@@ -22,8 +23,8 @@ as `net.eval()(points)`, up to float rounding, with these rewrites (each one an 
 - Layer 1's attention edge weights are the softmax of the chosen scores themselves (TopK's values): they are
   SA + PM + |x_i|^2, and the row constant cancels. Only there: the unit-ball coordinates keep the expanded PM's
   float32 digits, the deeper layers' feature positions do not.
-- Per-point and per-edge Linears run as 2-D [rows, C] products, which ONNX Runtime fuses with their bias and
-  LeakyReLU into one Gemm.
+- Per-point and per-edge Linears run as 2-D [rows, C] products, activated before the result is reshaped back,
+  which ONNX Runtime fuses with their bias and LeakyReLU into one Gemm.
 - The xyz kNN may come from outside (`neighbours`, [B,N,k] int64, nearest first, each point itself first): the
   server's tiler answers it with a k-d tree in a fraction of what a sorted TopK over the N x N scores costs.
   Given the same neighbours, the function is the same.
@@ -57,10 +58,12 @@ def _lrelu(x):
     return F.leaky_relu(x, 0.2)
 
 
-def _per_row(lin, x):
-    """`lin` on the last axis of x, as one 2-D [rows, C] product: ONNX Runtime fuses a 2-D MatMul, its bias and a
-    following LeakyReLU into one Gemm, where a batched MatMul stays three passes over the tensor."""
-    return lin(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], lin.out_features)
+def _per_row(lin, x, act=False):
+    """`lin` on the last axis of x (then the LeakyReLU if `act`), as one 2-D [rows, C] product: ONNX Runtime fuses
+    a 2-D MatMul, its bias and a LeakyReLU that reads it directly into one Gemm, where a batched MatMul stays
+    three passes over the tensor (a Reshape between the product and the activation keeps them apart)."""
+    y = lin(x.reshape(-1, x.shape[-1]))
+    return (_lrelu(y) if act else y).reshape(*x.shape[:-1], lin.out_features)
 
 
 # M = [[a d e] [d b f] [e f c]] stored as its 6 unique entries (a, b, c, d, e, f): entry r of M M is
@@ -131,7 +134,7 @@ class _Selection(nn.Module):
         self.unit_positions = False
 
     def forward(self, feat, pos, k):
-        f = F.normalize(_per_row(self.sem[2], _lrelu(_per_row(self.sem[0], feat))), dim=-1)
+        f = F.normalize(_per_row(self.sem[2], _per_row(self.sem[0], feat, act=True)), dim=-1)
         q, kk = _per_row(self.q, f) * self.scale, _per_row(self.k, f)
         sq = (pos * pos).sum(-1, keepdim=True)
         left = torch.cat([q, 2.0 * pos, torch.ones_like(sq)], dim=-1)
@@ -179,11 +182,15 @@ class _EdgeConv(nn.Module):
         if w is None and not self.rest:
             return _lrelu(gather_neighbors(xj, idx).max(dim=2)[0] + xi)
         e = _lrelu(gather_neighbors(xj, idx) + xi.unsqueeze(2))
+        if w is None:
+            # max_j act(z_j) = act(max_j z_j) (the LeakyReLU is increasing): the last activation runs on the
+            # C channels of the max, not on k x C edge features.
+            for lin in self.rest[:-1]:
+                e = _per_row(lin, e, act=True)
+            return _lrelu(_per_row(self.rest[-1], e).max(dim=2)[0])
         for lin in self.rest:
-            e = _lrelu(_per_row(lin, e))
-        if w is not None:
-            e = e * w.unsqueeze(-1)
-        return e.max(dim=2)[0]
+            e = _per_row(lin, e, act=True)
+        return (e * w.unsqueeze(-1)).max(dim=2)[0]
 
 
 class ServingNet(nn.Module):
@@ -239,11 +246,11 @@ class ServingNet(nn.Module):
         g = torch.matmul(self.emb.weight, cat.transpose(1, 2)).max(dim=-1)[0].unsqueeze(1)
         g = _lrelu(g + self.emb.bias)
         h = _lrelu(_per_row(self.shared_local, cat) + self.shared_global(g))
-        both = _lrelu(_per_row(self.heads_first, h))
+        both = _per_row(self.heads_first, h, act=True)
         a = both[..., : self.split]
         s = both[..., self.split:]
-        a = _per_row(self.normals_rest[1], _lrelu(_per_row(self.normals_rest[0], a)))
-        s = _per_row(self.sharp_rest[1], _lrelu(_per_row(self.sharp_rest[0], s))).squeeze(-1)
+        a = _per_row(self.normals_rest[1], _per_row(self.normals_rest[0], a, act=True))
+        s = _per_row(self.sharp_rest[1], _per_row(self.sharp_rest[0], s, act=True)).squeeze(-1)
         return predicted_normal(a, n16, n64), s
 
 

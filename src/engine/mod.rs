@@ -2,6 +2,7 @@
 //! batcher per model. The only module that touches `ort`.
 
 pub mod batcher;
+pub mod gather_add_leaky_relu;
 pub mod graph_rewrite;
 pub mod in_flight;
 pub mod model;

@@ -12,7 +12,7 @@ use ort::session::{Session, SessionInputValue};
 use ort::value::{Tensor, TensorElementType, ValueType};
 use serde::Serialize;
 
-use super::{Provider, Task, graph_rewrite, row_top_k};
+use super::{Provider, Task, graph_rewrite};
 use crate::geometry::knn::patch_neighbours;
 use crate::geometry::patch_features::{FeatureLayout, LOCAL_PCA_V1, local_pca_features};
 
@@ -79,11 +79,12 @@ impl OnnxModel {
         provider: Provider,
     ) -> Result<Self, LoadError> {
         let fail = |e: &dyn std::fmt::Display| LoadError::Session { path: path.to_path_buf(), message: e.to_string() };
-        // On CPU the graph's feature-space selections run on the server's own TopK kernel (graph_rewrite).
+        // On CPU the graph's feature-space selections and edge activations run on the server's own kernels
+        // (graph_rewrite).
         let rewritten = match provider {
             Provider::Cpu => {
                 let bytes = std::fs::read(path).map_err(|e| fail(&e))?;
-                graph_rewrite::with_row_top_k(&bytes).map_err(|e| fail(&e))?
+                graph_rewrite::for_cpu(&bytes).map_err(|e| fail(&e))?
             }
             _ => None,
         };
@@ -93,7 +94,7 @@ impl OnnxModel {
             let (mut builder, provider) = register_provider(builder, provider);
             let session = match (&rewritten, provider) {
                 (Some(bytes), Provider::Cpu) => {
-                    let domain = row_top_k::operators().map_err(|e| fail(&e))?;
+                    let domain = graph_rewrite::operators().map_err(|e| fail(&e))?;
                     let mut builder = builder.with_operators(domain).map_err(|e| fail(&e))?;
                     builder.commit_from_memory(bytes)
                 }

@@ -6,14 +6,9 @@
 //! The model files keep ONNX TopK; the loader swaps the unsorted last-axis ones for this node
 //! ([`super::graph_rewrite`]), which answers the same indices as ONNX Runtime's TopK, ties going to the lower index.
 
-use ort::operator::{
-    BoxedKernel, ComputeContext, KernelContext, Operator, OperatorDomain, OperatorInput, OperatorOutput,
-};
+use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
 
 use ort::value::TensorElementType;
-
-/// The custom operators' domain in the exported graphs.
-pub const DOMAIN: &str = "geoattn";
 
 /// The `k` largest of `row` by value, the lower index first among equals (NaN above every number, as
 /// `f32::total_cmp` orders it), written to `values` / `indices` (length `k`) in no particular order. `scratch` is
@@ -125,7 +120,7 @@ fn ordered_bits(v: f32) -> u32 {
 
 /// ONNX TopK's signature, largest along the last axis, unsorted: X float32 [..., M], K int64 [1] -> values
 /// float32 [..., K], indices int64 [..., K].
-struct RowTopK;
+pub struct RowTopK;
 
 impl Operator for RowTopK {
     type Kernel<'attr> = BoxedKernel<'attr>;
@@ -171,11 +166,6 @@ impl Operator for RowTopK {
             Ok(())
         }))
     }
-}
-
-/// The domain to register on every session: graphs without its nodes are unaffected.
-pub fn operators() -> ort::Result<OperatorDomain> {
-    OperatorDomain::new(DOMAIN)?.add(RowTopK)
 }
 
 #[cfg(test)]
