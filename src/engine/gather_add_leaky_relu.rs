@@ -11,66 +11,12 @@
 use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
 use ort::value::TensorElementType;
 
-/// A tensor's shape and its elements, row-major.
-#[derive(Debug, Clone, Copy)]
-pub struct View<'a, T> {
-    pub shape: &'a [i64],
-    pub data: &'a [T],
-}
+use super::tensor_shapes::{View, broadcast, broadcast_map, gather_reshaped, gathered_shape, reshape, row_of};
 
 /// The output shape of `LeakyRelu(Reshape(Gather(data, indices, axis 0), target) + addend)`, or why the inputs
 /// do not fit together (as ONNX Runtime's own nodes would refuse them).
 pub fn output_shape(data: &[i64], indices: &[i64], target: &[i64], addend: &[i64]) -> Result<Vec<i64>, String> {
-    let gathered = gathered_shape(data, indices)?;
-    let reshaped = reshape(&gathered, target)?;
-    broadcast(&reshaped, addend)
-}
-
-/// Gather along axis 0: the indices' shape, then the data's shape past its first axis.
-fn gathered_shape(data: &[i64], indices: &[i64]) -> Result<Vec<i64>, String> {
-    if data.is_empty() {
-        return Err("Gather of a scalar".into());
-    }
-    Ok(indices.iter().chain(&data[1..]).copied().collect())
-}
-
-/// ONNX Reshape (allowzero = 0): a 0 copies the input's dimension there, one -1 takes what is left.
-fn reshape(input: &[i64], target: &[i64]) -> Result<Vec<i64>, String> {
-    let total: i64 = input.iter().product();
-    let mut out = Vec::with_capacity(target.len());
-    let mut infer = None;
-    for (axis, &d) in target.iter().enumerate() {
-        match d {
-            0 => out.push(*input.get(axis).ok_or_else(|| format!("Reshape {target:?}: no dimension {axis} to copy"))?),
-            -1 if infer.is_none() => {
-                infer = Some(axis);
-                out.push(1);
-            }
-            d if d > 0 => out.push(d),
-            _ => return Err(format!("Reshape to {target:?}")),
-        }
-    }
-    let known: i64 = out.iter().product();
-    match infer {
-        Some(axis) if known > 0 && total % known == 0 => out[axis] = total / known,
-        Some(_) if known == 0 && total == 0 => out[infer.unwrap()] = 0,
-        None if known == total => {}
-        _ => return Err(format!("Reshape of {input:?} ({total} elements) to {target:?}")),
-    }
-    Ok(out)
-}
-
-/// Numpy broadcasting of two shapes.
-fn broadcast(a: &[i64], b: &[i64]) -> Result<Vec<i64>, String> {
-    let rank = a.len().max(b.len());
-    let dim = |s: &[i64], axis: usize| if axis + s.len() < rank { 1 } else { s[axis + s.len() - rank] };
-    (0..rank)
-        .map(|axis| match (dim(a, axis), dim(b, axis)) {
-            (x, y) if x == y || y == 1 => Ok(x),
-            (1, y) => Ok(y),
-            _ => Err(format!("Add of shapes {a:?} and {b:?}")),
-        })
-        .collect()
+    broadcast(&reshape(&gathered_shape(data, indices)?, target)?, addend)
 }
 
 /// `out` = LeakyRelu(Reshape(Gather(data, indices), target) + addend), `out.len()` the product of
@@ -85,12 +31,7 @@ pub fn gather_add_leaky_relu(
 ) -> Result<(), String> {
     let reshaped = reshape(&gathered_shape(data.shape, indices.shape)?, target)?;
     let shape = broadcast(&reshaped, addend.shape)?;
-    let rows = data.shape[0];
-    let width: usize = data.shape[1..].iter().product::<i64>() as usize;
-    let row_of = |i: i64| -> Result<usize, String> {
-        let r = if i < 0 { i + rows } else { i };
-        if (0..rows).contains(&r) { Ok(r as usize) } else { Err(format!("index {i} out of {rows} rows")) }
-    };
+    let width = data.row_len();
     let act = |v: f32| if v < 0.0 { v * alpha } else { v };
     let rank = shape.len();
     // The networks' case: out [.., P, k, C] from rows of C, the addend [.., P, 1, C] (or [P, 1, C] right-aligned
@@ -109,7 +50,7 @@ pub fn gather_add_leaky_relu(
             indices.data.chunks_exact(k).zip(out.chunks_exact_mut(k * width)).zip(addend.data.chunks_exact(width))
         {
             for (&i, out) in index.iter().zip(out.chunks_exact_mut(width)) {
-                let r = row_of(i)?;
+                let r = row_of(i, data.shape[0])?;
                 let neighbour = &data.data[r * width..(r + 1) * width];
                 for ((o, &n), &s) in out.iter_mut().zip(neighbour).zip(own) {
                     *o = act(n + s);
@@ -118,35 +59,10 @@ pub fn gather_add_leaky_relu(
         }
         return Ok(());
     }
-    // Any other shapes: element by element through broadcast strides.
-    let strides_of = |s: &[i64]| -> Vec<usize> {
-        let mut strides = vec![0usize; rank];
-        let mut step = 1usize;
-        for axis in (0..s.len()).rev() {
-            let at = axis + rank - s.len();
-            strides[at] = if s[axis] == 1 { 0 } else { step };
-            step *= s[axis] as usize;
-        }
-        strides
-    };
-    let (from_reshaped, from_addend) = (strides_of(&reshaped), strides_of(addend.shape));
-    let mut position = vec![0usize; rank];
-    for o in out.iter_mut() {
-        let (mut g, mut a) = (0usize, 0usize);
-        for axis in 0..rank {
-            g += position[axis] * from_reshaped[axis];
-            a += position[axis] * from_addend[axis];
-        }
-        let r = row_of(indices.data[g / width])?;
-        *o = act(data.data[r * width + g % width] + addend.data[a]);
-        for axis in (0..rank).rev() {
-            position[axis] += 1;
-            if position[axis] < shape[axis] as usize {
-                break;
-            }
-            position[axis] = 0;
-        }
-    }
+    // Any other shapes: the chain's tensors one after another.
+    let (gathered_shape, gathered) = gather_reshaped(data, indices, target)?;
+    let (_, activated) = broadcast_map(View { shape: &gathered_shape, data: &gathered }, addend, |a, b| act(a + b))?;
+    out.copy_from_slice(&activated);
     Ok(())
 }
 
@@ -317,7 +233,7 @@ mod tests {
         assert!(
             run(d, view(&[2], &[0, 1]), &[2, 2], View { shape: &[3i64][..], data: &wide[..] })
                 .unwrap_err()
-                .contains("Add")
+                .contains("broadcast")
         );
     }
 }

@@ -4,11 +4,14 @@
 //! - every ONNX `TopK` that selects the largest entries along the last axis without sorting them (the networks'
 //!   feature-space neighbour selection) becomes `geoattn:RowTopK` ([`super::row_top_k`]), which answers the same
 //!   indices;
-//! - every `LeakyRelu(Add(Reshape(Gather(data, indices)), addend))` whose intermediate tensors nothing else reads
-//!   (an EdgeConv's first activation over its edges) becomes one `geoattn:GatherAddLeakyRelu`
-//!   ([`super::gather_add_leaky_relu`]).
+//! - every `LeakyRelu(Add(Reshape(Gather(data, indices)), addend))` (an EdgeConv's first activation over its
+//!   edges) becomes one `geoattn:GatherAddLeakyRelu` ([`super::gather_add_leaky_relu`]);
+//! - every one-axis `ReduceMax` / `ReduceSum` of gathered neighbour rows, alone, times another tensor, or as the
+//!   squared difference from another tensor (a single-layer EdgeConv's max; geometric attention's scores of the
+//!   chosen pairs) becomes `geoattn:GatherMax` / `GatherDot` / `GatherSquaredDistance` ([`super::gather_reduce`]).
 //!
-//! The file on disk stays standard ONNX, runnable anywhere; nothing else in the graph is touched.
+//! A chain is fused only where nothing else reads its intermediate tensors. The file on disk stays standard
+//! ONNX, runnable anywhere; nothing else in the graph is touched.
 
 use std::collections::HashMap;
 
@@ -16,6 +19,7 @@ use ort::operator::OperatorDomain;
 use prost::Message;
 
 use super::gather_add_leaky_relu::GatherAddLeakyRelu;
+use super::gather_reduce::{GatherReduce, Reduction};
 use super::row_top_k::RowTopK;
 
 mod onnx {
@@ -28,7 +32,11 @@ pub const DOMAIN: &str = "geoattn";
 
 /// The domain to register on every CPU session: graphs without its nodes are unaffected.
 pub fn operators() -> ort::Result<OperatorDomain> {
-    OperatorDomain::new(DOMAIN)?.add(RowTopK)?.add(GatherAddLeakyRelu)
+    let mut domain = OperatorDomain::new(DOMAIN)?.add(RowTopK)?.add(GatherAddLeakyRelu)?;
+    for reduction in Reduction::ALL {
+        domain = domain.add(GatherReduce(reduction))?;
+    }
+    Ok(domain)
 }
 
 /// The model with both rewrites made; `None` where there is nothing to rewrite, or the file keeps tensors outside
@@ -47,7 +55,8 @@ pub fn for_cpu(model: &[u8]) -> Result<Option<Vec<u8>>, String> {
         node.attribute.clear();
         rewritten = true;
     }
-    rewritten |= fuse_gather_add_leaky_relu(graph);
+    rewritten |= fuse(graph, edge_activations);
+    rewritten |= fuse(graph, neighbour_reductions);
     if !rewritten {
         return Ok(None);
     }
@@ -77,61 +86,204 @@ fn int_attribute(node: &onnx::NodeProto, name: &str) -> Option<i64> {
     node.attribute.iter().find(|a| a.name.as_deref() == Some(name)).map(|a| a.i.unwrap_or(0))
 }
 
-/// Replaces each `LeakyRelu(Add(Reshape(Gather(data, indices, axis 0), shape), addend))` chain (either Add
-/// operand) whose Gather, Reshape and Add outputs have no other reader by one `GatherAddLeakyRelu(data, indices,
-/// shape, addend)` in the LeakyRelu's place, which keeps the graph's order topological. Whether any was replaced.
-fn fuse_gather_add_leaky_relu(graph: &mut onnx::GraphProto) -> bool {
-    let producer: HashMap<&str, usize> =
-        graph.node.iter().enumerate().flat_map(|(i, n)| n.output.iter().map(move |o| (o.as_str(), i))).collect();
-    let mut readers: HashMap<&str, usize> = HashMap::new();
-    for name in
-        graph.node.iter().flat_map(|n| n.input.iter()).chain(graph.output.iter().filter_map(|o| o.name.as_ref()))
-    {
-        *readers.entry(name.as_str()).or_default() += 1;
+/// A fused chain: the node that takes the place of the chain's last one, and the chain's other nodes.
+struct Fusion {
+    last: usize,
+    node: onnx::NodeProto,
+    earlier: Vec<usize>,
+}
+
+/// Who makes and who reads each tensor of a graph.
+struct Wiring<'g> {
+    graph: &'g onnx::GraphProto,
+    producer: HashMap<&'g str, usize>,
+    readers: HashMap<&'g str, usize>,
+}
+
+impl<'g> Wiring<'g> {
+    fn new(graph: &'g onnx::GraphProto) -> Self {
+        let producer =
+            graph.node.iter().enumerate().flat_map(|(i, n)| n.output.iter().map(move |o| (o.as_str(), i))).collect();
+        let mut readers: HashMap<&str, usize> = HashMap::new();
+        let outputs = graph.output.iter().filter_map(|o| o.name.as_ref());
+        for name in graph.node.iter().flat_map(|n| n.input.iter()).chain(outputs) {
+            *readers.entry(name.as_str()).or_default() += 1;
+        }
+        Self { graph, producer, readers }
     }
-    let only_reader = |name: &str| readers.get(name) == Some(&1);
-    let made_by = |name: &str, op: &str, inputs: usize| -> Option<usize> {
-        let &i = producer.get(name)?;
-        let n = &graph.node[i];
-        (is_standard(n, op) && n.input.len() == inputs && n.output.len() == 1 && only_reader(name)).then_some(i)
-    };
-    let mut fused = Vec::new();
-    for (l, leaky) in graph.node.iter().enumerate() {
+
+    /// The standard `op` node with `inputs` inputs and one output that makes `name`, when nothing else reads it.
+    fn made_by(&self, name: &str, op: &str, inputs: usize) -> Option<usize> {
+        let &i = self.producer.get(name)?;
+        let n = &self.graph.node[i];
+        let only_reader = self.readers.get(name) == Some(&1);
+        (is_standard(n, op) && n.input.len() == inputs && n.output.len() == 1 && only_reader).then_some(i)
+    }
+
+    /// `name` = Reshape(Gather(data, indices, axis 0), shape), read by one node only each: (gather, reshape).
+    fn gathered_rows(&self, name: &str) -> Option<(usize, usize)> {
+        let reshape = self.made_by(name, "Reshape", 2)?;
+        let gather = self.made_by(&self.graph.node[reshape].input[0], "Gather", 2)?;
+        let plain_reshape = matches!(int_attribute(&self.graph.node[reshape], "allowzero"), None | Some(0));
+        let axis_zero = matches!(int_attribute(&self.graph.node[gather], "axis"), None | Some(0));
+        (plain_reshape && axis_zero).then_some((gather, reshape))
+    }
+
+    /// The single axis a reduction with keepdims = 0 reduces: an `axes` attribute (ReduceMax, opset < 18) or a
+    /// constant `axes` input (ReduceSum, opset >= 13).
+    fn reduced_axis(&self, reduce: &onnx::NodeProto) -> Option<i64> {
+        if int_attribute(reduce, "keepdims") != Some(0)
+            || int_attribute(reduce, "noop_with_empty_axes").unwrap_or(0) != 0
+        {
+            return None;
+        }
+        let from_attribute =
+            reduce.attribute.iter().find(|a| a.name.as_deref() == Some("axes")).map(|a| a.ints.clone());
+        let axes = match (reduce.input.len(), from_attribute) {
+            (1, Some(axes)) => axes,
+            (2, None) => self.constant_ints(&reduce.input[1])?,
+            _ => return None,
+        };
+        match axes[..] {
+            [axis] => Some(axis),
+            _ => None,
+        }
+    }
+
+    /// The int64 values of a Constant node's output or an initializer.
+    fn constant_ints(&self, name: &str) -> Option<Vec<i64>> {
+        let tensor = match self.producer.get(name) {
+            Some(&i) if is_standard(&self.graph.node[i], "Constant") => {
+                self.graph.node[i].attribute.iter().find(|a| a.name.as_deref() == Some("value"))?.t.as_ref()?
+            }
+            Some(_) => return None,
+            None => self.graph.initializer.iter().find(|t| t.name.as_deref() == Some(name))?,
+        };
+        if tensor.data_type != Some(onnx::tensor_proto::DataType::Int64 as i32) {
+            return None;
+        }
+        match &tensor.raw_data {
+            Some(raw) => {
+                Some(raw.chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes"))).collect())
+            }
+            None => Some(tensor.int64_data.clone()),
+        }
+    }
+}
+
+fn custom_node(
+    op: &str,
+    last: &onnx::NodeProto,
+    input: Vec<String>,
+    attribute: Vec<onnx::AttributeProto>,
+) -> onnx::NodeProto {
+    onnx::NodeProto {
+        name: last.name.as_ref().map(|n| format!("{n}/{op}")),
+        op_type: Some(op.into()),
+        domain: Some(DOMAIN.into()),
+        input,
+        output: last.output.clone(),
+        attribute,
+        ..Default::default()
+    }
+}
+
+fn int_attribute_proto(name: &str, value: i64) -> onnx::AttributeProto {
+    onnx::AttributeProto {
+        name: Some(name.into()),
+        i: Some(value),
+        r#type: Some(onnx::attribute_proto::AttributeType::Int as i32),
+        ..Default::default()
+    }
+}
+
+/// `LeakyRelu(Add(Reshape(Gather(data, indices)), addend))` (either Add operand) -> `GatherAddLeakyRelu(data,
+/// indices, shape, addend)`.
+fn edge_activations(w: &Wiring) -> Vec<Fusion> {
+    let g = w.graph;
+    let mut fusions = Vec::new();
+    for (l, leaky) in g.node.iter().enumerate() {
         if !is_standard(leaky, "LeakyRelu") || leaky.input.len() != 1 || leaky.output.len() != 1 {
             continue;
         }
-        let Some(add) = made_by(&leaky.input[0], "Add", 2) else { continue };
-        let chain = (0..2).find_map(|side| {
-            let reshape = made_by(&graph.node[add].input[side], "Reshape", 2)?;
-            let gather = made_by(&graph.node[reshape].input[0], "Gather", 2)?;
-            let plain_reshape = matches!(int_attribute(&graph.node[reshape], "allowzero"), None | Some(0));
-            let axis_zero = matches!(int_attribute(&graph.node[gather], "axis"), None | Some(0));
-            (plain_reshape && axis_zero).then_some((gather, reshape, 1 - side))
-        });
-        if let Some((gather, reshape, addend)) = chain {
-            fused.push((l, add, reshape, gather, addend));
+        let Some(add) = w.made_by(&leaky.input[0], "Add", 2) else { continue };
+        let Some((side, (gather, reshape))) = (0..2).find_map(|s| Some((s, w.gathered_rows(&g.node[add].input[s])?)))
+        else {
+            continue;
+        };
+        let (gn, rn, an) = (&g.node[gather], &g.node[reshape], &g.node[add]);
+        let input = vec![gn.input[0].clone(), gn.input[1].clone(), rn.input[1].clone(), an.input[1 - side].clone()];
+        let alpha = leaky.attribute.iter().filter(|a| a.name.as_deref() == Some("alpha")).cloned().collect();
+        let node = custom_node("GatherAddLeakyRelu", leaky, input, alpha);
+        fusions.push(Fusion { last: l, node, earlier: vec![add, reshape, gather] });
+    }
+    fusions
+}
+
+/// `ReduceMax(Reshape(Gather(data, indices)))` -> `GatherMax(data, indices, shape)`;
+/// `ReduceSum(Mul(Reshape(Gather(data, indices)), other))` (either operand) -> `GatherDot(data, indices, shape,
+/// other)`; `ReduceSum(Mul(d, d))`, `d = Sub(Reshape(Gather(data, indices)), other)` (either operand: the
+/// square is the same) -> `GatherSquaredDistance(data, indices, shape, other)`.
+fn neighbour_reductions(w: &Wiring) -> Vec<Fusion> {
+    let g = w.graph;
+    let mut fusions = Vec::new();
+    for (l, reduce) in g.node.iter().enumerate() {
+        let (max, sum) = (is_standard(reduce, "ReduceMax"), is_standard(reduce, "ReduceSum"));
+        if !(max || sum) || reduce.output.len() != 1 {
+            continue;
+        }
+        let Some(axis) = w.reduced_axis(reduce) else { continue };
+        let attribute = vec![int_attribute_proto("axis", axis)];
+        let fusion =
+            |reduction: Reduction, (gather, reshape): (usize, usize), other: Option<&String>, more: &[usize]| {
+                let (gn, rn) = (&g.node[gather], &g.node[reshape]);
+                let mut input = vec![gn.input[0].clone(), gn.input[1].clone(), rn.input[1].clone()];
+                input.extend(other.cloned());
+                let mut earlier = more.to_vec();
+                earlier.extend([reshape, gather]);
+                Fusion { last: l, node: custom_node(reduction.op_type(), reduce, input, attribute.clone()), earlier }
+            };
+        if max {
+            if let Some(rows) = w.gathered_rows(&reduce.input[0]) {
+                fusions.push(fusion(Reduction::Max, rows, None, &[]));
+            }
+            continue;
+        }
+        let Some(mul) = w.made_by(&reduce.input[0], "Mul", 2) else { continue };
+        let mn = &g.node[mul];
+        if let Some((side, rows)) = (0..2).find_map(|s| Some((s, w.gathered_rows(&mn.input[s])?))) {
+            fusions.push(fusion(Reduction::Dot, rows, Some(&mn.input[1 - side]), &[mul]));
+            continue;
+        }
+        // d * d: one Sub read twice by the Mul, and by nothing else.
+        let Some(&sub) = w.producer.get(mn.input[0].as_str()) else { continue };
+        let sn = &g.node[sub];
+        let squared = mn.input[0] == mn.input[1] && w.readers.get(mn.input[0].as_str()) == Some(&2);
+        if !squared || !is_standard(sn, "Sub") || sn.input.len() != 2 || sn.output.len() != 1 {
+            continue;
+        }
+        if let Some((side, rows)) = (0..2).find_map(|s| Some((s, w.gathered_rows(&sn.input[s])?))) {
+            fusions.push(fusion(Reduction::SquaredDistance, rows, Some(&sn.input[1 - side]), &[mul, sub]));
         }
     }
-    if fused.is_empty() {
+    fusions
+}
+
+/// Applies one pass of fusions (disjoint chains): each chain's last node becomes the fused node, which keeps the
+/// graph's order topological (every input of the chain is made before its last node), and its other nodes go.
+/// Whether anything was fused.
+fn fuse(graph: &mut onnx::GraphProto, find: fn(&Wiring) -> Vec<Fusion>) -> bool {
+    let fusions = find(&Wiring::new(graph));
+    if fusions.is_empty() {
         return false;
     }
     let mut remove = vec![false; graph.node.len()];
     let mut replacement = HashMap::new();
-    for &(l, add, reshape, gather, addend) in &fused {
-        let (g, r, a, leaky) = (&graph.node[gather], &graph.node[reshape], &graph.node[add], &graph.node[l]);
-        let node = onnx::NodeProto {
-            name: leaky.name.as_ref().map(|n| format!("{n}/GatherAddLeakyRelu")),
-            op_type: Some("GatherAddLeakyRelu".into()),
-            domain: Some(DOMAIN.into()),
-            input: vec![g.input[0].clone(), g.input[1].clone(), r.input[1].clone(), a.input[addend].clone()],
-            output: leaky.output.clone(),
-            attribute: leaky.attribute.iter().filter(|at| at.name.as_deref() == Some("alpha")).cloned().collect(),
-            ..Default::default()
-        };
-        replacement.insert(l, node);
-        for i in [add, reshape, gather] {
+    for f in fusions {
+        for &i in &f.earlier {
             remove[i] = true;
         }
+        replacement.insert(f.last, f.node);
     }
     let nodes = std::mem::take(&mut graph.node);
     graph.node = nodes
@@ -160,20 +312,30 @@ mod tests {
     fn the_selections_and_edge_activations_are_rewritten_and_nothing_else() {
         // GA selects three times in feature space, DGCNN twice (its layer 1 takes the server's xyz kNN). Both
         // activate edge features after a gather in layers 1 and 2; GA in layer 3 too, where DGCNN takes the max
-        // over neighbours first.
-        for (file, selections, edges) in [("ga.onnx", 3, 3), ("dgcnn.onnx", 2, 2)] {
+        // over neighbours first. GA's layers 2 and 3 score their chosen pairs (a dot product and a squared
+        // distance each).
+        let fused = ["GatherAddLeakyRelu", "GatherMax", "GatherDot", "GatherSquaredDistance"];
+        for (file, selections, counts) in [("ga.onnx", 3, [3, 0, 2, 2]), ("dgcnn.onnx", 2, [2, 1, 0, 0])] {
             let model = shipped(file);
             assert_eq!((count(&model, "TopK"), count(&model, "RowTopK")), (selections, 0), "{file}");
             let rewritten = for_cpu(&model).unwrap().expect("something to rewrite");
             assert_eq!((count(&rewritten, "TopK"), count(&rewritten, "RowTopK")), (0, selections), "{file}");
-            assert_eq!(count(&rewritten, "GatherAddLeakyRelu"), edges, "{file}");
+            let [edges, maxima, dots, distances] = counts;
+            for (op, n) in fused.iter().zip(counts) {
+                assert_eq!(count(&rewritten, op), n, "{file}: {op}");
+            }
             assert_eq!(count(&model, "LeakyRelu") - count(&rewritten, "LeakyRelu"), edges, "{file}");
-            assert_eq!(count(&model, "Gather") - count(&rewritten, "Gather"), edges, "{file}");
+            assert_eq!(count(&model, "Gather") - count(&rewritten, "Gather"), counts.iter().sum::<usize>(), "{file}");
+            assert_eq!(count(&model, "ReduceMax") - count(&rewritten, "ReduceMax"), maxima, "{file}");
+            assert_eq!(count(&model, "ReduceSum") - count(&rewritten, "ReduceSum"), dots + distances, "{file}");
+            assert_eq!(count(&model, "Sub") - count(&rewritten, "Sub"), distances, "{file}");
             let (before, after) =
                 (onnx::ModelProto::decode(&*model).unwrap(), onnx::ModelProto::decode(&*rewritten).unwrap());
             let (g0, g1) = (before.graph.unwrap(), after.graph.unwrap());
             assert_eq!(g0.initializer, g1.initializer);
-            assert_eq!(g0.node.len(), g1.node.len() + 3 * edges, "{file}");
+            // Each chain of n standard nodes became one node.
+            let gone = 3 * edges + 2 * maxima + 3 * dots + 4 * distances;
+            assert_eq!(g0.node.len(), g1.node.len() + gone, "{file}");
             assert_eq!(before.metadata_props, after.metadata_props);
             assert!(after.opset_import.iter().any(|o| o.domain.as_deref() == Some(DOMAIN)));
             // Every tensor a node reads is still made before it (or is a graph input or weight).
@@ -221,7 +383,7 @@ mod tests {
             ..Default::default()
         };
         let mut g = graph(chain(), &["y"]);
-        assert!(fuse_gather_add_leaky_relu(&mut g), "the addend on either side");
+        assert!(fuse(&mut g, edge_activations), "the addend on either side");
         assert_eq!(g.node.len(), 1);
         assert_eq!(g.node[0].input, vec!["data", "idx", "shape", "own"]);
         assert_eq!(g.node[0].output, vec!["y"]);
@@ -229,13 +391,13 @@ mod tests {
             let mut nodes = chain();
             nodes.push(node("Neg", &[read_elsewhere], "other"));
             let mut g = graph(nodes, &["y", "other"]);
-            assert!(!fuse_gather_add_leaky_relu(&mut g), "{read_elsewhere} is read by another node");
+            assert!(!fuse(&mut g, edge_activations), "{read_elsewhere} is read by another node");
             let mut g = graph(chain(), &["y", read_elsewhere]);
-            assert!(!fuse_gather_add_leaky_relu(&mut g), "{read_elsewhere} is a graph output");
+            assert!(!fuse(&mut g, edge_activations), "{read_elsewhere} is a graph output");
         }
         let mut nodes = chain();
         nodes[0].attribute = vec![onnx::AttributeProto { name: Some("axis".into()), i: Some(1), ..Default::default() }];
-        assert!(!fuse_gather_add_leaky_relu(&mut graph(nodes, &["y"])), "a gather along another axis");
+        assert!(!fuse(&mut graph(nodes, &["y"]), edge_activations), "a gather along another axis");
     }
 
     #[test]

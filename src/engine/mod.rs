@@ -3,11 +3,13 @@
 
 pub mod batcher;
 pub mod gather_add_leaky_relu;
+pub mod gather_reduce;
 pub mod graph_rewrite;
 pub mod in_flight;
 pub mod model;
 pub mod row_top_k;
 pub mod runtime;
+pub mod tensor_shapes;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;

@@ -34,6 +34,16 @@ impl KnnIndex {
         self.tree.nearest_n::<SquaredEuclidean>(query, k).into_iter().map(|n| (n.item as u32, n.distance)).collect()
     }
 
+    /// The nearest point to `query` and its squared distance, without the allocation of `nearest(query, 1)`
+    /// (which may pick another of several equally near points); `None` for an empty cloud.
+    pub fn nearest_one(&self, query: &Point) -> Option<(u32, f32)> {
+        if self.len == 0 {
+            return None;
+        }
+        let n = self.tree.nearest_one::<SquaredEuclidean>(query);
+        Some((n.item as u32, n.distance))
+    }
+
     /// The (at most) `max` nearest points within squared distance `r2` of `query` (inclusive), in no
     /// particular order, with their squared distances.
     pub fn nearest_within(&self, query: &Point, r2: f32, max: usize) -> Vec<(u32, f32)> {

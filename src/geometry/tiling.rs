@@ -202,8 +202,8 @@ fn compact_cells(
     for _ in 0..LLOYD_ROUNDS {
         stop.check()?;
         let mut sums = vec![([0.0f64; 3], 0usize); centres.len()];
-        for (q, nearest) in points.iter().zip(voronoi(points, &centres, 1)) {
-            let (sum, count) = &mut sums[nearest[0] as usize];
+        for (q, nearest) in points.iter().zip(nearest_centre(points, &centres)) {
+            let (sum, count) = &mut sums[nearest as usize];
             for k in 0..3 {
                 sum[k] += q[k] as f64;
             }
@@ -213,7 +213,7 @@ fn compact_cells(
             .into_iter()
             .filter(|&(_, count)| count > 0)
             .map(|(sum, count)| sum.map(|x| (x / count as f64) as f32))
-            .filter_map(|c| index.nearest(&c, 1).first().map(|&(i, _)| i as usize))
+            .filter_map(|c| index.nearest_one(&c).map(|(i, _)| i as usize))
             .collect();
         moved.sort_unstable();
         moved.dedup();
@@ -252,6 +252,13 @@ fn voronoi(points: &[Point], centres: &[usize], k: usize) -> Vec<Vec<u32>> {
     points.par_iter().map(|q| seed_index.nearest(q, k).into_iter().map(|(s, _)| s).collect()).collect()
 }
 
+/// The nearest centre of every point (an index into `centres`).
+fn nearest_centre(points: &[Point], centres: &[usize]) -> Vec<u32> {
+    let seeds: Vec<Point> = centres.iter().map(|&c| points[c]).collect();
+    let seed_index = KnnIndex::new(&seeds);
+    points.par_iter().map(|q| seed_index.nearest_one(q).map_or(0, |(s, _)| s)).collect()
+}
+
 /// The patch of one cell: the cell's points and the `p - cell.len()` other points nearest to the cell (by
 /// distance to its nearest cell point), a band of context all around it.
 fn cell_patch(points: &[Point], index: &KnnIndex, cell: &[u32], p: usize) -> Patch {
@@ -273,7 +280,7 @@ fn cell_patch(points: &[Point], index: &KnnIndex, cell: &[u32], p: usize) -> Pat
         let mut band: Vec<(u32, f32)> = candidates
             .into_iter()
             .filter(|(i, _)| members.binary_search(i).is_err())
-            .map(|(i, _)| (i, cell_index.nearest(&points[i as usize], 1).first().map_or(f32::INFINITY, |&(_, d2)| d2)))
+            .map(|(i, _)| (i, cell_index.nearest_one(&points[i as usize]).map_or(f32::INFINITY, |(_, d2)| d2)))
             .collect();
         if band.len() > wanted {
             band.select_nth_unstable_by(wanted, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
