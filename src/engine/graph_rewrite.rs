@@ -10,6 +10,9 @@
 //!   squared difference from another tensor (a single-layer EdgeConv's max; geometric attention's scores of the
 //!   chosen pairs) becomes `geoattn:GatherMax` / `GatherDot` / `GatherSquaredDistance` ([`super::gather_reduce`]).
 //!
+//! - every one-axis `ReduceMax(Mul(a, b))` (geometric attention's weighted max over neighbours) becomes
+//!   `geoattn:MulMax` ([`super::mul_max`]).
+//!
 //! A chain is fused only where nothing else reads its intermediate tensors. The file on disk stays standard
 //! ONNX, runnable anywhere; nothing else in the graph is touched.
 
@@ -20,6 +23,7 @@ use prost::Message;
 
 use super::gather_add_leaky_relu::GatherAddLeakyRelu;
 use super::gather_reduce::{GatherReduce, Reduction};
+use super::mul_max::MulMax;
 use super::row_top_k::RowTopK;
 
 mod onnx {
@@ -32,7 +36,7 @@ pub const DOMAIN: &str = "geoattn";
 
 /// The domain to register on every CPU session: graphs without its nodes are unaffected.
 pub fn operators() -> ort::Result<OperatorDomain> {
-    let mut domain = OperatorDomain::new(DOMAIN)?.add(RowTopK)?.add(GatherAddLeakyRelu)?;
+    let mut domain = OperatorDomain::new(DOMAIN)?.add(RowTopK)?.add(GatherAddLeakyRelu)?.add(MulMax)?;
     for reduction in Reduction::ALL {
         domain = domain.add(GatherReduce(reduction))?;
     }
@@ -57,6 +61,7 @@ pub fn for_cpu(model: &[u8]) -> Result<Option<Vec<u8>>, String> {
     }
     rewritten |= fuse(graph, edge_activations);
     rewritten |= fuse(graph, neighbour_reductions);
+    rewritten |= fuse(graph, weighted_maxima);
     if !rewritten {
         return Ok(None);
     }
@@ -269,6 +274,22 @@ fn neighbour_reductions(w: &Wiring) -> Vec<Fusion> {
     fusions
 }
 
+/// `ReduceMax(Mul(a, b))` over one axis -> `MulMax(a, b)` (geometric attention's weighted max over neighbours).
+fn weighted_maxima(w: &Wiring) -> Vec<Fusion> {
+    let g = w.graph;
+    let mut fusions = Vec::new();
+    for (l, reduce) in g.node.iter().enumerate() {
+        if !is_standard(reduce, "ReduceMax") || reduce.output.len() != 1 {
+            continue;
+        }
+        let (Some(axis), Some(mul)) = (w.reduced_axis(reduce), w.made_by(&reduce.input[0], "Mul", 2)) else { continue };
+        let input = g.node[mul].input.clone();
+        let node = custom_node("MulMax", reduce, input, vec![int_attribute_proto("axis", axis)]);
+        fusions.push(Fusion { last: l, node, earlier: vec![mul] });
+    }
+    fusions
+}
+
 /// Applies one pass of fusions (disjoint chains): each chain's last node becomes the fused node, which keeps the
 /// graph's order topological (every input of the chain is made before its last node), and its other nodes go.
 /// Whether anything was fused.
@@ -314,19 +335,20 @@ mod tests {
         // activate edge features after a gather in layers 1 and 2; GA in layer 3 too, where DGCNN takes the max
         // over neighbours first. GA's layers 2 and 3 score their chosen pairs (a dot product and a squared
         // distance each).
-        let fused = ["GatherAddLeakyRelu", "GatherMax", "GatherDot", "GatherSquaredDistance"];
-        for (file, selections, counts) in [("ga.onnx", 3, [3, 0, 2, 2]), ("dgcnn.onnx", 2, [2, 1, 0, 0])] {
+        let fused = ["GatherAddLeakyRelu", "GatherMax", "GatherDot", "GatherSquaredDistance", "MulMax"];
+        for (file, selections, counts) in [("ga.onnx", 3, [3, 0, 2, 2, 3]), ("dgcnn.onnx", 2, [2, 1, 0, 0, 0])] {
             let model = shipped(file);
             assert_eq!((count(&model, "TopK"), count(&model, "RowTopK")), (selections, 0), "{file}");
             let rewritten = for_cpu(&model).unwrap().expect("something to rewrite");
             assert_eq!((count(&rewritten, "TopK"), count(&rewritten, "RowTopK")), (0, selections), "{file}");
-            let [edges, maxima, dots, distances] = counts;
+            let [edges, maxima, dots, distances, weighted] = counts;
             for (op, n) in fused.iter().zip(counts) {
                 assert_eq!(count(&rewritten, op), n, "{file}: {op}");
             }
             assert_eq!(count(&model, "LeakyRelu") - count(&rewritten, "LeakyRelu"), edges, "{file}");
-            assert_eq!(count(&model, "Gather") - count(&rewritten, "Gather"), counts.iter().sum::<usize>(), "{file}");
-            assert_eq!(count(&model, "ReduceMax") - count(&rewritten, "ReduceMax"), maxima, "{file}");
+            let gathers = edges + maxima + dots + distances;
+            assert_eq!(count(&model, "Gather") - count(&rewritten, "Gather"), gathers, "{file}");
+            assert_eq!(count(&model, "ReduceMax") - count(&rewritten, "ReduceMax"), maxima + weighted, "{file}");
             assert_eq!(count(&model, "ReduceSum") - count(&rewritten, "ReduceSum"), dots + distances, "{file}");
             assert_eq!(count(&model, "Sub") - count(&rewritten, "Sub"), distances, "{file}");
             let (before, after) =
@@ -334,7 +356,7 @@ mod tests {
             let (g0, g1) = (before.graph.unwrap(), after.graph.unwrap());
             assert_eq!(g0.initializer, g1.initializer);
             // Each chain of n standard nodes became one node.
-            let gone = 3 * edges + 2 * maxima + 3 * dots + 4 * distances;
+            let gone = 3 * edges + 2 * maxima + 3 * dots + 4 * distances + weighted;
             assert_eq!(g0.node.len(), g1.node.len() + gone, "{file}");
             assert_eq!(before.metadata_props, after.metadata_props);
             assert!(after.opset_import.iter().any(|o| o.domain.as_deref() == Some(DOMAIN)));

@@ -7,6 +7,7 @@ pub mod gather_reduce;
 pub mod graph_rewrite;
 pub mod in_flight;
 pub mod model;
+pub mod mul_max;
 pub mod row_top_k;
 pub mod runtime;
 pub mod tensor_shapes;

@@ -1,0 +1,153 @@
+//! `geoattn:MulMax`, `ReduceMax(Mul(a, b))` over one axis as an ONNX Runtime custom operator: geometric
+//! attention's weighted max over neighbours, max_j w_ij e_ijc, without writing the weighted [points, k, C] edge
+//! tensor and reading it back. The same function for any shapes the two nodes accept (numpy broadcasting, any
+//! one axis, keepdims = 0), with a direct path for the networks' case: edges [.., k, C] times weights [.., k, 1]
+//! reduced over k. The model files keep the two standard nodes; the loader fuses them ([`super::graph_rewrite`]).
+
+use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
+use ort::value::TensorElementType;
+
+use super::tensor_shapes::{View, axis_of, broadcast, broadcast_map, reduce_axis, without};
+
+/// The output shape, or why the inputs do not fit together.
+pub fn output_shape(a: &[i64], b: &[i64], axis: i64) -> Result<Vec<i64>, String> {
+    let shape = broadcast(a, b)?;
+    Ok(without(&shape, axis_of(axis, shape.len())?))
+}
+
+/// ReduceMax(Mul(a, b), axes = [axis], keepdims = 0) into `out` (of `output_shape`'s size); NaN wins, as in a
+/// max that propagates it.
+pub fn mul_max(a: View<f32>, b: View<f32>, axis: i64, out: &mut [f32]) -> Result<(), String> {
+    let shape = broadcast(a.shape, b.shape)?;
+    let rank = shape.len();
+    let axis = axis_of(axis, rank)?;
+    let direct = rank >= 2
+        && axis == rank - 2
+        && a.shape == &shape[..]
+        && b.shape.len() == rank
+        && b.shape[rank - 1] == 1
+        && b.shape[..rank - 1] == shape[..rank - 1];
+    if direct {
+        let (k, c) = (shape[rank - 2] as usize, shape[rank - 1] as usize);
+        if k * c == 0 {
+            out.fill(f32::NEG_INFINITY);
+            return Ok(());
+        }
+        for ((edges, weights), out) in
+            a.data.chunks_exact(k * c).zip(b.data.chunks_exact(k)).zip(out.chunks_exact_mut(c))
+        {
+            out.fill(f32::NEG_INFINITY);
+            for (row, &w) in edges.chunks_exact(c).zip(weights) {
+                for (o, &e) in out.iter_mut().zip(row) {
+                    *o = max_nan(*o, e * w);
+                }
+            }
+        }
+        return Ok(());
+    }
+    let (shape, products) = broadcast_map(a, b, |x, y| x * y)?;
+    reduce_axis(&shape, &products, axis, f32::NEG_INFINITY, max_nan, out);
+    Ok(())
+}
+
+#[inline]
+fn max_nan(a: f32, b: f32) -> f32 {
+    if b > a || b.is_nan() { b } else { a }
+}
+
+/// Inputs a, b float32; attribute axis; one float32 output.
+pub struct MulMax;
+
+impl Operator for MulMax {
+    type Kernel<'attr> = BoxedKernel<'attr>;
+
+    fn name(&self) -> &str {
+        "MulMax"
+    }
+
+    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
+        [OperatorInput::required(TensorElementType::Float32), OperatorInput::required(TensorElementType::Float32)]
+    }
+
+    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
+        [OperatorOutput::required(TensorElementType::Float32)]
+    }
+
+    fn create_kernel<'attr>(&self, info: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
+        let axis = info.get::<i64>("axis");
+        Ok(Box::new(move |ctx: &ComputeContext| {
+            let fail = |message: String| ort::Error::new(format!("MulMax: {message}"));
+            let axis = axis.ok_or_else(|| fail("no axis attribute".into()))?;
+            let (a, b) =
+                (ctx.input(0)?.ok_or_else(|| fail("no a".into()))?, ctx.input(1)?.ok_or_else(|| fail("no b".into()))?);
+            let (a_shape, a) = a.try_extract_tensor::<f32>()?;
+            let (b_shape, b) = b.try_extract_tensor::<f32>()?;
+            let shape = output_shape(a_shape, b_shape, axis).map_err(fail)?;
+            let mut out = ctx.output(0, shape)?.ok_or_else(|| fail("no output".into()))?;
+            let (_, out) = out.try_extract_tensor_mut::<f32>()?;
+            mul_max(View { shape: a_shape, data: a }, View { shape: b_shape, data: b }, axis, out).map_err(fail)
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut rng = crate::test_rng::Rng(seed);
+        (0..n).map(|_| rng.next() - 0.5).collect()
+    }
+
+    /// The two nodes, index by index.
+    fn reference(a: View<f32>, b: View<f32>, axis: i64) -> Vec<f32> {
+        let (shape, products) = broadcast_map(a, b, |x, y| x * y).unwrap();
+        let axis = axis_of(axis, shape.len()).unwrap();
+        let outer: usize = shape[..axis].iter().product::<i64>() as usize;
+        let (len, inner) = (shape[axis] as usize, shape[axis + 1..].iter().product::<i64>() as usize);
+        let mut out = Vec::new();
+        for o in 0..outer {
+            for i in 0..inner {
+                out.push((0..len).map(|j| products[(o * len + j) * inner + i]).fold(f32::NEG_INFINITY, f32::max));
+            }
+        }
+        out
+    }
+
+    fn run(a: View<f32>, b: View<f32>, axis: i64) -> Result<Vec<f32>, String> {
+        let mut out = vec![f32::NAN; output_shape(a.shape, b.shape, axis)?.iter().product::<i64>() as usize];
+        mul_max(a, b, axis, &mut out)?;
+        Ok(out)
+    }
+
+    #[test]
+    fn weighted_maxima_equal_the_two_nodes() {
+        // The networks' case (edges [B, N, k, C], weights [B, N, k, 1], axis 2 or -2), then other broadcasts and
+        // axes through the general path.
+        let cases: [(Vec<i64>, Vec<i64>, i64); 6] = [
+            (vec![2, 30, 16, 12], vec![2, 30, 16, 1], 2),
+            (vec![2, 30, 16, 12], vec![2, 30, 16, 1], -2),
+            (vec![2, 30, 16, 12], vec![16, 1], 2),
+            (vec![3, 4, 5], vec![5], 1),
+            (vec![3, 4, 5], vec![3, 4, 1], -1),
+            (vec![4, 1], vec![1, 6], 0),
+        ];
+        for (sa, sb, axis) in cases {
+            let a = values(sa.iter().product::<i64>() as usize, 1);
+            let b = values(sb.iter().product::<i64>() as usize, 2);
+            let (a, b) = (View { shape: &sa[..], data: &a[..] }, View { shape: &sb[..], data: &b[..] });
+            let got = run(a, b, axis).unwrap();
+            let want = reference(a, b, axis);
+            assert_eq!(got.len(), want.len());
+            assert!(got.iter().zip(&want).all(|(g, w)| g.to_bits() == w.to_bits()), "{sa:?} {sb:?} axis {axis}");
+        }
+    }
+
+    #[test]
+    fn shapes_that_do_not_fit_are_errors() {
+        let a = [0.0f32; 6];
+        let v = |shape: &'static [i64]| View { shape, data: &a[..] };
+        assert!(run(v(&[2, 3]), v(&[3, 2]), 0).unwrap_err().contains("broadcast"));
+        assert!(run(v(&[2, 3]), v(&[2, 3]), 2).unwrap_err().contains("axis"));
+    }
+}
