@@ -34,32 +34,36 @@ pub fn row_top_k(row: &[f32], k: usize, values: &mut [f32], indices: &mut [i64],
     let candidates = &mut scratch.candidates;
     candidates.clear();
     if finite {
+        // The bound by integer selection over the maxima's ordered bits (finite, so the bits order as values).
         let order = &mut scratch.order;
-        order.clone_from(maxima);
-        let (_, &mut bound, _) = order.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
-        // Entries enter while they beat the k-th best so far (by key: value, then the lower index), which rises
-        // as the candidates are pruned back to k: however a row's large entries are placed, a few dozen enter.
-        let mut floor = bound;
-        let mut floor_key = key(bound, m);
+        order.clear();
+        order.extend(maxima.iter().map(|&v| ordered_bits(v)));
+        let blocks = order.len();
+        let (_, &mut bound, _) = order.select_nth_unstable(blocks - k);
+        // Entries enter while they reach the k-th best so far, which rises as the candidates are pruned back
+        // to k: however a row's large entries are placed, a few dozen enter. A block that reaches the floor is
+        // compared lane-wise into a bit mask, and only its entries at or above the floor are keyed.
+        let mut floor = from_ordered_bits(bound);
+        let mut len = 0;
+        candidates.resize(4 * k + block, 0);
         for (b, chunk) in row.chunks(block).enumerate() {
             if maxima[b] < floor {
                 continue;
             }
-            for (j, &v) in chunk.iter().enumerate() {
-                if v >= floor {
-                    let c = key(v, b * block + j);
-                    if c > floor_key {
-                        candidates.push(c);
-                    }
-                }
+            let mut mask = chunk.iter().enumerate().fold(0u32, |mask, (j, &v)| mask | ((v >= floor) as u32) << j);
+            while mask != 0 {
+                let j = mask.trailing_zeros() as usize;
+                candidates[len] = key(chunk[j], b * block + j);
+                len += 1;
+                mask &= mask - 1;
             }
-            if candidates.len() >= 4 * k {
-                candidates.select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
-                candidates.truncate(k);
-                floor_key = candidates[k - 1];
-                floor = row[index_of(floor_key)];
+            if len >= 4 * k {
+                candidates[..len].select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
+                len = k;
+                floor = row[index_of(candidates[k - 1])];
             }
         }
+        candidates.truncate(len);
     } else {
         candidates.extend(row.iter().enumerate().map(|(j, &v)| key(v, j)));
     }
@@ -77,7 +81,7 @@ pub fn row_top_k(row: &[f32], k: usize, values: &mut [f32], indices: &mut [i64],
 #[derive(Debug, Default)]
 pub struct Scratch {
     maxima: Vec<f32>,
-    order: Vec<f32>,
+    order: Vec<u32>,
     candidates: Vec<u64>,
 }
 
@@ -111,11 +115,18 @@ fn block_max(chunk: &[f32]) -> (f32, bool) {
     (lanes.iter().fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a }), finite)
 }
 
+/// The value whose `ordered_bits` are `bits`.
+#[inline]
+fn from_ordered_bits(bits: u32) -> f32 {
+    f32::from_bits(if bits >> 31 == 1 { bits & 0x7fff_ffff } else { !bits })
+}
+
 /// `v`'s bits mapped so that unsigned order is `f32::total_cmp`'s order.
 #[inline]
 fn ordered_bits(v: f32) -> u32 {
+    // Negative: all bits flipped; otherwise the sign bit set (a mask from the sign, without a branch).
     let b = v.to_bits();
-    if b >> 31 == 1 { !b } else { b | 0x8000_0000 }
+    b ^ (((b as i32) >> 31) as u32 | 0x8000_0000)
 }
 
 /// ONNX TopK's signature, largest along the last axis, unsorted: X float32 [..., M], K int64 [1] -> values
