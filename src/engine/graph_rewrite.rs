@@ -11,7 +11,7 @@
 //!   chosen pairs) becomes `geoattn:GatherMax` / `GatherDot` / `GatherSquaredDistance` ([`super::gather_reduce`]).
 //!
 //! - every one-axis `ReduceMax(Mul(a, b))` (geometric attention's weighted max over neighbours) becomes
-//!   `geoattn:MulMax` ([`super::mul_max`]).
+//!   `geoattn:MulMax`, and any other one-axis ReduceMax `geoattn:AxisMax` ([`super::mul_max`]).
 //!
 //! A chain is fused only where nothing else reads its intermediate tensors. The file on disk stays standard
 //! ONNX, runnable anywhere; nothing else in the graph is touched.
@@ -23,7 +23,7 @@ use prost::Message;
 
 use super::gather_add_leaky_relu::GatherAddLeakyRelu;
 use super::gather_reduce::{GatherReduce, Reduction};
-use super::mul_max::MulMax;
+use super::mul_max::{AxisMax, MulMax};
 use super::row_top_k::RowTopK;
 
 mod onnx {
@@ -36,7 +36,7 @@ pub const DOMAIN: &str = "geoattn";
 
 /// The domain to register on every CPU session: graphs without its nodes are unaffected.
 pub fn operators() -> ort::Result<OperatorDomain> {
-    let mut domain = OperatorDomain::new(DOMAIN)?.add(RowTopK)?.add(GatherAddLeakyRelu)?.add(MulMax)?;
+    let mut domain = OperatorDomain::new(DOMAIN)?.add(RowTopK)?.add(GatherAddLeakyRelu)?.add(MulMax)?.add(AxisMax)?;
     for reduction in Reduction::ALL {
         domain = domain.add(GatherReduce(reduction))?;
     }
@@ -274,7 +274,8 @@ fn neighbour_reductions(w: &Wiring) -> Vec<Fusion> {
     fusions
 }
 
-/// `ReduceMax(Mul(a, b))` over one axis -> `MulMax(a, b)` (geometric attention's weighted max over neighbours).
+/// `ReduceMax(Mul(a, b))` over one axis -> `MulMax(a, b)` (geometric attention's weighted max over neighbours);
+/// any other one-axis ReduceMax -> `AxisMax`.
 fn weighted_maxima(w: &Wiring) -> Vec<Fusion> {
     let g = w.graph;
     let mut fusions = Vec::new();
@@ -282,10 +283,18 @@ fn weighted_maxima(w: &Wiring) -> Vec<Fusion> {
         if !is_standard(reduce, "ReduceMax") || reduce.output.len() != 1 {
             continue;
         }
-        let (Some(axis), Some(mul)) = (w.reduced_axis(reduce), w.made_by(&reduce.input[0], "Mul", 2)) else { continue };
-        let input = g.node[mul].input.clone();
-        let node = custom_node("MulMax", reduce, input, vec![int_attribute_proto("axis", axis)]);
-        fusions.push(Fusion { last: l, node, earlier: vec![mul] });
+        let Some(axis) = w.reduced_axis(reduce) else { continue };
+        let attribute = vec![int_attribute_proto("axis", axis)];
+        match w.made_by(&reduce.input[0], "Mul", 2) {
+            Some(mul) => {
+                let node = custom_node("MulMax", reduce, g.node[mul].input.clone(), attribute);
+                fusions.push(Fusion { last: l, node, earlier: vec![mul] });
+            }
+            None => {
+                let node = custom_node("AxisMax", reduce, vec![reduce.input[0].clone()], attribute);
+                fusions.push(Fusion { last: l, node, earlier: vec![] });
+            }
+        }
     }
     fusions
 }
@@ -335,20 +344,22 @@ mod tests {
         // activate edge features after a gather in layers 1 and 2; GA in layer 3 too, where DGCNN takes the max
         // over neighbours first. GA's layers 2 and 3 score their chosen pairs (a dot product and a squared
         // distance each).
-        let fused = ["GatherAddLeakyRelu", "GatherMax", "GatherDot", "GatherSquaredDistance", "MulMax"];
-        for (file, selections, counts) in [("ga.onnx", 3, [3, 0, 2, 2, 3]), ("dgcnn.onnx", 2, [2, 1, 0, 0, 0])] {
+        // The other maxima (DGCNN's layers 1 and 2 over neighbours, both nets' global max over points) are AxisMax.
+        let fused = ["GatherAddLeakyRelu", "GatherMax", "GatherDot", "GatherSquaredDistance", "MulMax", "AxisMax"];
+        for (file, selections, counts) in [("ga.onnx", 3, [3, 0, 2, 2, 3, 1]), ("dgcnn.onnx", 2, [2, 1, 0, 0, 0, 3])] {
             let model = shipped(file);
             assert_eq!((count(&model, "TopK"), count(&model, "RowTopK")), (selections, 0), "{file}");
             let rewritten = for_cpu(&model).unwrap().expect("something to rewrite");
             assert_eq!((count(&rewritten, "TopK"), count(&rewritten, "RowTopK")), (0, selections), "{file}");
-            let [edges, maxima, dots, distances, weighted] = counts;
+            let [edges, maxima, dots, distances, weighted, whole] = counts;
             for (op, n) in fused.iter().zip(counts) {
                 assert_eq!(count(&rewritten, op), n, "{file}: {op}");
             }
             assert_eq!(count(&model, "LeakyRelu") - count(&rewritten, "LeakyRelu"), edges, "{file}");
             let gathers = edges + maxima + dots + distances;
             assert_eq!(count(&model, "Gather") - count(&rewritten, "Gather"), gathers, "{file}");
-            assert_eq!(count(&model, "ReduceMax") - count(&rewritten, "ReduceMax"), maxima + weighted, "{file}");
+            assert_eq!(count(&rewritten, "ReduceMax"), 0, "{file}");
+            assert_eq!(count(&model, "ReduceMax"), maxima + weighted + whole, "{file}");
             assert_eq!(count(&model, "ReduceSum") - count(&rewritten, "ReduceSum"), dots + distances, "{file}");
             assert_eq!(count(&model, "Sub") - count(&rewritten, "Sub"), distances, "{file}");
             let (before, after) =

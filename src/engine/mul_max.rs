@@ -1,4 +1,5 @@
-//! `geoattn:MulMax`, `ReduceMax(Mul(a, b))` over one axis as an ONNX Runtime custom operator: geometric
+//! `geoattn:MulMax`, `ReduceMax(Mul(a, b))` over one axis as an ONNX Runtime custom operator (and `AxisMax`,
+//! ReduceMax itself over one axis, which ONNX Runtime reduces slowly across a strided axis): geometric
 //! attention's weighted max over neighbours, max_j w_ij e_ijc, without writing the weighted [points, k, C] edge
 //! tensor and reading it back. The same function for any shapes the two nodes accept (numpy broadcasting, any
 //! one axis, keepdims = 0), with a direct path for the networks' case: edges [.., k, C] times weights [.., k, 1]
@@ -50,6 +51,42 @@ pub fn mul_max(a: View<f32>, b: View<f32>, axis: i64, out: &mut [f32]) -> Result
     Ok(())
 }
 
+/// ReduceMax(a, axes = [axis], keepdims = 0) into `out`, NaN winning: directly over the rows of the last axis
+/// (an EdgeConv's max over neighbours, [.., k, C] reduced over k) or along it, otherwise through strides.
+pub fn axis_max(a: View<f32>, axis: i64, out: &mut [f32]) -> Result<(), String> {
+    let rank = a.shape.len();
+    let axis = axis_of(axis, rank)?;
+    let inner = a.shape[axis + 1..].iter().product::<i64>() as usize;
+    let len = a.shape[axis] as usize;
+    if len * inner == 0 {
+        out.fill(f32::NEG_INFINITY);
+        return Ok(());
+    }
+    if inner == 1 {
+        for (row, o) in a.data.chunks_exact(len).zip(out.iter_mut()) {
+            let mut lanes = [f32::NEG_INFINITY; 8];
+            let groups = row.chunks_exact(8);
+            let rest = groups.remainder().iter().fold(f32::NEG_INFINITY, |m, &v| max_nan(m, v));
+            for g in groups {
+                for (l, &v) in lanes.iter_mut().zip(g) {
+                    *l = max_nan(*l, v);
+                }
+            }
+            *o = lanes.iter().fold(rest, |m, &v| max_nan(m, v));
+        }
+        return Ok(());
+    }
+    for (block, out) in a.data.chunks_exact(len * inner).zip(out.chunks_exact_mut(inner)) {
+        out.copy_from_slice(&block[..inner]);
+        for row in block.chunks_exact(inner).skip(1) {
+            for (o, &v) in out.iter_mut().zip(row) {
+                *o = max_nan(*o, v);
+            }
+        }
+    }
+    Ok(())
+}
+
 #[inline]
 fn max_nan(a: f32, b: f32) -> f32 {
     if b > a || b.is_nan() { b } else { a }
@@ -86,6 +123,39 @@ impl Operator for MulMax {
             let mut out = ctx.output(0, shape)?.ok_or_else(|| fail("no output".into()))?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
             mul_max(View { shape: a_shape, data: a }, View { shape: b_shape, data: b }, axis, out).map_err(fail)
+        }))
+    }
+}
+
+/// ReduceMax's one-axis form with keepdims = 0: input float32; attribute axis; one float32 output.
+pub struct AxisMax;
+
+impl Operator for AxisMax {
+    type Kernel<'attr> = BoxedKernel<'attr>;
+
+    fn name(&self) -> &str {
+        "AxisMax"
+    }
+
+    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
+        [OperatorInput::required(TensorElementType::Float32)]
+    }
+
+    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
+        [OperatorOutput::required(TensorElementType::Float32)]
+    }
+
+    fn create_kernel<'attr>(&self, info: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
+        let axis = info.get::<i64>("axis");
+        Ok(Box::new(move |ctx: &ComputeContext| {
+            let fail = |message: String| ort::Error::new(format!("AxisMax: {message}"));
+            let axis = axis.ok_or_else(|| fail("no axis attribute".into()))?;
+            let a = ctx.input(0)?.ok_or_else(|| fail("no input".into()))?;
+            let (shape, a) = a.try_extract_tensor::<f32>()?;
+            let out_shape = without(shape, axis_of(axis, shape.len()).map_err(fail)?);
+            let mut out = ctx.output(0, out_shape)?.ok_or_else(|| fail("no output".into()))?;
+            let (_, out) = out.try_extract_tensor_mut::<f32>()?;
+            axis_max(View { shape, data: a }, axis, out).map_err(fail)
         }))
     }
 }
@@ -141,6 +211,29 @@ mod tests {
             assert_eq!(got.len(), want.len());
             assert!(got.iter().zip(&want).all(|(g, w)| g.to_bits() == w.to_bits()), "{sa:?} {sb:?} axis {axis}");
         }
+    }
+
+    #[test]
+    fn maxima_along_any_axis_equal_reduce_max() {
+        for (shape, axis) in [
+            (vec![2i64, 30, 16, 12], 2i64),
+            (vec![2, 30, 16, 12], -1),
+            (vec![3, 4, 21], 2),
+            (vec![3, 4, 5], 0),
+            (vec![7], 0),
+        ] {
+            let a = values(shape.iter().product::<i64>() as usize, 3);
+            let a = View { shape: &shape[..], data: &a[..] };
+            let ones = vec![1.0f32];
+            let want = reference(a, View { shape: &[1], data: &ones[..] }, axis);
+            let mut got = vec![f32::NAN; want.len()];
+            axis_max(a, axis, &mut got).unwrap();
+            assert!(got.iter().zip(&want).all(|(g, w)| g.to_bits() == w.to_bits()), "{shape:?} axis {axis}");
+        }
+        let nan = [1.0f32, f32::NAN, 3.0];
+        let mut got = [0.0f32];
+        axis_max(View { shape: &[3], data: &nan[..] }, 0, &mut got).unwrap();
+        assert!(got[0].is_nan(), "NaN wins, as it propagates through ReduceMax");
     }
 
     #[test]
