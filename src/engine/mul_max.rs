@@ -224,7 +224,7 @@ mod tests {
         ] {
             let a = values(shape.iter().product::<i64>() as usize, 3);
             let a = View { shape: &shape[..], data: &a[..] };
-            let ones = vec![1.0f32];
+            let ones = [1.0f32];
             let want = reference(a, View { shape: &[1], data: &ones[..] }, axis);
             let mut got = vec![f32::NAN; want.len()];
             axis_max(a, axis, &mut got).unwrap();
