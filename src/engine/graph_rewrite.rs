@@ -8,13 +8,14 @@
 //!   edges) becomes one `geoattn:GatherAddLeakyRelu` ([`super::gather_add_leaky_relu`]);
 //! - every one-axis `ReduceMax` / `ReduceSum` of gathered neighbour rows, alone, times another tensor, or as the
 //!   squared difference from another tensor (a single-layer EdgeConv's max; geometric attention's scores of the
-//!   chosen pairs) becomes `geoattn:GatherMax` / `GatherDot` / `GatherSquaredDistance` ([`super::gather_reduce`]).
-//!
+//!   chosen pairs) becomes `geoattn:GatherMax` / `GatherDot` / `GatherSquaredDistance` ([`super::gather_reduce`]);
 //! - every one-axis `ReduceMax(Mul(a, b))` (geometric attention's weighted max over neighbours) becomes
 //!   `geoattn:MulMax`, and any other one-axis ReduceMax `geoattn:AxisMax` ([`super::mul_max`]).
 //!
-//! A chain is fused only where nothing else reads its intermediate tensors. The file on disk stays standard
-//! ONNX, runnable anywhere; nothing else in the graph is touched.
+//! A chain is fused only where nothing else reads its intermediate tensors. The patterns are matched on node
+//! types, not tensor types: the loader serves the file as written where ONNX Runtime refuses the rewritten graph
+//! (a matched chain over integer tensors, say). The file on disk stays standard ONNX, runnable anywhere; nothing
+//! else in the graph is touched.
 
 use std::collections::HashMap;
 
@@ -43,7 +44,7 @@ pub fn operators() -> ort::Result<OperatorDomain> {
     Ok(domain)
 }
 
-/// The model with both rewrites made; `None` where there is nothing to rewrite, or the file keeps tensors outside
+/// The model with the rewrites made; `None` where there is nothing to rewrite, or the file keeps tensors outside
 /// itself (which a model loaded from memory could not find).
 pub fn for_cpu(model: &[u8]) -> Result<Option<Vec<u8>>, String> {
     let mut proto = onnx::ModelProto::decode(model).map_err(|e| format!("not an ONNX model: {e}"))?;

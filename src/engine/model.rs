@@ -88,19 +88,29 @@ impl OnnxModel {
             }
             _ => None,
         };
+        let rewritten_refused = std::cell::Cell::new(false);
         let open_with = |provider: Provider, threads: usize| -> Result<(Session, Provider), LoadError> {
-            let builder = Session::builder(env).map_err(|e| fail(&e))?;
-            let builder = builder.with_intra_threads(threads.max(1)).map_err(|e| fail(&e))?;
-            let (mut builder, provider) = register_provider(builder, provider);
-            let session = match (&rewritten, provider) {
-                (Some(bytes), Provider::Cpu) => {
-                    let domain = graph_rewrite::operators().map_err(|e| fail(&e))?;
-                    let mut builder = builder.with_operators(domain).map_err(|e| fail(&e))?;
-                    builder.commit_from_memory(bytes)
-                }
-                _ => builder.commit_from_file(path),
+            let builder = || {
+                let builder = Session::builder(env).map_err(|e| fail(&e))?;
+                let builder = builder.with_intra_threads(threads.max(1)).map_err(|e| fail(&e))?;
+                Ok::<_, LoadError>(register_provider(builder, provider))
             };
-            Ok((session.map_err(|e| fail(&e))?, provider))
+            let (mut plain, provider) = builder()?;
+            if let (Some(bytes), Provider::Cpu, false) = (&rewritten, provider, rewritten_refused.get()) {
+                let domain = graph_rewrite::operators().map_err(|e| fail(&e))?;
+                let mut with_kernels = plain.with_operators(domain).map_err(|e| fail(&e))?;
+                match with_kernels.commit_from_memory(bytes) {
+                    Ok(session) => return Ok((session, provider)),
+                    // The rewrite matches node patterns, not tensor types: a graph it misjudged (a fused chain over
+                    // integer tensors, say) is refused by ONNX Runtime and still loads as written.
+                    Err(e) => {
+                        tracing::warn!(path = %path.display(), error = %e, "the rewritten graph did not load; loading the file as written");
+                        rewritten_refused.set(true);
+                        plain = builder()?.0;
+                    }
+                }
+            }
+            Ok((plain.commit_from_file(path).map_err(|e| fail(&e))?, provider))
         };
         let open = |provider: Provider| open_with(provider, threads);
         let (session, provider) = open(provider)?;

@@ -47,7 +47,7 @@ def probe(path, arch, neighbours_type=TensorProto.INT64, k=K):
     onnx.save(model, str(path))
 
 
-def pca_probe(path, arch, width=37, features="local-pca-v1"):
+def pca_probe(path, arch, width=37, features="local-pca-v1", integer_max=False):
     feats = helper.make_tensor_value_info("features", TensorProto.FLOAT, ["B", "N", width])
     pca = helper.make_tensor_value_info("pca_normals", TensorProto.FLOAT, ["B", "N", 6])
     normals = helper.make_tensor_value_info("normals", TensorProto.FLOAT, ["B", "N", 3])
@@ -56,9 +56,20 @@ def pca_probe(path, arch, width=37, features="local-pca-v1"):
     nodes = [
         helper.make_node("Slice", ["pca_normals", "three", "six", "axis2"], ["normals"]),  # n64
         helper.make_node("Slice", ["features", "sv16", "sv16_end", "axis2"], ["sv"]),  # [B, N, 1]
-        helper.make_node("Squeeze", ["sv", "axis2"], ["sharp_logit"]),
+        helper.make_node("Squeeze", ["sv", "axis2"], ["sv_flat" if integer_max else "sharp_logit"]),
     ]
-    inits = [const("three", [3]), const("six", [6]), const("axis2", [2]), const("sv16", [15]), const("sv16_end", [16])]
+    if integer_max:
+        # + 0 x the largest dimension of the features: a one-axis ReduceMax over an int64 tensor, the pattern of
+        # the server's float AxisMax kernel on a tensor it cannot take.
+        nodes += [
+            helper.make_node("Shape", ["features"], ["dims"]),
+            helper.make_node("ReduceMax", ["dims"], ["largest"], axes=[0], keepdims=0),
+            helper.make_node("Cast", ["largest"], ["largest_f"], to=TensorProto.FLOAT),
+            helper.make_node("Mul", ["largest_f", "zero"], ["nothing"]),
+            helper.make_node("Add", ["sv_flat", "nothing"], ["sharp_logit"]),
+        ]
+    inits = [const("three", [3]), const("six", [6]), const("axis2", [2]), const("sv16", [15]), const("sv16_end", [16]),
+             helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])]
     graph = helper.make_graph(nodes, arch, [feats, pca], [normals, logits], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
@@ -81,6 +92,7 @@ def probe_server(tmp_path_factory):
     pca_probe(d / "pca_probe.onnx", "pca_probe")
     pca_probe(d / "undeclared.onnx", "undeclared", features=None)
     pca_probe(d / "width30.onnx", "width30", width=30)
+    pca_probe(d / "integer_max.onnx", "integer_max", integer_max=True)
     yield from _serve(models_dir=d)
 
 
@@ -119,13 +131,16 @@ def test_a_neighbours_input_other_than_int64_k_columns_is_refused(probe_server):
     assert "int32.onnx" in skipped and "wide.onnx" in skipped and "neighbours" in skipped, skipped
 
 
-def test_a_features_graph_gets_the_local_pca_of_each_point(probe_server):
+@pytest.mark.parametrize("model", ["pca_probe", "integer_max"])
+def test_a_features_graph_gets_the_local_pca_of_each_point(probe_server, model):
     # A tilted plane, raw coordinates far from the origin: every point's k = 64 PCA normal is the plane's, and
-    # its k = 16 surface variation zero.
+    # its k = 16 surface variation zero. `integer_max` holds a node chain the server's load-time rewrite would
+    # put on a float kernel although its tensor is int64: ONNX Runtime refuses the rewritten graph, and the file
+    # is served as written.
     rng = np.random.default_rng(1)
     uv = rng.uniform(-5, 5, (3000, 2))
     pts = np.c_[uv[:, 0] + 100.0, uv[:, 1] - 40.0, 0.3 * uv[:, 0] - 0.2 * uv[:, 1]]
-    body = json.dumps({"model": "pca_probe", "points": pts.tolist(), "outputs": ["normals", "sharp"]}).encode()
+    body = json.dumps({"model": model, "points": pts.tolist(), "outputs": ["normals", "sharp"]}).encode()
     out = get_json(probe_server, "/v1/predict", body)
     assert out["patches"] > 1
     want = np.array([-0.3, 0.2, 1.0]) / np.linalg.norm([-0.3, 0.2, 1.0])
