@@ -16,7 +16,8 @@ use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, Operat
 use ort::value::TensorElementType;
 
 use super::tensor_shapes::{
-    View, axis_of, broadcast, broadcast_map, gather_reshaped, gathered_shape, reduce_axis, reshape, row_of, without,
+    View, axis_of, broadcast, broadcast_map, gather_reshaped, gathered_shape, max_nan, reduce_axis, reshape, row_of,
+    without,
 };
 
 /// What a fused reduction computes from a neighbour's element `g` (and the point's own `o`).
@@ -92,7 +93,7 @@ pub fn gather_reduce(
                 for &i in index {
                     let r = row_of(i, rows)?;
                     for (o, &v) in out.iter_mut().zip(&data.data[r * width..(r + 1) * width]) {
-                        *o = if v > *o || v.is_nan() { v } else { *o };
+                        *o = max_nan(*o, v);
                     }
                 }
             }
@@ -136,10 +137,6 @@ pub fn gather_reduce(
             Ok(())
         }
     }
-}
-
-fn max_nan(a: f32, b: f32) -> f32 {
-    if b > a || b.is_nan() { b } else { a }
 }
 
 /// Sum over a row pair of the reduction's terms, in eight lanes the compiler vectorises.

@@ -8,7 +8,7 @@
 use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
 use ort::value::TensorElementType;
 
-use super::tensor_shapes::{View, axis_of, broadcast, broadcast_map, reduce_axis, without};
+use super::tensor_shapes::{View, axis_of, broadcast, broadcast_map, max_nan, reduce_axis, without};
 
 /// The output shape, or why the inputs do not fit together.
 pub fn output_shape(a: &[i64], b: &[i64], axis: i64) -> Result<Vec<i64>, String> {
@@ -51,8 +51,8 @@ pub fn mul_max(a: View<f32>, b: View<f32>, axis: i64, out: &mut [f32]) -> Result
     Ok(())
 }
 
-/// ReduceMax(a, axes = [axis], keepdims = 0) into `out`, NaN winning: directly over the rows of the last axis
-/// (an EdgeConv's max over neighbours, [.., k, C] reduced over k) or along it, otherwise through strides.
+/// ReduceMax(a, axes = [axis], keepdims = 0) into `out`, NaN winning: along the last axis in eight lanes, any
+/// other axis (an EdgeConv's max over neighbours, [.., k, C] reduced over k) row by row.
 pub fn axis_max(a: View<f32>, axis: i64, out: &mut [f32]) -> Result<(), String> {
     let rank = a.shape.len();
     let axis = axis_of(axis, rank)?;
@@ -76,20 +76,8 @@ pub fn axis_max(a: View<f32>, axis: i64, out: &mut [f32]) -> Result<(), String> 
         }
         return Ok(());
     }
-    for (block, out) in a.data.chunks_exact(len * inner).zip(out.chunks_exact_mut(inner)) {
-        out.copy_from_slice(&block[..inner]);
-        for row in block.chunks_exact(inner).skip(1) {
-            for (o, &v) in out.iter_mut().zip(row) {
-                *o = max_nan(*o, v);
-            }
-        }
-    }
+    reduce_axis(a.shape, a.data, axis, f32::NEG_INFINITY, max_nan, out);
     Ok(())
-}
-
-#[inline]
-fn max_nan(a: f32, b: f32) -> f32 {
-    if b > a || b.is_nan() { b } else { a }
 }
 
 /// Inputs a, b float32; attribute axis; one float32 output.
@@ -234,6 +222,13 @@ mod tests {
         let mut got = [0.0f32];
         axis_max(View { shape: &[3], data: &nan[..] }, 0, &mut got).unwrap();
         assert!(got[0].is_nan(), "NaN wins, as it propagates through ReduceMax");
+    }
+
+    #[test]
+    fn a_maximum_over_no_entries_is_minus_infinity() {
+        let (a, b) = ([0.0f32; 0], [2.0f32; 3]);
+        let got = run(View { shape: &[3, 0, 2], data: &a[..] }, View { shape: &[3, 1, 1], data: &b[..] }, 1).unwrap();
+        assert_eq!(got, vec![f32::NEG_INFINITY; 6]);
     }
 
     #[test]

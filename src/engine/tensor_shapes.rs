@@ -123,13 +123,26 @@ pub fn without(shape: &[i64], axis: usize) -> Vec<i64> {
     shape.iter().enumerate().filter(|&(a, _)| a != axis).map(|(_, &d)| d).collect()
 }
 
-/// A tensor reduced along `axis` (keepdims = 0) by folding `f` from `init`, into `out`.
+/// A tensor reduced along `axis` (keepdims = 0) by folding `f` from `init`, into `out`. Row by row: each of the
+/// reduced axis's `inner`-long rows is read once, contiguously, whatever the axis.
 pub fn reduce_axis(shape: &[i64], data: &[f32], axis: usize, init: f32, f: impl Fn(f32, f32) -> f32, out: &mut [f32]) {
-    let outer: usize = shape[..axis].iter().product::<i64>() as usize;
     let (len, inner) = (shape[axis] as usize, shape[axis + 1..].iter().product::<i64>() as usize);
-    for o in 0..outer {
-        for i in 0..inner {
-            out[o * inner + i] = (0..len).fold(init, |acc, j| f(acc, data[(o * len + j) * inner + i]));
+    if len * inner == 0 {
+        out.fill(init);
+        return;
+    }
+    for (out, block) in out.chunks_exact_mut(inner).zip(data.chunks(len * inner)) {
+        out.fill(init);
+        for row in block.chunks_exact(inner) {
+            for (o, &v) in out.iter_mut().zip(row) {
+                *o = f(*o, v);
+            }
         }
     }
+}
+
+/// The larger of two values for a ReduceMax, a NaN on either side winning (ONNX Runtime's max propagates it).
+#[inline]
+pub fn max_nan(a: f32, b: f32) -> f32 {
+    if b > a || b.is_nan() { b } else { a }
 }
