@@ -135,6 +135,15 @@ impl<'g> Wiring<'g> {
         (plain_reshape && axis_zero).then_some((gather, reshape))
     }
 
+    /// Of a two-input node, the operand that is gathered rows (`gathered_rows`), with its rows' nodes, and the
+    /// other operand: `(gather, reshape, other)`, the first operand tried first.
+    fn gathered_operand<'n>(&self, node: &'n onnx::NodeProto) -> Option<(usize, usize, &'n String)> {
+        (0..2).find_map(|side| {
+            let (gather, reshape) = self.gathered_rows(&node.input[side])?;
+            Some((gather, reshape, &node.input[1 - side]))
+        })
+    }
+
     /// The single axis a reduction with keepdims = 0 reduces: an `axes` attribute (ReduceMax, opset < 18) or a
     /// constant `axes` input (ReduceSum, opset >= 13).
     fn reduced_axis(&self, reduce: &onnx::NodeProto) -> Option<i64> {
@@ -213,12 +222,9 @@ fn edge_activations(w: &Wiring) -> Vec<Fusion> {
             continue;
         }
         let Some(add) = w.made_by(&leaky.input[0], "Add", 2) else { continue };
-        let Some((side, (gather, reshape))) = (0..2).find_map(|s| Some((s, w.gathered_rows(&g.node[add].input[s])?)))
-        else {
-            continue;
-        };
-        let (gn, rn, an) = (&g.node[gather], &g.node[reshape], &g.node[add]);
-        let input = vec![gn.input[0].clone(), gn.input[1].clone(), rn.input[1].clone(), an.input[1 - side].clone()];
+        let Some((gather, reshape, addend)) = w.gathered_operand(&g.node[add]) else { continue };
+        let (gn, rn) = (&g.node[gather], &g.node[reshape]);
+        let input = vec![gn.input[0].clone(), gn.input[1].clone(), rn.input[1].clone(), addend.clone()];
         let alpha = leaky.attribute.iter().filter(|a| a.name.as_deref() == Some("alpha")).cloned().collect();
         let node = custom_node("GatherAddLeakyRelu", leaky, input, alpha);
         fusions.push(Fusion { last: l, node, earlier: vec![add, reshape, gather] });
@@ -257,8 +263,8 @@ fn neighbour_reductions(w: &Wiring) -> Vec<Fusion> {
         }
         let Some(mul) = w.made_by(&reduce.input[0], "Mul", 2) else { continue };
         let mn = &g.node[mul];
-        if let Some((side, rows)) = (0..2).find_map(|s| Some((s, w.gathered_rows(&mn.input[s])?))) {
-            fusions.push(fusion(Reduction::Dot, rows, Some(&mn.input[1 - side]), &[mul]));
+        if let Some((gather, reshape, other)) = w.gathered_operand(mn) {
+            fusions.push(fusion(Reduction::Dot, (gather, reshape), Some(other), &[mul]));
             continue;
         }
         // d * d: one Sub read twice by the Mul, and by nothing else.
@@ -268,8 +274,8 @@ fn neighbour_reductions(w: &Wiring) -> Vec<Fusion> {
         if !squared || !is_standard(sn, "Sub") || sn.input.len() != 2 || sn.output.len() != 1 {
             continue;
         }
-        if let Some((side, rows)) = (0..2).find_map(|s| Some((s, w.gathered_rows(&sn.input[s])?))) {
-            fusions.push(fusion(Reduction::SquaredDistance, rows, Some(&sn.input[1 - side]), &[mul, sub]));
+        if let Some((gather, reshape, other)) = w.gathered_operand(sn) {
+            fusions.push(fusion(Reduction::SquaredDistance, (gather, reshape), Some(other), &[mul, sub]));
         }
     }
     fusions
