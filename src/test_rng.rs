@@ -11,3 +11,9 @@ impl Rng {
         (self.0 >> 40) as f32 / (1u64 << 24) as f32
     }
 }
+
+/// `n` numbers uniform in [-0.5, 0.5) from `seed`: a tensor's worth of test values.
+pub fn centred(n: usize, seed: u64) -> Vec<f32> {
+    let mut rng = Rng(seed);
+    (0..n).map(|_| rng.next() - 0.5).collect()
+}

@@ -119,6 +119,7 @@ impl Operator for GatherAddLeakyRelu {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_rng::centred as values;
 
     /// The four ONNX nodes one after another, each as its specification says.
     fn reference(data: View<f32>, indices: View<i64>, target: &[i64], addend: View<f32>, alpha: f32) -> Vec<f32> {
@@ -158,11 +159,6 @@ mod tests {
         let mut out = vec![f32::NAN; shape.iter().product::<i64>() as usize];
         gather_add_leaky_relu(data, indices, target, addend, 0.2, &mut out)?;
         Ok(out)
-    }
-
-    fn values(n: usize, seed: u64) -> Vec<f32> {
-        let mut rng = crate::test_rng::Rng(seed);
-        (0..n).map(|_| rng.next() - 0.5).collect()
     }
 
     #[test]

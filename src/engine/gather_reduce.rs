@@ -207,7 +207,9 @@ impl Operator for GatherReduce {
 
 #[cfg(test)]
 mod tests {
+    use super::super::tensor_shapes::along_axis;
     use super::*;
+    use crate::test_rng::centred as values;
 
     /// The standard nodes one after another, written out index by index.
     fn reference(
@@ -226,24 +228,13 @@ mod tests {
             _ => (shape, gathered),
         };
         let axis = axis_of(axis, shape.len()).unwrap();
-        let outer: usize = shape[..axis].iter().product::<i64>() as usize;
-        let (len, inner) = (shape[axis] as usize, shape[axis + 1..].iter().product::<i64>() as usize);
-        let mut out = Vec::new();
-        for o in 0..outer {
-            for i in 0..inner {
-                let items = (0..len).map(|j| terms[(o * len + j) * inner + i]);
-                out.push(match reduction {
-                    Reduction::Max => items.fold(f32::NEG_INFINITY, f32::max),
-                    _ => items.map(f64::from).sum::<f64>() as f32,
-                });
-            }
-        }
-        out
-    }
-
-    fn values(n: usize, seed: u64) -> Vec<f32> {
-        let mut rng = crate::test_rng::Rng(seed);
-        (0..n).map(|_| rng.next() - 0.5).collect()
+        along_axis(&shape, &terms, axis)
+            .into_iter()
+            .map(|items| match reduction {
+                Reduction::Max => items.into_iter().fold(f32::NEG_INFINITY, f32::max),
+                _ => items.into_iter().map(f64::from).sum::<f64>() as f32,
+            })
+            .collect()
     }
 
     fn run(

@@ -150,26 +150,18 @@ impl Operator for AxisMax {
 
 #[cfg(test)]
 mod tests {
+    use super::super::tensor_shapes::along_axis;
     use super::*;
-
-    fn values(n: usize, seed: u64) -> Vec<f32> {
-        let mut rng = crate::test_rng::Rng(seed);
-        (0..n).map(|_| rng.next() - 0.5).collect()
-    }
+    use crate::test_rng::centred as values;
 
     /// The two nodes, index by index.
     fn reference(a: View<f32>, b: View<f32>, axis: i64) -> Vec<f32> {
         let (shape, products) = broadcast_map(a, b, |x, y| x * y).unwrap();
         let axis = axis_of(axis, shape.len()).unwrap();
-        let outer: usize = shape[..axis].iter().product::<i64>() as usize;
-        let (len, inner) = (shape[axis] as usize, shape[axis + 1..].iter().product::<i64>() as usize);
-        let mut out = Vec::new();
-        for o in 0..outer {
-            for i in 0..inner {
-                out.push((0..len).map(|j| products[(o * len + j) * inner + i]).fold(f32::NEG_INFINITY, f32::max));
-            }
-        }
-        out
+        along_axis(&shape, &products, axis)
+            .into_iter()
+            .map(|items| items.into_iter().fold(f32::NEG_INFINITY, f32::max))
+            .collect()
     }
 
     fn run(a: View<f32>, b: View<f32>, axis: i64) -> Result<Vec<f32>, String> {

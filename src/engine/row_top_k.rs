@@ -183,11 +183,6 @@ impl Operator for RowTopK {
 mod tests {
     use super::*;
 
-    fn rows(n: usize, m: usize, seed: u64) -> Vec<f32> {
-        let mut rng = crate::test_rng::Rng(seed);
-        (0..n * m).map(|_| rng.next() - 0.5).collect()
-    }
-
     /// The k largest by a full sort: value descending, then index ascending.
     fn sorted_top(row: &[f32], k: usize) -> Vec<i64> {
         let mut order: Vec<usize> = (0..row.len()).collect();
@@ -206,7 +201,7 @@ mod tests {
     #[test]
     fn the_k_largest_of_every_row() {
         for (m, k) in [(1024, 16), (1000, 16), (300, 7), (64, 64), (17, 1), (5, 3)] {
-            let data = rows(40, m, 0x9e3779b97f4a7c15 ^ m as u64);
+            let data = crate::test_rng::centred(40 * m, 0x9e3779b97f4a7c15 ^ m as u64);
             for row in data.chunks_exact(m) {
                 let (values, indices) = top(row, k);
                 let mut got = indices.clone();

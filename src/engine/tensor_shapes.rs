@@ -146,3 +146,14 @@ pub fn reduce_axis(shape: &[i64], data: &[f32], axis: usize, init: f32, f: impl 
 pub fn max_nan(a: f32, b: f32) -> f32 {
     if b > a || b.is_nan() { b } else { a }
 }
+
+/// Each output element's inputs along `axis`, index by index: the tests' reference of a one-axis reduction,
+/// independent of [`reduce_axis`]'s traversal.
+#[cfg(test)]
+pub fn along_axis(shape: &[i64], data: &[f32], axis: usize) -> Vec<Vec<f32>> {
+    let outer: usize = shape[..axis].iter().product::<i64>() as usize;
+    let (len, inner) = (shape[axis] as usize, shape[axis + 1..].iter().product::<i64>() as usize);
+    (0..outer)
+        .flat_map(|o| (0..inner).map(move |i| (0..len).map(|j| data[(o * len + j) * inner + i]).collect()))
+        .collect()
+}
