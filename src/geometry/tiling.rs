@@ -220,36 +220,35 @@ fn compact_cells(
         centres = moved;
     }
     stop.check()?;
-    let choices = voronoi(points, &centres, CENTRE_CHOICES);
+    let seeds: Vec<Point> = centres.iter().map(|&c| points[c]).collect();
+    let seed_index = KnnIndex::new(&seeds);
+    let nearest: Vec<(u32, f32)> = points.par_iter().map(|q| seed_index.nearest_one(q).unwrap_or((0, 0.0))).collect();
     stop.check()?;
-    let mut order: Vec<(f32, u32)> = (0..points.len() as u32)
-        .into_par_iter()
-        .map(|i| (dist2(points[i as usize], points[centres[choices[i as usize][0] as usize]]), i))
-        .collect();
+    let mut order: Vec<(f32, u32)> = nearest.par_iter().enumerate().map(|(i, &(_, d2))| (d2, i as u32)).collect();
     order.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let mut cells: Vec<Vec<u32>> = vec![Vec::new(); centres.len()];
-    for (_, i) in order {
-        let options = &choices[i as usize];
-        let q = points[i as usize];
-        // Only centres about as near as the nearest: a farther one would make its cell straggle.
-        let near_enough = NEAR_ENOUGH * NEAR_ENOUGH * dist2(q, points[centres[options[0] as usize]]);
-        let c = options
-            .iter()
-            .copied()
-            .take_while(|&c| dist2(q, points[centres[c as usize]]) <= near_enough)
-            .find(|&c| cells[c as usize].len() < cell_points)
-            .unwrap_or(options[0]);
+    for (d2, i) in order {
+        let first = nearest[i as usize].0;
+        let has_room = |c: u32| cells[c as usize].len() < cell_points;
+        // Most points join their nearest centre; only those it has no room for look at the next ones, and only
+        // at centres about as near as the nearest: a farther one would make its cell straggle.
+        let c = if has_room(first) {
+            first
+        } else {
+            let q = points[i as usize];
+            let near_enough = NEAR_ENOUGH * NEAR_ENOUGH * d2;
+            seed_index
+                .nearest(&q, CENTRE_CHOICES)
+                .into_iter()
+                .take_while(|&(_, d2)| d2 <= near_enough)
+                .map(|(c, _)| c)
+                .find(|&c| has_room(c))
+                .unwrap_or(first)
+        };
         cells[c as usize].push(i);
     }
     cells.retain(|c| !c.is_empty());
     Ok(cells.into_iter().flat_map(|cell| balanced_cells(points, cell, largest_cell)).collect())
-}
-
-/// The `k` nearest centres of every point (indices into `centres`), nearest first.
-fn voronoi(points: &[Point], centres: &[usize], k: usize) -> Vec<Vec<u32>> {
-    let seeds: Vec<Point> = centres.iter().map(|&c| points[c]).collect();
-    let seed_index = KnnIndex::new(&seeds);
-    points.par_iter().map(|q| seed_index.nearest(q, k).into_iter().map(|(s, _)| s).collect()).collect()
 }
 
 /// The nearest centre of every point (an index into `centres`).
@@ -277,10 +276,17 @@ fn cell_patch(points: &[Point], index: &KnnIndex, cell: &[u32], p: usize) -> Pat
     loop {
         let candidates = index.within(&c, reach * reach);
         let everything = candidates.len() >= points.len();
+        // A band wider than reach - cell_radius is rejected below (unless nothing is left out), so the distance
+        // to the cell is only looked for that far (a little further, against rounding); beyond, it is infinite.
+        let limit = if everything { f32::INFINITY } else { (reach - cell_radius) * (1.0 + 1e-5) };
+        let to_cell = |q: &Point| match limit * limit {
+            r2 if r2.is_finite() => cell_index.nearest_within(q, r2, 1).first().map_or(f32::INFINITY, |&(_, d2)| d2),
+            _ => cell_index.nearest_one(q).map_or(f32::INFINITY, |(_, d2)| d2),
+        };
         let mut band: Vec<(u32, f32)> = candidates
             .into_iter()
             .filter(|(i, _)| members.binary_search(i).is_err())
-            .map(|(i, _)| (i, cell_index.nearest_one(&points[i as usize]).map_or(f32::INFINITY, |(_, d2)| d2)))
+            .map(|(i, _)| (i, to_cell(&points[i as usize])))
             .collect();
         if band.len() > wanted {
             band.select_nth_unstable_by(wanted, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
@@ -455,6 +461,19 @@ mod tests {
                 assert!(own[i as usize].is_none(), "point {i} in two cells");
                 own[i as usize] = Some(k);
             }
+        }
+        // A patch's band is the points outside its cell nearest to the cell: none left out is nearer than the
+        // farthest taken (checked on every 16th patch against every point of the cloud).
+        for (patch, cell) in t.patches.iter().zip(&cells).step_by(16) {
+            let cell_points: Vec<Point> = cell.iter().map(|&i| pts[i as usize]).collect();
+            let cell_index = KnnIndex::new(&cell_points);
+            let to_cell = |i: u32| cell_index.nearest_one(&pts[i as usize]).unwrap().1;
+            let band: Vec<u32> = patch.indices.iter().copied().filter(|i| !cell.contains(i)).collect();
+            assert_eq!(band.len(), p - cell.len());
+            let widest = band.iter().map(|&i| to_cell(i)).fold(0.0f32, f32::max);
+            let nearest_left_out =
+                (0..pts.len() as u32).filter(|i| !patch.indices.contains(i)).map(to_cell).fold(f32::INFINITY, f32::min);
+            assert!(widest <= nearest_left_out, "band reaches {widest}, but a point at {nearest_left_out} is left out");
         }
         for (i, q) in pts.iter().enumerate() {
             let patch = &t.patches[own[i].expect("every point has a cell")];
