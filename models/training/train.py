@@ -85,13 +85,40 @@ def brep_clouds(split):
     return brep_pool.load_split(split)
 
 
+def drop_history_after(path, step):
+    """Rows logged past the checkpoint a run resumes from belong to steps it will run again."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        lines = f.readlines()
+    kept = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= step]
+    if len(kept) < len(lines):
+        with open(path, "w") as f:
+            f.writelines(kept)
+
+
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX-512 BF16 or AMX): there bf16 autocast halves a step; without
+    it PyTorch emulates bf16 and a step is several times slower than in float32."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def autocast(bf16: bool):
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+
+
 @torch.no_grad()
-def validate(net, V, pos_weight, bs=8):
+def validate(net, V, pos_weight, bs=8, bf16=True):
     X, N, S = (torch.from_numpy(a) for a in V)
     net.eval()
     ang, ang_pca, angs, bce, tp, tn, npos, nneg = [], [], [], [], 0, 0, 0, 0
     for i in range(0, len(X), bs):
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast(bf16):
             n, s = net(X[i:i + bs])
         from nets import input_features, normalize_patch
         from pca_features import knn
@@ -142,7 +169,10 @@ def main(argv=None):
     ap.add_argument("--noise", type=float, default=0.0, help="fraction of patches with Gaussian noise")
     ap.add_argument("--noise-max", type=float, default=1.0, help="largest noise sigma, in units of h")
     ap.add_argument("--sparse", type=float, default=0.0, help="fraction of patches from a thinned cloud")
+    ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                    help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the CPU has it")
     a = ap.parse_args(argv)
+    bf16 = a.precision == "bf16" or (a.precision == "auto" and native_bf16())
     torch.set_num_threads(a.threads)
     torch.set_num_interop_threads(1)
     t_start = time.time()
@@ -184,18 +214,19 @@ def main(argv=None):
         if st.get("data") != data_tag:  # data mix changed at this resume: reseed deterministically from the step
             sampler.rng = np.random.default_rng(1000 + a.seed + step)
         print(f"resumed {name} at step {step} (wall {wall:.0f}s)", flush=True)
+        drop_history_after(hist_path, step)
     V, V_noisy = val_patches(P=a.P), val_patches(P=a.P, noise_h=VAL_NOISE_H)
 
     def validation():
-        v = validate(net, V, pos_weight)
-        v.update({k.replace("val_", "noisy_"): x for k, x in validate(net, V_noisy, pos_weight).items()})
+        v = validate(net, V, pos_weight, bf16=bf16)
+        v.update({k.replace("val_", "noisy_"): x for k, x in validate(net, V_noisy, pos_weight, bf16=bf16).items()})
         return v
     new_hist = not os.path.exists(hist_path)
     hf = open(hist_path, "a", newline="")
     hw = csv.DictWriter(hf, FIELDS)
     if new_hist:
         hw.writeheader()
-    print(f"{a.arch}: data {data_tag}, pos_weight {pos_weight:.2f}, target {a.steps} steps", flush=True)
+    print(f"{a.arch}: data {data_tag}, pos_weight {pos_weight:.2f}, target {a.steps} steps, {'bf16' if bf16 else 'float32'}", flush=True)
     if step == 0:
         hw.writerow({"step": 0, "wall_s": 0, "data": data_tag, **validation()}); hf.flush()
     net.train()
@@ -210,7 +241,7 @@ def main(argv=None):
         for g in opt.param_groups:
             g["lr"] = lr
         X, N, S = (torch.from_numpy(x) for x in sampler.sample(a.batch))
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast(bf16):
             n, s = net(X)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight)
         loss = ln + ls
