@@ -1,6 +1,6 @@
 //! The networks' input features of one patch (`geoattn.features = local-pca-v1`): local PCAs of each point's
 //! nearest neighbours at several scales, computed as the training graph computes them
-//! (models/training/serving_net.py, `serving_inputs`), in one pass per point instead of a graph runtime's op per
+//! (models/training/serving_net.py, `serving_inputs`), eight points side by side instead of a graph runtime's op per
 //! 3 x 3 problem.
 //!
 //! Per point, on the patch centred at its mean and scaled into the unit ball: the covariance C of its k nearest
@@ -88,27 +88,37 @@ pub fn local_pca_features(coords: &[f32], neighbours: &[i64], k: usize, layout: 
     let xyz = unit_ball(coords);
     let mut features = Vec::with_capacity(n * layout.width());
     let mut normals = Vec::with_capacity(n * layout.normals_width());
-    let mut gathered = [[0.0f32; 3]; WIDE_K];
-    for (i, row) in neighbours.chunks_exact(k).enumerate() {
-        let widest = layout.neighbours();
-        for (slot, &j) in gathered.iter_mut().zip(&row[..widest]) {
-            *slot = xyz[j as usize];
+    let widest = layout.neighbours();
+    let rows: Vec<&[i64]> = neighbours.chunks_exact(k).map(|row| &row[..widest]).collect();
+    for (group, rows) in rows.chunks(LANES).enumerate() {
+        // A short last group repeats its last row in the spare lanes, whose results are dropped.
+        let row = |l: usize| rows[l.min(rows.len() - 1)];
+        let mut gathered = [[[0.0f32; LANES]; 3]; WIDE_K];
+        for (j, slot) in gathered.iter_mut().enumerate().take(widest) {
+            for l in 0..LANES {
+                let p = xyz[row(l)[j] as usize];
+                for a in 0..3 {
+                    slot[a][l] = p[a];
+                }
+            }
         }
-        let pca: Vec<LocalPca> = layout.scales().iter().map(|&s| local_pca(&gathered[..s])).collect();
-        features.extend_from_slice(&xyz[i]);
-        let (p16, p8) = (pca[0], pca[1]);
-        features.extend_from_slice(&outer6(p16.normal));
-        features.extend_from_slice(&outer6(p8.normal));
-        features.extend_from_slice(&[p16.surface_variation, p8.surface_variation]);
-        features.extend_from_slice(&p16.eigenvalues);
-        normals.extend_from_slice(&p16.normal);
-        if layout == FeatureLayout::MultiScale {
-            let (p32, p64) = (pca[2], pca[3]);
-            features.extend_from_slice(&outer6(p32.normal));
-            features.extend_from_slice(&outer6(p64.normal));
-            features.extend_from_slice(&[p32.surface_variation, p64.surface_variation]);
-            features.extend_from_slice(&p64.eigenvalues);
-            normals.extend_from_slice(&p64.normal);
+        let pca: Vec<[LocalPca; LANES]> = layout.scales().iter().map(|&s| local_pca(&gathered[..s])).collect();
+        for l in 0..rows.len() {
+            features.extend_from_slice(&xyz[group * LANES + l]);
+            let (p16, p8) = (pca[0][l], pca[1][l]);
+            features.extend_from_slice(&outer6(p16.normal));
+            features.extend_from_slice(&outer6(p8.normal));
+            features.extend_from_slice(&[p16.surface_variation, p8.surface_variation]);
+            features.extend_from_slice(&p16.eigenvalues);
+            normals.extend_from_slice(&p16.normal);
+            if layout == FeatureLayout::MultiScale {
+                let (p32, p64) = (pca[2][l], pca[3][l]);
+                features.extend_from_slice(&outer6(p32.normal));
+                features.extend_from_slice(&outer6(p64.normal));
+                features.extend_from_slice(&[p32.surface_variation, p64.surface_variation]);
+                features.extend_from_slice(&p64.eigenvalues);
+                normals.extend_from_slice(&p64.normal);
+            }
         }
     }
     (features, normals)
@@ -131,59 +141,90 @@ fn unit_ball(coords: &[f32]) -> Vec<Point> {
     centred.into_iter().map(|c| [c[0] / scale, c[1] / scale, c[2] / scale]).collect()
 }
 
-/// pca_features.local_pca of one neighbourhood, in serving_net._local_pca_scales' arithmetic.
-fn local_pca(nb: &[Point]) -> LocalPca {
+/// Points whose local PCAs are computed side by side, one per vector lane: each lane does the scalar arithmetic of
+/// one point in the graph's order, so the results are the same bits as one point at a time.
+const LANES: usize = 8;
+type Lanes = [f32; LANES];
+
+fn lanes(f: impl FnMut(usize) -> f32) -> Lanes {
+    std::array::from_fn(f)
+}
+
+/// pca_features.local_pca of `LANES` neighbourhoods, in serving_net._local_pca_scales' arithmetic: `nb[j][axis][l]`
+/// is coordinate `axis` of neighbour `j` of lane `l`'s point.
+fn local_pca(nb: &[[Lanes; 3]]) -> [LocalPca; LANES] {
     let k = nb.len() as f32;
-    let mut mean = [0.0f32; 3];
+    let mut mean = [[0.0f32; LANES]; 3];
     for p in nb {
         for a in 0..3 {
-            mean[a] += p[a];
-        }
-    }
-    let mean = mean.map(|s| s / k);
-    let mut c = [[0.0f32; 3]; 3];
-    for p in nb {
-        let d = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
-        for r in 0..3 {
-            for s in 0..3 {
-                c[r][s] += d[r] * d[s];
+            for l in 0..LANES {
+                mean[a][l] += p[a][l];
             }
         }
     }
-    for row in &mut c {
-        for v in row.iter_mut() {
-            *v /= k;
+    let mean = mean.map(|m| m.map(|s| s / k));
+    // C's 6 unique entries (C00, C11, C22, C01, C02, C12): d_r d_s and d_s d_r are the same product.
+    let mut c = [[0.0f32; LANES]; 6];
+    for p in nb {
+        let d: [Lanes; 3] = std::array::from_fn(|a| lanes(|l| p[a][l] - mean[a][l]));
+        for (e, &(r, s)) in PAIRS.iter().enumerate() {
+            for l in 0..LANES {
+                c[e][l] += d[r][l] * d[s][l];
+            }
         }
     }
-    let tr = c[0][0] + c[1][1] + c[2][2];
+    let c = c.map(|e| e.map(|v| v / k));
+    let tr = lanes(|l| c[0][l] + c[1][l] + c[2][l]);
     // tr(C) I - C as its 6 unique entries (a, b, c, d, e, f) = (M00, M11, M22, M01, M02, M12).
-    let mut m = [tr - c[0][0], tr - c[1][1], tr - c[2][2], -c[0][1], -c[0][2], -c[1][2]];
+    let mut m = [
+        lanes(|l| tr[l] - c[0][l]),
+        lanes(|l| tr[l] - c[1][l]),
+        lanes(|l| tr[l] - c[2][l]),
+        lanes(|l| -c[3][l]),
+        lanes(|l| -c[4][l]),
+        lanes(|l| -c[5][l]),
+    ];
     for _ in 0..SQUARINGS {
-        let full = symmetric(m);
-        let product = |i: usize, j: usize| full[i][0] * full[0][j] + full[i][1] * full[1][j] + full[i][2] * full[2][j];
-        m = [product(0, 0), product(1, 1), product(2, 2), product(0, 1), product(0, 2), product(1, 2)];
-        let t = m[0] + m[1] + m[2];
-        m = m.map(|v| v / (t + EPS));
+        let full = symmetric(&m);
+        let product = |i: usize, j: usize| {
+            lanes(|l| full[i][0][l] * full[0][j][l] + full[i][1][l] * full[1][j][l] + full[i][2][l] * full[2][j][l])
+        };
+        m = PAIRS.map(|(i, j)| product(i, j));
+        let t = lanes(|l| m[0][l] + m[1][l] + m[2][l]);
+        m = m.map(|v| lanes(|l| v[l] / (t[l] + EPS)));
     }
-    let full = symmetric(m);
-    // Every row of the (nearly rank-one) result is parallel to the eigenvector: take the longest, the first of
-    // equals.
-    let norms = full.map(|r| r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
-    let mut longest = 0;
-    for j in 1..3 {
-        if norms[j] > norms[longest] {
-            longest = j;
+    let full = symmetric(&m);
+    let cm = symmetric(&c);
+    std::array::from_fn(|l| {
+        let row = |r: usize| [full[r][0][l], full[r][1][l], full[r][2][l]];
+        // Every row of the (nearly rank-one) result is parallel to the eigenvector: take the longest, the first
+        // of equals.
+        let norms = [0, 1, 2].map(|r| {
+            let v = row(r);
+            v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+        });
+        let mut longest = 0;
+        for j in 1..3 {
+            if norms[j] > norms[longest] {
+                longest = j;
+            }
         }
-    }
-    let normal = unit_or_z(full[longest]);
-    let cn = [0, 1, 2].map(|r| c[r][0] * normal[0] + c[r][1] * normal[1] + c[r][2] * normal[2]);
-    let l0 = normal[0] * cn[0] + normal[1] * cn[1] + normal[2] * cn[2];
-    let (surface_variation, eigenvalues) = spectrum(&c, tr, l0);
-    LocalPca { normal, surface_variation, eigenvalues }
+        let normal = unit_or_z(row(longest));
+        let c = [0, 1, 2].map(|r| [cm[r][0][l], cm[r][1][l], cm[r][2][l]]);
+        let cn = [0, 1, 2].map(|r| c[r][0] * normal[0] + c[r][1] * normal[1] + c[r][2] * normal[2]);
+        let l0 = normal[0] * cn[0] + normal[1] * cn[1] + normal[2] * cn[2];
+        let (surface_variation, eigenvalues) = spectrum(&c, tr[l], l0);
+        LocalPca { normal, surface_variation, eigenvalues }
+    })
 }
 
-fn symmetric(m: [f32; 6]) -> [[f32; 3]; 3] {
-    [[m[0], m[3], m[4]], [m[3], m[1], m[5]], [m[4], m[5], m[2]]]
+/// Row r, column s of a symmetric 3 x 3 matrix is entry `SYMMETRIC[r][s]` of its 6 unique ones.
+const SYMMETRIC: [[usize; 3]; 3] = [[0, 3, 4], [3, 1, 5], [4, 5, 2]];
+/// The (row, column) of each unique entry.
+const PAIRS: [(usize, usize); 6] = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)];
+
+fn symmetric(m: &[Lanes; 6]) -> [[Lanes; 3]; 3] {
+    SYMMETRIC.map(|row| row.map(|e| m[e]))
 }
 
 /// The column normalised, or +z where the power iteration left nothing (pca_features.unit_or_z).
@@ -309,6 +350,23 @@ mod tests {
         let (b, _) = local_pca_features(&moved, &rows, WIDE_K, FeatureLayout::MultiScale);
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < 2e-4, "{x} against {y}");
+        }
+    }
+
+    #[test]
+    fn a_points_features_are_the_same_bits_in_any_lane() {
+        // The rows shifted by 3 put every point in another lane (and the last, short group elsewhere).
+        let coords = tilted_sheet(203);
+        let rows = patch_neighbours(&coords, WIDE_K);
+        let n = rows.len() / WIDE_K;
+        let shifted: Vec<i64> = (0..n).flat_map(|i| rows[(i + 3) % n * WIDE_K..][..WIDE_K].to_vec()).collect();
+        let (a, an) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::MultiScale);
+        let (b, bn) = local_pca_features(&coords, &shifted, WIDE_K, FeatureLayout::MultiScale);
+        for i in 0..n {
+            let j = (i + 3) % n;
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&b[i * 37 + 3..(i + 1) * 37]), bits(&a[j * 37 + 3..(j + 1) * 37]), "point {j}");
+            assert_eq!(bits(&bn[i * 6..(i + 1) * 6]), bits(&an[j * 6..(j + 1) * 6]), "point {j}");
         }
     }
 
