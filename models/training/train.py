@@ -89,11 +89,11 @@ def drop_history_after(path, step):
     """Rows logged past the checkpoint a run resumes from belong to steps it will run again."""
     if not os.path.exists(path):
         return
-    with open(path) as f:
+    with open(path, newline="") as f:  # as the csv writer wrote it, line endings included
         lines = f.readlines()
     kept = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= step]
     if len(kept) < len(lines):
-        with open(path, "w") as f:
+        with open(path, "w", newline="") as f:
             f.writelines(kept)
 
 
