@@ -50,15 +50,18 @@ def input_features(xyz, idx, multiscale=False):
 
 
 def predicted_normal(a, n16, n64):
-    """n = normalize((I + A) n16 [+ B m]), A, B the 3x3 blocks of a [B,N,9|18], m = n64 on n16's side."""
+    """n = normalize((I + A) n16 [+ B m]), A, B the 3x3 blocks of a [B,N,9|18], m = n64 on n16's side.
+
+    Each block is applied as a product and a sum over its rows' last axis, not a batched MatMul: exported to ONNX, a
+    MatMul of [B,N,3,3] by [B,N,3,1] runs in ONNX Runtime as a thousand 3x3 products, one GEMM call each."""
     with torch.autocast("cpu", enabled=False):
-        a = a.float()
+        a = a if a.dtype == torch.float32 else a.float()  # no Cast node in an exported float32 graph
         A = a[..., :9].reshape(a.shape[0], a.shape[1], 3, 3)
-        n = n16 + torch.matmul(A, n16.unsqueeze(-1)).squeeze(-1)
+        n = n16 + (A * n16.unsqueeze(-2)).sum(-1)
         if n64 is not None:
             m = n64 * torch.sign((n64 * n16).sum(-1, keepdim=True))
             Bm = a[..., 9:18].reshape(a.shape[0], a.shape[1], 3, 3)
-            n = n + torch.matmul(Bm, m.unsqueeze(-1)).squeeze(-1)
+            n = n + (Bm * m.unsqueeze(-2)).sum(-1)
         return n / (n.norm(dim=-1, keepdim=True) + 1e-12)
 
 

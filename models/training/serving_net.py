@@ -37,7 +37,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from nets import WIDE_K, EdgeConv, GeoNet, normalize_patch
+from nets import WIDE_K, EdgeConv, GeoNet, normalize_patch, predicted_normal
 from pca_features import gather_neighbors, knn_scores, outer6, spectrum, unit_or_z
 
 
@@ -122,18 +122,6 @@ def _input_features(xyz, idx, multiscale):
     (n16, sv16, eig16), (n8, sv8, _), (n32, sv32, _), (n64, sv64, eig64) = scales
     parts = [xyz, outer6(n16), outer6(n8), sv16, sv8, eig16, outer6(n32), outer6(n64), sv32, sv64, eig64]
     return torch.cat(parts, dim=-1), n16, n64
-
-
-def _predicted_normal(a, n16, n64):
-    """nets.predicted_normal with each 3x3 block applied as a product and a sum over its rows' last axis: ONNX
-    Runtime runs a batched MatMul of [B,N,3,3] by [B,N,3,1] as a thousand 3x3 products, one GEMM call each."""
-    A = a[..., :9].reshape(a.shape[0], a.shape[1], 3, 3)
-    n = n16 + (A * n16.unsqueeze(-2)).sum(-1)
-    if n64 is not None:
-        m = n64 * torch.sign((n64 * n16).sum(-1, keepdim=True))
-        Bm = a[..., 9:18].reshape(a.shape[0], a.shape[1], 3, 3)
-        n = n + (Bm * m.unsqueeze(-2)).sum(-1)
-    return n / (n.norm(dim=-1, keepdim=True) + 1e-12)
 
 
 class _Selection(nn.Module):
@@ -265,7 +253,7 @@ class ServingNet(nn.Module):
         s = both[..., self.split:]
         a = _per_row(self.normals_rest[1], _per_row(self.normals_rest[0], a, act=True))
         s = _per_row(self.sharp_rest[1], _per_row(self.sharp_rest[0], s, act=True)).squeeze(-1)
-        return _predicted_normal(a, n16, n64), s
+        return predicted_normal(a, n16, n64), s
 
 
 def serving_inputs(points, neighbours, multiscale):
