@@ -236,14 +236,61 @@ def spacing(points):
     return float(d[:, 1].mean())
 
 
+def seen_from(points, normals, h, direction, distance):
+    """What a sensor at `distance` from the cloud's bounding-box centre, in unit `direction`, sees of the cloud:
+    (mask of the seen points, unit rays from the sensor to every point, depths).
+
+    A point is seen when its outward normal faces the sensor and nothing lies in front of it: a z-buffer over the
+    perspective image, cells of ~1.5 h at the cloud's distance, keeps points within 3 h of their cell's nearest
+    depth (the far side and self-occluded parts are missing, as in a real single view)."""
+    p, n, d = points.astype(np.float64), normals.astype(np.float64), np.asarray(direction, np.float64)
+    centre = 0.5 * (p.min(0) + p.max(0))
+    eye = centre + distance * d
+    ray = p - eye
+    depth = np.linalg.norm(ray, axis=1)
+    u = ray / depth[:, None]
+    facing = (n * -u).sum(1) > 0
+    e1 = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    forward = (u * -d).sum(1)
+    img = np.stack([(u @ e1) / forward, (u @ e2) / forward], 1)
+    cell = 1.5 * h / distance
+    ij = np.floor(img / cell).astype(np.int64)
+    key = (ij[:, 0] - ij[:, 0].min()) * (ij[:, 1].max() - ij[:, 1].min() + 1) + (ij[:, 1] - ij[:, 1].min())
+    nearest = np.full(key.max() + 1, np.inf)
+    np.minimum.at(nearest, key[facing], depth[facing])
+    return facing & (depth <= nearest[key] + 3 * h), u, depth
+
+
 class Corruption:
     """What a scanner does to a clean cloud, drawn per patch: with probability `noise`, Gaussian noise of sigma
     uniform in [0, noise_max] x h on every coordinate (labels stay those of the clean surface point); with
     probability `sparse`, the patch of a cloud thinned to a random fraction in [min_keep, 1] of its points (drawn
-    as a random subset of a wider kNN patch, which is the kNN patch of a random thinning of the cloud)."""
+    as a random subset of a wider kNN patch, which is the kNN patch of a random thinning of the cloud); with
+    probability `scan`, the patch of one scanner view of the cloud (`scan_view`) instead of the whole cloud, its
+    noise (when drawn) along the sensor's rays rather than on every coordinate."""
 
-    def __init__(self, noise=0.0, noise_max=1.0, sparse=0.0, min_keep=0.25):
+    def __init__(self, noise=0.0, noise_max=1.0, sparse=0.0, min_keep=0.25, scan=0.0):
         self.noise, self.noise_max, self.sparse, self.min_keep = noise, noise_max, sparse, min_keep
+        self.scan = scan
+
+    def scan_view(self, c, h, rng, min_points):
+        """One random view of cloud `c` (None when this patch is not a scan, or the view sees too little): the sensor
+        at 2-5 bounding radii in a direction uniform on the sphere; of the seen points, each kept with probability
+        |cos| of its grazing angle times (nearest depth / its depth)^2 (a scanner's density falls with both), at
+        least 0.1; returns (indices into the cloud, unit rays)."""
+        if not (self.scan > 0 and rng.random() < self.scan):
+            return None
+        p = c["points"]
+        radius = 0.5 * float(np.linalg.norm(p.max(0) - p.min(0)))
+        d = rng.normal(size=3)
+        seen, rays, depth = seen_from(p, c["normals"], h, d / np.linalg.norm(d), rng.uniform(2.0, 5.0) * radius)
+        idx = np.flatnonzero(seen)
+        grazing = np.abs((c["normals"][idx] * rays[idx]).sum(1))
+        near = depth[idx].min() if len(idx) else 0.0
+        keep = rng.random(len(idx)) < np.maximum(grazing * (near / depth[idx]) ** 2, 0.1)
+        return (idx[keep], rays[idx[keep]]) if keep.sum() >= min_points else None
 
     def keep_fraction(self, rng):
         return float(rng.uniform(self.min_keep, 1.0)) if rng.random() < self.sparse else 1.0
@@ -272,14 +319,24 @@ class PatchSampler:
         for b in range(B):
             ci = self.rng.choice(len(self.clouds), p=self.w)
             c = self.clouds[ci]
+            view = self.corruption.scan_view(c, self.h[ci], self.rng, self.P)
             keep = self.corruption.keep_fraction(self.rng)
-            wide = min(len(c["points"]), int(round(self.P / keep)))
-            idx = knn_patch(self.trees[ci], c["points"], self.rng.integers(len(c["points"])), wide)
+            if view is None:
+                tree, pts, among, rays = self.trees[ci], c["points"], None, None
+            else:
+                among, rays = view
+                pts = c["points"][among]
+                tree = cKDTree(pts)
+            wide = min(len(pts), int(round(self.P / keep)))
+            at = knn_patch(tree, pts, self.rng.integers(len(pts)), wide)
             if wide > self.P:
-                idx = np.sort(self.rng.choice(idx, self.P, replace=False))
+                at = np.sort(self.rng.choice(at, self.P, replace=False))
+            idx = at if among is None else among[at]
             x, n = c["points"][idx].astype(np.float64), c["normals"][idx].astype(np.float64)
             sigma = self.corruption.sigma_h(self.rng) * self.h[ci] / np.sqrt(len(idx) / wide)
-            if sigma > 0:
+            if sigma > 0 and rays is not None:  # a scanner errs along its rays
+                x = x + rays[at] * self.rng.normal(scale=sigma, size=(len(idx), 1))
+            elif sigma > 0:
                 x = x + self.rng.normal(scale=sigma, size=x.shape)
             if self.rotate:
                 R = random_rotation(self.rng)

@@ -124,27 +124,11 @@ def single_view_scan(c, mid, sigma_h=NOISE_SIGMA_H):
     is mostly in depth). Ground truth stays that of the clean point; the far side and self-occluded parts are
     missing, as in a real single view."""
     rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
-    p, n, h = c["points"].astype(np.float64), c["normals"].astype(np.float64), float(c["h"])
-    centre = 0.5 * (p.min(0) + p.max(0))
+    p, h = c["points"].astype(np.float64), float(c["h"])
     radius = 0.5 * np.linalg.norm(p.max(0) - p.min(0))
     az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30, 60))
     d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    eye = centre + 3 * radius * d
-    ray = p - eye
-    depth = np.linalg.norm(ray, axis=1)
-    u = ray / depth[:, None]
-    facing = (n * -u).sum(1) > 0
-    e1 = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(d, e1)
-    forward = (u * -d).sum(1)
-    img = np.stack([(u @ e1) / forward, (u @ e2) / forward], 1)
-    cell = 1.5 * h / (3 * radius)
-    ij = np.floor(img / cell).astype(np.int64)
-    key = (ij[:, 0] - ij[:, 0].min()) * (ij[:, 1].max() - ij[:, 1].min() + 1) + (ij[:, 1] - ij[:, 1].min())
-    nearest = np.full(key.max() + 1, np.inf)
-    np.minimum.at(nearest, key[facing], depth[facing])
-    seen = facing & (depth <= nearest[key] + 3 * h)
+    seen, u, _ = data.seen_from(c["points"], c["normals"], h, d, 3 * radius)
     out = {k: v[seen] for k, v in c.items() if np.ndim(v) and len(v) == len(p)}
     jitter = rng.normal(scale=sigma_h * h, size=int(seen.sum()))
     out["points"] = (p[seen] + u[seen] * jitter[:, None]).astype(np.float32)

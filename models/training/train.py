@@ -169,6 +169,8 @@ def main(argv=None):
     ap.add_argument("--noise", type=float, default=0.0, help="fraction of patches with Gaussian noise")
     ap.add_argument("--noise-max", type=float, default=1.0, help="largest noise sigma, in units of h")
     ap.add_argument("--sparse", type=float, default=0.0, help="fraction of patches from a thinned cloud")
+    ap.add_argument("--scan", type=float, default=0.0,
+                    help="fraction of patches from one scanner view of the cloud (data.Corruption.scan_view)")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the CPU has it")
     a = ap.parse_args(argv)
@@ -199,8 +201,9 @@ def main(argv=None):
     clouds = [c for g, _ in groups for c in g]
     w = [wt / len(g) for g, wt in groups for _ in g]
     data_tag = "+".join(f"{len(g)}@{wt:.2f}" for g, wt in groups)
-    data_tag += f" noise{a.noise}x{a.noise_max}h sparse{a.sparse}" + (" ms" if a.multiscale else "")
-    corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse)
+    data_tag += f" noise{a.noise}x{a.noise_max}h sparse{a.sparse}" + (f" scan{a.scan}" if a.scan else "")
+    data_tag += " ms" if a.multiscale else ""
+    corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse, scan=a.scan)
     sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w, corruption=corruption)
     lab = np.concatenate([c["sharp"] for c in abc])
     pos_weight = float(min(20.0, (1 - lab.mean()) / max(lab.mean(), 1e-6)))

@@ -109,3 +109,48 @@ def test_thinned_patch_spans_a_wider_area_with_the_same_size(cube_cloud):
     Xf, Xt = full.sample(8)[0], thin.sample(8)[0]
     assert Xt.shape == Xf.shape and len(np.unique(Xt[0], axis=0)) == 512
     assert spread(Xt) > 1.1 * spread(Xf)
+
+
+def _sphere(n=20000):
+    i = np.arange(n) + 0.5
+    phi, z = np.pi * (1 + 5 ** 0.5) * i, 1 - 2 * i / n
+    p = np.c_[np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z]
+    return {"points": p.astype(np.float32), "normals": p.copy(), "sharp": np.zeros(n, bool),
+            "h": float(data.spacing(p))}
+
+
+def test_a_view_sees_the_near_side_and_nothing_behind_it():
+    c = _sphere()
+    seen, rays, depth = data.seen_from(c["points"], c["normals"], c["h"], np.array([0.0, 0.0, 1.0]), 3.0)
+    z = c["points"][:, 2]
+    assert (z[seen] > 0).all(), "a point on the far side was seen"
+    assert seen[z > 0.5].mean() > 0.95, "the cap facing the sensor is seen"
+    assert np.allclose(np.linalg.norm(rays, axis=1), 1) and (depth > 1.9).all()
+    # Two stacked sheets facing the sensor: the lower one is hidden where the upper one covers it.
+    g = np.stack(np.meshgrid(np.arange(60.0), np.arange(60.0)), -1).reshape(-1, 2) * 0.01
+    top, low = np.c_[g, np.full(len(g), 0.1)], np.c_[g + [0.3, 0.0], np.zeros(len(g))]
+    p = np.r_[top, low]
+    seen, _, _ = data.seen_from(p, np.tile([0, 0, 1.0], (len(p), 1)), 0.01, np.array([0.0, 0.0, 1.0]), 10.0)
+    covered = (low[:, 0] >= 0.05) & (low[:, 0] <= 0.55)
+    assert seen[: len(top)].all() and not seen[len(top):][covered].any() and seen[len(top):][low[:, 0] > 0.65].all()
+
+
+def test_scan_patches_come_from_one_side_with_noise_along_the_rays():
+    c = _sphere()
+    s = data.PatchSampler([c], P=512, seed=0, rotate=False, corruption=data.Corruption(scan=1.0))
+    X, N, _ = s.sample(6)
+    for x, n in zip(X, N):
+        # a patch of one view: no point faces away from the patch's mean normal (the sphere's far side is unseen)
+        assert len(np.unique(x, axis=0)) == 512 and (n @ n.mean(0) > 0).all()
+    # The same first patch with and without noise (sigma fixed, so no other draw changes): the displacements lie
+    # along the sensor's rays, nearly parallel over a patch, where isotropic noise points every way.
+    patches = []
+    for sigma_h in (0.0, 0.5):
+        s = data.PatchSampler([c], P=512, seed=3, rotate=False, corruption=data.Corruption(scan=1.0, noise=1.0))
+        s.corruption.sigma_h = lambda rng, v=sigma_h: v
+        patches.append(s.sample(1)[0][0])
+    shift = (patches[1] - patches[0]).astype(np.float64)
+    assert 0.3 * c["h"] < np.linalg.norm(shift, axis=1).mean() < 0.5 * c["h"]
+    along = np.linalg.svd(shift, full_matrices=False)[2][0]
+    cos = np.abs(shift @ along) / np.linalg.norm(shift, axis=1)
+    assert np.median(cos) > 0.95, f"noise not along the rays: median |cos| {np.median(cos):.2f}"
