@@ -220,8 +220,7 @@ fn compact_cells(
         centres = moved;
     }
     stop.check()?;
-    let seeds: Vec<Point> = centres.iter().map(|&c| points[c]).collect();
-    let seed_index = KnnIndex::new(&seeds);
+    let seed_index = centre_index(points, &centres);
     let nearest: Vec<(u32, f32)> = points.par_iter().map(|q| seed_index.nearest_one(q).unwrap_or((0, 0.0))).collect();
     stop.check()?;
     let mut order: Vec<(f32, u32)> = nearest.par_iter().enumerate().map(|(i, &(_, d2))| (d2, i as u32)).collect();
@@ -251,10 +250,14 @@ fn compact_cells(
     Ok(cells.into_iter().flat_map(|cell| balanced_cells(points, cell, largest_cell)).collect())
 }
 
+/// The centre points' own index: its entries are indices into `centres`.
+fn centre_index(points: &[Point], centres: &[usize]) -> KnnIndex {
+    KnnIndex::new(&centres.iter().map(|&c| points[c]).collect::<Vec<Point>>())
+}
+
 /// The nearest centre of every point (an index into `centres`).
 fn nearest_centre(points: &[Point], centres: &[usize]) -> Vec<u32> {
-    let seeds: Vec<Point> = centres.iter().map(|&c| points[c]).collect();
-    let seed_index = KnnIndex::new(&seeds);
+    let seed_index = centre_index(points, centres);
     points.par_iter().map(|q| seed_index.nearest_one(q).map_or(0, |(s, _)| s)).collect()
 }
 
