@@ -54,7 +54,7 @@ def predicted_normal(a, n16, n64):
 
     Each block is applied as a product and a sum over its rows' last axis, not a batched MatMul: exported to ONNX, a
     MatMul of [B,N,3,3] by [B,N,3,1] runs in ONNX Runtime as a thousand 3x3 products, one GEMM call each."""
-    with torch.autocast("cpu", enabled=False):
+    with torch.autocast(a.device.type, enabled=False):
         a = a if a.dtype == torch.float32 else a.float()  # no Cast node in an exported float32 graph
         A = a[..., :9].reshape(a.shape[0], a.shape[1], 3, 3)
         n = n16 + (A * n16.unsqueeze(-2)).sum(-1)
@@ -88,7 +88,7 @@ class GeometricAttention(nn.Module):
         self.scale = 1.0 / math.sqrt(c_sem)
 
     def forward(self, feat, pos, k):
-        with torch.autocast("cpu", enabled=False):
+        with torch.autocast(feat.device.type, enabled=False):
             f = F.normalize(self.sem(feat.float()), dim=-1)
             q, kk = self.q(f), self.k(f)
             pos = pos.float()

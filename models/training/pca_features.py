@@ -18,7 +18,7 @@ def knn_scores(x):
 
 def knn(x, k):
     """Indices [B,N,k] of the k nearest neighbours (self included), float32 TopK, sorted by distance."""
-    with torch.autocast("cpu", enabled=False):
+    with torch.autocast(x.device.type, enabled=False):
         return knn_scores(x).topk(k, dim=-1)[1]
 
 
@@ -36,7 +36,7 @@ def local_pca(x, idx, n_iter=8, eps=1e-12):
 
     Returns normal [B,N,3] (unit, arbitrary sign), sv [B,N,1], eig [B,N,3] (λ0<=λ1<=λ2, divided by tr C).
     """
-    with torch.autocast("cpu", enabled=False):
+    with torch.autocast(x.device.type, enabled=False):
         x = x.float()
         nb = gather_neighbors(x, idx)                      # B,N,k,3
         d = nb - nb.mean(dim=2, keepdim=True)

@@ -47,7 +47,7 @@ def losses(n, s, n_gt, s_gt, pos_weight):
     ang = (1 - dot * dot).mean()
     aligned = n_gt * torch.sign(dot).detach().unsqueeze(-1)
     mse = ((n - aligned) ** 2).sum(-1).mean()
-    bce = F.binary_cross_entropy_with_logits(s, s_gt, pos_weight=torch.tensor(pos_weight))
+    bce = F.binary_cross_entropy_with_logits(s, s_gt, pos_weight=torch.tensor(pos_weight, device=s.device))
     return ang + 0.1 * mse, bce, ang
 
 
@@ -69,9 +69,10 @@ def synth_clouds(split):
     return synth.load_split(split) if synth.available(split) else []
 
 
-def val_patches(n_patches=16, seed=123, P=1024, noise_h=0.0):
+def val_patches(n_patches=16, seed=123, P=1024, noise_h=0.0, clouds=None):
     corruption = data.Corruption(noise=1.0, noise_max=noise_h) if noise_h else None
-    vs = data.PatchSampler(clouds_for(data.VAL_IDS), P=P, seed=seed, rotate=True, corruption=corruption)
+    clouds = clouds if clouds is not None else clouds_for(data.VAL_IDS)
+    vs = data.PatchSampler(clouds, P=P, seed=seed, rotate=True, corruption=corruption)
     if noise_h:  # exactly noise_h x h, not uniform below it
         vs.corruption.sigma_h = lambda rng: noise_h
     return vs.sample(n_patches)
@@ -108,17 +109,17 @@ def native_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
-def autocast(bf16: bool):
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+def autocast(device, bf16: bool):
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
 
 
 @torch.no_grad()
-def validate(net, V, pos_weight, bs=8, bf16=True):
-    X, N, S = (torch.from_numpy(a) for a in V)
+def validate(net, V, pos_weight, bs=8, bf16=True, device=torch.device("cpu")):
+    X, N, S = (torch.from_numpy(a).to(device) for a in V)
     net.eval()
     ang, ang_pca, angs, bce, tp, tn, npos, nneg = [], [], [], [], 0, 0, 0, 0
     for i in range(0, len(X), bs):
-        with autocast(bf16):
+        with autocast(device, bf16):
             n, s = net(X[i:i + bs])
         from nets import input_features, normalize_patch
         from pca_features import knn
@@ -129,7 +130,8 @@ def validate(net, V, pos_weight, bs=8, bf16=True):
         ang.append(a.reshape(-1))
         angs.append(a[sg > 0.5])
         ang_pca.append((1 - (n16 * ng).sum(-1) ** 2).reshape(-1))
-        bce.append(F.binary_cross_entropy_with_logits(s, sg, pos_weight=torch.tensor(pos_weight)).reshape(1))
+        bce.append(F.binary_cross_entropy_with_logits(s, sg, pos_weight=torch.tensor(pos_weight, device=device))
+                   .reshape(1))
         p = s > 0
         tp += int((p & (sg > 0.5)).sum()); npos += int((sg > 0.5).sum())
         tn += int((~p & (sg < 0.5)).sum()); nneg += int((sg < 0.5).sum())
@@ -172,9 +174,14 @@ def main(argv=None):
     ap.add_argument("--scan", type=float, default=0.0,
                     help="fraction of patches from one scanner view of the cloud (data.Corruption.scan_view)")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
-                    help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the CPU has it")
+                    help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the device has it")
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    ap.add_argument("--pack", default=None,
+                    help="train and validate on the clouds of this gpu_pack.py file instead of the local caches")
     a = ap.parse_args(argv)
-    bf16 = a.precision == "bf16" or (a.precision == "auto" and native_bf16())
+    device = torch.device(a.device)
+    native = torch.cuda.is_bf16_supported() if device.type == "cuda" else native_bf16()
+    bf16 = a.precision == "bf16" or (a.precision == "auto" and native)
     torch.set_num_threads(a.threads)
     torch.set_num_interop_threads(1)
     t_start = time.time()
@@ -189,13 +196,19 @@ def main(argv=None):
         init = torch.load(a.init_from, map_location="cpu", weights_only=False)
         widen(init["model"], net)
         print(f"initialised from {a.init_from} (step {init.get('step')})", flush=True)
+    net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=a.lr)
-    abc = clouds_for(data.TRAIN_IDS)
+    if a.pack:  # everything from the packed file: no caches, meshes or CAD kernel where it runs
+        import gpu_pack
+        packed = gpu_pack.load(a.pack)
+        abc, val_clouds = packed["abc"], packed["val"]
+    else:
+        abc, val_clouds = clouds_for(data.TRAIN_IDS), None
     groups = [(abc, 1.0)]
-    if a.synth_weight > 0:
+    if a.synth_weight > 0 and not a.pack:
         groups.append((synth_clouds("train"), a.synth_weight))
     if a.brep_weight > 0:
-        groups.append((brep_clouds("train"), a.brep_weight))
+        groups.append((packed["brep"] if a.pack else brep_clouds("train"), a.brep_weight))
     groups = [(g, wt) for g, wt in groups if g]
     groups[0] = (abc, 1.0 - sum(wt for _, wt in groups[1:]))
     clouds = [c for g, _ in groups for c in g]
@@ -218,11 +231,12 @@ def main(argv=None):
             sampler.rng = np.random.default_rng(1000 + a.seed + step)
         print(f"resumed {name} at step {step} (wall {wall:.0f}s)", flush=True)
         drop_history_after(hist_path, step)
-    V, V_noisy = val_patches(P=a.P), val_patches(P=a.P, noise_h=VAL_NOISE_H)
+    V, V_noisy = val_patches(P=a.P, clouds=val_clouds), val_patches(P=a.P, noise_h=VAL_NOISE_H, clouds=val_clouds)
 
     def validation():
-        v = validate(net, V, pos_weight, bf16=bf16)
-        v.update({k.replace("val_", "noisy_"): x for k, x in validate(net, V_noisy, pos_weight, bf16=bf16).items()})
+        v = validate(net, V, pos_weight, bf16=bf16, device=device)
+        v.update({k.replace("val_", "noisy_"): x
+                  for k, x in validate(net, V_noisy, pos_weight, bf16=bf16, device=device).items()})
         return v
     new_hist = not os.path.exists(hist_path)
     hf = open(hist_path, "a", newline="")
@@ -243,8 +257,8 @@ def main(argv=None):
         lr = lr_at(step, a.steps, a.lr)
         for g in opt.param_groups:
             g["lr"] = lr
-        X, N, S = (torch.from_numpy(x) for x in sampler.sample(a.batch))
-        with autocast(bf16):
+        X, N, S = (torch.from_numpy(x).to(device) for x in sampler.sample(a.batch))
+        with autocast(device, bf16):
             n, s = net(X)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight)
         loss = ln + ls
