@@ -106,22 +106,25 @@ pub fn local_pca_features(coords: &[f32], neighbours: &[i64], k: usize, layout: 
         for l in 0..rows.len() {
             features.extend_from_slice(&xyz[group * LANES + l]);
             let (p16, p8) = (pca[0][l], pca[1][l]);
-            features.extend_from_slice(&outer6(p16.normal));
-            features.extend_from_slice(&outer6(p8.normal));
-            features.extend_from_slice(&[p16.surface_variation, p8.surface_variation]);
-            features.extend_from_slice(&p16.eigenvalues);
+            push_pair(&mut features, p16, p8, p16.eigenvalues);
             normals.extend_from_slice(&p16.normal);
             if layout == FeatureLayout::MultiScale {
                 let (p32, p64) = (pca[2][l], pca[3][l]);
-                features.extend_from_slice(&outer6(p32.normal));
-                features.extend_from_slice(&outer6(p64.normal));
-                features.extend_from_slice(&[p32.surface_variation, p64.surface_variation]);
-                features.extend_from_slice(&p64.eigenvalues);
+                push_pair(&mut features, p32, p64, p64.eigenvalues);
                 normals.extend_from_slice(&p64.normal);
             }
         }
     }
     (features, normals)
+}
+
+/// Two scales' share of a point's features, in the layout's order: both n nᵀ, both surface variations, then the
+/// normalised eigenvalues of the scale the layout lists them for.
+fn push_pair(features: &mut Vec<f32>, a: LocalPca, b: LocalPca, eigenvalues: [f32; 3]) {
+    features.extend_from_slice(&outer6(a.normal));
+    features.extend_from_slice(&outer6(b.normal));
+    features.extend_from_slice(&[a.surface_variation, b.surface_variation]);
+    features.extend_from_slice(&eigenvalues);
 }
 
 /// The patch centred at its mean and divided by its largest distance from it (nets.normalize_patch).

@@ -202,7 +202,7 @@ fn compact_cells(
     for _ in 0..LLOYD_ROUNDS {
         stop.check()?;
         let mut sums = vec![([0.0f64; 3], 0usize); centres.len()];
-        for (q, nearest) in points.iter().zip(nearest_centre(points, &centres)) {
+        for (q, (nearest, _)) in points.iter().zip(nearest_centres(points, &centre_index(points, &centres))) {
             let (sum, count) = &mut sums[nearest as usize];
             for k in 0..3 {
                 sum[k] += q[k] as f64;
@@ -221,7 +221,7 @@ fn compact_cells(
     }
     stop.check()?;
     let seed_index = centre_index(points, &centres);
-    let nearest: Vec<(u32, f32)> = points.par_iter().map(|q| seed_index.nearest_one(q).unwrap_or((0, 0.0))).collect();
+    let nearest = nearest_centres(points, &seed_index);
     stop.check()?;
     let mut order: Vec<(f32, u32)> = nearest.par_iter().enumerate().map(|(i, &(_, d2))| (d2, i as u32)).collect();
     order.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
@@ -255,10 +255,9 @@ fn centre_index(points: &[Point], centres: &[usize]) -> KnnIndex {
     KnnIndex::new(&centres.iter().map(|&c| points[c]).collect::<Vec<Point>>())
 }
 
-/// The nearest centre of every point (an index into `centres`).
-fn nearest_centre(points: &[Point], centres: &[usize]) -> Vec<u32> {
-    let seed_index = centre_index(points, centres);
-    points.par_iter().map(|q| seed_index.nearest_one(q).map_or(0, |(s, _)| s)).collect()
+/// The nearest centre of every point (an index into the centres of `centre_index`) and its squared distance.
+fn nearest_centres(points: &[Point], centre_index: &KnnIndex) -> Vec<(u32, f32)> {
+    points.par_iter().map(|q| centre_index.nearest_one(q).unwrap_or((0, 0.0))).collect()
 }
 
 /// The patch of one cell: the cell's points and the `p - cell.len()` other points nearest to the cell (by
@@ -282,9 +281,14 @@ fn cell_patch(points: &[Point], index: &KnnIndex, cell: &[u32], p: usize) -> Pat
         // A band wider than reach - cell_radius is rejected below (unless nothing is left out), so the distance
         // to the cell is only looked for that far (a little further, against rounding); beyond, it is infinite.
         let limit = if everything { f32::INFINITY } else { (reach - cell_radius) * (1.0 + 1e-5) };
-        let to_cell = |q: &Point| match limit * limit {
-            r2 if r2.is_finite() => cell_index.nearest_within(q, r2, 1).first().map_or(f32::INFINITY, |&(_, d2)| d2),
-            _ => cell_index.nearest_one(q).map_or(f32::INFINITY, |(_, d2)| d2),
+        let r2 = limit * limit;
+        let to_cell = |q: &Point| {
+            let nearest = if r2.is_finite() {
+                cell_index.nearest_within(q, r2, 1).first().copied()
+            } else {
+                cell_index.nearest_one(q)
+            };
+            nearest.map_or(f32::INFINITY, |(_, d2)| d2)
         };
         let mut band: Vec<(u32, f32)> = candidates
             .into_iter()
