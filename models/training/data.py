@@ -7,8 +7,9 @@ Recipe (id in DATA_RECIPE): every mesh is sampled evenly (area-weighted oversamp
 Poisson-disk elimination with a radius tuned to ~32k points), normals are the barycentric interpolation of the
 triangle's CAD corner normals (normalised), and a point is sharp when its distance to the nearest sharp mesh edge
 (both endpoints on the same `sharp: true` curve) is <= h, h = mean nearest-neighbour spacing of the cloud.
-Patches are the P nearest neighbours (cKDTree) of a random seed point of the cloud, exactly as the server tiles a
-cloud at inference.
+Patches are the P nearest neighbours (cKDTree) of a random seed point of the cloud: the server's patch is a compact
+cell of 0.78 P points and the band of the points nearest it (src/geometry/tiling.rs), which a kNN ball around the
+cell's centre approximates; `PatchSampler`'s band weight weighs the loss as the server weighs its votes.
 """
 from __future__ import annotations
 
@@ -269,11 +270,16 @@ class Corruption:
     probability `sparse`, the patch of a cloud thinned to a random fraction in [min_keep, 1] of its points (drawn
     as a random subset of a wider kNN patch, which is the kNN patch of a random thinning of the cloud); with
     probability `scan`, the patch of one scanner view of the cloud (`scan_view`) instead of the whole cloud, its
-    noise (when drawn) along the sensor's rays rather than on every coordinate."""
+    noise (when drawn) along the sensor's rays rather than on every coordinate; with probability `uneven`, a thinned
+    patch keeps its points with a density that grows across the patch in a random direction (up to e^3 : 1 from one
+    side to the other) instead of evenly; with probability `outliers`, up to `outlier_max` of the patch's points
+    are moved 1-8 h off the surface in random directions (a scanner's stray returns: they carry no loss, see
+    `PatchSampler.sample_weighted`)."""
 
-    def __init__(self, noise=0.0, noise_max=1.0, sparse=0.0, min_keep=0.25, scan=0.0):
+    def __init__(self, noise=0.0, noise_max=1.0, sparse=0.0, min_keep=0.25, scan=0.0, uneven=0.0, outliers=0.0,
+                 outlier_max=0.05):
         self.noise, self.noise_max, self.sparse, self.min_keep = noise, noise_max, sparse, min_keep
-        self.scan = scan
+        self.scan, self.uneven, self.outliers, self.outlier_max = scan, uneven, outliers, outlier_max
 
     def scan_view(self, c, h, rng, min_points):
         """One random view of cloud `c` (None when this patch is not a scan, or the view sees too little): the sensor
@@ -298,24 +304,60 @@ class Corruption:
     def sigma_h(self, rng):
         return float(rng.uniform(0.0, self.noise_max)) if rng.random() < self.noise else 0.0
 
+    def thin(self, rng, wide_points, P):
+        """Which P of a wider kNN patch a thinned patch keeps (indices into `wide_points`): a uniform subset, or,
+        with probability `uneven`, one whose density rises exponentially along a random direction."""
+        if not (self.uneven > 0 and rng.random() < self.uneven):
+            return rng.choice(len(wide_points), P, replace=False)
+        d = rng.normal(size=3)
+        t = (wide_points - wide_points.mean(0)) @ (d / np.linalg.norm(d))
+        t = (t - t.min()) / max(float(np.ptp(t)), 1e-30)
+        w = np.exp(rng.uniform(0.0, 3.0) * t)
+        return rng.choice(len(wide_points), P, replace=False, p=w / w.sum())
+
+    def stray(self, rng, x, h):
+        """Move some of patch `x`'s points off the surface, in place; returns the mask of the moved points."""
+        moved = np.zeros(len(x), bool)
+        if not (self.outliers > 0 and rng.random() < self.outliers):
+            return moved
+        m = int(round(rng.uniform(0.0, self.outlier_max) * len(x)))
+        at = rng.choice(len(x), m, replace=False)
+        d = rng.normal(size=(m, 3))
+        x[at] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1.0, 8.0, size=(m, 1)) * h
+        moved[at] = True
+        return moved
+
 
 class PatchSampler:
-    """Draws random kNN patches from a list of clouds (dicts with points/normals/sharp and optionally h)."""
+    """Draws random kNN patches from a list of clouds (dicts with points/normals/sharp and optionally h).
 
-    def __init__(self, clouds, P=1024, seed=0, rotate=True, weights=None, corruption=None):
+    `band_weight` is the loss weight of a patch's outer band, the points beyond the `cell_fraction * P` nearest to
+    its seed: the server predicts each point from the patch whose centre it lies nearest and weighs a vote by its
+    depth in the patch (src/geometry/tiling.rs, merge.rs), so a prediction at a patch's border is rarely served."""
+
+    def __init__(self, clouds, P=1024, seed=0, rotate=True, weights=None, corruption=None, band_weight=1.0,
+                 cell_fraction=0.78):
         self.clouds = clouds
         self.trees = [cKDTree(c["points"]) for c in clouds]
         self.h = [float(c["h"]) if "h" in c else spacing(c["points"]) for c in clouds]
         self.P, self.rotate = P, rotate
+        self.band_weight, self.cell_points = band_weight, int(np.ceil(cell_fraction * P))
         self.corruption = corruption or Corruption()
         self.rng = np.random.default_rng(seed)
         w = np.ones(len(clouds)) if weights is None else np.asarray(weights, float)
         self.w = w / w.sum()
 
     def sample(self, B):
+        """B patches: points [B,P,3], unit normals [B,P,3], sharp labels [B,P]."""
+        return self.sample_weighted(B)[:3]
+
+    def sample_weighted(self, B):
+        """B patches and the loss weight of each point [B,P]: 0 for the points moved off the surface (their normal
+        and label are the surface point's, which they no longer are), `band_weight` in the outer band, else 1."""
         X = np.empty((B, self.P, 3), np.float32)
         N = np.empty((B, self.P, 3), np.float32)
         S = np.empty((B, self.P), np.float32)
+        W = np.empty((B, self.P), np.float32)
         for b in range(B):
             ci = self.rng.choice(len(self.clouds), p=self.w)
             c = self.clouds[ci]
@@ -328,21 +370,25 @@ class PatchSampler:
                 pts = c["points"][among]
                 tree = cKDTree(pts)
             wide = min(len(pts), int(round(self.P / keep)))
-            at = knn_patch(tree, pts, self.rng.integers(len(pts)), wide)
+            seed = self.rng.integers(len(pts))
+            at = knn_patch(tree, pts, seed, wide)
             if wide > self.P:
-                at = np.sort(self.rng.choice(at, self.P, replace=False))
+                at = np.sort(at[self.corruption.thin(self.rng, pts[at].astype(np.float64), self.P)])
             idx = at if among is None else among[at]
             x, n = c["points"][idx].astype(np.float64), c["normals"][idx].astype(np.float64)
+            depth_rank = np.argsort(np.argsort(((x - pts[seed]) ** 2).sum(1), kind="stable"), kind="stable")
+            W[b] = np.where(depth_rank < self.cell_points, 1.0, self.band_weight)
             sigma = self.corruption.sigma_h(self.rng) * self.h[ci] / np.sqrt(len(idx) / wide)
             if sigma > 0 and rays is not None:  # a scanner errs along its rays
                 x = x + rays[at] * self.rng.normal(scale=sigma, size=(len(idx), 1))
             elif sigma > 0:
                 x = x + self.rng.normal(scale=sigma, size=x.shape)
+            W[b][self.corruption.stray(self.rng, x, self.h[ci] / np.sqrt(len(idx) / wide))] = 0.0
             if self.rotate:
                 R = random_rotation(self.rng)
                 x, n = x @ R.T, n @ R.T
             X[b], N[b], S[b] = x, n, c["sharp"][idx]
-        return X, N, S
+        return X, N, S, W
 
 
 def main():

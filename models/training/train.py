@@ -42,12 +42,16 @@ FIELDS = (["step", "wall_s", "lr", "loss", "loss_normals", "loss_sharp"] + VAL_K
 VAL_NOISE_H = 0.5  # the noisy evaluation condition of evaluate.py
 
 
-def losses(n, s, n_gt, s_gt, pos_weight):
+def losses(n, s, n_gt, s_gt, pos_weight, w=None):
+    """(normals loss, sharp BCE, angular loss), each a mean over the points weighted by `w` [B,P] (None: all 1)."""
+    w = torch.ones_like(s_gt) if w is None else w
+    mean = lambda t: (t * w).sum() / w.sum().clamp_min(1e-12)  # noqa: E731
     dot = (n * n_gt).sum(-1)
-    ang = (1 - dot * dot).mean()
+    ang = mean(1 - dot * dot)
     aligned = n_gt * torch.sign(dot).detach().unsqueeze(-1)
-    mse = ((n - aligned) ** 2).sum(-1).mean()
-    bce = F.binary_cross_entropy_with_logits(s, s_gt, pos_weight=torch.tensor(pos_weight, device=s.device))
+    mse = mean(((n - aligned) ** 2).sum(-1))
+    bce = mean(F.binary_cross_entropy_with_logits(s, s_gt, reduction="none",
+                                                  pos_weight=torch.tensor(pos_weight, device=s.device)))
     return ang + 0.1 * mse, bce, ang
 
 
@@ -173,6 +177,12 @@ def main(argv=None):
     ap.add_argument("--sparse", type=float, default=0.0, help="fraction of patches from a thinned cloud")
     ap.add_argument("--scan", type=float, default=0.0,
                     help="fraction of patches from one scanner view of the cloud (data.Corruption.scan_view)")
+    ap.add_argument("--uneven", type=float, default=0.0,
+                    help="fraction of the thinned patches whose density varies across the patch")
+    ap.add_argument("--outliers", type=float, default=0.0,
+                    help="fraction of patches with up to 5%% of their points moved 1-8 h off the surface (no loss)")
+    ap.add_argument("--band-weight", type=float, default=1.0,
+                    help="loss weight of a patch's outer 22%% (the band the server rarely serves a point from)")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the device has it")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
@@ -215,9 +225,12 @@ def main(argv=None):
     w = [wt / len(g) for g, wt in groups for _ in g]
     data_tag = "+".join(f"{len(g)}@{wt:.2f}" for g, wt in groups)
     data_tag += f" noise{a.noise}x{a.noise_max}h sparse{a.sparse}" + (f" scan{a.scan}" if a.scan else "")
-    data_tag += " ms" if a.multiscale else ""
-    corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse, scan=a.scan)
-    sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w, corruption=corruption)
+    data_tag += (f" uneven{a.uneven}" if a.uneven else "") + (f" outliers{a.outliers}" if a.outliers else "")
+    data_tag += (f" band{a.band_weight}" if a.band_weight != 1.0 else "") + (" ms" if a.multiscale else "")
+    corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse, scan=a.scan,
+                                 uneven=a.uneven, outliers=a.outliers)
+    sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w, corruption=corruption,
+                                band_weight=a.band_weight)
     lab = np.concatenate([c["sharp"] for c in abc])
     pos_weight = float(min(20.0, (1 - lab.mean()) / max(lab.mean(), 1e-6)))
     step, wall = 0, 0.0
@@ -257,10 +270,10 @@ def main(argv=None):
         lr = lr_at(step, a.steps, a.lr)
         for g in opt.param_groups:
             g["lr"] = lr
-        X, N, S = (torch.from_numpy(x).to(device) for x in sampler.sample(a.batch))
+        X, N, S, W = (torch.from_numpy(x).to(device) for x in sampler.sample_weighted(a.batch))
         with autocast(device, bf16):
             n, s = net(X)
-        ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight)
+        ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight, W)
         loss = ln + ls
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -154,3 +154,57 @@ def test_scan_patches_come_from_one_side_with_noise_along_the_rays():
     along = np.linalg.svd(shift, full_matrices=False)[2][0]
     cos = np.abs(shift @ along) / np.linalg.norm(shift, axis=1)
     assert np.median(cos) > 0.95, f"noise not along the rays: median |cos| {np.median(cos):.2f}"
+
+
+def _square(n=100, h=0.01):
+    g = np.stack(np.meshgrid(np.arange(float(n)), np.arange(float(n))), -1).reshape(-1, 2) * h
+    return {"points": np.c_[g, np.zeros(len(g))].astype(np.float32), "normals": np.tile([0, 0, 1.0], (len(g), 1)),
+            "sharp": np.zeros(len(g), bool), "h": h}
+
+
+def test_outliers_are_moved_off_the_surface_and_carry_no_loss():
+    c = _square()
+    clean = data.PatchSampler([c], P=1024, seed=4, rotate=False).sample_weighted(1)
+    stray = data.PatchSampler([c], P=1024, seed=4, rotate=False,
+                              corruption=data.Corruption(outliers=1.0, outlier_max=0.05)).sample_weighted(1)
+    moved = np.linalg.norm(stray[0][0] - clean[0][0], axis=1)
+    out = moved > 0
+    assert 0 < out.sum() <= 0.05 * 1024 + 1
+    assert (moved[out] >= 0.01 - 1e-6).all() and (moved[out] <= 0.08 + 1e-6).all()  # 1-8 h
+    assert (stray[3][0][out] == 0).all() and (stray[3][0][~out] == 1).all()
+    assert (clean[3] == 1).all()
+
+
+def test_the_band_beyond_the_cell_is_the_patch_points_farthest_from_its_seed():
+    c = _square()
+    X, _, _, W = data.PatchSampler([c], P=512, seed=2, rotate=False, band_weight=0.25).sample_weighted(3)
+    cell = int(np.ceil(0.78 * 512))
+    for x, w in zip(X.astype(np.float64), W):
+        assert (w == 1).sum() == cell and (w == 0.25).sum() == 512 - cell
+        # the seed is a patch point; its `cell` nearest patch points are exactly the weight-1 points
+        d = ((x[:, None] - x[None]) ** 2).sum(-1)
+        inner = w == 1
+        assert any(set(np.argsort(row, kind="stable")[:cell]) == set(np.flatnonzero(inner)) for row in d)
+
+
+def test_uneven_thinning_varies_the_density_across_a_patch():
+    from scipy.spatial import cKDTree
+    c = _square(200)
+
+    def density_change_across(uneven):
+        """Median over patches of how much the log local spacing changes across a patch's width (linear fit)."""
+        s = data.PatchSampler([c], P=512, seed=0, rotate=False,
+                              corruption=data.Corruption(sparse=1.0, uneven=uneven))
+        s.corruption.keep_fraction = lambda rng: 0.3
+        change = []
+        for x in s.sample(8)[0].astype(np.float64):
+            log_spacing = np.log(cKDTree(x).query(x, k=9)[0][:, -1])
+            xy = x[:, :2] - x[:, :2].mean(0)
+            inner = np.linalg.norm(xy, axis=1) < 0.7 * np.linalg.norm(xy, axis=1).max()
+            A = np.c_[xy[inner], np.ones(inner.sum())]
+            slope = np.linalg.lstsq(A, log_spacing[inner], rcond=None)[0][:2]
+            change.append(np.linalg.norm(slope) * 2 * np.linalg.norm(xy, axis=1).max())
+        return np.median(change)
+
+    even, uneven = density_change_across(0.0), density_change_across(1.0)
+    assert uneven > 0.5 and uneven > 2.5 * even, (even, uneven)

@@ -102,3 +102,24 @@ def test_multiscale_serving_net_is_the_trained_function(arch):
         n1, s1 = ServingNet(net)(x)
     same = ((n0 - n1).abs().max(-1)[0] < 1e-4).float().mean()
     assert same > 0.99 and ((s0 - s1).abs() < 1e-3).float().mean() > 0.97
+
+
+def test_losses_ignore_points_of_weight_zero():
+    import train
+    g = torch.Generator().manual_seed(0)
+    n = torch.nn.functional.normalize(torch.randn(2, 64, 3, generator=g), dim=-1)
+    n_gt = torch.nn.functional.normalize(torch.randn(2, 64, 3, generator=g), dim=-1)
+    s, s_gt = torch.randn(2, 64, generator=g), (torch.rand(2, 64, generator=g) > 0.8).float()
+    w = torch.ones(2, 64)
+    w[:, 32:] = 0
+    garbage = n.clone(); garbage[:, 32:] = -n[:, 32:].roll(1, -1)
+    s2 = s.clone(); s2[:, 32:] = 50.0
+    weighted = train.losses(garbage, s2, n_gt, s_gt, 3.0, w)
+    first_half = train.losses(n[:, :32], s[:, :32], n_gt[:, :32], s_gt[:, :32], 3.0)
+    unweighted = train.losses(n, s, n_gt, s_gt, 3.0, torch.ones(2, 64))
+    for a, b in zip(weighted, first_half):
+        assert torch.allclose(a, b, atol=1e-6)
+    for a, b in zip(unweighted, train.losses(n, s, n_gt, s_gt, 3.0)):
+        assert torch.allclose(a, b)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(s, s_gt, pos_weight=torch.tensor(3.0))
+    assert torch.allclose(unweighted[1], bce, atol=1e-6)
