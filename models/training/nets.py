@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from pca_features import gather_neighbors, knn, knn_scores, local_pca, outer6
+from pca_features import gather_neighbors, knn, local_pca, outer6
 
 K = 16
 IN_FEATS = 20
@@ -92,11 +92,14 @@ class GeometricAttention(nn.Module):
             f = F.normalize(self.sem(feat.float()), dim=-1)
             q, kk = self.q(f), self.k(f)
             pos = pos.float()
-            with torch.no_grad():  # selection: float32 top-k of the stable GA logits
-                sa = torch.matmul(q, kk.transpose(1, 2)) * self.scale
-                pm = knn_scores(pos)  # -|x_i-x_j|^2 + |x_i|^2; the per-row constant cancels in log_softmax
-                logits = F.log_softmax(sa, dim=-1) + F.log_softmax(pm, dim=-1)
-                idx = logits.topk(k, dim=-1)[1]
+            with torch.no_grad():  # selection: float32 top-k of the GA logits, as the serving graph takes it
+                # The top-k of log_softmax(SA) + log_softmax(PM) along a row is the top-k of SA + PM (each
+                # log_softmax subtracts a per-row constant), and SA + PM + |x_i|^2 is one product of augmented
+                # features: [q/sqrt(t), 2x_i, 1] . [k_j, x_j, -|x_j|^2]. Unsorted: what follows is symmetric in the k.
+                sq = (pos * pos).sum(-1, keepdim=True)
+                left = torch.cat([q * self.scale, 2.0 * pos, torch.ones_like(sq)], dim=-1)
+                right = torch.cat([kk, pos, -sq], dim=-1)
+                idx = torch.matmul(left, right.transpose(1, 2)).topk(k, dim=-1, sorted=False)[1]
             # Edge weights = softmax over the k chosen neighbours of the same GA logits. The log_softmax
             # normalisers are constant along a row, so they cancel in this softmax: recomputing only the chosen
             # SA_ij + PM_ij (with autograd) gives the identical value and gradient without an N x N backward.
@@ -167,8 +170,11 @@ class GeoNet(nn.Module):
         x2 = self.ec2(x1, x1, None, self.k)
         x3 = self.ec3(x2, x2, None, self.k)
         cat = torch.cat([x1, x2, x3], dim=-1)
-        g = self.emb(cat).max(dim=1, keepdim=True)[0].expand(-1, cat.shape[1], -1)
-        return self.shared(torch.cat([g, cat], dim=-1)), n16, n64
+        g = self.emb(cat).max(dim=1, keepdim=True)[0]
+        # The shared layer of [g; x_i]: W [g; x_i] = W_g g + W_x x_i, W_g g once per patch, not once per point.
+        w = self.shared[0].weight
+        h = F.linear(cat, w[:, g.shape[-1]:]) + F.linear(g, w[:, :g.shape[-1]])
+        return self.shared[1](h), n16, n64
 
     def forward(self, points):
         h, n16, n64 = self.trunk(points)
