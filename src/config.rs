@@ -35,6 +35,8 @@ pub enum Command {
     Predict(PredictArgs),
     /// Measure tiling, queue, inference and merge cost per model on one cloud.
     Bench(BenchArgs),
+    /// Write the patches the learned models' pipeline cuts one cloud into (.npy uint32 [patches, patch points]).
+    Tile(TileArgs),
 }
 
 #[derive(Debug, Clone, Args)]
@@ -274,4 +276,26 @@ pub struct BenchArgs {
     pub orient: String,
     #[command(flatten)]
     pub engine: EngineArgs,
+}
+
+/// Largest patch `geoattn tile` cuts, in points (the networks take 1024).
+pub const MAX_TILE_PATCH_POINTS: usize = 1 << 16;
+
+#[derive(Debug, Clone, Args)]
+pub struct TileArgs {
+    /// Input cloud: .ply, .xyz or .npy, as `predict` reads it.
+    pub input: PathBuf,
+    /// Output .npy: uint32 [patches, patch points], each row a patch's cloud indices, its centre first and the
+    /// rest by distance to it; a cloud smaller than a patch is one row padded by repeating points.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Points per patch (a model's geoattn.patch_points).
+    #[arg(long, default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..=MAX_TILE_PATCH_POINTS as i64))]
+    pub patch_points: u32,
+    /// Share of a patch that is its own cell, as the server's --cell-fraction.
+    #[arg(long, env = "GEOATTN_CELL_FRACTION", default_value_t = DEFAULT_CELL_FRACTION, value_parser = cell_fraction)]
+    pub cell_fraction: f32,
+    /// Largest cloud accepted, in points.
+    #[arg(long, env = "GEOATTN_MAX_POINTS", default_value_t = 2_000_000)]
+    pub max_points: usize,
 }

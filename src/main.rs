@@ -1,6 +1,7 @@
-//! `geoattn serve | predict | bench`.
+//! `geoattn serve | predict | bench | tile`.
 
 mod bench;
+mod tile;
 
 use std::io::Write as _;
 use std::path::Path;
@@ -36,6 +37,7 @@ fn main() -> ExitCode {
             Command::Serve(args) => serve(args).await,
             Command::Predict(args) => predict(args).await,
             Command::Bench(args) => bench::run(args).await,
+            Command::Tile(args) => tile::run(args),
         }
     });
     match result {

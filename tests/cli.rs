@@ -157,3 +157,64 @@ fn bench_prints_figures_for_pca() {
     let expected = 20000.0 / (total_ms / 1e3);
     assert!((points_per_s - expected).abs() <= 0.05 * expected, "{points_per_s} points/s for {total_ms} ms: {text}");
 }
+
+/// `geoattn tile` output: (rows, columns, indices) of its uint32 .npy.
+fn read_tiles(path: &std::path::Path) -> (usize, usize, Vec<u32>) {
+    let bytes = std::fs::read(path).unwrap();
+    assert!(bytes.starts_with(b"\x93NUMPY\x01\x00"));
+    let len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header = std::str::from_utf8(&bytes[10..10 + len]).unwrap().replace(' ', "");
+    assert!(header.contains("'descr':'<u4'") && header.contains("'fortran_order':False"), "{header}");
+    let shape = header.split("'shape':(").nth(1).unwrap().split(')').next().unwrap();
+    let dims: Vec<usize> = shape.split(',').filter(|s| !s.is_empty()).map(|s| s.parse().unwrap()).collect();
+    let data = &bytes[10 + len..];
+    assert_eq!(data.len(), dims[0] * dims[1] * 4);
+    (dims[0], dims[1], data.chunks_exact(4).map(|b| u32::from_le_bytes(b.try_into().unwrap())).collect())
+}
+
+#[test]
+fn tile_writes_the_patches_predict_runs() {
+    let dir = tmp_dir("cli-tile");
+    let input = repo().join("tests/data/fandisk-4k.xyz");
+    let points = geoattn::formats::xyz::decode(&read_fixture("fandisk-4k.xyz"), usize::MAX).unwrap();
+    let tiles = dir.join("tiles.npy");
+    let out = Command::new(bin())
+        .args(["tile", input.to_str().unwrap(), "-o", tiles.to_str().unwrap(), "--patch-points", "1024"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (rows, cols, indices) = read_tiles(&tiles);
+    assert_eq!(cols, 1024);
+    // As many patches as `predict` runs for a 1024-point model on the same cloud.
+    let xyz = dir.join("ga.xyz");
+    let predicted = predict(&[input.to_str().unwrap(), "-o", xyz.to_str().unwrap(), "--model", "ga"]);
+    let stderr = String::from_utf8_lossy(&predicted.stderr);
+    assert!(stderr.contains(&format!("4000 points, {rows} patches")), "{rows} tiles against: {stderr}");
+    // Each row: distinct cloud indices, its centre first and the rest no nearer to it than the one before.
+    let mut covered = vec![false; points.len()];
+    for row in indices.chunks_exact(cols) {
+        let mut sorted = row.to_vec();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(sorted.len(), cols, "a patch repeats points");
+        let c = points[row[0] as usize];
+        let d2 = |i: u32| {
+            let p = points[i as usize];
+            (0..3).map(|k| (p[k] - c[k]) * (p[k] - c[k])).sum::<f32>()
+        };
+        assert!(row.windows(2).all(|w| d2(w[0]) <= d2(w[1]) * (1.0 + 1e-4) + 1e-12), "not by distance to the centre");
+        row.iter().for_each(|&i| covered[i as usize] = true);
+    }
+    assert!(covered.iter().all(|&c| c), "a point is in no patch");
+
+    // Limits are checked before any work: a patch size past the limit and a cell fraction out of range.
+    for bad in [["--patch-points", "0"], ["--patch-points", "70000"], ["--cell-fraction", "0.1"]] {
+        let out = Command::new(bin())
+            .args(["tile", input.to_str().unwrap(), "-o", tiles.to_str().unwrap()])
+            .args(bad)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{bad:?}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
