@@ -183,6 +183,8 @@ def main(argv=None):
                     help="fraction of patches with up to 5%% of their points moved 1-8 h off the surface (no loss)")
     ap.add_argument("--band-weight", type=float, default=1.0,
                     help="loss weight of a patch's outer 22%% (the band the server rarely serves a point from)")
+    ap.add_argument("--server-patches", type=float, default=0.0,
+                    help="share of each batch cut by the server's cover (geoattn tile) from whole corrupted clouds")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the device has it")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
@@ -227,6 +229,7 @@ def main(argv=None):
     data_tag += f" noise{a.noise}x{a.noise_max}h sparse{a.sparse}" + (f" scan{a.scan}" if a.scan else "")
     data_tag += (f" uneven{a.uneven}" if a.uneven else "") + (f" outliers{a.outliers}" if a.outliers else "")
     data_tag += (f" band{a.band_weight}" if a.band_weight != 1.0 else "") + (" ms" if a.multiscale else "")
+    data_tag += f" server{a.server_patches}" if a.server_patches else ""
     corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse, scan=a.scan,
                                  uneven=a.uneven, outliers=a.outliers)
     sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w, corruption=corruption,
@@ -244,6 +247,11 @@ def main(argv=None):
             sampler.rng = np.random.default_rng(1000 + a.seed + step)
         print(f"resumed {name} at step {step} (wall {wall:.0f}s)", flush=True)
         drop_history_after(hist_path, step)
+    served = int(round(a.batch * a.server_patches))
+    if served:  # its open clouds are not checkpointed: a resumed run opens fresh ones, seeded by the step
+        import server_patches
+        server = server_patches.ServerPatchSampler(clouds, P=a.P, seed=2000 + a.seed + step, weights=w,
+                                                   corruption=corruption, band_weight=a.band_weight)
     V, V_noisy = val_patches(P=a.P, clouds=val_clouds), val_patches(P=a.P, noise_h=VAL_NOISE_H, clouds=val_clouds)
 
     def validation():
@@ -270,7 +278,10 @@ def main(argv=None):
         lr = lr_at(step, a.steps, a.lr)
         for g in opt.param_groups:
             g["lr"] = lr
-        X, N, S, W = (torch.from_numpy(x).to(device) for x in sampler.sample_weighted(a.batch))
+        batch = sampler.sample_weighted(a.batch - served)
+        if served:
+            batch = [np.concatenate(pair) for pair in zip(batch, server.sample_weighted(served))]
+        X, N, S, W = (torch.from_numpy(x).to(device) for x in batch)
         with autocast(device, bf16):
             n, s = net(X)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight, W)
