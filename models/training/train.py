@@ -250,6 +250,8 @@ def main(argv=None):
     served = int(round(a.batch * a.server_patches))
     if served:  # its open clouds are not checkpointed: a resumed run opens fresh ones, seeded by the step
         import server_patches
+        if not server_patches.available():
+            sys.exit(f"--server-patches needs the release binary {server_patches.BINARY} (cargo build --release)")
         server = server_patches.ServerPatchSampler(clouds, P=a.P, seed=2000 + a.seed + step, weights=w,
                                                    corruption=corruption, band_weight=a.band_weight)
     V, V_noisy = val_patches(P=a.P, clouds=val_clouds), val_patches(P=a.P, noise_h=VAL_NOISE_H, clouds=val_clouds)
