@@ -40,6 +40,7 @@ VAL_KEYS = ["val_ang", "val_ang_pca", "val_ang_sharp", "val_bce", "val_balacc"]
 FIELDS = (["step", "wall_s", "lr", "loss", "loss_normals", "loss_sharp"] + VAL_KEYS
           + [k.replace("val_", "noisy_") for k in VAL_KEYS] + ["data"])
 VAL_NOISE_H = 0.5  # the noisy evaluation condition of evaluate.py
+DENSE_POINTS = 100_000  # evaluate.py's dense condition
 
 
 def losses(n, s, n_gt, s_gt, pos_weight, w=None):
@@ -172,6 +173,8 @@ def main(argv=None):
     ap.add_argument("--multiscale", action="store_true", help="k=32/64 input features and wide-normal head")
     ap.add_argument("--init-from", default=None, help="start a new run from these (single-scale) weights")
     ap.add_argument("--brep-weight", type=float, default=0.0, help="fraction of patches from the B-rep pool")
+    ap.add_argument("--dense", type=float, default=0.0,
+                    help=f"fraction of patches from the training ABC parts sampled at {DENSE_POINTS} points")
     ap.add_argument("--noise", type=float, default=0.0, help="fraction of patches with Gaussian noise")
     ap.add_argument("--noise-max", type=float, default=1.0, help="largest noise sigma, in units of h")
     ap.add_argument("--sparse", type=float, default=0.0, help="fraction of patches from a thinned cloud")
@@ -221,6 +224,8 @@ def main(argv=None):
         groups.append((synth_clouds("train"), a.synth_weight))
     if a.brep_weight > 0:
         groups.append((packed["brep"] if a.pack else brep_clouds("train"), a.brep_weight))
+    if a.dense > 0 and not a.pack:
+        groups.append(([data.load_cloud(m, n=DENSE_POINTS) for m in data.TRAIN_IDS], a.dense))
     groups = [(g, wt) for g, wt in groups if g]
     groups[0] = (abc, 1.0 - sum(wt for _, wt in groups[1:]))
     clouds = [c for g, _ in groups for c in g]
