@@ -1,0 +1,65 @@
+#!/usr/bin/env python3
+"""The learning curve of the shipped lineage of fine-tunes, per architecture, as one figure.
+
+    python3 models/training/learning_curve.py [--out models/learning_curve.png]
+
+x: multi-scale steps since the widened single-scale nets, the runs of a lineage one after another (each run starts
+from the previous run's last weights); y: the validation rows of runs/<run>-history.csv, on the 16 fixed validation
+patches, clean and with 0.5 h noise (train.val_patches), with the patch PCA on the same patches for reference.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RUNS = os.path.join(HERE, "runs")
+LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5"], "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5"]}
+PANELS = [("val_ang", "val_ang_pca", "angular loss, clean"), ("noisy_ang", "noisy_ang_pca", "angular loss, noise 0.5 h"),
+          ("val_balacc", None, "sharp balanced accuracy, clean"), ("noisy_balacc", None, "sharp balanced accuracy, noise 0.5 h")]
+
+
+def chained(runs):
+    """(x, rows, run starts) over the runs that exist, each run's steps after the previous run's last."""
+    xs, rows, starts, offset = [], [], [], 0
+    for run in runs:
+        path = os.path.join(RUNS, f"{run}-history.csv")
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            val = [r for r in csv.DictReader(f) if r.get("val_ang")]
+        starts.append((offset, run))
+        xs += [offset + int(r["step"]) for r in val]
+        rows += val
+        offset += int(val[-1]["step"])
+    return xs, rows, starts
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "learning_curve.png"))
+    a = ap.parse_args()
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    for arch, colour in (("ga", "tab:red"), ("dgcnn", "tab:blue")):
+        xs, rows, starts = chained(LINEAGE[arch])
+        for ax, (key, ref, title) in zip(axes.ravel(), PANELS):
+            ax.plot(xs, [float(r[key]) for r in rows], color=colour, lw=1.2, label=arch)
+            if ref and arch == "ga":
+                ax.axhline(float(rows[0][ref]), color="grey", ls=":", lw=1, label="patch PCA (k = 16)")
+            for x, run in starts[1:]:
+                ax.axvline(x, color=colour, alpha=0.15, lw=0.8)
+            ax.set_title(title, fontsize=10)
+    fig.supxlabel("multi-scale fine-tune steps (batch 8 x 1024 points); faint lines: a run starts", fontsize=10)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Validation curves of the shipped lineage: " + " -> ".join(LINEAGE["ga"]) + " and DGCNN's", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(a.out, dpi=90)
+    print(a.out)
+
+
+if __name__ == "__main__":
+    main()
