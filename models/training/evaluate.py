@@ -1,11 +1,13 @@
 """Whole-cloud evaluation through the product: the release binary predicts, this script scores.
 
-    python3 models/training/evaluate.py [--condition clean|noisy|dense|scan] [--set abc-val|synth-test|fandisk]
+    python3 models/training/evaluate.py [--condition clean|noisy|dense|scan] [--set abc-val|step-test|synth-test|fandisk]
                                         [--binary target/release/geoattn] [--threads 0] [--out models/eval]
 
 Each evaluation cloud (validation ABC models sampled to ~32k points with the data.py recipe; `dense`: ~100k; `noisy`:
 the 32k clouds with Gaussian noise of sigma = 0.5 x the sampling distance h on every coordinate, ground truth of the
-clean point; `scan`: what one scanner view of the 32k cloud sees, with depth noise, see `single_view_scan`) is written to .npy and sent through `geoattn predict --model M` for every served model, `pca` included:
+clean point; `scan`: what one scanner view of the 32k cloud sees, with depth noise, see `single_view_scan`; the
+`step-test` set: the 13 real ABC STEP parts held out of training, sampled and labelled from their B-reps by brep.py)
+is written to .npy and sent through `geoattn predict --model M` for every served model, `pca` included:
 tiling, batching, merging and thresholds are the served pipeline's, not a re-implementation. Scores: angular loss
 1 - (n.n_gt)^2, angle, RMSE, and the same on sharp points; sharp balanced accuracy, IoU, TPR, TNR of the served
 `sharp` labels. Also the surface-variation threshold that maximises balanced accuracy on the 12 training models,
@@ -145,8 +147,9 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=0, help="the binary's --threads (0: its default, a session per core)")
     ap.add_argument("--condition", default="clean", choices=sorted(PROTOCOLS))
     ap.add_argument("--embed", action="store_true", help="write geoattn.metrics (clean abc-val) into the ONNX files")
-    ap.add_argument("--set", default="abc-val", choices=["abc-val", "synth-test", "fandisk"],
-                    help="abc-val: the 4 validation ABC models; synth-test: the synthetic test shapes")
+    ap.add_argument("--set", default="abc-val", choices=["abc-val", "step-test", "synth-test", "fandisk"],
+                    help="abc-val: the 4 validation ABC models; step-test: the 13 real STEP parts held out of the "
+                         "B-rep pool (brep.step_split); synth-test: the synthetic test shapes")
     a = ap.parse_args(argv)
 
     t0 = time.time()
@@ -169,6 +172,10 @@ def main(argv=None):
         eval_clouds = [("fandisk100k", {"points": pts, "normals": nrm, "sharp": np.zeros(len(pts), bool),
                                         "h": np.float64(0)})]
         stem, protocol = "results_fandisk", "pcpnet-fandisk100k-served-v2"
+    elif a.set == "step-test":  # the real ABC STEP parts held out of the B-rep pool, labelled from their B-reps
+        import brep, brep_pool
+        eval_clouds = [(mid, brep.load_step_cloud(mid, n=n_points)) for mid in brep_pool.real_ids("test")]
+        stem, protocol = "results_step-test", f"abc-step-test13-{n_points // 1000}k-brep-served-v1"
     else:
         import synth
         eval_clouds = [(f"synth{i}", c) for i, c in enumerate(synth.load_split("test"))]
