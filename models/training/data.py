@@ -304,6 +304,16 @@ class Corruption:
     def sigma_h(self, rng):
         return float(rng.uniform(0.0, self.noise_max)) if rng.random() < self.noise else 0.0
 
+    def add_noise(self, rng, x, h, rays=None):
+        """`x` with Gaussian noise of `sigma_h` x h when drawn: along each point's unit ray when `rays` is given (a
+        scanner errs along its line of sight), on every coordinate otherwise."""
+        sigma = self.sigma_h(rng) * h
+        if sigma > 0 and rays is not None:
+            return x + rays * rng.normal(scale=sigma, size=(len(x), 1))
+        if sigma > 0:
+            return x + rng.normal(scale=sigma, size=x.shape)
+        return x
+
     def thin(self, rng, wide_points, P):
         """Which P of a wider kNN patch a thinned patch keeps (indices into `wide_points`): a uniform subset, or,
         with probability `uneven`, one whose density rises exponentially along a random direction."""
@@ -378,12 +388,9 @@ class PatchSampler:
             x, n = c["points"][idx].astype(np.float64), c["normals"][idx].astype(np.float64)
             depth_rank = np.argsort(np.argsort(((x - pts[seed]) ** 2).sum(1), kind="stable"), kind="stable")
             W[b] = np.where(depth_rank < self.cell_points, 1.0, self.band_weight)
-            sigma = self.corruption.sigma_h(self.rng) * self.h[ci] / np.sqrt(len(idx) / wide)
-            if sigma > 0 and rays is not None:  # a scanner errs along its rays
-                x = x + rays[at] * self.rng.normal(scale=sigma, size=(len(idx), 1))
-            elif sigma > 0:
-                x = x + self.rng.normal(scale=sigma, size=x.shape)
-            W[b][self.corruption.stray(self.rng, x, self.h[ci] / np.sqrt(len(idx) / wide))] = 0.0
+            h_here = self.h[ci] / np.sqrt(len(idx) / wide)
+            x = self.corruption.add_noise(self.rng, x, h_here, None if rays is None else rays[at])
+            W[b][self.corruption.stray(self.rng, x, h_here)] = 0.0
             if self.rotate:
                 R = random_rotation(self.rng)
                 x, n = x @ R.T, n @ R.T

@@ -89,11 +89,7 @@ class ServerPatchSampler:
             idx, rays = idx[chosen], None if rays is None else rays[chosen]
         x, n = c["points"][idx].astype(np.float64), c["normals"][idx].astype(np.float64)
         h_here = h / np.sqrt(len(idx) / (len(c["points"]) if view is None else len(view[0])))
-        sigma = self.corruption.sigma_h(rng) * h_here
-        if sigma > 0 and rays is not None:  # a scanner errs along its rays
-            x = x + rays * rng.normal(scale=sigma, size=(len(idx), 1))
-        elif sigma > 0:
-            x = x + rng.normal(scale=sigma, size=x.shape)
+        x = self.corruption.add_noise(rng, x, h_here, rays)
         stray = self.corruption.stray(rng, x, h_here)
         R = data.random_rotation(rng)
         return (x @ R.T).astype(np.float32), (n @ R.T).astype(np.float32), c["sharp"][idx], stray
