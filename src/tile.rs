@@ -31,16 +31,8 @@ pub fn run(args: TileArgs) -> Result<(), String> {
 /// `.npy` uint32 [patches, patch points], C order.
 fn encode(tiling: &Tiling) -> Vec<u8> {
     let (rows, cols) = (tiling.patches.len(), tiling.patch_points);
-    let mut header = format!("{{'descr': '<u4', 'fortran_order': False, 'shape': ({rows}, {cols}), }}");
-    // Data starts 64-byte aligned; the header ends with a newline.
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
-    }
-    header.push('\n');
-    let mut out = Vec::with_capacity(10 + header.len() + rows * cols * 4);
-    out.extend_from_slice(b"\x93NUMPY\x01\x00");
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
+    let mut out = formats::npy::header("<u4", rows, cols);
+    out.reserve(rows * cols * 4);
     for patch in &tiling.patches {
         for &i in &patch.indices {
             out.extend_from_slice(&i.to_le_bytes());

@@ -99,19 +99,26 @@ pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
     Ok((0..m).map(|i| [value(i, 0), value(i, 1), value(i, 2)]).collect())
 }
 
-pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
-    let m = cloud.points.len();
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({m}, 7), }}");
-    // Data starts 64-byte aligned; the header ends with a newline.
-    while (MAGIC.len() + 4 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
+/// The preamble of a version-1.0 `.npy` file holding a C-order `[rows, cols]` array of `descr` (e.g. `<f4`):
+/// magic, version, header length and the header dict, padded so that the data start 64-byte aligned.
+pub fn header(descr: &str, rows: usize, cols: usize) -> Vec<u8> {
+    let mut dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({rows}, {cols}), }}");
+    while (MAGIC.len() + 4 + dict.len() + 1) % 64 != 0 {
+        dict.push(' ');
     }
-    header.push('\n');
-    let mut out = Vec::with_capacity(MAGIC.len() + 4 + header.len() + m * 28);
+    dict.push('\n');
+    let mut out = Vec::with_capacity(MAGIC.len() + 4 + dict.len());
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&[1, 0]);
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&(dict.len() as u16).to_le_bytes());
+    out.extend_from_slice(dict.as_bytes());
+    out
+}
+
+pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
+    let m = cloud.points.len();
+    let mut out = header("<f4", m, 7);
+    out.reserve(m * 28);
     for i in 0..m {
         let p = cloud.points[i];
         let n = cloud.normals.map_or([0.0; 3], |n| n[i]);
