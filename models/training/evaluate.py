@@ -9,7 +9,8 @@ clean point; `scan`: what one scanner view of the 32k cloud sees, with depth noi
 `step-test` set: the 13 real ABC STEP parts held out of training, sampled and labelled from their B-reps by brep.py)
 is written to .npy and sent through `geoattn predict --model M` for every served model, `pca` included:
 tiling, batching, merging and thresholds are the served pipeline's, not a re-implementation. Scores: angular loss
-1 - (n.n_gt)^2, angle, RMSE, and the same on sharp points; sharp balanced accuracy, IoU, TPR, TNR of the served
+1 - (n.n_gt)^2, angle, RMSE, the same on sharp points, the angular loss on smooth points (farther than SMOOTH_H x h
+from every sharp point, on the clean positions: there a normal estimator only has to average noise); sharp balanced accuracy, IoU, TPR, TNR of the served
 `sharp` labels. Also the surface-variation threshold that maximises balanced accuracy on the 12 training models,
 for reference.
 """
@@ -36,6 +37,9 @@ REPO = os.path.dirname(MODELS_DIR)
 PROTOCOLS = {"clean": "abc-val4-32k-served-v2", "noisy": "abc-val4-32k-noise0.5h-served-v2",
              "dense": "abc-val4-100k-served-v2", "scan": "abc-val4-32k-scan1view-depthnoise0.5h-served-v2"}
 NOISE_SIGMA_H = 0.5
+# "Smooth" points lie farther than this many sampling distances from every sharp-labelled point: where a normal
+# estimator only has to average noise, apart from the faces' meeting.
+SMOOTH_H = 4.0
 DENSE_POINTS = 100_000
 
 
@@ -67,7 +71,15 @@ def balanced_accuracy(pred, gt):
     return float(0.5 * (tpr + tnr))
 
 
-def normal_metrics(n, gt, sharp):
+def smooth_mask(points, sharp, h, radius_h=SMOOTH_H):
+    """Points farther than radius_h x h from every sharp-labelled point; None without labels or a spacing."""
+    if not sharp.any() or not h > 0:
+        return None
+    d, _ = cKDTree(points[sharp]).query(points, k=1)
+    return d > radius_h * h
+
+
+def normal_metrics(n, gt, sharp, smooth=None):
     n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
     dot = np.abs((n * gt).sum(1)).clip(0, 1)
     ang = 1 - dot ** 2
@@ -78,6 +90,8 @@ def normal_metrics(n, gt, sharp):
     if sharp.any():
         out.update({"ang_loss_sharp": float(ang[sharp].mean()), "mean_angle_deg_sharp": float(deg[sharp].mean()),
                     "pct_lt10_sharp": float((deg[sharp] < 10).mean() * 100)})
+    if smooth is not None and smooth.any():
+        out.update({"ang_loss_smooth": float(ang[smooth].mean()), "smooth_fraction": float(smooth.mean())})
     return out
 
 
@@ -111,7 +125,7 @@ def predict_with_binary(binary, models_dir, model, points, threads, workdir):
 
 def with_noise(c, mid, sigma_h):
     rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
-    noisy = dict(c)
+    noisy = dict(c, clean_points=c["points"])
     noisy["points"] = (c["points"] + rng.normal(scale=sigma_h * float(c["h"]), size=c["points"].shape)).astype(np.float32)
     return noisy
 
@@ -132,6 +146,7 @@ def single_view_scan(c, mid, sigma_h=NOISE_SIGMA_H):
     d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     seen, u, _ = data.seen_from(c["points"], c["normals"], h, d, 3 * radius)
     out = {k: v[seen] for k, v in c.items() if np.ndim(v) and len(v) == len(p)}
+    out["clean_points"] = c["points"][seen]
     jitter = rng.normal(scale=sigma_h * h, size=int(seen.sum()))
     out["points"] = (p[seen] + u[seen] * jitter[:, None]).astype(np.float32)
     out["h"] = c["h"]
@@ -193,9 +208,11 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as work:
         for mid, c in eval_clouds:
             pts, gt_n, gt_s = c["points"], c["normals"], c["sharp"].astype(bool)
+            # on the clean positions: a noisy point's region is the one its clean point lies in
+            smooth = smooth_mask(c.get("clean_points", pts), gt_s, float(c["h"]))
             for name in a.models:
                 normals, prob, summary = predict_with_binary(a.binary, a.models_dir, name, pts, a.threads, work)
-                m = normal_metrics(normals, gt_n, gt_s)
+                m = normal_metrics(normals, gt_n, gt_s, smooth)
                 m.update(summary)
                 per.setdefault(f"{name}-normals", {})[mid] = m
                 if gt_s.any():
@@ -230,15 +247,16 @@ def markdown(res):
          f"predicted by `{res['binary']} predict --threads {res['threads']}`. For reference, the surface-variation "
          f"threshold that maximises balanced accuracy on the training models is {res['sv_threshold_train']:.4g}.", "",
          "### Normals (mean over the evaluated clouds)", "",
-         "| method | ang. loss | mean angle ° | % < 10° | ang. loss sharp | mean angle sharp ° | % < 10° sharp | RMSE "
-         "| patches | seconds |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "| method | ang. loss | mean angle ° | % < 10° | ang. loss sharp | mean angle sharp ° | % < 10° sharp "
+         f"| ang. loss smooth (> {SMOOTH_H:g} h from sharp) | RMSE | patches | seconds |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in res["models"].items():
         if name.endswith("normals"):
             m = r["mean"]
             L.append(f"| {name} | {m['ang_loss']:.4f} | {m['mean_angle_deg']:.2f} | {m['pct_lt10']:.1f} | "
                      f"{m.get('ang_loss_sharp', float('nan')):.4f} | {m.get('mean_angle_deg_sharp', float('nan')):.2f} | "
-                     f"{m.get('pct_lt10_sharp', float('nan')):.1f} | {m['rmse']:.4f} | {m.get('patches', 0):.1f} | "
+                     f"{m.get('pct_lt10_sharp', float('nan')):.1f} | {m.get('ang_loss_smooth', float('nan')):.4f} | "
+                     f"{m['rmse']:.4f} | {m.get('patches', 0):.1f} | "
                      f"{m.get('seconds', float('nan')):.2f} |")
     L += ["", "### Sharp features (mean over the evaluated clouds)", "",
           "| method | balanced acc. | IoU | TPR | TNR |", "|---|---|---|---|---|"]

@@ -22,7 +22,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
-from evaluate import mean_dict, normal_metrics, sharp_metrics, with_noise  # noqa: E402
+from evaluate import SMOOTH_H, mean_dict, normal_metrics, sharp_metrics, smooth_mask, with_noise  # noqa: E402
 
 
 def nearest_surface_oracle(mesh, points, h):
@@ -46,19 +46,23 @@ def main():
         c = data.load_cloud(mid)
         noisy = with_noise(c, mid, a.sigma)
         n, s = nearest_surface_oracle(data.load_mesh(mid), noisy["points"], float(c["h"]))
-        m = {**normal_metrics(n, c["normals"], c["sharp"]), **sharp_metrics(s, c["sharp"])}
+        smooth = smooth_mask(c["points"], c["sharp"].astype(bool), float(c["h"]))
+        m = {**normal_metrics(n, c["normals"], c["sharp"], smooth), **sharp_metrics(s, c["sharp"])}
         rows.append(m)
         print(f"{mid}: angular loss {m['ang_loss']:.4f}, near-sharp {m['ang_loss_sharp']:.3f}, "
+              f"smooth {m['ang_loss_smooth']:.4f}, "
               f"balanced accuracy {m['balanced_accuracy']:.4f}, IoU {m['iou']:.3f}", flush=True)
     mean = mean_dict(rows)
     lines = [f"# The exact CAD surface on the noisy validation clouds (sigma = {a.sigma} h)", "",
              "`python3 models/training/noise_floor.py --sigma " + f"{a.sigma}`: the normal of the mesh point nearest "
              "each noisy point, and sharp = the noisy point within h of a sharp mesh edge, on evaluate.py's noisy "
              "clouds of the 4 validation parts.", "",
-             "| model | angular loss | near-sharp angular loss | mean angle | sharp balanced accuracy | sharp IoU |",
-             "|---|---|---|---|---|---|"]
+             "| model | angular loss | near-sharp angular loss | angular loss smooth (> " + f"{SMOOTH_H:g} h from sharp) "
+             "| mean angle | sharp balanced accuracy | sharp IoU |",
+             "|---|---|---|---|---|---|---|"]
     for mid, m in zip(data.VAL_IDS + ["mean"], rows + [mean]):
-        lines.append(f"| {mid} | {m['ang_loss']:.4f} | {m['ang_loss_sharp']:.3f} | {m['mean_angle_deg']:.2f}° | "
+        lines.append(f"| {mid} | {m['ang_loss']:.4f} | {m['ang_loss_sharp']:.3f} | {m['ang_loss_smooth']:.4f} | "
+                     f"{m['mean_angle_deg']:.2f}° | "
                      f"{m['balanced_accuracy']:.4f} | {m['iou']:.3f} |")
     with open(a.out, "w") as f:
         f.write("\n".join(lines) + "\n")
