@@ -1,18 +1,21 @@
 """Whole-cloud evaluation through the product: the release binary predicts, this script scores.
 
-    python3 models/training/evaluate.py [--condition clean|noisy|dense|scan] [--set abc-val|step-test|synth-test|fandisk]
+    python3 models/training/evaluate.py [--condition clean|noisy|dense|scan|strays|uneven]
+                                        [--set abc-val|step-test|synth-test|fandisk]
                                         [--binary target/release/geoattn] [--threads 0] [--out models/eval]
 
-Each evaluation cloud (validation ABC models sampled to ~32k points with the data.py recipe; `dense`: ~100k; `noisy`:
-the 32k clouds with Gaussian noise of sigma = 0.5 x the sampling distance h on every coordinate, ground truth of the
-clean point; `scan`: what one scanner view of the 32k cloud sees, with depth noise, see `single_view_scan`; the
-`step-test` set: the 13 real ABC STEP parts held out of training, sampled and labelled from their B-reps by brep.py)
-is written to .npy and sent through `geoattn predict --model M` for every served model, `pca` included:
-tiling, batching, merging and thresholds are the served pipeline's, not a re-implementation. Scores: angular loss
-1 - (n.n_gt)^2, angle, RMSE, the same on sharp points, the angular loss on smooth points (farther than SMOOTH_H x h
-from every sharp point, on the clean positions: there a normal estimator only has to average noise); sharp balanced accuracy, IoU, TPR, TNR of the served
-`sharp` labels. Also the surface-variation threshold that maximises balanced accuracy on the 12 training models,
-for reference.
+The evaluation clouds: the validation ABC models sampled to ~32k points with the data.py recipe, or the `step-test`
+set (the 13 real ABC STEP parts held out of training, sampled and labelled from their B-reps by brep.py). The
+conditions: `clean`; `dense`, ~100k points; `noisy`, Gaussian noise of sigma = 0.5 x the sampling distance h on every
+coordinate; `scan`, what one scanner view sees, with depth noise (`single_view_scan`); `strays`, 2% of the points
+moved 1-8 h off the surface, sent but not scored; `uneven`, thinned with a density falling e^3 : 1 across the part
+(`unevenly_thinned`). Ground truth is always the clean point's. Each cloud is written to .npy and sent through
+`geoattn predict --model M` for every served model, `pca` included: tiling, batching, merging and thresholds are the
+served pipeline's, not a re-implementation. Scores: angular loss 1 - (n.n_gt)^2, angle, RMSE, the same on sharp
+points, the angular loss on smooth points (farther than SMOOTH_H x h from every sharp point, on the clean positions:
+there a normal estimator only has to average noise); sharp balanced accuracy, IoU, TPR, TNR of the served `sharp`
+labels. Also the surface-variation threshold that maximises balanced accuracy on the 12 training models, for
+reference.
 """
 from __future__ import annotations
 
@@ -35,8 +38,11 @@ import data  # noqa: E402
 MODELS_DIR = os.path.dirname(HERE)
 REPO = os.path.dirname(MODELS_DIR)
 PROTOCOLS = {"clean": "abc-val4-32k-served-v2", "noisy": "abc-val4-32k-noise0.5h-served-v2",
-             "dense": "abc-val4-100k-served-v2", "scan": "abc-val4-32k-scan1view-depthnoise0.5h-served-v2"}
+             "dense": "abc-val4-100k-served-v2", "scan": "abc-val4-32k-scan1view-depthnoise0.5h-served-v2",
+             "strays": "abc-val4-32k-strays2pct-1to8h-served-v1", "uneven": "abc-val4-32k-uneven-e3-served-v1"}
 NOISE_SIGMA_H = 0.5
+STRAY_FRACTION = 0.02  # of the cloud's points, moved 1-8 h off the surface
+UNEVEN_FALLOFF = 3.0  # the density falls e^3 : 1 across the part
 # "Smooth" points lie farther than this many sampling distances from every sharp-labelled point: where a normal
 # estimator only has to average noise, apart from the faces' meeting.
 SMOOTH_H = 4.0
@@ -130,6 +136,34 @@ def with_noise(c, mid, sigma_h):
     return noisy
 
 
+def with_strays(c, mid, fraction=STRAY_FRACTION):
+    """`c` with `fraction` of its points moved 1-8 h off the surface in random directions (a scanner's mixed pixels
+    and specks). The moved points are marked `stray`: sent to the server, but not scored (they have no truth)."""
+    rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    p, h = c["points"].astype(np.float64), float(c["h"])
+    at = rng.choice(len(p), int(round(fraction * len(p))), replace=False)
+    d = rng.normal(size=(len(at), 3))
+    p[at] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1.0, 8.0, size=(len(at), 1)) * h
+    stray = np.zeros(len(p), bool)
+    stray[at] = True
+    return dict(c, points=p.astype(np.float32), clean_points=c["points"], stray=stray)
+
+
+def unevenly_thinned(c, mid, falloff=UNEVEN_FALLOFF):
+    """`c` thinned unevenly, as a scan from one side or a merge of scans is: along a direction across the part (t from
+    0 to 1), each point is kept with probability exp(falloff x (t - 1)): the full density at one end, e^-3 (5%) at the
+    other, about a third of the points in all."""
+    rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    p = c["points"].astype(np.float64)
+    d = rng.normal(size=3)
+    t = (p - p.mean(0)) @ (d / np.linalg.norm(d))
+    t = (t - t.min()) / max(float(np.ptp(t)), 1e-30)
+    kept = rng.random(len(p)) < np.exp(falloff * (t - 1.0))
+    out = {k: v[kept] for k, v in c.items() if np.ndim(v) and len(v) == len(p)}
+    out["h"] = c["h"]
+    return out
+
+
 def single_view_scan(c, mid, sigma_h=NOISE_SIGMA_H):
     """The points of `c` one scanner view sees, with noise along the line of sight.
 
@@ -199,6 +233,10 @@ def main(argv=None):
         eval_clouds = [(mid, with_noise(c, mid, NOISE_SIGMA_H)) for mid, c in eval_clouds]
     if a.condition == "scan":
         eval_clouds = [(mid, single_view_scan(c, mid)) for mid, c in eval_clouds]
+    if a.condition == "strays":
+        eval_clouds = [(mid, with_strays(c, mid)) for mid, c in eval_clouds]
+    if a.condition == "uneven":
+        eval_clouds = [(mid, unevenly_thinned(c, mid)) for mid, c in eval_clouds]
     if a.condition != "clean":
         stem = f"{stem}_{a.condition}"
     res = {"protocol": protocol, "condition": a.condition, "val_ids": [m for m, _ in eval_clouds],
@@ -208,10 +246,13 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as work:
         for mid, c in eval_clouds:
             pts, gt_n, gt_s = c["points"], c["normals"], c["sharp"].astype(bool)
+            scored = ~c.get("stray", np.zeros(len(pts), bool))
+            gt_n, gt_s = gt_n[scored], gt_s[scored]
             # on the clean positions: a noisy point's region is the one its clean point lies in
-            smooth = smooth_mask(c.get("clean_points", pts), gt_s, float(c["h"]))
+            smooth = smooth_mask(c.get("clean_points", pts)[scored], gt_s, float(c["h"]))
             for name in a.models:
                 normals, prob, summary = predict_with_binary(a.binary, a.models_dir, name, pts, a.threads, work)
+                normals, prob = normals[scored], prob[scored]
                 m = normal_metrics(normals, gt_n, gt_s, smooth)
                 m.update(summary)
                 per.setdefault(f"{name}-normals", {})[mid] = m

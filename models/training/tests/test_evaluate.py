@@ -47,3 +47,36 @@ def test_smooth_points_lie_beyond_four_spacings_of_every_sharp_point():
     m = evaluate.normal_metrics(np.tile([0.0, 0.0, 1.0], (len(x), 1)), np.tile([0.0, 1.0, 0.0], (len(x), 1)), sharp,
                                 smooth)
     assert m["ang_loss_smooth"] == 1.0 and np.isclose(m["smooth_fraction"], smooth.mean())
+
+
+def _plane_cloud(n=4000, seed=3):
+    rng = np.random.default_rng(seed)
+    p = np.concatenate([rng.uniform(-1, 1, (n, 2)), np.zeros((n, 1))], 1).astype(np.float32)
+    return {"points": p, "normals": np.tile(np.float32([0, 0, 1]), (n, 1)), "sharp": np.zeros(n, bool),
+            "h": np.float64(2 / np.sqrt(n))}
+
+
+def test_strays_leave_the_surface_by_one_to_eight_spacings_and_are_marked():
+    c = _plane_cloud()
+    s = evaluate.with_strays(c, "5")
+    moved = np.linalg.norm(s["points"] - c["points"], axis=1)
+    assert s["stray"].sum() == round(evaluate.STRAY_FRACTION * len(c["points"]))
+    assert np.all(moved[~s["stray"]] == 0)
+    h = float(c["h"])
+    assert np.all((moved[s["stray"]] >= h * (1 - 1e-5)) & (moved[s["stray"]] <= 8 * h * (1 + 1e-5)))
+    assert np.array_equal(s["clean_points"], c["points"])
+
+
+def test_uneven_thinning_keeps_full_density_at_one_end_and_a_twentieth_at_the_other():
+    c = _plane_cloud(40000)
+    u = evaluate.unevenly_thinned(c, "5")
+    assert len(u["normals"]) == len(u["points"]) < len(c["points"]) / 2
+    rng = np.random.default_rng(5)  # the direction the thinning drew
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    t_all, t = c["points"].astype(np.float64) @ d, u["points"].astype(np.float64) @ d
+    span = np.ptp(t_all)
+    dense_end, sparse_end = t_all > t_all.max() - 0.05 * span, t_all < t_all.min() + 0.05 * span
+    kept_dense = (t > t_all.max() - 0.05 * span).sum() / dense_end.sum()
+    kept_sparse = (t < t_all.min() + 0.05 * span).sum() / sparse_end.sum()
+    assert kept_dense > 0.8 and kept_sparse < 0.1
