@@ -92,7 +92,7 @@ def normal_metrics(n, gt, sharp, smooth=None):
     deg = np.degrees(np.arccos(dot))
     aligned = gt * np.sign((n * gt).sum(1))[:, None]
     out = {"ang_loss": float(ang.mean()), "mean_angle_deg": float(deg.mean()), "pct_lt10": float((deg < 10).mean() * 100),
-           "rmse": float(np.sqrt(((n - aligned) ** 2).sum(1).mean()))}
+           "rmse": float(np.sqrt(((n - aligned) ** 2).sum(1).mean())), "sharp_fraction": float(sharp.mean())}
     if sharp.any():
         out.update({"ang_loss_sharp": float(ang[sharp].mean()), "mean_angle_deg_sharp": float(deg[sharp].mean()),
                     "pct_lt10_sharp": float((deg[sharp] < 10).mean() * 100)})
@@ -305,15 +305,17 @@ def markdown(res):
         if name.endswith("sharp"):
             m = r["mean"]
             L.append(f"| {name} | {m['balanced_accuracy']:.4f} | {m['iou']:.4f} | {m['tpr']:.4f} | {m['tnr']:.4f} |")
-    L += ["", "### Per model", "", "| method | model | ang. loss | ang. loss sharp | mean angle ° | bal. acc. | IoU |",
-          "|---|---|---|---|---|---|---|"]
+    L += ["", "### Per model", "",
+          "| method | model | points sharp % | ang. loss | ang. loss sharp | mean angle ° | bal. acc. | IoU |",
+          "|---|---|---|---|---|---|---|---|"]
     for name, r in res["models"].items():
         for mid, m in r["per_model"].items():
             if "ang_loss" in m:
-                L.append(f"| {name} | {mid} | {m['ang_loss']:.4f} | {m.get('ang_loss_sharp', float('nan')):.4f} | "
+                L.append(f"| {name} | {mid} | {100 * m['sharp_fraction']:.1f} | {m['ang_loss']:.4f} | "
+                         f"{m.get('ang_loss_sharp', float('nan')):.4f} | "
                          f"{m['mean_angle_deg']:.2f} | | |")
             else:
-                L.append(f"| {name} | {mid} | | | | {m['balanced_accuracy']:.4f} | {m['iou']:.4f} |")
+                L.append(f"| {name} | {mid} | | | | | {m['balanced_accuracy']:.4f} | {m['iou']:.4f} |")
     return "\n".join(L) + "\n"
 
 
