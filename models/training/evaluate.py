@@ -77,12 +77,18 @@ def balanced_accuracy(pred, gt):
     return float(0.5 * (tpr + tnr))
 
 
-def smooth_mask(points, sharp, h, radius_h=SMOOTH_H):
-    """Points farther than radius_h x h from every sharp-labelled point; None without labels or a spacing."""
+def sharp_distance_h(points, sharp, h):
+    """Each point's distance to the nearest sharp-labelled point, in units of h; None without labels or a spacing."""
     if not sharp.any() or not h > 0:
         return None
     d, _ = cKDTree(points[sharp]).query(points, k=1)
-    return d > radius_h * h
+    return d / h
+
+
+def smooth_mask(points, sharp, h, radius_h=SMOOTH_H):
+    """Points farther than radius_h x h from every sharp-labelled point; None without labels or a spacing."""
+    d = sharp_distance_h(points, sharp, h)
+    return None if d is None else d > radius_h
 
 
 def normal_metrics(n, gt, sharp, smooth=None):
@@ -101,11 +107,23 @@ def normal_metrics(n, gt, sharp, smooth=None):
     return out
 
 
-def sharp_metrics(pred, gt):
+# Where false positives lie: bands of distance to the nearest sharp-labelled point, in h.
+FP_BANDS_H = {"fpr_edge": (0.0, 2.0), "fpr_near": (2.0, SMOOTH_H), "fpr_smooth": (SMOOTH_H, np.inf)}
+
+
+def sharp_metrics(pred, gt, dist_h=None):
+    """Balanced accuracy, IoU, TPR, TNR; with `dist_h` (sharp_distance_h), the false-positive rate of the
+    non-sharp points in each of FP_BANDS_H: a widened band at the edges, or isolated spurious detections."""
     gt = gt.astype(bool)
     inter, union = (pred & gt).sum(), (pred | gt).sum()
-    return {"balanced_accuracy": balanced_accuracy(pred, gt), "iou": float(inter / max(union, 1)),
-            "tpr": float((pred & gt).sum() / max(gt.sum(), 1)), "tnr": float((~pred & ~gt).sum() / max((~gt).sum(), 1))}
+    out = {"balanced_accuracy": balanced_accuracy(pred, gt), "iou": float(inter / max(union, 1)),
+           "tpr": float((pred & gt).sum() / max(gt.sum(), 1)), "tnr": float((~pred & ~gt).sum() / max((~gt).sum(), 1))}
+    if dist_h is not None:
+        for key, (lo, hi) in FP_BANDS_H.items():
+            band = ~gt & (dist_h > lo) & (dist_h <= hi)
+            if band.any():
+                out[key] = float(pred[band].mean())
+    return out
 
 
 def mean_dict(ds):
@@ -249,7 +267,8 @@ def main(argv=None):
             scored = ~c.get("stray", np.zeros(len(pts), bool))
             gt_n, gt_s = gt_n[scored], gt_s[scored]
             # on the clean positions: a noisy point's region is the one its clean point lies in
-            smooth = smooth_mask(c.get("clean_points", pts)[scored], gt_s, float(c["h"]))
+            dist_h = sharp_distance_h(c.get("clean_points", pts)[scored], gt_s, float(c["h"]))
+            smooth = None if dist_h is None else dist_h > SMOOTH_H
             for name in a.models:
                 normals, prob, summary = predict_with_binary(a.binary, a.models_dir, name, pts, a.threads, work)
                 normals, prob = normals[scored], prob[scored]
@@ -257,7 +276,7 @@ def main(argv=None):
                 m.update(summary)
                 per.setdefault(f"{name}-normals", {})[mid] = m
                 if gt_s.any():
-                    per.setdefault(f"{name}-sharp", {})[mid] = sharp_metrics(prob >= 0.5, gt_s)
+                    per.setdefault(f"{name}-sharp", {})[mid] = sharp_metrics(prob >= 0.5, gt_s, dist_h)
             print(f"{mid}: {len(pts)} pts, sharp {gt_s.mean()*100:.1f}%  " + "  ".join(
                 f"{k}: {v[mid].get('ang_loss', v[mid].get('balanced_accuracy')):.4f}" for k, v in per.items()),
                 flush=True)
@@ -300,18 +319,22 @@ def markdown(res):
                      f"{m['rmse']:.4f} | {m.get('patches', 0):.1f} | "
                      f"{m.get('seconds', float('nan')):.2f} |")
     L += ["", "### Sharp features (mean over the evaluated clouds)", "",
-          "| method | balanced acc. | IoU | TPR | TNR |", "|---|---|---|---|---|"]
+          "| method | balanced acc. | IoU | TPR | TNR | "
+          + " | ".join(f"false pos. {lo:g}-{hi:g} h from sharp" if np.isfinite(hi) else f"false pos. > {lo:g} h"
+                       for lo, hi in FP_BANDS_H.values()) + " |",
+          "|---|---|---|---|---|" + "---|" * len(FP_BANDS_H)]
     for name, r in res["models"].items():
         if name.endswith("sharp"):
             m = r["mean"]
-            L.append(f"| {name} | {m['balanced_accuracy']:.4f} | {m['iou']:.4f} | {m['tpr']:.4f} | {m['tnr']:.4f} |")
+            fp = " | ".join(f"{m.get(k, float('nan')):.4f}" for k in FP_BANDS_H)
+            L.append(f"| {name} | {m['balanced_accuracy']:.4f} | {m['iou']:.4f} | {m['tpr']:.4f} | {m['tnr']:.4f} | {fp} |")
     L += ["", "### Per model", "",
           "| method | model | points sharp % | ang. loss | ang. loss sharp | mean angle ° | bal. acc. | IoU |",
           "|---|---|---|---|---|---|---|---|"]
     for name, r in res["models"].items():
         for mid, m in r["per_model"].items():
             if "ang_loss" in m:
-                L.append(f"| {name} | {mid} | {100 * m['sharp_fraction']:.1f} | {m['ang_loss']:.4f} | "
+                L.append(f"| {name} | {mid} | {100 * m.get('sharp_fraction', float('nan')):.1f} | {m['ang_loss']:.4f} | "
                          f"{m.get('ang_loss_sharp', float('nan')):.4f} | "
                          f"{m['mean_angle_deg']:.2f} | | |")
             else:

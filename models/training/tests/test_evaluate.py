@@ -80,3 +80,16 @@ def test_uneven_thinning_keeps_full_density_at_one_end_and_a_twentieth_at_the_ot
     kept_dense = (t > t_all.max() - 0.05 * span).sum() / dense_end.sum()
     kept_sparse = (t < t_all.min() + 0.05 * span).sum() / sparse_end.sum()
     assert kept_dense > 0.8 and kept_sparse < 0.1
+
+
+def test_false_positives_are_counted_in_their_distance_band():
+    x = np.arange(0.0, 10.0, 0.5)
+    points = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    gt = x == 0.0
+    dist_h = evaluate.sharp_distance_h(points, gt, h=1.0)
+    pred = gt | np.isin(x, [1.0, 6.0, 7.0])  # one false positive at the edge, two on the smooth part
+    m = evaluate.sharp_metrics(pred, gt, dist_h)
+    assert m["tpr"] == 1.0
+    assert np.isclose(m["fpr_edge"], 1 / 4)  # 0.5, 1, 1.5, 2
+    assert m["fpr_near"] == 0.0
+    assert np.isclose(m["fpr_smooth"], 2 / 11)  # 4.5, 5, ..., 9.5
