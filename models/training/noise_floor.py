@@ -22,7 +22,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
-from evaluate import SMOOTH_H, mean_dict, normal_metrics, sharp_metrics, smooth_mask, with_noise  # noqa: E402
+from evaluate import SMOOTH_H, mean_dict, normal_metrics, sharp_distance_h, sharp_metrics, with_noise  # noqa: E402
 
 
 def nearest_surface_oracle(mesh, points, h):
@@ -46,8 +46,8 @@ def main():
         c = data.load_cloud(mid)
         noisy = with_noise(c, mid, a.sigma)
         n, s = nearest_surface_oracle(data.load_mesh(mid), noisy["points"], float(c["h"]))
-        smooth = smooth_mask(c["points"], c["sharp"].astype(bool), float(c["h"]))
-        m = {**normal_metrics(n, c["normals"], c["sharp"], smooth), **sharp_metrics(s, c["sharp"])}
+        dist_h = sharp_distance_h(c["points"], c["sharp"].astype(bool), float(c["h"]))
+        m = {**normal_metrics(n, c["normals"], c["sharp"], dist_h > SMOOTH_H), **sharp_metrics(s, c["sharp"], dist_h)}
         rows.append(m)
         print(f"{mid}: angular loss {m['ang_loss']:.4f}, near-sharp {m['ang_loss_sharp']:.3f}, "
               f"smooth {m['ang_loss_smooth']:.4f}, "
@@ -58,12 +58,13 @@ def main():
              "each noisy point, and sharp = the noisy point within h of a sharp mesh edge, on evaluate.py's noisy "
              "clouds of the 4 validation parts.", "",
              "| model | angular loss | near-sharp angular loss | angular loss smooth (> " + f"{SMOOTH_H:g} h from sharp) "
-             "| mean angle | sharp balanced accuracy | sharp IoU |",
-             "|---|---|---|---|---|---|---|"]
+             "| mean angle | sharp balanced accuracy | sharp IoU | false pos. 0-2 h from sharp | 2-4 h | > 4 h |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for mid, m in zip(data.VAL_IDS + ["mean"], rows + [mean]):
         lines.append(f"| {mid} | {m['ang_loss']:.4f} | {m['ang_loss_sharp']:.3f} | {m['ang_loss_smooth']:.4f} | "
                      f"{m['mean_angle_deg']:.2f}° | "
-                     f"{m['balanced_accuracy']:.4f} | {m['iou']:.3f} |")
+                     f"{m['balanced_accuracy']:.4f} | {m['iou']:.3f} | {m['fpr_edge']:.3f} | {m['fpr_near']:.3f} | "
+                     f"{m['fpr_smooth']:.4f} |")
     with open(a.out, "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines[-1:]))
