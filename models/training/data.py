@@ -237,6 +237,17 @@ def spacing(points):
     return float(d[:, 1].mean())
 
 
+def cloud_spacing(c):
+    """A cloud's h: its recorded one, else measured."""
+    return float(c["h"]) if "h" in c else spacing(c["points"])
+
+
+def draw_probabilities(weights, n):
+    """Per-cloud draw probabilities from relative `weights` (None: uniform over `n` clouds)."""
+    w = np.ones(n) if weights is None else np.asarray(weights, float)
+    return w / w.sum()
+
+
 def seen_from(points, normals, h, direction, distance):
     """What a sensor at `distance` from the cloud's bounding-box centre, in unit `direction`, sees of the cloud:
     (mask of the seen points, unit rays from the sensor to every point, depths).
@@ -349,13 +360,12 @@ class PatchSampler:
                  cell_fraction=0.78):
         self.clouds = clouds
         self.trees = [cKDTree(c["points"]) for c in clouds]
-        self.h = [float(c["h"]) if "h" in c else spacing(c["points"]) for c in clouds]
+        self.h = [cloud_spacing(c) for c in clouds]
         self.P, self.rotate = P, rotate
         self.band_weight, self.cell_points = band_weight, int(np.ceil(cell_fraction * P))
         self.corruption = corruption or Corruption()
         self.rng = np.random.default_rng(seed)
-        w = np.ones(len(clouds)) if weights is None else np.asarray(weights, float)
-        self.w = w / w.sum()
+        self.w = draw_probabilities(weights, len(clouds))
 
     def sample(self, B):
         """B patches: points [B,P,3], unit normals [B,P,3], sharp labels [B,P]."""

@@ -68,12 +68,11 @@ class ServerPatchSampler:
     def __init__(self, clouds, P=1024, seed=0, weights=None, corruption=None, band_weight=1.0, cell_fraction=0.78,
                  pool=8, per_cloud=6, binary=BINARY):
         self.clouds, self.P, self.binary = clouds, P, binary
-        self.h = [float(c["h"]) if "h" in c else data.spacing(c["points"]) for c in clouds]
+        self.h = [data.cloud_spacing(c) for c in clouds]
         self.corruption = corruption or data.Corruption()
         self.band_weight, self.cell_fraction = band_weight, cell_fraction
         self.rng = np.random.default_rng(seed)
-        w = np.ones(len(clouds)) if weights is None else np.asarray(weights, float)
-        self.w = w / w.sum()
+        self.w = data.draw_probabilities(weights, len(clouds))
         self.per_cloud = per_cloud
         self.open = [self._tiled_cloud() for _ in range(pool)]
 
