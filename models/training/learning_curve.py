@@ -15,7 +15,7 @@ import os
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RUNS = os.path.join(HERE, "runs")
-LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5"], "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5"]}
+LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6"], "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5", "dgcnn-ms6"]}
 PANELS = [("val_ang", "val_ang_pca", "angular loss, clean"), ("noisy_ang", "noisy_ang_pca", "angular loss, noise 0.5 h"),
           ("val_balacc", None, "sharp balanced accuracy, clean"), ("noisy_balacc", None, "sharp balanced accuracy, noise 0.5 h")]
 
