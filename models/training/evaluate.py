@@ -14,7 +14,7 @@ moved 1-8 h off the surface, sent but not scored; `uneven`, thinned with a densi
 served pipeline's, not a re-implementation. Scores: angular loss 1 - (n.n_gt)^2, angle, RMSE, the same on sharp
 points, the angular loss on smooth points (farther than SMOOTH_H x h from every sharp point, on the clean positions:
 there a normal estimator only has to average noise); sharp balanced accuracy, IoU, TPR, TNR of the served `sharp`
-labels. Also the surface-variation threshold that maximises balanced accuracy on the 12 training models, for
+labels, and the false-positive rate by distance to the nearest sharp point (FP_BANDS_H). Also the surface-variation threshold that maximises balanced accuracy on the 12 training models, for
 reference.
 """
 from __future__ import annotations
@@ -83,12 +83,6 @@ def sharp_distance_h(points, sharp, h):
         return None
     d, _ = cKDTree(points[sharp]).query(points, k=1)
     return d / h
-
-
-def smooth_mask(points, sharp, h, radius_h=SMOOTH_H):
-    """Points farther than radius_h x h from every sharp-labelled point; None without labels or a spacing."""
-    d = sharp_distance_h(points, sharp, h)
-    return None if d is None else d > radius_h
 
 
 def normal_metrics(n, gt, sharp, smooth=None):

@@ -40,10 +40,10 @@ def test_smooth_points_lie_beyond_four_spacings_of_every_sharp_point():
     x = np.arange(-10.0, 10.5, 0.5)
     points = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
     sharp = np.isin(x, [-6.0, 3.0])
-    smooth = evaluate.smooth_mask(points, sharp, h=1.0)
-    dist = np.minimum(np.abs(x + 6.0), np.abs(x - 3.0))
-    assert np.array_equal(smooth, dist > evaluate.SMOOTH_H)
-    assert evaluate.smooth_mask(points, np.zeros_like(sharp), h=1.0) is None
+    dist_h = evaluate.sharp_distance_h(points, sharp, h=0.5)
+    assert np.allclose(dist_h, np.minimum(np.abs(x + 6.0), np.abs(x - 3.0)) / 0.5)
+    assert evaluate.sharp_distance_h(points, np.zeros_like(sharp), h=1.0) is None
+    smooth = evaluate.sharp_distance_h(points, sharp, h=1.0) > evaluate.SMOOTH_H
     m = evaluate.normal_metrics(np.tile([0.0, 0.0, 1.0], (len(x), 1)), np.tile([0.0, 1.0, 0.0], (len(x), 1)), sharp,
                                 smooth)
     assert m["ang_loss_smooth"] == 1.0 and np.isclose(m["smooth_fraction"], smooth.mean())
