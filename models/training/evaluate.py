@@ -141,8 +141,21 @@ def predict_with_binary(binary, models_dir, model, points, threads, workdir):
     return out[:, 3:6], out[:, 6], {"seconds": seconds, "patches": int(patches.group(1)) if patches else None}
 
 
+def condition_rng(mid):
+    """The random stream of a condition on model `mid`: the same corrupted cloud on every run."""
+    return np.random.default_rng(int(mid) if mid.isdigit() else 0)
+
+
+def point_subset(c, keep):
+    """The per-point arrays of cloud `c` at the `keep` mask, its spacing h unchanged."""
+    n = len(c["points"])
+    out = {k: v[keep] for k, v in c.items() if np.ndim(v) and len(v) == n}
+    out["h"] = c["h"]
+    return out
+
+
 def with_noise(c, mid, sigma_h):
-    rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    rng = condition_rng(mid)
     noisy = dict(c, clean_points=c["points"])
     noisy["points"] = (c["points"] + rng.normal(scale=sigma_h * float(c["h"]), size=c["points"].shape)).astype(np.float32)
     return noisy
@@ -151,7 +164,7 @@ def with_noise(c, mid, sigma_h):
 def with_strays(c, mid, fraction=STRAY_FRACTION):
     """`c` with `fraction` of its points moved 1-8 h off the surface in random directions (a scanner's mixed pixels
     and specks). The moved points are marked `stray`: sent to the server, but not scored (they have no truth)."""
-    rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    rng = condition_rng(mid)
     p, h = c["points"].astype(np.float64), float(c["h"])
     at = rng.choice(len(p), int(round(fraction * len(p))), replace=False)
     d = rng.normal(size=(len(at), 3))
@@ -165,15 +178,13 @@ def unevenly_thinned(c, mid, falloff=UNEVEN_FALLOFF):
     """`c` thinned unevenly, as a scan from one side or a merge of scans is: along a direction across the part (t from
     0 to 1), each point is kept with probability exp(falloff x (t - 1)): the full density at one end, e^-3 (5%) at the
     other, about a third of the points in all."""
-    rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    rng = condition_rng(mid)
     p = c["points"].astype(np.float64)
     d = rng.normal(size=3)
     t = (p - p.mean(0)) @ (d / np.linalg.norm(d))
     t = (t - t.min()) / max(float(np.ptp(t)), 1e-30)
     kept = rng.random(len(p)) < np.exp(falloff * (t - 1.0))
-    out = {k: v[kept] for k, v in c.items() if np.ndim(v) and len(v) == len(p)}
-    out["h"] = c["h"]
-    return out
+    return point_subset(c, kept)
 
 
 def single_view_scan(c, mid, sigma_h=NOISE_SIGMA_H):
@@ -185,17 +196,16 @@ def single_view_scan(c, mid, sigma_h=NOISE_SIGMA_H):
     cell's nearest depth. Each seen point moves along its ray by Gaussian noise of sigma_h x h (a scanner's error
     is mostly in depth). Ground truth stays that of the clean point; the far side and self-occluded parts are
     missing, as in a real single view."""
-    rng = np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    rng = condition_rng(mid)
     p, h = c["points"].astype(np.float64), float(c["h"])
     radius = 0.5 * np.linalg.norm(p.max(0) - p.min(0))
     az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30, 60))
     d = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     seen, u, _ = data.seen_from(c["points"], c["normals"], h, d, 3 * radius)
-    out = {k: v[seen] for k, v in c.items() if np.ndim(v) and len(v) == len(p)}
+    out = point_subset(c, seen)
     out["clean_points"] = c["points"][seen]
     jitter = rng.normal(scale=sigma_h * h, size=int(seen.sum()))
     out["points"] = (p[seen] + u[seen] * jitter[:, None]).astype(np.float32)
-    out["h"] = c["h"]
     return out
 
 
