@@ -44,6 +44,8 @@ def load_net(arch, ckpt=None):
     net = GeoNet(arch)
     step = 0
     path = ckpt or os.path.join(CKPT_DIR, f"{arch}.pt")
+    if ckpt and not os.path.exists(ckpt):  # a named file that is not there must not export random weights
+        raise FileNotFoundError(ckpt)
     if os.path.exists(path):
         st = torch.load(path, map_location="cpu", weights_only=False)
         net = GeoNet(arch, multiscale=bool(st.get("multiscale", False)))

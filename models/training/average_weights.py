@@ -1,0 +1,49 @@
+#!/usr/bin/env python3
+"""The mean of several weight files of one run (the tail of a cosine schedule), as one weights-only file.
+
+    python3 models/training/average_weights.py --out ga-avg.pt cache/snapshots/ga-ms7_2000.pt ... checkpoints/ga-ms7.pt
+
+Averaging the last snapshots of a run (stochastic weight averaging) lands nearer the centre of the basin the run
+wanders in than any one snapshot; the mean is over floating-point tensors, BatchNorm's running statistics included
+(they are means and variances over the same data, so their mean is that of the pooled batches up to the spread of
+the means); integer buffers (batch counters) come from the last file. The step recorded is the last file's; export.py
+and served_curve.py read the output like any snapshot.
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+
+def average(paths):
+    """(state_dict mean, last step, multiscale) over the weight files, which must share one architecture."""
+    states = [torch.load(p, map_location="cpu", weights_only=False) for p in paths]
+    models = [s["model"] for s in states]
+    keys = models[0].keys()
+    for p, m in zip(paths, models):
+        if m.keys() != keys or any(m[k].shape != models[0][k].shape for k in keys):
+            raise ValueError(f"{p}: not the architecture of {paths[0]}")
+    mean = {}
+    for k in keys:
+        if models[0][k].is_floating_point():
+            mean[k] = torch.stack([m[k].double() for m in models]).mean(0).to(models[0][k].dtype)
+        else:
+            mean[k] = models[-1][k].clone()
+    return mean, int(states[-1]["step"]), bool(states[-1].get("multiscale", False))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("weights", nargs="+", help="weight files (train.py snapshots or checkpoints) of one run")
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    if len(a.weights) < 2:
+        ap.error("averaging needs at least two weight files")
+    mean, step, multiscale = average(a.weights)
+    torch.save({"model": mean, "step": step, "multiscale": multiscale, "averaged": list(a.weights)}, a.out)
+    print(f"{a.out}: mean of {len(a.weights)} files, step {step}")
+
+
+if __name__ == "__main__":
+    main()

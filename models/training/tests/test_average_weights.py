@@ -1,0 +1,41 @@
+"""Weight averaging: the mean of the float tensors, integer buffers from the last file, one architecture only."""
+import pytest
+import torch
+
+from average_weights import average
+from nets import GeoNet
+
+
+def snapshot(path, net, step):
+    torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale}, path)
+
+
+def test_mean_of_two_nets_and_last_counters(tmp_path):
+    torch.manual_seed(0)
+    a, b = GeoNet("dgcnn", multiscale=True), GeoNet("dgcnn", multiscale=True)
+    for m in b.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.fill_(2.0); m.num_batches_tracked.fill_(7)
+    snapshot(tmp_path / "a.pt", a, 100); snapshot(tmp_path / "b.pt", b, 200)
+    mean, step, multiscale = average([tmp_path / "a.pt", tmp_path / "b.pt"])
+    assert step == 200 and multiscale
+    sa, sb = a.state_dict(), b.state_dict()
+    for k, v in mean.items():
+        if v.is_floating_point():
+            assert torch.allclose(v, (sa[k] + sb[k]) / 2, atol=1e-6), k
+        else:
+            assert torch.equal(v, sb[k]), k
+    GeoNet("dgcnn", multiscale=True).load_state_dict(mean)  # loads as a net
+
+
+def test_refuses_two_architectures(tmp_path):
+    snapshot(tmp_path / "d.pt", GeoNet("dgcnn", multiscale=True), 1)
+    snapshot(tmp_path / "g.pt", GeoNet("ga", multiscale=True), 1)
+    with pytest.raises(ValueError, match="not the architecture"):
+        average([tmp_path / "d.pt", tmp_path / "g.pt"])
+
+
+def test_export_refuses_a_missing_checkpoint(tmp_path):
+    from export import load_net
+    with pytest.raises(FileNotFoundError):
+        load_net("ga", str(tmp_path / "missing.pt"))
