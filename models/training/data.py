@@ -343,10 +343,16 @@ class Corruption:
             return moved
         m = int(round(rng.uniform(0.0, self.outlier_max) * len(x)))
         at = rng.choice(len(x), m, replace=False)
-        d = rng.normal(size=(m, 3))
-        x[at] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1.0, 8.0, size=(m, 1)) * h
+        push_off_surface(rng, x, at, h)
         moved[at] = True
         return moved
+
+
+def push_off_surface(rng, x, at, h):
+    """Move points `at` of `x`, in place, 1-8 h off the surface in uniformly random directions: a scanner's mixed
+    pixels and specks (training's outliers and evaluate.py's `strays` condition draw them alike)."""
+    d = rng.normal(size=(len(at), 3))
+    x[at] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1.0, 8.0, size=(len(at), 1)) * h
 
 
 class PatchSampler:

@@ -105,6 +105,12 @@ def normal_metrics(n, gt, sharp, smooth=None):
 FP_BANDS_H = {"fpr_edge": (0.0, 2.0), "fpr_near": (2.0, SMOOTH_H), "fpr_smooth": (SMOOTH_H, np.inf)}
 
 
+def fp_band_headers():
+    """The table headers of FP_BANDS_H, in its order."""
+    return [f"false pos. {lo:g}-{hi:g} h from sharp" if np.isfinite(hi) else f"false pos. > {lo:g} h"
+            for lo, hi in FP_BANDS_H.values()]
+
+
 def sharp_metrics(pred, gt, dist_h=None):
     """Balanced accuracy, IoU, TPR, TNR; with `dist_h` (sharp_distance_h), the false-positive rate of the
     non-sharp points in each of FP_BANDS_H: a widened band at the edges, or isolated spurious detections."""
@@ -167,8 +173,7 @@ def with_strays(c, mid, fraction=STRAY_FRACTION):
     rng = condition_rng(mid)
     p, h = c["points"].astype(np.float64), float(c["h"])
     at = rng.choice(len(p), int(round(fraction * len(p))), replace=False)
-    d = rng.normal(size=(len(at), 3))
-    p[at] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1.0, 8.0, size=(len(at), 1)) * h
+    data.push_off_surface(rng, p, at, h)
     stray = np.zeros(len(p), bool)
     stray[at] = True
     return dict(c, points=p.astype(np.float32), clean_points=c["points"], stray=stray)
@@ -324,8 +329,7 @@ def markdown(res):
                      f"{m.get('seconds', float('nan')):.2f} |")
     L += ["", "### Sharp features (mean over the evaluated clouds)", "",
           "| method | balanced acc. | IoU | TPR | TNR | "
-          + " | ".join(f"false pos. {lo:g}-{hi:g} h from sharp" if np.isfinite(hi) else f"false pos. > {lo:g} h"
-                       for lo, hi in FP_BANDS_H.values()) + " |",
+          + " | ".join(fp_band_headers()) + " |",
           "|---|---|---|---|---|" + "---|" * len(FP_BANDS_H)]
     for name, r in res["models"].items():
         if name.endswith("sharp"):

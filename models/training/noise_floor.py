@@ -22,7 +22,8 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
-from evaluate import SMOOTH_H, mean_dict, normal_metrics, sharp_distance_h, sharp_metrics, with_noise  # noqa: E402
+from evaluate import (FP_BANDS_H, SMOOTH_H, fp_band_headers, mean_dict, normal_metrics,  # noqa: E402
+                      sharp_distance_h, sharp_metrics, with_noise)
 
 
 def nearest_surface_oracle(mesh, points, h):
@@ -58,13 +59,13 @@ def main():
              "each noisy point, and sharp = the noisy point within h of a sharp mesh edge, on evaluate.py's noisy "
              "clouds of the 4 validation parts.", "",
              "| model | angular loss | near-sharp angular loss | angular loss smooth (> " + f"{SMOOTH_H:g} h from sharp) "
-             "| mean angle | sharp balanced accuracy | sharp IoU | false pos. 0-2 h from sharp | 2-4 h | > 4 h |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| mean angle | sharp balanced accuracy | sharp IoU | " + " | ".join(fp_band_headers()) + " |",
+             "|---|---|---|---|---|---|---|" + "---|" * len(FP_BANDS_H)]
     for mid, m in zip(data.VAL_IDS + ["mean"], rows + [mean]):
         lines.append(f"| {mid} | {m['ang_loss']:.4f} | {m['ang_loss_sharp']:.3f} | {m['ang_loss_smooth']:.4f} | "
                      f"{m['mean_angle_deg']:.2f}° | "
-                     f"{m['balanced_accuracy']:.4f} | {m['iou']:.3f} | {m['fpr_edge']:.3f} | {m['fpr_near']:.3f} | "
-                     f"{m['fpr_smooth']:.4f} |")
+                     f"{m['balanced_accuracy']:.4f} | {m['iou']:.3f} | "
+                     + " | ".join(f"{m[k]:.4f}" for k in FP_BANDS_H) + " |")
     with open(a.out, "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines[-1:]))
