@@ -52,6 +52,7 @@ def draw(ax, cloud, title, azim=-55, elev=28, max_points=40000, seed=0):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="3,25,14,42,67,10", help="generated parts (brep_parts seeds)")
+    ap.add_argument("--sheets", default="", help="thin-walled parts (brep_sheets seeds)")
     ap.add_argument("--step", default="00000036,00000060", help="real STEP parts (ABC ids)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "brep_gallery.png"))
     a = ap.parse_args(argv)
@@ -59,6 +60,8 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     items = [(brep_parts.load_cloud(int(s)), f"generated seed {s}") for s in a.seeds.split(",") if s]
+    items += [(brep_parts.load_cloud(int(s), family="sheets"), f"thin-walled seed {s}")
+              for s in a.sheets.split(",") if s]
     items += [(brep.load_step_cloud(m), f"real ABC {m} (STEP)") for m in a.step.split(",") if m]
     cols = 4
     rows = (len(items) + cols - 1) // cols

@@ -1,6 +1,7 @@
 """Random mechanical parts as OpenCASCADE B-reps, each reproducible from an integer seed, and their cache.
 
     OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_parts.py --seeds 0:1000 [--jobs 2]   # -> cache/brep/parts/
+    ... brep_parts.py --family sheets --seeds 0:300      # thin-walled parts (brep_sheets.py) -> cache/brep/sheets/
 
 A part is a base body (an extruded random sketch of lines, arcs and splines; a revolved profile; a loft through
 2-3 random sections; or a box/cylinder), then 1-4 features in each of one or two passes (the part turned 90 degrees
@@ -51,6 +52,9 @@ from OCP.collections import IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher  # n
 from OCP.gp import gp_Ax1, gp_Ax2, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec  # noqa: E402
 
 PARTS_DIR = os.path.join(brep.BREP_DIR, "parts")
+# a family of parts: its builder (rng -> (shape, log)), the salt of its seeds' random streams, its cache
+FAMILIES = {"parts": ("brep_parts:build_part", 20261215, PARTS_DIR),
+            "sheets": ("brep_sheets:build_sheet_part", 20261220, os.path.join(brep.BREP_DIR, "sheets"))}
 PARTS_RECIPE = "brepparts-v1"
 MAX_FACES = 400
 MAX_ATTEMPTS = 10
@@ -435,26 +439,44 @@ def f_polar_pattern(rng, s, lo, hi, size):
     return s
 
 
-def f_shell(rng, s, lo, hi, size):
-    """Hollow the part, removing its top face(s) (the open side shows both walls of the shell)."""
-    faces = [TopoDS.Face(f) for f in sub_shapes(s, TopAbs_FACE)]
+def top_faces(s, hi):
+    """The faces of s lying in its top plane z = hi[2]."""
     top = []
-    for f in faces:
+    for f in (TopoDS.Face(f) for f in sub_shapes(s, TopAbs_FACE)):
         flo, fhi = bbox(f)
         if fhi[2] > hi[2] - 1e-6 and flo[2] > hi[2] - 1e-6:
             top.append(f)
-    if not top:
-        raise RuntimeError("no top face")
+    return top
+
+
+def thickened_shell(s, open_faces, t):
+    """s hollowed to walls of thickness t, the open_faces removed (the open side shows both walls)."""
     lst = List_TopoDS_Shape()
-    for f in top:
+    for f in open_faces:
         lst.Append(f)
-    t = min(size * rng.uniform(0.03, 0.08), 0.2 * float(np.min(hi - lo)))
     mk = BRepOffsetAPI_MakeThickSolid()
     mk.MakeThickSolidByJoin(s, lst, -t, 1e-4)
     mk.Build()
     if not mk.IsDone():
         raise RuntimeError("shell failed")
     return mk.Shape()
+
+
+def hollow(s, hi, t):
+    """s hollowed to walls of thickness t, open at the top."""
+    top = top_faces(s, hi)
+    if not top:
+        raise RuntimeError("no top face")
+    return thickened_shell(s, top, t)
+
+
+def f_shell(rng, s, lo, hi, size):
+    """Hollow the part, removing its top face(s) (the open side shows both walls of the shell)."""
+    top = top_faces(s, hi)
+    if not top:
+        raise RuntimeError("no top face")
+    t = min(size * rng.uniform(0.03, 0.08), 0.2 * float(np.min(hi - lo)))
+    return thickened_shell(s, top, t)
 
 
 def f_second_body(rng, s, lo, hi, size):
@@ -556,12 +578,23 @@ def build_part(rng):
     return s, log
 
 
-def make_part(seed):
-    """The part of a seed: the first attempt (seeds [seed, attempt]) whose result is one valid solid."""
+def family_builder(family):
+    import importlib
+    module, name = FAMILIES[family][0].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def family_dir(family):
+    return FAMILIES[family][2]
+
+
+def make_part(seed, family="parts"):
+    """The part of a seed: the first attempt (seeds [salt, seed, attempt]) whose result is one valid solid."""
+    build, salt = family_builder(family), FAMILIES[family][1]
     for attempt in range(MAX_ATTEMPTS):
-        rng = np.random.default_rng([20261215, seed, attempt])
+        rng = np.random.default_rng([salt, seed, attempt])
         try:
-            s, log = build_part(rng)
+            s, log = build(rng)
         except Exception:
             continue
         if is_good(s) and len(sub_shapes(s, TopAbs_FACE)) <= MAX_FACES:
@@ -569,32 +602,33 @@ def make_part(seed):
     raise RuntimeError(f"seed {seed}: no valid part in {MAX_ATTEMPTS} attempts")
 
 
-def part_path(seed, n=brep.N_POINTS, out=PARTS_DIR):
-    return os.path.join(out, f"{split_of(seed)}_{seed:06d}_{n}.npz")
+def part_path(seed, n=brep.N_POINTS, out=None, family="parts"):
+    return os.path.join(out or family_dir(family), f"{split_of(seed)}_{seed:06d}_{n}.npz")
 
 
-def make_cloud(seed, n=brep.N_POINTS):
-    """Labelled cloud of the part of `seed` (data.py's cloud dict plus extras); deterministic in (seed, n)."""
-    s, log, attempt = make_part(seed)
+def make_cloud(seed, n=brep.N_POINTS, family="parts"):
+    """Labelled cloud of the part of `seed` (data.py's cloud dict plus extras); deterministic in (family, seed, n)."""
+    s, log, attempt = make_part(seed, family)
     c = brep.sample_shape(s, n, seed)
-    c.update(seed=np.int64(seed), attempt=np.int32(attempt), ops=np.array(";".join(log)))
+    c.update(seed=np.int64(seed), attempt=np.int32(attempt), ops=np.array(";".join(log)), family=np.array(family))
     return c
 
 
-def load_cloud(seed, n=brep.N_POINTS, out=PARTS_DIR):
-    """Cached cloud of a seed, built (and cached) on demand."""
-    path = part_path(seed, n, out)
+def load_cloud(seed, n=brep.N_POINTS, out=None, family="parts"):
+    """Cached cloud of a family's seed, built (and cached, in `out` or the family's directory) on demand."""
+    path = part_path(seed, n, out, family)
     if os.path.exists(path):
         return brep.load_npz(path)
-    os.makedirs(out, exist_ok=True)
-    c = make_cloud(seed, n)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    c = make_cloud(seed, n, family)
     brep.save_cloud(path, c)
     return c
 
 
-def cached_seeds(split=None, n=brep.N_POINTS, out=PARTS_DIR):
+def cached_seeds(split=None, n=brep.N_POINTS, out=None, family="parts"):
     pat = f"{split or '*'}_*_{n}.npz"
-    return sorted(int(os.path.basename(p).split("_")[1]) for p in glob.glob(os.path.join(out, pat)))
+    return sorted(int(os.path.basename(p).split("_")[1])
+                  for p in glob.glob(os.path.join(out or family_dir(family), pat)))
 
 
 def summarize(n=brep.N_POINTS, out=PARTS_DIR):
@@ -630,12 +664,15 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", default="0:1000", help="a:b (half-open range) or one seed")
     ap.add_argument("--points", type=int, default=brep.N_POINTS)
-    ap.add_argument("--out", default=PARTS_DIR)
+    ap.add_argument("--family", default="parts", choices=sorted(FAMILIES),
+                    help="parts: the main family; sheets: thin-walled parts (brep_sheets.py)")
+    ap.add_argument("--out", default=None, help="cache directory (default: the family's)")
     ap.add_argument("--max-minutes", type=float, default=1e9)
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per part before it is given up")
     ap.add_argument("--jobs", type=int, default=1, help="parts built at once, each in its own child process")
     ap.add_argument("--summary", action="store_true", help="only summarise what the cache holds")
     a = ap.parse_args(argv)
+    a.out = a.out or family_dir(a.family)
     if a.summary:
         return summarize(a.points, a.out)
     t0 = time.time()
@@ -650,7 +687,7 @@ def main(argv=None):
     while todo or running:
         while todo and len(running) < max(1, a.jobs) and (time.time() - t0) / 60 <= a.max_minutes:
             seed = todo.pop(0)
-            running[seed] = (start_isolated(load_cloud, seed, a.points, a.out), time.time())
+            running[seed] = (start_isolated(load_cloud, seed, a.points, a.out, a.family), time.time())
         if not running:
             break
         time.sleep(0.05)

@@ -28,8 +28,8 @@ def real_ids(split):
     return [m for m in brep.step_paths() if brep.step_split(m) == split]
 
 
-def load_split(split, seeds=None, real=True, generated=True, n=brep.N_POINTS, max_parts=None,
-               out=brep_parts.PARTS_DIR):
+def load_split(split, seeds=None, real=True, generated=True, n=brep.N_POINTS, max_parts=None, out=None,
+               family="parts"):
     """Clouds of one split. seeds=None takes the generated parts already cached; given seeds (those of other
     splits are ignored) are built on demand, in this process: build them with the CLI first, which runs each in a
     child, since a seed that crashes the kernel (seed 145 does) would take the caller with it. Real STEP parts are
@@ -38,9 +38,9 @@ def load_split(split, seeds=None, real=True, generated=True, n=brep.N_POINTS, ma
         raise ValueError(split)
     clouds = []
     if generated:
-        todo = brep_parts.cached_seeds(split, n, out) if seeds is None else [s for s in seeds
-                                                                             if brep_parts.split_of(s) == split]
-        clouds += [brep_parts.load_cloud(s, n, out) for s in todo[:max_parts]]
+        todo = brep_parts.cached_seeds(split, n, out, family) if seeds is None else [
+            s for s in seeds if brep_parts.split_of(s) == split]
+        clouds += [brep_parts.load_cloud(s, n, out, family) for s in todo[:max_parts]]
     if real:
         clouds += [brep.load_step_cloud(m, n) for m in real_ids(split)]
     return clouds

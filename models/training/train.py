@@ -83,12 +83,13 @@ def val_patches(n_patches=16, seed=123, P=1024, noise_h=0.0, clouds=None):
     return vs.sample(n_patches)
 
 
-def brep_clouds(split):
+def brep_clouds(split, family="parts"):
+    """The B-rep pool of a split: the family's cached generated parts, with the real STEP parts in the main one."""
     try:
         import brep_pool
     except ImportError:
         return []
-    return brep_pool.load_split(split)
+    return brep_pool.load_split(split, real=family == "parts", family=family)
 
 
 def drop_history_after(path, step):
@@ -173,6 +174,8 @@ def main(argv=None):
     ap.add_argument("--multiscale", action="store_true", help="k=32/64 input features and wide-normal head")
     ap.add_argument("--init-from", default=None, help="start a new run from these (single-scale) weights")
     ap.add_argument("--brep-weight", type=float, default=0.0, help="fraction of patches from the B-rep pool")
+    ap.add_argument("--sheets-weight", type=float, default=0.0,
+                    help="fraction of patches from the thin-walled B-rep parts (brep_sheets.py)")
     ap.add_argument("--dense", type=float, default=0.0,
                     help=f"fraction of patches from the training ABC parts sampled at {DENSE_POINTS} points")
     ap.add_argument("--noise", type=float, default=0.0, help="fraction of patches with Gaussian noise")
@@ -224,6 +227,11 @@ def main(argv=None):
         groups.append((synth_clouds("train"), a.synth_weight))
     if a.brep_weight > 0:
         groups.append((packed["brep"] if a.pack else brep_clouds("train"), a.brep_weight))
+    if a.sheets_weight > 0 and not a.pack:
+        sheets = brep_clouds("train", family="sheets")
+        if not sheets:
+            sys.exit("--sheets-weight: no thin-walled parts cached (brep_parts.py --family sheets --seeds 0:300)")
+        groups.append((sheets, a.sheets_weight))
     if a.dense > 0 and not a.pack:
         groups.append(([data.load_cloud(m, n=DENSE_POINTS) for m in data.TRAIN_IDS], a.dense))
     groups = [(g, wt) for g, wt in groups if g]

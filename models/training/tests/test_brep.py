@@ -250,3 +250,35 @@ def test_dihedral_threshold(deg):
     assert crease.sum() > 5
     assert c["sharp"][crease].all() == (deg > brep.SHARP_DEG)
     assert c["sharp"][crease].any() == (deg > brep.SHARP_DEG)
+
+
+def test_thickened_profile_mitres_the_bend():
+    import brep_sheets
+    outline, off, nrm = brep_sheets.thickened(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]), 0.1)
+    # an L turning left: the offset side is the inside, its corner t in from both flanges
+    assert np.allclose(off, [[0.0, 0.1], [0.9, 0.1], [0.9, 1.0]])
+    assert np.allclose(nrm, [[0.0, 1.0], [-1.0, 0.0]])
+    assert len(outline) == 6
+
+
+def test_sheet_part_is_thin_valid_and_outward():
+    import re
+    a = bp.make_cloud(0, n=3000, family="sheets")
+    b = bp.make_cloud(0, n=3000, family="sheets")
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    shape, log, _ = bp.make_part(0, family="sheets")
+    assert bp.is_good(shape) and log[0].startswith("sheet(")
+    t = float(re.search(r"t=([0-9.]+)=", log[0]).group(1))
+    # across a flat flange, the nearest opposite-facing point lies t away along the normal
+    p, n = a["points"].astype(np.float64), a["normals"].astype(np.float64)
+    from scipy.spatial import cKDTree
+    d, idx = cKDTree(p).query(p, k=40)
+    across = []
+    for i in np.flatnonzero(~a["sharp"])[::10]:
+        opp = idx[i][n[idx[i]] @ n[i] < -0.99]
+        if len(opp):
+            across.append(np.min(np.abs((p[opp] - p[i]) @ n[i])))
+    assert len(across) > 50 and abs(np.median(across) - t) < 0.02 * t
+    i = np.random.default_rng(0).choice(np.flatnonzero(~a["sharp"]), 60, replace=False)
+    assert outside_inside(shape, p[i], n[i], 0.05 * t) >= 0.95
