@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
 """The learning curve of the shipped lineage of fine-tunes, per architecture, as one figure.
 
-    python3 models/training/learning_curve.py [--out models/learning_curve.png]
+    python3 models/training/learning_curve.py [--out models/learning_curve.png] [--served-out models/served_curve.png]
 
 x: multi-scale steps since the widened single-scale nets, the runs of a lineage one after another (each run starts
 from the previous run's last weights); y: the validation rows of runs/<run>-history.csv, on the 16 fixed validation
 patches, clean and with 0.5 h noise (train.val_patches), with the patch PCA on the same patches for reference.
+The second figure: the served figures of each run's snapshots (runs/<run>-served.csv, served_curve.py) on the 4
+validation parts through the binary, where a run has them.
 """
 from __future__ import annotations
 
@@ -15,7 +17,12 @@ import os
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RUNS = os.path.join(HERE, "runs")
-LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6"], "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5", "dgcnn-ms6"]}
+LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6", "ga-ms7"],
+           "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5", "dgcnn-ms6", "dgcnn-ms7"]}
+SERVED_PANELS = [("clean_ang", "angular loss, clean"), ("noisy_ang", "angular loss, noise 0.5 h"),
+                 ("scan_ang", "angular loss, one scanner view"), ("clean_balacc", "sharp balanced accuracy, clean"),
+                 ("noisy_balacc", "sharp balanced accuracy, noise 0.5 h"),
+                 ("scan_balacc", "sharp balanced accuracy, one scanner view")]
 PANELS = [("val_ang", "val_ang_pca", "angular loss, clean"), ("noisy_ang", "noisy_ang_pca", "angular loss, noise 0.5 h"),
           ("val_balacc", None, "sharp balanced accuracy, clean"), ("noisy_balacc", None, "sharp balanced accuracy, noise 0.5 h")]
 
@@ -36,9 +43,48 @@ def chained(runs):
     return xs, rows, starts
 
 
+def chained_served(runs):
+    """(x, rows, run starts) over the runs with a served curve, x as in `chained` (each run after the previous)."""
+    xs, rows, starts, offset = [], [], [], 0
+    for run in runs:
+        hist, served = (os.path.join(RUNS, f"{run}-{kind}.csv") for kind in ("history", "served"))
+        if not os.path.exists(hist):
+            continue
+        with open(hist) as f:
+            last = max(int(r["step"]) for r in csv.DictReader(f))
+        if os.path.exists(served):
+            with open(served) as f:
+                got = sorted(csv.DictReader(f), key=lambda r: int(r["step"]))
+            starts.append((offset, run))
+            xs += [offset + int(r["step"]) for r in got]
+            rows += got
+        offset += last
+    return xs, rows, starts
+
+
+def plot_served(plt, out):
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    for arch, colour in (("ga", "tab:red"), ("dgcnn", "tab:blue")):
+        xs, rows, starts = chained_served(LINEAGE[arch])
+        for ax, (key, title) in zip(axes.ravel(), SERVED_PANELS):
+            ax.plot(xs, [float(r[key]) for r in rows], color=colour, lw=1.2, marker=".", label=arch)
+            for x, run in starts:
+                ax.axvline(x, color=colour, alpha=0.15, lw=0.8)
+            ax.set_title(title, fontsize=10)
+    fig.supxlabel("multi-scale fine-tune steps, as in the learning curve; faint lines: a run with a served curve "
+                  "starts", fontsize=10)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Served figures of the runs' snapshots (served_curve.py): the 4 validation parts through "
+                 "geoattn predict", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    print(out)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "learning_curve.png"))
+    ap.add_argument("--served-out", default=os.path.join(os.path.dirname(HERE), "served_curve.png"))
     a = ap.parse_args()
     import matplotlib
     matplotlib.use("Agg")
@@ -59,6 +105,7 @@ def main():
     fig.tight_layout()
     fig.savefig(a.out, dpi=90)
     print(a.out)
+    plot_served(plt, a.served_out)
 
 
 if __name__ == "__main__":
