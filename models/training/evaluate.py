@@ -14,8 +14,9 @@ moved 1-8 h off the surface, sent but not scored; `uneven`, thinned with a densi
 served pipeline's, not a re-implementation. Scores: angular loss 1 - (n.n_gt)^2, angle, RMSE, the same on sharp
 points, the angular loss on smooth points (farther than SMOOTH_H x h from every sharp point, on the clean positions:
 there a normal estimator only has to average noise); sharp balanced accuracy, IoU, TPR, TNR of the served `sharp`
-labels, and the false-positive rate by distance to the nearest sharp point (FP_BANDS_H). Also the surface-variation threshold that maximises balanced accuracy on the 12 training models, for
-reference.
+labels, the false-positive rate by distance to the nearest sharp point (FP_BANDS_H) and on the smooth points of walls
+thinner than THIN_H x h (`thin_wall_mask`: both sides of the wall in one neighbourhood). Also the surface-variation
+threshold that maximises balanced accuracy on the 12 training models, for reference.
 """
 from __future__ import annotations
 
@@ -111,9 +112,25 @@ def fp_band_headers():
             for lo, hi in FP_BANDS_H.values()]
 
 
-def sharp_metrics(pred, gt, dist_h=None):
+# A wall thinner than this (in h) puts both its sides in one kNN neighbourhood: a plate that looks like an edge.
+THIN_H = 3.0
+THIN_MIN_POINTS = 100  # fewer smooth thin-wall points than this in a part: no thin-wall rate for it
+
+
+def thin_wall_mask(points, normals, h, k=32):
+    """Points whose wall is thinner than THIN_H x h: a point facing the other way (n.n' < -0.5) among the k nearest
+    lies within THIN_H x h. None without a spacing."""
+    if not h > 0:
+        return None
+    d, idx = cKDTree(points).query(points, k=min(k, len(points)))
+    opposite = np.einsum("nkj,nj->nk", normals[idx], normals) < -0.5
+    return (np.where(opposite, d, np.inf).min(1) / h) < THIN_H
+
+
+def sharp_metrics(pred, gt, dist_h=None, thin=None):
     """Balanced accuracy, IoU, TPR, TNR; with `dist_h` (sharp_distance_h), the false-positive rate of the
-    non-sharp points in each of FP_BANDS_H: a widened band at the edges, or isolated spurious detections."""
+    non-sharp points in each of FP_BANDS_H: a widened band at the edges, or isolated spurious detections; with
+    `thin` (thin_wall_mask) too, the false-positive rate of the smooth points on thin walls."""
     gt = gt.astype(bool)
     inter, union = (pred & gt).sum(), (pred | gt).sum()
     out = {"balanced_accuracy": balanced_accuracy(pred, gt), "iou": float(inter / max(union, 1)),
@@ -123,6 +140,10 @@ def sharp_metrics(pred, gt, dist_h=None):
             band = ~gt & (dist_h > lo) & (dist_h <= hi)
             if band.any():
                 out[key] = float(pred[band].mean())
+        if thin is not None:
+            on_thin = ~gt & (dist_h > SMOOTH_H) & thin
+            if on_thin.sum() >= THIN_MIN_POINTS:
+                out["fpr_thin"] = float(pred[on_thin].mean())
     return out
 
 
@@ -278,6 +299,7 @@ def main(argv=None):
             # on the clean positions: a noisy point's region is the one its clean point lies in
             dist_h = sharp_distance_h(c.get("clean_points", pts)[scored], gt_s, float(c["h"]))
             smooth = None if dist_h is None else dist_h > SMOOTH_H
+            thin = thin_wall_mask(c.get("clean_points", pts)[scored], gt_n, float(c["h"]))
             for name in a.models:
                 normals, prob, summary = predict_with_binary(a.binary, a.models_dir, name, pts, a.threads, work)
                 normals, prob = normals[scored], prob[scored]
@@ -285,7 +307,7 @@ def main(argv=None):
                 m.update(summary)
                 per.setdefault(f"{name}-normals", {})[mid] = m
                 if gt_s.any():
-                    per.setdefault(f"{name}-sharp", {})[mid] = sharp_metrics(prob >= 0.5, gt_s, dist_h)
+                    per.setdefault(f"{name}-sharp", {})[mid] = sharp_metrics(prob >= 0.5, gt_s, dist_h, thin)
             print(f"{mid}: {len(pts)} pts, sharp {gt_s.mean()*100:.1f}%  " + "  ".join(
                 f"{k}: {v[mid].get('ang_loss', v[mid].get('balanced_accuracy')):.4f}" for k, v in per.items()),
                 flush=True)
@@ -329,12 +351,12 @@ def markdown(res):
                      f"{m.get('seconds', float('nan')):.2f} |")
     L += ["", "### Sharp features (mean over the evaluated clouds)", "",
           "| method | balanced acc. | IoU | TPR | TNR | "
-          + " | ".join(fp_band_headers()) + " |",
-          "|---|---|---|---|---|" + "---|" * len(FP_BANDS_H)]
+          + " | ".join(fp_band_headers()) + f" | false pos. on walls < {THIN_H:g} h (smooth) |",
+          "|---|---|---|---|---|" + "---|" * (len(FP_BANDS_H) + 1)]
     for name, r in res["models"].items():
         if name.endswith("sharp"):
             m = r["mean"]
-            fp = " | ".join(f"{m.get(k, float('nan')):.4f}" for k in FP_BANDS_H)
+            fp = " | ".join(f"{m.get(k, float('nan')):.4f}" for k in [*FP_BANDS_H, "fpr_thin"])
             L.append(f"| {name} | {m['balanced_accuracy']:.4f} | {m['iou']:.4f} | {m['tpr']:.4f} | {m['tnr']:.4f} | {fp} |")
     L += ["", "### Per model", "",
           "| method | model | points sharp % | ang. loss | ang. loss sharp | mean angle ° | bal. acc. | IoU |",

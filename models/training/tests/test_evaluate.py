@@ -1,4 +1,4 @@
-"""The evaluation's scan condition: what one scanner view of a closed part sees."""
+"""The evaluation: the scan condition (what one scanner view of a closed part sees), smooth points, thin walls."""
 import numpy as np
 import pytest
 
@@ -93,3 +93,20 @@ def test_false_positives_are_counted_in_their_distance_band():
     assert np.isclose(m["fpr_edge"], 1 / 4)  # 0.5, 1, 1.5, 2
     assert m["fpr_near"] == 0.0
     assert np.isclose(m["fpr_smooth"], 2 / 11)  # 4.5, 5, ..., 9.5
+
+
+@pytest.mark.parametrize("gap_h, thin", [(2.0, True), (5.0, False)])
+def test_thin_walls_are_two_opposite_sides_within_three_spacings(gap_h, thin):
+    # a plate of two parallel grids 1 apart (h = 1), facing away from each other, gap_h apart
+    g = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2)
+    top = np.c_[g, np.full(len(g), gap_h)]
+    bottom = np.c_[g, np.zeros(len(g))]
+    points = np.r_[top, bottom]
+    normals = np.r_[np.tile([0, 0, 1.0], (len(g), 1)), np.tile([0, 0, -1.0], (len(g), 1))]
+    mask = evaluate.thin_wall_mask(points, normals, 1.0)
+    assert mask.all() if thin else not mask.any()
+    # the thin-wall false-positive rate counts smooth, non-sharp thin points only
+    gt = np.zeros(len(points), bool)
+    pred = np.zeros(len(points), bool); pred[:40] = True
+    m = evaluate.sharp_metrics(pred, gt, np.full(len(points), 10.0), mask)
+    assert m.get("fpr_thin") == (pytest.approx(40 / len(points)) if thin else None)
