@@ -52,7 +52,7 @@ def draw(ax, cloud, title, azim=-55, elev=28, max_points=40000, seed=0):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="3,25,14,42,67,10", help="generated parts (brep_parts seeds)")
-    ap.add_argument("--sheets", default="", help="thin-walled parts (brep_sheets seeds)")
+    ap.add_argument("--sheets", default="0,5", help="thin-walled parts (brep_sheets seeds)")
     ap.add_argument("--step", default="00000036,00000060", help="real STEP parts (ABC ids)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "brep_gallery.png"))
     a = ap.parse_args(argv)
@@ -63,7 +63,7 @@ def main(argv=None):
     items += [(brep_parts.load_cloud(int(s), family="sheets"), f"thin-walled seed {s}")
               for s in a.sheets.split(",") if s]
     items += [(brep.load_step_cloud(m), f"real ABC {m} (STEP)") for m in a.step.split(",") if m]
-    cols = 4
+    cols = 5
     rows = (len(items) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows), dpi=100)
     for ax in np.ravel(axes):
