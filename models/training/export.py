@@ -52,6 +52,7 @@ def load_net(arch, ckpt=None):
         net.load_state_dict(st["model"])
         step = int(st["step"])
         net.finetune = st.get("data")  # the data tag of a fine-tune run (train.py --name), None for the base run
+        net.run = os.path.splitext(os.path.basename(path))[0]  # train.py's run name (its checkpoint's stem)
     else:
         torch.manual_seed(0)
         net = GeoNet(arch)
@@ -137,7 +138,8 @@ def export(net, arch, step, out_dir, metrics_path=None, contract="features"):
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
         "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": WIDE_K if net.multiscale else K,
-        "geoattn.version": (f"{MULTISCALE_VERSION}+finetune-step{step}" if net.multiscale else f"{VERSION}+step{step}"),
+        "geoattn.version": (f"{MULTISCALE_VERSION}+{getattr(net, 'run', 'finetune')}-step{step}" if net.multiscale
+                            else f"{VERSION}+step{step}"),
         "geoattn.data": DATA_RECIPE + (f"; fine-tune {net.finetune}" if getattr(net, "finetune", None) else ""),
         "geoattn.metrics": metrics_for(arch, metrics_path), **meta})
     return path

@@ -140,7 +140,7 @@ def test_parity(arch):
     # The shipped file computes ServingNet(net) for the exported weights.
     path = os.path.join(MODELS, f"{arch}.onnx")
     net, step = trained(arch)
-    assert re.search(rf"\+(finetune-)?step{step}$", meta(path)["geoattn.version"]), meta(path)["geoattn.version"]
+    assert re.search(rf"\+([\w.-]+-)?step{step}$", meta(path)["geoattn.version"]), meta(path)["geoattn.version"]
     session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
     # ONNX Runtime's kernels round differently from PyTorch's, and a near-tie in some point's feature-space kNN
     # may then pick the other neighbour. The global max over the patch carries such a flip to every point of
