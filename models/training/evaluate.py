@@ -244,9 +244,10 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=0, help="the binary's --threads (0: its default, a session per core)")
     ap.add_argument("--condition", default="clean", choices=sorted(PROTOCOLS))
     ap.add_argument("--embed", action="store_true", help="write geoattn.metrics (clean abc-val) into the ONNX files")
-    ap.add_argument("--set", default="abc-val", choices=["abc-val", "step-test", "synth-test", "fandisk"],
+    ap.add_argument("--set", default="abc-val", choices=["abc-val", "step-test", "synth-test", "fandisk", "sheets-val"],
                     help="abc-val: the 4 validation ABC models; step-test: the 13 real STEP parts held out of the "
-                         "B-rep pool (brep.step_split); synth-test: the synthetic test shapes")
+                         "B-rep pool (brep.step_split); synth-test: the synthetic test shapes; sheets-val: the "
+                         "cached validation parts of the thin-walled B-rep family (brep_sheets.py)")
     a = ap.parse_args(argv)
 
     t0 = time.time()
@@ -273,6 +274,13 @@ def main(argv=None):
         import brep, brep_pool
         eval_clouds = [(mid, brep.load_step_cloud(mid, n=n_points)) for mid in brep_pool.real_ids("test")]
         stem, protocol = "results_step-test", f"abc-step-test13-{n_points // 1000}k-brep-served-v1"
+    elif a.set == "sheets-val":  # thin-walled generated parts held out of training (seed % 6 == 4)
+        import brep_parts
+        seeds = brep_parts.cached_seeds("val", n_points, family="sheets")
+        if not seeds:
+            sys.exit("no thin-walled validation parts cached: brep_parts.py --family sheets --seeds 0:300")
+        eval_clouds = [(f"sheet{s:06d}", brep_parts.load_cloud(s, n_points, family="sheets")) for s in seeds]
+        stem, protocol = "results_sheets-val", f"brep-sheets-val{len(seeds)}-{n_points // 1000}k-served-v1"
     else:
         import synth
         eval_clouds = [(f"synth{i}", c) for i, c in enumerate(synth.load_split("test"))]
