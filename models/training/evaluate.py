@@ -169,8 +169,10 @@ def predict_with_binary(binary, models_dir, model, points, threads, workdir):
 
 
 def condition_rng(mid):
-    """The random stream of a condition on model `mid`: the same corrupted cloud on every run."""
-    return np.random.default_rng(int(mid) if mid.isdigit() else 0)
+    """The random stream of a condition on model `mid` (seeded by the digits of its id): the same corrupted cloud on
+    every run, and a different one per part."""
+    digits = re.sub(r"\D", "", mid)
+    return np.random.default_rng(int(digits) if digits else 0)
 
 
 def point_subset(c, keep):
