@@ -19,6 +19,7 @@ import argparse
 import glob
 import math
 import os
+import re
 import sys
 import time
 
@@ -648,7 +649,7 @@ def summarize(n=brep.N_POINTS, out=PARTS_DIR):
     took, other = {}, {}
     for c in clouds:
         for op in str(c["ops"]).split(";")[1:]:
-            name = op.split("(")[0].split(":")[0]
+            name = re.match(r"[A-Za-z_ ]*", op).group(0).strip()  # "bends rolled 1/3" counts as "bends rolled"
             d = took if ":" not in op and not op.startswith(("fillet(0/", "chamfer(0/")) else other
             d[name] = d.get(name, 0) + 1
     print("features applied (skipped: failed, rejected or no edge blended): " + ", ".join(
