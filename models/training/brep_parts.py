@@ -53,7 +53,8 @@ from OCP.collections import IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher  # n
 from OCP.gp import gp_Ax1, gp_Ax2, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec  # noqa: E402
 
 PARTS_DIR = os.path.join(brep.BREP_DIR, "parts")
-# a family of parts: its builder (rng -> (shape, log)), the salt of its seeds' random streams, its cache
+# a family of parts: its builder (rng -> (shape, log)), the salt of its seeds' random streams (one per family, so
+# that no two families share a part's stream), its cache
 FAMILIES = {"parts": ("brep_parts:build_part", 20261215, PARTS_DIR),
             "sheets": ("brep_sheets:build_sheet_part", 20261220, os.path.join(brep.BREP_DIR, "sheets"))}
 PARTS_RECIPE = "brepparts-v1"
@@ -85,6 +86,12 @@ def bbox(shape):
 def volume(shape):
     g = GProp_GProps()
     BRepGProp.VolumeProperties_s(shape, g)
+    return g.Mass()
+
+
+def surface_area(shape):
+    g = GProp_GProps()
+    BRepGProp.SurfaceProperties_s(shape, g)
     return g.Mass()
 
 
@@ -441,12 +448,14 @@ def f_polar_pattern(rng, s, lo, hi, size):
 
 
 def top_faces(s, hi):
-    """The faces of s lying in its top plane z = hi[2]."""
+    """The faces of s lying in its top plane z = hi[2]; raises if there is none."""
     top = []
     for f in (TopoDS.Face(f) for f in sub_shapes(s, TopAbs_FACE)):
         flo, fhi = bbox(f)
         if fhi[2] > hi[2] - 1e-6 and flo[2] > hi[2] - 1e-6:
             top.append(f)
+    if not top:
+        raise RuntimeError("no top face")
     return top
 
 
@@ -465,17 +474,12 @@ def thickened_shell(s, open_faces, t):
 
 def hollow(s, hi, t):
     """s hollowed to walls of thickness t, open at the top."""
-    top = top_faces(s, hi)
-    if not top:
-        raise RuntimeError("no top face")
-    return thickened_shell(s, top, t)
+    return thickened_shell(s, top_faces(s, hi), t)
 
 
 def f_shell(rng, s, lo, hi, size):
     """Hollow the part, removing its top face(s) (the open side shows both walls of the shell)."""
-    top = top_faces(s, hi)
-    if not top:
-        raise RuntimeError("no top face")
+    top = top_faces(s, hi)  # before the draw of t: a part without a top face consumes no random number here
     t = min(size * rng.uniform(0.03, 0.08), 0.2 * float(np.min(hi - lo)))
     return thickened_shell(s, top, t)
 

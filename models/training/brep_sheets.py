@@ -24,21 +24,12 @@ import brep
 import brep_parts as bp
 from OCP.BRepAdaptor import BRepAdaptor_Curve
 from OCP.BRepFilletAPI import BRepFilletAPI_MakeFillet
-from OCP.BRepGProp import BRepGProp
 from OCP.BRepPrimAPI import BRepPrimAPI_MakeCylinder
-from OCP.GProp import GProp_GProps
 from OCP.TopAbs import TopAbs_EDGE
 from OCP.TopoDS import TopoDS
 from OCP.gp import gp_Ax2, gp_Dir, gp_Pnt
 
 THICKNESS_H = (0.8, 4.0)  # wall thickness in expected sampling distances
-SEED_SALT = 20261220  # keeps the family's random streams apart from brep_parts' (salt 20261215)
-
-
-def area(shape):
-    g = GProp_GProps()
-    BRepGProp.SurfaceProperties_s(shape, g)
-    return g.Mass()
 
 
 def expected_spacing(surface_area, n=brep.N_POINTS):
@@ -141,8 +132,8 @@ def sheet_metal(rng, size):
     # a notch at a free edge (z = 0 or z = width) of a flange
     if rng.random() < 0.5:
         i = int(rng.integers(len(pts) - 1))
-        d = (pts[i + 1] - pts[i]) / np.linalg.norm(pts[i + 1] - pts[i])
         seg = np.linalg.norm(pts[i + 1] - pts[i])
+        d = (pts[i + 1] - pts[i]) / seg
         a, depth = seg * rng.uniform(0.1, 0.3), width * rng.uniform(0.1, 0.3)
         c = pts[i] + rng.uniform(0.35, 0.65) * (pts[i + 1] - pts[i]) + 0.5 * t * nrm[i]
         z0 = -1.0 if rng.random() < 0.5 else width - depth
@@ -163,7 +154,7 @@ def hollowed_body(rng, size):
     if not bp.is_good(s):
         raise RuntimeError("invalid base")
     lo, hi = bp.bbox(s)
-    h = expected_spacing(2.0 * area(s))
+    h = expected_spacing(2.0 * bp.surface_area(s))
     t = h * rng.uniform(*THICKNESS_H)
     s = bp.hollow(s, hi, t)
     return s, [desc, f"shell(t={t:.5f}={t / h:.2f}h)"]

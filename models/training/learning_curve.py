@@ -44,21 +44,16 @@ def chained(runs):
 
 
 def chained_served(runs):
-    """(x, rows, run starts) over the runs with a served curve, x as in `chained` (each run after the previous)."""
-    xs, rows, starts, offset = [], [], [], 0
-    for run in runs:
-        hist, served = (os.path.join(RUNS, f"{run}-{kind}.csv") for kind in ("history", "served"))
-        if not os.path.exists(hist):
-            continue
-        with open(hist) as f:
-            last = max(int(r["step"]) for r in csv.DictReader(f))
+    """(x, rows, run starts) over the runs with a served curve, each run at its offset in `chained`."""
+    xs, rows, starts = [], [], []
+    for offset, run in chained(runs)[2]:
+        served = os.path.join(RUNS, f"{run}-served.csv")
         if os.path.exists(served):
             with open(served) as f:
                 got = sorted(csv.DictReader(f), key=lambda r: int(r["step"]))
             starts.append((offset, run))
             xs += [offset + int(r["step"]) for r in got]
             rows += got
-        offset += last
     return xs, rows, starts
 
 
