@@ -658,6 +658,12 @@ def summarize(n=brep.N_POINTS, out=PARTS_DIR):
             d[name] = d.get(name, 0) + 1
     print("features applied (skipped: failed, rejected or no edge blended): " + ", ".join(
         f"{k} {took.get(k, 0)} ({other.get(k, 0)})" for k in sorted(set(took) | set(other))))
+    # the thin-walled family logs each part's wall thickness t: against the spacing its cloud has
+    walls = [float(m.group(1)) / float(c["h"]) for c in clouds
+             for m in [re.search(r"\bt=([0-9.]+)=", str(c["ops"]))] if m]
+    if walls:
+        print(f"wall thickness / h of the cloud: {min(walls):.2f}-{max(walls):.2f}, median {np.median(walls):.2f} "
+              f"({len(walls)} parts)")
 
 
 def parse_seeds(spec):

@@ -1,11 +1,12 @@
-"""Thin-walled random parts, whose walls are 0.8-4 sampling distances thick at 32k points: the `sheets` family.
+"""Thin-walled random parts, whose walls are a few sampling distances thick at 32k points: the `sheets` family.
 
     OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_parts.py --family sheets --seeds 0:300 --jobs 2
 
 Where two sides of a wall lie within a few h of each other, a kNN patch mixes points of opposite normals: a plate
 looks like an edge. The main family's walls are rarely that thin (ribs and shells are 2-8% of the part's size, a few
-h at 32k points), and the nets call such walls sharp. Two kinds, both sized from the sampling distance the part will
-have (`expected_spacing`), so every part is thin where it matters:
+h at 32k points), and the nets call such walls sharp. Two kinds, both sized as 0.8-4 times an estimate of the
+sampling distance the part will have (`expected_spacing`), so every part is thin where it matters (`brep_parts.py
+--family sheets --summary` prints the thickness against each cloud's measured spacing h):
 
 - bent sheet metal: an open polyline of 2-5 flanges (bends of 30-150 degrees, half of them 90), thickened to t and
   extruded; each bend kept sharp or rolled with an inner radius of 0.5-3 t (outer radius + t, tangent: not sharp);
@@ -29,11 +30,12 @@ from OCP.TopAbs import TopAbs_EDGE
 from OCP.TopoDS import TopoDS
 from OCP.gp import gp_Ax2, gp_Dir, gp_Pnt
 
-THICKNESS_H = (0.8, 4.0)  # wall thickness in expected sampling distances
+THICKNESS_H = (0.8, 4.0)  # wall thickness in units of expected_spacing
 
 
 def expected_spacing(surface_area, n=brep.N_POINTS):
-    """The mean nearest-neighbour distance of n evenly spread points on that area (Poisson-disk: ~0.93 sqrt(A/n))."""
+    """An estimate of the mean nearest-neighbour distance of n evenly spread points on that area; the clouds built
+    have a smaller one (`brep_parts.py --family sheets --summary` prints the walls against it)."""
     return 0.93 * math.sqrt(surface_area / n)
 
 
