@@ -115,6 +115,7 @@ pub async fn run(args: BenchArgs) -> Result<(), String> {
                 model: model.clone(),
                 outputs: Outputs::default(),
                 orient,
+                rotations: None,
             };
             let t = Instant::now();
             let p = pipeline.predict(request, None).await.map_err(|e| format!("{model}: {e}"))?;

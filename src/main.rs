@@ -200,8 +200,13 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
     let metrics = Metrics::new();
     let engine = start_engine(&args.engine, &metrics, args.model != PCA_MODEL).await?;
     let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
-    let request =
-        PredictRequest { input: Input::Encoded { format, bytes }, model: args.model.clone(), outputs, orient };
+    let request = PredictRequest {
+        input: Input::Encoded { format, bytes },
+        model: args.model.clone(),
+        outputs,
+        orient,
+        rotations: None,
+    };
     let prediction = pipeline.predict(request, Some(progress_bar())).await.map_err(|e| e.to_string())?;
     let cloud = prediction.annotated();
     let encoded = match out_format {

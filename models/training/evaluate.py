@@ -153,11 +153,13 @@ def mean_dict(ds):
 
 
 # ------------------------------------------------------------------------------------ the product
-def predict_with_binary(binary, models_dir, model, points, threads, workdir):
-    """(normals [M,3], sharp probability [M], summary) from `geoattn predict` on `points`."""
+def predict_with_binary(binary, models_dir, model, points, threads, workdir, rotations=1):
+    """(normals [M,3], sharp probability [M], summary) from `geoattn predict --rotations` on `points`."""
     src, dst = os.path.join(workdir, "in.npy"), os.path.join(workdir, "out.npy")
     np.save(src, points.astype(np.float32))
     cmd = [binary, "predict", src, "-o", dst, "--model", model, "--models-dir", models_dir, "--threads", str(threads)]
+    if rotations != 1:  # a binary without the flag still answers the plain prediction
+        cmd += ["--rotations", str(rotations)]
     t = time.time()
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     if run.returncode != 0:
@@ -245,6 +247,8 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(MODELS_DIR, "eval"))
     ap.add_argument("--threads", type=int, default=0, help="the binary's --threads (0: its default, a session per core)")
     ap.add_argument("--condition", default="clean", choices=sorted(PROTOCOLS))
+    ap.add_argument("--rotations", type=int, default=1,
+                    help="the binary's --rotations (a test-time rotation ensemble); files get the suffix _rot<N>")
     ap.add_argument("--embed", action="store_true", help="write geoattn.metrics (clean abc-val) into the ONNX files")
     ap.add_argument("--set", default="abc-val", choices=["abc-val", "step-test", "synth-test", "fandisk", "sheets-val"],
                     help="abc-val: the 4 validation ABC models; step-test: the 13 real STEP parts held out of the "
@@ -297,8 +301,11 @@ def main(argv=None):
         eval_clouds = [(mid, unevenly_thinned(c, mid)) for mid, c in eval_clouds]
     if a.condition != "clean":
         stem = f"{stem}_{a.condition}"
+    if a.rotations != 1:
+        stem, protocol = f"{stem}_rot{a.rotations}", f"{protocol}-rot{a.rotations}"
     res = {"protocol": protocol, "condition": a.condition, "val_ids": [m for m, _ in eval_clouds],
            "data": data.DATA_RECIPE, "binary": os.path.relpath(a.binary, REPO), "threads": a.threads,
+           "rotations": a.rotations,
            "sv_threshold_train": thr, "sv_threshold_train_balacc": ba_tr, "models": {}}
     per = {}
     with tempfile.TemporaryDirectory() as work:
@@ -311,7 +318,8 @@ def main(argv=None):
             smooth = None if dist_h is None else dist_h > SMOOTH_H
             thin = thin_wall_mask(c.get("clean_points", pts)[scored], gt_n, float(c["h"]))
             for name in a.models:
-                normals, prob, summary = predict_with_binary(a.binary, a.models_dir, name, pts, a.threads, work)
+                normals, prob, summary = predict_with_binary(a.binary, a.models_dir, name, pts, a.threads, work,
+                                                             a.rotations)
                 normals, prob = normals[scored], prob[scored]
                 m = normal_metrics(normals, gt_n, gt_s, smooth)
                 m.update(summary)
@@ -330,7 +338,7 @@ def main(argv=None):
     with open(os.path.join(a.out, f"{stem}.md"), "w") as fh:
         fh.write(markdown(res))
     print(markdown(res))
-    if a.embed and a.set == "abc-val" and a.condition == "clean":
+    if a.embed and a.set == "abc-val" and a.condition == "clean" and a.rotations == 1:
         from export import metrics_for, set_metadata
         import onnx
         for name in a.models:
@@ -345,7 +353,8 @@ def main(argv=None):
 
 def markdown(res):
     L = [f"Protocol `{res['protocol']}` (condition {res['condition']}), clouds {', '.join(res['val_ids'])}, "
-         f"predicted by `{res['binary']} predict --threads {res['threads']}`. For reference, the surface-variation "
+         f"predicted by `{res['binary']} predict --threads {res['threads']}"
+         f"{'' if res.get('rotations', 1) == 1 else ' --rotations %d' % res['rotations']}`. For reference, the surface-variation "
          f"threshold that maximises balanced accuracy on the training models is {res['sv_threshold_train']:.4g}.", "",
          "### Normals (mean over the evaluated clouds)", "",
          "| method | ang. loss | mean angle ° | % < 10° | ang. loss sharp | mean angle sharp ° | % < 10° sharp "

@@ -21,7 +21,7 @@ use super::status::{code_name, grpc_code, to_status};
 use crate::error::{Error, Result};
 use crate::formats::Format;
 use crate::pipeline::scan::{FramePlace, FrameViews, ScanFrame, StreamScans};
-use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction};
+use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, Rotations};
 
 /// The generated code, also reachable through this adapter for clients that name it so.
 pub use super::proto;
@@ -69,6 +69,7 @@ struct Options {
     model: String,
     outputs: Outputs,
     orient: Orient,
+    rotations: Option<Rotations>,
 }
 
 fn options(r: &pb::PredictRequest) -> Result<Options> {
@@ -94,7 +95,11 @@ fn options(r: &pb::PredictRequest) -> Result<Options> {
             });
         }
     };
-    Ok(Options { model, outputs, orient })
+    let rotations = match r.rotations {
+        0 => None,
+        n => Some(Rotations::new(n.into())?),
+    };
+    Ok(Options { model, outputs, orient, rotations })
 }
 
 /// The request's cloud, handed to the pipeline undecoded (bytes) or as points (floats).
@@ -195,12 +200,20 @@ impl PointCloudService {
                 model: opts.model,
                 outputs: opts.outputs,
                 orient: opts.orient,
+                rotations: opts.rotations,
             };
             return Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, place: None });
         }
         let pipeline = self.serving.pipeline()?;
         let (points, decode) = input(request)?.decode(pipeline.config().max_points)?;
-        let scan_frame = ScanFrame { model: opts.model, outputs: opts.outputs, orient: opts.orient, points, decode };
+        let scan_frame = ScanFrame {
+            model: opts.model,
+            outputs: opts.outputs,
+            orient: opts.orient,
+            rotations: opts.rotations,
+            points,
+            decode,
+        };
         let added = scans.add(&pipeline, &frame.scan_id, scan_frame)?;
         Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request: added.request, place: Some(added.place) })
     }
@@ -263,7 +276,13 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
     ) -> std::result::Result<Response<pb::PredictResponse>, Status> {
         let r = request.into_inner();
         let prepared = options(&r).and_then(|o| {
-            Ok(PredictRequest { input: input(r)?, model: o.model, outputs: o.outputs, orient: o.orient })
+            Ok(PredictRequest {
+                input: input(r)?,
+                model: o.model,
+                outputs: o.outputs,
+                orient: o.orient,
+                rotations: o.rotations,
+            })
         });
         let request = prepared.map_err(|e| {
             self.serving.count_error(&e);

@@ -21,7 +21,7 @@ use crate::engine::{ModelCard, Provider};
 use crate::error::Error;
 use crate::formats::{self, Format};
 use crate::geometry::Point;
-use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, Timings};
+use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, Rotations, Timings};
 
 const PLY_MIME: &str = "application/x-ply";
 /// What a binary PLY answer cannot carry in its body: the model that answered and the patches it ran.
@@ -131,6 +131,9 @@ pub struct PredictQuery {
     outputs: Option<String>,
     /// `none` (default), `consistent` or `viewpoint:x,y,z`.
     orient: Option<String>,
+    /// Rotated copies of each patch whose votes are averaged, 1 to 16 (default: the server's `--rotations`):
+    /// more accurate, and as many times the inference.
+    rotations: Option<String>,
 }
 
 /// JSON request body.
@@ -149,6 +152,8 @@ pub struct PredictBody {
     #[schema(value_type = Option<Object>)]
     #[serde(default, deserialize_with = "super::bounded_json::orient")]
     orient: Option<Orient>,
+    /// Rotated copies of each patch whose votes are averaged, 1 to 16 (default: the server's `--rotations`).
+    rotations: Option<u64>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -239,6 +244,7 @@ async fn predict_inner(
     let mut model = query.model;
     let mut outputs = query.outputs.as_deref().map(|o| Outputs::parse(o.split(','))).transpose()?;
     let mut orient = query.orient.as_deref().map(Orient::parse).transpose()?;
+    let mut rotations = query.rotations.as_deref().map(Rotations::parse).transpose()?;
     let input = if format == Format::Json {
         let t = Instant::now();
         let parsed: PredictBody = tokio::task::spawn_blocking(move || serde_json::from_slice::<PredictBody>(&body))
@@ -251,13 +257,21 @@ async fn predict_inner(
             outputs = Some(Outputs::parse(list.iter().map(String::as_str))?);
         }
         orient = parsed.orient.or(orient);
+        if let Some(n) = parsed.rotations {
+            rotations = Some(Rotations::new(n)?);
+        }
         Input::Points { points, decode: t.elapsed() }
     } else {
         Input::Encoded { format, bytes: body.to_vec() }
     };
     let model = model.unwrap_or_else(|| DEFAULT_MODEL.to_string());
-    let request =
-        PredictRequest { input, model, outputs: outputs.unwrap_or_default(), orient: orient.unwrap_or_default() };
+    let request = PredictRequest {
+        input,
+        model,
+        outputs: outputs.unwrap_or_default(),
+        orient: orient.unwrap_or_default(),
+        rotations,
+    };
     let prediction = state.serving.predict("http", request).await?;
 
     let wants_ply = headers

@@ -22,11 +22,17 @@ fn request(model: &str, points: Vec<Point>) -> PredictRequest {
         model: model.into(),
         outputs: Outputs::default(),
         orient: Orient::Consistent,
+        rotations: None,
     }
 }
 
 fn config() -> PipelineConfig {
-    PipelineConfig { max_points: CLOUD, pca: PcaParams::default(), cell_fraction: DEFAULT_CELL_FRACTION }
+    PipelineConfig {
+        max_points: CLOUD,
+        pca: PcaParams::default(),
+        cell_fraction: DEFAULT_CELL_FRACTION,
+        rotations: Rotations::ONE,
+    }
 }
 
 /// Seconds spent in `stages` by the requests that finished them, and how many finished the first.

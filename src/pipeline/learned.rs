@@ -1,29 +1,76 @@
 //! The learned models: tile the cloud into patches, run each network's patches through its batcher, merge
-//! the per-patch votes back onto the points. Of a cloud whose first points only are asked about (a scanner
-//! frame in its context), only those points get patches of their own; the rest fills the patches' bands.
+//! the per-patch votes back onto the points. A rotation ensemble repeats that pass on rotated copies of the
+//! cloud, each tiled anew (the networks see each neighbourhood turned, and the patches' borders fall
+//! elsewhere), and averages the passes' answers, rotated back. Of a cloud whose first points only are asked
+//! about (a scanner frame in its context), only those points get patches of their own; the rest fills the
+//! patches' bands.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use super::{
-    LEARNED_SHARP_THRESHOLD, Orient, Outputs, Pipeline, Prediction, Progress, Timings, apply_orient, cancellable, ms,
+    LEARNED_SHARP_THRESHOLD, Orient, Outputs, Pipeline, Prediction, Progress, Rotations, Timings, apply_orient,
+    cancellable, ms,
 };
 use crate::cancel::Cancel;
 use crate::engine::{Head, LearnedModel, ModelCard, Task};
 use crate::error::{Error, Result};
 use crate::geometry::knn::KnnIndex;
 use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
+use crate::geometry::rotation::{Rotation, ensemble};
 use crate::geometry::tiling::{Tiling, TilingParams, tile_around};
-use crate::geometry::{Point, UnitFrame};
+use crate::geometry::{Point, UnitFrame, dot, normalize_or};
 
 /// What a request asks of a learned model once decoded: the cloud, of which the first `answered` points are asked
-/// about (the rest is context), the outputs and their orientation.
+/// about (the rest is context), the outputs, their orientation and the rotations of the ensemble.
 pub(super) struct LearnedJob {
     pub points: Arc<Vec<Point>>,
     pub answered: usize,
     pub outputs: Outputs,
     pub orient: Orient,
+    pub rotations: Rotations,
+}
+
+/// The networks to run, each with the wanted tasks it answers.
+type Heads = Vec<(Head, Vec<Task>)>;
+
+/// The cloud a pass tiles: as the client sent it (the pass brings it into its unit frame) or already there.
+enum PassInput {
+    Sent(Arc<Vec<Point>>),
+    Unit(Arc<Vec<Point>>),
+}
+
+/// One pass's answer, in the cloud's unit frame (normals rotated back), and what it cost.
+struct Pass {
+    normals: Option<Vec<Point>>,
+    probability: Option<Vec<f32>>,
+    /// The cloud in its unit frame, and the frame where this pass made it.
+    unit_points: Arc<Vec<Point>>,
+    frame: Option<UnitFrame>,
+    patches: usize,
+    tiling: Duration,
+    queue: Duration,
+    inference: Duration,
+    merge: Duration,
+}
+
+/// Patches done over all passes, and the total as far as it is known: the passes still to come are counted
+/// at the size of the one running.
+struct PassProgress {
+    progress: Option<Progress>,
+    done: AtomicUsize,
+    passes: usize,
+}
+
+impl PassProgress {
+    fn tick(&self, n: usize, pass: usize, pass_total: usize, done_before: usize) {
+        let done = self.done.fetch_add(n, Ordering::Relaxed) + n;
+        if let Some(p) = &self.progress {
+            p(done, done_before + pass_total * (self.passes - pass));
+        }
+    }
 }
 
 impl Pipeline {
@@ -34,10 +81,10 @@ impl Pipeline {
         progress: Option<Progress>,
         cancel: &Cancel,
     ) -> Result<Prediction> {
-        let LearnedJob { points, answered, outputs, orient: how } = job;
+        let LearnedJob { points, answered, outputs, orient: how, rotations } = job;
         // The networks to run, each with the wanted tasks it answers: a task goes to the first network that
         // answers it, and a network with both heads runs once for both.
-        let mut heads: Vec<(Head, Vec<Task>)> = Vec::new();
+        let mut heads: Heads = Vec::new();
         for (wanted, task) in [(outputs.normals, Task::Normals), (outputs.sharp, Task::Sharp)] {
             let Some(head) = model.head(task) else { continue };
             if !wanted {
@@ -48,7 +95,98 @@ impl Pipeline {
                 None => heads.push((head.clone(), vec![task])),
             }
         }
+        let heads = Arc::new(heads);
 
+        let rotations = ensemble(rotations.get());
+        let progress = PassProgress { progress, done: AtomicUsize::new(0), passes: rotations.len() };
+        let (mut t_tiling, mut t_queue, mut t_inference, mut t_merge) =
+            (Duration::ZERO, Duration::ZERO, Duration::ZERO, Duration::ZERO);
+        let mut patches = 0;
+        // The first pass brings the cloud into its unit frame, where everything from there on works (normals do
+        // not change under it); the later ones reuse it.
+        let mut cloud = PassInput::Sent(points);
+        let mut frame = None;
+        let mut sum: Option<Pass> = None;
+        for (i, rotation) in rotations.iter().enumerate() {
+            let pass = self.learned_pass(&heads, cloud, *rotation, answered, (i, &progress), cancel);
+            let pass = pass.await?;
+            cloud = PassInput::Unit(pass.unit_points.clone());
+            frame = frame.or(pass.frame);
+            patches += pass.patches;
+            t_tiling += pass.tiling;
+            t_queue += pass.queue;
+            t_inference += pass.inference;
+            t_merge += pass.merge;
+            // Folded as the passes come, so that at most two passes' answers are held.
+            sum = Some(match sum {
+                None => pass,
+                Some(sum) => fold(sum, pass),
+            });
+        }
+        self.observe_stage("tiling", t_tiling);
+        let Pass { mut normals, mut probability, unit_points: pts, .. } = sum.expect("one rotation at least");
+        let how = match (how, frame) {
+            (Orient::Viewpoint(v), Some(frame)) => Orient::Viewpoint(frame.apply(v)),
+            (other, _) => other,
+        };
+        let passes = rotations.len();
+        let (normals, probability, t_mean, t_orient) = cancellable("merge", cancel, &self.metrics, move |stop| {
+            let t = Instant::now();
+            if passes > 1 {
+                if let Some(n) = normals.as_mut() {
+                    n.iter_mut().for_each(|v| *v = normalize_or(*v, [0.0, 0.0, 1.0]));
+                }
+                if let Some(p) = probability.as_mut() {
+                    p.iter_mut().for_each(|v| *v /= passes as f32);
+                }
+            }
+            let t_mean = t.elapsed();
+            stop.check()?;
+            let t = Instant::now();
+            // Only the points asked about: the context beyond the patches' bands has no votes to orient.
+            if let Some(n) = normals.as_mut() {
+                let probability = probability.as_deref().map(|p| &p[..answered]);
+                apply_orient(&pts[..answered], &mut n[..answered], probability, how, None, stop)?;
+            }
+            Ok((normals, probability, t_mean, t.elapsed()))
+        })
+        .await?;
+        t_merge += t_mean;
+        self.observe_stage("merge", t_merge);
+        self.observe_stage("orient", t_orient);
+        let sharp = probability.as_ref().map(|p| p.iter().map(|&p| p >= LEARNED_SHARP_THRESHOLD).collect());
+        Ok(Prediction {
+            model: String::new(),
+            points: Vec::new(),
+            patches,
+            normals,
+            sharp,
+            sharp_probability: probability,
+            timings: Timings {
+                tiling: ms(t_tiling),
+                queue: ms(t_queue),
+                inference: ms(t_inference),
+                merge: ms(t_merge),
+                orient: ms(t_orient),
+                ..Timings::default()
+            },
+        })
+    }
+
+    /// Tile the cloud turned by `rotation`, run every network on its patches and merge their votes; the normals
+    /// come back turned back. `at`: this pass's index and the request's progress.
+    async fn learned_pass(
+        &self,
+        heads: &Arc<Heads>,
+        cloud: PassInput,
+        rotation: Rotation,
+        answered: usize,
+        at: (usize, &PassProgress),
+        cancel: &Cancel,
+    ) -> Result<Pass> {
+        let (pass, progress) = at;
+        // The passes run one after another: every patch counted so far is an earlier pass's.
+        let done_before = progress.done.load(Ordering::Relaxed);
         // One tiling per distinct patch size (the networks of a one-head-per-file model may differ).
         let sizes: Vec<usize> = {
             let mut s: Vec<usize> = heads.iter().map(|(h, _)| h.card.patch_points).collect();
@@ -57,41 +195,37 @@ impl Pipeline {
             s
         };
         let t = Instant::now();
-        // Everything from here works in the cloud's unit frame; normals do not change under it.
-        let (points, how, tilings) = {
-            let points = points.clone();
-            let cell_fraction = self.config.cell_fraction;
-            cancellable("tiling", cancel, &self.metrics, move |stop| {
-                let frame = UnitFrame::of(&points);
-                let how = match how {
-                    Orient::Viewpoint(v) => Orient::Viewpoint(frame.apply(v)),
-                    other => other,
-                };
-                let points = Arc::new(frame.apply_all(&points));
-                stop.check()?;
-                let index = KnnIndex::new(&points);
-                let tilings = sizes
-                    .into_iter()
-                    .map(|p| {
-                        let params = TilingParams::with_cell_fraction(p, cell_fraction);
-                        Ok((p, Arc::new(tile_around(&points, &index, params, answered, stop)?)))
-                    })
-                    .collect::<std::result::Result<BTreeMap<usize, Arc<Tiling>>, _>>()?;
-                Ok((points, how, tilings))
-            })
-            .await?
-        };
+        let cell_fraction = self.config.cell_fraction;
+        let (unit_points, frame, points, tilings) = cancellable("tiling", cancel, &self.metrics, move |stop| {
+            let (unit, frame) = match cloud {
+                PassInput::Sent(points) => {
+                    let frame = UnitFrame::of(&points);
+                    (Arc::new(frame.apply_all(&points)), Some(frame))
+                }
+                PassInput::Unit(points) => (points, None),
+            };
+            stop.check()?;
+            let turned = if rotation == Rotation::IDENTITY {
+                unit.clone()
+            } else {
+                Arc::new(unit.iter().map(|&p| rotation.apply(p)).collect())
+            };
+            stop.check()?;
+            let index = KnnIndex::new(&turned);
+            let tilings = sizes
+                .into_iter()
+                .map(|p| {
+                    let params = TilingParams::with_cell_fraction(p, cell_fraction);
+                    Ok((p, Arc::new(tile_around(&turned, &index, params, answered, stop)?)))
+                })
+                .collect::<std::result::Result<BTreeMap<usize, Arc<Tiling>>, _>>()?;
+            Ok((unit, frame, turned, tilings))
+        })
+        .await?;
         let t_tiling = t.elapsed();
-        self.observe_stage("tiling", t_tiling);
 
         let total: usize = heads.iter().map(|(h, _)| tilings[&h.card.patch_points].patches.len()).sum();
-        let done = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let tick = |n: usize| {
-            let d = done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n;
-            if let Some(p) = &progress {
-                p(d, total);
-            }
-        };
+        let tick = |n: usize| progress.tick(n, pass, total, done_before);
         let runs = heads.iter().map(|(h, _)| run_head(h, points.clone(), tilings[&h.card.patch_points].clone(), &tick));
         let results = futures_join_all(runs).await;
         let mut normals_votes = None;
@@ -113,7 +247,7 @@ impl Pipeline {
         let patches = tilings.values().map(|t| t.patches.len()).max().unwrap_or(0);
 
         let pts = points.clone();
-        let (normals, probability, t_merge, t_orient) = cancellable("merge", cancel, &self.metrics, move |stop| {
+        let (normals, probability, t_merge) = cancellable("merge", cancel, &self.metrics, move |stop| {
             let t = Instant::now();
             let m = pts.len();
             let probability = sharp_votes.map(|(votes, tiling)| {
@@ -124,44 +258,47 @@ impl Pipeline {
                 merge_scalar(m, &tiling, &weights, &probs)
             });
             stop.check()?;
-            let mut normals = normals_votes.map(|(votes, tiling)| {
+            let normals = normals_votes.map(|(votes, tiling)| {
                 let weights = patch_weights(&pts, &tiling);
                 let normals: Vec<Vec<Point>> = (0..tiling.patches.len())
                     .map(|p| votes.of_patch(p).chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
                     .collect();
-                merge_normals(m, &tiling, &weights, &normals)
+                let mut merged = merge_normals(m, &tiling, &weights, &normals);
+                if rotation != Rotation::IDENTITY {
+                    merged.iter_mut().for_each(|n| *n = rotation.unapply(*n));
+                }
+                merged
             });
-            let t_merge = t.elapsed();
-            stop.check()?;
-            let t = Instant::now();
-            // Only the points asked about: the context beyond the patches' bands has no votes to orient.
-            if let Some(n) = normals.as_mut() {
-                let probability = probability.as_deref().map(|p| &p[..answered]);
-                apply_orient(&pts[..answered], &mut n[..answered], probability, how, None, stop)?;
-            }
-            Ok((normals, probability, t_merge, t.elapsed()))
+            Ok((normals, probability, t.elapsed()))
         })
         .await?;
-        self.observe_stage("merge", t_merge);
-        self.observe_stage("orient", t_orient);
-        let sharp = probability.as_ref().map(|p| p.iter().map(|&p| p >= LEARNED_SHARP_THRESHOLD).collect());
-        Ok(Prediction {
-            model: String::new(),
-            points: Vec::new(),
-            patches,
+        Ok(Pass {
             normals,
-            sharp,
-            sharp_probability: probability,
-            timings: Timings {
-                tiling: ms(t_tiling),
-                queue: ms(queue),
-                inference: ms(inference),
-                merge: ms(t_merge),
-                orient: ms(t_orient),
-                ..Timings::default()
-            },
+            probability,
+            unit_points,
+            frame,
+            patches,
+            tiling: t_tiling,
+            queue,
+            inference,
+            merge: t_merge,
         })
     }
+}
+
+/// Two passes' answers summed: probabilities added, each normal of `b` flipped to agree with `a`'s (normals are
+/// unoriented) and added. The sums are normalised once every pass is in.
+fn fold(mut a: Pass, b: Pass) -> Pass {
+    if let (Some(sum), Some(add)) = (a.normals.as_mut(), b.normals) {
+        for (s, n) in sum.iter_mut().zip(add) {
+            let sign = if dot(*s, n) < 0.0 { -1.0 } else { 1.0 };
+            *s = std::array::from_fn(|k| s[k] + sign * n[k]);
+        }
+    }
+    if let (Some(sum), Some(add)) = (a.probability.as_mut(), b.probability) {
+        sum.iter_mut().zip(add).for_each(|(s, p)| *s += p);
+    }
+    a
 }
 
 fn sigmoid(x: f32) -> f32 {

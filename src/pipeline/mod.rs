@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 pub use models::{EngineSummary, ServedModel};
 pub use prediction::{Prediction, Progress, Timings};
-pub use request::{Input, Orient, Outputs, PredictRequest};
+pub use request::{Input, Orient, Outputs, PredictRequest, Rotations};
 
 use crate::cancel::{Cancel, Cancelled};
 use crate::engine::Engine;
@@ -45,6 +45,8 @@ pub struct PipelineConfig {
     pub pca: PcaParams,
     /// Share of a patch that is its own cell (the rest is context): see `TilingParams::with_cell_fraction`.
     pub cell_fraction: f32,
+    /// Rotated copies per patch for a request that names none.
+    pub rotations: Rotations,
 }
 
 pub struct Pipeline {
@@ -107,7 +109,8 @@ impl Pipeline {
         // Dropped with this future, however it ends: a stage still running then stops at its next check.
         let cancel = Cancel::new();
         let _cancel_on_drop = cancel.on_drop();
-        let PredictRequest { input, model: name, outputs, orient } = request;
+        let PredictRequest { input, model: name, outputs, orient, rotations } = request;
+        let rotations = rotations.unwrap_or(self.config.rotations);
         let model = self.model(&name)?;
         model.check_outputs(outputs)?;
         let max_points = self.config.max_points;
@@ -136,7 +139,7 @@ impl Pipeline {
             ModelKind::Classical => self.run_pca(points.clone(), outputs, orient, &cancel).await?,
             ModelKind::Learned(m) => {
                 let _in_flight = self.engine.in_flight.enter();
-                let job = learned::LearnedJob { points: points.clone(), answered, outputs, orient };
+                let job = learned::LearnedJob { points: points.clone(), answered, outputs, orient, rotations };
                 self.run_learned(m, job, progress, &cancel).await?
             }
         };

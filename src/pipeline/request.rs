@@ -7,6 +7,7 @@ use serde::Deserialize;
 use crate::error::{Error, Result};
 use crate::formats::{self, Format};
 use crate::geometry::Point;
+use crate::geometry::rotation::MAX_ROTATIONS;
 
 /// Which outputs to compute.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -110,6 +111,42 @@ impl<'de> Deserialize<'de> for Orient {
     }
 }
 
+/// How many rotated copies of each patch a learned model runs, their votes averaged (`geometry::rotation`): more
+/// accurate, and as many times the inference. `pca` is rotation-invariant and answers the same for any count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Rotations(usize);
+
+impl Rotations {
+    /// One pass: the plain prediction.
+    pub const ONE: Rotations = Rotations(1);
+
+    /// A client's count, checked: 1 to `MAX_ROTATIONS`.
+    pub fn new(n: u64) -> Result<Self> {
+        match usize::try_from(n) {
+            Ok(n) if (1..=MAX_ROTATIONS).contains(&n) => Ok(Rotations(n)),
+            _ => Err(Error::InvalidParameter {
+                name: "rotations",
+                message: format!("{n}: expected a whole number from 1 to {MAX_ROTATIONS}"),
+            }),
+        }
+    }
+
+    /// The query-string / parameter form.
+    pub fn parse(s: &str) -> Result<Self> {
+        let s = s.trim();
+        s.parse::<u64>()
+            .map_err(|_| Error::InvalidParameter {
+                name: "rotations",
+                message: format!("`{}`: expected a whole number from 1 to {MAX_ROTATIONS}", crate::error::clip(s)),
+            })
+            .and_then(Self::new)
+    }
+
+    pub fn get(self) -> usize {
+        self.0
+    }
+}
+
 pub enum Input {
     /// Bytes still to decode.
     Encoded { format: Format, bytes: Vec<u8> },
@@ -142,4 +179,6 @@ pub struct PredictRequest {
     pub model: String,
     pub outputs: Outputs,
     pub orient: Orient,
+    /// `None`: the server's default (`--rotations`).
+    pub rotations: Option<Rotations>,
 }

@@ -1,5 +1,5 @@
 //! Scanner mode: the frames of a scan arrive one by one over a stream, and each is answered in the context
-//! of every frame of its scan so far. A scan's first frame fixes its model and outputs; each frame's
+//! of every frame of its scan so far. A scan's first frame fixes its model, outputs and rotations; each frame's
 //! viewpoint applies to that frame's points only; once the stream ends, every scan is predicted whole.
 //!
 //! # What a frame costs
@@ -41,7 +41,7 @@ use std::ops::Range;
 use std::sync::Mutex;
 use std::time::Duration;
 
-use super::{Input, Orient, Outputs, Pipeline, PredictRequest, Prediction};
+use super::{Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, Rotations};
 use crate::error::{Error, Result};
 use crate::geometry::knn::growing::{Bounds, GrowingIndex};
 use crate::geometry::{Point, orient};
@@ -54,6 +54,7 @@ pub struct ScanFrame {
     pub model: String,
     pub outputs: Outputs,
     pub orient: Orient,
+    pub rotations: Option<Rotations>,
     pub points: Vec<Point>,
     /// How long decoding the points took.
     pub decode: Duration,
@@ -113,6 +114,7 @@ struct Scan {
     views: FrameViews,
     model: String,
     outputs: Outputs,
+    rotations: Option<Rotations>,
     consistent: bool,
     reach: Reach,
 }
@@ -124,6 +126,7 @@ impl Scan {
             model: self.model.clone(),
             outputs: self.outputs,
             orient: if self.consistent { Orient::Consistent } else { Orient::None },
+            rotations: self.rotations,
         }
     }
 
@@ -187,7 +190,7 @@ impl StreamScans {
             });
         }
         if !state.by_id.contains_key(scan_id) {
-            // The first frame fixes the scan's model and outputs; check the model before keeping any point.
+            // The first frame fixes the scan's model, outputs and rotations; check the model before keeping any point.
             let served = pipeline.model(&frame.model)?;
             let reach = match served.patch_points() {
                 Some(p) => Reach::Patch(p),
@@ -202,6 +205,7 @@ impl StreamScans {
                     views: FrameViews::default(),
                     model: frame.model,
                     outputs: frame.outputs,
+                    rotations: frame.rotations,
                     consistent: frame.orient == Orient::Consistent,
                     reach,
                 },
@@ -258,13 +262,21 @@ mod tests {
         // A fixed pca threshold: the noise-aware one follows each request's own noise floor (a frame and its
         // context, not the whole scan), so the sharp probabilities would follow it too.
         let pca = PcaParams { noise_factor: 0.0, ..PcaParams::default() };
-        let config = PipelineConfig { max_points, pca, cell_fraction: DEFAULT_CELL_FRACTION };
+        let config =
+            PipelineConfig { max_points, pca, cell_fraction: DEFAULT_CELL_FRACTION, rotations: Rotations::ONE };
         Pipeline::new(Arc::new(Engine::classical_only()), config, Metrics::new())
     }
 
     fn frame(model: &str, points: usize, orient: Orient) -> ScanFrame {
         let points = (0..points).map(|i| [i as f32, (i * i % 7) as f32, 0.0]).collect();
-        ScanFrame { model: model.into(), outputs: Outputs::default(), orient, points, decode: Duration::ZERO }
+        ScanFrame {
+            model: model.into(),
+            outputs: Outputs::default(),
+            orient,
+            rotations: None,
+            points,
+            decode: Duration::ZERO,
+        }
     }
 
     fn points_of(request: &PredictRequest) -> &[Point] {
@@ -294,6 +306,7 @@ mod tests {
             model: PCA_MODEL.into(),
             outputs: Outputs::default(),
             orient: Orient::None,
+            rotations: None,
             points: points.to_vec(),
             decode: Duration::ZERO,
         }
@@ -305,6 +318,7 @@ mod tests {
             model: PCA_MODEL.into(),
             outputs: Outputs::default(),
             orient: Orient::None,
+            rotations: None,
         }
     }
 
@@ -385,6 +399,7 @@ mod tests {
             views: FrameViews::default(),
             model: "net".into(),
             outputs: Outputs::default(),
+            rotations: None,
             consistent: false,
             reach: Reach::Patch(256),
         };

@@ -68,7 +68,12 @@ fn serving(networks: Vec<Head>) -> Pipeline {
         Engine::from_heads(BTreeMap::from([("fake".to_string(), model)]), Provider::Cpu, batching, InFlight::default());
     Pipeline::new(
         Arc::new(engine),
-        PipelineConfig { max_points: 1_000_000, pca: PcaParams::default(), cell_fraction: DEFAULT_CELL_FRACTION },
+        PipelineConfig {
+            max_points: 1_000_000,
+            pca: PcaParams::default(),
+            cell_fraction: DEFAULT_CELL_FRACTION,
+            rotations: Rotations::ONE,
+        },
         Metrics::new(),
     )
 }
@@ -81,7 +86,13 @@ fn pipeline(normals: Option<usize>, sharp: Option<usize>) -> Pipeline {
 }
 
 fn request(points: Vec<Point>, outputs: Outputs, orient: Orient) -> PredictRequest {
-    PredictRequest { input: Input::Points { points, decode: Duration::ZERO }, model: "fake".into(), outputs, orient }
+    PredictRequest {
+        input: Input::Points { points, decode: Duration::ZERO },
+        model: "fake".into(),
+        outputs,
+        orient,
+        rotations: None,
+    }
 }
 
 #[tokio::test]
@@ -181,6 +192,53 @@ fn option_parsing() {
     assert!(serde_json::from_str::<Orient>(r#""sideways""#).is_err());
     assert_eq!(Outputs::parse(["sharp"]).unwrap(), Outputs { normals: false, sharp: true });
     assert!(matches!(Outputs::parse(["colour"]), Err(Error::UnknownOutput(_))));
+    assert_eq!(Rotations::parse(" 16 ").unwrap().get(), 16);
+    assert_eq!(Rotations::new(1).unwrap(), Rotations::ONE);
+    for bad in ["0", "17", "-1", "4.0", "four", "", "18446744073709551616"] {
+        let err = Rotations::parse(bad).unwrap_err();
+        assert!(matches!(err, Error::InvalidParameter { name: "rotations", .. }), "{bad}: {err}");
+    }
+    assert!(Rotations::new(u64::MAX).is_err());
+}
+
+/// A rotation ensemble tiles and runs the cloud once per rotation, turned, and rotates each pass's normals back
+/// before they are averaged: a rotation-equivariant network (PCA inside each patch) answers as in one pass.
+#[tokio::test]
+async fn a_rotation_ensemble_runs_a_pass_per_rotation_and_rotates_its_normals_back() {
+    let (both, net) = network(vec![Task::Normals, Task::Sharp], 256);
+    let p = serving(vec![both]);
+    // An ellipsoid: normals that are not the position's direction, and a surface variation that changes.
+    let pts: Vec<Point> = sphere(3000).into_iter().map(|[x, y, z]| [2.0 * x, y, 0.5 * z]).collect();
+    let one = p.predict(request(pts.clone(), Outputs::default(), Orient::Consistent), None).await.unwrap();
+    let patches_one = net.patches_run.load(Ordering::Relaxed);
+    assert_eq!(patches_one, one.patches);
+    let last = Arc::new(std::sync::Mutex::new((0, 0)));
+    let progress: Progress = {
+        let last = last.clone();
+        Arc::new(move |done, total| *last.lock().unwrap() = (done, total))
+    };
+    let five = PredictRequest {
+        rotations: Some(Rotations::new(5).unwrap()),
+        ..request(pts.clone(), Outputs::default(), Orient::Consistent)
+    };
+    let five = p.predict(five, Some(progress)).await.unwrap();
+    assert_eq!(net.patches_run.load(Ordering::Relaxed) - patches_one, five.patches, "patches counts every pass's");
+    // Each pass tiles its turned cloud anew: about as many patches each time.
+    assert!((4 * one.patches..=6 * one.patches).contains(&five.patches), "{} vs {}", five.patches, one.patches);
+    assert_eq!(*last.lock().unwrap(), (five.patches, five.patches), "progress ends at the total of all passes");
+    for ((a, b), q) in one.normals.unwrap().iter().zip(five.normals.unwrap()).zip(&pts) {
+        assert!(dot(*a, b) > 0.999, "at {q:?}: {a:?} in one pass, {b:?} over five rotations");
+    }
+    for (a, b) in one.sharp_probability.unwrap().iter().zip(five.sharp_probability.unwrap()) {
+        assert!((a - b).abs() < 0.02, "sharp probability {a} in one pass, {b} over five rotations");
+    }
+    // The server's default applies to a request that names none.
+    let (both, net) = network(vec![Task::Normals, Task::Sharp], 256);
+    let mut p = serving(vec![both]);
+    p.config.rotations = Rotations::new(3).unwrap();
+    let out = p.predict(request(pts, Outputs::default(), Orient::None), None).await.unwrap();
+    assert_eq!(net.patches_run.load(Ordering::Relaxed), out.patches);
+    assert!(out.patches >= 2 * one.patches, "{} patches over three rotations, {} in one", out.patches, one.patches);
 }
 
 /// A cloud of which only the first points are asked about (a scanner frame in its context) is tiled around

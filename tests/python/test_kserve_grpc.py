@@ -72,6 +72,19 @@ def test_learned_plane(client, model):
     assert r.as_numpy("sharp_probability").shape == (len(pts),)
 
 
+def test_rotations_parameter(client):
+    pts = plane()
+    one = client.infer("ga", inputs(pts), outputs=outputs("normals"))
+    two = client.infer("ga", inputs(pts), outputs=outputs("normals"), parameters={"rotations": 2})
+    patches = lambda r: r.get_response().parameters["patches"].int64_param
+    assert patches(two) >= 1.5 * patches(one)
+    assert angle_ok(two.as_numpy("normals"), [0, 0, 1], 10) >= 0.9
+    for bad in [17, 0, "two", True]:
+        with pytest.raises(InferenceServerException) as e:
+            client.infer("ga", inputs(pts), outputs=outputs("normals"), parameters={"rotations": bad})
+        assert e.value.status() == "StatusCode.INVALID_ARGUMENT" and "rotations" in e.value.message(), bad
+
+
 def test_errors(client):
     bad = plane(5).copy()
     bad[2, 0] = np.nan

@@ -79,6 +79,18 @@ def test_orient_parameter(client):
     assert outward.mean() > 0.95
 
 
+def test_rotations_parameter(client):
+    pts = plane()
+    one = infer(client, "ga", pts, ["normals"], True)
+    two = infer(client, "ga", pts, ["normals"], True, parameters={"rotations": 2})
+    assert two.get_response()["parameters"]["patches"] >= 1.5 * one.get_response()["parameters"]["patches"]
+    assert angle_ok(two.as_numpy("normals"), [0, 0, 1], 10) >= 0.9
+    for bad in [17, 0, "two", 1.5, True]:
+        with pytest.raises(InferenceServerException) as e:
+            infer(client, "ga", pts, ["normals"], True, parameters={"rotations": bad})
+        assert "rotations" in e.value.message(), bad
+
+
 def raw_post(server, path, body, headers=None):
     req = urllib.request.Request(f"http://{server.http}{path}", data=body, headers=headers or {}, method="POST")
     try:

@@ -53,6 +53,23 @@ def limited_server():
 # predict
 
 
+def test_a_rotation_ensemble_runs_a_pass_per_rotation(client):
+    """`rotations=3`: the server tiles and runs the cloud three times, turned; the answer stays right and is not
+    the one-pass answer (the networks are not exactly rotation-invariant); pca, which is, answers the same."""
+    pts = sphere()
+    one = client.predict(pts, model="ga")
+    three = client.predict(pts, model="ga", rotations=3)
+    assert 2.5 * one.patches <= three.patches <= 3.5 * one.patches, (one.patches, three.patches)
+    assert radial(three.normals, pts) >= 0.99
+    assert not np.array_equal(one.normals, three.normals)
+    a, b = client.predict(pts, model="pca"), client.predict(pts, model="pca", rotations=3)
+    assert np.array_equal(a.normals, b.normals) and np.array_equal(a.sharp, b.sharp)
+    for bad, needle in [(17, "1 to 16"), (0, "from 1"), (2.5, "whole number"), (True, "whole number")]:
+        with pytest.raises(InvalidInputError) as e:
+            client.predict(pts[:100], model="ga", rotations=bad)
+        assert needle in str(e.value), (bad, e.value)
+
+
 def test_sphere_normals_with_pca_are_radial_and_typed(client):
     pts = sphere()
     p = client.predict(pts, model="pca")

@@ -8,8 +8,9 @@ use futures::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::{
-    EXTENSIONS, INPUT_NAME, MODEL_VERSION, ParamValue, SERVER_NAME, f32_from_le, model_metadata, output_tensors,
-    parse_orient, points_from_tensor, predict_request, requested_outputs, resolve_model, response_parameters,
+    EXTENSIONS, INPUT_NAME, MODEL_VERSION, NumberParam, ParamValue, SERVER_NAME, f32_from_le, model_metadata,
+    output_tensors, parse_orient, parse_rotations, points_from_tensor, predict_request, requested_outputs,
+    resolve_model, response_parameters,
 };
 use crate::api::proto::inference as pb;
 use crate::api::serving::Serving;
@@ -34,6 +35,7 @@ impl InferenceService {
         let wanted = requested_outputs(&served, request.outputs.iter().map(|o| o.name.as_str()))?;
         let model = served.name().to_string();
         let orient = parse_orient(request.parameters.get("orient").and_then(string_param))?;
+        let rotations = parse_rotations(request.parameters.get("rotations").map(number_param))?;
         if request.inputs.len() != 1 {
             return Err(Error::InvalidParameter {
                 name: "inputs",
@@ -73,7 +75,7 @@ impl InferenceService {
         .map_err(|_| Error::Internal("decoding the input tensor failed".into()))??;
         let prediction = self
             .serving
-            .predict("grpc-v2", predict_request(points, t.elapsed(), model.clone(), &wanted, orient))
+            .predict("grpc-v2", predict_request(points, t.elapsed(), model.clone(), &wanted, orient, rotations))
             .await?;
         let tensors = output_tensors(&prediction, &wanted)?;
         let mut parameters = HashMap::new();
@@ -102,6 +104,17 @@ impl InferenceService {
             // Like Triton: outputs always travel as raw bytes over gRPC.
             raw_output_contents: tensors.iter().map(|t| t.data.to_bytes()).collect(),
         })
+    }
+}
+
+fn number_param(p: &pb::InferParameter) -> NumberParam<'_> {
+    match &p.parameter_choice {
+        Some(pb::infer_parameter::ParameterChoice::Int64Param(n)) => NumberParam::Int(*n),
+        Some(pb::infer_parameter::ParameterChoice::Uint64Param(n)) => {
+            i64::try_from(*n).map_or(NumberParam::Other, NumberParam::Int)
+        }
+        Some(pb::infer_parameter::ParameterChoice::StringParam(s)) => NumberParam::Text(s),
+        _ => NumberParam::Other,
     }
 }
 

@@ -159,6 +159,14 @@ fn respond(s: &Serving, result: Result<Response>) -> Response {
     }
 }
 
+fn number_param(v: &Value) -> kserve::NumberParam<'_> {
+    match v {
+        Value::Number(n) => n.as_i64().map_or(kserve::NumberParam::Other, kserve::NumberParam::Int),
+        Value::String(s) => kserve::NumberParam::Text(s),
+        _ => kserve::NumberParam::Other,
+    }
+}
+
 fn flag(params: &Map<String, Value>, key: &str) -> Option<bool> {
     params.get(key).and_then(Value::as_bool)
 }
@@ -176,6 +184,7 @@ async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap
 
     let wanted = kserve::requested_outputs(&served, request.outputs.iter().map(|o| o.name.as_str()))?;
     let orient = kserve::parse_orient(request.parameters.get("orient").and_then(Value::as_str))?;
+    let rotations = kserve::parse_rotations(request.parameters.get("rotations").map(number_param))?;
     let all_binary = flag(&request.parameters, "binary_data_output").unwrap_or(false);
     let binary: Vec<bool> = wanted
         .iter()
@@ -189,8 +198,9 @@ async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap
         })
         .collect();
 
-    let prediction =
-        s.predict("http-v2", kserve::predict_request(points, t.elapsed(), model.clone(), &wanted, orient)).await?;
+    let prediction = s
+        .predict("http-v2", kserve::predict_request(points, t.elapsed(), model.clone(), &wanted, orient, rotations))
+        .await?;
     let tensors = kserve::output_tensors(&prediction, &wanted)?;
     let parameters: Map<String, Value> = kserve::response_parameters(&prediction)
         .into_iter()

@@ -14,7 +14,9 @@ use std::time::Duration;
 use crate::engine::Task;
 use crate::error::{Error, Result};
 use crate::geometry::Point;
-use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, ServedModel};
+use crate::pipeline::{
+    DEFAULT_MODEL, Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, Rotations, ServedModel,
+};
 
 pub const INPUT_NAME: &str = "points";
 pub const SERVER_NAME: &str = "geoattn";
@@ -167,18 +169,40 @@ pub fn parse_orient(value: Option<&str>) -> Result<Orient> {
     value.map(Orient::parse).transpose().map(Option::unwrap_or_default)
 }
 
+/// A request parameter's value as the protocol carried it, where a number is expected.
+pub enum NumberParam<'a> {
+    Int(i64),
+    Text(&'a str),
+    /// A boolean, a float, a list...: refused.
+    Other,
+}
+
+/// `rotations` request parameter: an integer 1 to 16, or its decimal string; absent: the server's default.
+pub fn parse_rotations(value: Option<NumberParam>) -> Result<Option<Rotations>> {
+    match value {
+        None => Ok(None),
+        Some(NumberParam::Int(n)) => Rotations::parse(&n.to_string()).map(Some),
+        Some(NumberParam::Text(s)) => Rotations::parse(s).map(Some),
+        Some(NumberParam::Other) => Err(Error::InvalidParameter {
+            name: "rotations",
+            message: "expected an integer parameter from 1 to 16".into(),
+        }),
+    }
+}
+
 pub fn predict_request(
     points: Vec<Point>,
     decode: Duration,
     model: String,
     wanted: &[OutputName],
     orient: Orient,
+    rotations: Option<Rotations>,
 ) -> PredictRequest {
     let outputs = Outputs {
         normals: wanted.contains(&OutputName::Normals),
         sharp: wanted.iter().any(|o| matches!(o, OutputName::Sharp | OutputName::SharpProbability)),
     };
-    PredictRequest { input: Input::Points { points, decode }, model, outputs, orient }
+    PredictRequest { input: Input::Points { points, decode }, model, outputs, orient, rotations }
 }
 
 pub enum TensorData {

@@ -8,6 +8,8 @@ repeated floats. Errors carry their kind in the `geoattn-error-kind` trailer (un
 
 from __future__ import annotations
 
+import dataclasses
+
 import uuid
 from collections.abc import Iterable, Iterator
 
@@ -72,7 +74,7 @@ class GrpcTransport:
                     options = request
                     if viewpoint is not None:
                         mode, vp = parse_orient("viewpoint", viewpoint)
-                        options = PredictRequest(request.points, request.model, request.outputs, mode, vp)
+                        options = dataclasses.replace(request, orient=mode, viewpoint=vp)
                     message = _message(as_points(points), options)
                     yield pb.Frame(id=index, request=message, scan_id=scan, accumulate=accumulate)
             except Exception as e:  # not GeneratorExit: that is gRPC closing the iterator when the call ends
@@ -101,7 +103,7 @@ class GrpcTransport:
 
 def _message(points: np.ndarray, request: PredictRequest) -> pb.PredictRequest:
     message = pb.PredictRequest(points_f32le=points.tobytes(), model=request.model, outputs=list(request.outputs),
-                                orient=_ORIENT[request.orient])
+                                orient=_ORIENT[request.orient], rotations=request.rotations or 0)
     if request.viewpoint is not None:
         x, y, z = request.viewpoint
         message.viewpoint.CopyFrom(pb.Vec3(x=x, y=y, z=z))

@@ -42,8 +42,10 @@ class HttpTransport:
         return cls(self._host, self._port, timeout=self._timeout)
 
     def predict(self, request: PredictRequest, progress: ProgressCallback | None) -> Prediction:
-        query = urlencode({"model": request.model, "outputs": ",".join(request.outputs),
-                           "orient": request.orient_param()})
+        params = {"model": request.model, "outputs": ",".join(request.outputs), "orient": request.orient_param()}
+        if request.rotations is not None:
+            params["rotations"] = str(request.rotations)
+        query = urlencode(params)
         body = request.points.reshape(-1).view(np.uint8).data  # the array's own bytes, no copy
         headers = {"Content-Type": "application/octet-stream", "Accept": PLY_MIME,
                    "Content-Length": str(len(body))}

@@ -34,6 +34,8 @@ class PredictRequest:
     outputs: tuple[str, ...]
     orient: OrientMode
     viewpoint: Viewpoint | None
+    # Rotated passes the server averages (1 to 16); None: the server's default.
+    rotations: int | None = None
 
     @property
     def wants_normals(self) -> bool:
@@ -93,11 +95,23 @@ def parse_orient(orient: str, viewpoint: Iterable[float] | None) -> tuple[Orient
     raise InvalidInputError("invalid_parameter", f"orient must be none, consistent or viewpoint, not {orient!r}")
 
 
+def check_rotations(rotations: int | None) -> int | None:
+    """`rotations` as the wire carries it: a whole number (gRPC's field is unsigned, its 0 the server's
+    default, so a count below 1 cannot be sent there and is refused here for both transports)."""
+    if rotations is None:
+        return None
+    if isinstance(rotations, bool) or not isinstance(rotations, (int, np.integer)):
+        raise InvalidInputError("invalid_parameter", f"rotations must be a whole number, not {rotations!r}")
+    if rotations < 1 or rotations > 0xFFFF_FFFF:
+        raise InvalidInputError("invalid_parameter", f"rotations: {rotations}: expected a whole number from 1")
+    return int(rotations)
+
+
 def build(points: PointsLike, model: str, outputs: Iterable[str] | str, orient: str,
-          viewpoint: Iterable[float] | None) -> PredictRequest:
+          viewpoint: Iterable[float] | None, rotations: int | None = None) -> PredictRequest:
     # "normals,sharp" as the HTTP query spells it, or a list.
     names = tuple(o.strip() for o in (outputs.split(",") if isinstance(outputs, str) else outputs))
     if not names:
         raise InvalidInputError("invalid_parameter", "ask for at least one of the outputs normals, sharp")
     mode, vp = parse_orient(orient, viewpoint)
-    return PredictRequest(as_points(points), model, names, mode, vp)
+    return PredictRequest(as_points(points), model, names, mode, vp, check_rotations(rotations))

@@ -27,20 +27,22 @@ class Vec3(_message.Message):
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("points_f32le", "points", "model", "outputs", "orient", "viewpoint")
+    __slots__ = ("points_f32le", "points", "model", "outputs", "orient", "viewpoint", "rotations")
     POINTS_F32LE_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     OUTPUTS_FIELD_NUMBER: _ClassVar[int]
     ORIENT_FIELD_NUMBER: _ClassVar[int]
     VIEWPOINT_FIELD_NUMBER: _ClassVar[int]
+    ROTATIONS_FIELD_NUMBER: _ClassVar[int]
     points_f32le: bytes
     points: _containers.RepeatedScalarFieldContainer[float]
     model: str
     outputs: _containers.RepeatedScalarFieldContainer[str]
     orient: Orientation
     viewpoint: Vec3
-    def __init__(self, points_f32le: _Optional[bytes] = ..., points: _Optional[_Iterable[float]] = ..., model: _Optional[str] = ..., outputs: _Optional[_Iterable[str]] = ..., orient: _Optional[_Union[Orientation, str]] = ..., viewpoint: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
+    rotations: int
+    def __init__(self, points_f32le: _Optional[bytes] = ..., points: _Optional[_Iterable[float]] = ..., model: _Optional[str] = ..., outputs: _Optional[_Iterable[str]] = ..., orient: _Optional[_Union[Orientation, str]] = ..., viewpoint: _Optional[_Union[Vec3, _Mapping]] = ..., rotations: _Optional[int] = ...) -> None: ...
 
 class Timings(_message.Message):
     __slots__ = ("decode", "tiling", "queue", "inference", "merge", "orient", "total")
