@@ -83,6 +83,7 @@ def main(argv=None):
     archs = sorted(checkpoints)
     models_dir, eval_dir = os.path.join(a.out, "models"), os.path.join(a.out, "eval")
     os.makedirs(eval_dir, exist_ok=True)
+    os.makedirs(models_dir, exist_ok=True)
     if not (a.reuse and all(os.path.exists(os.path.join(models_dir, f"{x}.onnx")) for x in archs)):
         run([os.path.join(HERE, "export.py"), "--arch", *archs, "--out-dir", models_dir, "--metrics", "",
              "--checkpoint", *(f"{x}={checkpoints[x]}" for x in archs)])

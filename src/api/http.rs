@@ -161,7 +161,7 @@ pub struct PredictResponse {
     model: String,
     /// Number of points M.
     points: usize,
-    /// Patches the cloud was tiled into (0 for `pca`, which needs none).
+    /// Patches run: those the cloud was tiled into, over every pass of a rotation ensemble (0 for `pca`).
     patches: usize,
     /// M unit normals (unoriented unless `orient` was given).
     #[serde(skip_serializing_if = "Option::is_none")]

@@ -2,6 +2,7 @@
 each change so that + is better."""
 import glob
 import os
+import re
 
 import candidate
 
@@ -9,8 +10,9 @@ import candidate
 def test_every_shipped_result_is_a_suite():
     shipped = {os.path.basename(p)[:-5] for p in glob.glob(os.path.join(candidate.SHIPPED_EVAL, "results*.json"))}
     covered = {candidate.stem(*candidate.SUITES[s]) for s in candidate.SUITES}
-    # results_d4bfe2b is an older build's binary, not a suite of this one
-    assert shipped - {"results_d4bfe2b"} == covered
+    # results_d4bfe2b is an older build's binary, results_*_rot<N> the same suites served as a rotation ensemble
+    plain = {s for s in shipped if s != "results_d4bfe2b" and not re.search(r"_rot\d+$", s)}
+    assert plain == covered
 
 
 def test_change_is_signed_by_direction():

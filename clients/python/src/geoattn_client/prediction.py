@@ -18,7 +18,7 @@ class Prediction:
     sharp:             (N,) bool sharp-feature labels, or None when `sharp` was not asked for.
     sharp_probability: (N,) float32 in [0, 1], with `sharp`.
     model:             the model that answered (`ga`, `dgcnn`, `pca`).
-    patches:           patches the cloud was tiled into (0 for `pca`); None when the server does not say.
+    patches:           patches run, over every pass of a rotation ensemble (0 for `pca`); None when the server does not say.
     timings_ms:        milliseconds per server stage (`decode`, `tiling`, `queue`, `inference`, `merge`,
                        `orient`, `total`); empty when the server does not say.
     """
