@@ -394,23 +394,33 @@ def load_step_cloud(mid, n=N_POINTS, seed=data.SEED, mesh_deflection=MESH_DEFLEC
     return c
 
 
-def main():
-    """Label every real STEP part into the cache (resumable: cached parts are skipped) and summarise."""
+def main(argv=None):
+    """Label the real STEP parts into the cache (resumable: cached parts are skipped) and summarise.
+
+    python3 models/training/brep.py [--points 100000] [--split test]   # e.g. the held-out parts at the dense size
+    """
+    import argparse
     import time
     from isolated import run_isolated
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--points", type=int, default=N_POINTS, help="points per part")
+    ap.add_argument("--split", choices=["all", "train", "test"], default="all")
+    a = ap.parse_args(argv)
     ok, failed = {}, []
     for mid in step_paths():
+        if a.split != "all" and step_split(mid) != a.split:
+            continue
         t = time.time()
-        status = run_isolated(load_step_cloud, mid, timeout_s=120)
+        status = run_isolated(load_step_cloud, mid, a.points, timeout_s=120)
         if status == "timeout":
             # BRepMesh can take many minutes on dense B-spline faces at the fine deflection; a coarser placement
             # mesh still gives exact points and normals (the trim test keeps samples on the faces)
-            status = run_isolated(load_step_cloud, mid, N_POINTS, data.SEED, COARSE_DEFLECTION, timeout_s=600)
+            status = run_isolated(load_step_cloud, mid, a.points, data.SEED, COARSE_DEFLECTION, timeout_s=600)
         if status != "ok":  # a part the kernel cannot sample (or crashes on) is reported and left out
             print(f"{mid}: FAILED ({status})", flush=True)
             failed.append(mid)
             continue
-        c = load_step_cloud(mid)
+        c = load_step_cloud(mid, a.points)
         ok[mid] = c
         print(f"{mid} ({step_split(mid)}): {len(c['points'])} pts, {int(c['n_faces'])} faces, h={float(c['h']):.4g}, "
               f"sharp={c['sharp'].mean()*100:.1f}%, sharp edges {int(c['sharp_edges'])}, "

@@ -28,7 +28,7 @@ SUITES = {
     "dense": ("abc-val", "dense"), "strays": ("abc-val", "strays"), "uneven": ("abc-val", "uneven"),
     "synth-test": ("synth-test", "clean"), "fandisk": ("fandisk", "clean"), "sheets-val": ("sheets-val", "clean"),
     "step-test": ("step-test", "clean"), "step-test-noisy": ("step-test", "noisy"),
-    "step-test-scan": ("step-test", "scan"),
+    "step-test-scan": ("step-test", "scan"), "step-test-dense": ("step-test", "dense"),
 }
 # (head, metric, label, +1 when higher is better)
 FIGURES = [("normals", "ang_loss", "ang. loss", -1), ("normals", "ang_loss_sharp", "near-sharp", -1),
