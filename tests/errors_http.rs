@@ -105,6 +105,20 @@ fn bad_inputs_name_the_problem() {
     );
     server.post("/v1/predict", "image/png", b"\x89PNG").assert_error(415, "unsupported_media_type", "image/png");
 
+    // The rotation count, in the query string or the JSON body, is checked before any work.
+    for bad in ["0", "17", "-1", "2.5", "many", "99999999999999999999"] {
+        server
+            .post(&format!("/v1/predict?model=pca&rotations={bad}"), "application/octet-stream", &raw_f32(&ok))
+            .assert_error(400, "invalid_parameter", "1 to 16");
+    }
+    for bad in [json!(0), json!(17), json!(-1), json!(2.5), json!(1e300)] {
+        server.post_json("/v1/predict", &json!({"points": ok, "model": "pca", "rotations": bad})).assert_error(
+            400,
+            "invalid_parameter",
+            "1 to 16",
+        );
+    }
+
     // Limits: body bytes (413) and point count (413), each named with the limit.
     let big = plane(130, [0.0, 0.0, 1.0]); // 16900 points = 202800 bytes raw
     server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&big)).assert_error(

@@ -153,7 +153,8 @@ pub struct PredictBody {
     #[serde(default, deserialize_with = "super::bounded_json::orient")]
     orient: Option<Orient>,
     /// Rotated copies of each patch whose votes are averaged, 1 to 16 (default: the server's `--rotations`).
-    rotations: Option<u64>,
+    #[schema(value_type = Option<u64>)]
+    rotations: Option<serde_json::Number>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -258,7 +259,8 @@ async fn predict_inner(
         }
         orient = parsed.orient.or(orient);
         if let Some(n) = parsed.rotations {
-            rotations = Some(Rotations::new(n)?);
+            // Any JSON number reaches here, so that -1 or 2.5 get the same answer as in the query string.
+            rotations = Some(Rotations::parse(&n.to_string())?);
         }
         Input::Points { points, decode: t.elapsed() }
     } else {
