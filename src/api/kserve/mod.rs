@@ -14,6 +14,7 @@ use std::time::Duration;
 use crate::engine::Task;
 use crate::error::{Error, Result};
 use crate::geometry::Point;
+use crate::geometry::rotation::MAX_ROTATIONS;
 use crate::pipeline::{
     DEFAULT_MODEL, Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, Rotations, ServedModel,
 };
@@ -185,7 +186,7 @@ pub fn parse_rotations(value: Option<NumberParam>) -> Result<Option<Rotations>> 
         Some(NumberParam::Text(s)) => Rotations::parse(s).map(Some),
         Some(NumberParam::Other) => Err(Error::InvalidParameter {
             name: "rotations",
-            message: "expected an integer parameter from 1 to 16".into(),
+            message: format!("expected an integer parameter from 1 to {MAX_ROTATIONS}"),
         }),
     }
 }
