@@ -10,7 +10,6 @@ use crate::api::auth::ApiKey;
 use crate::api::connections::ConnectionLimits;
 use crate::engine::EngineConfig;
 use crate::geometry::pca::PcaParams;
-use crate::geometry::rotation::MAX_ROTATIONS;
 use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
 use crate::pipeline::{DEFAULT_MODEL, PipelineConfig, Rotations};
 
@@ -84,16 +83,15 @@ pub struct EngineArgs {
     /// about 1 / this many times. Higher is faster; the cells' border points then see less context.
     #[arg(long, env = "GEOATTN_CELL_FRACTION", default_value_t = DEFAULT_CELL_FRACTION, value_parser = cell_fraction)]
     pub cell_fraction: f32,
-    /// Rotated copies of each patch a learned model runs for a request that does not say (1 to 16): their votes,
-    /// rotated back, are averaged. More is more accurate and costs as many times the inference
-    /// (models/README.md, "Rotation ensemble").
-    #[arg(long, env = "GEOATTN_ROTATIONS", default_value_t = 1, value_parser = rotations)]
-    pub rotations: usize,
+    /// Passes a learned model makes over the cloud for a request that does not say (1 to 16), each turned by another
+    /// rotation and tiled anew: their answers, rotated back, are averaged. More is more accurate and costs as many
+    /// times the inference (models/README.md, "Rotation ensemble").
+    #[arg(long, env = "GEOATTN_ROTATIONS", default_value = "1", value_parser = rotations)]
+    pub rotations: Rotations,
 }
 
-fn rotations(s: &str) -> Result<usize, String> {
-    let n: usize = s.parse().map_err(|_| format!("`{s}` is not a whole number"))?;
-    if (1..=MAX_ROTATIONS).contains(&n) { Ok(n) } else { Err(format!("{n} is outside 1 to {MAX_ROTATIONS}")) }
+fn rotations(s: &str) -> Result<Rotations, String> {
+    Rotations::parse(s).map_err(|e| e.to_string())
 }
 
 fn cell_fraction(s: &str) -> Result<f32, String> {
@@ -127,7 +125,7 @@ impl EngineArgs {
                 noise_factor: self.pca_noise_factor.max(0.0),
             },
             cell_fraction: self.cell_fraction,
-            rotations: Rotations::new(self.rotations as u64).unwrap_or(Rotations::ONE),
+            rotations: self.rotations,
         }
     }
 }

@@ -131,8 +131,8 @@ pub struct PredictQuery {
     outputs: Option<String>,
     /// `none` (default), `consistent` or `viewpoint:x,y,z`.
     orient: Option<String>,
-    /// Rotated copies of each patch whose votes are averaged, 1 to 16 (default: the server's `--rotations`):
-    /// more accurate, and as many times the inference.
+    /// Passes over the cloud, each turned by another rotation, whose answers are averaged, 1 to 16 (default: the
+    /// server's `--rotations`): more accurate, and as many times the inference.
     rotations: Option<String>,
 }
 
@@ -152,7 +152,8 @@ pub struct PredictBody {
     #[schema(value_type = Option<Object>)]
     #[serde(default, deserialize_with = "super::bounded_json::orient")]
     orient: Option<Orient>,
-    /// Rotated copies of each patch whose votes are averaged, 1 to 16 (default: the server's `--rotations`).
+    /// Passes over the cloud, each turned by another rotation, whose answers are averaged, 1 to 16 (default: the
+    /// server's `--rotations`).
     #[schema(value_type = Option<u64>)]
     rotations: Option<serde_json::Number>,
 }

@@ -1,6 +1,6 @@
 //! The rotations of a test-time rotation ensemble: the networks are trained on randomly rotated patches but are
-//! not exactly invariant to rotation, so the votes of several rotated copies of a patch, rotated back and
-//! averaged, err less than one copy's.
+//! not exactly invariant to rotation, so the answers of several passes over the cloud turned (and tiled anew),
+//! rotated back and averaged, err less than one pass's.
 //!
 //! The set is fixed, so that a request gives the same answer every time: the identity first (one rotation is
 //! the plain prediction), then rotations drawn uniformly from SO(3) by a seeded stream. Each set is the first
@@ -37,17 +37,6 @@ impl Rotation {
     pub fn unapply(&self, v: Point) -> Point {
         let m = &self.0;
         std::array::from_fn(|k| m[0][k] * v[0] + m[1][k] * v[1] + m[2][k] * v[2])
-    }
-
-    /// Every xyz triple of `flat` (a patch's coordinates, point after point) rotated in place.
-    pub fn apply_flat(&self, flat: &mut [f32]) {
-        if *self == Self::IDENTITY {
-            return;
-        }
-        for xyz in flat.chunks_exact_mut(3) {
-            let r = self.apply([xyz[0], xyz[1], xyz[2]]);
-            xyz.copy_from_slice(&r);
-        }
     }
 }
 
@@ -122,16 +111,5 @@ mod tests {
                 assert!(trace < 1.0 + 2.0 * 10f32.to_radians().cos(), "{a:?} and {b:?} nearly equal");
             }
         }
-    }
-
-    #[test]
-    fn the_identity_leaves_a_patch_bit_for_bit() {
-        let mut flat = vec![1.0e-30, -0.0, 3.5, f32::MAX, 0.1, -7.25];
-        let before = flat.clone();
-        Rotation::IDENTITY.apply_flat(&mut flat);
-        assert_eq!(
-            flat.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            before.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-        );
     }
 }

@@ -111,8 +111,8 @@ impl<'de> Deserialize<'de> for Orient {
     }
 }
 
-/// How many rotated copies of each patch a learned model runs, their votes averaged (`geometry::rotation`): more
-/// accurate, and as many times the inference. `pca` is rotation-invariant and answers the same for any count.
+/// How many passes a learned model makes over the cloud, each turned by another rotation and tiled anew, their
+/// answers averaged (`geometry::rotation`): more accurate, and as many times the inference. `pca` is rotation-invariant and answers the same for any count.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Rotations(usize);
 
