@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The mean of several weight files of one run (the tail of a cosine schedule), as one weights-only file.
+"""The mean of several weight files of one run or one lineage of fine-tunes, as one weights-only file.
 
     python3 models/training/average_weights.py --out ga-avg.pt cache/snapshots/ga-ms7_2000.pt ... checkpoints/ga-ms7.pt
 
@@ -7,11 +7,13 @@ Averaging the last snapshots of a run (stochastic weight averaging) lands nearer
 wanders in than any one snapshot; the mean is over floating-point tensors, BatchNorm's running statistics included
 (they are means and variances over the same data, so their mean is that of the pooled batches up to the spread of
 the means); integer buffers (batch counters) come from the last file. The step recorded is the last file's; export.py
-and served_curve.py read the output like any snapshot.
+and served_curve.py read the output like any snapshot. The data tags of the files (train.py's `data`) are kept as
+one tag naming each file's, so geoattn.data says what the mean was trained on.
 """
 from __future__ import annotations
 
 import argparse
+import os
 
 import torch
 
@@ -30,7 +32,9 @@ def average(paths):
             mean[k] = torch.stack([m[k].double() for m in models]).mean(0).to(models[0][k].dtype)
         else:
             mean[k] = models[-1][k].clone()
-    return mean, int(states[-1]["step"]), bool(states[-1].get("multiscale", False))
+    tags = [f"{os.path.splitext(os.path.basename(p))[0]} ({s['data']})" for p, s in zip(paths, states) if s.get("data")]
+    data = "mean of " + " and ".join(tags) if tags else None
+    return mean, int(states[-1]["step"]), bool(states[-1].get("multiscale", False)), data
 
 
 def main(argv=None):
@@ -40,8 +44,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if len(a.weights) < 2:
         ap.error("averaging needs at least two weight files")
-    mean, step, multiscale = average(a.weights)
-    torch.save({"model": mean, "step": step, "multiscale": multiscale, "averaged": list(a.weights)}, a.out)
+    mean, step, multiscale, data = average(a.weights)
+    torch.save({"model": mean, "step": step, "multiscale": multiscale, "data": data, "averaged": list(a.weights)}, a.out)
     print(f"{a.out}: mean of {len(a.weights)} files, step {step}")
 
 

@@ -6,8 +6,8 @@ from average_weights import average
 from nets import GeoNet
 
 
-def snapshot(path, net, step):
-    torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale}, path)
+def snapshot(path, net, step, data=None):
+    torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale, "data": data}, path)
 
 
 def test_mean_of_two_nets_and_last_counters(tmp_path):
@@ -16,9 +16,10 @@ def test_mean_of_two_nets_and_last_counters(tmp_path):
     for m in b.modules():
         if isinstance(m, torch.nn.BatchNorm1d):
             m.running_mean.fill_(2.0); m.num_batches_tracked.fill_(7)
-    snapshot(tmp_path / "a.pt", a, 100); snapshot(tmp_path / "b.pt", b, 200)
-    mean, step, multiscale = average([tmp_path / "a.pt", tmp_path / "b.pt"])
+    snapshot(tmp_path / "a.pt", a, 100, "noise0.5"); snapshot(tmp_path / "b.pt", b, 200, "scan0.4")
+    mean, step, multiscale, data = average([tmp_path / "a.pt", tmp_path / "b.pt"])
     assert step == 200 and multiscale
+    assert data == "mean of a (noise0.5) and b (scan0.4)"
     sa, sb = a.state_dict(), b.state_dict()
     for k, v in mean.items():
         if v.is_floating_point():
