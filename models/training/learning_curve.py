@@ -17,8 +17,8 @@ import os
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RUNS = os.path.join(HERE, "runs")
-LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6", "ga-ms7"],
-           "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5", "dgcnn-ms6", "dgcnn-ms7"]}
+LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6", "ga-ms7", "ga-ms8", "ga-ms9"],
+           "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5", "dgcnn-ms6", "dgcnn-ms7", "dgcnn-ms8", "dgcnn-ms9"]}
 SERVED_PANELS = [("clean_ang", "angular loss, clean"), ("noisy_ang", "angular loss, noise 0.5 h"),
                  ("scan_ang", "angular loss, one scanner view"), ("clean_balacc", "sharp balanced accuracy, clean"),
                  ("noisy_balacc", "sharp balanced accuracy, noise 0.5 h"),
