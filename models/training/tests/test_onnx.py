@@ -61,6 +61,23 @@ def trained(arch):
     return net, st["step"]
 
 
+def relative(got, ref):
+    """|got - ref| relative to max(1, |ref|): logits near 0 compared absolutely."""
+    return (got - ref).abs() / ref.abs().clamp_min(1)
+
+
+def rounding_spread(net, X, n, s, draws=4):
+    """The most the net's normals and logits move when its input is scaled by 1 + 1e-7·ε (a rounding error)."""
+    g = torch.Generator().manual_seed(0)
+    spread_n = spread_s = 0.0
+    with torch.no_grad():
+        for _ in range(draws):
+            n_p, s_p = net(X * (1 + 1e-7 * torch.randn(X.shape, generator=g)))
+            spread_n = max(spread_n, float((n_p - n).abs().max()))
+            spread_s = max(spread_s, float(relative(s_p, s).max()))
+    return spread_n, spread_s
+
+
 def differing(ref, got, logits):
     """Fraction of points whose answer differs: 1e-5 on unit normals, 1e-5 relative to max(1, |logit|)."""
     d = np.abs(got - ref)
@@ -83,7 +100,12 @@ def test_rewrites_are_exact(arch):
     exact = [differing(n[b].numpy(), n2[b].numpy(), False) < 0.005 and differing(s[b].numpy(), s2[b].numpy(), True) < 0.03
              for b in range(len(X))]
     assert sum(exact) >= len(X) // 2, exact
-    assert float((n - n2).abs().max()) < 1e-2 and float(((s - s2).abs() / s.abs().clamp_min(1)).max()) < 0.05
+    # Where a patch differs, by no more than the reference net differs from itself when its input moves by a
+    # rounding error (the same near-tie flips then), and never in a sharp decision.
+    spread_n, spread_s = rounding_spread(net, X, n, s)
+    assert float((n - n2).abs().max()) < max(1e-2, 2 * spread_n)
+    assert float(relative(s2, s).max()) < max(0.05, 2 * spread_s)
+    assert float(((s > 0) != (s2 > 0)).float().mean()) < 1e-3
     # On exact planes the attention scores tie exactly, and the two forms break the ties differently; the
     # answers may differ point by point, but not in quality.
     X, N = patches(with_normals=True)
