@@ -52,6 +52,11 @@ def load(eval_dir, stem):
         return json.load(fh)["models"]
 
 
+def ensemble(eval_dir, stem):
+    """The results of one suite served plainly and as rotation ensembles of 4 and 8 (None where a file is missing)."""
+    return [load(eval_dir, stem), load(eval_dir, f"{stem}_rot4"), load(eval_dir, f"{stem}_rot8")]
+
+
 def figure(models, model, head, metric):
     """One mean figure, or nan where the file or the figure is missing."""
     if models is None or f"{model}-{head}" not in models:
@@ -112,7 +117,7 @@ def triples(eval_dir, conditions_, thin_column):
 def readme_rotations(eval_dir):
     lines = ["| `ga`, R = 1 / 4 / 8 | angular loss | sharp balanced accuracy |", "|---|---|---|"]
     for stem, label in README_ROT_CONDITIONS:
-        files = [load(eval_dir, stem), load(eval_dir, f"{stem}_rot4"), load(eval_dir, f"{stem}_rot8")]
+        files = ensemble(eval_dir, stem)
         row = lambda head, k, d: " / ".join(fmt(figure(m, "ga", head, k), d) for m in files)  # noqa: E731
         lines.append(f"| {label} | {row('normals', 'ang_loss', 4)} | {row('sharp', 'balanced_accuracy', 3)} |")
     return lines
@@ -140,7 +145,7 @@ def rotations(eval_dir):
     lines = ["| condition | model | angular loss, R = 1 / 4 / 8 | near-sharp | sharp balanced accuracy | sharp IoU |",
              "|---|---|---|---|---|---|"]
     for stem, label in ROT_CONDITIONS:
-        files = [load(eval_dir, stem), load(eval_dir, f"{stem}_rot4"), load(eval_dir, f"{stem}_rot8")]
+        files = ensemble(eval_dir, stem)
         for model in ("ga", "dgcnn"):
             row = lambda head, k, d: " / ".join(fmt(figure(m, model, head, k), d) for m in files)  # noqa: E731
             lines.append(f"| {label} | `{model}` | {row('normals', 'ang_loss', 4)} | "
@@ -150,8 +155,7 @@ def rotations(eval_dir):
 
 
 def per_model(eval_dir):
-    with open(os.path.join(eval_dir, "results.json")) as fh:
-        m = json.load(fh)["models"]
+    m = load(eval_dir, "results")
     lines = ["| model | pca | dgcnn | ga | pca bal. acc | dgcnn bal. acc | ga bal. acc |", "|---|---|---|---|---|---|---|"]
     for part in sorted(m["ga-normals"]["per_model"]):
         normals = [m[f"{x}-normals"]["per_model"][part] for x in MODELS]

@@ -112,7 +112,8 @@ impl<'de> Deserialize<'de> for Orient {
 }
 
 /// How many passes a learned model makes over the cloud, each turned by another rotation and tiled anew, their
-/// answers averaged (`geometry::rotation`): more accurate, and as many times the inference. `pca` is rotation-invariant and answers the same for any count.
+/// answers averaged (`geometry::rotation`): more accurate, and as many times the inference. `pca` is
+/// rotation-invariant and answers the same for any count.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Rotations(usize);
 
