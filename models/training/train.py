@@ -147,6 +147,24 @@ def validate(net, V, pos_weight, bs=8, bf16=True, device=torch.device("cpu")):
                 val_balacc=0.5 * (tp / max(npos, 1) + tn / max(nneg, 1)))
 
 
+def trained_parameters(net, head_only):
+    """The parameters a run optimises: all, or the sharp head's alone (the rest frozen, so no autograd graph is
+    built through the trunk)."""
+    if not head_only:
+        return list(net.parameters())
+    net.requires_grad_(False)
+    net.head_sharp.requires_grad_(True)
+    return list(net.head_sharp.parameters())
+
+
+def train_mode(net, head_only):
+    """Everything in training mode, or (sharp head alone) the frozen trunk and normals head in inference mode, so
+    their BatchNorms use the running statistics the exported graph uses and are left unchanged."""
+    net.train(not head_only)
+    if head_only:
+        net.head_sharp.train()
+
+
 def save_ckpt(path, net, opt, step, sampler, wall, data_tag):
     tmp = path + ".tmp"
     torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "wall_s": wall,
@@ -193,6 +211,9 @@ def main(argv=None):
                     help="share of each batch cut by the server's cover (geoattn tile) from whole corrupted clouds")
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the device has it")
+    ap.add_argument("--train-only", choices=["all", "sharp-head"], default="all",
+                    help="sharp-head: train the sharp head alone on the frozen trunk in inference mode (the features "
+                         "the server computes); the normals stay exactly those of the initial weights")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     ap.add_argument("--pack", default=None,
                     help="train and validate on the clouds of this gpu_pack.py file instead of the local caches")
@@ -215,7 +236,9 @@ def main(argv=None):
         widen(init["model"], net)
         print(f"initialised from {a.init_from} (step {init.get('step')})", flush=True)
     net.to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=a.lr)
+    head_only = a.train_only == "sharp-head"
+    trained = trained_parameters(net, head_only)
+    opt = torch.optim.Adam(trained, lr=a.lr)
     if a.pack:  # everything from the packed file: no caches, meshes or CAD kernel where it runs
         import gpu_pack
         packed = gpu_pack.load(a.pack)
@@ -243,6 +266,7 @@ def main(argv=None):
     data_tag += (f" uneven{a.uneven}" if a.uneven else "") + (f" outliers{a.outliers}" if a.outliers else "")
     data_tag += (f" band{a.band_weight}" if a.band_weight != 1.0 else "") + (" ms" if a.multiscale else "")
     data_tag += f" server{a.server_patches}" if a.server_patches else ""
+    data_tag += " sharp-head" if head_only else ""
     corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse, scan=a.scan,
                                  uneven=a.uneven, outliers=a.outliers)
     sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w, corruption=corruption,
@@ -282,7 +306,7 @@ def main(argv=None):
     print(f"{a.arch}: data {data_tag}, pos_weight {pos_weight:.2f}, target {a.steps} steps, {'bf16' if bf16 else 'float32'}", flush=True)
     if step == 0:
         hw.writerow({"step": 0, "wall_s": 0, "data": data_tag, **validation()}); hf.flush()
-    net.train()
+    train_mode(net, head_only)
     acc = np.zeros(3); nacc = 0
     stop = min(a.steps, a.stop_at or a.steps)
     while step < stop:
@@ -300,10 +324,10 @@ def main(argv=None):
         with autocast(device, bf16):
             n, s = net(X)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight, W)
-        loss = ln + ls
+        loss = ls if head_only else ln + ls
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        torch.nn.utils.clip_grad_norm_(trained, 10.0)
         opt.step()
         step += 1
         wall += time.time() - t0
@@ -315,6 +339,7 @@ def main(argv=None):
             acc[:] = 0; nacc = 0
         if step % a.val_every == 0 or step == stop:
             v = validation()
+            train_mode(net, head_only)
             row = {**(row or {"step": step, "wall_s": round(wall, 1), "data": data_tag}),
                    **{k: f"{x:.5f}" for k, x in v.items()}}
         if row:
