@@ -147,6 +147,80 @@ def validate(net, V, pos_weight, bs=8, bf16=True, device=torch.device("cpu")):
                 val_balacc=0.5 * (tp / max(npos, 1) + tn / max(nneg, 1)))
 
 
+def add_data_arguments(ap):
+    """The training mix and its corruptions (train.py, recalibrate_bn.py)."""
+    ap.add_argument("--P", type=int, default=1024, help="points per patch")
+    ap.add_argument("--synth-weight", type=float, default=0.0, help="fraction of patches from synthetic shapes")
+    ap.add_argument("--brep-weight", type=float, default=0.0, help="fraction of patches from the B-rep pool")
+    ap.add_argument("--sheets-weight", type=float, default=0.0,
+                    help="fraction of patches from the thin-walled B-rep parts (brep_sheets.py)")
+    ap.add_argument("--dense", type=float, default=0.0,
+                    help=f"fraction of patches from the training ABC parts sampled at {DENSE_POINTS} points")
+    ap.add_argument("--noise", type=float, default=0.0, help="fraction of patches with Gaussian noise")
+    ap.add_argument("--noise-max", type=float, default=1.0, help="largest noise sigma, in units of h")
+    ap.add_argument("--sparse", type=float, default=0.0, help="fraction of patches from a thinned cloud")
+    ap.add_argument("--scan", type=float, default=0.0,
+                    help="fraction of patches from one scanner view of the cloud (data.Corruption.scan_view)")
+    ap.add_argument("--uneven", type=float, default=0.0,
+                    help="fraction of the thinned patches whose density varies across the patch")
+    ap.add_argument("--outliers", type=float, default=0.0,
+                    help="fraction of patches with up to 5%% of their points moved 1-8 h off the surface (no loss)")
+    ap.add_argument("--band-weight", type=float, default=1.0,
+                    help="loss weight of a patch's outer 22%% (the band the server rarely serves a point from)")
+    ap.add_argument("--server-patches", type=float, default=0.0,
+                    help="share of each batch cut by the server's cover (geoattn tile) from whole corrupted clouds")
+    ap.add_argument("--pack", default=None,
+                    help="train and validate on the clouds of this gpu_pack.py file instead of the local caches")
+
+
+def training_data(a):
+    """(training ABC clouds, validation clouds or None for the default ones, every training cloud, their sampling
+    weights, the data tag, the corruption, the kNN-patch sampler, the BCE pos_weight) of parsed data arguments."""
+    if a.pack:  # everything from the packed file: no caches, meshes or CAD kernel where it runs
+        import gpu_pack
+        packed = gpu_pack.load(a.pack)
+        abc, val_clouds = packed["abc"], packed["val"]
+    else:
+        abc, val_clouds = clouds_for(data.TRAIN_IDS), None
+    groups = [(abc, 1.0)]
+    if a.synth_weight > 0 and not a.pack:
+        groups.append((synth_clouds("train"), a.synth_weight))
+    if a.brep_weight > 0:
+        groups.append((packed["brep"] if a.pack else brep_clouds("train"), a.brep_weight))
+    if a.sheets_weight > 0 and not a.pack:
+        sheets = brep_clouds("train", family="sheets")
+        if not sheets:
+            sys.exit("--sheets-weight: no thin-walled parts cached (brep_parts.py --family sheets --seeds 0:300)")
+        groups.append((sheets, a.sheets_weight))
+    if a.dense > 0 and not a.pack:
+        groups.append(([data.load_cloud(m, n=DENSE_POINTS) for m in data.TRAIN_IDS], a.dense))
+    groups = [(g, wt) for g, wt in groups if g]
+    groups[0] = (abc, 1.0 - sum(wt for _, wt in groups[1:]))
+    clouds = [c for g, _ in groups for c in g]
+    w = [wt / len(g) for g, wt in groups for _ in g]
+    data_tag = "+".join(f"{len(g)}@{wt:.2f}" for g, wt in groups)
+    data_tag += f" noise{a.noise}x{a.noise_max}h sparse{a.sparse}" + (f" scan{a.scan}" if a.scan else "")
+    data_tag += (f" uneven{a.uneven}" if a.uneven else "") + (f" outliers{a.outliers}" if a.outliers else "")
+    data_tag += (f" band{a.band_weight}" if a.band_weight != 1.0 else "") + (" ms" if a.multiscale else "")
+    data_tag += f" server{a.server_patches}" if a.server_patches else ""
+    corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse, scan=a.scan,
+                                 uneven=a.uneven, outliers=a.outliers)
+    sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w, corruption=corruption,
+                                band_weight=a.band_weight)
+    lab = np.concatenate([c["sharp"] for c in abc])
+    pos_weight = float(min(20.0, (1 - lab.mean()) / max(lab.mean(), 1e-6)))
+    return abc, val_clouds, clouds, w, data_tag, corruption, sampler, pos_weight
+
+
+def server_sampler(a, clouds, w, corruption, seed):
+    """Patches cut by the server's own cover (`geoattn tile`) from whole clouds corrupted like the rest."""
+    import server_patches
+    if not server_patches.available():
+        sys.exit(f"--server-patches needs the release binary {server_patches.BINARY} (cargo build --release)")
+    return server_patches.ServerPatchSampler(clouds, P=a.P, seed=seed, weights=w, corruption=corruption,
+                                             band_weight=a.band_weight)
+
+
 def trained_parameters(net, head_only):
     """The parameters a run optimises: all, or the sharp head's alone (the rest frozen, so no autograd graph is
     built through the trunk)."""
@@ -181,9 +255,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-minutes", type=float, default=1e9)
     ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--P", type=int, default=1024)
     ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--synth-weight", type=float, default=0.0, help="fraction of patches from synthetic shapes")
     ap.add_argument("--val-every", type=int, default=100)
     ap.add_argument("--ckpt-every", type=int, default=50)
     ap.add_argument("--snap-every", type=int, default=250)
@@ -191,32 +263,13 @@ def main(argv=None):
     ap.add_argument("--name", default=None, help="run name: checkpoint and history file (default: the arch)")
     ap.add_argument("--multiscale", action="store_true", help="k=32/64 input features and wide-normal head")
     ap.add_argument("--init-from", default=None, help="start a new run from these (single-scale) weights")
-    ap.add_argument("--brep-weight", type=float, default=0.0, help="fraction of patches from the B-rep pool")
-    ap.add_argument("--sheets-weight", type=float, default=0.0,
-                    help="fraction of patches from the thin-walled B-rep parts (brep_sheets.py)")
-    ap.add_argument("--dense", type=float, default=0.0,
-                    help=f"fraction of patches from the training ABC parts sampled at {DENSE_POINTS} points")
-    ap.add_argument("--noise", type=float, default=0.0, help="fraction of patches with Gaussian noise")
-    ap.add_argument("--noise-max", type=float, default=1.0, help="largest noise sigma, in units of h")
-    ap.add_argument("--sparse", type=float, default=0.0, help="fraction of patches from a thinned cloud")
-    ap.add_argument("--scan", type=float, default=0.0,
-                    help="fraction of patches from one scanner view of the cloud (data.Corruption.scan_view)")
-    ap.add_argument("--uneven", type=float, default=0.0,
-                    help="fraction of the thinned patches whose density varies across the patch")
-    ap.add_argument("--outliers", type=float, default=0.0,
-                    help="fraction of patches with up to 5%% of their points moved 1-8 h off the surface (no loss)")
-    ap.add_argument("--band-weight", type=float, default=1.0,
-                    help="loss weight of a patch's outer 22%% (the band the server rarely serves a point from)")
-    ap.add_argument("--server-patches", type=float, default=0.0,
-                    help="share of each batch cut by the server's cover (geoattn tile) from whole corrupted clouds")
+    add_data_arguments(ap)
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the device has it")
     ap.add_argument("--train-only", choices=["all", "sharp-head"], default="all",
                     help="sharp-head: train the sharp head alone on the frozen trunk in inference mode (the features "
                          "the server computes); the normals stay exactly those of the initial weights")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    ap.add_argument("--pack", default=None,
-                    help="train and validate on the clouds of this gpu_pack.py file instead of the local caches")
     a = ap.parse_args(argv)
     device = torch.device(a.device)
     native = torch.cuda.is_bf16_supported() if device.type == "cuda" else native_bf16()
@@ -239,40 +292,8 @@ def main(argv=None):
     head_only = a.train_only == "sharp-head"
     trained = trained_parameters(net, head_only)
     opt = torch.optim.Adam(trained, lr=a.lr)
-    if a.pack:  # everything from the packed file: no caches, meshes or CAD kernel where it runs
-        import gpu_pack
-        packed = gpu_pack.load(a.pack)
-        abc, val_clouds = packed["abc"], packed["val"]
-    else:
-        abc, val_clouds = clouds_for(data.TRAIN_IDS), None
-    groups = [(abc, 1.0)]
-    if a.synth_weight > 0 and not a.pack:
-        groups.append((synth_clouds("train"), a.synth_weight))
-    if a.brep_weight > 0:
-        groups.append((packed["brep"] if a.pack else brep_clouds("train"), a.brep_weight))
-    if a.sheets_weight > 0 and not a.pack:
-        sheets = brep_clouds("train", family="sheets")
-        if not sheets:
-            sys.exit("--sheets-weight: no thin-walled parts cached (brep_parts.py --family sheets --seeds 0:300)")
-        groups.append((sheets, a.sheets_weight))
-    if a.dense > 0 and not a.pack:
-        groups.append(([data.load_cloud(m, n=DENSE_POINTS) for m in data.TRAIN_IDS], a.dense))
-    groups = [(g, wt) for g, wt in groups if g]
-    groups[0] = (abc, 1.0 - sum(wt for _, wt in groups[1:]))
-    clouds = [c for g, _ in groups for c in g]
-    w = [wt / len(g) for g, wt in groups for _ in g]
-    data_tag = "+".join(f"{len(g)}@{wt:.2f}" for g, wt in groups)
-    data_tag += f" noise{a.noise}x{a.noise_max}h sparse{a.sparse}" + (f" scan{a.scan}" if a.scan else "")
-    data_tag += (f" uneven{a.uneven}" if a.uneven else "") + (f" outliers{a.outliers}" if a.outliers else "")
-    data_tag += (f" band{a.band_weight}" if a.band_weight != 1.0 else "") + (" ms" if a.multiscale else "")
-    data_tag += f" server{a.server_patches}" if a.server_patches else ""
+    abc, val_clouds, clouds, w, data_tag, corruption, sampler, pos_weight = training_data(a)
     data_tag += " sharp-head" if head_only else ""
-    corruption = data.Corruption(noise=a.noise, noise_max=a.noise_max, sparse=a.sparse, scan=a.scan,
-                                 uneven=a.uneven, outliers=a.outliers)
-    sampler = data.PatchSampler(clouds, P=a.P, seed=1000 + a.seed, rotate=True, weights=w, corruption=corruption,
-                                band_weight=a.band_weight)
-    lab = np.concatenate([c["sharp"] for c in abc])
-    pos_weight = float(min(20.0, (1 - lab.mean()) / max(lab.mean(), 1e-6)))
     step, wall = 0, 0.0
     if os.path.exists(ckpt_path):
         st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
@@ -286,11 +307,7 @@ def main(argv=None):
         drop_history_after(hist_path, step)
     served = int(round(a.batch * a.server_patches))
     if served:  # its open clouds are not checkpointed: a resumed run opens fresh ones, seeded by the step
-        import server_patches
-        if not server_patches.available():
-            sys.exit(f"--server-patches needs the release binary {server_patches.BINARY} (cargo build --release)")
-        server = server_patches.ServerPatchSampler(clouds, P=a.P, seed=2000 + a.seed + step, weights=w,
-                                                   corruption=corruption, band_weight=a.band_weight)
+        server = server_sampler(a, clouds, w, corruption, 2000 + a.seed + step)
     V, V_noisy = val_patches(P=a.P, clouds=val_clouds), val_patches(P=a.P, noise_h=VAL_NOISE_H, clouds=val_clouds)
 
     def validation():
