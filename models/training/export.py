@@ -52,6 +52,8 @@ def load_net(arch, ckpt=None):
         net.load_state_dict(st["model"])
         step = int(st["step"])
         net.finetune = st.get("data")  # the data tag of a fine-tune run (train.py --name), None for the base run
+        if st.get("init") and net.finetune:  # a run from other fine-tuned weights: their data first
+            net.finetune = f"{st['init']}, then {net.finetune}"
         net.run = os.path.splitext(os.path.basename(path))[0]  # train.py's run name (its checkpoint's stem)
     else:
         torch.manual_seed(0)

@@ -239,11 +239,12 @@ def train_mode(net, head_only):
         net.head_sharp.train()
 
 
-def save_ckpt(path, net, opt, step, sampler, wall, data_tag):
+def save_ckpt(path, net, opt, step, sampler, wall, data_tag, init):
+    """`init`: the weights the run started from, with what they were trained on (None for a run from scratch)."""
     tmp = path + ".tmp"
     torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "wall_s": wall,
                 "np_rng": sampler.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "arch": net.arch,
-                "multiscale": net.multiscale, "data": data_tag}, tmp)
+                "multiscale": net.multiscale, "data": data_tag, "init": init}, tmp)
     os.replace(tmp, path)
 
 
@@ -284,10 +285,12 @@ def main(argv=None):
 
     torch.manual_seed(a.seed)
     net = GeoNet(a.arch, multiscale=a.multiscale)
+    init = None
     if a.init_from and not os.path.exists(ckpt_path):
-        init = torch.load(a.init_from, map_location="cpu", weights_only=False)
-        widen(init["model"], net)
-        print(f"initialised from {a.init_from} (step {init.get('step')})", flush=True)
+        st = torch.load(a.init_from, map_location="cpu", weights_only=False)
+        widen(st["model"], net)
+        init = os.path.splitext(os.path.basename(a.init_from))[0] + (f" ({st['data']})" if st.get("data") else "")
+        print(f"initialised from {a.init_from} (step {st.get('step')})", flush=True)
     net.to(device)
     head_only = a.train_only == "sharp-head"
     trained = trained_parameters(net, head_only)
@@ -298,7 +301,7 @@ def main(argv=None):
     if os.path.exists(ckpt_path):
         st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         net.load_state_dict(st["model"]); opt.load_state_dict(st["opt"])
-        step, wall = int(st["step"]), float(st["wall_s"])
+        step, wall, init = int(st["step"]), float(st["wall_s"]), st.get("init")
         sampler.rng.bit_generator.state = st["np_rng"]
         torch.set_rng_state(st["torch_rng"])
         if st.get("data") != data_tag:  # data mix changed at this resume: reseed deterministically from the step
@@ -363,11 +366,11 @@ def main(argv=None):
             hw.writerow(row); hf.flush()
             print(" ".join(f"{k}={x}" for k, x in row.items()), f"step_s={time.time()-t0:.2f}", flush=True)
         if step % a.ckpt_every == 0 or step == stop:
-            save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag)
+            save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
         if step % a.snap_every == 0:
             torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale},
                        os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
-    save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag)
+    save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
     print(f"done {name} at step {step}, wall {wall:.0f}s", flush=True)
 
 
