@@ -61,7 +61,7 @@ def compare_rows(suite, archs, shipped, candidate):
             old, new = shipped.get(key, {}).get(metric), candidate.get(key, {}).get(metric)
             if old is None or new is None:
                 continue
-            better = sign * (new - old)
+            better = sign * (new - old) + 0.0  # no "-0.0000" for an unchanged figure
             rows.append(f"| {suite} | {arch} | {label} | {old:.4f} | {new:.4f} | {better:+.4f} |")
     return rows
 
