@@ -4,7 +4,8 @@
     python3 models/training/learning_curve.py [--out models/learning_curve.png] [--served-out models/served_curve.png]
 
 x: multi-scale steps since the widened single-scale nets, the runs of a lineage one after another (each run starts
-from the previous run's last weights); y: the validation rows of runs/<run>-history.csv, on the 16 fixed validation
+from the previous run's last weights, but ga-ms10sh from the mean of ga-ms7 and ga-ms9, and it trains the sharp
+head alone); y: the validation rows of runs/<run>-history.csv, on the 16 fixed validation
 patches, clean and with 0.5 h noise (train.val_patches), with the patch PCA on the same patches for reference.
 The second figure: the served figures of each run's snapshots (runs/<run>-served.csv, served_curve.py) on the 4
 validation parts through the binary, where a run has them.
@@ -17,7 +18,7 @@ import os
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RUNS = os.path.join(HERE, "runs")
-LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6", "ga-ms7", "ga-ms8", "ga-ms9"],
+LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6", "ga-ms7", "ga-ms8", "ga-ms9", "ga-ms10sh"],
            "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5", "dgcnn-ms6", "dgcnn-ms7", "dgcnn-ms8", "dgcnn-ms9"]}
 SERVED_PANELS = [("clean_ang", "angular loss, clean"), ("noisy_ang", "angular loss, noise 0.5 h"),
                  ("scan_ang", "angular loss, one scanner view"), ("clean_balacc", "sharp balanced accuracy, clean"),
@@ -96,7 +97,8 @@ def main():
             ax.set_title(title, fontsize=10)
     fig.supxlabel("multi-scale fine-tune steps (batch 8 x 1024 points); faint lines: a run starts", fontsize=10)
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle("Validation curves of the shipped lineage: " + " -> ".join(LINEAGE["ga"]) + " and DGCNN's", fontsize=10)
+    fig.suptitle("Validation curves of the shipped lineage: " + " -> ".join(r.removeprefix("ga-") for r in LINEAGE["ga"])
+                 + " (ga-*), and DGCNN's", fontsize=10)
     fig.tight_layout()
     fig.savefig(a.out, dpi=90)
     print(a.out)
