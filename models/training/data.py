@@ -31,6 +31,13 @@ N_CLOUD = 32768
 SEED = 20261212
 DATA_RECIPE = "abc16-split12/4-even32k-knnpatch1024-h1nn-v1+synth60-4:1:1@0.3"
 
+
+def trained_on(checkpoint):
+    """What a train.py checkpoint's weights were fine-tuned on: the data behind the weights its run started from
+    (`init`), then its own data tag; None for a run from scratch."""
+    data, init = checkpoint.get("data"), checkpoint.get("init")
+    return f"{init}, then {data}" if init and data else data
+
 # Fixed split by model (ids). 00006566 (no sharp curves) is in train.
 VAL_IDS = ["00000830", "00001318", "00003689", "00005125"]
 TRAIN_IDS = ["00000006", "00000008", "00000049", "00000658", "00002300",

@@ -25,7 +25,7 @@ import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from data import DATA_RECIPE  # noqa: E402
+from data import DATA_RECIPE, trained_on  # noqa: E402
 from nets import K, WIDE_K, GeoNet  # noqa: E402
 from serving_net import FeaturesInput, ServingNet, serving_inputs  # noqa: E402
 
@@ -51,9 +51,7 @@ def load_net(arch, ckpt=None):
         net = GeoNet(arch, multiscale=bool(st.get("multiscale", False)))
         net.load_state_dict(st["model"])
         step = int(st["step"])
-        net.finetune = st.get("data")  # the data tag of a fine-tune run (train.py --name), None for the base run
-        if st.get("init") and net.finetune:  # a run from other fine-tuned weights: their data first
-            net.finetune = f"{st['init']}, then {net.finetune}"
+        net.finetune = trained_on(st)  # the data of a fine-tune run (train.py --name), None for the base run
         net.run = os.path.splitext(os.path.basename(path))[0]  # train.py's run name (its checkpoint's stem)
     else:
         torch.manual_seed(0)

@@ -289,7 +289,8 @@ def main(argv=None):
     if a.init_from and not os.path.exists(ckpt_path):
         st = torch.load(a.init_from, map_location="cpu", weights_only=False)
         widen(st["model"], net)
-        init = os.path.splitext(os.path.basename(a.init_from))[0] + (f" ({st['data']})" if st.get("data") else "")
+        origin = data.trained_on(st)
+        init = os.path.splitext(os.path.basename(a.init_from))[0] + (f" ({origin})" if origin else "")
         print(f"initialised from {a.init_from} (step {st.get('step')})", flush=True)
     net.to(device)
     head_only = a.train_only == "sharp-head"
