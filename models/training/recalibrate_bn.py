@@ -18,23 +18,19 @@ import argparse
 import os
 import sys
 
-import numpy as np
 import torch
 from torch.optim.swa_utils import update_bn
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from nets import GeoNet  # noqa: E402
-from train import add_data_arguments, server_sampler, training_data  # noqa: E402
+from train import add_data_arguments, server_sampler, training_batch, training_data  # noqa: E402
 
 
 def batches(sampler, server, n, batch, served):
     """`n` input batches of the training mix, `served` patches of each from the server's cover."""
     for _ in range(n):
-        x = sampler.sample_weighted(batch - served)[0]
-        if served:
-            x = np.concatenate([x, server.sample_weighted(served)[0]])
-        yield torch.from_numpy(x)
+        yield torch.from_numpy(training_batch(sampler, server, batch, served)[0])
 
 
 def recalibrated(state, arch, multiscale, inputs):

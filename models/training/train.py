@@ -221,6 +221,14 @@ def server_sampler(a, clouds, w, corruption, seed):
                                              band_weight=a.band_weight)
 
 
+def training_batch(sampler, server, size, served):
+    """(points, normals, sharp, weights) of `size` patches, the last `served` of them cut by the server's cover."""
+    batch = sampler.sample_weighted(size - served)
+    if served:
+        batch = [np.concatenate(pair) for pair in zip(batch, server.sample_weighted(served))]
+    return batch
+
+
 def trained_parameters(net, head_only):
     """The parameters a run optimises: all, or the sharp head's alone (the rest frozen, so no autograd graph is
     built through the trunk)."""
@@ -310,8 +318,8 @@ def main(argv=None):
         print(f"resumed {name} at step {step} (wall {wall:.0f}s)", flush=True)
         drop_history_after(hist_path, step)
     served = int(round(a.batch * a.server_patches))
-    if served:  # its open clouds are not checkpointed: a resumed run opens fresh ones, seeded by the step
-        server = server_sampler(a, clouds, w, corruption, 2000 + a.seed + step)
+    # its open clouds are not checkpointed: a resumed run opens fresh ones, seeded by the step
+    server = server_sampler(a, clouds, w, corruption, 2000 + a.seed + step) if served else None
     V, V_noisy = val_patches(P=a.P, clouds=val_clouds), val_patches(P=a.P, noise_h=VAL_NOISE_H, clouds=val_clouds)
 
     def validation():
@@ -338,10 +346,7 @@ def main(argv=None):
         lr = lr_at(step, a.steps, a.lr)
         for g in opt.param_groups:
             g["lr"] = lr
-        batch = sampler.sample_weighted(a.batch - served)
-        if served:
-            batch = [np.concatenate(pair) for pair in zip(batch, server.sample_weighted(served))]
-        X, N, S, W = (torch.from_numpy(x).to(device) for x in batch)
+        X, N, S, W = (torch.from_numpy(x).to(device) for x in training_batch(sampler, server, a.batch, served))
         with autocast(device, bf16):
             n, s = net(X)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight, W)
