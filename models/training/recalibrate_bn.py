@@ -24,7 +24,7 @@ from torch.optim.swa_utils import update_bn
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from nets import GeoNet  # noqa: E402
-from train import add_data_arguments, server_sampler, training_batch, training_data  # noqa: E402
+from train import add_data_arguments, served_count, server_sampler, training_batch, training_data  # noqa: E402
 
 
 def batches(sampler, server, n, batch, served):
@@ -50,17 +50,22 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--arch", choices=["ga", "dgcnn"], help="for a weights-only file that does not name its arch")
     add_data_arguments(ap)
     a = ap.parse_args(argv)
     if a.batches < 1:
         ap.error("--batches must be at least 1")
     torch.set_num_threads(a.threads)
     st = torch.load(a.checkpoint, map_location="cpu", weights_only=False)
-    arch = st.get("arch") or ("ga" if any(".ga." in k for k in st["model"]) else "dgcnn")
+    arch = st.get("arch") or a.arch
+    if arch is None:
+        ap.error(f"{a.checkpoint} does not name its arch: pass --arch")
+    if a.arch and arch != a.arch:
+        ap.error(f"{a.checkpoint} holds {arch} weights, not {a.arch}")
     a.multiscale = bool(st.get("multiscale", False))
     torch.manual_seed(a.seed)
     _, _, clouds, w, data_tag, corruption, sampler, _ = training_data(a)
-    served = int(round(a.batch * a.server_patches))
+    served = served_count(a)
     server = server_sampler(a, clouds, w, corruption, 3000 + a.seed) if served else None
     state = recalibrated(st["model"], arch, a.multiscale, batches(sampler, server, a.batches, a.batch, served))
     data = st.get("data")

@@ -221,6 +221,11 @@ def server_sampler(a, clouds, w, corruption, seed):
                                              band_weight=a.band_weight)
 
 
+def served_count(a):
+    """How many patches of each batch the server's cover cuts (`--server-patches` of `--batch`)."""
+    return int(round(a.batch * a.server_patches))
+
+
 def training_batch(sampler, server, size, served):
     """(points, normals, sharp, weights) of `size` patches, the last `served` of them cut by the server's cover."""
     batch = sampler.sample_weighted(size - served)
@@ -317,7 +322,7 @@ def main(argv=None):
             sampler.rng = np.random.default_rng(1000 + a.seed + step)
         print(f"resumed {name} at step {step} (wall {wall:.0f}s)", flush=True)
         drop_history_after(hist_path, step)
-    served = int(round(a.batch * a.server_patches))
+    served = served_count(a)
     # its open clouds are not checkpointed: a resumed run opens fresh ones, seeded by the step
     server = server_sampler(a, clouds, w, corruption, 2000 + a.seed + step) if served else None
     V, V_noisy = val_patches(P=a.P, clouds=val_clouds), val_patches(P=a.P, noise_h=VAL_NOISE_H, clouds=val_clouds)
