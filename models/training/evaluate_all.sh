@@ -7,10 +7,16 @@
 #     models/training/evaluate_all.sh            # after export.py; the figures of the card and the README
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-LOGS=${LOGS:-$(mktemp -d)}
-evaluate="python3 models/training/evaluate.py --threads 1"
+export LOGS=${LOGS:-$(mktemp -d)}
 
-$evaluate --embed > "$LOGS/clean.log" 2>&1
+run_job() {
+  local log="$LOGS/$(echo "$1" | tr -c 'a-z0-9' '_').log"
+  # shellcheck disable=SC2086  # the job's arguments split on purpose
+  if python3 models/training/evaluate.py --threads 1 $1 > "$log" 2>&1; then echo "done: $1"; else echo "FAILED: $1 ($log)"; return 1; fi
+}
+export -f run_job
+
+run_job "--embed"
 
 # longest first (their wall times on the 2-core machine, from the result files' wall_s)
 jobs=(
@@ -41,12 +47,5 @@ jobs=(
   "--condition scan"
   "--condition uneven"
 )
-run_job() {
-  local log="$LOGS/$(echo "$1" | tr -c 'a-z0-9' '_').log"
-  # shellcheck disable=SC2086  # the job's arguments split on purpose
-  if python3 models/training/evaluate.py --threads 1 $1 > "$log" 2>&1; then echo "done: $1"; else echo "FAILED: $1 ($log)"; return 1; fi
-}
-export -f run_job
-export LOGS
 printf '%s\n' "${jobs[@]}" | xargs -P 2 -I{} bash -c 'run_job "$@"' _ {}
 echo "logs: $LOGS"
