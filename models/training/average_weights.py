@@ -19,7 +19,8 @@ import torch
 
 
 def average(paths):
-    """(state_dict mean, last step, multiscale) over the weight files, which must share one architecture."""
+    """(state_dict mean, last step, the net's shape flags {multiscale, offsets}, data) over the weight files, which
+    must share one architecture."""
     states = [torch.load(p, map_location="cpu", weights_only=False) for p in paths]
     models = [s["model"] for s in states]
     keys = models[0].keys()
@@ -34,7 +35,8 @@ def average(paths):
             mean[k] = models[-1][k].clone()
     tags = [f"{os.path.splitext(os.path.basename(p))[0]} ({s['data']})" for p, s in zip(paths, states) if s.get("data")]
     data = "mean of " + " and ".join(tags) if tags else None
-    return mean, int(states[-1]["step"]), bool(states[-1].get("multiscale", False)), data
+    flags = {f: bool(states[-1].get(f, False)) for f in ("multiscale", "offsets")}
+    return mean, int(states[-1]["step"]), flags, data
 
 
 def main(argv=None):
@@ -44,8 +46,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if len(a.weights) < 2:
         ap.error("averaging needs at least two weight files")
-    mean, step, multiscale, data = average(a.weights)
-    torch.save({"model": mean, "step": step, "multiscale": multiscale, "data": data, "averaged": list(a.weights)}, a.out)
+    mean, step, flags, data = average(a.weights)
+    torch.save({"model": mean, "step": step, **flags, "data": data, "averaged": list(a.weights)}, a.out)
     print(f"{a.out}: mean of {len(a.weights)} files, step {step}")
 
 

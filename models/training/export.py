@@ -5,7 +5,8 @@
 Contract (`geoattn.features = local-pca-v1`): the server computes each patch's xyz kNN (`geoattn.k` columns,
 nearest first, itself first; `neighbours_of` below) and from it the net's input features, and hands in
 `features` float32 [B,N,F] and `pca_normals` float32 [B,N,3|6] (`serving_net.serving_inputs`, the reference of
-src/geometry/patch_features.rs: F = 20, or 37 for the multi-scale nets, whose pca_normals are n16 then n64), and
+src/geometry/patch_features.rs: F = 20, or 37 for the multi-scale nets, whose pca_normals are n16 then n64, or 43
+with the centroid offsets too), and
 for DGCNN `neighbours` int64 [B,N,16], the first columns of that kNN. Outputs `normals` float32 [B,N,3] (unit) and
 `sharp_logit` float32 [B,N]; dynamic B and N (N >= geoattn.k). The graph is `serving_net.ServingNet`, the exact
 rewrite of the trained net (same weights, same function). Older contracts, which the server also reads:
@@ -26,7 +27,7 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from data import DATA_RECIPE, trained_on  # noqa: E402
-from nets import K, WIDE_K, GeoNet  # noqa: E402
+from nets import IN_FEATS, IN_FEATS_OFFSETS, K, WIDE_K, GeoNet, from_state  # noqa: E402
 from serving_net import FeaturesInput, ServingNet, serving_inputs  # noqa: E402
 
 MODELS_DIR = os.path.dirname(HERE)
@@ -48,7 +49,7 @@ def load_net(arch, ckpt=None):
         raise FileNotFoundError(ckpt)
     if os.path.exists(path):
         st = torch.load(path, map_location="cpu", weights_only=False)
-        net = GeoNet(arch, multiscale=bool(st.get("multiscale", False)))
+        net = from_state(st, arch)
         net.load_state_dict(st["model"])
         step = int(st["step"])
         net.finetune = trained_on(st)  # the data of a fine-tune run (train.py --name), None for the base run
@@ -102,10 +103,11 @@ def feeds(session, points):
         if "neighbours" in names:
             out["neighbours"] = neighbours_of(points, names["neighbours"].shape[2])
         return out
-    multiscale = names["features"].shape[2] > 20
+    width = names["features"].shape[2]
+    multiscale, offsets = width > IN_FEATS, width == IN_FEATS_OFFSETS
     wide = neighbours_of(points, WIDE_K if multiscale else K)
     with torch.no_grad():
-        feat, normals = serving_inputs(torch.from_numpy(points), torch.from_numpy(wide), multiscale)
+        feat, normals = serving_inputs(torch.from_numpy(points), torch.from_numpy(wide), multiscale, offsets)
     out = {"features": feat.numpy(), "pca_normals": normals.numpy()}
     if "neighbours" in names:
         out["neighbours"] = np.ascontiguousarray(wide[..., :names["neighbours"].shape[2]])
@@ -123,7 +125,7 @@ def export(net, arch, step, out_dir, metrics_path=None, contract="features"):
     if contract == "features":
         graph = FeaturesInput(serving)
         with torch.no_grad():
-            feat, normals = serving_inputs(dummy, wide, net.multiscale)
+            feat, normals = serving_inputs(dummy, wide, net.multiscale, net.offsets)
         args, names = (feat, normals), ["features", "pca_normals"]
         if graph.takes_neighbours:
             args, names = args + (wide[..., :net.k].contiguous(),), names + ["neighbours"]
@@ -173,8 +175,8 @@ def main(argv=None):
     for arch in a.arch:
         net, step = load_net(arch, a.checkpoint.get(arch))
         if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
-            torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale},
-                       os.path.join(CKPT_DIR, f"{arch}-export.pt"))
+            torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale,
+                        "offsets": net.offsets}, os.path.join(CKPT_DIR, f"{arch}-export.pt"))
         p = export(net, arch, step, a.out_dir, a.metrics, a.contract)
         check(p)
         print(f"exported {p} (step {step})", flush=True)

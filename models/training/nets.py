@@ -12,6 +12,13 @@ B m, m = n64 turned to n16's side: noise that scatters 16 neighbours barely move
 the wide normal where the surface is flat and on n16 near edges. The extra inputs come last and B is a second
 3x3 block of the last layer, so `widen` turns a trained single-scale net into a multi-scale one with the same
 outputs (new weights zero) to fine-tune from.
+
+Offset variant (`offsets=True`, multi-scale only): 6 more inputs, each point's offset from the centroid of its 16 and
+of its 64 nearest neighbours, divided by that neighbourhood's RMS radius. Every PCA input above is blind to the side a
+point is on (n nᵀ, eigenvalues): the two sides of a plate a few h thick share one neighbourhood and get the same
+features, so layer 1's attention, which scores pairs from those features, cannot tell them apart. The offset points
+away from the plate's mid-surface, opposite on its two sides (and out of a convex edge, into a concave one); on a
+flat face it is near zero. Appended last, so `widen` adds them to a trained multi-scale net with its outputs unchanged.
 """
 from __future__ import annotations
 
@@ -27,6 +34,8 @@ K = 16
 IN_FEATS = 20
 WIDE_K = 64
 IN_FEATS_MULTISCALE = 37
+OFFSET_KS = (16, WIDE_K)
+IN_FEATS_OFFSETS = IN_FEATS_MULTISCALE + 3 * len(OFFSET_KS)
 
 
 def normalize_patch(points):
@@ -36,7 +45,17 @@ def normalize_patch(points):
     return c / (s.unsqueeze(-1) + 1e-12)
 
 
-def input_features(xyz, idx, multiscale=False):
+def centroid_offset(xyz, idx, eps=1e-12):
+    """(x_i - mean of its neighbours idx [B,N,k]) / the neighbourhood's RMS distance from that mean: [B,N,3]."""
+    with torch.autocast(xyz.device.type, enabled=False):
+        x = xyz.float()
+        nb = gather_neighbors(x, idx)
+        mean = nb.mean(dim=2)
+        rms = ((nb - mean.unsqueeze(2)) ** 2).sum(-1).mean(-1, keepdim=True).sqrt()
+        return (x - mean) / (rms + eps)
+
+
+def input_features(xyz, idx, multiscale=False, offsets=False):
     """idx [B,N,>=16] (>= WIDE_K when multiscale) sorted by distance -> (features, n16, n64 or None)."""
     n16, sv16, eig16 = local_pca(xyz, idx[..., :16])
     n8, sv8, _ = local_pca(xyz, idx[..., :8])
@@ -46,6 +65,8 @@ def input_features(xyz, idx, multiscale=False):
     n32, sv32, _ = local_pca(xyz, idx[..., :32])
     n64, sv64, eig64 = local_pca(xyz, idx[..., :WIDE_K])
     parts += [outer6(n32), outer6(n64), sv32, sv64, eig64]
+    if offsets:
+        parts += [centroid_offset(xyz, idx[..., :k]) for k in OFFSET_KS]
     return torch.cat(parts, dim=-1), n16, n64
 
 
@@ -147,12 +168,13 @@ def mlp_head(dims):
 
 
 class GeoNet(nn.Module):
-    def __init__(self, arch="dgcnn", k=K, c=64, emb=1024, multiscale=False):
+    def __init__(self, arch="dgcnn", k=K, c=64, emb=1024, multiscale=False, offsets=False):
         super().__init__()
         assert arch in ("dgcnn", "ga")
-        self.arch, self.k, self.multiscale = arch, k, multiscale
+        assert multiscale or not offsets, "the offset inputs extend the multi-scale ones"
+        self.arch, self.k, self.multiscale, self.offsets = arch, k, multiscale, offsets
         ga = arch == "ga"
-        self.ec1 = EdgeConv(IN_FEATS_MULTISCALE if multiscale else IN_FEATS, c, 2, ga)
+        self.ec1 = EdgeConv(IN_FEATS_OFFSETS if offsets else IN_FEATS_MULTISCALE if multiscale else IN_FEATS, c, 2, ga)
         self.ec2 = EdgeConv(c, c, 2, ga)
         self.ec3 = EdgeConv(c, c, 1, ga)
         self.emb = nn.Sequential(nn.Linear(3 * c, emb, bias=False), BNAct(emb))
@@ -165,7 +187,7 @@ class GeoNet(nn.Module):
     def trunk(self, points):
         xyz = normalize_patch(points)
         idx = knn(xyz, WIDE_K if self.multiscale else self.k)
-        feat, n16, n64 = input_features(xyz, idx, self.multiscale)
+        feat, n16, n64 = input_features(xyz, idx, self.multiscale, self.offsets)
         x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx[..., :self.k], self.k)
         x2 = self.ec2(x1, x1, None, self.k)
         x3 = self.ec3(x2, x2, None, self.k)
@@ -180,6 +202,11 @@ class GeoNet(nn.Module):
         h, n16, n64 = self.trunk(points)
         s = self.head_sharp(h).float().squeeze(-1)
         return predicted_normal(self.head_normals(h), n16, n64), s
+
+
+def from_state(st, arch):
+    """The untrained GeoNet of `arch` whose shape a checkpoint's weights have (its `multiscale`, `offsets` flags)."""
+    return GeoNet(arch, multiscale=bool(st.get("multiscale", False)), offsets=bool(st.get("offsets", False)))
 
 
 def widen(state, net):

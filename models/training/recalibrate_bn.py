@@ -23,7 +23,7 @@ from torch.optim.swa_utils import update_bn
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from nets import GeoNet  # noqa: E402
+from nets import from_state  # noqa: E402
 from train import add_data_arguments, served_count, server_sampler, training_batch, training_data  # noqa: E402
 
 
@@ -33,10 +33,11 @@ def batches(sampler, server, n, batch, served):
         yield torch.from_numpy(training_batch(sampler, server, batch, served)[0])
 
 
-def recalibrated(state, arch, multiscale, inputs):
-    """`state` with every BatchNorm's running statistics recomputed over `inputs` (the other tensors unchanged)."""
-    net = GeoNet(arch, multiscale=multiscale)
-    net.load_state_dict(state)
+def recalibrated(st, arch, inputs):
+    """The weights of checkpoint `st` with every BatchNorm's running statistics recomputed over `inputs` (the other
+    tensors unchanged)."""
+    net = from_state(st, arch)
+    net.load_state_dict(st["model"])
     with torch.no_grad():
         update_bn(inputs, net)
     return net.eval().state_dict()
@@ -67,9 +68,10 @@ def main(argv=None):
     _, _, clouds, w, data_tag, corruption, sampler, _ = training_data(a)
     served = served_count(a)
     server = server_sampler(a, clouds, w, corruption, 3000 + a.seed) if served else None
-    state = recalibrated(st["model"], arch, a.multiscale, batches(sampler, server, a.batches, a.batch, served))
+    state = recalibrated(st, arch, batches(sampler, server, a.batches, a.batch, served))
     data = st.get("data")
-    torch.save({"model": state, "step": int(st["step"]), "multiscale": a.multiscale, "arch": arch,
+    torch.save({"model": state, "step": int(st["step"]), "multiscale": a.multiscale,
+                "offsets": bool(st.get("offsets", False)), "arch": arch,
                 "data": (f"{data}; " if data else "") + f"BatchNorm statistics of {a.batches} batches of {data_tag}",
                 "recalibrated_from": a.checkpoint}, a.out)
     print(f"{a.out}: {arch}, BatchNorm statistics over {a.batches} batches of {a.batch} ({data_tag})")

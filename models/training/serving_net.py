@@ -37,7 +37,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from nets import WIDE_K, EdgeConv, GeoNet, normalize_patch, predicted_normal
+from nets import OFFSET_KS, WIDE_K, EdgeConv, GeoNet, centroid_offset, normalize_patch, predicted_normal
 from pca_features import gather_neighbors, knn_scores, outer6, spectrum, unit_or_z
 
 
@@ -113,7 +113,7 @@ def _local_pca_scales(x, idx, ks, n_iter=8, eps=1e-12):
     return [(n[:, :, i], sv[:, :, i], eig[:, :, i]) for i in range(len(ks))]
 
 
-def _input_features(xyz, idx, multiscale):
+def _input_features(xyz, idx, multiscale, offsets=False):
     """nets.input_features, its local PCAs as one batch (`_local_pca_scales`)."""
     if not multiscale:
         (n16, sv16, eig16), (n8, sv8, _) = _local_pca_scales(xyz, idx, (16, 8))
@@ -121,6 +121,8 @@ def _input_features(xyz, idx, multiscale):
     scales = _local_pca_scales(xyz, idx, (16, 8, 32, WIDE_K))
     (n16, sv16, eig16), (n8, sv8, _), (n32, sv32, _), (n64, sv64, eig64) = scales
     parts = [xyz, outer6(n16), outer6(n8), sv16, sv8, eig16, outer6(n32), outer6(n64), sv32, sv64, eig64]
+    if offsets:
+        parts += [centroid_offset(xyz, idx[..., :k]) for k in OFFSET_KS]
     return torch.cat(parts, dim=-1), n16, n64
 
 
@@ -201,7 +203,7 @@ class ServingNet(nn.Module):
     def __init__(self, net: GeoNet):
         super().__init__()
         net = net.eval()
-        self.arch, self.k, self.multiscale = net.arch, net.k, net.multiscale
+        self.arch, self.k, self.multiscale, self.offsets = net.arch, net.k, net.multiscale, net.offsets
         self.ec1, self.ec2, self.ec3 = _EdgeConv(net.ec1), _EdgeConv(net.ec2), _EdgeConv(net.ec3)
         if self.ec1.select is not None:
             self.ec1.select.unit_positions = True
@@ -232,7 +234,7 @@ class ServingNet(nn.Module):
     def forward(self, points, neighbours=None):
         xyz = normalize_patch(points)
         idx = neighbours if neighbours is not None else knn_scores(xyz).topk(self.neighbours_k, dim=-1)[1]
-        feat, n16, n64 = _input_features(xyz, idx, self.multiscale)
+        feat, n16, n64 = _input_features(xyz, idx, self.multiscale, self.offsets)
         return self.from_features(feat, n16, n64, None if self.arch == "ga" else idx[..., :self.k])
 
     def from_features(self, feat, n16, n64, idx):
@@ -256,12 +258,12 @@ class ServingNet(nn.Module):
         return predicted_normal(a, n16, n64), s
 
 
-def serving_inputs(points, neighbours, multiscale):
+def serving_inputs(points, neighbours, multiscale, offsets=False):
     """What a `FeaturesInput` graph takes for raw patches `points` [B,N,3] and their xyz kNN `neighbours`
     [B,N,>=k] (nearest first): (`features` [B,N,F], `pca_normals` [B,N,3|6]). The reference of the server's
     own computation (src/geometry/patch_features.rs)."""
     xyz = normalize_patch(points)
-    feat, n16, n64 = _input_features(xyz, neighbours, multiscale)
+    feat, n16, n64 = _input_features(xyz, neighbours, multiscale, offsets)
     return feat, (n16 if n64 is None else torch.cat([n16, n64], dim=-1))
 
 

@@ -257,7 +257,7 @@ def save_ckpt(path, net, opt, step, sampler, wall, data_tag, init):
     tmp = path + ".tmp"
     torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "wall_s": wall,
                 "np_rng": sampler.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "arch": net.arch,
-                "multiscale": net.multiscale, "data": data_tag, "init": init}, tmp)
+                "multiscale": net.multiscale, "offsets": net.offsets, "data": data_tag, "init": init}, tmp)
     os.replace(tmp, path)
 
 
@@ -276,6 +276,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--name", default=None, help="run name: checkpoint and history file (default: the arch)")
     ap.add_argument("--multiscale", action="store_true", help="k=32/64 input features and wide-normal head")
+    ap.add_argument("--offsets", action="store_true",
+                    help="with --multiscale: the centroid-offset inputs too (nets.centroid_offset)")
     ap.add_argument("--init-from", default=None, help="start a new run from these (single-scale) weights")
     add_data_arguments(ap)
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
@@ -297,7 +299,7 @@ def main(argv=None):
     hist_path = os.path.join(RUNS_DIR, f"{name}-history.csv")
 
     torch.manual_seed(a.seed)
-    net = GeoNet(a.arch, multiscale=a.multiscale)
+    net = GeoNet(a.arch, multiscale=a.multiscale, offsets=a.offsets)
     init = None
     if a.init_from and not os.path.exists(ckpt_path):
         st = torch.load(a.init_from, map_location="cpu", weights_only=False)
@@ -379,8 +381,8 @@ def main(argv=None):
         if step % a.ckpt_every == 0 or step == stop:
             save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
         if step % a.snap_every == 0:
-            torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale},
-                       os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
+            torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale,
+                        "offsets": net.offsets}, os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
     save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
     print(f"done {name} at step {step}, wall {wall:.0f}s", flush=True)
 

@@ -156,4 +156,4 @@ def test_a_features_input_outside_the_contract_is_refused(probe_server):
     assert "pca_probe" in served and "undeclared" not in served and "width30" not in served
     skipped = " ".join(models["skipped"])
     assert "undeclared.onnx" in skipped and "geoattn.features" in skipped, skipped
-    assert "width30.onnx" in skipped and "20 or 37" in skipped, skipped
+    assert "width30.onnx" in skipped and "20, 37 or 43" in skipped, skipped

@@ -17,8 +17,8 @@ def test_mean_of_two_nets_and_last_counters(tmp_path):
         if isinstance(m, torch.nn.BatchNorm1d):
             m.running_mean.fill_(2.0); m.num_batches_tracked.fill_(7)
     snapshot(tmp_path / "a.pt", a, 100, "noise0.5"); snapshot(tmp_path / "b.pt", b, 200, "scan0.4")
-    mean, step, multiscale, data = average([tmp_path / "a.pt", tmp_path / "b.pt"])
-    assert step == 200 and multiscale
+    mean, step, flags, data = average([tmp_path / "a.pt", tmp_path / "b.pt"])
+    assert step == 200 and flags == {"multiscale": True, "offsets": False}
     assert data == "mean of a (noise0.5) and b (scan0.4)"
     sa, sb = a.state_dict(), b.state_dict()
     for k, v in mean.items():

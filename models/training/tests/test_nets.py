@@ -90,9 +90,37 @@ def test_multiscale_normal_is_sign_equivariant_and_uses_the_wide_normal():
 
 
 @pytest.mark.parametrize("arch", ["dgcnn", "ga"])
-def test_multiscale_serving_net_is_the_trained_function(arch):
+def test_the_offset_inputs_start_from_the_multiscale_function(arch):
+    torch.manual_seed(3)
+    base = GeoNet(arch, multiscale=True)
+    for p in base.parameters():
+        p.data.add_(0.05 * torch.randn_like(p))
+    base.eval()
+    wide = widen(base.state_dict(), GeoNet(arch, multiscale=True, offsets=True)).eval()
+    x = torch.randn(2, 300, 3)
+    with torch.no_grad():
+        n0, s0 = base(x)
+        n1, s1 = wide(x)
+    assert torch.equal(n0, n1) and torch.equal(s0, s1)
+
+
+def test_centroid_offsets_point_out_of_a_thin_plate():
+    # Two parallel grids half a step apart: the PCA inputs of the two sides are the same, their offsets opposite.
+    from nets import centroid_offset
+    g = torch.stack(torch.meshgrid(torch.arange(16.0), torch.arange(16.0), indexing="ij"), -1).reshape(-1, 2)
+    side = lambda z: torch.cat([g, torch.full((256, 1), z)], -1)
+    x = torch.cat([side(0.0), side(0.5)]).unsqueeze(0)
+    off = centroid_offset(x, knn(x, 16))[0]
+    assert (off[:256, 2] < -0.05).all() and (off[256:, 2] > 0.05).all()
+    flat = side(0.0).unsqueeze(0)
+    assert centroid_offset(flat, knn(flat, 16))[0, :, 2].abs().max() < 1e-6
+
+
+@pytest.mark.parametrize("arch", ["dgcnn", "ga"])
+@pytest.mark.parametrize("offsets", [False, True])
+def test_multiscale_serving_net_is_the_trained_function(arch, offsets):
     torch.manual_seed(2)
-    net = GeoNet(arch, multiscale=True)
+    net = GeoNet(arch, multiscale=True, offsets=offsets)
     for p in net.parameters():
         p.data.add_(0.05 * torch.randn_like(p))
     net.eval()

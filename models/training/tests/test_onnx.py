@@ -12,7 +12,7 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from export import feeds, neighbours_of  # noqa: E402
-from nets import GeoNet  # noqa: E402
+from nets import GeoNet, from_state  # noqa: E402
 from serving_net import FeaturesInput, ServingNet, serving_inputs  # noqa: E402
 
 MODELS = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -56,7 +56,7 @@ def real_patches():
 
 def trained(arch):
     st = torch.load(os.path.join(MODELS, "checkpoints", f"{arch}-export.pt"), map_location="cpu", weights_only=False)
-    net = GeoNet(arch, multiscale=bool(st.get("multiscale", False))).eval()
+    net = from_state(st, arch).eval()
     net.load_state_dict(st["model"])
     return net, st["step"]
 
@@ -119,13 +119,14 @@ def test_rewrites_are_exact(arch):
 @pytest.mark.parametrize("arch", ARCHS)
 def test_shipped_graphs_take_their_input_features(arch):
     # The server computes each patch's xyz kNN and from it the local-PCA features (geoattn.features =
-    # local-pca-v1), and hands in `features` [B, N, 37], `pca_normals` [B, N, 6] and, for DGCNN's layer 1, the
-    # kNN's first 16 columns.
+    # local-pca-v1), and hands in `features` [B, N, 37] (43 with the centroid offsets), `pca_normals` [B, N, 6]
+    # and, for DGCNN's layer 1, the kNN's first 16 columns.
     path = os.path.join(MODELS, f"{arch}.onnx")
     inputs = {i.name: i for i in ort.InferenceSession(path, providers=["CPUExecutionProvider"]).get_inputs()}
     assert set(inputs) == ({"features", "pca_normals"} | ({"neighbours"} if arch == "dgcnn" else set()))
     assert meta(path)["geoattn.features"] == "local-pca-v1" and int(meta(path)["geoattn.k"]) == 64
-    assert inputs["features"].shape[2] == 37 and inputs["pca_normals"].shape[2] == 6
+    net, _ = trained(arch)
+    assert inputs["features"].shape[2] == (43 if net.offsets else 37) and inputs["pca_normals"].shape[2] == 6
     if arch == "dgcnn":
         assert inputs["neighbours"].type == "tensor(int64)" and inputs["neighbours"].shape[2] == 16
 
@@ -139,7 +140,7 @@ def test_features_from_outside_change_nothing(arch):
     wide = torch.from_numpy(neighbours_of(X.numpy(), serving.neighbours_k))
     with torch.no_grad():
         n, s = serving(X, wide)
-        feat, normals = serving_inputs(X, wide, net.multiscale)
+        feat, normals = serving_inputs(X, wide, net.multiscale, net.offsets)
         n2, s2 = FeaturesInput(serving)(feat, normals, None if arch == "ga" else wide[..., :net.k])
     assert torch.equal(n, n2) and torch.equal(s, s2)
 

@@ -15,7 +15,7 @@ def test_recalibrated_statistics_are_the_batch_statistics():
         elif k.endswith("running_var"):
             v.fill_(4.0)
     x = torch.randn(2, 512, 3)
-    new = recalibrated(state, "ga", True, [x])
+    new = recalibrated({"model": state, "multiscale": True}, "ga", [x])
     changed = {k for k in state if not torch.equal(state[k], new[k])}
     assert changed and all(k.rsplit(".", 1)[1] in ("running_mean", "running_var", "num_batches_tracked")
                            for k in changed), changed

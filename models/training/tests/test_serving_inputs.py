@@ -18,7 +18,7 @@ from serving_net import serving_inputs  # noqa: E402
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(HERE)))
 FIXTURE = os.path.join(REPO, "tests", "data", "patch-features.f32")
 POINTS = 256
-COLUMNS = 3 + 37 + 6  # raw xyz, features, pca_normals (n16, n64)
+COLUMNS = 3 + 43 + 6  # raw xyz, features (the multi-scale ones and the centroid offsets), pca_normals (n16, n64)
 
 
 def fixture_rows():
@@ -29,7 +29,7 @@ def fixture_rows():
     x = data.PatchSampler([c], P=POINTS, seed=1).sample(1)[0] * 50.0 + 100.0
     x = x.astype(np.float32)
     with torch.no_grad():
-        feat, normals = serving_inputs(torch.from_numpy(x), torch.from_numpy(neighbours_of(x, WIDE_K)), True)
+        feat, normals = serving_inputs(torch.from_numpy(x), torch.from_numpy(neighbours_of(x, WIDE_K)), True, True)
     return np.concatenate([x[0], feat[0].numpy(), normals[0].numpy()], axis=-1).astype("<f4")
 
 
