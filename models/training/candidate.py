@@ -21,25 +21,13 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 MODELS_DIR = os.path.dirname(HERE)
 SHIPPED_EVAL = os.path.join(MODELS_DIR, "eval")
+sys.path.insert(0, HERE)
+from eval_suites import SUITES, stem  # noqa: E402
 
-# suite name -> (evaluate.py --set, --condition)
-SUITES = {
-    "clean": ("abc-val", "clean"), "noisy": ("abc-val", "noisy"), "scan": ("abc-val", "scan"),
-    "dense": ("abc-val", "dense"), "strays": ("abc-val", "strays"), "uneven": ("abc-val", "uneven"),
-    "synth-test": ("synth-test", "clean"), "fandisk": ("fandisk", "clean"), "sheets-val": ("sheets-val", "clean"),
-    "step-test": ("step-test", "clean"), "step-test-noisy": ("step-test", "noisy"),
-    "step-test-scan": ("step-test", "scan"), "step-test-dense": ("step-test", "dense"),
-}
 # (head, metric, label, +1 when higher is better)
 FIGURES = [("normals", "ang_loss", "ang. loss", -1), ("normals", "ang_loss_sharp", "near-sharp", -1),
            ("sharp", "balanced_accuracy", "bal. acc.", +1), ("sharp", "iou", "IoU", +1),
            ("sharp", "fpr_thin", "thin-wall FP", -1)]
-
-
-def stem(set_name, condition):
-    """evaluate.py's output file stem for a set and condition."""
-    base = "results" if set_name == "abc-val" else f"results_{set_name}"
-    return base if condition == "clean" else f"{base}_{condition}"
 
 
 def run(args):

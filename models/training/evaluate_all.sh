@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Every evaluation of models/eval/README.md, of the ONNX files in models/, through the release binary: first the
-# clean validation suite with --embed (it writes geoattn.metrics into the ONNX files, so nothing else may read them
-# meanwhile), then the rest as one-thread jobs, two at a time (this machine has 2 cores), the longest first so the
-# two queues end together. Each job writes its own models/eval/results*.{md,json}; logs go to $LOGS.
+# Every evaluation of models/eval/README.md (the table in eval_suites.py), of the ONNX files in models/, through the
+# release binary: first the clean validation suite with --embed (it writes geoattn.metrics into the ONNX files, so
+# nothing else may read them meanwhile), then the rest as one-thread jobs, two at a time (this machine has 2 cores),
+# the longest first so the two queues end together. Each job writes its own models/eval/results*.{md,json}; logs go to $LOGS.
 #
 #     models/training/evaluate_all.sh            # after export.py; the figures of the card and the README
 set -euo pipefail
@@ -18,34 +18,8 @@ export -f run_job
 
 run_job "--embed"
 
-# longest first (their wall times on the 2-core machine, from the result files' wall_s)
-jobs=(
-  "--set step-test --condition noisy --models ga dgcnn --rotations 8"
-  "--set sheets-val"
-  "--set step-test --models ga dgcnn --rotations 8"
-  "--set step-test --models ga dgcnn --rotations 4"
-  "--condition dense --models ga dgcnn --rotations 8"
-  "--set step-test --condition noisy --models ga dgcnn --rotations 4"
-  "--set step-test --condition dense"
-  "--condition dense --models ga dgcnn --rotations 4"
-  "--set step-test"
-  "--set step-test --condition scan --models ga dgcnn --rotations 8"
-  "--set step-test --condition scan --models ga dgcnn --rotations 4"
-  "--set step-test --condition noisy"
-  "--models ga dgcnn --rotations 8"
-  "--models ga dgcnn --rotations 4"
-  "--condition noisy --models ga dgcnn --rotations 8"
-  "--condition noisy --models ga dgcnn --rotations 4"
-  "--condition dense"
-  "--set step-test --condition scan"
-  "--condition scan --models ga dgcnn --rotations 8"
-  "--condition noisy"
-  "--set synth-test"
-  "--condition scan --models ga dgcnn --rotations 4"
-  "--condition strays"
-  "--set fandisk"
-  "--condition scan"
-  "--condition uneven"
-)
+# the rest of models/training/eval_suites.py's table, longest first by the shipped files' wall times
+jobs_list=$(python3 models/training/eval_suites.py --jobs)  # a failure here stops the script, unlike in <(...)
+mapfile -t jobs <<< "$jobs_list"
 printf '%s\n' "${jobs[@]}" | xargs -P 2 -I{} bash -c 'run_job "$@"' _ {}
 echo "logs: $LOGS"
