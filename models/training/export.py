@@ -35,6 +35,7 @@ CKPT_DIR = os.path.join(MODELS_DIR, "checkpoints")
 PATCH_POINTS = 1024
 VERSION = "0.2.0"
 MULTISCALE_VERSION = "0.3.0"  # multi-scale inputs, fine-tuned from a 0.2.0 net (train.py --init-from)
+OFFSETS_VERSION = "0.4.0"  # the centroid offsets too, fine-tuned from a 0.3.0 net
 OUTPUTS = ["normals", "sharp_logit"]
 TASKS = "normals,sharp"
 FEATURES = "local-pca-v1"
@@ -140,8 +141,8 @@ def export(net, arch, step, out_dir, metrics_path=None, contract="features"):
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
         "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": WIDE_K if net.multiscale else K,
-        "geoattn.version": (f"{MULTISCALE_VERSION}+{getattr(net, 'run', 'finetune')}-step{step}" if net.multiscale
-                            else f"{VERSION}+step{step}"),
+        "geoattn.version": (f"{OFFSETS_VERSION if net.offsets else MULTISCALE_VERSION}+"
+                            f"{getattr(net, 'run', 'finetune')}-step{step}" if net.multiscale else f"{VERSION}+step{step}"),
         "geoattn.data": DATA_RECIPE + (f"; fine-tune {net.finetune}" if getattr(net, "finetune", None) else ""),
         "geoattn.metrics": metrics_for(arch, metrics_path), **meta})
     return path

@@ -210,8 +210,9 @@ def from_state(st, arch):
 
 
 def widen(state, net):
-    """Load a single-scale state into a multi-scale `net`: every tensor copied into the leading block of its
-    (larger or equal) new shape, the rest zero, so the widened net computes exactly what `state` did."""
+    """Load a state into a net with more inputs (single-scale into multi-scale, multi-scale into one with the offsets):
+    every tensor copied into the leading block of its (larger or equal) new shape, the rest zero, so the widened net
+    computes exactly what `state` did."""
     own = net.state_dict()
     for name, t in state.items():
         new = torch.zeros_like(own[name])
