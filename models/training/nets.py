@@ -129,6 +129,17 @@ class GeometricAttention(nn.Module):
             w = F.softmax(sa_k + pm_k, dim=-1) * k  # mean 1; carries the gradient to q, k and the semantic branch
         return idx, w
 
+    def pair_scores(self, feat, pos, idx):
+        """SA + PM of each point with the points idx [B,N,C], float32 and with autograd: the logits the selection
+        ranks (up to each row's constant)."""
+        with torch.autocast(feat.device.type, enabled=False):
+            f = F.normalize(self.sem(feat.float()), dim=-1)
+            q, kk = self.q(f), self.k(f)
+            pos = pos.float()
+            sa = (q.unsqueeze(2) * gather_neighbors(kk, idx)).sum(-1) * self.scale
+            pm = -((gather_neighbors(pos, idx) - pos.unsqueeze(2)) ** 2).sum(-1)
+            return sa + pm
+
 
 class EdgeConv(nn.Module):
     """EdgeConv with the first layer factored: W1 x_j + (W2-W1) x_i computed per point, then gathered."""
@@ -197,6 +208,16 @@ class GeoNet(nn.Module):
         w = self.shared[0].weight
         h = F.linear(cat, w[:, g.shape[-1]:]) + F.linear(g, w[:, :g.shape[-1]])
         return self.shared[1](h), n16, n64
+
+    def layer1_attention(self, points, candidates=32):
+        """GA layer 1's selection logits over each point's `candidates` nearest points of the patch (with autograd),
+        and those points' indices [B,N,candidates]."""
+        assert self.arch == "ga"
+        xyz = normalize_patch(points)
+        idx = knn(xyz, WIDE_K if self.multiscale else self.k)
+        feat, _, _ = input_features(xyz, idx, self.multiscale, self.offsets)
+        near = knn(xyz, candidates) if candidates > idx.shape[-1] else idx[..., :candidates]
+        return self.ec1.ga.pair_scores(feat, xyz, near), near
 
     def forward(self, points):
         h, n16, n64 = self.trunk(points)

@@ -32,6 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
 from nets import GeoNet, widen  # noqa: E402
+from pca_features import gather_neighbors  # noqa: E402
 
 CKPT_DIR = os.path.join(os.path.dirname(HERE), "checkpoints")
 RUNS_DIR = os.path.join(HERE, "runs")
@@ -54,6 +55,23 @@ def losses(n, s, n_gt, s_gt, pos_weight, w=None):
     bce = mean(F.binary_cross_entropy_with_logits(s, s_gt, reduction="none",
                                                   pos_weight=torch.tensor(pos_weight, device=s.device)))
     return ang + 0.1 * mse, bce, ang
+
+
+def attention_loss(net, X, N, W=None, candidates=32, same_side=0.5):
+    """Cross-entropy of GA layer 1's selection logits over each point's `candidates` nearest points against the
+    uniform choice of those on its own face and side (ground truth n_i . n_j > same_side), at the points that have
+    others among them (edges and thin walls; elsewhere every candidate is right and the term is left out). The
+    selection itself has no gradient and the chosen edges' weights are near uniform, so the training loss barely
+    moves which neighbours layer 1 picks; this says directly which ones it should. Points of weight W = 0 (moved off
+    the surface: their normal is not theirs) are left out too."""
+    scores, near = net.layer1_attention(X, candidates)
+    agree = (gather_neighbors(N, near) * N.unsqueeze(2)).sum(-1) > same_side
+    mixed = ~agree.all(-1) & (torch.ones_like(agree[..., 0]) if W is None else W > 0)
+    if not mixed.any():
+        return scores.sum() * 0.0
+    target = agree.float() / agree.sum(-1, keepdim=True).clamp_min(1)
+    ce = -(target * F.log_softmax(scores, dim=-1)).sum(-1)
+    return ce[mixed].mean()
 
 
 def lr_at(step, total, base, warmup=50):
@@ -278,6 +296,8 @@ def main(argv=None):
     ap.add_argument("--multiscale", action="store_true", help="k=32/64 input features and wide-normal head")
     ap.add_argument("--offsets", action="store_true",
                     help="with --multiscale: the centroid-offset inputs too (nets.centroid_offset)")
+    ap.add_argument("--attention-weight", type=float, default=0.0,
+                    help="GA: weight of attention_loss (layer 1's selection told which neighbours share a face)")
     ap.add_argument("--init-from", default=None, help="start a new run from these (single-scale) weights")
     add_data_arguments(ap)
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
@@ -313,6 +333,9 @@ def main(argv=None):
     opt = torch.optim.Adam(trained, lr=a.lr)
     abc, val_clouds, clouds, w, data_tag, corruption, sampler, pos_weight = training_data(a)
     data_tag += " sharp-head" if head_only else ""
+    if a.attention_weight and (a.arch != "ga" or head_only):
+        ap.error("--attention-weight trains GA's layer-1 attention: --arch ga, the whole net")
+    data_tag += f" att{a.attention_weight:g}" if a.attention_weight else ""
     step, wall = 0, 0.0
     if os.path.exists(ckpt_path):
         st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
@@ -343,7 +366,7 @@ def main(argv=None):
     if step == 0:
         hw.writerow({"step": 0, "wall_s": 0, "data": data_tag, **validation()}); hf.flush()
     train_mode(net, head_only)
-    acc = np.zeros(3); nacc = 0
+    acc = np.zeros(3); nacc = 0; acc_att = 0.0
     stop = min(a.steps, a.stop_at or a.steps)
     while step < stop:
         if (time.time() - t_start) / 60 > a.max_minutes:
@@ -358,6 +381,10 @@ def main(argv=None):
             n, s = net(X)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight, W)
         loss = ls if head_only else ln + ls
+        if a.attention_weight:
+            la = attention_loss(net, X, N, W)
+            loss = loss + a.attention_weight * la
+            acc_att += la.item()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(trained, 10.0)
@@ -369,7 +396,9 @@ def main(argv=None):
         if step % 10 == 0:
             row = {"step": step, "wall_s": round(wall, 1), "lr": f"{lr:.3g}", "loss": f"{acc[0]/nacc:.5f}",
                    "loss_normals": f"{acc[1]/nacc:.5f}", "loss_sharp": f"{acc[2]/nacc:.5f}", "data": data_tag}
-            acc[:] = 0; nacc = 0
+            if a.attention_weight:
+                print(f"step={step} loss_attention={acc_att / nacc:.4f}", flush=True)
+            acc[:] = 0; nacc = 0; acc_att = 0.0
         if step % a.val_every == 0 or step == stop:
             v = validation()
             train_mode(net, head_only)
