@@ -262,6 +262,16 @@ def trained_parameters(net, head_only):
     return list(net.head_sharp.parameters())
 
 
+def parameter_groups(net, trained, attention_lr_scale=1.0):
+    """Adam's parameter groups, each with the multiple of the schedule's lr it runs at: everything at 1, or layer
+    1's attention at `attention_lr_scale` (its selection must move much further than the rest, on its own loss)."""
+    if attention_lr_scale == 1.0:
+        return [{"params": trained, "lr_scale": 1.0}]
+    attention = {id(p) for p in net.ec1.ga.parameters()}
+    return [{"params": [p for p in trained if id(p) not in attention], "lr_scale": 1.0},
+            {"params": [p for p in trained if id(p) in attention], "lr_scale": attention_lr_scale}]
+
+
 def train_mode(net, head_only):
     """Everything in training mode, or (sharp head alone) the frozen trunk and normals head in inference mode, so
     their BatchNorms use the running statistics the exported graph uses and are left unchanged."""
@@ -298,6 +308,8 @@ def main(argv=None):
                     help="with --multiscale: the centroid-offset inputs too (nets.centroid_offset)")
     ap.add_argument("--attention-weight", type=float, default=0.0,
                     help="GA: weight of attention_loss (layer 1's selection told which neighbours share a face)")
+    ap.add_argument("--attention-lr-scale", type=float, default=1.0,
+                    help="GA: layer 1's attention at this multiple of the lr (with --attention-weight)")
     ap.add_argument("--init-from", default=None, help="start a new run from these (single-scale) weights")
     add_data_arguments(ap)
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
@@ -330,12 +342,13 @@ def main(argv=None):
     net.to(device)
     head_only = a.train_only == "sharp-head"
     trained = trained_parameters(net, head_only)
-    opt = torch.optim.Adam(trained, lr=a.lr)
+    opt = torch.optim.Adam(parameter_groups(net, trained, a.attention_lr_scale), lr=a.lr)
     abc, val_clouds, clouds, w, data_tag, corruption, sampler, pos_weight = training_data(a)
     data_tag += " sharp-head" if head_only else ""
-    if a.attention_weight and (a.arch != "ga" or head_only):
-        ap.error("--attention-weight trains GA's layer-1 attention: --arch ga, the whole net")
+    if (a.attention_weight or a.attention_lr_scale != 1.0) and (a.arch != "ga" or head_only):
+        ap.error("--attention-weight and --attention-lr-scale train GA's layer-1 attention: --arch ga, the whole net")
     data_tag += f" att{a.attention_weight:g}" if a.attention_weight else ""
+    data_tag += f" attlr{a.attention_lr_scale:g}" if a.attention_lr_scale != 1.0 else ""
     step, wall = 0, 0.0
     if os.path.exists(ckpt_path):
         st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
@@ -375,7 +388,7 @@ def main(argv=None):
         t0 = time.time()
         lr = lr_at(step, a.steps, a.lr)
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_scale", 1.0)
         X, N, S, W = (torch.from_numpy(x).to(device) for x in training_batch(sampler, server, a.batch, served))
         with autocast(device, bf16):
             n, s = net(X)

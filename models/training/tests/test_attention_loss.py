@@ -4,7 +4,7 @@ import torch
 
 from nets import GeoNet, normalize_patch
 from pca_features import gather_neighbors, knn
-from train import attention_loss
+from train import attention_loss, parameter_groups
 
 
 def plate():
@@ -52,3 +52,12 @@ def test_points_without_a_mixed_neighbourhood_add_nothing():
     assert float(attention_loss(net, *one_side)) == 0.0
     w = torch.zeros(1, 512)
     assert float(attention_loss(net, x, n, w)) == 0.0
+
+
+def test_the_attention_has_its_own_learning_rate_when_asked():
+    net = GeoNet("ga", multiscale=True, offsets=True)
+    params = list(net.parameters())
+    assert [g["lr_scale"] for g in parameter_groups(net, params)] == [1.0]
+    rest, attention = parameter_groups(net, params, 20.0)
+    assert attention["lr_scale"] == 20.0 and len(rest["params"]) + len(attention["params"]) == len(params)
+    assert {id(p) for p in attention["params"]} == {id(p) for p in net.ec1.ga.parameters()}
