@@ -352,6 +352,8 @@ def main(argv=None):
     step, wall = 0, 0.0
     if os.path.exists(ckpt_path):
         st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if "opt" not in st:  # a finished run's weights, committed without the optimizer state
+            sys.exit(f"{ckpt_path} holds weights only (step {st['step']}): nothing to resume; pick another --name")
         net.load_state_dict(st["model"]); opt.load_state_dict(st["opt"])
         step, wall, init = int(st["step"]), float(st["wall_s"]), st.get("init")
         sampler.rng.bit_generator.state = st["np_rng"]
