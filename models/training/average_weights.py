@@ -8,7 +8,9 @@ wanders in than any one snapshot; the mean is over floating-point tensors, Batch
 (they are means and variances over the same data, so their mean is that of the pooled batches up to the spread of
 the means); integer buffers (batch counters) come from the last file. The step recorded is the last file's; export.py
 and served_curve.py read the output like any snapshot. The data tags of the files (train.py's `data`) are kept as
-one tag naming each file's, so geoattn.data says what the mean was trained on.
+one tag naming each file's, so geoattn.data says what the mean was trained on. `--widen` first gives a file with fewer
+inputs than the last one the last one's shapes, new weights zero (nets.widen: the same function), so that a net
+fine-tuned with more inputs can be averaged with the weights it started from.
 """
 from __future__ import annotations
 
@@ -18,11 +20,23 @@ import os
 import torch
 
 
-def average(paths):
+def widened(model, like):
+    """`model`'s tensors zero-padded to the shapes of `like`'s (each copied into the leading block, as nets.widen)."""
+    out = {}
+    for k, t in model.items():
+        new = torch.zeros_like(like[k])
+        new[tuple(slice(0, d) for d in t.shape)] = t
+        out[k] = new
+    return out
+
+
+def average(paths, widen=False):
     """(state_dict mean, last step, the net's shape flags {multiscale, offsets}, data) over the weight files, which
-    must share one architecture."""
+    must share one architecture (with `widen`: up to the inputs the last file has more of)."""
     states = [torch.load(p, map_location="cpu", weights_only=False) for p in paths]
     models = [s["model"] for s in states]
+    if widen:
+        models = [widened(m, models[-1]) if m.keys() == models[-1].keys() else m for m in models]
     keys = models[0].keys()
     for p, m in zip(paths, models):
         if m.keys() != keys or any(m[k].shape != models[0][k].shape for k in keys):
@@ -43,10 +57,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("weights", nargs="+", help="weight files (train.py snapshots or checkpoints) of one run")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--widen", action="store_true",
+                    help="zero-pad files with fewer inputs to the last file's shapes first (nets.widen)")
     a = ap.parse_args(argv)
     if len(a.weights) < 2:
         ap.error("averaging needs at least two weight files")
-    mean, step, flags, data = average(a.weights)
+    mean, step, flags, data = average(a.weights, a.widen)
     torch.save({"model": mean, "step": step, **flags, "data": data, "averaged": list(a.weights)}, a.out)
     print(f"{a.out}: mean of {len(a.weights)} files, step {step}")
 

@@ -40,3 +40,22 @@ def test_export_refuses_a_missing_checkpoint(tmp_path):
     from export import load_net
     with pytest.raises(FileNotFoundError):
         load_net("ga", str(tmp_path / "missing.pt"))
+
+
+def test_a_net_with_more_inputs_averages_with_the_weights_it_started_from(tmp_path):
+    from nets import widen
+    torch.manual_seed(4)
+    base = GeoNet("ga", multiscale=True)
+    torch.save({"model": base.state_dict(), "step": 10, "multiscale": True}, tmp_path / "base.pt")
+    wide = widen(base.state_dict(), GeoNet("ga", multiscale=True, offsets=True))
+    with torch.no_grad():
+        for p in wide.parameters():
+            p.add_(0.1)
+    torch.save({"model": wide.state_dict(), "step": 20, "multiscale": True, "offsets": True}, tmp_path / "wide.pt")
+    with pytest.raises(ValueError):
+        average([tmp_path / "base.pt", tmp_path / "wide.pt"])
+    mean, step, flags, _ = average([tmp_path / "base.pt", tmp_path / "wide.pt"], widen=True)
+    assert step == 20 and flags == {"multiscale": True, "offsets": True}
+    w = mean["ec1.lin_j.weight"]
+    assert w.shape[1] == 43 and torch.allclose(w[:, 37:], wide.state_dict()["ec1.lin_j.weight"][:, 37:] / 2)
+    assert torch.allclose(w[:, :37], base.state_dict()["ec1.lin_j.weight"] + 0.05)
