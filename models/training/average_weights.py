@@ -19,15 +19,7 @@ import os
 
 import torch
 
-
-def widened(model, like):
-    """`model`'s tensors zero-padded to the shapes of `like`'s (each copied into the leading block, as nets.widen)."""
-    out = {}
-    for k, t in model.items():
-        new = torch.zeros_like(like[k])
-        new[tuple(slice(0, d) for d in t.shape)] = t
-        out[k] = new
-    return out
+from nets import widened
 
 
 def average(paths, widen=False):

@@ -108,10 +108,19 @@ class GeometricAttention(nn.Module):
         self.k = nn.Linear(c_sem, c_sem, bias=False)
         self.scale = 1.0 / math.sqrt(c_sem)
 
+    def _queries_keys(self, feat):
+        f = F.normalize(self.sem(feat.float()), dim=-1)
+        return self.q(f), self.k(f)
+
+    def _pair_logits(self, q, kk, pos, idx):
+        """SA_ij + PM_ij of each point i with the points j of idx [B,N,C]."""
+        sa = (q.unsqueeze(2) * gather_neighbors(kk, idx)).sum(-1) * self.scale
+        pm = -((gather_neighbors(pos, idx) - pos.unsqueeze(2)) ** 2).sum(-1)
+        return sa + pm
+
     def forward(self, feat, pos, k):
         with torch.autocast(feat.device.type, enabled=False):
-            f = F.normalize(self.sem(feat.float()), dim=-1)
-            q, kk = self.q(f), self.k(f)
+            q, kk = self._queries_keys(feat)
             pos = pos.float()
             with torch.no_grad():  # selection: float32 top-k of the GA logits, as the serving graph takes it
                 # The top-k of log_softmax(SA) + log_softmax(PM) along a row is the top-k of SA + PM (each
@@ -124,21 +133,15 @@ class GeometricAttention(nn.Module):
             # Edge weights = softmax over the k chosen neighbours of the same GA logits. The log_softmax
             # normalisers are constant along a row, so they cancel in this softmax: recomputing only the chosen
             # SA_ij + PM_ij (with autograd) gives the identical value and gradient without an N x N backward.
-            sa_k = (q.unsqueeze(2) * gather_neighbors(kk, idx)).sum(-1) * self.scale
-            pm_k = -((gather_neighbors(pos, idx) - pos.unsqueeze(2)) ** 2).sum(-1)
-            w = F.softmax(sa_k + pm_k, dim=-1) * k  # mean 1; carries the gradient to q, k and the semantic branch
+            # mean 1; carries the gradient to q, k and the semantic branch
+            w = F.softmax(self._pair_logits(q, kk, pos, idx), dim=-1) * k
         return idx, w
 
     def pair_scores(self, feat, pos, idx):
         """SA + PM of each point with the points idx [B,N,C], float32 and with autograd: the logits the selection
         ranks (up to each row's constant)."""
         with torch.autocast(feat.device.type, enabled=False):
-            f = F.normalize(self.sem(feat.float()), dim=-1)
-            q, kk = self.q(f), self.k(f)
-            pos = pos.float()
-            sa = (q.unsqueeze(2) * gather_neighbors(kk, idx)).sum(-1) * self.scale
-            pm = -((gather_neighbors(pos, idx) - pos.unsqueeze(2)) ** 2).sum(-1)
-            return sa + pm
+            return self._pair_logits(*self._queries_keys(feat), pos.float(), idx)
 
 
 class EdgeConv(nn.Module):
@@ -195,10 +198,14 @@ class GeoNet(nn.Module):
         nn.init.zeros_(self.head_normals[-1].weight)
         nn.init.zeros_(self.head_normals[-1].bias)
 
-    def trunk(self, points):
+    def inputs(self, points):
+        """What the trunk reads of raw patches [B,N,3]: (unit-ball xyz, its sorted kNN, input features, n16, n64)."""
         xyz = normalize_patch(points)
         idx = knn(xyz, WIDE_K if self.multiscale else self.k)
-        feat, n16, n64 = input_features(xyz, idx, self.multiscale, self.offsets)
+        return (xyz, idx, *input_features(xyz, idx, self.multiscale, self.offsets))
+
+    def trunk(self, points, inputs=None):
+        xyz, idx, feat, n16, n64 = self.inputs(points) if inputs is None else inputs
         x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx[..., :self.k], self.k)
         x2 = self.ec2(x1, x1, None, self.k)
         x3 = self.ec3(x2, x2, None, self.k)
@@ -209,18 +216,17 @@ class GeoNet(nn.Module):
         h = F.linear(cat, w[:, g.shape[-1]:]) + F.linear(g, w[:, :g.shape[-1]])
         return self.shared[1](h), n16, n64
 
-    def layer1_attention(self, points, candidates=32):
+    def layer1_attention(self, inputs, candidates=32):
         """GA layer 1's selection logits over each point's `candidates` nearest points of the patch (with autograd),
-        and those points' indices [B,N,candidates]."""
+        and those points' indices [B,N,candidates]; `inputs` = self.inputs(points)."""
         assert self.arch == "ga"
-        xyz = normalize_patch(points)
-        idx = knn(xyz, WIDE_K if self.multiscale else self.k)
-        feat, _, _ = input_features(xyz, idx, self.multiscale, self.offsets)
+        xyz, idx, feat = inputs[:3]
         near = knn(xyz, candidates) if candidates > idx.shape[-1] else idx[..., :candidates]
         return self.ec1.ga.pair_scores(feat, xyz, near), near
 
-    def forward(self, points):
-        h, n16, n64 = self.trunk(points)
+    def forward(self, points, inputs=None):
+        """(normals, sharp logits); `inputs`: self.inputs(points), where the caller has them already."""
+        h, n16, n64 = self.trunk(points, inputs)
         s = self.head_sharp(h).float().squeeze(-1)
         return predicted_normal(self.head_normals(h), n16, n64), s
 
@@ -230,16 +236,20 @@ def from_state(st, arch):
     return GeoNet(arch, multiscale=bool(st.get("multiscale", False)), offsets=bool(st.get("offsets", False)))
 
 
-def widen(state, net):
-    """Load a state into a net with more inputs (single-scale into multi-scale, multi-scale into one with the offsets):
-    every tensor copied into the leading block of its (larger or equal) new shape, the rest zero, so the widened net
-    computes exactly what `state` did."""
-    own = net.state_dict()
+def widened(state, like):
+    """`state`'s tensors each copied into the leading block of `like`'s (larger or equal) shape, the rest zero."""
+    out = dict(like)
     for name, t in state.items():
-        new = torch.zeros_like(own[name])
+        new = torch.zeros_like(like[name])
         new[tuple(slice(0, d) for d in t.shape)] = t
-        own[name] = new
-    net.load_state_dict(own)
+        out[name] = new
+    return out
+
+
+def widen(state, net):
+    """Load a state into a net with more inputs (single-scale into multi-scale, multi-scale into one with the offsets),
+    `widened` to its shapes, so the widened net computes exactly what `state` did."""
+    net.load_state_dict(widened(state, net.state_dict()))
     return net
 
 

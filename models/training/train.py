@@ -57,14 +57,14 @@ def losses(n, s, n_gt, s_gt, pos_weight, w=None):
     return ang + 0.1 * mse, bce, ang
 
 
-def attention_loss(net, X, N, W=None, candidates=32, same_side=0.5):
+def attention_loss(net, X, N, W=None, inputs=None, candidates=32, same_side=0.5):
     """Cross-entropy of GA layer 1's selection logits over each point's `candidates` nearest points against the
     uniform choice of those on its own face and side (ground truth n_i . n_j > same_side), at the points that have
     others among them (edges and thin walls; elsewhere every candidate is right and the term is left out). The
     selection itself has no gradient and the chosen edges' weights are near uniform, so the training loss barely
     moves which neighbours layer 1 picks; this says directly which ones it should. Points of weight W = 0 (moved off
-    the surface: their normal is not theirs) are left out too."""
-    scores, near = net.layer1_attention(X, candidates)
+    the surface: their normal is not theirs) are left out too. `inputs`: net.inputs(X), where the step has them."""
+    scores, near = net.layer1_attention(net.inputs(X) if inputs is None else inputs, candidates)
     agree = (gather_neighbors(N, near) * N.unsqueeze(2)).sum(-1) > same_side
     mixed = ~agree.all(-1) & (torch.ones_like(agree[..., 0]) if W is None else W > 0)
     if not mixed.any():
@@ -392,12 +392,13 @@ def main(argv=None):
         for g in opt.param_groups:
             g["lr"] = lr * g.get("lr_scale", 1.0)
         X, N, S, W = (torch.from_numpy(x).to(device) for x in training_batch(sampler, server, a.batch, served))
+        inputs = net.inputs(X)  # float32 whatever the autocast (kNN, local PCAs); the attention loss reads them too
         with autocast(device, bf16):
-            n, s = net(X)
+            n, s = net(X, inputs)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight, W)
         loss = ls if head_only else ln + ls
         if a.attention_weight:
-            la = attention_loss(net, X, N, W)
+            la = attention_loss(net, X, N, W, inputs)
             loss = loss + a.attention_weight * la
             acc_att += la.item()
         opt.zero_grad(set_to_none=True)

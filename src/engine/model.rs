@@ -340,7 +340,8 @@ fn graph_inputs(session: &Session, card: &ModelCard, declared_features: Option<&
         }
         let width = shaped("features", &features, TensorElementType::Float32)?;
         let layout = width.and_then(FeatureLayout::from_width);
-        let layout = layout.ok_or_else(|| format!("input `features` is {features}, expected 20, 37 or 43 per point"))?;
+        let layout =
+            layout.ok_or_else(|| format!("input `features` is {features}, expected 20, 37 or 43 per point"))?;
         let normals = input("pca_normals").ok_or("input `features` without `pca_normals`")?;
         if shaped("pca_normals", &normals, TensorElementType::Float32)? != Some(layout.normals_width()) {
             return Err(format!(

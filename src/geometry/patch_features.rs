@@ -354,30 +354,28 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_single_scale_layout_is_the_leading_twenty() {
+    /// Each point's features and PCA normals in the `narrow` layout are the leading ones of the `wide` layout's.
+    fn assert_leading(wide: FeatureLayout, narrow: FeatureLayout) {
         let coords = tilted_sheet(200);
         let rows = patch_neighbours(&coords, WIDE_K);
-        let (wide, wide_normals) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::MultiScale);
-        let (narrow, narrow_normals) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::SingleScale);
-        for (w, s) in wide.chunks_exact(37).zip(narrow.chunks_exact(20)) {
-            assert_eq!(&w[..20], s);
+        let (w, w_normals) = local_pca_features(&coords, &rows, WIDE_K, wide);
+        let (n, n_normals) = local_pca_features(&coords, &rows, WIDE_K, narrow);
+        for (w, n) in w.chunks_exact(wide.width()).zip(n.chunks_exact(narrow.width())) {
+            assert_eq!(&w[..narrow.width()], n);
         }
-        for (w, s) in wide_normals.chunks_exact(6).zip(narrow_normals.chunks_exact(3)) {
-            assert_eq!(&w[..3], s);
+        for (w, n) in w_normals.chunks_exact(wide.normals_width()).zip(n_normals.chunks_exact(narrow.normals_width())) {
+            assert_eq!(&w[..narrow.normals_width()], n);
         }
     }
 
     #[test]
+    fn the_single_scale_layout_is_the_leading_twenty() {
+        assert_leading(FeatureLayout::MultiScale, FeatureLayout::SingleScale);
+    }
+
+    #[test]
     fn the_multi_scale_layout_is_the_leading_thirty_seven_of_the_offsets_one() {
-        let coords = tilted_sheet(200);
-        let rows = patch_neighbours(&coords, WIDE_K);
-        let (wide, wide_normals) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::MultiScaleOffsets);
-        let (narrow, narrow_normals) = local_pca_features(&coords, &rows, WIDE_K, FeatureLayout::MultiScale);
-        for (w, s) in wide.chunks_exact(43).zip(narrow.chunks_exact(37)) {
-            assert_eq!(&w[..37], s);
-        }
-        assert_eq!(wide_normals, narrow_normals);
+        assert_leading(FeatureLayout::MultiScaleOffsets, FeatureLayout::MultiScale);
     }
 
     #[test]
