@@ -21,7 +21,8 @@ import brep_parts  # noqa: E402
 import data  # noqa: E402
 import evaluate  # noqa: E402
 import nets  # noqa: E402
-from pca_features import gather_neighbors, knn  # noqa: E402
+from pca_features import knn  # noqa: E402
+from train import opposite_share  # noqa: E402
 
 
 def thin_wall_patches(n_parts=12, seed=7):
@@ -32,10 +33,6 @@ def thin_wall_patches(n_parts=12, seed=7):
     X, N, S = data.PatchSampler(clouds, P=1024, seed=seed, rotate=True).sample(n_parts)
     thin = np.stack([evaluate.thin_wall_mask(x.astype(np.float64), n, data.spacing(x)) for x, n in zip(X, N)])
     return torch.from_numpy(X), torch.from_numpy(N), torch.from_numpy(thin & (S < 0.5))
-
-
-def opposite_share(idx, normals, mask):
-    return float((((gather_neighbors(normals, idx) * normals.unsqueeze(2)).sum(-1) < -0.5)[mask]).float().mean())
 
 
 def main(argv=None):

@@ -74,6 +74,13 @@ def attention_loss(net, X, N, W=None, inputs=None, candidates=32, same_side=0.5)
     return ce[mixed].mean()
 
 
+def opposite_share(idx, normals, mask=None):
+    """The share of the chosen neighbours `idx` (B, P, k) whose normal faces the other way (n_i . n_j < -0.5), over
+    the points of `mask` (B, P) or all: how often a selection reaches across a thin wall."""
+    across = (gather_neighbors(normals, idx) * normals.unsqueeze(2)).sum(-1) < -0.5
+    return float((across if mask is None else across[mask]).float().mean())
+
+
 def lr_at(step, total, base, warmup=50):
     if step < warmup:
         return base * (step + 1) / warmup

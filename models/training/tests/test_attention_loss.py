@@ -3,8 +3,8 @@ the plain xyz kNN mixes them."""
 import torch
 
 from nets import GeoNet, normalize_patch
-from pca_features import gather_neighbors, knn
-from train import attention_loss, parameter_groups
+from pca_features import knn
+from train import attention_loss, opposite_share, parameter_groups
 
 
 def plate():
@@ -15,10 +15,6 @@ def plate():
     n = torch.zeros_like(x)
     n[0, :256, 2], n[0, 256:, 2] = -1.0, 1.0
     return x, n
-
-
-def opposite_share(idx, n):
-    return float(((gather_neighbors(n, idx) * n.unsqueeze(2)).sum(-1) < -0.5).float().mean())
 
 
 def test_the_loss_teaches_layer_one_to_pick_its_own_side():
