@@ -259,14 +259,18 @@ def training_batch(sampler, server, size, served):
     return batch
 
 
-def trained_parameters(net, head_only):
-    """The parameters a run optimises: all, or the sharp head's alone (the rest frozen, so no autograd graph is
-    built through the trunk)."""
-    if not head_only:
+HEADS = {"sharp-head": "head_sharp", "normals-head": "head_normals"}
+
+
+def trained_parameters(net, head=None):
+    """The parameters a run optimises: all, or one head's alone (`head`: a key of HEADS; the rest frozen, so no
+    autograd graph is built through the trunk and the other head's outputs stay bit-identical)."""
+    if head is None:
         return list(net.parameters())
     net.requires_grad_(False)
-    net.head_sharp.requires_grad_(True)
-    return list(net.head_sharp.parameters())
+    module = getattr(net, HEADS[head])
+    module.requires_grad_(True)
+    return list(module.parameters())
 
 
 def parameter_groups(net, trained, attention_lr_scale=1.0):
@@ -279,12 +283,12 @@ def parameter_groups(net, trained, attention_lr_scale=1.0):
             {"params": [p for p in trained if id(p) in attention], "lr_scale": attention_lr_scale}]
 
 
-def train_mode(net, head_only):
-    """Everything in training mode, or (sharp head alone) the frozen trunk and normals head in inference mode, so
+def train_mode(net, head=None):
+    """Everything in training mode, or (one head alone) the frozen trunk and other head in inference mode, so
     their BatchNorms use the running statistics the exported graph uses and are left unchanged."""
-    net.train(not head_only)
-    if head_only:
-        net.head_sharp.train()
+    net.train(head is None)
+    if head is not None:
+        getattr(net, HEADS[head]).train()
 
 
 def save_ckpt(path, net, opt, step, sampler, wall, data_tag, init):
@@ -321,9 +325,9 @@ def main(argv=None):
     add_data_arguments(ap)
     ap.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                     help="bf16 autocast around the convolutions and MLPs, or float32; auto: bf16 where the device has it")
-    ap.add_argument("--train-only", choices=["all", "sharp-head"], default="all",
-                    help="sharp-head: train the sharp head alone on the frozen trunk in inference mode (the features "
-                         "the server computes); the normals stay exactly those of the initial weights")
+    ap.add_argument("--train-only", choices=["all", *HEADS], default="all",
+                    help="sharp-head / normals-head: train that head alone on the frozen trunk in inference mode (the "
+                         "features the server computes); the other head's outputs stay exactly those of the initial weights")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     a = ap.parse_args(argv)
     device = torch.device(a.device)
@@ -347,12 +351,12 @@ def main(argv=None):
         init = os.path.splitext(os.path.basename(a.init_from))[0] + (f" ({origin})" if origin else "")
         print(f"initialised from {a.init_from} (step {st.get('step')})", flush=True)
     net.to(device)
-    head_only = a.train_only == "sharp-head"
-    trained = trained_parameters(net, head_only)
+    head = None if a.train_only == "all" else a.train_only
+    trained = trained_parameters(net, head)
     opt = torch.optim.Adam(parameter_groups(net, trained, a.attention_lr_scale), lr=a.lr)
     abc, val_clouds, clouds, w, data_tag, corruption, sampler, pos_weight = training_data(a)
-    data_tag += " sharp-head" if head_only else ""
-    if (a.attention_weight or a.attention_lr_scale != 1.0) and (a.arch != "ga" or head_only):
+    data_tag += f" {head}" if head else ""
+    if (a.attention_weight or a.attention_lr_scale != 1.0) and (a.arch != "ga" or head):
         ap.error("--attention-weight and --attention-lr-scale train GA's layer-1 attention: --arch ga, the whole net")
     data_tag += f" att{a.attention_weight:g}" if a.attention_weight else ""
     data_tag += f" attlr{a.attention_lr_scale:g}" if a.attention_lr_scale != 1.0 else ""
@@ -387,7 +391,7 @@ def main(argv=None):
     print(f"{a.arch}: data {data_tag}, pos_weight {pos_weight:.2f}, target {a.steps} steps, {'bf16' if bf16 else 'float32'}", flush=True)
     if step == 0:
         hw.writerow({"step": 0, "wall_s": 0, "data": data_tag, **validation()}); hf.flush()
-    train_mode(net, head_only)
+    train_mode(net, head)
     acc = np.zeros(3); nacc = 0; acc_att = 0.0
     stop = min(a.steps, a.stop_at or a.steps)
     while step < stop:
@@ -403,7 +407,7 @@ def main(argv=None):
         with autocast(device, bf16):
             n, s = net(X, inputs)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight, W)
-        loss = ls if head_only else ln + ls
+        loss = {None: ln + ls, "sharp-head": ls, "normals-head": ln}[head]
         if a.attention_weight:
             la = attention_loss(net, X, N, W, inputs)
             loss = loss + a.attention_weight * la
@@ -424,7 +428,7 @@ def main(argv=None):
             acc[:] = 0; nacc = 0; acc_att = 0.0
         if step % a.val_every == 0 or step == stop:
             v = validation()
-            train_mode(net, head_only)
+            train_mode(net, head)
             row = {**(row or {"step": step, "wall_s": round(wall, 1), "data": data_tag}),
                    **{k: f"{x:.5f}" for k, x in v.items()}}
         if row:
