@@ -239,6 +239,45 @@ def single_view_scan(c, mid, sigma_h=NOISE_SIGMA_H):
     return out
 
 
+# what builds each set's clouds when they are not cached (the ABC clouds and fandisk come from shared/data directly)
+BUILD_HINT = {"abc-val": "python3 models/training/data.py", "step-test": "python3 models/training/brep.py",
+              "synth-test": "python3 models/training/synth.py --n 60",
+              "sheets-val": "python3 models/training/brep_parts.py --family sheets --seeds 0:300",
+              "fandisk": "shared/data/pcpnet"}
+
+
+def evaluation_set(name, condition, n_points):
+    """([(id, cloud)], results file stem, protocol id) of one evaluation set at n_points per cloud, before the
+    condition's corruption (the abc-val protocol id names the condition). An empty set is an error, not an empty
+    results file: a missing cache must not pass for an evaluation."""
+    if name == "abc-val":
+        eval_clouds = [(mid, data.load_cloud(mid, n=n_points)) for mid in data.VAL_IDS]
+        stem, protocol = "results", PROTOCOLS[condition]
+    elif name == "fandisk":  # PCPNet fandisk100k: ground-truth normals only (no sharp labels)
+        d = os.path.join(data.SHARED_DATA, "pcpnet")
+        pts = np.loadtxt(f"{d}/fandisk100k.xyz", dtype=np.float32)
+        nrm = np.loadtxt(f"{d}/fandisk100k.normals", dtype=np.float32)
+        eval_clouds = [("fandisk100k", {"points": pts, "normals": nrm, "sharp": np.zeros(len(pts), bool),
+                                        "h": np.float64(0)})]
+        stem, protocol = "results_fandisk", "pcpnet-fandisk100k-served-v2"
+    elif name == "step-test":  # the real ABC STEP parts held out of the B-rep pool, labelled from their B-reps
+        import brep, brep_pool
+        eval_clouds = [(mid, brep.load_step_cloud(mid, n=n_points)) for mid in brep_pool.real_ids("test")]
+        stem, protocol = "results_step-test", f"abc-step-test13-{n_points // 1000}k-brep-served-v1"
+    elif name == "sheets-val":  # thin-walled generated parts held out of training (seed % 6 == 4)
+        import brep_parts
+        seeds = brep_parts.cached_seeds("val", n_points, family="sheets")
+        eval_clouds = [(f"sheet{s:06d}", brep_parts.load_cloud(s, n_points, family="sheets")) for s in seeds]
+        stem, protocol = "results_sheets-val", f"brep-sheets-val{len(seeds)}-{n_points // 1000}k-served-v1"
+    else:
+        import synth
+        eval_clouds = [(f"synth{i}", c) for i, c in enumerate(synth.load_split("test"))]
+        stem, protocol = "results_synth-test", "synth-test10-16k-served-v2"
+    if not eval_clouds:
+        sys.exit(f"--set {name}: no clouds to evaluate; build them first: {BUILD_HINT[name]}")
+    return eval_clouds, stem, protocol
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--binary", default=os.path.join(REPO, "target", "release", "geoattn"))
@@ -257,6 +296,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
 
     t0 = time.time()
+    n_points = DENSE_POINTS if a.condition == "dense" else data.N_CLOUD
+    eval_clouds, stem, protocol = evaluation_set(a.set, a.condition, n_points)
     # surface-variation threshold from the training models only (reference for the pca row's fixed threshold)
     sv_tr, lab_tr = [], []
     for mid in data.TRAIN_IDS:
@@ -265,32 +306,6 @@ def main(argv=None):
     thr, ba_tr = best_threshold(np.concatenate(sv_tr), np.concatenate(lab_tr))
     print(f"surface-variation threshold on the training models {thr:.5g} (balanced acc {ba_tr:.4f})", flush=True)
 
-    n_points = DENSE_POINTS if a.condition == "dense" else data.N_CLOUD
-    if a.set == "abc-val":
-        eval_clouds = [(mid, data.load_cloud(mid, n=n_points)) for mid in data.VAL_IDS]
-        stem, protocol = "results", PROTOCOLS[a.condition]
-    elif a.set == "fandisk":  # PCPNet fandisk100k: ground-truth normals only (no sharp labels)
-        d = os.path.join(data.SHARED_DATA, "pcpnet")
-        pts = np.loadtxt(f"{d}/fandisk100k.xyz", dtype=np.float32)
-        nrm = np.loadtxt(f"{d}/fandisk100k.normals", dtype=np.float32)
-        eval_clouds = [("fandisk100k", {"points": pts, "normals": nrm, "sharp": np.zeros(len(pts), bool),
-                                        "h": np.float64(0)})]
-        stem, protocol = "results_fandisk", "pcpnet-fandisk100k-served-v2"
-    elif a.set == "step-test":  # the real ABC STEP parts held out of the B-rep pool, labelled from their B-reps
-        import brep, brep_pool
-        eval_clouds = [(mid, brep.load_step_cloud(mid, n=n_points)) for mid in brep_pool.real_ids("test")]
-        stem, protocol = "results_step-test", f"abc-step-test13-{n_points // 1000}k-brep-served-v1"
-    elif a.set == "sheets-val":  # thin-walled generated parts held out of training (seed % 6 == 4)
-        import brep_parts
-        seeds = brep_parts.cached_seeds("val", n_points, family="sheets")
-        if not seeds:
-            sys.exit("no thin-walled validation parts cached: brep_parts.py --family sheets --seeds 0:300")
-        eval_clouds = [(f"sheet{s:06d}", brep_parts.load_cloud(s, n_points, family="sheets")) for s in seeds]
-        stem, protocol = "results_sheets-val", f"brep-sheets-val{len(seeds)}-{n_points // 1000}k-served-v1"
-    else:
-        import synth
-        eval_clouds = [(f"synth{i}", c) for i, c in enumerate(synth.load_split("test"))]
-        stem, protocol = "results_synth-test", "synth-test10-16k-served-v2"
     if a.condition == "noisy":
         eval_clouds = [(mid, with_noise(c, mid, NOISE_SIGMA_H)) for mid, c in eval_clouds]
     if a.condition == "scan":

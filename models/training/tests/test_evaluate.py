@@ -110,3 +110,9 @@ def test_thin_walls_are_two_opposite_sides_within_three_spacings(gap_h, thin):
     pred = np.zeros(len(points), bool); pred[:40] = True
     m = evaluate.sharp_metrics(pred, gt, np.full(len(points), 10.0), mask)
     assert m.get("fpr_thin") == (pytest.approx(40 / len(points)) if thin else None)
+
+
+def test_an_evaluation_set_without_clouds_stops_with_the_command_that_builds_them(monkeypatch):
+    monkeypatch.setattr(synth, "load_split", lambda split: [])
+    with pytest.raises(SystemExit, match="synth.py --n 60"):
+        evaluate.evaluation_set("synth-test", "clean", 16384)
