@@ -239,11 +239,11 @@ def single_view_scan(c, mid, sigma_h=NOISE_SIGMA_H):
     return out
 
 
-# what builds each set's clouds when they are not cached (the ABC clouds and fandisk come from shared/data directly)
+# where each set's clouds come from, for the message when a set is empty (fandisk is read as it is from shared/data)
 BUILD_HINT = {"abc-val": "python3 models/training/data.py", "step-test": "python3 models/training/brep.py",
               "synth-test": "python3 models/training/synth.py --n 60",
               "sheets-val": "python3 models/training/brep_parts.py --family sheets --seeds 0:300",
-              "fandisk": "shared/data/pcpnet"}
+              "fandisk": "shared/data/pcpnet/fandisk100k.{xyz,normals}"}
 
 
 def evaluation_set(name, condition, n_points):
