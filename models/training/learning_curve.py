@@ -5,8 +5,9 @@
 
 x: multi-scale steps since the widened single-scale nets, the runs of a lineage one after another (each run starts
 from the previous run's last weights, but ga-ms10sh from the mean of ga-ms7 and ga-ms9, and it trains the sharp
-head alone; ga-ms16nh trains the normals head alone, and the shipped head is its mean with the shorter ga-ms15nh's); y: the validation rows of runs/<run>-history.csv, on the 16 fixed validation
-patches, clean and with 0.5 h noise (train.val_patches), with the patch PCA on the same patches for reference.
+head alone; ga-ms16nh trains the normals head alone, and the shipped head is its mean with the shorter ga-ms15nh's);
+y: the validation rows of runs/<run>-history.csv, on the 16 fixed validation patches, clean and with 0.5 h noise
+(train.val_patches), with the patch PCA on the same patches for reference.
 The second figure: the served figures of each run's snapshots (runs/<run>-served.csv, served_curve.py) on the 4
 validation parts through the binary, where a run has them.
 """
