@@ -7,6 +7,7 @@ pub mod merge;
 pub mod orient;
 pub mod patch_features;
 pub mod pca;
+pub mod refine;
 pub mod rotation;
 pub mod tiling;
 

@@ -32,6 +32,7 @@ fn config() -> PipelineConfig {
         pca: PcaParams::default(),
         cell_fraction: DEFAULT_CELL_FRACTION,
         rotations: Rotations::ONE,
+        refine_passes: DEFAULT_REFINE_PASSES,
     }
 }
 

@@ -14,14 +14,15 @@ use super::{
     LEARNED_SHARP_THRESHOLD, Orient, Outputs, Pipeline, Prediction, Progress, Rotations, Timings, apply_orient,
     cancellable, ms,
 };
-use crate::cancel::Cancel;
+use crate::cancel::{Cancel, Cancelled};
 use crate::engine::{Head, LearnedModel, ModelCard, Task};
 use crate::error::{Error, Result};
-use crate::geometry::knn::KnnIndex;
+use crate::geometry::knn::{KnnIndex, NearestRows, all_nearest_cancellable};
 use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
+use crate::geometry::refine::{NEIGHBOURS, refine_normals};
 use crate::geometry::rotation::{Rotation, ensemble};
 use crate::geometry::tiling::{Tiling, TilingParams, tile_around};
-use crate::geometry::{Point, UnitFrame, dot, normalize_or};
+use crate::geometry::{Point, UnitFrame, dot, gather, normalize_or};
 
 /// What a request asks of a learned model once decoded: the cloud, of which the first `answered` points are asked
 /// about (the rest is context), the outputs, their orientation and the rotations of the ensemble.
@@ -46,6 +47,9 @@ enum PassInput {
 struct Pass {
     normals: Option<Vec<Point>>,
     probability: Option<Vec<f32>>,
+    /// Which points got a normal vote: all of a whole cloud, the asked points and their patches' bands of a cloud
+    /// in its context (the rest holds a placeholder normal).
+    voted: Option<Vec<bool>>,
     /// The cloud in its unit frame, and the frame where this pass made it.
     unit_points: Arc<Vec<Point>>,
     frame: Option<UnitFrame>,
@@ -124,36 +128,21 @@ impl Pipeline {
             });
         }
         self.observe_stage("tiling", t_tiling);
-        let Pass { mut normals, mut probability, unit_points: pts, .. } = sum.expect("one rotation at least");
+        let sum = sum.expect("one rotation at least");
         let how = match (how, frame) {
             (Orient::Viewpoint(v), Some(frame)) => Orient::Viewpoint(frame.apply(v)),
             (other, _) => other,
         };
-        let passes = rotations.len();
-        let (normals, probability, t_mean, t_orient) = cancellable("merge", cancel, &self.metrics, move |stop| {
-            let t = Instant::now();
-            if passes > 1 {
-                if let Some(n) = normals.as_mut() {
-                    n.iter_mut().for_each(|v| *v = normalize_or(*v, [0.0, 0.0, 1.0]));
-                }
-                if let Some(p) = probability.as_mut() {
-                    p.iter_mut().for_each(|v| *v /= passes as f32);
-                }
-            }
-            let t_mean = t.elapsed();
-            stop.check()?;
-            let t = Instant::now();
-            // Only the points asked about: the context beyond the patches' bands has no votes to orient.
-            if let Some(n) = normals.as_mut() {
-                let probability = probability.as_deref().map(|p| &p[..answered]);
-                apply_orient(&pts[..answered], &mut n[..answered], probability, how, None, stop)?;
-            }
-            Ok((normals, probability, t_mean, t.elapsed()))
-        })
-        .await?;
-        t_merge += t_mean;
+        let finish = Finish { passes: rotations.len(), refine_passes: self.config.refine_passes, answered, how };
+        let done = cancellable("merge", cancel, &self.metrics, move |stop| finish.run(sum, stop)).await?;
+        let Finished { normals, probability, .. } = done;
+        t_merge += done.mean;
         self.observe_stage("merge", t_merge);
-        self.observe_stage("orient", t_orient);
+        self.observe_stage("refine", done.refine);
+        self.observe_stage("orient", done.orient);
+        // The response's `merge` is everything between the networks' answers and orientation.
+        t_merge += done.refine;
+        let t_orient = done.orient;
         let sharp = probability.as_ref().map(|p| p.iter().map(|&p| p >= LEARNED_SHARP_THRESHOLD).collect());
         Ok(Prediction {
             model: String::new(),
@@ -247,7 +236,7 @@ impl Pipeline {
         let patches = tilings.values().map(|t| t.patches.len()).max().unwrap_or(0);
 
         let pts = points.clone();
-        let (normals, probability, t_merge) = cancellable("merge", cancel, &self.metrics, move |stop| {
+        let (normals, probability, voted, t_merge) = cancellable("merge", cancel, &self.metrics, move |stop| {
             let t = Instant::now();
             let m = pts.len();
             let probability = sharp_votes.map(|(votes, tiling)| {
@@ -258,6 +247,13 @@ impl Pipeline {
                 merge_scalar(m, &tiling, &weights, &probs)
             });
             stop.check()?;
+            let voted = normals_votes.as_ref().map(|(_, tiling)| {
+                let mut voted = vec![false; m];
+                for patch in &tiling.patches {
+                    patch.indices[..patch.real_len].iter().for_each(|&i| voted[i as usize] = true);
+                }
+                voted
+            });
             let normals = normals_votes.map(|(votes, tiling)| {
                 let weights = patch_weights(&pts, &tiling);
                 let normals: Vec<Vec<Point>> = (0..tiling.patches.len())
@@ -269,12 +265,13 @@ impl Pipeline {
                 }
                 merged
             });
-            Ok((normals, probability, t.elapsed()))
+            Ok((normals, probability, voted, t.elapsed()))
         })
         .await?;
         Ok(Pass {
             normals,
             probability,
+            voted,
             unit_points,
             frame,
             patches,
@@ -283,6 +280,53 @@ impl Pipeline {
             inference,
             merge: t_merge,
         })
+    }
+}
+
+/// What follows the last pass: the passes' sums made means, the normals refined and oriented.
+struct Finish {
+    passes: usize,
+    refine_passes: usize,
+    answered: usize,
+    how: Orient,
+}
+
+struct Finished {
+    normals: Option<Vec<Point>>,
+    probability: Option<Vec<f32>>,
+    mean: Duration,
+    refine: Duration,
+    orient: Duration,
+}
+
+impl Finish {
+    fn run(self, sum: Pass, stop: &Cancel) -> std::result::Result<Finished, Cancelled> {
+        let Pass { mut normals, mut probability, voted, unit_points: pts, .. } = sum;
+        let t = Instant::now();
+        if self.passes > 1 {
+            if let Some(n) = normals.as_mut() {
+                n.iter_mut().for_each(|v| *v = normalize_or(*v, [0.0, 0.0, 1.0]));
+            }
+            if let Some(p) = probability.as_mut() {
+                p.iter_mut().for_each(|v| *v /= self.passes as f32);
+            }
+        }
+        let mean = t.elapsed();
+        stop.check()?;
+        let t = Instant::now();
+        let mut neighbours = None;
+        if let (Some(n), Some(voted), true) = (normals.as_mut(), voted.as_deref(), self.refine_passes > 0) {
+            neighbours = refine_voted(&pts, n, voted, self.refine_passes, stop)?;
+        }
+        let refine = t.elapsed();
+        let t = Instant::now();
+        // Only the points asked about: the context beyond the patches' bands has no votes to orient.
+        let answered = self.answered;
+        if let Some(n) = normals.as_mut() {
+            let probability = probability.as_deref().map(|p| &p[..answered]);
+            apply_orient(&pts[..answered], &mut n[..answered], probability, self.how, neighbours, stop)?;
+        }
+        Ok(Finished { normals, probability, mean, refine, orient: t.elapsed() })
     }
 }
 
@@ -298,7 +342,36 @@ fn fold(mut a: Pass, b: Pass) -> Pass {
     if let (Some(sum), Some(add)) = (a.probability.as_mut(), b.probability) {
         sum.iter_mut().zip(add).for_each(|(s, p)| *s += p);
     }
+    if let (Some(any), Some(add)) = (a.voted.as_mut(), b.voted) {
+        any.iter_mut().zip(add).for_each(|(v, b)| *v |= b);
+    }
     a
+}
+
+/// The normal filter over the points that got votes, each among its nearest voted points, so that an asked point
+/// at the edge of its request's context is filtered as it would be in the whole cloud. Returns the neighbour rows
+/// when they are the asked points' own (every point voted: a whole cloud), for orientation to reuse.
+fn refine_voted(
+    points: &[Point],
+    normals: &mut [Point],
+    voted: &[bool],
+    passes: usize,
+    stop: &Cancel,
+) -> std::result::Result<Option<NearestRows>, Cancelled> {
+    if voted.iter().all(|&v| v) {
+        let rows = all_nearest_cancellable(points, &KnnIndex::new(points), NEIGHBOURS, stop)?;
+        refine_normals(normals, &rows, passes, stop)?;
+        return Ok(Some(rows));
+    }
+    let at: Vec<u32> = (0..points.len() as u32).filter(|&i| voted[i as usize]).collect();
+    let sub = gather(&at, points);
+    let mut sub_normals = gather(&at, normals);
+    let rows = all_nearest_cancellable(&sub, &KnnIndex::new(&sub), NEIGHBOURS, stop)?;
+    refine_normals(&mut sub_normals, &rows, passes, stop)?;
+    for (&i, n) in at.iter().zip(sub_normals) {
+        normals[i as usize] = n;
+    }
+    Ok(None)
 }
 
 fn sigmoid(x: f32) -> f32 {

@@ -38,6 +38,8 @@ pub const PCA_MODEL: &str = "pca";
 pub const DEFAULT_MODEL: &str = "ga";
 /// Sigmoid probability at which a learned model calls a point sharp.
 pub const LEARNED_SHARP_THRESHOLD: f32 = 0.5;
+/// Passes of the normal filter over a learned model's normals unless configured otherwise.
+pub const DEFAULT_REFINE_PASSES: usize = 2;
 
 #[derive(Debug, Clone, Copy)]
 pub struct PipelineConfig {
@@ -47,6 +49,9 @@ pub struct PipelineConfig {
     pub cell_fraction: f32,
     /// Rotated copies per patch for a request that names none.
     pub rotations: Rotations,
+    /// Passes of the normal filter over a learned model's merged normals (`geometry::refine`); 0 serves them as
+    /// the networks answered.
+    pub refine_passes: usize,
 }
 
 pub struct Pipeline {

@@ -8,7 +8,8 @@ use crate::formats;
 use crate::geometry::Point;
 
 /// Milliseconds per stage. `inference` sums the batches this request's patches ran in (shared with other
-/// requests when batched together); `queue` is the rest of the model stage's wall time.
+/// requests when batched together); `queue` is the rest of the model stage's wall time; `merge` is everything
+/// between the networks' answers and orientation (the votes merged, the normals refined).
 #[derive(Debug, Clone, Copy, Default, Serialize, utoipa::ToSchema)]
 pub struct Timings {
     pub decode: f64,

@@ -256,14 +256,19 @@ mod tests {
     use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
     use crate::geometry::{dist2, dot};
     use crate::metrics::Metrics;
-    use crate::pipeline::{PCA_MODEL, PipelineConfig};
+    use crate::pipeline::{DEFAULT_REFINE_PASSES, PCA_MODEL, PipelineConfig};
 
     fn pipeline(max_points: usize) -> Pipeline {
         // A fixed pca threshold: the noise-aware one follows each request's own noise floor (a frame and its
         // context, not the whole scan), so the sharp probabilities would follow it too.
         let pca = PcaParams { noise_factor: 0.0, ..PcaParams::default() };
-        let config =
-            PipelineConfig { max_points, pca, cell_fraction: DEFAULT_CELL_FRACTION, rotations: Rotations::ONE };
+        let config = PipelineConfig {
+            max_points,
+            pca,
+            cell_fraction: DEFAULT_CELL_FRACTION,
+            rotations: Rotations::ONE,
+            refine_passes: DEFAULT_REFINE_PASSES,
+        };
         Pipeline::new(Arc::new(Engine::classical_only()), config, Metrics::new())
     }
 

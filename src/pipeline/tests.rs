@@ -62,6 +62,10 @@ pub(super) fn network_with(tasks: Vec<Task>, n: usize, config: BatchConfig) -> (
 }
 
 fn serving(networks: Vec<Head>) -> Pipeline {
+    serving_refined(networks, DEFAULT_REFINE_PASSES)
+}
+
+fn serving_refined(networks: Vec<Head>, refine_passes: usize) -> Pipeline {
     let model = LearnedModel { networks };
     let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
     let engine =
@@ -73,6 +77,7 @@ fn serving(networks: Vec<Head>) -> Pipeline {
             pca: PcaParams::default(),
             cell_fraction: DEFAULT_CELL_FRACTION,
             rotations: Rotations::ONE,
+            refine_passes,
         },
         Metrics::new(),
     )
@@ -264,4 +269,51 @@ async fn points_asked_about_get_patches_and_their_context_fills_them() {
     let agree = (0..answered).filter(|&i| dot(a[i], w[i]).abs() > 0.99).count();
     assert!(agree * 100 >= answered * 99, "{agree} of {answered} asked about agree with the whole cloud");
     assert!((0..answered).all(|i| dot(a[i], pts[i]) > 0.0), "the asked points are oriented outward");
+}
+
+/// Points on the surface of the cube [-1, 1]³, moved off it by noise of ±`noise`, with their faces' normals.
+fn noisy_cube(m: usize, noise: f32) -> (Vec<Point>, Vec<Point>) {
+    let mut rng = crate::test_rng::Rng(17);
+    let mut r = move || rng.next();
+    (0..m)
+        .map(|_| {
+            let face = (r() * 6.0) as usize % 6;
+            let (axis, side) = (face / 2, if face % 2 == 0 { -1.0 } else { 1.0 });
+            let mut p: Point = std::array::from_fn(|_| 2.0 * r() - 1.0);
+            p[axis] = side;
+            let mut n = [0.0; 3];
+            n[axis] = side;
+            (p.map(|v| v + noise * (2.0 * r() - 1.0)), n)
+        })
+        .unzip()
+}
+
+#[tokio::test]
+async fn a_learned_models_normals_are_refined_face_by_face() {
+    // 12,000 points on the cube: spacing h ≈ 0.045, noise ±0.4 h, which scatters the stand-in network's k = 16 PCA
+    // normals on the faces and rounds them over the edges.
+    let (pts, truth) = noisy_cube(12_000, 0.018);
+    let mut loss = Vec::new();
+    for passes in [0, DEFAULT_REFINE_PASSES] {
+        let p = serving_refined(vec![network(vec![Task::Normals], 256).0], passes);
+        let normals_only = Outputs { normals: true, sharp: false };
+        let out = p.predict(request(pts.clone(), normals_only, Orient::Consistent), None).await.unwrap();
+        let normals = out.normals.unwrap();
+        let inward = normals.iter().zip(&truth).filter(|(n, t)| dot(**n, **t) <= 0.0).count();
+        let of = |faces: bool| {
+            let (sum, count) =
+                pts.iter().zip(normals.iter().zip(&truth)).fold((0.0, 0), |(sum, count), (p, (n, t))| {
+                    // A point is on a face's inside when every other coordinate is 3 h from the cube's edges.
+                    let inside = p.iter().zip(t).all(|(x, t)| *t != 0.0 || x.abs() < 1.0 - 0.135);
+                    if inside == faces { (sum + 1.0 - dot(*n, *t).powi(2), count + 1) } else { (sum, count) }
+                });
+            sum / count as f32
+        };
+        loss.push((of(true), of(false), inward));
+    }
+    let ((faces, edges, inward), (faces_refined, edges_refined, inward_refined)) = (loss[0], loss[1]);
+    // The noise averages out on the faces, the edges are not rounded, and orientation holds.
+    assert!(faces_refined < 0.2 * faces, "angular loss on the faces {faces} -> {faces_refined}");
+    assert!(edges_refined < edges, "angular loss within 3 h of an edge {edges} -> {edges_refined}");
+    assert!(inward_refined <= inward, "inward normals {inward} -> {inward_refined}");
 }
