@@ -153,13 +153,16 @@ def mean_dict(ds):
 
 
 # ------------------------------------------------------------------------------------ the product
-def predict_with_binary(binary, models_dir, model, points, threads, workdir, rotations=1):
-    """(normals [M,3], sharp probability [M], summary) from `geoattn predict --rotations` on `points`."""
+def predict_with_binary(binary, models_dir, model, points, threads, workdir, rotations=1, refine_passes=None):
+    """(normals [M,3], sharp probability [M], summary) from `geoattn predict --rotations` on `points`;
+    `refine_passes`: the binary's --refine-passes (None: its default)."""
     src, dst = os.path.join(workdir, "in.npy"), os.path.join(workdir, "out.npy")
     np.save(src, points.astype(np.float32))
     cmd = [binary, "predict", src, "-o", dst, "--model", model, "--models-dir", models_dir, "--threads", str(threads)]
     if rotations != 1:  # a binary without the flag still answers the plain prediction
         cmd += ["--rotations", str(rotations)]
+    if refine_passes is not None:
+        cmd += ["--refine-passes", str(refine_passes)]
     t = time.time()
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     if run.returncode != 0:
@@ -288,6 +291,8 @@ def main(argv=None):
     ap.add_argument("--condition", default="clean", choices=sorted(PROTOCOLS))
     ap.add_argument("--rotations", type=int, default=1,
                     help="the binary's --rotations (a test-time rotation ensemble); files get the suffix _rot<N>")
+    ap.add_argument("--refine-passes", type=int, default=None,
+                    help="the binary's --refine-passes, the normal filter's passes (default: the binary's own)")
     ap.add_argument("--embed", action="store_true", help="write geoattn.metrics (clean abc-val) into the ONNX files")
     ap.add_argument("--set", default="abc-val", choices=["abc-val", "step-test", "synth-test", "fandisk", "sheets-val"],
                     help="abc-val: the 4 validation ABC models; step-test: the 13 real STEP parts held out of the "
@@ -318,9 +323,11 @@ def main(argv=None):
         stem = f"{stem}_{a.condition}"
     if a.rotations != 1:
         stem, protocol = f"{stem}_rot{a.rotations}", f"{protocol}-rot{a.rotations}"
+    if a.refine_passes is not None:  # a file of its own: the shipped ones are the binary's default
+        stem, protocol = f"{stem}_refine{a.refine_passes}", f"{protocol}-refine{a.refine_passes}"
     res = {"protocol": protocol, "condition": a.condition, "val_ids": [m for m, _ in eval_clouds],
            "data": data.DATA_RECIPE, "binary": os.path.relpath(a.binary, REPO), "threads": a.threads,
-           "rotations": a.rotations,
+           "rotations": a.rotations, "refine_passes": a.refine_passes,
            "sv_threshold_train": thr, "sv_threshold_train_balacc": ba_tr, "models": {}}
     per = {}
     with tempfile.TemporaryDirectory() as work:
@@ -334,7 +341,7 @@ def main(argv=None):
             thin = thin_wall_mask(c.get("clean_points", pts)[scored], gt_n, float(c["h"]))
             for name in a.models:
                 normals, prob, summary = predict_with_binary(a.binary, a.models_dir, name, pts, a.threads, work,
-                                                             a.rotations)
+                                                             a.rotations, a.refine_passes)
                 normals, prob = normals[scored], prob[scored]
                 m = normal_metrics(normals, gt_n, gt_s, smooth)
                 m.update(summary)

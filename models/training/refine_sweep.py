@@ -1,0 +1,113 @@
+#!/usr/bin/env python3
+"""How the served normal filter's constants were chosen (src/geometry/refine.rs), on the validation parts only.
+
+    python3 models/training/refine_sweep.py [--models ga dgcnn pca] [--conditions clean noisy scan] \
+        [--out models/eval/refine_sweep.md]
+
+For each validation cloud of evaluate.py's conditions, the release binary's unfiltered normals (`--refine-passes 0`)
+are filtered here by `refined` (this file's copy of refine.rs: each normal becomes the principal axis of
+sum w_j m_j m_j^T over itself and its k nearest others, w_j = exp(-(1 - (n.m_j)^2) / s), for p passes) at a grid of
+(k, s, p), and scored by distance to the nearest sharp point (in h, on the clean positions): 0-1, 1-2, 2-4 and over 4 h,
+and all points (the mean over the clouds, as evaluate.py's angular loss). The binary's own filtered answer is scored
+beside them, to show that the copy is the served filter. The held-out STEP parts are not used: they stay the check.
+`pca` is filtered here only (the server serves the classical model as it is), to show what the filter does for a
+classical estimator.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import data  # noqa: E402
+import evaluate  # noqa: E402
+
+BANDS_H = [(0, 1), (1, 2), (2, 4), (4, np.inf)]
+# (neighbours, s, passes); the first is the served setting
+GRID = [(32, 0.05, 2), (32, 0.05, 1), (32, 0.05, 3), (32, 0.03, 2), (32, 0.1, 2), (24, 0.05, 2), (16, 0.05, 2)]
+CONDITIONS = {"clean": lambda c, mid: dict(c), "noisy": lambda c, mid: evaluate.with_noise(c, mid, evaluate.NOISE_SIGMA_H),
+              "scan": evaluate.single_view_scan}
+
+
+def refined(points, normals, k, s, passes):
+    """refine.rs's filter: `passes` rounds over unit normals [M,3] of `points` [M,3], each point with its k nearest
+    others; a normal keeps the side it points to."""
+    _, idx = cKDTree(points).query(points, k=k + 1)  # itself first, then its k nearest others
+    n = normals.astype(np.float64)
+    for _ in range(passes):
+        nb = n[idx]
+        w = np.exp(-(1.0 - np.einsum("mi,mki->mk", n, nb) ** 2).clip(min=0) / s)
+        _, vectors = np.linalg.eigh(np.einsum("mk,mki,mkj->mij", w, nb, nb))
+        axis = vectors[:, :, 2]
+        n = axis * np.where(np.sum(axis * n, 1, keepdims=True) < 0, -1.0, 1.0)
+    return n
+
+
+def banded_loss(clouds, normals_of):
+    """[loss per band, all] of the normals `normals_of(cloud)`: band figures pooled over the points, `all` the mean
+    of each cloud's mean."""
+    sums, counts, means = np.zeros(len(BANDS_H)), np.zeros(len(BANDS_H)), []
+    for c in clouds:
+        loss = 1.0 - np.sum(normals_of(c) * c["truth"], 1) ** 2
+        for b, (lo, hi) in enumerate(BANDS_H):
+            at = (c["dist_h"] >= lo) & (c["dist_h"] < hi)
+            sums[b] += loss[at].sum()
+            counts[b] += at.sum()
+        means.append(loss.mean())
+    return list(sums / np.maximum(counts, 1)) + [float(np.mean(means))]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--binary", default=os.path.join(evaluate.REPO, "target", "release", "geoattn"))
+    ap.add_argument("--models", nargs="+", default=["ga", "dgcnn", "pca"])
+    ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--out", default=os.path.join(evaluate.MODELS_DIR, "eval", "refine_sweep.md"))
+    a = ap.parse_args(argv)
+    bands = " | ".join(f"{lo}-{hi} h" if np.isfinite(hi) else f"> {lo} h" for lo, hi in BANDS_H)
+    lines = ["# The normal filter's constants, on the validation parts' served normals", "",
+             f"`python3 models/training/refine_sweep.py` (its docstring says how). Angular loss 1 - (n.n_gt)^2 by "
+             "distance to the nearest sharp point; `all` is evaluate.py's angular loss. k: neighbours besides the "
+             "point, s: the sin^2 at which a neighbour's weight is 1/e, p: passes. The first filtered row is the "
+             "served setting (src/geometry/refine.rs); `served` is the binary's own filtered answer.", ""]
+    for condition in a.conditions:
+        clouds = []
+        for mid in data.VAL_IDS:
+            c = data.load_cloud(mid, n=data.N_CLOUD)
+            corrupted = CONDITIONS[condition](c, mid)
+            clouds.append({"mid": mid, "points": corrupted["points"], "truth": corrupted["normals"],
+                           "dist_h": evaluate.sharp_distance_h(corrupted.get("clean_points", corrupted["points"]),
+                                                               corrupted["sharp"], float(c["h"]))})
+        lines += [f"## {condition}", "", f"| model | filter | {bands} | all |", "|---|---|" + "---|" * (len(BANDS_H) + 1)]
+        for model in a.models:
+            with tempfile.TemporaryDirectory() as work:
+                for c in clouds:
+                    c["raw"] = evaluate.predict_with_binary(a.binary, evaluate.MODELS_DIR, model, c["points"],
+                                                            a.threads, work, refine_passes=0)[0]
+                    if model != "pca":
+                        c["served"] = evaluate.predict_with_binary(a.binary, evaluate.MODELS_DIR, model, c["points"],
+                                                                   a.threads, work)[0]
+            rows = [("none", lambda c: c["raw"])]
+            if model != "pca":
+                rows.append(("served", lambda c: c["served"]))
+            rows += [(f"k {k}, s {s}, p {p}", lambda c, k=k, s=s, p=p: refined(c["points"], c["raw"], k, s, p))
+                     for k, s, p in (GRID if model != "pca" else GRID[:1])]
+            for label, normals_of in rows:
+                figures = banded_loss(clouds, normals_of)
+                lines.append(f"| {model} | {label} | " + " | ".join(f"{x:.4f}" for x in figures) + " |")
+                print(condition, model, label, " ".join(f"{x:.4f}" for x in figures), flush=True)
+        lines.append("")
+    with open(a.out, "w") as fh:
+        fh.write("\n".join(lines))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
