@@ -116,6 +116,7 @@ pub async fn run(args: BenchArgs) -> Result<(), String> {
                 outputs: Outputs::default(),
                 orient,
                 rotations: None,
+                refine: None,
             };
             let t = Instant::now();
             let p = pipeline.predict(request, None).await.map_err(|e| format!("{model}: {e}"))?;

@@ -10,9 +10,8 @@ use crate::api::auth::ApiKey;
 use crate::api::connections::ConnectionLimits;
 use crate::engine::EngineConfig;
 use crate::geometry::pca::PcaParams;
-use crate::geometry::refine::MAX_PASSES;
 use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
-use crate::pipeline::{DEFAULT_MODEL, DEFAULT_REFINE_PASSES, PipelineConfig, Rotations};
+use crate::pipeline::{DEFAULT_MODEL, PipelineConfig, RefinePasses, Rotations};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -91,14 +90,14 @@ pub struct EngineArgs {
     pub rotations: Rotations,
     /// Passes of the feature-preserving normal filter over a learned model's answer (0 to 8; 0 serves the networks'
     /// normals as they are): each point's normal becomes the principal axis of its own and its 32 nearest points'
-    /// normals, weighted by how closely each agrees with it (models/README.md, "Normal refinement").
-    #[arg(long, env = "GEOATTN_REFINE_PASSES", default_value_t = DEFAULT_REFINE_PASSES, value_parser = refine_passes)]
-    pub refine_passes: usize,
+    /// normals, weighted by how closely each agrees with it (models/README.md, "Normal refinement"). A request's
+    /// `refine` overrides it.
+    #[arg(long, env = "GEOATTN_REFINE_PASSES", default_value = "2", value_parser = refine_passes)]
+    pub refine_passes: RefinePasses,
 }
 
-fn refine_passes(s: &str) -> Result<usize, String> {
-    let n: usize = s.parse().map_err(|_| format!("`{s}` is not a whole number"))?;
-    if n <= MAX_PASSES { Ok(n) } else { Err(format!("{n} is more than {MAX_PASSES}")) }
+fn refine_passes(s: &str) -> Result<RefinePasses, String> {
+    RefinePasses::parse(s).map_err(|e| e.to_string())
 }
 
 fn rotations(s: &str) -> Result<Rotations, String> {
@@ -137,7 +136,7 @@ impl EngineArgs {
             },
             cell_fraction: self.cell_fraction,
             rotations: self.rotations,
-            refine_passes: self.refine_passes,
+            refine: self.refine_passes,
         }
     }
 }

@@ -206,6 +206,7 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
         outputs,
         orient,
         rotations: None,
+        refine: None,
     };
     let prediction = pipeline.predict(request, Some(progress_bar())).await.map_err(|e| e.to_string())?;
     let cloud = prediction.annotated();

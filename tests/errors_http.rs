@@ -119,6 +119,20 @@ fn bad_inputs_name_the_problem() {
         );
     }
 
+    // So is the normal filter's pass count.
+    for bad in ["9", "-1", "2.5", "many"] {
+        server
+            .post(&format!("/v1/predict?model=pca&refine={bad}"), "application/octet-stream", &raw_f32(&ok))
+            .assert_error(400, "invalid_parameter", "0 to 8");
+    }
+    for bad in [json!(9), json!(-1), json!(2.5), json!(1e300)] {
+        server.post_json("/v1/predict", &json!({"points": ok, "model": "pca", "refine": bad})).assert_error(
+            400,
+            "invalid_parameter",
+            "0 to 8",
+        );
+    }
+
     // Limits: body bytes (413) and point count (413), each named with the limit.
     let big = plane(130, [0.0, 0.0, 1.0]); // 16900 points = 202800 bytes raw
     server.post("/v1/predict?model=pca", "application/octet-stream", &raw_f32(&big)).assert_error(

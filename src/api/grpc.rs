@@ -21,7 +21,7 @@ use super::status::{code_name, grpc_code, to_status};
 use crate::error::{Error, Result};
 use crate::formats::Format;
 use crate::pipeline::scan::{FramePlace, FrameViews, ScanFrame, StreamScans};
-use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, Rotations};
+use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, Rotations};
 
 /// The generated code, also reachable through this adapter for clients that name it so.
 pub use super::proto;
@@ -70,6 +70,7 @@ struct Options {
     outputs: Outputs,
     orient: Orient,
     rotations: Option<Rotations>,
+    refine: Option<RefinePasses>,
 }
 
 fn options(r: &pb::PredictRequest) -> Result<Options> {
@@ -99,7 +100,8 @@ fn options(r: &pb::PredictRequest) -> Result<Options> {
         0 => None,
         n => Some(Rotations::new(n.into())?),
     };
-    Ok(Options { model, outputs, orient, rotations })
+    let refine = r.refine.map(|n| RefinePasses::new(n.into())).transpose()?;
+    Ok(Options { model, outputs, orient, rotations, refine })
 }
 
 /// The request's cloud, handed to the pipeline undecoded (bytes) or as points (floats).
@@ -201,6 +203,7 @@ impl PointCloudService {
                 outputs: opts.outputs,
                 orient: opts.orient,
                 rotations: opts.rotations,
+                refine: opts.refine,
             };
             return Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, place: None });
         }
@@ -211,6 +214,7 @@ impl PointCloudService {
             outputs: opts.outputs,
             orient: opts.orient,
             rotations: opts.rotations,
+            refine: opts.refine,
             points,
             decode,
         };
@@ -282,6 +286,7 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
                 outputs: o.outputs,
                 orient: o.orient,
                 rotations: o.rotations,
+                refine: o.refine,
             })
         });
         let request = prepared.map_err(|e| {

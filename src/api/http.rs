@@ -21,7 +21,9 @@ use crate::engine::{ModelCard, Provider};
 use crate::error::Error;
 use crate::formats::{self, Format};
 use crate::geometry::Point;
-use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, Rotations, Timings};
+use crate::pipeline::{
+    DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, Rotations, Timings,
+};
 
 const PLY_MIME: &str = "application/x-ply";
 /// What a binary PLY answer cannot carry in its body: the model that answered and the patches it ran.
@@ -134,6 +136,9 @@ pub struct PredictQuery {
     /// Passes over the cloud, each turned by another rotation, whose answers are averaged, 1 to 16 (default: the
     /// server's `--rotations`): more accurate, and as many times the inference.
     rotations: Option<String>,
+    /// Passes of the normal filter over a learned model's normals, 0 to 8 (default: the server's `--refine-passes`,
+    /// 2); 0 answers the networks' normals as they are.
+    refine: Option<String>,
 }
 
 /// JSON request body.
@@ -156,6 +161,10 @@ pub struct PredictBody {
     /// server's `--rotations`).
     #[schema(value_type = Option<u64>)]
     rotations: Option<serde_json::Number>,
+    /// Passes of the normal filter over a learned model's normals, 0 to 8 (default: the server's
+    /// `--refine-passes`, 2); 0 answers the networks' normals as they are.
+    #[schema(value_type = Option<u64>)]
+    refine: Option<serde_json::Number>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -247,6 +256,7 @@ async fn predict_inner(
     let mut outputs = query.outputs.as_deref().map(|o| Outputs::parse(o.split(','))).transpose()?;
     let mut orient = query.orient.as_deref().map(Orient::parse).transpose()?;
     let mut rotations = query.rotations.as_deref().map(Rotations::parse).transpose()?;
+    let mut refine = query.refine.as_deref().map(RefinePasses::parse).transpose()?;
     let input = if format == Format::Json {
         let t = Instant::now();
         let parsed: PredictBody = tokio::task::spawn_blocking(move || serde_json::from_slice::<PredictBody>(&body))
@@ -263,6 +273,9 @@ async fn predict_inner(
             // Any JSON number reaches here, so that -1 or 2.5 get the same answer as in the query string.
             rotations = Some(Rotations::parse(&n.to_string())?);
         }
+        if let Some(n) = parsed.refine {
+            refine = Some(RefinePasses::parse(&n.to_string())?);
+        }
         Input::Points { points, decode: t.elapsed() }
     } else {
         Input::Encoded { format, bytes: body.to_vec() }
@@ -274,6 +287,7 @@ async fn predict_inner(
         outputs: outputs.unwrap_or_default(),
         orient: orient.unwrap_or_default(),
         rotations,
+        refine,
     };
     let prediction = state.serving.predict("http", request).await?;
 

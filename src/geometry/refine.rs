@@ -1,40 +1,48 @@
-//! Feature-preserving smoothing of a cloud's unoriented normals: a bilateral filter on their directions.
+//! Feature-preserving smoothing of a cloud's unoriented normals: a bilateral filter on their directions, first order.
 //!
-//! Each pass replaces a point's normal n by the principal axis of Σ w_j m_j m_jᵀ over itself and its
-//! [`NEIGHBOURS`] nearest points, w_j = exp(−(1 − (n·m_j)²) / [`SIN2_SCALE`]). A neighbour whose normal is
-//! within a few degrees of n counts fully and one across a sharp edge (sin² of the dihedral ≫ 0.05) not at
-//! all, so the noise each network answer carries on its own averages out over the point's face while the
-//! faces meeting at an edge stay apart. The outer products make it blind to sign: the two sides of a thin plate
-//! and normals not yet oriented agree. The constants were chosen on the validation parts' served normals
-//! (models/training/refine_sweep.py, models/eval/refine_sweep.md).
+//! Each pass fits the normals of a point and its [`NEIGHBOURS`] nearest points as a linear function of position in the
+//! point's tangent plane, m(u, v) ≈ a + b u + c v, by least squares with weights w_j = exp(−(1 − (n·m_j)²) /
+//! [`SIN2_SCALE`]), n the point's normal, and takes the fit's value at the point, a, as its new normal. A neighbour
+//! whose normal is within a few degrees of n counts fully and one across a sharp edge (sin² of the dihedral ≫ 0.05)
+//! not at all, so the noise each network answer carries on its own averages out over the point's face while the faces
+//! meeting at an edge stay apart. The linear terms carry the turn of the normal across a curved face: a plain weighted
+//! mean (the fit's constant alone) is pulled towards the neighbours that already agree with n, which on a fillet or a
+//! small cylinder a few spacings across flattens the face into facets, and towards the inside of a scan's border. Each
+//! neighbour's normal is first turned to n's side, so the two sides of a thin plate and normals not yet oriented agree.
+//! The constants were chosen on the validation parts' served normals (models/training/refine_sweep.py,
+//! models/eval/refine_sweep.md).
 
 use rayon::prelude::*;
 
-use super::eigen::symmetric_eigen3;
 use super::knn::NearestRows;
-use super::{Point, dot};
+use super::{Point, cross, dot, normalize_or};
 use crate::cancel::{Cancel, Cancelled};
 
-/// Neighbours a point's normal is averaged with, besides its own (the grid kNN's widest row).
+/// Neighbours a point's normal is fitted with, besides its own (the grid kNN's widest row).
 pub const NEIGHBOURS: usize = 32;
 /// The sin² of the angle between two normals at which a neighbour's weight falls to 1/e (about 13°).
 pub const SIN2_SCALE: f32 = 0.05;
 /// The most passes a configuration may ask for: each is one more sweep over the cloud.
 pub const MAX_PASSES: usize = 8;
+/// Added to the fit's normal matrix (whose entries are sums of weights up to 1 and of offsets scaled to the
+/// neighbourhood's radius): keeps the system solvable when the neighbours lie on a line or all coincide.
+const RIDGE: f64 = 1e-3;
 
 /// Points per parallel chunk, each chunk one look at the cancellation flag.
 const CHUNK: usize = 1024;
 
-/// `passes` rounds of the filter over `normals`, each point's neighbours the rows of `neighbours` (as
-/// [`all_nearest`](super::knn::all_nearest) gives them). A normal keeps its sign (the result points to the
-/// same side as the input); a zero normal (a point nobody answered) stays zero and counts for nothing.
+/// `passes` rounds of the filter over the `normals` of `points`, each point's neighbours the rows of `neighbours`
+/// (as [`all_nearest`](super::knn::all_nearest) gives them, nearest first). A normal keeps its sign (the result
+/// points to the same side as the input); a zero normal (a point nobody answered) stays zero and counts for nothing.
 pub fn refine_normals(
+    points: &[Point],
     normals: &mut [Point],
     neighbours: &NearestRows,
     passes: usize,
     stop: &Cancel,
 ) -> Result<(), Cancelled> {
     let k = neighbours.k;
+    assert_eq!(points.len(), normals.len(), "one normal per point");
     assert_eq!(neighbours.rows.len(), k * normals.len(), "one neighbour row per normal");
     let mut next = vec![[0.0f32; 3]; normals.len()];
     for _ in 0..passes {
@@ -43,7 +51,7 @@ pub fn refine_normals(
             stop.check()?;
             for (j, refined) in out.iter_mut().enumerate() {
                 let i = c * CHUNK + j;
-                *refined = filtered(current, i, &neighbours.rows[i * k..(i + 1) * k]);
+                *refined = fitted(points, current, i, &neighbours.rows[i * k..(i + 1) * k]);
             }
             Ok(())
         })?;
@@ -52,30 +60,65 @@ pub fn refine_normals(
     Ok(())
 }
 
-/// Point `i`'s normal after one pass, from its own and its neighbours' `row`.
-fn filtered(normals: &[Point], i: usize, row: &[u32]) -> Point {
-    let n = normals[i];
+/// Point `i`'s normal after one pass, from its own and its neighbours' `row` (nearest first).
+fn fitted(points: &[Point], normals: &[Point], i: usize, row: &[u32]) -> Point {
+    let (n, p) = (normals[i], points[i]);
     if dot(n, n) == 0.0 {
         return n;
     }
-    let mut t = [[0.0f64; 3]; 3];
-    for m in std::iter::once(n).chain(row.iter().map(|&j| normals[j as usize])) {
+    // Offsets in the tangent plane, in units of the neighbourhood's radius (its farthest point's distance).
+    let (t1, t2) = tangent_basis(n);
+    let radius = row.last().map_or(0.0, |&j| dist(points[j as usize], p));
+    let inverse = if radius > 0.0 && radius.is_finite() { 1.0 / radius } else { 0.0 };
+    // Normal equations of the weighted fit: gram = Σ w x xᵀ, moments = Σ w x mᵀ, x = (1, u, v).
+    let mut gram = [[0.0f64; 3]; 3];
+    let mut moments = [[0.0f64; 3]; 3];
+    for j in std::iter::once(i).chain(row.iter().map(|&j| j as usize)) {
+        let m = normals[j];
         let c = dot(n, m);
         let w = f64::from((-(1.0 - c * c).max(0.0) / SIN2_SCALE).exp());
-        for (r, tr) in t.iter_mut().enumerate() {
-            for (s, trs) in tr.iter_mut().enumerate() {
-                *trs += w * f64::from(m[r]) * f64::from(m[s]);
+        let side = if c < 0.0 { -1.0 } else { 1.0 };
+        let d = std::array::from_fn::<f32, 3, _>(|k| points[j][k] - p[k]);
+        let x = [1.0, f64::from(dot(d, t1) * inverse), f64::from(dot(d, t2) * inverse)];
+        for r in 0..3 {
+            for s in 0..3 {
+                gram[r][s] += w * x[r] * x[s];
+                moments[r][s] += w * x[r] * side * f64::from(m[s]);
             }
         }
     }
-    let axis = symmetric_eigen3(t).vectors[2];
-    let side = if axis[0] * f64::from(n[0]) + axis[1] * f64::from(n[1]) + axis[2] * f64::from(n[2]) < 0.0 {
-        -1.0
-    } else {
-        1.0
-    };
-    let refined = axis.map(|a| (side * a) as f32);
-    if refined.iter().all(|v| v.is_finite()) && dot(refined, refined) > 0.5 { refined } else { n }
+    (0..3).for_each(|r| gram[r][r] += RIDGE);
+    // The fit's value at the point is the first row of gram⁻¹ times the moments.
+    let first = first_row_of_inverse(&gram);
+    let a: Point = std::array::from_fn(|s| (0..3).map(|r| first[r] * moments[r][s]).sum::<f64>() as f32);
+    let refined = normalize_or(a, [0.0; 3]);
+    match dot(refined, n) {
+        d if d > 0.0 => refined,
+        d if d < 0.0 => refined.map(|v| -v),
+        _ => n,
+    }
+}
+
+/// The first row of the inverse of a symmetric positive-definite 3 × 3 matrix (its cofactors over the determinant).
+fn first_row_of_inverse(m: &[[f64; 3]; 3]) -> [f64; 3] {
+    let c = [
+        m[1][1] * m[2][2] - m[1][2] * m[2][1],
+        m[0][2] * m[2][1] - m[0][1] * m[2][2],
+        m[0][1] * m[1][2] - m[0][2] * m[1][1],
+    ];
+    let det = m[0][0] * c[0] + m[1][0] * c[1] + m[2][0] * c[2];
+    c.map(|v| v / det)
+}
+
+/// Two unit vectors that complete the unit `n` to an orthonormal basis.
+fn tangent_basis(n: Point) -> (Point, Point) {
+    let helper = if n[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+    let t1 = normalize_or(cross(n, helper), [0.0; 3]);
+    (t1, cross(n, t1))
+}
+
+fn dist(a: Point, b: Point) -> f32 {
+    super::dist2(a, b).sqrt()
 }
 
 #[cfg(test)]
@@ -118,7 +161,7 @@ mod tests {
     fn exact_normals_at_a_sharp_edge_stay_exact() {
         let (points, truth) = right_angle_edge();
         let mut normals = truth.clone();
-        refine_normals(&mut normals, &rows(&points), 2, &Cancel::never()).unwrap();
+        refine_normals(&points, &mut normals, &rows(&points), 2, &Cancel::never()).unwrap();
         // The other face's normals weigh e^-20 each: nothing leaks across the edge.
         assert!(loss(&normals, &truth) < 1e-7, "loss {}", loss(&normals, &truth));
     }
@@ -136,7 +179,7 @@ mod tests {
             })
             .collect();
         let mut normals = noisy.clone();
-        refine_normals(&mut normals, &rows(&points), 2, &Cancel::never()).unwrap();
+        refine_normals(&points, &mut normals, &rows(&points), 2, &Cancel::never()).unwrap();
         let (before, after) = (loss(&noisy, &truth), loss(&normals, &truth));
         assert!(after < 0.1 * before, "loss {before} -> {after}");
         // Within two spacings of the edge too: the filter does not round it.
@@ -147,6 +190,41 @@ mod tests {
         assert!(normals.iter().zip(&noisy).all(|(a, b)| dot(*a, *b) > 0.0));
     }
 
+    /// A cylinder of radius 2.5 spacings, 8 spacings long, its ends open, on a jittered grid, with its exact normals.
+    fn thin_cylinder() -> (Vec<Point>, Vec<Point>) {
+        let mut r = rng(9);
+        let (radius, h) = (1.0f32, 0.4f32);
+        let around = (std::f32::consts::TAU * radius / h) as usize;
+        let (mut points, mut normals) = (Vec::new(), Vec::new());
+        for a in 0..around {
+            for b in 0..20 {
+                let t = (a as f32 + 0.3 * (r() - 0.5)) / around as f32 * std::f32::consts::TAU;
+                let z = (b as f32 + 0.3 * (r() - 0.5)) * h;
+                points.push([radius * t.cos(), radius * t.sin(), z]);
+                normals.push([t.cos(), t.sin(), 0.0]);
+            }
+        }
+        (points, normals)
+    }
+
+    #[test]
+    fn a_face_curved_within_the_neighbourhood_keeps_its_normals() {
+        // 32 neighbours span about 60° of this cylinder: the fit's linear terms follow the turn, at its open ends too.
+        let (points, truth) = thin_cylinder();
+        let mut normals = truth.clone();
+        refine_normals(&points, &mut normals, &rows(&points), 2, &Cancel::never()).unwrap();
+        let worst = normals.iter().zip(&truth).map(|(n, t)| dot(*n, *t)).fold(1.0f32, f32::min);
+        assert!(worst > 2f32.to_radians().cos(), "the worst normal turned by {:.1}°", worst.acos().to_degrees());
+        // And noise on it averages out.
+        let mut r = rng(13);
+        let noisy: Vec<Point> =
+            truth.iter().map(|t| normalize_or(std::array::from_fn(|k| t[k] + 0.09 * (2.0 * r() - 1.0)), *t)).collect();
+        let mut normals = noisy.clone();
+        refine_normals(&points, &mut normals, &rows(&points), 2, &Cancel::never()).unwrap();
+        let (before, after) = (loss(&noisy, &truth), loss(&normals, &truth));
+        assert!(after < 0.3 * before, "loss {before} -> {after}");
+    }
+
     #[test]
     fn zero_normals_stay_zero_and_count_for_nothing() {
         let (points, truth) = right_angle_edge();
@@ -154,7 +232,7 @@ mod tests {
         for i in (0..normals.len()).step_by(3) {
             normals[i] = [0.0; 3];
         }
-        refine_normals(&mut normals, &rows(&points), 1, &Cancel::never()).unwrap();
+        refine_normals(&points, &mut normals, &rows(&points), 1, &Cancel::never()).unwrap();
         for (i, (n, t)) in normals.iter().zip(&truth).enumerate() {
             if i % 3 == 0 {
                 assert_eq!(*n, [0.0; 3]);
@@ -170,7 +248,7 @@ mod tests {
         let stop = Cancel::new();
         stop.cancel();
         let mut normals = truth.clone();
-        assert_eq!(refine_normals(&mut normals, &rows(&points), 2, &stop), Err(Cancelled));
-        assert_eq!(refine_normals(&mut normals, &rows(&points), 0, &stop), Ok(()));
+        assert_eq!(refine_normals(&points, &mut normals, &rows(&points), 2, &stop), Err(Cancelled));
+        assert_eq!(refine_normals(&points, &mut normals, &rows(&points), 0, &stop), Ok(()));
     }
 }

@@ -23,6 +23,7 @@ fn request(model: &str, points: Vec<Point>) -> PredictRequest {
         outputs: Outputs::default(),
         orient: Orient::Consistent,
         rotations: None,
+        refine: None,
     }
 }
 
@@ -32,7 +33,7 @@ fn config() -> PipelineConfig {
         pca: PcaParams::default(),
         cell_fraction: DEFAULT_CELL_FRACTION,
         rotations: Rotations::ONE,
-        refine_passes: DEFAULT_REFINE_PASSES,
+        refine: RefinePasses::DEFAULT,
     }
 }
 

@@ -11,8 +11,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use super::{
-    LEARNED_SHARP_THRESHOLD, Orient, Outputs, Pipeline, Prediction, Progress, Rotations, Timings, apply_orient,
-    cancellable, ms,
+    LEARNED_SHARP_THRESHOLD, Orient, Outputs, Pipeline, Prediction, Progress, RefinePasses, Rotations, Timings,
+    apply_orient, cancellable, ms,
 };
 use crate::cancel::{Cancel, Cancelled};
 use crate::engine::{Head, LearnedModel, ModelCard, Task};
@@ -32,6 +32,7 @@ pub(super) struct LearnedJob {
     pub outputs: Outputs,
     pub orient: Orient,
     pub rotations: Rotations,
+    pub refine: RefinePasses,
 }
 
 /// The networks to run, each with the wanted tasks it answers.
@@ -85,7 +86,7 @@ impl Pipeline {
         progress: Option<Progress>,
         cancel: &Cancel,
     ) -> Result<Prediction> {
-        let LearnedJob { points, answered, outputs, orient: how, rotations } = job;
+        let LearnedJob { points, answered, outputs, orient: how, rotations, refine } = job;
         // The networks to run, each with the wanted tasks it answers: a task goes to the first network that
         // answers it, and a network with both heads runs once for both.
         let mut heads: Heads = Vec::new();
@@ -133,7 +134,7 @@ impl Pipeline {
             (Orient::Viewpoint(v), Some(frame)) => Orient::Viewpoint(frame.apply(v)),
             (other, _) => other,
         };
-        let finish = Finish { passes: rotations.len(), refine_passes: self.config.refine_passes, answered, how };
+        let finish = Finish { passes: rotations.len(), refine_passes: refine.get(), answered, how };
         let done = cancellable("merge", cancel, &self.metrics, move |stop| finish.run(sum, stop)).await?;
         let Finished { normals, probability, .. } = done;
         t_merge += done.mean;
@@ -360,14 +361,14 @@ fn refine_voted(
 ) -> std::result::Result<Option<NearestRows>, Cancelled> {
     if voted.iter().all(|&v| v) {
         let rows = all_nearest_cancellable(points, &KnnIndex::new(points), NEIGHBOURS, stop)?;
-        refine_normals(normals, &rows, passes, stop)?;
+        refine_normals(points, normals, &rows, passes, stop)?;
         return Ok(Some(rows));
     }
     let at: Vec<u32> = (0..points.len() as u32).filter(|&i| voted[i as usize]).collect();
     let sub = gather(&at, points);
     let mut sub_normals = gather(&at, normals);
     let rows = all_nearest_cancellable(&sub, &KnnIndex::new(&sub), NEIGHBOURS, stop)?;
-    refine_normals(&mut sub_normals, &rows, passes, stop)?;
+    refine_normals(&sub, &mut sub_normals, &rows, passes, stop)?;
     for (&i, n) in at.iter().zip(sub_normals) {
         normals[i as usize] = n;
     }

@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 pub use models::{EngineSummary, ServedModel};
 pub use prediction::{Prediction, Progress, Timings};
-pub use request::{Input, Orient, Outputs, PredictRequest, Rotations};
+pub use request::{Input, Orient, Outputs, PredictRequest, RefinePasses, Rotations};
 
 use crate::cancel::{Cancel, Cancelled};
 use crate::engine::Engine;
@@ -38,8 +38,6 @@ pub const PCA_MODEL: &str = "pca";
 pub const DEFAULT_MODEL: &str = "ga";
 /// Sigmoid probability at which a learned model calls a point sharp.
 pub const LEARNED_SHARP_THRESHOLD: f32 = 0.5;
-/// Passes of the normal filter over a learned model's normals unless configured otherwise.
-pub const DEFAULT_REFINE_PASSES: usize = 2;
 
 #[derive(Debug, Clone, Copy)]
 pub struct PipelineConfig {
@@ -49,9 +47,8 @@ pub struct PipelineConfig {
     pub cell_fraction: f32,
     /// Rotated copies per patch for a request that names none.
     pub rotations: Rotations,
-    /// Passes of the normal filter over a learned model's merged normals (`geometry::refine`); 0 serves them as
-    /// the networks answered.
-    pub refine_passes: usize,
+    /// Passes of the normal filter over a learned model's merged normals for a request that names none.
+    pub refine: RefinePasses,
 }
 
 pub struct Pipeline {
@@ -114,8 +111,9 @@ impl Pipeline {
         // Dropped with this future, however it ends: a stage still running then stops at its next check.
         let cancel = Cancel::new();
         let _cancel_on_drop = cancel.on_drop();
-        let PredictRequest { input, model: name, outputs, orient, rotations } = request;
+        let PredictRequest { input, model: name, outputs, orient, rotations, refine } = request;
         let rotations = rotations.unwrap_or(self.config.rotations);
+        let refine = refine.unwrap_or(self.config.refine);
         let model = self.model(&name)?;
         model.check_outputs(outputs)?;
         let max_points = self.config.max_points;
@@ -144,7 +142,7 @@ impl Pipeline {
             ModelKind::Classical => self.run_pca(points.clone(), outputs, orient, &cancel).await?,
             ModelKind::Learned(m) => {
                 let _in_flight = self.engine.in_flight.enter();
-                let job = learned::LearnedJob { points: points.clone(), answered, outputs, orient, rotations };
+                let job = learned::LearnedJob { points: points.clone(), answered, outputs, orient, rotations, refine };
                 self.run_learned(m, job, progress, &cancel).await?
             }
         };

@@ -7,6 +7,7 @@ use serde::Deserialize;
 use crate::error::{Error, Result};
 use crate::formats::{self, Format};
 use crate::geometry::Point;
+use crate::geometry::refine::MAX_PASSES;
 use crate::geometry::rotation::MAX_ROTATIONS;
 
 /// Which outputs to compute.
@@ -148,6 +149,42 @@ impl Rotations {
     }
 }
 
+/// Passes of the feature-preserving filter over a learned model's merged normals (`geometry::refine`); 0 serves the
+/// networks' normals as they are. `pca` is served as it is whatever the count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RefinePasses(usize);
+
+impl RefinePasses {
+    /// What a server serves unless configured otherwise.
+    pub const DEFAULT: RefinePasses = RefinePasses(2);
+    pub const NONE: RefinePasses = RefinePasses(0);
+
+    /// A client's count, checked: 0 to `MAX_PASSES`.
+    pub fn new(n: u64) -> Result<Self> {
+        match usize::try_from(n) {
+            Ok(n) if n <= MAX_PASSES => Ok(RefinePasses(n)),
+            _ => Err(Self::invalid(&n.to_string())),
+        }
+    }
+
+    /// The query-string / parameter form.
+    pub fn parse(s: &str) -> Result<Self> {
+        let s = s.trim();
+        s.parse::<u64>().map_err(|_| Self::invalid(&format!("`{}`", crate::error::clip(s)))).and_then(Self::new)
+    }
+
+    fn invalid(what: &str) -> Error {
+        Error::InvalidParameter {
+            name: "refine",
+            message: format!("{what}: expected a whole number from 0 to {MAX_PASSES}"),
+        }
+    }
+
+    pub fn get(self) -> usize {
+        self.0
+    }
+}
+
 pub enum Input {
     /// Bytes still to decode.
     Encoded { format: Format, bytes: Vec<u8> },
@@ -182,4 +219,6 @@ pub struct PredictRequest {
     pub orient: Orient,
     /// `None`: the server's default (`--rotations`).
     pub rotations: Option<Rotations>,
+    /// `None`: the server's default (`--refine-passes`).
+    pub refine: Option<RefinePasses>,
 }

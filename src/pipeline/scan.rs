@@ -1,6 +1,6 @@
 //! Scanner mode: the frames of a scan arrive one by one over a stream, and each is answered in the context
-//! of every frame of its scan so far. A scan's first frame fixes its model, outputs and rotations; each frame's
-//! viewpoint applies to that frame's points only; once the stream ends, every scan is predicted whole.
+//! of every frame of its scan so far. A scan's first frame fixes its model, outputs, rotations and refinement;
+//! each frame's viewpoint applies to that frame's points only; once the stream ends, every scan is predicted whole.
 //!
 //! # What a frame costs
 //!
@@ -41,7 +41,7 @@ use std::ops::Range;
 use std::sync::Mutex;
 use std::time::Duration;
 
-use super::{Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, Rotations};
+use super::{Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, RefinePasses, Rotations};
 use crate::error::{Error, Result};
 use crate::geometry::knn::growing::{Bounds, GrowingIndex};
 use crate::geometry::{Point, orient};
@@ -55,6 +55,7 @@ pub struct ScanFrame {
     pub outputs: Outputs,
     pub orient: Orient,
     pub rotations: Option<Rotations>,
+    pub refine: Option<RefinePasses>,
     pub points: Vec<Point>,
     /// How long decoding the points took.
     pub decode: Duration,
@@ -115,6 +116,7 @@ struct Scan {
     model: String,
     outputs: Outputs,
     rotations: Option<Rotations>,
+    refine: Option<RefinePasses>,
     consistent: bool,
     reach: Reach,
 }
@@ -127,6 +129,7 @@ impl Scan {
             outputs: self.outputs,
             orient: if self.consistent { Orient::Consistent } else { Orient::None },
             rotations: self.rotations,
+            refine: self.refine,
         }
     }
 
@@ -190,7 +193,7 @@ impl StreamScans {
             });
         }
         if !state.by_id.contains_key(scan_id) {
-            // The first frame fixes the scan's model, outputs and rotations; check the model before keeping any point.
+            // The first frame fixes the scan's model, outputs, rotations and refinement; check the model before keeping any point.
             let served = pipeline.model(&frame.model)?;
             let reach = match served.patch_points() {
                 Some(p) => Reach::Patch(p),
@@ -206,6 +209,7 @@ impl StreamScans {
                     model: frame.model,
                     outputs: frame.outputs,
                     rotations: frame.rotations,
+                    refine: frame.refine,
                     consistent: frame.orient == Orient::Consistent,
                     reach,
                 },
@@ -256,7 +260,7 @@ mod tests {
     use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
     use crate::geometry::{dist2, dot};
     use crate::metrics::Metrics;
-    use crate::pipeline::{DEFAULT_REFINE_PASSES, PCA_MODEL, PipelineConfig};
+    use crate::pipeline::{PCA_MODEL, PipelineConfig};
 
     fn pipeline(max_points: usize) -> Pipeline {
         // A fixed pca threshold: the noise-aware one follows each request's own noise floor (a frame and its
@@ -267,7 +271,7 @@ mod tests {
             pca,
             cell_fraction: DEFAULT_CELL_FRACTION,
             rotations: Rotations::ONE,
-            refine_passes: DEFAULT_REFINE_PASSES,
+            refine: RefinePasses::DEFAULT,
         };
         Pipeline::new(Arc::new(Engine::classical_only()), config, Metrics::new())
     }
@@ -279,6 +283,7 @@ mod tests {
             outputs: Outputs::default(),
             orient,
             rotations: None,
+            refine: None,
             points,
             decode: Duration::ZERO,
         }
@@ -312,6 +317,7 @@ mod tests {
             outputs: Outputs::default(),
             orient: Orient::None,
             rotations: None,
+            refine: None,
             points: points.to_vec(),
             decode: Duration::ZERO,
         }
@@ -324,6 +330,7 @@ mod tests {
             outputs: Outputs::default(),
             orient: Orient::None,
             rotations: None,
+            refine: None,
         }
     }
 
@@ -405,6 +412,7 @@ mod tests {
             model: "net".into(),
             outputs: Outputs::default(),
             rotations: None,
+            refine: None,
             consistent: false,
             reach: Reach::Patch(256),
         };

@@ -62,10 +62,10 @@ pub(super) fn network_with(tasks: Vec<Task>, n: usize, config: BatchConfig) -> (
 }
 
 fn serving(networks: Vec<Head>) -> Pipeline {
-    serving_refined(networks, DEFAULT_REFINE_PASSES)
+    serving_refined(networks, RefinePasses::DEFAULT)
 }
 
-fn serving_refined(networks: Vec<Head>, refine_passes: usize) -> Pipeline {
+fn serving_refined(networks: Vec<Head>, refine: RefinePasses) -> Pipeline {
     let model = LearnedModel { networks };
     let batching = BatchConfig { max_batch: 4, max_delay: Duration::ZERO, queue_capacity: 64 };
     let engine =
@@ -77,7 +77,7 @@ fn serving_refined(networks: Vec<Head>, refine_passes: usize) -> Pipeline {
             pca: PcaParams::default(),
             cell_fraction: DEFAULT_CELL_FRACTION,
             rotations: Rotations::ONE,
-            refine_passes,
+            refine,
         },
         Metrics::new(),
     )
@@ -97,6 +97,7 @@ fn request(points: Vec<Point>, outputs: Outputs, orient: Orient) -> PredictReque
         outputs,
         orient,
         rotations: None,
+        refine: None,
     }
 }
 
@@ -204,6 +205,12 @@ fn option_parsing() {
         assert!(matches!(err, Error::InvalidParameter { name: "rotations", .. }), "{bad}: {err}");
     }
     assert!(Rotations::new(u64::MAX).is_err());
+    assert_eq!(RefinePasses::parse(" 0 ").unwrap(), RefinePasses::NONE);
+    assert_eq!(RefinePasses::parse("8").unwrap().get(), 8);
+    for bad in ["9", "-1", "2.0", "two", "", "18446744073709551616"] {
+        let err = RefinePasses::parse(bad).unwrap_err();
+        assert!(matches!(err, Error::InvalidParameter { name: "refine", .. }), "{bad}: {err}");
+    }
 }
 
 /// A rotation ensemble tiles and runs the cloud once per rotation, turned, and rotates each pass's normals back
@@ -294,7 +301,7 @@ async fn a_learned_models_normals_are_refined_face_by_face() {
     // normals on the faces and rounds them over the edges.
     let (pts, truth) = noisy_cube(12_000, 0.018);
     let mut loss = Vec::new();
-    for passes in [0, DEFAULT_REFINE_PASSES] {
+    for passes in [RefinePasses::NONE, RefinePasses::DEFAULT] {
         let p = serving_refined(vec![network(vec![Task::Normals], 256).0], passes);
         let normals_only = Outputs { normals: true, sharp: false };
         let out = p.predict(request(pts.clone(), normals_only, Orient::Consistent), None).await.unwrap();

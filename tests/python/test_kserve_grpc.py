@@ -85,6 +85,18 @@ def test_rotations_parameter(client):
         assert e.value.status() == "StatusCode.INVALID_ARGUMENT" and "rotations" in e.value.message(), bad
 
 
+def test_refine_parameter(client):
+    pts = plane()
+    raw = client.infer("ga", inputs(pts), outputs=outputs("normals"), parameters={"refine": 0})
+    filtered = client.infer("ga", inputs(pts), outputs=outputs("normals"))
+    assert not np.array_equal(raw.as_numpy("normals"), filtered.as_numpy("normals"))
+    assert angle_ok(filtered.as_numpy("normals"), [0, 0, 1], 10) >= 0.9
+    for bad in [9, -1, "two", True]:
+        with pytest.raises(InferenceServerException) as e:
+            client.infer("ga", inputs(pts), outputs=outputs("normals"), parameters={"refine": bad})
+        assert e.value.status() == "StatusCode.INVALID_ARGUMENT" and "refine" in e.value.message(), bad
+
+
 def test_errors(client):
     bad = plane(5).copy()
     bad[2, 0] = np.nan

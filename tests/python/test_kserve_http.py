@@ -91,6 +91,18 @@ def test_rotations_parameter(client):
         assert "rotations" in e.value.message(), bad
 
 
+def test_refine_parameter(client):
+    pts = plane()
+    raw = infer(client, "ga", pts, ["normals"], True, parameters={"refine": 0})
+    filtered = infer(client, "ga", pts, ["normals"], True)
+    assert not np.array_equal(raw.as_numpy("normals"), filtered.as_numpy("normals"))
+    assert angle_ok(filtered.as_numpy("normals"), [0, 0, 1], 10) >= 0.9
+    for bad in [9, -1, "two", 1.5, True]:
+        with pytest.raises(InferenceServerException) as e:
+            infer(client, "ga", pts, ["normals"], True, parameters={"refine": bad})
+        assert "refine" in e.value.message(), bad
+
+
 def raw_post(server, path, body, headers=None):
     req = urllib.request.Request(f"http://{server.http}{path}", data=body, headers=headers or {}, method="POST")
     try:

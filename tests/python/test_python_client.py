@@ -70,6 +70,23 @@ def test_a_rotation_ensemble_runs_a_pass_per_rotation(client):
         assert needle in str(e.value), (bad, e.value)
 
 
+def test_refine_sets_the_passes_of_the_normal_filter(client):
+    """`refine=0` answers the networks' normals as they are; the default filters them (a different answer, still
+    right); pca is served as it is whatever the count; a count outside 0 to 8 is refused by both transports."""
+    pts = sphere()
+    raw, filtered = client.predict(pts, model="ga", refine=0), client.predict(pts, model="ga")
+    assert radial(raw.normals, pts) >= 0.99 and radial(filtered.normals, pts) >= 0.99
+    assert not np.array_equal(raw.normals, filtered.normals)
+    assert np.array_equal(raw.sharp_probability, filtered.sharp_probability), "the filter leaves the sharp labels"
+    assert np.array_equal(client.predict(pts, model="ga", refine=2).normals, filtered.normals), "the default is 2"
+    a, b = client.predict(pts, model="pca"), client.predict(pts, model="pca", refine=0)
+    assert np.array_equal(a.normals, b.normals)
+    for bad, needle in [(9, "0 to 8"), (-1, "from 0"), (2.5, "whole number"), (True, "whole number")]:
+        with pytest.raises(InvalidInputError) as e:
+            client.predict(pts[:100], model="ga", refine=bad)
+        assert needle in str(e.value), (bad, e.value)
+
+
 def test_sphere_normals_with_pca_are_radial_and_typed(client):
     pts = sphere()
     p = client.predict(pts, model="pca")

@@ -8,9 +8,9 @@ use futures::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::{
-    EXTENSIONS, INPUT_NAME, MODEL_VERSION, NumberParam, ParamValue, SERVER_NAME, f32_from_le, model_metadata,
-    output_tensors, parse_orient, parse_rotations, points_from_tensor, predict_request, requested_outputs,
-    resolve_model, response_parameters,
+    EXTENSIONS, INPUT_NAME, MODEL_VERSION, NumberParam, ParamValue, RequestOptions, SERVER_NAME, f32_from_le,
+    model_metadata, output_tensors, parse_orient, parse_refine, parse_rotations, points_from_tensor, predict_request,
+    requested_outputs, resolve_model, response_parameters,
 };
 use crate::api::proto::inference as pb;
 use crate::api::serving::Serving;
@@ -36,6 +36,8 @@ impl InferenceService {
         let model = served.name().to_string();
         let orient = parse_orient(request.parameters.get("orient").and_then(string_param))?;
         let rotations = parse_rotations(request.parameters.get("rotations").map(number_param))?;
+        let refine = parse_refine(request.parameters.get("refine").map(number_param))?;
+        let options = RequestOptions { orient, rotations, refine };
         if request.inputs.len() != 1 {
             return Err(Error::InvalidParameter {
                 name: "inputs",
@@ -75,7 +77,7 @@ impl InferenceService {
         .map_err(|_| Error::Internal("decoding the input tensor failed".into()))??;
         let prediction = self
             .serving
-            .predict("grpc-v2", predict_request(points, t.elapsed(), model.clone(), &wanted, orient, rotations))
+            .predict("grpc-v2", predict_request(points, t.elapsed(), model.clone(), &wanted, options))
             .await?;
         let tensors = output_tensors(&prediction, &wanted)?;
         let mut parameters = HashMap::new();

@@ -14,9 +14,10 @@ use std::time::Duration;
 use crate::engine::Task;
 use crate::error::{Error, Result};
 use crate::geometry::Point;
+use crate::geometry::refine::MAX_PASSES;
 use crate::geometry::rotation::MAX_ROTATIONS;
 use crate::pipeline::{
-    DEFAULT_MODEL, Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, Rotations, ServedModel,
+    DEFAULT_MODEL, Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, RefinePasses, Rotations, ServedModel,
 };
 
 pub const INPUT_NAME: &str = "points";
@@ -191,19 +192,39 @@ pub fn parse_rotations(value: Option<NumberParam>) -> Result<Option<Rotations>> 
     }
 }
 
+/// `refine` request parameter: an integer 0 to 8, or its decimal string; absent: the server's default.
+pub fn parse_refine(value: Option<NumberParam>) -> Result<Option<RefinePasses>> {
+    match value {
+        None => Ok(None),
+        Some(NumberParam::Int(n)) => RefinePasses::parse(&n.to_string()).map(Some),
+        Some(NumberParam::Text(s)) => RefinePasses::parse(s).map(Some),
+        Some(NumberParam::Other) => Err(Error::InvalidParameter {
+            name: "refine",
+            message: format!("expected an integer parameter from 0 to {MAX_PASSES}"),
+        }),
+    }
+}
+
+/// The options a KServe request carries in its parameters, beyond its outputs.
+pub struct RequestOptions {
+    pub orient: Orient,
+    pub rotations: Option<Rotations>,
+    pub refine: Option<RefinePasses>,
+}
+
 pub fn predict_request(
     points: Vec<Point>,
     decode: Duration,
     model: String,
     wanted: &[OutputName],
-    orient: Orient,
-    rotations: Option<Rotations>,
+    options: RequestOptions,
 ) -> PredictRequest {
+    let RequestOptions { orient, rotations, refine } = options;
     let outputs = Outputs {
         normals: wanted.contains(&OutputName::Normals),
         sharp: wanted.iter().any(|o| matches!(o, OutputName::Sharp | OutputName::SharpProbability)),
     };
-    PredictRequest { input: Input::Points { points, decode }, model, outputs, orient, rotations }
+    PredictRequest { input: Input::Points { points, decode }, model, outputs, orient, rotations, refine }
 }
 
 pub enum TensorData {

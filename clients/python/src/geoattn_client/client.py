@@ -49,7 +49,7 @@ class Client:
     def predict(self, points: PointsLike, model: str = DEFAULT_MODEL,
                 outputs: Iterable[str] | str = DEFAULT_OUTPUTS, orient: str = "none", *,
                 viewpoint: Iterable[float] | None = None, rotations: int | None = None,
-                progress: ProgressCallback | None = None) -> Prediction:
+                refine: int | None = None, progress: ProgressCallback | None = None) -> Prediction:
         """Normals and/or sharp features for every point of `points`, an (N, 3) array-like.
 
         model:     `ga`, `dgcnn` or `pca` (the server's `/v1/models`).
@@ -58,13 +58,15 @@ class Client:
                    `viewpoint` (towards `viewpoint=(x, y, z)`, the sensor).
         rotations: rotated passes of a learned model whose answers the server averages, 1 to 16 (more is
                    more accurate and costs as many times the inference); None: the server's default.
+        refine:    passes of the server's feature-preserving filter over a learned model's normals, 0 to 8
+                   (0: the networks' normals as they are); None: the server's default (`--refine-passes`).
         progress:  called with a `Progress` as the cloud goes up, while the server works, and as the
                    answer comes down.
 
         Raises a `GeoattnError` subclass naming the server's error kind (`InvalidInputError` for a
         non-finite coordinate, `AuthenticationError` for a missing key, ...).
         """
-        request = build(points, model, outputs, orient, viewpoint, rotations)
+        request = build(points, model, outputs, orient, viewpoint, rotations, refine)
         transport = self._http or self._grpc
         assert transport is not None
         return transport.predict(request, progress)
@@ -72,7 +74,7 @@ class Client:
     def stream_scan(self, frames: Iterable[PointsLike | ScanFrame], model: str = DEFAULT_MODEL,
                     outputs: Iterable[str] | str = DEFAULT_OUTPUTS, orient: str = "none", *,
                     viewpoint: Iterable[float] | None = None, rotations: int | None = None,
-                    scan_id: str | None = None,
+                    refine: int | None = None, scan_id: str | None = None,
                     accumulate: bool = True, raise_errors: bool = True) -> Iterator[ScanResult]:
         """Scanner mode over gRPC `PredictStream`: send frames as the scanner produces them, get one
         `ScanResult` per frame, in order, then (with `accumulate`) one `final` result for the whole scan.
@@ -94,7 +96,7 @@ class Client:
         """
         if self._grpc is None:
             raise UnsupportedError("unsupported", f"scanner streams need a grpc:// URL, not {self.url!r}")
-        options = build(np.zeros((0, 3), np.float32), model, outputs, orient, viewpoint, rotations)
+        options = build(np.zeros((0, 3), np.float32), model, outputs, orient, viewpoint, rotations, refine)
         return self._grpc.stream_scan(frames, options, scan_id, accumulate, raise_errors)
 
     def close(self) -> None:

@@ -104,6 +104,8 @@ class GrpcTransport:
 def _message(points: np.ndarray, request: PredictRequest) -> pb.PredictRequest:
     message = pb.PredictRequest(points_f32le=points.tobytes(), model=request.model, outputs=list(request.outputs),
                                 orient=_ORIENT[request.orient], rotations=request.rotations or 0)
+    if request.refine is not None:
+        message.refine = request.refine
     if request.viewpoint is not None:
         x, y, z = request.viewpoint
         message.viewpoint.CopyFrom(pb.Vec3(x=x, y=y, z=z))

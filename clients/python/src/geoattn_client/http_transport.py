@@ -45,6 +45,8 @@ class HttpTransport:
         params = {"model": request.model, "outputs": ",".join(request.outputs), "orient": request.orient_param()}
         if request.rotations is not None:
             params["rotations"] = str(request.rotations)
+        if request.refine is not None:
+            params["refine"] = str(request.refine)
         query = urlencode(params)
         body = request.points.reshape(-1).view(np.uint8).data  # the array's own bytes, no copy
         headers = {"Content-Type": "application/octet-stream", "Accept": PLY_MIME,

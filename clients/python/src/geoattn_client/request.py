@@ -36,6 +36,8 @@ class PredictRequest:
     viewpoint: Viewpoint | None
     # Rotated passes the server averages (1 to 16); None: the server's default.
     rotations: int | None = None
+    # Passes of the server's filter over a learned model's normals (0 to 8); None: the server's default.
+    refine: int | None = None
 
     @property
     def wants_normals(self) -> bool:
@@ -107,11 +109,23 @@ def check_rotations(rotations: int | None) -> int | None:
     return int(rotations)
 
 
+def check_refine(refine: int | None) -> int | None:
+    """`refine` as the wire carries it: a whole number (gRPC's field is unsigned; the server checks the range)."""
+    if refine is None:
+        return None
+    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)):
+        raise InvalidInputError("invalid_parameter", f"refine must be a whole number, not {refine!r}")
+    if refine < 0 or refine > 0xFFFF_FFFF:
+        raise InvalidInputError("invalid_parameter", f"refine: {refine}: expected a whole number from 0")
+    return int(refine)
+
+
 def build(points: PointsLike, model: str, outputs: Iterable[str] | str, orient: str,
-          viewpoint: Iterable[float] | None, rotations: int | None = None) -> PredictRequest:
+          viewpoint: Iterable[float] | None, rotations: int | None = None,
+          refine: int | None = None) -> PredictRequest:
     # "normals,sharp" as the HTTP query spells it, or a list.
     names = tuple(o.strip() for o in (outputs.split(",") if isinstance(outputs, str) else outputs))
     if not names:
         raise InvalidInputError("invalid_parameter", "ask for at least one of the outputs normals, sharp")
     mode, vp = parse_orient(orient, viewpoint)
-    return PredictRequest(as_points(points), model, names, mode, vp, check_rotations(rotations))
+    return PredictRequest(as_points(points), model, names, mode, vp, check_rotations(rotations), check_refine(refine))

@@ -27,7 +27,7 @@ class Vec3(_message.Message):
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("points_f32le", "points", "model", "outputs", "orient", "viewpoint", "rotations")
+    __slots__ = ("points_f32le", "points", "model", "outputs", "orient", "viewpoint", "rotations", "refine")
     POINTS_F32LE_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
@@ -35,6 +35,7 @@ class PredictRequest(_message.Message):
     ORIENT_FIELD_NUMBER: _ClassVar[int]
     VIEWPOINT_FIELD_NUMBER: _ClassVar[int]
     ROTATIONS_FIELD_NUMBER: _ClassVar[int]
+    REFINE_FIELD_NUMBER: _ClassVar[int]
     points_f32le: bytes
     points: _containers.RepeatedScalarFieldContainer[float]
     model: str
@@ -42,7 +43,8 @@ class PredictRequest(_message.Message):
     orient: Orientation
     viewpoint: Vec3
     rotations: int
-    def __init__(self, points_f32le: _Optional[bytes] = ..., points: _Optional[_Iterable[float]] = ..., model: _Optional[str] = ..., outputs: _Optional[_Iterable[str]] = ..., orient: _Optional[_Union[Orientation, str]] = ..., viewpoint: _Optional[_Union[Vec3, _Mapping]] = ..., rotations: _Optional[int] = ...) -> None: ...
+    refine: int
+    def __init__(self, points_f32le: _Optional[bytes] = ..., points: _Optional[_Iterable[float]] = ..., model: _Optional[str] = ..., outputs: _Optional[_Iterable[str]] = ..., orient: _Optional[_Union[Orientation, str]] = ..., viewpoint: _Optional[_Union[Vec3, _Mapping]] = ..., rotations: _Optional[int] = ..., refine: _Optional[int] = ...) -> None: ...
 
 class Timings(_message.Message):
     __slots__ = ("decode", "tiling", "queue", "inference", "merge", "orient", "total")
