@@ -17,12 +17,12 @@ use super::{
 use crate::cancel::{Cancel, Cancelled};
 use crate::engine::{Head, LearnedModel, ModelCard, Task};
 use crate::error::{Error, Result};
-use crate::geometry::knn::{KnnIndex, NearestRows, all_nearest_cancellable};
+use crate::geometry::knn::{KnnIndex, all_nearest_cancellable};
 use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
 use crate::geometry::refine::{NEIGHBOURS, refine_normals};
 use crate::geometry::rotation::{Rotation, ensemble};
 use crate::geometry::tiling::{Tiling, TilingParams, tile_around};
-use crate::geometry::{Point, UnitFrame, dot, gather, normalize_or};
+use crate::geometry::{Point, UnitFrame, dot, gather, morton_order, normalize_or};
 
 /// What a request asks of a learned model once decoded: the cloud, of which the first `answered` points are asked
 /// about (the rest is context), the outputs, their orientation and the rotations of the ensemble.
@@ -315,9 +315,8 @@ impl Finish {
         let mean = t.elapsed();
         stop.check()?;
         let t = Instant::now();
-        let mut neighbours = None;
         if let (Some(n), Some(voted), true) = (normals.as_mut(), voted.as_deref(), self.refine_passes > 0) {
-            neighbours = refine_voted(&pts, n, voted, self.refine_passes, stop)?;
+            refine_voted(&pts, n, voted, self.refine_passes, stop)?;
         }
         let refine = t.elapsed();
         let t = Instant::now();
@@ -325,7 +324,7 @@ impl Finish {
         let answered = self.answered;
         if let Some(n) = normals.as_mut() {
             let probability = probability.as_deref().map(|p| &p[..answered]);
-            apply_orient(&pts[..answered], &mut n[..answered], probability, self.how, neighbours, stop)?;
+            apply_orient(&pts[..answered], &mut n[..answered], probability, self.how, None, stop)?;
         }
         Ok(Finished { normals, probability, mean, refine, orient: t.elapsed() })
     }
@@ -350,29 +349,24 @@ fn fold(mut a: Pass, b: Pass) -> Pass {
 }
 
 /// The normal filter over the points that got votes, each among its nearest voted points, so that an asked point
-/// at the edge of its request's context is filtered as it would be in the whole cloud. Returns the neighbour rows
-/// when they are the asked points' own (every point voted: a whole cloud), for orientation to reuse.
+/// at the edge of its request's context is filtered as it would be in the whole cloud. It runs on a copy in Morton
+/// order, so that the neighbour searches and the fits read memory close to what they just read.
 fn refine_voted(
     points: &[Point],
     normals: &mut [Point],
     voted: &[bool],
     passes: usize,
     stop: &Cancel,
-) -> std::result::Result<Option<NearestRows>, Cancelled> {
-    if voted.iter().all(|&v| v) {
-        let rows = all_nearest_cancellable(points, &KnnIndex::new(points), NEIGHBOURS, stop)?;
-        refine_normals(points, normals, &rows, passes, stop)?;
-        return Ok(Some(rows));
-    }
-    let at: Vec<u32> = (0..points.len() as u32).filter(|&i| voted[i as usize]).collect();
-    let sub = gather(&at, points);
-    let mut sub_normals = gather(&at, normals);
-    let rows = all_nearest_cancellable(&sub, &KnnIndex::new(&sub), NEIGHBOURS, stop)?;
-    refine_normals(&sub, &mut sub_normals, &rows, passes, stop)?;
-    for (&i, n) in at.iter().zip(sub_normals) {
+) -> std::result::Result<(), Cancelled> {
+    let order: Vec<u32> = morton_order(points).into_iter().filter(|&i| voted[i as usize]).collect();
+    let sorted = gather(&order, points);
+    let mut sorted_normals = gather(&order, normals);
+    let rows = all_nearest_cancellable(&sorted, &KnnIndex::new(&sorted), NEIGHBOURS, stop)?;
+    refine_normals(&sorted, &mut sorted_normals, &rows, passes, stop)?;
+    for (&i, n) in order.iter().zip(sorted_normals) {
         normals[i as usize] = n;
     }
-    Ok(None)
+    Ok(())
 }
 
 fn sigmoid(x: f32) -> f32 {
