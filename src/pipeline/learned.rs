@@ -286,7 +286,9 @@ impl Pipeline {
 
 /// What follows the last pass: the passes' sums made means, the normals refined and oriented.
 struct Finish {
+    /// Rotations of the ensemble, one pass each.
     passes: usize,
+    /// Passes of the normal filter.
     refine_passes: usize,
     answered: usize,
     how: Orient,
