@@ -1,6 +1,6 @@
 """The served networks against their reference, end to end: one patch through `POST /v1/predict` (the server's
-kNN, its local-PCA features, its own TopK kernel in the graph, the merge) answers what ONNX Runtime's Python API
-answers for the shipped graph unchanged, fed the features PyTorch computes (models/training/serving_net.py)."""
+kNN, its local-PCA features, its own TopK kernel in the graph, the merge; `refine: 0`) answers what ONNX Runtime's
+Python API answers for the shipped graph unchanged, fed the features PyTorch computes (models/training/serving_net.py)."""
 
 import json
 import sys
@@ -31,7 +31,8 @@ def one_patch():
 @pytest.mark.parametrize("model", ["ga", "dgcnn"])
 def test_one_patch_through_the_server_is_the_graph_on_the_reference_features(server, model):
     pts = one_patch()
-    body = json.dumps({"model": model, "points": pts.tolist(), "outputs": ["normals", "sharp"]}).encode()
+    # refine 0: the networks' own normals, which the graph answers (the server's normal filter comes after it)
+    body = json.dumps({"model": model, "points": pts.tolist(), "outputs": ["normals", "sharp"], "refine": 0}).encode()
     req = urllib.request.Request(f"http://{server.http}/v1/predict", data=body, headers={"Content-Type": "application/json"})
     with urllib.request.urlopen(req, timeout=120) as r:
         out = json.load(r)
