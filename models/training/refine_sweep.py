@@ -36,7 +36,8 @@ BANDS_H = [(0, 1), (1, 2), (2, 4), (4, np.inf)]
 GRID = [(32, 0.05, 2), (32, 0.05, 1), (32, 0.05, 3), (32, 0.03, 2), (32, 0.1, 2), (24, 0.05, 2), (16, 0.05, 2)]
 RIDGE = 1e-3  # refine.rs's RIDGE
 MODELS = ["ga", "dgcnn", "pca"]
-CONDITIONS = {"clean": lambda c, mid: dict(c), "noisy": lambda c, mid: evaluate.with_noise(c, mid, evaluate.NOISE_SIGMA_H),
+CONDITIONS = {"clean": lambda c, mid: dict(c),
+              "noisy": lambda c, mid: evaluate.with_noise(c, mid, evaluate.NOISE_SIGMA_H),
               "scan": evaluate.single_view_scan}
 
 
@@ -123,7 +124,8 @@ def main(argv=None):
             clouds.append({"mid": mid, "points": corrupted["points"].astype(np.float64), "truth": corrupted["normals"],
                            "dist_h": evaluate.sharp_distance_h(corrupted.get("clean_points", corrupted["points"]),
                                                                corrupted["sharp"], float(c["h"]))})
-        lines += [f"## {condition}", "", f"| model | filter | {bands} | all |", "|---|---|" + "---|" * (len(BANDS_H) + 1)]
+        lines += [f"## {condition}", "", f"| model | filter | {bands} | all |",
+                  "|---|---|" + "---|" * (len(BANDS_H) + 1)]
         for model in a.models:
             with tempfile.TemporaryDirectory() as work:
                 for c in clouds:
