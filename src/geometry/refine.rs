@@ -15,7 +15,7 @@
 use rayon::prelude::*;
 
 use super::knn::NearestRows;
-use super::{Point, cross, dot, normalize_or};
+use super::{Point, cross, dist2, dot, normalize_or};
 use crate::cancel::{Cancel, Cancelled};
 
 /// Neighbours a point's normal is fitted with, besides its own (the grid kNN's widest row).
@@ -68,7 +68,7 @@ fn fitted(points: &[Point], normals: &[Point], i: usize, row: &[u32]) -> Point {
     }
     // Offsets in the tangent plane, in units of the neighbourhood's radius (its farthest point's distance).
     let (t1, t2) = tangent_basis(n);
-    let radius = row.last().map_or(0.0, |&j| dist(points[j as usize], p));
+    let radius = row.last().map_or(0.0, |&j| dist2(points[j as usize], p).sqrt());
     let inverse = if radius > 0.0 && radius.is_finite() { 1.0 / radius } else { 0.0 };
     // Normal equations of the weighted fit: gram = Σ w x xᵀ, moments = Σ w x mᵀ, x = (1, u, v).
     let mut gram = [[0.0f64; 3]; 3];
@@ -115,10 +115,6 @@ fn tangent_basis(n: Point) -> (Point, Point) {
     let helper = if n[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
     let t1 = normalize_or(cross(n, helper), [0.0; 3]);
     (t1, cross(n, t1))
-}
-
-fn dist(a: Point, b: Point) -> f32 {
-    super::dist2(a, b).sqrt()
 }
 
 #[cfg(test)]

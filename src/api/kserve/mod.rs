@@ -181,27 +181,29 @@ pub enum NumberParam<'a> {
 
 /// `rotations` request parameter: an integer 1 to 16, or its decimal string; absent: the server's default.
 pub fn parse_rotations(value: Option<NumberParam>) -> Result<Option<Rotations>> {
-    match value {
-        None => Ok(None),
-        Some(NumberParam::Int(n)) => Rotations::parse(&n.to_string()).map(Some),
-        Some(NumberParam::Text(s)) => Rotations::parse(s).map(Some),
-        Some(NumberParam::Other) => Err(Error::InvalidParameter {
-            name: "rotations",
-            message: format!("expected an integer parameter from 1 to {MAX_ROTATIONS}"),
-        }),
-    }
+    count_param(value, "rotations", format!("1 to {MAX_ROTATIONS}"), Rotations::parse)
 }
 
 /// `refine` request parameter: an integer 0 to 8, or its decimal string; absent: the server's default.
 pub fn parse_refine(value: Option<NumberParam>) -> Result<Option<RefinePasses>> {
+    count_param(value, "refine", format!("0 to {MAX_PASSES}"), RefinePasses::parse)
+}
+
+/// A count parameter, as an integer or its decimal string, checked by `parse` (the query-string form); any other
+/// value is refused, naming the `range` it should be in.
+fn count_param<T>(
+    value: Option<NumberParam>,
+    name: &'static str,
+    range: String,
+    parse: impl Fn(&str) -> Result<T>,
+) -> Result<Option<T>> {
     match value {
         None => Ok(None),
-        Some(NumberParam::Int(n)) => RefinePasses::parse(&n.to_string()).map(Some),
-        Some(NumberParam::Text(s)) => RefinePasses::parse(s).map(Some),
-        Some(NumberParam::Other) => Err(Error::InvalidParameter {
-            name: "refine",
-            message: format!("expected an integer parameter from 0 to {MAX_PASSES}"),
-        }),
+        Some(NumberParam::Int(n)) => parse(&n.to_string()).map(Some),
+        Some(NumberParam::Text(s)) => parse(s).map(Some),
+        Some(NumberParam::Other) => {
+            Err(Error::InvalidParameter { name, message: format!("expected an integer parameter from {range}") })
+        }
     }
 }
 

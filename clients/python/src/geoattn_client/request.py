@@ -100,24 +100,23 @@ def parse_orient(orient: str, viewpoint: Iterable[float] | None) -> tuple[Orient
 def check_rotations(rotations: int | None) -> int | None:
     """`rotations` as the wire carries it: a whole number (gRPC's field is unsigned, its 0 the server's
     default, so a count below 1 cannot be sent there and is refused here for both transports)."""
-    if rotations is None:
-        return None
-    if isinstance(rotations, bool) or not isinstance(rotations, (int, np.integer)):
-        raise InvalidInputError("invalid_parameter", f"rotations must be a whole number, not {rotations!r}")
-    if rotations < 1 or rotations > 0xFFFF_FFFF:
-        raise InvalidInputError("invalid_parameter", f"rotations: {rotations}: expected a whole number from 1")
-    return int(rotations)
+    return _wire_count("rotations", rotations, 1)
 
 
 def check_refine(refine: int | None) -> int | None:
     """`refine` as the wire carries it: a whole number (gRPC's field is unsigned; the server checks the range)."""
-    if refine is None:
+    return _wire_count("refine", refine, 0)
+
+
+def _wire_count(name: str, value: int | None, minimum: int) -> int | None:
+    """`value` checked to be a whole number from `minimum` that a uint32 field holds; None stays None."""
+    if value is None:
         return None
-    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)):
-        raise InvalidInputError("invalid_parameter", f"refine must be a whole number, not {refine!r}")
-    if refine < 0 or refine > 0xFFFF_FFFF:
-        raise InvalidInputError("invalid_parameter", f"refine: {refine}: expected a whole number from 0")
-    return int(refine)
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InvalidInputError("invalid_parameter", f"{name} must be a whole number, not {value!r}")
+    if value < minimum or value > 0xFFFF_FFFF:
+        raise InvalidInputError("invalid_parameter", f"{name}: {value}: expected a whole number from {minimum}")
+    return int(value)
 
 
 def build(points: PointsLike, model: str, outputs: Iterable[str] | str, orient: str,
