@@ -18,7 +18,6 @@ use crate::metrics::Metrics;
 
 /// What a batcher runs: a network over `[b, n, 3]` patches answering `values_per_point` floats per point.
 pub trait PatchModel: Send + Sync + 'static {
-    fn patch_points(&self) -> usize;
     fn values_per_point(&self) -> usize;
     fn run(&self, points: Vec<f32>, b: usize, n: usize) -> Result<Vec<f32>, String>;
     /// Batches `run` may be given at once (from different threads).
@@ -37,10 +36,6 @@ pub trait PatchModel: Send + Sync + 'static {
 }
 
 impl PatchModel for OnnxModel {
-    fn patch_points(&self) -> usize {
-        self.card.patch_points
-    }
-
     fn values_per_point(&self) -> usize {
         self.card.values_per_point()
     }
@@ -73,7 +68,7 @@ pub struct BatchConfig {
 /// What one patch got back.
 #[derive(Debug)]
 pub struct PatchResult {
-    /// `patch_points * 3` normals or `patch_points` logits.
+    /// The model's values for the patch's points (`values_per_point` each).
     pub values: Vec<f32>,
     /// Time from enqueue to the start of its batch.
     pub queued: Duration,
@@ -83,6 +78,7 @@ pub struct PatchResult {
 }
 
 struct Job {
+    /// The patch's points, 3 floats each: a batch takes patches of one size.
     points: Vec<f32>,
     /// More patches of the same request are on their way: a batch of this one is not alone.
     more_follow: bool,
@@ -124,7 +120,8 @@ impl Batcher {
         self.tx.max_capacity() - self.tx.capacity()
     }
 
-    /// Queue `patches` (each `patch_points * 3` floats). A request is admitted only if the queue has room for
+    /// Queue `patches` (each its points' 3 coordinates; `patch_points` points, or fewer for a cloud smaller than
+    /// a patch). A request is admitted only if the queue has room for
     /// its first patch right now, otherwise it is refused with [`Error::Overloaded`]; once admitted, its
     /// remaining patches wait for room (back-pressure) so that one large cloud is not refused halfway.
     /// Dropping the returned receivers withdraws the patches that have not run yet.
@@ -165,31 +162,44 @@ async fn run(
     mut rx: mpsc::Receiver<Job>,
     metrics: Metrics,
 ) {
-    let n = model.patch_points();
-    let per_patch = n * model.values_per_point();
     let mut batch_id = 0u64;
+    // A patch of another size than the batch being filled waits to start the next one.
+    let mut next: Option<Job> = None;
     let depth = metrics.queue_depth.with_label_values(&[&name]);
     let concurrency = model.concurrency().max(1);
     let workers = Arc::new(tokio::sync::Semaphore::new(concurrency));
-    while let Some(first) = rx.recv().await {
+    loop {
+        let first = match next.take() {
+            Some(job) => job,
+            None => match rx.recv().await {
+                Some(job) => job,
+                None => break,
+            },
+        };
         // Wait for a free worker first: the batch fills with what queues up meanwhile.
         let Ok(worker) = workers.clone().acquire_owned().await else { break };
+        let size = first.points.len();
         let mut jobs = vec![first];
         let deadline = tokio::time::Instant::now() + config.max_delay;
         while jobs.len() < config.max_batch.max(1) {
-            match rx.try_recv() {
-                Ok(job) => jobs.push(job),
+            let job = match rx.try_recv() {
+                Ok(job) => job,
                 Err(mpsc::error::TryRecvError::Disconnected) => break,
                 Err(mpsc::error::TryRecvError::Empty) => {
                     if config.max_delay.is_zero() {
                         break;
                     }
                     match tokio::time::timeout_at(deadline, rx.recv()).await {
-                        Ok(Some(job)) => jobs.push(job),
+                        Ok(Some(job)) => job,
                         _ => break,
                     }
                 }
+            };
+            if job.points.len() != size {
+                next = Some(job);
+                break;
             }
+            jobs.push(job);
         }
         depth.set((rx.max_capacity() - rx.capacity()) as i64);
 
@@ -206,7 +216,7 @@ async fn run(
         // Alone: no other batch running (every other worker free), none waiting, none on its way and no other
         // request in progress. It then takes the other workers too, so that no batch starts on their cores
         // while it runs.
-        let lone = rx.is_empty() && !jobs.iter().any(|j| j.more_follow) && in_flight.count() <= 1;
+        let lone = rx.is_empty() && next.is_none() && !jobs.iter().any(|j| j.more_follow) && in_flight.count() <= 1;
         let others = if model.widens_alone() && lone {
             workers.clone().try_acquire_many_owned(concurrency as u32 - 1).ok()
         } else {
@@ -214,9 +224,10 @@ async fn run(
         };
 
         batch_id += 1;
-        let b = jobs.len();
+        let (b, n) = (jobs.len(), size / 3);
+        let per_patch = n * model.values_per_point();
         let started = Instant::now();
-        let mut input = Vec::with_capacity(b * n * 3);
+        let mut input = Vec::with_capacity(b * size);
         for job in &jobs {
             input.extend_from_slice(&job.points);
         }
@@ -302,7 +313,6 @@ mod tests {
     /// Answers each point's x coordinate, after `delay` and once `gate` is open; records batch sizes; panics
     /// on a NaN input.
     struct Fake {
-        n: usize,
         delay: Duration,
         batches: Mutex<Vec<usize>>,
         seen: Mutex<Vec<f32>>,
@@ -334,9 +344,6 @@ mod tests {
     }
 
     impl PatchModel for Fake {
-        fn patch_points(&self) -> usize {
-            self.n
-        }
         fn values_per_point(&self) -> usize {
             1
         }
@@ -353,7 +360,6 @@ mod tests {
 
     fn fake(delay_ms: u64) -> Arc<Fake> {
         Arc::new(Fake {
-            n: 4,
             delay: Duration::from_millis(delay_ms),
             batches: Mutex::default(),
             seen: Mutex::default(),
@@ -400,6 +406,25 @@ mod tests {
         assert_eq!(batches.iter().sum::<usize>(), 10);
         assert!(batches.iter().all(|&b| b <= 4), "{batches:?}");
         assert!(batches.len() < 10, "queued patches were batched: {batches:?}");
+    }
+
+    #[tokio::test]
+    async fn a_batch_takes_patches_of_one_size() {
+        // A small cloud's one patch (2 points) queued between a large cloud's (4 points each).
+        let model = held();
+        let batcher = Batcher::spawn("t".into(), model.clone(), config(8, 0, 64), InFlight::default(), Metrics::new());
+        let mut rxs = batcher.submit([patch(0.0)]).await.unwrap();
+        until_started(&model, 1).await;
+        rxs.extend(batcher.submit([patch(1.0), patch(2.0)]).await.unwrap());
+        rxs.extend(batcher.submit([vec![3.0; 2 * 3]]).await.unwrap());
+        rxs.extend(batcher.submit([patch(4.0), patch(5.0)]).await.unwrap());
+        model.gate.open();
+        for (i, rx) in rxs.into_iter().enumerate() {
+            let width = if i == 3 { 2 } else { 4 };
+            assert_eq!(values(rx).await.unwrap(), vec![i as f32; width]);
+        }
+        // The first alone, then the two that queued before the small one, it, and the two after it.
+        assert_eq!(*model.batches.lock().unwrap(), vec![1, 2, 1, 2]);
     }
 
     #[tokio::test]
@@ -460,9 +485,6 @@ mod tests {
     }
 
     impl PatchModel for TwoWorkers {
-        fn patch_points(&self) -> usize {
-            4
-        }
         fn values_per_point(&self) -> usize {
             1
         }
@@ -538,9 +560,6 @@ mod tests {
     }
 
     impl PatchModel for Widening {
-        fn patch_points(&self) -> usize {
-            4
-        }
         fn values_per_point(&self) -> usize {
             1
         }

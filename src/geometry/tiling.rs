@@ -1,4 +1,4 @@
-//! Splitting a cloud into patches of exactly `patch_points` points, the unit the networks run on.
+//! Splitting a cloud into patches of `patch_points` points, the unit the networks run on.
 //!
 //! A point costs one network evaluation per patch it is in, and a network errs on the points at its patch's
 //! border, whose neighbourhood it sees truncated. The cover therefore gives every point one patch in which it
@@ -10,7 +10,9 @@
 //!    `patch_points`: a band of context around the cell. Each point is predicted about `1 / cell_fraction`
 //!    times, once from inside its own cell and the other times from a neighbouring cell's band.
 //!
-//! Clouds smaller than a patch become one patch padded by repeating points.
+//! A cloud smaller than a patch becomes one patch of its own size: a network given fewer points than it was built
+//! for answers better than one given repeats of them. Only a cloud below the smallest patch a network takes (its kNN
+//! width) is padded, by repeating points.
 
 use rayon::prelude::*;
 
@@ -18,8 +20,10 @@ use super::{Cancel, Cancelled, Point, dist2, dot, eigen::symmetric_eigen3, knn::
 
 #[derive(Debug, Clone, Copy)]
 pub struct TilingParams {
-    /// Points per patch, exactly (the model's `geoattn.patch_points`).
+    /// Points per patch (the model's `geoattn.patch_points`); a smaller cloud is one patch of its own size.
     pub patch_points: usize,
+    /// The fewest points a patch may have (a network's kNN width): a smaller cloud is padded up to it.
+    pub smallest_patch: usize,
     /// Cell size, as a fraction of a patch; the rest of the patch is the cell's context band.
     pub cell_fraction: f32,
     /// Largest cell, as a fraction of a patch: past it a cell is split (its band would get too thin).
@@ -42,7 +46,23 @@ impl TilingParams {
     /// thinner band of a larger cell leaves its border points less context.
     pub fn with_cell_fraction(patch_points: usize, cell_fraction: f32) -> Self {
         let cell_fraction = cell_fraction.clamp(0.05, 1.0);
-        Self { patch_points, cell_fraction, max_cell_fraction: (cell_fraction + CELL_SLACK).min(1.0) }
+        Self {
+            patch_points,
+            smallest_patch: patch_points,
+            cell_fraction,
+            max_cell_fraction: (cell_fraction + CELL_SLACK).min(1.0),
+        }
+    }
+
+    /// Lets a cloud smaller than a patch be one patch of its own size, down to `smallest` points (padded below).
+    /// Without it every patch has exactly `patch_points` points.
+    pub fn with_smallest_patch(self, smallest: usize) -> Self {
+        Self { smallest_patch: smallest.clamp(1, self.patch_points), ..self }
+    }
+
+    /// Points of the one patch of a cloud of `m` ≤ `patch_points` points.
+    fn whole_cloud_patch(&self, m: usize) -> usize {
+        m.clamp(self.smallest_patch, self.patch_points)
     }
 
     pub fn cell_points(&self) -> usize {
@@ -62,7 +82,7 @@ impl TilingParams {
 pub struct Patch {
     /// Index of the centre point in the cloud: the cell point nearest the cell's centroid.
     pub centre: u32,
-    /// Cloud indices, nearest to the centre first; exactly `patch_points` long.
+    /// Cloud indices, nearest to the centre first; the tiling's `patch_points` long.
     pub indices: Vec<u32>,
     /// Points of the patch's own cell (the rest is context). Every point is in exactly one cell.
     pub cell_len: usize,
@@ -74,6 +94,7 @@ pub struct Patch {
 
 #[derive(Debug, Clone)]
 pub struct Tiling {
+    /// Points of every patch of this tiling: the parameters' `patch_points`, or a small cloud's own size.
     pub patch_points: usize,
     pub patches: Vec<Patch>,
 }
@@ -150,7 +171,8 @@ pub fn tile_cancellable(
         return Ok(Tiling { patch_points: p, patches: Vec::new() });
     }
     if m <= p {
-        return Ok(Tiling { patch_points: p, patches: vec![padded_patch(points, p)] });
+        let size = params.whole_cloud_patch(m);
+        return Ok(Tiling { patch_points: size, patches: vec![padded_patch(points, size)] });
     }
     let cells = compact_cells(points, index, params.cell_points(), params.largest_cell(), stop)?;
     Ok(Tiling { patch_points: p, patches: cell_patches(points, index, &cells, p, stop)? })
@@ -555,6 +577,25 @@ mod tests {
         real.sort_unstable();
         assert_eq!(real, (0..37).collect::<Vec<_>>(), "the real part holds every point once");
         assert!(t.padded());
+    }
+
+    #[test]
+    fn a_small_cloud_is_one_patch_of_its_own_size_down_to_the_smallest() {
+        let pts: Vec<Point> = (0..300).map(|i| [i as f32, (i * i) as f32 * 0.01, (i % 7) as f32]).collect();
+        let params = TilingParams::new(1000).with_smallest_patch(64);
+        let t = tile(&pts, &KnnIndex::new(&pts), params);
+        assert_eq!((t.patch_points, t.patches.len(), t.patches[0].indices.len()), (300, 1, 300));
+        assert!(!t.padded(), "every point once, none repeated");
+        let mut every: Vec<u32> = t.patches[0].indices.clone();
+        every.sort_unstable();
+        assert_eq!(every, (0..300).collect::<Vec<_>>());
+        // Below the smallest patch the cloud is padded up to it, not to a whole patch.
+        let t = tile(&pts[..40], &KnnIndex::new(&pts[..40]), params);
+        assert_eq!((t.patch_points, t.patches[0].indices.len(), t.patches[0].real_len), (64, 64, 40));
+        // A cloud larger than a patch is cut into patches of exactly patch_points.
+        let big = grid(40);
+        let t = tile(&big, &KnnIndex::new(&big), TilingParams::new(500).with_smallest_patch(64));
+        assert!(t.patches.len() > 1 && t.patch_points == 500 && t.patches.iter().all(|p| p.indices.len() == 500));
     }
 
     #[test]

@@ -178,12 +178,12 @@ impl Pipeline {
         // The passes run one after another: every patch counted so far is an earlier pass's.
         let done_before = progress.done.load(Ordering::Relaxed);
         // One tiling per distinct patch size (the networks of a one-head-per-file model may differ).
-        let sizes: Vec<usize> = {
-            let mut s: Vec<usize> = heads.iter().map(|(h, _)| h.card.patch_points).collect();
-            s.sort_unstable();
-            s.dedup();
-            s
-        };
+        // Each with the fewest points its networks take: a smaller cloud is one patch of its own size down to it.
+        let sizes: BTreeMap<usize, usize> = heads.iter().fold(BTreeMap::new(), |mut sizes, (h, _)| {
+            let smallest = sizes.entry(h.card.patch_points).or_insert(1);
+            *smallest = (*smallest).max(h.card.k);
+            sizes
+        });
         let t = Instant::now();
         let cell_fraction = self.config.cell_fraction;
         let (unit_points, frame, points, tilings) = cancellable("tiling", cancel, &self.metrics, move |stop| {
@@ -204,8 +204,8 @@ impl Pipeline {
             let index = KnnIndex::new(&turned);
             let tilings = sizes
                 .into_iter()
-                .map(|p| {
-                    let params = TilingParams::with_cell_fraction(p, cell_fraction);
+                .map(|(p, smallest)| {
+                    let params = TilingParams::with_cell_fraction(p, cell_fraction).with_smallest_patch(smallest);
                     Ok((p, Arc::new(tile_around(&turned, &index, params, answered, stop)?)))
                 })
                 .collect::<std::result::Result<BTreeMap<usize, Arc<Tiling>>, _>>()?;
@@ -227,7 +227,7 @@ impl Pipeline {
             inference += run.inference;
             let tiling = &tilings[&head.card.patch_points];
             for &task in tasks {
-                let votes = TaskVotes::of(run.clone(), &head.card, task);
+                let votes = TaskVotes::of(run.clone(), &head.card, task, tiling.patch_points);
                 match task {
                     Task::Normals => normals_votes = Some((votes, tiling.clone())),
                     Task::Sharp => sharp_votes = Some((votes, tiling.clone())),
@@ -389,13 +389,13 @@ struct TaskVotes {
 }
 
 impl TaskVotes {
-    fn of(run: Arc<HeadRun>, card: &ModelCard, task: Task) -> Self {
-        let n = card.patch_points;
+    /// `n`: the points of each patch of the run's tiling.
+    fn of(run: Arc<HeadRun>, card: &ModelCard, task: Task, n: usize) -> Self {
         let at = card.offset_per_point(task).unwrap_or(0) * n;
         Self { run, range: at..at + task.width() * n }
     }
 
-    /// The task's values for patch `p`: `patch_points * width` floats.
+    /// The task's values for patch `p`: `n * width` floats.
     fn of_patch(&self, p: usize) -> &[f32] {
         &self.run.values[p][self.range.clone()]
     }

@@ -9,21 +9,19 @@ use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
 use crate::geometry::{dot, fibonacci_sphere as sphere};
 
 /// Stand-in network: classical PCA inside each patch (normals), and/or its surface variation as a logit;
-/// counts the patches it has run.
+/// counts the patches it has run and records the points of each batch's patches.
 pub(super) struct PatchPca {
-    n: usize,
     tasks: Vec<Task>,
     patches_run: AtomicUsize,
+    patch_sizes: std::sync::Mutex<Vec<usize>>,
 }
 
 impl PatchModel for PatchPca {
-    fn patch_points(&self) -> usize {
-        self.n
-    }
     fn values_per_point(&self) -> usize {
         self.tasks.iter().map(|t| t.width()).sum()
     }
     fn run(&self, points: Vec<f32>, _b: usize, n: usize) -> std::result::Result<Vec<f32>, String> {
+        self.patch_sizes.lock().unwrap().push(n);
         let mut out = Vec::new();
         for patch in points.chunks_exact(n * 3) {
             self.patches_run.fetch_add(1, Ordering::Relaxed);
@@ -56,7 +54,7 @@ pub(super) fn network_with(tasks: Vec<Task>, n: usize, config: BatchConfig) -> (
         metrics: serde_json::Value::Null,
         file: format!("memory-{name}"),
     };
-    let net = Arc::new(PatchPca { n, tasks, patches_run: AtomicUsize::new(0) });
+    let net = Arc::new(PatchPca { tasks, patches_run: AtomicUsize::new(0), patch_sizes: Default::default() });
     let batcher = Batcher::spawn(format!("fake-{name}"), net.clone(), config, InFlight::default(), Metrics::new());
     (Head { card, provider: Provider::Cpu, batcher }, net)
 }
@@ -88,6 +86,12 @@ fn pipeline(normals: Option<usize>, sharp: Option<usize>) -> Pipeline {
     let normals = normals.map(|n| network(vec![Task::Normals], n).0);
     let sharp = sharp.map(|n| network(vec![Task::Sharp], n).0);
     serving(normals.into_iter().chain(sharp).collect())
+}
+
+/// A pipeline of one normals network of patches of `n` points, and that network.
+fn pipeline_with_net(n: usize) -> (Pipeline, Arc<PatchPca>) {
+    let (head, net) = network(vec![Task::Normals], n);
+    (serving(vec![head]), net)
 }
 
 fn request(points: Vec<Point>, outputs: Outputs, orient: Orient) -> PredictRequest {
@@ -155,14 +159,16 @@ async fn a_two_head_network_runs_once_per_patch_for_both_outputs() {
 }
 
 #[tokio::test]
-async fn small_clouds_are_padded_and_answered_per_point() {
-    let p = pipeline(Some(256), None);
+async fn a_small_cloud_is_one_patch_of_its_own_size_and_answered_per_point() {
+    let (p, net) = pipeline_with_net(256);
     let pts = sphere(100);
     let out = p
         .predict(request(pts.clone(), Outputs { normals: true, sharp: false }, Orient::Viewpoint([0.0; 3])), None)
         .await
         .unwrap();
     assert_eq!(out.patches, 1);
+    // Not padded to the network's 256 points: its 100, which the network takes (its k is 16).
+    assert_eq!(*net.patch_sizes.lock().unwrap(), vec![100]);
     let normals = out.normals.unwrap();
     assert_eq!(normals.len(), 100);
     assert!(out.sharp.is_none() && out.sharp_probability.is_none());
