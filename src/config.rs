@@ -299,7 +299,7 @@ pub struct BenchArgs {
     pub engine: EngineArgs,
 }
 
-/// Largest patch `geoattn tile` cuts, in points (the networks take 1024).
+/// Largest patch `geoattn tile` cuts, in points (the shipped networks' files declare 2048).
 pub const MAX_TILE_PATCH_POINTS: usize = 1 << 16;
 
 #[derive(Debug, Clone, Args)]

@@ -179,13 +179,13 @@ fn tile_writes_the_patches_predict_runs() {
     let points = geoattn::formats::xyz::decode(&read_fixture("fandisk-4k.xyz"), usize::MAX).unwrap();
     let tiles = dir.join("tiles.npy");
     let out = Command::new(bin())
-        .args(["tile", input.to_str().unwrap(), "-o", tiles.to_str().unwrap(), "--patch-points", "1024"])
+        .args(["tile", input.to_str().unwrap(), "-o", tiles.to_str().unwrap(), "--patch-points", "2048"])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let (rows, cols, indices) = read_tiles(&tiles);
-    assert_eq!(cols, 1024);
-    // As many patches as `predict` runs for a 1024-point model on the same cloud.
+    assert_eq!(cols, 2048);
+    // As many patches as `predict` runs for the shipped 2048-point model on the same cloud.
     let xyz = dir.join("ga.xyz");
     let predicted = predict(&[input.to_str().unwrap(), "-o", xyz.to_str().unwrap(), "--model", "ga"]);
     let stderr = String::from_utf8_lossy(&predicted.stderr);

@@ -200,8 +200,11 @@ fn full_queue_is_refused_with_429() {
 fn timed_out_requests_are_withdrawn_from_the_queue() {
     use geoattn::geometry::{knn::KnnIndex, tiling};
     let server = Server::start(&["--request-timeout-s", "3"]);
-    let big = plane(400, [0.0, 0.0, 1.0]); // ~230 patches: more than 3 seconds of work on CPU
-    let patches = tiling::tile(&big, &KnnIndex::new(&big), tiling::TilingParams::new(1024)).patches.len();
+    let big = plane(500, [0.0, 0.0, 1.0]); // ~160 patches: more than 3 seconds of work on CPU
+    let models = server.get("/v1/models").json();
+    let ga = models["models"].as_array().unwrap().iter().find(|m| m["name"] == "ga").unwrap();
+    let patch_points = ga["patch_points"].as_u64().unwrap() as usize;
+    let patches = tiling::tile(&big, &KnnIndex::new(&big), tiling::TilingParams::new(patch_points)).patches.len();
     let r = server.post_json("/v1/predict", &json!({"points": big, "model": "ga", "outputs": ["normals"]}));
     r.assert_error(504, "timeout", "3s");
     // Every patch is either run or, once its request has gone, discarded unrun; some must be discarded.

@@ -34,8 +34,8 @@ fn check_shapes(v: &serde_json::Value, m: usize) {
 #[test]
 fn plane_normals_with_every_model() {
     let server = Server::start(&[]);
-    // 40 x 40 = 1600 points: two or more patches of 1024 for the networks.
-    let pts = plane(40, EZ_TILT);
+    // 60 x 60 = 3600 points: two or more patches of the networks' 2048.
+    let pts = plane(60, EZ_TILT);
     for model in ["pca", "dgcnn", "ga"] {
         let r = server.post_json("/v1/predict", &json!({"points": pts, "model": model}));
         assert_eq!(r.status, 200, "{model}: {}", r.text());
@@ -57,9 +57,9 @@ fn plane_normals_with_every_model() {
 }
 
 #[test]
-fn small_cloud_is_padded_and_padding_removed() {
+fn a_small_cloud_is_one_patch_and_answered_per_point() {
     let server = Server::start(&[]);
-    let pts = plane(20, EZ_TILT); // 400 points, less than one patch
+    let pts = plane(20, EZ_TILT); // 400 points, less than one patch: one patch of 400
     for model in ["ga", "dgcnn"] {
         let v = server.post_json("/v1/predict", &json!({"points": pts, "model": model})).json();
         assert_eq!(v["patches"], 1);

@@ -32,7 +32,10 @@ from serving_net import FeaturesInput, ServingNet, serving_inputs  # noqa: E402
 
 MODELS_DIR = os.path.dirname(HERE)
 CKPT_DIR = os.path.join(MODELS_DIR, "checkpoints")
-PATCH_POINTS = 1024
+PATCH_POINTS = 1024  # the training patches (train.py --P), and the traced example's size
+# The server's patches (geoattn.patch_points): more context than the training patches' raises every validation
+# figure but one-view scans' sharp balanced accuracy (models/training/patch_sweep.py, models/eval/patch_sweep.md).
+SERVED_PATCH_POINTS = 2048
 VERSION = "0.2.0"
 MULTISCALE_VERSION = "0.3.0"  # multi-scale inputs, fine-tuned from a 0.2.0 net (train.py --init-from)
 OFFSETS_VERSION = "0.4.0"  # the centroid offsets too, fine-tuned from a 0.3.0 net
@@ -115,7 +118,7 @@ def feeds(session, points):
     return out
 
 
-def export(net, arch, step, out_dir, metrics_path=None, contract="features"):
+def export(net, arch, step, out_dir, metrics_path=None, contract="features", patch_points=SERVED_PATCH_POINTS):
     path = os.path.join(out_dir, f"{arch}.onnx")
     serving = ServingNet(net)
     dummy = torch.randn(2, PATCH_POINTS, 3)
@@ -140,7 +143,7 @@ def export(net, arch, step, out_dir, metrics_path=None, contract="features"):
         torch.onnx.export(graph, args, path, input_names=names, output_names=OUTPUTS,
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
-        "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": PATCH_POINTS, "geoattn.k": WIDE_K if net.multiscale else K,
+        "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": patch_points, "geoattn.k": WIDE_K if net.multiscale else K,
         "geoattn.version": (f"{OFFSETS_VERSION if net.offsets else MULTISCALE_VERSION}+"
                             f"{getattr(net, 'run', 'finetune')}-step{step}" if net.multiscale else f"{VERSION}+step{step}"),
         "geoattn.data": DATA_RECIPE + (f"; fine-tune {net.finetune}" if getattr(net, "finetune", None) else ""),
@@ -170,15 +173,27 @@ def main(argv=None):
                     help="weights to export for an arch (default models/checkpoints/<arch>.pt)")
     ap.add_argument("--contract", choices=CONTRACTS, default="features",
                     help="the graph's inputs (module docstring); the server reads all three")
+    ap.add_argument("--patch-points", type=int, default=SERVED_PATCH_POINTS,
+                    help="the patches the server cuts for the graph (geoattn.patch_points)")
+    ap.add_argument("--metadata-only", action="store_true",
+                    help="set --patch-points in the existing <out-dir>/<arch>.onnx files, their graphs untouched")
     a = ap.parse_args(argv)
     a.checkpoint = dict(c.split("=", 1) for c in a.checkpoint)
+    if a.metadata_only:
+        for arch in a.arch:
+            p = os.path.join(a.out_dir, f"{arch}.onnx")
+            meta = {e.key: e.value for e in onnx.load(p).metadata_props}
+            meta["geoattn.patch_points"] = a.patch_points
+            set_metadata(p, meta)
+            print(f"{p}: geoattn.patch_points {a.patch_points}", flush=True)
+        return
     torch.set_num_threads(a.threads)
     for arch in a.arch:
         net, step = load_net(arch, a.checkpoint.get(arch))
         if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
             torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale,
                         "offsets": net.offsets}, os.path.join(CKPT_DIR, f"{arch}-export.pt"))
-        p = export(net, arch, step, a.out_dir, a.metrics, a.contract)
+        p = export(net, arch, step, a.out_dir, a.metrics, a.contract, a.patch_points)
         check(p)
         print(f"exported {p} (step {step})", flush=True)
 

@@ -31,7 +31,8 @@ def test_metadata(arch):
     for k in KEYS:
         assert k in m and m[k], k
     assert m["geoattn.arch"] == arch and m["geoattn.tasks"] == "normals,sharp"
-    assert int(m["geoattn.patch_points"]) == 1024 and int(m["geoattn.k"]) in (16, 64)
+    # served patches of at least the training patches' 1024 points (export.SERVED_PATCH_POINTS)
+    assert int(m["geoattn.patch_points"]) >= 1024 and int(m["geoattn.k"]) in (16, 64)
     json.loads(m["geoattn.metrics"])
 
 
