@@ -249,6 +249,14 @@ BUILD_HINT = {"abc-val": "python3 models/training/data.py", "step-test": "python
               "fandisk": "shared/data/pcpnet/fandisk100k.{xyz,normals}"}
 
 
+# What each condition does to a clean cloud (c, mid) -> cloud; the dense condition is a denser sampling, not this.
+CORRUPTIONS = {"clean": lambda c, mid: dict(c),
+               "noisy": lambda c, mid: with_noise(c, mid, NOISE_SIGMA_H),
+               "scan": single_view_scan,
+               "strays": with_strays,
+               "uneven": unevenly_thinned}
+
+
 def evaluation_set(name, condition, n_points):
     """([(id, cloud)], results file stem, protocol id) of one evaluation set at n_points per cloud, before the
     condition's corruption (the abc-val protocol id names the condition). An empty set is an error, not an empty
@@ -311,14 +319,8 @@ def main(argv=None):
     thr, ba_tr = best_threshold(np.concatenate(sv_tr), np.concatenate(lab_tr))
     print(f"surface-variation threshold on the training models {thr:.5g} (balanced acc {ba_tr:.4f})", flush=True)
 
-    if a.condition == "noisy":
-        eval_clouds = [(mid, with_noise(c, mid, NOISE_SIGMA_H)) for mid, c in eval_clouds]
-    if a.condition == "scan":
-        eval_clouds = [(mid, single_view_scan(c, mid)) for mid, c in eval_clouds]
-    if a.condition == "strays":
-        eval_clouds = [(mid, with_strays(c, mid)) for mid, c in eval_clouds]
-    if a.condition == "uneven":
-        eval_clouds = [(mid, unevenly_thinned(c, mid)) for mid, c in eval_clouds]
+    if a.condition in CORRUPTIONS:
+        eval_clouds = [(mid, CORRUPTIONS[a.condition](c, mid)) for mid, c in eval_clouds]
     if a.condition != "clean":
         stem = f"{stem}_{a.condition}"
     if a.rotations != 1:

@@ -89,6 +89,14 @@ def set_metadata(path, meta):
     onnx.save(m, path)
 
 
+def set_patch_points(path, patch_points):
+    """Set geoattn.patch_points, the patches the server cuts for the graph, in the ONNX file `path`; the graph and
+    the other metadata stay as they are."""
+    meta = {e.key: e.value for e in onnx.load(path, load_external_data=False).metadata_props}
+    meta["geoattn.patch_points"] = patch_points
+    set_metadata(path, meta)
+
+
 def neighbours_of(points, k=WIDE_K):
     """points [B,N,3] -> int64 [B,N,min(k, N)]: each point's nearest points of its patch, nearest first, itself
     first (the `neighbours` input; a point's duplicate may precede it, which changes no feature)."""
@@ -182,9 +190,7 @@ def main(argv=None):
     if a.metadata_only:
         for arch in a.arch:
             p = os.path.join(a.out_dir, f"{arch}.onnx")
-            meta = {e.key: e.value for e in onnx.load(p).metadata_props}
-            meta["geoattn.patch_points"] = a.patch_points
-            set_metadata(p, meta)
+            set_patch_points(p, a.patch_points)
             print(f"{p}: geoattn.patch_points {a.patch_points}", flush=True)
         return
     torch.set_num_threads(a.threads)

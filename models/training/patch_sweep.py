@@ -15,23 +15,21 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
 
 import numpy as np
-import onnx
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
 import evaluate  # noqa: E402
-from export import set_metadata  # noqa: E402
+from export import set_patch_points  # noqa: E402
 
 SETS = ["abc-val", "step-test"]
-CONDITIONS = {"clean": lambda c, mid: dict(c),
-              "noisy": lambda c, mid: evaluate.with_noise(c, mid, evaluate.NOISE_SIGMA_H),
-              "scan": evaluate.single_view_scan}
+CONDITIONS = {k: evaluate.CORRUPTIONS[k] for k in ("clean", "noisy", "scan")}
 
 
 def models_declaring(size, models, work):
@@ -40,10 +38,8 @@ def models_declaring(size, models, work):
     os.makedirs(out, exist_ok=True)
     for name in models:
         path = os.path.join(out, f"{name}.onnx")
-        onnx.save(onnx.load(os.path.join(evaluate.MODELS_DIR, f"{name}.onnx")), path)
-        meta = {e.key: e.value for e in onnx.load(path, load_external_data=False).metadata_props}
-        meta["geoattn.patch_points"] = size
-        set_metadata(path, meta)
+        shutil.copyfile(os.path.join(evaluate.MODELS_DIR, f"{name}.onnx"), path)
+        set_patch_points(path, size)
     return out
 
 

@@ -36,9 +36,7 @@ BANDS_H = [(0, 1), (1, 2), (2, 4), (4, np.inf)]
 GRID = [(32, 0.05, 2), (32, 0.05, 1), (32, 0.05, 3), (32, 0.03, 2), (32, 0.1, 2), (24, 0.05, 2), (16, 0.05, 2)]
 RIDGE = 1e-3  # refine.rs's RIDGE
 MODELS = ["ga", "dgcnn", "pca"]
-CONDITIONS = {"clean": lambda c, mid: dict(c),
-              "noisy": lambda c, mid: evaluate.with_noise(c, mid, evaluate.NOISE_SIGMA_H),
-              "scan": evaluate.single_view_scan}
+CONDITIONS = {k: evaluate.CORRUPTIONS[k] for k in ("clean", "noisy", "scan")}
 
 
 def tangent_basis(n):
