@@ -121,27 +121,16 @@ pub struct Rotations(usize);
 impl Rotations {
     /// One pass: the plain prediction.
     pub const ONE: Rotations = Rotations(1);
+    const RANGE: Count = Count { name: "rotations", min: 1, max: MAX_ROTATIONS };
 
     /// A client's count, checked: 1 to `MAX_ROTATIONS`.
     pub fn new(n: u64) -> Result<Self> {
-        match usize::try_from(n) {
-            Ok(n) if (1..=MAX_ROTATIONS).contains(&n) => Ok(Rotations(n)),
-            _ => Err(Error::InvalidParameter {
-                name: "rotations",
-                message: format!("{n}: expected a whole number from 1 to {MAX_ROTATIONS}"),
-            }),
-        }
+        Self::RANGE.check(n).map(Rotations)
     }
 
     /// The query-string / parameter form.
     pub fn parse(s: &str) -> Result<Self> {
-        let s = s.trim();
-        s.parse::<u64>()
-            .map_err(|_| Error::InvalidParameter {
-                name: "rotations",
-                message: format!("`{}`: expected a whole number from 1 to {MAX_ROTATIONS}", crate::error::clip(s)),
-            })
-            .and_then(Self::new)
+        Self::RANGE.parse(s).map(Rotations)
     }
 
     pub fn get(self) -> usize {
@@ -158,30 +147,50 @@ impl RefinePasses {
     /// What a server serves unless configured otherwise.
     pub const DEFAULT: RefinePasses = RefinePasses(2);
     pub const NONE: RefinePasses = RefinePasses(0);
+    const RANGE: Count = Count { name: "refine", min: 0, max: MAX_PASSES };
 
     /// A client's count, checked: 0 to `MAX_PASSES`.
     pub fn new(n: u64) -> Result<Self> {
-        match usize::try_from(n) {
-            Ok(n) if n <= MAX_PASSES => Ok(RefinePasses(n)),
-            _ => Err(Self::invalid(&n.to_string())),
-        }
+        Self::RANGE.check(n).map(RefinePasses)
     }
 
     /// The query-string / parameter form.
     pub fn parse(s: &str) -> Result<Self> {
-        let s = s.trim();
-        s.parse::<u64>().map_err(|_| Self::invalid(&format!("`{}`", crate::error::clip(s)))).and_then(Self::new)
-    }
-
-    fn invalid(what: &str) -> Error {
-        Error::InvalidParameter {
-            name: "refine",
-            message: format!("{what}: expected a whole number from 0 to {MAX_PASSES}"),
-        }
+        Self::RANGE.parse(s).map(RefinePasses)
     }
 
     pub fn get(self) -> usize {
         self.0
+    }
+}
+
+/// The whole numbers a named request parameter accepts: a client's count is checked against them before it sizes
+/// any work.
+struct Count {
+    name: &'static str,
+    min: usize,
+    max: usize,
+}
+
+impl Count {
+    fn check(&self, n: u64) -> Result<usize> {
+        match usize::try_from(n) {
+            Ok(n) if (self.min..=self.max).contains(&n) => Ok(n),
+            _ => Err(self.invalid(&n.to_string())),
+        }
+    }
+
+    fn parse(&self, s: &str) -> Result<usize> {
+        let s = s.trim();
+        let n = s.parse::<u64>().map_err(|_| self.invalid(&format!("`{}`", crate::error::clip(s))))?;
+        self.check(n)
+    }
+
+    fn invalid(&self, what: &str) -> Error {
+        Error::InvalidParameter {
+            name: self.name,
+            message: format!("{what}: expected a whole number from {} to {}", self.min, self.max),
+        }
     }
 }
 
