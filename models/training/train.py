@@ -283,6 +283,34 @@ def parameter_groups(net, trained, attention_lr_scale=1.0):
             {"params": [p for p in trained if id(p) in attention], "lr_scale": attention_lr_scale}]
 
 
+def load_teachers(specs, device):
+    """Frozen nets in inference mode, from `ARCH=CHECKPOINT` specs (--teacher), whose mean sharp probability the sharp
+    targets are drawn towards."""
+    teachers = []
+    for spec in specs:
+        arch, _, path = spec.partition("=")
+        st = torch.load(path, map_location="cpu", weights_only=False)
+        t = GeoNet(arch, multiscale=st.get("multiscale", False), offsets=st.get("offsets", False))
+        t.load_state_dict(st["model"])
+        teachers.append(t.to(device).eval().requires_grad_(False))
+    return teachers
+
+
+def distilled_targets(sharp, teachers, weight, pos_weight, points, net, inputs, device, bf16):
+    """The sharp targets (1 - weight) x labels + weight x the teachers' mean sharp probability on the same patches:
+    where noise leaves a point's label a toss-up, the labels alone pull every such point to 0 or 1 and the teachers'
+    agreement says how likely each is. The teachers were trained with the same `pos_weight` BCE, whose optimum is
+    the odds of sharp times pos_weight: their probabilities are taken back to the plain odds first, so that the
+    student's BCE shifts them once, as it does the labels. A teacher with the student's inputs reuses them."""
+    if not teachers or weight == 0:
+        return sharp
+    with torch.no_grad(), autocast(device, bf16):
+        same = lambda t: (t.multiscale, t.offsets) == (net.multiscale, net.offsets)  # noqa: E731
+        logits = [t(points, inputs if same(t) else t.inputs(points))[1].float() for t in teachers]
+    p = torch.stack([torch.sigmoid(z - math.log(pos_weight)) for z in logits]).mean(0)
+    return (1 - weight) * sharp + weight * p
+
+
 def train_mode(net, head=None):
     """Everything in training mode, or (one head alone) the frozen trunk and other head in inference mode, so
     their BatchNorms use the running statistics the exported graph uses and are left unchanged."""
@@ -328,6 +356,11 @@ def main(argv=None):
     ap.add_argument("--train-only", choices=["all", *HEADS], default="all",
                     help="sharp-head / normals-head: train that head alone on the frozen trunk in inference mode (the "
                          "features the server computes); the other head's outputs stay exactly those of the initial weights")
+    ap.add_argument("--teacher", action="append", default=[], metavar="ARCH=CHECKPOINT",
+                    help="a frozen net whose sharp probability, averaged over every --teacher, the sharp targets are "
+                         "drawn towards (distillation; repeat for several)")
+    ap.add_argument("--teacher-weight", type=float, default=0.5,
+                    help="with --teacher: the teachers' share of the sharp targets (the labels' is the rest)")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     a = ap.parse_args(argv)
     device = torch.device(a.device)
@@ -359,6 +392,10 @@ def main(argv=None):
     if (a.attention_weight or a.attention_lr_scale != 1.0) and (a.arch != "ga" or head):
         ap.error("--attention-weight and --attention-lr-scale train GA's layer-1 attention: --arch ga, the whole net")
     data_tag += f" att{a.attention_weight:g}" if a.attention_weight else ""
+    teachers = load_teachers(a.teacher, device)
+    if teachers:
+        names = "+".join(os.path.splitext(os.path.basename(t.partition("=")[2]))[0] for t in a.teacher)
+        data_tag += f" teach{a.teacher_weight:g}:{names}"
     data_tag += f" attlr{a.attention_lr_scale:g}" if a.attention_lr_scale != 1.0 else ""
     step, wall = 0, 0.0
     if os.path.exists(ckpt_path):
@@ -406,6 +443,7 @@ def main(argv=None):
         inputs = net.inputs(X)  # float32 whatever the autocast (kNN, local PCAs); the attention loss reads them too
         with autocast(device, bf16):
             n, s = net(X, inputs)
+        S = distilled_targets(S, teachers, a.teacher_weight, pos_weight, X, net, inputs, device, bf16)
         ln, ls, ang = losses(n.float(), s.float(), N, S, pos_weight, W)
         loss = {None: ln + ls, "sharp-head": ls, "normals-head": ln}[head]
         if a.attention_weight:

@@ -1,5 +1,6 @@
 """`train.py --train-only sharp-head | normals-head`: a step moves that head and nothing else, BatchNorm statistics
 included, and leaves the other head's outputs bit-identical."""
+import numpy as np
 import pytest
 import torch
 
@@ -36,3 +37,26 @@ def test_one_head_step_leaves_trunk_and_other_head_unchanged(head):
         moved, kept = kept, moved
     assert torch.equal(*kept)
     assert not torch.equal(*moved)
+
+
+def test_distilled_targets_mix_the_labels_with_the_teachers_mean_probability(tmp_path):
+    from train import distilled_targets, load_teachers
+    torch.manual_seed(1)
+    specs = []
+    for arch in ("ga", "dgcnn"):
+        path = tmp_path / f"{arch}.pt"
+        torch.save({"model": GeoNet(arch, multiscale=True).state_dict(), "multiscale": True}, path)
+        specs.append(f"{arch}={path}")
+    teachers = load_teachers(specs, torch.device("cpu"))
+    assert all(not t.training and not any(p.requires_grad for p in t.parameters()) for t in teachers)
+    student = GeoNet("ga", multiscale=True)
+    x = torch.randn(2, 128, 3)
+    inputs = student.inputs(x)
+    labels = (torch.rand(2, 128) < 0.1).float()
+    args = (4.0, x, student, inputs, torch.device("cpu"), False)
+    assert distilled_targets(labels, teachers, 0.0, *args) is labels
+    with torch.no_grad():
+        # a logit of z under pos_weight 4 is odds e^z / 4 of sharp
+        mean = torch.stack([torch.sigmoid(t(x)[1] - np.log(4.0)) for t in teachers]).mean(0)
+    assert torch.allclose(distilled_targets(labels, teachers, 1.0, *args), mean, atol=1e-6)
+    assert torch.allclose(distilled_targets(labels, teachers, 0.25, *args), 0.75 * labels + 0.25 * mean, atol=1e-6)
