@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
-use common::Server;
+use common::{Server, sphere};
 use futures::StreamExt as _;
 use geoattn::api::grpc::proto::geoattn::v1 as pb;
 use geoattn::api::grpc::proto::inference as kpb;
@@ -46,19 +46,6 @@ fn plane(n: usize) -> Vec<Point> {
         }
     }
     out
-}
-
-/// Fibonacci sphere of radius 1 around the origin.
-fn sphere(m: usize) -> Vec<Point> {
-    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-    (0..m)
-        .map(|i| {
-            let y = 1.0 - 2.0 * (i as f32 + 0.5) / m as f32;
-            let r = (1.0 - y * y).sqrt();
-            let t = golden * i as f32;
-            [r * t.cos(), y, r * t.sin()]
-        })
-        .collect()
 }
 
 fn request(points: &[Point], model: &str) -> pb::PredictRequest {

@@ -204,6 +204,19 @@ pub fn plane(side: usize, n: [f32; 3]) -> Vec<[f32; 3]> {
     pts
 }
 
+/// `m` points spread evenly over the unit sphere around the origin (a Fibonacci lattice).
+pub fn sphere(m: usize) -> Vec<[f32; 3]> {
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    (0..m)
+        .map(|i| {
+            let y = 1.0 - 2.0 * (i as f32 + 0.5) / m as f32;
+            let r = (1.0 - y * y).sqrt();
+            let t = golden * i as f32;
+            [r * t.cos(), y, r * t.sin()]
+        })
+        .collect()
+}
+
 /// Points on the surface of the unit cube, an `n` x `n` grid per face.
 pub fn cube(n: usize) -> Vec<[f32; 3]> {
     let mut pts = Vec::new();
