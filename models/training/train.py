@@ -363,6 +363,8 @@ def main(argv=None):
                     help="with --teacher: the teachers' share of the sharp targets (the labels' is the rest)")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     a = ap.parse_args(argv)
+    if any(t.partition("=")[0] not in ("ga", "dgcnn") or not t.partition("=")[2] for t in a.teacher):
+        ap.error("--teacher takes ARCH=CHECKPOINT, ARCH ga or dgcnn")
     device = torch.device(a.device)
     native = torch.cuda.is_bf16_supported() if device.type == "cuda" else native_bf16()
     bf16 = a.precision == "bf16" or (a.precision == "auto" and native)
@@ -392,11 +394,11 @@ def main(argv=None):
     if (a.attention_weight or a.attention_lr_scale != 1.0) and (a.arch != "ga" or head):
         ap.error("--attention-weight and --attention-lr-scale train GA's layer-1 attention: --arch ga, the whole net")
     data_tag += f" att{a.attention_weight:g}" if a.attention_weight else ""
+    data_tag += f" attlr{a.attention_lr_scale:g}" if a.attention_lr_scale != 1.0 else ""
     teachers = load_teachers(a.teacher, device)
     if teachers:
         names = "+".join(os.path.splitext(os.path.basename(t.partition("=")[2]))[0] for t in a.teacher)
         data_tag += f" teach{a.teacher_weight:g}:{names}"
-    data_tag += f" attlr{a.attention_lr_scale:g}" if a.attention_lr_scale != 1.0 else ""
     step, wall = 0, 0.0
     if os.path.exists(ckpt_path):
         st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
