@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 pub use models::{EngineSummary, ServedModel};
 pub use prediction::{Prediction, Progress, Timings};
+pub(crate) use request::Count;
 pub use request::{Input, Orient, Outputs, PredictRequest, RefinePasses, Rotations};
 
 use crate::cancel::{Cancel, Cancelled};

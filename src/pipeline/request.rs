@@ -121,7 +121,7 @@ pub struct Rotations(usize);
 impl Rotations {
     /// One pass: the plain prediction.
     pub const ONE: Rotations = Rotations(1);
-    const RANGE: Count = Count { name: "rotations", min: 1, max: MAX_ROTATIONS };
+    pub(crate) const RANGE: Count = Count { name: "rotations", min: 1, max: MAX_ROTATIONS };
 
     /// A client's count, checked: 1 to `MAX_ROTATIONS`.
     pub fn new(n: u64) -> Result<Self> {
@@ -147,7 +147,7 @@ impl RefinePasses {
     /// What a server serves unless configured otherwise.
     pub const DEFAULT: RefinePasses = RefinePasses(2);
     pub const NONE: RefinePasses = RefinePasses(0);
-    const RANGE: Count = Count { name: "refine", min: 0, max: MAX_PASSES };
+    pub(crate) const RANGE: Count = Count { name: "refine", min: 0, max: MAX_PASSES };
 
     /// A client's count, checked: 0 to `MAX_PASSES`.
     pub fn new(n: u64) -> Result<Self> {
@@ -166,10 +166,10 @@ impl RefinePasses {
 
 /// The whole numbers a named request parameter accepts: a client's count is checked against them before it sizes
 /// any work.
-struct Count {
-    name: &'static str,
-    min: usize,
-    max: usize,
+pub(crate) struct Count {
+    pub(crate) name: &'static str,
+    pub(crate) min: usize,
+    pub(crate) max: usize,
 }
 
 impl Count {

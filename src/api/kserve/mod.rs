@@ -14,10 +14,9 @@ use std::time::Duration;
 use crate::engine::Task;
 use crate::error::{Error, Result};
 use crate::geometry::Point;
-use crate::geometry::refine::MAX_PASSES;
-use crate::geometry::rotation::MAX_ROTATIONS;
 use crate::pipeline::{
-    DEFAULT_MODEL, Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, RefinePasses, Rotations, ServedModel,
+    Count, DEFAULT_MODEL, Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, RefinePasses, Rotations,
+    ServedModel,
 };
 
 pub const INPUT_NAME: &str = "points";
@@ -181,29 +180,25 @@ pub enum NumberParam<'a> {
 
 /// `rotations` request parameter: an integer 1 to 16, or its decimal string; absent: the server's default.
 pub fn parse_rotations(value: Option<NumberParam>) -> Result<Option<Rotations>> {
-    count_param(value, "rotations", format!("1 to {MAX_ROTATIONS}"), Rotations::parse)
+    count_param(value, &Rotations::RANGE, Rotations::parse)
 }
 
 /// `refine` request parameter: an integer 0 to 8, or its decimal string; absent: the server's default.
 pub fn parse_refine(value: Option<NumberParam>) -> Result<Option<RefinePasses>> {
-    count_param(value, "refine", format!("0 to {MAX_PASSES}"), RefinePasses::parse)
+    count_param(value, &RefinePasses::RANGE, RefinePasses::parse)
 }
 
 /// A count parameter, as an integer or its decimal string, checked by `parse` (the query-string form); any other
-/// value is refused, naming the `range` it should be in.
-fn count_param<T>(
-    value: Option<NumberParam>,
-    name: &'static str,
-    range: String,
-    parse: impl Fn(&str) -> Result<T>,
-) -> Result<Option<T>> {
+/// value is refused, naming the range of `count` it should be in.
+fn count_param<T>(value: Option<NumberParam>, count: &Count, parse: impl Fn(&str) -> Result<T>) -> Result<Option<T>> {
     match value {
         None => Ok(None),
         Some(NumberParam::Int(n)) => parse(&n.to_string()).map(Some),
         Some(NumberParam::Text(s)) => parse(s).map(Some),
-        Some(NumberParam::Other) => {
-            Err(Error::InvalidParameter { name, message: format!("expected an integer parameter from {range}") })
-        }
+        Some(NumberParam::Other) => Err(Error::InvalidParameter {
+            name: count.name,
+            message: format!("expected an integer parameter from {} to {}", count.min, count.max),
+        }),
     }
 }
 
