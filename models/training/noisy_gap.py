@@ -55,7 +55,7 @@ def error_kinds(normals, clean_points, true_normals, sharp, h):
 
 def tensor_mean(*normals):
     """The principal direction of the sum of n n^T over the given unit normals, per point (sign-blind)."""
-    t = sum(np.einsum("ni,nj->nij", unit(n), unit(n)) for n in normals)
+    t = sum(np.einsum("ni,nj->nij", u, u) for u in map(unit, normals))
     return np.linalg.eigh(t)[1][:, :, 2]
 
 
