@@ -19,11 +19,11 @@ import os
 
 import torch
 
-from nets import widened
+from nets import SHAPE_FLAGS, widened
 
 
 def average(paths, widen=False):
-    """(state_dict mean, last step, the net's shape flags {multiscale, offsets}, data) over the weight files, which
+    """(state_dict mean, last step, the net's shape flags (nets.SHAPE_FLAGS), data) over the weight files, which
     must share one architecture (with `widen`: up to the inputs the last file has more of)."""
     states = [torch.load(p, map_location="cpu", weights_only=False) for p in paths]
     models = [s["model"] for s in states]
@@ -41,7 +41,7 @@ def average(paths, widen=False):
             mean[k] = models[-1][k].clone()
     tags = [f"{os.path.splitext(os.path.basename(p))[0]} ({s['data']})" for p, s in zip(paths, states) if s.get("data")]
     data = "mean of " + " and ".join(tags) if tags else None
-    flags = {f: bool(states[-1].get(f, False)) for f in ("multiscale", "offsets")}
+    flags = {f: bool(states[-1].get(f, False)) for f in SHAPE_FLAGS}
     return mean, int(states[-1]["step"]), flags, data
 
 

@@ -39,6 +39,7 @@ SERVED_PATCH_POINTS = 2048
 VERSION = "0.2.0"
 MULTISCALE_VERSION = "0.3.0"  # multi-scale inputs, fine-tuned from a 0.2.0 net (train.py --init-from)
 OFFSETS_VERSION = "0.4.0"  # the centroid offsets too, fine-tuned from a 0.3.0 net
+SHARP_CONTEXT_VERSION = "0.5.0"  # a 0.3.0 net whose sharp head reads its neighbours' features (GA takes `neighbours`)
 OUTPUTS = ["normals", "sharp_logit"]
 TASKS = "normals,sharp"
 FEATURES = "local-pca-v1"
@@ -126,6 +127,14 @@ def feeds(session, points):
     return out
 
 
+def version(net, step):
+    """geoattn.version: the graph's shape, then the run and step its weights come from."""
+    if not net.multiscale:
+        return f"{VERSION}+step{step}"
+    shape = SHARP_CONTEXT_VERSION if net.sharp_context else OFFSETS_VERSION if net.offsets else MULTISCALE_VERSION
+    return f"{shape}+{getattr(net, 'run', 'finetune')}-step{step}"
+
+
 def export(net, arch, step, out_dir, metrics_path=None, contract="features", patch_points=SERVED_PATCH_POINTS):
     path = os.path.join(out_dir, f"{arch}.onnx")
     serving = ServingNet(net)
@@ -152,8 +161,7 @@ def export(net, arch, step, out_dir, metrics_path=None, contract="features", pat
                           dynamic_axes=dyn, opset_version=17, dynamo=False, do_constant_folding=True)
     set_metadata(path, {
         "geoattn.arch": arch, "geoattn.tasks": TASKS, "geoattn.patch_points": patch_points, "geoattn.k": WIDE_K if net.multiscale else K,
-        "geoattn.version": (f"{OFFSETS_VERSION if net.offsets else MULTISCALE_VERSION}+"
-                            f"{getattr(net, 'run', 'finetune')}-step{step}" if net.multiscale else f"{VERSION}+step{step}"),
+        "geoattn.version": version(net, step),
         "geoattn.data": DATA_RECIPE + (f"; fine-tune {net.finetune}" if getattr(net, "finetune", None) else ""),
         "geoattn.metrics": metrics_for(arch, metrics_path), **meta})
     return path
@@ -197,8 +205,8 @@ def main(argv=None):
     for arch in a.arch:
         net, step = load_net(arch, a.checkpoint.get(arch))
         if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
-            torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale,
-                        "offsets": net.offsets}, os.path.join(CKPT_DIR, f"{arch}-export.pt"))
+            torch.save({"model": net.state_dict(), "step": step, **net.shape_flags()},
+                       os.path.join(CKPT_DIR, f"{arch}-export.pt"))
         p = export(net, arch, step, a.out_dir, a.metrics, a.contract, a.patch_points)
         check(p)
         print(f"exported {p} (step {step})", flush=True)

@@ -36,6 +36,9 @@ WIDE_K = 64
 IN_FEATS_MULTISCALE = 37
 OFFSET_KS = (16, WIDE_K)
 IN_FEATS_OFFSETS = IN_FEATS_MULTISCALE + 3 * len(OFFSET_KS)
+SHARED = 256
+# The flags that set a GeoNet's shape, saved with its weights (`shape_flags`, `from_state`).
+SHAPE_FLAGS = ("multiscale", "offsets", "sharp_context")
 
 
 def normalize_patch(points):
@@ -182,19 +185,20 @@ def mlp_head(dims):
 
 
 class GeoNet(nn.Module):
-    def __init__(self, arch="dgcnn", k=K, c=64, emb=1024, multiscale=False, offsets=False):
+    def __init__(self, arch="dgcnn", k=K, c=64, emb=1024, multiscale=False, offsets=False, sharp_context=False):
         super().__init__()
         assert arch in ("dgcnn", "ga")
         assert multiscale or not offsets, "the offset inputs extend the multi-scale ones"
         self.arch, self.k, self.multiscale, self.offsets = arch, k, multiscale, offsets
+        self.sharp_context = sharp_context
         ga = arch == "ga"
         self.ec1 = EdgeConv(IN_FEATS_OFFSETS if offsets else IN_FEATS_MULTISCALE if multiscale else IN_FEATS, c, 2, ga)
         self.ec2 = EdgeConv(c, c, 2, ga)
         self.ec3 = EdgeConv(c, c, 1, ga)
         self.emb = nn.Sequential(nn.Linear(3 * c, emb, bias=False), BNAct(emb))
-        self.shared = nn.Sequential(nn.Linear(emb + 3 * c, 256, bias=False), BNAct(256))
-        self.head_normals = mlp_head([256, 256, 128, 18 if multiscale else 9])
-        self.head_sharp = mlp_head([256, 256, 128, 1])
+        self.shared = nn.Sequential(nn.Linear(emb + 3 * c, SHARED, bias=False), BNAct(SHARED))
+        self.head_normals = mlp_head([SHARED, 256, 128, 18 if multiscale else 9])
+        self.head_sharp = mlp_head([3 * SHARED if sharp_context else SHARED, 256, 128, 1])
         nn.init.zeros_(self.head_normals[-1].weight)
         nn.init.zeros_(self.head_normals[-1].bias)
 
@@ -224,16 +228,28 @@ class GeoNet(nn.Module):
         near = knn(xyz, candidates) if candidates > idx.shape[-1] else idx[..., :candidates]
         return self.ec1.ga.pair_scores(feat, xyz, near), near
 
+    def sharp_inputs(self, h, idx):
+        """What the sharp head reads: h [B,N,C], or with `sharp_context` [h_i, max_j h_j, mean_j h_j] over the k
+        nearest points in xyz (idx: the sorted xyz kNN, its first column the point itself)."""
+        if not self.sharp_context:
+            return h
+        near = gather_neighbors(h, idx[..., :self.k])
+        return torch.cat([h, near.max(dim=2)[0], near.mean(dim=2)], dim=-1)
+
     def forward(self, points, inputs=None):
         """(normals, sharp logits); `inputs`: self.inputs(points), where the caller has them already."""
+        inputs = self.inputs(points) if inputs is None else inputs
         h, n16, n64 = self.trunk(points, inputs)
-        s = self.head_sharp(h).float().squeeze(-1)
+        s = self.head_sharp(self.sharp_inputs(h, inputs[1])).float().squeeze(-1)
         return predicted_normal(self.head_normals(h), n16, n64), s
+
+    def shape_flags(self):
+        return {f: getattr(self, f) for f in SHAPE_FLAGS}
 
 
 def from_state(st, arch):
-    """The untrained GeoNet of `arch` whose shape a checkpoint's weights have (its `multiscale`, `offsets` flags)."""
-    return GeoNet(arch, multiscale=bool(st.get("multiscale", False)), offsets=bool(st.get("offsets", False)))
+    """The untrained GeoNet of `arch` whose shape a checkpoint's weights have (its SHAPE_FLAGS)."""
+    return GeoNet(arch, **{f: bool(st.get(f, False)) for f in SHAPE_FLAGS})
 
 
 def widened(state, like):
@@ -247,8 +263,8 @@ def widened(state, like):
 
 
 def widen(state, net):
-    """Load a state into a net with more inputs (single-scale into multi-scale, multi-scale into one with the offsets),
-    `widened` to its shapes, so the widened net computes exactly what `state` did."""
+    """Load a state into a net with more inputs (single-scale into multi-scale, multi-scale into one with the offsets,
+    a sharp head into one with context), `widened` to its shapes, so the widened net computes exactly what `state` did."""
     net.load_state_dict(widened(state, net.state_dict()))
     return net
 

@@ -13,7 +13,10 @@ as `net.eval()(points)`, up to float rounding, with these rewrites (each one an 
   Likewise a deeper EdgeConv without attention weights takes its last activation after the max over neighbours.
 - The global feature's term of the shared layer: W [g; x_i] = W_g g + W_x x_i, with W_g g computed once per patch
   and broadcast instead of concatenating a copy of g to every point.
-- The two heads' first layers, which read the same input, are one MatMul.
+- The two heads' first layers, which read the same input, are one MatMul. With the sharp context, the sharp head's
+  first layer W [h_i; max_j h_j; mean_j h_j] is that MatMul's W_h h_i plus W_max max_j h_j + (W_mean / k) sum_j h_j,
+  added before the activation; the max and the sum each reduce their own gather of h, which the server fuses into
+  one pass over the neighbour rows each (graph_rewrite.rs), never holding the k x C gathered features.
 - The normal head's 3x3 corrections of the PCA normals are products and sums over the last axis, not a batched
   MatMul of 3x3 blocks.
 - Feature-space kNN and attention top-k are unsorted (the max over neighbours and the softmax over them do not
@@ -204,6 +207,7 @@ class ServingNet(nn.Module):
         super().__init__()
         net = net.eval()
         self.arch, self.k, self.multiscale, self.offsets = net.arch, net.k, net.multiscale, net.offsets
+        self.sharp_context = net.sharp_context
         self.ec1, self.ec2, self.ec3 = _EdgeConv(net.ec1), _EdgeConv(net.ec2), _EdgeConv(net.ec3)
         if self.ec1.select is not None:
             self.ec1.select.unit_positions = True
@@ -218,9 +222,16 @@ class ServingNet(nn.Module):
         hn, hs = net.head_normals, net.head_sharp
         first_n, first_s = _fold(hn[0], hn[1]), _fold(hs[0], hs[1])
         self.split = first_n.out_features
-        self.heads_first = nn.Linear(first_n.in_features, first_n.out_features + first_s.out_features)
-        self.heads_first.weight.data = torch.cat([first_n.weight.data, first_s.weight.data])
+        own = first_n.in_features
+        self.heads_first = nn.Linear(own, first_n.out_features + first_s.out_features)
+        self.heads_first.weight.data = torch.cat([first_n.weight.data, first_s.weight.data[:, :own]])
         self.heads_first.bias.data = torch.cat([first_n.bias.data, first_s.bias.data])
+        self.sharp_context_first = None
+        if self.sharp_context:
+            context = first_s.weight.data[:, own:].clone()
+            context[:, own:] /= net.k  # the mean's columns, applied to the sum
+            self.sharp_context_first = nn.Linear(first_s.in_features - own, first_s.out_features, bias=False)
+            self.sharp_context_first.weight.data = context
         self.normals_rest = nn.ModuleList([_fold(hn[2], hn[3]), hn[4]])
         self.sharp_rest = nn.ModuleList([_fold(hs[2], hs[3]), hs[4]])
         for p in self.parameters():
@@ -235,13 +246,18 @@ class ServingNet(nn.Module):
         xyz = normalize_patch(points)
         idx = neighbours if neighbours is not None else knn_scores(xyz).topk(self.neighbours_k, dim=-1)[1]
         feat, n16, n64 = _input_features(xyz, idx, self.multiscale, self.offsets)
-        return self.from_features(feat, n16, n64, None if self.arch == "ga" else idx[..., :self.k])
+        return self.from_features(feat, n16, n64, idx[..., :self.k] if self.reads_neighbours else None)
+
+    @property
+    def reads_neighbours(self):
+        """Whether the net past its input features reads the xyz kNN: DGCNN's layer 1, and the sharp context."""
+        return self.arch != "ga" or self.sharp_context
 
     def from_features(self, feat, n16, n64, idx):
         """The net past its input features: `feat` [B,N,F] (xyz first), the PCA normals n16 (and n64) the normals
-        head corrects, and for DGCNN layer 1's xyz kNN idx [B,N,k]."""
+        head corrects, and where `reads_neighbours` the xyz kNN idx [B,N,k]."""
         xyz = feat[..., :3]
-        x1 = self.ec1(feat, xyz, idx, self.k)
+        x1 = self.ec1(feat, xyz, None if self.arch == "ga" else idx, self.k)
         x2 = self.ec2(x1, x1, None, self.k)
         x3 = self.ec3(x2, x2, None, self.k)
         cat = torch.cat([x1, x2, x3], dim=-1)
@@ -250,9 +266,14 @@ class ServingNet(nn.Module):
         g = torch.matmul(self.emb.weight, cat.transpose(1, 2)).max(dim=-1)[0].unsqueeze(1)
         g = _lrelu(g + self.emb.bias)
         h = _lrelu(_per_row(self.shared_local, cat) + self.shared_global(g))
-        both = _per_row(self.heads_first, h, act=True)
-        a = both[..., : self.split]
-        s = both[..., self.split:]
+        if self.sharp_context_first is None:
+            both = _per_row(self.heads_first, h, act=True)
+            a, s = both[..., : self.split], both[..., self.split:]
+        else:
+            both = _per_row(self.heads_first, h)
+            context = torch.cat([gather_neighbors(h, idx).max(dim=2)[0], gather_neighbors(h, idx).sum(dim=2)], dim=-1)
+            a = _lrelu(both[..., : self.split])
+            s = _lrelu(both[..., self.split:] + _per_row(self.sharp_context_first, context))
         a = _per_row(self.normals_rest[1], _per_row(self.normals_rest[0], a, act=True))
         s = _per_row(self.sharp_rest[1], _per_row(self.sharp_rest[0], s, act=True)).squeeze(-1)
         return predicted_normal(a, n16, n64), s
@@ -269,7 +290,7 @@ def serving_inputs(points, neighbours, multiscale, offsets=False):
 
 class FeaturesInput(nn.Module):
     """A ServingNet whose input features come from outside: (features [B,N,F], pca_normals [B,N,3|6]
-    (, neighbours [B,N,k] int64 for DGCNN's layer 1)) -> (normals, sharp_logit), the function of
+    (, neighbours [B,N,k] int64 where the net reads them: DGCNN's layer 1, the sharp context)) -> (normals, sharp_logit), the function of
     `serving(points, neighbours)` for the inputs `serving_inputs(points, neighbours)` gives. The local PCAs are
     thousands of 3 x 3 problems, elementwise work that a graph runtime runs op by op; the server computes them per
     point in one pass."""
@@ -280,7 +301,7 @@ class FeaturesInput(nn.Module):
 
     @property
     def takes_neighbours(self):
-        return self.serving.arch != "ga"
+        return self.serving.reads_neighbours
 
     def forward(self, features, pca_normals, neighbours=None):
         n16 = pca_normals[..., :3]

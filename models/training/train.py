@@ -31,7 +31,7 @@ import torch.nn.functional as F
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
-from nets import GeoNet, widen  # noqa: E402
+from nets import GeoNet, from_state, widen  # noqa: E402
 from pca_features import gather_neighbors  # noqa: E402
 
 CKPT_DIR = os.path.join(os.path.dirname(HERE), "checkpoints")
@@ -290,7 +290,7 @@ def load_teachers(specs, device):
     for spec in specs:
         arch, _, path = spec.partition("=")
         st = torch.load(path, map_location="cpu", weights_only=False)
-        t = GeoNet(arch, multiscale=st.get("multiscale", False), offsets=st.get("offsets", False))
+        t = from_state(st, arch)
         t.load_state_dict(st["model"])
         teachers.append(t.to(device).eval().requires_grad_(False))
     return teachers
@@ -305,7 +305,7 @@ def distilled_targets(sharp, teachers, weight, pos_weight, points, net, inputs, 
     if not teachers or weight == 0:
         return sharp
     with torch.no_grad(), autocast(device, bf16):
-        same = lambda t: (t.multiscale, t.offsets) == (net.multiscale, net.offsets)  # noqa: E731
+        same = lambda t: (t.multiscale, t.offsets) == (net.multiscale, net.offsets)  # noqa: E731 (the same inputs)
         logits = [t(points, inputs if same(t) else t.inputs(points))[1].float() for t in teachers]
     p = torch.stack([torch.sigmoid(z - math.log(pos_weight)) for z in logits]).mean(0)
     return (1 - weight) * sharp + weight * p
@@ -324,7 +324,7 @@ def save_ckpt(path, net, opt, step, sampler, wall, data_tag, init):
     tmp = path + ".tmp"
     torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "step": step, "wall_s": wall,
                 "np_rng": sampler.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "arch": net.arch,
-                "multiscale": net.multiscale, "offsets": net.offsets, "data": data_tag, "init": init}, tmp)
+                **net.shape_flags(), "data": data_tag, "init": init}, tmp)
     os.replace(tmp, path)
 
 
@@ -345,6 +345,8 @@ def main(argv=None):
     ap.add_argument("--multiscale", action="store_true", help="k=32/64 input features and wide-normal head")
     ap.add_argument("--offsets", action="store_true",
                     help="with --multiscale: the centroid-offset inputs too (nets.centroid_offset)")
+    ap.add_argument("--sharp-context", action="store_true",
+                    help="the sharp head reads the max and mean of its 16 nearest points' shared features too")
     ap.add_argument("--attention-weight", type=float, default=0.0,
                     help="GA: weight of attention_loss (layer 1's selection told which neighbours share a face)")
     ap.add_argument("--attention-lr-scale", type=float, default=1.0,
@@ -377,7 +379,7 @@ def main(argv=None):
     hist_path = os.path.join(RUNS_DIR, f"{name}-history.csv")
 
     torch.manual_seed(a.seed)
-    net = GeoNet(a.arch, multiscale=a.multiscale, offsets=a.offsets)
+    net = GeoNet(a.arch, multiscale=a.multiscale, offsets=a.offsets, sharp_context=a.sharp_context)
     init = None
     if a.init_from and not os.path.exists(ckpt_path):
         st = torch.load(a.init_from, map_location="cpu", weights_only=False)
@@ -391,6 +393,7 @@ def main(argv=None):
     opt = torch.optim.Adam(parameter_groups(net, trained, a.attention_lr_scale), lr=a.lr)
     abc, val_clouds, clouds, w, data_tag, corruption, sampler, pos_weight = training_data(a)
     data_tag += f" {head}" if head else ""
+    data_tag += " sharpctx" if a.sharp_context else ""
     if (a.attention_weight or a.attention_lr_scale != 1.0) and (a.arch != "ga" or head):
         ap.error("--attention-weight and --attention-lr-scale train GA's layer-1 attention: --arch ga, the whole net")
     data_tag += f" att{a.attention_weight:g}" if a.attention_weight else ""
@@ -477,8 +480,8 @@ def main(argv=None):
         if step % a.ckpt_every == 0 or step == stop:
             save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
         if step % a.snap_every == 0:
-            torch.save({"model": net.state_dict(), "step": step, "multiscale": net.multiscale,
-                        "offsets": net.offsets}, os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
+            torch.save({"model": net.state_dict(), "step": step, **net.shape_flags()},
+                       os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
     save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
     print(f"done {name} at step {step}, wall {wall:.0f}s", flush=True)
 

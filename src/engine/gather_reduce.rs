@@ -3,6 +3,8 @@
 //!
 //! - `geoattn:GatherMax`: `ReduceMax(Reshape(Gather(data, indices), shape))`, a single-layer EdgeConv's max
 //!   over neighbours;
+//! - `geoattn:GatherSum`: `ReduceSum(Reshape(Gather(data, indices), shape))`, the sum (a mean's numerator) of
+//!   the neighbours' features that a sharp head with context reads;
 //! - `geoattn:GatherDot`: `ReduceSum(Mul(Reshape(Gather(data, indices), shape), other))`, geometric attention's
 //!   semantic score q_i . k_j of each chosen pair;
 //! - `geoattn:GatherSquaredDistance`: `ReduceSum(Mul(d, d))` with `d = Reshape(Gather(data, indices), shape) -
@@ -24,16 +26,18 @@ use super::tensor_shapes::{
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Reduction {
     Max,
+    Sum,
     Dot,
     SquaredDistance,
 }
 
 impl Reduction {
-    pub const ALL: [Reduction; 3] = [Reduction::Max, Reduction::Dot, Reduction::SquaredDistance];
+    pub const ALL: [Reduction; 4] = [Reduction::Max, Reduction::Sum, Reduction::Dot, Reduction::SquaredDistance];
 
     pub fn op_type(self) -> &'static str {
         match self {
             Reduction::Max => "GatherMax",
+            Reduction::Sum => "GatherSum",
             Reduction::Dot => "GatherDot",
             Reduction::SquaredDistance => "GatherSquaredDistance",
         }
@@ -41,12 +45,12 @@ impl Reduction {
 
     /// Whether the operator reads a fourth input, the point's own rows.
     pub fn takes_other(self) -> bool {
-        self != Reduction::Max
+        matches!(self, Reduction::Dot | Reduction::SquaredDistance)
     }
 
     fn term(self, g: f32, o: f32) -> f32 {
         match self {
-            Reduction::Max => g,
+            Reduction::Max | Reduction::Sum => g,
             Reduction::Dot => g * o,
             Reduction::SquaredDistance => (g - o) * (g - o),
         }
@@ -85,15 +89,16 @@ pub fn gather_reduce(
     let rows = data.shape[0];
     let rows_of_width = width > 0 && rank >= 2 && reshaped[rank - 1] as usize == width;
     match (reduction, other) {
-        (Reduction::Max, _) if rows_of_width && axis_of(axis, rank)? == rank - 2 => {
-            // out [.., P, C]: the largest of each point's k neighbour rows, channel by channel.
+        (Reduction::Max | Reduction::Sum, _) if rows_of_width && axis_of(axis, rank)? == rank - 2 => {
+            // out [.., P, C]: the largest (the sum) of each point's k neighbour rows, channel by channel.
+            let (start, combine) = start_and_combine(reduction);
             let k = reshaped[rank - 2] as usize;
             for (index, out) in indices.data.chunks_exact(k).zip(out.chunks_exact_mut(width)) {
-                out.fill(f32::NEG_INFINITY);
+                out.fill(start);
                 for &i in index {
                     let r = row_of(i, rows)?;
                     for (o, &v) in out.iter_mut().zip(&data.data[r * width..(r + 1) * width]) {
-                        *o = max_nan(*o, v);
+                        *o = combine(*o, v);
                     }
                 }
             }
@@ -130,12 +135,18 @@ pub fn gather_reduce(
                 (false, _) => (shape, gathered),
             };
             let axis = axis_of(axis, shape.len())?;
-            match reduction {
-                Reduction::Max => reduce_axis(&shape, &terms, axis, f32::NEG_INFINITY, max_nan, out),
-                _ => reduce_axis(&shape, &terms, axis, 0.0, |a, b| a + b, out),
-            }
+            let (start, combine) = start_and_combine(reduction);
+            reduce_axis(&shape, &terms, axis, start, combine, out);
             Ok(())
         }
+    }
+}
+
+/// The reduction's identity and how it folds one more term in.
+fn start_and_combine(reduction: Reduction) -> (f32, fn(f32, f32) -> f32) {
+    match reduction {
+        Reduction::Max => (f32::NEG_INFINITY, max_nan),
+        _ => (0.0, |a, b| a + b),
     }
 }
 
@@ -154,7 +165,7 @@ fn row_sum(reduction: Reduction, g: &[f32], o: &[f32]) -> f32 {
     lanes.iter().sum::<f32>() + tail
 }
 
-/// One of the three reductions as an operator: inputs data float32, indices int64, shape int64 (Reshape's), and
+/// One of the four reductions as an operator: inputs data float32, indices int64, shape int64 (Reshape's), and
 /// for GatherDot / GatherSquaredDistance other float32; attribute axis; one float32 output.
 pub struct GatherReduce(pub Reduction);
 
@@ -271,6 +282,9 @@ mod tests {
         let max = run(Reduction::Max, d, i, &target, None, 2).unwrap();
         assert_eq!(output_shape(Reduction::Max, &ds, &is, &target, None, 2).unwrap(), vec![b, n, c]);
         assert_eq!(max, reference(Reduction::Max, d, i, &target, None, 2), "max is exact");
+        let sum = run(Reduction::Sum, d, i, &target, None, 2).unwrap();
+        assert_eq!(output_shape(Reduction::Sum, &ds, &is, &target, None, 2).unwrap(), vec![b, n, c]);
+        assert!(close(&sum, &reference(Reduction::Sum, d, i, &target, None, 2)), "sum");
         for reduction in [Reduction::Dot, Reduction::SquaredDistance] {
             for axis in [-1, 3] {
                 let got = run(reduction, d, i, &target, Some(o), axis).unwrap();

@@ -8,7 +8,8 @@
 //!   edges) becomes one `geoattn:GatherAddLeakyRelu` ([`super::gather_add_leaky_relu`]);
 //! - every one-axis `ReduceMax` / `ReduceSum` of gathered neighbour rows, alone, times another tensor, or as the
 //!   squared difference from another tensor (a single-layer EdgeConv's max; geometric attention's scores of the
-//!   chosen pairs) becomes `geoattn:GatherMax` / `GatherDot` / `GatherSquaredDistance` ([`super::gather_reduce`]);
+//!   chosen pairs; a sharp head's sum over its context) becomes `geoattn:GatherMax` / `GatherSum` / `GatherDot` /
+//!   `GatherSquaredDistance` ([`super::gather_reduce`]);
 //! - every one-axis `ReduceMax(Mul(a, b))` (geometric attention's weighted max over neighbours) becomes
 //!   `geoattn:MulMax`, and any other one-axis ReduceMax `geoattn:AxisMax` ([`super::mul_max`]).
 //!
@@ -232,7 +233,8 @@ fn edge_activations(w: &Wiring) -> Vec<Fusion> {
     fusions
 }
 
-/// `ReduceMax(Reshape(Gather(data, indices)))` -> `GatherMax(data, indices, shape)`;
+/// `ReduceMax(Reshape(Gather(data, indices)))` -> `GatherMax(data, indices, shape)`, `ReduceSum` of the same ->
+/// `GatherSum(data, indices, shape)`;
 /// `ReduceSum(Mul(Reshape(Gather(data, indices)), other))` (either operand) -> `GatherDot(data, indices, shape,
 /// other)`; `ReduceSum(Mul(d, d))`, `d = Sub(Reshape(Gather(data, indices)), other)` (either operand: the
 /// square is the same) -> `GatherSquaredDistance(data, indices, shape, other)`.
@@ -255,10 +257,11 @@ fn neighbour_reductions(w: &Wiring) -> Vec<Fusion> {
                 earlier.extend([reshape, gather]);
                 Fusion { last: l, node: custom_node(reduction.op_type(), reduce, input, attribute.clone()), earlier }
             };
+        if let Some(rows) = w.gathered_rows(&reduce.input[0]) {
+            fusions.push(fusion(if max { Reduction::Max } else { Reduction::Sum }, rows, None, &[]));
+            continue;
+        }
         if max {
-            if let Some(rows) = w.gathered_rows(&reduce.input[0]) {
-                fusions.push(fusion(Reduction::Max, rows, None, &[]));
-            }
             continue;
         }
         let Some(mul) = w.made_by(&reduce.input[0], "Mul", 2) else { continue };
@@ -438,6 +441,36 @@ mod tests {
         let mut nodes = chain();
         nodes[0].attribute = vec![onnx::AttributeProto { name: Some("axis".into()), i: Some(1), ..Default::default() }];
         assert!(!fuse(&mut graph(nodes, &["y"]), edge_activations), "a gather along another axis");
+    }
+
+    #[test]
+    fn a_gathered_sum_becomes_gather_sum_and_a_plain_sum_stays() {
+        let keepdims = onnx::AttributeProto { name: Some("keepdims".into()), i: Some(0), ..Default::default() };
+        let mut sum = node("ReduceSum", &["r", "axes"], "y");
+        sum.attribute = vec![keepdims.clone()];
+        let mut plain = node("ReduceSum", &["x", "axes"], "z");
+        plain.attribute = vec![keepdims];
+        let axes = onnx::TensorProto {
+            name: Some("axes".into()),
+            dims: vec![1],
+            data_type: Some(onnx::tensor_proto::DataType::Int64 as i32),
+            int64_data: vec![2],
+            ..Default::default()
+        };
+        let mut g = onnx::GraphProto {
+            node: vec![node("Gather", &["data", "idx"], "g"), node("Reshape", &["g", "shape"], "r"), sum, plain],
+            initializer: vec![axes],
+            output: ["y", "z"]
+                .iter()
+                .map(|o| onnx::ValueInfoProto { name: Some(o.to_string()), ..Default::default() })
+                .collect(),
+            ..Default::default()
+        };
+        assert!(fuse(&mut g, neighbour_reductions));
+        let ops: Vec<_> = g.node.iter().map(|n| n.op_type.clone().unwrap()).collect();
+        assert_eq!(ops, ["GatherSum", "ReduceSum"]);
+        assert_eq!(g.node[0].input, vec!["data", "idx", "shape"]);
+        assert_eq!(g.node[0].attribute[0].i, Some(2));
     }
 
     #[test]

@@ -18,7 +18,7 @@ def test_mean_of_two_nets_and_last_counters(tmp_path):
             m.running_mean.fill_(2.0); m.num_batches_tracked.fill_(7)
     snapshot(tmp_path / "a.pt", a, 100, "noise0.5"); snapshot(tmp_path / "b.pt", b, 200, "scan0.4")
     mean, step, flags, data = average([tmp_path / "a.pt", tmp_path / "b.pt"])
-    assert step == 200 and flags == {"multiscale": True, "offsets": False}
+    assert step == 200 and flags == {"multiscale": True, "offsets": False, "sharp_context": False}
     assert data == "mean of a (noise0.5) and b (scan0.4)"
     sa, sb = a.state_dict(), b.state_dict()
     for k, v in mean.items():
@@ -55,7 +55,7 @@ def test_a_net_with_more_inputs_averages_with_the_weights_it_started_from(tmp_pa
     with pytest.raises(ValueError):
         average([tmp_path / "base.pt", tmp_path / "wide.pt"])
     mean, step, flags, _ = average([tmp_path / "base.pt", tmp_path / "wide.pt"], widen=True)
-    assert step == 20 and flags == {"multiscale": True, "offsets": True}
+    assert step == 20 and flags == {"multiscale": True, "offsets": True, "sharp_context": False}
     w = mean["ec1.lin_j.weight"]
     assert w.shape[1] == 43 and torch.allclose(w[:, 37:], wide.state_dict()["ec1.lin_j.weight"][:, 37:] / 2)
     assert torch.allclose(w[:, :37], base.state_dict()["ec1.lin_j.weight"] + 0.05)

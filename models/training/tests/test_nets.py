@@ -117,10 +117,36 @@ def test_centroid_offsets_point_out_of_a_thin_plate():
 
 
 @pytest.mark.parametrize("arch", ["dgcnn", "ga"])
-@pytest.mark.parametrize("offsets", [False, True])
-def test_multiscale_serving_net_is_the_trained_function(arch, offsets):
+def test_the_sharp_context_starts_from_the_plain_head_and_reads_the_neighbours(arch):
+    torch.manual_seed(4)
+    base = GeoNet(arch, multiscale=True)
+    for p in base.parameters():
+        p.data.add_(0.05 * torch.randn_like(p))
+    base.eval()
+    ctx = widen(base.state_dict(), GeoNet(arch, multiscale=True, sharp_context=True)).eval()
+    x = torch.randn(2, 300, 3)
+    with torch.no_grad():
+        n0, s0 = base(x)
+        n1, s1 = ctx(x)
+        assert torch.equal(n0, n1) and torch.allclose(s0, s1, atol=1e-5)
+        # Its pooled columns read the neighbours' features: a point's logit moves with theirs.
+        ctx.head_sharp[0].weight[:, 256:].normal_(0, 0.05)
+        inputs = ctx.inputs(x)
+        h = ctx.trunk(x, inputs)[0]
+        moved = ctx.sharp_inputs(h, inputs[1])
+        idx = inputs[1][..., :16]
+        pooled_max = torch.stack([h[b][idx[b]].max(dim=1)[0] for b in range(2)])
+        pooled_mean = torch.stack([h[b][idx[b]].mean(dim=1) for b in range(2)])
+        assert torch.equal(moved[..., :256], h) and torch.equal(moved[..., 256:512], pooled_max)
+        assert torch.allclose(moved[..., 512:], pooled_mean, atol=1e-6)
+        assert not torch.allclose(ctx(x)[1], s1)
+
+
+@pytest.mark.parametrize("arch", ["dgcnn", "ga"])
+@pytest.mark.parametrize("offsets,sharp_context", [(False, False), (True, False), (False, True)])
+def test_multiscale_serving_net_is_the_trained_function(arch, offsets, sharp_context):
     torch.manual_seed(2)
-    net = GeoNet(arch, multiscale=True, offsets=offsets)
+    net = GeoNet(arch, multiscale=True, offsets=offsets, sharp_context=sharp_context)
     for p in net.parameters():
         p.data.add_(0.05 * torch.randn_like(p))
     net.eval()

@@ -121,14 +121,15 @@ def test_rewrites_are_exact(arch):
 def test_shipped_graphs_take_their_input_features(arch):
     # The server computes each patch's xyz kNN and from it the local-PCA features (geoattn.features =
     # local-pca-v1), and hands in `features` [B, N, 37] (43 with the centroid offsets), `pca_normals` [B, N, 6]
-    # and, for DGCNN's layer 1, the kNN's first 16 columns.
+    # and, for DGCNN's layer 1 and a sharp head with context, the kNN's first 16 columns.
     path = os.path.join(MODELS, f"{arch}.onnx")
     inputs = {i.name: i for i in ort.InferenceSession(path, providers=["CPUExecutionProvider"]).get_inputs()}
-    assert set(inputs) == ({"features", "pca_normals"} | ({"neighbours"} if arch == "dgcnn" else set()))
-    assert meta(path)["geoattn.features"] == "local-pca-v1" and int(meta(path)["geoattn.k"]) == 64
     net, _ = trained(arch)
+    reads_neighbours = arch == "dgcnn" or net.sharp_context
+    assert set(inputs) == ({"features", "pca_normals"} | ({"neighbours"} if reads_neighbours else set()))
+    assert meta(path)["geoattn.features"] == "local-pca-v1" and int(meta(path)["geoattn.k"]) == 64
     assert inputs["features"].shape[2] == (43 if net.offsets else 37) and inputs["pca_normals"].shape[2] == 6
-    if arch == "dgcnn":
+    if reads_neighbours:
         assert inputs["neighbours"].type == "tensor(int64)" and inputs["neighbours"].shape[2] == 16
 
 
@@ -142,7 +143,8 @@ def test_features_from_outside_change_nothing(arch):
     with torch.no_grad():
         n, s = serving(X, wide)
         feat, normals = serving_inputs(X, wide, net.multiscale, net.offsets)
-        n2, s2 = FeaturesInput(serving)(feat, normals, None if arch == "ga" else wide[..., :net.k])
+        graph = FeaturesInput(serving)
+        n2, s2 = graph(feat, normals, wide[..., :net.k] if graph.takes_neighbours else None)
     assert torch.equal(n, n2) and torch.equal(s, s2)
 
 
