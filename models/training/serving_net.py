@@ -14,9 +14,10 @@ as `net.eval()(points)`, up to float rounding, with these rewrites (each one an 
 - The global feature's term of the shared layer: W [g; x_i] = W_g g + W_x x_i, with W_g g computed once per patch
   and broadcast instead of concatenating a copy of g to every point.
 - The two heads' first layers, which read the same input, are one MatMul. With the sharp context, the sharp head's
-  first layer W [h_i; max_j h_j; mean_j h_j] is that MatMul's W_h h_i plus W_max max_j h_j + (W_mean / k) sum_j h_j,
-  added before the activation; the max and the sum each reduce their own gather of h, which the server fuses into
-  one pass over the neighbour rows each (graph_rewrite.rs), never holding the k x C gathered features.
+  first layer W [h_i; max_j h_j; mean_j h_j] is that MatMul's W_h h_i plus W_max max_j h_j + sum_j (W_mean / k) h_j,
+  added before the activation: the mean's product taken per point before the gather (it is linear), so the max and
+  the sum reduce gathers of two different tensors, which the server fuses into one pass over the neighbour rows
+  each (graph_rewrite.rs), never holding the k x C gathered features.
 - The normal head's 3x3 corrections of the PCA normals are products and sums over the last axis, not a batched
   MatMul of 3x3 blocks.
 - Feature-space kNN and attention top-k are unsorted (the max over neighbours and the softmax over them do not
@@ -226,12 +227,13 @@ class ServingNet(nn.Module):
         self.heads_first = nn.Linear(own, first_n.out_features + first_s.out_features)
         self.heads_first.weight.data = torch.cat([first_n.weight.data, first_s.weight.data[:, :own]])
         self.heads_first.bias.data = torch.cat([first_n.bias.data, first_s.bias.data])
-        self.sharp_context_first = None
+        self.context_max = self.context_mean = None
         if self.sharp_context:
-            context = first_s.weight.data[:, own:].clone()
-            context[:, own:] /= net.k  # the mean's columns, applied to the sum
-            self.sharp_context_first = nn.Linear(first_s.in_features - own, first_s.out_features, bias=False)
-            self.sharp_context_first.weight.data = context
+            w = first_s.weight.data
+            self.context_max = nn.Linear(own, first_s.out_features, bias=False)
+            self.context_max.weight.data = w[:, own:2 * own].clone()
+            self.context_mean = nn.Linear(own, first_s.out_features, bias=False)
+            self.context_mean.weight.data = w[:, 2 * own:] / net.k  # summed over the k neighbours
         self.normals_rest = nn.ModuleList([_fold(hn[2], hn[3]), hn[4]])
         self.sharp_rest = nn.ModuleList([_fold(hs[2], hs[3]), hs[4]])
         for p in self.parameters():
@@ -266,14 +268,15 @@ class ServingNet(nn.Module):
         g = torch.matmul(self.emb.weight, cat.transpose(1, 2)).max(dim=-1)[0].unsqueeze(1)
         g = _lrelu(g + self.emb.bias)
         h = _lrelu(_per_row(self.shared_local, cat) + self.shared_global(g))
-        if self.sharp_context_first is None:
+        if self.context_max is None:
             both = _per_row(self.heads_first, h, act=True)
             a, s = both[..., : self.split], both[..., self.split:]
         else:
             both = _per_row(self.heads_first, h)
-            context = torch.cat([gather_neighbors(h, idx).max(dim=2)[0], gather_neighbors(h, idx).sum(dim=2)], dim=-1)
+            near_max = _per_row(self.context_max, gather_neighbors(h, idx).max(dim=2)[0])
+            near_mean = gather_neighbors(_per_row(self.context_mean, h), idx).sum(dim=2)
             a = _lrelu(both[..., : self.split])
-            s = _lrelu(both[..., self.split:] + _per_row(self.sharp_context_first, context))
+            s = _lrelu(both[..., self.split:] + near_max + near_mean)
         a = _per_row(self.normals_rest[1], _per_row(self.normals_rest[0], a, act=True))
         s = _per_row(self.sharp_rest[1], _per_row(self.sharp_rest[0], s, act=True)).squeeze(-1)
         return predicted_normal(a, n16, n64), s

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
-from nets import GeoNet, from_state, widen  # noqa: E402
+from nets import SHAPE_FLAGS, GeoNet, from_state, widen  # noqa: E402
 from pca_features import gather_neighbors  # noqa: E402
 
 CKPT_DIR = os.path.join(os.path.dirname(HERE), "checkpoints")
@@ -383,6 +383,10 @@ def main(argv=None):
     init = None
     if a.init_from and not os.path.exists(ckpt_path):
         st = torch.load(a.init_from, map_location="cpu", weights_only=False)
+        missing = [f for f in SHAPE_FLAGS if st.get(f) and not getattr(net, f)]
+        if missing:  # a net cannot be narrowed: its weights would not fit
+            sys.exit(f"{a.init_from} is a net with {', '.join(missing)}: pass "
+                     + " ".join("--" + f.replace("_", "-") for f in missing))
         widen(st["model"], net)
         origin = data.trained_on(st)
         init = os.path.splitext(os.path.basename(a.init_from))[0] + (f" ({origin})" if origin else "")

@@ -353,31 +353,33 @@ mod tests {
         // GA selects three times in feature space, DGCNN twice (its layer 1 takes the server's xyz kNN). Both
         // activate edge features after a gather in layers 1 and 2; GA in layer 3 too, where DGCNN takes the max
         // over neighbours first. GA's layers 2 and 3 score their chosen pairs (a dot product and a squared
-        // distance each).
+        // distance each); its sharp head takes the max and the sum of its neighbours' shared features.
         // The other maxima (DGCNN's layers 1 and 2 over neighbours, both nets' global max over points) are AxisMax.
-        let fused = ["GatherAddLeakyRelu", "GatherMax", "GatherDot", "GatherSquaredDistance", "MulMax", "AxisMax"];
-        for (file, selections, counts) in [("ga.onnx", 3, [3, 0, 2, 2, 3, 1]), ("dgcnn.onnx", 2, [2, 1, 0, 0, 0, 3])] {
+        let fused =
+            ["GatherAddLeakyRelu", "GatherMax", "GatherSum", "GatherDot", "GatherSquaredDistance", "MulMax", "AxisMax"];
+        let cases = [("ga.onnx", 3, [3, 1, 1, 2, 2, 3, 1]), ("dgcnn.onnx", 2, [2, 1, 0, 0, 0, 0, 3])];
+        for (file, selections, counts) in cases {
             let model = shipped(file);
             assert_eq!((count(&model, "TopK"), count(&model, "RowTopK")), (selections, 0), "{file}");
             let rewritten = for_cpu(&model).unwrap().expect("something to rewrite");
             assert_eq!((count(&rewritten, "TopK"), count(&rewritten, "RowTopK")), (0, selections), "{file}");
-            let [edges, maxima, dots, distances, weighted, whole] = counts;
+            let [edges, maxima, sums, dots, distances, weighted, whole] = counts;
             for (op, n) in fused.iter().zip(counts) {
                 assert_eq!(count(&rewritten, op), n, "{file}: {op}");
             }
             assert_eq!(count(&model, "LeakyRelu") - count(&rewritten, "LeakyRelu"), edges, "{file}");
-            let gathers = edges + maxima + dots + distances;
+            let gathers = edges + maxima + sums + dots + distances;
             assert_eq!(count(&model, "Gather") - count(&rewritten, "Gather"), gathers, "{file}");
             assert_eq!(count(&rewritten, "ReduceMax"), 0, "{file}");
             assert_eq!(count(&model, "ReduceMax"), maxima + weighted + whole, "{file}");
-            assert_eq!(count(&model, "ReduceSum") - count(&rewritten, "ReduceSum"), dots + distances, "{file}");
+            assert_eq!(count(&model, "ReduceSum") - count(&rewritten, "ReduceSum"), sums + dots + distances, "{file}");
             assert_eq!(count(&model, "Sub") - count(&rewritten, "Sub"), distances, "{file}");
             let (before, after) =
                 (onnx::ModelProto::decode(&*model).unwrap(), onnx::ModelProto::decode(&*rewritten).unwrap());
             let (g0, g1) = (before.graph.unwrap(), after.graph.unwrap());
             assert_eq!(g0.initializer, g1.initializer);
             // Each chain of n standard nodes became one node.
-            let gone = 3 * edges + 2 * maxima + 3 * dots + 4 * distances + weighted;
+            let gone = 3 * edges + 2 * (maxima + sums) + 3 * dots + 4 * distances + weighted;
             assert_eq!(g0.node.len(), g1.node.len() + gone, "{file}");
             assert_eq!(before.metadata_props, after.metadata_props);
             assert!(after.opset_import.iter().any(|o| o.domain.as_deref() == Some(DOMAIN)));
