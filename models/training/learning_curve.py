@@ -5,7 +5,8 @@
 
 x: multi-scale steps since the widened single-scale nets, the runs of a lineage one after another (each run starts
 from the previous run's last weights, but ga-ms10sh from the mean of ga-ms7 and ga-ms9, and it trains the sharp
-head alone; ga-ms16nh trains the normals head alone, and the shipped head is its mean with the shorter ga-ms15nh's);
+head alone; ga-ms16nh trains the normals head alone, and the shipped head is its mean with the shorter ga-ms15nh's;
+ga-ms23ctx trains the sharp head with context alone, from that mean);
 y: the validation rows of runs/<run>-history.csv, on the 16 fixed validation patches, clean and with 0.5 h noise
 (train.val_patches), with the patch PCA on the same patches for reference.
 The second figure: the served figures of each run's snapshots (runs/<run>-served.csv, served_curve.py) on the 4
@@ -20,7 +21,7 @@ import os
 HERE = os.path.dirname(os.path.abspath(__file__))
 RUNS = os.path.join(HERE, "runs")
 LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6", "ga-ms7", "ga-ms8", "ga-ms9", "ga-ms10sh",
-                  "ga-ms16nh"],
+                  "ga-ms16nh", "ga-ms23ctx"],
            "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5", "dgcnn-ms6", "dgcnn-ms7", "dgcnn-ms8", "dgcnn-ms9"]}
 SERVED_PANELS = [("clean_ang", "angular loss, clean"), ("noisy_ang", "angular loss, noise 0.5 h"),
                  ("scan_ang", "angular loss, one scanner view"), ("clean_balacc", "sharp balanced accuracy, clean"),
