@@ -89,13 +89,19 @@ def test_multiscale_normal_is_sign_equivariant_and_uses_the_wide_normal():
     assert n[0, 0, 2] > 0.9 and n[0, 0, 0] < -0.3
 
 
+def perturbed(arch, seed, **shape):
+    """A multi-scale GeoNet of `shape` in inference mode, its weights moved off their initial values (the zero
+    last layer of the normals head among them), as a trained net's are."""
+    torch.manual_seed(seed)
+    net = GeoNet(arch, multiscale=True, **shape)
+    for p in net.parameters():
+        p.data.add_(0.05 * torch.randn_like(p))
+    return net.eval()
+
+
 @pytest.mark.parametrize("arch", ["dgcnn", "ga"])
 def test_the_offset_inputs_start_from_the_multiscale_function(arch):
-    torch.manual_seed(3)
-    base = GeoNet(arch, multiscale=True)
-    for p in base.parameters():
-        p.data.add_(0.05 * torch.randn_like(p))
-    base.eval()
+    base = perturbed(arch, 3)
     wide = widen(base.state_dict(), GeoNet(arch, multiscale=True, offsets=True)).eval()
     x = torch.randn(2, 300, 3)
     with torch.no_grad():
@@ -118,11 +124,7 @@ def test_centroid_offsets_point_out_of_a_thin_plate():
 
 @pytest.mark.parametrize("arch", ["dgcnn", "ga"])
 def test_the_sharp_context_starts_from_the_plain_head_and_reads_the_neighbours(arch):
-    torch.manual_seed(4)
-    base = GeoNet(arch, multiscale=True)
-    for p in base.parameters():
-        p.data.add_(0.05 * torch.randn_like(p))
-    base.eval()
+    base = perturbed(arch, 4)
     ctx = widen(base.state_dict(), GeoNet(arch, multiscale=True, sharp_context=True)).eval()
     x = torch.randn(2, 300, 3)
     with torch.no_grad():
@@ -145,11 +147,7 @@ def test_the_sharp_context_starts_from_the_plain_head_and_reads_the_neighbours(a
 @pytest.mark.parametrize("arch", ["dgcnn", "ga"])
 @pytest.mark.parametrize("offsets,sharp_context", [(False, False), (True, False), (False, True)])
 def test_multiscale_serving_net_is_the_trained_function(arch, offsets, sharp_context):
-    torch.manual_seed(2)
-    net = GeoNet(arch, multiscale=True, offsets=offsets, sharp_context=sharp_context)
-    for p in net.parameters():
-        p.data.add_(0.05 * torch.randn_like(p))
-    net.eval()
+    net = perturbed(arch, 2, offsets=offsets, sharp_context=sharp_context)
     x = torch.rand(2, 400, 3) * torch.tensor([1.0, 0.7, 0.3])
     with torch.no_grad():
         n0, s0 = net(x)
