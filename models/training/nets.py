@@ -264,7 +264,8 @@ def widened(state, like):
 
 def widen(state, net):
     """Load a state into a net with more inputs (single-scale into multi-scale, multi-scale into one with the offsets,
-    a sharp head into one with context), `widened` to its shapes, so the widened net computes exactly what `state` did."""
+    a sharp head into one with context), `widened` to its shapes, so the widened net computes exactly what `state`
+    did."""
     net.load_state_dict(widened(state, net.state_dict()))
     return net
 

@@ -293,8 +293,9 @@ def serving_inputs(points, neighbours, multiscale, offsets=False):
 
 class FeaturesInput(nn.Module):
     """A ServingNet whose input features come from outside: (features [B,N,F], pca_normals [B,N,3|6]
-    (, neighbours [B,N,k] int64 where the net reads them: DGCNN's layer 1, the sharp context)) -> (normals, sharp_logit), the function of
-    `serving(points, neighbours)` for the inputs `serving_inputs(points, neighbours)` gives. The local PCAs are
+    (, neighbours [B,N,k] int64 where the net reads them: DGCNN's layer 1, the sharp context)) -> (normals,
+    sharp_logit), the function of `serving(points, neighbours)` for the inputs `serving_inputs(points, neighbours)`
+    gives. The local PCAs are
     thousands of 3 x 3 problems, elementwise work that a graph runtime runs op by op; the server computes them per
     point in one pass."""
 
