@@ -19,7 +19,7 @@ import os
 
 import torch
 
-from nets import SHAPE_FLAGS, widened
+from nets import saved_flags, widened
 
 
 def average(paths, widen=False):
@@ -41,8 +41,7 @@ def average(paths, widen=False):
             mean[k] = models[-1][k].clone()
     tags = [f"{os.path.splitext(os.path.basename(p))[0]} ({s['data']})" for p, s in zip(paths, states) if s.get("data")]
     data = "mean of " + " and ".join(tags) if tags else None
-    flags = {f: bool(states[-1].get(f, False)) for f in SHAPE_FLAGS}
-    return mean, int(states[-1]["step"]), flags, data
+    return mean, int(states[-1]["step"]), saved_flags(states[-1]), data
 
 
 def main(argv=None):

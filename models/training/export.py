@@ -27,7 +27,7 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from data import DATA_RECIPE, trained_on  # noqa: E402
-from nets import IN_FEATS, IN_FEATS_OFFSETS, K, WIDE_K, GeoNet, from_state  # noqa: E402
+from nets import IN_FEATS, IN_FEATS_OFFSETS, K, WIDE_K, GeoNet, from_state, weights_file  # noqa: E402
 from serving_net import FeaturesInput, ServingNet, serving_inputs  # noqa: E402
 
 MODELS_DIR = os.path.dirname(HERE)
@@ -205,8 +205,7 @@ def main(argv=None):
     for arch in a.arch:
         net, step = load_net(arch, a.checkpoint.get(arch))
         if a.out_dir == MODELS_DIR:  # the exact weights behind the shipped files (used by the parity test)
-            torch.save({"model": net.state_dict(), "step": step, **net.shape_flags()},
-                       os.path.join(CKPT_DIR, f"{arch}-export.pt"))
+            torch.save(weights_file(net, step), os.path.join(CKPT_DIR, f"{arch}-export.pt"))
         p = export(net, arch, step, a.out_dir, a.metrics, a.contract, a.patch_points)
         check(p)
         print(f"exported {p} (step {step})", flush=True)

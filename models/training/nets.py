@@ -37,7 +37,7 @@ IN_FEATS_MULTISCALE = 37
 OFFSET_KS = (16, WIDE_K)
 IN_FEATS_OFFSETS = IN_FEATS_MULTISCALE + 3 * len(OFFSET_KS)
 SHARED = 256
-# The flags that set a GeoNet's shape, saved with its weights (`shape_flags`, `from_state`).
+# The flags that set a GeoNet's shape, saved with its weights (`GeoNet.shape_flags`, `saved_flags`).
 SHAPE_FLAGS = ("multiscale", "offsets", "sharp_context")
 
 
@@ -247,9 +247,19 @@ class GeoNet(nn.Module):
         return {f: getattr(self, f) for f in SHAPE_FLAGS}
 
 
+def saved_flags(st):
+    """The SHAPE_FLAGS of the net a checkpoint or weights file `st` holds (a flag it does not name is off)."""
+    return {f: bool(st.get(f, False)) for f in SHAPE_FLAGS}
+
+
+def weights_file(net, step):
+    """What a weights-only file holds: the weights, their step and the net's shape flags."""
+    return {"model": net.state_dict(), "step": step, **net.shape_flags()}
+
+
 def from_state(st, arch):
     """The untrained GeoNet of `arch` whose shape a checkpoint's weights have (its SHAPE_FLAGS)."""
-    return GeoNet(arch, **{f: bool(st.get(f, False)) for f in SHAPE_FLAGS})
+    return GeoNet(arch, **saved_flags(st))
 
 
 def widened(state, like):

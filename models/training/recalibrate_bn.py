@@ -23,7 +23,7 @@ from torch.optim.swa_utils import update_bn
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from nets import SHAPE_FLAGS, from_state  # noqa: E402
+from nets import from_state, saved_flags  # noqa: E402
 from train import add_data_arguments, served_count, server_sampler, training_batch, training_data  # noqa: E402
 
 
@@ -70,8 +70,7 @@ def main(argv=None):
     server = server_sampler(a, clouds, w, corruption, 3000 + a.seed) if served else None
     state = recalibrated(st, arch, batches(sampler, server, a.batches, a.batch, served))
     data = st.get("data")
-    flags = {f: bool(st.get(f, False)) for f in SHAPE_FLAGS}
-    torch.save({"model": state, "step": int(st["step"]), **flags, "arch": arch,
+    torch.save({"model": state, "step": int(st["step"]), **saved_flags(st), "arch": arch,
                 "data": (f"{data}; " if data else "") + f"BatchNorm statistics of {a.batches} batches of {data_tag}",
                 "recalibrated_from": a.checkpoint}, a.out)
     print(f"{a.out}: {arch}, BatchNorm statistics over {a.batches} batches of {a.batch} ({data_tag})")

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import data  # noqa: E402
-from nets import SHAPE_FLAGS, GeoNet, from_state, widen  # noqa: E402
+from nets import GeoNet, from_state, saved_flags, weights_file, widen  # noqa: E402
 from pca_features import gather_neighbors  # noqa: E402
 
 CKPT_DIR = os.path.join(os.path.dirname(HERE), "checkpoints")
@@ -383,7 +383,7 @@ def main(argv=None):
     init = None
     if a.init_from and not os.path.exists(ckpt_path):
         st = torch.load(a.init_from, map_location="cpu", weights_only=False)
-        missing = [f for f in SHAPE_FLAGS if st.get(f) and not getattr(net, f)]
+        missing = [f for f, on in saved_flags(st).items() if on and not getattr(net, f)]
         if missing:  # a net cannot be narrowed: its weights would not fit
             sys.exit(f"{a.init_from} is a net with {', '.join(missing)}: pass "
                      + " ".join("--" + f.replace("_", "-") for f in missing))
@@ -484,8 +484,7 @@ def main(argv=None):
         if step % a.ckpt_every == 0 or step == stop:
             save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
         if step % a.snap_every == 0:
-            torch.save({"model": net.state_dict(), "step": step, **net.shape_flags()},
-                       os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
+            torch.save(weights_file(net, step), os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
     save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
     print(f"done {name} at step {step}, wall {wall:.0f}s", flush=True)
 
