@@ -86,23 +86,15 @@ pub fn gather_reduce(
     let reshaped = reshape(&gathered_shape(data.shape, indices.shape)?, target)?;
     let rank = reshaped.len();
     let width = data.row_len();
-    let rows = data.shape[0];
     let rows_of_width = width > 0 && rank >= 2 && reshaped[rank - 1] as usize == width;
     match (reduction, other) {
         (Reduction::Max | Reduction::Sum, _) if rows_of_width && axis_of(axis, rank)? == rank - 2 => {
             // out [.., P, C]: the largest (the sum) of each point's k neighbour rows, channel by channel.
-            let (start, combine) = start_and_combine(reduction);
             let k = reshaped[rank - 2] as usize;
-            for (index, out) in indices.data.chunks_exact(k).zip(out.chunks_exact_mut(width)) {
-                out.fill(start);
-                for &i in index {
-                    let r = row_of(i, rows)?;
-                    for (o, &v) in out.iter_mut().zip(&data.data[r * width..(r + 1) * width]) {
-                        *o = combine(*o, v);
-                    }
-                }
+            match reduction {
+                Reduction::Max => fold_neighbour_rows(data, indices.data, k, out, f32::NEG_INFINITY, max_nan),
+                _ => fold_neighbour_rows(data, indices.data, k, out, 0.0, |a, b| a + b),
             }
-            Ok(())
         }
         (Reduction::Dot | Reduction::SquaredDistance, Some(own))
             if rows_of_width
@@ -114,15 +106,11 @@ pub fn gather_reduce(
         {
             // out [.., P, k]: one number per (point, neighbour) pair from their two rows.
             let k = reshaped[rank - 2] as usize;
-            for ((index, out), own) in
-                indices.data.chunks_exact(k).zip(out.chunks_exact_mut(k)).zip(own.data.chunks_exact(width))
-            {
-                for (&i, o) in index.iter().zip(out.iter_mut()) {
-                    let r = row_of(i, rows)?;
-                    *o = row_sum(reduction, &data.data[r * width..(r + 1) * width], own);
-                }
+            match reduction {
+                // A constant reduction per call, so that `term`'s match folds away in the inner loop.
+                Reduction::Dot => pair_rows(data, indices.data, own.data, k, out, |g, o| Reduction::Dot.term(g, o)),
+                _ => pair_rows(data, indices.data, own.data, k, out, |g, o| Reduction::SquaredDistance.term(g, o)),
             }
-            Ok(())
         }
         (reduction, other) => {
             // Any other shapes: the chain's tensors one after another.
@@ -142,6 +130,30 @@ pub fn gather_reduce(
     }
 }
 
+/// Each point's `k` neighbour rows of `data` folded into its row of `out`, channel by channel. Generic in `combine`
+/// so that the inner loop is one vector instruction per lane group, not a call per element.
+#[inline]
+fn fold_neighbour_rows(
+    data: View<f32>,
+    indices: &[i64],
+    k: usize,
+    out: &mut [f32],
+    start: f32,
+    combine: impl Fn(f32, f32) -> f32,
+) -> Result<(), String> {
+    let (width, rows) = (data.row_len(), data.shape[0]);
+    for (index, out) in indices.chunks_exact(k).zip(out.chunks_exact_mut(width)) {
+        out.fill(start);
+        for &i in index {
+            let r = row_of(i, rows)?;
+            for (o, &v) in out.iter_mut().zip(&data.data[r * width..(r + 1) * width]) {
+                *o = combine(*o, v);
+            }
+        }
+    }
+    Ok(())
+}
+
 /// The reduction's identity and how it folds one more term in.
 fn start_and_combine(reduction: Reduction) -> (f32, fn(f32, f32) -> f32) {
     match reduction {
@@ -150,18 +162,39 @@ fn start_and_combine(reduction: Reduction) -> (f32, fn(f32, f32) -> f32) {
     }
 }
 
-/// Sum over a row pair of the reduction's terms, in eight lanes the compiler vectorises.
+/// For each point's `k` neighbour rows of `data`, the sum of `term` over the row and the point's own row of `own`,
+/// into the point's `k` entries of `out`. Generic in `term`, as [`fold_neighbour_rows`] is in its fold.
 #[inline]
-fn row_sum(reduction: Reduction, g: &[f32], o: &[f32]) -> f32 {
+fn pair_rows(
+    data: View<f32>,
+    indices: &[i64],
+    own: &[f32],
+    k: usize,
+    out: &mut [f32],
+    term: impl Fn(f32, f32) -> f32 + Copy,
+) -> Result<(), String> {
+    let (width, rows) = (data.row_len(), data.shape[0]);
+    for ((index, out), own) in indices.chunks_exact(k).zip(out.chunks_exact_mut(k)).zip(own.chunks_exact(width)) {
+        for (&i, o) in index.iter().zip(out.iter_mut()) {
+            let r = row_of(i, rows)?;
+            *o = row_sum(&data.data[r * width..(r + 1) * width], own, term);
+        }
+    }
+    Ok(())
+}
+
+/// Sum over a row pair of `term`, in eight lanes the compiler vectorises.
+#[inline]
+fn row_sum(g: &[f32], o: &[f32], term: impl Fn(f32, f32) -> f32) -> f32 {
     let mut lanes = [0.0f32; 8];
     let (gc, oc) = (g.chunks_exact(8), o.chunks_exact(8));
     let (gr, or) = (gc.remainder(), oc.remainder());
     for (g8, o8) in gc.zip(oc) {
         for ((l, &a), &b) in lanes.iter_mut().zip(g8).zip(o8) {
-            *l += reduction.term(a, b);
+            *l += term(a, b);
         }
     }
-    let tail: f32 = gr.iter().zip(or).map(|(&a, &b)| reduction.term(a, b)).sum();
+    let tail: f32 = gr.iter().zip(or).map(|(&a, &b)| term(a, b)).sum();
     lanes.iter().sum::<f32>() + tail
 }
 
