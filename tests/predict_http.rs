@@ -235,13 +235,13 @@ fn concurrent_requests_are_batched() {
 }
 
 #[test]
-fn learned_models_answer_the_same_plane_at_any_scale() {
-    // The networks square coordinates: a raw 1e20 overflows f32, a raw 1e-20 vanishes. The server hands
-    // them patches already centred and scaled into the unit ball, so the scale is nobody's business.
+fn every_model_answers_the_same_plane_at_any_scale() {
+    // The networks and the classical model square coordinates: a raw 1e20 overflows f32, a raw 1e-20 vanishes.
+    // The server brings the cloud into its unit frame first, so the scale is nobody's business.
     let server = Server::start(&[]);
     let n = normalize([0.2, -0.3, 0.93]);
     let unit = plane(40, n);
-    for model in ["ga", "dgcnn"] {
+    for model in ["ga", "dgcnn", "pca"] {
         for scale in [1e-20f32, 1.0, 1e20] {
             let pts: Vec<[f32; 3]> = unit.iter().map(|p| p.map(|c| (c + 5.0) * scale)).collect();
             let r = server.post(

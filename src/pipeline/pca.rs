@@ -8,7 +8,7 @@ use crate::cancel::Cancel;
 use crate::error::Result;
 use crate::geometry::knn::KnnIndex;
 use crate::geometry::pca::{noise_aware_threshold, pca_cancellable, sharp_probability};
-use crate::geometry::{Point, gather, morton_order, scatter};
+use crate::geometry::{Point, UnitFrame, gather, morton_order, scatter};
 
 impl Pipeline {
     pub(super) async fn run_pca(
@@ -21,11 +21,20 @@ impl Pipeline {
         let params = self.config.pca;
         let (normals, probability, t_pca, t_orient) = cancellable("pca", cancel, &self.metrics, move |stop| {
             let t = Instant::now();
+            // In the cloud's unit frame, as the learned models' passes: squared distances and covariances of a
+            // cloud at 1e20 (or 1e-20) would overflow (underflow) f32, and the answer does not change under it.
+            let frame = UnitFrame::of(&points);
+            let unit = frame.apply_all(&points);
+            let how = match how {
+                Orient::Viewpoint(v) => Orient::Viewpoint(frame.apply(v)),
+                other => other,
+            };
             // The stage runs on a copy in Morton order, so that the neighbour searches and covariances (and
             // the orientation after them) read memory close to what they just read: in arrival order a
             // cloud larger than the caches is read at random.
-            let order = morton_order(&points);
-            let sorted = gather(&order, &points);
+            let order = morton_order(&unit);
+            let sorted = gather(&order, &unit);
+            drop(unit);
             let index = KnnIndex::new(&sorted);
             let out = pca_cancellable(&sorted, &index, params.k, stop)?;
             drop(index);

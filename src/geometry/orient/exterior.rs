@@ -30,9 +30,9 @@ use super::super::{Cancel, Cancelled, Point as Vec3, bounding_box, cross, dist2,
 /// a cell, so that plates a few sampling distances thick keep empty space inside (a coarser grid makes them
 /// solid, and their contact faces get no view). On larger clouds cells grow beyond the sampling distance,
 /// which closes only slots and cavities narrower than a few cells.
-const MAX_CELLS: usize = 1 << 24;
+pub(super) const MAX_CELLS: usize = 1 << 24;
 /// Empty border layers around the cloud's bounding box, so the outside is one connected region.
-const PAD: usize = 2;
+pub(super) const PAD: usize = 2;
 /// Radius of each point's disc, in units of the distance to its k-th neighbour (about 1.8 sampling
 /// distances at k = 10): random sampling leaves gaps of about that size.
 const DISC_RADIUS: f32 = 1.0;
@@ -341,6 +341,24 @@ pub(super) fn hull_directions() -> [Vec3; 26] {
     directions
 }
 
+/// The cell size (from `spacing` up, coarsened by 15% at a time) and the cells per axis of the finest grid of at
+/// most `max_cells` cells that covers `extent` with [`PAD`] cells on every side; `None` if no finite cell does.
+pub(super) fn grid_dims(extent: [f32; 3], spacing: f32, max_cells: usize) -> Option<(f32, [usize; 3])> {
+    let mut cell = spacing;
+    loop {
+        // In f64: a cloud a trillion spacings across (one stray point far out) has more cells per axis than
+        // a usize counts, and the grid coarsens until the product fits.
+        let dims = extent.map(|e| (f64::from(e) / f64::from(cell)).floor() + (1 + 2 * PAD) as f64);
+        if dims.iter().product::<f64>() <= max_cells as f64 {
+            return Some((cell, dims.map(|d| d as usize)));
+        }
+        if !cell.is_finite() {
+            return None;
+        }
+        cell *= 1.15;
+    }
+}
+
 /// The grid's verdicts alone; `reach` is each point's distance to its k-th neighbour.
 fn grid_views(points: &[Vec3], normals: &[Vec3], reach: &[f32], spacing: f32, max_cells: usize) -> Vec<View> {
     let n = points.len();
@@ -351,13 +369,8 @@ fn grid_views(points: &[Vec3], normals: &[Vec3], reach: &[f32], spacing: f32, ma
     if !extent.iter().all(|e| e.is_finite()) || !spacing.is_finite() {
         return none();
     }
-    let mut cell = spacing;
-    let dims = loop {
-        let dims = extent.map(|e| (e / cell).floor() as usize + 1 + 2 * PAD);
-        if dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).is_some_and(|c| c <= max_cells) {
-            break dims;
-        }
-        cell *= 1.15;
+    let Some((cell, dims)) = grid_dims(extent, spacing, max_cells) else {
+        return none();
     };
     let origin = [0, 1, 2].map(|a| lo[a] - PAD as f32 * cell);
     let lattice = Lattice { origin, cell, inv_cell: 1.0 / cell, dims };

@@ -281,3 +281,19 @@ fn tiny_clouds_do_not_panic() {
     let mut same = vec![[0.0, 0.0, 1.0]; 3];
     orient_consistent(&[[0.0; 3]; 3], &mut same, None);
 }
+
+#[test]
+fn a_cloud_far_wider_than_its_sampling_gets_a_coarser_grid_that_covers_it() {
+    // A patch sampled at 1e-12 and one point 1e14 away: 1e26 spacings across, more cells per axis than a
+    // usize counts. The grid coarsens until it fits, and still covers the whole extent with its padding.
+    for (extent, spacing) in [([1e14f32, 1e-6, 1e-6], 1e-12f32), ([3.0e38, 3.0e38, 3.0e38], 1e-30), ([1.0; 3], 0.01)] {
+        let (cell, dims) = exterior::grid_dims(extent, spacing, exterior::MAX_CELLS).expect("a grid");
+        assert!(dims.iter().map(|&d| d as f64).product::<f64>() <= exterior::MAX_CELLS as f64, "{dims:?}");
+        for (e, d) in extent.iter().zip(dims) {
+            assert!(
+                d >= 1 + 2 * exterior::PAD && (d - 2 * exterior::PAD) as f64 * cell as f64 >= *e as f64,
+                "{e} in {d} cells of {cell}"
+            );
+        }
+    }
+}
