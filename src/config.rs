@@ -193,6 +193,17 @@ pub struct ServeArgs {
     /// RESOURCE_EXHAUSTED.
     #[arg(long, env = "GEOATTN_GRPC_MAX_STREAM_POINTS", default_value_t = 0)]
     pub grpc_max_stream_points: usize,
+    /// gRPC PredictStream scanner mode: the most points the scans of all streams may hold together (0: four
+    /// times --max-points). It bounds the memory of every stream together, however many connections and streams
+    /// there are; a frame that finds it spent is answered RESOURCE_EXHAUSTED (retry later), and a stream's points
+    /// are given back when it ends.
+    #[arg(long, env = "GEOATTN_GRPC_STREAM_POINTS_BUDGET", default_value_t = 0)]
+    pub grpc_stream_points_budget: usize,
+    /// gRPC: calls one connection may have open at once (HTTP/2 SETTINGS_MAX_CONCURRENT_STREAMS); the client
+    /// waits for one to end before it opens another.
+    #[arg(long, env = "GEOATTN_GRPC_MAX_CONCURRENT_STREAMS", default_value_t = 64,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    pub grpc_max_concurrent_streams: u32,
     /// API key: when set, every route and RPC but liveness, readiness, /metrics, /docs, /openapi.json and gRPC
     /// health needs `Authorization: Bearer <key>` (HTTP 401 / UNAUTHENTICATED otherwise).
     #[arg(long, env = "GEOATTN_API_KEY", hide_env_values = true, conflicts_with = "api_key_file")]

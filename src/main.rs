@@ -111,6 +111,11 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
         max_message_bytes: args.grpc_max_message_bytes,
         stream_concurrency: args.grpc_stream_concurrency,
         max_stream_points: if args.grpc_max_stream_points == 0 { usize::MAX } else { args.grpc_max_stream_points },
+        stream_points_budget: match args.grpc_stream_points_budget {
+            0 => args.engine.max_points.saturating_mul(4),
+            budget => budget,
+        },
+        max_concurrent_streams: args.grpc_max_concurrent_streams,
         api_key,
         handshake_timeout: limits.header_read,
         max_connections: limits.max_connections,

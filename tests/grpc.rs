@@ -132,8 +132,10 @@ async fn message_size_limit_is_configurable_and_explained() {
     let mut c = client(&server).await;
     let big = plane(100); // 10k points = 120 kB
     let e = c.predict(request(&big, "pca")).await.unwrap_err();
-    assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
-    assert!(e.message().contains("too large") && e.message().contains("100000"), "{}", e.message());
+    // As HTTP answers a body over its limit: the table's body_too_large, with the limit in the message.
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert_eq!(e.metadata().get("geoattn-error-kind").unwrap(), "body_too_large", "{e:?}");
+    assert!(e.message().contains("larger than the limit") && e.message().contains("100000"), "{}", e.message());
     assert!(c.predict(request(&plane(50), "pca")).await.is_ok(), "30 kB fits");
 }
 
@@ -484,7 +486,7 @@ async fn scans_of_one_stream_stay_within_the_point_limit() {
         got.push(a.unwrap());
     }
     assert!(got[0].error.is_none() && got[1].error.is_none());
-    assert_eq!(got[2].error.as_ref().expect("over the limit").kind, "too_many_points");
+    assert_eq!(got[2].error.as_ref().expect("over the limit").kind, "stream_points_exceeded");
     assert!(got[3].error.is_none(), "{:?}", got[3].error);
     let finals: Vec<(&str, u64)> = got[4..].iter().map(|f| (f.scan_id.as_str(), f.context_points)).collect();
     assert_eq!(finals, [("a", 800), ("b", 100)]);

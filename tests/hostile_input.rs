@@ -197,3 +197,52 @@ async fn made_up_model_names_neither_become_labels_nor_come_back_whole() {
     assert!(unknown.iter().any(|l| l.contains("protocol=\"http\"") && l.ends_with(" 3")), "{unknown:?}");
     assert!(unknown.iter().any(|l| l.contains("protocol=\"grpc\"") && l.ends_with(" 1")), "{unknown:?}");
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn grpc_messages_over_the_limits_answer_from_the_error_table() {
+    let server = Server::start(&["--max-points", "1000", "--grpc-max-message-bytes", "65536"]);
+    let mut c =
+        pb::point_cloud_service_client::PointCloudServiceClient::connect(format!("http://{}", server.grpc_addr))
+            .await
+            .unwrap()
+            .max_encoding_message_size(1 << 20);
+    let predict =
+        |floats: usize| pb::PredictRequest { model: "pca".into(), points: vec![0.5; floats], ..Default::default() };
+    // Over the message limit: tonic's OUT_OF_RANGE becomes the table's body_too_large, as HTTP's 413.
+    let e = c.predict(predict(3 * 6000)).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert_eq!(e.metadata().get("geoattn-error-kind").unwrap(), "body_too_large", "{e:?}");
+    // Within it but over --max-points: refused before the floats become points.
+    let e = c.predict(predict(3 * 1001)).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert_eq!(e.metadata().get("geoattn-error-kind").unwrap(), "too_many_points", "{e:?}");
+    let metrics = server.get("/metrics").text();
+    assert!(metrics.contains("geoattn_errors_total{kind=\"body_too_large\"} 1"), "{metrics}");
+}
+
+#[test]
+fn kserve_parameters_of_the_wrong_kind_are_refused_not_ignored() {
+    let server = Server::start(&[]);
+    let square: Vec<f32> = plane(4, [0.0, 0.0, 1.0]).into_iter().flatten().collect();
+    let body = json!({"inputs": [{"name": "points", "shape": [16, 3], "datatype": "FP32", "data": square}],
+                      "parameters": {"orient": 1}});
+    let r = server.post_json("/v2/models/pca/infer", &body);
+    assert_eq!(r.status, 400, "{}", r.text());
+    assert!(r.json()["error"].as_str().unwrap().contains("orient"), "{}", r.text());
+
+    // Values sent twice, as JSON `data` and as binary bytes: which one is meant is not ours to guess.
+    let header = serde_json::to_vec(&json!({"inputs": [{"name": "points", "shape": [16, 3], "datatype": "FP32",
+        "data": square, "parameters": {"binary_data_size": 192}}]}))
+    .unwrap();
+    let mut binary = header.clone();
+    binary.extend(square.iter().flat_map(|v| v.to_le_bytes()));
+    let len = header.len().to_string();
+    let r = server.request(
+        "POST",
+        "/v2/models/pca/infer",
+        &[("Content-Type", "application/octet-stream"), ("Inference-Header-Content-Length", &len)],
+        &binary,
+    );
+    assert_eq!(r.status, 400, "{}", r.text());
+    assert!(r.json()["error"].as_str().unwrap().contains("both"), "{}", r.text());
+}

@@ -20,7 +20,7 @@ use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
 use crate::error::{Error, Result};
 use crate::formats::Format;
-use crate::pipeline::scan::{FramePlace, FrameViews, ScanFrame, StreamScans};
+use crate::pipeline::scan::{FramePlace, FrameViews, ScanBudget, ScanFrame, StreamScans};
 use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, Rotations};
 
 /// The generated code, also reachable through this adapter for clients that name it so.
@@ -35,6 +35,10 @@ pub struct GrpcConfig {
     pub stream_concurrency: usize,
     /// Scanner mode: the most points the scans of one stream may hold together (never above the cloud limit).
     pub max_stream_points: usize,
+    /// Scanner mode: the most points the scans of all streams may hold together.
+    pub stream_points_budget: usize,
+    /// Calls (streams) one connection may have open at once; HTTP/2 refuses the stream past it.
+    pub max_concurrent_streams: u32,
     /// Needed by every method but health and KServe liveness/readiness.
     pub api_key: ApiKey,
     /// A new connection must send the HTTP/2 preface within this time.
@@ -56,11 +60,12 @@ pub struct PointCloudService {
     serving: Serving,
     stream_concurrency: usize,
     max_stream_points: usize,
+    budget: ScanBudget,
 }
 
 impl PointCloudService {
-    pub fn new(serving: Serving, stream_concurrency: usize, max_stream_points: usize) -> Self {
-        Self { serving, stream_concurrency: stream_concurrency.max(1), max_stream_points }
+    pub fn new(serving: Serving, stream_concurrency: usize, max_stream_points: usize, budget: ScanBudget) -> Self {
+        Self { serving, stream_concurrency: stream_concurrency.max(1), max_stream_points, budget }
     }
 }
 
@@ -104,8 +109,9 @@ fn options(r: &pb::PredictRequest) -> Result<Options> {
     Ok(Options { model, outputs, orient, rotations, refine })
 }
 
-/// The request's cloud, handed to the pipeline undecoded (bytes) or as points (floats).
-fn input(r: pb::PredictRequest) -> Result<Input> {
+/// The request's cloud, handed to the pipeline undecoded (bytes) or as points (floats), the floats counted
+/// against `max_points` before they are copied into points.
+fn input(r: pb::PredictRequest, max_points: usize) -> Result<Input> {
     match (r.points_f32le.is_empty(), r.points.is_empty()) {
         (false, false) => Err(Error::InvalidParameter {
             name: "points",
@@ -117,6 +123,9 @@ fn input(r: pb::PredictRequest) -> Result<Input> {
             let floats = r.points;
             if floats.len() % 3 != 0 {
                 return Err(Error::WrongShape { index: floats.len() / 3, found: floats.len() % 3 });
+            }
+            if floats.len() / 3 > max_points {
+                return Err(Error::TooManyPoints { count: floats.len() / 3, max: max_points });
             }
             let points = floats.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
             Ok(Input::Points { points, decode: t.elapsed() })
@@ -196,9 +205,11 @@ impl PointCloudService {
             .request
             .ok_or_else(|| Error::InvalidParameter { name: "request", message: "the frame has no `request`".into() })?;
         let opts = options(&request)?;
+        let pipeline = self.serving.pipeline()?;
+        let max_points = pipeline.config().max_points;
         if !frame.accumulate || frame.scan_id.is_empty() {
             let request = PredictRequest {
-                input: input(request)?,
+                input: input(request, max_points)?,
                 model: opts.model,
                 outputs: opts.outputs,
                 orient: opts.orient,
@@ -207,8 +218,7 @@ impl PointCloudService {
             };
             return Ok(Job::Run { id: frame.id, scan_id: frame.scan_id, request, place: None });
         }
-        let pipeline = self.serving.pipeline()?;
-        let (points, decode) = input(request)?.decode(pipeline.config().max_points)?;
+        let (points, decode) = input(request, max_points)?.decode(max_points)?;
         let scan_frame = ScanFrame {
             model: opts.model,
             outputs: opts.outputs,
@@ -280,8 +290,9 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
     ) -> std::result::Result<Response<pb::PredictResponse>, Status> {
         let r = request.into_inner();
         let prepared = options(&r).and_then(|o| {
+            let max_points = self.serving.pipeline()?.config().max_points;
             Ok(PredictRequest {
-                input: input(r)?,
+                input: input(r, max_points)?,
                 model: o.model,
                 outputs: o.outputs,
                 orient: o.orient,
@@ -309,12 +320,14 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
         &self,
         request: Request<Streaming<pb::Frame>>,
     ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
-        let scans = Arc::new(StreamScans::new(self.max_stream_points));
+        let scans = Arc::new(StreamScans::new(self.max_stream_points, self.budget.clone()));
         let (svc, svc_final, scans_final) = (self.clone(), self.clone(), scans.clone());
         let answers = request
             .into_inner()
             .map(move |item| {
-                let job = item.map(|frame| svc.prepare(&scans, frame)).map_err(caller_fault);
+                let job = item
+                    .map(|frame| svc.prepare(&scans, frame))
+                    .map_err(|status| caller_fault(status, svc.serving.metrics()));
                 let svc = svc.clone();
                 async move {
                     match job {
@@ -403,6 +416,7 @@ impl GrpcServer {
             self.serving.clone(),
             config.stream_concurrency,
             config.max_stream_points,
+            ScanBudget::new(config.stream_points_budget),
         ))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
@@ -423,6 +437,7 @@ impl GrpcServer {
             .map_err(|e| format!("reflection: {e}"))?;
 
         tonic::transport::Server::builder()
+            .max_concurrent_streams(Some(config.max_concurrent_streams))
             .http2_keepalive_interval(Some(config.keepalive_interval))
             .http2_keepalive_timeout(Some(config.keepalive_timeout))
             // Streams are not cut: their handlers answer at once, the timeout bounds only unary calls.

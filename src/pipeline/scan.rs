@@ -38,8 +38,10 @@
 
 use std::collections::HashMap;
 use std::ops::Range;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
+
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::{Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, RefinePasses, Rotations};
 use crate::error::{Error, Result};
@@ -155,11 +157,43 @@ impl Scan {
     }
 }
 
+/// Longest scan id a stream keeps, in bytes: each id is stored with its scan and echoed in its every answer.
+pub const MAX_SCAN_ID_BYTES: usize = 256;
+/// Most scans one stream holds at once: each keeps its own index and ends in a whole-scan request.
+pub const MAX_SCANS_PER_STREAM: usize = 64;
+
+/// The points all the streams of a server may hold at once, shared by their [`StreamScans`]: one stream's
+/// cap bounds what one stream holds, this bounds what all of them hold, however many connections and
+/// streams there are. A frame that finds it spent is answered as an overload (retry later); a stream's
+/// points return to it when the stream ends.
+#[derive(Clone)]
+pub struct ScanBudget(Arc<Semaphore>);
+
+impl ScanBudget {
+    pub fn new(points: usize) -> Self {
+        Self(Arc::new(Semaphore::new(points.min(Semaphore::MAX_PERMITS))))
+    }
+
+    /// Points still free.
+    pub fn available(&self) -> usize {
+        self.0.available_permits()
+    }
+
+    fn take(&self, points: usize) -> Result<OwnedSemaphorePermit> {
+        let overloaded = || Error::Overloaded { queue: "scanner-stream points".into() };
+        let n = u32::try_from(points).map_err(|_| overloaded())?;
+        self.0.clone().try_acquire_many_owned(n).map_err(|_| overloaded())
+    }
+}
+
 #[derive(Default)]
 struct State {
     by_id: HashMap<String, Scan>,
     /// Scan ids in the order their first frame came.
     order: Vec<String>,
+    /// The points all the scans hold together, and their share of the server's budget.
+    held: usize,
+    permits: Option<OwnedSemaphorePermit>,
 }
 
 /// The scans of one stream. Frames are added in arrival order, so that a frame's context is exactly the
@@ -168,31 +202,43 @@ pub struct StreamScans {
     state: Mutex<State>,
     /// The most points the scans of the stream may hold together.
     max_points: usize,
+    budget: ScanBudget,
 }
 
 impl StreamScans {
-    pub fn new(max_points: usize) -> Self {
-        Self { state: Mutex::default(), max_points }
+    pub fn new(max_points: usize, budget: ScanBudget) -> Self {
+        Self { state: Mutex::default(), max_points, budget }
     }
 
     /// Add `frame` to the scan `scan_id`, refusing it when the stream would hold more points than its cap or
-    /// the cloud limit, or when it starts a scan with a model that is not served.
+    /// the cloud limit, when its id is longer than [`MAX_SCAN_ID_BYTES`], when it would start a scan past
+    /// [`MAX_SCANS_PER_STREAM`], or when it starts a scan with a model that is not served.
     pub fn add(&self, pipeline: &Pipeline, scan_id: &str, frame: ScanFrame) -> Result<AddedFrame> {
-        let max_points = pipeline.config().max_points;
+        if scan_id.len() > MAX_SCAN_ID_BYTES {
+            return Err(Error::InvalidParameter {
+                name: "scan_id",
+                message: format!("{} bytes, more than the limit of {MAX_SCAN_ID_BYTES}", scan_id.len()),
+            });
+        }
         let mut state = self.state.lock().expect("scan state");
         let state = &mut *state;
         // All the scans of one stream together stay within the stream's cap and the cloud limit: the cap
         // bounds the memory one stream holds, and the cost of its final messages.
-        let held: usize = state.by_id.values().map(|s| s.index.len()).sum();
-        let count = held + frame.points.len();
-        if count > self.max_points.min(max_points) {
-            return Err(if self.max_points < max_points {
-                Error::StreamPointsExceeded { count, max: self.max_points }
-            } else {
-                Error::TooManyPoints { count, max: max_points }
+        let count = state.held + frame.points.len();
+        let max = self.max_points.min(pipeline.config().max_points);
+        if count > max {
+            return Err(Error::StreamPointsExceeded { count, max });
+        }
+        let known = state.by_id.contains_key(scan_id);
+        if !known && state.by_id.len() >= MAX_SCANS_PER_STREAM {
+            return Err(Error::InvalidParameter {
+                name: "scan_id",
+                message: format!("a stream holds at most {MAX_SCANS_PER_STREAM} scans; end the stream to start more"),
             });
         }
-        if !state.by_id.contains_key(scan_id) {
+        // Dropped, so given back, if the frame is refused below.
+        let permit = self.budget.take(frame.points.len())?;
+        if !known {
             // The first frame fixes the scan's model, outputs, rotations and refinement; check the model before keeping any point.
             let served = pipeline.model(&frame.model)?;
             let reach = match served.patch_points() {
@@ -218,6 +264,11 @@ impl StreamScans {
         let scan = state.by_id.get_mut(scan_id).expect("inserted above");
         let start = scan.index.len();
         scan.index.append(&frame.points);
+        state.held += frame.points.len();
+        match &mut state.permits {
+            Some(held) => held.merge(permit),
+            none => *none = Some(permit),
+        }
         let in_scan = start..scan.index.len();
         let viewpoint = match frame.orient {
             Orient::Viewpoint(v) => Some(v),
@@ -346,7 +397,7 @@ mod tests {
 
     #[test]
     fn each_frame_is_answered_with_the_frames_of_its_scan_before_it() {
-        let (p, scans) = (pipeline(1000), StreamScans::new(1000));
+        let (p, scans) = (pipeline(1000), StreamScans::new(1000, ScanBudget::new(usize::MAX)));
         let first = scans.add(&p, "a", frame(PCA_MODEL, 10, Orient::Consistent)).unwrap();
         let other = scans.add(&p, "b", frame(PCA_MODEL, 4, Orient::None)).unwrap();
         let second = scans.add(&p, "a", frame("ignored after the first frame", 5, Orient::None)).unwrap();
@@ -371,19 +422,56 @@ mod tests {
     #[test]
     fn a_stream_holds_at_most_its_cap_and_the_cloud_limit() {
         let p = pipeline(100);
-        let capped = StreamScans::new(30);
+        let capped = StreamScans::new(30, ScanBudget::new(usize::MAX));
         capped.add(&p, "a", frame(PCA_MODEL, 20, Orient::None)).unwrap();
         let e = capped.add(&p, "b", frame(PCA_MODEL, 11, Orient::None)).err().unwrap();
         assert!(matches!(e, Error::StreamPointsExceeded { count: 31, max: 30 }), "{e}");
-        let uncapped = StreamScans::new(usize::MAX);
+        let uncapped = StreamScans::new(usize::MAX, ScanBudget::new(usize::MAX));
         uncapped.add(&p, "a", frame(PCA_MODEL, 60, Orient::None)).unwrap();
         let e = uncapped.add(&p, "a", frame(PCA_MODEL, 41, Orient::None)).err().unwrap();
-        assert!(matches!(e, Error::TooManyPoints { count: 101, max: 100 }), "{e}");
+        assert!(matches!(e, Error::StreamPointsExceeded { count: 101, max: 100 }), "{e}");
+    }
+
+    #[test]
+    fn the_streams_of_a_server_share_one_budget_of_points() {
+        let (p, budget) = (pipeline(100), ScanBudget::new(50));
+        let (a, b) = (StreamScans::new(100, budget.clone()), StreamScans::new(100, budget.clone()));
+        a.add(&p, "a", frame(PCA_MODEL, 30, Orient::None)).unwrap();
+        let e = b.add(&p, "b", frame(PCA_MODEL, 30, Orient::None)).err().unwrap();
+        assert!(matches!(e, Error::Overloaded { .. }), "{e}");
+        let e = b.add(&p, "b", frame("nope", 10, Orient::None)).err().unwrap();
+        assert!(matches!(e, Error::UnknownModel { .. }), "{e}");
+        assert_eq!(budget.available(), 20, "a refused frame holds nothing");
+        b.add(&p, "b", frame(PCA_MODEL, 20, Orient::None)).unwrap();
+        assert_eq!(budget.available(), 0);
+        assert_eq!(a.finish().len(), 1);
+        assert_eq!(budget.available(), 30, "an ended stream gives its points back");
+        b.add(&p, "b", frame(PCA_MODEL, 30, Orient::None)).unwrap();
+        drop(b);
+        assert_eq!(budget.available(), 50, "so does a stream dropped midway (its client left)");
+    }
+
+    #[test]
+    fn a_stream_keeps_short_scan_ids_and_a_bounded_number_of_scans() {
+        let (p, scans) = (pipeline(10_000), StreamScans::new(usize::MAX, ScanBudget::new(usize::MAX)));
+        let long = "x".repeat(MAX_SCAN_ID_BYTES + 1);
+        let e = scans.add(&p, &long, frame(PCA_MODEL, 3, Orient::None)).err().unwrap();
+        assert!(matches!(e, Error::InvalidParameter { name: "scan_id", .. }), "{e}");
+        for i in 0..MAX_SCANS_PER_STREAM {
+            scans.add(&p, &format!("s{i}"), frame(PCA_MODEL, 3, Orient::None)).unwrap();
+        }
+        let e = scans.add(&p, "one more", frame(PCA_MODEL, 3, Orient::None)).err().unwrap();
+        assert!(matches!(e, Error::InvalidParameter { name: "scan_id", .. }), "{e}");
+        // A scan already held still takes frames.
+        scans.add(&p, "s0", frame(PCA_MODEL, 3, Orient::None)).unwrap();
+        let finished = scans.finish();
+        assert_eq!(finished.len(), MAX_SCANS_PER_STREAM);
+        assert_eq!(finished.iter().map(|s| points_of(&s.request).len()).sum::<usize>(), 3 * MAX_SCANS_PER_STREAM + 3);
     }
 
     #[test]
     fn a_scan_of_an_unknown_model_keeps_no_point() {
-        let (p, scans) = (pipeline(1000), StreamScans::new(1000));
+        let (p, scans) = (pipeline(1000), StreamScans::new(1000, ScanBudget::new(usize::MAX)));
         let e = scans.add(&p, "a", frame("nope", 10, Orient::None)).err().unwrap();
         assert!(matches!(e, Error::UnknownModel { .. }), "{e}");
         let next = scans.add(&p, "a", frame(PCA_MODEL, 3, Orient::None)).unwrap();
@@ -396,7 +484,7 @@ mod tests {
     fn a_frame_is_predicted_on_its_points_and_their_neighbourhood_only() {
         let cloud = sweep(200);
         let frames: Vec<&[Point]> = cloud.chunks(cloud.len() / 20).collect();
-        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len()));
+        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len(), ScanBudget::new(usize::MAX)));
         let processed: Vec<usize> =
             frames.iter().map(|f| points_of(&scans.add(&p, "sweep", scan_frame(f)).unwrap().request).len()).collect();
         let size = frames[0].len();
@@ -435,7 +523,7 @@ mod tests {
     async fn pca_frames_answer_as_the_scan_so_far_and_the_final_as_the_whole_scan() {
         let cloud = sweep(120);
         let k = PcaParams::default().k;
-        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len()));
+        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len(), ScanBudget::new(usize::MAX)));
         let final_answer = p.predict(whole(&cloud), None).await.unwrap();
         let (mut complete, mut incomplete) = (0, 0);
         let mut start = 0;

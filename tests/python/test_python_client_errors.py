@@ -71,5 +71,5 @@ def test_size_limits_are_typed(small_limits, transport):
         assert e.value.kind == "too_many_points"
         with pytest.raises(TooLargeError) as e:
             c.predict(cloud, model="pca")  # 48 kB
-        assert e.value.kind == ("body_too_large" if transport == "http" else "message_too_large")
+        assert e.value.kind == "body_too_large"  # over HTTP's body limit or gRPC's message limit alike
         assert c.predict(cloud[:2000], model="pca").normals.shape == (2000, 3)

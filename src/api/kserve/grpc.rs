@@ -34,7 +34,7 @@ impl InferenceService {
         let served = resolve_model(&pipeline, &request.model_name, &request.model_version)?;
         let wanted = requested_outputs(&served, request.outputs.iter().map(|o| o.name.as_str()))?;
         let model = served.name().to_string();
-        let orient = parse_orient(request.parameters.get("orient").and_then(string_param))?;
+        let orient = parse_orient(request.parameters.get("orient").map(string_param))?;
         let rotations = parse_rotations(request.parameters.get("rotations").map(number_param))?;
         let refine = parse_refine(request.parameters.get("refine").map(number_param))?;
         let options = RequestOptions { orient, rotations, refine };
@@ -219,7 +219,8 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
             .map(move |item| {
                 let service = service.clone();
                 async move {
-                    let request = item.map_err(crate::api::grpc_gate::caller_fault)?;
+                    let request =
+                        item.map_err(|status| crate::api::grpc_gate::caller_fault(status, service.serving.metrics()))?;
                     let id = request.id.clone();
                     let model_name = request.model_name.clone();
                     Ok(match service.infer(request).await {

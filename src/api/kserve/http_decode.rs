@@ -71,6 +71,9 @@ pub fn decode(body: &[u8], header_len: usize) -> Result<(InferRequest, Vec<Point
     }
     let input = &mut request.inputs[0];
     let values = match input.parameters.get("binary_data_size") {
+        Some(_) if input.data.is_some() => {
+            return Err(bad("input carries both `data` and `binary_data_size`; send its values one way"));
+        }
         Some(size) => {
             let size = size.as_u64().ok_or_else(|| bad("`binary_data_size` must be a number"))?;
             let size = usize::try_from(size).ok().filter(|&s| s <= binary.len()).ok_or_else(|| {

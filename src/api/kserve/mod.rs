@@ -165,9 +165,17 @@ pub fn f32_from_le(bytes: &[u8]) -> Result<Vec<f32>> {
     Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
 }
 
-/// `orient` request parameter: "none" (default), "consistent" (or "viewpoint:x,y,z").
-pub fn parse_orient(value: Option<&str>) -> Result<Orient> {
-    value.map(Orient::parse).transpose().map(Option::unwrap_or_default)
+/// `orient` request parameter: "none" (default), "consistent" (or "viewpoint:x,y,z"); `Some(None)` is a
+/// parameter sent as something other than a string, refused rather than read as absent.
+pub fn parse_orient(value: Option<Option<&str>>) -> Result<Orient> {
+    match value {
+        None => Ok(Orient::default()),
+        Some(Some(text)) => Orient::parse(text),
+        Some(None) => Err(Error::InvalidParameter {
+            name: "orient",
+            message: "must be a string: none, consistent or viewpoint:x,y,z".into(),
+        }),
+    }
 }
 
 /// A request parameter's value as the protocol carried it, where a number is expected.
