@@ -68,6 +68,11 @@ pub struct EngineArgs {
     /// Largest cloud accepted, in points.
     #[arg(long, env = "GEOATTN_MAX_POINTS", default_value_t = 2_000_000)]
     pub max_points: usize,
+    /// The points all the requests in progress may hold together, from decoding to their answer (0: four times
+    /// --max-points; never below it). It bounds the server's memory however many clients send at once; a
+    /// request that finds it spent is answered 429 / RESOURCE_EXHAUSTED (retry later).
+    #[arg(long, env = "GEOATTN_MAX_POINTS_IN_FLIGHT", default_value_t = 0)]
+    pub max_points_in_flight: usize,
     /// Neighbours of the classical pca model.
     #[arg(long, env = "GEOATTN_PCA_K", default_value_t = 16)]
     pub pca_k: usize,
@@ -129,6 +134,10 @@ impl EngineArgs {
     pub fn pipeline_config(&self) -> PipelineConfig {
         PipelineConfig {
             max_points: self.max_points,
+            max_points_in_flight: match self.max_points_in_flight {
+                0 => self.max_points.saturating_mul(4),
+                n => n,
+            },
             pca: PcaParams {
                 k: self.pca_k.max(3),
                 sharp_threshold: self.pca_sharp_threshold,

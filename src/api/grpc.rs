@@ -20,7 +20,8 @@ use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
 use crate::error::{Error, Result};
 use crate::formats::Format;
-use crate::pipeline::scan::{FramePlace, FrameViews, ScanBudget, ScanFrame, StreamScans};
+use crate::pipeline::budget::PointBudget;
+use crate::pipeline::scan::{FramePlace, FrameViews, ScanFrame, StreamScans};
 use crate::pipeline::{DEFAULT_MODEL, Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, Rotations};
 
 /// The generated code, also reachable through this adapter for clients that name it so.
@@ -60,11 +61,11 @@ pub struct PointCloudService {
     serving: Serving,
     stream_concurrency: usize,
     max_stream_points: usize,
-    budget: ScanBudget,
+    budget: PointBudget,
 }
 
 impl PointCloudService {
-    pub fn new(serving: Serving, stream_concurrency: usize, max_stream_points: usize, budget: ScanBudget) -> Self {
+    pub fn new(serving: Serving, stream_concurrency: usize, max_stream_points: usize, budget: PointBudget) -> Self {
         Self { serving, stream_concurrency: stream_concurrency.max(1), max_stream_points, budget }
     }
 }
@@ -416,7 +417,7 @@ impl GrpcServer {
             self.serving.clone(),
             config.stream_concurrency,
             config.max_stream_points,
-            ScanBudget::new(config.stream_points_budget),
+            PointBudget::new(config.stream_points_budget, "scanner-stream points"),
         ))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);

@@ -30,6 +30,7 @@ fn request(model: &str, points: Vec<Point>) -> PredictRequest {
 fn config() -> PipelineConfig {
     PipelineConfig {
         max_points: CLOUD,
+        max_points_in_flight: 4 * CLOUD,
         pca: PcaParams::default(),
         cell_fraction: DEFAULT_CELL_FRACTION,
         rotations: Rotations::ONE,

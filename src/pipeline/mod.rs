@@ -5,6 +5,7 @@
 //! timeout) drops the patch receivers, which withdraws the request's patches that have not run yet, and
 //! sets the request's [`Cancel`] flag, which stops the CPU stages already running on blocking threads.
 
+pub mod budget;
 #[cfg(test)]
 mod cancel_tests;
 mod learned;
@@ -24,6 +25,7 @@ pub use prediction::{Prediction, Progress, Timings};
 pub(crate) use request::Count;
 pub use request::{Input, Orient, Outputs, PredictRequest, RefinePasses, Rotations};
 
+use self::budget::PointBudget;
 use crate::cancel::{Cancel, Cancelled};
 use crate::engine::Engine;
 use crate::error::{Error, Result};
@@ -50,12 +52,17 @@ pub struct PipelineConfig {
     pub rotations: Rotations,
     /// Passes of the normal filter over a learned model's merged normals for a request that names none.
     pub refine: RefinePasses,
+    /// The points all the requests in progress may hold together (at least `max_points`).
+    pub max_points_in_flight: usize,
 }
 
 pub struct Pipeline {
     engine: Arc<Engine>,
     config: PipelineConfig,
     metrics: Metrics,
+    /// Each request holds its cloud's points of it from decoding to its answer: the memory of every request in
+    /// progress is bounded by it, however many connections send at once.
+    in_flight: PointBudget,
 }
 
 /// Milliseconds, to the microsecond.
@@ -93,7 +100,8 @@ async fn cancellable<T: Send + 'static>(
 
 impl Pipeline {
     pub fn new(engine: Arc<Engine>, config: PipelineConfig, metrics: Metrics) -> Self {
-        Self { engine, config, metrics }
+        let in_flight = PointBudget::new(config.max_points_in_flight.max(config.max_points), "points-in-flight");
+        Self { engine, config, metrics, in_flight }
     }
 
     pub fn config(&self) -> &PipelineConfig {
@@ -138,6 +146,7 @@ impl Pipeline {
         };
         self.metrics.stage_seconds.with_label_values(&["decode"]).observe(decode.as_secs_f64());
         tracing::Span::current().record("points", points.len());
+        let _held = self.in_flight.take(points.len())?;
         let points = Arc::new(points);
         let mut prediction = match model.kind() {
             ModelKind::Classical => self.run_pca(points.clone(), outputs, orient, &cancel).await?,

@@ -38,11 +38,12 @@
 
 use std::collections::HashMap;
 use std::ops::Range;
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
 use std::time::Duration;
 
-use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tokio::sync::OwnedSemaphorePermit;
 
+use super::budget::PointBudget;
 use super::{Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, RefinePasses, Rotations};
 use crate::error::{Error, Result};
 use crate::geometry::knn::growing::{Bounds, GrowingIndex};
@@ -162,30 +163,6 @@ pub const MAX_SCAN_ID_BYTES: usize = 256;
 /// Most scans one stream holds at once: each keeps its own index and ends in a whole-scan request.
 pub const MAX_SCANS_PER_STREAM: usize = 64;
 
-/// The points all the streams of a server may hold at once, shared by their [`StreamScans`]: one stream's
-/// cap bounds what one stream holds, this bounds what all of them hold, however many connections and
-/// streams there are. A frame that finds it spent is answered as an overload (retry later); a stream's
-/// points return to it when the stream ends.
-#[derive(Clone)]
-pub struct ScanBudget(Arc<Semaphore>);
-
-impl ScanBudget {
-    pub fn new(points: usize) -> Self {
-        Self(Arc::new(Semaphore::new(points.min(Semaphore::MAX_PERMITS))))
-    }
-
-    /// Points still free.
-    pub fn available(&self) -> usize {
-        self.0.available_permits()
-    }
-
-    fn take(&self, points: usize) -> Result<OwnedSemaphorePermit> {
-        let overloaded = || Error::Overloaded { queue: "scanner-stream points".into() };
-        let n = u32::try_from(points).map_err(|_| overloaded())?;
-        self.0.clone().try_acquire_many_owned(n).map_err(|_| overloaded())
-    }
-}
-
 #[derive(Default)]
 struct State {
     by_id: HashMap<String, Scan>,
@@ -202,11 +179,12 @@ pub struct StreamScans {
     state: Mutex<State>,
     /// The most points the scans of the stream may hold together.
     max_points: usize,
-    budget: ScanBudget,
+    /// The server's budget of the points every stream holds, shared by all of them.
+    budget: PointBudget,
 }
 
 impl StreamScans {
-    pub fn new(max_points: usize, budget: ScanBudget) -> Self {
+    pub fn new(max_points: usize, budget: PointBudget) -> Self {
         Self { state: Mutex::default(), max_points, budget }
     }
 
@@ -319,6 +297,7 @@ mod tests {
         let pca = PcaParams { noise_factor: 0.0, ..PcaParams::default() };
         let config = PipelineConfig {
             max_points,
+            max_points_in_flight: max_points,
             pca,
             cell_fraction: DEFAULT_CELL_FRACTION,
             rotations: Rotations::ONE,
@@ -397,7 +376,7 @@ mod tests {
 
     #[test]
     fn each_frame_is_answered_with_the_frames_of_its_scan_before_it() {
-        let (p, scans) = (pipeline(1000), StreamScans::new(1000, ScanBudget::new(usize::MAX)));
+        let (p, scans) = (pipeline(1000), StreamScans::new(1000, PointBudget::new(usize::MAX, "test")));
         let first = scans.add(&p, "a", frame(PCA_MODEL, 10, Orient::Consistent)).unwrap();
         let other = scans.add(&p, "b", frame(PCA_MODEL, 4, Orient::None)).unwrap();
         let second = scans.add(&p, "a", frame("ignored after the first frame", 5, Orient::None)).unwrap();
@@ -422,11 +401,11 @@ mod tests {
     #[test]
     fn a_stream_holds_at_most_its_cap_and_the_cloud_limit() {
         let p = pipeline(100);
-        let capped = StreamScans::new(30, ScanBudget::new(usize::MAX));
+        let capped = StreamScans::new(30, PointBudget::new(usize::MAX, "test"));
         capped.add(&p, "a", frame(PCA_MODEL, 20, Orient::None)).unwrap();
         let e = capped.add(&p, "b", frame(PCA_MODEL, 11, Orient::None)).err().unwrap();
         assert!(matches!(e, Error::StreamPointsExceeded { count: 31, max: 30 }), "{e}");
-        let uncapped = StreamScans::new(usize::MAX, ScanBudget::new(usize::MAX));
+        let uncapped = StreamScans::new(usize::MAX, PointBudget::new(usize::MAX, "test"));
         uncapped.add(&p, "a", frame(PCA_MODEL, 60, Orient::None)).unwrap();
         let e = uncapped.add(&p, "a", frame(PCA_MODEL, 41, Orient::None)).err().unwrap();
         assert!(matches!(e, Error::StreamPointsExceeded { count: 101, max: 100 }), "{e}");
@@ -434,7 +413,7 @@ mod tests {
 
     #[test]
     fn the_streams_of_a_server_share_one_budget_of_points() {
-        let (p, budget) = (pipeline(100), ScanBudget::new(50));
+        let (p, budget) = (pipeline(100), PointBudget::new(50, "test"));
         let (a, b) = (StreamScans::new(100, budget.clone()), StreamScans::new(100, budget.clone()));
         a.add(&p, "a", frame(PCA_MODEL, 30, Orient::None)).unwrap();
         let e = b.add(&p, "b", frame(PCA_MODEL, 30, Orient::None)).err().unwrap();
@@ -453,7 +432,7 @@ mod tests {
 
     #[test]
     fn a_stream_keeps_short_scan_ids_and_a_bounded_number_of_scans() {
-        let (p, scans) = (pipeline(10_000), StreamScans::new(usize::MAX, ScanBudget::new(usize::MAX)));
+        let (p, scans) = (pipeline(10_000), StreamScans::new(usize::MAX, PointBudget::new(usize::MAX, "test")));
         let long = "x".repeat(MAX_SCAN_ID_BYTES + 1);
         let e = scans.add(&p, &long, frame(PCA_MODEL, 3, Orient::None)).err().unwrap();
         assert!(matches!(e, Error::InvalidParameter { name: "scan_id", .. }), "{e}");
@@ -471,7 +450,7 @@ mod tests {
 
     #[test]
     fn a_scan_of_an_unknown_model_keeps_no_point() {
-        let (p, scans) = (pipeline(1000), StreamScans::new(1000, ScanBudget::new(usize::MAX)));
+        let (p, scans) = (pipeline(1000), StreamScans::new(1000, PointBudget::new(usize::MAX, "test")));
         let e = scans.add(&p, "a", frame("nope", 10, Orient::None)).err().unwrap();
         assert!(matches!(e, Error::UnknownModel { .. }), "{e}");
         let next = scans.add(&p, "a", frame(PCA_MODEL, 3, Orient::None)).unwrap();
@@ -484,7 +463,7 @@ mod tests {
     fn a_frame_is_predicted_on_its_points_and_their_neighbourhood_only() {
         let cloud = sweep(200);
         let frames: Vec<&[Point]> = cloud.chunks(cloud.len() / 20).collect();
-        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len(), ScanBudget::new(usize::MAX)));
+        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len(), PointBudget::new(usize::MAX, "test")));
         let processed: Vec<usize> =
             frames.iter().map(|f| points_of(&scans.add(&p, "sweep", scan_frame(f)).unwrap().request).len()).collect();
         let size = frames[0].len();
@@ -523,7 +502,7 @@ mod tests {
     async fn pca_frames_answer_as_the_scan_so_far_and_the_final_as_the_whole_scan() {
         let cloud = sweep(120);
         let k = PcaParams::default().k;
-        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len(), ScanBudget::new(usize::MAX)));
+        let (p, scans) = (pipeline(cloud.len()), StreamScans::new(cloud.len(), PointBudget::new(usize::MAX, "test")));
         let final_answer = p.predict(whole(&cloud), None).await.unwrap();
         let (mut complete, mut incomplete) = (0, 0);
         let mut start = 0;

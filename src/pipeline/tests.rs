@@ -72,6 +72,7 @@ fn serving_refined(networks: Vec<Head>, refine: RefinePasses) -> Pipeline {
         Arc::new(engine),
         PipelineConfig {
             max_points: 1_000_000,
+            max_points_in_flight: 4_000_000,
             pca: PcaParams::default(),
             cell_fraction: DEFAULT_CELL_FRACTION,
             rotations: Rotations::ONE,
@@ -135,6 +136,19 @@ async fn tiles_merges_and_orients_a_sphere() {
     let calls = calls.load(Ordering::Relaxed);
     assert!(calls > out.patches, "{calls} calls for {} patches of the finer tiling", out.patches);
     assert_eq!(last.load(Ordering::Relaxed), calls, "progress reached its total, one patch at a time");
+}
+
+#[tokio::test]
+async fn requests_in_progress_hold_their_points_of_the_budget_until_answered() {
+    let p = pipeline(Some(256), Some(128));
+    let budget = p.in_flight.available();
+    assert_eq!(budget, 4_000_000);
+    let others = p.in_flight.take(budget - 2999).unwrap();
+    let e = p.predict(request(sphere(3000), Outputs::default(), Orient::None), None).await.err().unwrap();
+    assert!(matches!(e, Error::Overloaded { .. }), "{e}");
+    drop(others);
+    p.predict(request(sphere(3000), Outputs::default(), Orient::None), None).await.unwrap();
+    assert_eq!(p.in_flight.available(), budget, "an answered request gives its points back");
 }
 
 #[tokio::test]
