@@ -51,7 +51,8 @@ class RetryableError(GeoattnError):
 
 
 class OverloadedError(RetryableError):
-    """A model queue is full (HTTP 429, RESOURCE_EXHAUSTED): back off and retry."""
+    """A model queue is full, or the server holds as many points as it takes at once (`--max-points-in-flight`,
+    `--grpc-stream-points-budget`) (HTTP 429, RESOURCE_EXHAUSTED): back off and retry."""
 
 
 class NotReadyError(RetryableError):
