@@ -19,6 +19,19 @@ use tonic::transport::Channel;
 /// 6148914691236517207 * 3 wraps to 5 in 64-bit arithmetic: five values would "match" the shape.
 const WRAPPING_M: i64 = 6148914691236517207;
 
+/// A KServe v2 binary request to `pca`: the JSON `header`, then `values` as little-endian f32.
+fn post_kserve_binary(server: &Server, header: &serde_json::Value, values: &[f32]) -> Reply {
+    let header = serde_json::to_vec(header).unwrap();
+    let len = header.len().to_string();
+    let body: Vec<u8> = header.into_iter().chain(values.iter().flat_map(|v| v.to_le_bytes())).collect();
+    server.request(
+        "POST",
+        "/v2/models/pca/infer",
+        &[("Content-Type", "application/octet-stream"), ("Inference-Header-Content-Length", &len)],
+        &body,
+    )
+}
+
 #[test]
 fn ply_counts_the_body_cannot_hold_are_refused_at_once() {
     let server = Server::start(&[]);
@@ -55,18 +68,9 @@ async fn kserve_shapes_whose_product_wraps_are_invalid_over_every_protocol() {
     assert_eq!(r.status, 400, "HTTP JSON: {}", r.text());
     assert!(r.json()["error"].as_str().unwrap().contains("shape"), "{}", r.text());
 
-    let header = serde_json::to_vec(&json!({"inputs": [{"name": "points", "shape": [WRAPPING_M, 3],
-        "datatype": "FP32", "parameters": {"binary_data_size": 20}}]}))
-    .unwrap();
-    let mut binary = header.clone();
-    binary.extend(five.iter().flat_map(|v| v.to_le_bytes()));
-    let len = header.len().to_string();
-    let r = server.request(
-        "POST",
-        "/v2/models/pca/infer",
-        &[("Content-Type", "application/octet-stream"), ("Inference-Header-Content-Length", &len)],
-        &binary,
-    );
+    let header = json!({"inputs": [{"name": "points", "shape": [WRAPPING_M, 3],
+        "datatype": "FP32", "parameters": {"binary_data_size": 20}}]});
+    let r = post_kserve_binary(&server, &header, &five);
     assert_eq!(r.status, 400, "HTTP binary: {}", r.text());
 
     let mut c = GrpcInferenceServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
@@ -231,18 +235,9 @@ fn kserve_parameters_of_the_wrong_kind_are_refused_not_ignored() {
     assert!(r.json()["error"].as_str().unwrap().contains("orient"), "{}", r.text());
 
     // Values sent twice, as JSON `data` and as binary bytes: which one is meant is not ours to guess.
-    let header = serde_json::to_vec(&json!({"inputs": [{"name": "points", "shape": [16, 3], "datatype": "FP32",
-        "data": square, "parameters": {"binary_data_size": 192}}]}))
-    .unwrap();
-    let mut binary = header.clone();
-    binary.extend(square.iter().flat_map(|v| v.to_le_bytes()));
-    let len = header.len().to_string();
-    let r = server.request(
-        "POST",
-        "/v2/models/pca/infer",
-        &[("Content-Type", "application/octet-stream"), ("Inference-Header-Content-Length", &len)],
-        &binary,
-    );
+    let header = json!({"inputs": [{"name": "points", "shape": [16, 3], "datatype": "FP32",
+        "data": square, "parameters": {"binary_data_size": 192}}]});
+    let r = post_kserve_binary(&server, &header, &square);
     assert_eq!(r.status, 400, "{}", r.text());
     assert!(r.json()["error"].as_str().unwrap().contains("both"), "{}", r.text());
 }
