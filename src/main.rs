@@ -122,6 +122,7 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
         keepalive_interval: seconds(args.grpc_keepalive_interval_s),
         keepalive_timeout: seconds(args.grpc_keepalive_timeout_s),
         unary_timeout: request_timeout + limits.body_read,
+        stream_idle_timeout: limits.idle,
     };
     let grpc = GrpcServer::bind(args.grpc_addr, serving, grpc_config)
         .await

@@ -605,3 +605,24 @@ async fn consistent_orientation_is_the_same_over_every_protocol() {
         }
     }
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_stream_that_goes_silent_is_ended_after_the_idle_timeout() {
+    let server = Server::start(&["--idle-timeout-s", "1"]);
+    let mut c = client(&server).await;
+    // One scanner frame, then a client that neither sends nor half-closes.
+    let scan = pb::Frame { scan_id: "a".into(), accumulate: true, ..frame(1, &plane(20)) };
+    let frames = futures::stream::iter(vec![scan]).chain(futures::stream::pending());
+    let mut answers = c.predict_stream(frames).await.unwrap().into_inner();
+    let first = answers.next().await.unwrap().unwrap();
+    assert!(first.error.is_none(), "{:?}", first.error);
+    let started = std::time::Instant::now();
+    let e = tokio::time::timeout(std::time::Duration::from_secs(30), answers.next())
+        .await
+        .expect("the server ended the stream")
+        .unwrap()
+        .unwrap_err();
+    assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+    assert_eq!(e.metadata().get("geoattn-error-kind").unwrap(), "body_timeout");
+    assert!(started.elapsed() < std::time::Duration::from_secs(10), "{:?}", started.elapsed());
+}

@@ -15,6 +15,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::ApiKey;
 use super::grpc_gate::{GrpcGateLayer, caller_fault};
+use super::grpc_idle::{IdleCut, InProgress};
 use super::kserve::grpc::InferenceService;
 use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
@@ -51,6 +52,8 @@ pub struct GrpcConfig {
     pub keepalive_timeout: Duration,
     /// The longest a unary call may take, arrival of its message included.
     pub unary_timeout: Duration,
+    /// A streaming call with none of its messages being answered that sends nothing for this long is ended.
+    pub stream_idle_timeout: Duration,
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -59,14 +62,27 @@ pub struct GrpcConfig {
 #[derive(Clone)]
 pub struct PointCloudService {
     serving: Serving,
-    stream_concurrency: usize,
+    streams: StreamLimits,
     max_stream_points: usize,
     budget: PointBudget,
 }
 
+/// What bounds one streaming call: its messages answered at once, and the silence it may keep.
+#[derive(Debug, Clone, Copy)]
+pub struct StreamLimits {
+    pub concurrency: usize,
+    pub idle: Duration,
+}
+
+impl StreamLimits {
+    pub fn new(concurrency: usize, idle: Duration) -> Self {
+        Self { concurrency: concurrency.max(1), idle }
+    }
+}
+
 impl PointCloudService {
-    pub fn new(serving: Serving, stream_concurrency: usize, max_stream_points: usize, budget: PointBudget) -> Self {
-        Self { serving, stream_concurrency: stream_concurrency.max(1), max_stream_points, budget }
+    pub fn new(serving: Serving, streams: StreamLimits, max_stream_points: usize, budget: PointBudget) -> Self {
+        Self { serving, streams, max_stream_points, budget }
     }
 }
 
@@ -314,30 +330,34 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
 
     type PredictStreamStream = StreamOf<pb::FrameResult>;
 
-    /// Frames are pulled from the inbound stream only while fewer than `stream_concurrency` are in flight
+    /// Frames are pulled from the inbound stream only while fewer than `streams.concurrency` are in flight
     /// (`buffered`), and only as fast as the answers are taken by the transport, which takes them only as
-    /// fast as the client reads them (HTTP/2 flow control): a slow reader slows the sender.
+    /// fast as the client reads them (HTTP/2 flow control): a slow reader slows the sender. A stream silent for
+    /// `streams.idle` with no frame in flight is ended ([`IdleCut`]).
     async fn predict_stream(
         &self,
         request: Request<Streaming<pb::Frame>>,
     ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
         let scans = Arc::new(StreamScans::new(self.max_stream_points, self.budget.clone()));
         let (svc, svc_final, scans_final) = (self.clone(), self.clone(), scans.clone());
-        let answers = request
-            .into_inner()
+        let in_progress = InProgress::default();
+        let answers = IdleCut::new(request.into_inner(), self.streams.idle, in_progress.clone())
             .map(move |item| {
+                let answering = in_progress.answering();
                 let job = item
                     .map(|frame| svc.prepare(&scans, frame))
                     .map_err(|status| caller_fault(status, svc.serving.metrics()));
                 let svc = svc.clone();
                 async move {
-                    match job {
+                    let answer = match job {
                         Ok(job) => Ok(svc.run(job).await),
                         Err(status) => Err(status),
-                    }
+                    };
+                    drop(answering);
+                    answer
                 }
             })
-            .buffered(self.stream_concurrency);
+            .buffered(self.streams.concurrency);
         let finals = futures::stream::once(async move {
             futures::stream::iter(scans_final.finish()).then(move |scan| {
                 let svc = svc_final.clone();
@@ -413,18 +433,18 @@ impl GrpcServer {
 
         let config = self.config;
         let limit = config.max_message_bytes;
+        let streams = StreamLimits::new(config.stream_concurrency, config.stream_idle_timeout);
         let own = pb::point_cloud_service_server::PointCloudServiceServer::new(PointCloudService::new(
             self.serving.clone(),
-            config.stream_concurrency,
+            streams,
             config.max_stream_points,
             PointBudget::new(config.stream_points_budget, "scanner-stream points"),
         ))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
-        let inference =
-            GrpcInferenceServiceServer::new(InferenceService::new(self.serving.clone(), config.stream_concurrency))
-                .max_decoding_message_size(limit)
-                .max_encoding_message_size(limit);
+        let inference = GrpcInferenceServiceServer::new(InferenceService::new(self.serving.clone(), streams))
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit);
 
         let reflection = |b: tonic_reflection::server::Builder<'static>| {
             b.register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)

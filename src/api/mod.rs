@@ -11,6 +11,7 @@ pub mod grpc;
 pub mod grpc_codec;
 pub mod grpc_gate;
 pub mod grpc_handshake;
+pub mod grpc_idle;
 pub mod http;
 pub mod http_error;
 pub mod kserve;

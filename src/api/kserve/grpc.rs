@@ -12,6 +12,8 @@ use super::{
     model_metadata, output_tensors, parse_orient, parse_refine, parse_rotations, points_from_tensor, predict_request,
     requested_outputs, resolve_model, response_parameters,
 };
+use crate::api::grpc::StreamLimits;
+use crate::api::grpc_idle::{IdleCut, InProgress};
 use crate::api::proto::inference as pb;
 use crate::api::serving::Serving;
 use crate::api::status::to_status;
@@ -20,12 +22,12 @@ use crate::error::{Error, Result};
 #[derive(Clone)]
 pub struct InferenceService {
     serving: Serving,
-    stream_concurrency: usize,
+    streams: StreamLimits,
 }
 
 impl InferenceService {
-    pub fn new(serving: Serving, stream_concurrency: usize) -> Self {
-        Self { serving, stream_concurrency: stream_concurrency.max(1) }
+    pub fn new(serving: Serving, streams: StreamLimits) -> Self {
+        Self { serving, streams }
     }
 
     async fn infer(&self, mut request: pb::ModelInferRequest) -> Result<pb::ModelInferResponse> {
@@ -207,18 +209,21 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
 
     type ModelStreamInferStream = StreamOf<pb::ModelStreamInferResponse>;
 
-    /// Ordered, with `stream_concurrency` requests in flight; the inbound stream is read only as answers
-    /// leave, so a client that does not read its answers is throttled by HTTP/2 flow control.
+    /// Ordered, with `streams.concurrency` requests in flight; the inbound stream is read only as answers
+    /// leave, so a client that does not read its answers is throttled by HTTP/2 flow control. A stream silent for
+    /// `streams.idle` with no request in flight is ended ([`IdleCut`]).
     async fn model_stream_infer(
         &self,
         request: Request<Streaming<pb::ModelInferRequest>>,
     ) -> std::result::Result<Response<Self::ModelStreamInferStream>, Status> {
         let service = self.clone();
-        let answers = request
-            .into_inner()
+        let in_progress = InProgress::default();
+        let answers = IdleCut::new(request.into_inner(), self.streams.idle, in_progress.clone())
             .map(move |item| {
                 let service = service.clone();
+                let answering = in_progress.answering();
                 async move {
+                    let _answering = answering;
                     let request =
                         item.map_err(|status| crate::api::grpc_gate::caller_fault(status, service.serving.metrics()))?;
                     let id = request.id.clone();
@@ -236,7 +241,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
                     })
                 }
             })
-            .buffered(self.stream_concurrency);
+            .buffered(self.streams.concurrency);
         Ok(Response::new(Box::pin(answers)))
     }
 }

@@ -1,0 +1,123 @@
+//! The inbound side of a streaming call, ended after a silence: once none of the stream's messages is being
+//! answered and no new one arrives for the idle time, it yields `DEADLINE_EXCEEDED` (`body_timeout`, as HTTP
+//! answers a body that stops arriving) and ends. A client that went quiet without closing its call does not
+//! hold the stream, and the points its scans keep, until its connection dies; time spent waiting for the
+//! server's own answers never counts, however slow they are.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::task::{Context, Poll};
+use std::time::Duration;
+
+use futures::Stream;
+use tokio::time::Sleep;
+use tonic::Status;
+
+use super::status::to_status;
+use crate::error::Error;
+
+/// How many of a stream's messages are being answered; each holds a [`Answering`] until its answer is done.
+#[derive(Clone, Default)]
+pub struct InProgress(Arc<AtomicUsize>);
+
+impl InProgress {
+    pub fn answering(&self) -> Answering {
+        self.0.fetch_add(1, Ordering::AcqRel);
+        Answering(self.0.clone())
+    }
+
+    fn any(&self) -> bool {
+        self.0.load(Ordering::Acquire) > 0
+    }
+}
+
+/// One message being answered; dropped when its answer is done (or abandoned).
+pub struct Answering(Arc<AtomicUsize>);
+
+impl Drop for Answering {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// `inner`, ended with `DEADLINE_EXCEEDED` after `idle` without a message while nothing of `in_progress` is.
+pub struct IdleCut<S> {
+    inner: S,
+    idle: Duration,
+    in_progress: InProgress,
+    silence: Option<Pin<Box<Sleep>>>,
+    cut: bool,
+}
+
+impl<S> IdleCut<S> {
+    pub fn new(inner: S, idle: Duration, in_progress: InProgress) -> Self {
+        Self { inner, idle, in_progress, silence: None, cut: false }
+    }
+}
+
+impl<S, T> Stream for IdleCut<S>
+where
+    S: Stream<Item = Result<T, Status>> + Unpin,
+{
+    type Item = Result<T, Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        let this = &mut *self;
+        if this.cut {
+            return Poll::Ready(None);
+        }
+        if let Poll::Ready(item) = Pin::new(&mut this.inner).poll_next(cx) {
+            this.silence = None;
+            return Poll::Ready(item);
+        }
+        // The stream is polled again as each answer leaves, so the silence starts once the last one has.
+        if this.in_progress.any() {
+            this.silence = None;
+            return Poll::Pending;
+        }
+        let idle = this.idle;
+        let silence = this.silence.get_or_insert_with(|| Box::pin(tokio::time::sleep(idle)));
+        match silence.as_mut().poll(cx) {
+            Poll::Ready(()) => {
+                this.cut = true;
+                Poll::Ready(Some(Err(to_status(&Error::BodyTimeout(idle)))))
+            }
+            Poll::Pending => Poll::Pending,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use futures::StreamExt as _;
+
+    use super::*;
+
+    #[tokio::test(start_paused = true)]
+    async fn a_silent_stream_is_cut_but_not_while_its_messages_are_answered() {
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel::<Result<u32, Status>>();
+        let in_progress = InProgress::default();
+        let mut cut = IdleCut::new(
+            tokio_stream::wrappers::UnboundedReceiverStream::new(rx),
+            Duration::from_secs(10),
+            in_progress.clone(),
+        );
+        tx.send(Ok(1)).unwrap();
+        assert_eq!(cut.next().await.unwrap().unwrap(), 1);
+        // An answer takes a minute: the silence does not count meanwhile.
+        let answering = in_progress.answering();
+        let waited = tokio::time::timeout(Duration::from_secs(60), cut.next()).await;
+        assert!(waited.is_err(), "cut while a message was being answered");
+        drop(answering);
+        tx.send(Ok(2)).unwrap();
+        assert_eq!(cut.next().await.unwrap().unwrap(), 2, "a message within the idle time goes through");
+        let started = tokio::time::Instant::now();
+        let e = cut.next().await.unwrap().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+        assert_eq!(e.metadata().get("geoattn-error-kind").unwrap(), "body_timeout");
+        assert_eq!(started.elapsed(), Duration::from_secs(10));
+        assert!(cut.next().await.is_none(), "and ends");
+    }
+}
