@@ -34,7 +34,11 @@
 //! # Memory
 //!
 //! A stream holds its scans' points (12 bytes each) and their index (about as much again), never more than
-//! `--grpc-max-stream-points` (and `--max-points`) points in all: the frame past that is refused.
+//! `--grpc-max-stream-points` (and `--max-points`) points in all: the frame past that is refused. All the
+//! streams of a server together hold at most the points of one shared [`PointBudget`]
+//! (`--grpc-stream-points-budget`): a frame that finds it spent is refused as an overload, and a stream gives
+//! its points back when it ends. A stream keeps at most [`MAX_SCANS_PER_STREAM`] scans, each named by at most
+//! [`MAX_SCAN_ID_BYTES`].
 
 use std::collections::HashMap;
 use std::ops::Range;
