@@ -172,8 +172,7 @@ struct State {
     by_id: HashMap<String, Scan>,
     /// Scan ids in the order their first frame came.
     order: Vec<String>,
-    /// The points all the scans hold together, and their share of the server's budget.
-    held: usize,
+    /// The scans' share of the server's budget: one permit per point they hold.
     permits: Option<OwnedSemaphorePermit>,
 }
 
@@ -206,7 +205,8 @@ impl StreamScans {
         let state = &mut *state;
         // All the scans of one stream together stay within the stream's cap and the cloud limit: the cap
         // bounds the memory one stream holds, and the cost of its final messages.
-        let count = state.held + frame.points.len();
+        let held = state.permits.as_ref().map_or(0, OwnedSemaphorePermit::num_permits);
+        let count = held + frame.points.len();
         let max = self.max_points.min(pipeline.config().max_points);
         if count > max {
             return Err(Error::StreamPointsExceeded { count, max });
@@ -246,7 +246,6 @@ impl StreamScans {
         let scan = state.by_id.get_mut(scan_id).expect("inserted above");
         let start = scan.index.len();
         scan.index.append(&frame.points);
-        state.held += frame.points.len();
         match &mut state.permits {
             Some(held) => held.merge(permit),
             none => *none = Some(permit),
