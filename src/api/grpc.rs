@@ -15,7 +15,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::ApiKey;
 use super::grpc_gate::{GrpcGateLayer, caller_fault};
-use super::grpc_idle::{IdleCut, InProgress};
+use super::grpc_streaming::{StreamLimits, answer_in_order};
 use super::kserve::grpc::InferenceService;
 use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
@@ -65,19 +65,6 @@ pub struct PointCloudService {
     streams: StreamLimits,
     max_stream_points: usize,
     budget: PointBudget,
-}
-
-/// What bounds one streaming call: its messages answered at once, and the silence it may keep.
-#[derive(Debug, Clone, Copy)]
-pub struct StreamLimits {
-    pub concurrency: usize,
-    pub idle: Duration,
-}
-
-impl StreamLimits {
-    pub fn new(concurrency: usize, idle: Duration) -> Self {
-        Self { concurrency: concurrency.max(1), idle }
-    }
 }
 
 impl PointCloudService {
@@ -330,34 +317,28 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
 
     type PredictStreamStream = StreamOf<pb::FrameResult>;
 
-    /// Frames are pulled from the inbound stream only while fewer than `streams.concurrency` are in flight
-    /// (`buffered`), and only as fast as the answers are taken by the transport, which takes them only as
-    /// fast as the client reads them (HTTP/2 flow control): a slow reader slows the sender. A stream silent for
-    /// `streams.idle` with no frame in flight is ended ([`IdleCut`]).
+    /// Frames are pulled from the inbound stream only while fewer than `streams.concurrency` are in flight,
+    /// and only as fast as the answers are taken by the transport, which takes them only as fast as the client
+    /// reads them (HTTP/2 flow control): a slow reader slows the sender. A stream silent for `streams.idle` with no
+    /// frame in flight is ended ([`answer_in_order`]). Each frame joins its scan as it is pulled, in order.
     async fn predict_stream(
         &self,
         request: Request<Streaming<pb::Frame>>,
     ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
         let scans = Arc::new(StreamScans::new(self.max_stream_points, self.budget.clone()));
         let (svc, svc_final, scans_final) = (self.clone(), self.clone(), scans.clone());
-        let in_progress = InProgress::default();
-        let answers = IdleCut::new(request.into_inner(), self.streams.idle, in_progress.clone())
-            .map(move |item| {
-                let answering = in_progress.answering();
-                let job = item
-                    .map(|frame| svc.prepare(&scans, frame))
-                    .map_err(|status| caller_fault(status, svc.serving.metrics()));
-                let svc = svc.clone();
-                async move {
-                    let answer = match job {
-                        Ok(job) => Ok(svc.run(job).await),
-                        Err(status) => Err(status),
-                    };
-                    drop(answering);
-                    answer
+        let answers = answer_in_order(request.into_inner(), self.streams, move |item| {
+            let job = item
+                .map(|frame| svc.prepare(&scans, frame))
+                .map_err(|status| caller_fault(status, svc.serving.metrics()));
+            let svc = svc.clone();
+            async move {
+                match job {
+                    Ok(job) => Ok(svc.run(job).await),
+                    Err(status) => Err(status),
                 }
-            })
-            .buffered(self.streams.concurrency);
+            }
+        });
         let finals = futures::stream::once(async move {
             futures::stream::iter(scans_final.finish()).then(move |scan| {
                 let svc = svc_final.clone();

@@ -1,8 +1,9 @@
-//! The inbound side of a streaming call, ended after a silence: once none of the stream's messages is being
-//! answered and no new one arrives for the idle time, it yields `DEADLINE_EXCEEDED` (`body_timeout`, as HTTP
-//! answers a body that stops arriving) and ends. A client that went quiet without closing its call does not
-//! hold the stream, and the points its scans keep, until its connection dies; time spent waiting for the
-//! server's own answers never counts, however slow they are.
+//! How a streaming call (`PredictStream`, KServe `ModelStreamInfer`) is answered: each inbound message in
+//! order, a bounded number at once ([`answer_in_order`]), and the inbound side ended after a silence
+//! ([`IdleCut`]): once none of the stream's messages is being answered and no new one arrives for the idle time,
+//! it yields `DEADLINE_EXCEEDED` (`body_timeout`, as HTTP answers a body that stops arriving) and ends. A client
+//! that went quiet without closing its call does not hold the stream, and the points its scans keep, until its
+//! connection dies; time spent waiting for the server's own answers never counts, however slow they are.
 
 use std::future::Future;
 use std::pin::Pin;
@@ -11,19 +12,61 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
-use futures::Stream;
+use futures::{Stream, StreamExt as _};
 use tokio::time::Sleep;
 use tonic::Status;
 
 use super::status::to_status;
 use crate::error::Error;
 
+/// What bounds one streaming call: its messages answered at once, and the silence it may keep.
+#[derive(Debug, Clone, Copy)]
+pub struct StreamLimits {
+    pub concurrency: usize,
+    pub idle: Duration,
+}
+
+impl StreamLimits {
+    pub fn new(concurrency: usize, idle: Duration) -> Self {
+        Self { concurrency: concurrency.max(1), idle }
+    }
+}
+
+/// `answer` of each message of `inbound`, in order, at most `limits.concurrency` at once. `answer` itself runs
+/// as each message is pulled, in arrival order (what must happen in that order goes there); the future it
+/// returns is the work that overlaps. Messages are pulled only while fewer are in flight and only as fast as the
+/// answers are taken, and the inbound side is ended after `limits.idle` of silence with none in flight.
+pub fn answer_in_order<S, T, F, Fut>(
+    inbound: S,
+    limits: StreamLimits,
+    mut answer: F,
+) -> impl Stream<Item = Fut::Output> + Send + 'static
+where
+    S: Stream<Item = Result<T, Status>> + Unpin + Send + 'static,
+    F: FnMut(Result<T, Status>) -> Fut + Send + 'static,
+    Fut: Future + Send + 'static,
+    Fut::Output: Send + 'static,
+{
+    let in_progress = InProgress::default();
+    IdleCut::new(inbound, limits.idle, in_progress.clone())
+        .map(move |item| {
+            let answering = in_progress.answering();
+            let work = answer(item);
+            async move {
+                let answer = work.await;
+                drop(answering);
+                answer
+            }
+        })
+        .buffered(limits.concurrency)
+}
+
 /// How many of a stream's messages are being answered; each holds a [`Answering`] until its answer is done.
 #[derive(Clone, Default)]
-pub struct InProgress(Arc<AtomicUsize>);
+struct InProgress(Arc<AtomicUsize>);
 
 impl InProgress {
-    pub fn answering(&self) -> Answering {
+    fn answering(&self) -> Answering {
         self.0.fetch_add(1, Ordering::AcqRel);
         Answering(self.0.clone())
     }
@@ -34,7 +77,7 @@ impl InProgress {
 }
 
 /// One message being answered; dropped when its answer is done (or abandoned).
-pub struct Answering(Arc<AtomicUsize>);
+struct Answering(Arc<AtomicUsize>);
 
 impl Drop for Answering {
     fn drop(&mut self) {
@@ -43,7 +86,7 @@ impl Drop for Answering {
 }
 
 /// `inner`, ended with `DEADLINE_EXCEEDED` after `idle` without a message while nothing of `in_progress` is.
-pub struct IdleCut<S> {
+struct IdleCut<S> {
     inner: S,
     idle: Duration,
     in_progress: InProgress,
@@ -52,7 +95,7 @@ pub struct IdleCut<S> {
 }
 
 impl<S> IdleCut<S> {
-    pub fn new(inner: S, idle: Duration, in_progress: InProgress) -> Self {
+    fn new(inner: S, idle: Duration, in_progress: InProgress) -> Self {
         Self { inner, idle, in_progress, silence: None, cut: false }
     }
 }
@@ -91,8 +134,6 @@ where
 
 #[cfg(test)]
 mod tests {
-    use futures::StreamExt as _;
-
     use super::*;
 
     #[tokio::test(start_paused = true)]

@@ -11,7 +11,7 @@ pub mod grpc;
 pub mod grpc_codec;
 pub mod grpc_gate;
 pub mod grpc_handshake;
-pub mod grpc_idle;
+pub mod grpc_streaming;
 pub mod http;
 pub mod http_error;
 pub mod kserve;

@@ -4,7 +4,7 @@ use std::collections::HashMap;
 use std::pin::Pin;
 use std::time::Instant;
 
-use futures::{Stream, StreamExt as _};
+use futures::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::{
@@ -12,8 +12,7 @@ use super::{
     model_metadata, output_tensors, parse_orient, parse_refine, parse_rotations, points_from_tensor, predict_request,
     requested_outputs, resolve_model, response_parameters,
 };
-use crate::api::grpc::StreamLimits;
-use crate::api::grpc_idle::{IdleCut, InProgress};
+use crate::api::grpc_streaming::{StreamLimits, answer_in_order};
 use crate::api::proto::inference as pb;
 use crate::api::serving::Serving;
 use crate::api::status::to_status;
@@ -211,37 +210,32 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
 
     /// Ordered, with `streams.concurrency` requests in flight; the inbound stream is read only as answers
     /// leave, so a client that does not read its answers is throttled by HTTP/2 flow control. A stream silent for
-    /// `streams.idle` with no request in flight is ended ([`IdleCut`]).
+    /// `streams.idle` with no request in flight is ended ([`answer_in_order`]).
     async fn model_stream_infer(
         &self,
         request: Request<Streaming<pb::ModelInferRequest>>,
     ) -> std::result::Result<Response<Self::ModelStreamInferStream>, Status> {
         let service = self.clone();
-        let in_progress = InProgress::default();
-        let answers = IdleCut::new(request.into_inner(), self.streams.idle, in_progress.clone())
-            .map(move |item| {
-                let service = service.clone();
-                let answering = in_progress.answering();
-                async move {
-                    let _answering = answering;
-                    let request =
-                        item.map_err(|status| crate::api::grpc_gate::caller_fault(status, service.serving.metrics()))?;
-                    let id = request.id.clone();
-                    let model_name = request.model_name.clone();
-                    Ok(match service.infer(request).await {
-                        Ok(r) => pb::ModelStreamInferResponse { error_message: String::new(), infer_response: Some(r) },
-                        Err(e) => {
-                            service.serving.count_error(&e);
-                            // Triton answers failed stream requests with an error message and the request's id.
-                            pb::ModelStreamInferResponse {
-                                error_message: e.to_string(),
-                                infer_response: Some(pb::ModelInferResponse { model_name, id, ..Default::default() }),
-                            }
+        let answers = answer_in_order(request.into_inner(), self.streams, move |item| {
+            let service = service.clone();
+            async move {
+                let request =
+                    item.map_err(|status| crate::api::grpc_gate::caller_fault(status, service.serving.metrics()))?;
+                let id = request.id.clone();
+                let model_name = request.model_name.clone();
+                Ok(match service.infer(request).await {
+                    Ok(r) => pb::ModelStreamInferResponse { error_message: String::new(), infer_response: Some(r) },
+                    Err(e) => {
+                        service.serving.count_error(&e);
+                        // Triton answers failed stream requests with an error message and the request's id.
+                        pb::ModelStreamInferResponse {
+                            error_message: e.to_string(),
+                            infer_response: Some(pb::ModelInferResponse { model_name, id, ..Default::default() }),
                         }
-                    })
-                }
-            })
-            .buffered(self.streams.concurrency);
+                    }
+                })
+            }
+        });
         Ok(Response::new(Box::pin(answers)))
     }
 }
