@@ -26,7 +26,6 @@ from scipy.spatial import cKDTree
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-import data  # noqa: E402
 import evaluate  # noqa: E402
 import refine_sweep  # noqa: E402
 
@@ -66,12 +65,7 @@ def main(argv=None):
              "`python3 models/training/face_pick.py` (its docstring says how). Angular loss 1 - (n.n_gt)^2 by "
              "distance to the nearest sharp point; `all` is evaluate.py's angular loss.", ""]
     for condition in a.conditions:
-        clouds = []
-        for mid, c in evaluate.evaluation_set("abc-val", condition, data.N_CLOUD)[0]:
-            corrupted = evaluate.CORRUPTIONS[condition](c, mid)
-            clouds.append({"points": corrupted["points"].astype(np.float64), "truth": corrupted["normals"],
-                           "dist_h": evaluate.sharp_distance_h(corrupted.get("clean_points", corrupted["points"]),
-                                                               corrupted["sharp"], float(c["h"]))})
+        clouds = refine_sweep.scored_clouds("abc-val", condition)
         lines += [f"## {condition}", "", f"| normals | {bands} | all |",
                   "|---|" + "---|" * (len(refine_sweep.BANDS_H) + 1)]
         rows = [("exact, picked", lambda c: picked(c["points"], c["truth"].astype(np.float64)))]

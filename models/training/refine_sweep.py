@@ -80,6 +80,18 @@ def principal_axis(points, normals, k, s, passes):
     return n
 
 
+def scored_clouds(set_name, condition):
+    """evaluate.py's clouds of `set_name` under `condition`, each as {mid, points (float64), truth normals, dist_h:
+    each point's distance to the nearest sharp point in h, on the clean positions}."""
+    clouds = []
+    for mid, c in evaluate.evaluation_set(set_name, condition, data.N_CLOUD)[0]:
+        corrupted = evaluate.CORRUPTIONS[condition](c, mid)
+        clouds.append({"mid": mid, "points": corrupted["points"].astype(np.float64), "truth": corrupted["normals"],
+                       "dist_h": evaluate.sharp_distance_h(corrupted.get("clean_points", corrupted["points"]),
+                                                           corrupted["sharp"], float(c["h"]))})
+    return clouds
+
+
 def banded_loss(clouds, normals_of):
     """[loss per band, all] of the normals `normals_of(cloud)`: band figures pooled over the points, `all` the mean
     of each cloud's mean."""
@@ -116,12 +128,7 @@ def main(argv=None):
              "served setting (src/geometry/refine.rs); `served` is the binary's own filtered answer; `order 0` is "
              "the same weights without the fit's linear terms.", ""]
     for condition in a.conditions:
-        clouds = []
-        for mid, c in evaluate.evaluation_set(a.set, condition, data.N_CLOUD)[0]:
-            corrupted = CONDITIONS[condition](c, mid)
-            clouds.append({"mid": mid, "points": corrupted["points"].astype(np.float64), "truth": corrupted["normals"],
-                           "dist_h": evaluate.sharp_distance_h(corrupted.get("clean_points", corrupted["points"]),
-                                                               corrupted["sharp"], float(c["h"]))})
+        clouds = scored_clouds(a.set, condition)
         lines += [f"## {condition}", "", f"| model | filter | {bands} | all |",
                   "|---|---|" + "---|" * (len(BANDS_H) + 1)]
         for model in a.models:
