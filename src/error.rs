@@ -64,6 +64,9 @@ pub enum Error {
     Timeout(Duration),
     #[error("the request body did not arrive within {0:?}")]
     BodyTimeout(Duration),
+    /// A streaming call's client took none of its answers for this long (it stopped reading).
+    #[error("the client took no answer within {0:?}; the stream is ended")]
+    ReaderStalled(Duration),
     /// The request went away (its client left, or its timeout fired) and a stage stopped its work: nobody
     /// is left to read this, but a stage has to return something.
     #[error("the request was cancelled")]
@@ -97,6 +100,7 @@ pub enum ErrorKind {
     Overloaded,
     Timeout,
     BodyTimeout,
+    ReaderStalled,
     Cancelled,
     Unauthorized,
     NotReady,
@@ -105,7 +109,7 @@ pub enum ErrorKind {
 }
 
 impl ErrorKind {
-    pub const ALL: [ErrorKind; 20] = [
+    pub const ALL: [ErrorKind; 21] = [
         ErrorKind::MalformedInput,
         ErrorKind::WrongShape,
         ErrorKind::EmptyCloud,
@@ -121,6 +125,7 @@ impl ErrorKind {
         ErrorKind::Overloaded,
         ErrorKind::Timeout,
         ErrorKind::BodyTimeout,
+        ErrorKind::ReaderStalled,
         ErrorKind::Cancelled,
         ErrorKind::Unauthorized,
         ErrorKind::NotReady,
@@ -146,6 +151,7 @@ impl ErrorKind {
             ErrorKind::Overloaded => "overloaded",
             ErrorKind::Timeout => "timeout",
             ErrorKind::BodyTimeout => "body_timeout",
+            ErrorKind::ReaderStalled => "reader_stalled",
             ErrorKind::Cancelled => "cancelled",
             ErrorKind::Unauthorized => "unauthorized",
             ErrorKind::NotReady => "not_ready",
@@ -184,6 +190,7 @@ impl Error {
             Error::Overloaded { .. } => ErrorKind::Overloaded,
             Error::Timeout(_) => ErrorKind::Timeout,
             Error::BodyTimeout(_) => ErrorKind::BodyTimeout,
+            Error::ReaderStalled(_) => ErrorKind::ReaderStalled,
             Error::Cancelled => ErrorKind::Cancelled,
             Error::Unauthorized => ErrorKind::Unauthorized,
             Error::NotReady => ErrorKind::NotReady,

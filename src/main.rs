@@ -14,6 +14,7 @@ use tracing_subscriber::EnvFilter;
 
 use geoattn::api::connections;
 use geoattn::api::grpc::{GrpcConfig, GrpcServer};
+use geoattn::api::grpc_handshake::PrefaceTimeouts;
 use geoattn::api::http::{self, AppState, HttpConfig};
 use geoattn::api::serving::{Readiness, Serving};
 use geoattn::config::{Cli, Command, EngineArgs, PredictArgs, ServeArgs, seconds};
@@ -117,7 +118,7 @@ async fn serve(args: ServeArgs) -> Result<(), String> {
         },
         max_concurrent_streams: args.grpc_max_concurrent_streams,
         api_key,
-        handshake_timeout: limits.header_read,
+        preface_timeouts: PrefaceTimeouts { idle: limits.idle, header_read: limits.header_read },
         max_connections: limits.max_connections,
         keepalive_interval: seconds(args.grpc_keepalive_interval_s),
         keepalive_timeout: seconds(args.grpc_keepalive_timeout_s),

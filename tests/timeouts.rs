@@ -9,7 +9,12 @@ use std::time::{Duration, Instant};
 
 use common::Server;
 
+/// The header and body timeouts; the idle timeout is several times longer, so that a connection closed at the
+/// wrong one of them is told apart.
 const TIMEOUT_S: f64 = 1.0;
+const IDLE_S: f64 = 6.0;
+/// What the server may take past a deadline to close (scheduling, a loaded machine).
+const SLACK_S: f64 = 2.0;
 /// How long a test waits for the server to close before calling it held open.
 const PATIENCE: Duration = Duration::from_secs(20);
 
@@ -21,7 +26,7 @@ fn server() -> Server {
         "--body-read-timeout-s",
         &t,
         "--idle-timeout-s",
-        &t,
+        &IDLE_S.to_string(),
         "--request-timeout-s",
         "60",
     ])
@@ -51,18 +56,45 @@ fn read_until_closed(s: &mut TcpStream, since: Instant) -> (Vec<u8>, Duration) {
     }
 }
 
+/// Closed at `timeout_s` (not before, and not much after: in particular not at a longer timeout).
+fn assert_closed_at(what: &str, closed_after: Duration, timeout_s: f64) {
+    assert!(closed_after >= Duration::from_secs_f64(timeout_s * 0.9), "{what}: closed too early ({closed_after:?})");
+    assert!(
+        closed_after <= Duration::from_secs_f64(timeout_s + SLACK_S),
+        "{what}: closed after {closed_after:?}, past its {timeout_s} s timeout"
+    );
+}
+
 fn assert_closed_after_the_timeout(what: &str, closed_after: Duration) {
-    assert!(closed_after >= Duration::from_secs_f64(TIMEOUT_S * 0.9), "{what}: closed too early ({closed_after:?})");
+    assert_closed_at(what, closed_after, TIMEOUT_S);
+}
+
+fn assert_closed_after_the_idle_timeout(what: &str, closed_after: Duration) {
+    assert_closed_at(what, closed_after, IDLE_S);
 }
 
 #[test]
 fn half_sent_headers_are_closed_within_the_header_timeout() {
     let server = server();
+    for (what, sent) in [
+        ("one byte", &b"P"[..]),
+        ("half a request line", b"POST /v1/pre"),
+        ("half a header", b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Le"),
+    ] {
+        let mut s = connect(server.addr);
+        s.write_all(sent).unwrap();
+        let t = Instant::now();
+        let (_, after) = read_until_closed(&mut s, t);
+        assert_closed_after_the_timeout(what, after);
+    }
+
+    // A head that starts after the connection sat silent for a while has its own header timeout from its first byte.
     let mut s = connect(server.addr);
-    s.write_all(b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Le").unwrap();
+    std::thread::sleep(Duration::from_secs_f64(IDLE_S / 2.0));
+    s.write_all(b"GET /heal").unwrap();
     let t = Instant::now();
     let (_, after) = read_until_closed(&mut s, t);
-    assert_closed_after_the_timeout("half a header", after);
+    assert_closed_after_the_timeout("a head started late", after);
 
     // Trickled one byte at a time, each well within the timeout: the whole head still has one timeout.
     let mut s = connect(server.addr);
@@ -117,7 +149,7 @@ fn idle_connections_are_closed_within_the_idle_timeout() {
     let mut s = connect(server.addr);
     let t = Instant::now();
     let (_, after) = read_until_closed(&mut s, t);
-    assert_closed_after_the_timeout("silent connection", after);
+    assert_closed_after_the_idle_timeout("silent connection", after);
 
     // A keep-alive connection after its answer.
     let mut s = connect(server.addr);
@@ -127,17 +159,21 @@ fn idle_connections_are_closed_within_the_idle_timeout() {
     assert!(String::from_utf8_lossy(&answer[..n]).starts_with("HTTP/1.1 200"));
     let t = Instant::now();
     let (_, after) = read_until_closed(&mut s, t);
-    assert_closed_after_the_timeout("keep-alive connection", after);
+    assert_closed_after_the_idle_timeout("keep-alive connection", after);
 }
 
 #[test]
 fn grpc_connections_that_never_handshake_are_closed() {
     let server = server();
-    for sent in [&b""[..], b"PRI * HTTP/2.0\r\n"] {
+    for (what, sent) in [("one byte of a preface", &b"P"[..]), ("half a preface", b"PRI * HTTP/2.0\r\n")] {
         let mut s = connect(server.grpc_addr);
         s.write_all(sent).unwrap();
         let t = Instant::now();
         let (_, after) = read_until_closed(&mut s, t);
-        assert_closed_after_the_timeout("gRPC without a preface", after);
+        assert_closed_after_the_timeout(what, after);
     }
+    let mut s = connect(server.grpc_addr);
+    let t = Instant::now();
+    let (_, after) = read_until_closed(&mut s, t);
+    assert_closed_after_the_idle_timeout("a gRPC connection that sends nothing", after);
 }

@@ -27,6 +27,7 @@ use hyper_util::rt::TokioIo;
 use prometheus::IntCounter;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::Notify;
 use tokio::time::{Instant, Sleep};
 
 use super::connection_cap::{Admission, ConnectionCap, PROBE_PATHS, PROBE_RESERVE, PROBE_TIMEOUT};
@@ -84,7 +85,7 @@ pub async fn serve(
             }
         };
         let _ = stream.set_nodelay(true);
-        let activity = Arc::new(Mutex::new(Activity::new()));
+        let activity = Arc::new(Watch::new());
         let io = TokioIo::new(Watched { inner: stream, activity: activity.clone() });
         let service = RequestService {
             router: router.clone(),
@@ -110,6 +111,30 @@ pub async fn serve(
     }
     drop(listener);
     graceful.shutdown().await;
+}
+
+/// One connection's [`Activity`], and the bell that wakes its watchdog when a change moves the deadline.
+struct Watch {
+    state: Mutex<Activity>,
+    changed: Notify,
+}
+
+impl Watch {
+    fn new() -> Self {
+        Self { state: Mutex::new(Activity::new()), changed: Notify::new() }
+    }
+
+    /// Changes the activity and wakes the watchdog to look again: a head that starts while it sleeps towards the
+    /// idle deadline must be timed from its first byte, not from when the connection would have idled out.
+    fn update(&self, change: impl FnOnce(&mut Activity)) {
+        change(&mut self.state.lock().expect("activity"));
+        // notify_one keeps the wake-up for a watchdog that is between two looks.
+        self.changed.notify_one();
+    }
+
+    fn deadline(&self, limits: ConnectionLimits) -> Option<Instant> {
+        self.state.lock().expect("activity").deadline(limits)
+    }
 }
 
 /// What the watchdog knows of one connection.
@@ -144,14 +169,18 @@ impl Activity {
 }
 
 /// Resolves when the connection has been idle, or has spent on a request head, longer than allowed.
-async fn watchdog(activity: &Mutex<Activity>, limits: ConnectionLimits) {
+async fn watchdog(watch: &Watch, limits: ConnectionLimits) {
     loop {
-        let deadline = activity.lock().expect("activity").deadline(limits);
-        match deadline {
+        match watch.deadline(limits) {
             Some(d) if d <= Instant::now() => return,
-            Some(d) => tokio::time::sleep_until(d).await,
-            // A request in progress: look again once it could have gone quiet.
-            None => tokio::time::sleep(limits.idle.min(limits.header_read)).await,
+            Some(d) => {
+                tokio::select! {
+                    _ = tokio::time::sleep_until(d) => {}
+                    _ = watch.changed.notified() => {}
+                }
+            }
+            // A request in progress: nothing to time until it ends.
+            None => watch.changed.notified().await,
         }
     }
 }
@@ -159,7 +188,7 @@ async fn watchdog(activity: &Mutex<Activity>, limits: ConnectionLimits) {
 /// The TCP stream, recording reads and writes for the watchdog.
 struct Watched {
     inner: TcpStream,
-    activity: Arc<Mutex<Activity>>,
+    activity: Arc<Watch>,
 }
 
 impl AsyncRead for Watched {
@@ -167,8 +196,12 @@ impl AsyncRead for Watched {
         let before = buf.filled().len();
         let result = ready!(Pin::new(&mut self.inner).poll_read(cx, buf));
         if buf.filled().len() > before {
-            let mut a = self.activity.lock().expect("activity");
-            a.head_started.get_or_insert_with(Instant::now);
+            let starts_a_head = self.activity.state.lock().expect("activity").head_started.is_none();
+            if starts_a_head {
+                self.activity.update(|a| {
+                    a.head_started.get_or_insert_with(Instant::now);
+                });
+            }
         }
         Poll::Ready(result)
     }
@@ -179,10 +212,11 @@ impl Watched {
     /// meanwhile belong to the next request).
     fn wrote(&self, result: &std::io::Result<usize>) {
         if matches!(result, Ok(n) if *n > 0) {
-            let mut a = self.activity.lock().expect("activity");
-            if a.in_flight == 0 {
-                a.quiet_since = Instant::now();
-            }
+            self.activity.update(|a| {
+                if a.in_flight == 0 {
+                    a.quiet_since = Instant::now();
+                }
+            });
         }
     }
 }
@@ -222,7 +256,7 @@ impl AsyncWrite for Watched {
 #[derive(Clone)]
 struct RequestService {
     router: Router,
-    activity: Arc<Mutex<Activity>>,
+    activity: Arc<Watch>,
     limits: ConnectionLimits,
     /// A connection past the cap: only the probe paths reach the router.
     probes_only: bool,
@@ -230,20 +264,21 @@ struct RequestService {
 }
 
 /// Marks a request finished when dropped, whether it completed or was cancelled.
-struct InFlight(Arc<Mutex<Activity>>);
+struct InFlight(Arc<Watch>);
 
 impl InFlight {
-    fn start(activity: &Arc<Mutex<Activity>>) -> Self {
-        activity.lock().expect("activity").in_flight += 1;
+    fn start(activity: &Arc<Watch>) -> Self {
+        activity.update(|a| a.in_flight += 1);
         Self(activity.clone())
     }
 }
 
 impl Drop for InFlight {
     fn drop(&mut self) {
-        let mut a = self.0.lock().expect("activity");
-        a.in_flight -= 1;
-        a.quiet();
+        self.0.update(|a| {
+            a.in_flight -= 1;
+            a.quiet();
+        });
     }
 }
 
@@ -385,6 +420,42 @@ mod tests {
         a.in_flight = 0;
         a.quiet();
         assert_eq!(a.deadline(LIMITS), Some(Instant::now() + LIMITS.idle), "answered: idle again");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_head_is_timed_from_its_first_byte_while_the_watchdog_waits_for_idle() {
+        let limits = ConnectionLimits { header_read: Duration::from_secs(10), idle: Duration::from_secs(75), ..LIMITS };
+        let watch = Arc::new(Watch::new());
+        let opened = Instant::now();
+        let closed = tokio::spawn({
+            let watch = watch.clone();
+            async move {
+                watchdog(&watch, limits).await;
+                Instant::now()
+            }
+        });
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        watch.update(|a| a.head_started = Some(Instant::now()));
+        let closed = closed.await.unwrap();
+        assert_eq!(closed - opened, Duration::from_secs(11), "one byte of a head, then nothing");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_request_in_progress_is_not_timed_and_idles_from_its_answer() {
+        let watch = Arc::new(Watch::new());
+        let in_flight = InFlight::start(&watch);
+        let closed = tokio::spawn({
+            let watch = watch.clone();
+            async move {
+                watchdog(&watch, LIMITS).await;
+                Instant::now()
+            }
+        });
+        tokio::time::sleep(Duration::from_secs(600)).await;
+        assert!(!closed.is_finished(), "closed while its request was answered");
+        let answered = Instant::now();
+        drop(in_flight);
+        assert_eq!(closed.await.unwrap() - answered, LIMITS.idle);
     }
 
     #[tokio::test(start_paused = true)]

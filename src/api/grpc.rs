@@ -15,7 +15,8 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::ApiKey;
 use super::grpc_gate::{GrpcGateLayer, caller_fault};
-use super::grpc_streaming::{StreamLimits, answer_in_order};
+use super::grpc_handshake::PrefaceTimeouts;
+use super::grpc_streaming::{StreamLimits, answer_in_order, delivered};
 use super::kserve::grpc::InferenceService;
 use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
@@ -43,8 +44,9 @@ pub struct GrpcConfig {
     pub max_concurrent_streams: u32,
     /// Needed by every method but health and KServe liveness/readiness.
     pub api_key: ApiKey,
-    /// A new connection must send the HTTP/2 preface within this time.
-    pub handshake_timeout: Duration,
+    /// A new connection must start the HTTP/2 preface within `idle` and finish it within `header_read` of its
+    /// first byte.
+    pub preface_timeouts: PrefaceTimeouts,
     /// Connections held open at once; newer ones are closed on arrival.
     pub max_connections: usize,
     /// HTTP/2 keepalive ping interval, and how long an unanswered ping is waited for.
@@ -346,7 +348,9 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
             })
         })
         .flatten();
-        Ok(Response::new(Box::pin(answers.chain(finals))))
+        let metrics = self.serving.metrics().clone();
+        let delivered = delivered(answers.chain(finals), self.streams, move |e| metrics.count_error(e.kind()));
+        Ok(Response::new(Box::pin(delivered)))
     }
 }
 
@@ -453,7 +457,7 @@ impl GrpcServer {
             .serve_with_incoming_shutdown(
                 super::grpc_handshake::handshaken(
                     self.listener,
-                    config.handshake_timeout,
+                    config.preface_timeouts,
                     config.max_connections,
                     self.serving.metrics().connections_refused.with_label_values(&["grpc"]),
                 ),

@@ -14,13 +14,23 @@ use tonic::transport::server::{Connected, TcpConnectInfo};
 
 use super::connection_cap::{Admission, ConnectionCap};
 
-/// Accepted connections, handed to tonic once they have sent the 24-byte HTTP/2 preface; one that does not
-/// within `timeout` is closed. (HTTP/2 keepalive pings start only after the handshake, so without this a
-/// connection that never speaks would be held forever.) Waiting happens per connection, off the accept loop.
-/// `refused` counts the connections closed on arrival past the cap.
+/// How long a connection may take to say it speaks HTTP/2, as the HTTP port times a request head.
+#[derive(Debug, Clone, Copy)]
+pub struct PrefaceTimeouts {
+    /// Before its first byte.
+    pub idle: Duration,
+    /// From its first byte to the preface's last, however it trickles.
+    pub header_read: Duration,
+}
+
+/// Accepted connections, handed to tonic once they have sent the 24-byte HTTP/2 preface; one that sends nothing
+/// within `timeouts.idle`, or starts but does not finish within `timeouts.header_read`, is closed. (HTTP/2
+/// keepalive pings start only after the handshake, so without this a connection that never speaks would be
+/// held forever.) Waiting happens per connection, off the accept loop. `refused` counts the connections closed
+/// on arrival past the cap.
 pub fn handshaken(
     listener: TcpListener,
-    timeout: Duration,
+    timeouts: PrefaceTimeouts,
     max_connections: usize,
     refused: IntCounter,
 ) -> impl Stream<Item = std::io::Result<Preread>> {
@@ -50,15 +60,26 @@ pub fn handshaken(
             };
             let tx = tx.clone();
             tokio::spawn(async move {
-                use tokio::io::AsyncReadExt as _;
-                let mut head = vec![0u8; Preread::PREFACE_LEN];
-                if let Ok(Ok(_)) = tokio::time::timeout(timeout, stream.read_exact(&mut head)).await {
+                if let Some(head) = read_preface(&mut stream, timeouts).await {
                     let _ = tx.send(Ok(Preread { stream, head, pos: 0, _slot: slot })).await;
                 }
             });
         }
     });
     tokio_stream::wrappers::ReceiverStream::new(rx)
+}
+
+/// The first [`Preread::PREFACE_LEN`] bytes of `stream`, or `None` when they do not arrive in time or it closes.
+/// (They are not checked here: tonic answers a wrong preface itself.)
+async fn read_preface<R: AsyncRead + Unpin>(stream: &mut R, timeouts: PrefaceTimeouts) -> Option<Vec<u8>> {
+    use tokio::io::AsyncReadExt as _;
+    let mut head = vec![0u8; Preread::PREFACE_LEN];
+    let first = tokio::time::timeout(timeouts.idle, stream.read(&mut head)).await.ok()?.ok()?;
+    if first == 0 {
+        return None;
+    }
+    tokio::time::timeout(timeouts.header_read, stream.read_exact(&mut head[first..])).await.ok()?.ok()?;
+    Some(head)
 }
 
 /// A connection whose first bytes were read before tonic got it: they are read again first.
@@ -118,5 +139,33 @@ impl Connected for Preread {
 
     fn connect_info(&self) -> Self::ConnectInfo {
         self.stream.connect_info()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::AsyncWriteExt as _;
+
+    const TIMEOUTS: PrefaceTimeouts =
+        PrefaceTimeouts { idle: Duration::from_secs(75), header_read: Duration::from_secs(10) };
+    const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
+
+    /// How long `read_preface` takes over a pipe the client writes `sent` into (at once, then silence).
+    async fn time_to_answer(sent: &[u8]) -> (Option<Vec<u8>>, Duration) {
+        let (mut client, mut server) = tokio::io::duplex(64);
+        client.write_all(sent).await.unwrap();
+        let start = tokio::time::Instant::now();
+        let head = read_preface(&mut server, TIMEOUTS).await;
+        drop(client);
+        (head, start.elapsed())
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn the_preface_is_timed_like_a_request_head() {
+        assert_eq!(time_to_answer(PREFACE).await, (Some(PREFACE.to_vec()), Duration::ZERO));
+        assert_eq!(time_to_answer(b"").await, (None, TIMEOUTS.idle), "silent: the idle timeout");
+        assert_eq!(time_to_answer(b"P").await, (None, TIMEOUTS.header_read), "one byte: the header timeout");
+        assert_eq!(time_to_answer(&PREFACE[..16]).await, (None, TIMEOUTS.header_read), "half of it");
     }
 }

@@ -4,6 +4,11 @@
 //! it yields `DEADLINE_EXCEEDED` (`body_timeout`, as HTTP answers a body that stops arriving) and ends. A client
 //! that went quiet without closing its call does not hold the stream, and the points its scans keep, until its
 //! connection dies; time spent waiting for the server's own answers never counts, however slow they are.
+//!
+//! The other direction is bounded too ([`delivered`]): a client that stops *reading* its answers (HTTP/2 flow
+//! control then stops the transport from polling the stream, so no timer inside it would run) has the stream's
+//! work dropped once an answer waits `limits.idle` to be taken, its scans and their points given back, and is
+//! told `DEADLINE_EXCEEDED` `reader_stalled` after the answers it was already sent.
 
 use std::future::Future;
 use std::pin::Pin;
@@ -59,6 +64,47 @@ where
             }
         })
         .buffered(limits.concurrency)
+}
+
+/// `answers` as the transport takes them, with the stream driven apart from the transport: once an answer has
+/// waited `limits.idle` for the transport to take it (the client stopped reading), `answers` is dropped — its
+/// inbound side, its work and everything it holds — and the stream ends, after what was already handed over,
+/// with [`Error::ReaderStalled`] (counted by `on_stall`). At most one answer waits beside the one the
+/// transport is sending.
+pub fn delivered<S, T>(
+    answers: S,
+    limits: StreamLimits,
+    on_stall: impl FnOnce(&Error) + Send + 'static,
+) -> impl Stream<Item = Result<T, Status>> + Send + 'static
+where
+    S: Stream<Item = Result<T, Status>> + Send + 'static,
+    T: Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    let (stalled_tx, stalled_rx) = tokio::sync::oneshot::channel();
+    tokio::spawn(async move {
+        let mut answers = std::pin::pin!(answers);
+        loop {
+            // Wait for room before computing the next answer, so a stalled reader stops the work too.
+            let slot = match tokio::time::timeout(limits.idle, tx.reserve()).await {
+                Ok(Ok(slot)) => slot,
+                // The call is gone: nobody to answer.
+                Ok(Err(_)) => return,
+                Err(_) => {
+                    let e = Error::ReaderStalled(limits.idle);
+                    on_stall(&e);
+                    let _ = stalled_tx.send(to_status(&e));
+                    return;
+                }
+            };
+            match answers.next().await {
+                Some(answer) => slot.send(answer),
+                None => return,
+            }
+        }
+    });
+    let stalled = futures::stream::once(stalled_rx).filter_map(|r| futures::future::ready(r.ok().map(Err)));
+    tokio_stream::wrappers::ReceiverStream::new(rx).chain(stalled)
 }
 
 /// How many of a stream's messages are being answered; each holds a [`Answering`] until its answer is done.
@@ -135,6 +181,60 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A stream of answers that records when it is dropped.
+    struct Answers {
+        next: u32,
+        dropped: Arc<std::sync::atomic::AtomicBool>,
+    }
+
+    impl Stream for Answers {
+        type Item = Result<u32, Status>;
+        fn poll_next(mut self: Pin<&mut Self>, _: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+            self.next += 1;
+            Poll::Ready(Some(Ok(self.next)))
+        }
+    }
+
+    impl Drop for Answers {
+        fn drop(&mut self) {
+            self.dropped.store(true, Ordering::Release);
+        }
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_reader_that_stops_taking_answers_has_the_stream_dropped_and_is_told_why() {
+        let dropped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let limits = StreamLimits::new(1, Duration::from_secs(30));
+        let stalls = Arc::new(AtomicUsize::new(0));
+        let counted = stalls.clone();
+        let answers = Answers { next: 0, dropped: dropped.clone() };
+        let mut out = Box::pin(delivered(answers, limits, move |_| {
+            counted.fetch_add(1, Ordering::AcqRel);
+        }));
+        assert_eq!(out.next().await.unwrap().unwrap(), 1);
+        assert_eq!(out.next().await.unwrap().unwrap(), 2, "a reader that keeps reading is never cut");
+        // The reader stops: nothing is taken for a while.
+        tokio::time::sleep(Duration::from_secs(29)).await;
+        assert!(!dropped.load(Ordering::Acquire), "dropped before the idle time");
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        assert!(dropped.load(Ordering::Acquire), "still held after the idle time");
+        assert_eq!(stalls.load(Ordering::Acquire), 1);
+        // What had been handed over still arrives, then the reason.
+        assert_eq!(out.next().await.unwrap().unwrap(), 3);
+        let e = out.next().await.unwrap().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+        assert_eq!(e.metadata().get("geoattn-error-kind").unwrap(), "reader_stalled");
+        assert!(out.next().await.is_none());
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_stream_that_ends_ends_without_an_error() {
+        let answers = futures::stream::iter([Ok::<u32, Status>(1), Ok(2)]);
+        let out: Vec<_> =
+            delivered(answers, StreamLimits::new(1, Duration::from_secs(1)), |_| panic!("no stall")).collect().await;
+        assert_eq!(out.into_iter().map(Result::unwrap).collect::<Vec<_>>(), [1, 2]);
+    }
 
     #[tokio::test(start_paused = true)]
     async fn a_silent_stream_is_cut_but_not_while_its_messages_are_answered() {

@@ -45,6 +45,7 @@ pub fn statuses(kind: ErrorKind) -> Statuses {
         K::StreamPointsExceeded => (Code::ResourceExhausted, H::PAYLOAD_TOO_LARGE,        H::PAYLOAD_TOO_LARGE),
         K::Overloaded =>           (Code::ResourceExhausted, H::TOO_MANY_REQUESTS,        H::TOO_MANY_REQUESTS),
         K::BodyTimeout =>          (Code::DeadlineExceeded,  H::REQUEST_TIMEOUT,          H::REQUEST_TIMEOUT),
+        K::ReaderStalled =>        (Code::DeadlineExceeded,  H::REQUEST_TIMEOUT,          H::REQUEST_TIMEOUT),
         K::Timeout =>              (Code::DeadlineExceeded,  H::GATEWAY_TIMEOUT,          H::GATEWAY_TIMEOUT),
         K::Cancelled =>            (Code::Cancelled,         CLIENT_CLOSED_REQUEST,       CLIENT_CLOSED_REQUEST),
         K::Unauthorized =>         (Code::Unauthenticated,   H::UNAUTHORIZED,             H::UNAUTHORIZED),

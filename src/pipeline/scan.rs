@@ -33,7 +33,8 @@
 //!
 //! # Memory
 //!
-//! A stream holds its scans' points (12 bytes each) and their index (about as much again), never more than
+//! A stream holds its scans' points (12 bytes each), the same points in the scan's unit frame and their index
+//! (about twice as much again), never more than
 //! `--grpc-max-stream-points` (and `--max-points`) points in all: the frame past that is refused. All the
 //! streams of a server together hold at most the points of one shared [`PointBudget`]
 //! (`--grpc-stream-points-budget`): a frame that finds it spent is refused as an overload, and a stream gives
@@ -51,7 +52,7 @@ use super::budget::PointBudget;
 use super::{Input, Orient, Outputs, Pipeline, PredictRequest, Prediction, RefinePasses, Rotations};
 use crate::error::{Error, Result};
 use crate::geometry::knn::growing::{Bounds, GrowingIndex};
-use crate::geometry::{Point, orient};
+use crate::geometry::{Point, UnitFrame, orient};
 
 /// Frame points whose patch reach is measured to find a learned frame's context.
 const REACH_SAMPLES: usize = 64;
@@ -118,7 +119,12 @@ enum Reach {
 
 /// The points of one scan received so far.
 struct Scan {
+    /// The points as the client sent them, in arrival order.
+    points: Vec<Point>,
+    /// The same points in the unit frame of the scan's first frame, where the context is searched: squared
+    /// distances of raw coordinates overflow (1e20) or vanish (1e-20) in f32, as the pipeline's own would.
     index: GrowingIndex,
+    unit: UnitFrame,
     views: FrameViews,
     model: String,
     outputs: Outputs,
@@ -232,7 +238,9 @@ impl StreamScans {
             state.by_id.insert(
                 scan_id.to_string(),
                 Scan {
+                    points: Vec::new(),
                     index: GrowingIndex::default(),
+                    unit: UnitFrame::of(&frame.points),
                     views: FrameViews::default(),
                     model: frame.model,
                     outputs: frame.outputs,
@@ -245,7 +253,8 @@ impl StreamScans {
         }
         let scan = state.by_id.get_mut(scan_id).expect("inserted above");
         let start = scan.index.len();
-        scan.index.append(&frame.points);
+        scan.index.append(&scan.unit.apply_all(&frame.points));
+        scan.points.extend_from_slice(&frame.points);
         match &mut state.permits {
             Some(held) => held.merge(permit),
             none => *none = Some(permit),
@@ -259,7 +268,7 @@ impl StreamScans {
         // The frame's points first, then its context in scan order.
         let mut points = frame.points;
         let own = 0..points.len();
-        let all = scan.index.points();
+        let all = &scan.points;
         points.extend(scan.context(in_scan).into_iter().map(|i| all[i as usize]));
         let request = scan.request(Input::Around { points, answered: own.end, decode: frame.decode });
         let place = FramePlace { rows: own.clone(), views: FrameViews(vec![(own, viewpoint)]), scan_points: all.len() };
@@ -274,7 +283,7 @@ impl StreamScans {
             .into_iter()
             .filter_map(|scan_id| {
                 let mut scan = state.by_id.remove(&scan_id)?;
-                let points = std::mem::take(&mut scan.index).into_points();
+                let points = std::mem::take(&mut scan.points);
                 let input = Input::Points { points, decode: Duration::ZERO };
                 Some(FinishedScan { request: scan.request(input), views: scan.views, scan_id })
             })
@@ -402,6 +411,32 @@ mod tests {
     }
 
     #[test]
+    fn a_frame_draws_the_same_context_whatever_the_scan_s_scale_and_place() {
+        let cloud = sweep(40);
+        let (first, second) = cloud.split_at(cloud.len() / 2);
+        let context_at = |scale: f32, shift: f32| {
+            let moved =
+                |points: &[Point]| -> Vec<Point> { points.iter().map(|p| p.map(|x| x * scale + shift)).collect() };
+            let (p, scans) = (pipeline(10_000), StreamScans::new(10_000, PointBudget::new(usize::MAX, "test")));
+            scans.add(&p, "a", scan_frame(&moved(first))).unwrap();
+            let added = scans.add(&p, "a", scan_frame(&moved(second))).unwrap();
+            // Which of the first frame's points are context, by position in it.
+            let first_moved = moved(first);
+            let mut context: Vec<usize> = points_of(&added.request)[second.len()..]
+                .iter()
+                .map(|q| first_moved.iter().position(|p| p == q).expect("context comes from the first frame"))
+                .collect();
+            context.sort_unstable();
+            context
+        };
+        let at_home = context_at(1.0, 0.0);
+        assert!(!at_home.is_empty() && at_home.len() < first.len(), "{} of {}", at_home.len(), first.len());
+        // Squared raw distances overflow f32 at 1e20 and vanish at 1e-20.
+        assert_eq!(context_at(1e20, 0.0), at_home, "at 1e20");
+        assert_eq!(context_at(1e-20, 0.0), at_home, "at 1e-20");
+    }
+
+    #[test]
     fn a_stream_holds_at_most_its_cap_and_the_cloud_limit() {
         let p = pipeline(100);
         let capped = StreamScans::new(30, PointBudget::new(usize::MAX, "test"));
@@ -477,7 +512,9 @@ mod tests {
 
         // A learned model's context is the band a patch reaches into, from the same index.
         let mut scan = Scan {
+            points: Vec::new(),
             index: GrowingIndex::default(),
+            unit: UnitFrame::of(frames[0]),
             views: FrameViews::default(),
             model: "net".into(),
             outputs: Outputs::default(),
@@ -489,7 +526,7 @@ mod tests {
         let mut context = Vec::new();
         for f in &frames {
             let start = scan.index.len();
-            scan.index.append(f);
+            scan.index.append(&scan.unit.apply_all(f));
             context.push(scan.context(start..scan.index.len()).len());
         }
         assert_eq!(context[0], 0);

@@ -12,7 +12,7 @@ use super::{
     model_metadata, output_tensors, parse_orient, parse_refine, parse_rotations, points_from_tensor, predict_request,
     requested_outputs, resolve_model, response_parameters,
 };
-use crate::api::grpc_streaming::{StreamLimits, answer_in_order};
+use crate::api::grpc_streaming::{StreamLimits, answer_in_order, delivered};
 use crate::api::proto::inference as pb;
 use crate::api::serving::Serving;
 use crate::api::status::to_status;
@@ -236,6 +236,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
                 })
             }
         });
-        Ok(Response::new(Box::pin(answers)))
+        let metrics = self.serving.metrics().clone();
+        Ok(Response::new(Box::pin(delivered(answers, self.streams, move |e| metrics.count_error(e.kind())))))
     }
 }

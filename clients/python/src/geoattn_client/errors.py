@@ -96,6 +96,7 @@ _BY_KIND: dict[str, type[GeoattnError]] = {
     "timeout": RequestTimeoutError,
     "client_timeout": RequestTimeoutError,
     "body_timeout": RequestTimeoutError,
+    "reader_stalled": RequestTimeoutError,
     # The server's name for a request whose client left or whose deadline passed; no caller should see it, one
     # that does (through a proxy that kept waiting) may send the request again.
     "cancelled": RetryableError,
