@@ -228,9 +228,10 @@ pub(super) fn outside_sides(
     normals: &[Vec3],
     knn: &[u32],
     k: usize,
+    tolerance: f32,
     stop: &Cancel,
 ) -> Result<Outside, Cancelled> {
-    outside_sides_in(points, normals, knn, k, MAX_CELLS, stop)
+    outside_sides_in(points, normals, knn, k, MAX_CELLS, tolerance, stop)
 }
 
 /// [`outside_sides`] on a grid of at most `max_cells` cells.
@@ -240,6 +241,7 @@ pub(super) fn outside_sides_in(
     knn: &[u32],
     k: usize,
     max_cells: usize,
+    tolerance: f32,
     stop: &Cancel,
 ) -> Result<Outside, Cancelled> {
     let n = points.len();
@@ -257,7 +259,7 @@ pub(super) fn outside_sides_in(
         return Ok(none());
     };
     stop.check()?;
-    let mut views = grid_views(points, normals, &reach, spacing, max_cells);
+    let mut views = grid_views(points, normals, &reach, spacing, max_cells, tolerance);
     stop.check()?;
     add_hull_views(points, normals, spacing, &mut views);
     Ok(Outside { views, spacing: Some(spacing) })
@@ -360,7 +362,14 @@ pub(super) fn grid_dims(extent: [f32; 3], spacing: f32, max_cells: usize) -> Opt
 }
 
 /// The grid's verdicts alone; `reach` is each point's distance to its k-th neighbour.
-fn grid_views(points: &[Vec3], normals: &[Vec3], reach: &[f32], spacing: f32, max_cells: usize) -> Vec<View> {
+fn grid_views(
+    points: &[Vec3],
+    normals: &[Vec3],
+    reach: &[f32],
+    spacing: f32,
+    max_cells: usize,
+    tolerance: f32,
+) -> Vec<View> {
     let n = points.len();
     let none = || vec![View::Unknown; n];
 
@@ -393,7 +402,8 @@ fn grid_views(points: &[Vec3], normals: &[Vec3], reach: &[f32], spacing: f32, ma
         .zip(normals)
         .zip(reach)
         .map(|((&p, &nrm), &reach)| {
-            let steps = (disc_radius(reach) / cell + 2.0).ceil() as usize;
+            // A noisy sheet is thicker in the grid by its noise: the walk leaves it within as much more.
+            let steps = (disc_radius(reach) / cell + 2.0 + 2.0 * tolerance / cell).ceil() as usize;
             match (grid.probe(p, nrm, steps), grid.probe(p, [-nrm[0], -nrm[1], -nrm[2]], steps)) {
                 (Some(OUTSIDE), Some(EMPTY)) => View::Along,
                 (Some(EMPTY), Some(OUTSIDE)) => View::Against,

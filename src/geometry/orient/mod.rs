@@ -44,6 +44,7 @@ use super::{Cancel, Cancelled, Point as Vec3, dot, gather, morton_order};
 mod exterior;
 #[cfg(test)]
 mod fixtures;
+mod noise;
 mod outward;
 mod parity;
 mod patch_merge;
@@ -135,11 +136,14 @@ pub fn orient_consistent_with(
         }
         _ => NeighbourGraph::build(&pts, k, stop)?,
     };
+    // Every decision below reads the points moved onto their local planes, with the noise they carry measured.
+    let noise::Denoised { points: pts, tolerance, band } = noise::denoise(&pts, &nrm, &graph.knn, graph.k);
     let t_graph = t.elapsed();
     stop.check()?;
-    let exterior::Outside { views: outside, spacing } = exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k, stop)?;
+    let exterior::Outside { views: outside, spacing } =
+        exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k, tolerance, stop)?;
     let t_outside = t.elapsed() - t_graph;
-    let (components, settled) = propagate(&pts, &mut nrm, &graph, sharp.as_deref(), &outside, stop)?;
+    let (components, settled) = propagate(&pts, &mut nrm, &graph, tolerance, sharp.as_deref(), &outside, stop)?;
     let t_propagate = t.elapsed() - t_graph - t_outside;
     orient_components_outward(&pts, &mut nrm, &components, settled, spacing.map(|s| exterior::HULL_BAND * s));
     for (&i, n) in order.iter().zip(nrm) {
@@ -147,6 +151,8 @@ pub fn orient_consistent_with(
     }
     tracing::debug!(
         points = points.len(),
+        noise_band = band,
+        tolerance,
         graph_ms = t_graph.as_secs_f64() * 1e3,
         outside_ms = t_outside.as_secs_f64() * 1e3,
         sees_outside = outside.iter().filter(|s| s.outward().is_some()).count(),

@@ -25,6 +25,7 @@ pub(super) fn propagate(
     points: &[Vec3],
     normals: &mut [Vec3],
     graph: &NeighbourGraph,
+    tolerance: f32,
     sharp: Option<&[f32]>,
     outside: &[exterior::View],
     stop: &Cancel,
@@ -33,7 +34,7 @@ pub(super) fn propagate(
     let k = graph.k;
     let reliability = |i: usize| sharp.map_or(1.0, |s| 1.0 - 0.75 * s[i].clamp(0.0, 1.0));
 
-    let relations = edge_relations(points, normals, graph, &reliability);
+    let relations = edge_relations(points, normals, graph, tolerance, &reliability);
     stop.check()?;
 
     // An internal face (enclosed on both sides: where two bodies touch, read as one sheet although it is

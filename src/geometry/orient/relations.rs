@@ -56,9 +56,9 @@ impl NeighbourGraph {
 }
 
 /// How an oriented normal `ni` at `pi` constrains the sign of `nj` at `pj`: returns (+1 keep / −1 flip,
-/// confidence in [0, 1]).
+/// confidence in [0, 1]). Offsets along the normals up to `tolerance` are noise (see [`super::noise`]).
 #[inline]
-fn relation(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> (f32, f32) {
+fn relation(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3, tolerance: f32) -> (f32, f32) {
     let d = sub(pj, pi);
     let len = dot(d, d).sqrt();
     if len == 0.0 {
@@ -67,6 +67,11 @@ fn relation(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> (f32, f32) {
     }
     let d = [d[0] / len, d[1] / len, d[2] / len];
     let (a, b, c) = (dot(ni, d), dot(nj, d), dot(ni, nj));
+    if c.abs() > PARALLEL_COS && (a * len).abs() <= tolerance && (b * len).abs() <= tolerance {
+        // Parallel normals whose offset along them is within the noise: one sheet, and the reflection's terms in
+        // a and b are noise (on a noisy scan they flip the test's sign at random).
+        return (c.signum(), c.abs().min(1.0));
+    }
     let r = c - 2.0 * a * b;
     // `c·a·b` does not depend on the normals' signs. One smoothly curved sheet bends the normals towards
     // each other across d (a and b of opposite signs once oriented): c·a·b < 0. Two parallel sheets —
@@ -97,6 +102,7 @@ pub(super) fn edge_relations(
     points: &[Vec3],
     normals: &[Vec3],
     graph: &NeighbourGraph,
+    tolerance: f32,
     reliability: &(impl Fn(usize) -> f32 + Sync),
 ) -> Vec<f32> {
     let k = graph.k;
@@ -105,7 +111,7 @@ pub(super) fn edge_relations(
         for (slot, &j) in row.iter_mut().zip(graph.neighbours(i)) {
             let j = j as usize;
             if graph.owns(i, j) {
-                let (sign, confidence) = relation(points[i], normals[i], points[j], normals[j]);
+                let (sign, confidence) = relation(points[i], normals[i], points[j], normals[j], tolerance);
                 let c = confidence * reliability(i).min(reliability(j));
                 *slot = if sign < 0.0 { -c } else { c };
             }

@@ -88,7 +88,7 @@ fn patches_joined_in_parallel_ranges_are_the_ones_joined_in_one() {
     let (p, truth) = box_cloud([1.0, 1.0, 1.0], 3000.0, Some(0.25), &mut rng);
     let normals = scrambled(&truth, &mut rng);
     let graph = NeighbourGraph::build(&p, NEIGHBOURS, &Cancel::never()).unwrap();
-    let relations = edge_relations(&p, &normals, &graph, &|_| 1.0);
+    let relations = edge_relations(&p, &normals, &graph, 0.0, &|_| 1.0);
     let internal = vec![false; p.len()];
     let mut one = join_patches(&graph, &relations, &internal, 1);
     let mut eight = join_patches(&graph, &relations, &internal, STAGE1_RANGES);
@@ -150,7 +150,7 @@ fn a_walk_that_crosses_a_thin_floor_gives_no_verdict() {
     let mut rng = Rng(12);
     let (p, truth, floor) = covered_pocket(0.6, 0.12, &mut rng);
     let graph = NeighbourGraph::build(&p, NEIGHBOURS, &Cancel::never()).unwrap();
-    let sides = exterior::outside_sides_in(&p, &truth, &graph.knn, graph.k, 4600, &Cancel::never()).unwrap().views;
+    let sides = exterior::outside_sides_in(&p, &truth, &graph.knn, graph.k, 4600, 0.0, &Cancel::never()).unwrap().views;
     // A walk of fixed length would cross the floor and take the outside below for the floor's outside.
     let wrong_on_floor = floor.clone().filter(|&i| sides[i].outward() == Some(false)).count();
     assert_eq!(wrong_on_floor, 0, "of {} floor points", floor.len());
@@ -167,7 +167,7 @@ fn the_outer_faces_of_a_plate_too_thin_for_the_grid_see_out_along_the_hull() {
     let (p, truth) = box_cloud([1.0, 1.0, 0.01], 1500.0, None, &mut rng);
     let normals = scrambled(&truth, &mut rng);
     let graph = NeighbourGraph::build(&p, NEIGHBOURS, &Cancel::never()).unwrap();
-    let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k, &Cancel::never()).unwrap().views;
+    let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k, 0.0, &Cancel::never()).unwrap().views;
     let mut decided = 0;
     for ((side, n), t) in sides.iter().zip(&normals).zip(&truth) {
         if let Some(outward) = side.outward() {
@@ -207,7 +207,7 @@ fn only_the_outside_side_of_a_closed_surface_gets_a_verdict() {
     let normals: Vec<Vec3> =
         truth.iter().zip(&flipped).map(|(&t, &f)| if f { [-t[0], -t[1], -t[2]] } else { t }).collect();
     let graph = NeighbourGraph::build(&p, NEIGHBOURS, &Cancel::never()).unwrap();
-    let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k, &Cancel::never()).unwrap().views;
+    let sides = exterior::outside_sides(&p, &normals, &graph.knn, graph.k, 0.0, &Cancel::never()).unwrap().views;
     let decided = sides.iter().filter(|s| s.outward().is_some()).count();
     assert!(decided as f64 >= 0.9 * p.len() as f64, "{decided} of {}", p.len());
     assert!(
@@ -219,7 +219,7 @@ fn only_the_outside_side_of_a_closed_surface_gets_a_verdict() {
     let (p, normals) = box_cloud([1.0, 1.0, 0.0], 1500.0, None, &mut rng);
     let graph = NeighbourGraph::build(&p, NEIGHBOURS, &Cancel::never()).unwrap();
     assert!(
-        exterior::outside_sides(&p, &normals, &graph.knn, graph.k, &Cancel::never())
+        exterior::outside_sides(&p, &normals, &graph.knn, graph.k, 0.0, &Cancel::never())
             .unwrap()
             .views
             .iter()
