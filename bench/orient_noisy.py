@@ -11,8 +11,7 @@ Each cloud gets isotropic Gaussian noise of σ = s × h per coordinate (h: the c
 models/training/evaluate.py), is sent to a running `geoattn serve` as raw f32 with `orient=consistent`, and is
 scored as the share of points whose normal points the same way as the outward truth normal ("outward"), also
 counted only where the unoriented normal is within 45° of the truth ("where defined": a normal off by more has no
-sign to get right). The answer's `orient_confidence` per point is summarised too: its mean, and whether the part
-is flagged (some component answered with confidence below 0.5, `geoattn serve`'s documented "uncertain").
+sign to get right).
 
     python3 bench/orient_noisy.py [--sets abc,step,thinwall] [--models pca,dgcnn,ga] [--noise 0.25,0.5,1.0]
                                   [--refine N] [--out bench/results/orient_noisy.md --json bench/results/orient_noisy.json]
@@ -34,7 +33,6 @@ sys.path.insert(0, os.path.join(REPO, "models", "training"))
 import data  # noqa: E402
 
 DEFINED_COS = np.cos(np.radians(45.0))
-UNCERTAIN = 0.5
 N_POINTS = 32768
 THINWALL_CACHE = os.path.join(data.CACHE_DIR, "thinwall")
 
@@ -142,14 +140,13 @@ def start_server(binary: str) -> tuple[subprocess.Popen, str]:
     sys.exit("server not ready after 120 s")
 
 
-def predict(addr: str, points: np.ndarray, model: str, refine: int | None) -> tuple[np.ndarray, np.ndarray | None]:
+def predict(addr: str, points: np.ndarray, model: str, refine: int | None) -> np.ndarray:
     query = f"model={model}&outputs=normals,sharp&orient=consistent" + (f"&refine={refine}" if refine is not None else "")
     req = urllib.request.Request(f"http://{addr}/v1/predict?{query}", data=points.astype("<f4").tobytes(),
                                  headers={"Content-Type": "application/octet-stream"}, method="POST")
     with urllib.request.urlopen(req, timeout=900) as r:
         answer = json.load(r)
-    confidence = answer.get("orient_confidence")
-    return np.asarray(answer["normals"], np.float64), None if confidence is None else np.asarray(confidence)
+    return np.asarray(answer["normals"], np.float64)
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -179,22 +176,15 @@ def main() -> None:
                 pts = noisy(cloud, name, sigma)
                 for m in models:
                     t = time.perf_counter()
-                    normals, confidence = predict(addr, pts, m, args.refine)
+                    normals = predict(addr, pts, m, args.refine)
                     wall = time.perf_counter() - t
                     cos = (normals * truth).sum(1)
                     defined = np.abs(cos) >= DEFINED_COS
                     row = dict(set=set_name, part=name, sigma=sigma, model=m, outward=float((cos > 0).mean()),
                                where_defined=float((cos[defined] > 0).mean()), seconds=wall)
-                    if confidence is not None:
-                        row["confidence_mean"] = float(confidence.mean())
-                        row["uncertain_share"] = float((confidence < UNCERTAIN).mean())
-                        # How many of the wrongly signed points the answer flagged.
-                        wrong = cos <= 0
-                        row["flagged_of_wrong"] = float((confidence[wrong] < UNCERTAIN).mean()) if wrong.any() else 1.0
                     rows.append(row)
-                    flag = f"  uncertain {100 * row['uncertain_share']:.1f}%" if confidence is not None else ""
                     print(f"{set_name:8s} {name:24s} σ={sigma:<4} {m:5s} outward {100 * row['outward']:6.2f}%  "
-                          f"where defined {100 * row['where_defined']:6.2f}%{flag}  {wall:5.1f} s", flush=True)
+                          f"where defined {100 * row['where_defined']:6.2f}%  {wall:5.1f} s", flush=True)
     finally:
         proc.terminate()
         proc.wait(timeout=30)
@@ -210,10 +200,10 @@ def main() -> None:
 
 
 def summarise(rows: list[dict], models: list[str], sigmas: list[float]) -> str:
-    """Per set, model and noise: mean and worst outward agreement, parts below 96% and how many of them the answer
-    flagged uncertain; then every part below 96% by name."""
-    lines = ["| set | model | σ / h | parts | outward mean | worst | parts < 96% | of those flagged | where defined: mean / worst |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    """Per set, model and noise: mean and worst outward agreement and the parts below 96%; then every part below 96%
+    by name."""
+    lines = ["| set | model | σ / h | parts | outward mean | worst | parts < 96% | where defined: mean / worst |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     below = []
     for set_name in sorted({r["set"] for r in rows}):
         for m in models:
@@ -223,20 +213,17 @@ def summarise(rows: list[dict], models: list[str], sigmas: list[float]) -> str:
                     continue
                 out = [r["outward"] for r in rs]
                 low = [r for r in rs if r["outward"] < 0.96]
-                flagged = [r for r in low if r.get("uncertain_share", 0.0) > 0.0]
                 wd = [r["where_defined"] for r in rs]
                 lines.append(f"| {set_name} | {m} | {s} | {len(rs)} | {100 * np.mean(out):.2f} | {100 * min(out):.1f} | "
-                             f"{len(low)} | {len(flagged)} | {100 * np.mean(wd):.2f} / {100 * min(wd):.1f} |")
+                             f"{len(low)} | {100 * np.mean(wd):.2f} / {100 * min(wd):.1f} |")
                 below += low
     if below:
         lines += ["", "Parts below 96% outward:", "",
-                  "| set | part | model | σ / h | outward | where defined | uncertain points | wrong points flagged |",
-                  "|---|---|---|---:|---:|---:|---:|---:|"]
+                  "| set | part | model | σ / h | outward | where defined |",
+                  "|---|---|---|---:|---:|---:|"]
         for r in sorted(below, key=lambda r: r["outward"]):
-            unc = f"{100 * r['uncertain_share']:.1f}%" if "uncertain_share" in r else "—"
-            fl = f"{100 * r['flagged_of_wrong']:.1f}%" if "flagged_of_wrong" in r else "—"
             lines.append(f"| {r['set']} | {r['part']} | {r['model']} | {r['sigma']} | {100 * r['outward']:.2f} | "
-                         f"{100 * r['where_defined']:.2f} | {unc} | {fl} |")
+                         f"{100 * r['where_defined']:.2f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -13,8 +13,9 @@ For --duration seconds, --clients threads each pick, by weight, one of:
   hostile    bodies and messages every decoder must refuse with a 4xx / INVALID_ARGUMENT: lying PLY and NPY
              counts, KServe shapes whose product wraps, bad protobuf, a message of 50,000 empty fields,
              non-finite points, unknown models, an unsupported media type, a body over --max-body-bytes
-  slow       a trickled request head, a body that stops, an idle connection: each must be closed by the
-             server's header / body / idle timeouts (408 for the body)
+  slow       one byte of a request head, half a request line, a trickled head, a body that stops, an idle
+             connection: each must be closed by the server's header / body / idle timeout (408 for the body),
+             within 1.5 s of it
   disconnect a request whose client leaves mid-body or before the answer, a gRPC call cancelled by its deadline,
              a PredictStream scanner that goes away after its first answer
 Meanwhile one thread asks /health every 0.5 s (each must answer 200 within 2 s) and another samples the server's
@@ -47,6 +48,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUTS = {"header": 2.0, "body": 2.0, "idle": 5.0}
+# How long past its timeout the server may take to close a slow connection (a loaded machine).
+SLACK_S = 1.5
 MAX_BODY = 8 * 1024 * 1024
 
 
@@ -340,15 +343,21 @@ class Soak:
 
     def slow(self, rng: random.Random):
         """Each must be closed by the server within its timeout (plus slack for a loaded machine)."""
-        kind = rng.choice(["trickled head", "stalled body", "idle connection"])
-        limit = {"trickled head": TIMEOUTS["header"], "stalled body": TIMEOUTS["body"],
+        kind = rng.choice(["trickled head", "one byte of a head", "half a request line", "stalled body",
+                           "idle connection"])
+        limit = {"trickled head": TIMEOUTS["header"], "one byte of a head": TIMEOUTS["header"],
+                 "half a request line": TIMEOUTS["header"], "stalled body": TIMEOUTS["body"],
                  "idle connection": TIMEOUTS["idle"]}[kind]
         host, port = self.http.rsplit(":", 1)
         t = time.perf_counter()
         got = b""
         with socket.create_connection((host, int(port)), timeout=limit + 10) as s:
             try:
-                if kind == "trickled head":
+                if kind == "one byte of a head":
+                    s.sendall(b"P")
+                elif kind == "half a request line":
+                    s.sendall(b"POST /v1/pre")
+                elif kind == "trickled head":
                     s.sendall(b"POST /v1/predict HTTP/1.1\r\n")
                     for _ in range(int(limit * 4) + 20):
                         s.sendall(b"X")  # one header byte every 0.25 s, never finished
@@ -361,7 +370,9 @@ class Soak:
             except OSError:
                 pass
         took = time.perf_counter() - t
-        in_time = took <= limit + 5
+        # Closed at its own timeout: the slack is under the gap between the header and the idle timeouts, so a
+        # head held to the idle timeout fails.
+        in_time = took <= limit + SLACK_S
         ok = in_time and (kind != "stalled body" or got.startswith(b"HTTP/1.1 408"))
         self.record(f"slow {kind}", "closed in time" if ok else f"closed after {took:.1f} s", ok, detail=got[:200].decode("latin1"))
 
