@@ -28,11 +28,12 @@ use super::{Vec3, dot};
 const BAND_SIGMAS: f32 = 3.0;
 /// Points whose neighbourhoods are sampled for the noise level.
 const SAMPLE: usize = 8192;
-/// The noise band, in sampling distances, below which a cloud is read as clean: as it is. A clean surface's band
-/// is its curvature and its normals' error (up to about 0.6 sampling distances where PCA or a network mixes the
-/// two sides of a plate thinner than the sampling, whose offsets no test here may treat as noise); noise of
-/// σ = 0.25 sampling distances gives about 1.06.
-const CLEAN_BAND: f32 = 0.9;
+/// The noise band, in sampling distances, below which a cloud is read as it is. A clean surface's band is its
+/// curvature and its normals' error (up to about 0.6 sampling distances where PCA or a network mixes the two sides
+/// of a plate thinner than the sampling); noise of σ = 0.25 sampling distances gives about 1.06, σ = 0.5 about 2.1.
+/// Under σ ≈ 0.35 the edge test still reads the two sides of plates a sampling distance thick, which moving the
+/// points within the band would merge (bench/results/orient_noisy.md).
+const CLEAN_BAND: f32 = 1.5;
 /// Noise is what moving each point onto its neighbours' plane takes off: the band of the moved points is at most
 /// this share of the band before (a third to a half of it on noisy clouds).
 const NOISE_TAKEN_OFF: f32 = 0.7;
@@ -187,15 +188,14 @@ mod tests {
 
     #[test]
     fn the_two_sides_of_a_wall_do_not_pull_each_other() {
-        // Two noisy sheets 2 apart (a thin wall seen from both sides): a point's nearest on the other side is
-        // among its neighbours (as near as its second ring on its own side), and beyond the noise band.
-        let (sigma, gap) = (0.25, 2.0);
+        // Two noisy sheets 3 sampling distances apart (a thin wall seen from both sides), beyond the noise band.
+        let (sigma, gap) = (0.5, 3.0);
         let mut wall = plane(40, |i| sigma * gaussian(i));
         wall.extend(plane(40, |i| gap + sigma * gaussian(i + 10_000)));
         let d = denoised(&wall);
         let (low, high) = d.points.split_at(1600);
         let mean = |p: &[Vec3]| p.iter().map(|q| q[2]).sum::<f32>() / p.len() as f32;
         assert!(d.band < gap && d.tolerance > 0.0, "band {} tolerance {}", d.band, d.tolerance);
-        assert!(mean(low).abs() < 0.05 && (mean(high) - gap).abs() < 0.05, "{} {}", mean(low), mean(high));
+        assert!(mean(low).abs() < 0.1 && (mean(high) - gap).abs() < 0.1, "{} {}", mean(low), mean(high));
     }
 }
