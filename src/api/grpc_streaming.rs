@@ -97,7 +97,12 @@ where
                     return;
                 }
             };
-            match answers.next().await {
+            // A client that leaves (the transport drops the receiver) stops the answer being computed.
+            let answer = tokio::select! {
+                answer = answers.next() => answer,
+                _ = tx.closed() => return,
+            };
+            match answer {
                 Some(answer) => slot.send(answer),
                 None => return,
             }
@@ -226,6 +231,33 @@ mod tests {
         assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
         assert_eq!(e.metadata().get("geoattn-error-kind").unwrap(), "reader_stalled");
         assert!(out.next().await.is_none());
+    }
+
+    /// Answers that never come, recording when they are dropped.
+    struct Pending(Arc<std::sync::atomic::AtomicBool>);
+
+    impl Stream for Pending {
+        type Item = Result<u32, Status>;
+        fn poll_next(self: Pin<&mut Self>, _: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+            Poll::Pending
+        }
+    }
+
+    impl Drop for Pending {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Release);
+        }
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_client_that_leaves_stops_the_answer_in_progress() {
+        let dropped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let out = delivered(Pending(dropped.clone()), StreamLimits::new(1, Duration::from_secs(3600)), |_| {});
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        assert!(!dropped.load(Ordering::Acquire));
+        drop(out);
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        assert!(dropped.load(Ordering::Acquire), "the work went on after its client left");
     }
 
     #[tokio::test(start_paused = true)]
