@@ -124,12 +124,15 @@ impl Watch {
         Self { state: Mutex::new(Activity::new()), changed: Notify::new() }
     }
 
-    /// Changes the activity and wakes the watchdog to look again: a head that starts while it sleeps towards the
-    /// idle deadline must be timed from its first byte, not from when the connection would have idled out.
-    fn update(&self, change: impl FnOnce(&mut Activity)) {
-        change(&mut self.state.lock().expect("activity"));
-        // notify_one keeps the wake-up for a watchdog that is between two looks.
-        self.changed.notify_one();
+    /// Changes the activity; where `change` says it may bring the deadline forward (a head starting, a request
+    /// ending), wakes the watchdog to look again: a head that starts while it sleeps towards the idle deadline must
+    /// be timed from its first byte. A later deadline the watchdog finds when it wakes at the earlier one.
+    fn update(&self, change: impl FnOnce(&mut Activity) -> bool) {
+        let sooner = change(&mut self.state.lock().expect("activity"));
+        if sooner {
+            // notify_one keeps the wake-up for a watchdog that is between two looks.
+            self.changed.notify_one();
+        }
     }
 
     fn deadline(&self, limits: ConnectionLimits) -> Option<Instant> {
@@ -196,12 +199,11 @@ impl AsyncRead for Watched {
         let before = buf.filled().len();
         let result = ready!(Pin::new(&mut self.inner).poll_read(cx, buf));
         if buf.filled().len() > before {
-            let starts_a_head = self.activity.state.lock().expect("activity").head_started.is_none();
-            if starts_a_head {
-                self.activity.update(|a| {
-                    a.head_started.get_or_insert_with(Instant::now);
-                });
-            }
+            self.activity.update(|a| {
+                let starts_a_head = a.head_started.is_none();
+                a.head_started.get_or_insert_with(Instant::now);
+                starts_a_head
+            });
         }
         Poll::Ready(result)
     }
@@ -216,6 +218,7 @@ impl Watched {
                 if a.in_flight == 0 {
                     a.quiet_since = Instant::now();
                 }
+                false
             });
         }
     }
@@ -268,7 +271,10 @@ struct InFlight(Arc<Watch>);
 
 impl InFlight {
     fn start(activity: &Arc<Watch>) -> Self {
-        activity.update(|a| a.in_flight += 1);
+        activity.update(|a| {
+            a.in_flight += 1;
+            false
+        });
         Self(activity.clone())
     }
 }
@@ -278,6 +284,7 @@ impl Drop for InFlight {
         self.0.update(|a| {
             a.in_flight -= 1;
             a.quiet();
+            true
         });
     }
 }
@@ -422,20 +429,26 @@ mod tests {
         assert_eq!(a.deadline(LIMITS), Some(Instant::now() + LIMITS.idle), "answered: idle again");
     }
 
+    /// When the watchdog of `watch` closes the connection.
+    fn closed_at(watch: &Arc<Watch>, limits: ConnectionLimits) -> tokio::task::JoinHandle<Instant> {
+        let watch = watch.clone();
+        tokio::spawn(async move {
+            watchdog(&watch, limits).await;
+            Instant::now()
+        })
+    }
+
     #[tokio::test(start_paused = true)]
     async fn a_head_is_timed_from_its_first_byte_while_the_watchdog_waits_for_idle() {
         let limits = ConnectionLimits { header_read: Duration::from_secs(10), idle: Duration::from_secs(75), ..LIMITS };
         let watch = Arc::new(Watch::new());
         let opened = Instant::now();
-        let closed = tokio::spawn({
-            let watch = watch.clone();
-            async move {
-                watchdog(&watch, limits).await;
-                Instant::now()
-            }
-        });
+        let closed = closed_at(&watch, limits);
         tokio::time::sleep(Duration::from_secs(1)).await;
-        watch.update(|a| a.head_started = Some(Instant::now()));
+        watch.update(|a| {
+            a.head_started = Some(Instant::now());
+            true
+        });
         let closed = closed.await.unwrap();
         assert_eq!(closed - opened, Duration::from_secs(11), "one byte of a head, then nothing");
     }
@@ -444,13 +457,7 @@ mod tests {
     async fn a_request_in_progress_is_not_timed_and_idles_from_its_answer() {
         let watch = Arc::new(Watch::new());
         let in_flight = InFlight::start(&watch);
-        let closed = tokio::spawn({
-            let watch = watch.clone();
-            async move {
-                watchdog(&watch, LIMITS).await;
-                Instant::now()
-            }
-        });
+        let closed = closed_at(&watch, LIMITS);
         tokio::time::sleep(Duration::from_secs(600)).await;
         assert!(!closed.is_finished(), "closed while its request was answered");
         let answered = Instant::now();

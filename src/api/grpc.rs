@@ -348,8 +348,8 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
             })
         })
         .flatten();
-        let metrics = self.serving.metrics().clone();
-        let delivered = delivered(answers.chain(finals), self.streams, move |e| metrics.count_error(e.kind()));
+        let serving = self.serving.clone();
+        let delivered = delivered(answers.chain(finals), self.streams, move |e| serving.count_error(e));
         Ok(Response::new(Box::pin(delivered)))
     }
 }

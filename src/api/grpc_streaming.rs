@@ -69,7 +69,7 @@ where
 /// `answers` as the transport takes them, with the stream driven apart from the transport: once an answer has
 /// waited `limits.idle` for the transport to take it (the client stopped reading), `answers` is dropped — its
 /// inbound side, its work and everything it holds — and the stream ends, after what was already handed over,
-/// with [`Error::ReaderStalled`] (counted by `on_stall`). At most one answer waits beside the one the
+/// with [`Error::ReaderStalled`] (handed to `on_stall`, to be counted). At most one answer waits beside the one the
 /// transport is sending.
 pub fn delivered<S, T>(
     answers: S,
@@ -187,15 +187,26 @@ where
 mod tests {
     use super::*;
 
-    /// A stream of answers that records when it is dropped.
+    /// A stream of answers 1, 2, 3, ... (or of none ever, `yields` false) that records when it is dropped.
     struct Answers {
         next: u32,
+        yields: bool,
         dropped: Arc<std::sync::atomic::AtomicBool>,
+    }
+
+    impl Answers {
+        fn new(yields: bool) -> (Self, Arc<std::sync::atomic::AtomicBool>) {
+            let dropped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+            (Self { next: 0, yields, dropped: dropped.clone() }, dropped)
+        }
     }
 
     impl Stream for Answers {
         type Item = Result<u32, Status>;
         fn poll_next(mut self: Pin<&mut Self>, _: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+            if !self.yields {
+                return Poll::Pending;
+            }
             self.next += 1;
             Poll::Ready(Some(Ok(self.next)))
         }
@@ -209,11 +220,10 @@ mod tests {
 
     #[tokio::test(start_paused = true)]
     async fn a_reader_that_stops_taking_answers_has_the_stream_dropped_and_is_told_why() {
-        let dropped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (answers, dropped) = Answers::new(true);
         let limits = StreamLimits::new(1, Duration::from_secs(30));
         let stalls = Arc::new(AtomicUsize::new(0));
         let counted = stalls.clone();
-        let answers = Answers { next: 0, dropped: dropped.clone() };
         let mut out = Box::pin(delivered(answers, limits, move |_| {
             counted.fetch_add(1, Ordering::AcqRel);
         }));
@@ -233,26 +243,10 @@ mod tests {
         assert!(out.next().await.is_none());
     }
 
-    /// Answers that never come, recording when they are dropped.
-    struct Pending(Arc<std::sync::atomic::AtomicBool>);
-
-    impl Stream for Pending {
-        type Item = Result<u32, Status>;
-        fn poll_next(self: Pin<&mut Self>, _: &mut Context<'_>) -> Poll<Option<Self::Item>> {
-            Poll::Pending
-        }
-    }
-
-    impl Drop for Pending {
-        fn drop(&mut self) {
-            self.0.store(true, Ordering::Release);
-        }
-    }
-
     #[tokio::test(start_paused = true)]
     async fn a_client_that_leaves_stops_the_answer_in_progress() {
-        let dropped = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let out = delivered(Pending(dropped.clone()), StreamLimits::new(1, Duration::from_secs(3600)), |_| {});
+        let (answers, dropped) = Answers::new(false);
+        let out = delivered(answers, StreamLimits::new(1, Duration::from_secs(3600)), |_| {});
         tokio::time::sleep(Duration::from_secs(1)).await;
         assert!(!dropped.load(Ordering::Acquire));
         drop(out);

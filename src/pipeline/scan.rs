@@ -411,12 +411,11 @@ mod tests {
     }
 
     #[test]
-    fn a_frame_draws_the_same_context_whatever_the_scan_s_scale_and_place() {
+    fn a_frame_draws_the_same_context_whatever_the_scan_s_scale() {
         let cloud = sweep(40);
         let (first, second) = cloud.split_at(cloud.len() / 2);
-        let context_at = |scale: f32, shift: f32| {
-            let moved =
-                |points: &[Point]| -> Vec<Point> { points.iter().map(|p| p.map(|x| x * scale + shift)).collect() };
+        let context_at = |scale: f32| {
+            let moved = |points: &[Point]| -> Vec<Point> { points.iter().map(|p| p.map(|x| x * scale)).collect() };
             let (p, scans) = (pipeline(10_000), StreamScans::new(10_000, PointBudget::new(usize::MAX, "test")));
             scans.add(&p, "a", scan_frame(&moved(first))).unwrap();
             let added = scans.add(&p, "a", scan_frame(&moved(second))).unwrap();
@@ -429,11 +428,11 @@ mod tests {
             context.sort_unstable();
             context
         };
-        let at_home = context_at(1.0, 0.0);
+        let at_home = context_at(1.0);
         assert!(!at_home.is_empty() && at_home.len() < first.len(), "{} of {}", at_home.len(), first.len());
         // Squared raw distances overflow f32 at 1e20 and vanish at 1e-20.
-        assert_eq!(context_at(1e20, 0.0), at_home, "at 1e20");
-        assert_eq!(context_at(1e-20, 0.0), at_home, "at 1e-20");
+        assert_eq!(context_at(1e20), at_home, "at 1e20");
+        assert_eq!(context_at(1e-20), at_home, "at 1e-20");
     }
 
     #[test]

@@ -236,7 +236,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
                 })
             }
         });
-        let metrics = self.serving.metrics().clone();
-        Ok(Response::new(Box::pin(delivered(answers, self.streams, move |e| metrics.count_error(e.kind())))))
+        let serving = self.serving.clone();
+        Ok(Response::new(Box::pin(delivered(answers, self.streams, move |e| serving.count_error(e)))))
     }
 }

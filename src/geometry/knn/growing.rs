@@ -150,10 +150,6 @@ impl GrowingIndex {
         queries.par_iter().map(|&q| self.kth_dist2(q, k, &candidates)).collect()
     }
 
-    pub fn into_points(self) -> Vec<Point> {
-        self.points
-    }
-
     /// The blocks that can hold one of the `k` nearest points of any of `queries`: those within the largest
     /// k-th distance the last block alone gives (an upper bound of every query's true one), the last block
     /// first.

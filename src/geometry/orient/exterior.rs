@@ -267,7 +267,7 @@ pub(super) fn outside_sides_in(
 
 /// The median sampling distance of sheets whose points have their k-th neighbour at `reach`
 /// (π·reach²·ρ = k), from a sample of the points; `None` when every point coincides with its neighbours.
-fn sampling_distance(reach: &[f32], k: usize) -> Option<f32> {
+pub(super) fn sampling_distance(reach: &[f32], k: usize) -> Option<f32> {
     let mut sample: Vec<f32> =
         reach.iter().step_by(reach.len().div_ceil(4096).max(1)).copied().filter(|r| *r > 0.0).collect();
     if sample.is_empty() {

@@ -137,7 +137,7 @@ pub fn orient_consistent_with(
         _ => NeighbourGraph::build(&pts, k, stop)?,
     };
     // Every decision below reads the points moved onto their local planes, with the noise they carry measured.
-    let noise::Denoised { points: pts, tolerance, band } = noise::denoise(&pts, &nrm, &graph.knn, graph.k);
+    let noise::Denoised { points: pts, tolerance, band } = noise::denoise(pts, &nrm, &graph.knn, graph.k);
     let t_graph = t.elapsed();
     stop.check()?;
     let exterior::Outside { views: outside, spacing } =

@@ -22,7 +22,7 @@
 
 use rayon::prelude::*;
 
-use super::{Vec3, dot};
+use super::{Vec3, dot, exterior};
 
 /// Standard deviations of the along-normal offset of two noisy points (√2 σ) that the noise band spans.
 const BAND_SIGMAS: f32 = 3.0;
@@ -47,11 +47,13 @@ pub(super) struct Denoised {
     pub(super) band: f32,
 }
 
-/// `points` (with their unit or zero `normals` and `k` neighbours each in `knn`) moved onto their local planes.
-pub(super) fn denoise(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) -> Denoised {
-    let band = noise_band(points, normals, knn, k);
-    if !(band > CLEAN_BAND * sampling_distance(points, knn, k)) {
-        return Denoised { points: points.to_vec(), tolerance: 0.0, band };
+/// `points` (with their unit or zero `normals` and `k` neighbours each in `knn`) moved onto their local planes, or
+/// handed back as they are where the cloud reads as clean.
+pub(super) fn denoise(points: Vec<Vec3>, normals: &[Vec3], knn: &[u32], k: usize) -> Denoised {
+    let band = noise_band(&points, normals, knn, k);
+    let as_is = |points| Denoised { points, tolerance: 0.0, band };
+    if !sampling_distance(&points, knn, k).is_some_and(|spacing| band > CLEAN_BAND * spacing) {
+        return as_is(points);
     }
     let moved: Vec<Vec3> = (0..points.len())
         .into_par_iter()
@@ -74,19 +76,19 @@ pub(super) fn denoise(points: &[Vec3], normals: &[Vec3], knn: &[u32], k: usize) 
     if !(tolerance < NOISE_TAKEN_OFF * band) {
         // Moving the points did not thin their sheets: what read as noise is structure (the two sides of a plate
         // thinner than the sampling, whose normals mix both), which the tests must see as it is.
-        return Denoised { points: points.to_vec(), tolerance: 0.0, band };
+        return as_is(points);
     }
     Denoised { points: moved, tolerance, band }
 }
 
-/// The cloud's typical distance between neighbours: the median distance to the k-th nearest, scaled as for points
-/// evenly spread on a plane (k within a disc of that radius).
-fn sampling_distance(points: &[Vec3], knn: &[u32], k: usize) -> f32 {
-    if k == 0 || points.is_empty() {
-        return 0.0;
+/// The cloud's sampling distance ([`exterior::sampling_distance`]) from the distance of a sample of its points to
+/// their k-th nearest (the last of each `knn` row).
+fn sampling_distance(points: &[Vec3], knn: &[u32], k: usize) -> Option<f32> {
+    if k == 0 {
+        return None;
     }
     let stride = points.len().div_ceil(SAMPLE).max(1);
-    let mut reach: Vec<f32> = (0..points.len())
+    let reach: Vec<f32> = (0..points.len())
         .step_by(stride)
         .map(|i| {
             let q = points[knn[i * k + k - 1] as usize];
@@ -94,8 +96,7 @@ fn sampling_distance(points: &[Vec3], knn: &[u32], k: usize) -> f32 {
             dot(d, d).sqrt()
         })
         .collect();
-    let mid = reach.len() / 2;
-    *reach.select_nth_unstable_by(mid, f32::total_cmp).1 * (std::f32::consts::PI / k as f32).sqrt()
+    exterior::sampling_distance(&reach, k)
 }
 
 #[inline]
@@ -161,7 +162,7 @@ mod tests {
     fn denoised(points: &[Vec3]) -> Denoised {
         let k = 10;
         let knn = all_nearest(points, &KnnIndex::new(points), k).rows;
-        denoise(points, &vec![[0.0, 0.0, 1.0]; points.len()], &knn, k)
+        denoise(points.to_vec(), &vec![[0.0, 0.0, 1.0]; points.len()], &knn, k)
     }
 
     #[test]
