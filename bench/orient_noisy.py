@@ -7,11 +7,11 @@ Parts (each an evenly sampled ~32k-point cloud with exact outward normals):
 - thinwall: B-rep parts generated here whose walls are 1-3 sampling distances thick (tubes standing on a base, an
             open tray, a ribbed plate, a tube, a bent sheet): where a filter or a join can mix the two sides.
 
-Each cloud gets isotropic Gaussian noise of σ = s × h per coordinate (h: the clean cloud's spacing, the noise of
-models/training/evaluate.py), is sent to a running `geoattn serve` as raw f32 with `orient=consistent`, and is
-scored as the share of points whose normal points the same way as the outward truth normal ("outward"), also
-counted only where the unoriented normal is within 45° of the truth ("where defined": a normal off by more has no
-sign to get right).
+Each cloud gets isotropic Gaussian noise of σ = s × h per coordinate (h: the clean cloud's spacing;
+models/training/evaluate.py's `with_noise`, the validation suites' noisy condition), is sent to a running
+`geoattn serve` as raw f32 with `orient=consistent`, and is scored as the share of points whose normal points the
+same way as the outward truth normal ("outward"), also counted only where the unoriented normal is within 45° of
+the truth ("where defined": a normal off by more has no sign to get right).
 
     python3 bench/orient_noisy.py [--sets abc,step,thinwall] [--models pca,dgcnn,ga] [--noise 0.25,0.5,1.0]
                                   [--refine N] [--out bench/results/orient_noisy.md --json bench/results/orient_noisy.json]
@@ -31,6 +31,7 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, "models", "training"))
 import data  # noqa: E402
+import evaluate  # noqa: E402  (the noisy condition of the validation suites)
 
 DEFINED_COS = np.cos(np.radians(45.0))
 N_POINTS = 32768
@@ -109,13 +110,6 @@ def parts(sets: list[str], ids: list[str]) -> list[tuple[str, str, dict]]:
     return out
 
 
-def noisy(cloud: dict, name: str, sigma_h: float) -> np.ndarray:
-    seed = int.from_bytes(name.encode()[:8].ljust(8, b"\0"), "little") ^ int(sigma_h * 1000)
-    rng = np.random.default_rng(seed)
-    p = cloud["points"].astype(np.float64)
-    return (p + rng.normal(scale=sigma_h * float(cloud["h"]), size=p.shape)).astype(np.float32)
-
-
 # ------------------------------------------------------------------------------------------------ server
 
 def start_server(binary: str) -> tuple[subprocess.Popen, str]:
@@ -173,7 +167,7 @@ def main() -> None:
         for set_name, name, cloud in chosen:
             truth = cloud["normals"].astype(np.float64)
             for sigma in sigmas:
-                pts = noisy(cloud, name, sigma)
+                pts = evaluate.with_noise(cloud, name, sigma)["points"]
                 for m in models:
                     t = time.perf_counter()
                     normals = predict(addr, pts, m, args.refine)
