@@ -38,7 +38,7 @@ pub async fn run(args: BenchArgs) -> Result<(), String> {
     let points: Vec<Point> = match &args.input {
         Some(path) => {
             let (format, bytes) = read_input(path)?;
-            formats::decode(format, &bytes, usize::MAX).map_err(|e| e.to_string())?
+            formats::decode_points(format, bytes, usize::MAX).map_err(|e| e.to_string())?
         }
         None => synthetic_cube(args.points),
     };

@@ -39,11 +39,16 @@ pub enum Command {
     Tile(TileArgs),
 }
 
+/// The largest cloud `geoattn serve` accepts unless told otherwise; `geoattn predict` takes any size.
+pub const SERVE_MAX_POINTS: usize = 2_000_000;
+
 #[derive(Debug, Clone, Args)]
 pub struct EngineArgs {
-    /// Directory with the *.onnx models and their geoattn.* metadata.
-    #[arg(long, env = "GEOATTN_MODELS_DIR", default_value = "models")]
-    pub models_dir: PathBuf,
+    /// Directory with the *.onnx models and their geoattn.* metadata (default: the first of ./models, models/
+    /// beside the binary, ../share/geoattn/models beside the binary, /usr/local/share/geoattn/models and
+    /// /usr/share/geoattn/models that exists).
+    #[arg(long, env = "GEOATTN_MODELS_DIR")]
+    pub models_dir: Option<PathBuf>,
     /// Intra-op threads per ONNX Runtime session (0: one thread per session, and a session per core).
     #[arg(long, env = "GEOATTN_THREADS", default_value_t = 0)]
     pub threads: usize,
@@ -65,9 +70,9 @@ pub struct EngineArgs {
     /// Patches that may wait per model queue; requests arriving at a full queue get 429.
     #[arg(long, env = "GEOATTN_QUEUE_CAPACITY", default_value_t = 1024)]
     pub queue_capacity: usize,
-    /// Largest cloud accepted, in points.
-    #[arg(long, env = "GEOATTN_MAX_POINTS", default_value_t = 2_000_000)]
-    pub max_points: usize,
+    /// Largest cloud accepted, in points (default: 2,000,000 for `serve`, no limit for `predict`).
+    #[arg(long, env = "GEOATTN_MAX_POINTS")]
+    pub max_points: Option<usize>,
     /// The points all the requests in progress may hold together, from decoding to their answer (0: four times
     /// --max-points; never below it). It bounds the server's memory however many clients send at once; a
     /// request that finds it spent is answered 429 / RESOURCE_EXHAUSTED (retry later).
@@ -121,7 +126,7 @@ impl EngineArgs {
         let sessions = if self.sessions == 0 { (cores / threads).max(1) } else { self.sessions };
         let solo_threads = if self.solo_threads == 0 { threads * sessions } else { self.solo_threads };
         EngineConfig {
-            models_dir: self.models_dir.clone(),
+            models_dir: self.models_dir(),
             threads,
             sessions,
             solo_threads,
@@ -131,11 +136,36 @@ impl EngineArgs {
         }
     }
 
+    /// `--models-dir`, or the first place a packaged or built binary's models are found; `./models` where
+    /// there is none (its absence is reported when the models load).
+    pub fn models_dir(&self) -> PathBuf {
+        if let Some(dir) = &self.models_dir {
+            return dir.clone();
+        }
+        let beside_binary = std::env::current_exe().ok().and_then(|exe| exe.parent().map(PathBuf::from));
+        let mut candidates = vec![PathBuf::from("models")];
+        if let Some(bin) = beside_binary {
+            candidates.push(bin.join("models"));
+            candidates.push(bin.join("../share/geoattn/models"));
+        }
+        candidates.push(PathBuf::from("/usr/local/share/geoattn/models"));
+        candidates.push(PathBuf::from("/usr/share/geoattn/models"));
+        // A binary built from a checkout finds that checkout's models wherever it is run from.
+        candidates.push(PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/models")));
+        candidates.into_iter().find(|dir| has_models(dir)).unwrap_or_else(|| PathBuf::from("models"))
+    }
+
+    /// The server's largest cloud.
+    pub fn serve_max_points(&self) -> usize {
+        self.max_points.unwrap_or(SERVE_MAX_POINTS)
+    }
+
     pub fn pipeline_config(&self) -> PipelineConfig {
+        let max_points = self.serve_max_points();
         PipelineConfig {
-            max_points: self.max_points,
+            max_points,
             max_points_in_flight: match self.max_points_in_flight {
-                0 => self.max_points.saturating_mul(4),
+                0 => max_points.saturating_mul(4),
                 n => n,
             },
             pca: PcaParams {
@@ -302,7 +332,7 @@ impl ServeArgs {
     /// ([`BYTES_PER_POINT_IN_FLIGHT`] a point), a quarter for the scans of streams ([`BYTES_PER_SCAN_POINT`]).
     /// A budget given explicitly is kept as given; the largest cloud shrinks to the in-flight budget it derives.
     pub fn memory_budgets(&self, memory: Option<MemoryFit>) -> MemoryBudgets {
-        let max_points = self.engine.max_points;
+        let max_points = self.engine.serve_max_points();
         let asked = self.engine.pipeline_config().max_points_in_flight;
         let fits = |share: u64, per_point: u64| {
             memory.map_or(usize::MAX, |m| {
@@ -347,18 +377,27 @@ impl ServeArgs {
     }
 }
 
+fn has_models(dir: &std::path::Path) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|entries| {
+        entries.flatten().any(|e| e.path().extension().is_some_and(|x| x.eq_ignore_ascii_case("onnx")))
+    })
+}
+
 #[derive(Debug, Clone, Args)]
 pub struct PredictArgs {
-    /// Input cloud: .ply (ASCII or binary), .xyz (x y z per line) or .npy (float32/float64 [M, 3]).
+    /// Input cloud: .e57, .las, .laz, .pcd, .ply (ASCII or binary), .xyz (x y z per line) or .npy
+    /// (float32/float64 [M, 3]).
     pub input: PathBuf,
-    /// Output file: .ply (binary, x y z nx ny nz sharp sharp_probability, and orient_confidence with --orient),
-    /// .xyz (x y z nx ny nz sharp_prob) or .npy (float32 [M, 7]).
+    /// Output file: .e57, .las, .laz or .pcd (the input's file with the predictions added when it is of the same
+    /// kind; docs/formats.md), .ply (binary, x y z nx ny nz sharp sharp_probability, and orient_confidence with
+    /// --orient), .xyz (x y z nx ny nz sharp_prob) or .npy (float32 [M, 7]).
     #[arg(short, long)]
     pub output: PathBuf,
     /// Model: ga, dgcnn or pca.
     #[arg(long, default_value = DEFAULT_MODEL)]
     pub model: String,
-    /// none, consistent or viewpoint:x,y,z.
+    /// none, consistent, sensor (each point towards its scan's sensor: E57 poses, PCD VIEWPOINT) or
+    /// viewpoint:x,y,z.
     #[arg(long, default_value = "none")]
     pub orient: String,
     /// Comma-separated outputs: normals, sharp.

@@ -46,12 +46,16 @@ pub enum Error {
     #[error("the request body is larger than the limit of {max} bytes")]
     BodyTooLarge { max: usize },
     #[error(
-        "unsupported content type `{}`; use application/json, application/x-ply, application/octet-stream (little-endian f32 x,y,z triples), application/x-npy or text/plain (xyz)",
+        "unsupported content type `{}`; use application/json, application/x-ply, application/octet-stream (little-endian f32 x,y,z triples), application/x-npy, text/plain (xyz), model/e57, application/vnd.las, application/vnd.laszip or application/x-pcd",
         clip(.0)
     )]
     UnsupportedMediaType(String),
     #[error("invalid parameter `{name}`: {}", clip_message(.message))]
     InvalidParameter { name: &'static str, message: String },
+    #[error(
+        "invalid parameter `orient`: `sensor` needs the sensor positions a scanner file carries (an E57's scan poses, a PCD's VIEWPOINT); this cloud came with none"
+    )]
+    NoSensors,
     #[error("unknown model `{}`; available: {available}", clip(.name))]
     UnknownModel { name: String, available: String },
     #[error("unknown output `{}`; expected `normals` or `sharp`", clip(.0))]
@@ -183,7 +187,7 @@ impl Error {
             Error::BodyTooLarge { .. } => ErrorKind::BodyTooLarge,
             Error::StreamPointsExceeded { .. } => ErrorKind::StreamPointsExceeded,
             Error::UnsupportedMediaType(_) => ErrorKind::UnsupportedMediaType,
-            Error::InvalidParameter { .. } => ErrorKind::InvalidParameter,
+            Error::InvalidParameter { .. } | Error::NoSensors => ErrorKind::InvalidParameter,
             Error::UnknownModel { .. } => ErrorKind::UnknownModel,
             Error::UnknownOutput(_) => ErrorKind::UnknownOutput,
             Error::OutputUnavailable { .. } => ErrorKind::OutputUnavailable,

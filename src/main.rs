@@ -93,7 +93,11 @@ pub(crate) async fn start_engine(args: &EngineArgs, metrics: &Metrics, need_onnx
     match loaded {
         Ok(loaded) => Ok(Engine::start(loaded, &config, metrics)),
         Err(EngineError::ModelsDir(dir, e)) => {
-            tracing::warn!(dir = %dir.display(), error = %e, "no models directory; serving the classical pca model only");
+            tracing::warn!(
+                dir = %dir.display(),
+                error = %e,
+                "no models directory (set --models-dir or GEOATTN_MODELS_DIR); serving the classical pca model only"
+            );
             Ok(Engine::classical_only())
         }
         Err(e) => Err(e.to_string()),
@@ -208,8 +212,9 @@ async fn shutdown_signal() {
 }
 
 pub(crate) fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
-    let format = Format::from_extension(path)
-        .ok_or_else(|| format!("{}: unknown input extension (use .ply, .xyz or .npy)", path.display()))?;
+    let format = Format::from_extension(path).ok_or_else(|| {
+        format!("{}: unknown input extension (use .e57, .las, .laz, .pcd, .ply, .xyz or .npy)", path.display())
+    })?;
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((format, bytes))
 }
@@ -238,23 +243,26 @@ fn progress_bar() -> Progress {
 
 async fn predict(args: PredictArgs) -> Result<(), String> {
     let out_format = Format::from_extension(&args.output)
-        .filter(|f| matches!(f, Format::Ply | Format::Xyz | Format::Npy))
-        .ok_or_else(|| format!("{}: unknown output extension (use .ply, .xyz or .npy)", args.output.display()))?;
+        .filter(|f| !matches!(f, Format::Json | Format::RawF32))
+        .ok_or_else(|| {
+            format!("{}: unknown output extension (use .e57, .las, .laz, .pcd, .ply, .xyz or .npy)", args.output.display())
+        })?;
     let (format, bytes) = read_input(&args.input)?;
     let outputs = Outputs::parse(args.outputs.split(',')).map_err(|e| e.to_string())?;
     let orient = Orient::parse(&args.orient).map_err(|e| e.to_string())?;
     let metrics = Metrics::new();
     let engine = start_engine(&args.engine, &metrics, args.model != PCA_MODEL).await?;
-    let pipeline = Pipeline::new(Arc::new(engine), args.engine.pipeline_config(), metrics);
+    // A file on disk is the user's own: any size it is (the server keeps its limit for its clients).
+    let config = PipelineConfig {
+        max_points: args.engine.max_points.unwrap_or(usize::MAX),
+        max_points_in_flight: usize::MAX,
+        ..args.engine.pipeline_config()
+    };
+    let pipeline = Pipeline::new(Arc::new(engine), config, metrics);
     let options = RequestOptions { model: args.model.clone(), outputs, orient, ..Default::default() };
     let request = PredictRequest { input: Input::Encoded { format, bytes }, options };
     let prediction = pipeline.predict(request, Some(progress_bar())).await.map_err(|e| e.to_string())?;
-    let cloud = prediction.annotated();
-    let encoded = match out_format {
-        Format::Ply => formats::ply::encode(&cloud),
-        Format::Xyz => formats::xyz::encode(&cloud),
-        _ => formats::npy::encode(&cloud),
-    };
+    let encoded = formats::encode(out_format, &prediction.annotated()).map_err(|e| e.to_string())?;
     std::fs::write(&args.output, encoded).map_err(|e| format!("{}: {e}", args.output.display()))?;
     let t = prediction.timings;
     eprintln!(

@@ -11,7 +11,7 @@ use crate::read_input;
 
 pub fn run(args: TileArgs) -> Result<(), String> {
     let (format, bytes) = read_input(&args.input)?;
-    let points = formats::decode(format, &bytes, args.max_points).map_err(|e| e.to_string())?;
+    let points = formats::decode_points(format, bytes, args.max_points).map_err(|e| e.to_string())?;
     // The pipeline tiles in the cloud's unit frame; the same frame gives the same floating-point decisions.
     let points = UnitFrame::of(&points).apply_all(&points);
     let params = TilingParams::with_cell_fraction(args.patch_points as usize, args.cell_fraction);

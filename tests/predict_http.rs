@@ -191,6 +191,7 @@ fn every_body_format_and_the_ply_answer() {
         sharp: None,
         sharp_probability: None,
         orient_confidence: None,
+        file: &geoattn::formats::FileContext::PLAIN,
     });
     let r = server.post("/v1/predict?model=pca", "application/x-npy", &npy);
     assert_eq!(r.status, 200, "{}", r.text());

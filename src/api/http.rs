@@ -25,8 +25,7 @@ use crate::pipeline::{
     Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, RequestOptions, Rotations, Timings,
 };
 
-const PLY_MIME: &str = "application/x-ply";
-/// What a binary PLY answer cannot carry in its body: the model that answered and the patches it ran.
+/// What a file answer cannot carry in its body: the model that answered and the patches it ran.
 const MODEL_HEADER: &str = "geoattn-model";
 const PATCHES_HEADER: &str = "geoattn-patches";
 
@@ -103,12 +102,12 @@ fn cors(origin: HeaderValue) -> tower_http::cors::CorsLayer {
 /// The PLY answer's metadata as headers; the stage timings as a standard `Server-Timing` header (milliseconds),
 /// which browsers' developer tools show as they are. As in the JSON answer's `timings_ms`, `inference` sums the
 /// batches' run times, which overlap when several sessions run at once.
-fn ply_answer_headers(prediction: &Prediction) -> [(header::HeaderName, HeaderValue); 4] {
+fn file_answer_headers(prediction: &Prediction, format: Format) -> [(header::HeaderName, HeaderValue); 4] {
     let stages = prediction.timings.stages();
     let timing = stages.iter().map(|(name, ms)| format!("{name};dur={ms:.3}")).collect::<Vec<_>>().join(", ");
     let model = HeaderValue::from_str(&prediction.model).unwrap_or_else(|_| HeaderValue::from_static(""));
     [
-        (header::CONTENT_TYPE, HeaderValue::from_static(PLY_MIME)),
+        (header::CONTENT_TYPE, HeaderValue::from_static(format.media_type())),
         (header::HeaderName::from_static(MODEL_HEADER), model),
         (header::HeaderName::from_static(PATCHES_HEADER), HeaderValue::from(prediction.patches)),
         (header::HeaderName::from_static("server-timing"), HeaderValue::from_str(&timing).expect("ASCII")),
@@ -285,22 +284,37 @@ async fn predict_inner(
     let request = PredictRequest { input, options };
     let prediction = state.serving.predict("http", request).await?;
 
-    let wants_ply = headers
-        .get(header::ACCEPT)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|a| a.split(',').any(|m| m.split(';').next().unwrap_or("").trim().eq_ignore_ascii_case(PLY_MIME)));
-    let response = tokio::task::spawn_blocking(move || {
-        if wants_ply {
-            let bytes = formats::ply::encode(&prediction.annotated());
-            (ply_answer_headers(&prediction), bytes).into_response()
-        } else {
-            let body = serde_json::to_vec(&PredictResponse::from(prediction)).expect("finite floats serialise");
-            ([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], body).into_response()
-        }
+    let answer = answer_format(headers, format);
+    let response = tokio::task::spawn_blocking(move || -> Result<Response, Error> {
+        Ok(match answer {
+            Some(format) => {
+                let bytes = formats::encode(format, &prediction.annotated())?;
+                (file_answer_headers(&prediction, format), bytes).into_response()
+            }
+            None => {
+                let body = serde_json::to_vec(&PredictResponse::from(prediction)).expect("finite floats serialise");
+                ([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], body).into_response()
+            }
+        })
     })
     .await
-    .map_err(|_| Error::Internal("encoding the answer failed".into()))?;
+    .map_err(|_| Error::Internal("encoding the answer failed".into()))??;
     Ok(response)
+}
+
+/// The file format the answer is written in, `None` for JSON: the first of the `Accept` header's types that is a
+/// file format geoattn writes (PLY, E57, LAS, LAZ, PCD); JSON where it asks for JSON; otherwise, a scanner file
+/// is answered in its own format with everything it held, anything else in JSON.
+fn answer_format(headers: &HeaderMap, input: Format) -> Option<Format> {
+    let accept = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()).unwrap_or("");
+    for media in accept.split(',').map(|m| m.split(';').next().unwrap_or("").trim().to_ascii_lowercase()) {
+        match Format::from_content_type(&media) {
+            Some(Format::Json) => return None,
+            Some(f @ (Format::Ply | Format::E57 | Format::Las | Format::Laz | Format::Pcd)) => return Some(f),
+            _ => {}
+        }
+    }
+    input.is_scanner_file().then_some(input)
 }
 
 #[derive(Serialize, ToSchema)]

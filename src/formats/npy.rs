@@ -120,7 +120,8 @@ pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
     let mut out = header("<f4", m, 7);
     out.reserve(m * 28);
     for i in 0..m {
-        let p = cloud.points[i];
+        // float32 columns: a cloud read less a large origin keeps f32's precision of its coordinates only.
+        let p = cloud.position(i).map(|c| c as f32);
         let n = cloud.normals.map_or([0.0; 3], |n| n[i]);
         let s = cloud.sharp_probability.map_or(0.0, |s| s[i]);
         for v in [p[0], p[1], p[2], n[0], n[1], n[2], s] {
@@ -201,6 +202,7 @@ mod tests {
             sharp: None,
             sharp_probability: None,
             orient_confidence: None,
+            file: &crate::formats::FileContext::PLAIN,
         });
         let (header, offset) = parse_header(&bytes).unwrap();
         assert_eq!(header, Header { width: 4, little_endian: true, fortran: false, shape: vec![2, 7] });

@@ -324,7 +324,15 @@ pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
     let m = cloud.points.len();
     let mut header =
         String::from("ply\nformat binary_little_endian 1.0\ncomment geoattn point normals and sharp features\n");
-    header += &format!("element vertex {m}\nproperty float x\nproperty float y\nproperty float z\n");
+    // A cloud read less an origin is written in the file's own coordinates, which f32 may not hold.
+    let wide = cloud.file.origin != [0.0; 3];
+    let position = if wide { "double" } else { "float" };
+    header += &format!("element vertex {m}\nproperty {position} x\nproperty {position} y\nproperty {position} z\n");
+    // Which scan of a multi-scan file each point came from.
+    let scans = cloud.file.sensors.as_deref().map(|s| &s.scan_of_point[..]).filter(|s| s.len() == m);
+    if scans.is_some() {
+        header += "property uint scan\n";
+    }
     if cloud.normals.is_some() {
         header += "property float nx\nproperty float ny\nproperty float nz\n";
     }
@@ -336,15 +344,25 @@ pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
         header += "property float orient_confidence\n";
     }
     header += "end_header\n";
-    let stride = 12
+    let stride = if wide { 24 } else { 12 }
+        + if scans.is_some() { 4 } else { 0 }
         + if cloud.normals.is_some() { 12 } else { 0 }
         + if sharp.is_some() { 5 } else { 0 }
         + if cloud.orient_confidence.is_some() { 4 } else { 0 };
     let mut out = Vec::with_capacity(header.len() + m * stride);
     out.extend_from_slice(header.as_bytes());
     for i in 0..m {
-        for c in cloud.points[i] {
-            out.extend_from_slice(&c.to_le_bytes());
+        if wide {
+            for c in cloud.position(i) {
+                out.extend_from_slice(&c.to_le_bytes());
+            }
+        } else {
+            for c in cloud.points[i] {
+                out.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        if let Some(scans) = scans {
+            out.extend_from_slice(&scans[i].to_le_bytes());
         }
         if let Some(n) = cloud.normals {
             for c in n[i] {
@@ -411,6 +429,7 @@ mod tests {
             sharp: Some(&sharp),
             sharp_probability: Some(&prob),
             orient_confidence: Some(&[0.5, 1.0]),
+            file: &crate::formats::FileContext::PLAIN,
         });
         assert_eq!(decode(&bytes, 10).unwrap(), pts.to_vec());
         let header = String::from_utf8_lossy(&bytes[..bytes.len() - 2 * 33]).to_string();

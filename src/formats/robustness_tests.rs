@@ -73,6 +73,7 @@ fn seeds() -> Vec<(Format, Vec<u8>)> {
         sharp: Some(&sharp),
         sharp_probability: Some(&prob),
         orient_confidence: Some(&prob),
+        file: &crate::formats::FileContext::PLAIN,
     };
     let ascii_ply = "ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int vertex_indices\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nend_header\n3 0 1 2\n0 0 0 255\n1 0 0 0\n0 1 0.5 7\n";
     vec![
@@ -93,10 +94,10 @@ fn mutated_inputs_never_panic_or_spin() {
     std::thread::spawn(move || {
         let mut rng = Rng(0x9E3779B97F4A7C15);
         for (format, seed) in seeds() {
-            assert!(decode(format, &seed, 1000).is_ok(), "{format:?}: the seed itself decodes");
+            assert!(decode(format, seed.clone(), 1000).is_ok(), "{format:?}: the seed itself decodes");
             for case in 0..4000 {
                 let bytes = mutate(&mut rng, &seed);
-                let answer = std::panic::catch_unwind(|| decode(format, &bytes, 1000));
+                let answer = std::panic::catch_unwind(|| decode(format, bytes.clone(), 1000));
                 assert!(answer.is_ok(), "{format:?} case {case} panicked on {:?}", String::from_utf8_lossy(&bytes));
             }
         }

@@ -37,7 +37,8 @@ pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
 /// `x y z nx ny nz sharp_probability` per line; missing outputs are written as 0.
 pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
     let mut out = String::with_capacity(cloud.points.len() * 64);
-    for (i, p) in cloud.points.iter().enumerate() {
+    for i in 0..cloud.points.len() {
+        let p = cloud.position(i);
         let n = cloud.normals.map_or([0.0; 3], |n| n[i]);
         let s = cloud.sharp_probability.map_or(0.0, |s| s[i]);
         let _ = writeln!(out, "{} {} {} {} {} {} {}", p[0], p[1], p[2], n[0], n[1], n[2], s);
@@ -76,6 +77,7 @@ mod tests {
             sharp: None,
             sharp_probability: Some(&prob),
             orient_confidence: None,
+            file: &crate::formats::FileContext::PLAIN,
         });
         assert_eq!(String::from_utf8(text).unwrap(), "1 2 3 0 0 1 0.25\n");
     }

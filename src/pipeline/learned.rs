@@ -153,6 +153,7 @@ impl Pipeline {
             sharp,
             sharp_probability: probability,
             orient_confidence,
+            file: Default::default(),
             timings: Timings {
                 tiling: ms(t_tiling),
                 queue: ms(t_queue),

@@ -29,7 +29,7 @@ use self::budget::PointBudget;
 use crate::cancel::{Cancel, Cancelled};
 use crate::engine::Engine;
 use crate::error::{Error, Result};
-use crate::formats;
+use crate::formats::{self, Cloud};
 use crate::geometry::knn::NearestRows;
 use crate::geometry::pca::PcaParams;
 use crate::geometry::{Point, orient};
@@ -126,37 +126,51 @@ impl Pipeline {
         let model = self.model(&name)?;
         model.check_outputs(outputs)?;
         let max_points = self.config.max_points;
-        let (points, decode, answered) = match input {
+        let (Cloud { points, file }, decode, answered) = match input {
             Input::Encoded { format, bytes } => {
                 let t = Instant::now();
-                let points = blocking("decode", move || formats::decode(format, &bytes, max_points)).await??;
-                let answered = points.len();
-                (points, t.elapsed(), answered)
+                let cloud = blocking("decode", move || formats::decode(format, bytes, max_points)).await??;
+                let answered = cloud.points.len();
+                (cloud, t.elapsed(), answered)
             }
             Input::Points { points, decode } => {
                 formats::validate(&points, max_points)?;
                 let answered = points.len();
-                (points, decode, answered)
+                (Cloud::plain(points), decode, answered)
             }
             Input::Around { points, answered, decode } => {
                 formats::validate(&points, max_points)?;
                 let answered = answered.min(points.len());
-                (points, decode, answered)
+                (Cloud::plain(points), decode, answered)
             }
         };
+        // Towards each point's own sensor: the models predict unoriented, the sensors turn them after.
+        let sensors = match orient {
+            Orient::Sensor => Some(file.sensors.clone().ok_or(Error::NoSensors)?),
+            _ => None,
+        };
+        let model_orient = if sensors.is_some() { Orient::None } else { orient };
         self.metrics.stage_seconds.with_label_values(&["decode"]).observe(decode.as_secs_f64());
         tracing::Span::current().record("points", points.len());
         let _held = self.in_flight.take(points.len())?;
         let points = Arc::new(points);
         let mut prediction = match model.kind() {
-            ModelKind::Classical => self.run_pca(points.clone(), outputs, orient, &cancel).await?,
+            ModelKind::Classical => self.run_pca(points.clone(), outputs, model_orient, &cancel).await?,
             ModelKind::Learned(m) => {
                 let _in_flight = self.engine.in_flight.enter();
+                let orient = model_orient;
                 let job = learned::LearnedJob { points: points.clone(), answered, outputs, orient, rotations, refine };
                 self.run_learned(m, job, progress, &cancel).await?
             }
         };
         prediction.points = Arc::try_unwrap(points).unwrap_or_else(|shared| shared.to_vec());
+        if let (Some(sensors), Some(normals)) = (sensors, prediction.normals.as_mut()) {
+            let t = Instant::now();
+            prediction.orient_confidence = Some(orient::orient_towards_sensors(&prediction.points, normals, &sensors));
+            self.observe_stage("orient", t.elapsed());
+            prediction.timings.orient = ms(t.elapsed());
+        }
+        prediction.file = file;
         prediction.model = name.clone();
         prediction.timings.decode = ms(decode);
         prediction.timings.total = ms(started.elapsed());
@@ -196,5 +210,7 @@ fn apply_orient(
         Orient::Consistent => orient::orient_consistent_with(points, normals, sharp_probability, known, stop).map(Some),
         // One pass over the normals: nothing to stop.
         Orient::Viewpoint(v) => Ok(Some(orient::orient_towards_viewpoint(points, normals, v))),
+        // The pipeline orients towards sensors itself, in the file's order (see `predict_in_span`).
+        Orient::Sensor => Ok(None),
     }
 }

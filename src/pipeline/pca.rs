@@ -73,6 +73,7 @@ impl Pipeline {
             sharp: outputs.sharp.then_some(sharp),
             sharp_probability: outputs.sharp.then_some(probability),
             orient_confidence,
+            file: Default::default(),
             // The whole cloud is one kNN computation: no tiling, no queue.
             timings: Timings { inference: ms(t_pca), orient: ms(t_orient), ..Timings::default() },
         })

@@ -48,6 +48,8 @@ pub struct Prediction {
     /// [`orient_consistent`](crate::geometry::orient::orient_consistent) and
     /// [`orient_towards_viewpoint`](crate::geometry::orient::orient_towards_viewpoint)).
     pub orient_confidence: Option<Vec<f32>>,
+    /// What the cloud's file held besides its points: the origin they are read less, sensors, the file itself.
+    pub file: formats::FileContext,
     pub timings: Timings,
 }
 
@@ -59,6 +61,7 @@ impl Prediction {
             sharp: self.sharp.as_deref(),
             sharp_probability: self.sharp_probability.as_deref(),
             orient_confidence: self.orient_confidence.as_deref(),
+            file: &self.file,
         }
     }
 }

@@ -54,15 +54,19 @@ pub enum Orient {
     Consistent,
     /// Towards a sensor position.
     Viewpoint([f32; 3]),
+    /// Each point towards the sensor of the scan it came from, as its file says (E57 scan poses, a PCD
+    /// `VIEWPOINT`).
+    Sensor,
 }
 
 impl Orient {
-    /// Query-string form: `none`, `consistent` or `viewpoint:x,y,z`.
+    /// Query-string form: `none`, `consistent`, `sensor` or `viewpoint:x,y,z`.
     pub fn parse(s: &str) -> Result<Self> {
         let bad = |m: String| Error::InvalidParameter { name: "orient", message: m };
         match s.trim() {
             "" | "none" => Ok(Orient::None),
             "consistent" => Ok(Orient::Consistent),
+            "sensor" => Ok(Orient::Sensor),
             v if v.starts_with("viewpoint:") => {
                 let coords: Vec<f32> = v["viewpoint:".len()..]
                     .split(',')
@@ -71,7 +75,7 @@ impl Orient {
                     .map_err(|_| bad(format!("`{v}`: expected viewpoint:x,y,z with three numbers")))?;
                 Self::viewpoint(&coords)
             }
-            other => Err(bad(format!("`{other}`: expected none, consistent or viewpoint:x,y,z"))),
+            other => Err(bad(format!("`{other}`: expected none, consistent, sensor or viewpoint:x,y,z"))),
         }
     }
 
@@ -86,7 +90,7 @@ impl Orient {
     }
 }
 
-/// JSON form: `"none"`, `"consistent"` or `{"viewpoint": [x, y, z]}`.
+/// JSON form: `"none"`, `"consistent"`, `"sensor"` or `{"viewpoint": [x, y, z]}`.
 impl<'de> Deserialize<'de> for Orient {
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
         #[derive(Deserialize)]
@@ -96,7 +100,7 @@ impl<'de> Deserialize<'de> for Orient {
             Viewpoint { viewpoint: Vec<f32> },
         }
         match Repr::deserialize(d).map_err(|_| {
-            serde::de::Error::custom("`orient` must be \"none\", \"consistent\" or {\"viewpoint\": [x, y, z]}")
+            serde::de::Error::custom("`orient` must be \"none\", \"consistent\", \"sensor\" or {\"viewpoint\": [x, y, z]}")
         })? {
             Repr::Name(name) if name == "viewpoint" || name.starts_with("viewpoint:") => {
                 Orient::parse(&name).map_err(serde::de::Error::custom)
@@ -104,8 +108,9 @@ impl<'de> Deserialize<'de> for Orient {
             Repr::Name(name) => match name.as_str() {
                 "none" => Ok(Orient::None),
                 "consistent" => Ok(Orient::Consistent),
+                "sensor" => Ok(Orient::Sensor),
                 other => Err(serde::de::Error::custom(format!(
-                    "unknown orient `{other}`: expected none, consistent or {{\"viewpoint\": [x, y, z]}}"
+                    "unknown orient `{other}`: expected none, consistent, sensor or {{\"viewpoint\": [x, y, z]}}"
                 ))),
             },
             Repr::Viewpoint { viewpoint } => Orient::viewpoint(&viewpoint).map_err(serde::de::Error::custom),
@@ -211,7 +216,7 @@ impl Input {
         match self {
             Input::Encoded { format, bytes } => {
                 let t = Instant::now();
-                let points = formats::decode(format, &bytes, max_points)?;
+                let points = formats::decode_points(format, bytes, max_points)?;
                 Ok((points, t.elapsed()))
             }
             Input::Points { points, decode } | Input::Around { points, decode, .. } => {

@@ -567,6 +567,7 @@ mod tests {
             sharp: None,
             sharp_probability: None,
             orient_confidence: None,
+            file: Default::default(),
             timings: Default::default(),
         };
         FrameViews(vec![(0..2, Some([0.0, 0.0, -5.0])), (2..4, None)]).orient(&mut prediction);

@@ -92,11 +92,21 @@ fn neg(a: &mut Vec3) {
 /// sign: `|cos|` of the angle between its normal and its line of sight, 0 where the line is tangent to the surface
 /// (or the point sits at the viewpoint) and the side it faces is a guess.
 pub fn orient_towards_viewpoint(points: &[Vec3], normals: &mut [Vec3], viewpoint: Vec3) -> Vec<f32> {
+    orient_towards(points, normals, |_| viewpoint)
+}
+
+/// [`orient_towards_viewpoint`] with each point's own viewpoint: the sensor of the scan it came from.
+pub fn orient_towards_sensors(points: &[Vec3], normals: &mut [Vec3], sensors: &crate::formats::Sensors) -> Vec<f32> {
+    orient_towards(points, normals, |i| sensors.of(i))
+}
+
+fn orient_towards(points: &[Vec3], normals: &mut [Vec3], viewpoint_of: impl Fn(usize) -> Vec3 + Sync) -> Vec<f32> {
     normals
         .par_iter_mut()
         .zip(points.par_iter())
-        .map(|(n, &p)| {
-            let sight = sub(viewpoint, p);
+        .enumerate()
+        .map(|(i, (n, &p))| {
+            let sight = sub(viewpoint_of(i), p);
             let towards = dot(*n, sight);
             if towards < 0.0 {
                 neg(n);

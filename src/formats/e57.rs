@@ -1,0 +1,399 @@
+//! ASTM E57 over the `e57` crate (pure Rust; reads and writes what libE57Format does).
+//!
+//! Reading: every scan, cartesian or spherical, put into the file's frame by its pose, less one origin
+//! ([`origin_near`]) so that f32 keeps the coordinates' millimetres. A point whose coordinates the file marks as
+//! not meaningful (`cartesianInvalidState` / `sphericalInvalidState` other than 0) has no position to predict
+//! from and is left out of the cloud the models read. Each scan's sensor is the origin of the scan's own frame:
+//! its pose's translation.
+//!
+//! Writing over an E57 that was read: the same file — every scan with its GUID, pose, metadata, prototype and
+//! every value as read, the images, the extensions — with the predictions added to each point:
+//! `nor:normalX/Y/Z` (libE57Format's surface-normals extension, which CloudCompare reads), turned into the scan's
+//! own frame, and `geoattn:sharp`, `geoattn:sharpProbability`, `geoattn:orientConfidence`. A point left out of the
+//! prediction gets a zero normal and probabilities of 0. Fields of those names already in the file are replaced.
+//! Writing any other cloud: one scan of cartesian doubles with the same fields.
+
+use std::io::{Cursor, Read, Seek, Write};
+
+use e57::{
+    E57Reader, E57Writer, Extension, Image, Projection, Record, RecordDataType, RecordName, RecordValue, Transform,
+};
+
+use crate::error::{Error, Result};
+use crate::formats::{Annotated, Cloud, FileContext, Format, Sensors, Source, origin_near};
+use crate::geometry::Point;
+
+const FORMAT: &str = "E57";
+
+/// libE57Format's surface-normals extension.
+pub const NORMALS_NAMESPACE: &str = "nor";
+pub const NORMALS_URL: &str = "http://www.libe57.org/E57_NOR_surface_normals.txt";
+/// geoattn's per-point predictions besides the normals.
+pub const GEOATTN_NAMESPACE: &str = "geoattn";
+pub const GEOATTN_URL: &str = "https://github.com/geoattn/geoattn/blob/main/docs/formats.md#e57";
+
+fn bad(e: impl std::fmt::Display) -> Error {
+    Error::malformed(FORMAT, e.to_string())
+}
+
+/// Where a scan's coordinates are in its prototype.
+enum Coordinates {
+    Cartesian { xyz: [usize; 3], state: Option<usize> },
+    Spherical { rae: [usize; 3], state: Option<usize> },
+}
+
+impl Coordinates {
+    fn of(prototype: &[Record]) -> Option<Self> {
+        let at = |name: RecordName| prototype.iter().position(|r| r.name == name);
+        let cartesian = [RecordName::CartesianX, RecordName::CartesianY, RecordName::CartesianZ].map(at);
+        if let [Some(x), Some(y), Some(z)] = cartesian {
+            return Some(Coordinates::Cartesian { xyz: [x, y, z], state: at(RecordName::CartesianInvalidState) });
+        }
+        let spherical =
+            [RecordName::SphericalRange, RecordName::SphericalAzimuth, RecordName::SphericalElevation].map(at);
+        if let [Some(r), Some(a), Some(e)] = spherical {
+            return Some(Coordinates::Spherical { rae: [r, a, e], state: at(RecordName::SphericalInvalidState) });
+        }
+        None
+    }
+
+    /// The point in its scan's own frame, or `None` where the file says its coordinates mean nothing.
+    fn read(&self, prototype: &[Record], values: &[RecordValue]) -> Result<Option<[f64; 3]>> {
+        let value = |i: usize| -> Result<f64> {
+            let v = values.get(i).ok_or_else(|| bad("a point has fewer values than its prototype"))?;
+            v.to_f64(&prototype[i].data_type).map_err(bad)
+        };
+        let meaningful = |state: Option<usize>| -> Result<bool> { Ok(state.map(value).transpose()?.unwrap_or(0.0) == 0.0) };
+        match *self {
+            Coordinates::Cartesian { xyz, state } => {
+                if !meaningful(state)? {
+                    return Ok(None);
+                }
+                Ok(Some([value(xyz[0])?, value(xyz[1])?, value(xyz[2])?]))
+            }
+            Coordinates::Spherical { rae, state } => {
+                if !meaningful(state)? {
+                    return Ok(None);
+                }
+                let (r, azimuth, elevation) = (value(rae[0])?, value(rae[1])?, value(rae[2])?);
+                let flat = r * elevation.cos();
+                Ok(Some([flat * azimuth.cos(), flat * azimuth.sin(), r * elevation.sin()]))
+            }
+        }
+    }
+}
+
+/// A scan's pose as a rotation matrix and translation: from the scan's frame to the file's.
+#[derive(Debug, Clone, Copy)]
+struct Pose {
+    rotation: [[f64; 3]; 3],
+    translation: [f64; 3],
+}
+
+impl Pose {
+    fn of(transform: Option<&Transform>) -> Self {
+        let Some(t) = transform else {
+            return Pose { rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], translation: [0.0; 3] };
+        };
+        let q = &t.rotation;
+        // Normalised, so that a quaternion written with few digits still turns without scaling.
+        let norm = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
+        let (w, x, y, z) = if norm > 0.0 { (q.w / norm, q.x / norm, q.y / norm, q.z / norm) } else { (1.0, 0.0, 0.0, 0.0) };
+        let rotation = [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+        ];
+        Pose { rotation, translation: [t.translation.x, t.translation.y, t.translation.z] }
+    }
+
+    fn to_file(&self, p: [f64; 3]) -> [f64; 3] {
+        let r = &self.rotation;
+        [0, 1, 2].map(|i| r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2] + self.translation[i])
+    }
+
+    /// A direction in the file's frame, in the scan's.
+    fn direction_to_scan(&self, d: Point) -> [f64; 3] {
+        let r = &self.rotation;
+        let d = d.map(f64::from);
+        [0, 1, 2].map(|j| r[0][j] * d[0] + r[1][j] * d[1] + r[2][j] * d[2])
+    }
+}
+
+fn open(bytes: &[u8]) -> Result<E57Reader<Cursor<&[u8]>>> {
+    E57Reader::new(Cursor::new(bytes)).map_err(bad)
+}
+
+pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
+    let mut reader = open(&bytes)?;
+    let scans = reader.pointclouds();
+    let declared = scans.iter().fold(0u64, |sum, pc| sum.saturating_add(pc.records));
+    if declared > max_points as u64 {
+        return Err(Error::TooManyPoints { count: usize::try_from(declared).unwrap_or(usize::MAX), max: max_points });
+    }
+    let mut points = Vec::new();
+    let mut positions = Vec::with_capacity(scans.len());
+    let mut scan_of_point = Vec::new();
+    let mut origin = None;
+    for (s, pc) in scans.iter().enumerate() {
+        let coordinates = Coordinates::of(&pc.prototype)
+            .ok_or_else(|| bad(format!("scan {s} has neither cartesian nor spherical coordinates")))?;
+        let pose = Pose::of(pc.transform.as_ref());
+        let origin = *origin.get_or_insert_with(|| origin_near(pose.translation));
+        let relative = |p: [f64; 3]| [0, 1, 2].map(|k| (p[k] - origin[k]) as f32);
+        positions.push(relative(pose.translation));
+        for values in reader.pointcloud_raw(pc).map_err(bad)? {
+            let values = values.map_err(bad)?;
+            if let Some(p) = coordinates.read(&pc.prototype, &values)? {
+                points.push(relative(pose.to_file(p)));
+                if scans.len() > 1 {
+                    scan_of_point.push(s as u32);
+                }
+            }
+        }
+    }
+    drop(reader);
+    let sensors = (!positions.is_empty()).then(|| std::sync::Arc::new(Sensors { positions, scan_of_point }));
+    let source = std::sync::Arc::new(Source { format: Format::E57, bytes });
+    Ok(Cloud { points, file: FileContext { origin: origin.unwrap_or([0.0; 3]), sensors, source: Some(source) } })
+}
+
+/// The fields the predictions add, and their types.
+fn prediction_records(cloud: &Annotated<'_>) -> Vec<Record> {
+    let unit = RecordDataType::Single { min: Some(-1.0), max: Some(1.0) };
+    let share = RecordDataType::Single { min: Some(0.0), max: Some(1.0) };
+    let ours = |name: &str| RecordName::Unknown { namespace: GEOATTN_NAMESPACE.into(), name: name.into() };
+    let mut records = Vec::new();
+    if cloud.normals.is_some() {
+        for axis in ["normalX", "normalY", "normalZ"] {
+            let name = RecordName::Unknown { namespace: NORMALS_NAMESPACE.into(), name: axis.into() };
+            records.push(Record { name, data_type: unit.clone() });
+        }
+    }
+    if cloud.sharp.is_some() {
+        records.push(Record { name: ours("sharp"), data_type: RecordDataType::Integer { min: 0, max: 1 } });
+    }
+    if cloud.sharp_probability.is_some() {
+        records.push(Record { name: ours("sharpProbability"), data_type: share.clone() });
+    }
+    if cloud.orient_confidence.is_some() {
+        records.push(Record { name: ours("orientConfidence"), data_type: share });
+    }
+    records
+}
+
+fn is_prediction(name: &RecordName) -> bool {
+    matches!(name, RecordName::Unknown { namespace, .. } if namespace == NORMALS_NAMESPACE || namespace == GEOATTN_NAMESPACE)
+}
+
+/// The predictions' values for point `i` (or a point the models never saw, for `None`), normals in `pose`'s frame.
+fn prediction_values(cloud: &Annotated<'_>, i: Option<usize>, pose: &Pose, out: &mut Vec<RecordValue>) {
+    if let Some(normals) = cloud.normals {
+        let n = i.map_or([0.0; 3], |i| pose.direction_to_scan(normals[i]));
+        out.extend(n.map(|c| RecordValue::Single(c.clamp(-1.0, 1.0) as f32)));
+    }
+    if let Some(sharp) = cloud.sharp {
+        out.push(RecordValue::Integer(i.is_some_and(|i| sharp[i]) as i64));
+    }
+    for values in [cloud.sharp_probability, cloud.orient_confidence].into_iter().flatten() {
+        out.push(RecordValue::Single(i.map_or(0.0, |i| values[i].clamp(0.0, 1.0))));
+    }
+}
+
+pub fn encode(cloud: &Annotated<'_>) -> Result<Vec<u8>> {
+    let mut out = Cursor::new(Vec::new());
+    match cloud.source_of(&[Format::E57]) {
+        Some(source) => encode_over(&source.bytes, cloud, &mut out)?,
+        None => encode_new(cloud, &mut out)?,
+    }
+    Ok(out.into_inner())
+}
+
+fn written(e: e57::Error) -> Error {
+    Error::Internal(format!("writing E57: {e}"))
+}
+
+fn register_ours<T: Read + Write + Seek>(writer: &mut E57Writer<T>) -> Result<()> {
+    writer.register_extension(Extension::new(NORMALS_NAMESPACE, NORMALS_URL)).map_err(written)?;
+    writer.register_extension(Extension::new(GEOATTN_NAMESPACE, GEOATTN_URL)).map_err(written)
+}
+
+fn encode_new<T: Read + Write + Seek>(cloud: &Annotated<'_>, out: T) -> Result<()> {
+    let mut writer = E57Writer::new(out, &new_guid("file")).map_err(written)?;
+    register_ours(&mut writer)?;
+    let double = || RecordDataType::Double { min: None, max: None };
+    let mut prototype: Vec<Record> = [RecordName::CartesianX, RecordName::CartesianY, RecordName::CartesianZ]
+        .map(|name| Record { name, data_type: double() })
+        .into();
+    prototype.extend(prediction_records(cloud));
+    let identity = Pose::of(None);
+    let mut scan = writer.add_pointcloud(&new_guid("scan"), prototype).map_err(written)?;
+    for i in 0..cloud.points.len() {
+        let mut values: Vec<RecordValue> = cloud.position(i).map(RecordValue::Double).into();
+        prediction_values(cloud, Some(i), &identity, &mut values);
+        scan.add_point(values).map_err(written)?;
+    }
+    scan.finalize().map_err(written)?;
+    writer.finalize().map_err(written)
+}
+
+fn encode_over<T: Read + Write + Seek>(bytes: &[u8], cloud: &Annotated<'_>, out: T) -> Result<()> {
+    let mut reader = open(bytes)?;
+    let mut writer = E57Writer::new(out, reader.guid()).map_err(written)?;
+    writer.set_coordinate_metadata(reader.coordinate_metadata().map(str::to_owned));
+    writer.set_creation(reader.creation());
+    for extension in reader.extensions() {
+        if extension.namespace != NORMALS_NAMESPACE && extension.namespace != GEOATTN_NAMESPACE {
+            writer.register_extension(extension).map_err(written)?;
+        }
+    }
+    register_ours(&mut writer)?;
+    let added = prediction_records(cloud);
+    let mut next = 0usize;
+    for (s, pc) in reader.pointclouds().iter().enumerate() {
+        let coordinates = Coordinates::of(&pc.prototype)
+            .ok_or_else(|| bad(format!("scan {s} has neither cartesian nor spherical coordinates")))?;
+        let pose = Pose::of(pc.transform.as_ref());
+        let kept: Vec<usize> = (0..pc.prototype.len()).filter(|&i| !is_prediction(&pc.prototype[i].name)).collect();
+        let mut prototype: Vec<Record> = kept.iter().map(|&i| pc.prototype[i].clone()).collect();
+        prototype.extend(added.iter().cloned());
+        let guid = pc.guid.clone().unwrap_or_else(|| new_guid("scan"));
+        let mut scan = writer.add_pointcloud(&guid, prototype).map_err(written)?;
+        scan.set_name(pc.name.clone());
+        scan.set_description(pc.description.clone());
+        scan.set_original_guids(pc.original_guids.clone());
+        scan.set_transform(pc.transform.clone());
+        scan.set_acquisition_start(pc.acquisition_start.clone());
+        scan.set_acquisition_end(pc.acquisition_end.clone());
+        scan.set_sensor_vendor(pc.sensor_vendor.clone());
+        scan.set_sensor_model(pc.sensor_model.clone());
+        scan.set_sensor_serial(pc.sensor_serial.clone());
+        scan.set_sensor_sw_version(pc.sensor_sw_version.clone());
+        scan.set_sensor_hw_version(pc.sensor_hw_version.clone());
+        scan.set_sensor_fw_version(pc.sensor_fw_version.clone());
+        scan.set_temperature(pc.temperature);
+        scan.set_humidity(pc.humidity);
+        scan.set_atmospheric_pressure(pc.atmospheric_pressure);
+        scan.set_intensity_limits(pc.intensity_limits.clone());
+        scan.set_color_limits(pc.color_limits.clone());
+        for values in reader.pointcloud_raw(pc).map_err(bad)? {
+            let values = values.map_err(bad)?;
+            let seen = coordinates.read(&pc.prototype, &values)?.is_some();
+            let at = if seen {
+                next += 1;
+                Some(next - 1).filter(|&i| i < cloud.points.len())
+            } else {
+                None
+            };
+            if seen && at.is_none() {
+                return Err(Error::Internal("the E57 file holds more points than were predicted".into()));
+            }
+            let mut row: Vec<RecordValue> = kept.iter().map(|&i| values[i].clone()).collect();
+            prediction_values(cloud, at, &pose, &mut row);
+            scan.add_point(row).map_err(written)?;
+        }
+        // As read: the writer would derive them from cartesian points only.
+        if pc.cartesian_bounds.is_some() {
+            scan.set_cartesian_bounds(pc.cartesian_bounds.clone());
+        }
+        if pc.spherical_bounds.is_some() {
+            scan.set_spherical_bounds(pc.spherical_bounds.clone());
+        }
+        if pc.index_bounds.is_some() {
+            scan.set_index_bounds(pc.index_bounds.clone());
+        }
+        scan.finalize().map_err(written)?;
+    }
+    if next != cloud.points.len() {
+        return Err(Error::Internal("the E57 file holds fewer points than were predicted".into()));
+    }
+    for image in reader.images() {
+        copy_image(&mut reader, &mut writer, &image)?;
+    }
+    writer.finalize().map_err(written)
+}
+
+/// One image and its blobs, as read.
+fn copy_image<R: Read + Seek, W: Read + Write + Seek>(
+    reader: &mut E57Reader<R>,
+    writer: &mut E57Writer<W>,
+    image: &Image,
+) -> Result<()> {
+    let mut blob = |b: &e57::Blob| -> Result<Vec<u8>> {
+        let mut data = Vec::new();
+        reader.blob(b, &mut data).map_err(bad)?;
+        Ok(data)
+    };
+    let visual = match &image.visual_reference {
+        Some(v) => Some((v.blob.format.clone(), blob(&v.blob.data)?, v.mask.as_ref().map(&mut blob).transpose()?, v.properties.clone())),
+        None => None,
+    };
+    let projection = match &image.projection {
+        Some(Projection::Pinhole(p)) => Some(Projected::Pinhole(p.blob.format.clone(), blob(&p.blob.data)?, p.mask.as_ref().map(&mut blob).transpose()?, p.properties.clone())),
+        Some(Projection::Spherical(p)) => Some(Projected::Spherical(p.blob.format.clone(), blob(&p.blob.data)?, p.mask.as_ref().map(&mut blob).transpose()?, p.properties.clone())),
+        Some(Projection::Cylindrical(p)) => Some(Projected::Cylindrical(p.blob.format.clone(), blob(&p.blob.data)?, p.mask.as_ref().map(&mut blob).transpose()?, p.properties.clone())),
+        None => None,
+    };
+    let guid = image.guid.clone().unwrap_or_else(|| new_guid("image"));
+    let mut w = writer.add_image(&guid).map_err(written)?;
+    if let Some(v) = &image.name {
+        w.set_name(v);
+    }
+    if let Some(v) = &image.description {
+        w.set_description(v);
+    }
+    if let Some(v) = &image.pointcloud_guid {
+        w.set_pointcloud_guid(v);
+    }
+    if let Some(v) = &image.transform {
+        w.set_transform(v.clone());
+    }
+    if let Some(v) = &image.acquisition {
+        w.set_acquisition(v.clone());
+    }
+    if let Some(v) = &image.sensor_vendor {
+        w.set_sensor_vendor(v);
+    }
+    if let Some(v) = &image.sensor_model {
+        w.set_sensor_model(v);
+    }
+    if let Some(v) = &image.sensor_serial {
+        w.set_sensor_serial(v);
+    }
+    if let Some((format, data, m, properties)) = visual {
+        with_mask(&m, |m| w.add_visual_reference(format, &mut &data[..], properties, m)).map_err(written)?;
+    }
+    match projection {
+        Some(Projected::Pinhole(format, data, m, properties)) => {
+            with_mask(&m, |m| w.add_pinhole(format, &mut &data[..], properties, m))
+        }
+        Some(Projected::Spherical(format, data, m, properties)) => {
+            with_mask(&m, |m| w.add_spherical(format, &mut &data[..], properties, m))
+        }
+        Some(Projected::Cylindrical(format, data, m, properties)) => {
+            with_mask(&m, |m| w.add_cylindrical(format, &mut &data[..], properties, m))
+        }
+        None => Ok(()),
+    }
+    .map_err(written)?;
+    w.finalize().map_err(written)
+}
+
+fn with_mask<T>(mask: &Option<Vec<u8>>, f: impl FnOnce(Option<&mut dyn Read>) -> T) -> T {
+    let mut mask = mask.as_deref();
+    f(mask.as_mut().map(|m| m as &mut dyn Read))
+}
+
+enum Projected {
+    Pinhole(e57::ImageFormat, Vec<u8>, Option<Vec<u8>>, e57::PinholeImageProperties),
+    Spherical(e57::ImageFormat, Vec<u8>, Option<Vec<u8>>, e57::SphericalImageProperties),
+    Cylindrical(e57::ImageFormat, Vec<u8>, Option<Vec<u8>>, e57::CylindricalImageProperties),
+}
+
+/// A GUID for something geoattn writes that had none: unique per process and call.
+fn new_guid(what: &str) -> String {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static COUNT: AtomicU64 = AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    format!("{{geoattn-{what}-{nanos:x}-{:x}-{}}}", std::process::id(), COUNT.fetch_add(1, Ordering::Relaxed))
+}

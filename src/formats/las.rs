@@ -1,0 +1,419 @@
+//! ASPRS LAS 1.0–1.4 and LAZ over the `las` crate (LASzip through `laz`), every point format.
+//!
+//! Reading: the points' coordinates with the header's scales and offsets applied, less one origin
+//! ([`origin_near`], from the header's bounds) so that f32 keeps their millimetres. Before the crate reads
+//! anything, [`Layout::check`] walks the header, every VLR and EVLR and the point records against the bytes
+//! received, so that no size a header declares is allocated before the body is known to hold it.
+//!
+//! Writing over a LAS or LAZ that was read: the same header (version, point format, scales, offsets, GUID, CRS
+//! and every VLR and EVLR), each point record byte for byte, with the predictions appended as extra-byte
+//! dimensions described in the `LASF_Spec` extra-bytes VLR (record 4) under the names PDAL reads: `NormalX`,
+//! `NormalY`, `NormalZ` (float), `Sharp` (uint8), `SharpProbability` and `OrientConfidence` (float). Dimensions
+//! of those names already in the file, of the same type, are overwritten in place. Writing any other cloud: a
+//! LAS 1.2, point format 0, millimetre-or-finer scale, offset at the cloud's origin, the scan of a multi-scan
+//! source in `point_source_id`, and the same dimensions.
+
+use std::io::Cursor;
+use std::sync::Arc;
+
+use las::{Builder, PointDataBuilder, Reader, Vlr, Writer};
+
+use crate::error::{Error, Result};
+use crate::formats::{Annotated, Cloud, FileContext, Format, Source, origin_near};
+
+const FORMAT: &str = "LAS";
+const EXTRA_BYTES_USER: &str = "LASF_Spec";
+const EXTRA_BYTES_RECORD: u16 = 4;
+const DESCRIPTOR_LEN: usize = 192;
+/// Points read from the file and written back per step.
+const CHUNK: u64 = 1 << 16;
+
+fn bad(message: impl Into<String>) -> Error {
+    Error::malformed(FORMAT, message)
+}
+
+fn crate_error(e: las::Error) -> Error {
+    bad(e.to_string())
+}
+
+fn written(e: las::Error) -> Error {
+    Error::Internal(format!("writing LAS: {e}"))
+}
+
+/// A source's bytes as the `las` reader wants them: owned and `'static`, shared rather than copied.
+struct Shared(Arc<Source>);
+
+impl AsRef<[u8]> for Shared {
+    fn as_ref(&self) -> &[u8] {
+        &self.0.bytes
+    }
+}
+
+/// The public header's sizes, checked against the file before anything is read at their word.
+struct Layout {
+    points: u64,
+    evlrs: Vec<std::ops::Range<usize>>,
+}
+
+fn le_u16(b: &[u8], at: usize) -> u16 {
+    u16::from_le_bytes([b[at], b[at + 1]])
+}
+
+fn le_u32(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().expect("four bytes"))
+}
+
+fn le_u64(b: &[u8], at: usize) -> u64 {
+    u64::from_le_bytes(b[at..at + 8].try_into().expect("eight bytes"))
+}
+
+impl Layout {
+    fn check(b: &[u8], max_points: usize) -> Result<Layout> {
+        if b.len() < 227 || &b[..4] != b"LASF" {
+            return Err(bad("not a LAS file: no `LASF` signature and 227-byte header"));
+        }
+        let (major, minor) = (b[24], b[25]);
+        if major != 1 || minor > 4 {
+            return Err(bad(format!("version {major}.{minor} is not LAS 1.0 to 1.4")));
+        }
+        let header_size = le_u16(b, 94) as usize;
+        let offset_to_points = le_u32(b, 96) as usize;
+        let vlr_count = le_u32(b, 100) as usize;
+        let point_format = b[104] & 0x3f;
+        let compressed = b[104] & 0xc0 != 0;
+        let record_len = le_u16(b, 105) as u64;
+        if header_size < 227 || header_size > b.len() {
+            return Err(bad(format!("a header size of {header_size} bytes in a file of {}", b.len())));
+        }
+        if point_format > 10 {
+            return Err(bad(format!("unknown point format {point_format} (LAS defines 0 to 10)")));
+        }
+        let mut points = le_u32(b, 107) as u64;
+        let mut evlrs = Vec::new();
+        if minor >= 4 {
+            if header_size < 375 {
+                return Err(bad(format!("a LAS 1.4 header of {header_size} bytes (it has 375)")));
+            }
+            let extended = le_u64(b, 247);
+            if extended != 0 {
+                points = extended;
+            }
+            let (mut at, count) = (le_u64(b, 235), le_u32(b, 243));
+            for n in 0..count {
+                let start = usize::try_from(at).ok().filter(|&s| s.checked_add(60).is_some_and(|e| e <= b.len()));
+                let start = start.ok_or_else(|| bad(format!("EVLR {n} starts at byte {at}, past the end")))?;
+                let length = le_u64(b, start + 18);
+                let end = (start as u64 + 60).checked_add(length).filter(|&e| e <= b.len() as u64);
+                let end = end.ok_or_else(|| bad(format!("EVLR {n} declares {length} bytes past the end")))?;
+                evlrs.push(start..end as usize);
+                at = end;
+            }
+        }
+        if offset_to_points > b.len() {
+            return Err(bad(format!("points start at byte {offset_to_points}, past the end ({})", b.len())));
+        }
+        let mut at = header_size;
+        for n in 0..vlr_count {
+            if at + 54 > offset_to_points {
+                return Err(bad(format!("VLR {n} of {vlr_count} runs into the point records")));
+            }
+            at += 54 + le_u16(b, at + 20) as usize;
+        }
+        if at > offset_to_points {
+            return Err(bad(format!("the VLRs run {} bytes into the point records", at - offset_to_points)));
+        }
+        if points > max_points as u64 {
+            return Err(Error::TooManyPoints { count: usize::try_from(points).unwrap_or(usize::MAX), max: max_points });
+        }
+        let body = (b.len() - offset_to_points) as u64;
+        if !compressed && points.saturating_mul(record_len) > body {
+            return Err(bad(format!(
+                "{points} points of {record_len} bytes declared, {body} bytes of point records present"
+            )));
+        }
+        Ok(Layout { points, evlrs })
+    }
+}
+
+fn reader(source: &Arc<Source>) -> Result<Reader> {
+    Reader::new(Cursor::new(Shared(source.clone()))).map_err(crate_error)
+}
+
+pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
+    let layout = Layout::check(&bytes, max_points)?;
+    let source = Arc::new(Source { format: Format::Las, bytes });
+    let mut reader = reader(&source)?;
+    let bounds = reader.header().bounds();
+    let origin = origin_near([bounds.min.x, bounds.min.y, bounds.min.z]);
+    let mut points = Vec::new();
+    let mut chunk = PointDataBuilder::new().for_header(reader.header()).build();
+    loop {
+        let n = reader.fill_points(CHUNK, &mut chunk).map_err(crate_error)?;
+        if n == 0 {
+            break;
+        }
+        for ((x, y), z) in chunk.x().zip(chunk.y()).zip(chunk.z()) {
+            points.push([(x - origin[0]) as f32, (y - origin[1]) as f32, (z - origin[2]) as f32]);
+        }
+    }
+    if points.len() as u64 != layout.points {
+        return Err(bad(format!("{} points declared, {} present", layout.points, points.len())));
+    }
+    Ok(Cloud { points, file: FileContext { origin, sensors: None, source: Some(source) } })
+}
+
+/// An extra-bytes dimension geoattn adds.
+#[derive(Debug, Clone, Copy)]
+struct Added {
+    name: &'static str,
+    /// The LAS extra-bytes data type: 1 uint8, 9 float.
+    data_type: u8,
+    description: &'static str,
+}
+
+impl Added {
+    fn size(self) -> usize {
+        if self.data_type == 1 { 1 } else { 4 }
+    }
+
+    fn descriptor(self) -> [u8; DESCRIPTOR_LEN] {
+        let mut d = [0u8; DESCRIPTOR_LEN];
+        d[2] = self.data_type;
+        d[4..4 + self.name.len()].copy_from_slice(self.name.as_bytes());
+        d[160..160 + self.description.len()].copy_from_slice(self.description.as_bytes());
+        d
+    }
+}
+
+fn added(cloud: &Annotated<'_>) -> Vec<Added> {
+    let f = |name, description| Added { name, data_type: 9, description };
+    let mut out = Vec::new();
+    if cloud.normals.is_some() {
+        out.push(f("NormalX", "unit normal, x (geoattn)"));
+        out.push(f("NormalY", "unit normal, y (geoattn)"));
+        out.push(f("NormalZ", "unit normal, z (geoattn)"));
+    }
+    if cloud.sharp.is_some() {
+        out.push(Added { name: "Sharp", data_type: 1, description: "on a sharp feature (geoattn)" });
+    }
+    if cloud.sharp_probability.is_some() {
+        out.push(f("SharpProbability", "sharp-feature probability (geoattn)"));
+    }
+    if cloud.orient_confidence.is_some() {
+        out.push(f("OrientConfidence", "confidence in the normal's sign"));
+    }
+    out
+}
+
+/// The byte size of an extra-bytes data type (LAS 1.4 R15 table 24; 11–30 are the deprecated 2- and 3-arrays).
+fn type_size(data_type: u8, options: u8) -> Option<usize> {
+    const SIZES: [usize; 10] = [1, 1, 2, 2, 4, 4, 8, 8, 4, 8];
+    match data_type {
+        0 => Some(options as usize),
+        1..=10 => Some(SIZES[data_type as usize - 1]),
+        11..=20 => Some(2 * SIZES[data_type as usize - 11]),
+        21..=30 => Some(3 * SIZES[data_type as usize - 21]),
+        _ => None,
+    }
+}
+
+/// Where the file's described extra-bytes dimensions lie in a record's extra bytes, by name.
+fn described(descriptors: &[u8]) -> Result<(Vec<(String, u8, usize)>, usize)> {
+    let mut out = Vec::new();
+    let mut at = 0;
+    for d in descriptors.chunks_exact(DESCRIPTOR_LEN) {
+        let size = type_size(d[2], d[3]).ok_or_else(|| bad(format!("unknown extra-bytes data type {}", d[2])))?;
+        let name = String::from_utf8_lossy(&d[4..36]).trim_end_matches('\0').to_string();
+        out.push((name, d[2], at));
+        at += size;
+    }
+    Ok((out, at))
+}
+
+/// The value bytes of point `i`'s predictions for one dimension, zero where it has none.
+fn value(cloud: &Annotated<'_>, field: &Added, i: usize, out: &mut Vec<u8>) {
+    let float = match field.name {
+        "Sharp" => return out.push(cloud.sharp.is_some_and(|s| s[i]) as u8),
+        "NormalX" | "NormalY" | "NormalZ" => {
+            let axis = (field.name.as_bytes()[6] - b'X') as usize;
+            cloud.normals.map_or(0.0, |n| n[i][axis])
+        }
+        "SharpProbability" => cloud.sharp_probability.map_or(0.0, |s| s[i]),
+        _ => cloud.orient_confidence.map_or(0.0, |s| s[i]),
+    };
+    out.extend_from_slice(&float.to_le_bytes());
+}
+
+pub fn encode(cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
+    match cloud.source_of(&[Format::Las, Format::Laz]) {
+        Some(source) => encode_over(source, cloud, compressed),
+        None => encode_new(cloud, compressed),
+    }
+}
+
+fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
+    let layout = Layout::check(&source.bytes, usize::MAX)?;
+    let mut reader = reader(source)?;
+    let header = reader.header().clone();
+    let mut builder = Builder::from(header.clone());
+    // Every EVLR: the crate's header keeps the first only.
+    builder.evlrs = layout
+        .evlrs
+        .iter()
+        .map(|r| las::raw::Vlr::read_from(&source.bytes[r.clone()], true).map(Vlr::new))
+        .collect::<std::result::Result<_, _>>()
+        .map_err(crate_error)?;
+    let is_extra_bytes = |v: &Vlr| v.user_id == EXTRA_BYTES_USER && v.record_id == EXTRA_BYTES_RECORD;
+    let mut descriptors = builder.vlrs.iter().find(|v| is_extra_bytes(v)).map(|v| v.data.clone()).unwrap_or_default();
+    descriptors.truncate(descriptors.len() / DESCRIPTOR_LEN * DESCRIPTOR_LEN);
+    let (existing, described_len) = described(&descriptors)?;
+    let old_extra = header.point_format().extra_bytes as usize;
+    if described_len > old_extra {
+        return Err(bad(format!(
+            "the extra-bytes VLR describes {described_len} bytes a point, the records have {old_extra}"
+        )));
+    }
+    if described_len < old_extra {
+        // Undescribed bytes before ours: a type-0 descriptor keeps our dimensions where readers look for them.
+        let mut d = [0u8; DESCRIPTOR_LEN];
+        d[3] = (old_extra - described_len).min(255) as u8;
+        d[4..15].copy_from_slice(b"undescribed");
+        descriptors.extend_from_slice(&d);
+        if old_extra - described_len > 255 {
+            return Err(bad("more than 255 undescribed extra bytes a point"));
+        }
+    }
+    // (dimension, offset in the record's extra bytes): in place where the file has it, appended otherwise.
+    let mut places = Vec::new();
+    let mut new_extra = old_extra;
+    for field in added(cloud) {
+        match existing.iter().find(|(name, ..)| name == field.name) {
+            Some(&(_, data_type, at)) if data_type == field.data_type => places.push((field, at, true)),
+            Some(&(_, data_type, _)) => {
+                return Err(Error::InvalidParameter {
+                    name: "output",
+                    message: format!("the file's `{}` dimension is of type {data_type}, not geoattn's", field.name),
+                });
+            }
+            None => {
+                descriptors.extend_from_slice(&field.descriptor());
+                places.push((field, new_extra, false));
+                new_extra += field.size();
+            }
+        }
+    }
+    let mut format = *header.point_format();
+    let base_len = format.len() as usize - old_extra;
+    format.extra_bytes = u16::try_from(new_extra).map_err(|_| bad("a point record would pass 65,535 bytes"))?;
+    format.is_compressed = compressed;
+    builder.point_format = format;
+    builder.vlrs.retain(|v| !is_extra_bytes(v));
+    builder.vlrs.push(Vlr {
+        user_id: EXTRA_BYTES_USER.into(),
+        record_id: EXTRA_BYTES_RECORD,
+        description: "Extra Bytes Record".into(),
+        data: descriptors,
+    });
+    // The crate writes its own LASzip VLR for LAZ; the source's would describe the old records.
+    builder.vlrs.retain(|v| !(v.user_id == "laszip encoded" && v.record_id == 22204));
+    let out_header = builder.into_header().map_err(written)?;
+    let transforms = *out_header.transforms();
+    let mut writer = Writer::new(Cursor::new(Vec::new()), out_header).map_err(written)?;
+    let mut chunk = PointDataBuilder::new().for_header(&header).build();
+    let old_len = chunk.record_len();
+    let out_len = base_len + new_extra;
+    let mut next = 0usize;
+    loop {
+        let n = reader.fill_points(CHUNK, &mut chunk).map_err(crate_error)? as usize;
+        if n == 0 {
+            break;
+        }
+        if next + n > cloud.points.len() {
+            return Err(Error::Internal("the LAS file holds more points than were predicted".into()));
+        }
+        let mut bytes = Vec::with_capacity(n * out_len);
+        let mut value_bytes = Vec::with_capacity(8);
+        for (r, record) in chunk.raw_bytes().chunks_exact(old_len).enumerate() {
+            let start = bytes.len();
+            bytes.extend_from_slice(record);
+            bytes.resize(start + out_len, 0);
+            for (field, at, _) in &places {
+                value_bytes.clear();
+                value(cloud, field, next + r, &mut value_bytes);
+                let at = start + base_len + at;
+                bytes[at..at + value_bytes.len()].copy_from_slice(&value_bytes);
+            }
+        }
+        next += n;
+        let mut out_format = format;
+        out_format.is_compressed = false;
+        let data = PointDataBuilder::new()
+            .with_format(out_format)
+            .with_transforms(transforms)
+            .build_from_bytes(bytes)
+            .map_err(written)?;
+        writer.write_points(&data).map_err(written)?;
+    }
+    if next != cloud.points.len() {
+        return Err(Error::Internal("the LAS file holds fewer points than were predicted".into()));
+    }
+    writer.into_inner().map(Cursor::into_inner).map_err(written)
+}
+
+fn encode_new(cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
+    let m = cloud.points.len();
+    let (mut low, mut high) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for i in 0..m {
+        let p = cloud.position(i);
+        for k in 0..3 {
+            low[k] = low[k].min(p[k]);
+            high[k] = high[k].max(p[k]);
+        }
+    }
+    let origin = if m == 0 { [0.0; 3] } else { [0, 1, 2].map(|k| ((low[k] + high[k]) / 2.0).round()) };
+    let reach = (0..3).map(|k| (high[k] - origin[k]).abs().max((low[k] - origin[k]).abs())).fold(0.0f64, f64::max);
+    // The finest power of ten, up to a millimetre, at which the farthest coordinate fits an i32.
+    let mut scale = 1e-6;
+    while scale < 1e-3 && reach / scale > 2.0e9 {
+        scale *= 10.0;
+    }
+    while reach / scale > 2.0e9 {
+        scale *= 10.0;
+    }
+    let fields = added(cloud);
+    let mut builder = Builder::from((1, 2));
+    builder.generating_software = "geoattn".into();
+    builder.point_format.extra_bytes = fields.iter().map(|f| f.size() as u16).sum();
+    builder.point_format.is_compressed = compressed;
+    builder.transforms = las::Vector {
+        x: las::Transform { scale, offset: origin[0] },
+        y: las::Transform { scale, offset: origin[1] },
+        z: las::Transform { scale, offset: origin[2] },
+    };
+    builder.vlrs.push(Vlr {
+        user_id: EXTRA_BYTES_USER.into(),
+        record_id: EXTRA_BYTES_RECORD,
+        description: "Extra Bytes Record".into(),
+        data: fields.iter().flat_map(|f| f.descriptor()).collect(),
+    });
+    let header = builder.into_header().map_err(written)?;
+    let mut writer = Writer::new(Cursor::new(Vec::new()), header).map_err(written)?;
+    let scans = cloud.file.sensors.as_deref().map(|s| &s.scan_of_point[..]).filter(|s| s.len() == m);
+    for i in 0..m {
+        let p = cloud.position(i);
+        let mut extra_bytes = Vec::new();
+        for field in &fields {
+            value(cloud, field, i, &mut extra_bytes);
+        }
+        let point = las::Point {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+            point_source_id: scans.map_or(0, |s| s[i].min(u16::MAX as u32) as u16),
+            extra_bytes,
+            ..Default::default()
+        };
+        writer.write_point(point).map_err(written)?;
+    }
+    writer.into_inner().map(Cursor::into_inner).map_err(written)
+}
