@@ -24,9 +24,10 @@ use geoattn::{Error, Result};
 #[global_allocator]
 static ALLOCATOR: fuzz::counting_alloc::Counting = fuzz::counting_alloc::Counting;
 
-/// The server's own decode step for an encoded body; no point limit, so that only the bytes bound the work.
+/// The server's own decode step for an encoded body; no point limit, so that only the bytes bound the work. The
+/// server moves the body into the decoder; the copy made here counts one byte per input byte against each bound.
 fn decode_as(format: Format, case: &Case) -> Result<usize> {
-    formats::decode(format, &case.bytes, usize::MAX).map(|p| p.len())
+    formats::decode(format, case.bytes.clone(), usize::MAX).map(|cloud| cloud.points.len())
 }
 
 fn ply_target(name: &'static str, generate: fn(&mut fuzz::rng::Rng) -> Case) -> Target {
@@ -35,7 +36,7 @@ fn ply_target(name: &'static str, generate: fn(&mut fuzz::rng::Rng) -> Case) -> 
         name,
         generate,
         decode: |c| decode_as(Format::Ply, c),
-        bytes_per_input_byte: 4,
+        bytes_per_input_byte: 5,
         fixed_bytes: fuzz::FIXED_BYTES,
     }
 }
@@ -64,7 +65,7 @@ fn xyz() {
         name: "xyz",
         generate: |rng| text_gen::xyz(rng).into(),
         decode: |c| decode_as(Format::Xyz, c),
-        bytes_per_input_byte: 4,
+        bytes_per_input_byte: 5,
         fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
@@ -76,7 +77,7 @@ fn npy() {
         name: "npy",
         generate: |rng| npy_gen::generate(rng).into(),
         decode: |c| decode_as(Format::Npy, c),
-        bytes_per_input_byte: 1,
+        bytes_per_input_byte: 2,
         fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
@@ -87,7 +88,7 @@ fn raw_f32() {
         name: "raw_f32",
         generate: |rng| text_gen::raw(rng).into(),
         decode: |c| decode_as(Format::RawF32, c),
-        bytes_per_input_byte: 1,
+        bytes_per_input_byte: 2,
         fixed_bytes: fuzz::FIXED_BYTES,
     });
 }
@@ -99,7 +100,7 @@ fn json_points() {
         name: "json_points",
         generate: |rng| json_gen::cloud(rng).into(),
         decode: |c| decode_as(Format::Json, c),
-        bytes_per_input_byte: 3,
+        bytes_per_input_byte: 4,
         fixed_bytes: fuzz::FIXED_BYTES,
     });
 }

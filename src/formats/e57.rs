@@ -182,6 +182,23 @@ fn prediction_records(cloud: &Annotated<'_>) -> Vec<Record> {
     records
 }
 
+/// The state fields with the integer range the standard gives them: files written with a narrower one (0 to 1
+/// for a cartesian state that is never 2) hold the same values, and the writer takes the standard's only.
+fn standard_range(mut record: Record) -> Record {
+    let max = match record.name {
+        RecordName::CartesianInvalidState | RecordName::SphericalInvalidState => 2,
+        RecordName::IsColorInvalid | RecordName::IsIntensityInvalid | RecordName::IsTimeStampInvalid => 1,
+        _ => return record,
+    };
+    if let RecordDataType::Integer { min, max: declared } = record.data_type
+        && min >= 0
+        && declared <= max
+    {
+        record.data_type = RecordDataType::Integer { min: 0, max };
+    }
+    record
+}
+
 fn is_prediction(name: &RecordName) -> bool {
     matches!(name, RecordName::Unknown { namespace, .. } if namespace == NORMALS_NAMESPACE || namespace == GEOATTN_NAMESPACE)
 }
@@ -255,7 +272,7 @@ fn encode_over<T: Read + Write + Seek>(bytes: &[u8], cloud: &Annotated<'_>, out:
             .ok_or_else(|| bad(format!("scan {s} has neither cartesian nor spherical coordinates")))?;
         let pose = Pose::of(pc.transform.as_ref());
         let kept: Vec<usize> = (0..pc.prototype.len()).filter(|&i| !is_prediction(&pc.prototype[i].name)).collect();
-        let mut prototype: Vec<Record> = kept.iter().map(|&i| pc.prototype[i].clone()).collect();
+        let mut prototype: Vec<Record> = kept.iter().map(|&i| standard_range(pc.prototype[i].clone())).collect();
         prototype.extend(added.iter().cloned());
         let guid = pc.guid.clone().unwrap_or_else(|| new_guid("scan"));
         let mut scan = writer.add_pointcloud(&guid, prototype).map_err(written)?;

@@ -180,7 +180,8 @@ impl Added {
         let mut d = [0u8; DESCRIPTOR_LEN];
         d[2] = self.data_type;
         d[4..4 + self.name.len()].copy_from_slice(self.name.as_bytes());
-        d[160..160 + self.description.len()].copy_from_slice(self.description.as_bytes());
+        let description = &self.description.as_bytes()[..self.description.len().min(32)];
+        d[160..160 + description.len()].copy_from_slice(description);
         d
     }
 }
@@ -194,13 +195,13 @@ fn added(cloud: &Annotated<'_>) -> Vec<Added> {
         out.push(f("NormalZ", "unit normal, z (geoattn)"));
     }
     if cloud.sharp.is_some() {
-        out.push(Added { name: "Sharp", data_type: 1, description: "on a sharp feature (geoattn)" });
+        out.push(Added { name: "Sharp", data_type: 1, description: "sharp-feature label (geoattn)" });
     }
     if cloud.sharp_probability.is_some() {
-        out.push(f("SharpProbability", "sharp-feature probability (geoattn)"));
+        out.push(f("SharpProbability", "sharp probability (geoattn)"));
     }
     if cloud.orient_confidence.is_some() {
-        out.push(f("OrientConfidence", "confidence in the normal's sign"));
+        out.push(f("OrientConfidence", "normal sign confidence (geoattn)"));
     }
     out
 }
