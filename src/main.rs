@@ -245,7 +245,10 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
     let out_format = Format::from_extension(&args.output)
         .filter(|f| !matches!(f, Format::Json | Format::RawF32))
         .ok_or_else(|| {
-            format!("{}: unknown output extension (use .e57, .las, .laz, .pcd, .ply, .xyz or .npy)", args.output.display())
+            format!(
+                "{}: unknown output extension (use .e57, .las, .laz, .pcd, .ply, .xyz or .npy)",
+                args.output.display()
+            )
         })?;
     let (format, bytes) = read_input(&args.input)?;
     let outputs = Outputs::parse(args.outputs.split(',')).map_err(|e| e.to_string())?;

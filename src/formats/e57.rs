@@ -63,7 +63,8 @@ impl Coordinates {
             let v = values.get(i).ok_or_else(|| bad("a point has fewer values than its prototype"))?;
             v.to_f64(&prototype[i].data_type).map_err(bad)
         };
-        let meaningful = |state: Option<usize>| -> Result<bool> { Ok(state.map(value).transpose()?.unwrap_or(0.0) == 0.0) };
+        let meaningful =
+            |state: Option<usize>| -> Result<bool> { Ok(state.map(value).transpose()?.unwrap_or(0.0) == 0.0) };
         match *self {
             Coordinates::Cartesian { xyz, state } => {
                 if !meaningful(state)? {
@@ -98,7 +99,8 @@ impl Pose {
         let q = &t.rotation;
         // Normalised, so that a quaternion written with few digits still turns without scaling.
         let norm = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
-        let (w, x, y, z) = if norm > 0.0 { (q.w / norm, q.x / norm, q.y / norm, q.z / norm) } else { (1.0, 0.0, 0.0, 0.0) };
+        let (w, x, y, z) =
+            if norm > 0.0 { (q.w / norm, q.x / norm, q.y / norm, q.z / norm) } else { (1.0, 0.0, 0.0, 0.0) };
         let rotation = [
             [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
             [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
@@ -327,7 +329,11 @@ fn encode_over<T: Read + Write + Seek>(bytes: &[u8], cloud: &Annotated<'_>, out:
     for image in reader.images() {
         copy_image(&mut reader, &mut writer, &image)?;
     }
-    writer.finalize().map_err(written)
+    // The crate (0.11) writes a cylindrical image's radius under a misspelt tag that neither it nor libE57Format
+    // reads back.
+    writer
+        .finalize_customized_xml(|xml| Ok(xml.replace("<readius ", "<radius ").replace("</readius>", "</radius>")))
+        .map_err(written)
 }
 
 /// One image and its blobs, as read.
@@ -342,13 +348,33 @@ fn copy_image<R: Read + Seek, W: Read + Write + Seek>(
         Ok(data)
     };
     let visual = match &image.visual_reference {
-        Some(v) => Some((v.blob.format.clone(), blob(&v.blob.data)?, v.mask.as_ref().map(&mut blob).transpose()?, v.properties.clone())),
+        Some(v) => Some((
+            v.blob.format.clone(),
+            blob(&v.blob.data)?,
+            v.mask.as_ref().map(&mut blob).transpose()?,
+            v.properties.clone(),
+        )),
         None => None,
     };
     let projection = match &image.projection {
-        Some(Projection::Pinhole(p)) => Some(Projected::Pinhole(p.blob.format.clone(), blob(&p.blob.data)?, p.mask.as_ref().map(&mut blob).transpose()?, p.properties.clone())),
-        Some(Projection::Spherical(p)) => Some(Projected::Spherical(p.blob.format.clone(), blob(&p.blob.data)?, p.mask.as_ref().map(&mut blob).transpose()?, p.properties.clone())),
-        Some(Projection::Cylindrical(p)) => Some(Projected::Cylindrical(p.blob.format.clone(), blob(&p.blob.data)?, p.mask.as_ref().map(&mut blob).transpose()?, p.properties.clone())),
+        Some(Projection::Pinhole(p)) => Some(Projected::Pinhole(
+            p.blob.format.clone(),
+            blob(&p.blob.data)?,
+            p.mask.as_ref().map(&mut blob).transpose()?,
+            p.properties.clone(),
+        )),
+        Some(Projection::Spherical(p)) => Some(Projected::Spherical(
+            p.blob.format.clone(),
+            blob(&p.blob.data)?,
+            p.mask.as_ref().map(&mut blob).transpose()?,
+            p.properties.clone(),
+        )),
+        Some(Projection::Cylindrical(p)) => Some(Projected::Cylindrical(
+            p.blob.format.clone(),
+            blob(&p.blob.data)?,
+            p.mask.as_ref().map(&mut blob).transpose()?,
+            p.properties.clone(),
+        )),
         None => None,
     };
     let guid = image.guid.clone().unwrap_or_else(|| new_guid("image"));

@@ -140,7 +140,10 @@ impl Header {
                 "HEIGHT" => height = Some(number(values.first().copied().unwrap_or(""), "HEIGHT")?),
                 "POINTS" => points = Some(number(values.first().copied().unwrap_or(""), "POINTS")?),
                 "VIEWPOINT" => {
-                    let v: Vec<f64> = values.iter().map(|v| v.parse::<f64>()).collect::<std::result::Result<_, _>>()
+                    let v: Vec<f64> = values
+                        .iter()
+                        .map(|v| v.parse::<f64>())
+                        .collect::<std::result::Result<_, _>>()
                         .map_err(|_| bad("VIEWPOINT holds something other than numbers"))?;
                     match v.as_slice() {
                         [tx, ty, tz, ..] if v.len() == 7 && v.iter().all(|c| c.is_finite()) => {
@@ -198,7 +201,8 @@ impl Header {
         if points > max_points {
             return Err(Error::TooManyPoints { count: points, max: max_points });
         }
-        let header = Header { lines, fields, points, viewpoint, data: data.expect("loop ends at DATA"), body_offset: at };
+        let header =
+            Header { lines, fields, points, viewpoint, data: data.expect("loop ends at DATA"), body_offset: at };
         for axis in ["x", "y", "z"] {
             match header.offset_of(axis) {
                 Some((_, f)) if f.count == 1 => {}
@@ -219,7 +223,11 @@ fn binary_records(header: &Header, bytes: &[u8]) -> Result<Option<Vec<u8>>> {
         DataKind::Ascii => Ok(None),
         DataKind::Binary => {
             if body.len() < expected {
-                return Err(bad(format!("{} points of {record} bytes declared, {} bytes present", header.points, body.len())));
+                return Err(bad(format!(
+                    "{} points of {record} bytes declared, {} bytes present",
+                    header.points,
+                    body.len()
+                )));
             }
             Ok(Some(body[..expected].to_vec()))
         }
@@ -295,7 +303,9 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
                     return Err(bad(format!("data line {} has {} values, the fields {values}", n + 1, words.len())));
                 }
                 let value = |t: usize| -> Result<f64> {
-                    words[t].parse::<f64>().map_err(|_| bad(format!("data line {}: `{}` is not a number", n + 1, clip(words[t]))))
+                    words[t]
+                        .parse::<f64>()
+                        .map_err(|_| bad(format!("data line {}: `{}` is not a number", n + 1, clip(words[t]))))
                 };
                 positions.push([value(tokens[0])?, value(tokens[1])?, value(tokens[2])?]);
             }
@@ -304,9 +314,9 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
     let first = positions.iter().find(|p| p.iter().all(|c| c.is_finite())).copied().unwrap_or([0.0; 3]);
     let origin = origin_near(first);
     let relative = |p: [f64; 3]| [0, 1, 2].map(|k| (p[k] - origin[k]) as f32);
-    let points: Vec<_> =
-        positions.into_iter().filter(|p| p.iter().all(|c| c.is_finite())).map(relative).collect();
-    let sensors = header.viewpoint.map(|v| Arc::new(Sensors { positions: vec![relative(v)], scan_of_point: Vec::new() }));
+    let points: Vec<_> = positions.into_iter().filter(|p| p.iter().all(|c| c.is_finite())).map(relative).collect();
+    let sensors =
+        header.viewpoint.map(|v| Arc::new(Sensors { positions: vec![relative(v)], scan_of_point: Vec::new() }));
     let source = Arc::new(Source { format: Format::Pcd, bytes });
     Ok(Cloud { points, file: FileContext { origin, sensors, source: Some(source) } })
 }
@@ -601,7 +611,10 @@ fn lzf_compress(input: &[u8]) -> Vec<u8> {
         let h = hash(i);
         let candidate = table[h];
         table[h] = i;
-        if candidate != usize::MAX && i - candidate <= MAX_DISTANCE && input[candidate..candidate + 3] == input[i..i + 3] {
+        if candidate != usize::MAX
+            && i - candidate <= MAX_DISTANCE
+            && input[candidate..candidate + 3] == input[i..i + 3]
+        {
             let most = MAX_LENGTH.min(input.len() - i);
             let mut length = 3;
             while length < most && input[candidate + length] == input[i + length] {

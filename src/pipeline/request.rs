@@ -100,7 +100,9 @@ impl<'de> Deserialize<'de> for Orient {
             Viewpoint { viewpoint: Vec<f32> },
         }
         match Repr::deserialize(d).map_err(|_| {
-            serde::de::Error::custom("`orient` must be \"none\", \"consistent\", \"sensor\" or {\"viewpoint\": [x, y, z]}")
+            serde::de::Error::custom(
+                "`orient` must be \"none\", \"consistent\", \"sensor\" or {\"viewpoint\": [x, y, z]}",
+            )
         })? {
             Repr::Name(name) if name == "viewpoint" || name.starts_with("viewpoint:") => {
                 Orient::parse(&name).map_err(serde::de::Error::custom)

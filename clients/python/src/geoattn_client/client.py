@@ -1,22 +1,25 @@
 """`Client`: one object for both of the server's APIs, chosen by the URL's scheme.
 
 `http://` / `https://` talk to the `/v1` HTTP API, `grpc://` / `grpcs://` to `geoattn.v1.PointCloudService`.
-Both answer `predict` with the same `Prediction`; only gRPC offers scanner streams, and only gRPC says
-how many patches the cloud took and how long each server stage ran (the HTTP API's binary answer has no
-room for them).
+Both answer `predict` with the same `Prediction`; only gRPC offers scanner streams, and only HTTP takes a
+scanner file (E57, LAS/LAZ, PCD) whole, keeping everything in it (`predict_file`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
+from pathlib import Path
 from types import TracebackType
+from typing import Literal, overload
 from urllib.parse import urlsplit
 
 import numpy as np
 
+from . import ply
 from .errors import UnsupportedError
-from .grpc_transport import GrpcTransport
-from .http_transport import HttpTransport
+from .files import PathLike, media_type
+from .grpc_transport import GrpcTransport, check_orient
+from .http_transport import HttpTransport, prediction_of
 from .prediction import Prediction, ScanResult
 from .progress import ProgressCallback
 from .request import DEFAULT_MODEL, DEFAULT_OUTPUTS, PointsLike, ScanFrame, build
@@ -55,7 +58,8 @@ class Client:
         model:     `ga`, `dgcnn` or `pca` (the server's `/v1/models`).
         outputs:   any of `normals`, `sharp`; the others come back as None.
         orient:    `none` (sign as the model gives it), `consistent` (outward per connected component) or
-                   `viewpoint` (towards `viewpoint=(x, y, z)`, the sensor).
+                   `viewpoint` (towards `viewpoint=(x, y, z)`, the sensor). (`sensor` needs a scanner file:
+                   `predict_file`.)
         rotations: rotated passes of a learned model whose answers the server averages, 1 to 16 (more is
                    more accurate and costs as many times the inference); None: the server's default.
         refine:    passes of the server's feature-preserving filter over a learned model's normals, 0 to 8
@@ -70,6 +74,77 @@ class Client:
         transport = self._http or self._grpc
         assert transport is not None
         return transport.predict(request, progress)
+
+    @overload
+    def predict_file(self, path: PathLike, out_path: PathLike | None = ..., *, model: str = ...,
+                     outputs: Iterable[str] | str = ..., orient: str = ..., viewpoint: Iterable[float] | None = ...,
+                     rotations: int | None = ..., refine: int | None = ..., progress: ProgressCallback | None = ...,
+                     prediction: Literal[True] = ...) -> Prediction: ...
+
+    @overload
+    def predict_file(self, path: PathLike, out_path: PathLike, *, model: str = ...,
+                     outputs: Iterable[str] | str = ..., orient: str = ..., viewpoint: Iterable[float] | None = ...,
+                     rotations: int | None = ..., refine: int | None = ..., progress: ProgressCallback | None = ...,
+                     prediction: Literal[False]) -> None: ...
+
+    def predict_file(self, path: PathLike, out_path: PathLike | None = None, *, model: str = DEFAULT_MODEL,
+                     outputs: Iterable[str] | str = DEFAULT_OUTPUTS, orient: str = "none",
+                     viewpoint: Iterable[float] | None = None, rotations: int | None = None,
+                     refine: int | None = None, progress: ProgressCallback | None = None,
+                     prediction: bool = True) -> Prediction | None:
+        """Predict for the cloud in the file at `path`, sent as it is, and write the server's answer file to
+        `out_path`: the input with everything it held kept and the predictions added.
+
+        path:       a scanner file, `.e57`, `.las`, `.laz` or `.pcd` (or a `.ply`, `.npy`, `.xyz`/`.txt`/`.pts`):
+                    its bytes go up as they are, with its media type, and the server reads it. The client needs
+                    none of the optional readers for this.
+        out_path:   where to write the answer, in the format its extension names (`.e57`, `.las`, `.laz`,
+                    `.pcd`, `.ply`). In the input's own format (`scan.e57` -> `scan.geoattn.e57`) it is the
+                    input file with every scan, pose, field, header and extra dimension kept and the
+                    predictions added: E57 `nor:normalX/Y/Z` and `geoattn:sharp`, `geoattn:sharpProbability`,
+                    `geoattn:orientConfidence` in each scan; LAS/LAZ extra-byte dimensions `NormalX/Y/Z`,
+                    `Sharp`, `SharpProbability`, `OrientConfidence`; PCD fields `normal_x normal_y normal_z
+                    sharp sharp_probability orient_confidence`. In another format, a new file of positions and
+                    predictions. None: write nothing.
+        orient:     as for `predict`, and `sensor`: each normal towards the sensor of its scan (an E57's scan
+                    poses, a PCD's VIEWPOINT; a file without them is refused with `InvalidInputError`).
+        prediction: False (with an `out_path`): only write the file and return None, one request.
+        The other options are `predict`'s; `progress` is called for each request made.
+
+        Returns the `Prediction`, rows in the order of `read_cloud(path)`'s points: an E57's scans one after
+        the other, points it marks invalid left out (so there may be fewer rows than the file has records),
+        a PCD's points with a non-finite coordinate left out.
+
+        How: the `Prediction` comes from an answer in binary PLY (`Accept: application/x-ply`), which the
+        client reads with numpy alone, whatever the file's format. An `out_path` in another format than
+        PLY takes a second request for its file, so the file goes up twice and the server predicts twice:
+        free for `pca`, twice the time for a learned model on a large scan. Pass `prediction=False` when the
+        file is all you need. (Reading the predictions back out of an E57/LAS/PCD answer instead would need
+        the optional readers for every call, and invalid E57 points kept in the file would have to be told
+        apart.)
+
+        Needs an `http://` / `https://` URL: over gRPC it raises `UnsupportedError`, as gRPC carries raw points
+        only (`predict(read_cloud(path))` sends those).
+        """
+        if self._http is None:
+            raise UnsupportedError(
+                "unsupported", f"predict_file sends the file whole, which only the HTTP API takes; {self.url!r} is "
+                "gRPC, which carries raw points only: use an http:// URL, or predict(read_cloud(path), ...)")
+        if out_path is None and not prediction:
+            raise ValueError("predict_file(prediction=False) needs an out_path: there would be nothing to do")
+        content_type = media_type(path)
+        accept = media_type(out_path, answer=True) if out_path is not None else ply.MEDIA_TYPE
+        options = build(np.zeros((0, 3), np.float32), model, outputs, orient, viewpoint, rotations, refine)
+        body = memoryview(Path(path).read_bytes())
+        if out_path is not None:
+            meta, answer = self._http.post(options, body, content_type, accept, progress)
+            Path(out_path).write_bytes(answer)
+            if not prediction:
+                return None
+            if accept == ply.MEDIA_TYPE:
+                return prediction_of(options, meta, answer)
+        meta, answer = self._http.post(options, body, content_type, ply.MEDIA_TYPE, progress)
+        return prediction_of(options, meta, answer)
 
     def stream_scan(self, frames: Iterable[PointsLike | ScanFrame], model: str = DEFAULT_MODEL,
                     outputs: Iterable[str] | str = DEFAULT_OUTPUTS, orient: str = "none", *,
@@ -97,6 +172,7 @@ class Client:
         if self._grpc is None:
             raise UnsupportedError("unsupported", f"scanner streams need a grpc:// URL, not {self.url!r}")
         options = build(np.zeros((0, 3), np.float32), model, outputs, orient, viewpoint, rotations, refine)
+        check_orient(options)
         return self._grpc.stream_scan(frames, options, scan_id, accumulate, raise_errors)
 
     def close(self) -> None:

@@ -1,4 +1,5 @@
-"""Clouds on disk: read the formats the server accepts (PLY, XYZ text, NPY), write predictions as PLY."""
+"""Clouds on disk: read the formats the server accepts (PLY, XYZ text, NPY, and the scanner files E57, LAS/LAZ and
+PCD), write predictions as PLY, and name each file's media type for sending it whole."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from . import ply
+from . import ply, scanner
 from .prediction import Prediction
 from .request import as_points
 
@@ -16,13 +17,27 @@ PathLike = str | os.PathLike[str]
 
 _XYZ = (".xyz", ".txt", ".pts", ".csv")
 
+# The files the server reads as they are, by extension (`Content-Type`): its own list, less JSON and raw f32,
+# which have no file format of their own. CSV is not among them: the server's XYZ reader splits on blanks.
+SENT_AS = {".ply": ply.MEDIA_TYPE, ".npy": "application/x-npy", ".xyz": "text/plain", ".txt": "text/plain",
+           ".pts": "text/plain", **scanner.MEDIA_TYPES}
+# The files the server writes (`Accept`): PLY and the scanner formats.
+ANSWERED_AS = {".ply": ply.MEDIA_TYPE, **scanner.MEDIA_TYPES}
+
 
 def read_cloud(path: PathLike) -> npt.NDArray[np.float32]:
     """The (N, 3) float32 points of a `.ply` (ASCII or binary), `.npy` ((N, 3), or (N, k > 3) whose first
     three columns are x, y, z) or `.xyz`/`.txt`/`.pts`/`.csv` file (one point per line, x y z first,
-    separated by spaces or commas; lines starting with `#` are skipped).
+    separated by spaces or commas; lines starting with `#` are skipped), or of a scanner file: `.e57` (every
+    scan, its pose applied, in the file's frame; points the file marks invalid left out), `.las`/`.laz` (scale
+    and offset applied) or `.pcd` (points with a non-finite coordinate left out). Scanner files need
+    `pip install "geoattn-client[scanner]"`; their points come in the order of the server's answers to
+    `Client.predict_file`, row for row.
 
-    Extra columns (normals, colours) are dropped: the cloud is what the server is asked about.
+    Extra columns (normals, colours, intensities) are dropped: the cloud is what the server is asked about.
+    float32 keeps about 7 digits: coordinates far from zero lose precision here (its step is half a metre at
+    a UTM northing of 6.7 million metres, too coarse for normals of lidar). `Client.predict_file` sends the
+    file itself, and the server reads it less an origin of its own.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -39,7 +54,22 @@ def read_cloud(path: PathLike) -> npt.NDArray[np.float32]:
         if table.shape[1] < 3:
             raise ValueError(f"{path}: expected at least three columns (x y z), found {table.shape[1]}")
         return as_points(table[:, :3])
-    raise ValueError(f"{path}: unknown cloud format {suffix!r} (expected .ply, .npy, {', '.join(_XYZ)})")
+    if suffix in scanner.SUFFIXES:
+        return as_points(scanner.read_points(path))
+    raise ValueError(f"{path}: unknown cloud format {suffix!r} "
+                     f"(expected .ply, .npy, {', '.join(_XYZ)}, {', '.join(scanner.SUFFIXES)})")
+
+
+def media_type(path: PathLike, *, answer: bool = False) -> str:
+    """The media type the server reads `path`'s format as (its `Content-Type`) or, with `answer`, writes it as
+    (the `Accept` asking for it), by the file's extension."""
+    table = ANSWERED_AS if answer else SENT_AS
+    suffix = Path(path).suffix.lower()
+    if suffix not in table:
+        verb = "writes" if answer else "reads"
+        raise ValueError(f"{path}: the server {verb} no {suffix or 'extensionless'} files "
+                         f"(it {verb} {', '.join(table)})")
+    return table[suffix]
 
 
 def write_ply(path: PathLike, points: npt.ArrayLike, prediction: Prediction | None = None) -> None:

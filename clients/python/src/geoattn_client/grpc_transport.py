@@ -18,7 +18,7 @@ import numpy as np
 
 from ._proto.geoattn.v1 import pointcloud_pb2 as pb
 from ._proto.geoattn.v1 import pointcloud_pb2_grpc as pb_grpc
-from .errors import GeoattnError, error_for
+from .errors import GeoattnError, InvalidInputError, error_for
 from .prediction import Prediction, ScanResult
 from .progress import ProgressCallback, report
 from .request import PointsLike, PredictRequest, ScanFrame, as_points, parse_orient
@@ -45,6 +45,7 @@ class GrpcTransport:
         self._channel.close()
 
     def predict(self, request: PredictRequest, progress: ProgressCallback | None) -> Prediction:
+        check_orient(request)
         message = _message(request.points, request)
         size = message.ByteSize()
         report(progress, "upload", 0, size)
@@ -99,6 +100,17 @@ class GrpcTransport:
             call.cancel()
         if failure:
             raise failure[0]
+
+
+def check_orient(request: PredictRequest) -> None:
+    """Refuse `orient="sensor"` before any call: gRPC carries raw points, which come with no sensor positions
+    (the server refuses raw points with it over HTTP alike, and the proto has no such orientation to send)."""
+    if request.orient == "sensor":
+        raise InvalidInputError(
+            "invalid_parameter",
+            "orient='sensor' needs the sensor positions a scanner file carries (an E57's scan poses, a PCD's "
+            "VIEWPOINT), and gRPC carries raw points only: send the file with predict_file over http://, or "
+            "give the sensor's position with orient='viewpoint' (ScanFrame.viewpoint on streams)")
 
 
 def _message(points: np.ndarray, request: PredictRequest) -> pb.PredictRequest:

@@ -1,6 +1,7 @@
 """The HTTP `/v1` API: `POST /v1/predict` with the cloud as raw little-endian f32 and the answer as binary
 PLY, so that neither direction goes through JSON (a 1M-point cloud is 12 MB each way instead of ~60 MB
-of text to format and parse).
+of text to format and parse). A scanner file (E57, LAS/LAZ, PCD) goes up as its own bytes instead, and
+its answer comes in the format `Accept` names.
 
 Standard library only (`http.client`): it lets the body be written in chunks for upload progress and the
 answer read in chunks for download progress, and adds no dependency. One connection per request keeps a
@@ -42,15 +43,21 @@ class HttpTransport:
         return cls(self._host, self._port, timeout=self._timeout)
 
     def predict(self, request: PredictRequest, progress: ProgressCallback | None) -> Prediction:
+        body = request.points.reshape(-1).view(np.uint8).data  # the array's own bytes, no copy
+        meta, answer = self.post(request, body, "application/octet-stream", PLY_MIME, progress)
+        return prediction_of(request, meta, answer)
+
+    def post(self, request: PredictRequest, body: memoryview, content_type: str, accept: str,
+             progress: ProgressCallback | None) -> tuple[http.client.HTTPMessage, bytes]:
+        """`POST /v1/predict` of `body` (in `content_type`) with `request`'s options in the query string; the
+        answer's headers and bytes (in `accept`'s format) once the status says it is one."""
         params = {"model": request.model, "outputs": ",".join(request.outputs), "orient": request.orient_param()}
         if request.rotations is not None:
             params["rotations"] = str(request.rotations)
         if request.refine is not None:
             params["refine"] = str(request.refine)
         query = urlencode(params)
-        body = request.points.reshape(-1).view(np.uint8).data  # the array's own bytes, no copy
-        headers = {"Content-Type": "application/octet-stream", "Accept": PLY_MIME,
-                   "Content-Length": str(len(body))}
+        headers = {"Content-Type": content_type, "Accept": accept, "Content-Length": str(len(body))}
         if self._api_key is not None:
             headers["Authorization"] = f"Bearer {self._api_key}"
         conn = self._connection()
@@ -65,7 +72,7 @@ class HttpTransport:
             conn.close()
         if status != 200:
             raise _error(status, answer)
-        return _prediction(request, meta, answer)
+        return meta, answer
 
     def _exchange(self, conn: http.client.HTTPConnection, path: str, headers: dict[str, str], body: memoryview,
                   progress: ProgressCallback | None) -> tuple[int, http.client.HTTPMessage, bytes]:
@@ -129,7 +136,8 @@ def _server_timing(value: str | None) -> dict[str, float]:
     return timings
 
 
-def _prediction(request: PredictRequest, meta: http.client.HTTPMessage, answer: bytes) -> Prediction:
+def prediction_of(request: PredictRequest, meta: http.client.HTTPMessage, answer: bytes) -> Prediction:
+    """The `Prediction` in a PLY answer (x, y, z in float or double, and a `scan` index, are not read)."""
     try:
         vertex = ply.decode(answer)
         normals = (np.stack([vertex["nx"], vertex["ny"], vertex["nz"]], axis=1).astype(np.float32)

@@ -1,8 +1,10 @@
 """PLY, the one format both ends share: the server answers HTTP predictions in binary PLY, and users keep
 their clouds in it. numpy only (no plyfile dependency).
 
-`decode` reads the vertex element of ASCII and binary (either endianness) files, with any property order
-and extra elements (faces) before or after it; `encode` writes the layout the server writes:
+`decode` reads the vertex element of ASCII and binary (either endianness) files, with any property order, any
+scalar types and extra elements (faces) before or after it: so also the server's answers for scanner files,
+whose x y z are double when the file's coordinates are far from zero and which have a `uint scan` after them
+for an E57 of several scans. `encode` writes the layout the server writes for plain clouds:
 `x y z [nx ny nz] [sharp (uchar) sharp_probability (float)] [orient_confidence (float)]`, binary little-endian.
 """
 
@@ -19,6 +21,9 @@ _TYPES = {
     "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
+
+
+MEDIA_TYPE = "application/x-ply"
 
 
 class PlyError(ValueError):

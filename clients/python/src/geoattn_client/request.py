@@ -16,7 +16,7 @@ import numpy.typing as npt
 
 from .errors import InvalidInputError
 
-OrientMode = Literal["none", "consistent", "viewpoint"]
+OrientMode = Literal["none", "consistent", "viewpoint", "sensor"]
 Viewpoint = tuple[float, float, float]
 # Anything numpy turns into an (N, 3) array of numbers: arrays, lists of triples, Open3D's Vector3dVector.
 PointsLike = Union[npt.ArrayLike, Sequence[Sequence[float]]]
@@ -76,14 +76,15 @@ def as_points(points: PointsLike) -> npt.NDArray[np.float32]:
 
 
 def parse_orient(orient: str, viewpoint: Iterable[float] | None) -> tuple[OrientMode, Viewpoint | None]:
-    """`orient` is "none", "consistent", "viewpoint" (with `viewpoint=(x, y, z)`) or "viewpoint:x,y,z"."""
+    """`orient` is "none", "consistent", "viewpoint" (with `viewpoint=(x, y, z)`), "viewpoint:x,y,z" or "sensor"
+    (towards each scan's own sensor, which only a scanner file sent whole says: `Client.predict_file`)."""
     text = orient.strip().lower()
     if text.startswith("viewpoint:"):
         if viewpoint is not None:
             raise InvalidInputError("invalid_parameter", "give the viewpoint in `orient` or in `viewpoint`, not both")
         viewpoint = [float(c) for c in text.split(":", 1)[1].split(",")]
         text = "viewpoint"
-    if text in ("none", "consistent"):
+    if text in ("none", "consistent", "sensor"):
         if viewpoint is not None:
             raise InvalidInputError("invalid_parameter", f"`viewpoint` needs orient='viewpoint', not {orient!r}")
         return text, None  # type: ignore[return-value]
@@ -94,7 +95,8 @@ def parse_orient(orient: str, viewpoint: Iterable[float] | None) -> tuple[Orient
         if len(v) != 3:
             raise InvalidInputError("invalid_parameter", f"a viewpoint has three coordinates, not {len(v)}")
         return "viewpoint", (v[0], v[1], v[2])
-    raise InvalidInputError("invalid_parameter", f"orient must be none, consistent or viewpoint, not {orient!r}")
+    raise InvalidInputError("invalid_parameter",
+                            f"orient must be none, consistent, viewpoint or sensor, not {orient!r}")
 
 
 def check_rotations(rotations: int | None) -> int | None:
