@@ -15,7 +15,7 @@
 
 mod fuzz;
 
-use fuzz::{Case, Target, json_gen, kserve_gen, npy_gen, ply_gen, text_gen};
+use fuzz::{Case, Target, json_gen, kserve_gen, npy_gen, ply_gen, scanner_gen, text_gen};
 use geoattn::api::grpc::proto::inference as pb;
 use geoattn::api::kserve::http_decode;
 use geoattn::formats::{self, Format};
@@ -101,6 +101,48 @@ fn json_points() {
         generate: |rng| json_gen::cloud(rng).into(),
         decode: |c| decode_as(Format::Json, c),
         bytes_per_input_byte: 4,
+        fixed_bytes: fuzz::FIXED_BYTES,
+    });
+}
+
+#[test]
+fn e57() {
+    // The file is parsed through its pages (1 KiB each, CRC-checked) and its XML (a DOM of the section); the
+    // points and the scans' raw values come after.
+    fuzz::run(Target {
+        name: "e57",
+        generate: |rng| scanner_gen::e57(rng).into(),
+        decode: |c| decode_as(Format::E57, c),
+        bytes_per_input_byte: 16,
+        // The crate's page reader, XML parser and per-field queues.
+        fixed_bytes: 4 * fuzz::FIXED_BYTES,
+    });
+}
+
+#[test]
+fn las_and_laz() {
+    fuzz::run(Target {
+        name: "las_and_laz",
+        generate: |rng| scanner_gen::las(rng).into(),
+        decode: |c| {
+            decode_as(if c.bytes.get(104).is_some_and(|f| f & 0x80 != 0) { Format::Laz } else { Format::Las }, c)
+        },
+        // A LAZ's chunk table: 16 bytes an entry, at most one entry a byte of the file.
+        bytes_per_input_byte: 24,
+        // One step of point records (`formats::las`: 1 MiB) and the LASzip reader's buffers (about 2 MiB
+        // whatever the file declares).
+        fixed_bytes: fuzz::FIXED_BYTES + (4 << 20),
+    });
+}
+
+#[test]
+fn pcd() {
+    // A compressed body decompresses to what POINTS declares, no more than LZF can expand what came.
+    fuzz::run(Target {
+        name: "pcd",
+        generate: |rng| scanner_gen::pcd(rng).into(),
+        decode: |c| decode_as(Format::Pcd, c),
+        bytes_per_input_byte: 16,
         fixed_bytes: fuzz::FIXED_BYTES,
     });
 }

@@ -421,8 +421,10 @@ fn bad_scanner_files_are_refused_with_what_is_wrong() {
     assert!(matches!(refused(Format::Laz, laz[..laz.len() * 2 / 3].to_vec()), Error::Malformed { .. }));
 
     let mut lying_pcd = pcd("binary", &[0u8; 48]);
-    let at = String::from_utf8_lossy(&lying_pcd).find("POINTS 3").unwrap();
-    lying_pcd.splice(at..at + 8, b"POINTS 9999999".iter().copied());
+    for (field, lie) in [("POINTS 3", "POINTS 9999999"), ("WIDTH 3", "WIDTH 9999999")] {
+        let at = String::from_utf8_lossy(&lying_pcd).find(field).unwrap();
+        lying_pcd.splice(at..at + field.len(), lie.bytes());
+    }
     assert!(refused(Format::Pcd, lying_pcd).to_string().contains("9999999 points"));
     let mut huge = (u32::MAX).to_le_bytes().to_vec();
     huge.extend(48u32.to_le_bytes());

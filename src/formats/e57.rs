@@ -331,8 +331,12 @@ fn encode_over<T: Read + Write + Seek>(bytes: &[u8], cloud: &Annotated<'_>, out:
     }
     // The crate (0.11) writes a cylindrical image's radius under a misspelt tag that neither it nor libE57Format
     // reads back.
+    let original = reader.xml().to_owned();
     writer
-        .finalize_customized_xml(|xml| Ok(xml.replace("<readius ", "<radius ").replace("</readius>", "</radius>")))
+        .finalize_customized_xml(|xml| {
+            let xml = xml.replace("<readius ", "<radius ").replace("</readius>", "</radius>");
+            Ok(super::e57_xml::restore_dropped(&original, xml))
+        })
         .map_err(written)
 }
 

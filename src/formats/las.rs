@@ -25,8 +25,14 @@ const FORMAT: &str = "LAS";
 const EXTRA_BYTES_USER: &str = "LASF_Spec";
 const EXTRA_BYTES_RECORD: u16 = 4;
 const DESCRIPTOR_LEN: usize = 192;
-/// Points read from the file and written back per step.
-const CHUNK: u64 = 1 << 16;
+/// The bytes of point records read from the file and written back per step: a LAZ's count cannot be checked
+/// against its compressed body, so a step is sized by this, not by the count.
+const CHUNK_BYTES: usize = 1 << 20;
+
+/// Points per step for records of `record_len` bytes.
+fn chunk_points(record_len: usize) -> u64 {
+    (CHUNK_BYTES / record_len.max(1)).max(1) as u64
+}
 
 fn bad(message: impl Into<String>) -> Error {
     Error::malformed(FORMAT, message)
@@ -102,7 +108,7 @@ impl Layout {
             for n in 0..count {
                 let start = usize::try_from(at).ok().filter(|&s| s.checked_add(60).is_some_and(|e| e <= b.len()));
                 let start = start.ok_or_else(|| bad(format!("EVLR {n} starts at byte {at}, past the end")))?;
-                let length = le_u64(b, start + 18);
+                let length = le_u64(b, start + 20);
                 let end = (start as u64 + 60).checked_add(length).filter(|&e| e <= b.len() as u64);
                 let end = end.ok_or_else(|| bad(format!("EVLR {n} declares {length} bytes past the end")))?;
                 evlrs.push(start..end as usize);
@@ -125,6 +131,10 @@ impl Layout {
         if points > max_points as u64 {
             return Err(Error::TooManyPoints { count: usize::try_from(points).unwrap_or(usize::MAX), max: max_points });
         }
+        if compressed {
+            Self::check_laszip(&b[header_size..offset_to_points], vlr_count, record_len)?;
+            Self::check_chunk_table(b, offset_to_points)?;
+        }
         let body = (b.len() - offset_to_points) as u64;
         if !compressed && points.saturating_mul(record_len) > body {
             return Err(bad(format!(
@@ -132,6 +142,65 @@ impl Layout {
             )));
         }
         Ok(Layout { points, evlrs })
+    }
+}
+
+impl Layout {
+    /// The LASzip VLR's items against the header's record length: the decompressor sizes its buffers by the
+    /// items, and a header that disagrees with them would have it read records of the wrong size.
+    fn check_laszip(vlrs: &[u8], count: usize, record_len: u64) -> Result<()> {
+        let mut at = 0;
+        for _ in 0..count {
+            let (user, record_id, length) =
+                (&vlrs[at + 2..at + 18], le_u16(vlrs, at + 18), le_u16(vlrs, at + 20) as usize);
+            let data = &vlrs[at + 54..at + 54 + length];
+            at += 54 + length;
+            if !user.starts_with(b"laszip encoded") || record_id != 22204 {
+                continue;
+            }
+            if data.len() < 34 {
+                return Err(bad("a LASzip VLR shorter than its fixed fields"));
+            }
+            let items = le_u16(data, 32) as usize;
+            if data.len() < 34 + 6 * items {
+                return Err(bad(format!("a LASzip VLR of {} bytes for {items} items", data.len())));
+            }
+            let described: u64 = (0..items).map(|i| le_u16(data, 34 + 6 * i + 2) as u64).sum();
+            if described != record_len {
+                return Err(bad(format!(
+                    "the LASzip items describe records of {described} bytes, the header {record_len}"
+                )));
+            }
+            return Ok(());
+        }
+        Err(bad("a compressed point format without its LASzip VLR"))
+    }
+
+    /// Where LASzip's chunk table is and how many chunks it declares, found as the decompressor finds them
+    /// (`laz`'s `ChunkTable::read_offset`), which allocates for that many before it reads one: each chunk is at
+    /// least a byte of the file.
+    fn check_chunk_table(b: &[u8], points_start: usize) -> Result<()> {
+        let offset_at = |at: usize| b.get(at..at + 8).map(|_| le_u64(b, at) as i64);
+        let Some(mut table) = offset_at(points_start) else {
+            return Err(bad("a LAZ without its chunk-table offset"));
+        };
+        if table <= points_start as i64 {
+            table = offset_at(b.len().saturating_sub(8)).unwrap_or(0);
+            if table <= points_start as i64 {
+                // No table: the decompressor reads the chunks in order.
+                return Ok(());
+            }
+        }
+        let table = usize::try_from(table).ok().filter(|&t| t.checked_add(8).is_some_and(|e| e <= b.len()));
+        let table = table.ok_or_else(|| bad("the LAZ chunk table starts past the end"))?;
+        let chunks = le_u32(b, table + 4) as usize;
+        if chunks > b.len() - points_start {
+            return Err(bad(format!(
+                "the LAZ chunk table declares {chunks} chunks in {} bytes",
+                b.len() - points_start
+            )));
+        }
+        Ok(())
     }
 }
 
@@ -147,8 +216,9 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
     let origin = origin_near([bounds.min.x, bounds.min.y, bounds.min.z]);
     let mut points = Vec::new();
     let mut chunk = PointDataBuilder::new().for_header(reader.header()).build();
+    let step = chunk_points(chunk.record_len());
     loop {
-        let n = reader.fill_points(CHUNK, &mut chunk).map_err(crate_error)?;
+        let n = reader.fill_points(step, &mut chunk).map_err(crate_error)?;
         if n == 0 {
             break;
         }
@@ -324,8 +394,9 @@ fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) ->
     let old_len = chunk.record_len();
     let out_len = base_len + new_extra;
     let mut next = 0usize;
+    let step = chunk_points(old_len);
     loop {
-        let n = reader.fill_points(CHUNK, &mut chunk).map_err(crate_error)? as usize;
+        let n = reader.fill_points(step, &mut chunk).map_err(crate_error)? as usize;
         if n == 0 {
             break;
         }
@@ -358,7 +429,20 @@ fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) ->
     if next != cloud.points.len() {
         return Err(Error::Internal("the LAS file holds fewer points than were predicted".into()));
     }
-    writer.into_inner().map(Cursor::into_inner).map_err(written)
+    let mut out = writer.into_inner().map(Cursor::into_inner).map_err(written)?;
+    keep_header_fields(&source.bytes, &mut out);
+    Ok(out)
+}
+
+/// What the `las` crate rewrites in a header it was given, as the file had it: its version (the crate lifts a
+/// 1.1 file with GPS standard time to 1.2) and the legacy point counts (which it fills in where LAS 1.4's point
+/// formats 6 to 10 have them zero). The points and their returns are the file's, so the counts are too.
+fn keep_header_fields(source: &[u8], out: &mut [u8]) {
+    let same_layout = source.len() >= 131 && out.len() >= 131 && source[94..96] == out[94..96];
+    if same_layout {
+        out[24..26].copy_from_slice(&source[24..26]);
+        out[107..131].copy_from_slice(&source[107..131]);
+    }
 }
 
 fn encode_new(cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {

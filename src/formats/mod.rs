@@ -5,6 +5,7 @@
 //! points ([`FileContext`]), and their writers give it back whole with the predictions added.
 
 pub mod e57;
+mod e57_xml;
 pub mod json;
 pub mod las;
 pub mod npy;

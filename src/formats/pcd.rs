@@ -193,10 +193,13 @@ impl Header {
         if record == 0 || record > MAX_RECORD_BYTES {
             return Err(bad(format!("a record of {record} bytes")));
         }
-        let points = match (points, width, height) {
-            (Some(p), ..) => p,
-            (None, Some(w), Some(h)) => w.saturating_mul(h),
-            _ => return Err(bad("neither POINTS nor WIDTH and HEIGHT")),
+        let points = match (points, width.zip(height).map(|(w, h)| w.saturating_mul(h))) {
+            (Some(p), Some(grid)) if p != grid => {
+                // PCL refuses it too: an organised cloud's rows would not be its points.
+                return Err(bad(format!("POINTS {p} is not WIDTH times HEIGHT ({grid})")));
+            }
+            (Some(p), _) | (None, Some(p)) => p,
+            (None, None) => return Err(bad("neither POINTS nor WIDTH and HEIGHT")),
         };
         if points > max_points {
             return Err(Error::TooManyPoints { count: points, max: max_points });
@@ -287,9 +290,11 @@ fn ascii_lines<'a>(header: &Header, bytes: &'a [u8]) -> Result<Vec<&'a str>> {
 pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
     let header = Header::parse(&bytes, max_points)?;
     let axes = ["x", "y", "z"].map(|a| header.offset_of(a).expect("checked by parse"));
-    let mut positions: Vec<[f64; 3]> = Vec::with_capacity(header.points);
+    // Sized by what the body was found to hold, never by what the header declares.
+    let mut positions: Vec<[f64; 3]> = Vec::new();
     match binary_records(&header, &bytes)? {
         Some(rows) => {
+            positions.reserve_exact(rows.len() / header.record_bytes());
             for r in rows.chunks_exact(header.record_bytes()) {
                 positions.push(axes.map(|(at, f)| f.read(&r[at..])));
             }
@@ -297,7 +302,9 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
         None => {
             let tokens = ["x", "y", "z"].map(|a| header.token_of(a).expect("checked by parse"));
             let values: usize = header.fields.iter().map(|f| f.count).sum();
-            for (n, line) in ascii_lines(&header, &bytes)?.iter().enumerate() {
+            let lines = ascii_lines(&header, &bytes)?;
+            positions.reserve_exact(lines.len());
+            for (n, line) in lines.iter().enumerate() {
                 let words: Vec<&str> = line.split_ascii_whitespace().collect();
                 if words.len() != values {
                     return Err(bad(format!("data line {} has {} values, the fields {values}", n + 1, words.len())));

@@ -8,6 +8,7 @@ pub mod mutate;
 pub mod npy_gen;
 pub mod ply_gen;
 pub mod rng;
+pub mod scanner_gen;
 pub mod text_gen;
 
 use std::panic::AssertUnwindSafe;

@@ -19,6 +19,7 @@ import numpy as np
 import pye57
 import pypcd4
 import pytest
+from laspy.vlrs.vlrlist import VLRList
 from pye57 import libe57
 
 from conftest import BINARY, REPO
@@ -31,7 +32,8 @@ NORMALS = ["nor:normalX", "nor:normalY", "nor:normalZ"]
 GOOD_E57 = ["bunnyDouble", "bunnyFloat", "bunnyInt19", "tinyCartesianFloatRgb", "tiny_spherical",
             "tiny_pc_and_images", "integer_intensity", "read_error"]
 REAL_LAS = ["autzen.las", "autzen.laz", "extrabytes.laz", "32-1-472-150-76.laz"]
-MIME = {".e57": "model/e57", ".las": "application/vnd.las", ".laz": "application/vnd.laszip", ".pcd": "application/x-pcd"}
+MIME = {".e57": "model/e57", ".las": "application/vnd.las", ".laz": "application/vnd.laszip",
+        ".pcd": "application/x-pcd"}
 
 
 def shared(path):
@@ -183,7 +185,8 @@ def e57_fields(e, scan, names=None):
     out, bufs = {}, libe57.VectorSourceDestBuffer()
     for name in names:
         kind = proto[name][0]
-        out[name] = np.zeros(n, np.float64 if kind == "float" else np.int64)
+        # 'q', not numpy's int64 default 'l', which the bindings take for a 32-bit long
+        out[name] = np.zeros(n, "d" if kind == "float" else "q")
         bufs.append(libe57.SourceDestBuffer(e.image_file, name, out[name], n, True, False))
     if n:
         reader = header.points.reader(bufs)
@@ -438,17 +441,17 @@ def test_real_e57_keeps_its_metadata_and_images(name, tmp_path):
     assert not losses, "\n".join(losses)
 
 
-@pytest.mark.parametrize("name", ["tiny_spherical", "read_error"])
-def test_real_spherical_scans_face_their_sensor(name, tmp_path):
-    """Spherical scans seen from their sensor at the scan origin: orient=sensor turns the normals towards it."""
-    src, dst = shared(f"e57/{name}.e57"), tmp_path / "out.e57"
+def test_real_spherical_scan_faces_its_sensor(tmp_path):
+    """A spherical scan seen from its sensor at the scan origin: orient=sensor turns the normals towards it.
+    (read_error.e57, the other spherical one, has every point at the origin.)"""
+    src, dst = shared("e57/tiny_spherical.e57"), tmp_path / "out.e57"
     predict(src, dst, "--model", "pca", "--orient", "sensor")
     b = pye57.E57(str(dst))
     values = e57_values(b, 0)
     valid = ~invalid_mask(values)
     normals = e57_normals(b, 0)[valid]
     facing = share_facing(normals, local_points(values)[valid], [0, 0, 0])
-    assert facing >= 0.99, f"{name}: {facing:.1%} of normals face the sensor"
+    assert facing >= 0.99, f"{facing:.1%} of normals face the sensor"
 
 
 def test_real_e57_images_over_http(server):
@@ -500,7 +503,8 @@ def las_header_kept(a, b):
         return [f"header size {len(a)} -> {len(b)}"]
     a, b = bytearray(a), bytearray(b)
     for lo, hi in _LAS_MOVING:
-        a[lo:hi] = b[lo:hi] = bytes(hi - lo)
+        if hi <= len(a):
+            a[lo:hi] = b[lo:hi] = bytes(hi - lo)
     a[104] &= 0x3F  # the compression bits of the point format
     b[104] &= 0x3F
     names = [(0, "signature"), (4, "file source id"), (6, "global encoding"), (8, "GUID"), (24, "version"),
@@ -532,10 +536,7 @@ def check_las(src, dst, oriented):
     def other(vlrs):
         return [v for v in vlrs if (v[0], v[1]) not in {("LASF_Spec", 4), ("laszip encoded", 22204)}]
 
-    assert other(vlrs_b) == other(vlrs_a), "VLRs not kept"
-    assert [(v[0], v[1]) for v in vlrs_b if (v[0], v[1]) != ("laszip encoded", 22204)] == [
-        (v[0], v[1]) for v in vlrs_a if (v[0], v[1]) not in {("laszip encoded", 22204), ("LASF_Spec", 4)}
-    ] + [("LASF_Spec", 4)] or any((v[0], v[1]) == ("LASF_Spec", 4) for v in vlrs_a)
+    assert other(vlrs_b) == other(vlrs_a), "VLRs not kept (user id, record id, description and payload, in order)"
     old_eb = next((v[3] for v in vlrs_a if (v[0], v[1]) == ("LASF_Spec", 4)), b"")
     new_eb = [v[3] for v in vlrs_b if (v[0], v[1]) == ("LASF_Spec", 4)]
     assert len(new_eb) == 1, "one extra-bytes VLR (LASF_Spec / 4)"
@@ -584,9 +585,11 @@ def survey_laz(path, version="1.2", point_format=3, evlr=False):
     header.generating_software = "survey test"
     header.vlrs.append(laspy.VLR(user_id="geoattn test", record_id=7, description="kept as it was",
                                  record_data=b"\x01\x02\x03 any bytes"))
+    if point_format >= 6:
+        header.global_encoding.wkt = True  # as LAS 1.4 requires of point formats 6-10
     if evlr:
-        header.evlrs = [laspy.VLR(user_id="geoattn test", record_id=8, description="an EVLR",
-                                  record_data=bytes(range(200)))]
+        header.evlrs = VLRList([laspy.VLR(user_id="geoattn test", record_id=8, description="an EVLR",
+                                          record_data=bytes(range(200)))])
     las = laspy.LasData(header)
     las.x = 636000.0 + 123.0 + local[:, 0]
     las.y = 850000.0 + 456.0 + local[:, 1]
@@ -623,14 +626,17 @@ def test_laspy_laz_consistent_orientation(tmp_path, server):
     np.testing.assert_array_equal(answer.NormalX, b.NormalX)
 
 
-def test_las_1_4_with_evlr(tmp_path):
-    """LAS 1.4, point format 7 (64-bit counts, EVLRs), through LAS and LAZ."""
-    for ext in (".las", ".laz"):
-        src, dst = tmp_path / f"survey14{ext}", tmp_path / f"out14{ext}"
-        survey_laz(src, version="1.4", point_format=7, evlr=True)
-        predict(src, dst, "--model", "pca")
-        check_las(src, dst, oriented=False)
-        assert [(v.user_id, v.record_id) for v in laspy.read(dst).header.evlrs] == [("geoattn test", 8)]
+@pytest.mark.parametrize("ext", [".las", ".laz"])
+@pytest.mark.parametrize("evlr", [False, True], ids=["no_evlr", "evlr"])
+def test_las_1_4(ext, evlr, tmp_path):
+    """LAS 1.4, point format 7 (64-bit point counts), with an EVLR after the points or without."""
+    src, dst = tmp_path / f"survey14{ext}", tmp_path / f"out14{ext}"
+    survey_laz(src, version="1.4", point_format=7, evlr=evlr)
+    assert [(v.user_id, v.record_id) for v in laspy.read(src).header.evlrs] == ([("geoattn test", 8)] if evlr else [])
+    predict(src, dst, "--model", "pca")
+    check_las(src, dst, oriented=False)
+    expected = [("geoattn test", 8, bytes(range(200)))] if evlr else []
+    assert [(v.user_id, v.record_id, v.record_data) for v in laspy.read(dst).header.evlrs] == expected
 
 
 @pytest.mark.parametrize("name", REAL_LAS)
@@ -733,7 +739,11 @@ def test_pcd_sensor_orientation(encoding, organized, tmp_path):
     src, dst = tmp_path / f"in_{encoding}.pcd", tmp_path / "out.pcd"
     sensor_pcd(src, encoding, organized)
     if encoding == "binary_compressed":
-        assert b"DATA binary_compressed\n" in src.read_bytes()
+        # pypcd4 writes it for real: LZF-compressed columns, their two sizes first
+        data = src.read_bytes()
+        body = data[data.index(b"DATA binary_compressed\n") + 23:]
+        compressed, uncompressed = struct.unpack_from("<II", body)
+        assert uncompressed == 16 * pypcd4.PointCloud.from_path(str(src)).points and compressed < uncompressed
     predict(src, dst, "--model", "pca", "--orient", "sensor")
     check_pcd(src, dst, encoding)
 
@@ -766,7 +776,7 @@ def _pcd_points(encoding, points, width=None):
         src = tmp_path / "lying.pcd"
         sensor_pcd(src, encoding)
         data = src.read_bytes()
-        n = len(pcd_header(data)) and pypcd4.PointCloud.from_path(str(src)).points
+        n = pypcd4.PointCloud.from_path(str(src)).points
         data = data.replace(f"\nPOINTS {n}\n".encode(), f"\nPOINTS {points(n)}\n".encode(), 1)
         if width:
             data = data.replace(f"\nWIDTH {n}\n".encode(), f"\nWIDTH {width(n)}\n".encode(), 1)

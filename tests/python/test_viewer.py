@@ -2,7 +2,9 @@
 predicted and drawn (a screenshot that shows a varied cloud with its sharp points highlighted, and the
 DOM's status and point count) and its PLY downloads; the strict CSP refuses nothing the page needs; a
 keyed server makes the page ask for the key and then predict with it; a picked XYZ file is read and
-predicted; the mouse orbits and zooms; the page's PLY reader agrees with the server's on odd layouts.
+predicted; a picked LAZ file goes to the server unread, its PLY answer (geo-referenced: double coordinates in
+the hundreds of thousands) is drawn and the download is the LAZ with the predictions added; the mouse orbits
+and zooms; the page's PLY reader agrees with the server's on odd layouts.
 
 `GEOATTN_VIEWER_SCREENSHOT=docs/viewer.png` keeps the demo's screenshot (how docs/viewer.png is made).
 Without Chromium the tests skip, saying so; `scripts/setup.sh test` installs it.
@@ -164,6 +166,34 @@ def test_a_picked_xyz_file_is_read_and_predicted(server, browser):
     assert page.problems() == []
 
 
+def test_a_picked_laz_file_is_sent_whole_drawn_and_downloaded_as_laz(server, browser, tmp_path):
+    laz = REPO.parent / "shared" / "data" / "scanner_files" / "las" / "autzen.laz"
+    if not laz.exists():
+        pytest.skip(f"no scanner test files at {laz.parent}")
+    page = browser.open(f"http://{server.http}/viewer")
+    page.wait_for("document.body?.dataset.status === 'idle'")
+    node = page.send("DOM.querySelector", {"nodeId": page.send("DOM.getDocument")["root"]["nodeId"], "selector": "#file"})
+    page.send("DOM.setFileInputFiles", {"nodeId": node["nodeId"], "files": [str(laz)]})
+    page.wait_for("document.body.dataset.status === 'loaded'")
+    assert page.evaluate("document.getElementById('points').textContent") == "–", "not read in the page"
+    page.evaluate("document.getElementById('model').value = 'pca'; document.getElementById('predict').click()")
+    assert page.wait_for(SETTLED) == "done", page.evaluate("document.getElementById('message').textContent")
+    assert page.evaluate("document.getElementById('points').dataset.count") == "106"
+    # 106 points of 5 px, spread over the view although their coordinates are ~640,000 and ~850,000 feet.
+    drawn = np.abs(canvas_pixels(page, page.screenshot()) - BACKGROUND).max(axis=2) > 24
+    rows, cols = np.nonzero(drawn)
+    assert drawn.sum() > 500 and np.ptp(cols) > 0.3 * drawn.shape[1], f"{drawn.sum()} pixels drawn"
+
+    assert page.evaluate("document.getElementById('download').textContent") == "Download the predicted LAZ"
+    saved = download(page, tmp_path)
+    assert saved.name == "autzen.pca.laz"
+    laspy = pytest.importorskip("laspy")
+    answer = laspy.read(str(saved))
+    assert len(answer.points) == 106 and "NormalX" in answer.point_format.dimension_names
+    assert "gps_time" in answer.point_format.dimension_names, "the input's dimensions kept"
+    assert page.problems() == []
+
+
 def test_the_page_reads_ply_as_the_server_does(server, browser):
     """cloud.js on the PLY layouts the server's reader is tested with: ASCII with extra properties and a face
     element after the vertices, and big-endian doubles after a face element, CRLF header lines."""
@@ -174,6 +204,11 @@ def test_the_page_reads_ply_as_the_server_does(server, browser):
                   b"element vertex 2\r\nproperty double x\r\nproperty int id\r\nproperty double y\r\nproperty double z\r\n"
                   b"end_header\r\n" + struct.pack(">B3i", 3, 0, 1, 1)
                   + struct.pack(">didd", 1.5, 7, 2.0, -3.0) + struct.pack(">didd", 4.0, 8, 5.0, 6.25))
+    # The server's answer for a multi-scan, geo-referenced E57: double x y z far from zero, a `scan` after them.
+    scans_ply = (b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
+                 b"property double z\nproperty uint scan\nproperty float nx\nproperty float ny\nproperty float nz\n"
+                 b"end_header\n" + struct.pack("<dddI3f", 636083.125, 6724200.5, 10.25, 0, 0, 0, 1)
+                 + struct.pack("<dddI3f", 636084.0, 6724201.0, 11.0, 1, 1, 0, 0))
     truncated = ascii_ply.replace(b"vertex 3", b"vertex 30")
     page = browser.open(f"http://{server.http}/viewer")
     page.wait_for("document.body?.dataset.status === 'idle'")
@@ -183,6 +218,7 @@ def test_the_page_reads_ply_as_the_server_does(server, browser):
     }})""")
     assert read(ascii_ply) == [0, 0, 0, 1, 0, 0, 0, 1, 0.5]
     assert read(binary_ply) == [1.5, 2, -3, 4, 5, 6.25]
+    assert read(scans_ply) == [636083.125, 6724200.5, 10.25, 636084, 6724201, 11], "kept in double"
     assert read(b"1 2 3\n# a comment\n\n4,5,6,7\n") == [1, 2, 3, 4, 5, 6]
     assert "ends before" in read(truncated)
     assert "not a number" in read(b"1 2 x\n")

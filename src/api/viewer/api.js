@@ -1,5 +1,7 @@
 // The server's own HTTP API, as any client calls it. Clouds travel binary both ways: little-endian f32
 // x,y,z triples up (12 bytes a point) and a binary PLY down (29), where JSON would take several times that.
+// Scanner files (E57, LAS/LAZ, PCD) go up as they are, for the server to read: it knows their formats, their
+// poses and large coordinates, and can give the file back whole with the predictions added.
 // URLs are relative to the page, so the viewer also works behind a proxy that serves geoattn under a prefix.
 
 /** A refusal from the server, with its stable error kind (`unauthorized`, `non_finite`, ...). */
@@ -40,19 +42,50 @@ function littleEndianBytes(values) {
   return out.buffer;
 }
 
+const PLY = "application/x-ply";
+
+/**
+ * The scanner formats the server reads and writes, by file extension: the media type, and the name a
+ * download button gives the format.
+ */
+export const SCANNER_FILES = {
+  e57: { type: "model/e57", label: "E57" },
+  las: { type: "application/vnd.las", label: "LAS" },
+  laz: { type: "application/vnd.laszip", label: "LAZ" },
+  pcd: { type: "application/x-pcd", label: "PCD" },
+};
+
+/** The scanner format of a file called `name` (its extension), or null. */
+export function scannerFormat(name) {
+  const extension = /\.([^.]+)$/.exec(name)?.[1].toLowerCase();
+  return Object.hasOwn(SCANNER_FILES, extension ?? "") ? { extension, ...SCANNER_FILES[extension] } : null;
+}
+
+async function post(body, contentType, accept, { model, outputs, orient, key }) {
+  const query = new URLSearchParams({ model, outputs: outputs.join(","), orient });
+  const response = await fetch(`v1/predict?${query}`, {
+    method: "POST",
+    headers: headers(key, { "Content-Type": contentType, Accept: accept }),
+    body,
+  });
+  if (!response.ok) throw await refusal(response);
+  return new Uint8Array(await response.arrayBuffer());
+}
+
 /**
  * Predict for `positions` (Float32Array of x,y,z). `orient` is `none`, `consistent` or `viewpoint:x,y,z`.
  * Returns the answer's PLY bytes.
  */
-export async function predict(positions, { model, outputs, orient, key }) {
-  const query = new URLSearchParams({ model, outputs: outputs.join(","), orient });
-  const response = await fetch(`v1/predict?${query}`, {
-    method: "POST",
-    headers: headers(key, { "Content-Type": "application/octet-stream", Accept: "application/x-ply" }),
-    body: littleEndianBytes(positions),
-  });
-  if (!response.ok) throw await refusal(response);
-  return new Uint8Array(await response.arrayBuffer());
+export async function predict(positions, options) {
+  return post(littleEndianBytes(positions), "application/octet-stream", PLY, options);
+}
+
+/**
+ * Predict for a scanner file's `bytes`, sent as they are (`format` from `scannerFormat`). Returns the
+ * answer's bytes in `accept`'s format: PLY to draw, or the file's own type for the file back whole.
+ */
+export async function predictFile(bytes, format, options, accept = PLY) {
+  return post(bytes, format.type, accept, options);
 }
 
 /** The served models' names and outputs, or null when the server will not say (no key yet, say). */

@@ -1,9 +1,12 @@
 // Point clouds from PLY (ASCII, binary little- and big-endian) and XYZ text, read in the browser so the
 // page can show a cloud before the server answers. The same reader decodes the server's answer, a binary
-// PLY with x y z nx ny nz sharp sharp_probability.
+// PLY with x y z nx ny nz sharp sharp_probability (and whatever else it has, such as the `scan` of a
+// multi-scan E57, skipped).
 //
-// A cloud is { count, positions: Float32Array(3n), normals?: Float32Array(3n), sharp?: Uint8Array(n),
-// probability?: Float32Array(n) }.
+// A cloud is { count, positions: Float32Array(3n) or Float64Array(3n), normals?: Float32Array(3n),
+// sharp?: Uint8Array(n), probability?: Float32Array(n) }. Positions are kept in double when the file has
+// them so (the server's answer for a geo-referenced scan: x y z in the millions) and for XYZ text: f32's steps
+// there are decimetres to half a metre, and the page subtracts the cloud's centre before it draws in f32.
 
 const SCALARS = {
   char: ["getInt8", 1], int8: ["getInt8", 1],
@@ -86,7 +89,8 @@ function scalar(name) {
 function allocate(vertex) {
   const n = vertex.count;
   const has = (name) => vertex.properties.some((p) => p.name === name && !p.list);
-  const cloud = { count: n, positions: new Float32Array(3 * n) };
+  const double = vertex.properties.some((p) => ["x", "y", "z"].includes(p.name) && !p.list && p.type[1] === 8);
+  const cloud = { count: n, positions: double ? new Float64Array(3 * n) : new Float32Array(3 * n) };
   if (has("nx") && has("ny") && has("nz")) cloud.normals = new Float32Array(3 * n);
   if (has("sharp")) cloud.sharp = new Uint8Array(n);
   if (has("sharp_probability")) cloud.probability = new Float32Array(n);
@@ -210,5 +214,5 @@ export function parseXyz(bytes) {
       values.push(value);
     }
   }
-  return { count: values.length / 3, positions: Float32Array.from(values) };
+  return { count: values.length / 3, positions: Float64Array.from(values) };
 }

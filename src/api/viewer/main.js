@@ -1,12 +1,14 @@
 // The viewer page: load a cloud (a dropped or picked file, or a bundled demo), send it to /v1/predict,
-// and show the answer. `<body data-status>` says where it stands — starting (until the controls are wired),
+// and show the answer. PLY and XYZ files are read here and drawn at once; scanner files (E57, LAS/LAZ, PCD)
+// are not parsed in the page at all: the server reads them (poses, scales, compression) and its PLY answer
+// is what is drawn. `<body data-status>` says where it stands — starting (until the controls are wired),
 // idle, loading, loaded, predicting, done or error (with `data-error` the server's error kind) — for
 // people and for the headless browser test.
 //
 // URL parameters: `demo=fandisk` loads the demo and predicts at once; `model`, `orient`, `colour` and
 // `glyphs=1` preset the controls.
 
-import { ApiError, models, predict } from "./api.js";
+import { ApiError, models, predict, predictFile, scannerFormat } from "./api.js";
 import { attachControls, OrbitCamera } from "./camera.js";
 import { parseCloud, parsePly } from "./cloud.js";
 import { available, colourCloud } from "./colors.js";
@@ -19,10 +21,11 @@ const params = new URLSearchParams(location.search);
 const camera = new OrbitCamera();
 const state = {
   name: null,
-  input: null, // the cloud as loaded
+  input: null, // the cloud as loaded (null for a scanner file, until the server has read it)
+  file: null, // a scanner file: { bytes, format } from api.js's scannerFormat, sent as it is
+  answered: null, // the options of the answer shown, to ask for the same answer as a file
   shown: null, // what is drawn: the input, or the server's answer for it
   frame: null, // centre and radius that map the cloud into the unit ball
-  answer: null, // the answer's PLY bytes, for the download
   colour: params.get("colour") || "normal", // what the user asked for; shown when the cloud has it
   generation: 0, // bumped on every load, so a late answer for an earlier cloud is dropped
 };
@@ -74,6 +77,16 @@ function show(cloud) {
   return performance.now() - t;
 }
 
+/** Nothing drawn: a scanner file is on its way to the server, which alone reads it. */
+function showNothing() {
+  const t = performance.now();
+  state.shown = null;
+  renderer.setCloud(new Float32Array(0), null);
+  renderer.setColours(new Float32Array(0), new Float32Array(0));
+  draw();
+  return performance.now() - t;
+}
+
 function recolour() {
   const can = available(state.shown);
   const select = $("colour");
@@ -98,30 +111,45 @@ function redraw() {
 }
 
 function load(name, bytes, readStarted) {
-  let cloud;
-  try {
-    cloud = parseCloud(bytes);
-  } catch (e) {
-    setStatus("error", `Cannot read ${name}: ${e.message}`, "unreadable_file");
-    return false;
+  const format = scannerFormat(name);
+  let cloud = null;
+  if (!format) {
+    try {
+      cloud = parseCloud(bytes);
+    } catch (e) {
+      setStatus("error", `Cannot read ${name}: ${e.message}`, "unreadable_file");
+      return false;
+    }
   }
   state.generation++;
   state.name = name;
   state.input = cloud;
-  state.answer = null;
-  state.frame = fit(cloud);
+  state.file = format ? { bytes, format } : null;
+  state.answered = null;
+  // A scanner file's frame comes with the server's first answer.
+  state.frame = cloud ? fit(cloud) : null;
   camera.reset();
-  const drawn = show(cloud);
+  const drawn = cloud ? show(cloud) : showNothing();
   stat("name", name);
-  stat("points", cloud.count.toLocaleString("en"));
-  $("points").dataset.count = cloud.count;
+  setCount(cloud ? cloud.count : null);
   for (const id of ["sharp-count", "answered-by", "t-request", "t-decode", "bytes"]) stat(id, "–");
   stat("t-read", ms(performance.now() - readStarted));
   stat("t-draw", ms(drawn));
-  $("download").hidden = true;
+  hideDownload();
   $("predict").disabled = false;
-  setStatus("loaded", `${name}: ${cloud.count.toLocaleString("en")} points. Choose the options and predict.`);
+  if (cloud) {
+    setStatus("loaded", `${name}: ${cloud.count.toLocaleString("en")} points. Choose the options and predict.`);
+  } else {
+    setStatus("loaded", `${name}: a ${size(bytes.byteLength)} ${format.label} file, which the server reads: `
+      + "choose the options and predict to see it.");
+  }
   return true;
+}
+
+/** The point count, or "–" while a scanner file is unread. */
+function setCount(count) {
+  stat("points", count === null ? "–" : count.toLocaleString("en"));
+  $("points").dataset.count = count ?? 0;
 }
 
 async function loadFile(file) {
@@ -162,17 +190,27 @@ async function runPredict() {
     return;
   }
   const generation = state.generation;
-  const sent = state.input.positions;
+  const file = state.file;
+  // The server takes f32; a cloud read in double (XYZ text, a PLY of doubles) is narrowed for the request.
+  const positions = state.input?.positions;
+  const sent = file ? file.bytes : positions instanceof Float32Array ? positions : Float32Array.from(positions);
   $("predict").disabled = true;
-  setStatus("predicting", `Predicting ${state.input.count.toLocaleString("en")} points with ${request.model}…`);
+  const what = file ? state.name : `${state.input.count.toLocaleString("en")} points`;
+  setStatus("predicting", `Predicting ${what} with ${request.model}…`);
   try {
     const started = performance.now();
-    const bytes = await predict(sent, request);
+    const bytes = file ? await predictFile(sent, file.format, request) : await predict(sent, request);
     const answered = performance.now();
     const cloud = parsePly(bytes);
     const decoded = performance.now();
     if (generation !== state.generation) return;
-    state.answer = bytes;
+    state.answered = request;
+    if (!state.frame) {
+      // The first sight of a scanner file's points: frame them as a loaded cloud is framed.
+      state.frame = fit(cloud);
+      camera.reset();
+    }
+    setCount(cloud.count);
     const drawn = show(cloud);
     stat("t-request", ms(answered - started));
     stat("t-decode", ms(decoded - answered));
@@ -181,7 +219,8 @@ async function runPredict() {
     stat("answered-by", `${request.model}, ${request.outputs.join(" + ")}, orient ${request.orient}`);
     const sharp = cloud.sharp ? cloud.sharp.reduce((s, v) => s + v, 0) : null;
     stat("sharp-count", sharp === null ? "not asked for" : sharp.toLocaleString("en"));
-    offerDownload(bytes, request.model);
+    if (file) offerFileDownload(file, request.model);
+    else offerDownload(bytes, request.model);
     // "done" once the answer is on screen, not merely received.
     requestAnimationFrame(() => setStatus("done", `Predicted in ${ms(answered - started)}.`));
   } catch (e) {
@@ -199,12 +238,71 @@ async function runPredict() {
   }
 }
 
-function offerDownload(bytes, model) {
+/** `name.model.extension`, from the loaded file's name. */
+function downloadName(model, extension) {
+  return `${state.name.replace(/ \(demo\)$/, "").replace(/\.[^.]*$/, "")}.${model}.${extension}`;
+}
+
+function hideDownload() {
   const link = $("download");
   if (link.href.startsWith("blob:")) URL.revokeObjectURL(link.href);
+  link.removeAttribute("href");
+  link.hidden = true;
+}
+
+function offerDownload(bytes, model) {
+  hideDownload();
+  const link = $("download");
   link.href = URL.createObjectURL(new Blob([bytes], { type: "application/x-ply" }));
-  link.download = `${state.name.replace(/ \(demo\)$/, "").replace(/\.[^.]*$/, "")}.${model}.ply`;
+  link.download = downloadName(model, "ply");
+  link.textContent = "Download the predicted PLY";
+  link.title = "The cloud with its predicted normals and sharp labels, as binary PLY";
   link.hidden = false;
+}
+
+/**
+ * The download for a scanner file: its own format, everything it held kept and the predictions added. The
+ * page has only the PLY it drew, so the first click asks the server again, with the options of the answer
+ * shown and that format in Accept (a second prediction, which is why it is not fetched until wanted); the
+ * file is then kept for later clicks.
+ */
+function offerFileDownload(file, model) {
+  hideDownload();
+  const link = $("download");
+  // A link to nowhere until clicked (an anchor without href would leave the keyboard's tab order).
+  link.href = "#";
+  link.download = downloadName(model, file.format.extension);
+  link.textContent = `Download the predicted ${file.format.label}`;
+  link.title = `Asks the server for the answer as ${file.format.label}: the input file with everything in it `
+    + "kept and the predictions added (it predicts again)";
+  link.hidden = false;
+}
+
+async function fetchFileDownload(event) {
+  const link = $("download");
+  // A PLY answer, or a scanner file already fetched: the link's blob is the file.
+  if (!state.file || link.href.startsWith("blob:")) return;
+  event.preventDefault();
+  if (link.dataset.busy) return;
+  const generation = state.generation;
+  const { file, answered } = state;
+  const label = link.textContent;
+  link.dataset.busy = "1";
+  link.textContent = `Preparing the ${file.format.label}…`;
+  try {
+    const bytes = await predictFile(file.bytes, file.format, answered, file.format.type);
+    if (generation !== state.generation || state.answered !== answered) return;
+    link.href = URL.createObjectURL(new Blob([bytes], { type: file.format.type }));
+    link.click(); // now a blob link: the browser saves it
+  } catch (e) {
+    if (generation !== state.generation) return;
+    const kind = e instanceof ApiError ? e.kind : "network";
+    setStatus("error", `The ${file.format.label} download failed: ${e.message}`, kind);
+  } finally {
+    delete link.dataset.busy;
+    // Unless another file was loaded meanwhile, whose own label stands.
+    if (generation === state.generation) link.textContent = label;
+  }
 }
 
 /** Offer the models the server lists (it needs the key where one is set); keep the defaults otherwise. */
@@ -221,6 +319,7 @@ function wire() {
   $("file").addEventListener("change", (e) => e.target.files[0] && loadFile(e.target.files[0]));
   $("demo").addEventListener("click", () => loadDemo("fandisk"));
   $("predict").addEventListener("click", runPredict);
+  $("download").addEventListener("click", fetchFileDownload);
   $("key").addEventListener("change", listModels);
   $("orient").addEventListener("change", () => { $("viewpoint").hidden = $("orient").value !== "viewpoint"; });
   $("from-camera").addEventListener("click", () => {
@@ -277,7 +376,7 @@ async function start() {
   await listModels();
   const demo = params.get("demo");
   if (demo) await loadDemo(demo);
-  else setStatus("idle", "Drop a PLY or XYZ file, pick one, or load the demo.");
+  else setStatus("idle", "Drop a PLY, XYZ, E57, LAS, LAZ or PCD file, pick one, or load the demo.");
 }
 
 start();
