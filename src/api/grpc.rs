@@ -21,10 +21,12 @@ use super::kserve::grpc::InferenceService;
 use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
 use crate::error::{Error, Result};
-use crate::formats::Format;
+use crate::formats::{self, Format};
 use crate::pipeline::budget::PointBudget;
 use crate::pipeline::scan::{FramePlace, FrameViews, ScanFrame, StreamScans};
-use crate::pipeline::{Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, RequestOptions, Rotations};
+use crate::pipeline::{
+    Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, RequestOptions, Rotations, blocking,
+};
 
 /// The generated code, also reachable through this adapter for clients that name it so.
 pub use super::proto;
@@ -83,6 +85,7 @@ fn options(r: &pb::PredictRequest) -> Result<RequestOptions> {
     let orient = match pb::Orientation::try_from(r.orient) {
         Ok(pb::Orientation::None) => Orient::None,
         Ok(pb::Orientation::Consistent) => Orient::Consistent,
+        Ok(pb::Orientation::Sensor) => Orient::Sensor,
         Ok(pb::Orientation::Viewpoint) => match &r.viewpoint {
             Some(v) => Orient::viewpoint(&[v.x, v.y, v.z])?,
             None => {
@@ -107,16 +110,20 @@ fn options(r: &pb::PredictRequest) -> Result<RequestOptions> {
     Ok(RequestOptions { model, outputs, orient, rotations, refine })
 }
 
-/// The request's cloud, handed to the pipeline undecoded (bytes) or as points (floats), the floats counted
-/// against `max_points` before they are copied into points.
+/// The request's cloud, handed to the pipeline undecoded (bytes, a file) or as points (floats), the floats
+/// counted against `max_points` before they are copied into points.
 fn input(r: pb::PredictRequest, max_points: usize) -> Result<Input> {
-    match (r.points_f32le.is_empty(), r.points.is_empty()) {
-        (false, false) => Err(Error::InvalidParameter {
+    let given = [!r.points_f32le.is_empty(), !r.points.is_empty(), !r.file.is_empty()];
+    if given.iter().filter(|&&g| g).count() > 1 {
+        return Err(Error::InvalidParameter {
             name: "points",
-            message: "send the cloud in `points_f32le` or in `points`, not both".into(),
-        }),
-        (false, true) => Ok(Input::Encoded { format: Format::RawF32, bytes: r.points_f32le }),
-        (true, _) => {
+            message: "send the cloud in one of `points_f32le`, `points` and `file`".into(),
+        });
+    }
+    match given {
+        [true, ..] => Ok(Input::Encoded { format: Format::RawF32, bytes: r.points_f32le }),
+        [_, _, true] => Ok(Input::Encoded { format: file_format(&r.file_type, "file_type")?, bytes: r.file }),
+        _ => {
             let t = Instant::now();
             let floats = r.points;
             if floats.len() % 3 != 0 {
@@ -129,6 +136,25 @@ fn input(r: pb::PredictRequest, max_points: usize) -> Result<Input> {
             Ok(Input::Points { points, decode: t.elapsed() })
         }
     }
+}
+
+/// A media type naming a file format, as HTTP's Content-Type and Accept do.
+fn file_format(media_type: &str, field: &'static str) -> Result<Format> {
+    match Format::from_content_type(media_type) {
+        Some(f) if f != Format::Json && f != Format::RawF32 => Ok(f),
+        _ => Err(Error::InvalidParameter {
+            name: field,
+            message: format!(
+                "`{}` is no file format; use model/e57, application/vnd.las, application/vnd.laszip, application/x-pcd, application/x-ply, application/x-npy or text/plain",
+                crate::error::clip(media_type)
+            ),
+        }),
+    }
+}
+
+/// The answer file a request asks for, checked before anything runs.
+fn answer_file(r: &pb::PredictRequest) -> Result<Option<Format>> {
+    (!r.answer_file_type.is_empty()).then(|| file_format(&r.answer_file_type, "answer_file_type")).transpose()
 }
 
 fn timings(p: &Prediction) -> pb::Timings {
@@ -156,6 +182,7 @@ fn response(p: &Prediction, rows: Option<Range<usize>>) -> pb::PredictResponse {
         sharp_probability: p.sharp_probability.as_ref().map(|s| s[rows.clone()].to_vec()).unwrap_or_default(),
         orient_confidence: p.orient_confidence.as_ref().map(|s| s[rows.clone()].to_vec()).unwrap_or_default(),
         timings: Some(timings(p)),
+        ..Default::default()
     }
 }
 
@@ -273,19 +300,24 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
         request: Request<pb::PredictRequest>,
     ) -> std::result::Result<Response<pb::PredictResponse>, Status> {
         let r = request.into_inner();
+        let fail = |e: Error| {
+            self.serving.count_error(&e);
+            to_status(&e)
+        };
         let prepared = options(&r).and_then(|options| {
+            let answer = answer_file(&r)?;
             let max_points = self.serving.pipeline()?.config().max_points;
-            Ok(PredictRequest { input: input(r, max_points)?, options })
+            Ok((PredictRequest { input: input(r, max_points)?, options }, answer))
         });
-        let request = prepared.map_err(|e| {
-            self.serving.count_error(&e);
-            to_status(&e)
-        })?;
-        let p = self.serving.predict("grpc", request).await.map_err(|e| {
-            self.serving.count_error(&e);
-            to_status(&e)
-        })?;
-        Ok(Response::new(response(&p, None)))
+        let (request, answer) = prepared.map_err(fail)?;
+        let p = self.serving.predict("grpc", request).await.map_err(fail)?;
+        let mut answered = response(&p, None);
+        if let Some(format) = answer {
+            let file = blocking("encode", move || formats::encode(format, &p.annotated())).await.and_then(|f| f);
+            answered.file = file.map_err(fail)?;
+            answered.file_type = format.media_type().into();
+        }
+        Ok(Response::new(answered))
     }
 
     type PredictStreamStream = StreamOf<pb::FrameResult>;

@@ -22,7 +22,7 @@ use crate::error::Error;
 use crate::formats::{self, Format};
 use crate::geometry::Point;
 use crate::pipeline::{
-    Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, RequestOptions, Rotations, Timings,
+    Input, Orient, Outputs, PredictRequest, Prediction, RefinePasses, RequestOptions, Rotations, Timings, blocking,
 };
 
 /// What a file answer cannot carry in its body: the model that answered and the patches it ran.
@@ -253,9 +253,8 @@ async fn predict_inner(
     let mut refine = query.refine.as_deref().map(RefinePasses::parse).transpose()?;
     let input = if format == Format::Json {
         let t = Instant::now();
-        let parsed: PredictBody = tokio::task::spawn_blocking(move || serde_json::from_slice::<PredictBody>(&body))
-            .await
-            .map_err(|_| Error::Internal("JSON decoding failed".into()))?
+        let parsed: PredictBody = blocking("decode", move || serde_json::from_slice::<PredictBody>(&body))
+            .await?
             .map_err(formats::json::json_error)?;
         let points = parsed.points.into_points()?;
         model = parsed.model.or(model);
@@ -285,7 +284,7 @@ async fn predict_inner(
     let prediction = state.serving.predict("http", request).await?;
 
     let answer = answer_format(headers, format);
-    let response = tokio::task::spawn_blocking(move || -> Result<Response, Error> {
+    let response = blocking("encode", move || -> Result<Response, Error> {
         Ok(match answer {
             Some(format) => {
                 let bytes = formats::encode(format, &prediction.annotated())?;
@@ -297,8 +296,7 @@ async fn predict_inner(
             }
         })
     })
-    .await
-    .map_err(|_| Error::Internal("encoding the answer failed".into()))??;
+    .await??;
     Ok(response)
 }
 

@@ -71,7 +71,7 @@ fn ms(d: Duration) -> f64 {
 }
 
 /// Run CPU-bound work off the async runtime; a panic becomes an internal error, not a dead server.
-async fn blocking<T: Send + 'static>(what: &'static str, f: impl FnOnce() -> T + Send + 'static) -> Result<T> {
+pub async fn blocking<T: Send + 'static>(what: &'static str, f: impl FnOnce() -> T + Send + 'static) -> Result<T> {
     tokio::task::spawn_blocking(f).await.map_err(|e| {
         tracing::error!(stage = what, error = %e, "blocking stage failed");
         Error::Internal(format!("{what} failed"))

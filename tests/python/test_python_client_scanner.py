@@ -1,7 +1,7 @@
 """geoattn-client on scanner files (E57, LAS/LAZ, PCD) against the release binary: `Client.predict_file` sends
 the file as it is and writes the server's answer file, every dimension of the input kept and the predictions
 added; its `Prediction` pairs row for row with `read_cloud`'s points and equals a plain `predict` of them;
-`orient="sensor"` turns each normal towards its own scan's sensor; gRPC refuses files it cannot carry.
+`orient="sensor"` turns each normal towards its own scan's sensor; over gRPC the file goes whole in one call.
 
 pca only, on files of a few thousand points: fast. The readers' own libraries (pye57, laspy with lazrs,
 pypcd4: `geoattn-client[scanner]`) check what was written; without them the tests skip, saying so.
@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from geoattn_client import Client, InvalidInputError, UnsupportedError, ply, read_cloud
+from geoattn_client import Client, InvalidInputError, ply, read_cloud
 
 from conftest import REPO
 
@@ -207,10 +207,19 @@ def test_file_only_is_one_request_and_needs_no_reader(client, tmp_path, monkeypa
         client.predict_file(tmp_path / "cloud.obj", model="pca")
 
 
-def test_grpc_cannot_send_a_file(server):
+def test_grpc_sends_a_file_whole_in_one_call(server, client, tmp_path):
+    laspy = pytest.importorskip("laspy")
+    over_http = client.predict_file(AUTZEN, model="pca", orient="consistent")
+    out = tmp_path / "autzen.grpc.laz"
     with Client(f"grpc://{server.grpc}") as c:
-        with pytest.raises(UnsupportedError, match="raw points only"):
-            c.predict_file(AUTZEN, model="pca")
+        p = c.predict_file(AUTZEN, out, model="pca", orient="consistent")
+        np.testing.assert_allclose(p.normals, over_http.normals, atol=1e-6)
+        np.testing.assert_allclose(p.orient_confidence, over_http.orient_confidence, atol=1e-6)
+        answer = laspy.read(str(out))
+        np.testing.assert_allclose(np.stack([answer["NormalX"], answer["NormalY"], answer["NormalZ"]], 1), p.normals,
+                                   atol=1e-6)
+        with pytest.raises(InvalidInputError, match="sensor"):
+            c.predict_file(AUTZEN, model="pca", orient="sensor")
         with pytest.raises(InvalidInputError, match="sensor"):
             c.predict(np.zeros((10, 3)), model="pca", orient="sensor")
         with pytest.raises(InvalidInputError, match="sensor"):

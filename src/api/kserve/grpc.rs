@@ -17,6 +17,7 @@ use crate::api::proto::inference as pb;
 use crate::api::serving::Serving;
 use crate::api::status::to_status;
 use crate::error::{Error, Result};
+use crate::pipeline::blocking;
 
 #[derive(Clone)]
 pub struct InferenceService {
@@ -59,7 +60,7 @@ impl InferenceService {
         let input = request.inputs.swap_remove(0);
         let raw = request.raw_input_contents.pop();
         // Up to a whole message of floats to convert: off the async threads.
-        let points = tokio::task::spawn_blocking(move || {
+        let points = blocking("decode", move || {
             let values = match raw {
                 Some(raw) => {
                     if input.contents.as_ref().is_some_and(|c| !c.fp32_contents.is_empty()) {
@@ -74,8 +75,7 @@ impl InferenceService {
             };
             points_from_tensor(&input.name, &input.datatype, &input.shape, values)
         })
-        .await
-        .map_err(|_| Error::Internal("decoding the input tensor failed".into()))??;
+        .await??;
         let prediction = self.serving.predict("grpc-v2", predict_request(points, t.elapsed(), options)).await?;
         let tensors = output_tensors(&prediction, &wanted)?;
         let mut parameters = HashMap::new();

@@ -23,6 +23,7 @@ use super::{self as kserve, INPUT_NAME, MODEL_VERSION, OutputName, ParamValue, T
 use crate::api::serving::Serving;
 use crate::api::status::kserve_http_status;
 use crate::error::{Error, Result};
+use crate::pipeline::blocking;
 
 pub const HEADER_LENGTH: &str = "inference-header-content-length";
 
@@ -178,9 +179,7 @@ async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap
     let model = served.name().to_string();
     let header_len = http_decode::header_length(headers.get(HEADER_LENGTH).map(|v| v.as_bytes()), body.len())?;
     // Parse JSON and gather the points off the async threads.
-    let (request, points) = tokio::task::spawn_blocking(move || http_decode::decode(&body, header_len))
-        .await
-        .map_err(|_| Error::Internal("decoding the inference request failed".into()))??;
+    let (request, points) = blocking("decode", move || http_decode::decode(&body, header_len)).await??;
 
     let orient = kserve::parse_orient(request.parameters.get("orient").map(Value::as_str))?;
     let wanted = kserve::requested_outputs(&served, request.outputs.iter().map(|o| o.name.as_str()), orient)?;
@@ -215,7 +214,7 @@ async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap
         })
         .collect();
 
-    tokio::task::spawn_blocking(move || {
+    blocking("encode", move || {
         let mut blobs: Vec<Vec<u8>> = Vec::new();
         let outputs: Vec<Value> = tensors
             .iter()
@@ -260,5 +259,4 @@ async fn infer_inner(s: &Serving, name: &str, version: &str, headers: &HeaderMap
             .into_response()
     })
     .await
-    .map_err(|_| Error::Internal("encoding the answer failed".into()))
 }

@@ -181,7 +181,8 @@ pub fn f32_from_le(bytes: &[u8]) -> Result<Vec<f32>> {
     Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
 }
 
-/// `orient` request parameter: "none" (default), "consistent" (or "viewpoint:x,y,z"); `Some(None)` is a
+/// `orient` request parameter: "none" (default), "consistent", "sensor" (refused: a tensor carries no sensors) or
+/// "viewpoint:x,y,z"; `Some(None)` is a
 /// parameter sent as something other than a string, refused rather than read as absent.
 pub fn parse_orient(value: Option<Option<&str>>) -> Result<Orient> {
     match value {
@@ -189,7 +190,7 @@ pub fn parse_orient(value: Option<Option<&str>>) -> Result<Orient> {
         Some(Some(text)) => Orient::parse(text),
         Some(None) => Err(Error::InvalidParameter {
             name: "orient",
-            message: "must be a string: none, consistent or viewpoint:x,y,z".into(),
+            message: "must be a string: none, consistent, sensor or viewpoint:x,y,z".into(),
         }),
     }
 }

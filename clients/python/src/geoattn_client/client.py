@@ -123,13 +123,18 @@ class Client:
         the optional readers for every call, and invalid E57 points kept in the file would have to be told
         apart.)
 
-        Needs an `http://` / `https://` URL: over gRPC it raises `UnsupportedError`, as gRPC carries raw points
-        only (`predict(read_cloud(path))` sends those).
+        Over gRPC (`grpc://`) it is one call whatever `out_path` is: the answer carries the predictions and the
+        file together (`PredictRequest.file` / `answer_file_type`).
         """
         if self._http is None:
-            raise UnsupportedError(
-                "unsupported", f"predict_file sends the file whole, which only the HTTP API takes; {self.url!r} is "
-                "gRPC, which carries raw points only: use an http:// URL, or predict(read_cloud(path), ...)")
+            assert self._grpc is not None
+            options = build(np.zeros((0, 3), np.float32), model, outputs, orient, viewpoint, rotations, refine)
+            answer_type = media_type(out_path, answer=True) if out_path is not None else None
+            found, file = self._grpc.predict_file(options, Path(path).read_bytes(), media_type(path), answer_type,
+                                                  progress)
+            if out_path is not None and file is not None:
+                Path(out_path).write_bytes(file)
+            return found if prediction else None
         if out_path is None and not prediction:
             raise ValueError("predict_file(prediction=False) needs an out_path: there would be nothing to do")
         content_type = media_type(path)

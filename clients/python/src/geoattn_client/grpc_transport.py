@@ -24,7 +24,7 @@ from .progress import ProgressCallback, report
 from .request import PointsLike, PredictRequest, ScanFrame, as_points, parse_orient
 
 _ORIENT = {"none": pb.ORIENTATION_NONE, "consistent": pb.ORIENTATION_CONSISTENT,
-           "viewpoint": pb.ORIENTATION_VIEWPOINT}
+           "viewpoint": pb.ORIENTATION_VIEWPOINT, "sensor": pb.ORIENTATION_SENSOR}
 _TIMINGS = ("decode", "tiling", "queue", "inference", "merge", "orient", "total")
 KIND_TRAILER = "geoattn-error-kind"
 
@@ -102,15 +102,34 @@ class GrpcTransport:
             raise failure[0]
 
 
+    def predict_file(self, request: PredictRequest, body: bytes, content_type: str, answer_type: str | None,
+                     progress: ProgressCallback | None) -> tuple[Prediction, bytes | None]:
+        """One `Predict` of a file sent whole: the prediction, and the answer file when `answer_type` names one."""
+        message = _message(request.points, request)
+        message.points_f32le = b""
+        message.file = body
+        message.file_type = content_type
+        message.answer_file_type = answer_type or ""
+        size = message.ByteSize()
+        report(progress, "upload", 0, size)
+        try:
+            answer = self._stub.Predict(message, metadata=self._metadata, timeout=self._timeout)
+        except grpc.RpcError as e:
+            raise rpc_error(e) from None
+        received = answer.ByteSize()
+        report(progress, "download", received, received)
+        return _prediction(answer, request), (answer.file if answer_type else None)
+
+
 def check_orient(request: PredictRequest) -> None:
-    """Refuse `orient="sensor"` before any call: gRPC carries raw points, which come with no sensor positions
-    (the server refuses raw points with it over HTTP alike, and the proto has no such orientation to send)."""
+    """Refuse `orient="sensor"` for raw points before any call: they come with no sensor positions (the server
+    refuses them alike); a scanner file sent whole with `predict_file` carries them."""
     if request.orient == "sensor":
         raise InvalidInputError(
             "invalid_parameter",
             "orient='sensor' needs the sensor positions a scanner file carries (an E57's scan poses, a PCD's "
-            "VIEWPOINT), and gRPC carries raw points only: send the file with predict_file over http://, or "
-            "give the sensor's position with orient='viewpoint' (ScanFrame.viewpoint on streams)")
+            "VIEWPOINT), and raw points have none: send the file with predict_file, or give the sensor's "
+            "position with orient='viewpoint' (ScanFrame.viewpoint on streams)")
 
 
 def _message(points: np.ndarray, request: PredictRequest) -> pb.PredictRequest:

@@ -24,29 +24,29 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1bgeoattn/v1/pointcloud.proto\x12\ngeoattn.v1\"\'\n\x04Vec3\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01y\x18\x02 \x01(\x02\x12\t\n\x01z\x18\x03 \x01(\x02\"\xd7\x01\n\x0ePredictRequest\x12\x14\n\x0cpoints_f32le\x18\x01 \x01(\x0c\x12\x0e\n\x06points\x18\x02 \x03(\x02\x12\r\n\x05model\x18\x03 \x01(\t\x12\x0f\n\x07outputs\x18\x04 \x03(\t\x12\'\n\x06orient\x18\x05 \x01(\x0e\x32\x17.geoattn.v1.Orientation\x12#\n\tviewpoint\x18\x06 \x01(\x0b\x32\x10.geoattn.v1.Vec3\x12\x11\n\trotations\x18\x07 \x01(\r\x12\x13\n\x06refine\x18\x08 \x01(\rH\x00\x88\x01\x01\x42\t\n\x07_refine\"y\n\x07Timings\x12\x0e\n\x06\x64\x65\x63ode\x18\x01 \x01(\x01\x12\x0e\n\x06tiling\x18\x02 \x01(\x01\x12\r\n\x05queue\x18\x03 \x01(\x01\x12\x11\n\tinference\x18\x04 \x01(\x01\x12\r\n\x05merge\x18\x05 \x01(\x01\x12\x0e\n\x06orient\x18\x06 \x01(\x01\x12\r\n\x05total\x18\x07 \x01(\x01\"\xbd\x01\n\x0fPredictResponse\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0e\n\x06points\x18\x02 \x01(\x04\x12\x0f\n\x07patches\x18\x03 \x01(\x04\x12\x0f\n\x07normals\x18\x04 \x03(\x02\x12\r\n\x05sharp\x18\x05 \x03(\x08\x12\x19\n\x11sharp_probability\x18\x06 \x03(\x02\x12$\n\x07timings\x18\x07 \x01(\x0b\x32\x13.geoattn.v1.Timings\x12\x19\n\x11orient_confidence\x18\x08 \x03(\x02\"e\n\x05\x46rame\x12\n\n\x02id\x18\x01 \x01(\x04\x12+\n\x07request\x18\x02 \x01(\x0b\x32\x1a.geoattn.v1.PredictRequest\x12\x0f\n\x07scan_id\x18\x03 \x01(\t\x12\x12\n\naccumulate\x18\x04 \x01(\x08\"4\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x0f\n\x07message\x18\x03 \x01(\t\"\xa0\x01\n\x0b\x46rameResult\x12\n\n\x02id\x18\x01 \x01(\x04\x12\x0f\n\x07scan_id\x18\x02 \x01(\t\x12\r\n\x05\x66inal\x18\x03 \x01(\x08\x12+\n\x06result\x18\x04 \x01(\x0b\x32\x1b.geoattn.v1.PredictResponse\x12 \n\x05\x65rror\x18\x05 \x01(\x0b\x32\x11.geoattn.v1.Error\x12\x16\n\x0e\x63ontext_points\x18\x06 \x01(\x04*Z\n\x0bOrientation\x12\x14\n\x10ORIENTATION_NONE\x10\x00\x12\x1a\n\x16ORIENTATION_CONSISTENT\x10\x01\x12\x19\n\x15ORIENTATION_VIEWPOINT\x10\x02\x32\x98\x01\n\x11PointCloudService\x12\x42\n\x07Predict\x12\x1a.geoattn.v1.PredictRequest\x1a\x1b.geoattn.v1.PredictResponse\x12?\n\rPredictStream\x12\x11.geoattn.v1.Frame\x1a\x17.geoattn.v1.FrameResult(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1bgeoattn/v1/pointcloud.proto\x12\ngeoattn.v1\"\'\n\x04Vec3\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01y\x18\x02 \x01(\x02\x12\t\n\x01z\x18\x03 \x01(\x02\"\x92\x02\n\x0ePredictRequest\x12\x14\n\x0cpoints_f32le\x18\x01 \x01(\x0c\x12\x0e\n\x06points\x18\x02 \x03(\x02\x12\r\n\x05model\x18\x03 \x01(\t\x12\x0f\n\x07outputs\x18\x04 \x03(\t\x12\'\n\x06orient\x18\x05 \x01(\x0e\x32\x17.geoattn.v1.Orientation\x12#\n\tviewpoint\x18\x06 \x01(\x0b\x32\x10.geoattn.v1.Vec3\x12\x11\n\trotations\x18\x07 \x01(\r\x12\x13\n\x06refine\x18\x08 \x01(\rH\x00\x88\x01\x01\x12\x0c\n\x04\x66ile\x18\t \x01(\x0c\x12\x11\n\tfile_type\x18\n \x01(\t\x12\x18\n\x10\x61nswer_file_type\x18\x0b \x01(\tB\t\n\x07_refine\"y\n\x07Timings\x12\x0e\n\x06\x64\x65\x63ode\x18\x01 \x01(\x01\x12\x0e\n\x06tiling\x18\x02 \x01(\x01\x12\r\n\x05queue\x18\x03 \x01(\x01\x12\x11\n\tinference\x18\x04 \x01(\x01\x12\r\n\x05merge\x18\x05 \x01(\x01\x12\x0e\n\x06orient\x18\x06 \x01(\x01\x12\r\n\x05total\x18\x07 \x01(\x01\"\xde\x01\n\x0fPredictResponse\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0e\n\x06points\x18\x02 \x01(\x04\x12\x0f\n\x07patches\x18\x03 \x01(\x04\x12\x0f\n\x07normals\x18\x04 \x03(\x02\x12\r\n\x05sharp\x18\x05 \x03(\x08\x12\x19\n\x11sharp_probability\x18\x06 \x03(\x02\x12$\n\x07timings\x18\x07 \x01(\x0b\x32\x13.geoattn.v1.Timings\x12\x19\n\x11orient_confidence\x18\x08 \x03(\x02\x12\x0c\n\x04\x66ile\x18\t \x01(\x0c\x12\x11\n\tfile_type\x18\n \x01(\t\"e\n\x05\x46rame\x12\n\n\x02id\x18\x01 \x01(\x04\x12+\n\x07request\x18\x02 \x01(\x0b\x32\x1a.geoattn.v1.PredictRequest\x12\x0f\n\x07scan_id\x18\x03 \x01(\t\x12\x12\n\naccumulate\x18\x04 \x01(\x08\"4\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x0f\n\x07message\x18\x03 \x01(\t\"\xa0\x01\n\x0b\x46rameResult\x12\n\n\x02id\x18\x01 \x01(\x04\x12\x0f\n\x07scan_id\x18\x02 \x01(\t\x12\r\n\x05\x66inal\x18\x03 \x01(\x08\x12+\n\x06result\x18\x04 \x01(\x0b\x32\x1b.geoattn.v1.PredictResponse\x12 \n\x05\x65rror\x18\x05 \x01(\x0b\x32\x11.geoattn.v1.Error\x12\x16\n\x0e\x63ontext_points\x18\x06 \x01(\x04*r\n\x0bOrientation\x12\x14\n\x10ORIENTATION_NONE\x10\x00\x12\x1a\n\x16ORIENTATION_CONSISTENT\x10\x01\x12\x19\n\x15ORIENTATION_VIEWPOINT\x10\x02\x12\x16\n\x12ORIENTATION_SENSOR\x10\x03\x32\x98\x01\n\x11PointCloudService\x12\x42\n\x07Predict\x12\x1a.geoattn.v1.PredictRequest\x1a\x1b.geoattn.v1.PredictResponse\x12?\n\rPredictStream\x12\x11.geoattn.v1.Frame\x1a\x17.geoattn.v1.FrameResult(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'geoattn.v1.pointcloud_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_ORIENTATION']._serialized_start=937
-  _globals['_ORIENTATION']._serialized_end=1027
+  _globals['_ORIENTATION']._serialized_start=1029
+  _globals['_ORIENTATION']._serialized_end=1143
   _globals['_VEC3']._serialized_start=43
   _globals['_VEC3']._serialized_end=82
   _globals['_PREDICTREQUEST']._serialized_start=85
-  _globals['_PREDICTREQUEST']._serialized_end=300
-  _globals['_TIMINGS']._serialized_start=302
-  _globals['_TIMINGS']._serialized_end=423
-  _globals['_PREDICTRESPONSE']._serialized_start=426
-  _globals['_PREDICTRESPONSE']._serialized_end=615
-  _globals['_FRAME']._serialized_start=617
-  _globals['_FRAME']._serialized_end=718
-  _globals['_ERROR']._serialized_start=720
-  _globals['_ERROR']._serialized_end=772
-  _globals['_FRAMERESULT']._serialized_start=775
-  _globals['_FRAMERESULT']._serialized_end=935
-  _globals['_POINTCLOUDSERVICE']._serialized_start=1030
-  _globals['_POINTCLOUDSERVICE']._serialized_end=1182
+  _globals['_PREDICTREQUEST']._serialized_end=359
+  _globals['_TIMINGS']._serialized_start=361
+  _globals['_TIMINGS']._serialized_end=482
+  _globals['_PREDICTRESPONSE']._serialized_start=485
+  _globals['_PREDICTRESPONSE']._serialized_end=707
+  _globals['_FRAME']._serialized_start=709
+  _globals['_FRAME']._serialized_end=810
+  _globals['_ERROR']._serialized_start=812
+  _globals['_ERROR']._serialized_end=864
+  _globals['_FRAMERESULT']._serialized_start=867
+  _globals['_FRAMERESULT']._serialized_end=1027
+  _globals['_POINTCLOUDSERVICE']._serialized_start=1146
+  _globals['_POINTCLOUDSERVICE']._serialized_end=1298
 # @@protoc_insertion_point(module_scope)

@@ -12,9 +12,11 @@ class Orientation(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     ORIENTATION_NONE: _ClassVar[Orientation]
     ORIENTATION_CONSISTENT: _ClassVar[Orientation]
     ORIENTATION_VIEWPOINT: _ClassVar[Orientation]
+    ORIENTATION_SENSOR: _ClassVar[Orientation]
 ORIENTATION_NONE: Orientation
 ORIENTATION_CONSISTENT: Orientation
 ORIENTATION_VIEWPOINT: Orientation
+ORIENTATION_SENSOR: Orientation
 
 class Vec3(_message.Message):
     __slots__ = ("x", "y", "z")
@@ -27,7 +29,7 @@ class Vec3(_message.Message):
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("points_f32le", "points", "model", "outputs", "orient", "viewpoint", "rotations", "refine")
+    __slots__ = ("points_f32le", "points", "model", "outputs", "orient", "viewpoint", "rotations", "refine", "file", "file_type", "answer_file_type")
     POINTS_F32LE_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
@@ -36,6 +38,9 @@ class PredictRequest(_message.Message):
     VIEWPOINT_FIELD_NUMBER: _ClassVar[int]
     ROTATIONS_FIELD_NUMBER: _ClassVar[int]
     REFINE_FIELD_NUMBER: _ClassVar[int]
+    FILE_FIELD_NUMBER: _ClassVar[int]
+    FILE_TYPE_FIELD_NUMBER: _ClassVar[int]
+    ANSWER_FILE_TYPE_FIELD_NUMBER: _ClassVar[int]
     points_f32le: bytes
     points: _containers.RepeatedScalarFieldContainer[float]
     model: str
@@ -44,7 +49,10 @@ class PredictRequest(_message.Message):
     viewpoint: Vec3
     rotations: int
     refine: int
-    def __init__(self, points_f32le: _Optional[bytes] = ..., points: _Optional[_Iterable[float]] = ..., model: _Optional[str] = ..., outputs: _Optional[_Iterable[str]] = ..., orient: _Optional[_Union[Orientation, str]] = ..., viewpoint: _Optional[_Union[Vec3, _Mapping]] = ..., rotations: _Optional[int] = ..., refine: _Optional[int] = ...) -> None: ...
+    file: bytes
+    file_type: str
+    answer_file_type: str
+    def __init__(self, points_f32le: _Optional[bytes] = ..., points: _Optional[_Iterable[float]] = ..., model: _Optional[str] = ..., outputs: _Optional[_Iterable[str]] = ..., orient: _Optional[_Union[Orientation, str]] = ..., viewpoint: _Optional[_Union[Vec3, _Mapping]] = ..., rotations: _Optional[int] = ..., refine: _Optional[int] = ..., file: _Optional[bytes] = ..., file_type: _Optional[str] = ..., answer_file_type: _Optional[str] = ...) -> None: ...
 
 class Timings(_message.Message):
     __slots__ = ("decode", "tiling", "queue", "inference", "merge", "orient", "total")
@@ -65,7 +73,7 @@ class Timings(_message.Message):
     def __init__(self, decode: _Optional[float] = ..., tiling: _Optional[float] = ..., queue: _Optional[float] = ..., inference: _Optional[float] = ..., merge: _Optional[float] = ..., orient: _Optional[float] = ..., total: _Optional[float] = ...) -> None: ...
 
 class PredictResponse(_message.Message):
-    __slots__ = ("model", "points", "patches", "normals", "sharp", "sharp_probability", "timings", "orient_confidence")
+    __slots__ = ("model", "points", "patches", "normals", "sharp", "sharp_probability", "timings", "orient_confidence", "file", "file_type")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     PATCHES_FIELD_NUMBER: _ClassVar[int]
@@ -74,6 +82,8 @@ class PredictResponse(_message.Message):
     SHARP_PROBABILITY_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
     ORIENT_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    FILE_FIELD_NUMBER: _ClassVar[int]
+    FILE_TYPE_FIELD_NUMBER: _ClassVar[int]
     model: str
     points: int
     patches: int
@@ -82,7 +92,9 @@ class PredictResponse(_message.Message):
     sharp_probability: _containers.RepeatedScalarFieldContainer[float]
     timings: Timings
     orient_confidence: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, model: _Optional[str] = ..., points: _Optional[int] = ..., patches: _Optional[int] = ..., normals: _Optional[_Iterable[float]] = ..., sharp: _Optional[_Iterable[bool]] = ..., sharp_probability: _Optional[_Iterable[float]] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., orient_confidence: _Optional[_Iterable[float]] = ...) -> None: ...
+    file: bytes
+    file_type: str
+    def __init__(self, model: _Optional[str] = ..., points: _Optional[int] = ..., patches: _Optional[int] = ..., normals: _Optional[_Iterable[float]] = ..., sharp: _Optional[_Iterable[bool]] = ..., sharp_probability: _Optional[_Iterable[float]] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., orient_confidence: _Optional[_Iterable[float]] = ..., file: _Optional[bytes] = ..., file_type: _Optional[str] = ...) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("id", "request", "scan_id", "accumulate")
