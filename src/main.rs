@@ -9,7 +9,7 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use clap::Parser;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tracing_subscriber::EnvFilter;
 
 use geoattn::api::connections;
@@ -219,7 +219,8 @@ pub(crate) fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
     Ok((format, bytes))
 }
 
-fn progress_bar() -> Progress {
+/// The patches of a learned model done, under `bars`.
+fn progress_bar(bars: MultiProgress) -> Progress {
     let bar: Arc<std::sync::OnceLock<ProgressBar>> = Arc::new(std::sync::OnceLock::new());
     Arc::new(move |done, total| {
         // Small clouds finish before a bar is worth drawing.
@@ -227,7 +228,7 @@ fn progress_bar() -> Progress {
             return;
         }
         let bar = bar.get_or_init(|| {
-            let b = ProgressBar::new(total as u64);
+            let b = bars.add(ProgressBar::new(total as u64));
             b.set_style(
                 ProgressStyle::with_template("{bar:40} {pos}/{len} patches ({per_sec}, eta {eta})")
                     .expect("valid template"),
@@ -241,6 +242,19 @@ fn progress_bar() -> Progress {
     })
 }
 
+/// A file this large takes long enough to read, predict and write that the stage it is in is worth showing.
+const LONG_FILE_BYTES: usize = 16 << 20;
+
+/// What `geoattn predict` is doing to a long file, and for how long, on a terminal (nothing elsewhere).
+fn stage_spinner(bars: &MultiProgress, bytes: usize) -> Option<ProgressBar> {
+    (bytes >= LONG_FILE_BYTES).then(|| {
+        let spinner = bars.add(ProgressBar::new_spinner());
+        spinner.set_style(ProgressStyle::with_template("{spinner} {elapsed:>4} {msg}").expect("valid template"));
+        spinner.enable_steady_tick(std::time::Duration::from_millis(200));
+        spinner
+    })
+}
+
 async fn predict(args: PredictArgs) -> Result<(), String> {
     let out_format = Format::from_extension(&args.output)
         .filter(|f| !matches!(f, Format::Json | Format::RawF32))
@@ -251,6 +265,7 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
             )
         })?;
     let (format, bytes) = read_input(&args.input)?;
+    let size = bytes.len();
     let outputs = Outputs::parse(args.outputs.split(',')).map_err(|e| e.to_string())?;
     let orient = Orient::parse(&args.orient).map_err(|e| e.to_string())?;
     let metrics = Metrics::new();
@@ -264,9 +279,21 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
     let pipeline = Pipeline::new(Arc::new(engine), config, metrics);
     let options = RequestOptions { model: args.model.clone(), outputs, orient, ..Default::default() };
     let request = PredictRequest { input: Input::Encoded { format, bytes }, options };
-    let prediction = pipeline.predict(request, Some(progress_bar())).await.map_err(|e| e.to_string())?;
+    let bars = MultiProgress::new();
+    let spinner = stage_spinner(&bars, size);
+    let stage = |message: String| {
+        if let Some(s) = &spinner {
+            s.set_message(message);
+        }
+    };
+    stage(format!("reading and predicting {} ({} MiB)", args.input.display(), size >> 20));
+    let prediction = pipeline.predict(request, Some(progress_bar(bars.clone()))).await.map_err(|e| e.to_string())?;
+    stage(format!("writing {} ({} points)", args.output.display(), prediction.points.len()));
     let encoded = formats::encode(out_format, &prediction.annotated()).map_err(|e| e.to_string())?;
     std::fs::write(&args.output, encoded).map_err(|e| format!("{}: {e}", args.output.display()))?;
+    if let Some(s) = spinner {
+        s.finish_and_clear();
+    }
     let t = prediction.timings;
     eprintln!(
         "{}: {} points, {} patches, model {} -> {} (tiling {:.1} ms, inference {:.1} ms, merge {:.1} ms, total {:.1} ms)",

@@ -121,6 +121,34 @@ fn predict_xyz_to_ply_xyz_and_npy() {
 }
 
 #[test]
+fn predict_finds_its_models_from_anywhere_and_takes_clouds_over_the_server_limit() {
+    let dir = tmp_dir("cli-anywhere");
+    let cloud = dir.join("cloud.xyz");
+    let text: String = common::sphere(3000).iter().map(|p| format!("{} {} {}\n", p[0], p[1], p[2])).collect();
+    std::fs::write(&cloud, text).unwrap();
+    // Run outside the repository: no ./models here, no --models-dir, no GEOATTN_MODELS_DIR.
+    let out = Command::new(bin())
+        .args(["predict", "cloud.xyz", "-o", "cloud.ply", "--model", "dgcnn"])
+        .env("RUST_LOG", "warn")
+        .env_remove("GEOATTN_MODELS_DIR")
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(!stderr.contains("no models directory"), "{stderr}");
+    assert!(dir.join("cloud.ply").exists());
+    // The server's 2,000,000-point default does not hold for a file on disk; a limit given does.
+    let limited = Command::new(bin())
+        .args(["predict", "cloud.xyz", "-o", "cloud.ply", "--model", "pca", "--max-points", "1000"])
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    assert!(!limited.status.success() && String::from_utf8_lossy(&limited.stderr).contains("limit of 1000"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn predict_rejects_unknown_extensions_and_bad_files() {
     let dir = tmp_dir("cli-bad");
     let bad = dir.join("bad.ply");

@@ -18,7 +18,12 @@ fn two_scans() -> Vec<u8> {
     let poses = [
         Transform { rotation: Quaternion::default(), translation: Translation { x: 0.0, y: 0.0, z: 0.0 } },
         Transform {
-            rotation: Quaternion { w: std::f64::consts::FRAC_1_SQRT_2, x: 0.0, y: 0.0, z: std::f64::consts::FRAC_1_SQRT_2 },
+            rotation: Quaternion {
+                w: std::f64::consts::FRAC_1_SQRT_2,
+                x: 0.0,
+                y: 0.0,
+                z: std::f64::consts::FRAC_1_SQRT_2,
+            },
             translation: Translation { x: 2500.0, y: -40.0, z: 3.0 },
         },
     ];
@@ -79,7 +84,12 @@ fn http_answers_a_scanner_file_in_its_own_format_facing_each_sensor() {
         assert!(share > 0.99, "{share}");
     }
     // The same request asking for JSON: every point answered, oriented with a confidence.
-    let r = server.request("POST", "/v1/predict?model=pca&orient=sensor", &[("Content-Type", "model/e57"), ("Accept", "application/json")], &file);
+    let r = server.request(
+        "POST",
+        "/v1/predict?model=pca&orient=sensor",
+        &[("Content-Type", "model/e57"), ("Accept", "application/json")],
+        &file,
+    );
     assert_eq!(r.status, 200, "{}", r.text());
     assert_eq!(r.json()["points"], 3000);
     assert_eq!(common::f32s_of(&r.json(), "orient_confidence").len(), 3000);
@@ -88,7 +98,11 @@ fn http_answers_a_scanner_file_in_its_own_format_facing_each_sensor() {
 #[test]
 fn sensor_orientation_without_sensors_is_refused_by_name() {
     let server = Server::start(&[]);
-    let r = server.post("/v1/predict?model=pca&orient=sensor", "application/octet-stream", &common::raw_f32(&common::sphere(200)));
+    let r = server.post(
+        "/v1/predict?model=pca&orient=sensor",
+        "application/octet-stream",
+        &common::raw_f32(&common::sphere(200)),
+    );
     r.assert_error(400, "invalid_parameter", "sensor");
 }
 
