@@ -213,16 +213,27 @@ enum Job {
 }
 
 impl PointCloudService {
+    async fn predict_unary(&self, r: pb::PredictRequest) -> Result<pb::PredictResponse> {
+        let options = options(&r)?;
+        let answer = answer_file(&r)?;
+        let max_points = self.serving.pipeline()?.config().max_points;
+        let request = PredictRequest { input: input(r, max_points)?, options };
+        let p = self.serving.predict("grpc", request).await?;
+        let mut answered = response(&p, None);
+        if let Some(format) = answer {
+            answered.file = blocking("encode", move || formats::encode(format, &p.annotated())).await??;
+            answered.file_type = format.media_type().into();
+        }
+        Ok(answered)
+    }
+
     fn prepare(&self, scans: &StreamScans, frame: pb::Frame) -> Job {
         let (id, scan_id) = (frame.id, frame.scan_id.clone());
         // Scanner frames are decoded, and their context gathered, here, in arrival order: tell the
         // runtime this thread is busy so that other connections' tasks move elsewhere meanwhile.
-        match tokio::task::block_in_place(|| self.prepare_inner(scans, frame)) {
+        match self.serving.counted(tokio::task::block_in_place(|| self.prepare_inner(scans, frame))) {
             Ok(job) => job,
-            Err(e) => {
-                self.serving.count_error(&e);
-                Job::Done(frame_error(id, scan_id, &e))
-            }
+            Err(e) => Job::Done(frame_error(id, scan_id, &e)),
         }
     }
 
@@ -248,11 +259,8 @@ impl PointCloudService {
             let Job::Done(r) = job else { unreachable!() };
             return r;
         };
-        match self.serving.predict("grpc", request).await {
-            Err(e) => {
-                self.serving.count_error(&e);
-                frame_error(id, scan_id, &e)
-            }
+        match self.serving.counted(self.serving.predict("grpc", request).await) {
+            Err(e) => frame_error(id, scan_id, &e),
             Ok(mut p) => match place {
                 None => pb::FrameResult { id, scan_id, result: Some(response(&p, None)), ..Default::default() },
                 Some(place) => {
@@ -271,11 +279,8 @@ impl PointCloudService {
 
     /// The whole scan, once the client has half-closed.
     async fn finish(&self, scan_id: String, request: PredictRequest, views: FrameViews) -> pb::FrameResult {
-        match self.serving.predict("grpc", request).await {
-            Err(e) => {
-                self.serving.count_error(&e);
-                pb::FrameResult { r#final: true, ..frame_error(0, scan_id, &e) }
-            }
+        match self.serving.counted(self.serving.predict("grpc", request).await) {
+            Err(e) => pb::FrameResult { r#final: true, ..frame_error(0, scan_id, &e) },
             Ok(mut p) => {
                 views.orient(&mut p);
                 pb::FrameResult {
@@ -299,25 +304,8 @@ impl pb::point_cloud_service_server::PointCloudService for PointCloudService {
         &self,
         request: Request<pb::PredictRequest>,
     ) -> std::result::Result<Response<pb::PredictResponse>, Status> {
-        let r = request.into_inner();
-        let fail = |e: Error| {
-            self.serving.count_error(&e);
-            to_status(&e)
-        };
-        let prepared = options(&r).and_then(|options| {
-            let answer = answer_file(&r)?;
-            let max_points = self.serving.pipeline()?.config().max_points;
-            Ok((PredictRequest { input: input(r, max_points)?, options }, answer))
-        });
-        let (request, answer) = prepared.map_err(fail)?;
-        let p = self.serving.predict("grpc", request).await.map_err(fail)?;
-        let mut answered = response(&p, None);
-        if let Some(format) = answer {
-            let file = blocking("encode", move || formats::encode(format, &p.annotated())).await.and_then(|f| f);
-            answered.file = file.map_err(fail)?;
-            answered.file_type = format.media_type().into();
-        }
-        Ok(Response::new(answered))
+        let outcome = self.predict_unary(request.into_inner()).await;
+        self.serving.counted(outcome).map(Response::new).map_err(|e| to_status(&e))
     }
 
     type PredictStreamStream = StreamOf<pb::FrameResult>;

@@ -221,13 +221,10 @@ async fn predict(
     query: Result<Query<PredictQuery>, axum::extract::rejection::QueryRejection>,
     body: Result<Bytes, BytesRejection>,
 ) -> Response {
-    let result = predict_inner(&state, &headers, query, body).await;
-    match result {
+    let outcome = predict_inner(&state, &headers, query, body).await.map_err(|e| e.0);
+    match state.serving.counted(outcome) {
         Ok(response) => response,
-        Err(e) => {
-            state.serving.count_error(&e.0);
-            e.into_response()
-        }
+        Err(e) => ApiError(e).into_response(),
     }
 }
 

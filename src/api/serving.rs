@@ -1,7 +1,7 @@
 //! The one serving path every protocol adapter shares: readiness (the pipeline appears once models have
 //! loaded), the request timeout and the request/error counters. Every prediction of every protocol (`/v1`
 //! HTTP, geoattn gRPC, KServe v2 over HTTP and gRPC) goes through [`Serving::predict`], i.e. through the one
-//! [`Pipeline::predict`], and every refusal through [`Serving::count_error`].
+//! [`Pipeline::predict`], and every outcome through [`Serving::counted`].
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -69,8 +69,8 @@ impl Serving {
         &self.metrics
     }
 
-    /// One prediction under the request timeout, counted as `protocol` in the metrics. The caller counts
-    /// a failure once, with [`Serving::count_error`].
+    /// One prediction under the request timeout, counted as `protocol` in the metrics. The caller hands the
+    /// request's outcome to [`Serving::counted`].
     pub async fn predict(&self, protocol: &str, request: PredictRequest) -> Result<Prediction> {
         let pipeline = self.pipeline()?;
         self.metrics.count_request(protocol, &request.options.model, &pipeline.model_names());
@@ -78,7 +78,16 @@ impl Serving {
         tokio::time::timeout(timeout, pipeline.predict(request, None)).await.map_err(|_| Error::Timeout(timeout))?
     }
 
-    /// Count (and log) a refused or failed request.
+    /// `outcome`, its failure counted (and logged) once: every adapter hands each request's outcome through
+    /// here, whichever step failed — reading its wire format, the prediction, or writing the answer.
+    pub fn counted<T>(&self, outcome: Result<T>) -> Result<T> {
+        if let Err(e) = &outcome {
+            self.count_error(e);
+        }
+        outcome
+    }
+
+    /// Count (and log) a refused or failed request that is not a request's outcome: a stream's delivery.
     pub fn count_error(&self, e: &Error) {
         let kind = e.kind();
         self.metrics.count_error(kind);

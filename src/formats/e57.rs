@@ -109,7 +109,7 @@ impl Pose {
         Pose { rotation, translation: [t.translation.x, t.translation.y, t.translation.z] }
     }
 
-    fn to_file(&self, p: [f64; 3]) -> [f64; 3] {
+    fn to_file(self, p: [f64; 3]) -> [f64; 3] {
         let r = &self.rotation;
         [0, 1, 2].map(|i| r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2] + self.translation[i])
     }
@@ -123,7 +123,25 @@ impl Pose {
 }
 
 fn open(bytes: &[u8]) -> Result<E57Reader<Cursor<&[u8]>>> {
+    check_header(bytes)?;
     E57Reader::new(Cursor::new(bytes)).map_err(bad)
+}
+
+/// The file header's XML section against the bytes received: the crate allocates the section's declared length
+/// (up to its own cap, tens of MiB) before it reads it.
+fn check_header(b: &[u8]) -> Result<()> {
+    if b.len() < 48 || &b[..8] != b"ASTM-E57" {
+        return Err(bad("not an E57 file: no `ASTM-E57` signature and 48-byte header"));
+    }
+    let field = |at: usize| u64::from_le_bytes(b[at..at + 8].try_into().expect("eight bytes"));
+    let (offset, length) = (field(24), field(32));
+    if offset.checked_add(length).is_none_or(|end| end > b.len() as u64) {
+        return Err(bad(format!(
+            "the XML section ({length} bytes at byte {offset}) runs past the end of the file ({} bytes)",
+            b.len()
+        )));
+    }
+    Ok(())
 }
 
 pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {

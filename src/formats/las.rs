@@ -288,14 +288,22 @@ fn type_size(data_type: u8, options: u8) -> Option<usize> {
     }
 }
 
-/// Where the file's described extra-bytes dimensions lie in a record's extra bytes, by name.
-fn described(descriptors: &[u8]) -> Result<(Vec<(String, u8, usize)>, usize)> {
+/// An extra-bytes dimension the file describes.
+struct Described {
+    name: String,
+    data_type: u8,
+    /// Where it lies in a record's extra bytes.
+    offset: usize,
+}
+
+/// The file's described extra-bytes dimensions, and the bytes they take together.
+fn described(descriptors: &[u8]) -> Result<(Vec<Described>, usize)> {
     let mut out = Vec::new();
     let mut at = 0;
     for d in descriptors.chunks_exact(DESCRIPTOR_LEN) {
         let size = type_size(d[2], d[3]).ok_or_else(|| bad(format!("unknown extra-bytes data type {}", d[2])))?;
         let name = String::from_utf8_lossy(&d[4..36]).trim_end_matches('\0').to_string();
-        out.push((name, d[2], at));
+        out.push(Described { name, data_type: d[2], offset: at });
         at += size;
     }
     Ok((out, at))
@@ -358,17 +366,17 @@ fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) ->
     let mut places = Vec::new();
     let mut new_extra = old_extra;
     for field in added(cloud) {
-        match existing.iter().find(|(name, ..)| name == field.name) {
-            Some(&(_, data_type, at)) if data_type == field.data_type => places.push((field, at, true)),
-            Some(&(_, data_type, _)) => {
+        match existing.iter().find(|d| d.name == field.name) {
+            Some(d) if d.data_type == field.data_type => places.push((field, d.offset)),
+            Some(d) => {
                 return Err(Error::InvalidParameter {
                     name: "output",
-                    message: format!("the file's `{}` dimension is of type {data_type}, not geoattn's", field.name),
+                    message: format!("the file's `{}` dimension is of type {}, not geoattn's", field.name, d.data_type),
                 });
             }
             None => {
                 descriptors.extend_from_slice(&field.descriptor());
-                places.push((field, new_extra, false));
+                places.push((field, new_extra));
                 new_extra += field.size();
             }
         }
@@ -409,7 +417,7 @@ fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) ->
             let start = bytes.len();
             bytes.extend_from_slice(record);
             bytes.resize(start + out_len, 0);
-            for (field, at, _) in &places {
+            for (field, at) in &places {
                 value_bytes.clear();
                 value(cloud, field, next + r, &mut value_bytes);
                 let at = start + base_len + at;

@@ -194,13 +194,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         &self,
         request: Request<pb::ModelInferRequest>,
     ) -> std::result::Result<Response<pb::ModelInferResponse>, Status> {
-        match self.infer(request.into_inner()).await {
-            Ok(r) => Ok(Response::new(r)),
-            Err(e) => {
-                self.serving.count_error(&e);
-                Err(to_status(&e))
-            }
-        }
+        self.serving.counted(self.infer(request.into_inner()).await).map(Response::new).map_err(|e| to_status(&e))
     }
 
     type ModelStreamInferStream = StreamOf<pb::ModelStreamInferResponse>;
@@ -220,16 +214,13 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
                     item.map_err(|status| crate::api::grpc_gate::caller_fault(status, service.serving.metrics()))?;
                 let id = request.id.clone();
                 let model_name = request.model_name.clone();
-                Ok(match service.infer(request).await {
+                Ok(match service.serving.counted(service.infer(request).await) {
                     Ok(r) => pb::ModelStreamInferResponse { error_message: String::new(), infer_response: Some(r) },
-                    Err(e) => {
-                        service.serving.count_error(&e);
-                        // Triton answers failed stream requests with an error message and the request's id.
-                        pb::ModelStreamInferResponse {
-                            error_message: e.to_string(),
-                            infer_response: Some(pb::ModelInferResponse { model_name, id, ..Default::default() }),
-                        }
-                    }
+                    // Triton answers failed stream requests with an error message and the request's id.
+                    Err(e) => pb::ModelStreamInferResponse {
+                        error_message: e.to_string(),
+                        infer_response: Some(pb::ModelInferResponse { model_name, id, ..Default::default() }),
+                    },
                 })
             }
         });

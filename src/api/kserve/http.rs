@@ -151,13 +151,7 @@ async fn infer_version(
 }
 
 fn respond(s: &Serving, result: Result<Response>) -> Response {
-    match result {
-        Ok(r) => r,
-        Err(e) => {
-            s.count_error(&e);
-            V2Error(e).into_response()
-        }
-    }
+    s.counted(result).unwrap_or_else(|e| V2Error(e).into_response())
 }
 
 fn number_param(v: &Value) -> kserve::NumberParam<'_> {
