@@ -1,6 +1,8 @@
 //! Test harness: the real `geoattn` binary on a free port, and a minimal HTTP/1.1 client.
 #![allow(dead_code)]
 
+pub mod grpc;
+
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::PathBuf;

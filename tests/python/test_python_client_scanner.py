@@ -105,6 +105,20 @@ def test_predict_file_equals_predict_of_the_same_points(client, orient, tmp_path
             np.testing.assert_allclose(from_file.orient_confidence, plain.orient_confidence, atol=1e-6)
 
 
+def test_coordinates_far_from_zero_keep_their_precision(client):
+    """A lidar tile at a UTM northing of 6.7e6 m: read by the client in float64 and sent less an origin near its
+    first point, it gets the normals the server gives the file it reads itself (float32 of the raw
+    coordinates would step by half a metre there)."""
+    pytest.importorskip("laspy")
+    tile = DATA / "las" / "32-1-472-150-76.laz"
+    points = read_cloud(tile)
+    assert points.dtype == np.float64 and np.abs(points).max() > 6e6
+    from_file = client.predict_file(tile, model="pca")
+    plain = client.predict(points, model="pca")
+    agree = np.abs(np.sum(from_file.normals * plain.normals, axis=1))
+    assert np.mean(agree > 0.9999) > 0.999, np.sort(agree)[:5]
+
+
 def _sphere_with_holes(n=600):
     """A unit sphere about (0, 0, 5) with an intensity column; two points without a return (NaN)."""
     rng = np.random.default_rng(7)

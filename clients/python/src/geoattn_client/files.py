@@ -25,8 +25,8 @@ SENT_AS = {".ply": ply.MEDIA_TYPE, ".npy": "application/x-npy", ".xyz": "text/pl
 ANSWERED_AS = {".ply": ply.MEDIA_TYPE, **scanner.MEDIA_TYPES}
 
 
-def read_cloud(path: PathLike) -> npt.NDArray[np.float32]:
-    """The (N, 3) float32 points of a `.ply` (ASCII or binary), `.npy` ((N, 3), or (N, k > 3) whose first
+def read_cloud(path: PathLike) -> npt.NDArray[np.float32] | npt.NDArray[np.float64]:
+    """The (N, 3) float32 points (float64 for the scanner files) of a `.ply` (ASCII or binary), `.npy` ((N, 3), or (N, k > 3) whose first
     three columns are x, y, z) or `.xyz`/`.txt`/`.pts`/`.csv` file (one point per line, x y z first,
     separated by spaces or commas; lines starting with `#` are skipped), or of a scanner file: `.e57` (every
     scan, its pose applied, in the file's frame; points the file marks invalid left out), `.las`/`.laz` (scale
@@ -35,9 +35,9 @@ def read_cloud(path: PathLike) -> npt.NDArray[np.float32]:
     `Client.predict_file`, row for row.
 
     Extra columns (normals, colours, intensities) are dropped: the cloud is what the server is asked about.
-    float32 keeps about 7 digits: coordinates far from zero lose precision here (its step is half a metre at
-    a UTM northing of 6.7 million metres, too coarse for normals of lidar). `Client.predict_file` sends the
-    file itself, and the server reads it less an origin of its own.
+    A scanner file's points are float64: its coordinates are often far from zero (a UTM northing of 6.7
+    million metres, where float32 steps by half a metre). `Client.predict` sends any cloud less an origin near
+    its first point (`request.far_origin`), so both keep their millimetres.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -55,7 +55,7 @@ def read_cloud(path: PathLike) -> npt.NDArray[np.float32]:
             raise ValueError(f"{path}: expected at least three columns (x y z), found {table.shape[1]}")
         return as_points(table[:, :3])
     if suffix in scanner.SUFFIXES:
-        return as_points(scanner.read_points(path))
+        return scanner.read_points(path)
     raise ValueError(f"{path}: unknown cloud format {suffix!r} "
                      f"(expected .ply, .npy, {', '.join(_XYZ)}, {', '.join(scanner.SUFFIXES)})")
 

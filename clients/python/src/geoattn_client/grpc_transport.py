@@ -21,7 +21,7 @@ from ._proto.geoattn.v1 import pointcloud_pb2_grpc as pb_grpc
 from .errors import GeoattnError, InvalidInputError, error_for
 from .prediction import Prediction, ScanResult
 from .progress import ProgressCallback, report
-from .request import PointsLike, PredictRequest, ScanFrame, as_points, parse_orient
+from .request import PointsLike, PredictRequest, ScanFrame, as_points, far_origin, parse_orient, shifted
 
 _ORIENT = {"none": pb.ORIENTATION_NONE, "consistent": pb.ORIENTATION_CONSISTENT,
            "viewpoint": pb.ORIENTATION_VIEWPOINT, "sensor": pb.ORIENTATION_SENSOR}
@@ -70,13 +70,17 @@ class GrpcTransport:
             # failing) would only cancel the call, so it is kept and raised in the caller's thread, and
             # the call cancelled here rather than by gRPC (which would log it as its own error).
             try:
+                # One origin for the whole stream, the first frame's: a scan's frames are one cloud.
+                origin = None
                 for index, frame in enumerate(frames):
                     points, viewpoint = (frame.points, frame.viewpoint) if isinstance(frame, ScanFrame) else (frame, None)
+                    if origin is None:
+                        origin = far_origin(points)
                     options = request
                     if viewpoint is not None:
                         mode, vp = parse_orient("viewpoint", viewpoint)
-                        options = dataclasses.replace(request, orient=mode, viewpoint=vp)
-                    message = _message(as_points(points), options)
+                        options = dataclasses.replace(request, orient=mode, viewpoint=shifted(vp, origin))
+                    message = _message(as_points(points, origin), options)
                     yield pb.Frame(id=index, request=message, scan_id=scan, accumulate=accumulate)
             except Exception as e:  # not GeneratorExit: that is gRPC closing the iterator when the call ends
                 failure.append(e)

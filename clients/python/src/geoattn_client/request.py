@@ -64,15 +64,41 @@ class ScanFrame:
     viewpoint: Viewpoint | None = None
 
 
-def as_points(points: PointsLike) -> npt.NDArray[np.float32]:
-    """`points` as an (N, 3) little-endian float32 array (a copy only when the input is not one already)."""
+def as_points(points: PointsLike, origin: npt.NDArray[np.float64] | None = None) -> npt.NDArray[np.float32]:
+    """`points` less `origin` as an (N, 3) little-endian float32 array (a copy only when the input is one
+    already and there is no origin to take off)."""
     try:
-        array = np.asarray(points, dtype="<f4")
+        array = np.asarray(points, dtype="<f4" if origin is None else np.float64)
     except (TypeError, ValueError) as e:
         raise InvalidInputError("wrong_shape", f"points must be an (N, 3) array of numbers: {e}") from None
     if array.ndim != 2 or array.shape[1] != 3:
         raise InvalidInputError("wrong_shape", f"points must have shape (N, 3), not {array.shape}")
+    if origin is not None:
+        array = (array - origin).astype("<f4")
     return np.ascontiguousarray(array)
+
+
+def far_origin(points: PointsLike) -> npt.NDArray[np.float64]:
+    """What is taken off every coordinate before it goes as float32: on each axis where the first point lies
+    beyond 1 km, its position in whole metres (as the server reads a file less an origin of its own); 0
+    elsewhere. float32 keeps 7 digits: a UTM northing of 6.7e6 m would be sent in steps of half a metre. The
+    normals and labels do not change under the shift, and a viewpoint is shifted with the points."""
+    try:
+        array = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        return np.zeros(3)
+    if array.ndim != 2 or array.shape[1] != 3 or len(array) == 0:
+        return np.zeros(3)
+    first = array[0]
+    return np.where(np.isfinite(first) & (np.abs(first) > 1024.0), np.round(first), 0.0)
+
+
+def shifted(viewpoint: Viewpoint | None, origin: npt.NDArray[np.float64]) -> Viewpoint | None:
+    """A viewpoint in the frame of points sent less `origin`."""
+    if viewpoint is None:
+        return None
+    x, y, z = (float(c - o) for c, o in zip(viewpoint, origin))
+    return (x, y, z)
 
 
 def parse_orient(orient: str, viewpoint: Iterable[float] | None) -> tuple[OrientMode, Viewpoint | None]:
@@ -129,4 +155,6 @@ def build(points: PointsLike, model: str, outputs: Iterable[str] | str, orient: 
     if not names:
         raise InvalidInputError("invalid_parameter", "ask for at least one of the outputs normals, sharp")
     mode, vp = parse_orient(orient, viewpoint)
-    return PredictRequest(as_points(points), model, names, mode, vp, check_rotations(rotations), check_refine(refine))
+    origin = far_origin(points)
+    return PredictRequest(as_points(points, origin), model, names, mode, shifted(vp, origin), check_rotations(rotations),
+                          check_refine(refine))
