@@ -70,6 +70,11 @@ pub struct EngineArgs {
     /// Patches that may wait per model queue; requests arriving at a full queue get 429.
     #[arg(long, env = "GEOATTN_QUEUE_CAPACITY", default_value_t = 1024)]
     pub queue_capacity: usize,
+    /// On CPU, run the networks' neighbour selections and reductions on the server's own kernels (the graph
+    /// rewritten at load, each rewrite kept only where the rewritten graph answers a probe patch as the file
+    /// does); `false` serves the files exactly as written, slower.
+    #[arg(long, env = "GEOATTN_GRAPH_REWRITE", default_value_t = true, action = clap::ArgAction::Set)]
+    pub graph_rewrite: bool,
     /// Largest cloud accepted, in points (default: 2,000,000 for `serve`, no limit for `predict`).
     #[arg(long, env = "GEOATTN_MAX_POINTS")]
     pub max_points: Option<usize>,
@@ -133,6 +138,7 @@ impl EngineArgs {
             max_batch: self.max_batch,
             max_queue_delay: self.max_queue_delay_ms.map(|ms| Duration::from_secs_f64(ms.max(0.0) / 1e3)),
             queue_capacity: self.queue_capacity,
+            graph_rewrite: self.graph_rewrite,
         }
     }
 

@@ -3,16 +3,10 @@
 
 mod common;
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Duration;
-
 use common::grpc::*;
 use common::{Server, sphere};
 use futures::StreamExt as _;
 use geoattn::api::grpc::proto::geoattn::v1 as pb;
-use geoattn::api::grpc::proto::inference as kpb;
-use tonic::Code;
 
 #[tokio::test(flavor = "multi_thread")]
 async fn scanner_mode_matches_the_whole_cloud() {

@@ -3,16 +3,10 @@
 
 mod common;
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Duration;
-
+use common::Server;
 use common::grpc::*;
-use common::{Server, sphere};
-use futures::StreamExt as _;
 use geoattn::api::grpc::proto::geoattn::v1 as pb;
 use geoattn::api::grpc::proto::inference as kpb;
-use tonic::Code;
 
 /// The normals of one cloud, asked with `orient=consistent` over every protocol the server speaks: HTTP JSON,
 /// geoattn.v1 gRPC, KServe v2 over HTTP and over gRPC.

@@ -70,11 +70,16 @@ pub fn gather_add_leaky_relu(
 /// 0.01 when absent); one float32 output.
 pub struct GatherAddLeakyRelu;
 
+impl GatherAddLeakyRelu {
+    /// The operator's type in the graphs [`super::graph_rewrite`] writes.
+    pub const NAME: &'static str = "GatherAddLeakyRelu";
+}
+
 impl Operator for GatherAddLeakyRelu {
     type Kernel<'attr> = BoxedKernel<'attr>;
 
     fn name(&self) -> &str {
-        "GatherAddLeakyRelu"
+        Self::NAME
     }
 
     fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {

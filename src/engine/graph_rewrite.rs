@@ -45,9 +45,41 @@ pub fn operators() -> ort::Result<OperatorDomain> {
     Ok(domain)
 }
 
-/// The model with the rewrites made; `None` where there is nothing to rewrite, or the file keeps tensors outside
-/// itself (which a model loaded from memory could not find).
+/// The rewrites, each of which can be made or left alone on its own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rewrite {
+    /// Unsorted last-axis `TopK` to `RowTopK`.
+    NeighbourSelection,
+    /// `LeakyRelu(Add(Reshape(Gather)))` to `GatherAddLeakyRelu`.
+    EdgeActivations,
+    /// Reductions of gathered rows to `GatherMax` / `GatherSum` / `GatherDot` / `GatherSquaredDistance`.
+    NeighbourReductions,
+    /// One-axis `ReduceMax` (of a product) to `MulMax` / `AxisMax`.
+    WeightedMaxima,
+}
+
+impl Rewrite {
+    pub const ALL: [Rewrite; 4] =
+        [Rewrite::NeighbourSelection, Rewrite::EdgeActivations, Rewrite::NeighbourReductions, Rewrite::WeightedMaxima];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Rewrite::NeighbourSelection => "neighbour-selection",
+            Rewrite::EdgeActivations => "edge-activations",
+            Rewrite::NeighbourReductions => "neighbour-reductions",
+            Rewrite::WeightedMaxima => "weighted-maxima",
+        }
+    }
+}
+
+/// The model with every rewrite made; `None` where there is nothing to rewrite, or the file keeps tensors
+/// outside itself (which a model loaded from memory could not find).
 pub fn for_cpu(model: &[u8]) -> Result<Option<Vec<u8>>, String> {
+    for_cpu_with(model, &Rewrite::ALL)
+}
+
+/// [`for_cpu`] with the rewrites in `made` only.
+pub fn for_cpu_with(model: &[u8], made: &[Rewrite]) -> Result<Option<Vec<u8>>, String> {
     let mut proto = onnx::ModelProto::decode(model).map_err(|e| format!("not an ONNX model: {e}"))?;
     let Some(graph) = proto.graph.as_mut() else { return Ok(None) };
     let external = onnx::tensor_proto::DataLocation::External as i32;
@@ -55,15 +87,24 @@ pub fn for_cpu(model: &[u8]) -> Result<Option<Vec<u8>>, String> {
         return Ok(None);
     }
     let mut rewritten = false;
-    for node in graph.node.iter_mut().filter(|n| is_unsorted_last_axis_top_k(n)) {
-        node.op_type = Some("RowTopK".into());
-        node.domain = Some(DOMAIN.into());
-        node.attribute.clear();
-        rewritten = true;
+    if made.contains(&Rewrite::NeighbourSelection) {
+        for node in graph.node.iter_mut().filter(|n| is_unsorted_last_axis_top_k(n)) {
+            node.op_type = Some(RowTopK::NAME.into());
+            node.domain = Some(DOMAIN.into());
+            node.attribute.clear();
+            rewritten = true;
+        }
     }
-    rewritten |= fuse(graph, edge_activations);
-    rewritten |= fuse(graph, neighbour_reductions);
-    rewritten |= fuse(graph, weighted_maxima);
+    let fusions: [(Rewrite, fn(&Wiring) -> Vec<Fusion>); 3] = [
+        (Rewrite::EdgeActivations, edge_activations),
+        (Rewrite::NeighbourReductions, neighbour_reductions),
+        (Rewrite::WeightedMaxima, weighted_maxima),
+    ];
+    for (rewrite, find) in fusions {
+        if made.contains(&rewrite) {
+            rewritten |= fuse(graph, find);
+        }
+    }
     if !rewritten {
         return Ok(None);
     }
@@ -244,7 +285,7 @@ fn edge_activations(w: &Wiring) -> Vec<Fusion> {
         let (gn, rn) = (&g.node[gather], &g.node[reshape]);
         let input = vec![gn.input[0].clone(), gn.input[1].clone(), rn.input[1].clone(), addend.clone()];
         let alpha = leaky.attribute.iter().filter(|a| a.name.as_deref() == Some("alpha")).cloned().collect();
-        let node = custom_node("GatherAddLeakyRelu", leaky, input, alpha);
+        let node = custom_node(GatherAddLeakyRelu::NAME, leaky, input, alpha);
         fusions.push(Fusion { last: l, node, earlier: vec![add, reshape, gather] });
     }
     fusions
@@ -314,11 +355,11 @@ fn weighted_maxima(w: &Wiring) -> Vec<Fusion> {
         let attribute = vec![int_attribute_proto("axis", axis)];
         match w.made_by(&reduce.input[0], "Mul", 2) {
             Some(mul) => {
-                let node = custom_node("MulMax", reduce, g.node[mul].input.clone(), attribute);
+                let node = custom_node(MulMax::NAME, reduce, g.node[mul].input.clone(), attribute);
                 fusions.push(Fusion { last: l, node, earlier: vec![mul] });
             }
             None => {
-                let node = custom_node("AxisMax", reduce, vec![reduce.input[0].clone()], attribute);
+                let node = custom_node(AxisMax::NAME, reduce, vec![reduce.input[0].clone()], attribute);
                 fusions.push(Fusion { last: l, node, earlier: vec![] });
             }
         }

@@ -101,6 +101,8 @@ pub struct EngineConfig {
     pub max_batch: Option<usize>,
     pub max_queue_delay: Option<Duration>,
     pub queue_capacity: usize,
+    /// Run the graphs on the server's own kernels on CPU ([`graph_rewrite`]), each rewrite checked at load.
+    pub graph_rewrite: bool,
 }
 
 /// One network of a learned model: what its file says about it, where it runs, and its queue.
@@ -178,6 +180,7 @@ impl LoadedModels {
                 config.sessions,
                 config.solo_threads,
                 preferred_provider(),
+                config.graph_rewrite,
             ) {
                 Ok(m) => {
                     tracing::info!(file = %file.display(), arch = %m.card.arch, tasks = ?m.card.tasks, patch_points = m.card.patch_points, k = m.card.k, provider = m.provider.as_str(), "model loaded");

@@ -12,7 +12,8 @@ use ort::session::{Session, SessionInputValue};
 use ort::value::{Tensor, TensorElementType, ValueType};
 use serde::Serialize;
 
-use super::{Provider, Task, graph_rewrite};
+use super::graph_rewrite::{self, Rewrite};
+use super::{Provider, Task};
 use crate::geometry::knn::patch_neighbours;
 use crate::geometry::patch_features::{FeatureLayout, LOCAL_PCA_V1, local_pca_features};
 
@@ -69,7 +70,9 @@ pub struct OnnxModel {
 
 impl OnnxModel {
     /// Load `path` into `sessions` sessions of `threads` intra-op threads each, and on CPU a solo session of
-    /// `solo_threads` where that is more than `threads`.
+    /// `solo_threads` where that is more than `threads`; on CPU with the graph rewritten to the server's own
+    /// kernels unless `rewrite` is false, each rewrite kept only where the rewritten graph answers a probe patch
+    /// as the file does ([`OnnxModel::check_rewrites`]).
     pub fn load(
         env: &Environment,
         path: &Path,
@@ -77,18 +80,18 @@ impl OnnxModel {
         sessions: usize,
         solo_threads: usize,
         provider: Provider,
+        rewrite: bool,
     ) -> Result<Self, LoadError> {
         let fail = |e: &dyn std::fmt::Display| LoadError::Session { path: path.to_path_buf(), message: e.to_string() };
-        // On CPU the graph's feature-space selections and edge activations run on the server's own kernels
-        // (graph_rewrite).
-        let rewritten = match provider {
-            Provider::Cpu => {
-                let bytes = std::fs::read(path).map_err(|e| fail(&e))?;
-                graph_rewrite::for_cpu(&bytes).map_err(|e| fail(&e))?
-            }
+        let original = match (provider, rewrite) {
+            (Provider::Cpu, true) => Some(std::fs::read(path).map_err(|e| fail(&e))?),
             _ => None,
         };
-        let rewritten_refused = std::cell::Cell::new(false);
+        // The graph the sessions load: the rewritten one, until it is refused or fails its check.
+        let graph = std::cell::RefCell::new(match &original {
+            Some(bytes) => graph_rewrite::for_cpu(bytes).map_err(|e| fail(&e))?,
+            None => None,
+        });
         let open_with = |provider: Provider, threads: usize| -> Result<(Session, Provider), LoadError> {
             let builder = || {
                 let builder = Session::builder(env).map_err(|e| fail(&e))?;
@@ -96,16 +99,17 @@ impl OnnxModel {
                 Ok::<_, LoadError>(register_provider(builder, provider))
             };
             let (mut plain, provider) = builder()?;
-            if let (Some(bytes), Provider::Cpu, false) = (&rewritten, provider, rewritten_refused.get()) {
+            let rewritten = graph.borrow().clone();
+            if let (Some(bytes), Provider::Cpu) = (rewritten, provider) {
                 let domain = graph_rewrite::operators().map_err(|e| fail(&e))?;
                 let mut with_kernels = plain.with_operators(domain).map_err(|e| fail(&e))?;
-                match with_kernels.commit_from_memory(bytes) {
+                match with_kernels.commit_from_memory(&bytes) {
                     Ok(session) => return Ok((session, provider)),
                     // The rewrite matches node patterns, not tensor types: a graph it misjudged (a fused chain over
                     // integer tensors, say) is refused by ONNX Runtime and still loads as written.
                     Err(e) => {
                         tracing::warn!(path = %path.display(), error = %e, "the rewritten graph did not load; loading the file as written");
-                        rewritten_refused.set(true);
+                        graph.replace(None);
                         plain = builder()?.0;
                     }
                 }
@@ -171,17 +175,70 @@ impl OnnxModel {
                 return Err(contract(format!("no output named `{output}` for task {}", task.as_str())));
             }
         }
-        // The other sessions only once the file has passed its checks.
-        let mut all = vec![Mutex::new(session)];
-        for _ in 1..sessions.max(1) {
-            all.push(Mutex::new(open(provider)?.0));
+        let mut model = Self { card, provider, inputs, sessions: vec![Mutex::new(session)], solo: None };
+        if let Some(original) = original.filter(|_| graph.borrow().is_some()) {
+            let open_plain = || {
+                let kept = graph.replace(None);
+                let plain = open(provider).map(|(s, _)| s);
+                graph.replace(kept);
+                plain
+            };
+            let open_made = |made: &[Rewrite]| -> Result<Option<Session>, LoadError> {
+                let Some(bytes) = graph_rewrite::for_cpu_with(&original, made).map_err(|e| fail(&e))? else {
+                    return Ok(None);
+                };
+                graph.replace(Some(bytes));
+                let session = open(provider)?.0;
+                Ok(graph.borrow().is_some().then_some(session))
+            };
+            match model.check_rewrites(open_plain()?, open_made).map_err(|e| fail(&e))? {
+                Checked::Passed => {}
+                Checked::Without(session) => model.sessions[0] = Mutex::new(session),
+                Checked::AsWritten(plain) => {
+                    graph.replace(None);
+                    model.sessions[0] = Mutex::new(plain);
+                }
+            }
         }
-        let solo = if solo_threads > threads.max(1) && provider == Provider::Cpu {
-            Some(Mutex::new(open_with(provider, solo_threads)?.0))
-        } else {
-            None
-        };
-        Ok(Self { card, provider, inputs, sessions: all, solo })
+        // The other sessions only once the file has passed its checks, on the graph that passed them.
+        for _ in 1..sessions.max(1) {
+            model.sessions.push(Mutex::new(open(provider)?.0));
+        }
+        if solo_threads > threads.max(1) && provider == Provider::Cpu {
+            model.solo = Some(Mutex::new(open_with(provider, solo_threads)?.0));
+        }
+        Ok(model)
+    }
+
+    /// The first session runs the rewritten graph: it must answer a probe patch as the file as written does
+    /// (`plain`), or the rewrites are left out one at a time (`open_made` opens a session of the file with the
+    /// rewrites given, `None` where that leaves nothing to rewrite or the graph is refused) until one answers
+    /// as the file does; where none does, the file is served as written. A kernel that answers wrong is then a
+    /// warning at start and a slower server, never a wrong answer.
+    fn check_rewrites(
+        &self,
+        mut plain: Session,
+        mut open_made: impl FnMut(&[Rewrite]) -> Result<Option<Session>, LoadError>,
+    ) -> Result<Checked, String> {
+        let n = self.card.patch_points;
+        let probe = probe_patch(n);
+        let reference = self.run_on(&mut plain, probe.clone(), 1, n)?;
+        let answered = self.run(probe.clone(), 1, n)?;
+        if answers_agree(&self.card.tasks, &reference, &answered, n) {
+            tracing::debug!(file = %self.card.file, "the rewritten graph answers a probe patch as the file does");
+            return Ok(Checked::Passed);
+        }
+        tracing::warn!(file = %self.card.file, "the rewritten graph answers a probe patch otherwise than the file; leaving rewrites out");
+        for left_out in Rewrite::ALL {
+            let made: Vec<Rewrite> = Rewrite::ALL.into_iter().filter(|&r| r != left_out).collect();
+            let Some(mut session) = open_made(&made).map_err(|e| e.to_string())? else { continue };
+            if answers_agree(&self.card.tasks, &reference, &self.run_on(&mut session, probe.clone(), 1, n)?, n) {
+                tracing::warn!(file = %self.card.file, left_out = left_out.as_str(), "serving the graph without one rewrite");
+                return Ok(Checked::Without(session));
+            }
+        }
+        tracing::warn!(file = %self.card.file, "no rewrite passes; serving the file as written");
+        Ok(Checked::AsWritten(plain))
     }
 
     /// Run `b` patches of `n` points (`points.len() == b * n * 3`) on a free session. Returns, patch after
@@ -418,4 +475,124 @@ fn register_provider(
     _provider: Provider,
 ) -> (ort::session::builder::SessionBuilder, Provider) {
     (builder, Provider::Cpu)
+}
+
+/// Whether `answered` is `reference` within what kernels that round differently give: a near-tie in some
+/// point's feature-space neighbours may pick the other neighbour, and the patch's global maximum carries that
+/// to every point a little (models/training/tests/test_onnx.py measures the same). Normals within 1e-2 on
+/// 99% of the points, sharp logits within 1e-3 (relative, above 1) on 95%; a value not finite in one answer
+/// only is a disagreement.
+fn answers_agree(tasks: &[Task], reference: &[f32], answered: &[f32], n: usize) -> bool {
+    let values: usize = tasks.iter().map(|t| t.width() * n).sum();
+    if reference.len() != values || answered.len() != values {
+        return false;
+    }
+    let mut at = 0;
+    for task in tasks {
+        let width = task.width();
+        let (r, a) = (&reference[at..at + width * n], &answered[at..at + width * n]);
+        at += width * n;
+        if r.iter().zip(a).any(|(x, y)| x.is_finite() != y.is_finite()) {
+            return false;
+        }
+        let close = r.chunks_exact(width).zip(a.chunks_exact(width)).filter(|(x, y)| match task {
+            Task::Normals => x.iter().zip(*y).all(|(p, q)| !p.is_finite() || (p - q).abs() <= 1e-2),
+            Task::Sharp => (x[0] - y[0]).abs() <= 1e-3 * x[0].abs().max(1.0) || !x[0].is_finite(),
+        });
+        let needed = match task {
+            Task::Normals => 0.99,
+            Task::Sharp => 0.95,
+        };
+        if (close.count() as f64) < needed * n as f64 {
+            return false;
+        }
+    }
+    true
+}
+
+/// What [`OnnxModel::check_rewrites`] found of the rewritten graph.
+enum Checked {
+    /// It answers as the file does.
+    Passed,
+    /// It does not; this session of the graph with a rewrite left out does.
+    Without(Session),
+    /// Nothing rewritten answers as the file does: this session of the file as written.
+    AsWritten(Session),
+}
+
+/// A patch of `n` points to check a graph with: half on a sphere, half on a cube's faces, each jittered so that
+/// no two neighbours are equally far (exact ties would pick neighbours by rounding), in the unit box.
+fn probe_patch(n: usize) -> Vec<f32> {
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    let jitter = |i: usize, axis: usize| (((i * 7919 + axis * 104_729) % 1009) as f32 / 1009.0 - 0.5) * 1e-3;
+    let mut points = Vec::with_capacity(n * 3);
+    for i in 0..n {
+        let p = if i % 2 == 0 {
+            let z = 1.0 - (i as f32 + 0.5) / n as f32 * 2.0;
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            [0.3 * r * (golden * i as f32).cos(), 0.3 * r * (golden * i as f32).sin(), 0.3 * z]
+        } else {
+            let (u, v) = ((i * 37 % 97) as f32 / 97.0 - 0.5, (i * 61 % 89) as f32 / 89.0 - 0.5);
+            let face = i % 6;
+            let mut q = [u * 0.4, v * 0.4, 0.2];
+            q.swap(2, face % 3);
+            if face >= 3 {
+                q[face % 3] = -q[face % 3];
+            }
+            [q[0] + 0.6, q[1], q[2]]
+        };
+        points.extend((0..3).map(|axis| p[axis] + jitter(i, axis)));
+    }
+    points
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TASKS: [Task; 2] = [Task::Normals, Task::Sharp];
+
+    /// `n` points' normals and logits, as `run_on` lays them out for one patch.
+    fn answer(n: usize) -> Vec<f32> {
+        let normals = (0..n).flat_map(|i| [(i as f32).sin(), (i as f32).cos(), 0.0]);
+        normals.chain((0..n).map(|i| i as f32 / 10.0 - 5.0)).collect()
+    }
+
+    #[test]
+    fn rounding_and_a_few_flipped_ties_agree_a_wrong_kernel_does_not() {
+        let n = 1000;
+        let reference = answer(n);
+        assert!(answers_agree(&TASKS, &reference, &reference, n));
+        let rounded: Vec<f32> = reference.iter().map(|v| v + 1e-5).collect();
+        assert!(answers_agree(&TASKS, &reference, &rounded, n), "float rounding");
+        let mut flipped = reference.clone();
+        for i in 0..5 {
+            flipped[3 * i * 100] += 0.5;
+        }
+        assert!(answers_agree(&TASKS, &reference, &flipped, n), "five points on a near-tie");
+        let mut wrong = reference.clone();
+        for i in 0..50 {
+            wrong[3 * i * 20 + 1] = -wrong[3 * i * 20 + 1];
+        }
+        assert!(!answers_agree(&TASKS, &reference, &wrong, n), "5% of the normals off");
+        let mut logits = reference.clone();
+        for v in &mut logits[3 * n..3 * n + 100] {
+            *v += 1.0;
+        }
+        assert!(!answers_agree(&TASKS, &reference, &logits, n), "10% of the logits off");
+        let mut nan = reference.clone();
+        nan[7] = f32::NAN;
+        assert!(!answers_agree(&TASKS, &reference, &nan, n), "a value not finite in one answer only");
+        assert!(!answers_agree(&TASKS, &reference, &reference[..3 * n], n), "a task missing");
+    }
+
+    #[test]
+    fn the_probe_patch_has_no_two_points_alike() {
+        let probe = probe_patch(2048);
+        let mut points: Vec<[u32; 3]> = probe.chunks_exact(3).map(|p| [p[0], p[1], p[2]].map(f32::to_bits)).collect();
+        points.sort_unstable();
+        points.dedup();
+        assert_eq!(points.len(), 2048);
+        assert!(probe.iter().all(|c| c.is_finite() && c.abs() < 1.0));
+    }
 }

@@ -83,11 +83,16 @@ pub fn axis_max(a: View<f32>, axis: i64, out: &mut [f32]) -> Result<(), String> 
 /// Inputs a, b float32; attribute axis; one float32 output.
 pub struct MulMax;
 
+impl MulMax {
+    /// The operator's type in the graphs [`super::graph_rewrite`] writes.
+    pub const NAME: &'static str = "MulMax";
+}
+
 impl Operator for MulMax {
     type Kernel<'attr> = BoxedKernel<'attr>;
 
     fn name(&self) -> &str {
-        "MulMax"
+        Self::NAME
     }
 
     fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
@@ -118,11 +123,16 @@ impl Operator for MulMax {
 /// ReduceMax's one-axis form with keepdims = 0: input float32; attribute axis; one float32 output.
 pub struct AxisMax;
 
+impl AxisMax {
+    /// The operator's type in the graphs [`super::graph_rewrite`] writes.
+    pub const NAME: &'static str = "AxisMax";
+}
+
 impl Operator for AxisMax {
     type Kernel<'attr> = BoxedKernel<'attr>;
 
     fn name(&self) -> &str {
-        "AxisMax"
+        Self::NAME
     }
 
     fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {

@@ -133,11 +133,16 @@ fn ordered_bits(v: f32) -> u32 {
 /// float32 [..., K], indices int64 [..., K].
 pub struct RowTopK;
 
+impl RowTopK {
+    /// The operator's type in the graphs [`super::graph_rewrite`] writes.
+    pub const NAME: &'static str = "RowTopK";
+}
+
 impl Operator for RowTopK {
     type Kernel<'attr> = BoxedKernel<'attr>;
 
     fn name(&self) -> &str {
-        "RowTopK"
+        Self::NAME
     }
 
     fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {

@@ -50,11 +50,9 @@ pub fn dot(a: Point, b: Point) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-
 pub fn frame(id: u64, points: &[Point]) -> pb::Frame {
     pb::Frame { id, request: Some(request(points, "pca")), ..Default::default() }
 }
-
 
 /// Fraction of points whose (unoriented) normals agree within `degrees`.
 pub fn agreement(a: &[Point], b: &[Point], degrees: f32) -> f64 {
@@ -62,7 +60,6 @@ pub fn agreement(a: &[Point], b: &[Point], degrees: f32) -> f64 {
     let cos = degrees.to_radians().cos();
     a.iter().zip(b).filter(|(x, y)| dot(**x, **y).abs() >= cos).count() as f64 / a.len() as f64
 }
-
 
 /// Points on the surface of the unit cube (grid on each face, shared edges once), jittered within the faces so
 /// that no two neighbours are equally far (kNN ties would make answers depend on the order of the points).
@@ -101,4 +98,3 @@ pub fn jittered_cube(n: usize) -> Vec<Point> {
     }
     out
 }
-
