@@ -95,7 +95,7 @@ pub fn for_cpu_with(model: &[u8], made: &[Rewrite]) -> Result<Option<Vec<u8>>, S
             rewritten = true;
         }
     }
-    let fusions: [(Rewrite, fn(&Wiring) -> Vec<Fusion>); 3] = [
+    let fusions: [(Rewrite, FindFusions); 3] = [
         (Rewrite::EdgeActivations, edge_activations),
         (Rewrite::NeighbourReductions, neighbour_reductions),
         (Rewrite::WeightedMaxima, weighted_maxima),
@@ -150,6 +150,9 @@ fn is_standard(node: &onnx::NodeProto, op: &str) -> bool {
 fn int_attribute(node: &onnx::NodeProto, name: &str) -> Option<i64> {
     node.attribute.iter().find(|a| a.name.as_deref() == Some(name)).map(|a| a.i.unwrap_or(0))
 }
+
+/// A pattern's matches in a graph.
+type FindFusions = fn(&Wiring) -> Vec<Fusion>;
 
 /// A fused chain: the node that takes the place of the chain's last one, and the chain's other nodes.
 struct Fusion {
@@ -370,7 +373,7 @@ fn weighted_maxima(w: &Wiring) -> Vec<Fusion> {
 /// Applies one pass of fusions (disjoint chains): each chain's last node becomes the fused node, which keeps the
 /// graph's order topological (every input of the chain is made before its last node), and its other nodes go.
 /// Whether anything was fused.
-fn fuse(graph: &mut onnx::GraphProto, find: fn(&Wiring) -> Vec<Fusion>) -> bool {
+fn fuse(graph: &mut onnx::GraphProto, find: FindFusions) -> bool {
     let fusions = find(&Wiring::new(graph));
     if fusions.is_empty() {
         return false;
