@@ -295,17 +295,15 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
         s.finish_and_clear();
     }
     let t = prediction.timings;
+    let stages: Vec<String> = t.stages().iter().map(|(name, ms)| format!("{name} {ms:.1} ms")).collect();
     eprintln!(
-        "{}: {} points, {} patches, model {} -> {} (tiling {:.1} ms, inference {:.1} ms, merge {:.1} ms, total {:.1} ms)",
+        "{}: {} points, {} patches, model {} -> {} ({})",
         args.input.display(),
         prediction.points.len(),
         prediction.patches,
         prediction.model,
         args.output.display(),
-        t.tiling,
-        t.inference,
-        t.merge,
-        t.total
+        stages.join(", ")
     );
     Ok(())
 }

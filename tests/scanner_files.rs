@@ -173,14 +173,14 @@ fn e57_scans_are_read_in_the_file_frame_with_their_sensors_and_written_back_in_t
     let (bytes, _) = two_posed_scans();
     let cloud = formats::decode(Format::E57, bytes.clone(), usize::MAX).unwrap();
     assert_eq!(cloud.points.len(), 200);
-    assert_eq!(cloud.file.origin, [5000.0, 0.0, 0.0], "whole metres near the first scan, where f32 needs it");
+    assert_eq!(cloud.file.origin, [5002.0, 0.0, 0.0], "whole metres of the first point, where f32 needs it");
     let sensors = cloud.file.sensors.as_deref().unwrap();
-    assert_eq!(sensors.positions, vec![[0.0, 20.0, 1.5], [3.0, 25.0, 1.5]]);
-    assert_eq!(sensors.of(0), [0.0, 20.0, 1.5]);
-    assert_eq!(sensors.of(150), [3.0, 25.0, 1.5]);
+    assert_eq!(sensors.positions, vec![[-2.0, 20.0, 1.5], [1.0, 25.0, 1.5]]);
+    assert_eq!(sensors.of(0), [-2.0, 20.0, 1.5]);
+    assert_eq!(sensors.of(150), [1.0, 25.0, 1.5]);
     // The second scan's wall is at local +x, turned half a turn: 2 m along file -x from its sensor.
     let p = cloud.points[100];
-    assert!((p[0] - 1.0).abs() < 1e-4 && (p[1] - 25.45).abs() < 1e-4, "{p:?}");
+    assert!((p[0] + 1.0).abs() < 1e-4 && (p[1] - 25.45).abs() < 1e-4, "{p:?}");
 
     // Normals facing file -x for every point: the second scan's own frame sees them along +x.
     let normals = vec![[-1.0f32, 0.0, 0.0]; 200];

@@ -8,8 +8,10 @@
 //! is the same function for any shapes ONNX allows there (Reshape's 0 and -1, numpy broadcasting of the addend),
 //! with a direct path for the networks' case: rows [P, k, C] plus one row [P, 1, C] per point.
 
-use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
+use ort::operator::{ComputeContext, KernelContext};
 use ort::value::TensorElementType;
+
+use super::custom_op::{Compute, CustomOp, fail, input, output};
 
 use super::tensor_shapes::{View, broadcast, broadcast_map, gather_reshaped, gathered_shape, reshape, row_of};
 
@@ -75,38 +77,33 @@ impl GatherAddLeakyRelu {
     pub const NAME: &'static str = "GatherAddLeakyRelu";
 }
 
-impl Operator for GatherAddLeakyRelu {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
+impl CustomOp for GatherAddLeakyRelu {
+    fn name(&self) -> &'static str {
         Self::NAME
     }
 
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        [
-            OperatorInput::required(TensorElementType::Float32),
-            OperatorInput::required(TensorElementType::Int64),
-            OperatorInput::required(TensorElementType::Int64),
-            OperatorInput::required(TensorElementType::Float32),
-        ]
+    fn inputs(&self) -> Vec<TensorElementType> {
+        use TensorElementType::{Float32, Int64};
+        vec![Float32, Int64, Int64, Float32]
     }
 
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        [OperatorOutput::required(TensorElementType::Float32)]
+    fn outputs(&self) -> Vec<TensorElementType> {
+        vec![TensorElementType::Float32]
     }
 
-    fn create_kernel<'attr>(&self, info: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
-        let alpha = info.get::<f32>("alpha").unwrap_or(0.01);
+    fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {
+        let alpha = attributes.get::<f32>("alpha").unwrap_or(0.01);
+        if !alpha.is_finite() {
+            return Err(format!("alpha {alpha}"));
+        }
         Ok(Box::new(move |ctx: &ComputeContext| {
-            let fail = |message: String| ort::Error::new(format!("GatherAddLeakyRelu: {message}"));
-            let input = |i: usize| ctx.input(i)?.ok_or_else(|| fail(format!("no input {i}")));
-            let (data, indices, target, addend) = (input(0)?, input(1)?, input(2)?, input(3)?);
+            let (data, indices, target, addend) = (input(ctx, 0)?, input(ctx, 1)?, input(ctx, 2)?, input(ctx, 3)?);
             let (data_shape, data) = data.try_extract_tensor::<f32>()?;
             let (indices_shape, indices) = indices.try_extract_tensor::<i64>()?;
             let (_, target) = target.try_extract_tensor::<i64>()?;
             let (addend_shape, addend) = addend.try_extract_tensor::<f32>()?;
             let shape = output_shape(data_shape, indices_shape, target, addend_shape).map_err(fail)?;
-            let mut out = ctx.output(0, shape)?.ok_or_else(|| fail("no output".into()))?;
+            let mut out = output(ctx, 0, shape)?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
             gather_add_leaky_relu(
                 View { shape: data_shape, data },

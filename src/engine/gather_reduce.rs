@@ -14,8 +14,10 @@
 //! accepts, with a direct path for the networks' case: neighbour rows [P, k, C] against one row [P, 1, C] per
 //! point. The model files keep the standard nodes; the loader fuses them ([`super::graph_rewrite`]).
 
-use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
+use ort::operator::{ComputeContext, KernelContext};
 use ort::value::TensorElementType;
+
+use super::custom_op::{Compute, CustomOp, fail, input, output, required_i64};
 
 use super::tensor_shapes::{
     View, axis_of, broadcast, broadcast_map, gather_reshaped, gathered_shape, max_nan, reduce_axis, reshape, row_of,
@@ -202,38 +204,30 @@ fn row_sum(g: &[f32], o: &[f32], term: impl Fn(f32, f32) -> f32) -> f32 {
 /// for GatherDot / GatherSquaredDistance other float32; attribute axis; one float32 output.
 pub struct GatherReduce(pub Reduction);
 
-impl Operator for GatherReduce {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
+impl CustomOp for GatherReduce {
+    fn name(&self) -> &'static str {
         self.0.op_type()
     }
 
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        let mut inputs = vec![
-            OperatorInput::required(TensorElementType::Float32),
-            OperatorInput::required(TensorElementType::Int64),
-            OperatorInput::required(TensorElementType::Int64),
-        ];
+    fn inputs(&self) -> Vec<TensorElementType> {
+        use TensorElementType::{Float32, Int64};
+        let mut inputs = vec![Float32, Int64, Int64];
         if self.0.takes_other() {
-            inputs.push(OperatorInput::required(TensorElementType::Float32));
+            inputs.push(Float32);
         }
         inputs
     }
 
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        [OperatorOutput::required(TensorElementType::Float32)]
+    fn outputs(&self) -> Vec<TensorElementType> {
+        vec![TensorElementType::Float32]
     }
 
-    fn create_kernel<'attr>(&self, info: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
+    fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {
         let reduction = self.0;
-        let axis = info.get::<i64>("axis");
+        let axis = required_i64(attributes, "axis")?;
         Ok(Box::new(move |ctx: &ComputeContext| {
-            let fail = |message: String| ort::Error::new(format!("{}: {message}", reduction.op_type()));
-            let axis = axis.ok_or_else(|| fail("no axis attribute".into()))?;
-            let input = |i: usize| ctx.input(i)?.ok_or_else(|| fail(format!("no input {i}")));
-            let (data, indices, target) = (input(0)?, input(1)?, input(2)?);
-            let other = if reduction.takes_other() { Some(input(3)?) } else { None };
+            let (data, indices, target) = (input(ctx, 0)?, input(ctx, 1)?, input(ctx, 2)?);
+            let other = if reduction.takes_other() { Some(input(ctx, 3)?) } else { None };
             let (data_shape, data) = data.try_extract_tensor::<f32>()?;
             let (indices_shape, indices) = indices.try_extract_tensor::<i64>()?;
             let (_, target) = target.try_extract_tensor::<i64>()?;
@@ -241,7 +235,7 @@ impl Operator for GatherReduce {
             let other = other.map(|(shape, data)| View { shape, data });
             let shape = output_shape(reduction, data_shape, indices_shape, target, other.map(|o| o.shape), axis)
                 .map_err(fail)?;
-            let mut out = ctx.output(0, shape)?.ok_or_else(|| fail("no output".into()))?;
+            let mut out = output(ctx, 0, shape)?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
             let (data, indices) = (View { shape: data_shape, data }, View { shape: indices_shape, data: indices });
             gather_reduce(reduction, data, indices, target, other, axis, out).map_err(fail)

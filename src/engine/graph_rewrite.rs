@@ -23,6 +23,7 @@ use std::collections::HashMap;
 use ort::operator::OperatorDomain;
 use prost::Message;
 
+use super::custom_op::Registered;
 use super::gather_add_leaky_relu::GatherAddLeakyRelu;
 use super::gather_reduce::{GatherReduce, Reduction};
 use super::mul_max::{AxisMax, MulMax};
@@ -38,9 +39,13 @@ pub const DOMAIN: &str = "geoattn";
 
 /// The domain to register on every CPU session: graphs without its nodes are unaffected.
 pub fn operators() -> ort::Result<OperatorDomain> {
-    let mut domain = OperatorDomain::new(DOMAIN)?.add(RowTopK)?.add(GatherAddLeakyRelu)?.add(MulMax)?.add(AxisMax)?;
+    let mut domain = OperatorDomain::new(DOMAIN)?
+        .add(Registered(RowTopK))?
+        .add(Registered(GatherAddLeakyRelu))?
+        .add(Registered(MulMax))?
+        .add(Registered(AxisMax))?;
     for reduction in Reduction::ALL {
-        domain = domain.add(GatherReduce(reduction))?;
+        domain = domain.add(Registered(GatherReduce(reduction)))?;
     }
     Ok(domain)
 }

@@ -2,6 +2,7 @@
 //! batcher per model. The only module that touches `ort`.
 
 pub mod batcher;
+pub mod custom_op;
 pub mod gather_add_leaky_relu;
 pub mod gather_reduce;
 pub mod graph_rewrite;

@@ -5,8 +5,10 @@
 //! one axis, keepdims = 0), with a direct path for the networks' case: edges [.., k, C] times weights [.., k, 1]
 //! reduced over k. The model files keep the two standard nodes; the loader fuses them ([`super::graph_rewrite`]).
 
-use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
+use ort::operator::{ComputeContext, KernelContext};
 use ort::value::TensorElementType;
+
+use super::custom_op::{Compute, CustomOp, fail, input, output, required_i64};
 
 use super::tensor_shapes::{View, axis_of, broadcast, broadcast_map, max_nan, reduce_axis, without};
 
@@ -88,32 +90,27 @@ impl MulMax {
     pub const NAME: &'static str = "MulMax";
 }
 
-impl Operator for MulMax {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
+impl CustomOp for MulMax {
+    fn name(&self) -> &'static str {
         Self::NAME
     }
 
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        [OperatorInput::required(TensorElementType::Float32), OperatorInput::required(TensorElementType::Float32)]
+    fn inputs(&self) -> Vec<TensorElementType> {
+        vec![TensorElementType::Float32, TensorElementType::Float32]
     }
 
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        [OperatorOutput::required(TensorElementType::Float32)]
+    fn outputs(&self) -> Vec<TensorElementType> {
+        vec![TensorElementType::Float32]
     }
 
-    fn create_kernel<'attr>(&self, info: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
-        let axis = info.get::<i64>("axis");
+    fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {
+        let axis = required_i64(attributes, "axis")?;
         Ok(Box::new(move |ctx: &ComputeContext| {
-            let fail = |message: String| ort::Error::new(format!("MulMax: {message}"));
-            let axis = axis.ok_or_else(|| fail("no axis attribute".into()))?;
-            let (a, b) =
-                (ctx.input(0)?.ok_or_else(|| fail("no a".into()))?, ctx.input(1)?.ok_or_else(|| fail("no b".into()))?);
+            let (a, b) = (input(ctx, 0)?, input(ctx, 1)?);
             let (a_shape, a) = a.try_extract_tensor::<f32>()?;
             let (b_shape, b) = b.try_extract_tensor::<f32>()?;
             let shape = output_shape(a_shape, b_shape, axis).map_err(fail)?;
-            let mut out = ctx.output(0, shape)?.ok_or_else(|| fail("no output".into()))?;
+            let mut out = output(ctx, 0, shape)?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
             mul_max(View { shape: a_shape, data: a }, View { shape: b_shape, data: b }, axis, out).map_err(fail)
         }))
@@ -128,30 +125,26 @@ impl AxisMax {
     pub const NAME: &'static str = "AxisMax";
 }
 
-impl Operator for AxisMax {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
+impl CustomOp for AxisMax {
+    fn name(&self) -> &'static str {
         Self::NAME
     }
 
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        [OperatorInput::required(TensorElementType::Float32)]
+    fn inputs(&self) -> Vec<TensorElementType> {
+        vec![TensorElementType::Float32]
     }
 
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        [OperatorOutput::required(TensorElementType::Float32)]
+    fn outputs(&self) -> Vec<TensorElementType> {
+        vec![TensorElementType::Float32]
     }
 
-    fn create_kernel<'attr>(&self, info: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
-        let axis = info.get::<i64>("axis");
+    fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {
+        let axis = required_i64(attributes, "axis")?;
         Ok(Box::new(move |ctx: &ComputeContext| {
-            let fail = |message: String| ort::Error::new(format!("AxisMax: {message}"));
-            let axis = axis.ok_or_else(|| fail("no axis attribute".into()))?;
-            let a = ctx.input(0)?.ok_or_else(|| fail("no input".into()))?;
+            let a = input(ctx, 0)?;
             let (shape, a) = a.try_extract_tensor::<f32>()?;
             let out_shape = without(shape, axis_of(axis, shape.len()).map_err(fail)?);
-            let mut out = ctx.output(0, out_shape)?.ok_or_else(|| fail("no output".into()))?;
+            let mut out = output(ctx, 0, out_shape)?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
             axis_max(View { shape, data: a }, axis, out).map_err(fail)
         }))

@@ -6,9 +6,11 @@
 //! The model files keep ONNX TopK; the loader swaps the unsorted last-axis ones for this node
 //! ([`super::graph_rewrite`]), which answers the same indices as ONNX Runtime's TopK, ties going to the lower index.
 
-use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
+use ort::operator::{ComputeContext, KernelContext};
 
 use ort::value::TensorElementType;
+
+use super::custom_op::{Compute, CustomOp, fail, input, output};
 
 /// The `k` largest of `row` by value, the lower index first among equals (NaN above every number, as
 /// `f32::total_cmp` orders it), written to `values` / `indices` (length `k`) in no particular order. `scratch` is
@@ -138,27 +140,23 @@ impl RowTopK {
     pub const NAME: &'static str = "RowTopK";
 }
 
-impl Operator for RowTopK {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
+impl CustomOp for RowTopK {
+    fn name(&self) -> &'static str {
         Self::NAME
     }
 
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        [OperatorInput::required(TensorElementType::Float32), OperatorInput::required(TensorElementType::Int64)]
+    fn inputs(&self) -> Vec<TensorElementType> {
+        vec![TensorElementType::Float32, TensorElementType::Int64]
     }
 
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        [OperatorOutput::required(TensorElementType::Float32), OperatorOutput::required(TensorElementType::Int64)]
+    fn outputs(&self) -> Vec<TensorElementType> {
+        vec![TensorElementType::Float32, TensorElementType::Int64]
     }
 
-    fn create_kernel<'attr>(&self, _: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
+    fn kernel(&self, _: &KernelContext<'_>) -> Result<Compute, String> {
         let mut scratch = Scratch::default();
         Ok(Box::new(move |ctx: &ComputeContext| {
-            let fail = |message: String| ort::Error::new(format!("RowTopK: {message}"));
-            let scores = ctx.input(0)?.ok_or_else(|| fail("no X".into()))?;
-            let k = ctx.input(1)?.ok_or_else(|| fail("no K".into()))?;
+            let (scores, k) = (input(ctx, 0)?, input(ctx, 1)?);
             let (_, k) = k.try_extract_tensor::<i64>()?;
             let (shape, data) = scores.try_extract_tensor::<f32>()?;
             let m = shape.last().copied().unwrap_or(0);
@@ -168,8 +166,8 @@ impl Operator for RowTopK {
             };
             let mut out_shape = shape.to_vec();
             *out_shape.last_mut().expect("rows have an axis") = k as i64;
-            let mut values = ctx.output(0, out_shape.clone())?.ok_or_else(|| fail("no values output".into()))?;
-            let mut indices = ctx.output(1, out_shape)?.ok_or_else(|| fail("no indices output".into()))?;
+            let mut values = output(ctx, 0, out_shape.clone())?;
+            let mut indices = output(ctx, 1, out_shape)?;
             if k == 0 {
                 return Ok(());
             }

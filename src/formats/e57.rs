@@ -1,7 +1,7 @@
 //! ASTM E57 over the `e57` crate (pure Rust; reads and writes what libE57Format does).
 //!
 //! Reading: every scan, cartesian or spherical, put into the file's frame by its pose, less one origin
-//! ([`origin_near`]) so that f32 keeps the coordinates' millimetres. A point whose coordinates the file marks as
+//! ([`origin_near`] of the first point) so that f32 keeps the coordinates' millimetres. A point whose coordinates the file marks as
 //! not meaningful (`cartesianInvalidState` / `sphericalInvalidState` other than 0) has no position to predict
 //! from and is left out of the cloud the models read. Each scan's sensor is the origin of the scan's own frame:
 //! its pose's translation.
@@ -152,20 +152,21 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
         return Err(Error::TooManyPoints { count: usize::try_from(declared).unwrap_or(usize::MAX), max: max_points });
     }
     let mut points = Vec::new();
-    let mut positions = Vec::with_capacity(scans.len());
+    let mut sensors = Vec::with_capacity(scans.len());
     let mut scan_of_point = Vec::new();
+    // The first point's, in the file's frame: a file may keep far coordinates in its points or in its poses.
     let mut origin = None;
     for (s, pc) in scans.iter().enumerate() {
         let coordinates = Coordinates::of(&pc.prototype)
             .ok_or_else(|| bad(format!("scan {s} has neither cartesian nor spherical coordinates")))?;
         let pose = Pose::of(pc.transform.as_ref());
-        let origin = *origin.get_or_insert_with(|| origin_near(pose.translation));
-        let relative = |p: [f64; 3]| [0, 1, 2].map(|k| (p[k] - origin[k]) as f32);
-        positions.push(relative(pose.translation));
+        sensors.push(pose.translation);
         for values in reader.pointcloud_raw(pc).map_err(bad)? {
             let values = values.map_err(bad)?;
             if let Some(p) = coordinates.read(&pc.prototype, &values)? {
-                points.push(relative(pose.to_file(p)));
+                let p = pose.to_file(p);
+                let origin = *origin.get_or_insert_with(|| origin_near(p));
+                points.push([0, 1, 2].map(|k| (p[k] - origin[k]) as f32));
                 if scans.len() > 1 {
                     scan_of_point.push(s as u32);
                 }
@@ -173,9 +174,11 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
         }
     }
     drop(reader);
+    let origin = origin.unwrap_or([0.0; 3]);
+    let positions: Vec<_> = sensors.iter().map(|p| [0, 1, 2].map(|k| (p[k] - origin[k]) as f32)).collect();
     let sensors = (!positions.is_empty()).then(|| std::sync::Arc::new(Sensors { positions, scan_of_point }));
     let source = std::sync::Arc::new(Source { format: Format::E57, bytes });
-    Ok(Cloud { points, file: FileContext { origin: origin.unwrap_or([0.0; 3]), sensors, source: Some(source) } })
+    Ok(Cloud { points, file: FileContext { origin, sensors, source: Some(source) } })
 }
 
 /// The fields the predictions add, and their types.

@@ -1,7 +1,7 @@
 //! ASPRS LAS 1.0–1.4 and LAZ over the `las` crate (LASzip through `laz`), every point format.
 //!
 //! Reading: the points' coordinates with the header's scales and offsets applied, less one origin
-//! ([`origin_near`], from the header's bounds) so that f32 keeps their millimetres. Before the crate reads
+//! ([`origin_near`], from the first point) so that f32 keeps their millimetres. Before the crate reads
 //! anything, [`Layout::check`] walks the header, every VLR and EVLR and the point records against the bytes
 //! received, so that no size a header declares is allocated before the body is known to hold it.
 //!
@@ -212,8 +212,7 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
     let layout = Layout::check(&bytes, max_points)?;
     let source = Arc::new(Source { format: Format::Las, bytes });
     let mut reader = reader(&source)?;
-    let bounds = reader.header().bounds();
-    let origin = origin_near([bounds.min.x, bounds.min.y, bounds.min.z]);
+    let mut origin = None;
     let mut points = Vec::new();
     let mut chunk = PointDataBuilder::new().for_header(reader.header()).build();
     let step = chunk_points(chunk.record_len());
@@ -222,6 +221,11 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
         if n == 0 {
             break;
         }
+        // The first point's, not the header's bounds: a header's bounds may be stale.
+        let origin = *origin.get_or_insert_with(|| {
+            let first = |c: Option<f64>| c.unwrap_or(0.0);
+            origin_near([first(chunk.x().next()), first(chunk.y().next()), first(chunk.z().next())])
+        });
         for ((x, y), z) in chunk.x().zip(chunk.y()).zip(chunk.z()) {
             points.push([(x - origin[0]) as f32, (y - origin[1]) as f32, (z - origin[2]) as f32]);
         }
@@ -229,6 +233,7 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
     if points.len() as u64 != layout.points {
         return Err(bad(format!("{} points declared, {} present", layout.points, points.len())));
     }
+    let origin = origin.unwrap_or([0.0; 3]);
     Ok(Cloud { points, file: FileContext { origin, sensors: None, source: Some(source) } })
 }
 
@@ -465,11 +470,8 @@ fn encode_new(cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
     }
     let origin = if m == 0 { [0.0; 3] } else { [0, 1, 2].map(|k| ((low[k] + high[k]) / 2.0).round()) };
     let reach = (0..3).map(|k| (high[k] - origin[k]).abs().max((low[k] - origin[k]).abs())).fold(0.0f64, f64::max);
-    // The finest power of ten, up to a millimetre, at which the farthest coordinate fits an i32.
+    // The finest power of ten from a micrometre at which the farthest coordinate fits an i32.
     let mut scale = 1e-6;
-    while scale < 1e-3 && reach / scale > 2.0e9 {
-        scale *= 10.0;
-    }
     while reach / scale > 2.0e9 {
         scale *= 10.0;
     }

@@ -197,6 +197,10 @@ impl StreamScans {
                 message: format!("{} bytes, more than the limit of {MAX_SCAN_ID_BYTES}", scan_id.len()),
             });
         }
+        // A frame's points carry no sensors; its own viewpoint is how a scanner says where it was.
+        if frame.options.orient == Orient::Sensor {
+            return Err(Error::NoSensors);
+        }
         let mut state = self.state.lock().expect("scan state");
         let state = &mut *state;
         // All the scans of one stream together stay within the stream's cap and the cloud limit: the cap
@@ -363,6 +367,14 @@ mod tests {
         let normals = na[rows_a.clone()].iter().zip(&nb[rows_b.clone()]).map(|(x, y)| 1.0 - dot(*x, *y).abs());
         let probability = pa[rows_a].iter().zip(&pb[rows_b]).map(|(x, y)| (x - y).abs());
         (normals.fold(0.0, f32::max), probability.fold(0.0, f32::max))
+    }
+
+    #[test]
+    fn a_frame_asking_for_its_sensor_is_refused_rather_than_left_unoriented() {
+        let (p, scans) = (pipeline(1000), StreamScans::new(1000, PointBudget::new(usize::MAX, "test")));
+        assert!(matches!(scans.add(&p, "a", frame(PCA_MODEL, 10, Orient::Sensor)), Err(Error::NoSensors)));
+        let added = scans.add(&p, "a", frame(PCA_MODEL, 10, Orient::None)).unwrap();
+        assert_eq!(added.place.scan_points, 10, "the refused frame added no points to its scan");
     }
 
     #[test]
