@@ -141,14 +141,14 @@ def main() -> None:
         f"`python3 bench/scanner_files.py --sizes {args.sizes}` on {os.cpu_count()} cores of {cpu}. Same format in and out,",
         "`--model pca`; the whole run of the CLI: reading, prediction, orientation and writing the file back whole.",
         "",
-        "| format | points | orient | file | wall | peak RSS | pca | orient | total in the pipeline |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| format | points | orient | file | wall | peak RSS | read | pca | orient | write (wall less the pipeline) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         s = r["stages_ms"]
         lines.append(f"| {r['format'].upper()} | {r['points']:,} | {r['orient']} | {r['file_mb']:.0f} MB | {r['wall_s']:.1f} s |"
-                     f" {r['peak_mib']:.0f} MiB | {s.get('inference', 0) / 1e3:.1f} s | {s.get('orient', 0) / 1e3:.1f} s |"
-                     f" {s.get('total', 0) / 1e3:.1f} s |")
+                     f" {r['peak_mib']:.0f} MiB | {s.get('decode', 0) / 1e3:.1f} s | {s.get('inference', 0) / 1e3:.1f} s |"
+                     f" {s.get('orient', 0) / 1e3:.2f} s | {r['wall_s'] - s.get('total', 0) / 1e3:.1f} s |")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out + ".md").write_text("\n".join(lines) + "\n")
     Path(args.out + ".json").write_text(json.dumps(rows, indent=1) + "\n")
