@@ -427,7 +427,8 @@ mod tests {
         assert_eq!(*model.batches.lock().unwrap(), vec![1, 2, 1, 2]);
     }
 
-    #[tokio::test]
+    // On tokio's paused clock: the 20 ms between patches and the 300 ms delay are the runtime's, not the machine's.
+    #[tokio::test(start_paused = true)]
     async fn waits_up_to_the_delay_for_a_batch_to_fill() {
         let model = fake(0);
         let batcher =
