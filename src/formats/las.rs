@@ -25,6 +25,35 @@ const FORMAT: &str = "LAS";
 const EXTRA_BYTES_USER: &str = "LASF_Spec";
 const EXTRA_BYTES_RECORD: u16 = 4;
 const DESCRIPTOR_LEN: usize = 192;
+/// The bytes of point records handed to the writer at once: LASzip compresses a slab's whole chunks (50,000
+/// points each) on every core, so a slab holds a few dozen of them.
+const WRITE_BYTES: usize = 32 << 20;
+
+/// A writer into memory, compressing on every core where the header says LAZ.
+fn writer(header: las::Header) -> Result<Writer<Cursor<Vec<u8>>>> {
+    let options = las::WriterOptions::default().with_laz_parallelism(las::LazParallelism::Yes);
+    Writer::with_options(Cursor::new(Vec::new()), header, options).map_err(written)
+}
+
+/// Hands `bytes` (whole records of `format`, uncompressed) to `writer`, and empties it.
+fn write_slab(
+    writer: &mut Writer<Cursor<Vec<u8>>>,
+    mut format: las::point::Format,
+    transforms: las::Vector<las::Transform>,
+    bytes: &mut Vec<u8>,
+) -> Result<()> {
+    if bytes.is_empty() {
+        return Ok(());
+    }
+    format.is_compressed = false;
+    let data = PointDataBuilder::new()
+        .with_format(format)
+        .with_transforms(transforms)
+        .build_from_bytes(std::mem::take(bytes))
+        .map_err(written)?;
+    writer.write_points(&data).map_err(written)
+}
+
 /// The bytes of point records read from the file and written back per step: a LAZ's count cannot be checked
 /// against its compressed body, so a step is sized by this, not by the count.
 const CHUNK_BYTES: usize = 1 << 20;
@@ -204,8 +233,11 @@ impl Layout {
     }
 }
 
+/// A reader decompressing on one thread: the parallel decompressor panics on damaged files the one-thread one
+/// refuses (tests/fuzz_decoders.rs found one), and reading is a small part of a prediction.
 fn reader(source: &Arc<Source>) -> Result<Reader> {
-    Reader::new(Cursor::new(Shared(source.clone()))).map_err(crate_error)
+    let options = las::ReaderOptions::default().with_laz_parallelism(las::LazParallelism::No);
+    Reader::with_options(Cursor::new(Shared(source.clone())), options).map_err(crate_error)
 }
 
 pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
@@ -402,12 +434,13 @@ fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) ->
     builder.vlrs.retain(|v| !(v.user_id == "laszip encoded" && v.record_id == 22204));
     let out_header = builder.into_header().map_err(written)?;
     let transforms = *out_header.transforms();
-    let mut writer = Writer::new(Cursor::new(Vec::new()), out_header).map_err(written)?;
+    let mut writer = writer(out_header)?;
     let mut chunk = PointDataBuilder::new().for_header(&header).build();
     let old_len = chunk.record_len();
     let out_len = base_len + new_extra;
     let mut next = 0usize;
     let step = chunk_points(old_len);
+    let mut bytes = Vec::new();
     loop {
         let n = reader.fill_points(step, &mut chunk).map_err(crate_error)? as usize;
         if n == 0 {
@@ -416,7 +449,6 @@ fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) ->
         if next + n > cloud.points.len() {
             return Err(Error::Internal("the LAS file holds more points than were predicted".into()));
         }
-        let mut bytes = Vec::with_capacity(n * out_len);
         let mut value_bytes = Vec::with_capacity(8);
         for (r, record) in chunk.raw_bytes().chunks_exact(old_len).enumerate() {
             let start = bytes.len();
@@ -430,15 +462,11 @@ fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) ->
             }
         }
         next += n;
-        let mut out_format = format;
-        out_format.is_compressed = false;
-        let data = PointDataBuilder::new()
-            .with_format(out_format)
-            .with_transforms(transforms)
-            .build_from_bytes(bytes)
-            .map_err(written)?;
-        writer.write_points(&data).map_err(written)?;
+        if bytes.len() >= WRITE_BYTES {
+            write_slab(&mut writer, format, transforms, &mut bytes)?;
+        }
     }
+    write_slab(&mut writer, format, transforms, &mut bytes)?;
     if next != cloud.points.len() {
         return Err(Error::Internal("the LAS file holds fewer points than were predicted".into()));
     }
@@ -492,7 +520,7 @@ fn encode_new(cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
         data: fields.iter().flat_map(|f| f.descriptor()).collect(),
     });
     let header = builder.into_header().map_err(written)?;
-    let mut writer = Writer::new(Cursor::new(Vec::new()), header).map_err(written)?;
+    let mut writer = writer(header)?;
     let scans = cloud.file.sensors.as_deref().map(|s| &s.scan_of_point[..]).filter(|s| s.len() == m);
     for i in 0..m {
         let p = cloud.position(i);
