@@ -92,11 +92,13 @@ def clouds_for(ids):
 
 
 def synth_clouds(split):
-    try:
-        import synth
-    except ImportError:
-        return []
-    return synth.load_split(split) if synth.available(split) else []
+    """The split's cached synthetic shapes; a missing cache is an error naming the command that builds it."""
+    import synth
+
+    if not synth.available(split):
+        sys.exit(f"--synth-weight: no synthetic {split} shapes cached in {synth.SYNTH_DIR} "
+                 "(python3 models/training/synth.py --n 60)")
+    return synth.load_split(split)
 
 
 def val_patches(n_patches=16, seed=123, P=1024, noise_h=0.0, clouds=None):
@@ -109,12 +111,17 @@ def val_patches(n_patches=16, seed=123, P=1024, noise_h=0.0, clouds=None):
 
 
 def brep_clouds(split, family="parts"):
-    """The B-rep pool of a split: the family's cached generated parts, with the real STEP parts in the main one."""
-    try:
-        import brep_pool
-    except ImportError:
-        return []
-    return brep_pool.load_split(split, real=family == "parts", family=family)
+    """The B-rep pool of a split: the family's cached generated parts, with the real STEP parts in the main one. A
+    pool with nothing in it is an error naming the commands that build it, never a group silently dropped."""
+    import brep_pool
+
+    clouds = brep_pool.load_split(split, real=family == "parts", family=family)
+    if not clouds:
+        build = ("OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_parts.py --seeds 0:1000 and "
+                 "python3 models/training/brep.py" if family == "parts"
+                 else "python3 models/training/brep_parts.py --family sheets --seeds 0:300")
+        sys.exit(f"--{'brep' if family == 'parts' else 'sheets'}-weight: no {family} cached for {split} ({build})")
+    return clouds
 
 
 def drop_history_after(path, step):
@@ -213,13 +220,11 @@ def training_data(a):
     if a.brep_weight > 0:
         groups.append((packed["brep"] if a.pack else brep_clouds("train"), a.brep_weight))
     if a.sheets_weight > 0 and not a.pack:
-        sheets = brep_clouds("train", family="sheets")
-        if not sheets:
-            sys.exit("--sheets-weight: no thin-walled parts cached (brep_parts.py --family sheets --seeds 0:300)")
-        groups.append((sheets, a.sheets_weight))
+        groups.append((brep_clouds("train", family="sheets"), a.sheets_weight))
     if a.dense > 0 and not a.pack:
         groups.append(([data.load_cloud(m, n=DENSE_POINTS) for m in data.TRAIN_IDS], a.dense))
-    groups = [(g, wt) for g, wt in groups if g]
+    if a.pack and not all(g for g, _ in groups):
+        sys.exit(f"{a.pack}: the pack holds no clouds of a group asked for (python3 models/training/gpu_pack.py)")
     groups[0] = (abc, 1.0 - sum(wt for _, wt in groups[1:]))
     clouds = [c for g, _ in groups for c in g]
     w = [wt / len(g) for g, wt in groups for _ in g]
