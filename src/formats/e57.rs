@@ -253,6 +253,17 @@ fn written(e: e57::Error) -> Error {
     Error::Internal(format!("writing E57: {e}"))
 }
 
+/// A scan the file holds but the `e57` crate will not write back (a prototype it refuses: one of the return
+/// fields without the other, say): the file is fine, its answer has to come in another format.
+fn unwritable(scan: usize, e: e57::Error) -> Error {
+    Error::InvalidParameter {
+        name: "output",
+        message: format!(
+            "scan {scan} of this E57 cannot be written back as E57 ({e}); ask for the answer as PLY, LAS or PCD"
+        ),
+    }
+}
+
 fn register_ours<T: Read + Write + Seek>(writer: &mut E57Writer<T>) -> Result<()> {
     writer.register_extension(Extension::new(NORMALS_NAMESPACE, NORMALS_URL)).map_err(written)?;
     writer.register_extension(Extension::new(GEOATTN_NAMESPACE, GEOATTN_URL)).map_err(written)
@@ -298,7 +309,7 @@ fn encode_over<T: Read + Write + Seek>(bytes: &[u8], cloud: &Annotated<'_>, out:
         let mut prototype: Vec<Record> = kept.iter().map(|&i| standard_range(pc.prototype[i].clone())).collect();
         prototype.extend(added.iter().cloned());
         let guid = pc.guid.clone().unwrap_or_else(|| new_guid("scan"));
-        let mut scan = writer.add_pointcloud(&guid, prototype).map_err(written)?;
+        let mut scan = writer.add_pointcloud(&guid, prototype).map_err(|e| unwritable(s, e))?;
         scan.set_name(pc.name.clone());
         scan.set_description(pc.description.clone());
         scan.set_original_guids(pc.original_guids.clone());
