@@ -62,6 +62,11 @@ def test_binary_ply_with_faces_first_big_endian_and_doubles(tmp_path):
     rows["x"], rows["y"], rows["z"], rows["id"] = PTS[:, 0], PTS[:, 1], PTS[:, 2], 5
     (tmp_path / "b.ply").write_bytes(head + faces + rows.tobytes())
     np.testing.assert_array_equal(read_cloud(tmp_path / "b.ply"), PTS)
+    # Doubles stay doubles: coordinates far from zero keep their millimetres (float32 steps by 0.5 m at 6.7e6).
+    rows["y"] = 6.7e6 + np.arange(4) * 1e-3
+    (tmp_path / "far.ply").write_bytes(head + faces + rows.tobytes())
+    far = read_cloud(tmp_path / "far.ply")
+    assert far.dtype == np.float64 and np.array_equal(far[:, 1], rows["y"].astype(np.float64))
     (tmp_path / "cut.ply").write_bytes(head + faces + rows.tobytes()[:-5])
     with pytest.raises(ply.PlyError):
         read_cloud(tmp_path / "cut.ply")

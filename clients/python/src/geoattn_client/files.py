@@ -26,7 +26,8 @@ ANSWERED_AS = {".ply": ply.MEDIA_TYPE, **scanner.MEDIA_TYPES}
 
 
 def read_cloud(path: PathLike) -> npt.NDArray[np.float32] | npt.NDArray[np.float64]:
-    """The (N, 3) float32 points (float64 for the scanner files) of a `.ply` (ASCII or binary), `.npy` ((N, 3), or (N, k > 3) whose first
+    """The (N, 3) float32 points (float64 for the scanner files and a PLY of double coordinates) of a `.ply` (ASCII
+    or binary), `.npy` ((N, 3), or (N, k > 3) whose first
     three columns are x, y, z) or `.xyz`/`.txt`/`.pts`/`.csv` file (one point per line, x y z first,
     separated by spaces or commas; lines starting with `#` are skipped), or of a scanner file: `.e57` (every
     scan, its pose applied, in the file's frame; points the file marks invalid left out), `.las`/`.laz` (scale

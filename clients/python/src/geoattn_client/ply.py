@@ -150,12 +150,17 @@ def _decode_ascii(body: bytes, elements: list[_Element]) -> dict[str, npt.NDArra
     raise AssertionError("unreachable")
 
 
-def points_of(vertex: dict[str, npt.NDArray[np.generic]]) -> npt.NDArray[np.float32]:
-    """The (N, 3) float32 x, y, z columns of a decoded vertex element."""
+def points_of(vertex: dict[str, npt.NDArray[np.generic]]) -> npt.NDArray[np.float32] | npt.NDArray[np.float64]:
+    """The (N, 3) x, y, z columns of a decoded vertex element: float64 where the file keeps them in double (as
+    the server writes a cloud whose coordinates are far from zero), float32 otherwise."""
     try:
-        return np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1).astype(np.float32)
+        columns = [vertex["x"], vertex["y"], vertex["z"]]
     except KeyError as e:
         raise PlyError(f"the vertex element has no {e.args[0]!r} property") from None
+    stacked = np.stack(columns, axis=1)
+    if any(c.dtype == np.float64 for c in columns):
+        return stacked.astype(np.float64)
+    return stacked.astype(np.float32)
 
 
 def encode(points: npt.ArrayLike, normals: npt.ArrayLike | None = None, sharp: npt.ArrayLike | None = None,
