@@ -57,6 +57,11 @@ impl Coordinates {
         None
     }
 
+    /// Scan `s`'s, which it must have.
+    fn of_scan(s: usize, pc: &e57::PointCloud) -> Result<Self> {
+        Self::of(&pc.prototype).ok_or_else(|| bad(format!("scan {s} has neither cartesian nor spherical coordinates")))
+    }
+
     /// The point in its scan's own frame, or `None` where the file says its coordinates mean nothing.
     fn read(&self, prototype: &[Record], values: &[RecordValue]) -> Result<Option<[f64; 3]>> {
         let value = |i: usize| -> Result<f64> {
@@ -157,8 +162,7 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
     // The first point's, in the file's frame: a file may keep far coordinates in its points or in its poses.
     let mut origin = None;
     for (s, pc) in scans.iter().enumerate() {
-        let coordinates = Coordinates::of(&pc.prototype)
-            .ok_or_else(|| bad(format!("scan {s} has neither cartesian nor spherical coordinates")))?;
+        let coordinates = Coordinates::of_scan(s, pc)?;
         let pose = Pose::of(pc.transform.as_ref());
         sensors.push(pose.translation);
         for values in reader.pointcloud_raw(pc).map_err(bad)? {
@@ -302,8 +306,7 @@ fn encode_over<T: Read + Write + Seek>(bytes: &[u8], cloud: &Annotated<'_>, out:
     let added = prediction_records(cloud);
     let mut next = 0usize;
     for (s, pc) in reader.pointclouds().iter().enumerate() {
-        let coordinates = Coordinates::of(&pc.prototype)
-            .ok_or_else(|| bad(format!("scan {s} has neither cartesian nor spherical coordinates")))?;
+        let coordinates = Coordinates::of_scan(s, pc)?;
         let pose = Pose::of(pc.transform.as_ref());
         let kept: Vec<usize> = (0..pc.prototype.len()).filter(|&i| !is_prediction(&pc.prototype[i].name)).collect();
         let mut prototype: Vec<Record> = kept.iter().map(|&i| standard_range(pc.prototype[i].clone())).collect();
@@ -378,40 +381,14 @@ fn copy_image<R: Read + Seek, W: Read + Write + Seek>(
     writer: &mut E57Writer<W>,
     image: &Image,
 ) -> Result<()> {
-    let mut blob = |b: &e57::Blob| -> Result<Vec<u8>> {
-        let mut data = Vec::new();
-        reader.blob(b, &mut data).map_err(bad)?;
-        Ok(data)
-    };
-    let visual = match &image.visual_reference {
-        Some(v) => Some((
-            v.blob.format.clone(),
-            blob(&v.blob.data)?,
-            v.mask.as_ref().map(&mut blob).transpose()?,
-            v.properties.clone(),
-        )),
-        None => None,
-    };
-    let projection = match &image.projection {
-        Some(Projection::Pinhole(p)) => Some(Projected::Pinhole(
-            p.blob.format.clone(),
-            blob(&p.blob.data)?,
-            p.mask.as_ref().map(&mut blob).transpose()?,
-            p.properties.clone(),
-        )),
-        Some(Projection::Spherical(p)) => Some(Projected::Spherical(
-            p.blob.format.clone(),
-            blob(&p.blob.data)?,
-            p.mask.as_ref().map(&mut blob).transpose()?,
-            p.properties.clone(),
-        )),
-        Some(Projection::Cylindrical(p)) => Some(Projected::Cylindrical(
-            p.blob.format.clone(),
-            blob(&p.blob.data)?,
-            p.mask.as_ref().map(&mut blob).transpose()?,
-            p.properties.clone(),
-        )),
-        None => None,
+    // A representation's image and mask as read, for the writer's `add_*` to take as readers.
+    let mut blobs = |image: &e57::Blob, mask: Option<&e57::Blob>| -> Result<(Vec<u8>, Option<Vec<u8>>)> {
+        let mut read = |b: &e57::Blob| -> Result<Vec<u8>> {
+            let mut data = Vec::new();
+            reader.blob(b, &mut data).map_err(bad)?;
+            Ok(data)
+        };
+        Ok((read(image)?, mask.map(&mut read).transpose()?))
     };
     let guid = image.guid.clone().unwrap_or_else(|| new_guid("image"));
     let mut w = writer.add_image(&guid).map_err(written)?;
@@ -439,18 +416,27 @@ fn copy_image<R: Read + Seek, W: Read + Write + Seek>(
     if let Some(v) = &image.sensor_serial {
         w.set_sensor_serial(v);
     }
-    if let Some((format, data, m, properties)) = visual {
-        with_mask(&m, |m| w.add_visual_reference(format, &mut &data[..], properties, m)).map_err(written)?;
+    if let Some(v) = &image.visual_reference {
+        let (data, mask) = blobs(&v.blob.data, v.mask.as_ref())?;
+        let format = v.blob.format.clone();
+        with_mask(&mask, |m| w.add_visual_reference(format, &mut &data[..], v.properties.clone(), m))
+            .map_err(written)?;
     }
-    match projection {
-        Some(Projected::Pinhole(format, data, m, properties)) => {
-            with_mask(&m, |m| w.add_pinhole(format, &mut &data[..], properties, m))
+    match &image.projection {
+        Some(Projection::Pinhole(p)) => {
+            let (data, mask) = blobs(&p.blob.data, p.mask.as_ref())?;
+            let format = p.blob.format.clone();
+            with_mask(&mask, |m| w.add_pinhole(format, &mut &data[..], p.properties.clone(), m))
         }
-        Some(Projected::Spherical(format, data, m, properties)) => {
-            with_mask(&m, |m| w.add_spherical(format, &mut &data[..], properties, m))
+        Some(Projection::Spherical(p)) => {
+            let (data, mask) = blobs(&p.blob.data, p.mask.as_ref())?;
+            let format = p.blob.format.clone();
+            with_mask(&mask, |m| w.add_spherical(format, &mut &data[..], p.properties.clone(), m))
         }
-        Some(Projected::Cylindrical(format, data, m, properties)) => {
-            with_mask(&m, |m| w.add_cylindrical(format, &mut &data[..], properties, m))
+        Some(Projection::Cylindrical(p)) => {
+            let (data, mask) = blobs(&p.blob.data, p.mask.as_ref())?;
+            let format = p.blob.format.clone();
+            with_mask(&mask, |m| w.add_cylindrical(format, &mut &data[..], p.properties.clone(), m))
         }
         None => Ok(()),
     }
@@ -461,12 +447,6 @@ fn copy_image<R: Read + Seek, W: Read + Write + Seek>(
 fn with_mask<T>(mask: &Option<Vec<u8>>, f: impl FnOnce(Option<&mut dyn Read>) -> T) -> T {
     let mut mask = mask.as_deref();
     f(mask.as_mut().map(|m| m as &mut dyn Read))
-}
-
-enum Projected {
-    Pinhole(e57::ImageFormat, Vec<u8>, Option<Vec<u8>>, e57::PinholeImageProperties),
-    Spherical(e57::ImageFormat, Vec<u8>, Option<Vec<u8>>, e57::SphericalImageProperties),
-    Cylindrical(e57::ImageFormat, Vec<u8>, Option<Vec<u8>>, e57::CylindricalImageProperties),
 }
 
 /// A GUID for something geoattn writes that had none: unique per process and call.
