@@ -46,17 +46,19 @@ class GrpcTransport:
 
     def predict(self, request: PredictRequest, progress: ProgressCallback | None) -> Prediction:
         check_orient(request)
-        message = _message(request.points, request)
-        size = message.ByteSize()
-        report(progress, "upload", 0, size)
+        return _prediction(self._predict(_message(request.points, request), progress), request)
+
+    def _predict(self, message: pb.PredictRequest, progress: ProgressCallback | None) -> pb.PredictResponse:
+        """One `Predict` call, its progress reported (a message goes whole: upload, processing, download)."""
+        report(progress, "upload", 0, message.ByteSize())
         try:
-            answer = self._stub.Predict(message, metadata=self._metadata, timeout=self._timeout)
+            answer: pb.PredictResponse = self._stub.Predict(message, metadata=self._metadata, timeout=self._timeout)
         except grpc.RpcError as e:
             raise rpc_error(e) from None
         report(progress, "processing", 0, None)
         received = answer.ByteSize()
         report(progress, "download", received, received)
-        return _prediction(answer, request)
+        return answer
 
     def stream_scan(self, frames: Iterable[PointsLike | ScanFrame], request: PredictRequest,
                     scan_id: str | None, accumulate: bool, raise_errors: bool) -> Iterator[ScanResult]:
@@ -105,7 +107,6 @@ class GrpcTransport:
         if failure:
             raise failure[0]
 
-
     def predict_file(self, request: PredictRequest, body: bytes, content_type: str, answer_type: str | None,
                      progress: ProgressCallback | None) -> tuple[Prediction, bytes | None]:
         """One `Predict` of a file sent whole: the prediction, and the answer file when `answer_type` names one."""
@@ -114,14 +115,7 @@ class GrpcTransport:
         message.file = body
         message.file_type = content_type
         message.answer_file_type = answer_type or ""
-        size = message.ByteSize()
-        report(progress, "upload", 0, size)
-        try:
-            answer = self._stub.Predict(message, metadata=self._metadata, timeout=self._timeout)
-        except grpc.RpcError as e:
-            raise rpc_error(e) from None
-        received = answer.ByteSize()
-        report(progress, "download", received, received)
+        answer = self._predict(message, progress)
         return _prediction(answer, request), (answer.file if answer_type else None)
 
 
