@@ -19,6 +19,7 @@ use crate::engine::{Head, LearnedModel, ModelCard, Task};
 use crate::error::{Error, Result};
 use crate::geometry::knn::{KnnIndex, all_nearest_cancellable};
 use crate::geometry::merge::{merge_normals, merge_scalar, patch_weights};
+use crate::geometry::orient::SharpLabels;
 use crate::geometry::refine::{NEIGHBOURS, refine_normals};
 use crate::geometry::rotation::{Rotation, ensemble};
 use crate::geometry::tiling::{Tiling, TilingParams, tile_around};
@@ -329,7 +330,7 @@ impl Finish {
         let answered = self.answered;
         let mut orient_confidence = None;
         if let Some(n) = normals.as_mut() {
-            let probability = probability.as_deref().map(|p| &p[..answered]);
+            let probability = probability.as_deref().map(|p| SharpLabels::same(&p[..answered]));
             orient_confidence = apply_orient(&pts[..answered], &mut n[..answered], probability, self.how, None, stop)?;
         }
         Ok(Finished { normals, probability, orient_confidence, mean, refine, orient: t.elapsed() })

@@ -200,7 +200,7 @@ impl Pipeline {
 fn apply_orient(
     points: &[Point],
     normals: &mut [Point],
-    sharp_probability: Option<&[f32]>,
+    sharp_probability: Option<orient::SharpLabels>,
     how: Orient,
     known: Option<NearestRows>,
     stop: &Cancel,

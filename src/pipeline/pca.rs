@@ -7,6 +7,7 @@ use super::{Orient, Outputs, PCA_MODEL, Pipeline, Prediction, Timings, apply_ori
 use crate::cancel::Cancel;
 use crate::error::Result;
 use crate::geometry::knn::KnnIndex;
+use crate::geometry::orient::SharpLabels;
 use crate::geometry::pca::{noise_aware_threshold, pca_cancellable, sharp_probability};
 use crate::geometry::{Point, UnitFrame, gather, morton_order, scatter};
 
@@ -48,12 +49,14 @@ impl Pipeline {
                 let t = Instant::now();
                 let mut confidence = None;
                 if outputs.normals {
-                    // Orientation reads the fixed threshold's labels, which it was tuned with: on a clean part with
-                    // many curved faces the cloud's noise floor lifts the threshold, and the patches orientation joins
-                    // across the fewer sharp points then can flip a whole component (bench/orient_abc.py, 00009724).
+                    // Orientation reads the fixed threshold's labels on a clean cloud, which it was tuned with: on a
+                    // clean part with many curved faces (or a blade thinner than the sampling) the cloud's noise
+                    // floor lifts the threshold, and the patches orientation joins across the fewer sharp points then
+                    // can flip a whole component (bench/orient_abc.py, 00009724). On a noisy cloud the fixed
+                    // threshold calls every point sharp, and the noise-aware labels are what it reads.
                     let fixed = matches!(how, Orient::Consistent).then(|| labels(params.sharp_threshold));
-                    confidence =
-                        apply_orient(&sorted, &mut normals, fixed.as_deref(), how, Some(out.neighbours), stop)?;
+                    let sharp = fixed.as_deref().map(|clean| SharpLabels { clean, noisy: &probability });
+                    confidence = apply_orient(&sorted, &mut normals, sharp, how, Some(out.neighbours), stop)?;
                 }
                 let t_orient = t.elapsed();
                 let t = Instant::now();

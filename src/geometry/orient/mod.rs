@@ -128,7 +128,25 @@ fn orient_towards(points: &[Vec3], normals: &mut [Vec3], viewpoint_of: impl Fn(u
 /// neighbourhood says (`confidence.rs`: a noisy sheet with the outside on both sides, neighbours on its sheet with
 /// the other sign).
 pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probability: Option<&[f32]>) -> Vec<f32> {
-    orient_consistent_with(points, normals, sharp_probability, None, &Cancel::never()).expect("never cancelled")
+    orient_consistent_with(points, normals, sharp_probability.map(SharpLabels::same), None, &Cancel::never())
+        .expect("never cancelled")
+}
+
+/// Each point's sharp probability, as orientation reads it: `clean` on a clean cloud, `noisy` on one it measures as
+/// noisy. They differ where the labels come from a threshold on surface variation (pca's): noise lifts every
+/// point's variation over a threshold that suits a clean part, so labels that mark the sharp points of a clean
+/// cloud call all of a noisy one sharp, and leave orientation no edge it trusts.
+#[derive(Clone, Copy, Debug)]
+pub struct SharpLabels<'a> {
+    pub clean: &'a [f32],
+    pub noisy: &'a [f32],
+}
+
+impl<'a> SharpLabels<'a> {
+    /// The same labels whatever the noise (a network's, trained on noisy clouds too).
+    pub fn same(probability: &'a [f32]) -> Self {
+        Self { clean: probability, noisy: probability }
+    }
 }
 
 /// [`orient_consistent`], reusing `known` neighbour lists (as [`all_nearest`](super::knn::all_nearest) gives them) when they hold at
@@ -138,13 +156,13 @@ pub fn orient_consistent(points: &[Vec3], normals: &mut [Vec3], sharp_probabilit
 pub fn orient_consistent_with(
     points: &[Vec3],
     normals: &mut [Vec3],
-    sharp_probability: Option<&[f32]>,
+    sharp_probability: Option<SharpLabels>,
     known: Option<NearestRows>,
     stop: &Cancel,
 ) -> Result<Vec<f32>, Cancelled> {
     assert_eq!(points.len(), normals.len(), "one normal per point");
     if let Some(s) = sharp_probability {
-        assert_eq!(s.len(), points.len(), "one sharp probability per point");
+        assert!(s.clean.len() == points.len() && s.noisy.len() == points.len(), "one sharp probability per point");
     }
     if points.len() < 2 {
         // A lone point has nothing to be consistent with: its sign is the one it came with.
@@ -157,7 +175,6 @@ pub fn orient_consistent_with(
     let order = morton_order(points);
     let pts = gather(&order, points);
     let mut nrm = gather(&order, normals);
-    let sharp = sharp_probability.map(|s| gather(&order, s));
     let k = NEIGHBOURS.min(points.len() - 1);
     let graph = match known {
         Some(known) if known.k >= k && known.rows.len() == known.k * points.len() => {
@@ -167,6 +184,7 @@ pub fn orient_consistent_with(
     };
     // Every decision below reads the points moved onto their local planes, with the noise they carry measured.
     let noise::Denoised { points: pts, tolerance, band } = noise::denoise(pts, &nrm, &graph.knn, graph.k);
+    let sharp = sharp_probability.map(|s| gather(&order, if tolerance > 0.0 { s.noisy } else { s.clean }));
     let t_graph = t.elapsed();
     stop.check()?;
     let exterior::Outside { views: outside, spacing } =

@@ -75,6 +75,7 @@ pub(super) fn merge_patches(mut votes: Vec<HashMap<u32, Vote>>, sizes: &[u32], o
     let mut initial = initial.into_iter().peekable();
     let mut heap: BinaryHeap<(u32, u32, u32)> = BinaryHeap::new();
     let mut alive = vec![true; out + 1];
+    let total: u64 = sizes.iter().map(|&s| s as u64).sum();
     loop {
         let strongest = match (initial.peek(), heap.peek()) {
             (Some(i), Some(h)) if h > i => heap.pop(),
@@ -98,7 +99,21 @@ pub(super) fn merge_patches(mut votes: Vec<HashMap<u32, Vote>>, sizes: &[u32], o
         let (keep, gone) = if votes[a].len() >= votes[b].len() { (a, b) } else { (b, a) };
         let flip = v.sum < 0.0;
         patch_forest.union(keep, gone, flip);
-        groups.join(keep, gone, v);
+        let turned = groups.join(keep, gone, v);
+        // The decisions that turn a sizeable share of the cloud: where a region answered with the wrong sign comes from.
+        if turned.points.saturating_mul(100) >= total && turned.points != u64::MAX {
+            tracing::debug!(
+                turned = turned.points,
+                other = turned.other,
+                with_outside = turned.other == u64::MAX,
+                flip,
+                sum = v.sum,
+                weight = v.weight,
+                count = v.count,
+                confidence = turned.confidence,
+                "orientation decision"
+            );
+        }
         alive[gone] = false;
         let moved = std::mem::take(&mut votes[gone]);
         votes[keep].remove(&(gone as u32));
@@ -121,6 +136,13 @@ pub(super) fn merge_patches(mut votes: Vec<HashMap<u32, Vote>>, sizes: &[u32], o
     Merged { forest: patch_forest, confidence: groups.weakest_per_leaf(out) }
 }
 
+/// The side of a decision that it turned: its points, the other side's, and the decision's confidence.
+struct Turned {
+    points: u64,
+    other: u64,
+    confidence: f32,
+}
+
 /// The merges as a tree: a leaf per patch and the outside, a node per merge, each link holding the confidence of
 /// the decision that turned its side.
 struct Dendrogram {
@@ -140,17 +162,20 @@ impl Dendrogram {
         Self { points, parent: (0..n as u32).collect(), link: vec![1.0; n], group: (0..n as u32).collect() }
     }
 
-    fn join(&mut self, keep: usize, gone: usize, vote: Vote) {
+    /// Joins the groups of `keep` and `gone` by `vote`; returns the side it turned.
+    fn join(&mut self, keep: usize, gone: usize, vote: Vote) -> Turned {
         let (a, b) = (self.group[keep] as usize, self.group[gone] as usize);
         let joined = self.parent.len();
-        let turned = if self.points[a] <= self.points[b] { a } else { b };
+        let (turned, other) = if self.points[a] <= self.points[b] { (a, b) } else { (b, a) };
         self.link[turned] = vote.confidence(self.points[turned]);
+        let side = Turned { points: self.points[turned], other: self.points[other], confidence: self.link[turned] };
         self.parent[a] = joined as u32;
         self.parent[b] = joined as u32;
         self.points.push(self.points[a].saturating_add(self.points[b]));
         self.parent.push(joined as u32);
         self.link.push(1.0);
         self.group[keep] = joined as u32;
+        side
     }
 
     /// For each of the first `leaves` nodes, the smallest link on its way to its root.

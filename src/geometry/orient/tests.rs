@@ -370,3 +370,64 @@ fn viewpoint_confidence_is_how_squarely_a_normal_faces_the_sensor() {
     let tangent = orient_towards_viewpoint(&[[0.0; 3]], &mut [[1.0, 0.0, 0.0]], [0.0, 0.0, 2.0]);
     assert_eq!(tangent, [0.0]);
 }
+
+/// Orients scrambled `truth` normals with `sharp` labels and returns the outward share.
+fn outward_with_labels(points: &[Vec3], truth: &[Vec3], sharp: SharpLabels, rng: &mut Rng) -> (Vec<Vec3>, f64) {
+    let mut normals = scrambled(truth, rng);
+    orient_consistent_with(points, &mut normals, Some(sharp), None, &Cancel::never()).unwrap();
+    let good = normals.iter().zip(truth).filter(|(n, t)| dot(**n, **t) > 0.0).count();
+    (normals, good as f64 / points.len() as f64)
+}
+
+#[test]
+fn a_noisy_cloud_is_read_through_its_noisy_labels_and_a_clean_one_through_its_clean_ones() {
+    let mut rng = Rng(14);
+    // 1500 points per unit area: spacing h ≈ 0.026, and noise of half of it, which orientation reads as noise.
+    let (clean, truth) = box_cloud([1.0, 1.0, 1.0], 1500.0, None, &mut rng);
+    let noisy = with_noise(&clean, 0.013, &mut rng);
+    let (none, all) = (vec![0.0; clean.len()], vec![1.0; clean.len()]);
+    for (points, read, unread) in [(&clean, &none, &all), (&noisy, &none, &all)] {
+        let labels = if points == &clean {
+            SharpLabels { clean: read, noisy: unread }
+        } else {
+            SharpLabels { clean: unread, noisy: read }
+        };
+        let (by_both, _) = outward_with_labels(points, &truth, labels, &mut Rng(15));
+        let (by_read, _) = outward_with_labels(points, &truth, SharpLabels::same(read), &mut Rng(15));
+        let differ = by_both.iter().zip(&by_read).filter(|(a, b)| a != b).count();
+        assert_eq!(differ, 0, "{differ} of {} normals differ (noisy: {})", points.len(), points != &clean);
+    }
+}
+
+#[test]
+fn pca_labels_of_a_noisy_part_leave_orientation_edges_to_trust() {
+    use crate::geometry::pca::{PcaParams, noise_aware_threshold, pca, sharp_probability};
+    // Spacing h ≈ 0.026 (1500 points per unit area); noise of half of it lifts every point's surface variation over
+    // the fixed threshold, which then calls the whole cloud sharp. Read so, these parts orient anywhere from 0.2 to
+    // 0.96 from one draw of the noise to the next; through the noise-aware labels they hold.
+    for seed in 16..22 {
+        let mut rng = Rng(seed);
+        let plate = box_cloud([1.0, 1.0, 0.06], 1500.0, None, &mut rng);
+        let (stacked, stacked_truth, _) = stacked_boxes(&mut rng);
+        for (name, (p, truth), least) in [("plate", plate, 0.9), ("stacked boxes", (stacked, stacked_truth), 0.95)] {
+            let p = with_noise(&p, 0.013, &mut rng);
+            let params = PcaParams::default();
+            let out = pca(&p, &KnnIndex::new(&p), params.k);
+            let labels = |t: f32| out.surface_variation.iter().map(|&s| sharp_probability(s, t)).collect::<Vec<f32>>();
+            let fixed = labels(params.sharp_threshold);
+            let aware = labels(noise_aware_threshold(&out.surface_variation, &params));
+            let sharp_share = fixed.iter().filter(|&&s| s >= 0.5).count() as f64 / fixed.len() as f64;
+            assert!(sharp_share > 0.9, "the fixed threshold calls {sharp_share} of the noisy {name} sharp");
+            // pca's normals, with the truth's signs (scrambled again before orienting).
+            let unoriented: Vec<Vec3> = out
+                .normals
+                .iter()
+                .zip(&truth)
+                .map(|(&n, &t)| if dot(n, t) < 0.0 { n.map(|c| -c) } else { n })
+                .collect();
+            let labels = SharpLabels { clean: &fixed, noisy: &aware };
+            let (_, outward) = outward_with_labels(&p, &unoriented, labels, &mut rng);
+            assert!(outward >= least, "{name}, seed {seed}: {outward}");
+        }
+    }
+}
