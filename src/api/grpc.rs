@@ -6,17 +6,16 @@
 use std::future::Future;
 use std::net::SocketAddr;
 use std::ops::Range;
-use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use futures::{Stream, StreamExt as _};
+use futures::StreamExt as _;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::auth::ApiKey;
 use super::grpc_gate::{GrpcGateLayer, caller_fault};
 use super::grpc_handshake::PrefaceTimeouts;
-use super::grpc_streaming::{StreamLimits, answer_in_order, delivered};
+use super::grpc_streaming::{StreamLimits, StreamOf, answer_in_order, delivered};
 use super::kserve::grpc::InferenceService;
 use super::serving::Serving;
 use super::status::{code_name, grpc_code, to_status};
@@ -295,8 +294,6 @@ impl PointCloudService {
         }
     }
 }
-
-type StreamOf<T> = Pin<Box<dyn Stream<Item = std::result::Result<T, Status>> + Send + 'static>>;
 
 #[tonic::async_trait]
 impl pb::point_cloud_service_server::PointCloudService for PointCloudService {

@@ -24,6 +24,9 @@ use tonic::Status;
 use super::status::to_status;
 use crate::error::Error;
 
+/// The answers of a streaming call, as tonic's server traits name them.
+pub type StreamOf<T> = Pin<Box<dyn Stream<Item = std::result::Result<T, Status>> + Send + 'static>>;
+
 /// What bounds one streaming call: its messages answered at once, and the silence it may keep.
 #[derive(Debug, Clone, Copy)]
 pub struct StreamLimits {

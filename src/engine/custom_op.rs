@@ -1,17 +1,22 @@
-//! The server's kernels as ONNX Runtime custom operators, declared one way: each says its name (the node type
-//! [`super::graph_rewrite`] writes), its input and output types, and makes one node's compute function when the
+//! The server's kernels as ONNX Runtime custom operators, declared one way: each has a [`Signature`] (the node type
+//! [`super::graph_rewrite`] writes, its input and output types) and makes one node's compute function when the
 //! session is created, reading and checking the node's attributes there, once; [`Registered`] is the `Operator`
 //! ONNX Runtime sees, and puts the operator's name in front of every error it answers.
 
 use ort::operator::{BoxedKernel, ComputeContext, KernelContext, Operator, OperatorInput, OperatorOutput};
 use ort::value::{TensorElementType, ValueRef, ValueRefMut};
 
+/// An operator's node type in the rewritten graphs and its inputs' and outputs' element types, all required.
+#[derive(Debug, Clone, Copy)]
+pub struct Signature {
+    pub name: &'static str,
+    pub inputs: &'static [TensorElementType],
+    pub outputs: &'static [TensorElementType],
+}
+
 /// One of the server's kernels.
 pub trait CustomOp: Send + Sync + 'static {
-    /// The node type in the rewritten graphs.
-    fn name(&self) -> &'static str;
-    fn inputs(&self) -> Vec<TensorElementType>;
-    fn outputs(&self) -> Vec<TensorElementType>;
+    fn signature(&self) -> Signature;
     /// One node's compute, its attributes read from `attributes` and checked here: a node without one it needs
     /// fails the session's creation, not each run.
     fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String>;
@@ -47,19 +52,19 @@ impl<T: CustomOp> Operator for Registered<T> {
     type Kernel<'attr> = BoxedKernel<'attr>;
 
     fn name(&self) -> &str {
-        self.0.name()
+        self.0.signature().name
     }
 
     fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        self.0.inputs().into_iter().map(OperatorInput::required)
+        self.0.signature().inputs.iter().map(|&t| OperatorInput::required(t))
     }
 
     fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        self.0.outputs().into_iter().map(OperatorOutput::required)
+        self.0.signature().outputs.iter().map(|&t| OperatorOutput::required(t))
     }
 
     fn create_kernel<'attr>(&self, attributes: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
-        let name = self.0.name();
+        let name = self.0.signature().name;
         let mut compute = self.0.kernel(attributes).map_err(|m| ort::Error::new(format!("{name}: {m}")))?;
         Ok(Box::new(move |ctx: &ComputeContext| compute(ctx).map_err(|e| ort::Error::new(format!("{name}: {e}")))))
     }

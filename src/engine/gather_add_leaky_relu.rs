@@ -9,9 +9,9 @@
 //! with a direct path for the networks' case: rows [P, k, C] plus one row [P, 1, C] per point.
 
 use ort::operator::{ComputeContext, KernelContext};
-use ort::value::TensorElementType;
+use ort::value::TensorElementType::{Float32, Int64};
 
-use super::custom_op::{Compute, CustomOp, fail, input, output};
+use super::custom_op::{Compute, CustomOp, Signature, fail, input, output};
 
 use super::tensor_shapes::{View, broadcast, broadcast_map, gather_reshaped, gathered_shape, reshape, row_of};
 
@@ -73,22 +73,14 @@ pub fn gather_add_leaky_relu(
 pub struct GatherAddLeakyRelu;
 
 impl GatherAddLeakyRelu {
-    /// The operator's type in the graphs [`super::graph_rewrite`] writes.
-    pub const NAME: &'static str = "GatherAddLeakyRelu";
+    /// The operator's node type (which [`super::graph_rewrite`] writes) and types.
+    pub const SIGNATURE: Signature =
+        Signature { name: "GatherAddLeakyRelu", inputs: &[Float32, Int64, Int64, Float32], outputs: &[Float32] };
 }
 
 impl CustomOp for GatherAddLeakyRelu {
-    fn name(&self) -> &'static str {
-        Self::NAME
-    }
-
-    fn inputs(&self) -> Vec<TensorElementType> {
-        use TensorElementType::{Float32, Int64};
-        vec![Float32, Int64, Int64, Float32]
-    }
-
-    fn outputs(&self) -> Vec<TensorElementType> {
-        vec![TensorElementType::Float32]
+    fn signature(&self) -> Signature {
+        Self::SIGNATURE
     }
 
     fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {

@@ -15,9 +15,9 @@
 //! point. The model files keep the standard nodes; the loader fuses them ([`super::graph_rewrite`]).
 
 use ort::operator::{ComputeContext, KernelContext};
-use ort::value::TensorElementType;
+use ort::value::TensorElementType::{self, Float32, Int64};
 
-use super::custom_op::{Compute, CustomOp, fail, input, output, required_i64};
+use super::custom_op::{Compute, CustomOp, Signature, fail, input, output, required_i64};
 
 use super::tensor_shapes::{
     View, axis_of, broadcast, broadcast_map, gather_reshaped, gathered_shape, max_nan, reduce_axis, reshape, row_of,
@@ -205,21 +205,10 @@ fn row_sum(g: &[f32], o: &[f32], term: impl Fn(f32, f32) -> f32) -> f32 {
 pub struct GatherReduce(pub Reduction);
 
 impl CustomOp for GatherReduce {
-    fn name(&self) -> &'static str {
-        self.0.op_type()
-    }
-
-    fn inputs(&self) -> Vec<TensorElementType> {
-        use TensorElementType::{Float32, Int64};
-        let mut inputs = vec![Float32, Int64, Int64];
-        if self.0.takes_other() {
-            inputs.push(Float32);
-        }
-        inputs
-    }
-
-    fn outputs(&self) -> Vec<TensorElementType> {
-        vec![TensorElementType::Float32]
+    fn signature(&self) -> Signature {
+        let inputs: &[TensorElementType] =
+            if self.0.takes_other() { &[Float32, Int64, Int64, Float32] } else { &[Float32, Int64, Int64] };
+        Signature { name: self.0.op_type(), inputs, outputs: &[Float32] }
     }
 
     fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {

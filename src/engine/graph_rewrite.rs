@@ -94,7 +94,7 @@ pub fn for_cpu_with(model: &[u8], made: &[Rewrite]) -> Result<Option<Vec<u8>>, S
     let mut rewritten = false;
     if made.contains(&Rewrite::NeighbourSelection) {
         for node in graph.node.iter_mut().filter(|n| is_unsorted_last_axis_top_k(n)) {
-            node.op_type = Some(RowTopK::NAME.into());
+            node.op_type = Some(RowTopK::SIGNATURE.name.into());
             node.domain = Some(DOMAIN.into());
             node.attribute.clear();
             rewritten = true;
@@ -293,7 +293,7 @@ fn edge_activations(w: &Wiring) -> Vec<Fusion> {
         let (gn, rn) = (&g.node[gather], &g.node[reshape]);
         let input = vec![gn.input[0].clone(), gn.input[1].clone(), rn.input[1].clone(), addend.clone()];
         let alpha = leaky.attribute.iter().filter(|a| a.name.as_deref() == Some("alpha")).cloned().collect();
-        let node = custom_node(GatherAddLeakyRelu::NAME, leaky, input, alpha);
+        let node = custom_node(GatherAddLeakyRelu::SIGNATURE.name, leaky, input, alpha);
         fusions.push(Fusion { last: l, node, earlier: vec![add, reshape, gather] });
     }
     fusions
@@ -363,11 +363,11 @@ fn weighted_maxima(w: &Wiring) -> Vec<Fusion> {
         let attribute = vec![int_attribute_proto("axis", axis)];
         match w.made_by(&reduce.input[0], "Mul", 2) {
             Some(mul) => {
-                let node = custom_node(MulMax::NAME, reduce, g.node[mul].input.clone(), attribute);
+                let node = custom_node(MulMax::SIGNATURE.name, reduce, g.node[mul].input.clone(), attribute);
                 fusions.push(Fusion { last: l, node, earlier: vec![mul] });
             }
             None => {
-                let node = custom_node(AxisMax::NAME, reduce, vec![reduce.input[0].clone()], attribute);
+                let node = custom_node(AxisMax::SIGNATURE.name, reduce, vec![reduce.input[0].clone()], attribute);
                 fusions.push(Fusion { last: l, node, earlier: vec![] });
             }
         }

@@ -6,9 +6,9 @@
 //! reduced over k. The model files keep the two standard nodes; the loader fuses them ([`super::graph_rewrite`]).
 
 use ort::operator::{ComputeContext, KernelContext};
-use ort::value::TensorElementType;
+use ort::value::TensorElementType::Float32;
 
-use super::custom_op::{Compute, CustomOp, fail, input, output, required_i64};
+use super::custom_op::{Compute, CustomOp, Signature, fail, input, output, required_i64};
 
 use super::tensor_shapes::{View, axis_of, broadcast, broadcast_map, max_nan, reduce_axis, without};
 
@@ -86,21 +86,13 @@ pub fn axis_max(a: View<f32>, axis: i64, out: &mut [f32]) -> Result<(), String> 
 pub struct MulMax;
 
 impl MulMax {
-    /// The operator's type in the graphs [`super::graph_rewrite`] writes.
-    pub const NAME: &'static str = "MulMax";
+    /// The operator's node type (which [`super::graph_rewrite`] writes) and types.
+    pub const SIGNATURE: Signature = Signature { name: "MulMax", inputs: &[Float32, Float32], outputs: &[Float32] };
 }
 
 impl CustomOp for MulMax {
-    fn name(&self) -> &'static str {
-        Self::NAME
-    }
-
-    fn inputs(&self) -> Vec<TensorElementType> {
-        vec![TensorElementType::Float32, TensorElementType::Float32]
-    }
-
-    fn outputs(&self) -> Vec<TensorElementType> {
-        vec![TensorElementType::Float32]
+    fn signature(&self) -> Signature {
+        Self::SIGNATURE
     }
 
     fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {
@@ -121,21 +113,13 @@ impl CustomOp for MulMax {
 pub struct AxisMax;
 
 impl AxisMax {
-    /// The operator's type in the graphs [`super::graph_rewrite`] writes.
-    pub const NAME: &'static str = "AxisMax";
+    /// The operator's node type (which [`super::graph_rewrite`] writes) and types.
+    pub const SIGNATURE: Signature = Signature { name: "AxisMax", inputs: &[Float32], outputs: &[Float32] };
 }
 
 impl CustomOp for AxisMax {
-    fn name(&self) -> &'static str {
-        Self::NAME
-    }
-
-    fn inputs(&self) -> Vec<TensorElementType> {
-        vec![TensorElementType::Float32]
-    }
-
-    fn outputs(&self) -> Vec<TensorElementType> {
-        vec![TensorElementType::Float32]
+    fn signature(&self) -> Signature {
+        Self::SIGNATURE
     }
 
     fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {

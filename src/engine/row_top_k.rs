@@ -8,9 +8,9 @@
 
 use ort::operator::{ComputeContext, KernelContext};
 
-use ort::value::TensorElementType;
+use ort::value::TensorElementType::{Float32, Int64};
 
-use super::custom_op::{Compute, CustomOp, fail, input, output};
+use super::custom_op::{Compute, CustomOp, Signature, fail, input, output};
 
 /// The `k` largest of `row` by value, the lower index first among equals (NaN above every number, as
 /// `f32::total_cmp` orders it), written to `values` / `indices` (length `k`) in no particular order. `scratch` is
@@ -136,21 +136,14 @@ fn ordered_bits(v: f32) -> u32 {
 pub struct RowTopK;
 
 impl RowTopK {
-    /// The operator's type in the graphs [`super::graph_rewrite`] writes.
-    pub const NAME: &'static str = "RowTopK";
+    /// The operator's node type (which [`super::graph_rewrite`] writes) and types.
+    pub const SIGNATURE: Signature =
+        Signature { name: "RowTopK", inputs: &[Float32, Int64], outputs: &[Float32, Int64] };
 }
 
 impl CustomOp for RowTopK {
-    fn name(&self) -> &'static str {
-        Self::NAME
-    }
-
-    fn inputs(&self) -> Vec<TensorElementType> {
-        vec![TensorElementType::Float32, TensorElementType::Int64]
-    }
-
-    fn outputs(&self) -> Vec<TensorElementType> {
-        vec![TensorElementType::Float32, TensorElementType::Int64]
+    fn signature(&self) -> Signature {
+        Self::SIGNATURE
     }
 
     fn kernel(&self, _: &KernelContext<'_>) -> Result<Compute, String> {

@@ -1,10 +1,8 @@
 //! KServe v2 over gRPC: `inference.GRPCInferenceService`.
 
 use std::collections::HashMap;
-use std::pin::Pin;
 use std::time::Instant;
 
-use futures::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::{
@@ -12,7 +10,7 @@ use super::{
     output_tensors, parse_orient, parse_refine, parse_rotations, points_from_tensor, predict_request, request_options,
     requested_outputs, resolve_model, response_parameters,
 };
-use crate::api::grpc_streaming::{StreamLimits, answer_in_order, delivered};
+use crate::api::grpc_streaming::{StreamLimits, StreamOf, answer_in_order, delivered};
 use crate::api::proto::inference as pb;
 use crate::api::serving::Serving;
 use crate::api::status::to_status;
@@ -124,8 +122,6 @@ fn string_param(p: &pb::InferParameter) -> Option<&str> {
         _ => None,
     }
 }
-
-type StreamOf<T> = Pin<Box<dyn Stream<Item = std::result::Result<T, Status>> + Send + 'static>>;
 
 #[tonic::async_trait]
 impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceService {
