@@ -13,7 +13,8 @@ the shipped outputs):
 Resumes automatically from models/checkpoints/<name>.pt (weights + Adam + step + RNG states). Appends a row per
 10 steps (and a validation row per --val-every steps, on fixed clean and noisy validation patches) to
 models/training/runs/<name>-history.csv. Weights-only snapshots every --snap-every steps go to
-models/training/cache/snapshots/ (for equal-step comparisons).
+models/training/cache/snapshots/ (for equal-step comparisons). `--run-dir DIR` keeps all three under DIR instead
+(models/training/build.py's builds).
 """
 from __future__ import annotations
 
@@ -42,6 +43,18 @@ FIELDS = (["step", "wall_s", "lr", "loss", "loss_normals", "loss_sharp"] + VAL_K
           + [k.replace("val_", "noisy_") for k in VAL_KEYS] + ["data"])
 VAL_NOISE_H = 0.5  # the noisy evaluation condition of evaluate.py
 DENSE_POINTS = 100_000  # evaluate.py's dense condition
+# The command that builds each cache a data group reads: the message of a run that finds it missing.
+DATA_COMMANDS = {
+    "abc": "python3 models/training/data.py",
+    "dense": ("python3 -c \"import sys; sys.path.insert(0, 'models/training'); import data; "
+              f"[data.load_cloud(m, n={DENSE_POINTS}) for m in data.TRAIN_IDS]\""),
+    "synth": "python3 models/training/synth.py --n 60",
+    "parts": "OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_parts.py --seeds 0:1000",
+    "step": "python3 models/training/brep.py",
+    "sheets": "python3 models/training/brep_parts.py --family sheets --seeds 0:300",
+    "server": "cargo build --release",
+    "pack": "python3 models/training/gpu_pack.py",
+}
 
 
 def losses(n, s, n_gt, s_gt, pos_weight, w=None):
@@ -96,8 +109,7 @@ def synth_clouds(split):
     import synth
 
     if not synth.available(split):
-        sys.exit(f"--synth-weight: no synthetic {split} shapes cached in {synth.SYNTH_DIR} "
-                 "(python3 models/training/synth.py --n 60)")
+        sys.exit(f"--synth-weight: no synthetic {split} shapes cached in {synth.SYNTH_DIR} ({DATA_COMMANDS['synth']})")
     return synth.load_split(split)
 
 
@@ -117,9 +129,8 @@ def brep_clouds(split, family="parts"):
 
     clouds = brep_pool.load_split(split, real=family == "parts", family=family)
     if not clouds:
-        build = ("OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_parts.py --seeds 0:1000 and "
-                 "python3 models/training/brep.py" if family == "parts"
-                 else "python3 models/training/brep_parts.py --family sheets --seeds 0:300")
+        build = (f"{DATA_COMMANDS['parts']} and {DATA_COMMANDS['step']}" if family == "parts"
+                 else DATA_COMMANDS["sheets"])
         sys.exit(f"--{'brep' if family == 'parts' else 'sheets'}-weight: no {family} cached for {split} ({build})")
     return clouds
 
@@ -205,6 +216,57 @@ def add_data_arguments(ap):
                     help="train and validate on the clouds of this gpu_pack.py file instead of the local caches")
 
 
+def missing_brep(a):
+    """missing_data's B-rep groups."""
+    try:
+        import brep
+        import brep_parts
+        import brep_pool
+    except ImportError as e:  # the pool's modules need the CAD kernel even to read its cache
+        return [f"--brep-weight / --sheets-weight: {e} (pip install -r models/training/requirements.txt)"]
+    out = []
+    if a.brep_weight > 0 and not brep_parts.cached_seeds("train", family="parts"):
+        out.append(f"--brep-weight: no generated B-rep train parts cached in {brep_parts.family_dir('parts')} "
+                   f"({DATA_COMMANDS['parts']})")
+    if a.brep_weight > 0 and not all(os.path.exists(brep.step_cache_path(m)) for m in brep_pool.real_ids("train")):
+        out.append(f"--brep-weight: the real STEP train parts are not all labelled in {brep.BREP_DIR} "
+                   f"({DATA_COMMANDS['step']})")
+    if a.sheets_weight > 0 and not brep_parts.cached_seeds("train", family="sheets"):
+        out.append(f"--sheets-weight: no thin-walled train parts cached in {brep_parts.family_dir('sheets')} "
+                   f"({DATA_COMMANDS['sheets']})")
+    return out
+
+
+def missing_data(a):
+    """What the data arguments `a` ask for that is not cached, without loading it: one message per missing cache,
+    each naming its flag and the command that builds it (empty when everything is there). Stricter than a run, which
+    builds the ABC and dense clouds and the STEP parts' labels on demand and takes a B-rep pool of real parts alone:
+    a build (build.py) checked with it has every cache in place before its first step, hours before its last."""
+    if a.pack:  # the groups a pack has no clouds for are train.py's own error (training_data)
+        return [] if os.path.exists(a.pack) else [f"--pack: no file {a.pack} ({DATA_COMMANDS['pack']})"]
+    out = []
+
+    def cached(mid, n=data.N_CLOUD):  # data.load_cloud's cache file
+        return os.path.exists(os.path.join(data.CACHE_DIR, f"cloud_{mid}_{n}_{data.SEED}.npz"))
+    if not all(cached(m) for m in data.TRAIN_IDS + data.VAL_IDS):
+        out.append(f"the ABC clouds: not all cached in {data.CACHE_DIR} ({DATA_COMMANDS['abc']})")
+    if a.dense > 0 and not all(cached(m, DENSE_POINTS) for m in data.TRAIN_IDS):
+        out.append(f"--dense: the training ABC clouds at {DENSE_POINTS} points are not all cached "
+                   f"({DATA_COMMANDS['dense']})")
+    if a.synth_weight > 0:
+        import synth
+        if not synth.available("train"):
+            out.append(f"--synth-weight: no synthetic train shapes cached in {synth.SYNTH_DIR} "
+                       f"({DATA_COMMANDS['synth']})")
+    if a.brep_weight > 0 or a.sheets_weight > 0:
+        out += missing_brep(a)
+    if a.server_patches > 0:
+        import server_patches
+        if not server_patches.available():
+            out.append(f"--server-patches: no release binary {server_patches.BINARY} ({DATA_COMMANDS['server']})")
+    return out
+
+
 def training_data(a):
     """(training ABC clouds, validation clouds or None for the default ones, every training cloud, their sampling
     weights, the data tag, the corruption, the kNN-patch sampler, the BCE pos_weight) of parsed data arguments."""
@@ -224,7 +286,7 @@ def training_data(a):
     if a.dense > 0 and not a.pack:
         groups.append(([data.load_cloud(m, n=DENSE_POINTS) for m in data.TRAIN_IDS], a.dense))
     if a.pack and not all(g for g, _ in groups):
-        sys.exit(f"{a.pack}: the pack holds no clouds of a group asked for (python3 models/training/gpu_pack.py)")
+        sys.exit(f"{a.pack}: the pack holds no clouds of a group asked for ({DATA_COMMANDS['pack']})")
     groups[0] = (abc, 1.0 - sum(wt for _, wt in groups[1:]))
     clouds = [c for g, _ in groups for c in g]
     w = [wt / len(g) for g, wt in groups for _ in g]
@@ -246,7 +308,7 @@ def server_sampler(a, clouds, w, corruption, seed):
     """Patches cut by the server's own cover (`geoattn tile`) from whole clouds corrupted like the rest."""
     import server_patches
     if not server_patches.available():
-        sys.exit(f"--server-patches needs the release binary {server_patches.BINARY} (cargo build --release)")
+        sys.exit(f"--server-patches needs the release binary {server_patches.BINARY} ({DATA_COMMANDS['server']})")
     return server_patches.ServerPatchSampler(clouds, P=a.P, seed=seed, weights=w, corruption=corruption,
                                              band_weight=a.band_weight)
 
@@ -324,6 +386,13 @@ def train_mode(net, head=None):
         getattr(net, HEADS[head]).train()
 
 
+def run_dirs(run_dir=None):
+    """(checkpoints, history, snapshots) directories of a run: train.py --run-dir's, or the default ones."""
+    if run_dir is None:
+        return CKPT_DIR, RUNS_DIR, SNAP_DIR
+    return tuple(os.path.join(run_dir, d) for d in ("checkpoints", "runs", "snapshots"))
+
+
 def save_ckpt(path, net, opt, step, sampler, wall, data_tag, init):
     """`init`: the weights the run started from, with what they were trained on (None for a run from scratch)."""
     tmp = path + ".tmp"
@@ -333,7 +402,8 @@ def save_ckpt(path, net, opt, step, sampler, wall, data_tag, init):
     os.replace(tmp, path)
 
 
-def main(argv=None):
+def argument_parser():
+    """train.py's arguments (build.py checks recipes against them)."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--arch", required=True, choices=["dgcnn", "ga"])
     ap.add_argument("--steps", type=int, default=2000, help="total steps (cosine schedule length)")
@@ -347,6 +417,9 @@ def main(argv=None):
     ap.add_argument("--snap-every", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--name", default=None, help="run name: checkpoint and history file (default: the arch)")
+    ap.add_argument("--run-dir", default=None,
+                    help="keep the run's checkpoint, history and snapshots in DIR/checkpoints, DIR/runs and "
+                         "DIR/snapshots instead of models/checkpoints, models/training/runs and the snapshot cache")
     ap.add_argument("--multiscale", action="store_true", help="k=32/64 input features and wide-normal head")
     ap.add_argument("--offsets", action="store_true",
                     help="with --multiscale: the centroid-offset inputs too (nets.centroid_offset)")
@@ -369,6 +442,11 @@ def main(argv=None):
     ap.add_argument("--teacher-weight", type=float, default=0.5,
                     help="with --teacher: the teachers' share of the sharp targets (the labels' is the rest)")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    return ap
+
+
+def main(argv=None):
+    ap = argument_parser()
     a = ap.parse_args(argv)
     if any(t.partition("=")[0] not in ("ga", "dgcnn") or not t.partition("=")[2] for t in a.teacher):
         ap.error("--teacher takes ARCH=CHECKPOINT, ARCH ga or dgcnn")
@@ -378,10 +456,11 @@ def main(argv=None):
     torch.set_num_threads(a.threads)
     torch.set_num_interop_threads(1)
     t_start = time.time()
-    os.makedirs(CKPT_DIR, exist_ok=True); os.makedirs(RUNS_DIR, exist_ok=True); os.makedirs(SNAP_DIR, exist_ok=True)
+    ckpt_dir, runs_dir, snap_dir = run_dirs(a.run_dir)
+    os.makedirs(ckpt_dir, exist_ok=True); os.makedirs(runs_dir, exist_ok=True); os.makedirs(snap_dir, exist_ok=True)
     name = a.name or a.arch
-    ckpt_path = os.path.join(CKPT_DIR, f"{name}.pt")
-    hist_path = os.path.join(RUNS_DIR, f"{name}-history.csv")
+    ckpt_path = os.path.join(ckpt_dir, f"{name}.pt")
+    hist_path = os.path.join(runs_dir, f"{name}-history.csv")
 
     torch.manual_seed(a.seed)
     net = GeoNet(a.arch, multiscale=a.multiscale, offsets=a.offsets, sharp_context=a.sharp_context)
@@ -489,7 +568,7 @@ def main(argv=None):
         if step % a.ckpt_every == 0 or step == stop:
             save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
         if step % a.snap_every == 0:
-            torch.save(weights_file(net, step), os.path.join(SNAP_DIR, f"{name}_{step}.pt"))
+            torch.save(weights_file(net, step), os.path.join(snap_dir, f"{name}_{step}.pt"))
     save_ckpt(ckpt_path, net, opt, step, sampler, wall, data_tag, init)
     print(f"done {name} at step {step}, wall {wall:.0f}s", flush=True)
 
