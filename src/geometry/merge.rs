@@ -6,6 +6,8 @@
 //! unoriented, so each vote is first flipped to agree with the point's highest-weight vote. Non-finite votes
 //! (a network fed a degenerate patch, e.g. one point repeated) are ignored.
 
+use rayon::prelude::*;
+
 use super::{Point, dist2, dot, normalize_or, tiling::Tiling};
 
 /// Gaussian width in units of the patch radius: weight 0.14 at half the radius, 3e-4 at the border. A point's
@@ -28,7 +30,7 @@ pub fn vote_weight(distance: f32, radius: f32) -> f32 {
 pub fn patch_weights(points: &[Point], tiling: &Tiling) -> Vec<Vec<f32>> {
     tiling
         .patches
-        .iter()
+        .par_iter()
         .map(|patch| {
             let c = points[patch.centre as usize];
             patch.indices[..patch.real_len]
@@ -39,54 +41,85 @@ pub fn patch_weights(points: &[Point], tiling: &Tiling) -> Vec<Vec<f32>> {
         .collect()
 }
 
-/// Merge per-patch normals (`normals[p][j]` for entry `j` of patch `p`) into `m` unit normals.
+/// Every point's votes: the (patch, entry) pairs that name it, in patch order, so that each point's votes are
+/// read in the order a pass over the patches would meet them and a point's sums come out the same whichever
+/// thread makes them.
+struct VotesByPoint {
+    /// Point `i`'s votes are `votes[start[i]..start[i + 1]]`.
+    start: Vec<usize>,
+    votes: Vec<(u32, u32)>,
+}
+
+impl VotesByPoint {
+    fn of(m: usize, tiling: &Tiling) -> Self {
+        let mut start = vec![0usize; m + 1];
+        for patch in &tiling.patches {
+            for &i in &patch.indices[..patch.real_len] {
+                start[i as usize + 1] += 1;
+            }
+        }
+        for i in 0..m {
+            start[i + 1] += start[i];
+        }
+        let mut next = start.clone();
+        let mut votes = vec![(0u32, 0u32); start[m]];
+        for (p, patch) in tiling.patches.iter().enumerate() {
+            for (j, &i) in patch.indices[..patch.real_len].iter().enumerate() {
+                votes[next[i as usize]] = (p as u32, j as u32);
+                next[i as usize] += 1;
+            }
+        }
+        Self { start, votes }
+    }
+
+    fn of_point(&self, i: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+        self.votes[self.start[i]..self.start[i + 1]].iter().map(|&(p, j)| (p as usize, j as usize))
+    }
+}
+
+/// Merge per-patch normals (`normals[p][j]` for entry `j` of patch `p`) into `m` unit normals: each point's
+/// highest-weight finite vote is its sign reference, and the votes, flipped to agree with it, are summed by weight.
 /// Points that got no vote (cannot happen with a complete tiling) get `[0, 0, 1]`.
 pub fn merge_normals(m: usize, tiling: &Tiling, weights: &[Vec<f32>], normals: &[Vec<Point>]) -> Vec<Point> {
-    // Pass 1: each point's highest-weight vote is its sign reference.
-    let mut best_w = vec![-1.0f32; m];
-    let mut reference = vec![[0.0f32; 3]; m];
-    for (p, patch) in tiling.patches.iter().enumerate() {
-        for j in 0..patch.real_len {
-            let i = patch.indices[j] as usize;
-            if weights[p][j] > best_w[i] && normals[p][j].iter().all(|c| c.is_finite()) {
-                best_w[i] = weights[p][j];
-                reference[i] = normals[p][j];
+    let by_point = VotesByPoint::of(m, tiling);
+    (0..m)
+        .into_par_iter()
+        .map(|i| {
+            let finite = || by_point.of_point(i).filter(|&(p, j)| normals[p][j].iter().all(|c| c.is_finite()));
+            let (mut best_w, mut reference) = (-1.0f32, [0.0f32; 3]);
+            for (p, j) in finite() {
+                if weights[p][j] > best_w {
+                    best_w = weights[p][j];
+                    reference = normals[p][j];
+                }
             }
-        }
-    }
-    // Pass 2: weighted sum of sign-aligned votes.
-    let mut acc = vec![[0.0f32; 3]; m];
-    for (p, patch) in tiling.patches.iter().enumerate() {
-        for j in 0..patch.real_len {
-            let i = patch.indices[j] as usize;
-            let n = normals[p][j];
-            if !n.iter().all(|c| c.is_finite()) {
-                continue;
+            let mut acc = [0.0f32; 3];
+            for (p, j) in finite() {
+                let n = normals[p][j];
+                let w = if dot(n, reference) < 0.0 { -weights[p][j] } else { weights[p][j] };
+                for k in 0..3 {
+                    acc[k] += w * n[k];
+                }
             }
-            let w = if dot(n, reference[i]) < 0.0 { -weights[p][j] } else { weights[p][j] };
-            for k in 0..3 {
-                acc[i][k] += w * n[k];
-            }
-        }
-    }
-    acc.into_iter().zip(reference).map(|(a, r)| normalize_or(a, normalize_or(r, [0.0, 0.0, 1.0]))).collect()
+            normalize_or(acc, normalize_or(reference, [0.0, 0.0, 1.0]))
+        })
+        .collect()
 }
 
 /// Weighted mean of per-patch scalars (e.g. sharp probabilities). Points without votes get 0.
 pub fn merge_scalar(m: usize, tiling: &Tiling, weights: &[Vec<f32>], values: &[Vec<f32>]) -> Vec<f32> {
-    let mut sum = vec![0.0f64; m];
-    let mut wsum = vec![0.0f64; m];
-    for (p, patch) in tiling.patches.iter().enumerate() {
-        for j in 0..patch.real_len {
-            let i = patch.indices[j] as usize;
-            if !values[p][j].is_finite() {
-                continue;
+    let by_point = VotesByPoint::of(m, tiling);
+    (0..m)
+        .into_par_iter()
+        .map(|i| {
+            let (mut sum, mut wsum) = (0.0f64, 0.0f64);
+            for (p, j) in by_point.of_point(i).filter(|&(p, j)| values[p][j].is_finite()) {
+                sum += (weights[p][j] * values[p][j]) as f64;
+                wsum += weights[p][j] as f64;
             }
-            sum[i] += (weights[p][j] * values[p][j]) as f64;
-            wsum[i] += weights[p][j] as f64;
-        }
-    }
-    sum.into_iter().zip(wsum).map(|(s, w)| if w > 0.0 { (s / w) as f32 } else { 0.0 }).collect()
+            if wsum > 0.0 { (sum / wsum) as f32 } else { 0.0 }
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -195,6 +195,11 @@ fn cell_patches(
         .collect()
 }
 
+/// Sets of at least this many points are bisected on two threads.
+const PARALLEL_SPLIT: usize = 1 << 14;
+/// A Lloyd round sums the points in this many chunks of the cloud at once: fixed, so the sums do not depend on the
+/// thread count, and few, as each holds a sum per centre.
+const LLOYD_CHUNKS: usize = 32;
 /// Rounds of Lloyd's algorithm that spread the cell centres evenly.
 const LLOYD_ROUNDS: usize = 3;
 /// Centres are seeded for cells this full on average, leaving room to keep the cells compact.
@@ -223,13 +228,31 @@ fn compact_cells(
         balanced_cells(points, all, seeded).iter().map(|cell| most_central(points, cell)).collect();
     for _ in 0..LLOYD_ROUNDS {
         stop.check()?;
+        let nearest = nearest_centres(points, &centre_index(points, &centres));
+        let chunk = points.len().div_ceil(LLOYD_CHUNKS).max(1);
+        let chunk_sums: Vec<Vec<([f64; 3], usize)>> = points
+            .par_chunks(chunk)
+            .zip(nearest.par_chunks(chunk))
+            .map(|(points, nearest)| {
+                let mut sums = vec![([0.0f64; 3], 0usize); centres.len()];
+                for (q, &(c, _)) in points.iter().zip(nearest) {
+                    let (sum, count) = &mut sums[c as usize];
+                    for k in 0..3 {
+                        sum[k] += q[k] as f64;
+                    }
+                    *count += 1;
+                }
+                sums
+            })
+            .collect();
         let mut sums = vec![([0.0f64; 3], 0usize); centres.len()];
-        for (q, (nearest, _)) in points.iter().zip(nearest_centres(points, &centre_index(points, &centres))) {
-            let (sum, count) = &mut sums[nearest as usize];
-            for k in 0..3 {
-                sum[k] += q[k] as f64;
+        for chunk in chunk_sums {
+            for ((sum, count), (s, c)) in sums.iter_mut().zip(chunk) {
+                for k in 0..3 {
+                    sum[k] += s[k];
+                }
+                *count += c;
             }
-            *count += 1;
         }
         let mut moved: Vec<usize> = sums
             .into_iter()
@@ -351,24 +374,24 @@ fn patch_of(points: &[Point], centre: usize, members: &[u32], band: &[(u32, f32)
 /// `s * floor(q / 2) / q`, and both sides are split again.
 fn balanced_cells(points: &[Point], set: Vec<u32>, cell_points: usize) -> Vec<Vec<u32>> {
     let cell_points = cell_points.max(1);
-    let mut done = Vec::new();
-    let mut todo = vec![set];
-    while let Some(mut set) = todo.pop() {
-        let q = set.len().div_ceil(cell_points);
-        if q <= 1 {
-            done.push(set);
-            continue;
-        }
-        let axis = principal_axis(points, &set);
-        let mut keyed: Vec<(f32, u32)> = set.iter().map(|&i| (dot(points[i as usize], axis), i)).collect();
-        let cut = keyed.len() * (q / 2) / q;
-        keyed.select_nth_unstable_by(cut, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        set = keyed.iter().map(|&(_, i)| i).collect();
-        let right = set.split_off(cut);
-        todo.push(right);
-        todo.push(set);
+    let q = set.len().div_ceil(cell_points);
+    if q <= 1 {
+        return vec![set];
     }
-    done
+    let axis = principal_axis(points, &set);
+    let mut keyed: Vec<(f32, u32)> = set.iter().map(|&i| (dot(points[i as usize], axis), i)).collect();
+    let cut = keyed.len() * (q / 2) / q;
+    keyed.select_nth_unstable_by(cut, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut left: Vec<u32> = keyed.iter().map(|&(_, i)| i).collect();
+    let right = left.split_off(cut);
+    // The two halves are cut independently; the cells come out left half first, whichever thread cut them.
+    let (mut cells, rest) = if set.len() >= PARALLEL_SPLIT {
+        rayon::join(|| balanced_cells(points, left, cell_points), || balanced_cells(points, right, cell_points))
+    } else {
+        (balanced_cells(points, left, cell_points), balanced_cells(points, right, cell_points))
+    };
+    cells.extend(rest);
+    cells
 }
 
 /// The direction of largest spread of `set` (its covariance's top eigenvector): cutting across it keeps the

@@ -10,6 +10,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
+use rayon::prelude::*;
+
 use super::{
     LEARNED_SHARP_THRESHOLD, Orient, Outputs, Pipeline, Prediction, Progress, RefinePasses, Rotations, Timings,
     apply_orient, cancellable, ms,
@@ -243,13 +245,34 @@ impl Pipeline {
         let (normals, probability, voted, t_merge) = cancellable("merge", cancel, &self.metrics, move |stop| {
             let t = Instant::now();
             let m = pts.len();
-            let probability = sharp_votes.map(|(votes, tiling)| {
-                let weights = patch_weights(&pts, &tiling);
-                let probs: Vec<Vec<f32>> = (0..tiling.patches.len())
-                    .map(|p| votes.of_patch(p).iter().map(|&l| sigmoid(l)).collect())
-                    .collect();
-                merge_scalar(m, &tiling, &weights, &probs)
-            });
+            // The sharp and the normal votes are merged side by side: each merge is parallel over the points, but
+            // reads memory more than it computes.
+            let (probability, normals) = rayon::join(
+                || {
+                    sharp_votes.map(|(votes, tiling)| {
+                        let weights = patch_weights(&pts, &tiling);
+                        let probs: Vec<Vec<f32>> = (0..tiling.patches.len())
+                            .into_par_iter()
+                            .map(|p| votes.of_patch(p).iter().map(|&l| sigmoid(l)).collect())
+                            .collect();
+                        merge_scalar(m, &tiling, &weights, &probs)
+                    })
+                },
+                || {
+                    normals_votes.as_ref().map(|(votes, tiling)| {
+                        let weights = patch_weights(&pts, tiling);
+                        let normals: Vec<Vec<Point>> = (0..tiling.patches.len())
+                            .into_par_iter()
+                            .map(|p| votes.of_patch(p).chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+                            .collect();
+                        let mut merged = merge_normals(m, tiling, &weights, &normals);
+                        if rotation != Rotation::IDENTITY {
+                            merged.par_iter_mut().for_each(|n| *n = rotation.unapply(*n));
+                        }
+                        merged
+                    })
+                },
+            );
             stop.check()?;
             let voted = normals_votes.as_ref().map(|(_, tiling)| {
                 let mut voted = vec![false; m];
@@ -257,17 +280,6 @@ impl Pipeline {
                     patch.indices[..patch.real_len].iter().for_each(|&i| voted[i as usize] = true);
                 }
                 voted
-            });
-            let normals = normals_votes.map(|(votes, tiling)| {
-                let weights = patch_weights(&pts, &tiling);
-                let normals: Vec<Vec<Point>> = (0..tiling.patches.len())
-                    .map(|p| votes.of_patch(p).chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
-                    .collect();
-                let mut merged = merge_normals(m, &tiling, &weights, &normals);
-                if rotation != Rotation::IDENTITY {
-                    merged.iter_mut().for_each(|n| *n = rotation.unapply(*n));
-                }
-                merged
             });
             Ok((normals, probability, voted, t.elapsed()))
         })
