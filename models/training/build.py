@@ -6,6 +6,8 @@ the weight means, the export, and the evaluation through the release binary with
     python3 models/training/build.py ga --smoke            # every stage a few steps on a tiny data set (CI)
     python3 models/training/build.py ga-shipped --dry-run  # the data check and the plan, as train.py commands
     python3 models/training/build.py RECIPE [--device cpu|cuda] [--threads N] [--out DIR]
+    python3 models/training/build.py ga --pack gpu/pack.npz   # every stage on a gpu_pack.py file, not the caches
+    python3 models/training/build.py ga --print-lease         # the device command of a GPU build of the recipe
 
 A build run again with the same command skips the jobs it finished and resumes the stage it was in from that
 stage's last checkpoint (train.py resumes from DIR/checkpoints/<stage>.pt). A finished job whose recipe arguments or
@@ -382,15 +384,19 @@ class Build:
     """The jobs of one recipe in one build directory, run in order, each skipped where the state file says it is
     done with the same arguments and inputs. `runner(kind, argv) -> exit status` runs a script (tests stub it)."""
 
-    def __init__(self, recipe, out, smoke=False, device="cpu", threads=1, runner=None, binary=BINARY):
+    def __init__(self, recipe, out, smoke=False, device="cpu", threads=1, runner=None, binary=BINARY, pack=None,
+                 trial_steps=None, max_minutes=None):
         self.recipe, self.out, self.smoke = recipe, os.path.abspath(out), smoke
+        # --smoke and --trial-steps: each train stage that many steps from where it starts, then the smoke's check
+        self.trial_steps = SMOKE_STEPS if smoke else trial_steps
+        self.deadline = time.time() + 60 * max_minutes if max_minutes else None
         self.device, self.threads, self.runner, self.binary = device, threads, runner or run_script, binary
         refuse = {os.path.realpath(p) for p in (REPO, MODELS_DIR, train.CKPT_DIR, HERE)}
         if os.path.realpath(self.out) in refuse or os.path.realpath(self.out).startswith(
                 os.path.realpath(train.CKPT_DIR) + os.sep):
             raise BuildError(f"--out {out}: a build directory of its own, not {self.out} (it would overwrite the "
                              "shipped files or checkpoints)")
-        self.pack = os.path.join(self.out, "smoke-pack.npz") if smoke else None
+        self.pack = os.path.join(self.out, "smoke-pack.npz") if smoke else pack and os.path.abspath(pack)
         self.server = os.access(binary, os.X_OK)
         self.state_path = os.path.join(self.out, STATE_FILE)
         self.state = {}
@@ -423,14 +429,19 @@ class Build:
     def train_argv(self, s):
         """train.py's arguments for train stage `s`, but --threads and --device (how, not what, it trains)."""
         args, data_ = dict(s["args"]), dict(s["data"])
-        if self.smoke:
+        if self.trial_steps:
+            n = self.trial_steps
             start = self.smoke_end[s["continue"]] if s["continue"] else 0
-            self.smoke_end[s["name"]] = start + SMOKE_STEPS
-            args.update(steps=start + SMOKE_STEPS, batch=min(args.get("batch", 8), SMOKE_BATCH), P=SMOKE_P,
-                        val_every=SMOKE_STEPS, ckpt_every=2, snap_every=SMOKE_STEPS)
+            self.smoke_end[s["name"]] = start + n
+            # the smoke's batch and patch size: a trial checks the command's path, not the training's cost
+            args.update(steps=start + n, val_every=n, ckpt_every=2, snap_every=n,
+                        batch=min(args.get("batch", 8), SMOKE_BATCH), P=SMOKE_P)
             args.pop("stop_at", None)
-            if data_.get("server_patches") and not self.server:
-                data_.pop("server_patches")
+        if self.smoke:
+            for k in smoke_dropped(self):
+                data_.pop(k, None)
+        if self.pack and data_.get("server_patches") and not self.server:
+            data_.pop("server_patches")
         argv = ["--arch", self.recipe.arch, "--name", s["name"], "--run-dir", self.out]
         argv += [flag(f) for f in NET_KEYS if s["flags"][f]]
         for k in DATA_KEYS:
@@ -443,12 +454,12 @@ class Build:
             argv += ["--init-from", self.resolve(s["init"])]
         for arch, ref in s["teachers"]:
             argv += ["--teacher", f"{arch}={self.resolve(ref)}"]
-        if self.smoke:
+        if self.pack:
             argv += ["--pack", self.pack]
         return argv
 
     def target_step(self, s):
-        if self.smoke:
+        if self.trial_steps:
             return self.smoke_end[s["name"]]
         return s["args"].get("stop_at") or s["args"]["steps"]
 
@@ -526,6 +537,11 @@ class Build:
             print(f"build: {name}: done, skipped", flush=True)
             return False
         extra = ["--threads", str(self.threads)]
+        if kind == "train" and self.deadline:
+            left = (self.deadline - time.time()) / 60
+            if left <= 0:
+                raise BuildError(f"{name}: --max-minutes reached before it started; the same build command resumes")
+            extra += ["--max-minutes", f"{left:.2f}"]
         for p in outputs:
             os.makedirs(os.path.dirname(p), exist_ok=True)
         if kind == "train":
@@ -568,6 +584,7 @@ class Build:
                 ns = _data_parser.parse_args([])
                 for k, v in s["data"].items():
                     setattr(ns, k, v)
+                ns.pack = None if self.smoke else self.pack  # a real build's pack: its groups, not the caches
                 problems += [p for p in train.missing_data(ns) if p not in problems]
         if self.server:
             for suite in self.recipe.suites:
@@ -596,11 +613,15 @@ class Build:
                 if problems:
                     raise BuildError("the recipe's data are not all cached; build them first:\n  "
                                      + "\n  ".join(problems))
+                if self.pack and not self.server and any(
+                        s["kind"] == "train" and s["data"].get("server_patches") for s in self.recipe.stages):
+                    print(f"build: server_patches left out: no release binary {self.binary} (the stages draw "
+                          "every patch from the pack)", flush=True)
             shutil.copyfile(self.recipe.path, os.path.join(self.out, "recipe.toml"))
             self.run_jobs()
             check_version(self.onnx, self.recipe.export["version"])
             print(f"build: exported {self.onnx}", flush=True)
-            if self.smoke:
+            if self.trial_steps:
                 smoke_check(self)
             else:
                 self.evaluate()
@@ -688,8 +709,28 @@ def thinned(c, n, seed):
     return {k: c[k][keep] for k in ("points", "normals", "sharp")}
 
 
+def smoke_extras():
+    """The smoke pack's optional groups (gpu_pack.GROUPS name -> one cloud), from whichever caches are here."""
+    out = {}
+    import synth
+    if synth.available("train"):
+        out["synth"] = synth.load_split("train")[0]
+    try:
+        import brep_pool
+        sheets = brep_pool.load_split("train", real=False, family="sheets", max_parts=1)
+        if sheets:
+            out["sheets"] = sheets[0]
+    except ImportError:  # no CAD kernel here
+        pass
+    dense = os.path.join(data.CACHE_DIR, f"cloud_{data.TRAIN_IDS[0]}_{train.DENSE_POINTS}_{data.SEED}.npz")
+    if os.path.exists(dense):
+        out["dense"] = data.load_cloud(data.TRAIN_IDS[0], n=train.DENSE_POINTS)
+    return out
+
+
 def make_smoke_pack(path):
-    """The smoke's data: a gpu_pack.py file (train.py --pack) of a few ABC clouds and one B-rep part, thinned."""
+    """The smoke's data: a gpu_pack.py file (train.py --pack) of a few ABC clouds, one B-rep part and, where their
+    caches are here, one synthetic shape, one thin-walled part and one dense cloud, thinned."""
     import gpu_pack
     abc = [thinned(data.load_cloud(m), SMOKE_POINTS, i) for i, m in enumerate(data.TRAIN_IDS[:SMOKE_ABC])]
     val = [thinned(data.load_cloud(data.VAL_IDS[0]), SMOKE_POINTS, 99)]
@@ -704,18 +745,35 @@ def make_smoke_pack(path):
     if part is None:
         print("build: smoke: no labelled STEP part cached: the B-rep group is an ABC cloud", flush=True)
         part = data.load_cloud(data.TRAIN_IDS[SMOKE_ABC])
+    groups = {"abc": abc, "val": val, "brep": [thinned(part, SMOKE_POINTS, 7)]}
+    groups.update({g: [thinned(c, SMOKE_POINTS, 11)] for g, c in smoke_extras().items()})
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    gpu_pack.write(path, {"abc": abc, "val": val, "brep": [thinned(part, SMOKE_POINTS, 7)]}, 1 << 30)
+    gpu_pack.write(path, groups, 1 << 30)
+
+
+def smoke_dropped(b):
+    """The recipe's data keys whose group the smoke pack has no cloud of (their share goes to the ABC clouds)."""
+    import gpu_pack
+    if b.pack and os.path.exists(b.pack):
+        held = {g for g, n in gpu_pack.counts(b.pack).items() if n}
+    else:
+        held = {"brep"} | set(smoke_extras())
+    keys = {k for s in b.recipe.stages if s["kind"] == "train" for k in train.PACK_GROUPS.values() if s["data"].get(k)}
+    return sorted(k for k in keys if next(g for g, f in train.PACK_GROUPS.items() if f == k) not in held)
 
 
 def smoke_notes(b):
     """What the smoke leaves out of the recipe, said once."""
+    import gpu_pack
+    held = gpu_pack.counts(b.pack)
+    extra = "".join(f", 1 {what}" for g, what in (("synth", "synthetic shape"), ("sheets", "thin-walled part"),
+                                                  ("dense", "dense cloud")) if held[g])
     notes = [f"{SMOKE_STEPS} steps a stage, batch {SMOKE_BATCH}, {SMOKE_P}-point patches, on {b.pack} "
-             f"({SMOKE_ABC} ABC clouds, 1 validation cloud, 1 B-rep part, {SMOKE_POINTS} points each)"]
-    dropped = sorted({k for s in b.recipe.stages if s["kind"] == "train"
-                      for k in ("synth_weight", "sheets_weight", "dense") if s["data"].get(k)})
+             f"({SMOKE_ABC} ABC clouds, 1 validation cloud, 1 B-rep part{extra}, {SMOKE_POINTS} points each)"]
+    dropped = smoke_dropped(b)
     if dropped:
-        notes.append(f"{', '.join(dropped)}: train.py --pack has no such clouds; their share goes to the ABC clouds")
+        notes.append(f"{', '.join(dropped)}: no such clouds cached here for the smoke pack; their share goes to the "
+                     "ABC clouds")
     if not b.server and any(s["kind"] == "train" and s["data"].get("server_patches") for s in b.recipe.stages):
         notes.append(f"server_patches left out: no release binary {b.binary} (cargo build --release)")
     notes.append(f"evaluation suites left out (whole clouds through every suite take minutes each); the exported "
@@ -730,7 +788,8 @@ def smoke_check(b):
     """The exported file loads and answers: `geoattn predict` on the smoke's validation cloud, or, without the
     binary, onnxruntime on one patch of it; unit normals and probabilities, all finite."""
     import gpu_pack
-    cloud = gpu_pack.load(b.pack)["val"][0]["points"].astype(np.float32)
+    val = gpu_pack.load(b.pack)["val"][0] if b.pack else data.load_cloud(data.VAL_IDS[0])
+    cloud = val["points"].astype(np.float32)
     if b.server:
         import subprocess
         src, dst = os.path.join(b.out, "smoke-cloud.npy"), os.path.join(b.out, "smoke-predicted.npy")
@@ -757,6 +816,33 @@ def smoke_check(b):
     print(f"build: smoke: {b.onnx} answers through {how}: unit normals, sharp probabilities in [0, 1]", flush=True)
 
 
+# ----------------------------------------------------------------------------------------- a GPU lease
+LEASE_PACK = "gpu/pack.npz"
+LEASE_MINUTES = 7.0  # of training: a device command runs 10 minutes at most, the export and the copy-back follow
+LEASE_THREADS = 4
+
+
+def lease_command(recipe, pack=LEASE_PACK, minutes=LEASE_MINUTES):
+    """The one device command of a GPU build of `recipe` on `pack` (run in the repository root, `pack` carried):
+    the build directory and its log come back under $OUT; run again on a fresh machine with that directory
+    carried back as models/build/<recipe>, `--out` there resumes it."""
+    cmd = shlex.join(["python3", "models/training/build.py", recipe, "--device", "cuda", "--pack", pack,
+                      "--threads", str(LEASE_THREADS), "--max-minutes", f"{minutes:g}"])
+    return f"set -o pipefail; PYTHONUNBUFFERED=1 {cmd} --out $OUT/build 2>&1 | tee $OUT/build.log"
+
+
+def lease_notes(recipe, pack):
+    import gpu_pack
+    notes = [f"carry: [\"{pack}\"]; timeout_s: 600 (the whole command; --max-minutes bounds the training)",
+             f"dry run here: the same command with --device cpu --trial-steps 2 and $OUT set"]
+    p = pack if os.path.isabs(pack) else os.path.join(REPO, pack)
+    if not os.path.exists(p):
+        notes.append(f"{pack}: not built here yet (python3 models/training/gpu_pack.py --recipe {recipe})")
+    else:
+        notes += [f"{pack}: {os.path.getsize(p) / 2**20:.1f} MiB"] + gpu_pack.summary(p)
+    return notes
+
+
 # ----------------------------------------------------------------------------------------- command line
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -768,14 +854,31 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1, help="torch threads of each job (train.py --threads)")
     ap.add_argument("--out", default=None, help="the build directory (default models/build/<recipe>)")
     ap.add_argument("--dry-run", action="store_true", help="check the recipe and its data, print the plan, run nothing")
+    ap.add_argument("--pack", default=None,
+                    help="every train stage on this gpu_pack.py file (train.py --pack) instead of the local caches")
+    ap.add_argument("--max-minutes", type=float, default=None,
+                    help="stop training this many minutes after the build starts (resumable, exit status 1)")
+    ap.add_argument("--trial-steps", type=int, default=None,
+                    help="each train stage this many steps of smoke-sized batches, then the smoke's check of the "
+                         "exported file (a trial of the command, not a build)")
+    ap.add_argument("--print-lease", action="store_true",
+                    help="print the device command of a GPU build of the recipe on --pack (default gpu/pack.npz)")
     a = ap.parse_args(argv)
+    if a.print_lease:
+        print(lease_command(a.recipe, a.pack or LEASE_PACK, a.max_minutes or LEASE_MINUTES))
+        for line in lease_notes(a.recipe, a.pack or LEASE_PACK):
+            print(f"# {line}")
+        return 0
     t0 = time.time()
     temporary = a.smoke and a.out is None
     try:
         recipe = Recipe(recipe_path(a.recipe))
         out = a.out or (tempfile.mkdtemp(prefix=f"geoattn-smoke-{recipe.name}-") if a.smoke
                         else os.path.join(BUILD_DIR, recipe.name))
-        b = Build(recipe, out, smoke=a.smoke, device=a.device, threads=a.threads)
+        if a.smoke and a.pack:
+            raise BuildError("--smoke makes its own pack; --pack is for a real build")
+        b = Build(recipe, out, smoke=a.smoke, device=a.device, threads=a.threads, pack=a.pack,
+                  trial_steps=a.trial_steps, max_minutes=a.max_minutes)
         if a.dry_run:
             print("\n".join(b.describe()))
             problems = [] if a.smoke else b.check_data()

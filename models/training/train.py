@@ -53,8 +53,10 @@ DATA_COMMANDS = {
     "step": "python3 models/training/brep.py",
     "sheets": "python3 models/training/brep_parts.py --family sheets --seeds 0:300",
     "server": "cargo build --release",
-    "pack": "python3 models/training/gpu_pack.py",
+    "pack": "python3 models/training/gpu_pack.py --recipe ga",
 }
+# The gpu_pack.py group of each data flag (the ABC clouds and the validation clouds are in every pack).
+PACK_GROUPS = {"synth": "synth_weight", "brep": "brep_weight", "sheets": "sheets_weight", "dense": "dense"}
 
 
 def losses(n, s, n_gt, s_gt, pos_weight, w=None):
@@ -242,8 +244,13 @@ def missing_data(a):
     each naming its flag and the command that builds it (empty when everything is there). Stricter than a run, which
     builds the ABC and dense clouds and the STEP parts' labels on demand and takes a B-rep pool of real parts alone:
     a build (build.py) checked with it has every cache in place before its first step, hours before its last."""
-    if a.pack:  # the groups a pack has no clouds for are train.py's own error (training_data)
-        return [] if os.path.exists(a.pack) else [f"--pack: no file {a.pack} ({DATA_COMMANDS['pack']})"]
+    if a.pack:
+        if not os.path.exists(a.pack):
+            return [f"--pack: no file {a.pack} ({DATA_COMMANDS['pack']})"]
+        import gpu_pack
+        held = gpu_pack.counts(a.pack)
+        return [f"{a.pack}: the pack holds no clouds of --{flag.replace('_', '-')} ({DATA_COMMANDS['pack']})"
+                for g, flag in PACK_GROUPS.items() if getattr(a, flag) > 0 and not held[g]]
     out = []
 
     def cached(mid, n=data.N_CLOUD):  # data.load_cloud's cache file
@@ -273,20 +280,26 @@ def training_data(a):
     if a.pack:  # everything from the packed file: no caches, meshes or CAD kernel where it runs
         import gpu_pack
         packed = gpu_pack.load(a.pack)
+        for line in gpu_pack.summary(a.pack):
+            print(f"pack: {line}", flush=True)
+        empty = [f"--{flag.replace('_', '-')}" for g, flag in PACK_GROUPS.items() if getattr(a, flag) > 0
+                 and not packed[g]]
+        if empty:
+            sys.exit(f"{a.pack}: the pack holds no clouds of a group asked for: {', '.join(empty)} "
+                     f"({DATA_COMMANDS['pack']})")
         abc, val_clouds = packed["abc"], packed["val"]
     else:
         abc, val_clouds = clouds_for(data.TRAIN_IDS), None
     groups = [(abc, 1.0)]
-    if a.synth_weight > 0 and not a.pack:
-        groups.append((synth_clouds("train"), a.synth_weight))
+    if a.synth_weight > 0:
+        groups.append((packed["synth"] if a.pack else synth_clouds("train"), a.synth_weight))
     if a.brep_weight > 0:
         groups.append((packed["brep"] if a.pack else brep_clouds("train"), a.brep_weight))
-    if a.sheets_weight > 0 and not a.pack:
-        groups.append((brep_clouds("train", family="sheets"), a.sheets_weight))
-    if a.dense > 0 and not a.pack:
-        groups.append(([data.load_cloud(m, n=DENSE_POINTS) for m in data.TRAIN_IDS], a.dense))
-    if a.pack and not all(g for g, _ in groups):
-        sys.exit(f"{a.pack}: the pack holds no clouds of a group asked for ({DATA_COMMANDS['pack']})")
+    if a.sheets_weight > 0:
+        groups.append((packed["sheets"] if a.pack else brep_clouds("train", family="sheets"), a.sheets_weight))
+    if a.dense > 0:
+        groups.append((packed["dense"] if a.pack else [data.load_cloud(m, n=DENSE_POINTS) for m in data.TRAIN_IDS],
+                       a.dense))
     groups[0] = (abc, 1.0 - sum(wt for _, wt in groups[1:]))
     clouds = [c for g, _ in groups for c in g]
     w = [wt / len(g) for g, wt in groups for _ in g]

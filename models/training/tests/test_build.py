@@ -226,3 +226,27 @@ def test_the_ga_smoke_builds_an_onnx_file_that_answers(tmp_path):
     assert run2.returncode == 0, run2.stderr[-3000:]
     assert "ga-scratch: done, skipped" in run2.stdout and "export: done, skipped" in run2.stdout
     assert {p: digest(p) for p in before} == before  # the shipped files and checkpoints are untouched
+
+
+# ----------------------------------------------------------------------------------------- the GPU lease
+def test_the_lease_command_runs_on_cpu_for_two_steps(tmp_path):
+    """build.py --print-lease's command as printed, on the CPU for 2 steps (--trial-steps) on a small pack holding
+    every group, with no release binary (as on the lent machine)."""
+    import gpu_pack
+    clouds = [build.thinned(data.load_cloud(m), 2048, i) for i, m in enumerate(data.TRAIN_IDS[:2])]
+    pack = tmp_path / "pack.npz"
+    gpu_pack.write(str(pack), {g: clouds for g in gpu_pack.GROUPS})
+    printed = subprocess.run([sys.executable, os.path.join(TRAINING, "build.py"), "ga", "--print-lease",
+                              "--pack", str(pack)], capture_output=True, text=True, timeout=60)
+    assert printed.returncode == 0, printed.stderr
+    cmd = printed.stdout.splitlines()[0]
+    assert "--device cuda" in cmd and f"--pack {pack}" in cmd and "--max-minutes" in cmd and "$OUT/build" in cmd
+    cmd = cmd.replace("--device cuda", "--device cpu --trial-steps 2").replace("--threads 4", "--threads 2")
+    out = tmp_path / "out"
+    out.mkdir()
+    env = dict(os.environ, OUT=str(out), GEOATTN_BINARY="/nonexistent", OMP_NUM_THREADS="2", CUDA_VISIBLE_DEVICES="")
+    run = subprocess.run(["bash", "-c", cmd], cwd=build.REPO, capture_output=True, text=True, env=env, timeout=600)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert "server_patches left out" in run.stdout and "answers through onnxruntime" in run.stdout
+    assert torch.load(out / "build" / "checkpoints" / "ga-scratch.pt", weights_only=False)["step"] == 2
+    assert (out / "build.log").read_text() == run.stdout
