@@ -25,4 +25,4 @@ bash scripts/check-deploy.sh
 echo "== Training pipeline tests"
 # Keep PyTorch to the machine's two cores and off the GPU whatever the host has.
 OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}" CUDA_VISIBLE_DEVICES="" \
-  "$PYTHON" -m pytest models/training/tests -q
+  "$PYTHON" -m pytest models/training/tests models/experiments/tests -q

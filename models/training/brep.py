@@ -12,8 +12,8 @@ Recipe (id in BREP_RECIPE):
 - Normal: D1U x D1V of the surface at (u, v), flipped when the face is REVERSED, so it points out of a solid.
 - Sharp: an edge sample is sharp when the angle between the normals of its two faces there exceeds SHARP_DEG
   (20 degrees: on the 16 ABC meshes, whose `sharp: true` flags data.py uses, every threshold from 10 to 25 degrees
-  reproduces ABC's per-curve flags best, see brep_threshold.py; synth.py uses 30). Tangent (G1) fillet edges,
-  seams (an edge with one face on both sides) and degenerated edges are never sharp, and neither are free
+  reproduces ABC's per-curve flags best, see ../experiments/brep_threshold.py; synth.py uses 30). Tangent (G1)
+  fillet edges, seams (an edge with one face on both sides) and degenerated edges are never sharp, and neither are free
   edges of an open shell (one face only: no dihedral angle). A point is sharp when its distance to the polyline
   through the sharp edge samples (spacing <= h/4) is <= h, h = mean nearest-neighbour spacing of the cloud
   (data.py's rule).

@@ -34,7 +34,7 @@ MODELS_DIR = os.path.dirname(HERE)
 CKPT_DIR = os.path.join(MODELS_DIR, "checkpoints")
 PATCH_POINTS = 1024  # the training patches (train.py --P), and the traced example's size
 # The server's patches (geoattn.patch_points): more context than the training patches' raises every validation
-# figure but one-view scans' sharp balanced accuracy (models/training/patch_sweep.py, models/eval/patch_sweep.md).
+# figure but one-view scans' sharp balanced accuracy (models/experiments/patch_sweep.py, models/eval/patch_sweep.md).
 SERVED_PATCH_POINTS = 2048
 VERSION = "0.2.0"
 MULTISCALE_VERSION = "0.3.0"  # multi-scale inputs, fine-tuned from a 0.2.0 net (train.py --init-from)

@@ -193,7 +193,7 @@ def validate(net, V, pos_weight, bs=8, bf16=True, device=torch.device("cpu")):
 
 
 def add_data_arguments(ap):
-    """The training mix and its corruptions (train.py, recalibrate_bn.py)."""
+    """The training mix and its corruptions (train.py, ../experiments/recalibrate_bn.py)."""
     ap.add_argument("--P", type=int, default=1024, help="points per patch")
     ap.add_argument("--synth-weight", type=float, default=0.0, help="fraction of patches from synthetic shapes")
     ap.add_argument("--brep-weight", type=float, default=0.0, help="fraction of patches from the B-rep pool")

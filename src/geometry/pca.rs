@@ -24,7 +24,7 @@ pub struct PcaParams {
 impl Default for PcaParams {
     fn default() -> Self {
         // The clean threshold and the noise factor are chosen on the 12 training ABC models, clean and noisy
-        // (models/training/pca_threshold.py, models/eval/pca_threshold.md): they maximise balanced accuracy there.
+        // (models/experiments/pca_threshold.py, models/eval/pca_threshold.md): they maximise balanced accuracy there.
         Self { k: 16, sharp_threshold: 0.0062, noise_factor: 2.0 }
     }
 }

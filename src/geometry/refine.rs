@@ -9,7 +9,7 @@
 //! mean (the fit's constant alone) is pulled towards the neighbours that already agree with n, which on a fillet or a
 //! small cylinder a few spacings across flattens the face into facets, and towards the inside of a scan's border. Each
 //! neighbour's normal is first turned to n's side, so the two sides of a thin plate and normals not yet oriented agree.
-//! The constants were chosen on the validation parts' served normals (models/training/refine_sweep.py,
+//! The constants were chosen on the validation parts' served normals (models/experiments/refine_sweep.py,
 //! models/eval/refine_sweep.md).
 
 use rayon::prelude::*;

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """A run's learning curve as the product serves it: every snapshot exported and evaluated through the binary.
 
-    python3 models/training/served_curve.py --run ga-ms7 [--conditions clean noisy scan] [--threads 1]
-    python3 models/training/served_curve.py --run ga-ms7 --weights ga-avg.pt   # score files, print, write nothing
+    python3 models/experiments/served_curve.py --run ga-ms7 [--conditions clean noisy scan] [--threads 1]
+    python3 models/experiments/served_curve.py --run ga-ms7 --weights ga-avg.pt   # score files, print, write nothing
 
 train.py's validation rows score kNN patches of all points in Python; what a client gets is the served pipeline
 (server patches, overlap merge, thresholds). This script takes each weights-only snapshot of the run
@@ -25,8 +25,9 @@ import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 MODELS_DIR = os.path.dirname(HERE)
-RUNS_DIR = os.path.join(HERE, "runs")
-SNAP_DIR = os.path.join(HERE, "cache", "snapshots")
+TRAINING = os.path.join(MODELS_DIR, "training")
+RUNS_DIR = os.path.join(TRAINING, "runs")
+SNAP_DIR = os.path.join(TRAINING, "cache", "snapshots")
 CKPT_DIR = os.path.join(MODELS_DIR, "checkpoints")
 # (column suffix, evaluate.py head, metric)
 FIGURES = [("ang", "normals", "ang_loss"), ("ang_sharp", "normals", "ang_loss_sharp"),
@@ -52,13 +53,13 @@ def served_figures(arch, weights, conditions, threads):
     """{column: value} of one set of weights, exported and evaluated through the binary."""
     row = {}
     with tempfile.TemporaryDirectory() as work:
-        subprocess.run([sys.executable, os.path.join(HERE, "export.py"), "--arch", arch, "--out-dir", work,
+        subprocess.run([sys.executable, os.path.join(TRAINING, "export.py"), "--arch", arch, "--out-dir", work,
                         "--checkpoint", f"{arch}={weights}", "--metrics", ""],
                        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         for cond in conditions:
             out = os.path.join(work, cond)
-            subprocess.run([sys.executable, os.path.join(HERE, "evaluate.py"), "--models-dir", work, "--models", arch,
-                            "--threads", str(threads), "--condition", cond, "--out", out],
+            subprocess.run([sys.executable, os.path.join(TRAINING, "evaluate.py"), "--models-dir", work,
+                            "--models", arch, "--threads", str(threads), "--condition", cond, "--out", out],
                            check=True, stdout=subprocess.DEVNULL)
             stem = "results" if cond == "clean" else f"results_{cond}"
             with open(os.path.join(out, f"{stem}.json")) as fh:

@@ -1,6 +1,6 @@
 """Which dihedral-angle threshold reproduces ABC's own `sharp: true` curve flags? (brep.SHARP_DEG's evidence)
 
-    python3 models/training/brep_threshold.py        # reads the 16 meshes of ../shared/data/abc/
+    python3 models/experiments/brep_threshold.py        # reads the 16 meshes of ../shared/data/abc/
 
 For every feature curve of the features yml, the dihedral angle at each of its mesh edges is the angle between the
 exact CAD corner normals of the two triangles beside the edge, at the edge's vertices (ABC stores one normal per
@@ -15,7 +15,8 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import data  # noqa: E402
 
 

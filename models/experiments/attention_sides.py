@@ -2,7 +2,7 @@
 """Which side of a thin wall GA's chosen neighbours lie on: per layer, the share of the neighbours each point of a
 thin wall picks whose normal faces the other way (n_i . n_j < -0.5), beside the plain xyz 16-NN (DGCNN's layer 1).
 
-    python3 models/training/attention_sides.py models/checkpoints/ga-export.pt [more GA weight files]
+    python3 models/experiments/attention_sides.py models/checkpoints/ga-export.pt [more GA weight files]
 
 Patches: 12 of 1024 points from the first 12 cached validation parts of the thin-walled B-rep family (brep_sheets.py),
 randomly turned; thin-wall points: evaluate.thin_wall_mask (a point facing the other way within 3 h), not sharp.
@@ -16,7 +16,9 @@ import sys
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.abspath(__file__))
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import brep_parts  # noqa: E402
 import data  # noqa: E402
 import evaluate  # noqa: E402

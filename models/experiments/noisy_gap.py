@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Where the served networks' error on noisy clouds lies, and what serving them differently does to it.
 
-    python3 models/training/noisy_gap.py [--threads 1] [--out models/eval/noisy_gap.md]
+    python3 models/experiments/noisy_gap.py [--threads 1] [--out models/eval/noisy_gap.md]
 
 On evaluate.py's clean and noisy (sigma = 0.5 h) validation clouds, every prediction through the release binary:
 
@@ -27,7 +27,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import data  # noqa: E402
 from evaluate import (CORRUPTIONS, MODELS_DIR, REPO, mean_dict, normal_metrics, predict_with_binary,  # noqa: E402
                       sharp_metrics)
@@ -97,7 +98,7 @@ def evaluate_cloud(c, binary, models_dir, threads, workdir):
 
 def markdown(results, kinds, threads):
     lines = ["# Where the noisy error lies, and serving the networks differently", "",
-             f"`python3 models/training/noisy_gap.py --threads {threads}`, on evaluate.py's clean and noisy "
+             f"`python3 models/experiments/noisy_gap.py --threads {threads}`, on evaluate.py's clean and noisy "
              "(σ = 0.5 h) clouds of the 4 validation parts, every prediction by `target/release/geoattn predict` "
              "with the shipped files (normal filter included). Mean over the parts; the script's docstring defines "
              "each row.", "",

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Seconds of one training step (forward, losses, backward, Adam) on random patches, per architecture.
 
-    OMP_NUM_THREADS=1 python3 models/training/step_cost.py [--arch ga,dgcnn] [--batch 8] [--P 1024] [--repeat 5]
+    OMP_NUM_THREADS=1 python3 models/experiments/step_cost.py [--arch ga,dgcnn] [--batch 8] [--P 1024] [--repeat 5]
 
 Multi-scale nets in float32 on one thread, as train.py runs them on a CPU without bf16; prints the median and the
 range of the process CPU time per step (the time the step itself used, whatever else the machine runs).
@@ -16,7 +16,8 @@ import time
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import train  # noqa: E402
 from nets import GeoNet  # noqa: E402
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """How the served patch size was chosen (export.SERVED_PATCH_POINTS, the ONNX files' geoattn.patch_points).
 
-    python3 models/training/patch_sweep.py [--sizes 1024 1536 2048 3072] [--models ga dgcnn] \
+    python3 models/experiments/patch_sweep.py [--sizes 1024 1536 2048 3072] [--models ga dgcnn] \
         [--out models/eval/patch_sweep.md]
 
 The networks take patches of any size (their kNN, attention and global max run over whatever N they are given); the
@@ -23,7 +23,8 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import data  # noqa: E402
 import evaluate  # noqa: E402
 from export import set_patch_points  # noqa: E402
@@ -51,8 +52,8 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(evaluate.MODELS_DIR, "eval", "patch_sweep.md"))
     a = ap.parse_args(argv)
     lines = ["# Served patch size", "",
-             "`python3 models/training/patch_sweep.py` (its docstring says how): the same weights served with patches "
-             "of each size. Mean over the clouds; seconds: one `geoattn predict` of a cloud, both cores.", ""]
+             "`python3 models/experiments/patch_sweep.py` (its docstring says how): the same weights served with "
+             "patches of each size. Mean over the clouds; seconds: one `geoattn predict` of a cloud, both cores.", ""]
     with tempfile.TemporaryDirectory() as work:
         dirs = {size: models_declaring(size, a.models, work) for size in a.sizes}
         for set_name in SETS:

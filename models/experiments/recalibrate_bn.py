@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """BatchNorm running statistics recomputed for a weight file, over batches of its training mix.
 
-    OMP_NUM_THREADS=1 python3 models/training/recalibrate_bn.py --checkpoint models/checkpoints/ga-ms9avg.pt \
+    OMP_NUM_THREADS=1 python3 models/experiments/recalibrate_bn.py --checkpoint models/checkpoints/ga-ms9avg.pt \
         --out ga-bn.pt --batches 200 --brep-weight 0.4 --sheets-weight 0.1 --dense 0.1 --noise 0.5 ... [train.py's
         data arguments]
 
@@ -22,7 +22,8 @@ import torch
 from torch.optim.swa_utils import update_bn
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 from nets import from_state, saved_flags  # noqa: E402
 from train import add_data_arguments, served_count, server_sampler, training_batch, training_data  # noqa: E402
 

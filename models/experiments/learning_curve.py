@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The learning curve of the shipped lineage of fine-tunes, per architecture, as one figure.
 
-    python3 models/training/learning_curve.py [--out models/learning_curve.png] [--served-out models/served_curve.png]
+    python3 models/experiments/learning_curve.py [--out models/learning_curve.png] \
+        [--served-out models/served_curve.png]
 
 x: multi-scale steps since the widened single-scale nets, the runs of a lineage one after another (each run starts
 from the previous run's last weights, but ga-ms10sh from the mean of ga-ms7 and ga-ms9, and it trains the sharp
@@ -19,7 +20,7 @@ import csv
 import os
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-RUNS = os.path.join(HERE, "runs")
+RUNS = os.path.join(os.path.dirname(HERE), "training", "runs")
 LINEAGE = {"ga": ["ga-ms", "ga-ms2", "ga-ms4", "ga-ms5", "ga-ms6", "ga-ms7", "ga-ms8", "ga-ms9", "ga-ms10sh",
                   "ga-ms16nh", "ga-ms23ctx"],
            "dgcnn": ["dgcnn-ms", "dgcnn-ms2", "dgcnn-ms4", "dgcnn-ms5", "dgcnn-ms6", "dgcnn-ms7", "dgcnn-ms8", "dgcnn-ms9"]}

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Whether picking a face per point beats the networks' answers near sharp edges of noisy clouds.
 
-    python3 models/training/face_pick.py [--models ga dgcnn] [--conditions noisy clean] \
+    python3 models/experiments/face_pick.py [--models ga dgcnn] [--conditions noisy clean] \
         [--out models/eval/face_pick.md]
 
 Near an edge the served normals of a noisy cloud (sigma = 0.5 h) lean between the two faces (noisy_gap.md). A
@@ -25,7 +25,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import evaluate  # noqa: E402
 import refine_sweep  # noqa: E402
 
@@ -62,7 +63,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     bands = " | ".join(f"{lo}-{hi} h" if np.isfinite(hi) else f"> {lo} h" for lo, hi in refine_sweep.BANDS_H)
     lines = ["# Picking a face per point near sharp edges", "",
-             "`python3 models/training/face_pick.py` (its docstring says how). Angular loss 1 - (n.n_gt)^2 by "
+             "`python3 models/experiments/face_pick.py` (its docstring says how). Angular loss 1 - (n.n_gt)^2 by "
              "distance to the nearest sharp point; `all` is evaluate.py's angular loss.", ""]
     for condition in a.conditions:
         clouds = refine_sweep.scored_clouds("abc-val", condition)

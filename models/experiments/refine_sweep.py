@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """How the served normal filter was chosen (src/geometry/refine.rs): its constants on the validation parts.
 
-    python3 models/training/refine_sweep.py [--set abc-val] [--models ga dgcnn pca] [--conditions clean noisy scan] \
+    python3 models/experiments/refine_sweep.py [--set abc-val] [--models ga dgcnn pca] [--conditions clean noisy scan] \
         [--out models/eval/refine_sweep.md]   # refine_sweep_<set>.md for another --set
 
 For each cloud of an evaluation set (evaluate.py's sets and conditions), the release binary's unfiltered normals
@@ -27,7 +27,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import data  # noqa: E402
 import evaluate  # noqa: E402
 
@@ -118,7 +119,7 @@ def main(argv=None):
     a.out = a.out or os.path.join(evaluate.MODELS_DIR, "eval",
                                   "refine_sweep.md" if a.set == "abc-val" else f"refine_sweep_{a.set}.md")
     bands = " | ".join(f"{lo}-{hi} h" if np.isfinite(hi) else f"> {lo} h" for lo, hi in BANDS_H)
-    command = "python3 models/training/refine_sweep.py" + ("" if a.set == "abc-val" else f" --set {a.set}") + (
+    command = "python3 models/experiments/refine_sweep.py" + ("" if a.set == "abc-val" else f" --set {a.set}") + (
         "" if a.conditions == list(CONDITIONS) else " --conditions " + " ".join(a.conditions)) + (
         "" if a.models == MODELS else " --models " + " ".join(a.models))
     lines = [f"# The normal filter on the served normals of `{a.set}`", "",

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Calibrate the classical `pca` model's noise-aware sharp threshold on the 12 training ABC parts.
 
-    python3 models/training/pca_threshold.py [--out models/eval/pca_threshold.md]
+    python3 models/experiments/pca_threshold.py [--out models/eval/pca_threshold.md]
 
 The `pca` model calls a point sharp when its surface variation sv = l0 / (l0 + l1 + l2) over its 16 nearest points
 exceeds a threshold. Noise raises every point's sv (sigma = 0.5 h puts a flat face's sv near 0.05, eight times the
@@ -21,7 +21,8 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import data  # noqa: E402
 from evaluate import balanced_accuracy, best_threshold, pca_cloud, with_noise  # noqa: E402
 
@@ -51,8 +52,8 @@ def main() -> int:
     best = max(rows, key=lambda qc: np.mean(rows[qc]))
     fixed = [float(np.mean([balanced_accuracy(sv > t0, y) for sv, y in parts[s]])) for s in NOISE]
     oracle = [float(np.mean([best_threshold(sv, y)[1] for sv, y in parts[s]])) for s in NOISE]
-    lines = [f"`python3 models/training/pca_threshold.py`: surface variation over 16 neighbours, the 12 training ABC "
-             f"parts (~32k points), Gaussian noise of sigma x h. t0 = {t0:.5g} (best clean threshold); chosen "
+    lines = [f"`python3 models/experiments/pca_threshold.py`: surface variation over 16 neighbours, the 12 training "
+             f"ABC parts (~32k points), Gaussian noise of sigma x h. t0 = {t0:.5g} (best clean threshold); chosen "
              f"q = {best[0]}, c = {best[1]} (threshold t0 + c x q-quantile of the cloud's sv). Mean balanced "
              "accuracy of the sharp labels per noise level:", "",
              "| threshold | " + " | ".join(f"sigma = {s} h" for s in NOISE) + " | mean |",

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """What knowing the exact CAD surface gives on the noisy evaluation clouds: a reference for the noisy targets.
 
-    python3 models/training/noise_floor.py [--sigma 0.5] [--out models/eval/noise_floor.md]
+    python3 models/experiments/noise_floor.py [--sigma 0.5] [--out models/eval/noise_floor.md]
 
 The noisy condition of evaluate.py moves every point by Gaussian noise of sigma x h and scores it against the clean
 point's normal and label. An estimator that knew the part's mesh exactly, and only the noisy position of a point,
@@ -20,7 +20,8 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import data  # noqa: E402
 from evaluate import (FP_BANDS_H, SMOOTH_H, fp_band_headers, mean_dict, normal_metrics,  # noqa: E402
                       sharp_distance_h, sharp_metrics, with_noise)
@@ -55,9 +56,9 @@ def main():
               f"balanced accuracy {m['balanced_accuracy']:.4f}, IoU {m['iou']:.3f}", flush=True)
     mean = mean_dict(rows)
     lines = [f"# The exact CAD surface on the noisy validation clouds (sigma = {a.sigma} h)", "",
-             "`python3 models/training/noise_floor.py --sigma " + f"{a.sigma}`: the normal of the mesh point nearest "
-             "each noisy point, and sharp = the noisy point within h of a sharp mesh edge, on evaluate.py's noisy "
-             "clouds of the 4 validation parts.", "",
+             "`python3 models/experiments/noise_floor.py --sigma " + f"{a.sigma}`: the normal of the mesh point "
+             "nearest each noisy point, and sharp = the noisy point within h of a sharp mesh edge, on evaluate.py's "
+             "noisy clouds of the 4 validation parts.", "",
              "| model | angular loss | near-sharp angular loss | angular loss smooth (> " + f"{SMOOTH_H:g} h from sharp) "
              "| mean angle | sharp balanced accuracy | sharp IoU | " + " | ".join(fp_band_headers()) + " |",
              "|---|---|---|---|---|---|---|" + "---|" * len(FP_BANDS_H)]

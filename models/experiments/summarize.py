@@ -1,14 +1,14 @@
 """Print the validation curves (fixed validation patches) from runs/<name>-history.csv as markdown tables.
 
-    python3 models/training/summarize.py                    # the single-scale base runs (dgcnn, ga)
-    python3 models/training/summarize.py --runs ga-ms ga-ms2 dgcnn-ms dgcnn-ms2 --every 200
+    python3 models/experiments/summarize.py                    # the single-scale base runs (dgcnn, ga)
+    python3 models/experiments/summarize.py --runs ga-ms ga-ms2 dgcnn-ms dgcnn-ms2 --every 200
                                                             # fine-tunes, with the 0.5 h noisy patches' columns
 """
 import argparse
 import csv
 import os
 
-RUNS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "runs")
+RUNS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "training", "runs")
 
 
 def rows(name):

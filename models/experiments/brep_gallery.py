@@ -1,6 +1,6 @@
 """Gallery of B-rep training clouds for the model card: sharp points red, the rest grey shaded by their normal.
 
-    OMP_NUM_THREADS=1 nice -n 15 python3 models/training/brep_gallery.py    # -> models/brep_gallery.png
+    OMP_NUM_THREADS=1 nice -n 15 python3 models/experiments/brep_gallery.py    # -> models/brep_gallery.png
 
 Each panel is an orthographic view drawn far-to-near (painter's order) so that near surfaces hide far ones;
 points whose normal faces away from the viewer are not drawn, which also shows that normals point outward.
@@ -14,7 +14,8 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import brep  # noqa: E402
 import brep_parts  # noqa: E402
 

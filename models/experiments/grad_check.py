@@ -1,6 +1,6 @@
 """Gradient check of the Geometric-Attention modules on real training patches (markdown table).
 
-    python3 models/training/grad_check.py [--ckpt models/checkpoints/ga-export.pt]
+    python3 models/experiments/grad_check.py [--ckpt models/checkpoints/ga-export.pt]
 
 Per EdgeConv layer: gradient norms of W_q, W_k and the semantic MLP vs the layer's own conv, the spread of the
 edge weights (std of k*softmax), and the overlap of the GA neighbours with the plain kNN of the same layer.
@@ -13,7 +13,8 @@ import numpy as np
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
+TRAINING = os.path.join(os.path.dirname(HERE), "training")
+sys.path.insert(0, TRAINING)
 import data  # noqa: E402
 from nets import GeoNet, input_features, normalize_patch  # noqa: E402
 from pca_features import knn  # noqa: E402
