@@ -202,6 +202,30 @@ fn every_body_format_and_the_ply_answer() {
     let r = server.post("/v1/predict?model=pca", "text/plain", xyz.as_bytes());
     assert_eq!(r.status, 200, "{}", r.text());
     check_shapes(&r.json(), m);
+
+    // Answered as NPY and as xyz text where Accept names them, as gRPC's answer_file_type can.
+    let r = server.request(
+        "POST",
+        "/v1/predict?model=pca",
+        &[("Content-Type", "text/plain"), ("Accept", "application/x-npy")],
+        xyz.as_bytes(),
+    );
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(r.header("content-type"), Some("application/x-npy"));
+    assert!(r.body.starts_with(b"\x93NUMPY"), "an .npy file");
+    assert_eq!(geoattn::formats::npy::decode(&r.body, usize::MAX).unwrap(), pts, "x y z first, as written");
+    let r = server.request(
+        "POST",
+        "/v1/predict?model=pca",
+        &[("Content-Type", "application/x-npy"), ("Accept", "text/plain")],
+        &npy,
+    );
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(r.header("content-type"), Some("text/plain"));
+    let text = r.text();
+    let lines: Vec<&str> = text.lines().filter(|l| !l.starts_with('#')).collect();
+    assert_eq!(lines.len(), m);
+    assert!(lines.iter().all(|l| l.split_whitespace().count() == 7), "x y z nx ny nz sharp_probability");
 }
 
 #[test]

@@ -196,16 +196,18 @@ impl From<Prediction> for PredictResponse {
 /// Predict normals and sharp features for a point cloud.
 ///
 /// The body is JSON (`application/json`, with options inside), PLY (`application/x-ply`, ASCII or binary),
-/// little-endian f32 x,y,z triples (`application/octet-stream`), `.npy` (`application/x-npy`) or xyz text
-/// (`text/plain`); options of non-JSON bodies go in the query string. `Accept: application/x-ply` answers a
-/// binary PLY with x y z nx ny nz sharp sharp_probability (and orient_confidence with `orient`).
+/// little-endian f32 x,y,z triples (`application/octet-stream`), `.npy` (`application/x-npy`), xyz text
+/// (`text/plain`) or a scanner file (`model/e57`, `application/vnd.las`, `application/vnd.laszip`,
+/// `application/x-pcd`); options of non-JSON bodies go in the query string. `Accept` names the answer's file format
+/// (any of those but raw f32; `application/x-ply`: a binary PLY with x y z nx ny nz sharp sharp_probability, and
+/// orient_confidence with `orient`); a scanner file is answered in its own format unless `Accept` says otherwise.
 #[utoipa::path(
     post,
     path = "/v1/predict",
     params(PredictQuery),
     request_body(content = PredictBody, description = "JSON body, or a PLY / raw f32 / npy / xyz body with options in the query", content_type = "application/json"),
     responses(
-        (status = 200, description = "Per-point predictions (JSON, or binary PLY with Accept: application/x-ply)", body = PredictResponse),
+        (status = 200, description = "Per-point predictions: JSON, or the file format Accept names (PLY, E57, LAS, LAZ, PCD, NPY, xyz)", body = PredictResponse),
         (status = 400, description = "Malformed input, wrong point shape, unknown model or output", body = ErrorBody),
         (status = 413, description = "Body or cloud over the configured limit", body = ErrorBody),
         (status = 415, description = "Unsupported content type", body = ErrorBody),
@@ -298,15 +300,16 @@ async fn predict_inner(
 }
 
 /// The file format the answer is written in, `None` for JSON: the first of the `Accept` header's types that is a
-/// file format geoattn writes (PLY, E57, LAS, LAZ, PCD); JSON where it asks for JSON; otherwise, a scanner file
-/// is answered in its own format with everything it held, anything else in JSON.
+/// file format geoattn writes (PLY, E57, LAS, LAZ, PCD, NPY, xyz text: what gRPC's `answer_file_type` takes); JSON
+/// where it asks for JSON; otherwise, a scanner file is answered in its own format with everything it held,
+/// anything else in JSON.
 fn answer_format(headers: &HeaderMap, input: Format) -> Option<Format> {
     let accept = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()).unwrap_or("");
     for media in accept.split(',').map(|m| m.split(';').next().unwrap_or("").trim().to_ascii_lowercase()) {
         match Format::from_content_type(&media) {
             Some(Format::Json) => return None,
-            Some(f @ (Format::Ply | Format::E57 | Format::Las | Format::Laz | Format::Pcd)) => return Some(f),
-            _ => {}
+            Some(Format::RawF32) | None => {}
+            Some(file) => return Some(file),
         }
     }
     input.is_scanner_file().then_some(input)
