@@ -54,12 +54,21 @@ pub(super) fn orient_components_outward(
     });
     let decided: Vec<Summed> =
         (0..count).map(|c| vote.as_ref().map(|v| v[c]).filter(|v| v.sum != 0.0).unwrap_or(flux[c])).collect();
-    let mut sizes = vec![0usize; count];
-    for &(_, _, c) in &unsettled {
-        sizes[c] += 1;
-    }
-    for (c, d) in decided.iter().enumerate().filter(|&(c, _)| sizes[c] * 100 >= points.len()) {
-        tracing::debug!(points = sizes[c], sum = d.sum, weight = d.weight, terms = d.terms, "component outward test");
+    if tracing::enabled!(tracing::Level::DEBUG) {
+        // The components' sizes are counted for the log alone: only when it is written.
+        let mut sizes = vec![0usize; count];
+        for &(_, _, c) in &unsettled {
+            sizes[c] += 1;
+        }
+        for (c, d) in decided.iter().enumerate().filter(|&(c, _)| sizes[c] * 100 >= points.len()) {
+            tracing::debug!(
+                points = sizes[c],
+                sum = d.sum,
+                weight = d.weight,
+                terms = d.terms,
+                "component outward test"
+            );
+        }
     }
     for (n, &c) in normals.iter_mut().zip(component) {
         if decided[c as usize].sum < 0.0 && Some(c) != settled {
