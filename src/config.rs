@@ -409,8 +409,24 @@ pub struct PredictArgs {
     /// Comma-separated outputs: normals, sharp.
     #[arg(long, default_value = "normals,sharp")]
     pub outputs: String,
+    /// Memory the run may use, as 600M, 4Gi or bytes (default: the smaller of 4 GiB and half the memory this
+    /// process may have). A binary .ply or .npy cloud that does not fit is read in spatial chunks, each with a
+    /// halo, and its answers streamed to the output (.ply, .npy or .xyz); docs/out-of-core.md.
+    #[arg(long, env = "GEOATTN_MEMORY_LIMIT", value_parser = crate::chunked::size::parse_size)]
+    pub memory_limit: Option<u64>,
+    /// Where a run out of core keeps its chunks and answers, about 60 bytes a point (default: the system's
+    /// temporary directory).
+    #[arg(long, env = "GEOATTN_SCRATCH_DIR")]
+    pub scratch_dir: Option<PathBuf>,
     #[command(flatten)]
     pub engine: EngineArgs,
+}
+
+impl PredictArgs {
+    /// `--memory-limit`, or the smaller of 4 GiB and half of what this process may use.
+    pub fn memory_limit(&self) -> u64 {
+        self.memory_limit.unwrap_or_else(|| crate::memory::limit().map_or(4 << 30, |m| (m / 2).min(4 << 30)))
+    }
 }
 
 #[derive(Debug, Clone, Args)]

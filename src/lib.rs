@@ -6,6 +6,7 @@
 //! answer back to the adapter to encode.
 
 pub mod cancel;
+pub mod chunked;
 pub mod error;
 pub mod formats;
 pub mod geometry;

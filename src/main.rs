@@ -17,6 +17,7 @@ use geoattn::api::grpc::{GrpcConfig, GrpcServer};
 use geoattn::api::grpc_handshake::PrefaceTimeouts;
 use geoattn::api::http::{self, AppState, HttpConfig};
 use geoattn::api::serving::{Readiness, Serving};
+use geoattn::chunked;
 use geoattn::config::{
     Cli, Command, EngineArgs, MIN_BUDGET_POINTS, MemoryBudgets, MemoryFit, PredictArgs, ServeArgs, seconds,
 };
@@ -211,10 +212,14 @@ async fn shutdown_signal() {
     tracing::info!("shutting down");
 }
 
-pub(crate) fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
-    let format = Format::from_extension(path).ok_or_else(|| {
+fn input_format(path: &Path) -> Result<Format, String> {
+    Format::from_extension(path).ok_or_else(|| {
         format!("{}: unknown input extension (use .e57, .las, .laz, .pcd, .ply, .xyz or .npy)", path.display())
-    })?;
+    })
+}
+
+pub(crate) fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
+    let format = input_format(path)?;
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((format, bytes))
 }
@@ -264,8 +269,7 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
                 args.output.display()
             )
         })?;
-    let (format, bytes) = read_input(&args.input)?;
-    let size = bytes.len();
+    let format = input_format(&args.input)?;
     let outputs = Outputs::parse(args.outputs.split(',')).map_err(|e| e.to_string())?;
     let orient = Orient::parse(&args.orient).map_err(|e| e.to_string())?;
     let metrics = Metrics::new();
@@ -277,6 +281,20 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
         ..args.engine.pipeline_config()
     };
     let pipeline = Pipeline::new(Arc::new(engine), config, metrics);
+    let records = formats::records::RecordFile::open(&args.input, format).map_err(|e| e.to_string())?;
+    if let Some(records) = records {
+        if records.len() > config.max_points {
+            return Err(geoattn::Error::TooManyPoints { count: records.len(), max: config.max_points }.to_string());
+        }
+        let limit = args.memory_limit();
+        let resident = geoattn::memory::resident().unwrap_or(0);
+        let file_bytes = std::fs::metadata(&args.input).map_or(0, |m| m.len());
+        if !chunked::fits_in_memory(limit, resident, &args.model, records.len(), file_bytes) {
+            return predict_out_of_core(&pipeline, &records, &args, out_format, outputs, orient, limit, resident).await;
+        }
+    }
+    let (format, bytes) = read_input(&args.input)?;
+    let size = bytes.len();
     let options = RequestOptions { model: args.model.clone(), outputs, orient, ..Default::default() };
     let request = PredictRequest { input: Input::Encoded { format, bytes }, options };
     let bars = MultiProgress::new();
@@ -304,6 +322,49 @@ async fn predict(args: PredictArgs) -> Result<(), String> {
         prediction.model,
         args.output.display(),
         stages.join(", ")
+    );
+    Ok(())
+}
+
+/// `geoattn predict` on a cloud larger than `limit`: chunk by chunk, the answers streamed to the output.
+#[allow(clippy::too_many_arguments)]
+async fn predict_out_of_core(
+    pipeline: &Pipeline,
+    records: &formats::records::RecordFile,
+    args: &PredictArgs,
+    out_format: Format,
+    outputs: Outputs,
+    orient: Orient,
+    limit: u64,
+    resident: u64,
+) -> Result<(), String> {
+    let chunk_points = chunked::chunk_points(limit, resident, &args.model)?;
+    let scratch = args.scratch_dir.clone().unwrap_or_else(std::env::temp_dir);
+    let job = chunked::Job { model: args.model.clone(), outputs, orient, chunk_points, scratch };
+    tracing::info!(points = records.len(), limit_mib = limit >> 20, chunk_points, "out of core");
+    let bars = MultiProgress::new();
+    let spinner = stage_spinner(&bars, LONG_FILE_BYTES);
+    let stage = |message: String| {
+        if let Some(s) = &spinner {
+            s.set_message(message);
+        }
+    };
+    let report = chunked::predict_file(pipeline, records, &args.output, out_format, &job, &stage).await?;
+    if let Some(s) = spinner {
+        s.finish_and_clear();
+    }
+    let passes: Vec<String> = report.passes.iter().map(|(name, s)| format!("{name} {:.1} s", s)).collect();
+    eprintln!(
+        "{}: {} points in {} chunks (largest {} points, {:.2} read per point), {} patches, model {} -> {} ({})",
+        args.input.display(),
+        report.points,
+        report.chunks,
+        report.largest_chunk,
+        report.points_read as f64 / report.points as f64,
+        report.patches,
+        args.model,
+        args.output.display(),
+        passes.join(", ")
     );
     Ok(())
 }

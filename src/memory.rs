@@ -26,6 +26,11 @@ pub fn resident() -> Option<u64> {
     kib_field("/proc/self/status", "VmRSS:")
 }
 
+/// This process's peak resident memory so far (`VmHWM`), in bytes.
+pub fn peak_resident() -> Option<u64> {
+    kib_field("/proc/self/status", "VmHWM:")
+}
+
 /// The machine's memory (`MemTotal`), in bytes.
 fn machine_memory() -> Option<u64> {
     kib_field("/proc/meminfo", "MemTotal:")

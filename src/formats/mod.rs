@@ -12,6 +12,7 @@ pub mod npy;
 pub mod pcd;
 pub mod ply;
 pub mod raw;
+pub mod records;
 pub mod xyz;
 
 use std::sync::Arc;

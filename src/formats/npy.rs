@@ -8,6 +8,8 @@
 
 use crate::error::{Error, Result};
 use crate::formats::Annotated;
+use crate::formats::ply::Scalar;
+use crate::formats::records::FixedRecords;
 use crate::geometry::Point;
 
 const FORMAT: &str = "npy";
@@ -70,6 +72,29 @@ fn parse_header(bytes: &[u8]) -> Result<(Header, usize)> {
     Ok((Header { width, little_endian, fortran, shape }, start + len))
 }
 
+/// Where the rows of a C-order `[M, 3+]` array lie, for a reader that streams the file; `None` for a
+/// Fortran-order one (its columns are not records). `prefix` is the file's start, header included.
+pub(crate) fn fixed_records(prefix: &[u8]) -> Result<Option<FixedRecords>> {
+    let (header, offset) = parse_header(prefix)?;
+    let shape = &header.shape;
+    if shape.len() != 2 || !(3..=64).contains(&shape[1]) {
+        return Err(bad(format!("expected shape [M, 3], found {shape:?}")));
+    }
+    if header.fortran {
+        return Ok(None);
+    }
+    let count = usize::try_from(shape[0]).map_err(|_| bad("too many rows"))?;
+    let ty = if header.width == 4 { Scalar::F32 } else { Scalar::F64 };
+    let w = header.width;
+    Ok(Some(FixedRecords {
+        first: offset as u64,
+        stride: shape[1] as usize * w,
+        count,
+        fields: [(0, ty), (w, ty), (2 * w, ty)],
+        little_endian: header.little_endian,
+    }))
+}
+
 pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
     let (header, offset) = parse_header(bytes)?;
     let shape = &header.shape;
@@ -116,9 +141,18 @@ pub fn header(descr: &str, rows: usize, cols: usize) -> Vec<u8> {
 }
 
 pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
+    let mut out = header("<f4", cloud.points.len(), COLUMNS);
+    encode_rows(cloud, &mut out);
+    out
+}
+
+/// Columns of the array [`encode`] writes.
+pub(crate) const COLUMNS: usize = 7;
+
+/// Every row of `cloud` appended to `out` (after a [`header`] of `("<f4", rows, COLUMNS)`).
+pub(crate) fn encode_rows(cloud: &Annotated<'_>, out: &mut Vec<u8>) {
     let m = cloud.points.len();
-    let mut out = header("<f4", m, 7);
-    out.reserve(m * 28);
+    out.reserve(m * 4 * COLUMNS);
     for i in 0..m {
         // float32 columns: a cloud read less a large origin keeps f32's precision of its coordinates only.
         let p = cloud.position(i).map(|c| c as f32);
@@ -128,7 +162,6 @@ pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
             out.extend_from_slice(&v.to_le_bytes());
         }
     }
-    out
 }
 
 #[cfg(test)]

@@ -655,7 +655,7 @@ mod tests {
     fn lzf_round_trips() {
         let mut data: Vec<u8> = (0..5000u32).flat_map(|i| ((i / 7) as f32).to_le_bytes()).collect();
         data.extend(std::iter::repeat_n(9u8, 1000));
-        data.extend((0..300u32).map(|i| ((i * 2654435761u32) >> 24) as u8));
+        data.extend((0..300u32).map(|i| (i.wrapping_mul(2654435761u32) >> 24) as u8));
         let packed = lzf_compress(&data);
         assert!(packed.len() < data.len() / 2, "{} of {}", packed.len(), data.len());
         assert_eq!(lzf_decompress(&packed, data.len()).unwrap(), data);

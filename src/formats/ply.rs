@@ -9,6 +9,7 @@
 
 use crate::error::{Error, Result, clip};
 use crate::formats::Annotated;
+use crate::formats::records::FixedRecords;
 use crate::geometry::Point;
 
 const FORMAT: &str = "PLY";
@@ -25,7 +26,7 @@ enum Encoding {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Scalar {
+pub(crate) enum Scalar {
     I8,
     U8,
     I16,
@@ -51,7 +52,7 @@ impl Scalar {
         })
     }
 
-    fn size(self) -> usize {
+    pub(crate) fn size(self) -> usize {
         match self {
             Scalar::I8 | Scalar::U8 => 1,
             Scalar::I16 | Scalar::U16 => 2,
@@ -60,7 +61,7 @@ impl Scalar {
         }
     }
 
-    fn read(self, b: &[u8], le: bool) -> f64 {
+    pub(crate) fn read(self, b: &[u8], le: bool) -> f64 {
         macro_rules! num {
             ($t:ty, $n:expr) => {{
                 let a: [u8; $n] = b[..$n].try_into().unwrap();
@@ -244,6 +245,53 @@ fn check_counts_fit(header: &Header, body_len: usize) -> Result<()> {
     Ok(())
 }
 
+/// Where the vertices of a binary PLY lie when every one has the same size (scalar properties only, and whatever
+/// precedes them fixed-size too): what a reader that streams the file needs. `prefix` is the file's start, header
+/// included; `None` for a file whose vertices cannot be read as fixed records (ASCII, lists among the vertex
+/// properties or before them).
+pub(crate) fn fixed_records(prefix: &[u8]) -> Result<Option<FixedRecords>> {
+    let header = parse_header(prefix)?;
+    let le = match header.encoding {
+        Encoding::Ascii => return Ok(None),
+        Encoding::BinaryLe => true,
+        Encoding::BinaryBe => false,
+    };
+    let stride_of = |element: &Element| -> Option<usize> {
+        element
+            .properties
+            .iter()
+            .map(|p| match p {
+                Property::Scalar { ty, .. } => Some(ty.size()),
+                Property::List { .. } => None,
+            })
+            .sum()
+    };
+    let mut first = header.body_offset as u64;
+    for element in &header.elements {
+        let Some(stride) = stride_of(element) else { return Ok(None) };
+        if element.name != "vertex" {
+            let bytes = (element.count as u64).checked_mul(stride as u64).ok_or_else(|| bad("element too large"))?;
+            first = first.checked_add(bytes).ok_or_else(|| bad("element too large"))?;
+            continue;
+        }
+        let mut fields = [None; 3];
+        let mut offset = 0;
+        for p in &element.properties {
+            if let Property::Scalar { name, ty } = p {
+                if let Some(axis) = ["x", "y", "z"].iter().position(|a| a == name) {
+                    fields[axis].get_or_insert((offset, *ty));
+                }
+                offset += ty.size();
+            }
+        }
+        let [Some(x), Some(y), Some(z)] = fields else {
+            return Err(bad("the vertex element has no scalar `x`, `y` and `z` properties"));
+        };
+        return Ok(Some(FixedRecords { first, stride, count: element.count, fields: [x, y, z], little_endian: le }));
+    }
+    Err(bad("no `vertex` element"))
+}
+
 pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
     let header = parse_header(bytes)?;
     let vertex_at =
@@ -321,22 +369,46 @@ pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {
 /// Binary little-endian PLY: `x y z` always, `nx ny nz` with normals, `sharp` (uchar) and
 /// `sharp_probability` (float) with sharp labels, `orient_confidence` (float) with oriented normals.
 pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
+    let header = encode_header(cloud, cloud.points.len());
+    let mut out = Vec::with_capacity(header.len() + cloud.points.len() * record_bytes(cloud));
+    out.extend_from_slice(header.as_bytes());
+    encode_records(cloud, &mut out);
+    out
+}
+
+/// Which properties each vertex of `cloud` gets.
+struct Layout<'a> {
+    wide: bool,
+    scans: Option<&'a [u32]>,
+    sharp: Option<(&'a [bool], &'a [f32])>,
+}
+
+fn layout<'a>(cloud: &Annotated<'a>) -> Layout<'a> {
     let m = cloud.points.len();
+    Layout {
+        // A cloud read less an origin is written in the file's own coordinates, which f32 may not hold.
+        wide: cloud.file.origin != [0.0; 3],
+        // Which scan of a multi-scan file each point came from.
+        scans: cloud.file.sensors.as_deref().map(|s| &s.scan_of_point[..]).filter(|s| s.len() == m),
+        sharp: cloud.sharp.zip(cloud.sharp_probability),
+    }
+}
+
+/// The header of a file of `vertices` vertices with `cloud`'s properties (a streamed file's blocks all have the
+/// same).
+pub(crate) fn encode_header(cloud: &Annotated<'_>, vertices: usize) -> String {
+    let Layout { wide, scans, sharp } = layout(cloud);
     let mut header =
         String::from("ply\nformat binary_little_endian 1.0\ncomment geoattn point normals and sharp features\n");
-    // A cloud read less an origin is written in the file's own coordinates, which f32 may not hold.
-    let wide = cloud.file.origin != [0.0; 3];
     let position = if wide { "double" } else { "float" };
-    header += &format!("element vertex {m}\nproperty {position} x\nproperty {position} y\nproperty {position} z\n");
-    // Which scan of a multi-scan file each point came from.
-    let scans = cloud.file.sensors.as_deref().map(|s| &s.scan_of_point[..]).filter(|s| s.len() == m);
+    header +=
+        &format!("element vertex {vertices}\nproperty {position} x\nproperty {position} y\nproperty {position} z\n");
     if scans.is_some() {
         header += "property uint scan\n";
     }
     if cloud.normals.is_some() {
         header += "property float nx\nproperty float ny\nproperty float nz\n";
     }
-    let sharp = cloud.sharp.zip(cloud.sharp_probability);
     if sharp.is_some() {
         header += "property uchar sharp\nproperty float sharp_probability\n";
     }
@@ -344,14 +416,23 @@ pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
         header += "property float orient_confidence\n";
     }
     header += "end_header\n";
-    let stride = if wide { 24 } else { 12 }
+    header
+}
+
+fn record_bytes(cloud: &Annotated<'_>) -> usize {
+    let Layout { wide, scans, sharp } = layout(cloud);
+    (if wide { 24 } else { 12 })
         + if scans.is_some() { 4 } else { 0 }
         + if cloud.normals.is_some() { 12 } else { 0 }
         + if sharp.is_some() { 5 } else { 0 }
-        + if cloud.orient_confidence.is_some() { 4 } else { 0 };
-    let mut out = Vec::with_capacity(header.len() + m * stride);
-    out.extend_from_slice(header.as_bytes());
-    for i in 0..m {
+        + if cloud.orient_confidence.is_some() { 4 } else { 0 }
+}
+
+/// Every vertex of `cloud`, as [`encode_header`] declares them, appended to `out`.
+pub(crate) fn encode_records(cloud: &Annotated<'_>, out: &mut Vec<u8>) {
+    let Layout { wide, scans, sharp } = layout(cloud);
+    out.reserve(cloud.points.len() * record_bytes(cloud));
+    for i in 0..cloud.points.len() {
         if wide {
             for c in cloud.position(i) {
                 out.extend_from_slice(&c.to_le_bytes());
@@ -377,7 +458,6 @@ pub fn encode(cloud: &Annotated<'_>) -> Vec<u8> {
             out.extend_from_slice(&confidence[i].to_le_bytes());
         }
     }
-    out
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@
 pub mod budget;
 #[cfg(test)]
 mod cancel_tests;
+mod chunk;
 mod learned;
 mod models;
 mod pca;
@@ -20,6 +21,7 @@ mod tests;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+pub use chunk::ChunkAnswer;
 pub use models::{EngineSummary, ServedModel};
 pub use prediction::{Prediction, Progress, Timings};
 pub(crate) use request::Count;

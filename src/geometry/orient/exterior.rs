@@ -42,7 +42,7 @@ const OCCUPIED: u8 = 1;
 const OUTSIDE: u8 = 2;
 
 /// Where the cells lie: `dims` cubes of side `cell` from `origin`, x fastest.
-struct Lattice {
+pub(super) struct Lattice {
     origin: Vec3,
     cell: f32,
     inv_cell: f32,
@@ -65,17 +65,13 @@ impl Lattice {
     }
 }
 
-struct Grid {
+pub(super) struct Grid {
     lattice: Lattice,
     state: Vec<u8>,
 }
 
 impl Grid {
-    /// Marks the cells that each point's disc crosses: a disc of `radius(reach)` in the point's tangent
-    /// plane, sampled on a square lattice of step cell/√2 — the largest empty circle of that lattice is one
-    /// cell wide, so every cell whose cut by the disc holds such a circle is marked, and the overlap of
-    /// neighbouring discs covers the slivers. (Steps of half a cell cost twice the time for the same
-    /// answers; whole-cell steps let the fill leak through.)
+    /// A grid of the discs of `points` ([`splat_into`]).
     fn splat(
         lattice: Lattice,
         points: &[Vec3],
@@ -83,25 +79,13 @@ impl Grid {
         reach: &[f32],
         radius: impl Fn(f32) -> f32 + Sync,
     ) -> Self {
-        let cells: Vec<AtomicU8> = (0..lattice.dims.iter().product()).map(|_| AtomicU8::new(EMPTY)).collect();
-        let step = std::f32::consts::FRAC_1_SQRT_2 * lattice.cell;
-        points.par_iter().zip(normals).zip(reach).for_each(|((&p, &nrm), &reach)| {
-            let (u, v) = tangent_basis(nrm);
-            let radius = radius(reach);
-            let m = (radius / step) as i32;
-            for a in -m..=m {
-                for b in -m..=m {
-                    let (a, b) = (a as f32 * step, b as f32 * step);
-                    if a * a + b * b > radius * radius {
-                        continue;
-                    }
-                    let q = [p[0] + a * u[0] + b * v[0], p[1] + a * u[1] + b * v[1], p[2] + a * u[2] + b * v[2]];
-                    if let Some(i) = lattice.index(q) {
-                        cells[i].store(OCCUPIED, Ordering::Relaxed);
-                    }
-                }
-            }
-        });
+        let cells = empty_cells(&lattice);
+        splat_into(&lattice, &cells, points, normals, reach, radius);
+        Self::of_cells(lattice, cells)
+    }
+
+    /// The grid of splatted `cells`, its pinholes closed and its outside filled.
+    pub(super) fn of_cells(lattice: Lattice, cells: Vec<AtomicU8>) -> Self {
         Self { lattice, state: cells.into_iter().map(AtomicU8::into_inner).collect() }
     }
 
@@ -112,7 +96,7 @@ impl Grid {
     /// Marks as occupied every empty cell enclosed on both sides along two axes: a one-cell hole in a
     /// wall, left where random sampling thinned out. (A one-cell gap between two walls is enclosed along
     /// one axis only and stays open.)
-    fn close_pinholes(&mut self) {
+    pub(super) fn close_pinholes(&mut self) {
         let [dx, dy, dz] = self.lattice.dims;
         let state = &self.state;
         let marked: Vec<bool> = state.par_chunks(dx).map(|row| row.contains(&OCCUPIED)).collect();
@@ -145,7 +129,7 @@ impl Grid {
     /// Marks every empty cell connected to the border through empty cells (6-connectivity) as outside.
     /// A scanline fill: each seed grows into its whole empty run along x, then seeds the empty runs it
     /// touches in the four rows beside it, so cells are read in memory order.
-    fn fill_outside(&mut self) {
+    pub(super) fn fill_outside(&mut self) {
         let [dx, dy, dz] = self.lattice.dims;
         let state = &mut self.state;
         // The padded corner cell is empty and touches every border cell through the padding.
@@ -189,6 +173,44 @@ impl Grid {
             (state != OCCUPIED).then_some(state)
         })
     }
+}
+
+/// The cells of `lattice`, all empty, to splat into from several threads (or chunks of a cloud) at once.
+pub(super) fn empty_cells(lattice: &Lattice) -> Vec<AtomicU8> {
+    (0..lattice.dims.iter().product()).map(|_| AtomicU8::new(EMPTY)).collect()
+}
+
+/// Marks the cells that each point's disc crosses: a disc of `radius(reach)` in the point's tangent plane,
+/// sampled on a square lattice of step cell/√2 — the largest empty circle of that lattice is one cell wide, so
+/// every cell whose cut by the disc holds such a circle is marked, and the overlap of neighbouring discs covers
+/// the slivers. (Steps of half a cell cost twice the time for the same answers; whole-cell steps let the fill
+/// leak through.)
+pub(super) fn splat_into(
+    lattice: &Lattice,
+    cells: &[AtomicU8],
+    points: &[Vec3],
+    normals: &[Vec3],
+    reach: &[f32],
+    radius: impl Fn(f32) -> f32 + Sync,
+) {
+    let step = std::f32::consts::FRAC_1_SQRT_2 * lattice.cell;
+    points.par_iter().zip(normals).zip(reach).for_each(|((&p, &nrm), &reach)| {
+        let (u, v) = tangent_basis(nrm);
+        let radius = radius(reach);
+        let m = (radius / step) as i32;
+        for a in -m..=m {
+            for b in -m..=m {
+                let (a, b) = (a as f32 * step, b as f32 * step);
+                if a * a + b * b > radius * radius {
+                    continue;
+                }
+                let q = [p[0] + a * u[0] + b * v[0], p[1] + a * u[1] + b * v[1], p[2] + a * u[2] + b * v[2]];
+                if let Some(i) = lattice.index(q) {
+                    cells[i].store(OCCUPIED, Ordering::Relaxed);
+                }
+            }
+        }
+    });
 }
 
 /// What the grid says about the two sides of one point.
@@ -252,20 +274,25 @@ pub(super) fn outside_sides_in(
     if n < 4 || k == 0 {
         return Ok(none());
     }
-    let reach: Vec<f32> = (0..n)
-        .into_par_iter()
-        .map(|i| {
-            knn[i * k..(i + 1) * k].iter().map(|&j| dist2(points[j as usize], points[i])).fold(0.0f32, f32::max).sqrt()
-        })
-        .collect();
+    let reach = reach_of(points, knn, k);
     let Some(spacing) = sampling_distance(&reach, k) else {
         return Ok(none());
     };
     stop.check()?;
     let mut views = grid_views(points, normals, &reach, spacing, max_cells, tolerance);
     stop.check()?;
-    add_hull_views(points, normals, spacing, &mut views);
+    add_hull_views(&hull_extremes(points), points, normals, spacing, &mut views);
     Ok(Outside { views, spacing: Some(spacing) })
+}
+
+/// Each point's distance to the farthest of its `k` neighbours in `knn`.
+pub(super) fn reach_of(points: &[Vec3], knn: &[u32], k: usize) -> Vec<f32> {
+    (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            knn[i * k..(i + 1) * k].iter().map(|&j| dist2(points[j as usize], points[i])).fold(0.0f32, f32::max).sqrt()
+        })
+        .collect()
 }
 
 /// The median sampling distance of sheets whose points have their k-th neighbour at `reach`
@@ -291,27 +318,15 @@ const HULL_COS: f32 = 0.5;
 /// the direction. This holds when the fill leaked inside through a gap of the sampling (the grid then
 /// decides almost nothing, and a few stray verdicts would settle the whole cloud) and on plates too thin for
 /// the grid.
-fn add_hull_views(points: &[Vec3], normals: &[Vec3], spacing: f32, views: &mut [View]) {
+pub(super) fn add_hull_views(extreme: &[f32; 26], points: &[Vec3], normals: &[Vec3], spacing: f32, views: &mut [View]) {
     let directions = hull_directions();
     let band = HULL_BAND * spacing;
-    let extreme = points
-        .par_iter()
-        .fold(
-            || [f32::NEG_INFINITY; 26],
-            |mut most, &p| {
-                for (m, &d) in most.iter_mut().zip(&directions) {
-                    *m = m.max(dot(p, d));
-                }
-                most
-            },
-        )
-        .reduce(|| [f32::NEG_INFINITY; 26], |a, b| std::array::from_fn(|i| a[i].max(b[i])));
     views.par_iter_mut().zip(points).zip(normals).for_each(|((view, &p), &n)| {
         if !matches!(*view, View::Unknown | View::Open) {
             return;
         }
         let (mut along, mut against) = (false, false);
-        for (&d, &e) in directions.iter().zip(&extreme) {
+        for (&d, &e) in directions.iter().zip(extreme) {
             if dot(p, d) >= e - band {
                 let c = dot(n, d) / dot(n, n).sqrt();
                 along |= c > HULL_COS;
@@ -325,6 +340,23 @@ fn add_hull_views(points: &[Vec3], normals: &[Vec3], spacing: f32, views: &mut [
             _ => *view,
         };
     });
+}
+
+/// The largest `p·d` over `points` along each of the 26 [`hull_directions`].
+pub(super) fn hull_extremes(points: &[Vec3]) -> [f32; 26] {
+    let directions = hull_directions();
+    points
+        .par_iter()
+        .fold(
+            || [f32::NEG_INFINITY; 26],
+            |mut most, &p| {
+                for (m, &d) in most.iter_mut().zip(&directions) {
+                    *m = m.max(dot(p, d));
+                }
+                most
+            },
+        )
+        .reduce(|| [f32::NEG_INFINITY; 26], |a, b| std::array::from_fn(|i| a[i].max(b[i])))
 }
 
 /// The 26 directions from a cube's centre to its faces, edges and corners, unit length.
@@ -346,22 +378,61 @@ pub(super) fn hull_directions() -> [Vec3; 26] {
     directions
 }
 
-/// The cell size (from `spacing` up, coarsened by 15% at a time) and the cells per axis of the finest grid of at
-/// most `max_cells` cells that covers `extent` with [`PAD`] cells on every side; `None` if no finite cell does.
+/// The cell size and the cells per axis of the finest grid of at most `max_cells` cells, none finer than
+/// `spacing`, that covers `extent` with [`PAD`] cells on every side; `None` if no finite cell does. Where the
+/// cells bind, the cell is the least that fits, whatever the spacing: a cloud and any chunk of it that reads the
+/// same box get the same lattice.
 pub(super) fn grid_dims(extent: [f32; 3], spacing: f32, max_cells: usize) -> Option<(f32, [usize; 3])> {
-    let mut cell = spacing;
-    loop {
-        // In f64: a cloud a trillion spacings across (one stray point far out) has more cells per axis than
-        // a usize counts, and the grid coarsens until the product fits.
-        let dims = extent.map(|e| (f64::from(e) / f64::from(cell)).floor() + (1 + 2 * PAD) as f64);
-        if dims.iter().product::<f64>() <= max_cells as f64 {
-            return Some((cell, dims.map(|d| d as usize)));
-        }
-        if !cell.is_finite() {
+    // In f64: a cloud a trillion spacings across (one stray point far out) has more cells per axis than a usize
+    // counts, and the grid coarsens until the product fits.
+    let dims = |cell: f32| extent.map(|e| (f64::from(e) / f64::from(cell)).floor() + (1 + 2 * PAD) as f64);
+    let fits = |cell: f32| dims(cell).iter().product::<f64>() <= max_cells as f64;
+    let found = |cell: f32| Some((cell, dims(cell).map(|d| d as usize)));
+    if !(spacing > 0.0 && spacing.is_finite()) {
+        return None;
+    }
+    if fits(spacing) {
+        return found(spacing);
+    }
+    let (mut lo, mut hi) = (f64::from(spacing), 2.0 * f64::from(spacing));
+    while !fits(hi as f32) {
+        (lo, hi) = (hi, 2.0 * hi);
+        if !(hi as f32).is_finite() {
             return None;
         }
-        cell *= 1.15;
     }
+    for _ in 0..64 {
+        let mid = 0.5 * (lo + hi);
+        if fits(mid as f32) { hi = mid } else { lo = mid }
+    }
+    found(hi as f32)
+}
+
+/// The lattice of the finest grid of at most `max_cells` cells over the box `lo..hi` (and [`PAD`] cells around it)
+/// for a cloud sampled `spacing` apart; `None` where no finite grid covers it.
+pub(super) fn lattice_over(lo: Vec3, hi: Vec3, spacing: f32, max_cells: usize) -> Option<Lattice> {
+    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    if !extent.iter().all(|e| e.is_finite()) || !spacing.is_finite() {
+        return None;
+    }
+    let (cell, dims) = grid_dims(extent, spacing, max_cells)?;
+    let origin = [0, 1, 2].map(|a| lo[a] - PAD as f32 * cell);
+    Some(Lattice { origin, cell, inv_cell: 1.0 / cell, dims })
+}
+
+/// A point's disc, wide enough to close the gaps between neighbouring samples.
+fn disc_radius(cell: f32, reach: f32) -> f32 {
+    (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell)
+}
+
+/// The radius a point's disc is splatted with on `lattice`, for a cloud sampled `spacing` apart. The lattice
+/// leaves up to half a step of each disc's rim unsampled. On a grid as fine as the sampling that opens leaks
+/// through the gaps of random samplings, so the discs are splatted that much wider there; a coarser grid holds
+/// several points per cell and needs no padding.
+pub(super) fn splat_radius(lattice: &Lattice, spacing: f32) -> impl Fn(f32) -> f32 + Sync + use<> {
+    let cell = lattice.cell;
+    let pad = if cell > spacing { 0.0 } else { 0.5 * std::f32::consts::FRAC_1_SQRT_2 * cell };
+    move |reach| disc_radius(cell, reach) + pad
 }
 
 /// The grid's verdicts alone; `reach` is each point's distance to its k-th neighbour.
@@ -373,29 +444,20 @@ fn grid_views(
     max_cells: usize,
     tolerance: f32,
 ) -> Vec<View> {
-    let n = points.len();
-    let none = || vec![View::Unknown; n];
-
     let (lo, hi) = bounding_box(points);
-    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-    if !extent.iter().all(|e| e.is_finite()) || !spacing.is_finite() {
-        return none();
-    }
-    let Some((cell, dims)) = grid_dims(extent, spacing, max_cells) else {
-        return none();
+    let Some(lattice) = lattice_over(lo, hi, spacing, max_cells) else {
+        return vec![View::Unknown; points.len()];
     };
-    let origin = [0, 1, 2].map(|a| lo[a] - PAD as f32 * cell);
-    let lattice = Lattice { origin, cell, inv_cell: 1.0 / cell, dims };
-    // A disc per point, wide enough to close the gaps between neighbouring samples.
-    let disc_radius = |reach: f32| (DISC_RADIUS * reach).clamp(0.75 * cell, 2.0 * cell);
-    // The lattice leaves up to half a step of each disc's rim unsampled. On a grid as fine as the sampling
-    // that opens leaks through the gaps of random samplings, so the discs are
-    // splatted that much wider there; a coarser grid holds several points per cell and needs no padding.
-    let pad = if cell > spacing { 0.0 } else { 0.5 * std::f32::consts::FRAC_1_SQRT_2 * cell };
-    let mut grid = Grid::splat(lattice, points, normals, reach, |reach| disc_radius(reach) + pad);
+    let radius = splat_radius(&lattice, spacing);
+    let mut grid = Grid::splat(lattice, points, normals, reach, radius);
     grid.close_pinholes();
     grid.fill_outside();
+    walk_views(&grid, points, normals, reach, tolerance)
+}
 
+/// What walks from each point along `±n` through a filled `grid` reach.
+pub(super) fn walk_views(grid: &Grid, points: &[Vec3], normals: &[Vec3], reach: &[f32], tolerance: f32) -> Vec<View> {
+    let cell = grid.lattice.cell;
     // Each walk must leave the point's own sheet within the sheet's thickness in the grid: one cell, plus
     // half the disc radius (a disc tilted by 30°, as noisy normals are, rises that far). A walk that runs
     // on through occupied cells has crossed another sheet — a wall thinner than the walk, say, under a
@@ -406,7 +468,7 @@ fn grid_views(
         .zip(reach)
         .map(|((&p, &nrm), &reach)| {
             // A noisy sheet is thicker in the grid by its noise: the walk leaves it within as much more.
-            let steps = (disc_radius(reach) / cell + 2.0 + 2.0 * tolerance / cell).ceil() as usize;
+            let steps = (disc_radius(cell, reach) / cell + 2.0 + 2.0 * tolerance / cell).ceil() as usize;
             match (grid.probe(p, nrm, steps), grid.probe(p, [-nrm[0], -nrm[1], -nrm[2]], steps)) {
                 (Some(OUTSIDE), Some(EMPTY)) => View::Along,
                 (Some(EMPTY), Some(OUTSIDE)) => View::Against,

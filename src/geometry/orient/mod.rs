@@ -41,6 +41,11 @@ use rayon::prelude::*;
 use super::knn::NearestRows;
 use super::{Cancel, Cancelled, Point as Vec3, dot, gather, morton_order};
 
+pub use chunked::{
+    ChunkOrientation, OutsideOfChunks, OutsideOfChunksBuilder, hull_directions, orient_chunk, reach_samples, spacing_of,
+};
+
+mod chunked;
 mod confidence;
 mod exterior;
 #[cfg(test)]
@@ -170,48 +175,120 @@ pub fn orient_consistent_with(
     }
     stop.check()?;
     let t = std::time::Instant::now();
-    // Work on a copy in Morton order: neighbours sit close in memory, which makes the kNN queries and
-    // the propagation cache-friendly whatever order the cloud arrived in.
-    let order = morton_order(points);
-    let pts = gather(&order, points);
-    let mut nrm = gather(&order, normals);
-    let k = NEIGHBOURS.min(points.len() - 1);
-    let graph = match known {
-        Some(known) if known.k >= k && known.rows.len() == known.k * points.len() => {
-            NeighbourGraph::from_rows(&order, &known, k)
-        }
-        _ => NeighbourGraph::build(&pts, k, stop)?,
-    };
-    // Every decision below reads the points moved onto their local planes, with the noise they carry measured.
-    let noise::Denoised { points: pts, tolerance, band } = noise::denoise(pts, &nrm, &graph.knn, graph.k);
-    let sharp = sharp_probability.map(|s| gather(&order, if tolerance > 0.0 { s.noisy } else { s.clean }));
+    let prepared = Prepared::new(points, normals, known, stop)?;
     let t_graph = t.elapsed();
     stop.check()?;
-    let exterior::Outside { views: outside, spacing } =
-        exterior::outside_sides(&pts, &nrm, &graph.knn, graph.k, tolerance, stop)?;
+    let outside = exterior::outside_sides(
+        &prepared.points,
+        &prepared.normals,
+        &prepared.graph.knn,
+        prepared.graph.k,
+        prepared.tolerance,
+        stop,
+    )?;
     let t_outside = t.elapsed() - t_graph;
-    let propagated = propagate(&pts, &mut nrm, &graph, tolerance, sharp.as_deref(), &outside, stop)?;
-    let t_propagate = t.elapsed() - t_graph - t_outside;
-    let (component, settled) = (&propagated.component, propagated.settled);
-    let outward =
-        orient_components_outward(&pts, &mut nrm, component, settled, spacing.map(|s| exterior::HULL_BAND * s));
-    let mut confidence = vec![0f32; points.len()];
-    for (((&i, n), &c), &relative) in order.iter().zip(nrm).zip(component).zip(&propagated.confidence) {
-        normals[i as usize] = n;
-        confidence[i as usize] = relative.min(outward[c as usize]);
-    }
+    let settled = prepared.settle(outside, sharp_probability, normals, None, stop)?;
     tracing::debug!(
         points = points.len(),
-        noise_band = band,
-        tolerance,
         graph_ms = t_graph.as_secs_f64() * 1e3,
         outside_ms = t_outside.as_secs_f64() * 1e3,
-        sees_outside = outside.iter().filter(|s| s.outward().is_some()).count(),
-        internal = outside.iter().filter(|&&s| s == exterior::View::Internal).count(),
-        open = outside.iter().filter(|&&s| s == exterior::View::Open).count(),
-        propagate_ms = t_propagate.as_secs_f64() * 1e3,
         total_ms = t.elapsed().as_secs_f64() * 1e3,
         "orient_consistent"
     );
-    Ok(confidence)
+    Ok(settled.confidence)
+}
+
+/// A cloud as the orientation reads it: a copy in Morton order (neighbours sit close in memory, which makes the kNN
+/// queries and the propagation cache-friendly whatever order the cloud arrived in), its neighbour graph, and its
+/// points moved onto their local planes with the noise they carry measured (every decision reads those).
+struct Prepared {
+    /// Position `i` of the copy holds point `order[i]` of the cloud.
+    order: Vec<u32>,
+    points: Vec<Vec3>,
+    normals: Vec<Vec3>,
+    graph: NeighbourGraph,
+    tolerance: f32,
+    band: f32,
+}
+
+/// What settling the signs gives besides the normals: each point's confidence and component (in the cloud's
+/// order), and, where asked, each component's outside views.
+struct Settled {
+    confidence: Vec<f32>,
+    component: Vec<u32>,
+    views: Option<Vec<ComponentViews>>,
+}
+
+/// How many of a component's points see the outside on the side their normal now points to, and how many on the
+/// other.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ComponentViews {
+    pub outward: u64,
+    pub inward: u64,
+}
+
+impl Prepared {
+    fn new(points: &[Vec3], normals: &[Vec3], known: Option<NearestRows>, stop: &Cancel) -> Result<Self, Cancelled> {
+        let order = morton_order(points);
+        let pts = gather(&order, points);
+        let nrm = gather(&order, normals);
+        let k = NEIGHBOURS.min(points.len() - 1);
+        let graph = match known {
+            Some(known) if known.k >= k && known.rows.len() == known.k * points.len() => {
+                NeighbourGraph::from_rows(&order, &known, k)
+            }
+            _ => NeighbourGraph::build(&pts, k, stop)?,
+        };
+        let noise::Denoised { points: pts, tolerance, band } = noise::denoise(pts, &nrm, &graph.knn, graph.k);
+        Ok(Self { order, points: pts, normals: nrm, graph, tolerance, band })
+    }
+
+    /// Signs the normals given each point's view of the outside and writes them into `normals` (in the cloud's
+    /// order). With `views_of: Some(own)`, counts each component's views over the cloud's first `own` points.
+    fn settle(
+        self,
+        outside: exterior::Outside,
+        sharp_probability: Option<SharpLabels>,
+        normals: &mut [Vec3],
+        views_of: Option<usize>,
+        stop: &Cancel,
+    ) -> Result<Settled, Cancelled> {
+        let Prepared { order, points: pts, normals: mut nrm, graph, tolerance, band } = self;
+        let exterior::Outside { views: outside, spacing } = outside;
+        let sharp = sharp_probability.map(|s| gather(&order, if tolerance > 0.0 { s.noisy } else { s.clean }));
+        let before = views_of.map(|_| nrm.clone());
+        let propagated = propagate(&pts, &mut nrm, &graph, tolerance, sharp.as_deref(), &outside, stop)?;
+        let (component, settled) = (&propagated.component, propagated.settled);
+        let outward =
+            orient_components_outward(&pts, &mut nrm, component, settled, spacing.map(|s| exterior::HULL_BAND * s));
+        let views = before.zip(views_of).map(|(before, own)| {
+            let mut views = vec![ComponentViews::default(); outward.len()];
+            for (position, &i) in order.iter().enumerate() {
+                let Some(along) = outside[position].outward() else { continue };
+                if (i as usize) < own {
+                    let kept = dot(before[position], nrm[position]) > 0.0;
+                    let v = &mut views[component[position] as usize];
+                    if along == kept { v.outward += 1 } else { v.inward += 1 }
+                }
+            }
+            views
+        });
+        tracing::debug!(
+            points = pts.len(),
+            noise_band = band,
+            tolerance,
+            sees_outside = outside.iter().filter(|s| s.outward().is_some()).count(),
+            internal = outside.iter().filter(|&&s| s == exterior::View::Internal).count(),
+            open = outside.iter().filter(|&&s| s == exterior::View::Open).count(),
+            "orientation settled"
+        );
+        let mut confidence = vec![0f32; pts.len()];
+        let mut components = vec![0u32; pts.len()];
+        for (((&i, n), &c), &relative) in order.iter().zip(nrm).zip(component).zip(&propagated.confidence) {
+            normals[i as usize] = n;
+            confidence[i as usize] = relative.min(outward[c as usize]);
+            components[i as usize] = c;
+        }
+        Ok(Settled { confidence, component: components, views })
+    }
 }

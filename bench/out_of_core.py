@@ -1,0 +1,202 @@
+#!/usr/bin/env python3
+"""Clouds larger than memory: `geoattn predict --memory-limit` against the same run in memory, and how time and peak
+memory grow with the cloud.
+
+Each cloud is a floor of real ABC parts (../shared/data/abc, read through models/training/data.py): K copies of the
+16 meshes, each scaled into a unit cube and set on a square grid 1.4 units apart, sampled uniformly over its area
+with max(16, points / 1M) copies, written as a binary PLY (x y z float) a copy at a time, so that a 100M-point file
+is made in bounded memory. Its CAD normals (outward) are kept beside it for clouds up to --truth-max points.
+
+    python3 bench/out_of_core.py --compare 4000000 --model pca --limit 600M      # chunked against in memory
+    python3 bench/out_of_core.py --compare 4000000 --model ga --limit 1G
+    python3 bench/out_of_core.py --compare 4000000 --model pca --limit 600M --part 00000830   # one part, cut
+    python3 bench/out_of_core.py --scale 1000000,10000000,30000000,100000000 --model pca   # default limit
+Peak memory is the process's peak resident size (GNU time's %M). Writes bench/results/out_of_core.{md,json}
+(merged with what an earlier run wrote for other cases).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "models" / "training"))
+import data  # noqa: E402
+
+IDS = sorted(data.model_paths())
+PER_COPY = 1_000_000
+
+
+def mesh_area(mesh: dict) -> np.ndarray:
+    tri = mesh["v"][mesh["f"]]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def write_floor(path: Path, n: int, truth: Path | None, seed: int = 0, part: str | None = None) -> None:
+    """n points over a floor of ABC parts to `path` (binary PLY), their outward CAD normals to `truth` (npy); with
+    `part`, n points over that one ABC part instead (every chunk cuts through it)."""
+    copies = 1 if part else max(16, -(-n // PER_COPY))
+    side = int(np.ceil(np.sqrt(copies)))
+    counts = [n // copies + (1 if i < n % copies else 0) for i in range(copies)]
+    meshes = {}
+    rng = np.random.default_rng(seed)
+    with open(path, "wb") as f:
+        f.write(f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\nproperty float y\n"
+                f"property float z\nend_header\n".encode())
+        normals = np.lib.format.open_memmap(truth, mode="w+", dtype=np.float32, shape=(n, 3)) if truth else None
+        at = 0
+        for i, m in enumerate(counts):
+            mid = part or IDS[i % len(IDS)]
+            if mid not in meshes:
+                mesh = data.load_mesh(mid)
+                lo, hi = mesh["v"].min(0), mesh["v"].max(0)
+                meshes[mid] = (mesh, (lo + hi) / 2, (hi - lo).max())
+            mesh, centre, extent = meshes[mid]
+            fid, bary, _ = data._area_sample(mesh["v"][mesh["f"]], m, rng)
+            pts, nrm = data.surface_points(mesh, fid, bary)
+            offset = np.array([1.4 * (i % side), 1.4 * (i // side), 0.0])
+            pts = ((pts - centre) / extent + offset).astype(np.float32)
+            f.write(pts.tobytes())
+            if normals is not None:
+                normals[at:at + m] = nrm
+            at += m
+        if normals is not None:
+            normals.flush()
+
+
+def read_ply(path: Path) -> np.ndarray:
+    """The vertex records of a binary PLY that `geoattn predict` wrote, as a structured array (memory-mapped)."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    end = head.index(b"end_header\n") + len(b"end_header\n")
+    lines = head[:end].decode().splitlines()
+    n = int(next(l for l in lines if l.startswith("element vertex")).split()[2])
+    kinds = {"float": "<f4", "double": "<f8", "uchar": "u1", "uint": "<u4"}
+    fields = [(l.split()[2], kinds[l.split()[1]]) for l in lines if l.startswith("property")]
+    return np.memmap(path, dtype=np.dtype(fields), mode="r", offset=end, shape=(n,))
+
+
+def run(cmd: list[str]) -> tuple[float, int, str]:
+    """Runs cmd; its wall seconds, its peak resident memory in bytes, and its stderr's last line. The peak is GNU
+    time's (%M): a child forked from this Python process would count the parent's pages it held before exec."""
+    with tempfile.NamedTemporaryFile("r", suffix=".rss") as rss:
+        t = time.perf_counter()
+        p = subprocess.run(["/usr/bin/time", "-o", rss.name, "-f", "%M", *cmd], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True)
+        wall = time.perf_counter() - t
+        if p.returncode != 0:
+            raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr}")
+        peak = int(open(rss.name).read().split()[-1]) * 1024
+    err = p.stderr.strip()
+    return wall, peak, err.splitlines()[-1] if err else ""
+
+
+def predict(binary: str, cloud: Path, out: Path, model: str, limit: str | None, scratch: Path) -> tuple[float, int, str]:
+    cmd = [binary, "predict", str(cloud), "-o", str(out), "--model", model, "--orient", "consistent",
+           "--models-dir", str(REPO / "models"), "--scratch-dir", str(scratch)]
+    if limit:
+        cmd += ["--memory-limit", limit]
+    return run(cmd)
+
+
+def compare(a, binary: str, work: Path, results: dict) -> None:
+    n = a.compare
+    name = f"part_{a.part}_{n}" if a.part else f"floor_{n}"
+    cloud, truth = work / f"{name}.ply", work / f"{name}_truth.npy"
+    if not cloud.exists():
+        write_floor(cloud, n, truth, part=a.part)
+    whole, part = work / "whole.ply", work / "chunked.ply"
+    t_whole, rss_whole, line_whole = predict(binary, cloud, whole, a.model, "64Gi", work)
+    t_part, rss_part, line_part = predict(binary, cloud, part, a.model, a.limit, work)
+    w, p = read_ply(whole), read_ply(part)
+    nw = np.stack([w["nx"], w["ny"], w["nz"]], 1)
+    np_ = np.stack([p["nx"], p["ny"], p["nz"]], 1)
+    t = np.load(truth)
+    cos = np.clip(np.abs((nw * np_).sum(1)), 0, 1)
+    row = {
+        "points": n, "model": a.model, "limit": a.limit, "cloud": a.part or "floor",
+        "whole": {"seconds": round(t_whole, 1), "peak_rss": rss_whole, "outward": float(((nw * t).sum(1) > 0).mean()), "log": line_whole},
+        "chunked": {"seconds": round(t_part, 1), "peak_rss": rss_part, "outward": float(((np_ * t).sum(1) > 0).mean()), "log": line_part},
+        "sign_agreement": float((((nw * np_).sum(1)) > 0).mean()),
+        "within_5deg": float((cos >= np.cos(np.radians(5))).mean()),
+        "median_angle_deg": float(np.degrees(np.median(np.arccos(cos)))),
+        "sharp_agreement": float((w["sharp"] == p["sharp"]).mean()),
+    }
+    results.setdefault("compare", {})[f"{a.part or 'floor'}/{a.model}/{n}/{a.limit}"] = row
+    print(json.dumps(row, indent=1))
+
+
+def scale(a, binary: str, work: Path, results: dict) -> None:
+    for n in [int(float(s)) for s in a.scale.split(",")]:
+        cloud = work / f"floor_{n}.ply"
+        if not cloud.exists():
+            write_floor(cloud, n, None)
+        out = work / "scaled.ply"
+        seconds, rss, line = predict(binary, cloud, out, a.model, a.limit, work)
+        row = {"points": n, "model": a.model, "limit": a.limit or "default", "seconds": round(seconds, 1),
+               "peak_rss": rss, "file_bytes": cloud.stat().st_size, "log": line}
+        results.setdefault("scale", {})[f"{a.model}/{n}/{a.limit or 'default'}"] = row
+        print(json.dumps(row))
+        out.unlink()
+        if n > a.keep_max:
+            cloud.unlink()
+
+
+def markdown(results: dict) -> str:
+    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
+    L = ["# Out of core: `geoattn predict --memory-limit`", "",
+         f"Machine: {os.cpu_count()} cores, {cpu}. Command: `python3 bench/out_of_core.py` (see its docstring); clouds",
+         "are floors of the 16 ABC parts or one part (binary PLY); peak memory is the process's peak resident size.", ""]
+    if results.get("compare"):
+        L += ["## Chunked against the same run in memory (`--orient consistent`)", "",
+              "| cloud | model | points | limit | in memory: s / peak MiB / outward | chunked: s / peak MiB / outward | signs agree | within 5° | sharp agree |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for r in results["compare"].values():
+            w, c = r["whole"], r["chunked"]
+            L.append(f"| {r.get('cloud', 'floor')} | {r['model']} | {r['points']:,} | {r['limit']} | {w['seconds']} / {w['peak_rss'] >> 20} / {w['outward']:.4f} "
+                     f"| {c['seconds']} / {c['peak_rss'] >> 20} / {c['outward']:.4f} | {r['sign_agreement']:.4f} "
+                     f"| {r['within_5deg']:.4f} | {r['sharp_agreement']:.4f} |")
+        L += ["", "The chunked runs' report lines:", ""] + [f"- {r['model']} {r['points']:,}: `{r['chunked']['log']}`" for r in results["compare"].values()]
+        L.append("")
+    if results.get("scale"):
+        L += ["## Growth with the cloud", "", "| model | points | limit | seconds | peak MiB | points/s |", "|---|---|---|---|---|---|"]
+        for r in sorted(results["scale"].values(), key=lambda r: (r["model"], r["points"])):
+            L.append(f"| {r['model']} | {r['points']:,} | {r['limit']} | {r['seconds']} | {r['peak_rss'] >> 20} | {r['points'] / r['seconds']:,.0f} |")
+        L += ["", "Report lines:", ""] + [f"- {r['model']} {r['points']:,}: `{r['log']}`" for r in results["scale"].values()]
+    return "\n".join(L) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--compare", type=lambda s: int(float(s)), help="points of the cloud run both ways")
+    ap.add_argument("--scale", help="comma-separated cloud sizes, each run once with --limit (or the default)")
+    ap.add_argument("--model", default="pca")
+    ap.add_argument("--part", help="one ABC part (an id) sampled with all the points instead of the floor")
+    ap.add_argument("--limit", help="--memory-limit of the chunked runs")
+    ap.add_argument("--binary", default=str(REPO / "target" / "release" / "geoattn"))
+    ap.add_argument("--work", type=Path, help="where clouds and outputs go (default: a temporary directory)")
+    ap.add_argument("--keep-max", type=int, default=10_000_000, help="keep generated clouds up to this size")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "out_of_core")
+    a = ap.parse_args()
+    work = a.work or Path(tempfile.mkdtemp(prefix="geoattn-ooc-"))
+    work.mkdir(parents=True, exist_ok=True)
+    results = json.loads(a.out.with_suffix(".json").read_text()) if a.out.with_suffix(".json").exists() else {}
+    if a.compare:
+        compare(a, a.binary, work, results)
+    if a.scale:
+        scale(a, a.binary, work, results)
+    a.out.with_suffix(".json").write_text(json.dumps(results, indent=1) + "\n")
+    a.out.with_suffix(".md").write_text(markdown(results))
+    print(f"wrote {a.out}.md")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,436 @@
+//! `geoattn predict` on a cloud larger than its memory limit: the file is read in spatial chunks, each with a halo
+//! of the points its own points' neighbourhoods reach, and the answers are streamed to the output file.
+//!
+//! 1. **Survey**: one pass over the file for its box and its extremes, a second for a histogram of its points,
+//!    from which the chunks are planned ([`plan`]): boxes of cells that hold, halo included, what one chunk may.
+//! 2. **Distribute**: a third pass writes each point to the chunk that owns it and to the chunks whose halo it is
+//!    in ([`scratch`]).
+//! 3. **Predict**: each chunk through the model (as one request whose own points are the chunk's and whose
+//!    context is its halo); the answers are kept by point index.
+//! 4. **Orient** (`consistent`): every chunk splats its own points into one grid of the whole cloud, which is then
+//!    filled from outside; every chunk is oriented against that grid; the chunks' components are joined over their
+//!    halos ([`join`]).
+//! 5. **Write**: one pass in the file's order, positions from the input and answers from the scratch files.
+//!
+//! Peak memory is one chunk's work, a histogram and a grid of fixed size, and the scratch files' buffers: about
+//! [`LearnedCost`]'s or [`PCA_BYTES_PER_POINT`] bytes a point of the largest chunk (see [`chunk_points`]).
+
+mod join;
+pub mod plan;
+mod scratch;
+pub mod size;
+
+use std::io::{BufWriter, Write as _};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::formats::records::RecordFile;
+use crate::formats::{self, Annotated, FileContext, Format};
+use crate::geometry::Point;
+use crate::geometry::orient::{self, ComponentViews, OutsideOfChunks, OutsideOfChunksBuilder, SharpLabels};
+use crate::pipeline::{Orient, Outputs, PCA_MODEL, Pipeline};
+use plan::{Histogram, Plan};
+use scratch::{ByIndex, ChunkPoints, ScratchDir, Spills};
+
+/// What a point of a chunk costs at most while `pca` predicts and orients it (the orientation's graph, relations
+/// and patches are the larger part), measured by bench/out_of_core.py.
+pub const PCA_BYTES_PER_POINT: u64 = 330;
+/// The same for a learned model: its tiles, patches, votes and filter, then the orientation.
+pub const LEARNED_BYTES_PER_POINT: u64 = 700;
+/// What the run holds beside its chunk: the histogram and its summed tables, the cells' readers, the whole
+/// cloud's grid, the scratch files' buffers and the join's votes.
+pub const FIXED_BYTES: u64 = 96 << 20;
+/// Sampling distances of halo around a chunk: pca's neighbourhood and orientation's graph (`pca`); a patch of a
+/// learned model reaches about 26 on a flat sheet at 2048 points, and its normal filter a few more.
+const PCA_HALO_SPACINGS: f32 = 8.0;
+const LEARNED_HALO_SPACINGS: f32 = 32.0;
+/// The smallest chunk worth running: a memory limit that leaves less is refused.
+pub const MIN_CHUNK_POINTS: u64 = 1 << 16;
+
+/// Bytes of one point's answer in the scratch file: its normal, sharp probability and the clean labels.
+const ANSWER_BYTES: usize = 20;
+/// Bytes of one point's orientation: its component (and sign, in the top bit) and its confidence.
+const SIGN_BYTES: usize = 8;
+const FLIPPED: u32 = 1 << 31;
+
+/// What a run out of core is asked.
+#[derive(Debug, Clone)]
+pub struct Job {
+    pub model: String,
+    pub outputs: Outputs,
+    pub orient: Orient,
+    /// Points one chunk may hold, its halo included.
+    pub chunk_points: u64,
+    /// Where the scratch files go.
+    pub scratch: PathBuf,
+}
+
+/// What a run did, for its report line.
+#[derive(Debug, Clone, Default)]
+pub struct Report {
+    pub points: usize,
+    pub chunks: usize,
+    /// Points read by chunks, own and halo: over `points` by the halos' share.
+    pub points_read: u64,
+    pub largest_chunk: usize,
+    pub patches: usize,
+    /// Seconds per pass, in the order they ran.
+    pub passes: Vec<(&'static str, f64)>,
+}
+
+/// The points a chunk may hold within `limit` bytes when the process already holds `resident`.
+pub fn chunk_points(limit: u64, resident: u64, model: &str) -> Result<u64, String> {
+    let per_point = if model == PCA_MODEL { PCA_BYTES_PER_POINT } else { LEARNED_BYTES_PER_POINT };
+    let reserve = if model == PCA_MODEL { 0 } else { crate::config::MODELS_RESERVE };
+    let left = limit.saturating_sub(resident + reserve + FIXED_BYTES);
+    let points = left / per_point;
+    if points < MIN_CHUNK_POINTS {
+        return Err(format!(
+            "a memory limit of {} MiB leaves {} MiB for the chunks of model {model} ({} bytes a point), under the \
+             {MIN_CHUNK_POINTS} points of the smallest chunk; raise --memory-limit",
+            limit >> 20,
+            left >> 20,
+            per_point
+        ));
+    }
+    Ok(points)
+}
+
+/// Whether a cloud of `points` read from a file of `file_bytes` runs whole within `limit` bytes: the file and its
+/// answer both in memory, and the model's work on every point at once.
+pub fn fits_in_memory(limit: u64, resident: u64, model: &str, points: usize, file_bytes: u64) -> bool {
+    let per_point = if model == PCA_MODEL { PCA_BYTES_PER_POINT } else { LEARNED_BYTES_PER_POINT };
+    let reserve = if model == PCA_MODEL { 0 } else { crate::config::MODELS_RESERVE };
+    let answer_bytes = 40 * points as u64;
+    resident + reserve + file_bytes + answer_bytes + per_point * points as u64 <= limit
+}
+
+/// Whether `format` can be written a block at a time.
+pub fn writes_streamed(format: Format) -> bool {
+    matches!(format, Format::Ply | Format::Npy | Format::Xyz)
+}
+
+/// Predicts every point of `input` chunk by chunk and writes the answers to `output` as `format`. `stage` is told
+/// what the run is doing as it goes.
+pub async fn predict_file(
+    pipeline: &Pipeline,
+    input: &RecordFile,
+    output: &Path,
+    format: Format,
+    job: &Job,
+    stage: &(dyn Fn(String) + Sync),
+) -> Result<Report, String> {
+    if input.len() > scratch::MAX_POINTS {
+        return Err(format!("{} points: out of core reads at most {} points", input.len(), scratch::MAX_POINTS));
+    }
+    if input.is_empty() {
+        return Err(crate::Error::EmptyCloud.to_string());
+    }
+    if !writes_streamed(format) {
+        return Err(format!("{}: out of core writes .ply, .npy or .xyz", output.display()));
+    }
+    if job.orient == Orient::Sensor {
+        return Err(crate::Error::NoSensors.to_string());
+    }
+    let mut report = Report { points: input.len(), ..Report::default() };
+    let dir = ScratchDir::new(&job.scratch)?;
+    let mut timed = Timed::default();
+
+    stage(format!("surveying {} points", input.len()));
+    let survey = Survey::of(input)?;
+    let mut histogram = Histogram::new(survey.lo, survey.hi, plan::MAX_CELLS);
+    input.for_each_block(|_, block| {
+        histogram.add(block);
+        Ok(())
+    })?;
+    let halo = if job.model == PCA_MODEL { PCA_HALO_SPACINGS } else { LEARNED_HALO_SPACINGS };
+    let plan = Plan::new(histogram, job.chunk_points, halo);
+    report.chunks = plan.chunks.len();
+    timed.lap("survey");
+
+    stage(format!("distributing {} points over {} chunks", input.len(), plan.chunks.len()));
+    let spills = distribute(input, &plan, &dir)?;
+    timed.lap("distribute");
+
+    let answers = ByIndex::create(dir.file("answers"), ANSWER_BYTES, input.len())?;
+    let mut reach = Vec::new();
+    for (c, path) in spills.iter().enumerate() {
+        stage(format!("chunk {}/{}: predicting", c + 1, spills.len()));
+        let chunk = ChunkPoints::read(path)?;
+        report.points_read += chunk.points.len() as u64;
+        report.largest_chunk = report.largest_chunk.max(chunk.points.len());
+        if job.orient == Orient::Consistent {
+            let samples = (8192 * chunk.own).div_ceil(input.len()).max(64);
+            reach.extend(orient::reach_samples(&chunk.points, chunk.own, samples));
+        }
+        let own = chunk.own;
+        let indices = chunk.indices[..own].to_vec();
+        let answer = pipeline.predict_chunk(&job.model, chunk.points, own).await.map_err(|e| e.to_string())?;
+        report.patches += answer.patches;
+        let mut records = Vec::with_capacity(own * ANSWER_BYTES);
+        for i in 0..own {
+            for v in answer.normals[i].into_iter().chain([answer.probability[i], answer.clean_probability[i]]) {
+                records.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        answers.write(&indices, &records)?;
+    }
+    timed.lap("predict");
+
+    let signs = if job.orient == Orient::Consistent {
+        let spacing =
+            orient::spacing_of(&reach).ok_or("every point coincides with its neighbours: nothing to orient")?;
+        let builder = OutsideOfChunksBuilder::new(survey.lo, survey.hi, spacing, survey.extremes)
+            .ok_or("the cloud's box has no finite grid: nothing to orient")?;
+        for (c, path) in spills.iter().enumerate() {
+            stage(format!("chunk {}/{}: the view from outside", c + 1, spills.len()));
+            let chunk = ChunkPoints::read(path)?;
+            let read = ChunkAnswers::read(&answers, &chunk)?;
+            let never = crate::cancel::Cancel::never();
+            builder.splat_chunk(&chunk.points, &read.normals, chunk.own, &never).map_err(|_| "cancelled")?;
+        }
+        let outside = builder.finish();
+        timed.lap("outside");
+        let signs = orient_chunks(&spills, input.len(), &answers, &outside, &dir, stage)?;
+        timed.lap("orient");
+        Some(signs)
+    } else {
+        None
+    };
+
+    stage(format!("writing {}", output.display()));
+    write_output(input, &answers, signs.as_ref(), output, format, job)?;
+    timed.lap("write");
+    report.passes = timed.laps;
+    Ok(report)
+}
+
+#[derive(Default)]
+struct Timed {
+    last: Option<Instant>,
+    laps: Vec<(&'static str, f64)>,
+}
+
+impl Timed {
+    fn lap(&mut self, name: &'static str) {
+        let now = Instant::now();
+        let since = self.last.unwrap_or(now);
+        self.laps.push((name, (now - since).as_secs_f64()));
+        let mib = |b: Option<u64>| b.map_or(0, |b| b >> 20);
+        let (resident_mib, peak_mib) = (mib(crate::memory::resident()), mib(crate::memory::peak_resident()));
+        tracing::debug!(pass = name, resident_mib, peak_mib, "pass done");
+        self.last = Some(now);
+    }
+}
+
+/// The cloud's box and its extremes along the hull test's directions.
+struct Survey {
+    lo: Point,
+    hi: Point,
+    extremes: [f32; 26],
+}
+
+impl Survey {
+    fn of(input: &RecordFile) -> Result<Self, String> {
+        let directions = orient::hull_directions();
+        let mut s = Survey { lo: [f32::INFINITY; 3], hi: [f32::NEG_INFINITY; 3], extremes: [f32::NEG_INFINITY; 26] };
+        input.for_each_block(|_, block| {
+            for p in block {
+                s.lo = std::array::from_fn(|a| s.lo[a].min(p[a]));
+                s.hi = std::array::from_fn(|a| s.hi[a].max(p[a]));
+                for (e, d) in s.extremes.iter_mut().zip(&directions) {
+                    *e = e.max(crate::geometry::dot(*p, *d));
+                }
+            }
+            Ok(())
+        })?;
+        Ok(s)
+    }
+}
+
+/// Every point written to the chunk that owns it and to those whose halo holds it.
+fn distribute(input: &RecordFile, plan: &Plan, dir: &ScratchDir) -> Result<Vec<PathBuf>, String> {
+    let mut spills = Spills::create(dir, plan.chunks.len())?;
+    input.for_each_block(|start, block| {
+        for (i, &p) in block.iter().enumerate() {
+            let (owner, others) = plan.readers(p);
+            spills.push(owner, start + i, p, false)?;
+            for &c in others {
+                if plan.in_halo(c, p) {
+                    spills.push(c, start + i, p, true)?;
+                }
+            }
+        }
+        Ok(())
+    })?;
+    spills.finish()
+}
+
+/// A chunk's answers, read back in the chunk's order (own points, then halo).
+struct ChunkAnswers {
+    normals: Vec<Point>,
+    probability: Vec<f32>,
+    clean: Vec<f32>,
+}
+
+impl ChunkAnswers {
+    fn read(answers: &ByIndex, chunk: &ChunkPoints) -> Result<Self, String> {
+        let (own, halo) = chunk.indices.split_at(chunk.own);
+        let bytes = [answers.read(own)?, answers.read(halo)?].concat();
+        let mut read = Self { normals: Vec::new(), probability: Vec::new(), clean: Vec::new() };
+        for r in bytes.chunks_exact(ANSWER_BYTES) {
+            let f = |k: usize| f32::from_le_bytes(r[4 * k..4 * k + 4].try_into().expect("4 bytes"));
+            read.normals.push([f(0), f(1), f(2)]);
+            read.probability.push(f(3));
+            read.clean.push(f(4));
+        }
+        Ok(read)
+    }
+}
+
+/// Every chunk oriented against the whole cloud's view from outside, then the chunks' components joined over
+/// their halos: each point's sign (relative to its answer's normal), with its unit's flip applied, and confidence.
+fn orient_chunks(
+    spills: &[PathBuf],
+    points: usize,
+    answers: &ByIndex,
+    outside: &OutsideOfChunks,
+    dir: &ScratchDir,
+    stage: &(dyn Fn(String) + Sync),
+) -> Result<Signed, String> {
+    let signs = ByIndex::create(dir.file("signs"), SIGN_BYTES, points)?;
+    let mut views: Vec<ComponentViews> = Vec::new();
+    let mut sizes: Vec<u64> = Vec::new();
+    // Each chunk's halo points with the unit and sign it gave them.
+    let mut halos: Vec<(Vec<u32>, Vec<u32>)> = Vec::with_capacity(spills.len());
+    for (c, path) in spills.iter().enumerate() {
+        stage(format!("chunk {}/{}: orienting", c + 1, spills.len()));
+        let chunk = ChunkPoints::read(path)?;
+        let read = ChunkAnswers::read(answers, &chunk)?;
+        let mut normals = read.normals.clone();
+        let labels = SharpLabels { clean: &read.clean, noisy: &read.probability };
+        let never = crate::cancel::Cancel::never();
+        let oriented = orient::orient_chunk(&chunk.points, &mut normals, Some(labels), chunk.own, outside, &never)
+            .map_err(|_| "cancelled".to_string())?;
+        let first_unit = views.len() as u32;
+        views.extend(&oriented.views);
+        sizes.resize(views.len(), 0);
+        let tagged: Vec<u32> = (0..chunk.points.len())
+            .map(|i| {
+                let unit = first_unit + oriented.component[i];
+                let flipped = crate::geometry::dot(normals[i], read.normals[i]) < 0.0;
+                unit | if flipped { FLIPPED } else { 0 }
+            })
+            .collect();
+        let mut records = Vec::with_capacity(chunk.own * SIGN_BYTES);
+        for i in 0..chunk.own {
+            sizes[(tagged[i] & !FLIPPED) as usize] += 1;
+            records.extend_from_slice(&tagged[i].to_le_bytes());
+            records.extend_from_slice(&oriented.confidence[i].to_le_bytes());
+        }
+        signs.write(&chunk.indices[..chunk.own], &records)?;
+        halos.push((chunk.indices[chunk.own..].to_vec(), tagged[chunk.own..].to_vec()));
+        if views.len() >= FLIPPED as usize {
+            return Err("too many components to join".into());
+        }
+    }
+    stage("joining the chunks' signs".into());
+    let mut votes = join::Votes::default();
+    for (indices, tagged) in &halos {
+        let owners = signs.read(indices)?;
+        for (k, &mine) in tagged.iter().enumerate() {
+            let theirs = u32::from_le_bytes(owners[k * SIGN_BYTES..k * SIGN_BYTES + 4].try_into().expect("4 bytes"));
+            votes.add(mine & !FLIPPED, theirs & !FLIPPED, (mine & FLIPPED) == (theirs & FLIPPED));
+        }
+    }
+    drop(halos);
+    let flips = join::flips(&views, &sizes, &votes);
+    tracing::debug!(
+        units = views.len(),
+        pairs = votes.pairs(),
+        flipped = flips.iter().filter(|&&f| f).count(),
+        "chunks joined"
+    );
+    Ok(Signed { signs, flips })
+}
+
+/// Each point's orientation, and which of the units to flip.
+struct Signed {
+    signs: ByIndex,
+    flips: Vec<bool>,
+}
+
+/// A block of the output as the writers see it: what the job asked for.
+fn shaped<'a>(
+    job: &Job,
+    points: &'a [Point],
+    normals: &'a [Point],
+    sharp: &'a [bool],
+    probability: &'a [f32],
+    confidence: &'a [f32],
+) -> Annotated<'a> {
+    Annotated {
+        points,
+        normals: job.outputs.normals.then_some(normals),
+        sharp: job.outputs.sharp.then_some(sharp),
+        sharp_probability: job.outputs.sharp.then_some(probability),
+        orient_confidence: (job.outputs.normals && job.orient != Orient::None).then_some(confidence),
+        file: &FileContext::PLAIN,
+    }
+}
+
+/// One pass in the file's order: positions, the answers and their orientation, written as `format`.
+fn write_output(
+    input: &RecordFile,
+    answers: &ByIndex,
+    signed: Option<&Signed>,
+    output: &Path,
+    format: Format,
+    job: &Job,
+) -> Result<(), String> {
+    let io = |e: std::io::Error| format!("{}: {e}", output.display());
+    let file = std::fs::File::create(output).map_err(io)?;
+    let mut out = BufWriter::with_capacity(1 << 20, file);
+    match format {
+        Format::Ply => {
+            let header = formats::ply::encode_header(&shaped(job, &[], &[], &[], &[], &[]), input.len());
+            out.write_all(header.as_bytes()).map_err(io)?;
+        }
+        Format::Npy => out.write_all(&formats::npy::header("<f4", input.len(), formats::npy::COLUMNS)).map_err(io)?,
+        _ => {}
+    }
+    let mut bytes = Vec::new();
+    input.for_each_block(|start, points| {
+        let end = start + points.len();
+        let (mut normals, mut probability) = (Vec::with_capacity(points.len()), Vec::with_capacity(points.len()));
+        for r in answers.read_range(start, end)?.chunks_exact(ANSWER_BYTES) {
+            let f = |k: usize| f32::from_le_bytes(r[4 * k..4 * k + 4].try_into().expect("4 bytes"));
+            normals.push([f(0), f(1), f(2)]);
+            probability.push(f(3));
+        }
+        let mut confidence = Vec::new();
+        match (job.orient, signed) {
+            (Orient::Consistent, Some(Signed { signs, flips })) => {
+                for (r, n) in signs.read_range(start, end)?.chunks_exact(SIGN_BYTES).zip(&mut normals) {
+                    let tagged = u32::from_le_bytes(r[..4].try_into().expect("4 bytes"));
+                    if ((tagged & FLIPPED) != 0) != flips[(tagged & !FLIPPED) as usize] {
+                        *n = n.map(|c| -c);
+                    }
+                    confidence.push(f32::from_le_bytes(r[4..8].try_into().expect("4 bytes")));
+                }
+            }
+            (Orient::Viewpoint(v), _) => confidence = orient::orient_towards_viewpoint(points, &mut normals, v),
+            _ => {}
+        }
+        let sharp: Vec<bool> = probability.iter().map(|&p| p >= 0.5).collect();
+        let block = shaped(job, points, &normals, &sharp, &probability, &confidence);
+        bytes.clear();
+        match format {
+            Format::Ply => formats::ply::encode_records(&block, &mut bytes),
+            Format::Npy => formats::npy::encode_rows(&block, &mut bytes),
+            _ => bytes.extend(formats::xyz::encode(&block)),
+        }
+        out.write_all(&bytes).map_err(io)
+    })?;
+    out.flush().map_err(io)
+}
