@@ -8,7 +8,8 @@
 * Cross-checks no schema can express: selectors match pod labels, probe and Service ports name real
   container ports, the HPA targets the Deployment, min <= max replicas, requests <= limits, the
   kustomization lists every manifest, an InferenceService's runtime exists and supports its format and
-  protocol, and (with --binary) every GEOATTN_* variable is one the server reads (`geoattn serve --help`).
+  protocol, an Indexed Job's worker count is its completions, and (with --binary) every GEOATTN_* variable is one
+  the container's command reads (`geoattn serve --help`, `geoattn batch --help`).
 
     python3 deploy/validate.py                 # validate everything under deploy/
     python3 deploy/validate.py FILE...         # validate these files
@@ -72,7 +73,7 @@ class Validator:
         }.items():
             sub = {"$schema": schema["$schema"], "$ref": f"{schema['$id']}#/$defs/{ref}"}
             self.crd_validators[key] = jsonschema.Draft202012Validator(sub, registry=registry)
-        self._help = None
+        self._help: dict[str, set[str]] = {}
 
     # --- schema ---------------------------------------------------------------------------------------
     def schema_errors(self, doc: dict) -> list[str]:
@@ -144,6 +145,20 @@ class Validator:
                         for c in dep["spec"]["template"]["spec"].get("containers", []):
                             if res.get("name") not in c.get("resources", {}).get("requests", {}):
                                 errs.append(f"HorizontalPodAutoscaler {name(h)}: {res.get('name')} utilisation needs a {res.get('name')} request on container {c.get('name')}")
+        for _, j in by_kind.get("Job", []):
+            spec = j.get("spec", {})
+            pod = spec.get("template", {}).get("spec", {})
+            errs += self._pod_errors(f"Job {name(j)}", pod)
+            if spec.get("backoffLimitPerIndex") is not None and pod.get("restartPolicy") != "Never":
+                errs.append(f"Job {name(j)}: backoffLimitPerIndex needs restartPolicy Never")
+            for c in pod.get("containers", []):
+                if (c.get("args") or [None])[0] != "batch":
+                    continue
+                if spec.get("completionMode") != "Indexed":
+                    errs.append(f"Job {name(j)}: `geoattn batch` shares its list by JOB_COMPLETION_INDEX, which only an Indexed Job sets")
+                count = next((e.get("value") for e in c.get("env", []) if e.get("name") == "GEOATTN_BATCH_COUNT"), "1")
+                if str(count) != str(spec.get("completions")):
+                    errs.append(f"Job {name(j)}: GEOATTN_BATCH_COUNT {count} is not its completions {spec.get('completions')} (files would be skipped or done twice)")
         for _, p in by_kind.get("PodDisruptionBudget", []):
             sel = p.get("spec", {}).get("selector", {}).get("matchLabels", {})
             if not any(all(dep["spec"]["template"]["metadata"].get("labels", {}).get(k) == v for k, v in sel.items()) for dep in deployments.values()):
@@ -212,15 +227,17 @@ class Validator:
                 if ref and ref.get("resource", "").split(".")[-1] not in c.get("resources", {}).get(ref.get("resource", "").split(".")[0], {}):
                     errs.append(f"{cw}: env {env.get('name')} reads {ref.get('resource')}, which the container does not set")
                 n = env.get("name", "")
-                if self.binary and n.startswith("GEOATTN_") and n not in self.server_env():
-                    errs.append(f"{cw}: env {n} is not read by `geoattn serve` (its --help lists: {', '.join(sorted(self.server_env()))})")
+                command = (c.get("args") or ["serve"])[0]
+                if self.binary and n.startswith("GEOATTN_") and n not in self.command_env(command):
+                    errs.append(f"{cw}: env {n} is not read by `geoattn {command}` (its --help lists: {', '.join(sorted(self.command_env(command)))})")
         return errs
 
-    def server_env(self) -> set[str]:
-        if self._help is None:
-            out = subprocess.run([str(self.binary), "serve", "--help"], capture_output=True, text=True, timeout=30)
-            self._help = set(re.findall(r"env: (GEOATTN_[A-Z0-9_]+)", out.stdout + out.stderr))
-        return self._help
+    def command_env(self, command: str) -> set[str]:
+        """The GEOATTN_* variables `geoattn <command> --help` names."""
+        if command not in self._help:
+            out = subprocess.run([str(self.binary), command, "--help"], capture_output=True, text=True, timeout=30)
+            self._help[command] = set(re.findall(r"env: (GEOATTN_[A-Z0-9_]+)", out.stdout + out.stderr))
+        return self._help[command]
 
     def validate(self, files: list[Path], quiet=False) -> int:
         docs: list[tuple[Path, dict]] = []
@@ -324,6 +341,10 @@ def self_test(v: Validator) -> int:
         "InferenceService container port as a string": ("InferenceService", lambda d: d["spec"]["predictor"]["containers"][0]["ports"][0].__setitem__("containerPort", "8080"), lambda d: "containers" in d["spec"]["predictor"]),
         "ServingRuntime without containers": ("ServingRuntime", lambda d: d["spec"].pop("containers")),
         "ServingRuntime with an unknown protocol": ("ServingRuntime", lambda d: d["spec"]["protocolVersions"].append("v9")),
+        "batch Job whose worker count is not its completions": ("Job", lambda d: d["spec"].__setitem__("completions", 5)),
+        "batch Job that is not Indexed": ("Job", lambda d: d["spec"].pop("completionMode")),
+        "batch Job retried per index with restarts in place": ("Job", lambda d: d["spec"]["template"]["spec"].__setitem__("restartPolicy", "OnFailure")),
+        "batch Job reading the memory limit from a resource it does not set": ("Job", lambda d: container(d)["resources"].pop("requests")),
     }
     failures = 0
     for label, case in cases.items():
@@ -355,7 +376,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("files", nargs="*", type=Path)
     ap.add_argument("--self-test", action="store_true", help="run the negative tests")
-    ap.add_argument("--binary", type=Path, help="geoattn binary: check GEOATTN_* env names against `serve --help`")
+    ap.add_argument("--binary", type=Path, help="geoattn binary: check GEOATTN_* env names against its commands' --help")
     ap.add_argument("--k8s-versions", default=",".join(K8S_VERSIONS))
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args()

@@ -33,6 +33,8 @@ pub enum Command {
     Serve(ServeArgs),
     /// Predict normals and sharp features for one file (.ply, .xyz, .npy) and write the result.
     Predict(PredictArgs),
+    /// Predict every file of a list (or one worker's share of it) into a directory.
+    Batch(BatchArgs),
     /// Measure tiling, queue, inference and merge cost per model on one cloud.
     Bench(BenchArgs),
     /// Write the patches the learned models' pipeline cuts one cloud into (.npy uint32 [patches, patch points]).
@@ -399,6 +401,13 @@ pub struct PredictArgs {
     /// --orient), .xyz (x y z nx ny nz sharp_prob) or .npy (float32 [M, 7]).
     #[arg(short, long)]
     pub output: PathBuf,
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+/// What `predict` and `batch` do to each file.
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
     /// Model: ga, dgcnn or pca.
     #[arg(long, default_value = DEFAULT_MODEL)]
     pub model: String,
@@ -422,11 +431,37 @@ pub struct PredictArgs {
     pub engine: EngineArgs,
 }
 
-impl PredictArgs {
+impl RunArgs {
     /// `--memory-limit`, or the smaller of 4 GiB and half of what this process may use.
     pub fn memory_limit(&self) -> u64 {
         self.memory_limit.unwrap_or_else(|| crate::memory::limit().map_or(4 << 30, |m| (m / 2).min(4 << 30)))
     }
+}
+
+/// Files a run of `geoattn batch` takes at most from its list.
+pub const MAX_BATCH_FILES: usize = 1 << 20;
+
+#[derive(Debug, Clone, Args)]
+pub struct BatchArgs {
+    /// A text file naming one input cloud per line (blank lines and lines starting with `#` skipped); relative
+    /// names are read from the list's directory.
+    pub list: PathBuf,
+    /// Where each answer goes: the input's file name with --extension in place of its own.
+    #[arg(long)]
+    pub output_dir: PathBuf,
+    /// This worker's share of the list: the files at positions p with p % --count == --index (a Kubernetes
+    /// Indexed Job sets JOB_COMPLETION_INDEX).
+    #[arg(long, env = "JOB_COMPLETION_INDEX", default_value_t = 0)]
+    pub index: usize,
+    /// Workers the list is shared among (an Indexed Job's completions).
+    #[arg(long, env = "GEOATTN_BATCH_COUNT", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub count: u32,
+    /// Output format of every answer: ply, npy, xyz, or the input's own (`same`: a scanner file comes back with
+    /// the predictions added).
+    #[arg(long, default_value = "ply")]
+    pub extension: String,
+    #[command(flatten)]
+    pub run: RunArgs,
 }
 
 #[derive(Debug, Clone, Args)]

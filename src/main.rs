@@ -1,6 +1,7 @@
-//! `geoattn serve | predict | bench | tile`.
+//! `geoattn serve | predict | batch | bench | tile`.
 
 mod bench;
+mod predict;
 mod tile;
 
 use std::io::Write as _;
@@ -9,7 +10,6 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use clap::Parser;
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tracing_subscriber::EnvFilter;
 
 use geoattn::api::connections;
@@ -17,16 +17,11 @@ use geoattn::api::grpc::{GrpcConfig, GrpcServer};
 use geoattn::api::grpc_handshake::PrefaceTimeouts;
 use geoattn::api::http::{self, AppState, HttpConfig};
 use geoattn::api::serving::{Readiness, Serving};
-use geoattn::chunked;
-use geoattn::config::{
-    Cli, Command, EngineArgs, MIN_BUDGET_POINTS, MemoryBudgets, MemoryFit, PredictArgs, ServeArgs, seconds,
-};
+use geoattn::config::{Cli, Command, EngineArgs, MIN_BUDGET_POINTS, MemoryBudgets, MemoryFit, ServeArgs, seconds};
 use geoattn::engine::{Engine, EngineError, LoadedModels, runtime};
-use geoattn::formats::{self, Format};
+use geoattn::formats::Format;
 use geoattn::metrics::Metrics;
-use geoattn::pipeline::{
-    Input, Orient, Outputs, PCA_MODEL, Pipeline, PipelineConfig, PredictRequest, Progress, RequestOptions,
-};
+use geoattn::pipeline::{Pipeline, PipelineConfig};
 
 fn main() -> ExitCode {
     cap_malloc_arenas();
@@ -42,7 +37,8 @@ fn main() -> ExitCode {
     let result = runtime.block_on(async {
         match cli.command {
             Command::Serve(args) => serve(args).await,
-            Command::Predict(args) => predict(args).await,
+            Command::Predict(args) => predict::one(args).await,
+            Command::Batch(args) => predict::batch(args).await,
             Command::Bench(args) => bench::run(args).await,
             Command::Tile(args) => tile::run(args),
         }
@@ -222,149 +218,4 @@ pub(crate) fn read_input(path: &Path) -> Result<(Format, Vec<u8>), String> {
     let format = input_format(path)?;
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((format, bytes))
-}
-
-/// The patches of a learned model done, under `bars`.
-fn progress_bar(bars: MultiProgress) -> Progress {
-    let bar: Arc<std::sync::OnceLock<ProgressBar>> = Arc::new(std::sync::OnceLock::new());
-    Arc::new(move |done, total| {
-        // Small clouds finish before a bar is worth drawing.
-        if total < 16 {
-            return;
-        }
-        let bar = bar.get_or_init(|| {
-            let b = bars.add(ProgressBar::new(total as u64));
-            b.set_style(
-                ProgressStyle::with_template("{bar:40} {pos}/{len} patches ({per_sec}, eta {eta})")
-                    .expect("valid template"),
-            );
-            b
-        });
-        bar.set_position(done as u64);
-        if done >= total {
-            bar.finish();
-        }
-    })
-}
-
-/// A file this large takes long enough to read, predict and write that the stage it is in is worth showing.
-const LONG_FILE_BYTES: usize = 16 << 20;
-
-/// What `geoattn predict` is doing to a long file, and for how long, on a terminal (nothing elsewhere).
-fn stage_spinner(bars: &MultiProgress, bytes: usize) -> Option<ProgressBar> {
-    (bytes >= LONG_FILE_BYTES).then(|| {
-        let spinner = bars.add(ProgressBar::new_spinner());
-        spinner.set_style(ProgressStyle::with_template("{spinner} {elapsed:>4} {msg}").expect("valid template"));
-        spinner.enable_steady_tick(std::time::Duration::from_millis(200));
-        spinner
-    })
-}
-
-async fn predict(args: PredictArgs) -> Result<(), String> {
-    let out_format = Format::from_extension(&args.output)
-        .filter(|f| !matches!(f, Format::Json | Format::RawF32))
-        .ok_or_else(|| {
-            format!(
-                "{}: unknown output extension (use .e57, .las, .laz, .pcd, .ply, .xyz or .npy)",
-                args.output.display()
-            )
-        })?;
-    let format = input_format(&args.input)?;
-    let outputs = Outputs::parse(args.outputs.split(',')).map_err(|e| e.to_string())?;
-    let orient = Orient::parse(&args.orient).map_err(|e| e.to_string())?;
-    let metrics = Metrics::new();
-    let engine = start_engine(&args.engine, &metrics, args.model != PCA_MODEL).await?;
-    // A file on disk is the user's own: any size it is (the server keeps its limit for its clients).
-    let config = PipelineConfig {
-        max_points: args.engine.max_points.unwrap_or(usize::MAX),
-        max_points_in_flight: usize::MAX,
-        ..args.engine.pipeline_config()
-    };
-    let pipeline = Pipeline::new(Arc::new(engine), config, metrics);
-    let records = formats::records::RecordFile::open(&args.input, format).map_err(|e| e.to_string())?;
-    if let Some(records) = records {
-        if records.len() > config.max_points {
-            return Err(geoattn::Error::TooManyPoints { count: records.len(), max: config.max_points }.to_string());
-        }
-        let limit = args.memory_limit();
-        let resident = geoattn::memory::resident().unwrap_or(0);
-        let file_bytes = std::fs::metadata(&args.input).map_or(0, |m| m.len());
-        if !chunked::fits_in_memory(limit, resident, &args.model, records.len(), file_bytes) {
-            return predict_out_of_core(&pipeline, &records, &args, out_format, outputs, orient, limit, resident).await;
-        }
-    }
-    let (format, bytes) = read_input(&args.input)?;
-    let size = bytes.len();
-    let options = RequestOptions { model: args.model.clone(), outputs, orient, ..Default::default() };
-    let request = PredictRequest { input: Input::Encoded { format, bytes }, options };
-    let bars = MultiProgress::new();
-    let spinner = stage_spinner(&bars, size);
-    let stage = |message: String| {
-        if let Some(s) = &spinner {
-            s.set_message(message);
-        }
-    };
-    stage(format!("reading and predicting {} ({} MiB)", args.input.display(), size >> 20));
-    let prediction = pipeline.predict(request, Some(progress_bar(bars.clone()))).await.map_err(|e| e.to_string())?;
-    stage(format!("writing {} ({} points)", args.output.display(), prediction.points.len()));
-    let encoded = formats::encode(out_format, &prediction.annotated()).map_err(|e| e.to_string())?;
-    std::fs::write(&args.output, encoded).map_err(|e| format!("{}: {e}", args.output.display()))?;
-    if let Some(s) = spinner {
-        s.finish_and_clear();
-    }
-    let t = prediction.timings;
-    let stages: Vec<String> = t.stages().iter().map(|(name, ms)| format!("{name} {ms:.1} ms")).collect();
-    eprintln!(
-        "{}: {} points, {} patches, model {} -> {} ({})",
-        args.input.display(),
-        prediction.points.len(),
-        prediction.patches,
-        prediction.model,
-        args.output.display(),
-        stages.join(", ")
-    );
-    Ok(())
-}
-
-/// `geoattn predict` on a cloud larger than `limit`: chunk by chunk, the answers streamed to the output.
-#[allow(clippy::too_many_arguments)]
-async fn predict_out_of_core(
-    pipeline: &Pipeline,
-    records: &formats::records::RecordFile,
-    args: &PredictArgs,
-    out_format: Format,
-    outputs: Outputs,
-    orient: Orient,
-    limit: u64,
-    resident: u64,
-) -> Result<(), String> {
-    let chunk_points = chunked::chunk_points(limit, resident, &args.model)?;
-    let scratch = args.scratch_dir.clone().unwrap_or_else(std::env::temp_dir);
-    let job = chunked::Job { model: args.model.clone(), outputs, orient, chunk_points, scratch };
-    tracing::info!(points = records.len(), limit_mib = limit >> 20, chunk_points, "out of core");
-    let bars = MultiProgress::new();
-    let spinner = stage_spinner(&bars, LONG_FILE_BYTES);
-    let stage = |message: String| {
-        if let Some(s) = &spinner {
-            s.set_message(message);
-        }
-    };
-    let report = chunked::predict_file(pipeline, records, &args.output, out_format, &job, &stage).await?;
-    if let Some(s) = spinner {
-        s.finish_and_clear();
-    }
-    let passes: Vec<String> = report.passes.iter().map(|(name, s)| format!("{name} {:.1} s", s)).collect();
-    eprintln!(
-        "{}: {} points in {} chunks (largest {} points, {:.2} read per point), {} patches, model {} -> {} ({})",
-        args.input.display(),
-        report.points,
-        report.chunks,
-        report.largest_chunk,
-        report.points_read as f64 / report.points as f64,
-        report.patches,
-        args.model,
-        args.output.display(),
-        passes.join(", ")
-    );
-    Ok(())
 }

@@ -105,9 +105,16 @@ pub fn fits_in_memory(limit: u64, resident: u64, model: &str, points: usize, fil
     resident + reserve + file_bytes + answer_bytes + per_point * points as u64 <= limit
 }
 
-/// Whether `format` can be written a block at a time.
-pub fn writes_streamed(format: Format) -> bool {
-    matches!(format, Format::Ply | Format::Npy | Format::Xyz)
+/// An output that can be written a block at a time, as a run out of core writes it, or why not.
+pub fn check_output(output: &Path, format: Format) -> Result<(), String> {
+    match format {
+        Format::Ply | Format::Npy | Format::Xyz => Ok(()),
+        _ => Err(format!(
+            "{}: a cloud over the memory limit is read in chunks, and out of core writes .ply, .npy or .xyz \
+             (or raise --memory-limit to write this format whole)",
+            output.display()
+        )),
+    }
 }
 
 /// Predicts every point of `input` chunk by chunk and writes the answers to `output` as `format`. `stage` is told
@@ -126,9 +133,7 @@ pub async fn predict_file(
     if input.is_empty() {
         return Err(crate::Error::EmptyCloud.to_string());
     }
-    if !writes_streamed(format) {
-        return Err(format!("{}: out of core writes .ply, .npy or .xyz", output.display()));
-    }
+    check_output(output, format)?;
     if job.orient == Orient::Sensor {
         return Err(crate::Error::NoSensors.to_string());
     }

@@ -1,0 +1,203 @@
+//! `geoattn predict --memory-limit` on a cloud over its limit (read in chunks) against the same run whole, and
+//! `geoattn batch` shared among N local processes as an Indexed Job's pods share a list.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::*;
+
+/// A small deterministic generator (xorshift), so that the cloud is the same on every run.
+struct Rng(u64);
+
+impl Rng {
+    fn unit(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// Points uniformly over the surfaces of axis-aligned boxes `(lo, size)`, with their outward normals.
+fn boxes(boxes: &[([f32; 3], [f32; 3])], per_area: f32, rng: &mut Rng) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let (mut points, mut normals) = (Vec::new(), Vec::new());
+    for &(lo, size) in boxes {
+        for axis in 0..3 {
+            let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+            let n = (size[u] * size[v] * per_area) as usize;
+            for side in [0.0f32, 1.0] {
+                for _ in 0..n {
+                    let mut p = [0.0; 3];
+                    p[axis] = lo[axis] + side * size[axis];
+                    p[u] = lo[u] + rng.unit() * size[u];
+                    p[v] = lo[v] + rng.unit() * size[v];
+                    let mut normal = [0.0; 3];
+                    normal[axis] = if side == 0.0 { -1.0 } else { 1.0 };
+                    points.push(p);
+                    normals.push(normal);
+                }
+            }
+        }
+    }
+    (points, normals)
+}
+
+fn write_ply(path: &Path, points: &[[f32; 3]]) {
+    let mut bytes = format!(
+        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nend_header\n",
+        points.len()
+    )
+    .into_bytes();
+    bytes.extend(points.iter().flatten().flat_map(|c| c.to_le_bytes()));
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// The vertices of a PLY `geoattn predict` wrote: positions and normals (x y z nx ny nz first, floats).
+fn read_answer(path: &Path) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, usize) {
+    let bytes = std::fs::read(path).unwrap();
+    let end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+    let header = std::str::from_utf8(&bytes[..end]).unwrap();
+    let stride: usize = header
+        .lines()
+        .filter_map(|l| l.strip_prefix("property "))
+        .map(|l| match l.split(' ').next() {
+            Some("uchar") => 1,
+            _ => 4,
+        })
+        .sum();
+    let f = |r: &[u8], k: usize| f32::from_le_bytes(r[4 * k..4 * k + 4].try_into().unwrap());
+    let (mut points, mut normals) = (Vec::new(), Vec::new());
+    for r in bytes[end..].chunks_exact(stride) {
+        points.push([f(r, 0), f(r, 1), f(r, 2)]);
+        normals.push([f(r, 3), f(r, 4), f(r, 5)]);
+    }
+    (points, normals, stride)
+}
+
+fn predict(args: &[&str]) -> String {
+    let out = Command::new(bin())
+        .arg("predict")
+        .args(args)
+        .args(["--models-dir", repo().join("models").to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "geoattn predict {args:?}: {stderr}");
+    stderr
+}
+
+#[test]
+fn a_cloud_over_its_memory_limit_is_read_in_chunks_and_answers_as_the_whole_run() {
+    let dir = tmp_dir("out-of-core");
+    let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+    // A row of boxes and a long slab under them: every cut between chunks runs through the slab, and through
+    // the boxes it falls in.
+    let mut parts: Vec<([f32; 3], [f32; 3])> = (0..6).map(|i| ([i as f32 * 1.5, 0.0, 0.5], [1.0, 1.0, 1.0])).collect();
+    parts.push(([0.0, 0.0, 0.0], [8.5, 1.0, 0.3]));
+    let (points, truth) = boxes(&parts, 26_000.0, &mut rng);
+    assert!(points.len() > 700_000, "{} points", points.len());
+    let input = dir.join("row.ply");
+    write_ply(&input, &points);
+    let (whole, chunked) = (dir.join("whole.ply"), dir.join("chunked.ply"));
+    let i = input.to_str().unwrap();
+    let log = predict(&[
+        i,
+        "-o",
+        whole.to_str().unwrap(),
+        "--model",
+        "pca",
+        "--orient",
+        "consistent",
+        "--memory-limit",
+        "64Gi",
+    ]);
+    assert!(!log.contains("chunks"), "{log}");
+    let scratch = dir.join("scratch");
+    std::fs::create_dir_all(&scratch).unwrap();
+    let args = [i, "-o", chunked.to_str().unwrap(), "--model", "pca", "--orient", "consistent"];
+    let log = predict(&[&args[..], &["--memory-limit", "150M", "--scratch-dir", scratch.to_str().unwrap()]].concat());
+    let chunks: usize =
+        log.split(" points in ").nth(1).and_then(|s| s.split(' ').next()).and_then(|s| s.parse().ok()).unwrap_or(0);
+    assert!(chunks >= 4, "read in {chunks} chunks: {log}");
+    assert_eq!(std::fs::read_dir(&scratch).unwrap().count(), 0, "the scratch files go with the run");
+
+    let (p_whole, n_whole, stride) = read_answer(&whole);
+    let (p_chunked, n_chunked, stride_chunked) = read_answer(&chunked);
+    assert_eq!(stride, stride_chunked, "the same properties");
+    assert_eq!(p_whole, points, "positions in the file's order");
+    assert_eq!(p_chunked, points);
+    let n = points.len() as f64;
+    let same_sign = n_whole.iter().zip(&n_chunked).filter(|(a, b)| dot(**a, **b) > 0.0).count() as f64 / n;
+    let same_line = n_whole.iter().zip(&n_chunked).filter(|(a, b)| dot(**a, **b).abs() > 0.9999).count() as f64 / n;
+    let outward = n_chunked.iter().zip(&truth).filter(|(a, b)| dot(**a, **b) > 0.0).count() as f64 / n;
+    assert!(same_line > 0.999, "the same normals up to sign: {same_line}");
+    assert!(same_sign > 0.999, "the same signs: {same_sign}");
+    assert!(outward > 0.99, "outward: {outward}");
+}
+
+#[test]
+fn an_out_of_core_run_refuses_what_it_cannot_do_with_a_clear_error() {
+    let dir = tmp_dir("out-of-core-refusals");
+    let (points, _) = boxes(&[([0.0; 3], [1.0; 3])], 20_000.0, &mut Rng(7));
+    let input = dir.join("box.ply");
+    write_ply(&input, &points);
+    let run = |args: &[&str]| {
+        let out = Command::new(bin()).arg("predict").arg(&input).args(args).env("RUST_LOG", "warn").output().unwrap();
+        (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (ok, err) = run(&["-o", dir.join("x.ply").to_str().unwrap(), "--model", "pca", "--memory-limit", "1M"]);
+    assert!(!ok && err.contains("raise --memory-limit"), "{err}");
+    let (ok, err) = run(&["-o", dir.join("x.las").to_str().unwrap(), "--model", "pca", "--memory-limit", "1M"]);
+    assert!(!ok && err.contains("out of core writes .ply, .npy or .xyz"), "{err}");
+    let (ok, err) = run(&["-o", dir.join("x.ply").to_str().unwrap(), "--memory-limit", "12 parsecs"]);
+    assert!(!ok && err.contains("unknown unit"), "{err}");
+}
+
+fn batch(list: &Path, out: &Path, index: usize, count: usize) -> std::process::Child {
+    Command::new(bin())
+        .args(["batch", list.to_str().unwrap(), "--output-dir", out.to_str().unwrap(), "--model", "pca"])
+        .args(["--index", &index.to_string(), "--count", &count.to_string()])
+        .env("RUST_LOG", "warn")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn a_list_shared_among_n_processes_is_predicted_once_each_and_a_rerun_skips_what_is_done() {
+    let dir = tmp_dir("batch");
+    let out = dir.join("answers");
+    let _ = std::fs::remove_dir_all(&out);
+    let mut names = Vec::new();
+    for k in 0..5 {
+        let (points, _) = boxes(&[([k as f32, 0.0, 0.0], [1.0, 0.5 + 0.1 * k as f32, 1.0])], 2_000.0, &mut Rng(k + 1));
+        let name = format!("scan-{k}.ply");
+        write_ply(&dir.join(&name), &points);
+        names.push(name);
+    }
+    let list = dir.join("list.txt");
+    std::fs::write(&list, format!("# scans\n{}\n\n", names.join("\n"))).unwrap();
+    // Three workers, as an Indexed Job of three completions runs them: at once.
+    let workers: Vec<_> = (0..3).map(|i| batch(&list, &out, i, 3)).collect();
+    for w in workers {
+        let done = w.wait_with_output().unwrap();
+        assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
+    }
+    let mut written: Vec<String> =
+        std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    written.sort();
+    assert_eq!(written, names, "every file once, nothing partial left");
+    // Each answer is what `geoattn predict` gives the file alone.
+    let alone = dir.join("alone.ply");
+    predict(&[dir.join(&names[3]).to_str().unwrap(), "-o", alone.to_str().unwrap(), "--model", "pca"]);
+    assert_eq!(std::fs::read(out.join(&names[3])).unwrap(), std::fs::read(&alone).unwrap());
+    // A retried worker skips the answers it wrote.
+    let again = batch(&list, &out, 1, 3).wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success() && log.contains("0 written, 2 already there"), "{log}");
+    let bad = batch(&list, &out, 3, 3).wait_with_output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("not below --count"));
+}
