@@ -162,8 +162,8 @@ def markdown(results: dict) -> str:
         for r in results["compare"].values():
             w, c = r["whole"], r["chunked"]
             L.append(f"| {r.get('cloud', 'floor')} | {r['model']} | {r['points']:,} | {r['limit']} | {w['seconds']} / {w['peak_rss'] >> 20} / {w['outward']:.4f} "
-                     f"| {c['seconds']} / {c['peak_rss'] >> 20} / {c['outward']:.4f} | {r['sign_agreement']:.4f} "
-                     f"| {r['within_5deg']:.4f} | {r['sharp_agreement']:.4f} |")
+                     f"| {c['seconds']} / {c['peak_rss'] >> 20} / {c['outward']:.4f} | {r['sign_agreement']:.5f} "
+                     f"| {r['within_5deg']:.5f} | {r['sharp_agreement']:.5f} |")
         L += ["", "The chunked runs' report lines:", ""] + [f"- {r['model']} {r['points']:,}: `{r['chunked']['log']}`" for r in results["compare"].values()]
         L.append("")
     if results.get("scale"):
@@ -172,6 +172,34 @@ def markdown(results: dict) -> str:
             L.append(f"| {r['model']} | {r['points']:,} | {r['limit']} | {r['seconds']} | {r['peak_rss'] >> 20} | {r['points'] / r['seconds']:,.0f} |")
         L += ["", "Report lines:", ""] + [f"- {r['model']} {r['points']:,}: `{r['log']}`" for r in results["scale"].values()]
     return "\n".join(L) + "\n"
+
+
+def plot(results: dict, path: Path) -> bool:
+    """Time and peak memory against points, per model (log-log), to `path`; False without matplotlib."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    rows = results.get("scale", {}).values()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    for model in sorted({r["model"] for r in rows}):
+        mine = sorted((r for r in rows if r["model"] == model), key=lambda r: r["points"])
+        n = [r["points"] for r in mine]
+        left.plot(n, [r["seconds"] for r in mine], "o-", label=model)
+        right.plot(n, [r["peak_rss"] / 2**30 for r in mine], "o-", label=model)
+    for ax, what in ((left, "seconds"), (right, "peak resident memory, GiB")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("points")
+        ax.set_ylabel(what)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.suptitle("geoattn predict --orient consistent, default memory limit")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return True
 
 
 def main() -> None:
@@ -194,7 +222,10 @@ def main() -> None:
     if a.scale:
         scale(a, a.binary, work, results)
     a.out.with_suffix(".json").write_text(json.dumps(results, indent=1) + "\n")
-    a.out.with_suffix(".md").write_text(markdown(results))
+    text = markdown(results)
+    if results.get("scale") and plot(results, a.out.with_suffix(".png")):
+        text += f"\n![time and peak memory against points]({a.out.with_suffix('.png').name})\n"
+    a.out.with_suffix(".md").write_text(text)
     print(f"wrote {a.out}.md")
 
 

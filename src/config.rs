@@ -419,8 +419,8 @@ pub struct RunArgs {
     #[arg(long, default_value = "normals,sharp")]
     pub outputs: String,
     /// Memory the run may use, as 600M, 4Gi or bytes (default: the smaller of 4 GiB and half the memory this
-    /// process may have). A binary .ply or .npy cloud that does not fit is read in spatial chunks, each with a
-    /// halo, and its answers streamed to the output (.ply, .npy or .xyz); docs/out-of-core.md.
+    /// process may have). A binary .ply, .npy or uncompressed .las cloud that does not fit is read in spatial chunks,
+    /// each with a halo, and its answers streamed to the output (.ply, .npy or .xyz); docs/out-of-core.md.
     #[arg(long, env = "GEOATTN_MEMORY_LIMIT", value_parser = crate::chunked::size::parse_size)]
     pub memory_limit: Option<u64>,
     /// Where a run out of core keeps its chunks and answers, about 60 bytes a point (default: the system's

@@ -12,7 +12,7 @@
 //!    halos ([`join`]).
 //! 5. **Write**: one pass in the file's order, positions from the input and answers from the scratch files.
 //!
-//! Peak memory is one chunk's work, a histogram and a grid of fixed size, and the scratch files' buffers: about
+//! Reads binary PLY, C-order NPY and uncompressed LAS (`formats::records`). Peak memory is one chunk's work, a histogram and a grid of fixed size, and the scratch files' buffers: about
 //! [`LearnedCost`]'s or [`PCA_BYTES_PER_POINT`] bytes a point of the largest chunk (see [`chunk_points`]).
 
 mod join;
@@ -139,7 +139,7 @@ pub async fn predict_file(
     }
     let mut report = Report { points: input.len(), ..Report::default() };
     let dir = ScratchDir::new(&job.scratch)?;
-    let mut timed = Timed::default();
+    let mut timed = Timed::start();
 
     stage(format!("surveying {} points", input.len()));
     let survey = Survey::of(input)?;
@@ -210,21 +210,24 @@ pub async fn predict_file(
     Ok(report)
 }
 
-#[derive(Default)]
+/// The seconds each pass took, in the order they ran.
 struct Timed {
-    last: Option<Instant>,
+    last: Instant,
     laps: Vec<(&'static str, f64)>,
 }
 
 impl Timed {
+    fn start() -> Self {
+        Self { last: Instant::now(), laps: Vec::new() }
+    }
+
     fn lap(&mut self, name: &'static str) {
         let now = Instant::now();
-        let since = self.last.unwrap_or(now);
-        self.laps.push((name, (now - since).as_secs_f64()));
+        self.laps.push((name, (now - self.last).as_secs_f64()));
         let mib = |b: Option<u64>| b.map_or(0, |b| b >> 20);
         let (resident_mib, peak_mib) = (mib(crate::memory::resident()), mib(crate::memory::peak_resident()));
         tracing::debug!(pass = name, resident_mib, peak_mib, "pass done");
-        self.last = Some(now);
+        self.last = now;
     }
 }
 
@@ -306,8 +309,8 @@ fn orient_chunks(
     let signs = ByIndex::create(dir.file("signs"), SIGN_BYTES, points)?;
     let mut views: Vec<ComponentViews> = Vec::new();
     let mut sizes: Vec<u64> = Vec::new();
-    // Each chunk's halo points with the unit and sign it gave them.
-    let mut halos: Vec<(Vec<u32>, Vec<u32>)> = Vec::with_capacity(spills.len());
+    // Each chunk's halo points with the unit and sign it gave them, on disk until the join reads them.
+    let halo_file = |c: usize| dir.file(&format!("chunk-{c}.halo"));
     for (c, path) in spills.iter().enumerate() {
         stage(format!("chunk {}/{}: orienting", c + 1, spills.len()));
         let chunk = ChunkPoints::read(path)?;
@@ -334,21 +337,28 @@ fn orient_chunks(
             records.extend_from_slice(&oriented.confidence[i].to_le_bytes());
         }
         signs.write(&chunk.indices[..chunk.own], &records)?;
-        halos.push((chunk.indices[chunk.own..].to_vec(), tagged[chunk.own..].to_vec()));
+        let halo: Vec<u8> = chunk.indices[chunk.own..]
+            .iter()
+            .zip(&tagged[chunk.own..])
+            .flat_map(|(i, t)| i.to_le_bytes().into_iter().chain(t.to_le_bytes()))
+            .collect();
+        std::fs::write(halo_file(c), halo).map_err(|e| format!("{}: {e}", halo_file(c).display()))?;
         if views.len() >= FLIPPED as usize {
             return Err("too many components to join".into());
         }
     }
     stage("joining the chunks' signs".into());
     let mut votes = join::Votes::default();
-    for (indices, tagged) in &halos {
-        let owners = signs.read(indices)?;
+    for c in 0..spills.len() {
+        let bytes = std::fs::read(halo_file(c)).map_err(|e| format!("{}: {e}", halo_file(c).display()))?;
+        let word = |r: &[u8], k: usize| u32::from_le_bytes(r[4 * k..4 * k + 4].try_into().expect("4 bytes"));
+        let (indices, tagged): (Vec<u32>, Vec<u32>) = bytes.chunks_exact(8).map(|r| (word(r, 0), word(r, 1))).unzip();
+        let owners = signs.read(&indices)?;
         for (k, &mine) in tagged.iter().enumerate() {
             let theirs = u32::from_le_bytes(owners[k * SIGN_BYTES..k * SIGN_BYTES + 4].try_into().expect("4 bytes"));
             votes.add(mine & !FLIPPED, theirs & !FLIPPED, (mine & FLIPPED) == (theirs & FLIPPED));
         }
     }
-    drop(halos);
     let flips = join::flips(&views, &sizes, &votes);
     tracing::debug!(
         units = views.len(),
@@ -368,6 +378,7 @@ struct Signed {
 /// A block of the output as the writers see it: what the job asked for.
 fn shaped<'a>(
     job: &Job,
+    file: &'a FileContext,
     points: &'a [Point],
     normals: &'a [Point],
     sharp: &'a [bool],
@@ -380,7 +391,7 @@ fn shaped<'a>(
         sharp: job.outputs.sharp.then_some(sharp),
         sharp_probability: job.outputs.sharp.then_some(probability),
         orient_confidence: (job.outputs.normals && job.orient != Orient::None).then_some(confidence),
-        file: &FileContext::PLAIN,
+        file,
     }
 }
 
@@ -394,11 +405,12 @@ fn write_output(
     job: &Job,
 ) -> Result<(), String> {
     let io = |e: std::io::Error| format!("{}: {e}", output.display());
-    let file = std::fs::File::create(output).map_err(io)?;
-    let mut out = BufWriter::with_capacity(1 << 20, file);
+    let mut out = BufWriter::with_capacity(1 << 20, std::fs::File::create(output).map_err(io)?);
+    // Positions go out in the file's own frame: a far cloud was read less its origin.
+    let file = FileContext { origin: input.origin(), sensors: None, source: None };
     match format {
         Format::Ply => {
-            let header = formats::ply::encode_header(&shaped(job, &[], &[], &[], &[], &[]), input.len());
+            let header = formats::ply::encode_header(&shaped(job, &file, &[], &[], &[], &[], &[]), input.len());
             out.write_all(header.as_bytes()).map_err(io)?;
         }
         Format::Npy => out.write_all(&formats::npy::header("<f4", input.len(), formats::npy::COLUMNS)).map_err(io)?,
@@ -428,7 +440,7 @@ fn write_output(
             _ => {}
         }
         let sharp: Vec<bool> = probability.iter().map(|&p| p >= 0.5).collect();
-        let block = shaped(job, points, &normals, &sharp, &probability, &confidence);
+        let block = shaped(job, &file, points, &normals, &sharp, &probability, &confidence);
         bytes.clear();
         match format {
             Format::Ply => formats::ply::encode_records(&block, &mut bytes),

@@ -19,6 +19,8 @@ use std::sync::Arc;
 use las::{Builder, PointDataBuilder, Reader, Vlr, Writer};
 
 use crate::error::{Error, Result};
+use crate::formats::ply::Scalar;
+use crate::formats::records::FixedRecords;
 use crate::formats::{Annotated, Cloud, FileContext, Format, Source, origin_near};
 
 const FORMAT: &str = "LAS";
@@ -238,6 +240,51 @@ impl Layout {
 fn reader(source: &Arc<Source>) -> Result<Reader> {
     let options = las::ReaderOptions::default().with_laz_parallelism(las::LazParallelism::No);
     Reader::with_options(Cursor::new(Shared(source.clone())), options).map_err(crate_error)
+}
+
+/// Where the points of an uncompressed LAS file lie, for a reader that streams the file: every point format keeps
+/// X, Y and Z as i32 in units of the header's scale from its offset, in the first 12 bytes of its record. `prefix` is
+/// the file's start, header included; `None` for a compressed file (LAZ: read whole).
+pub(crate) fn fixed_records(prefix: &[u8]) -> Result<Option<FixedRecords>> {
+    let b = prefix;
+    if b.len() < 227 || &b[..4] != b"LASF" {
+        return Err(bad("not a LAS file: no `LASF` signature and 227-byte header"));
+    }
+    let (major, minor) = (b[24], b[25]);
+    if major != 1 || minor > 4 {
+        return Err(bad(format!("version {major}.{minor} is not LAS 1.0 to 1.4")));
+    }
+    if b[104] & 0xc0 != 0 {
+        return Ok(None);
+    }
+    let header_size = le_u16(b, 94) as usize;
+    let first = le_u32(b, 96) as u64;
+    let stride = le_u16(b, 105) as usize;
+    if header_size < 227 || first < header_size as u64 {
+        return Err(bad(format!("a header of {header_size} bytes with the points at byte {first}")));
+    }
+    if stride < 12 {
+        return Err(bad(format!("point records of {stride} bytes, under the 12 of X, Y and Z")));
+    }
+    let f64_at = |at: usize| f64::from_le_bytes(b[at..at + 8].try_into().expect("eight bytes"));
+    let scale = [f64_at(131), f64_at(139), f64_at(147)];
+    let shift = [f64_at(155), f64_at(163), f64_at(171)];
+    if !scale.iter().chain(&shift).all(|v| v.is_finite()) || scale.contains(&0.0) {
+        return Err(bad(format!("scale {scale:?} and offset {shift:?}: not finite, non-zero numbers")));
+    }
+    let mut count = le_u32(b, 107) as u64;
+    if minor >= 4 {
+        if header_size < 375 || b.len() < 375 {
+            return Err(bad(format!("a LAS 1.4 header of {header_size} bytes (it has 375)")));
+        }
+        let extended = le_u64(b, 247);
+        if extended != 0 {
+            count = extended;
+        }
+    }
+    let count = usize::try_from(count).map_err(|_| bad(format!("{count} points")))?;
+    let fields = [(0, Scalar::I32), (4, Scalar::I32), (8, Scalar::I32)];
+    Ok(Some(FixedRecords { first, stride, count, fields, little_endian: true, scale, shift }))
 }
 
 pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {

@@ -86,13 +86,13 @@ pub(crate) fn fixed_records(prefix: &[u8]) -> Result<Option<FixedRecords>> {
     let count = usize::try_from(shape[0]).map_err(|_| bad("too many rows"))?;
     let ty = if header.width == 4 { Scalar::F32 } else { Scalar::F64 };
     let w = header.width;
-    Ok(Some(FixedRecords {
-        first: offset as u64,
-        stride: shape[1] as usize * w,
+    Ok(Some(FixedRecords::plain(
+        offset as u64,
+        shape[1] as usize * w,
         count,
-        fields: [(0, ty), (w, ty), (2 * w, ty)],
-        little_endian: header.little_endian,
-    }))
+        [(0, ty), (w, ty), (2 * w, ty)],
+        header.little_endian,
+    )))
 }
 
 pub fn decode(bytes: &[u8], max_points: usize) -> Result<Vec<Point>> {

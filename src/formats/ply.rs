@@ -287,7 +287,7 @@ pub(crate) fn fixed_records(prefix: &[u8]) -> Result<Option<FixedRecords>> {
         let [Some(x), Some(y), Some(z)] = fields else {
             return Err(bad("the vertex element has no scalar `x`, `y` and `z` properties"));
         };
-        return Ok(Some(FixedRecords { first, stride, count: element.count, fields: [x, y, z], little_endian: le }));
+        return Ok(Some(FixedRecords::plain(first, stride, element.count, [x, y, z], le)));
     }
     Err(bad("no `vertex` element"))
 }

@@ -1,5 +1,6 @@
-//! Files whose points are fixed-size records — binary PLY whose vertices hold scalars only, C-order NPY — read a
-//! range of points at a time, so that a cloud larger than memory streams through (`geoattn predict` out of core).
+//! Files whose points are fixed-size records — binary PLY whose vertices hold scalars only, C-order NPY, uncompressed
+//! LAS — read a range of points at a time, so that a cloud larger than memory streams through (`geoattn predict` out
+//! of core).
 
 use std::fs::File;
 use std::os::unix::fs::FileExt as _;
@@ -8,7 +9,7 @@ use std::path::{Path, PathBuf};
 use rayon::prelude::*;
 
 use super::ply::Scalar;
-use super::{Format, npy, ply};
+use super::{Format, las, npy, origin_near, ply};
 use crate::error::{Error, Result};
 use crate::geometry::Point;
 
@@ -18,19 +19,43 @@ const HEADER_BYTES: usize = 1 << 20;
 pub const BLOCK_POINTS: usize = 1 << 18;
 
 /// Where a file's points lie: `count` records of `stride` bytes from byte `first`, each with its x, y and z at
-/// an offset and of a type.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// an offset and of a type, and the coordinate each stored value stands for: `value × scale + shift` (LAS stores
+/// integers in units of its scale from its offset).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FixedRecords {
     pub(crate) first: u64,
     pub(crate) stride: usize,
     pub count: usize,
     pub(crate) fields: [(usize, Scalar); 3],
     pub(crate) little_endian: bool,
+    pub(crate) scale: [f64; 3],
+    pub(crate) shift: [f64; 3],
 }
 
 impl FixedRecords {
-    fn point(&self, record: &[u8]) -> Point {
-        self.fields.map(|(offset, ty)| ty.read(&record[offset..], self.little_endian) as f32)
+    /// Records whose values are the coordinates themselves.
+    pub(crate) fn plain(
+        first: u64,
+        stride: usize,
+        count: usize,
+        fields: [(usize, Scalar); 3],
+        little_endian: bool,
+    ) -> Self {
+        Self { first, stride, count, fields, little_endian, scale: [1.0; 3], shift: [0.0; 3] }
+    }
+
+    /// A coordinate in the file's frame, in f64.
+    fn coordinates(&self, record: &[u8]) -> [f64; 3] {
+        std::array::from_fn(|k| {
+            let (offset, ty) = self.fields[k];
+            ty.read(&record[offset..], self.little_endian) * self.scale[k] + self.shift[k]
+        })
+    }
+
+    /// The point of `record`, less `origin`, in f32 (as the in-memory readers compute it).
+    fn point(&self, record: &[u8], origin: [f64; 3]) -> Point {
+        let c = self.coordinates(record);
+        [0, 1, 2].map(|k| (c[k] - origin[k]) as f32)
     }
 }
 
@@ -39,34 +64,49 @@ pub struct RecordFile {
     file: File,
     path: PathBuf,
     layout: FixedRecords,
+    origin: [f64; 3],
 }
 
 impl RecordFile {
     /// Opens `path` as `format`; `None` where its points are not fixed records (a text format, an ASCII or
-    /// Fortran-order file, a scanner format): those are read whole.
+    /// Fortran-order file, a compressed or a scanner format other than LAS): those are read whole.
     pub fn open(path: &Path, format: Format) -> Result<Option<Self>> {
         let io =
             |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", path.display()) };
-        if !matches!(format, Format::Ply | Format::Npy) {
+        if !matches!(format, Format::Ply | Format::Npy | Format::Las) {
             return Ok(None);
         }
         let file = File::open(path).map_err(io)?;
         let length = file.metadata().map_err(io)?.len();
         let mut prefix = vec![0u8; HEADER_BYTES.min(length as usize)];
         file.read_exact_at(&mut prefix, 0).map_err(io)?;
-        let layout = match format {
-            Format::Ply => ply::fixed_records(&prefix)?,
-            _ => npy::fixed_records(&prefix)?,
+        let (layout, name) = match format {
+            Format::Ply => (ply::fixed_records(&prefix)?, "PLY"),
+            Format::Npy => (npy::fixed_records(&prefix)?, "npy"),
+            _ => (las::fixed_records(&prefix)?, "LAS"),
         };
         let Some(layout) = layout else { return Ok(None) };
         let need = (layout.count as u64).checked_mul(layout.stride as u64).and_then(|b| b.checked_add(layout.first));
         if need.is_none_or(|need| need > length) {
             return Err(Error::malformed(
-                if format == Format::Ply { "PLY" } else { "npy" },
+                name,
                 format!("the header declares {} points, more than the {length}-byte file holds", layout.count),
             ));
         }
-        Ok(Some(Self { file, path: path.to_path_buf(), layout }))
+        // A cloud far from zero (a geo-referenced LAS) is read less the first point's whole metres, as the
+        // in-memory readers read it, so that f32 keeps its millimetres; the writers add it back.
+        let mut origin = [0.0; 3];
+        if layout.count > 0 && format == Format::Las {
+            let mut first = vec![0u8; layout.stride];
+            file.read_exact_at(&mut first, layout.first).map_err(io)?;
+            origin = origin_near(layout.coordinates(&first));
+        }
+        Ok(Some(Self { file, path: path.to_path_buf(), layout, origin }))
+    }
+
+    /// What every point was read less: added back to every position written out.
+    pub fn origin(&self) -> [f64; 3] {
+        self.origin
     }
 
     pub fn len(&self) -> usize {
@@ -85,7 +125,7 @@ impl RecordFile {
             .read_exact_at(&mut bytes, first + (start * stride) as u64)
             .map_err(|e| Error::Internal(format!("{}: {e}", self.path.display())))?;
         let at = out.len();
-        out.par_extend(bytes.par_chunks_exact(stride).map(|r| self.layout.point(r)));
+        out.par_extend(bytes.par_chunks_exact(stride).map(|r| self.layout.point(r, self.origin)));
         if let Some((i, p)) = out[at..].iter().enumerate().find(|(_, p)| !p.iter().all(|c| c.is_finite())) {
             let value = *p.iter().find(|c| !c.is_finite()).expect("one is not finite");
             return Err(Error::NonFinite { index: start + i, value });
@@ -169,6 +209,28 @@ mod tests {
             .unwrap();
             assert_eq!(all, points);
         }
+    }
+
+    #[test]
+    fn an_uncompressed_las_reads_as_the_whole_file_decodes_it_less_the_same_origin() {
+        let points: Vec<Point> = cloud(500).iter().map(|p| [p[0] * 0.37, p[1] * 1.1, p[2] * 0.5]).collect();
+        let far = FileContext { origin: [512_000.0, 4_100_000.0, 250.0], ..FileContext::PLAIN };
+        let bytes = las::encode(&Annotated { file: &far, ..plain(&points) }, false).unwrap();
+        let whole = las::decode(bytes.clone(), usize::MAX).unwrap();
+        let file = RecordFile::open(&scratch("las", &bytes), Format::Las).unwrap().expect("fixed records");
+        assert_eq!(file.origin(), whole.file.origin);
+        let mut got = Vec::new();
+        file.read(0, 500, &mut got).unwrap();
+        assert_eq!(got, whole.points, "the same f32 positions, less the same origin");
+        let laz = las::encode(&Annotated { file: &far, ..plain(&points) }, true).unwrap();
+        assert!(RecordFile::open(&scratch("laz", &laz), Format::Laz).unwrap().is_none(), "LAZ is read whole");
+        assert!(RecordFile::open(&scratch("laz-as-las", &laz), Format::Las).unwrap().is_none());
+        let mut broken = bytes.clone();
+        broken[105] = 4; // records of 4 bytes: no room for X, Y, Z
+        assert!(matches!(
+            RecordFile::open(&scratch("short-records", &broken), Format::Las),
+            Err(Error::Malformed { .. })
+        ));
     }
 
     #[test]
