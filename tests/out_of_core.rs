@@ -118,7 +118,7 @@ fn a_cloud_over_its_memory_limit_is_read_in_chunks_and_answers_as_the_whole_run(
     let scratch = dir.join("scratch");
     std::fs::create_dir_all(&scratch).unwrap();
     let args = [i, "-o", chunked.to_str().unwrap(), "--model", "pca", "--orient", "consistent"];
-    let log = predict(&[&args[..], &["--memory-limit", "150M", "--scratch-dir", scratch.to_str().unwrap()]].concat());
+    let log = predict(&[&args[..], &["--memory-limit", "180M", "--scratch-dir", scratch.to_str().unwrap()]].concat());
     let chunks: usize =
         log.split(" points in ").nth(1).and_then(|s| s.split(' ').next()).and_then(|s| s.parse().ok()).unwrap_or(0);
     assert!(chunks >= 4, "read in {chunks} chunks: {log}");

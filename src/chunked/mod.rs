@@ -1,8 +1,9 @@
 //! `geoattn predict` on a cloud larger than its memory limit: the file is read in spatial chunks, each with a halo
 //! of the points its own points' neighbourhoods reach, and the answers are streamed to the output file.
 //!
-//! 1. **Survey**: one pass over the file for its box and its extremes, a second for a histogram of its points,
-//!    from which the chunks are planned ([`plan`]): boxes of cells that hold, halo included, what one chunk may.
+//! 1. **Survey**: one pass over the file for its box and its extremes, a second for the box that holds all but its
+//!    far strays, a third for a histogram of its points over that box, from which the chunks are planned
+//!    ([`plan`]): boxes of cells that hold, halo included, what one chunk may.
 //! 2. **Distribute**: a third pass writes each point to the chunk that owns it and to the chunks whose halo it is
 //!    in ([`scratch`]).
 //! 3. **Predict**: each chunk through the model (as one request whose own points are the chunk's and whose
@@ -12,8 +13,9 @@
 //!    halos ([`join`]).
 //! 5. **Write**: one pass in the file's order, positions from the input and answers from the scratch files.
 //!
-//! Reads binary PLY, C-order NPY and uncompressed LAS (`formats::records`). Peak memory is one chunk's work, a histogram and a grid of fixed size, and the scratch files' buffers: about
-//! [`LearnedCost`]'s or [`PCA_BYTES_PER_POINT`] bytes a point of the largest chunk (see [`chunk_points`]).
+//! Reads binary PLY, C-order NPY and uncompressed LAS (`formats::records`). Peak memory is one chunk's work, a
+//! histogram and a grid of fixed size, and the scratch files' buffers: at most [`PCA_BYTES_PER_POINT`] or
+//! [`LEARNED_BYTES_PER_POINT`] bytes a point of the largest chunk and [`FIXED_BYTES`] (see [`chunk_points`]).
 
 mod join;
 pub mod plan;
@@ -32,10 +34,12 @@ use crate::pipeline::{Orient, Outputs, PCA_MODEL, Pipeline};
 use plan::{Histogram, Plan};
 use scratch::{ByIndex, ChunkPoints, ScratchDir, Spills};
 
-/// What a point of a chunk costs at most while `pca` predicts and orients it (the orientation's graph, relations
-/// and patches are the larger part), measured by bench/out_of_core.py.
+/// What a point of a chunk may cost while `pca` predicts and orients it (the orientation's graph, relations and
+/// patches are the larger part). A bound with room: bench/out_of_core.py's 4M-point cloud at `--memory-limit 600M`
+/// peaks at 272 MiB in all, in chunks of up to 1.02M points.
 pub const PCA_BYTES_PER_POINT: u64 = 330;
-/// The same for a learned model: its tiles, patches, votes and filter, then the orientation.
+/// The same for a learned model: its tiles, patches, votes and filter, then the orientation (`ga` on the same
+/// cloud at `--memory-limit 1G`: 432 MiB in all, sessions included, in chunks of up to 415k points read).
 pub const LEARNED_BYTES_PER_POINT: u64 = 700;
 /// What the run holds beside its chunk: the histogram and its summed tables, the cells' readers, the whole
 /// cloud's grid, the scratch files' buffers and the join's votes.
@@ -143,7 +147,13 @@ pub async fn predict_file(
 
     stage(format!("surveying {} points", input.len()));
     let survey = Survey::of(input)?;
-    let mut histogram = Histogram::new(survey.lo, survey.hi, plan::MAX_CELLS);
+    let mut spread = plan::Spread::new(survey.lo, survey.hi);
+    input.for_each_block(|_, block| {
+        spread.add(block);
+        Ok(())
+    })?;
+    let (dense_lo, dense_hi) = spread.dense_box();
+    let mut histogram = Histogram::new(dense_lo, dense_hi, plan::MAX_CELLS);
     input.for_each_block(|_, block| {
         histogram.add(block);
         Ok(())

@@ -64,6 +64,68 @@ impl Histogram {
     }
 }
 
+/// Bins per axis of the pass that finds where a cloud's points lie.
+const SPREAD_BINS: usize = 4096;
+/// Share of the points left out on each side of each axis: strays far from the rest.
+const STRAY_SHARE: f64 = 0.0005;
+
+/// Where nearly all of a cloud's points lie along each axis, from a histogram of each axis over the box `lo..hi`:
+/// a few strays kilometres out (a scan's reflections) would otherwise stretch the grid's cells until the whole
+/// part fell in one of them, and its chunk could not be split.
+pub struct Spread {
+    lo: Point,
+    hi: Point,
+    bins: [Vec<u64>; 3],
+}
+
+impl Spread {
+    pub fn new(lo: Point, hi: Point) -> Self {
+        Self { lo, hi, bins: std::array::from_fn(|_| vec![0; SPREAD_BINS]) }
+    }
+
+    fn bin(&self, a: usize, c: f32) -> usize {
+        let extent = self.hi[a] - self.lo[a];
+        // A flat axis has one bin.
+        if extent.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+            return 0;
+        }
+        (((c - self.lo[a]) / extent * SPREAD_BINS as f32) as usize).min(SPREAD_BINS - 1)
+    }
+
+    pub fn add(&mut self, points: &[Point]) {
+        for p in points {
+            for (a, &c) in p.iter().enumerate() {
+                let b = self.bin(a, c);
+                self.bins[a][b] += 1;
+            }
+        }
+    }
+
+    /// The box that holds all but [`STRAY_SHARE`] of the points on each side of each axis, in whole bins.
+    pub fn dense_box(&self) -> (Point, Point) {
+        let mut lo = self.lo;
+        let mut hi = self.hi;
+        for a in 0..3 {
+            let total: u64 = self.bins[a].iter().sum();
+            let strays = (total as f64 * STRAY_SHARE) as u64;
+            let width = (self.hi[a] - self.lo[a]) / SPREAD_BINS as f32;
+            let (mut below, mut first) = (0, 0);
+            while first + 1 < SPREAD_BINS && below + self.bins[a][first] <= strays {
+                below += self.bins[a][first];
+                first += 1;
+            }
+            let (mut above, mut last) = (0, SPREAD_BINS - 1);
+            while last > first && above + self.bins[a][last] <= strays {
+                above += self.bins[a][last];
+                last -= 1;
+            }
+            lo[a] = self.lo[a] + first as f32 * width;
+            hi[a] = (self.lo[a] + (last + 1) as f32 * width).min(self.hi[a]);
+        }
+        (lo, hi)
+    }
+}
+
 /// A box of whole cells: `lo[a]..hi[a]` along each axis.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct CellBox {
@@ -251,14 +313,11 @@ fn chunk_of(h: &Histogram, summed: &Summed, b: CellBox, own: u64, halo_spacings:
         hi: [0, 1, 2].map(|a| (b.hi[a] + cells_out).min(h.dims[a])),
     };
     let (lo, hi) = (h.corner(b.lo), h.corner(b.hi));
-    Chunk {
-        cells: b,
-        own,
-        reach,
-        reach_points: summed.points(reach),
-        read_lo: lo.map(|c| c - halo),
-        read_hi: hi.map(|c| c + halo),
-    }
+    // The grid's border cells hold every point beyond them too (the histogram's box leaves out the far strays):
+    // a chunk at the border reads all that way.
+    let read_lo = [0, 1, 2].map(|a| if b.lo[a] == 0 { f32::NEG_INFINITY } else { lo[a] - halo });
+    let read_hi = [0, 1, 2].map(|a| if b.hi[a] == h.dims[a] { f32::INFINITY } else { hi[a] + halo });
+    Chunk { cells: b, own, reach, reach_points: summed.points(reach), read_lo, read_hi }
 }
 
 /// `b` cut in two across its longest side (in cells, among the sides more than a cell long) where half of its
@@ -315,6 +374,26 @@ mod tests {
             assert!(read[i] <= chunk.reach_points && read[i] <= 40_000, "chunk {i}: {} read", read[i]);
             // Four sampling distances of halo on every cut side.
             assert!(read[i] > own[i], "chunk {i} has a halo");
+        }
+    }
+
+    #[test]
+    fn a_few_far_strays_do_not_stretch_the_cells_over_the_part() {
+        let mut points = plane(250_000);
+        points.extend([[1e6, 0.0, 0.0], [-1e6, 3e5, 0.0], [0.0, 0.0, 5e5]]);
+        let (lo, hi) = ([-1e6, 0.0, 0.0], [1e6, 3e5, 5e5]);
+        let mut spread = Spread::new(lo, hi);
+        spread.add(&points);
+        let (dense_lo, dense_hi) = spread.dense_box();
+        assert!(dense_hi[0] - dense_lo[0] < 1e3 && dense_hi[1] - dense_lo[1] < 1e3, "{dense_lo:?} {dense_hi:?}");
+        let mut h = Histogram::new(dense_lo, dense_hi, 4096);
+        h.add(&points);
+        let plan = Plan::new(h, 40_000, 4.0);
+        assert!(plan.chunks.len() >= 7, "{} chunks", plan.chunks.len());
+        // The strays belong to the chunks at the border, which read that far.
+        for p in &points[250_000..] {
+            let (owner, _) = plan.readers(*p);
+            assert!(plan.in_halo(owner, *p), "{p:?}");
         }
     }
 
