@@ -153,7 +153,8 @@ def scale(a, binary: str, work: Path, results: dict) -> None:
 def markdown(results: dict) -> str:
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
     L = ["# Out of core: `geoattn predict --memory-limit`", "",
-         f"Machine: {os.cpu_count()} cores, {cpu}. Command: `python3 bench/out_of_core.py` (see its docstring); clouds",
+         f"Machine: {os.cpu_count()} cores, {cpu}; build {results.get('build', '?')}. Command: `python3 bench/out_of_core.py`",
+         "(see its docstring); clouds",
          "are floors of the 16 ABC parts or one part (binary PLY); peak memory is the process's peak resident size.", ""]
     if results.get("compare"):
         L += ["## Chunked against the same run in memory (`--orient consistent`)", "",
@@ -217,6 +218,9 @@ def main() -> None:
     work = a.work or Path(tempfile.mkdtemp(prefix="geoattn-ooc-"))
     work.mkdir(parents=True, exist_ok=True)
     results = json.loads(a.out.with_suffix(".json").read_text()) if a.out.with_suffix(".json").exists() else {}
+    if a.compare or a.scale:
+        build = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        results["build"] = build.stdout.strip() or "?"
     if a.compare:
         compare(a, a.binary, work, results)
     if a.scale:

@@ -36,10 +36,10 @@ use scratch::{ByIndex, ChunkPoints, ScratchDir, Spills};
 
 /// What a point of a chunk may cost while `pca` predicts and orients it (the orientation's graph, relations and
 /// patches are the larger part). A bound with room: bench/out_of_core.py's 4M-point cloud at `--memory-limit 600M`
-/// peaks at 272 MiB in all, in chunks of up to 1.02M points.
+/// peaks at 269 MiB in all, in chunks of up to 1.01M points.
 pub const PCA_BYTES_PER_POINT: u64 = 330;
 /// The same for a learned model: its tiles, patches, votes and filter, then the orientation (`ga` on the same
-/// cloud at `--memory-limit 1G`: 432 MiB in all, sessions included, in chunks of up to 415k points read).
+/// part at `--memory-limit 1G`: 422 MiB in all, sessions included, in chunks of up to 415k points read).
 pub const LEARNED_BYTES_PER_POINT: u64 = 700;
 /// What the run holds beside its chunk: the histogram and its summed tables, the cells' readers, the whole
 /// cloud's grid, the scratch files' buffers and the join's votes.
