@@ -4,7 +4,7 @@
 //! 1. **Survey**: one pass over the file for its box and its extremes, a second for the box that holds all but its
 //!    far strays, a third for a histogram of its points over that box, from which the chunks are planned
 //!    ([`plan`]): boxes of cells that hold, halo included, what one chunk may.
-//! 2. **Distribute**: a third pass writes each point to the chunk that owns it and to the chunks whose halo it is
+//! 2. **Distribute**: a fourth pass writes each point to the chunk that owns it and to the chunks whose halo it is
 //!    in ([`scratch`]).
 //! 3. **Predict**: each chunk through the model (as one request whose own points are the chunk's and whose
 //!    context is its halo); the answers are kept by point index.
