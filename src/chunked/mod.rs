@@ -163,6 +163,13 @@ pub async fn predict_file(
     report.chunks = plan.chunks.len();
     timed.lap("survey");
 
+    // Spills (16 bytes a point read), answers (20), signs (8) and halo votes (8 a halo point).
+    let read: u64 = plan.chunks.iter().map(|c| c.reach_points).sum();
+    let n = input.len() as u64;
+    let oriented = job.orient == Orient::Consistent;
+    dir.check_room(
+        16 * read + ANSWER_BYTES as u64 * n + if oriented { 8 * n + 8 * read.saturating_sub(n) } else { 0 },
+    )?;
     stage(format!("distributing {} points over {} chunks", input.len(), plan.chunks.len()));
     let spills = distribute(input, &plan, &dir)?;
     timed.lap("distribute");

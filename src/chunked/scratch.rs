@@ -24,6 +24,41 @@ impl ScratchDir {
     pub fn file(&self, name: &str) -> PathBuf {
         self.path.join(name)
     }
+
+    /// Refuses a run that needs more than `need` bytes of scratch space where the directory has less free, before it
+    /// writes any: a run that filled the disk would fail hours in.
+    pub fn check_room(&self, need: u64) -> Result<(), String> {
+        match free_bytes(&self.path) {
+            Some(free) if free < need => Err(format!(
+                "the scratch directory {} has {} MiB free and the run needs about {} MiB: free some, or point \
+                 --scratch-dir (GEOATTN_SCRATCH_DIR) elsewhere",
+                self.path.parent().unwrap_or(&self.path).display(),
+                free >> 20,
+                need >> 20
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Bytes free to this user on the file system holding `path`; `None` where it cannot be read.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt as _;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    // SAFETY: statvfs only fills the struct it is given; an all-zero statvfs is a valid value of it.
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `c` is a NUL-terminated path and `s` a valid place to write the answer.
+    let ok = unsafe { libc::statvfs(c.as_ptr(), &mut s) } == 0;
+    // The fields are 32 bits wide on 32-bit targets.
+    #[allow(clippy::useless_conversion)]
+    let free = u64::from(s.f_bavail).saturating_mul(u64::from(s.f_frsize));
+    ok.then_some(free)
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn free_bytes(_: &Path) -> Option<u64> {
+    None
 }
 
 impl Drop for ScratchDir {
@@ -210,6 +245,14 @@ mod tests {
         let path = dir.file("r");
         drop(dir);
         assert!(!path.exists(), "the scratch directory goes with the run");
+    }
+
+    #[test]
+    fn a_run_that_needs_more_scratch_than_the_disk_has_is_refused_before_it_writes() {
+        let dir = ScratchDir::new(&std::env::temp_dir()).unwrap();
+        assert!(dir.check_room(1 << 20).is_ok());
+        let err = dir.check_room(u64::MAX).unwrap_err();
+        assert!(err.contains("--scratch-dir") && err.contains("MiB free"), "{err}");
     }
 
     #[test]
