@@ -57,6 +57,15 @@ const ANSWER_BYTES: usize = 20;
 const SIGN_BYTES: usize = 8;
 const FLIPPED: u32 = 1 << 31;
 
+/// The `k`-th little-endian 4-byte word of a scratch record, as a u32 or an f32.
+fn u32_at(record: &[u8], k: usize) -> u32 {
+    u32::from_le_bytes(record[4 * k..4 * k + 4].try_into().expect("4 bytes"))
+}
+
+fn f32_at(record: &[u8], k: usize) -> f32 {
+    f32::from_bits(u32_at(record, k))
+}
+
 /// What a run out of core is asked.
 #[derive(Debug, Clone)]
 pub struct Job {
@@ -304,10 +313,9 @@ impl ChunkAnswers {
         let bytes = [answers.read(own)?, answers.read(halo)?].concat();
         let mut read = Self { normals: Vec::new(), probability: Vec::new(), clean: Vec::new() };
         for r in bytes.chunks_exact(ANSWER_BYTES) {
-            let f = |k: usize| f32::from_le_bytes(r[4 * k..4 * k + 4].try_into().expect("4 bytes"));
-            read.normals.push([f(0), f(1), f(2)]);
-            read.probability.push(f(3));
-            read.clean.push(f(4));
+            read.normals.push([f32_at(r, 0), f32_at(r, 1), f32_at(r, 2)]);
+            read.probability.push(f32_at(r, 3));
+            read.clean.push(f32_at(r, 4));
         }
         Ok(read)
     }
@@ -368,11 +376,11 @@ fn orient_chunks(
     let mut votes = join::Votes::default();
     for c in 0..spills.len() {
         let bytes = std::fs::read(halo_file(c)).map_err(|e| format!("{}: {e}", halo_file(c).display()))?;
-        let word = |r: &[u8], k: usize| u32::from_le_bytes(r[4 * k..4 * k + 4].try_into().expect("4 bytes"));
-        let (indices, tagged): (Vec<u32>, Vec<u32>) = bytes.chunks_exact(8).map(|r| (word(r, 0), word(r, 1))).unzip();
+        let (indices, tagged): (Vec<u32>, Vec<u32>) =
+            bytes.chunks_exact(8).map(|r| (u32_at(r, 0), u32_at(r, 1))).unzip();
         let owners = signs.read(&indices)?;
         for (k, &mine) in tagged.iter().enumerate() {
-            let theirs = u32::from_le_bytes(owners[k * SIGN_BYTES..k * SIGN_BYTES + 4].try_into().expect("4 bytes"));
+            let theirs = u32_at(&owners[k * SIGN_BYTES..], 0);
             votes.add(mine & !FLIPPED, theirs & !FLIPPED, (mine & FLIPPED) == (theirs & FLIPPED));
         }
     }
@@ -438,19 +446,18 @@ fn write_output(
         let end = start + points.len();
         let (mut normals, mut probability) = (Vec::with_capacity(points.len()), Vec::with_capacity(points.len()));
         for r in answers.read_range(start, end)?.chunks_exact(ANSWER_BYTES) {
-            let f = |k: usize| f32::from_le_bytes(r[4 * k..4 * k + 4].try_into().expect("4 bytes"));
-            normals.push([f(0), f(1), f(2)]);
-            probability.push(f(3));
+            normals.push([f32_at(r, 0), f32_at(r, 1), f32_at(r, 2)]);
+            probability.push(f32_at(r, 3));
         }
         let mut confidence = Vec::new();
         match (job.orient, signed) {
             (Orient::Consistent, Some(Signed { signs, flips })) => {
                 for (r, n) in signs.read_range(start, end)?.chunks_exact(SIGN_BYTES).zip(&mut normals) {
-                    let tagged = u32::from_le_bytes(r[..4].try_into().expect("4 bytes"));
+                    let tagged = u32_at(r, 0);
                     if ((tagged & FLIPPED) != 0) != flips[(tagged & !FLIPPED) as usize] {
                         *n = n.map(|c| -c);
                     }
-                    confidence.push(f32::from_le_bytes(r[4..8].try_into().expect("4 bytes")));
+                    confidence.push(f32_at(r, 1));
                 }
             }
             (Orient::Viewpoint(v), _) => confidence = orient::orient_towards_viewpoint(points, &mut normals, v),
