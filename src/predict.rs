@@ -9,7 +9,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use crate::{input_format, read_input, start_engine};
 use geoattn::chunked;
 use geoattn::config::{BatchArgs, MAX_BATCH_FILES, PredictArgs, RunArgs};
-use geoattn::formats::{self, Format, records::RecordFile};
+use geoattn::formats::{self, Format, stream::PointFile};
 use geoattn::metrics::Metrics;
 use geoattn::pipeline::{
     Input, Orient, Outputs, PCA_MODEL, Pipeline, PipelineConfig, PredictRequest, Progress, RequestOptions,
@@ -118,7 +118,7 @@ impl<'a> Run<'a> {
                 )
             })?;
         let format = input_format(input)?;
-        if let Some(records) = RecordFile::open(input, format).map_err(|e| e.to_string())? {
+        if let Some(mut records) = PointFile::open(input, format).map_err(|e| e.to_string())? {
             let max_points = self.pipeline.config().max_points;
             if records.len() > max_points {
                 return Err(geoattn::Error::TooManyPoints { count: records.len(), max: max_points }.to_string());
@@ -127,7 +127,7 @@ impl<'a> Run<'a> {
             let resident = geoattn::memory::resident().unwrap_or(0);
             let file_bytes = std::fs::metadata(input).map_or(0, |m| m.len());
             if !chunked::fits_in_memory(limit, resident, &self.args.model, records.len(), file_bytes) {
-                return self.out_of_core(&records, input, output, out_format, limit, resident).await;
+                return self.out_of_core(&mut records, input, output, out_format, limit, resident).await;
             }
         }
         self.whole(input, output, out_format).await
@@ -176,7 +176,7 @@ impl<'a> Run<'a> {
     /// A cloud larger than `limit`: chunk by chunk, the answers streamed to the output.
     async fn out_of_core(
         &self,
-        records: &RecordFile,
+        records: &mut PointFile,
         input: &Path,
         output: &Path,
         out_format: Format,

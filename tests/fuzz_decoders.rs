@@ -135,6 +135,95 @@ fn las_and_laz() {
     });
 }
 
+/// A file on disk streamed as `geoattn predict` reads one over its memory limit (opened, counted, read block by
+/// block) against the same bytes decoded whole: the same points, or both refuse the file. The stream's errors are
+/// the CLI's messages, not a client's status: they count as the file's fault.
+fn stream_as(format: Format, name: &str, case: &Case) -> Result<usize> {
+    use geoattn::formats::stream::PointFile;
+    let path = std::env::temp_dir().join(format!("geoattn-fuzz-{}-{name}", std::process::id()));
+    std::fs::write(&path, &case.bytes).map_err(|e| Error::Internal(e.to_string()))?;
+    let streamed = (|| -> Result<Option<Vec<[f32; 3]>>> {
+        let Some(mut file) = PointFile::open(&path, format)? else { return Ok(None) };
+        file.count()?;
+        let mut points = Vec::new();
+        file.for_each_block(|_, block| {
+            points.extend_from_slice(block);
+            Ok(())
+        })
+        .map_err(|message| Error::Malformed { format: "stream", message })?;
+        Ok(Some(points))
+    })();
+    let whole = formats::decode(format, case.bytes.clone(), usize::MAX).map(|cloud| cloud.points);
+    match (streamed, whole) {
+        (Ok(Some(s)), Ok(w)) if s != w => {
+            Err(Error::Internal(format!("streamed {} points, whole {}", s.len(), w.len())))
+        }
+        (Ok(Some(s)), Ok(_)) => Ok(s.len()),
+        // The whole decoder refuses an empty cloud; `geoattn predict` refuses one out of core as it counts it.
+        (Ok(Some(s)), Err(Error::EmptyCloud)) if s.is_empty() => Err(Error::EmptyCloud),
+        (Ok(Some(s)), Err(e)) => {
+            Err(Error::Internal(format!("streamed {} points, the whole file refused: {e}", s.len())))
+        }
+        (Err(e), Ok(w)) => {
+            Err(Error::Internal(format!("the stream refused ({e}), the whole file read {} points", w.len())))
+        }
+        (Err(e), Err(_)) => Err(e),
+        (Ok(None), w) => w.map(|w| w.len()),
+    }
+}
+
+#[test]
+fn ply_streamed_from_disk() {
+    fuzz::run(Target {
+        name: "ply_streamed_from_disk",
+        generate: |rng| {
+            let format = if rng.chance(50) { "binary_little_endian" } else { "binary_big_endian" };
+            ply_gen::generate(rng, Some(format)).into()
+        },
+        decode: |c| stream_as(Format::Ply, "ply", c),
+        // The whole decoder's (5), and the streamed points beside it (4: a 3-byte vertex is a 12-byte point).
+        bytes_per_input_byte: 9,
+        // The header's prefix read (up to 1 MiB) and a block of points (3 MiB).
+        fixed_bytes: fuzz::FIXED_BYTES + (4 << 20),
+    });
+}
+
+#[test]
+fn npy_streamed_from_disk() {
+    fuzz::run(Target {
+        name: "npy_streamed_from_disk",
+        generate: |rng| npy_gen::generate(rng).into(),
+        decode: |c| stream_as(Format::Npy, "npy", c),
+        bytes_per_input_byte: 4,
+        fixed_bytes: fuzz::FIXED_BYTES + (4 << 20),
+    });
+}
+
+#[test]
+fn las_and_laz_streamed_from_disk() {
+    fuzz::run(Target {
+        name: "las_and_laz_streamed_from_disk",
+        generate: |rng| scanner_gen::las(rng).into(),
+        decode: |c| stream_as(Format::Laz, "las", c),
+        // The whole decoder's, as above.
+        bytes_per_input_byte: 24,
+        // A step of records (1 MiB), a block of points (3 MiB), the file's buffer (1 MiB) and the LASzip reader's.
+        fixed_bytes: fuzz::FIXED_BYTES + (8 << 20),
+    });
+}
+
+#[test]
+fn e57_streamed_from_disk() {
+    fuzz::run(Target {
+        name: "e57_streamed_from_disk",
+        generate: |rng| scanner_gen::e57(rng).into(),
+        decode: |c| stream_as(Format::E57, "e57", c),
+        bytes_per_input_byte: 16,
+        // As above, with a block of points (3 MiB) and the file's buffer (1 MiB).
+        fixed_bytes: 4 * fuzz::FIXED_BYTES + (4 << 20),
+    });
+}
+
 #[test]
 fn pcd() {
     // A compressed body decompresses to what POINTS declares, no more than LZF can expand what came.

@@ -54,24 +54,27 @@ fn write_ply(path: &Path, points: &[[f32; 3]]) {
     std::fs::write(path, bytes).unwrap();
 }
 
-/// The vertices of a PLY `geoattn predict` wrote: positions and normals (x y z nx ny nz first, floats).
+/// The vertices of a PLY `geoattn predict` wrote: positions and normals (float `x y z` and `nx ny nz`), and the
+/// bytes a vertex takes.
 fn read_answer(path: &Path) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, usize) {
     let bytes = std::fs::read(path).unwrap();
     let end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
     let header = std::str::from_utf8(&bytes[..end]).unwrap();
-    let stride: usize = header
-        .lines()
-        .filter_map(|l| l.strip_prefix("property "))
-        .map(|l| match l.split(' ').next() {
-            Some("uchar") => 1,
-            _ => 4,
-        })
-        .sum();
-    let f = |r: &[u8], k: usize| f32::from_le_bytes(r[4 * k..4 * k + 4].try_into().unwrap());
+    let mut offsets = std::collections::HashMap::new();
+    let mut stride = 0;
+    for property in header.lines().filter_map(|l| l.strip_prefix("property ")) {
+        let (ty, name) = property.split_once(' ').unwrap();
+        offsets.insert(name.to_string(), stride);
+        stride += if ty == "uchar" { 1 } else { 4 };
+    }
+    let f = |r: &[u8], name: &str| {
+        let at = offsets[name];
+        f32::from_le_bytes(r[at..at + 4].try_into().unwrap())
+    };
     let (mut points, mut normals) = (Vec::new(), Vec::new());
     for r in bytes[end..].chunks_exact(stride) {
-        points.push([f(r, 0), f(r, 1), f(r, 2)]);
-        normals.push([f(r, 3), f(r, 4), f(r, 5)]);
+        points.push([f(r, "x"), f(r, "y"), f(r, "z")]);
+        normals.push([f(r, "nx"), f(r, "ny"), f(r, "nz")]);
     }
     (points, normals, stride)
 }
@@ -114,13 +117,12 @@ fn a_cloud_over_its_memory_limit_is_read_in_chunks_and_answers_as_the_whole_run(
         "--memory-limit",
         "64Gi",
     ]);
-    assert!(!log.contains("chunks"), "{log}");
+    assert_eq!(chunks_of(&log), 0, "{log}");
     let scratch = dir.join("scratch");
     std::fs::create_dir_all(&scratch).unwrap();
     let args = [i, "-o", chunked.to_str().unwrap(), "--model", "pca", "--orient", "consistent"];
     let log = predict(&[&args[..], &["--memory-limit", "180M", "--scratch-dir", scratch.to_str().unwrap()]].concat());
-    let chunks: usize =
-        log.split(" points in ").nth(1).and_then(|s| s.split(' ').next()).and_then(|s| s.parse().ok()).unwrap_or(0);
+    let chunks = chunks_of(&log);
     assert!(chunks >= 4, "read in {chunks} chunks: {log}");
     assert_eq!(std::fs::read_dir(&scratch).unwrap().count(), 0, "the scratch files go with the run");
 
@@ -136,6 +138,81 @@ fn a_cloud_over_its_memory_limit_is_read_in_chunks_and_answers_as_the_whole_run(
     assert!(same_line > 0.999, "the same normals up to sign: {same_line}");
     assert!(same_sign > 0.999, "the same signs: {same_sign}");
     assert!(outward > 0.99, "outward: {outward}");
+}
+
+/// The chunks a run's report line says it read.
+fn chunks_of(log: &str) -> usize {
+    log.split(" points in ").nth(1).and_then(|s| s.split(' ').next()).and_then(|s| s.parse().ok()).unwrap_or(0)
+}
+
+/// Two scans of the row, split at x = 4, each seen from a sensor above its half: written as an E57 whose second
+/// scan is posed (turned a quarter about z and moved), its points stored in that scan's own frame.
+fn two_scans_e57(path: &Path, points: &[[f32; 3]]) {
+    use e57::{E57Writer, Quaternion, Record, RecordDataType, RecordName, RecordValue, Transform, Translation};
+    let turned = Transform {
+        rotation: Quaternion { w: 0.5f64.sqrt(), x: 0.0, y: 0.0, z: 0.5f64.sqrt() },
+        translation: Translation { x: 6.0, y: 0.5, z: 4.0 },
+    };
+    let poses = [Transform { translation: Translation { x: 2.0, y: 0.5, z: 4.0 }, ..Transform::default() }, turned];
+    let mut writer = E57Writer::from_file(path, "{row}").unwrap();
+    for (s, pose) in poses.iter().enumerate() {
+        let double = || RecordDataType::Double { min: None, max: None };
+        let prototype = [RecordName::CartesianX, RecordName::CartesianY, RecordName::CartesianZ]
+            .map(|name| Record { name, data_type: double() })
+            .to_vec();
+        let mut scan = writer.add_pointcloud(&format!("{{scan {s}}}"), prototype).unwrap();
+        scan.set_transform(Some(pose.clone()));
+        let t = [pose.translation.x, pose.translation.y, pose.translation.z];
+        for p in points.iter().filter(|p| (p[0] >= 4.0) == (s == 1)) {
+            // The file's frame into the scan's: less the translation, then turned back.
+            let d = [0, 1, 2].map(|k| p[k] as f64 - t[k]);
+            let local = if s == 1 { [d[1], -d[0], d[2]] } else { d };
+            scan.add_point(local.map(RecordValue::Double).to_vec()).unwrap();
+        }
+        scan.finalize().unwrap();
+    }
+    writer.finalize().unwrap();
+}
+
+#[test]
+fn laz_and_posed_e57_scans_stream_through_chunks_and_answer_as_the_whole_run() {
+    let dir = tmp_dir("out-of-core-scanners");
+    let mut rng = Rng(0x2545_f491_4f6c_dd1d);
+    let mut parts: Vec<([f32; 3], [f32; 3])> = (0..6).map(|i| ([i as f32 * 1.5, 0.0, 0.5], [1.0, 1.0, 1.0])).collect();
+    parts.push(([0.0, 0.0, 0.0], [8.5, 1.0, 0.3]));
+    let (points, _) = boxes(&parts, 9_000.0, &mut rng);
+    assert!(points.len() > 200_000, "{} points", points.len());
+    let plain = geoattn::formats::FileContext::PLAIN;
+    let cloud = geoattn::formats::Annotated {
+        points: &points,
+        normals: None,
+        sharp: None,
+        sharp_probability: None,
+        orient_confidence: None,
+        file: &plain,
+    };
+    let laz = dir.join("row.laz");
+    std::fs::write(&laz, geoattn::formats::las::encode(&cloud, true).unwrap()).unwrap();
+    let e57 = dir.join("row.e57");
+    two_scans_e57(&e57, &points);
+
+    for (input, orient) in [(&laz, "consistent"), (&e57, "sensor"), (&e57, "consistent")] {
+        let (whole, chunked) = (dir.join("whole.ply"), dir.join("chunked.ply"));
+        let i = input.to_str().unwrap();
+        let args = [i, "--model", "pca", "--orient", orient];
+        let log = predict(&[&args[..], &["-o", whole.to_str().unwrap(), "--memory-limit", "64Gi"]].concat());
+        assert_eq!(chunks_of(&log), 0, "{log}");
+        let log = predict(&[&args[..], &["-o", chunked.to_str().unwrap(), "--memory-limit", "160M"]].concat());
+        assert!(chunks_of(&log) >= 2, "{i}: read in {} chunks: {log}", chunks_of(&log));
+        let (p_whole, n_whole, stride) = read_answer(&whole);
+        let (p_chunked, n_chunked, stride_chunked) = read_answer(&chunked);
+        assert_eq!(stride_chunked, stride, "{i}: the same properties (the scan of each point's included)");
+        assert_eq!(p_whole.len(), points.len());
+        assert_eq!(p_chunked, p_whole, "{i}: positions in the file's order, in its frame");
+        let n = points.len() as f64;
+        let same_sign = n_whole.iter().zip(&n_chunked).filter(|(a, b)| dot(**a, **b) > 0.9999).count() as f64 / n;
+        assert!(same_sign > 0.999, "{i} --orient {orient}: the same normals, the same way: {same_sign}");
+    }
 }
 
 #[test]

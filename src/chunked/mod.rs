@@ -13,7 +13,7 @@
 //!    halos ([`join`]).
 //! 5. **Write**: one pass in the file's order, positions from the input and answers from the scratch files.
 //!
-//! Reads binary PLY, C-order NPY and uncompressed LAS (`formats::records`). Peak memory is one chunk's work, a
+//! Reads binary PLY, C-order NPY, LAS, LAZ and E57 (`formats::stream`). Peak memory is one chunk's work, a
 //! histogram and a grid of fixed size, and the scratch files' buffers: at most [`PCA_BYTES_PER_POINT`] or
 //! [`LEARNED_BYTES_PER_POINT`] bytes a point of the largest chunk and [`FIXED_BYTES`] (see [`chunk_points`]).
 
@@ -24,9 +24,10 @@ pub mod size;
 
 use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
-use crate::formats::records::RecordFile;
+use crate::formats::stream::PointFile;
 use crate::formats::{self, Annotated, FileContext, Format};
 use crate::geometry::Point;
 use crate::geometry::orient::{self, ComponentViews, OutsideOfChunks, OutsideOfChunksBuilder, SharpLabels};
@@ -134,12 +135,14 @@ pub fn check_output(output: &Path, format: Format) -> Result<(), String> {
 /// what the run is doing as it goes.
 pub async fn predict_file(
     pipeline: &Pipeline,
-    input: &RecordFile,
+    input: &mut PointFile,
     output: &Path,
     format: Format,
     job: &Job,
     stage: &(dyn Fn(String) + Sync),
 ) -> Result<Report, String> {
+    input.count().map_err(|e| e.to_string())?;
+    let input = &*input;
     if input.len() > scratch::MAX_POINTS {
         return Err(format!("{} points: out of core reads at most {} points", input.len(), scratch::MAX_POINTS));
     }
@@ -147,7 +150,7 @@ pub async fn predict_file(
         return Err(crate::Error::EmptyCloud.to_string());
     }
     check_output(output, format)?;
-    if job.orient == Orient::Sensor {
+    if job.orient == Orient::Sensor && !input.has_sensors() {
         return Err(crate::Error::NoSensors.to_string());
     }
     let mut report = Report { points: input.len(), ..Report::default() };
@@ -265,7 +268,7 @@ struct Survey {
 }
 
 impl Survey {
-    fn of(input: &RecordFile) -> Result<Self, String> {
+    fn of(input: &PointFile) -> Result<Self, String> {
         let directions = orient::hull_directions();
         let mut s = Survey { lo: [f32::INFINITY; 3], hi: [f32::NEG_INFINITY; 3], extremes: [f32::NEG_INFINITY; 26] };
         input.for_each_block(|_, block| {
@@ -283,7 +286,7 @@ impl Survey {
 }
 
 /// Every point written to the chunk that owns it and to those whose halo holds it.
-fn distribute(input: &RecordFile, plan: &Plan, dir: &ScratchDir) -> Result<Vec<PathBuf>, String> {
+fn distribute(input: &PointFile, plan: &Plan, dir: &ScratchDir) -> Result<Vec<PathBuf>, String> {
     let mut spills = Spills::create(dir, plan.chunks.len())?;
     input.for_each_block(|start, block| {
         for (i, &p) in block.iter().enumerate() {
@@ -422,7 +425,7 @@ fn shaped<'a>(
 
 /// One pass in the file's order: positions, the answers and their orientation, written as `format`.
 fn write_output(
-    input: &RecordFile,
+    input: &PointFile,
     answers: &ByIndex,
     signed: Option<&Signed>,
     output: &Path,
@@ -431,11 +434,16 @@ fn write_output(
 ) -> Result<(), String> {
     let io = |e: std::io::Error| format!("{}: {e}", output.display());
     let mut out = BufWriter::with_capacity(1 << 20, std::fs::File::create(output).map_err(io)?);
-    // Positions go out in the file's own frame: a far cloud was read less its origin.
-    let file = FileContext { origin: input.origin(), sensors: None, source: None };
+    // Positions go out in the file's own frame (a far cloud was read less its origin), with the scan each point
+    // came from where the file has several (no points yet: the header's scans are those of no point).
+    let header_file = FileContext {
+        origin: input.origin(),
+        sensors: input.sensors_of(0, 0).filter(|_| input.scans() > 1).map(Arc::new),
+        source: None,
+    };
     match format {
         Format::Ply => {
-            let header = formats::ply::encode_header(&shaped(job, &file, &[], &[], &[], &[], &[]), input.len());
+            let header = formats::ply::encode_header(&shaped(job, &header_file, &[], &[], &[], &[], &[]), input.len());
             out.write_all(header.as_bytes()).map_err(io)?;
         }
         Format::Npy => out.write_all(&formats::npy::header("<f4", input.len(), formats::npy::COLUMNS)).map_err(io)?,
@@ -449,6 +457,7 @@ fn write_output(
             normals.push([f32_at(r, 0), f32_at(r, 1), f32_at(r, 2)]);
             probability.push(f32_at(r, 3));
         }
+        let file = FileContext { sensors: input.sensors_of(start, end).map(Arc::new), ..header_file.clone() };
         let mut confidence = Vec::new();
         match (job.orient, signed) {
             (Orient::Consistent, Some(Signed { signs, flips })) => {
@@ -461,6 +470,10 @@ fn write_output(
                 }
             }
             (Orient::Viewpoint(v), _) => confidence = orient::orient_towards_viewpoint(points, &mut normals, v),
+            (Orient::Sensor, _) => {
+                let sensors = file.sensors.as_deref().ok_or_else(|| crate::Error::NoSensors.to_string())?;
+                confidence = orient::orient_towards_sensors(points, &mut normals, sensors);
+            }
             _ => {}
         }
         let sharp: Vec<bool> = probability.iter().map(|&p| p >= 0.5).collect();

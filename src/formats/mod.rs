@@ -5,7 +5,6 @@
 //! points ([`FileContext`]), and their writers give it back whole with the predictions added.
 
 pub mod e57;
-mod e57_xml;
 pub mod json;
 pub mod las;
 pub mod npy;
@@ -13,6 +12,7 @@ pub mod pcd;
 pub mod ply;
 pub mod raw;
 pub mod records;
+pub mod stream;
 pub mod xyz;
 
 use std::sync::Arc;

@@ -248,9 +248,14 @@ fn check_counts_fit(header: &Header, body_len: usize) -> Result<()> {
 /// Where the vertices of a binary PLY lie when every one has the same size (scalar properties only, and whatever
 /// precedes them fixed-size too): what a reader that streams the file needs. `prefix` is the file's start, header
 /// included; `None` for a file whose vertices cannot be read as fixed records (ASCII, lists among the vertex
-/// properties or before them).
-pub(crate) fn fixed_records(prefix: &[u8]) -> Result<Option<FixedRecords>> {
+/// properties or before them). Every element's count is checked against the `file_len` bytes as the whole-file reader
+/// checks it.
+pub(crate) fn fixed_records(prefix: &[u8], file_len: u64) -> Result<Option<FixedRecords>> {
     let header = parse_header(prefix)?;
+    check_counts_fit(
+        &header,
+        usize::try_from(file_len.saturating_sub(header.body_offset as u64)).unwrap_or(usize::MAX),
+    )?;
     let le = match header.encoding {
         Encoding::Ascii => return Ok(None),
         Encoding::BinaryLe => true,

@@ -60,6 +60,7 @@ impl FixedRecords {
 }
 
 /// An open file of fixed records.
+#[derive(Debug)]
 pub struct RecordFile {
     file: File,
     path: PathBuf,
@@ -69,7 +70,7 @@ pub struct RecordFile {
 
 impl RecordFile {
     /// Opens `path` as `format`; `None` where its points are not fixed records (a text format, an ASCII or
-    /// Fortran-order file, a compressed or a scanner format other than LAS): those are read whole.
+    /// Fortran-order file, a compressed or a scanner format other than LAS).
     pub fn open(path: &Path, format: Format) -> Result<Option<Self>> {
         let io =
             |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", path.display()) };
@@ -81,9 +82,12 @@ impl RecordFile {
         let mut prefix = vec![0u8; HEADER_BYTES.min(length as usize)];
         file.read_exact_at(&mut prefix, 0).map_err(io)?;
         let (layout, name) = match format {
-            Format::Ply => (ply::fixed_records(&prefix)?, "PLY"),
+            Format::Ply => (ply::fixed_records(&prefix, length)?, "PLY"),
             Format::Npy => (npy::fixed_records(&prefix)?, "npy"),
-            _ => (las::fixed_records(&prefix)?, "LAS"),
+            _ => {
+                las::check_on_disk(&file, length)?;
+                (las::fixed_records(&prefix)?, "LAS")
+            }
         };
         let Some(layout) = layout else { return Ok(None) };
         let need = (layout.count as u64).checked_mul(layout.stride as u64).and_then(|b| b.checked_add(layout.first));

@@ -23,6 +23,11 @@ use crate::error::{Error, Result};
 use crate::formats::{Annotated, Cloud, FileContext, Format, Sensors, Source, origin_near};
 use crate::geometry::Point;
 
+mod stream;
+mod xml;
+
+pub use stream::E57Stream;
+
 const FORMAT: &str = "E57";
 
 /// libE57Format's surface-normals extension.
@@ -55,6 +60,11 @@ impl Coordinates {
             return Some(Coordinates::Spherical { rae: [r, a, e], state: at(RecordName::SphericalInvalidState) });
         }
         None
+    }
+
+    /// Whether the file may mark some of the scan's points as having no coordinates.
+    fn marks_invalid(&self) -> bool {
+        matches!(self, Coordinates::Cartesian { state: Some(_), .. } | Coordinates::Spherical { state: Some(_), .. })
     }
 
     /// Scan `s`'s, which it must have.
@@ -128,22 +138,21 @@ impl Pose {
 }
 
 fn open(bytes: &[u8]) -> Result<E57Reader<Cursor<&[u8]>>> {
-    check_header(bytes)?;
+    check_header(bytes, bytes.len() as u64)?;
     E57Reader::new(Cursor::new(bytes)).map_err(bad)
 }
 
-/// The file header's XML section against the bytes received: the crate allocates the section's declared length
-/// (up to its own cap, tens of MiB) before it reads it.
-fn check_header(b: &[u8]) -> Result<()> {
-    if b.len() < 48 || &b[..8] != b"ASTM-E57" {
+/// The file header's XML section against the file's `length` (`head`: its first bytes): the crate allocates the
+/// section's declared length (up to its own cap, tens of MiB) before it reads it.
+fn check_header(head: &[u8], length: u64) -> Result<()> {
+    if head.len() < 48 || &head[..8] != b"ASTM-E57" {
         return Err(bad("not an E57 file: no `ASTM-E57` signature and 48-byte header"));
     }
-    let field = |at: usize| u64::from_le_bytes(b[at..at + 8].try_into().expect("eight bytes"));
-    let (offset, length) = (field(24), field(32));
-    if offset.checked_add(length).is_none_or(|end| end > b.len() as u64) {
+    let field = |at: usize| u64::from_le_bytes(head[at..at + 8].try_into().expect("eight bytes"));
+    let (offset, xml) = (field(24), field(32));
+    if offset.checked_add(xml).is_none_or(|end| end > length) {
         return Err(bad(format!(
-            "the XML section ({length} bytes at byte {offset}) runs past the end of the file ({} bytes)",
-            b.len()
+            "the XML section ({xml} bytes at byte {offset}) runs past the end of the file ({length} bytes)"
         )));
     }
     Ok(())
@@ -370,7 +379,7 @@ fn encode_over<T: Read + Write + Seek>(bytes: &[u8], cloud: &Annotated<'_>, out:
     writer
         .finalize_customized_xml(|xml| {
             let xml = xml.replace("<readius ", "<radius ").replace("</readius>", "</radius>");
-            Ok(super::e57_xml::restore_dropped(&original, xml))
+            Ok(xml::restore_dropped(&original, xml))
         })
         .map_err(written)
 }

@@ -22,6 +22,12 @@ use crate::error::{Error, Result};
 use crate::formats::ply::Scalar;
 use crate::formats::records::FixedRecords;
 use crate::formats::{Annotated, Cloud, FileContext, Format, Source, origin_near};
+use layout::{Layout, le_u16, le_u32, le_u64};
+
+mod layout;
+mod stream;
+
+pub use stream::LasStream;
 
 const FORMAT: &str = "LAS";
 const EXTRA_BYTES_USER: &str = "LASF_Spec";
@@ -86,160 +92,41 @@ impl AsRef<[u8]> for Shared {
     }
 }
 
-/// The public header's sizes, checked against the file before anything is read at their word.
-struct Layout {
-    points: u64,
-    evlrs: Vec<std::ops::Range<usize>>,
-}
-
-fn le_u16(b: &[u8], at: usize) -> u16 {
-    u16::from_le_bytes([b[at], b[at + 1]])
-}
-
-fn le_u32(b: &[u8], at: usize) -> u32 {
-    u32::from_le_bytes(b[at..at + 4].try_into().expect("four bytes"))
-}
-
-fn le_u64(b: &[u8], at: usize) -> u64 {
-    u64::from_le_bytes(b[at..at + 8].try_into().expect("eight bytes"))
-}
-
-impl Layout {
-    fn check(b: &[u8], max_points: usize) -> Result<Layout> {
-        if b.len() < 227 || &b[..4] != b"LASF" {
-            return Err(bad("not a LAS file: no `LASF` signature and 227-byte header"));
-        }
-        let (major, minor) = (b[24], b[25]);
-        if major != 1 || minor > 4 {
-            return Err(bad(format!("version {major}.{minor} is not LAS 1.0 to 1.4")));
-        }
-        let header_size = le_u16(b, 94) as usize;
-        let offset_to_points = le_u32(b, 96) as usize;
-        let vlr_count = le_u32(b, 100) as usize;
-        let point_format = b[104] & 0x3f;
-        let compressed = b[104] & 0xc0 != 0;
-        let record_len = le_u16(b, 105) as u64;
-        if header_size < 227 || header_size > b.len() {
-            return Err(bad(format!("a header size of {header_size} bytes in a file of {}", b.len())));
-        }
-        if point_format > 10 {
-            return Err(bad(format!("unknown point format {point_format} (LAS defines 0 to 10)")));
-        }
-        let mut points = le_u32(b, 107) as u64;
-        let mut evlrs = Vec::new();
-        if minor >= 4 {
-            if header_size < 375 {
-                return Err(bad(format!("a LAS 1.4 header of {header_size} bytes (it has 375)")));
-            }
-            let extended = le_u64(b, 247);
-            if extended != 0 {
-                points = extended;
-            }
-            let (mut at, count) = (le_u64(b, 235), le_u32(b, 243));
-            for n in 0..count {
-                let start = usize::try_from(at).ok().filter(|&s| s.checked_add(60).is_some_and(|e| e <= b.len()));
-                let start = start.ok_or_else(|| bad(format!("EVLR {n} starts at byte {at}, past the end")))?;
-                let length = le_u64(b, start + 20);
-                let end = (start as u64 + 60).checked_add(length).filter(|&e| e <= b.len() as u64);
-                let end = end.ok_or_else(|| bad(format!("EVLR {n} declares {length} bytes past the end")))?;
-                evlrs.push(start..end as usize);
-                at = end;
-            }
-        }
-        if offset_to_points > b.len() {
-            return Err(bad(format!("points start at byte {offset_to_points}, past the end ({})", b.len())));
-        }
-        let mut at = header_size;
-        for n in 0..vlr_count {
-            if at + 54 > offset_to_points {
-                return Err(bad(format!("VLR {n} of {vlr_count} runs into the point records")));
-            }
-            at += 54 + le_u16(b, at + 20) as usize;
-        }
-        if at > offset_to_points {
-            return Err(bad(format!("the VLRs run {} bytes into the point records", at - offset_to_points)));
-        }
-        if points > max_points as u64 {
-            return Err(Error::TooManyPoints { count: usize::try_from(points).unwrap_or(usize::MAX), max: max_points });
-        }
-        if compressed {
-            Self::check_laszip(&b[header_size..offset_to_points], vlr_count, record_len)?;
-            Self::check_chunk_table(b, offset_to_points)?;
-        }
-        let body = (b.len() - offset_to_points) as u64;
-        if !compressed && points.saturating_mul(record_len) > body {
-            return Err(bad(format!(
-                "{points} points of {record_len} bytes declared, {body} bytes of point records present"
-            )));
-        }
-        Ok(Layout { points, evlrs })
-    }
-}
-
-impl Layout {
-    /// The LASzip VLR's items against the header's record length: the decompressor sizes its buffers by the
-    /// items, and a header that disagrees with them would have it read records of the wrong size.
-    fn check_laszip(vlrs: &[u8], count: usize, record_len: u64) -> Result<()> {
-        let mut at = 0;
-        for _ in 0..count {
-            let (user, record_id, length) =
-                (&vlrs[at + 2..at + 18], le_u16(vlrs, at + 18), le_u16(vlrs, at + 20) as usize);
-            let data = &vlrs[at + 54..at + 54 + length];
-            at += 54 + length;
-            if !user.starts_with(b"laszip encoded") || record_id != 22204 {
-                continue;
-            }
-            if data.len() < 34 {
-                return Err(bad("a LASzip VLR shorter than its fixed fields"));
-            }
-            let items = le_u16(data, 32) as usize;
-            if data.len() < 34 + 6 * items {
-                return Err(bad(format!("a LASzip VLR of {} bytes for {items} items", data.len())));
-            }
-            let described: u64 = (0..items).map(|i| le_u16(data, 34 + 6 * i + 2) as u64).sum();
-            if described != record_len {
-                return Err(bad(format!(
-                    "the LASzip items describe records of {described} bytes, the header {record_len}"
-                )));
-            }
-            return Ok(());
-        }
-        Err(bad("a compressed point format without its LASzip VLR"))
-    }
-
-    /// Where LASzip's chunk table is and how many chunks it declares, found as the decompressor finds them
-    /// (`laz`'s `ChunkTable::read_offset`), which allocates for that many before it reads one: each chunk is at
-    /// least a byte of the file.
-    fn check_chunk_table(b: &[u8], points_start: usize) -> Result<()> {
-        let offset_at = |at: usize| b.get(at..at + 8).map(|_| le_u64(b, at) as i64);
-        let Some(mut table) = offset_at(points_start) else {
-            return Err(bad("a LAZ without its chunk-table offset"));
-        };
-        if table <= points_start as i64 {
-            table = offset_at(b.len().saturating_sub(8)).unwrap_or(0);
-            if table <= points_start as i64 {
-                // No table: the decompressor reads the chunks in order.
-                return Ok(());
-            }
-        }
-        let table = usize::try_from(table).ok().filter(|&t| t.checked_add(8).is_some_and(|e| e <= b.len()));
-        let table = table.ok_or_else(|| bad("the LAZ chunk table starts past the end"))?;
-        let chunks = le_u32(b, table + 4) as usize;
-        if chunks > b.len() - points_start {
-            return Err(bad(format!(
-                "the LAZ chunk table declares {chunks} chunks in {} bytes",
-                b.len() - points_start
-            )));
-        }
-        Ok(())
-    }
-}
-
 /// A reader decompressing on one thread: the parallel decompressor panics on damaged files the one-thread one
 /// refuses (tests/fuzz_decoders.rs found one), and reading is a small part of a prediction.
 fn reader(source: &Arc<Source>) -> Result<Reader> {
-    let options = las::ReaderOptions::default().with_laz_parallelism(las::LazParallelism::No);
-    Reader::with_options(Cursor::new(Shared(source.clone())), options).map_err(crate_error)
+    Reader::with_options(Cursor::new(Shared(source.clone())), reader_options()).map_err(crate_error)
+}
+
+fn reader_options() -> las::ReaderOptions {
+    las::ReaderOptions::default().with_laz_parallelism(las::LazParallelism::No)
+}
+
+/// The origin a cloud is read less: near its first point's coordinates (not the header's bounds, which may be
+/// stale).
+fn origin_of_first(chunk: &las::PointData) -> [f64; 3] {
+    let first = |c: Option<f64>| c.unwrap_or(0.0);
+    origin_near([first(chunk.x().next()), first(chunk.y().next()), first(chunk.z().next())])
+}
+
+/// The points of `chunk` less `origin`, in f32, appended to `out`.
+fn extend_less(chunk: &las::PointData, origin: [f64; 3], out: &mut Vec<crate::geometry::Point>) {
+    out.extend(
+        chunk
+            .x()
+            .zip(chunk.y())
+            .zip(chunk.z())
+            .map(|((x, y), z)| [(x - origin[0]) as f32, (y - origin[1]) as f32, (z - origin[2]) as f32]),
+    );
+}
+
+/// Checks a LAS or LAZ file on disk as [`decode`] checks a request's bytes (its sizes, then the crate's own reading
+/// of its header and VLRs), reading only its header, VLRs, EVLRs and LASzip tables.
+pub(crate) fn check_on_disk(file: &std::fs::File, len: u64) -> Result<()> {
+    Layout::check(&layout::OnDisk { file, len }, usize::MAX)?;
+    let file = file.try_clone().map_err(|e| Error::Internal(format!("reading a LAS file: {e}")))?;
+    Reader::with_options(std::io::BufReader::new(file), reader_options()).map_err(crate_error)?;
+    Ok(())
 }
 
 /// Where the points of an uncompressed LAS file lie, for a reader that streams the file: every point format keeps
@@ -288,7 +175,7 @@ pub(crate) fn fixed_records(prefix: &[u8]) -> Result<Option<FixedRecords>> {
 }
 
 pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
-    let layout = Layout::check(&bytes, max_points)?;
+    let layout = Layout::check(&bytes[..], max_points)?;
     let source = Arc::new(Source { format: Format::Las, bytes });
     let mut reader = reader(&source)?;
     let mut origin = None;
@@ -300,14 +187,8 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
         if n == 0 {
             break;
         }
-        // The first point's, not the header's bounds: a header's bounds may be stale.
-        let origin = *origin.get_or_insert_with(|| {
-            let first = |c: Option<f64>| c.unwrap_or(0.0);
-            origin_near([first(chunk.x().next()), first(chunk.y().next()), first(chunk.z().next())])
-        });
-        for ((x, y), z) in chunk.x().zip(chunk.y()).zip(chunk.z()) {
-            points.push([(x - origin[0]) as f32, (y - origin[1]) as f32, (z - origin[2]) as f32]);
-        }
+        let origin = *origin.get_or_insert_with(|| origin_of_first(&chunk));
+        extend_less(&chunk, origin, &mut points);
     }
     if points.len() as u64 != layout.points {
         return Err(bad(format!("{} points declared, {} present", layout.points, points.len())));
@@ -415,7 +296,7 @@ pub fn encode(cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
 }
 
 fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
-    let layout = Layout::check(&source.bytes, usize::MAX)?;
+    let layout = Layout::check(&source.bytes[..], usize::MAX)?;
     let mut reader = reader(source)?;
     let header = reader.header().clone();
     let mut builder = Builder::from(header.clone());
@@ -423,7 +304,7 @@ fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) ->
     builder.evlrs = layout
         .evlrs
         .iter()
-        .map(|r| las::raw::Vlr::read_from(&source.bytes[r.clone()], true).map(Vlr::new))
+        .map(|r| las::raw::Vlr::read_from(&source.bytes[r.start as usize..r.end as usize], true).map(Vlr::new))
         .collect::<std::result::Result<_, _>>()
         .map_err(crate_error)?;
     let is_extra_bytes = |v: &Vlr| v.user_id == EXTRA_BYTES_USER && v.record_id == EXTRA_BYTES_RECORD;
