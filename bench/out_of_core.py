@@ -11,6 +11,9 @@ is made in bounded memory. Its CAD normals (outward) are kept beside it for clou
     python3 bench/out_of_core.py --compare 4000000 --model ga --limit 1G
     python3 bench/out_of_core.py --compare 4000000 --model pca --limit 600M --part 00000830   # one part, cut
     python3 bench/out_of_core.py --scale 1000000,10000000,30000000,100000000 --model pca   # default limit
+    python3 bench/out_of_core.py --compare 4000000 --limit 600M --format laz              # a LAZ of the floor
+    python3 bench/out_of_core.py --compare 4000000 --limit 600M --format e57 --orient sensor   # two posed scans
+    python3 bench/out_of_core.py --scale 20000000 --format laz                            # default limit
 Peak memory is the process's peak resident size (GNU time's %M). Writes bench/results/out_of_core.{md,json}
 (merged with what an earlier run wrote for other cases).
 """
@@ -72,6 +75,40 @@ def write_floor(path: Path, n: int, truth: Path | None, seed: int = 0, part: str
             normals.flush()
 
 
+def convert(ply: Path, fmt: str) -> tuple[Path, np.ndarray | None]:
+    """The floor at `ply` as a scanner file beside it: a LAZ (point format 0, 10 µm scale, written a million points at
+    a time), or an E57 (libE57Format through pye57) of two scans, the halves x < and >= the middle, each seen from a
+    sensor 2 units above its half and stored in its own frame (a pose of that translation). Returns the file and the
+    order its points come back in (the E57's scans reorder the floor; None where the order is the PLY's)."""
+    out = ply.with_suffix("." + fmt)
+    points = read_ply(ply)
+    xyz = np.stack([points["x"], points["y"], points["z"]], 1)
+    if fmt == "laz":
+        import laspy
+        header = laspy.LasHeader(point_format=0, version="1.2")
+        header.scales = [1e-5] * 3
+        header.offsets = xyz.min(0).astype(np.float64)
+        with laspy.open(str(out), mode="w", header=header, do_compress=True) as w:
+            for at in range(0, len(xyz), PER_COPY):
+                block = xyz[at:at + PER_COPY].astype(np.float64)
+                record = laspy.ScaleAwarePointRecord.zeros(len(block), header=header)
+                record.x, record.y, record.z = block[:, 0], block[:, 1], block[:, 2]
+                w.write_points(record)
+        return out, None
+    import pye57
+    middle = 0.5 * (xyz[:, 0].min() + xyz[:, 0].max())
+    halves = [np.flatnonzero(xyz[:, 0] < middle), np.flatnonzero(xyz[:, 0] >= middle)]
+    e57 = pye57.E57(str(out), mode="w")
+    for s, index in enumerate(halves):
+        half = xyz[index].astype(np.float64)
+        sensor = np.array([half[:, 0].mean(), half[:, 1].mean(), half[:, 2].max() + 2.0])
+        local = half - sensor
+        data = {"cartesianX": local[:, 0], "cartesianY": local[:, 1], "cartesianZ": local[:, 2]}
+        e57.write_scan_raw(data, name=f"scan {s}", rotation=np.array([1.0, 0.0, 0.0, 0.0]), translation=sensor)
+    e57.close()
+    return out, np.concatenate(halves)
+
+
 def read_ply(path: Path) -> np.ndarray:
     """The vertex records of a binary PLY that `geoattn predict` wrote, as a structured array (memory-mapped)."""
     with open(path, "rb") as f:
@@ -99,8 +136,9 @@ def run(cmd: list[str]) -> tuple[float, int, str]:
     return wall, peak, err.splitlines()[-1] if err else ""
 
 
-def predict(binary: str, cloud: Path, out: Path, model: str, limit: str | None, scratch: Path) -> tuple[float, int, str]:
-    cmd = [binary, "predict", str(cloud), "-o", str(out), "--model", model, "--orient", "consistent",
+def predict(binary: str, cloud: Path, out: Path, model: str, limit: str | None, scratch: Path,
+            orient: str = "consistent") -> tuple[float, int, str]:
+    cmd = [binary, "predict", str(cloud), "-o", str(out), "--model", model, "--orient", orient,
            "--models-dir", str(REPO / "models"), "--scratch-dir", str(scratch)]
     if limit:
         cmd += ["--memory-limit", limit]
@@ -113,16 +151,20 @@ def compare(a, binary: str, work: Path, results: dict) -> None:
     cloud, truth = work / f"{name}.ply", work / f"{name}_truth.npy"
     if not cloud.exists():
         write_floor(cloud, n, truth, part=a.part)
+    t = np.load(truth)
+    if a.format != "ply":
+        cloud, order = convert(cloud, a.format)
+        t = t if order is None else t[order]
     whole, part = work / "whole.ply", work / "chunked.ply"
-    t_whole, rss_whole, line_whole = predict(binary, cloud, whole, a.model, "64Gi", work)
-    t_part, rss_part, line_part = predict(binary, cloud, part, a.model, a.limit, work)
+    t_whole, rss_whole, line_whole = predict(binary, cloud, whole, a.model, "64Gi", work, a.orient)
+    t_part, rss_part, line_part = predict(binary, cloud, part, a.model, a.limit, work, a.orient)
     w, p = read_ply(whole), read_ply(part)
     nw = np.stack([w["nx"], w["ny"], w["nz"]], 1)
     np_ = np.stack([p["nx"], p["ny"], p["nz"]], 1)
-    t = np.load(truth)
     cos = np.clip(np.abs((nw * np_).sum(1)), 0, 1)
     row = {
-        "points": n, "model": a.model, "limit": a.limit, "cloud": a.part or "floor",
+        "points": n, "model": a.model, "limit": a.limit, "cloud": a.part or "floor", "format": a.format,
+        "orient": a.orient,
         "whole": {"seconds": round(t_whole, 1), "peak_rss": rss_whole, "outward": float(((nw * t).sum(1) > 0).mean()), "log": line_whole},
         "chunked": {"seconds": round(t_part, 1), "peak_rss": rss_part, "outward": float(((np_ * t).sum(1) > 0).mean()), "log": line_part},
         "sign_agreement": float((((nw * np_).sum(1)) > 0).mean()),
@@ -130,48 +172,56 @@ def compare(a, binary: str, work: Path, results: dict) -> None:
         "median_angle_deg": float(np.degrees(np.median(np.arccos(cos)))),
         "sharp_agreement": float((w["sharp"] == p["sharp"]).mean()),
     }
-    results.setdefault("compare", {})[f"{a.part or 'floor'}/{a.model}/{n}/{a.limit}"] = row
+    row["build"] = results["build"]
+    key = f"{a.part or 'floor'}/{a.model}/{n}/{a.limit}" + ("" if a.format == "ply" else f"/{a.format}/{a.orient}")
+    results.setdefault("compare", {})[key] = row
     print(json.dumps(row, indent=1))
 
 
 def scale(a, binary: str, work: Path, results: dict) -> None:
     for n in [int(float(s)) for s in a.scale.split(",")]:
-        cloud = work / f"floor_{n}.ply"
-        if not cloud.exists():
-            write_floor(cloud, n, None)
+        ply = work / f"floor_{n}.ply"
+        if not ply.exists():
+            write_floor(ply, n, None)
+        cloud = ply if a.format == "ply" else convert(ply, a.format)[0]
         out = work / "scaled.ply"
-        seconds, rss, line = predict(binary, cloud, out, a.model, a.limit, work)
+        seconds, rss, line = predict(binary, cloud, out, a.model, a.limit, work, a.orient)
         row = {"points": n, "model": a.model, "limit": a.limit or "default", "seconds": round(seconds, 1),
-               "peak_rss": rss, "file_bytes": cloud.stat().st_size, "log": line}
-        results.setdefault("scale", {})[f"{a.model}/{n}/{a.limit or 'default'}"] = row
+               "peak_rss": rss, "file_bytes": cloud.stat().st_size, "log": line, "format": a.format,
+               "orient": a.orient, "build": results["build"]}
+        suffix = "" if a.format == "ply" else f"/{a.format}/{a.orient}"
+        results.setdefault("scale", {})[f"{a.model}/{n}/{a.limit or 'default'}{suffix}"] = row
         print(json.dumps(row))
         out.unlink()
-        if n > a.keep_max:
+        if cloud != ply:
             cloud.unlink()
+        if n > a.keep_max:
+            ply.unlink()
 
 
 def markdown(results: dict) -> str:
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
     L = ["# Out of core: `geoattn predict --memory-limit`", "",
-         f"Machine: {os.cpu_count()} cores, {cpu}; build {results.get('build', '?')}. Command: `python3 bench/out_of_core.py`",
+         f"Machine: {os.cpu_count()} cores, {cpu}; each row's build in its report line. Command: `python3 bench/out_of_core.py`",
          "(see its docstring); clouds",
-         "are floors of the 16 ABC parts or one part (binary PLY); peak memory is the process's peak resident size.", ""]
+         "are floors of the 16 ABC parts or one part (binary PLY, or a LAZ or a two-scan E57 made from it); peak memory is",
+         "the process's peak resident size.", ""]
     if results.get("compare"):
-        L += ["## Chunked against the same run in memory (`--orient consistent`)", "",
-              "| cloud | model | points | limit | in memory: s / peak MiB / outward | chunked: s / peak MiB / outward | signs agree | within 5° | sharp agree |",
-              "|---|---|---|---|---|---|---|---|---|"]
+        L += ["## Chunked against the same run in memory", "",
+              "| cloud | file | `--orient` | model | points | limit | in memory: s / peak MiB / outward | chunked: s / peak MiB / outward | signs agree | within 5° | sharp agree |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in results["compare"].values():
             w, c = r["whole"], r["chunked"]
-            L.append(f"| {r.get('cloud', 'floor')} | {r['model']} | {r['points']:,} | {r['limit']} | {w['seconds']} / {w['peak_rss'] >> 20} / {w['outward']:.4f} "
+            L.append(f"| {r.get('cloud', 'floor')} | {r.get('format', 'ply')} | {r.get('orient', 'consistent')} | {r['model']} | {r['points']:,} | {r['limit']} | {w['seconds']} / {w['peak_rss'] >> 20} / {w['outward']:.4f} "
                      f"| {c['seconds']} / {c['peak_rss'] >> 20} / {c['outward']:.4f} | {r['sign_agreement']:.5f} "
                      f"| {r['within_5deg']:.5f} | {r['sharp_agreement']:.5f} |")
-        L += ["", "The chunked runs' report lines:", ""] + [f"- {r['model']} {r['points']:,}: `{r['chunked']['log']}`" for r in results["compare"].values()]
+        L += ["", "The chunked runs' report lines:", ""] + [f"- {r['model']} {r['points']:,} ({r.get('format', 'ply')}, build {r.get('build', '?')}): `{r['chunked']['log']}`" for r in results["compare"].values()]
         L.append("")
     if results.get("scale"):
-        L += ["## Growth with the cloud", "", "| model | points | limit | seconds | peak MiB | points/s |", "|---|---|---|---|---|---|"]
-        for r in sorted(results["scale"].values(), key=lambda r: (r["model"], r["points"])):
-            L.append(f"| {r['model']} | {r['points']:,} | {r['limit']} | {r['seconds']} | {r['peak_rss'] >> 20} | {r['points'] / r['seconds']:,.0f} |")
-        L += ["", "Report lines:", ""] + [f"- {r['model']} {r['points']:,}: `{r['log']}`" for r in results["scale"].values()]
+        L += ["## Growth with the cloud", "", "| model | file | `--orient` | points | limit | seconds | peak MiB | points/s |", "|---|---|---|---|---|---|---|---|"]
+        for r in sorted(results["scale"].values(), key=lambda r: (r["model"], r.get("format", "ply"), r["points"])):
+            L.append(f"| {r['model']} | {r.get('format', 'ply')} | {r.get('orient', 'consistent')} | {r['points']:,} | {r['limit']} | {r['seconds']} | {r['peak_rss'] >> 20} | {r['points'] / r['seconds']:,.0f} |")
+        L += ["", "Report lines:", ""] + [f"- {r['model']} {r['points']:,} ({r.get('format', 'ply')}, build {r.get('build', '?')}): `{r['log']}`" for r in results["scale"].values()]
     return "\n".join(L) + "\n"
 
 
@@ -183,7 +233,7 @@ def plot(results: dict, path: Path) -> bool:
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    rows = results.get("scale", {}).values()
+    rows = [r for r in results.get("scale", {}).values() if r.get("format", "ply") == "ply"]
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
     for model in sorted({r["model"] for r in rows}):
         mine = sorted((r for r in rows if r["model"] == model), key=lambda r: r["points"])
@@ -210,6 +260,9 @@ def main() -> None:
     ap.add_argument("--model", default="pca")
     ap.add_argument("--part", help="one ABC part (an id) sampled with all the points instead of the floor")
     ap.add_argument("--limit", help="--memory-limit of the chunked runs")
+    ap.add_argument("--format", choices=["ply", "laz", "e57"], default="ply",
+                    help="the file the cloud is given in (a LAZ or a two-scan E57 made from the PLY)")
+    ap.add_argument("--orient", default="consistent", help="--orient of the runs (sensor: an E57's scans)")
     ap.add_argument("--binary", default=str(REPO / "target" / "release" / "geoattn"))
     ap.add_argument("--work", type=Path, help="where clouds and outputs go (default: a temporary directory)")
     ap.add_argument("--keep-max", type=int, default=10_000_000, help="keep generated clouds up to this size")

@@ -183,7 +183,7 @@ impl<'a> Run<'a> {
         limit: u64,
         resident: u64,
     ) -> Result<(), String> {
-        chunked::check_output(output, out_format)?;
+        chunked::check_output(output, out_format, records.format())?;
         let chunk_points = chunked::chunk_points(limit, resident, &self.args.model)?;
         let scratch = self.args.scratch_dir.clone().unwrap_or_else(std::env::temp_dir);
         let (outputs, orient) = (self.outputs, self.orient);

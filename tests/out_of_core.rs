@@ -212,7 +212,84 @@ fn laz_and_posed_e57_scans_stream_through_chunks_and_answer_as_the_whole_run() {
         let n = points.len() as f64;
         let same_sign = n_whole.iter().zip(&n_chunked).filter(|(a, b)| dot(**a, **b) > 0.9999).count() as f64 / n;
         assert!(same_sign > 0.999, "{i} --orient {orient}: the same normals, the same way: {same_sign}");
+
+        // The scanner file written again, chunk by chunk, as the whole run writes it.
+        let kind = input.extension().unwrap().to_str().unwrap();
+        let (whole, chunked) = (dir.join(format!("whole.{kind}")), dir.join(format!("chunked.{kind}")));
+        predict(&[&args[..], &["-o", whole.to_str().unwrap(), "--memory-limit", "64Gi"]].concat());
+        let log = predict(&[&args[..], &["-o", chunked.to_str().unwrap(), "--memory-limit", "160M"]].concat());
+        assert!(chunks_of(&log) >= 2, "{log}");
+        let (whole, chunked) = if kind == "laz" {
+            (las_answer(&whole), las_answer(&chunked))
+        } else {
+            (e57_answer(&whole), e57_answer(&chunked))
+        };
+        assert_eq!(chunked.0, whole.0, "{i} -> .{kind}: every value the file had, as it had them");
+        let same = whole.1.iter().zip(&chunked.1).filter(|(a, b)| dot(**a, **b) > 0.9999).count() as f64 / n;
+        assert!(same > 0.999, "{i} -> .{kind} --orient {orient}: the same normals: {same}");
     }
+}
+
+/// Every point record of a LAS or LAZ as the `las` crate reads it, the extra bytes geoattn added aside, and the
+/// normals it added (`NormalX`, `NormalY`, `NormalZ`: the first extra bytes of a file that had none).
+fn las_answer(path: &Path) -> (Vec<String>, Vec<[f32; 3]>) {
+    let mut reader = las::Reader::from_path(path).unwrap();
+    let vlr = reader.header().vlrs().iter().find(|v| v.user_id == "LASF_Spec" && v.record_id == 4).unwrap();
+    let name = |d: &[u8]| String::from_utf8_lossy(&d[4..36]).trim_end_matches('\0').to_string();
+    let names: Vec<String> = vlr.data.chunks_exact(192).map(name).collect();
+    assert_eq!(names[..3], ["NormalX", "NormalY", "NormalZ"], "PDAL's names");
+    let format = *reader.header().point_format();
+    let base = format.len() as usize - format.extra_bytes as usize;
+    let data = reader.read_all().unwrap();
+    let (mut records, mut normals) = (Vec::new(), Vec::new());
+    for r in data.raw_bytes().chunks_exact(format.len() as usize) {
+        let f = |k: usize| f32::from_le_bytes(r[base + 4 * k..base + 4 * k + 4].try_into().unwrap());
+        normals.push([f(0), f(1), f(2)]);
+        records.push(format!("{:?}", &r[..base]));
+    }
+    (records, normals)
+}
+
+/// Every scan of an E57 as the `e57` crate reads it — its prototype, pose and values, the added fields aside — and
+/// the normals geoattn added (`nor:normalX/Y/Z`, in each scan's own frame).
+fn e57_answer(path: &Path) -> (Vec<String>, Vec<[f32; 3]>) {
+    use e57::{RecordName, RecordValue};
+    let mut reader = e57::E57Reader::from_file(path).unwrap();
+    let (mut kept, mut normals) = (Vec::new(), Vec::new());
+    for pc in reader.pointclouds() {
+        let ours = |r: &e57::Record| matches!(&r.name, RecordName::Unknown { namespace, .. } if namespace == "nor" || namespace == "geoattn");
+        let at = |axis: &str| {
+            pc.prototype
+                .iter()
+                .position(|r| r.name == RecordName::Unknown { namespace: "nor".into(), name: axis.into() })
+                .unwrap()
+        };
+        let axes = [at("normalX"), at("normalY"), at("normalZ")];
+        kept.push(format!(
+            "{:?} {:?} {:?}",
+            pc.guid,
+            pc.transform,
+            pc.prototype.iter().filter(|r| !ours(r)).collect::<Vec<_>>()
+        ));
+        for values in reader.pointcloud_raw(&pc).unwrap() {
+            let values = values.unwrap();
+            let v = |i: usize| match values[i] {
+                RecordValue::Single(s) => s,
+                ref other => panic!("a normal of {other:?}"),
+            };
+            normals.push(axes.map(v));
+            kept.push(format!(
+                "{:?}",
+                values
+                    .iter()
+                    .enumerate()
+                    .filter(|(k, _)| !axes.contains(k) && !ours(&pc.prototype[*k]))
+                    .map(|(_, v)| v)
+                    .collect::<Vec<_>>()
+            ));
+        }
+    }
+    (kept, normals)
 }
 
 #[test]

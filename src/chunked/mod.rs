@@ -18,20 +18,22 @@
 //! [`LEARNED_BYTES_PER_POINT`] bytes a point of the largest chunk and [`FIXED_BYTES`] (see [`chunk_points`]).
 
 mod join;
+mod output;
 pub mod plan;
 mod scratch;
 pub mod size;
 
-use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use crate::formats::stream::PointFile;
-use crate::formats::{self, Annotated, FileContext, Format};
+use crate::formats::{Annotated, FileContext, Format};
 use crate::geometry::Point;
 use crate::geometry::orient::{self, ComponentViews, OutsideOfChunks, OutsideOfChunksBuilder, SharpLabels};
 use crate::pipeline::{Orient, Outputs, PCA_MODEL, Pipeline};
+use output::Output;
+pub use output::check as check_output;
 use plan::{Histogram, Plan};
 use scratch::{ByIndex, ChunkPoints, ScratchDir, Spills};
 
@@ -119,18 +121,6 @@ pub fn fits_in_memory(limit: u64, resident: u64, model: &str, points: usize, fil
     resident + reserve + file_bytes + answer_bytes + per_point * points as u64 <= limit
 }
 
-/// An output that can be written a block at a time, as a run out of core writes it, or why not.
-pub fn check_output(output: &Path, format: Format) -> Result<(), String> {
-    match format {
-        Format::Ply | Format::Npy | Format::Xyz => Ok(()),
-        _ => Err(format!(
-            "{}: a cloud over the memory limit is read in chunks, and out of core writes .ply, .npy or .xyz \
-             (or raise --memory-limit to write this format whole)",
-            output.display()
-        )),
-    }
-}
-
 /// Predicts every point of `input` chunk by chunk and writes the answers to `output` as `format`. `stage` is told
 /// what the run is doing as it goes.
 pub async fn predict_file(
@@ -149,7 +139,7 @@ pub async fn predict_file(
     if input.is_empty() {
         return Err(crate::Error::EmptyCloud.to_string());
     }
-    check_output(output, format)?;
+    output::check(output, format, input.format())?;
     if job.orient == Orient::Sensor && !input.has_sensors() {
         return Err(crate::Error::NoSensors.to_string());
     }
@@ -432,8 +422,6 @@ fn write_output(
     format: Format,
     job: &Job,
 ) -> Result<(), String> {
-    let io = |e: std::io::Error| format!("{}: {e}", output.display());
-    let mut out = BufWriter::with_capacity(1 << 20, std::fs::File::create(output).map_err(io)?);
     // Positions go out in the file's own frame (a far cloud was read less its origin), with the scan each point
     // came from where the file has several (no points yet: the header's scans are those of no point).
     let header_file = FileContext {
@@ -441,15 +429,7 @@ fn write_output(
         sensors: input.sensors_of(0, 0).filter(|_| input.scans() > 1).map(Arc::new),
         source: None,
     };
-    match format {
-        Format::Ply => {
-            let header = formats::ply::encode_header(&shaped(job, &header_file, &[], &[], &[], &[], &[]), input.len());
-            out.write_all(header.as_bytes()).map_err(io)?;
-        }
-        Format::Npy => out.write_all(&formats::npy::header("<f4", input.len(), formats::npy::COLUMNS)).map_err(io)?,
-        _ => {}
-    }
-    let mut bytes = Vec::new();
+    let mut out = Output::create(output, format, input, &shaped(job, &header_file, &[], &[], &[], &[], &[]))?;
     input.for_each_block(|start, points| {
         let end = start + points.len();
         let (mut normals, mut probability) = (Vec::with_capacity(points.len()), Vec::with_capacity(points.len()));
@@ -477,14 +457,7 @@ fn write_output(
             _ => {}
         }
         let sharp: Vec<bool> = probability.iter().map(|&p| p >= 0.5).collect();
-        let block = shaped(job, &file, points, &normals, &sharp, &probability, &confidence);
-        bytes.clear();
-        match format {
-            Format::Ply => formats::ply::encode_records(&block, &mut bytes),
-            Format::Npy => formats::npy::encode_rows(&block, &mut bytes),
-            _ => bytes.extend(formats::xyz::encode(&block)),
-        }
-        out.write_all(&bytes).map_err(io)
+        out.write(&shaped(job, &file, points, &normals, &sharp, &probability, &confidence))
     })?;
-    out.flush().map_err(io)
+    out.finish().map_err(|e| format!("{}: {e}", output.display()))
 }

@@ -64,6 +64,7 @@ impl FixedRecords {
 pub struct RecordFile {
     file: File,
     path: PathBuf,
+    format: Format,
     layout: FixedRecords,
     origin: [f64; 3],
 }
@@ -105,12 +106,20 @@ impl RecordFile {
             file.read_exact_at(&mut first, layout.first).map_err(io)?;
             origin = origin_near(layout.coordinates(&first));
         }
-        Ok(Some(Self { file, path: path.to_path_buf(), layout, origin }))
+        Ok(Some(Self { file, path: path.to_path_buf(), format, layout, origin }))
     }
 
     /// What every point was read less: added back to every position written out.
     pub fn origin(&self) -> [f64; 3] {
         self.origin
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn format(&self) -> Format {
+        self.format
     }
 
     pub fn len(&self) -> usize {

@@ -58,6 +58,23 @@ impl PointFile {
         self.len() == 0
     }
 
+    pub fn path(&self) -> &Path {
+        match self {
+            Self::Records(f) => f.path(),
+            Self::Las(f) => f.path(),
+            Self::E57(f) => f.path(),
+        }
+    }
+
+    /// The format the file is read as (a LAZ's records are `Laz`, however it is named).
+    pub fn format(&self) -> Format {
+        match self {
+            Self::Records(f) => f.format(),
+            Self::Las(_) => Format::Laz,
+            Self::E57(_) => Format::E57,
+        }
+    }
+
     /// What every point was read less: added back to every position written out.
     pub fn origin(&self) -> [f64; 3] {
         match self {

@@ -568,16 +568,17 @@ def check_las(src, dst, oriented):
     return b
 
 
-def survey_laz(path, version="1.2", point_format=3, evlr=False):
+def survey_laz(path, version="1.2", point_format=3, evlr=False, density=1):
     """Aerial-lidar-like points in UTM (x ~ 636,000, y ~ 850,000, centimetre scale): a ground plane with a
-    box-shaped building on it, with intensity, classification, GPS time and colour."""
+    box-shaped building on it, with intensity, classification, GPS time and colour; `density` times 4,500 points."""
     rng = np.random.default_rng(11)
-    g = rng.uniform(0, 40, size=(2500, 2))
+    g = rng.uniform(0, 40, size=(2500 * density, 2))
     ground = np.column_stack([g, 0.02 * g[:, 0] + rng.normal(0, 0.005, len(g))])
     ground = ground[~((np.abs(g[:, 0] - 20) < 6.5) & (np.abs(g[:, 1] - 20) < 5.5))]
-    box = box_faces(rng, 1500, (20.0, 20.0, 4.0), (6.0, 5.0, 4.0))
+    box = box_faces(rng, 1500 * density, (20.0, 20.0, 4.0), (6.0, 5.0, 4.0))
     box = box[box[:, 2] > 0.2]
-    roof = np.column_stack([rng.uniform(14, 26, 700), rng.uniform(15, 25, 700), np.full(700, 8.0)])
+    m = 700 * density
+    roof = np.column_stack([rng.uniform(14, 26, m), rng.uniform(15, 25, m), np.full(m, 8.0)])
     local = np.concatenate([ground, box, roof])
     header = laspy.LasHeader(point_format=point_format, version=version)
     header.scales = np.array([0.01, 0.01, 0.01])
@@ -637,6 +638,48 @@ def test_las_1_4(ext, evlr, tmp_path):
     check_las(src, dst, oriented=False)
     expected = [("geoattn test", 8, bytes(range(200)))] if evlr else []
     assert [(v.user_id, v.record_id, v.record_data) for v in laspy.read(dst).header.evlrs] == expected
+
+
+def same_normals(a, b):
+    """Share of points whose normals in a and b are the same line, the same way."""
+    return float(np.mean(np.sum(np.asarray(a, np.float64) * np.asarray(b, np.float64), 1) > 0.9999))
+
+
+@pytest.mark.parametrize("ext", [".las", ".laz"])
+def test_las_over_the_memory_limit_is_written_again_chunk_by_chunk(ext, tmp_path):
+    """A LAS 1.4 with an EVLR, read and written out of core: every header field, VLR, EVLR and record as it was, and
+    the whole run's normals. Their signs on this open terrain are the whole run's where both runs are sure of them:
+    an open ground is seen from outside on both sides, and where a chunk cannot tell, its answer says so."""
+    src, whole, chunked = tmp_path / f"survey{ext}", tmp_path / f"whole{ext}", tmp_path / f"chunked{ext}"
+    survey_laz(src, version="1.4", point_format=7, evlr=True, density=120)
+    args = ("--model", "pca", "--orient", "consistent", "--memory-limit")
+    assert " chunks " not in predict(src, whole, *args, "64Gi").stderr
+    run = predict(src, chunked, *args, "160M")
+    assert " chunks " in run.stderr, run.stderr
+    a, b = check_las(src, whole, oriented=True), check_las(src, chunked, oriented=True)
+    na, nb = np.stack([a.NormalX, a.NormalY, a.NormalZ], 1), np.stack([b.NormalX, b.NormalY, b.NormalZ], 1)
+    cos = np.sum(na.astype(np.float64) * nb, 1)
+    assert np.mean(np.abs(cos) > 0.9999) > 0.995, "pca's normals are the whole run's lines"
+    sure = (np.asarray(a.OrientConfidence) >= 0.3) & (np.asarray(b.OrientConfidence) >= 0.3)
+    assert sure.mean() > 0.5 and np.mean(cos[sure] > 0) > 0.99, f"{np.mean(cos[sure] > 0):.4%} of sure signs agree"
+    assert [(v.user_id, v.record_id, v.record_data) for v in laspy.read(chunked).header.evlrs] == [
+        ("geoattn test", 8, bytes(range(200)))]
+
+
+def test_e57_over_the_memory_limit_is_written_again_chunk_by_chunk(tmp_path):
+    """Three posed scans of 200,000 points, read and written out of core with orient=sensor: libE57Format reads every
+    node and value as it was, each scan's normals face its own sensor, and they are the whole run's."""
+    src, whole, chunked = tmp_path / "scans.e57", tmp_path / "whole.e57", tmp_path / "chunked.e57"
+    three_scans(src, per_scan=200_000)
+    args = ("--model", "pca", "--orient", "sensor", "--memory-limit")
+    assert " chunks " not in predict(src, whole, *args, "64Gi").stderr
+    run = predict(src, chunked, *args, "160M")
+    assert " chunks " in run.stderr, run.stderr
+    check_three_scans(src, chunked)
+    a, b = pye57.E57(str(whole)), pye57.E57(str(chunked))
+    for i in range(3):
+        agree = same_normals(e57_normals(a, i), e57_normals(b, i))
+        assert agree > 0.999, f"scan {i}: {agree:.4%} of the normals as the whole run's"
 
 
 @pytest.mark.parametrize("name", REAL_LAS)

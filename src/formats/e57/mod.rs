@@ -23,9 +23,11 @@ use crate::error::{Error, Result};
 use crate::formats::{Annotated, Cloud, FileContext, Format, Sensors, Source, origin_near};
 use crate::geometry::Point;
 
+mod rewrite;
 mod stream;
 mod xml;
 
+pub use rewrite::{Rewrite, rewrite_file};
 pub use stream::E57Stream;
 
 const FORMAT: &str = "E57";
@@ -194,25 +196,65 @@ pub fn decode(bytes: Vec<u8>, max_points: usize) -> Result<Cloud> {
     Ok(Cloud { points, file: FileContext { origin, sensors, source: Some(source) } })
 }
 
+/// Which predictions a file gets.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Fields {
+    normals: bool,
+    sharp: bool,
+    probability: bool,
+    confidence: bool,
+}
+
+impl Fields {
+    pub(super) fn of(cloud: &Annotated<'_>) -> Self {
+        Self {
+            normals: cloud.normals.is_some(),
+            sharp: cloud.sharp.is_some(),
+            probability: cloud.sharp_probability.is_some(),
+            confidence: cloud.orient_confidence.is_some(),
+        }
+    }
+}
+
+/// One point's predictions, in the file's frame; zero where the cloud has none of a kind.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct Predicted {
+    normal: Point,
+    sharp: bool,
+    probability: f32,
+    confidence: f32,
+}
+
+impl Predicted {
+    pub(super) fn of(cloud: &Annotated<'_>, i: usize) -> Self {
+        Self {
+            normal: cloud.normals.map_or([0.0; 3], |n| n[i]),
+            sharp: cloud.sharp.is_some_and(|s| s[i]),
+            probability: cloud.sharp_probability.map_or(0.0, |s| s[i]),
+            confidence: cloud.orient_confidence.map_or(0.0, |s| s[i]),
+        }
+    }
+}
+
 /// The fields the predictions add, and their types.
-fn prediction_records(cloud: &Annotated<'_>) -> Vec<Record> {
+fn prediction_records(fields: Fields) -> Vec<Record> {
     let unit = RecordDataType::Single { min: Some(-1.0), max: Some(1.0) };
     let share = RecordDataType::Single { min: Some(0.0), max: Some(1.0) };
     let ours = |name: &str| RecordName::Unknown { namespace: GEOATTN_NAMESPACE.into(), name: name.into() };
     let mut records = Vec::new();
-    if cloud.normals.is_some() {
+    if fields.normals {
         for axis in ["normalX", "normalY", "normalZ"] {
             let name = RecordName::Unknown { namespace: NORMALS_NAMESPACE.into(), name: axis.into() };
             records.push(Record { name, data_type: unit.clone() });
         }
     }
-    if cloud.sharp.is_some() {
+    if fields.sharp {
         records.push(Record { name: ours("sharp"), data_type: RecordDataType::Integer { min: 0, max: 1 } });
     }
-    if cloud.sharp_probability.is_some() {
+    if fields.probability {
         records.push(Record { name: ours("sharpProbability"), data_type: share.clone() });
     }
-    if cloud.orient_confidence.is_some() {
+    if fields.confidence {
         records.push(Record { name: ours("orientConfidence"), data_type: share });
     }
     records
@@ -240,23 +282,35 @@ fn is_prediction(name: &RecordName) -> bool {
 }
 
 /// The predictions' values for point `i` (or a point the models never saw, for `None`), normals in `pose`'s frame.
-fn prediction_values(cloud: &Annotated<'_>, i: Option<usize>, pose: &Pose, out: &mut Vec<RecordValue>) {
-    if let Some(normals) = cloud.normals {
-        let n = i.map_or([0.0; 3], |i| pose.direction_to_scan(normals[i]));
+/// A point's prediction values in its scan's frame; zeros for a point left out of the prediction (`None`).
+fn prediction_values(fields: Fields, predicted: Option<Predicted>, pose: &Pose, out: &mut Vec<RecordValue>) {
+    let p = predicted.unwrap_or_default();
+    if fields.normals {
+        let n = if predicted.is_some() { pose.direction_to_scan(p.normal) } else { [0.0; 3] };
         out.extend(n.map(|c| RecordValue::Single(c.clamp(-1.0, 1.0) as f32)));
     }
-    if let Some(sharp) = cloud.sharp {
-        out.push(RecordValue::Integer(i.is_some_and(|i| sharp[i]) as i64));
+    if fields.sharp {
+        out.push(RecordValue::Integer(p.sharp as i64));
     }
-    for values in [cloud.sharp_probability, cloud.orient_confidence].into_iter().flatten() {
-        out.push(RecordValue::Single(i.map_or(0.0, |i| values[i].clamp(0.0, 1.0))));
+    if fields.probability {
+        out.push(RecordValue::Single(p.probability.clamp(0.0, 1.0)));
+    }
+    if fields.confidence {
+        out.push(RecordValue::Single(p.confidence.clamp(0.0, 1.0)));
     }
 }
 
 pub fn encode(cloud: &Annotated<'_>) -> Result<Vec<u8>> {
     let mut out = Cursor::new(Vec::new());
     match cloud.source_of(&[Format::E57]) {
-        Some(source) => encode_over(&source.bytes, cloud, &mut out)?,
+        Some(source) => {
+            let mut i = 0;
+            let mut next = || {
+                i += 1;
+                Ok(Predicted::of(cloud, i - 1))
+            };
+            rewrite::rewrite(open(&source.bytes)?, Fields::of(cloud), cloud.points.len(), &mut next, &mut out)?
+        }
         None => encode_new(cloud, &mut out)?,
     }
     Ok(out.into_inner())
@@ -289,99 +343,17 @@ fn encode_new<T: Read + Write + Seek>(cloud: &Annotated<'_>, out: T) -> Result<(
     let mut prototype: Vec<Record> = [RecordName::CartesianX, RecordName::CartesianY, RecordName::CartesianZ]
         .map(|name| Record { name, data_type: double() })
         .into();
-    prototype.extend(prediction_records(cloud));
+    let fields = Fields::of(cloud);
+    prototype.extend(prediction_records(fields));
     let identity = Pose::of(None);
     let mut scan = writer.add_pointcloud(&new_guid("scan"), prototype).map_err(written)?;
     for i in 0..cloud.points.len() {
         let mut values: Vec<RecordValue> = cloud.position(i).map(RecordValue::Double).into();
-        prediction_values(cloud, Some(i), &identity, &mut values);
+        prediction_values(fields, Some(Predicted::of(cloud, i)), &identity, &mut values);
         scan.add_point(values).map_err(written)?;
     }
     scan.finalize().map_err(written)?;
     writer.finalize().map_err(written)
-}
-
-fn encode_over<T: Read + Write + Seek>(bytes: &[u8], cloud: &Annotated<'_>, out: T) -> Result<()> {
-    let mut reader = open(bytes)?;
-    let mut writer = E57Writer::new(out, reader.guid()).map_err(written)?;
-    writer.set_coordinate_metadata(reader.coordinate_metadata().map(str::to_owned));
-    writer.set_creation(reader.creation());
-    for extension in reader.extensions() {
-        if extension.namespace != NORMALS_NAMESPACE && extension.namespace != GEOATTN_NAMESPACE {
-            writer.register_extension(extension).map_err(written)?;
-        }
-    }
-    register_ours(&mut writer)?;
-    let added = prediction_records(cloud);
-    let mut next = 0usize;
-    for (s, pc) in reader.pointclouds().iter().enumerate() {
-        let coordinates = Coordinates::of_scan(s, pc)?;
-        let pose = Pose::of(pc.transform.as_ref());
-        let kept: Vec<usize> = (0..pc.prototype.len()).filter(|&i| !is_prediction(&pc.prototype[i].name)).collect();
-        let mut prototype: Vec<Record> = kept.iter().map(|&i| standard_range(pc.prototype[i].clone())).collect();
-        prototype.extend(added.iter().cloned());
-        let guid = pc.guid.clone().unwrap_or_else(|| new_guid("scan"));
-        let mut scan = writer.add_pointcloud(&guid, prototype).map_err(|e| unwritable(s, e))?;
-        scan.set_name(pc.name.clone());
-        scan.set_description(pc.description.clone());
-        scan.set_original_guids(pc.original_guids.clone());
-        scan.set_transform(pc.transform.clone());
-        scan.set_acquisition_start(pc.acquisition_start.clone());
-        scan.set_acquisition_end(pc.acquisition_end.clone());
-        scan.set_sensor_vendor(pc.sensor_vendor.clone());
-        scan.set_sensor_model(pc.sensor_model.clone());
-        scan.set_sensor_serial(pc.sensor_serial.clone());
-        scan.set_sensor_sw_version(pc.sensor_sw_version.clone());
-        scan.set_sensor_hw_version(pc.sensor_hw_version.clone());
-        scan.set_sensor_fw_version(pc.sensor_fw_version.clone());
-        scan.set_temperature(pc.temperature);
-        scan.set_humidity(pc.humidity);
-        scan.set_atmospheric_pressure(pc.atmospheric_pressure);
-        scan.set_intensity_limits(pc.intensity_limits.clone());
-        scan.set_color_limits(pc.color_limits.clone());
-        for values in reader.pointcloud_raw(pc).map_err(bad)? {
-            let values = values.map_err(bad)?;
-            let seen = coordinates.read(&pc.prototype, &values)?.is_some();
-            let at = if seen {
-                next += 1;
-                Some(next - 1).filter(|&i| i < cloud.points.len())
-            } else {
-                None
-            };
-            if seen && at.is_none() {
-                return Err(Error::Internal("the E57 file holds more points than were predicted".into()));
-            }
-            let mut row: Vec<RecordValue> = kept.iter().map(|&i| values[i].clone()).collect();
-            prediction_values(cloud, at, &pose, &mut row);
-            scan.add_point(row).map_err(written)?;
-        }
-        // As read: the writer would derive them from cartesian points only.
-        if pc.cartesian_bounds.is_some() {
-            scan.set_cartesian_bounds(pc.cartesian_bounds.clone());
-        }
-        if pc.spherical_bounds.is_some() {
-            scan.set_spherical_bounds(pc.spherical_bounds.clone());
-        }
-        if pc.index_bounds.is_some() {
-            scan.set_index_bounds(pc.index_bounds.clone());
-        }
-        scan.finalize().map_err(written)?;
-    }
-    if next != cloud.points.len() {
-        return Err(Error::Internal("the E57 file holds fewer points than were predicted".into()));
-    }
-    for image in reader.images() {
-        copy_image(&mut reader, &mut writer, &image)?;
-    }
-    // The crate (0.11) writes a cylindrical image's radius under a misspelt tag that neither it nor libE57Format
-    // reads back.
-    let original = reader.xml().to_owned();
-    writer
-        .finalize_customized_xml(|xml| {
-            let xml = xml.replace("<readius ", "<radius ").replace("</readius>", "</radius>");
-            Ok(xml::restore_dropped(&original, xml))
-        })
-        .map_err(written)
 }
 
 /// One image and its blobs, as read.

@@ -136,6 +136,10 @@ impl E57Stream {
         self.sensors.len()
     }
 
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     /// What every point was read less.
     pub fn origin(&self) -> [f64; 3] {
         self.origin

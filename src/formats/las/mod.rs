@@ -25,8 +25,10 @@ use crate::formats::{Annotated, Cloud, FileContext, Format, Source, origin_near}
 use layout::{Layout, le_u16, le_u32, le_u64};
 
 mod layout;
+mod rewrite;
 mod stream;
 
+pub use rewrite::Rewrite;
 pub use stream::LasStream;
 
 const FORMAT: &str = "LAS";
@@ -44,8 +46,8 @@ fn writer(header: las::Header) -> Result<Writer<Cursor<Vec<u8>>>> {
 }
 
 /// Hands `bytes` (whole records of `format`, uncompressed) to `writer`, and empties it.
-fn write_slab(
-    writer: &mut Writer<Cursor<Vec<u8>>>,
+fn write_slab<W: std::io::Write + std::io::Seek + Send + Sync + 'static>(
+    writer: &mut Writer<W>,
     mut format: las::point::Format,
     transforms: las::Vector<las::Transform>,
     bytes: &mut Vec<u8>,
@@ -296,122 +298,29 @@ pub fn encode(cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
 }
 
 fn encode_over(source: &Arc<Source>, cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {
-    let layout = Layout::check(&source.bytes[..], usize::MAX)?;
-    let mut reader = reader(source)?;
-    let header = reader.header().clone();
-    let mut builder = Builder::from(header.clone());
-    // Every EVLR: the crate's header keeps the first only.
-    builder.evlrs = layout
-        .evlrs
-        .iter()
-        .map(|r| las::raw::Vlr::read_from(&source.bytes[r.start as usize..r.end as usize], true).map(Vlr::new))
-        .collect::<std::result::Result<_, _>>()
-        .map_err(crate_error)?;
-    let is_extra_bytes = |v: &Vlr| v.user_id == EXTRA_BYTES_USER && v.record_id == EXTRA_BYTES_RECORD;
-    let mut descriptors = builder.vlrs.iter().find(|v| is_extra_bytes(v)).map(|v| v.data.clone()).unwrap_or_default();
-    descriptors.truncate(descriptors.len() / DESCRIPTOR_LEN * DESCRIPTOR_LEN);
-    let (existing, described_len) = described(&descriptors)?;
-    let old_extra = header.point_format().extra_bytes as usize;
-    if described_len > old_extra {
-        return Err(bad(format!(
-            "the extra-bytes VLR describes {described_len} bytes a point, the records have {old_extra}"
-        )));
-    }
-    if described_len < old_extra {
-        // Undescribed bytes before ours: a type-0 descriptor keeps our dimensions where readers look for them.
-        let mut d = [0u8; DESCRIPTOR_LEN];
-        d[3] = (old_extra - described_len).min(255) as u8;
-        d[4..15].copy_from_slice(b"undescribed");
-        descriptors.extend_from_slice(&d);
-        if old_extra - described_len > 255 {
-            return Err(bad("more than 255 undescribed extra bytes a point"));
-        }
-    }
-    // (dimension, offset in the record's extra bytes): in place where the file has it, appended otherwise.
-    let mut places = Vec::new();
-    let mut new_extra = old_extra;
-    for field in added(cloud) {
-        match existing.iter().find(|d| d.name == field.name) {
-            Some(d) if d.data_type == field.data_type => places.push((field, d.offset)),
-            Some(d) => {
-                return Err(Error::InvalidParameter {
-                    name: "output",
-                    message: format!("the file's `{}` dimension is of type {}, not geoattn's", field.name, d.data_type),
-                });
-            }
-            None => {
-                descriptors.extend_from_slice(&field.descriptor());
-                places.push((field, new_extra));
-                new_extra += field.size();
-            }
-        }
-    }
-    let mut format = *header.point_format();
-    let base_len = format.len() as usize - old_extra;
-    format.extra_bytes = u16::try_from(new_extra).map_err(|_| bad("a point record would pass 65,535 bytes"))?;
-    format.is_compressed = compressed;
-    builder.point_format = format;
-    builder.vlrs.retain(|v| !is_extra_bytes(v));
-    builder.vlrs.push(Vlr {
-        user_id: EXTRA_BYTES_USER.into(),
-        record_id: EXTRA_BYTES_RECORD,
-        description: "Extra Bytes Record".into(),
-        data: descriptors,
-    });
-    // The crate writes its own LASzip VLR for LAZ; the source's would describe the old records.
-    builder.vlrs.retain(|v| !(v.user_id == "laszip encoded" && v.record_id == 22204));
-    let out_header = builder.into_header().map_err(written)?;
-    let transforms = *out_header.transforms();
-    let mut writer = writer(out_header)?;
-    let mut chunk = PointDataBuilder::new().for_header(&header).build();
-    let old_len = chunk.record_len();
-    let out_len = base_len + new_extra;
-    let mut next = 0usize;
-    let step = chunk_points(old_len);
-    let mut bytes = Vec::new();
-    loop {
-        let n = reader.fill_points(step, &mut chunk).map_err(crate_error)? as usize;
-        if n == 0 {
-            break;
-        }
-        if next + n > cloud.points.len() {
-            return Err(Error::Internal("the LAS file holds more points than were predicted".into()));
-        }
-        let mut value_bytes = Vec::with_capacity(8);
-        for (r, record) in chunk.raw_bytes().chunks_exact(old_len).enumerate() {
-            let start = bytes.len();
-            bytes.extend_from_slice(record);
-            bytes.resize(start + out_len, 0);
-            for (field, at) in &places {
-                value_bytes.clear();
-                value(cloud, field, next + r, &mut value_bytes);
-                let at = start + base_len + at;
-                bytes[at..at + value_bytes.len()].copy_from_slice(&value_bytes);
-            }
-        }
-        next += n;
-        if bytes.len() >= WRITE_BYTES {
-            write_slab(&mut writer, format, transforms, &mut bytes)?;
-        }
-    }
-    write_slab(&mut writer, format, transforms, &mut bytes)?;
-    if next != cloud.points.len() {
-        return Err(Error::Internal("the LAS file holds fewer points than were predicted".into()));
-    }
-    let mut out = writer.into_inner().map(Cursor::into_inner).map_err(written)?;
-    keep_header_fields(&source.bytes, &mut out);
-    Ok(out)
+    let mut rewrite = Rewrite::new(&source.bytes[..], reader(source)?, cloud, compressed, Cursor::new(Vec::new()))?;
+    rewrite.write(cloud)?;
+    Ok(rewrite.finish()?.into_inner())
 }
 
-/// What the `las` crate rewrites in a header it was given, as the file had it: its version (the crate lifts a
-/// 1.1 file with GPS standard time to 1.2) and the legacy point counts (which it fills in where LAS 1.4's point
-/// formats 6 to 10 have them zero). The points and their returns are the file's, so the counts are too.
-fn keep_header_fields(source: &[u8], out: &mut [u8]) {
-    let same_layout = source.len() >= 131 && out.len() >= 131 && source[94..96] == out[94..96];
-    if same_layout {
-        out[24..26].copy_from_slice(&source[24..26]);
-        out[107..131].copy_from_slice(&source[107..131]);
-    }
+/// The rewrite of the LAS or LAZ at `input` (checked as [`decode`] checks a request's bytes) into `output`, adding
+/// the predictions `shape` has: a block of points at a time, in the file's order.
+pub fn rewrite_file(
+    input: &std::path::Path,
+    shape: &Annotated<'_>,
+    compressed: bool,
+    output: std::fs::File,
+) -> Result<Rewrite<std::fs::File>> {
+    let io =
+        |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", input.display()) };
+    let file = std::fs::File::open(input).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    let reader = Reader::with_options(
+        std::io::BufReader::with_capacity(1 << 20, file.try_clone().map_err(io)?),
+        reader_options(),
+    )
+    .map_err(crate_error)?;
+    Rewrite::new(&layout::OnDisk { file: &file, len }, reader, shape, compressed, output)
 }
 
 fn encode_new(cloud: &Annotated<'_>, compressed: bool) -> Result<Vec<u8>> {

@@ -51,6 +51,10 @@ impl LasStream {
         self.count == 0
     }
 
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     /// What every point was read less.
     pub fn origin(&self) -> [f64; 3] {
         self.origin
