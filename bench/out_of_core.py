@@ -14,6 +14,7 @@ is made in bounded memory. Its CAD normals (outward) are kept beside it for clou
     python3 bench/out_of_core.py --compare 4000000 --limit 600M --format laz              # a LAZ of the floor
     python3 bench/out_of_core.py --compare 4000000 --limit 600M --format e57 --orient sensor   # two posed scans
     python3 bench/out_of_core.py --scale 20000000 --format laz                            # default limit
+    python3 bench/out_of_core.py --scale 20000000 --format laz --answer same              # a LAZ answer
 Peak memory is the process's peak resident size (GNU time's %M). Writes bench/results/out_of_core.{md,json}
 (merged with what an earlier run wrote for other cases).
 """
@@ -184,12 +185,13 @@ def scale(a, binary: str, work: Path, results: dict) -> None:
         if not ply.exists():
             write_floor(ply, n, None)
         cloud = ply if a.format == "ply" else convert(ply, a.format)[0]
-        out = work / "scaled.ply"
+        answer = "ply" if a.answer == "ply" else a.format
+        out = work / f"scaled.{answer}"
         seconds, rss, line = predict(binary, cloud, out, a.model, a.limit, work, a.orient)
         row = {"points": n, "model": a.model, "limit": a.limit or "default", "seconds": round(seconds, 1),
                "peak_rss": rss, "file_bytes": cloud.stat().st_size, "log": line, "format": a.format,
-               "orient": a.orient, "build": results["build"]}
-        suffix = "" if a.format == "ply" else f"/{a.format}/{a.orient}"
+               "answer": answer, "orient": a.orient, "build": results["build"]}
+        suffix = "" if a.format == "ply" else f"/{a.format}/{a.orient}" + ("" if answer == "ply" else f"/{answer}")
         results.setdefault("scale", {})[f"{a.model}/{n}/{a.limit or 'default'}{suffix}"] = row
         print(json.dumps(row))
         out.unlink()
@@ -218,9 +220,9 @@ def markdown(results: dict) -> str:
         L += ["", "The chunked runs' report lines:", ""] + [f"- {r['model']} {r['points']:,} ({r.get('format', 'ply')}, build {r.get('build', '?')}): `{r['chunked']['log']}`" for r in results["compare"].values()]
         L.append("")
     if results.get("scale"):
-        L += ["## Growth with the cloud", "", "| model | file | `--orient` | points | limit | seconds | peak MiB | points/s |", "|---|---|---|---|---|---|---|---|"]
-        for r in sorted(results["scale"].values(), key=lambda r: (r["model"], r.get("format", "ply"), r["points"])):
-            L.append(f"| {r['model']} | {r.get('format', 'ply')} | {r.get('orient', 'consistent')} | {r['points']:,} | {r['limit']} | {r['seconds']} | {r['peak_rss'] >> 20} | {r['points'] / r['seconds']:,.0f} |")
+        L += ["## Growth with the cloud", "", "| model | file → answer | `--orient` | points | limit | seconds | peak MiB | points/s |", "|---|---|---|---|---|---|---|---|"]
+        for r in sorted(results["scale"].values(), key=lambda r: (r["model"], r.get("format", "ply"), r.get("answer", "ply"), r["points"])):
+            L.append(f"| {r['model']} | {r.get('format', 'ply')} → {r.get('answer', 'ply')} | {r.get('orient', 'consistent')} | {r['points']:,} | {r['limit']} | {r['seconds']} | {r['peak_rss'] >> 20} | {r['points'] / r['seconds']:,.0f} |")
         L += ["", "Report lines:", ""] + [f"- {r['model']} {r['points']:,} ({r.get('format', 'ply')}, build {r.get('build', '?')}): `{r['log']}`" for r in results["scale"].values()]
     return "\n".join(L) + "\n"
 
@@ -263,6 +265,8 @@ def main() -> None:
     ap.add_argument("--format", choices=["ply", "laz", "e57"], default="ply",
                     help="the file the cloud is given in (a LAZ or a two-scan E57 made from the PLY)")
     ap.add_argument("--orient", default="consistent", help="--orient of the runs (sensor: an E57's scans)")
+    ap.add_argument("--answer", choices=["ply", "same"], default="ply",
+                    help="the --scale runs' answer: a PLY, or the input's own format written again")
     ap.add_argument("--binary", default=str(REPO / "target" / "release" / "geoattn"))
     ap.add_argument("--work", type=Path, help="where clouds and outputs go (default: a temporary directory)")
     ap.add_argument("--keep-max", type=int, default=10_000_000, help="keep generated clouds up to this size")

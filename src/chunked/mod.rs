@@ -23,10 +23,13 @@ pub mod plan;
 mod scratch;
 pub mod size;
 
+use std::fs::File;
+use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use crate::formats::records::RecordFile;
 use crate::formats::stream::PointFile;
 use crate::formats::{Annotated, FileContext, Format};
 use crate::geometry::Point;
@@ -148,15 +151,26 @@ pub async fn predict_file(
     let mut timed = Timed::start();
 
     stage(format!("surveying {} points", input.len()));
-    let survey = Survey::of(input)?;
+    // A file slow to read again (LAZ, E57) is read once: the later passes read a copy of its points.
+    let copy = input.is_slow_to_read().then(|| dir.file("points"));
+    if copy.is_some() {
+        dir.check_room(12 * input.len() as u64)?;
+    }
+    let survey = Survey::of(input, copy.as_deref())?;
+    let copied = match &copy {
+        Some(path) => Some(PointFile::Records(RecordFile::raw_points(path, input.len()).map_err(|e| e.to_string())?)),
+        None => None,
+    };
+    // The points, from the copy where there is one; what the file says of them (its origin, its scans) from the file.
+    let points = copied.as_ref().unwrap_or(input);
     let mut spread = plan::Spread::new(survey.lo, survey.hi);
-    input.for_each_block(|_, block| {
+    points.for_each_block(|_, block| {
         spread.add(block);
         Ok(())
     })?;
     let (dense_lo, dense_hi) = spread.dense_box();
     let mut histogram = Histogram::new(dense_lo, dense_hi, plan::MAX_CELLS);
-    input.for_each_block(|_, block| {
+    points.for_each_block(|_, block| {
         histogram.add(block);
         Ok(())
     })?;
@@ -173,7 +187,7 @@ pub async fn predict_file(
         16 * read + ANSWER_BYTES as u64 * n + if oriented { 8 * n + 8 * read.saturating_sub(n) } else { 0 },
     )?;
     stage(format!("distributing {} points over {} chunks", input.len(), plan.chunks.len()));
-    let spills = distribute(input, &plan, &dir)?;
+    let spills = distribute(points, &plan, &dir)?;
     timed.lap("distribute");
 
     let answers = ByIndex::create(dir.file("answers"), ANSWER_BYTES, input.len())?;
@@ -223,7 +237,7 @@ pub async fn predict_file(
     };
 
     stage(format!("writing {}", output.display()));
-    write_output(input, &answers, signs.as_ref(), output, format, job)?;
+    write_output(input, points, &answers, signs.as_ref(), output, format, job)?;
     timed.lap("write");
     report.passes = timed.laps;
     Ok(report)
@@ -258,10 +272,20 @@ struct Survey {
 }
 
 impl Survey {
-    fn of(input: &PointFile) -> Result<Self, String> {
+    /// The survey of `input`'s points, copied to `copy` as little-endian float32 triples where it is given.
+    fn of(input: &PointFile, copy: Option<&Path>) -> Result<Self, String> {
         let directions = orient::hull_directions();
         let mut s = Survey { lo: [f32::INFINITY; 3], hi: [f32::NEG_INFINITY; 3], extremes: [f32::NEG_INFINITY; 26] };
+        let io = |path: &Path, e: std::io::Error| format!("{}: {e}", path.display());
+        let mut out = match copy {
+            Some(path) => Some(BufWriter::with_capacity(1 << 20, File::create(path).map_err(|e| io(path, e))?)),
+            None => None,
+        };
         input.for_each_block(|_, block| {
+            if let (Some(out), Some(path)) = (out.as_mut(), copy) {
+                let bytes: Vec<u8> = block.iter().flatten().flat_map(|c| c.to_le_bytes()).collect();
+                out.write_all(&bytes).map_err(|e| io(path, e))?;
+            }
             for p in block {
                 s.lo = std::array::from_fn(|a| s.lo[a].min(p[a]));
                 s.hi = std::array::from_fn(|a| s.hi[a].max(p[a]));
@@ -271,6 +295,9 @@ impl Survey {
             }
             Ok(())
         })?;
+        if let (Some(mut out), Some(path)) = (out, copy) {
+            out.flush().map_err(|e| io(path, e))?;
+        }
         Ok(s)
     }
 }
@@ -416,6 +443,7 @@ fn shaped<'a>(
 /// One pass in the file's order: positions, the answers and their orientation, written as `format`.
 fn write_output(
     input: &PointFile,
+    points_of: &PointFile,
     answers: &ByIndex,
     signed: Option<&Signed>,
     output: &Path,
@@ -430,7 +458,7 @@ fn write_output(
         source: None,
     };
     let mut out = Output::create(output, format, input, &shaped(job, &header_file, &[], &[], &[], &[], &[]))?;
-    input.for_each_block(|start, points| {
+    points_of.for_each_block(|start, points| {
         let end = start + points.len();
         let (mut normals, mut probability) = (Vec::with_capacity(points.len()), Vec::with_capacity(points.len()));
         for r in answers.read_range(start, end)?.chunks_exact(ANSWER_BYTES) {

@@ -109,6 +109,15 @@ impl RecordFile {
         Ok(Some(Self { file, path: path.to_path_buf(), format, layout, origin }))
     }
 
+    /// A file of `count` little-endian float32 x, y, z triples another pass wrote: the points of a file whose own
+    /// format is slow to read again, already less that file's origin (this one's is zero).
+    pub fn raw_points(path: &Path, count: usize) -> Result<Self> {
+        let file = File::open(path).map_err(|e| Error::Internal(format!("{}: {e}", path.display())))?;
+        let fields = [(0, Scalar::F32), (4, Scalar::F32), (8, Scalar::F32)];
+        let layout = FixedRecords::plain(0, 12, count, fields, true);
+        Ok(Self { file, path: path.to_path_buf(), format: Format::RawF32, layout, origin: [0.0; 3] })
+    }
+
     /// What every point was read less: added back to every position written out.
     pub fn origin(&self) -> [f64; 3] {
         self.origin

@@ -92,6 +92,12 @@ impl PointFile {
         }
     }
 
+    /// Whether reading the points again costs more than reading a copy of them: a LAZ decompresses, an E57 decodes
+    /// packets and turns every point by its pose.
+    pub fn is_slow_to_read(&self) -> bool {
+        !matches!(self, Self::Records(_))
+    }
+
     /// Whether the file says where its points were seen from (an E57's scans).
     pub fn has_sensors(&self) -> bool {
         self.sensors_of(0, 0).is_some()
