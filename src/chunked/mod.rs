@@ -18,6 +18,7 @@
 //! [`LEARNED_BYTES_PER_POINT`] bytes a point of the largest chunk and [`FIXED_BYTES`] (see [`chunk_points`]).
 
 mod join;
+mod neighbours;
 mod output;
 pub mod plan;
 mod scratch;
@@ -137,7 +138,14 @@ pub async fn predict_file(
     input.count().map_err(|e| e.to_string())?;
     let input = &*input;
     if input.len() > scratch::MAX_POINTS {
-        return Err(format!("{} points: out of core reads at most {} points", input.len(), scratch::MAX_POINTS));
+        // A header's count (a LAZ's cannot be checked against its compressed body before it is read).
+        return Err(format!(
+            "{}: its {} header declares {} points; out of core reads at most {}",
+            input.path().display(),
+            if input.format() == Format::Laz { "LAS" } else { input.format().name() },
+            input.len(),
+            scratch::MAX_POINTS
+        ));
     }
     if input.is_empty() {
         return Err(crate::Error::EmptyCloud.to_string());
@@ -179,13 +187,13 @@ pub async fn predict_file(
     report.chunks = plan.chunks.len();
     timed.lap("survey");
 
-    // Spills (16 bytes a point read), answers (20), signs (8) and halo votes (8 a halo point).
+    // Spills (16 bytes a point read), answers (20), and to orient: neighbour lists (40 a point read), signs (8) and
+    // halo votes (8 a halo point).
     let read: u64 = plan.chunks.iter().map(|c| c.reach_points).sum();
     let n = input.len() as u64;
     let oriented = job.orient == Orient::Consistent;
-    dir.check_room(
-        16 * read + ANSWER_BYTES as u64 * n + if oriented { 8 * n + 8 * read.saturating_sub(n) } else { 0 },
-    )?;
+    let orienting = 4 * orient::NEIGHBOURS as u64 * read + 8 * n + 8 * read.saturating_sub(n);
+    dir.check_room(16 * read + ANSWER_BYTES as u64 * n + if oriented { orienting } else { 0 })?;
     stage(format!("distributing {} points over {} chunks", input.len(), plan.chunks.len()));
     let spills = distribute(points, &plan, &dir)?;
     timed.lap("distribute");
@@ -225,7 +233,11 @@ pub async fn predict_file(
             let chunk = ChunkPoints::read(path)?;
             let read = ChunkAnswers::read(&answers, &chunk)?;
             let never = crate::cancel::Cancel::never();
-            builder.splat_chunk(&chunk.points, &read.normals, chunk.own, &never).map_err(|_| "cancelled")?;
+            let found =
+                builder.splat_chunk(&chunk.points, &read.normals, chunk.own, &never).map_err(|_| "cancelled")?;
+            if let Some(rows) = found {
+                neighbours::write(&neighbours::path(&dir, c), &rows)?;
+            }
         }
         let outside = builder.finish();
         timed.lap("outside");
@@ -363,8 +375,10 @@ fn orient_chunks(
         let mut normals = read.normals.clone();
         let labels = SharpLabels { clean: &read.clean, noisy: &read.probability };
         let never = crate::cancel::Cancel::never();
-        let oriented = orient::orient_chunk(&chunk.points, &mut normals, Some(labels), chunk.own, outside, &never)
-            .map_err(|_| "cancelled".to_string())?;
+        let known = neighbours::read(&neighbours::path(dir, c), chunk.points.len())?;
+        let oriented =
+            orient::orient_chunk(&chunk.points, &mut normals, Some(labels), chunk.own, outside, known, &never)
+                .map_err(|_| "cancelled".to_string())?;
         let first_unit = views.len() as u32;
         views.extend(&oriented.views);
         sizes.resize(views.len(), 0);

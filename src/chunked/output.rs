@@ -12,7 +12,8 @@ use crate::formats::{self, Annotated, Format};
 /// An output being written.
 pub(super) enum Output {
     Encoded { out: BufWriter<File>, format: Format, bytes: Vec<u8> },
-    Las(formats::las::Rewrite<File>),
+    // Boxed: a LAS writer's state is a few hundred bytes, the other outputs' a few dozen.
+    Las(Box<formats::las::Rewrite<File>>),
     E57(formats::e57::Rewrite),
 }
 
@@ -45,7 +46,8 @@ impl Output {
         let failed = |e: crate::Error| format!("{}: {e}", path.display());
         Ok(match format {
             Format::Las | Format::Laz => {
-                Self::Las(formats::las::rewrite_file(input.path(), shape, format == Format::Laz, file).map_err(failed)?)
+                let rewrite = formats::las::rewrite_file(input.path(), shape, format == Format::Laz, file);
+                Self::Las(Box::new(rewrite.map_err(failed)?))
             }
             Format::E57 => {
                 Self::E57(formats::e57::rewrite_file(input.path(), shape, input.len(), file).map_err(failed)?)

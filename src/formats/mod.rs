@@ -94,6 +94,21 @@ impl Format {
         }
     }
 
+    /// The format's name, as its users write it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Format::Json => "JSON",
+            Format::Ply => "PLY",
+            Format::RawF32 => "raw float32",
+            Format::Npy => "NPY",
+            Format::Xyz => "xyz",
+            Format::E57 => "E57",
+            Format::Las => "LAS",
+            Format::Laz => "LAZ",
+            Format::Pcd => "PCD",
+        }
+    }
+
     /// The formats a file holds more in than positions: a cloud read from one is answered in it by default,
     /// everything it held given back.
     pub fn is_scanner_file(self) -> bool {

@@ -144,6 +144,18 @@ fn open(bytes: &[u8]) -> Result<E57Reader<Cursor<&[u8]>>> {
     E57Reader::new(Cursor::new(bytes)).map_err(bad)
 }
 
+/// An E57 on disk opened for reading, its header checked as a request's bytes are.
+fn open_file(path: &std::path::Path) -> Result<E57Reader<std::io::BufReader<std::fs::File>>> {
+    let io = |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", path.display()) };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let length = file.metadata().map_err(io)?.len();
+    let mut head = Vec::with_capacity(48);
+    (&mut file).take(48).read_to_end(&mut head).map_err(io)?;
+    check_header(&head, length)?;
+    file.rewind().map_err(io)?;
+    E57Reader::new(std::io::BufReader::with_capacity(1 << 20, file)).map_err(bad)
+}
+
 /// The file header's XML section against the file's `length` (`head`: its first bytes): the crate allocates the
 /// section's declared length (up to its own cap, tens of MiB) before it reads it.
 fn check_header(head: &[u8], length: u64) -> Result<()> {

@@ -4,7 +4,7 @@
 //! that writes the file as it reads the source ([`Rewrite`]).
 
 use std::fs::File;
-use std::io::{BufReader, Read, Seek, Write};
+use std::io::{Read, Seek, Write};
 use std::path::Path;
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
@@ -12,8 +12,8 @@ use std::thread::JoinHandle;
 use e57::{E57Reader, E57Writer, Record, RecordValue};
 
 use super::{
-    Coordinates, Fields, GEOATTN_NAMESPACE, NORMALS_NAMESPACE, Pose, Predicted, bad, check_header, copy_image,
-    is_prediction, new_guid, prediction_records, prediction_values, register_ours, standard_range, unwritable, written,
+    Coordinates, Fields, GEOATTN_NAMESPACE, NORMALS_NAMESPACE, Pose, Predicted, bad, copy_image, is_prediction,
+    new_guid, open_file, prediction_records, prediction_values, register_ours, standard_range, unwritable, written,
     xml,
 };
 use crate::error::{Error, Result};
@@ -121,15 +121,7 @@ pub struct Rewrite {
 /// The rewrite of the E57 at `input` (checked as a request's bytes are) into `output`, adding the predictions
 /// `shape` has, for the `points` points the file holds.
 pub fn rewrite_file(input: &Path, shape: &Annotated<'_>, points: usize, output: File) -> Result<Rewrite> {
-    let io =
-        |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", input.display()) };
-    let mut file = File::open(input).map_err(io)?;
-    let length = file.metadata().map_err(io)?.len();
-    let mut head = Vec::with_capacity(48);
-    (&mut file).take(48).read_to_end(&mut head).map_err(io)?;
-    check_header(&head, length)?;
-    file.rewind().map_err(io)?;
-    let reader = E57Reader::new(BufReader::with_capacity(1 << 20, file)).map_err(bad)?;
+    let reader = open_file(input)?;
     let fields = Fields::of(shape);
     let (blocks, received) = sync_channel(BLOCKS_IN_FLIGHT);
     let writer = std::thread::Builder::new()

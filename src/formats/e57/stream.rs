@@ -7,12 +7,12 @@
 //! keeps one index across passes.
 
 use std::fs::File;
-use std::io::{BufReader, Read as _};
+use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use e57::E57Reader;
 
-use super::{Coordinates, Pose, bad, check_header};
+use super::{Coordinates, Pose, bad, open_file};
 use crate::error::{Error, Result};
 use crate::formats::records::BLOCK_POINTS;
 use crate::formats::{Sensors, origin_near};
@@ -38,16 +38,9 @@ type Each<'a> = dyn FnMut(usize, [f64; 3]) -> std::result::Result<(), String> + 
 
 impl E57Stream {
     pub fn open(path: &Path) -> Result<Self> {
-        let io =
-            |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", path.display()) };
-        let mut file = File::open(path).map_err(io)?;
-        let length = file.metadata().map_err(io)?.len();
-        let mut head = Vec::with_capacity(48);
-        (&mut file).take(48).read_to_end(&mut head).map_err(io)?;
-        check_header(&head, length)?;
+        let mut reader = open_file(path)?;
         let mut stream =
             Self { path: path.to_path_buf(), starts: vec![0], counted: false, origin: [0.0; 3], sensors: Vec::new() };
-        let mut reader = stream.reader().map_err(bad)?;
         let scans = reader.pointclouds();
         let mut marks_invalid = false;
         for (s, pc) in scans.iter().enumerate() {
@@ -74,7 +67,7 @@ impl E57Stream {
         if self.counted {
             return Ok(());
         }
-        let mut reader = self.reader().map_err(bad)?;
+        let mut reader = open_file(&self.path)?;
         let mut counts = vec![0usize; self.starts.len() - 1];
         Self::each_point(&mut reader, &mut |s, _| {
             counts[s] += 1;
@@ -90,8 +83,7 @@ impl E57Stream {
     }
 
     fn reader(&self) -> std::result::Result<Reader, String> {
-        let file = File::open(&self.path).map_err(|e| format!("{}: {e}", self.path.display()))?;
-        E57Reader::new(BufReader::with_capacity(1 << 20, file)).map_err(|e| format!("{}: {e}", self.path.display()))
+        open_file(&self.path).map_err(|e| format!("{}: {e}", self.path.display()))
     }
 
     /// The first point the file holds, read no further than it.

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use super::exterior::{self, Grid, Lattice, Outside};
 use super::{Cancel, Cancelled, ComponentViews, NEIGHBOURS, Prepared, SharpLabels, Vec3};
-use crate::geometry::knn::KnnIndex;
+use crate::geometry::knn::{KnnIndex, NearestRows};
 
 /// The whole cloud's grid while the chunks splat into it.
 pub struct OutsideOfChunksBuilder {
@@ -68,12 +68,21 @@ impl OutsideOfChunksBuilder {
     }
 
     /// Splats the first `own` points of a chunk (the rest is its halo, for their neighbourhoods: other chunks' own
-    /// points) with their unoriented `normals`, moved onto their local planes as orientation reads them.
-    pub fn splat_chunk(&self, points: &[Vec3], normals: &[Vec3], own: usize, stop: &Cancel) -> Result<(), Cancelled> {
+    /// points) with their unoriented `normals`, moved onto their local planes as orientation reads them. Returns the
+    /// neighbour lists it found, for [`orient_chunk`] to orient the same points with (`None` for a chunk too small
+    /// to splat).
+    pub fn splat_chunk(
+        &self,
+        points: &[Vec3],
+        normals: &[Vec3],
+        own: usize,
+        stop: &Cancel,
+    ) -> Result<Option<NearestRows>, Cancelled> {
         if points.len() < 4 || own == 0 {
-            return Ok(());
+            return Ok(None);
         }
         let prepared = Prepared::new(points, normals, None, stop)?;
+        let rows = prepared.graph.to_rows(&prepared.order);
         let reach = exterior::reach_of(&prepared.points, &prepared.graph.knn, prepared.graph.k);
         let mut kept = (Vec::with_capacity(own), Vec::with_capacity(own), Vec::with_capacity(own));
         for (position, &i) in prepared.order.iter().enumerate() {
@@ -86,7 +95,7 @@ impl OutsideOfChunksBuilder {
         stop.check()?;
         let radius = exterior::splat_radius(&self.lattice, self.spacing);
         exterior::splat_into(&self.lattice, &self.cells, &kept.0, &kept.1, &kept.2, radius);
-        Ok(())
+        Ok(Some(rows))
     }
 
     /// The grid with every chunk splatted: its pinholes closed and its outside filled.
@@ -109,13 +118,15 @@ pub struct ChunkOrientation {
 
 /// Orients a chunk's normals as [`orient_consistent`](super::orient_consistent) does a whole cloud's, reading the
 /// whole cloud's view from outside. The first `own` points are the chunk's own, the rest its halo; all are
-/// oriented (the halo's signs are what the caller joins the chunks by).
+/// oriented (the halo's signs are what the caller joins the chunks by). `neighbours`: the lists
+/// [`OutsideOfChunksBuilder::splat_chunk`] found for the same points, if kept.
 pub fn orient_chunk(
     points: &[Vec3],
     normals: &mut [Vec3],
     sharp_probability: Option<SharpLabels>,
     own: usize,
     outside: &OutsideOfChunks,
+    neighbours: Option<NearestRows>,
     stop: &Cancel,
 ) -> Result<ChunkOrientation, Cancelled> {
     assert_eq!(points.len(), normals.len(), "one normal per point");
@@ -124,7 +135,7 @@ pub fn orient_chunk(
         return Ok(ChunkOrientation { confidence: vec![0.0; points.len()], component: vec![0; points.len()], views });
     }
     stop.check()?;
-    let prepared = Prepared::new(points, normals, None, stop)?;
+    let prepared = Prepared::new(points, normals, neighbours, stop)?;
     let reach = exterior::reach_of(&prepared.points, &prepared.graph.knn, prepared.graph.k);
     let mut views =
         exterior::walk_views(&outside.grid, &prepared.points, &prepared.normals, &reach, prepared.tolerance);

@@ -65,7 +65,7 @@ use propagate::propagate;
 use relations::NeighbourGraph;
 
 /// Neighbours per point in the propagation graph.
-const NEIGHBOURS: usize = 10;
+pub const NEIGHBOURS: usize = 10;
 /// Normals closer to parallel than this (|cos|) are treated as the same or two parallel sheets.
 const PARALLEL_COS: f32 = 0.7;
 /// Parallel neighbours whose offset leaves both tangent planes by more than this (|n·d̂|, on the side

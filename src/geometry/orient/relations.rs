@@ -34,6 +34,23 @@ impl NeighbourGraph {
         Self { k, knn }
     }
 
+    /// The lists in the cloud's own numbering, as [`NeighbourGraph::from_rows`] takes them back: a caller that
+    /// orients the same points again keeps them rather than searching again.
+    pub(super) fn to_rows(&self, order: &[u32]) -> NearestRows {
+        let k = self.k;
+        let mut rows = vec![0u32; order.len() * k];
+        let mut at = vec![0usize; order.len()];
+        for (position, &i) in order.iter().enumerate() {
+            at[i as usize] = position;
+        }
+        rows.par_chunks_mut(k.max(1)).zip(at.par_iter()).for_each(|(row, &position)| {
+            for (slot, &j) in row.iter_mut().zip(self.neighbours(position)) {
+                *slot = order[j as usize];
+            }
+        });
+        NearestRows { rows, k }
+    }
+
     /// Where in the relation table the edge in `slot` of `i`'s list lives: the slot of whichever list owns it.
     pub(super) fn relation_slot(&self, i: usize, slot: usize) -> Option<usize> {
         let j = self.neighbours(i)[slot] as usize;
