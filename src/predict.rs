@@ -144,21 +144,14 @@ impl<'a> Run<'a> {
         };
         let request = PredictRequest { input: Input::Encoded { format, bytes }, options };
         let bars = MultiProgress::new();
-        let spinner = stage_spinner(&bars, size);
-        let stage = |message: String| {
-            if let Some(s) = &spinner {
-                s.set_message(message);
-            }
-        };
-        stage(format!("reading and predicting {} ({} MiB)", input.display(), size >> 20));
+        let stage = Stage::show(&bars, size);
+        stage.say(format!("reading and predicting {} ({} MiB)", input.display(), size >> 20));
         let prediction =
             self.pipeline.predict(request, Some(progress_bar(bars.clone()))).await.map_err(|e| e.to_string())?;
-        stage(format!("writing {} ({} points)", output.display(), prediction.points.len()));
+        stage.say(format!("writing {} ({} points)", output.display(), prediction.points.len()));
         let encoded = formats::encode(out_format, &prediction.annotated()).map_err(|e| e.to_string())?;
         std::fs::write(output, encoded).map_err(|e| format!("{}: {e}", output.display()))?;
-        if let Some(s) = spinner {
-            s.finish_and_clear();
-        }
+        stage.done();
         let t = prediction.timings;
         let stages: Vec<String> = t.stages().iter().map(|(name, ms)| format!("{name} {ms:.1} ms")).collect();
         eprintln!(
@@ -190,16 +183,10 @@ impl<'a> Run<'a> {
         let job = chunked::Job { model: self.args.model.clone(), outputs, orient, chunk_points, scratch };
         tracing::info!(points = records.len(), limit_mib = limit >> 20, chunk_points, "out of core");
         let bars = MultiProgress::new();
-        let spinner = stage_spinner(&bars, LONG_FILE_BYTES);
-        let stage = |message: String| {
-            if let Some(s) = &spinner {
-                s.set_message(message);
-            }
-        };
-        let report = chunked::predict_file(&self.pipeline, records, output, out_format, &job, &stage).await?;
-        if let Some(s) = spinner {
-            s.finish_and_clear();
-        }
+        let stage = Stage::show(&bars, LONG_FILE_BYTES);
+        let say = |message: String| stage.say(message);
+        let report = chunked::predict_file(&self.pipeline, records, output, out_format, &job, &say).await?;
+        stage.done();
         let passes: Vec<String> = report.passes.iter().map(|(name, s)| format!("{name} {s:.1} s")).collect();
         eprintln!(
             "{}: {} points in {} chunks (largest {} points, {:.2} read per point), {} patches, model {} -> {} ({})",
@@ -244,11 +231,28 @@ fn progress_bar(bars: MultiProgress) -> Progress {
 const LONG_FILE_BYTES: usize = 16 << 20;
 
 /// What `geoattn predict` is doing to a long file, and for how long, on a terminal (nothing elsewhere).
-fn stage_spinner(bars: &MultiProgress, bytes: usize) -> Option<ProgressBar> {
-    (bytes >= LONG_FILE_BYTES).then(|| {
-        let spinner = bars.add(ProgressBar::new_spinner());
-        spinner.set_style(ProgressStyle::with_template("{spinner} {elapsed:>4} {msg}").expect("valid template"));
-        spinner.enable_steady_tick(std::time::Duration::from_millis(200));
-        spinner
-    })
+struct Stage(Option<ProgressBar>);
+
+impl Stage {
+    /// A spinner under `bars` for a file of `bytes`, where it is long enough to be worth one.
+    fn show(bars: &MultiProgress, bytes: usize) -> Self {
+        Self((bytes >= LONG_FILE_BYTES).then(|| {
+            let spinner = bars.add(ProgressBar::new_spinner());
+            spinner.set_style(ProgressStyle::with_template("{spinner} {elapsed:>4} {msg}").expect("valid template"));
+            spinner.enable_steady_tick(std::time::Duration::from_millis(200));
+            spinner
+        }))
+    }
+
+    fn say(&self, message: String) {
+        if let Some(spinner) = &self.0 {
+            spinner.set_message(message);
+        }
+    }
+
+    fn done(self) {
+        if let Some(spinner) = self.0 {
+            spinner.finish_and_clear();
+        }
+    }
 }
