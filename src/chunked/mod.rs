@@ -249,7 +249,11 @@ pub async fn predict_file(
     };
 
     stage(format!("writing {}", output.display()));
-    write_output(input, points, &answers, signs.as_ref(), output, format, job)?;
+    if let Err(e) = write_output(input, points, &answers, signs.as_ref(), output, format, job) {
+        // No half-written answer left for a reader to take for a whole one.
+        let _ = std::fs::remove_file(output);
+        return Err(e);
+    }
     timed.lap("write");
     report.passes = timed.laps;
     Ok(report)
