@@ -250,8 +250,10 @@ pub async fn predict_file(
 
     stage(format!("writing {}", output.display()));
     if let Err(e) = write_output(input, points, &answers, signs.as_ref(), output, format, job) {
-        // No half-written answer left for a reader to take for a whole one.
-        let _ = std::fs::remove_file(output);
+        // No half-written answer left for a reader to take for a whole one (a device or a pipe is left alone).
+        if std::fs::metadata(output).is_ok_and(|m| m.is_file()) {
+            let _ = std::fs::remove_file(output);
+        }
         return Err(e);
     }
     timed.lap("write");
@@ -504,6 +506,7 @@ fn write_output(
         }
         let sharp: Vec<bool> = probability.iter().map(|&p| p >= 0.5).collect();
         out.write(&shaped(job, &file, points, &normals, &sharp, &probability, &confidence))
+            .map_err(|e| format!("{}: {e}", output.display()))
     })?;
     out.finish().map_err(|e| format!("{}: {e}", output.display()))
 }

@@ -682,6 +682,27 @@ def test_e57_over_the_memory_limit_is_written_again_chunk_by_chunk(tmp_path):
         assert agree > 0.999, f"scan {i}: {agree:.4%} of the normals as the whole run's"
 
 
+def test_an_answer_that_cannot_be_written_out_of_core_is_not_left_half_written(tmp_path):
+    """The disk fills (here: the process may write no file over 12 MiB) while the answer is written: the run fails
+    naming the answer, and no truncated answer is left for a reader to take for a whole one."""
+    import resource
+    import signal
+
+    src, dst = tmp_path / "survey.laz", tmp_path / "answer.ply"
+    survey_laz(src, density=120)
+
+    def small_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (12 << 20, 12 << 20))
+
+    run = subprocess.run([str(BINARY), "predict", str(src), "-o", str(dst), "--models-dir", str(REPO / "models"),
+                          "--model", "pca", "--memory-limit", "160M"], capture_output=True, text=True, timeout=300,
+                         preexec_fn=small_files)
+    assert run.returncode not in (0, 101), run.stderr
+    assert f"{dst}: File too large" in run.stderr, run.stderr
+    assert not dst.exists()
+
+
 @pytest.mark.parametrize("name", REAL_LAS)
 def test_real_las_round_trips(name, tmp_path):
     src = shared(f"las/{name}")
