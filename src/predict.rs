@@ -90,6 +90,10 @@ struct Run<'a> {
     args: &'a RunArgs,
     outputs: Outputs,
     orient: Orient,
+    /// What the process holds once started, models loaded: what every file's run is sized beside. Measured once,
+    /// because a file's freed memory stays resident for the next file's to reuse: measured again after each file,
+    /// a batch worker would shrink the chunks of every file after its largest.
+    resident: u64,
 }
 
 impl<'a> Run<'a> {
@@ -104,7 +108,8 @@ impl<'a> Run<'a> {
             max_points_in_flight: usize::MAX,
             ..args.engine.pipeline_config()
         };
-        Ok(Self { pipeline: Pipeline::new(Arc::new(engine), config, metrics), args, outputs, orient })
+        let pipeline = Pipeline::new(Arc::new(engine), config, metrics);
+        Ok(Self { pipeline, args, outputs, orient, resident: geoattn::memory::resident().unwrap_or(0) })
     }
 
     /// One file: whole where it fits the memory limit, chunk by chunk where it does not.
@@ -124,7 +129,7 @@ impl<'a> Run<'a> {
                 return Err(geoattn::Error::TooManyPoints { count: records.len(), max: max_points }.to_string());
             }
             let limit = self.args.memory_limit();
-            let resident = geoattn::memory::resident().unwrap_or(0);
+            let resident = self.resident;
             let file_bytes = std::fs::metadata(input).map_or(0, |m| m.len());
             if !chunked::fits_in_memory(limit, resident, &self.args.model, records.len(), file_bytes) {
                 return self.out_of_core(&mut records, input, output, out_format, limit, resident).await;

@@ -228,6 +228,24 @@ fn laz_and_posed_e57_scans_stream_through_chunks_and_answer_as_the_whole_run() {
         let same = whole.1.iter().zip(&chunked.1).filter(|(a, b)| dot(**a, **b) > 0.9999).count() as f64 / n;
         assert!(same > 0.999, "{i} -> .{kind} --orient {orient}: the same normals: {same}");
     }
+
+    // One worker, both files, each over the limit: the second is sized as the first was, not shrunk by what the
+    // first left resident for the allocator to reuse.
+    let list = dir.join("scans.txt");
+    std::fs::write(&list, "row.laz\nrow.e57\n").unwrap();
+    let out = dir.join("answers");
+    let _ = std::fs::remove_dir_all(&out);
+    let done = Command::new(bin())
+        .args(["batch", list.to_str().unwrap(), "--output-dir", out.to_str().unwrap(), "--model", "pca"])
+        .args(["--orient", "consistent", "--extension", "same", "--memory-limit", "160M"])
+        .args(["--models-dir", repo().join("models").to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "{log}");
+    assert_eq!(log.matches(" chunks ").count(), 2, "both files read in chunks: {log}");
+    assert!(out.join("row.laz").exists() && out.join("row.e57").exists());
 }
 
 /// Every point record of a LAS or LAZ as the `las` crate reads it, the extra bytes geoattn added aside, and the
