@@ -86,7 +86,8 @@ impl RecordFile {
             Format::Ply => (ply::fixed_records(&prefix, length)?, "PLY"),
             Format::Npy => (npy::fixed_records(&prefix)?, "npy"),
             _ => {
-                las::check_on_disk(&file, length)?;
+                // Checked as a request's bytes are, though only its records' places are read from the header.
+                las::open_checked(path)?;
                 (las::fixed_records(&prefix)?, "LAS")
             }
         };

@@ -122,13 +122,17 @@ fn extend_less(chunk: &las::PointData, origin: [f64; 3], out: &mut Vec<crate::ge
     );
 }
 
-/// Checks a LAS or LAZ file on disk as [`decode`] checks a request's bytes (its sizes, then the crate's own reading
-/// of its header and VLRs), reading only its header, VLRs, EVLRs and LASzip tables.
-pub(crate) fn check_on_disk(file: &std::fs::File, len: u64) -> Result<()> {
-    Layout::check(&layout::OnDisk { file, len }, usize::MAX)?;
-    let file = file.try_clone().map_err(|e| Error::Internal(format!("reading a LAS file: {e}")))?;
-    Reader::with_options(std::io::BufReader::new(file), reader_options()).map_err(crate_error)?;
-    Ok(())
+/// A LAS or LAZ on disk opened as [`decode`] opens a request's bytes: its sizes checked (reading only its header,
+/// VLRs, EVLRs and LASzip tables), then read by the crate up to its first point. The file, its length, its layout
+/// and the reader.
+pub(crate) fn open_checked(path: &std::path::Path) -> Result<(std::fs::File, u64, Layout, Reader)> {
+    let io = |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", path.display()) };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    let layout = Layout::check(&layout::OnDisk { file: &file, len }, usize::MAX)?;
+    let read = std::io::BufReader::with_capacity(1 << 20, file.try_clone().map_err(io)?);
+    let reader = Reader::with_options(read, reader_options()).map_err(crate_error)?;
+    Ok((file, len, layout, reader))
 }
 
 /// Where the points of an uncompressed LAS file lie, for a reader that streams the file: every point format keeps
@@ -311,15 +315,7 @@ pub fn rewrite_file(
     compressed: bool,
     output: std::fs::File,
 ) -> Result<Rewrite<std::fs::File>> {
-    let io =
-        |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", input.display()) };
-    let file = std::fs::File::open(input).map_err(io)?;
-    let len = file.metadata().map_err(io)?.len();
-    let reader = Reader::with_options(
-        std::io::BufReader::with_capacity(1 << 20, file.try_clone().map_err(io)?),
-        reader_options(),
-    )
-    .map_err(crate_error)?;
+    let (file, len, _, reader) = open_checked(input)?;
     Rewrite::new(&layout::OnDisk { file: &file, len }, reader, shape, compressed, output)
 }
 

@@ -1,14 +1,11 @@
 //! A LAS or LAZ file on disk read a block of points at a time, for a cloud larger than memory: the file is checked as
 //! a request's bytes are ([`Layout::check`], by range), then every pass decompresses it from the start.
 
-use std::fs::File;
-use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use las::{PointDataBuilder, Reader};
+use las::PointDataBuilder;
 
-use super::layout::{Layout, OnDisk};
-use super::{bad, chunk_points, crate_error, extend_less, origin_of_first, reader_options};
+use super::{bad, chunk_points, crate_error, extend_less, open_checked, origin_of_first};
 use crate::error::{Error, Result};
 use crate::formats::records::BLOCK_POINTS;
 use crate::geometry::Point;
@@ -23,24 +20,15 @@ pub struct LasStream {
 
 impl LasStream {
     pub fn open(path: &Path) -> Result<Self> {
-        let io =
-            |e: std::io::Error| Error::InvalidParameter { name: "input", message: format!("{}: {e}", path.display()) };
-        let file = File::open(path).map_err(io)?;
-        let len = file.metadata().map_err(io)?.len();
-        let layout = Layout::check(&OnDisk { file: &file, len }, usize::MAX)?;
+        let (_, _, layout, mut reader) = open_checked(path)?;
         let count = usize::try_from(layout.points).map_err(|_| bad(format!("{} points", layout.points)))?;
-        let mut stream = Self { path: path.to_path_buf(), count, origin: [0.0; 3] };
         // Read less the first point's whole metres, as the whole-file reader reads it.
-        let mut reader = stream.reader(file)?;
         let mut first = PointDataBuilder::new().for_header(reader.header()).build();
+        let mut origin = [0.0; 3];
         if reader.fill_points(1, &mut first).map_err(crate_error)? > 0 {
-            stream.origin = origin_of_first(&first);
+            origin = origin_of_first(&first);
         }
-        Ok(stream)
-    }
-
-    fn reader(&self, file: File) -> Result<Reader> {
-        Reader::with_options(BufReader::with_capacity(1 << 20, file), reader_options()).map_err(crate_error)
+        Ok(Self { path: path.to_path_buf(), count, origin })
     }
 
     pub fn len(&self) -> usize {
@@ -67,8 +55,7 @@ impl LasStream {
         mut each: impl FnMut(usize, &[Point]) -> std::result::Result<(), String>,
     ) -> std::result::Result<(), String> {
         let failed = |e: Error| format!("{}: {e}", self.path.display());
-        let file = File::open(&self.path).map_err(|e| format!("{}: {e}", self.path.display()))?;
-        let mut reader = self.reader(file).map_err(failed)?;
+        let (_, _, _, mut reader) = open_checked(&self.path).map_err(failed)?;
         let mut chunk = PointDataBuilder::new().for_header(reader.header()).build();
         // Records are read a step at a time (a header's count is not trusted with an allocation), a block handed on.
         let step = chunk_points(chunk.record_len()).min(BLOCK_POINTS as u64);
