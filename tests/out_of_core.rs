@@ -183,14 +183,7 @@ fn laz_and_posed_e57_scans_stream_through_chunks_and_answer_as_the_whole_run() {
     let (points, _) = boxes(&parts, 9_000.0, &mut rng);
     assert!(points.len() > 200_000, "{} points", points.len());
     let plain = geoattn::formats::FileContext::PLAIN;
-    let cloud = geoattn::formats::Annotated {
-        points: &points,
-        normals: None,
-        sharp: None,
-        sharp_probability: None,
-        orient_confidence: None,
-        file: &plain,
-    };
+    let cloud = geoattn::formats::Annotated::positions(&points, &plain);
     let laz = dir.join("row.laz");
     std::fs::write(&laz, geoattn::formats::las::encode(&cloud, true).unwrap()).unwrap();
     let e57 = dir.join("row.e57");

@@ -228,12 +228,25 @@ pub fn validate(points: &[Point], max_points: usize) -> Result<()> {
     if points.len() > max_points {
         return Err(Error::TooManyPoints { count: points.len(), max: max_points });
     }
-    for (index, p) in points.iter().enumerate() {
+    check_finite(points, 0)
+}
+
+/// Every coordinate of `points` finite, or the first that is not: `first` is the index of `points[0]` in its cloud.
+pub(crate) fn check_finite(points: &[Point], first: usize) -> Result<()> {
+    for (i, p) in points.iter().enumerate() {
         if let Some(&value) = p.iter().find(|c| !c.is_finite()) {
-            return Err(Error::NonFinite { index, value });
+            return Err(Error::NonFinite { index: first + i, value });
         }
     }
     Ok(())
+}
+
+/// A file of `bytes` in the temporary directory, named for the test (`what`) and this process.
+#[cfg(test)]
+pub(crate) fn test_file(what: &str, bytes: &[u8]) -> std::path::PathBuf {
+    let path = std::env::temp_dir().join(format!("geoattn-{what}-{}", std::process::id()));
+    std::fs::write(&path, bytes).unwrap();
+    path
 }
 
 /// A cloud with its predictions, as the writers see it.
@@ -247,7 +260,12 @@ pub struct Annotated<'a> {
     pub file: &'a FileContext,
 }
 
-impl Annotated<'_> {
+impl<'a> Annotated<'a> {
+    /// `points` of `file` with no predictions.
+    pub fn positions(points: &'a [Point], file: &'a FileContext) -> Self {
+        Self { points, normals: None, sharp: None, sharp_probability: None, orient_confidence: None, file }
+    }
+
     /// Point `i` in the file's own coordinates.
     pub fn position(&self, i: usize) -> [f64; 3] {
         let p = self.points[i];

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use rayon::prelude::*;
 
 use super::ply::Scalar;
-use super::{Format, las, npy, origin_near, ply};
+use super::{Format, check_finite, las, npy, origin_near, ply};
 use crate::error::{Error, Result};
 use crate::geometry::Point;
 
@@ -149,11 +149,7 @@ impl RecordFile {
             .map_err(|e| Error::Internal(format!("{}: {e}", self.path.display())))?;
         let at = out.len();
         out.par_extend(bytes.par_chunks_exact(stride).map(|r| self.layout.point(r, self.origin)));
-        if let Some((i, p)) = out[at..].iter().enumerate().find(|(_, p)| !p.iter().all(|c| c.is_finite())) {
-            let value = *p.iter().find(|c| !c.is_finite()).expect("one is not finite");
-            return Err(Error::NonFinite { index: start + i, value });
-        }
-        Ok(())
+        check_finite(&out[at..], start)
     }
 
     /// Every point in the file's order, [`BLOCK_POINTS`] at a time: `each(index of the block's first point,
@@ -179,9 +175,7 @@ mod tests {
     use crate::formats::{Annotated, FileContext};
 
     fn scratch(name: &str, bytes: &[u8]) -> PathBuf {
-        let path = std::env::temp_dir().join(format!("geoattn-records-{}-{name}", std::process::id()));
-        std::fs::write(&path, bytes).unwrap();
-        path
+        crate::formats::test_file(&format!("records-{name}"), bytes)
     }
 
     fn cloud(n: usize) -> Vec<Point> {
@@ -189,14 +183,7 @@ mod tests {
     }
 
     fn plain(points: &[Point]) -> Annotated<'_> {
-        Annotated {
-            points,
-            normals: None,
-            sharp: None,
-            sharp_probability: None,
-            orient_confidence: None,
-            file: &FileContext::PLAIN,
-        }
+        Annotated::positions(points, &FileContext::PLAIN)
     }
 
     #[test]

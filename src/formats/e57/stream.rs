@@ -13,9 +13,9 @@ use std::path::{Path, PathBuf};
 use e57::E57Reader;
 
 use super::{Coordinates, Pose, bad, open_file};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::formats::records::BLOCK_POINTS;
-use crate::formats::{Sensors, origin_near};
+use crate::formats::{Sensors, check_finite, origin_near};
 use crate::geometry::Point;
 
 type Reader = E57Reader<BufReader<File>>;
@@ -173,9 +173,7 @@ impl E57Stream {
                 return Err(format!("scan {s} holds other points than were counted"));
             }
             let p = [0, 1, 2].map(|k| (p[k] - self.origin[k]) as f32);
-            if let Some(&value) = p.iter().find(|c| !c.is_finite()) {
-                return Err(Error::NonFinite { index, value }.to_string());
-            }
+            check_finite(&[p], index).map_err(|e| e.to_string())?;
             block.push(p);
             index += 1;
             if block.len() == BLOCK_POINTS {
@@ -212,9 +210,7 @@ mod tests {
     use crate::formats::e57;
 
     fn scratch(name: &str, bytes: &[u8]) -> PathBuf {
-        let path = std::env::temp_dir().join(format!("geoattn-e57-stream-{}-{name}", std::process::id()));
-        std::fs::write(&path, bytes).unwrap();
-        path
+        crate::formats::test_file(&format!("e57-stream-{name}"), bytes)
     }
 
     /// The file streamed, counted first, as the whole-file reader reads it: the same points less the same origin,

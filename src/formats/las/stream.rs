@@ -7,6 +7,7 @@ use las::PointDataBuilder;
 
 use super::{bad, chunk_points, crate_error, extend_less, open_checked, origin_of_first};
 use crate::error::{Error, Result};
+use crate::formats::check_finite;
 use crate::formats::records::BLOCK_POINTS;
 use crate::geometry::Point;
 
@@ -65,10 +66,7 @@ impl LasStream {
             let n = reader.fill_points(step, &mut chunk).map_err(|e| failed(crate_error(e)))?;
             let at = block.len();
             extend_less(&chunk, self.origin, &mut block);
-            if let Some((i, p)) = block[at..].iter().enumerate().find(|(_, p)| !p.iter().all(|c| c.is_finite())) {
-                let value = *p.iter().find(|c| !c.is_finite()).expect("one is not finite");
-                return Err(failed(Error::NonFinite { index: start + at + i, value }));
-            }
+            check_finite(&block[at..], start + at).map_err(failed)?;
             if (n == 0 || block.len() + step as usize > BLOCK_POINTS) && !block.is_empty() {
                 each(start, &block)?;
                 start += block.len();
@@ -91,9 +89,7 @@ mod tests {
     use crate::formats::{Annotated, FileContext, las};
 
     fn scratch(name: &str, bytes: &[u8]) -> PathBuf {
-        let path = std::env::temp_dir().join(format!("geoattn-las-stream-{}-{name}", std::process::id()));
-        std::fs::write(&path, bytes).unwrap();
-        path
+        crate::formats::test_file(&format!("las-stream-{name}"), bytes)
     }
 
     fn streamed(path: &Path) -> (Vec<Point>, [f64; 3]) {
@@ -134,14 +130,7 @@ mod tests {
         let n = 2 * BLOCK_POINTS + 1234;
         let points: Vec<Point> = (0..n).map(|i| [(i % 1000) as f32 * 0.01, (i / 1000) as f32 * 0.01, 0.5]).collect();
         let far = FileContext { origin: [512_000.0, 4_100_000.0, 250.0], ..FileContext::PLAIN };
-        let cloud = Annotated {
-            points: &points,
-            normals: None,
-            sharp: None,
-            sharp_probability: None,
-            orient_confidence: None,
-            file: &far,
-        };
+        let cloud = Annotated::positions(&points, &far);
         let bytes = las::encode(&cloud, true).unwrap();
         let whole = las::decode(bytes.clone(), usize::MAX).unwrap();
         let (got, origin) = streamed(&scratch("blocks.laz", &bytes));
