@@ -1,135 +1,157 @@
 //! `geoattn:RowTopK`, the networks' neighbour selection as an ONNX Runtime custom operator: the k largest
 //! entries of every row of a score matrix, in no particular order. The networks choose each point's neighbours in
 //! feature space this way, three times per patch over rows of a thousand scores; ONNX Runtime's TopK keeps a heap
-//! per row, where a bound from block maxima leaves a few dozen candidates per row to select from.
+//! per row, where a bound from block maxima leaves about k candidates per row, and a bisection over their bits
+//! the k largest of those, without sorting anything.
 //!
 //! The model files keep ONNX TopK; the loader swaps the unsorted last-axis ones for this node
 //! ([`super::graph_rewrite`]), which answers the same indices as ONNX Runtime's TopK, ties going to the lower index.
 
 use multiversion::multiversion;
+use multiversion::target::match_target;
 use ort::operator::{ComputeContext, KernelContext};
 
 use ort::value::TensorElementType::{Float32, Int64};
 
 use super::custom_op::{Compute, CustomOp, Signature, fail, input, output};
 
+/// Columns of the strided blocks whose maxima bound a row's k-th largest entry: block `c` holds entries `c`,
+/// `c + STRIDE`, `c + 2 STRIDE`, ... (sixteen of a 2048-score row), so a neighbourhood's large scores, wherever they
+/// sit in the row, fall into many blocks and the k-th largest block maximum lies close under the k-th largest entry.
+const STRIDE: usize = 128;
+
 /// The `k` largest of `row` by value, the lower index first among equals (NaN above every number, as
-/// `f32::total_cmp` orders it), written to `values` / `indices` (length `k`) in no particular order. `scratch` is
-/// reused between rows. `k` must be at most `row.len()`. Compiled for each instruction set and chosen by the CPU's.
+/// `f32::total_cmp` orders it), written to `values` / `indices` (length `k`) in index order. `scratch` is reused
+/// between rows. `k` must be at most `row.len()`. Compiled for each instruction set and chosen by the CPU's; every
+/// instruction set answers the same indices in the same order.
 #[multiversion(targets = "simd")]
 pub fn row_top_k(row: &[f32], k: usize, values: &mut [f32], indices: &mut [i64], scratch: &mut Scratch) {
-    // The largest of a chunk and whether all its entries are finite, in eight lanes the compiler vectorises (a
-    // closure, so that it is compiled for this function's instruction set).
-    let block_max = |chunk: &[f32]| -> (f32, bool) {
-        let mut lanes = [f32::NEG_INFINITY; 8];
-        let mut finite = true;
-        let mut groups = chunk.chunks_exact(8);
-        for g in &mut groups {
-            for (l, &v) in lanes.iter_mut().zip(g) {
-                *l = if v > *l { v } else { *l };
-                finite &= v.is_finite();
+    // How many of `keys` are at least `t` (a closure, so that it is compiled for this function's instruction set).
+    let at_least = |keys: &[u32], t: u32| -> usize { keys.iter().map(|&key| (key >= t) as u32).sum::<u32>() as usize };
+    // The largest `t` in `low..high` with at least `k` of `keys` at or above it, given that `low` has and `high`
+    // has not; or, where one `t` has exactly `k` at or above it, that one (then no tie is left to break).
+    let kth_largest = |keys: &[u32], mut low: u32, mut high: u64| -> (u32, bool) {
+        while high - low as u64 > 1 {
+            let mid = ((low as u64 + high) / 2) as u32;
+            match at_least(keys, mid) {
+                n if n == k => return (mid, true),
+                n if n > k => low = mid,
+                _ => high = mid as u64,
             }
         }
-        for &v in groups.remainder() {
-            lanes[0] = if v > lanes[0] { v } else { lanes[0] };
-            finite &= v.is_finite();
-        }
-        (lanes.iter().fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a }), finite)
+        (low, false)
     };
     let m = row.len();
     debug_assert!(k <= m && values.len() == k && indices.len() == k);
     if k == 0 {
         return;
     }
-    // Blocks of at most 16, at least k of them. The k-th largest block maximum is a lower bound of the k-th
-    // largest entry (k blocks hold an entry at least that large), and only blocks that reach it can hold one of
-    // the k largest: about k blocks of a row's 64, whose entries at or above the bound are the candidates.
-    let block = 16.min(m / k);
-    let maxima = &mut scratch.maxima;
-    maxima.clear();
-    let mut finite = true;
-    for chunk in row.chunks(block) {
-        let (top, all_finite) = block_max(chunk);
-        maxima.push(top);
-        finite &= all_finite;
+    let Scratch { keys, maxima, candidate_keys, candidates } = scratch;
+    // The row as integers that order as `f32::total_cmp` does, and the maxima of its strided blocks (at least k
+    // blocks: the k-th largest block maximum is a lower bound of the k-th largest entry, as k blocks hold an entry
+    // at least that large).
+    let stride = STRIDE.min(m).max(k);
+    for buffer in [&mut *keys, &mut *candidate_keys, &mut *candidates] {
+        if buffer.len() < m + 16 {
+            buffer.resize(m + 16, 0);
+        }
     }
-    let candidates = &mut scratch.candidates;
-    candidates.clear();
-    if finite {
-        // The bound by integer selection over the maxima's ordered bits (finite, so the bits order as values).
-        let order = &mut scratch.order;
-        order.clear();
-        order.extend(maxima.iter().map(|&v| ordered_bits(v)));
-        let blocks = order.len();
-        let (_, &mut bound, _) = order.select_nth_unstable(blocks - k);
-        // Entries enter while they reach the k-th best so far, which rises as the candidates are pruned back
-        // to k. The blocks that reach the bound are read best first: a neighbourhood's large scores sit in a few
-        // blocks, which raise the floor to about the k-th largest entry, and the blocks below it are not read.
-        // A block read is compared lane-wise into a bit mask, and only its entries at or above the floor are keyed.
-        let mut floor = from_ordered_bits(bound);
-        let reaching = &mut scratch.reaching;
-        reaching.clear();
-        reaching.extend(maxima.iter().enumerate().filter(|&(_, &m)| m >= floor).map(|(b, &m)| key(m, b)));
-        reaching.sort_unstable_by(|a, b| b.cmp(a));
-        let mut len = 0;
-        candidates.resize(4 * k + block, 0);
-        for &best in reaching.iter() {
-            let b = index_of(best);
-            if maxima[b] < floor {
+    maxima.clear();
+    maxima.resize(stride, 0);
+    for (chunk_keys, chunk) in keys[..m].chunks_mut(stride).zip(row.chunks(stride)) {
+        for ((key, max), &v) in chunk_keys.iter_mut().zip(maxima.iter_mut()).zip(chunk) {
+            *key = ordered_bits(v);
+            *max = (*max).max(*key);
+        }
+    }
+    let (low, top) = maxima.iter().fold((u32::MAX, 0), |(low, top), &max| (low.min(max), top.max(max)));
+    let (bound, _) = kth_largest(maxima, low, top as u64 + 1);
+    // The entries at or above the bound, in index order.
+    let len = match_target! {
+        "x86_64+avx512f" => unsafe { at_or_above_avx512(&keys[..m], bound, candidate_keys, candidates) },
+        _ => at_or_above(&keys[..m], bound, candidate_keys, candidates),
+    };
+    let (candidate_keys, candidates) = (&candidate_keys[..len], &candidates[..len]);
+    // The k-th largest entry among them; entries above it are in, and of those equal to it the first ones, up to
+    // k in all (all of them where the threshold has exactly k at or above it).
+    let (threshold, exact) = if len == k { (bound, true) } else { kth_largest(candidate_keys, bound, top as u64 + 1) };
+    let above = match threshold.checked_add(1) {
+        Some(next) if !exact => at_least(candidate_keys, next),
+        _ => 0,
+    };
+    let mut ties = k - above;
+    let mut out = 0;
+    for (&key, &j) in candidate_keys.iter().zip(candidates) {
+        let take = key > threshold || (key == threshold && ties > 0);
+        if take {
+            ties -= (key == threshold) as usize;
+            values[out] = row[j as usize];
+            indices[out] = j as i64;
+            out += 1;
+            if out == k {
                 break;
             }
-            let chunk = &row[b * block..(b * block + block).min(m)];
-            let mut mask = chunk.iter().enumerate().fold(0u32, |mask, (j, &v)| mask | ((v >= floor) as u32) << j);
-            while mask != 0 {
-                let j = mask.trailing_zeros() as usize;
-                candidates[len] = key(chunk[j], b * block + j);
-                len += 1;
-                mask &= mask - 1;
-            }
-            if len >= 4 * k {
-                candidates[..len].select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
-                len = k;
-                floor = row[index_of(candidates[k - 1])];
-            }
         }
-        candidates.truncate(len);
-    } else {
-        candidates.extend(row.iter().enumerate().map(|(j, &v)| key(v, j)));
     }
-    if candidates.len() > k {
-        candidates.select_nth_unstable_by(k - 1, |a, b| b.cmp(a));
+    debug_assert_eq!(out, k);
+}
+
+/// Writes the keys at or above `bound` and their indices to the fronts of `to_keys` / `to_indices` (at least
+/// as long as `keys`), in index order, and answers how many there are. Each sixteen keys are compared into a bit
+/// mask first, so that the loop runs once a candidate, not once a key.
+#[inline(always)]
+fn at_or_above(keys: &[u32], bound: u32, to_keys: &mut [u32], to_indices: &mut [u32]) -> usize {
+    let mut len = 0;
+    for (first, chunk) in keys.chunks(16).enumerate() {
+        let mut mask = chunk.iter().enumerate().fold(0u32, |mask, (j, &key)| mask | ((key >= bound) as u32) << j);
+        while mask != 0 {
+            let j = mask.trailing_zeros() as usize;
+            to_keys[len] = chunk[j];
+            to_indices[len] = (first * 16 + j) as u32;
+            len += 1;
+            mask &= mask - 1;
+        }
     }
-    for ((value, index), &c) in values.iter_mut().zip(indices.iter_mut()).zip(candidates[..k].iter()) {
-        let j = index_of(c);
-        *value = row[j];
-        *index = j as i64;
+    len
+}
+
+/// `at_or_above` with AVX-512's compare into a mask and compress, sixteen keys an instruction; `to_keys` and
+/// `to_indices` must be at least 16 longer than `keys` (each sixteen is stored whole, its kept ones first).
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn at_or_above_avx512(keys: &[u32], bound: u32, to_keys: &mut [u32], to_indices: &mut [u32]) -> usize {
+    use std::arch::x86_64::*;
+    assert!(to_keys.len() >= keys.len() + 16 && to_indices.len() >= keys.len() + 16);
+    let bound = _mm512_set1_epi32(bound as i32);
+    let sixteen = _mm512_set1_epi32(16);
+    let mut indices = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let mut len = 0;
+    for chunk in keys.chunks(16) {
+        let lanes = ((1u32 << chunk.len()) - 1) as u16;
+        // SAFETY: the load reads the chunk's lanes only; the stores write 16 lanes from `len`, within both outputs
+        // as `len + 16 <= keys.len() + 16`.
+        unsafe {
+            let chunk_keys = _mm512_maskz_loadu_epi32(lanes, chunk.as_ptr() as *const i32);
+            let kept = _mm512_mask_cmpge_epu32_mask(lanes, chunk_keys, bound);
+            _mm512_storeu_si512(to_keys.as_mut_ptr().add(len) as *mut _, _mm512_maskz_compress_epi32(kept, chunk_keys));
+            _mm512_storeu_si512(to_indices.as_mut_ptr().add(len) as *mut _, _mm512_maskz_compress_epi32(kept, indices));
+            len += kept.count_ones() as usize;
+        }
+        indices = _mm512_add_epi32(indices, sixteen);
     }
+    len
 }
 
 /// Buffers `row_top_k` reuses from row to row.
 #[derive(Debug, Default)]
 pub struct Scratch {
-    maxima: Vec<f32>,
-    order: Vec<u32>,
-    reaching: Vec<u64>,
-    candidates: Vec<u64>,
-}
-
-/// A key that orders as (value by `f32::total_cmp`, then the lower index) does, as an integer.
-#[inline]
-fn key(v: f32, j: usize) -> u64 {
-    (ordered_bits(v) as u64) << 32 | (u32::MAX - j as u32) as u64
-}
-
-#[inline]
-fn index_of(key: u64) -> usize {
-    (u32::MAX - (key & 0xffff_ffff) as u32) as usize
-}
-
-/// The value whose `ordered_bits` are `bits`.
-#[inline]
-fn from_ordered_bits(bits: u32) -> f32 {
-    f32::from_bits(if bits >> 31 == 1 { bits & 0x7fff_ffff } else { !bits })
+    keys: Vec<u32>,
+    maxima: Vec<u32>,
+    candidate_keys: Vec<u32>,
+    candidates: Vec<u32>,
 }
 
 /// `v`'s bits mapped so that unsigned order is `f32::total_cmp`'s order.
@@ -241,6 +263,26 @@ mod tests {
     }
 
     #[test]
+    fn every_instruction_set_keeps_the_same_candidates() {
+        let keys: Vec<u32> = crate::test_rng::centred(1000, 11).iter().map(|&v| ordered_bits(v)).collect();
+        for len in [0, 1, 15, 16, 17, 999, 1000] {
+            for bound in [0, ordered_bits(0.0), ordered_bits(0.4), u32::MAX] {
+                let keys = &keys[..len];
+                let mut portable = (vec![0; len + 16], vec![0; len + 16]);
+                let n = at_or_above(keys, bound, &mut portable.0, &mut portable.1);
+                let want: Vec<u32> = (0..len as u32).filter(|&j| keys[j as usize] >= bound).collect();
+                assert_eq!(portable.1[..n], want[..]);
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    let mut wide = (vec![0; len + 16], vec![0; len + 16]);
+                    let w = unsafe { at_or_above_avx512(keys, bound, &mut wide.0, &mut wide.1) };
+                    assert_eq!((&wide.0[..w], &wide.1[..w]), (&portable.0[..n], &portable.1[..n]));
+                }
+            }
+        }
+    }
+
+    #[test]
     fn ties_go_to_the_lower_index() {
         // Many equal scores (a flat face's points): the first k of them, as ONNX TopK picks.
         let mut row = vec![0.25f32; 100];
@@ -259,3 +301,4 @@ mod tests {
         assert_eq!(sorted_top(&row, 4), vec![3, 4, 5, 7]);
     }
 }
+
