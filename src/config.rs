@@ -9,6 +9,7 @@ use clap::{Args, Parser, Subcommand};
 use crate::api::auth::ApiKey;
 use crate::api::connections::ConnectionLimits;
 use crate::engine::EngineConfig;
+use crate::engine::graph_rewrite::{DensePrecision, Rewrite};
 use crate::geometry::pca::PcaParams;
 use crate::geometry::tiling::DEFAULT_CELL_FRACTION;
 use crate::pipeline::{DEFAULT_MODEL, PipelineConfig, RefinePasses, Rotations};
@@ -77,6 +78,12 @@ pub struct EngineArgs {
     /// does); `false` serves the files exactly as written, slower.
     #[arg(long, env = "GEOATTN_GRAPH_REWRITE", default_value_t = true, action = clap::ArgAction::Set)]
     pub graph_rewrite: bool,
+    /// On CPU, the precision of the networks' dense layers past their last neighbour selection (the shared layer
+    /// and the heads): `auto` multiplies in bfloat16 and sums in float32 where the CPU has AVX-512 BF16
+    /// (docs/model-contract.md gives the accuracy it was measured at), float32 elsewhere; `float32` everywhere.
+    /// The neighbour selections are float32 either way. Only with --graph-rewrite.
+    #[arg(long, env = "GEOATTN_DENSE_PRECISION", value_enum, default_value_t = DensePrecision::Auto)]
+    pub dense_precision: DensePrecision,
     /// Largest cloud accepted, in points (default: 2,000,000 for `serve`, no limit for `predict`).
     #[arg(long, env = "GEOATTN_MAX_POINTS")]
     pub max_points: Option<usize>,
@@ -140,7 +147,7 @@ impl EngineArgs {
             max_batch: self.max_batch,
             max_queue_delay: self.max_queue_delay_ms.map(|ms| Duration::from_secs_f64(ms.max(0.0) / 1e3)),
             queue_capacity: self.queue_capacity,
-            graph_rewrite: self.graph_rewrite,
+            rewrites: if self.graph_rewrite { Rewrite::chosen(self.dense_precision) } else { Vec::new() },
         }
     }
 

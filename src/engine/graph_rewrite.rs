@@ -16,7 +16,12 @@
 //! - then every EdgeConv layer those made — `MulMax` or `AxisMax` of `Reshape([LeakyRelu](Gemm(Reshape(
 //!   GatherAddLeakyRelu(..)))))` — becomes one `geoattn:EdgeLayerWeightedMax` / `EdgeLayerMax`
 //!   ([`super::edge_layer`]), which never writes the edge tensors; and every last-axis `AxisMax` of a `MatMul`
-//!   by a transposed operand (the global max over points) one `geoattn:ProductMax` ([`super::product_max`]).
+//!   by a transposed operand (the global max over points) one `geoattn:ProductMax` ([`super::product_max`]);
+//! - where the CPU has AVX-512 BF16 and the configuration allows it ([`DensePrecision`]), every `Gemm` or `MatMul`
+//!   by a weight matrix that no neighbour selection reads (the layers past the last selection: the last EdgeConv's
+//!   per-point products, the shared layer, the heads), with the `LeakyRelu` after it, becomes
+//!   `geoattn:DenseBf16` ([`super::dense_bf16`]); every layer a selection reads stays float32, so each point's
+//!   neighbours are the float32 graph's.
 //!
 //! A chain is fused only where nothing else reads its intermediate tensors. The patterns are matched on node
 //! types, not tensor types: the loader serves the file as written where ONNX Runtime refuses the rewritten graph
@@ -29,6 +34,7 @@ use ort::operator::OperatorDomain;
 use prost::Message;
 
 use super::custom_op::{CustomOp, Registered};
+use super::dense_bf16::{self, DenseBf16};
 use super::edge_layer::EdgeLayerMax;
 use super::gather_add_leaky_relu::GatherAddLeakyRelu;
 use super::gather_reduce::{GatherReduce, Reduction};
@@ -53,7 +59,8 @@ pub fn operators() -> ort::Result<OperatorDomain> {
         .add(Registered(ProductMax))?
         .add(Registered(GatherAddLeakyRelu))?
         .add(Registered(MulMax))?
-        .add(Registered(AxisMax))?;
+        .add(Registered(AxisMax))?
+        .add(Registered(DenseBf16))?;
     for layer in EdgeLayerMax::ALL {
         domain = domain.add(Registered(layer))?;
     }
@@ -80,10 +87,22 @@ pub enum Rewrite {
     EdgeLayers,
     /// `AxisMax(MatMul(a, Transpose(b)))` to `ProductMax`.
     ProductMaxima,
+    /// The dense layers no selection reads to `DenseBf16`.
+    DenseBf16,
+}
+
+/// The precision of the dense layers past the networks' last neighbour selection on CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum DensePrecision {
+    /// bfloat16 products with float32 sums where the CPU has AVX-512 BF16, float32 elsewhere.
+    #[default]
+    Auto,
+    /// float32 everywhere.
+    Float32,
 }
 
 impl Rewrite {
-    pub const ALL: [Rewrite; 7] = [
+    pub const ALL: [Rewrite; 8] = [
         Rewrite::ProductSelection,
         Rewrite::NeighbourSelection,
         Rewrite::EdgeActivations,
@@ -91,7 +110,15 @@ impl Rewrite {
         Rewrite::WeightedMaxima,
         Rewrite::EdgeLayers,
         Rewrite::ProductMaxima,
+        Rewrite::DenseBf16,
     ];
+
+    /// The rewrites this CPU makes at `precision`: all of them, but the bfloat16 layers only where the CPU has
+    /// AVX-512 BF16 and `precision` is `Auto`.
+    pub fn chosen(precision: DensePrecision) -> Vec<Rewrite> {
+        let bf16 = precision == DensePrecision::Auto && dense_bf16::has_bf16_products();
+        Rewrite::ALL.into_iter().filter(|&r| r != Rewrite::DenseBf16 || bf16).collect()
+    }
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -102,17 +129,19 @@ impl Rewrite {
             Rewrite::WeightedMaxima => "weighted-maxima",
             Rewrite::EdgeLayers => "edge-layers",
             Rewrite::ProductMaxima => "product-maxima",
+            Rewrite::DenseBf16 => "dense-bf16",
         }
     }
 }
 
-/// The model with every rewrite made; `None` where there is nothing to rewrite, or the file keeps tensors
-/// outside itself (which a model loaded from memory could not find).
-pub fn for_cpu(model: &[u8]) -> Result<Option<Vec<u8>>, String> {
-    for_cpu_with(model, &Rewrite::ALL)
+/// The model with every rewrite a CPU without AVX-512 BF16 makes.
+#[cfg(test)]
+fn for_cpu(model: &[u8]) -> Result<Option<Vec<u8>>, String> {
+    for_cpu_with(model, &Rewrite::ALL[..Rewrite::ALL.len() - 1])
 }
 
-/// [`for_cpu`] with the rewrites in `made` only.
+/// The model with the rewrites in `made`; `None` where there is nothing to rewrite, or the file keeps tensors
+/// outside itself (which a model loaded from memory could not find).
 pub fn for_cpu_with(model: &[u8], made: &[Rewrite]) -> Result<Option<Vec<u8>>, String> {
     let mut proto = onnx::ModelProto::decode(model).map_err(|e| format!("not an ONNX model: {e}"))?;
     let Some(graph) = proto.graph.as_mut() else { return Ok(None) };
@@ -143,6 +172,11 @@ pub fn for_cpu_with(model: &[u8], made: &[Rewrite]) -> Result<Option<Vec<u8>>, S
         if made.contains(&rewrite) {
             rewritten |= fuse(graph, find);
         }
+    }
+    // Last, so that the layers the kernels above took in (the edge layers' Gemms) are theirs.
+    if made.contains(&Rewrite::DenseBf16) && fuse(graph, dense_layers) {
+        add_zero_biases(graph);
+        rewritten = true;
     }
     if !rewritten {
         return Ok(None);
@@ -659,6 +693,123 @@ fn edge_layers(w: &Wiring) -> Vec<Fusion> {
 /// Applies one pass of fusions (disjoint chains): each chain's last node becomes the fused node, which keeps the
 /// graph's order topological (every input of the chain is made before its last node), and its other nodes go.
 /// Whether anything was fused.
+/// `Gemm(x, W, b)` (`transA` 0, unscaled, `b` [columns] or none) and `MatMul(x, W)`, `W` a float32 matrix among the
+/// initializers, that no neighbour selection reads (`read_by_selections`), with the `LeakyRelu` that alone reads
+/// it where there is one -> `DenseBf16(x, W, b)`; a MatMul's bias is `zero_bias(W)`, which `add_zero_biases` makes.
+fn dense_layers(w: &Wiring) -> Vec<Fusion> {
+    let g = w.graph;
+    let selected = read_by_selections(w);
+    let weight = |name: &str| {
+        g.initializer
+            .iter()
+            .find(|t| t.name.as_deref() == Some(name) && t.data_type == Some(FLOAT) && t.dims.len() == 2)
+    };
+    let mut fusions = Vec::new();
+    for (i, node) in g.node.iter().enumerate() {
+        if selected[i] || node.output.len() != 1 {
+            continue;
+        }
+        let (transposed, bias) = if is_standard(node, "MatMul") && node.input.len() == 2 {
+            (false, None)
+        } else if is_standard(node, "Gemm") && (2..=3).contains(&node.input.len()) {
+            let float = |name: &str| node.attribute.iter().find(|a| a.name.as_deref() == Some(name)).map(|a| a.f);
+            let unit = |f: Option<Option<f32>>| matches!(f, None | Some(Some(1.0)));
+            if !matches!(int_attribute(node, "transA"), None | Some(0)) || !unit(float("alpha")) || !unit(float("beta"))
+            {
+                continue;
+            }
+            let bias = node.input.get(2).filter(|b| !b.is_empty()).cloned();
+            (int_attribute(node, "transB") == Some(1), bias)
+        } else {
+            continue;
+        };
+        let Some(w_tensor) = weight(&node.input[1]) else { continue };
+        let columns = if transposed { w_tensor.dims[0] } else { w_tensor.dims[1] };
+        if let Some(b) = &bias {
+            let is_vector = g.initializer.iter().any(|t| t.name.as_ref() == Some(b) && t.dims == [columns]);
+            if !is_vector {
+                continue;
+            }
+        }
+        let bias = bias.unwrap_or_else(|| zero_bias(&node.input[1], columns));
+        let out = node.output[0].as_str();
+        let activation = w.reading.get(out).and_then(|r| match r[..] {
+            [a] if w.readers.get(out) == Some(&1) && !w.outputs.contains(out) => {
+                let an = &g.node[a];
+                (is_standard(an, "LeakyRelu") && an.input.len() == 1 && an.output.len() == 1).then_some(a)
+            }
+            _ => None,
+        });
+        let mut attribute = vec![int_attribute_proto("transposed", transposed as i64)];
+        let input = vec![node.input[0].clone(), node.input[1].clone(), bias];
+        let fusion = match activation {
+            Some(a) => {
+                let alpha = g.node[a].attribute.iter().find(|t| t.name.as_deref() == Some("alpha")).and_then(|t| t.f);
+                attribute.push(float_attribute_proto("alpha", alpha.unwrap_or(0.01)));
+                let mut fused = custom_node(DenseBf16::SIGNATURE.name, &g.node[a], input, attribute);
+                fused.name = node.name.as_ref().map(|n| format!("{n}/{}", DenseBf16::SIGNATURE.name));
+                Fusion { last: a, node: fused, earlier: vec![i] }
+            }
+            None => Fusion {
+                last: i,
+                node: custom_node(DenseBf16::SIGNATURE.name, node, input, attribute),
+                earlier: vec![],
+            },
+        };
+        fusions.push(fusion);
+    }
+    fusions
+}
+
+const FLOAT: i32 = onnx::tensor_proto::DataType::Float as i32;
+
+/// The name of the zero bias of a layer of weight `weight` and `columns` columns.
+fn zero_bias(weight: &str, columns: i64) -> String {
+    format!("{weight}/zero_bias_{columns}")
+}
+
+/// The zero biases (`zero_bias`) the `DenseBf16` nodes read, as initializers.
+fn add_zero_biases(graph: &mut onnx::GraphProto) {
+    let have: std::collections::HashSet<String> = graph.initializer.iter().filter_map(|t| t.name.clone()).collect();
+    let mut made = std::collections::HashSet::new();
+    for node in graph.node.iter().filter(|n| is_ours(n, DenseBf16::SIGNATURE.name)) {
+        let name = &node.input[2];
+        let Some((_, columns)) = name.rsplit_once("/zero_bias_") else { continue };
+        let Ok(columns) = columns.parse::<i64>() else { continue };
+        if have.contains(name) || !made.insert(name.clone()) {
+            continue;
+        }
+        graph.initializer.push(onnx::TensorProto {
+            name: Some(name.clone()),
+            data_type: Some(FLOAT),
+            dims: vec![columns],
+            raw_data: Some(vec![0; columns as usize * 4]),
+            ..Default::default()
+        });
+    }
+}
+
+/// For each node, whether a neighbour selection (`TopK`, `RowTopK`, `ProductTopK`) reads what it makes, directly
+/// or through other nodes.
+fn read_by_selections(w: &Wiring) -> Vec<bool> {
+    let g = w.graph;
+    let is_selection = |n: &onnx::NodeProto| {
+        is_standard(n, "TopK") || is_ours(n, RowTopK::SIGNATURE.name) || is_ours(n, ProductTopK::SIGNATURE.name)
+    };
+    let mut marked = vec![false; g.node.len()];
+    let mut pending: Vec<&str> =
+        g.node.iter().filter(|n| is_selection(n)).flat_map(|n| n.input.iter().map(String::as_str)).collect();
+    while let Some(tensor) = pending.pop() {
+        if let Some(&p) = w.producer.get(tensor)
+            && !marked[p]
+        {
+            marked[p] = true;
+            pending.extend(g.node[p].input.iter().map(String::as_str));
+        }
+    }
+    marked
+}
+
 fn fuse(graph: &mut onnx::GraphProto, find: FindFusions) -> bool {
     let fusions = find(&Wiring::new(graph));
     if fusions.is_empty() {
@@ -696,6 +847,54 @@ mod tests {
     }
 
     #[test]
+    fn the_layers_no_selection_reads_go_to_bf16_with_their_activations() {
+        for file in ["ga.onnx", "dgcnn.onnx"] {
+            let model = shipped(file);
+            let float = for_cpu(&model).unwrap().expect("something to rewrite");
+            let bf16 = for_cpu_with(&model, &Rewrite::ALL).unwrap().expect("something to rewrite");
+            let graph = onnx::ModelProto::decode(&*bf16).unwrap().graph.unwrap();
+            assert_well_formed(&graph, file);
+            // Walking back from every selection's operands meets standard layers only.
+            let producer: HashMap<&str, &onnx::NodeProto> =
+                graph.node.iter().flat_map(|n| n.output.iter().map(move |o| (o.as_str(), n))).collect();
+            let mut pending: Vec<&str> = graph
+                .node
+                .iter()
+                .filter(|n| is_ours(n, ProductTopK::SIGNATURE.name))
+                .flat_map(|n| n.input.iter().map(String::as_str))
+                .collect();
+            let mut seen = std::collections::HashSet::new();
+            while let Some(t) = pending.pop() {
+                if let Some(n) = producer.get(t).filter(|_| seen.insert(t)) {
+                    assert!(!is_ours(n, DenseBf16::SIGNATURE.name), "{file}: a selection reads {:?}", n.name);
+                    pending.extend(n.input.iter().map(String::as_str));
+                }
+            }
+            // Every other layer by a weight is bfloat16, with the LeakyRelu that alone reads it where there is one.
+            let dense: Vec<&onnx::NodeProto> =
+                graph.node.iter().filter(|n| is_ours(n, DenseBf16::SIGNATURE.name)).collect();
+            let layers =
+                count(&float, "Gemm") + count(&float, "MatMul") - count(&bf16, "Gemm") - count(&bf16, "MatMul");
+            assert_eq!(dense.len(), layers, "{file}");
+            let activated =
+                dense.iter().filter(|n| n.attribute.iter().any(|a| a.name.as_deref() == Some("alpha"))).count();
+            assert_eq!(count(&float, "LeakyRelu") - count(&bf16, "LeakyRelu"), activated, "{file}");
+            // GA: layer 3's two per-point products, the shared layer's two, the heads' first layer, the sharp
+            // context's two, two layers of each head. DGCNN: no per-point products past its last selection (its
+            // layer 3 takes the max first), no sharp context. Both: the heads' middle layers with their LeakyRelu.
+            let want = if file == "ga.onnx" { (11, 2) } else { (9, 3) };
+            assert_eq!((dense.len(), activated), want, "{file}");
+            for n in &dense {
+                let name = n.name.as_deref().unwrap_or("");
+                assert!(!name.contains("/select/") && !name.starts_with("/ec1/"), "{file}: {name}");
+                // Its bias is an initializer of its width (zeros for a MatMul's).
+                let bias = graph.initializer.iter().find(|t| t.name.as_ref() == Some(&n.input[2])).expect("a bias");
+                assert_eq!(bias.dims.len(), 1, "{file}: {name}");
+            }
+        }
+    }
+
+    #[test]
     fn the_selections_and_edge_activations_are_rewritten_and_nothing_else() {
         // GA selects three times in feature space, DGCNN twice (its layer 1 takes the server's xyz kNN). Both
         // activate edge features after a gather in layers 1 and 2; GA in layer 3 too, where DGCNN takes the max
@@ -708,7 +907,7 @@ mod tests {
         for (file, selections, counts) in cases {
             let model = shipped(file);
             assert_eq!((count(&model, "TopK"), count(&model, "ProductTopK")), (selections, 0), "{file}");
-            let later = [Rewrite::EdgeLayers, Rewrite::ProductMaxima];
+            let later = [Rewrite::EdgeLayers, Rewrite::ProductMaxima, Rewrite::DenseBf16];
             let before_layers: Vec<Rewrite> = Rewrite::ALL.into_iter().filter(|r| !later.contains(r)).collect();
             let rewritten = for_cpu_with(&model, &before_layers).unwrap().expect("something to rewrite");
             // Each selection is the top-k of a product by a transposed operand: the three nodes become one.

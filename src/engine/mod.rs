@@ -4,6 +4,7 @@
 pub mod batcher;
 pub mod blocks;
 pub mod custom_op;
+pub mod dense_bf16;
 pub mod edge_layer;
 pub mod gather_add_leaky_relu;
 pub mod gather_reduce;
@@ -107,8 +108,9 @@ pub struct EngineConfig {
     pub max_batch: Option<usize>,
     pub max_queue_delay: Option<Duration>,
     pub queue_capacity: usize,
-    /// Run the graphs on the server's own kernels on CPU ([`graph_rewrite`]), each rewrite checked at load.
-    pub graph_rewrite: bool,
+    /// The rewrites that run the graphs on the server's own kernels on CPU ([`graph_rewrite`]), each checked at
+    /// load; none serves the files as written.
+    pub rewrites: Vec<graph_rewrite::Rewrite>,
 }
 
 /// One network of a learned model: what its file says about it, where it runs, and its queue.
@@ -186,7 +188,7 @@ impl LoadedModels {
                 config.sessions,
                 config.solo_threads,
                 preferred_provider(),
-                config.graph_rewrite,
+                &config.rewrites,
             ) {
                 Ok(m) => {
                     tracing::info!(file = %file.display(), arch = %m.card.arch, tasks = ?m.card.tasks, patch_points = m.card.patch_points, k = m.card.k, provider = m.provider.as_str(), "model loaded");

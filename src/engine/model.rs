@@ -80,16 +80,16 @@ impl OnnxModel {
         sessions: usize,
         solo_threads: usize,
         provider: Provider,
-        rewrite: bool,
+        rewrites: &[Rewrite],
     ) -> Result<Self, LoadError> {
         let fail = |e: &dyn std::fmt::Display| LoadError::Session { path: path.to_path_buf(), message: e.to_string() };
-        let original = match (provider, rewrite) {
-            (Provider::Cpu, true) => Some(std::fs::read(path).map_err(|e| fail(&e))?),
+        let original = match (provider, rewrites.is_empty()) {
+            (Provider::Cpu, false) => Some(std::fs::read(path).map_err(|e| fail(&e))?),
             _ => None,
         };
         // The graph the sessions load: the rewritten one, until it is refused or fails its check.
         let graph = std::cell::RefCell::new(match &original {
-            Some(bytes) => graph_rewrite::for_cpu(bytes).map_err(|e| fail(&e))?,
+            Some(bytes) => graph_rewrite::for_cpu_with(bytes, rewrites).map_err(|e| fail(&e))?,
             None => None,
         });
         let open_with = |provider: Provider, threads: usize| -> Result<(Session, Provider), LoadError> {
@@ -191,7 +191,7 @@ impl OnnxModel {
                 let session = open(provider)?.0;
                 Ok(graph.borrow().is_some().then_some(session))
             };
-            match model.check_rewrites(open_plain()?, open_made).map_err(|e| fail(&e))? {
+            match model.check_rewrites(rewrites, open_plain()?, open_made).map_err(|e| fail(&e))? {
                 Checked::Passed => {}
                 Checked::Without(session) => model.sessions[0] = Mutex::new(session),
                 Checked::AsWritten(plain) => {
@@ -217,6 +217,7 @@ impl OnnxModel {
     /// warning at start and a slower server, never a wrong answer.
     fn check_rewrites(
         &self,
+        rewrites: &[Rewrite],
         mut plain: Session,
         mut open_made: impl FnMut(&[Rewrite]) -> Result<Option<Session>, LoadError>,
     ) -> Result<Checked, String> {
@@ -224,22 +225,22 @@ impl OnnxModel {
         let probe = probe_patch(n);
         let reference = self.run_on(&mut plain, probe.clone(), 1, n)?;
         // A kernel that fails on the probe (shapes it refuses) counts as one that answers otherwise.
-        let agrees = |answered: Result<Vec<f32>, String>| match answered {
-            Ok(answered) => answers_agree(&self.card.tasks, &reference, &answered, n),
+        let agrees = |made: &[Rewrite], answered: Result<Vec<f32>, String>| match answered {
+            Ok(answered) => answers_agree(&self.card.tasks, &reference, &answered, n, Tolerance::of(made)),
             Err(e) => {
                 tracing::warn!(file = %self.card.file, error = %e, "a rewritten graph failed on the probe patch");
                 false
             }
         };
-        if agrees(self.run(probe.clone(), 1, n)) {
+        if agrees(rewrites, self.run(probe.clone(), 1, n)) {
             tracing::debug!(file = %self.card.file, "the rewritten graph answers a probe patch as the file does");
             return Ok(Checked::Passed);
         }
         tracing::warn!(file = %self.card.file, "the rewritten graph answers a probe patch otherwise than the file; leaving rewrites out");
-        for left_out in Rewrite::ALL {
-            let made: Vec<Rewrite> = Rewrite::ALL.into_iter().filter(|&r| r != left_out).collect();
+        for &left_out in rewrites {
+            let made: Vec<Rewrite> = rewrites.iter().copied().filter(|&r| r != left_out).collect();
             let Some(mut session) = open_made(&made).map_err(|e| e.to_string())? else { continue };
-            if agrees(self.run_on(&mut session, probe.clone(), 1, n)) {
+            if agrees(&made, self.run_on(&mut session, probe.clone(), 1, n)) {
                 tracing::warn!(file = %self.card.file, left_out = left_out.as_str(), "serving the graph without one rewrite");
                 return Ok(Checked::Without(session));
             }
@@ -484,12 +485,32 @@ fn register_provider(
     (builder, Provider::Cpu)
 }
 
-/// Whether `answered` is `reference` within what kernels that round differently give: a near-tie in some
-/// point's feature-space neighbours may pick the other neighbour, and the patch's global maximum carries that
-/// to every point a little (models/training/tests/test_onnx.py measures the same). Normals within 1e-2 on
-/// 99% of the points, sharp logits within 1e-3 (relative, above 1) on 95%; a value not finite in one answer
-/// only is a disagreement.
-fn answers_agree(tasks: &[Task], reference: &[f32], answered: &[f32], n: usize) -> bool {
+/// How far a rewritten graph's answer may be from the file's on the probe patch: normals within `normal` on a
+/// share `normals_share` of the points, sharp logits within `logit` (relative, above 1) on `logits_share`.
+#[derive(Debug, Clone, Copy)]
+struct Tolerance {
+    normal: f32,
+    normals_share: f64,
+    logit: f32,
+    logits_share: f64,
+}
+
+impl Tolerance {
+    /// Kernels that round differently: a near-tie in some point's feature-space neighbours may pick the other
+    /// neighbour, and the patch's global maximum carries that to every point a little
+    /// (models/training/tests/test_onnx.py measures the same).
+    const FLOAT32: Tolerance = Tolerance { normal: 1e-2, normals_share: 0.99, logit: 1e-3, logits_share: 0.95 };
+    /// The layers past the selections in bfloat16 as well: each of their operands rounded to 8 significant bits.
+    const BFLOAT16: Tolerance = Tolerance { normal: 3e-2, normals_share: 0.99, logit: 3e-2, logits_share: 0.95 };
+
+    /// The tolerance of a graph with the rewrites `made`.
+    fn of(made: &[Rewrite]) -> Self {
+        if made.contains(&Rewrite::DenseBf16) { Self::BFLOAT16 } else { Self::FLOAT32 }
+    }
+}
+
+/// Whether `answered` is `reference` within `tolerance`; a value not finite in one answer only is a disagreement.
+fn answers_agree(tasks: &[Task], reference: &[f32], answered: &[f32], n: usize, tolerance: Tolerance) -> bool {
     let values: usize = tasks.iter().map(|t| t.width() * n).sum();
     if reference.len() != values || answered.len() != values {
         return false;
@@ -503,12 +524,12 @@ fn answers_agree(tasks: &[Task], reference: &[f32], answered: &[f32], n: usize) 
             return false;
         }
         let close = r.chunks_exact(width).zip(a.chunks_exact(width)).filter(|(x, y)| match task {
-            Task::Normals => x.iter().zip(*y).all(|(p, q)| !p.is_finite() || (p - q).abs() <= 1e-2),
-            Task::Sharp => (x[0] - y[0]).abs() <= 1e-3 * x[0].abs().max(1.0) || !x[0].is_finite(),
+            Task::Normals => x.iter().zip(*y).all(|(p, q)| !p.is_finite() || (p - q).abs() <= tolerance.normal),
+            Task::Sharp => (x[0] - y[0]).abs() <= tolerance.logit * x[0].abs().max(1.0) || !x[0].is_finite(),
         });
         let needed = match task {
-            Task::Normals => 0.99,
-            Task::Sharp => 0.95,
+            Task::Normals => tolerance.normals_share,
+            Task::Sharp => tolerance.logits_share,
         };
         if (close.count() as f64) < needed * n as f64 {
             return false;
@@ -569,28 +590,31 @@ mod tests {
     fn rounding_and_a_few_flipped_ties_agree_a_wrong_kernel_does_not() {
         let n = 1000;
         let reference = answer(n);
-        assert!(answers_agree(&TASKS, &reference, &reference, n));
+        assert!(answers_agree(&TASKS, &reference, &reference, n, Tolerance::FLOAT32));
         let rounded: Vec<f32> = reference.iter().map(|v| v + 1e-5).collect();
-        assert!(answers_agree(&TASKS, &reference, &rounded, n), "float rounding");
+        assert!(answers_agree(&TASKS, &reference, &rounded, n, Tolerance::FLOAT32), "float rounding");
         let mut flipped = reference.clone();
         for i in 0..5 {
             flipped[3 * i * 100] += 0.5;
         }
-        assert!(answers_agree(&TASKS, &reference, &flipped, n), "five points on a near-tie");
+        assert!(answers_agree(&TASKS, &reference, &flipped, n, Tolerance::FLOAT32), "five points on a near-tie");
         let mut wrong = reference.clone();
         for i in 0..50 {
             wrong[3 * i * 20 + 1] = -wrong[3 * i * 20 + 1];
         }
-        assert!(!answers_agree(&TASKS, &reference, &wrong, n), "5% of the normals off");
+        assert!(!answers_agree(&TASKS, &reference, &wrong, n, Tolerance::FLOAT32), "5% of the normals off");
         let mut logits = reference.clone();
         for v in &mut logits[3 * n..3 * n + 100] {
             *v += 1.0;
         }
-        assert!(!answers_agree(&TASKS, &reference, &logits, n), "10% of the logits off");
+        assert!(!answers_agree(&TASKS, &reference, &logits, n, Tolerance::FLOAT32), "10% of the logits off");
         let mut nan = reference.clone();
         nan[7] = f32::NAN;
-        assert!(!answers_agree(&TASKS, &reference, &nan, n), "a value not finite in one answer only");
-        assert!(!answers_agree(&TASKS, &reference, &reference[..3 * n], n), "a task missing");
+        assert!(
+            !answers_agree(&TASKS, &reference, &nan, n, Tolerance::FLOAT32),
+            "a value not finite in one answer only"
+        );
+        assert!(!answers_agree(&TASKS, &reference, &reference[..3 * n], n, Tolerance::FLOAT32), "a task missing");
     }
 
     #[test]

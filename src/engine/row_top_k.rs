@@ -301,4 +301,3 @@ mod tests {
         assert_eq!(sorted_top(&row, 4), vec![3, 4, 5, 7]);
     }
 }
-
