@@ -78,8 +78,8 @@ pub struct EngineArgs {
     /// does); `false` serves the files exactly as written, slower.
     #[arg(long, env = "GEOATTN_GRAPH_REWRITE", default_value_t = true, action = clap::ArgAction::Set)]
     pub graph_rewrite: bool,
-    /// On CPU, the precision of the networks' dense layers past their last neighbour selection (the shared layer
-    /// and the heads): `auto` multiplies in bfloat16 and sums in float32 where the CPU has AVX-512 BF16
+    /// On CPU, the precision of the networks' dense layers past their last neighbour selection (the embedding, the
+    /// shared layer, the heads): `auto` multiplies in bfloat16 and sums in float32 where the CPU has AVX-512 BF16
     /// (docs/model-contract.md gives the accuracy it was measured at), float32 elsewhere; `float32` everywhere.
     /// The neighbour selections are float32 either way. Only with --graph-rewrite.
     #[arg(long, env = "GEOATTN_DENSE_PRECISION", value_enum, default_value_t = DensePrecision::Auto)]

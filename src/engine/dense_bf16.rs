@@ -14,11 +14,14 @@
 use std::cell::RefCell;
 use std::sync::OnceLock;
 
+use multiversion::multiversion;
 use ort::operator::{ComputeContext, KernelContext};
 use ort::value::TensorElementType::Float32;
 
 use super::blocks::{Disjoint, ForEachBlock, on_session_threads};
 use super::custom_op::{Compute, CustomOp, Signature, fail, input, output, required_i64};
+use super::product_max;
+use super::tensor_shapes::{batch_rows, max_nan};
 
 /// Output columns per panel: two AVX-512 registers of float32 accumulators.
 const PANEL: usize = 32;
@@ -115,9 +118,59 @@ pub fn dense(x: &[f32], weights: &Weights, epilogue: Epilogue, out: &mut [f32], 
     });
 }
 
+/// `maxima[c] = max_r Σ_d bf16(x[r][d]) · bf16(W[d][c])` over the `x.len() / depth` rows of `x` (-inf where there
+/// are none, NaN winning): the global max over points of the networks' embedding layer, each job's products made in
+/// cache and folded into its own maxima.
+pub fn column_max(x: &[f32], weights: &Weights, maxima: &mut [f32], for_each: &ForEachBlock) {
+    let (depth, columns) = (weights.depth, weights.columns);
+    let rows = x.len().checked_div(depth).unwrap_or(0);
+    debug_assert_eq!(maxima.len(), columns);
+    let jobs = rows.div_ceil(JOB_ROWS);
+    let mut partial = vec![f32::NEG_INFINITY; jobs * columns];
+    let parts = Disjoint::new(&mut partial);
+    let zero = vec![0.0; columns];
+    for_each(jobs, &|job| {
+        let first = job * JOB_ROWS;
+        let count = JOB_ROWS.min(rows - first);
+        // SAFETY: each job writes its own maxima.
+        let part = unsafe { parts.part(job * columns, columns) };
+        PRODUCTS.with_borrow_mut(|products| {
+            products.resize(count * columns, 0.0);
+            let x = &x[first * depth..(first + count) * depth];
+            ROWS.with_borrow_mut(|pairs| match path() {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has the features (`path`).
+                Path::Avx512Bf16 => unsafe {
+                    x86::dense_rows(x, count, weights, Epilogue { bias: &zero, alpha: None }, pairs, products)
+                },
+                Path::Portable => {
+                    dense_rows_portable(x, count, weights, Epilogue { bias: &zero, alpha: None }, products)
+                }
+            });
+            for row in products.chunks_exact(columns) {
+                fold_max(part, row);
+            }
+        })
+    });
+    maxima.fill(f32::NEG_INFINITY);
+    for part in partial.chunks_exact(columns.max(1)) {
+        fold_max(maxima, part);
+    }
+}
+
+/// `out` = the elementwise max (NaN winning) of itself and `row`. Compiled for each instruction set.
+#[multiversion(targets = "simd")]
+fn fold_max(out: &mut [f32], row: &[f32]) {
+    for (o, &v) in out.iter_mut().zip(row) {
+        *o = max_nan(*o, v);
+    }
+}
+
 thread_local! {
     /// A job's rows as bfloat16 pairs, reused from job to job.
     static ROWS: RefCell<Vec<u32>> = RefCell::default();
+    /// A job's products, for the column maxima.
+    static PRODUCTS: RefCell<Vec<f32>> = RefCell::default();
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -332,6 +385,50 @@ impl CustomOp for DenseBf16 {
     }
 }
 
+/// `geoattn:ProductMaxBf16`, [`super::product_max::ProductMax`] of a weight matrix `a` [c, depth] with the points
+/// `b` [batch..., n, depth] on the bfloat16 products (`column_max`): the embedding layer's global max, which no
+/// neighbour selection reads. Attribute axis (the ReduceMax's); one float32 output [batch..., c].
+pub struct ProductMaxBf16;
+
+impl ProductMaxBf16 {
+    /// The operator's node type (which [`super::graph_rewrite`] writes) and types.
+    pub const SIGNATURE: Signature =
+        Signature { name: "ProductMaxBf16", inputs: &[Float32, Float32], outputs: &[Float32] };
+}
+
+impl CustomOp for ProductMaxBf16 {
+    fn signature(&self) -> Signature {
+        Self::SIGNATURE
+    }
+
+    fn kernel(&self, attributes: &KernelContext<'_>) -> Result<Compute, String> {
+        let axis = required_i64(attributes, "axis")?;
+        let mut weights = Weights::default();
+        Ok(Box::new(move |ctx: &ComputeContext| {
+            let (a, b) = (input(ctx, 0)?, input(ctx, 1)?);
+            let (a_shape, a) = a.try_extract_tensor::<f32>()?;
+            let (b_shape, b) = b.try_extract_tensor::<f32>()?;
+            let shape = product_max::output_shape(a_shape, b_shape, axis).map_err(fail)?;
+            let &[c, depth] = &a_shape[..] else {
+                return Err(fail(format!("a weight of shape {a_shape:?}, not a matrix")));
+            };
+            let (c, depth) = (c as usize, depth as usize);
+            let n = b_shape[b_shape.len() - 2] as usize;
+            weights.pack(a, depth, c, true);
+            let mut out = output(ctx, 0, shape.clone())?;
+            let (_, out) = out.try_extract_tensor_mut::<f32>()?;
+            let b_of = batch_rows(&shape[..shape.len() - 1], &b_shape[..b_shape.len() - 2]);
+            let weights = &weights;
+            on_session_threads(ctx, |for_each| {
+                for (&p, out) in b_of.iter().zip(out.chunks_exact_mut(c.max(1))) {
+                    column_max(&b[p * n * depth..(p + 1) * n * depth], weights, out, for_each);
+                }
+                Ok(())
+            })
+        }))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -435,6 +532,30 @@ mod tests {
             out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
             want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
         );
+    }
+
+    #[test]
+    fn the_column_maxima_are_the_maxima_of_the_layer() {
+        // The embedding's shape (192 into 1024 over 2048 points) and rows that fill no job, all products negative.
+        for (rows, depth, columns, shift) in [(2048, 192, 1024, 0.0), (70, 5, 33, -2.0)] {
+            let x: Vec<f32> = centred(rows * depth, 9).iter().map(|v| v + 1.0).collect();
+            let w: Vec<f32> = centred(depth * columns, 10).iter().map(|v| v + shift).collect();
+            let mut weights = Weights::default();
+            weights.pack(&w, depth, columns, false);
+            let mut maxima = vec![0.0; columns];
+            column_max(&x, &weights, &mut maxima, &in_reverse_order);
+            let bias = vec![0.0; columns];
+            let layer = run(&x, &w, &bias, depth, columns, None, path());
+            for (c, &m) in maxima.iter().enumerate() {
+                let want = (0..rows).map(|r| layer[r * columns + c]).fold(f32::NEG_INFINITY, max_nan);
+                assert_eq!(m.to_bits(), want.to_bits(), "column {c}");
+            }
+        }
+        let mut maxima = vec![0.0; 3];
+        let mut weights = Weights::default();
+        weights.pack(&[0.0; 6], 2, 3, false);
+        column_max(&[], &weights, &mut maxima, &in_reverse_order);
+        assert_eq!(maxima, [f32::NEG_INFINITY; 3]);
     }
 
     #[test]

@@ -20,7 +20,8 @@
 //! - where the CPU has AVX-512 BF16 and the configuration allows it ([`DensePrecision`]), every `Gemm` or `MatMul`
 //!   by a weight matrix that no neighbour selection reads (the layers past the last selection: the last EdgeConv's
 //!   per-point products, the shared layer, the heads), with the `LeakyRelu` after it, becomes
-//!   `geoattn:DenseBf16` ([`super::dense_bf16`]); every layer a selection reads stays float32, so each point's
+//!   `geoattn:DenseBf16`, and every `ProductMax` of such a weight (the embedding's global max)
+//!   `geoattn:ProductMaxBf16` ([`super::dense_bf16`]); every layer a selection reads stays float32, so each point's
 //!   neighbours are the float32 graph's.
 //!
 //! A chain is fused only where nothing else reads its intermediate tensors. The patterns are matched on node
@@ -34,7 +35,7 @@ use ort::operator::OperatorDomain;
 use prost::Message;
 
 use super::custom_op::{CustomOp, Registered};
-use super::dense_bf16::{self, DenseBf16};
+use super::dense_bf16::{self, DenseBf16, ProductMaxBf16};
 use super::edge_layer::EdgeLayerMax;
 use super::gather_add_leaky_relu::GatherAddLeakyRelu;
 use super::gather_reduce::{GatherReduce, Reduction};
@@ -60,7 +61,8 @@ pub fn operators() -> ort::Result<OperatorDomain> {
         .add(Registered(GatherAddLeakyRelu))?
         .add(Registered(MulMax))?
         .add(Registered(AxisMax))?
-        .add(Registered(DenseBf16))?;
+        .add(Registered(DenseBf16))?
+        .add(Registered(ProductMaxBf16))?;
     for layer in EdgeLayerMax::ALL {
         domain = domain.add(Registered(layer))?;
     }
@@ -709,6 +711,13 @@ fn dense_layers(w: &Wiring) -> Vec<Fusion> {
         if selected[i] || node.output.len() != 1 {
             continue;
         }
+        if is_ours(node, ProductMax::SIGNATURE.name) && weight(&node.input[0]).is_some() {
+            let mut embedding = node.clone();
+            embedding.op_type = Some(ProductMaxBf16::SIGNATURE.name.into());
+            embedding.name = node.name.as_ref().map(|n| format!("{n}/{}", ProductMaxBf16::SIGNATURE.name));
+            fusions.push(Fusion { last: i, node: embedding, earlier: vec![] });
+            continue;
+        }
         let (transposed, bias) = if is_standard(node, "MatMul") && node.input.len() == 2 {
             (false, None)
         } else if is_standard(node, "Gemm") && (2..=3).contains(&node.input.len()) {
@@ -884,6 +893,8 @@ mod tests {
             // layer 3 takes the max first), no sharp context. Both: the heads' middle layers with their LeakyRelu.
             let want = if file == "ga.onnx" { (11, 2) } else { (9, 3) };
             assert_eq!((dense.len(), activated), want, "{file}");
+            // And the embedding's global max over points.
+            assert_eq!((count(&bf16, "ProductMax"), count(&bf16, "ProductMaxBf16")), (0, 1), "{file}");
             for n in &dense {
                 let name = n.name.as_deref().unwrap_or("");
                 assert!(!name.contains("/select/") && !name.starts_with("/ec1/"), "{file}: {name}");
