@@ -210,8 +210,7 @@ fn edge_block(
         out.fill(f32::NEG_INFINITY);
         for (j, products) in products.chunks_exact(stride).enumerate() {
             let w = if weighted { weights[j] } else { 1.0 };
-            for (c, (o, &v)) in out.iter_mut().zip(products).enumerate() {
-                let mut v = if biased { v + bias[c] } else { v };
+            let fold = |o: &mut f32, mut v: f32| {
                 if activate {
                     v = if v < 0.0 { v * alpha } else { v };
                 }
@@ -219,6 +218,16 @@ fn edge_block(
                     v *= w;
                 }
                 *o = max_nan(*o, v);
+            };
+            // The bias zipped in, not indexed, so that the channel loop has no bounds check and vectorises.
+            if biased {
+                for ((o, &v), &b) in out.iter_mut().zip(products).zip(bias) {
+                    fold(o, v + b);
+                }
+            } else {
+                for (o, &v) in out.iter_mut().zip(products) {
+                    fold(o, v);
+                }
             }
         }
     };

@@ -64,7 +64,8 @@ pub fn row_top_k(row: &[f32], k: usize, values: &mut [f32], indices: &mut [i64],
             *max = (*max).max(*key);
         }
     }
-    let (low, top) = maxima.iter().fold((u32::MAX, 0), |(low, top), &max| (low.min(max), top.max(max)));
+    let low = maxima.iter().copied().min().unwrap_or(0);
+    let top = maxima.iter().copied().max().unwrap_or(0);
     let (bound, _) = kth_largest(maxima, low, top as u64 + 1);
     // The entries at or above the bound, in index order.
     let len = match_target! {
