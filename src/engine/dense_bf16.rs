@@ -52,9 +52,22 @@ pub struct Weights {
     data: Vec<u32>,
     depth: usize,
     columns: usize,
+    /// Where the float32 weights it was packed from lie, and how it read them.
+    source: Option<(usize, usize, usize, bool)>,
 }
 
 impl Weights {
+    /// Packs `weights` as [`Weights::pack`] does, unless these are the very weights it holds already: the same
+    /// buffer read the same way. The rewrite gives this kernel a weight only where it is an initializer, which
+    /// ONNX Runtime keeps in one place, unchanged, for the session's life, so a node packs its weight once.
+    pub fn pack_once(&mut self, weights: &[f32], depth: usize, columns: usize, transposed: bool) {
+        let source = Some((weights.as_ptr() as usize, depth, columns, transposed));
+        if self.source != source {
+            self.pack(weights, depth, columns, transposed);
+            self.source = source;
+        }
+    }
+
     /// Packs `weights`, [depth, columns] row-major, or [columns, depth] where `transposed` (Gemm's `transB`).
     pub fn pack(&mut self, weights: &[f32], depth: usize, columns: usize, transposed: bool) {
         debug_assert_eq!(weights.len(), depth * columns);
@@ -75,6 +88,7 @@ impl Weights {
         }
         self.depth = depth;
         self.columns = columns;
+        self.source = None;
     }
 
     fn pairs(&self) -> usize {
@@ -373,7 +387,7 @@ impl CustomOp for DenseBf16 {
             let (w_shape, w) = w.try_extract_tensor::<f32>()?;
             let (b_shape, bias) = b.try_extract_tensor::<f32>()?;
             let (shape, depth, columns) = output_shape(x_shape, w_shape, b_shape, transposed).map_err(fail)?;
-            weights.pack(w, depth, columns, transposed);
+            weights.pack_once(w, depth, columns, transposed);
             let mut out = output(ctx, 0, shape)?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
             let weights = &weights;
@@ -414,7 +428,7 @@ impl CustomOp for ProductMaxBf16 {
             };
             let (c, depth) = (c as usize, depth as usize);
             let n = b_shape[b_shape.len() - 2] as usize;
-            weights.pack(a, depth, c, true);
+            weights.pack_once(a, depth, c, true);
             let mut out = output(ctx, 0, shape.clone())?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
             let b_of = batch_rows(&shape[..shape.len() - 1], &b_shape[..b_shape.len() - 2]);
@@ -556,6 +570,21 @@ mod tests {
         weights.pack(&[0.0; 6], 2, 3, false);
         column_max(&[], &weights, &mut maxima, &in_reverse_order);
         assert_eq!(maxima, [f32::NEG_INFINITY; 3]);
+    }
+
+    #[test]
+    fn weights_are_packed_again_only_from_another_buffer_or_shape() {
+        let (a, b) = (centred(12, 1), centred(12, 2));
+        let mut weights = Weights::default();
+        weights.pack_once(&a, 3, 4, false);
+        let packed = weights.data.clone();
+        weights.pack_once(&a, 3, 4, false);
+        assert_eq!(weights.data, packed);
+        weights.pack_once(&a, 4, 3, false);
+        assert_ne!(weights.data.len(), 0);
+        assert_eq!((weights.depth, weights.columns), (4, 3));
+        weights.pack_once(&b, 3, 4, false);
+        assert_ne!(weights.data, packed);
     }
 
     #[test]

@@ -696,15 +696,16 @@ fn edge_layers(w: &Wiring) -> Vec<Fusion> {
 /// graph's order topological (every input of the chain is made before its last node), and its other nodes go.
 /// Whether anything was fused.
 /// `Gemm(x, W, b)` (`transA` 0, unscaled, `b` [columns] or none) and `MatMul(x, W)`, `W` a float32 matrix among the
-/// initializers, that no neighbour selection reads (`read_by_selections`), with the `LeakyRelu` that alone reads
+/// initializers and not a graph input, that no neighbour selection reads (`read_by_selections`), with the `LeakyRelu` that alone reads
 /// it where there is one -> `DenseBf16(x, W, b)`; a MatMul's bias is `zero_bias(W)`, which `add_zero_biases` makes.
 fn dense_layers(w: &Wiring) -> Vec<Fusion> {
     let g = w.graph;
     let selected = read_by_selections(w);
+    // A weight is an initializer that no feed can override (not also a graph input): the kernel packs it once.
     let weight = |name: &str| {
-        g.initializer
-            .iter()
-            .find(|t| t.name.as_deref() == Some(name) && t.data_type == Some(FLOAT) && t.dims.len() == 2)
+        let fed = g.input.iter().any(|i| i.name.as_deref() == Some(name));
+        let matrix = |t: &&onnx::TensorProto| t.data_type == Some(FLOAT) && t.dims.len() == 2;
+        g.initializer.iter().find(|t| t.name.as_deref() == Some(name)).filter(matrix).filter(|_| !fed)
     };
     let mut fusions = Vec::new();
     for (i, node) in g.node.iter().enumerate() {
