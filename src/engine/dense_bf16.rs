@@ -132,13 +132,12 @@ pub fn dense(x: &[f32], weights: &Weights, epilogue: Epilogue, out: &mut [f32], 
     });
 }
 
-/// `maxima[c] = max_r Σ_d bf16(x[r][d]) · bf16(W[d][c])` over the `x.len() / depth` rows of `x` (-inf where there
-/// are none, NaN winning): the global max over points of the networks' embedding layer, each job's products made in
+/// `maxima[c] = max_r Σ_d bf16(x[r][d]) · bf16(W[d][c])` over the `rows` rows of `x` (-inf where there are none,
+/// NaN winning): the global max over points of the networks' embedding layer, each job's products made in
 /// cache and folded into its own maxima.
-pub fn column_max(x: &[f32], weights: &Weights, maxima: &mut [f32], for_each: &ForEachBlock) {
+pub fn column_max(x: &[f32], rows: usize, weights: &Weights, maxima: &mut [f32], for_each: &ForEachBlock) {
     let (depth, columns) = (weights.depth, weights.columns);
-    let rows = x.len().checked_div(depth).unwrap_or(0);
-    debug_assert_eq!(maxima.len(), columns);
+    debug_assert!(maxima.len() == columns && x.len() == rows * depth);
     let jobs = rows.div_ceil(JOB_ROWS);
     let mut partial = vec![f32::NEG_INFINITY; jobs * columns];
     let parts = Disjoint::new(&mut partial);
@@ -435,7 +434,7 @@ impl CustomOp for ProductMaxBf16 {
             let weights = &weights;
             on_session_threads(ctx, |for_each| {
                 for (&p, out) in b_of.iter().zip(out.chunks_exact_mut(c.max(1))) {
-                    column_max(&b[p * n * depth..(p + 1) * n * depth], weights, out, for_each);
+                    column_max(&b[p * n * depth..(p + 1) * n * depth], n, weights, out, for_each);
                 }
                 Ok(())
             })
@@ -557,7 +556,7 @@ mod tests {
             let mut weights = Weights::default();
             weights.pack(&w, depth, columns, false);
             let mut maxima = vec![0.0; columns];
-            column_max(&x, &weights, &mut maxima, &in_reverse_order);
+            column_max(&x, rows, &weights, &mut maxima, &in_reverse_order);
             let bias = vec![0.0; columns];
             let layer = run(&x, &w, &bias, depth, columns, None, path());
             for (c, &m) in maxima.iter().enumerate() {
@@ -568,8 +567,12 @@ mod tests {
         let mut maxima = vec![0.0; 3];
         let mut weights = Weights::default();
         weights.pack(&[0.0; 6], 2, 3, false);
-        column_max(&[], &weights, &mut maxima, &in_reverse_order);
+        column_max(&[], 0, &weights, &mut maxima, &in_reverse_order);
         assert_eq!(maxima, [f32::NEG_INFINITY; 3]);
+        // No depth: every product is the empty sum, 0.
+        weights.pack(&[], 0, 3, false);
+        column_max(&[], 5, &weights, &mut maxima, &in_reverse_order);
+        assert_eq!(maxima, [0.0; 3]);
     }
 
     #[test]
