@@ -14,14 +14,13 @@
 use std::cell::RefCell;
 use std::sync::OnceLock;
 
-use multiversion::multiversion;
 use ort::operator::{ComputeContext, KernelContext};
 use ort::value::TensorElementType::Float32;
 
 use super::blocks::{Disjoint, ForEachBlock, on_session_threads};
 use super::custom_op::{Compute, CustomOp, Signature, fail, input, output, required_i64};
-use super::product_max;
-use super::tensor_shapes::{batch_rows, max_nan};
+use super::product_max::{self, fold_max};
+use super::tensor_shapes::batch_rows;
 
 /// Output columns per panel: two AVX-512 registers of float32 accumulators.
 const PANEL: usize = 32;
@@ -108,27 +107,18 @@ pub struct Epilogue<'a> {
     pub alpha: Option<f32>,
 }
 
-/// `out[r][c] = act(Σ_d bf16(x[r][d]) · bf16(W[d][c]) + bias[c])` for the `x.len() / depth` rows of `x`; the
-/// blocks of rows run through `for_each`.
-pub fn dense(x: &[f32], weights: &Weights, epilogue: Epilogue, out: &mut [f32], for_each: &ForEachBlock) {
+/// `out[r][c] = act(Σ_d bf16(x[r][d]) · bf16(W[d][c]) + bias[c])` for the `rows` rows of `x`; the blocks of rows
+/// run through `for_each`.
+pub fn dense(x: &[f32], rows: usize, weights: &Weights, epilogue: Epilogue, out: &mut [f32], for_each: &ForEachBlock) {
     let (depth, columns) = (weights.depth, weights.columns);
-    let rows = x.len().checked_div(depth).unwrap_or(out.len() / columns.max(1));
-    debug_assert!(out.len() == rows * columns && epilogue.bias.len() == columns);
+    debug_assert!(x.len() == rows * depth && out.len() == rows * columns && epilogue.bias.len() == columns);
     let out = Disjoint::new(out);
     for_each(rows.div_ceil(JOB_ROWS), &|job| {
         let first = job * JOB_ROWS;
         let count = JOB_ROWS.min(rows - first);
         // SAFETY: each job writes its own rows.
         let out = unsafe { out.part(first * columns, count * columns) };
-        ROWS.with_borrow_mut(|pairs| {
-            let x = &x[first * depth..(first + count) * depth];
-            match path() {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: the CPU has the features (`path`).
-                Path::Avx512Bf16 => unsafe { x86::dense_rows(x, count, weights, epilogue, pairs, out) },
-                Path::Portable => dense_rows_portable(x, count, weights, epilogue, out),
-            }
-        })
+        dense_rows(&x[first * depth..(first + count) * depth], count, weights, epilogue, out);
     });
 }
 
@@ -150,16 +140,7 @@ pub fn column_max(x: &[f32], rows: usize, weights: &Weights, maxima: &mut [f32],
         PRODUCTS.with_borrow_mut(|products| {
             products.resize(count * columns, 0.0);
             let x = &x[first * depth..(first + count) * depth];
-            ROWS.with_borrow_mut(|pairs| match path() {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: the CPU has the features (`path`).
-                Path::Avx512Bf16 => unsafe {
-                    x86::dense_rows(x, count, weights, Epilogue { bias: &zero, alpha: None }, pairs, products)
-                },
-                Path::Portable => {
-                    dense_rows_portable(x, count, weights, Epilogue { bias: &zero, alpha: None }, products)
-                }
-            });
+            dense_rows(x, count, weights, Epilogue { bias: &zero, alpha: None }, products);
             for row in products.chunks_exact(columns) {
                 fold_max(part, row);
             }
@@ -171,12 +152,14 @@ pub fn column_max(x: &[f32], rows: usize, weights: &Weights, maxima: &mut [f32],
     }
 }
 
-/// `out` = the elementwise max (NaN winning) of itself and `row`. Compiled for each instruction set.
-#[multiversion(targets = "simd")]
-fn fold_max(out: &mut [f32], row: &[f32]) {
-    for (o, &v) in out.iter_mut().zip(row) {
-        *o = max_nan(*o, v);
-    }
+/// `rows` rows of `x` through the layer into `out`, on this CPU's path.
+fn dense_rows(x: &[f32], rows: usize, weights: &Weights, epilogue: Epilogue, out: &mut [f32]) {
+    ROWS.with_borrow_mut(|pairs| match path() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU has the features (`path`).
+        Path::Avx512Bf16 => unsafe { x86::dense_rows(x, rows, weights, epilogue, pairs, out) },
+        Path::Portable => dense_rows_portable(x, rows, weights, epilogue, out),
+    })
 }
 
 thread_local! {
@@ -389,9 +372,10 @@ impl CustomOp for DenseBf16 {
             weights.pack_once(w, depth, columns, transposed);
             let mut out = output(ctx, 0, shape)?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
+            let rows = x_shape[..x_shape.len() - 1].iter().product::<i64>() as usize;
             let weights = &weights;
             on_session_threads(ctx, |for_each| {
-                dense(x, weights, Epilogue { bias, alpha }, out, for_each);
+                dense(x, rows, weights, Epilogue { bias, alpha }, out, for_each);
                 Ok(())
             })
         }))
@@ -446,6 +430,7 @@ impl CustomOp for ProductMaxBf16 {
 mod tests {
     use super::*;
     use crate::engine::blocks::in_reverse_order;
+    use crate::engine::tensor_shapes::max_nan;
     use crate::test_rng::centred;
 
     /// The layer in float64 from the operands rounded to bfloat16, as the kernel defines it.
@@ -539,7 +524,7 @@ mod tests {
         transposed.pack(&wt, depth, columns, true);
         assert_eq!(plain.data, transposed.data);
         let mut out = vec![f32::NAN; rows * columns];
-        dense(&x, &transposed, Epilogue { bias: &bias, alpha: None }, &mut out, &in_reverse_order);
+        dense(&x, rows, &transposed, Epilogue { bias: &bias, alpha: None }, &mut out, &in_reverse_order);
         let want = run(&x, &w, &bias, depth, columns, None, path());
         assert_eq!(
             out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),

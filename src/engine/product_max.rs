@@ -88,7 +88,7 @@ fn block_max(rows: &[f32], block: usize, depth: usize, columns: &Columns, maxima
 /// `out` = the elementwise max (NaN winning) of itself and `maxima`'s first entries. Compiled for each instruction
 /// set and chosen by the CPU's.
 #[multiversion(targets = "simd")]
-fn fold_max(out: &mut [f32], maxima: &[f32]) {
+pub(super) fn fold_max(out: &mut [f32], maxima: &[f32]) {
     for (o, &m) in out.iter_mut().zip(maxima) {
         *o = max_nan(*o, m);
     }
